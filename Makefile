@@ -1,0 +1,36 @@
+# mm_estimator: `make demo`, `make test`, `make bench`. Each installs what it needs into .venv first.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+# DDS stays on this machine; a domain of our own so parallel runs do not hear each other.
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+export ROS_DOMAIN_ID ?= 42
+export PYTHONDONTWRITEBYTECODE := 1
+
+.PHONY: venv test demo bench bags clean
+
+venv: $(VENV)/.installed
+
+$(VENV)/.installed: requirements.txt setup.py package.xml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -r requirements.txt
+	$(PY) -m pip install --quiet --no-deps -e .
+	touch $@
+
+test: venv
+	$(PY) -m pytest -q test
+
+demo: venv
+	$(PY) -m mm_estimator.demo
+
+bench: venv
+	$(PY) bench/bench_replay.py
+
+# Re-record the bundled bags from the simulator (seed 1).
+bags: venv
+	for s in damper damper_drift maneuver complexity two_sensors; do \
+	  rm -rf bags/$$s; $(VENV)/bin/mm-estimator simulate $$s --seed 1 --output bags/$$s || exit 1; done
+
+clean:
+	rm -rf $(VENV) build install log out .pytest_cache

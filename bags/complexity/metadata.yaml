@@ -1,0 +1,49 @@
+rosbag2_bagfile_information:
+  compression_format: ''
+  compression_mode: ''
+  custom_data:
+    mm_estimator.duration: '90.0'
+    mm_estimator.scenario: complexity
+    mm_estimator.seed: '1'
+  duration:
+    nanoseconds: 89900000000
+  files:
+  - duration:
+      nanoseconds: 89900000000
+    message_count: 2700
+    path: complexity.mcap
+    starting_time:
+      nanoseconds_since_epoch: 1700000000000000000
+  message_count: 2700
+  relative_file_paths:
+  - complexity.mcap
+  ros_distro: rosbags
+  starting_time:
+    nanoseconds_since_epoch: 1700000000000000000
+  storage_identifier: mcap
+  topics_with_message_count:
+  - message_count: 900
+    topic_metadata:
+      name: /fix
+      offered_qos_profiles: []
+      serialization_format: cdr
+      type: geometry_msgs/msg/PoseWithCovarianceStamped
+      type_description_hash: 
+        RIHS01_26432f9803e43727d3c8f668d1fdb3c630f548af631e2f4e31382371bfea3b6e
+  - message_count: 900
+    topic_metadata:
+      name: /ground_truth
+      offered_qos_profiles: []
+      serialization_format: cdr
+      type: nav_msgs/msg/Odometry
+      type_description_hash: 
+        RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0
+  - message_count: 900
+    topic_metadata:
+      name: /ground_truth/model
+      offered_qos_profiles: []
+      serialization_format: cdr
+      type: std_msgs/msg/String
+      type_description_hash: 
+        RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18
+  version: 9

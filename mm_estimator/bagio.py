@@ -1,0 +1,113 @@
+"""Bag input and output with rosbags: rosbag2 (sqlite3, MCAP) and ROS 1 bags in, MCAP rosbag2 out."""
+from __future__ import annotations
+
+import shutil
+import sys
+from pathlib import Path
+from typing import Any, Iterator, Mapping
+
+from rosbags.highlevel import AnyReader
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+
+class BagError(RuntimeError):
+    """A bag that cannot be used, with the reason."""
+
+
+def typestore_types(name: str) -> Any:
+    """Type name -> rosbags message class (the ``types`` callable of OutputBuilder)."""
+    return TYPESTORE.types[name]
+
+
+def open_reader(path: str | Path) -> AnyReader:
+    path = Path(path)
+    if not path.exists():
+        raise BagError(f'bag {path} does not exist')
+    try:
+        reader = AnyReader([path], default_typestore=TYPESTORE)
+        reader.open()
+    except Exception as exc:  # rosbags raises several reader-specific errors
+        raise BagError(f'bag {path} cannot be read ({type(exc).__name__}: {exc}); is it a rosbag2 '
+                       f'directory, an .mcap/.db3 file or a ROS 1 .bag?') from exc
+    return reader
+
+
+def read_sorted(path: str | Path, topics: Mapping[str, str], warn=None) -> tuple[list[tuple[int, int, str, Any]], int]:
+    """Messages of the configured topics (topic -> type), deserialised and sorted by header stamp.
+
+    Returns ([(stamp_ns, order, topic, msg)], corrupt) where corrupt counts messages that could not
+    be deserialised.  A configured topic absent from the bag is a warning; a topic of another type
+    is an error.  Ties in stamp keep the bag's order.
+    """
+    warn = warn or (lambda text: print(f'warning: {text}', file=sys.stderr))
+    reader = open_reader(path)
+    try:
+        present = {c.topic: c.msgtype for c in reader.connections}
+        for topic, type_ in topics.items():
+            if topic not in present:
+                warn(f'topic {topic} ({type_}) is configured but not in bag {path}; bag topics: {sorted(present)}')
+            elif present[topic] != type_:
+                raise BagError(f'topic {topic} in bag {path} has type {present[topic]}, but the parameters '
+                               f'configure {type_}')
+        conns = [c for c in reader.connections if c.topic in topics]
+        items: list[tuple[int, int, str, Any]] = []
+        corrupt = 0
+        try:
+            for order, (conn, log_ns, raw) in enumerate(reader.messages(connections=conns)):
+                try:
+                    msg = reader.deserialize(raw, conn.msgtype)
+                    st = msg.header.stamp
+                    items.append((st.sec * 1_000_000_000 + st.nanosec, order, conn.topic, msg))
+                except Exception:  # a corrupt message: counted, never fatal
+                    corrupt += 1
+        except Exception as exc:
+            raise BagError(f'bag {path} is corrupt: reading stopped after {len(items)} messages '
+                           f'({type(exc).__name__}: {exc})') from exc
+    finally:
+        reader.close()
+    items.sort(key=lambda it: (it[0], it[1]))
+    return items, corrupt
+
+
+class BagWriter:
+    """An MCAP rosbag2 writer for messages built from rosbags types (log time = given stamp)."""
+
+    def __init__(self, path: str | Path, topics: Mapping[str, str], overwrite: bool = False):
+        path = Path(path)
+        if path.exists():
+            if not overwrite:
+                raise BagError(f'output {path} exists; remove it or pass --overwrite')
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self.writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+        self.writer.open()
+        self.conns = {topic: self.writer.add_connection(topic, type_, typestore=TYPESTORE)
+                      for topic, type_ in topics.items()}
+        self._types = dict(topics)
+
+    def write(self, topic: str, t_ns: int, msg: Any) -> None:
+        self.writer.write(self.conns[topic], t_ns, TYPESTORE.serialize_cdr(msg, self._types[topic]))
+
+    def close(self) -> None:
+        self.writer.close()
+
+    def __enter__(self) -> 'BagWriter':
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def iter_bag(path: str | Path, topics: Mapping[str, str] | None = None) -> Iterator[tuple[str, int, Any]]:
+    """(topic, log time ns, message) of a bag, in log order (for tests and tools)."""
+    reader = open_reader(path)
+    try:
+        conns = [c for c in reader.connections if topics is None or c.topic in topics]
+        for conn, t, raw in reader.messages(connections=conns):
+            yield conn.topic, t, reader.deserialize(raw, conn.msgtype)
+    finally:
+        reader.close()

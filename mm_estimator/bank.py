@@ -1,0 +1,270 @@
+"""The filter bank: J Kalman filters, one per candidate model, run together in stacked numpy arrays.
+
+Notation of the lecture (Knudsen, "Model uncertainty and validation"):
+
+* innovation (output prediction error) of model j:  ỹ_k^j = y_k − H x̂^j_{k|k−1}
+* its covariance:                                    P^{yj}_k = H P^j_{k|k−1} H^T + R_k
+* innovation likelihood:   p(ỹ_k|m^j) = (2π)^{−n/2} |P^{yj}_k|^{−1/2} exp(−½ ỹ^T (P^{yj}_k)^{−1} ỹ)
+* model probability:       p(m^j|Y_k) = p(ỹ_k|m^j) p(m^j|Y_{k−1}) / Σ_i p(ỹ_k|m^i) p(m^i|Y_{k−1})
+* fused mean:              x̂_{k|k} = Σ_j p(m^j|Y_k) x̂^j_{k|k}
+* fused covariance:        P_{k|k} = Σ_j p(m^j|Y_k) (P^j_{k|k} + (x̂^j_{k|k} − x̂_{k|k})(x̂^j_{k|k} − x̂_{k|k})^T)
+
+Models of different state dimension share one *union* state space (the fused states first, then
+the other states of any model).  Model j's mean and covariance are zero outside its own states,
+its F and Q too, so each filter is exactly its own-space Kalman filter; a state a model lacks is,
+for the fusion, that model's assertion "this quantity is 0" (a constant velocity model asserts
+zero acceleration).  The measurement matrix H selects states by name and is shared.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from .models import MotionModel
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+def apply_floor(p: np.ndarray, floor: float) -> np.ndarray:
+    """The lecture's adaptive method: no probability below ``floor``.
+
+    Models under the floor sit exactly at it; the others share 1 − (count at floor)·floor in
+    proportion to their probabilities (repeated until no model is pushed under the floor).
+    """
+    if floor <= 0.0:
+        return p
+    p = p.copy()
+    fixed = np.zeros(p.shape, bool)
+    while True:
+        low = (p < floor) & ~fixed
+        if not low.any():
+            return p
+        fixed |= low
+        p[fixed] = floor
+        free = ~fixed
+        p[free] *= (1.0 - floor * fixed.sum()) / p[free].sum()
+
+
+def bayes_update(log_prior: np.ndarray, log_likelihood: np.ndarray) -> np.ndarray:
+    """p(m^j|Y_k) ∝ p(ỹ_k|m^j) p(m^j|Y_{k−1}), computed in the log domain (no underflow).
+
+    Non-finite log-likelihoods count as zero likelihood; if no model has a finite one the
+    prior is returned unchanged.
+    """
+    a = np.where(np.isfinite(log_likelihood), log_prior + log_likelihood, -np.inf)
+    top = a.max()
+    if not np.isfinite(top):
+        return np.exp(log_prior - log_prior.max()) / np.exp(log_prior - log_prior.max()).sum()
+    w = np.exp(a - top)
+    return w / w.sum()
+
+
+def imm_mixing(mu: np.ndarray, M: np.ndarray, X: np.ndarray, P: np.ndarray, own: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """IMM interaction: c̄_j = Σ_i M_ij μ_i, μ_{i|j} = M_ij μ_i / c̄_j, x̂^{0j} = Σ_i μ_{i|j} x̂^{i→j},
+    P^{0j} = Σ_i μ_{i|j} (P^{i→j} + (x̂^{i→j} − x̂^{0j})(x̂^{i→j} − x̂^{0j})^T).
+
+    ``M[i, j]`` is P(model i → model j), rows summing to 1.  With unequal state spaces the
+    source estimate x̂^{i→j} is model i's estimate of the states both models have, with the states
+    only model j has filled in from model j's own estimate and covariance (cross-covariance zero);
+    states model j lacks are zero.  For equal state spaces this is the standard IMM.
+    Returns (c̄, x̂^0, P^0).
+    """
+    cbar = mu @ M
+    mix = M * mu[:, None] / np.where(cbar > 0, cbar, 1.0)[None, :]   # mix[i, j] = μ_{i|j}
+    both = own[:, None, :] * own[None, :, :]                           # (i, j, n)
+    fill = (1.0 - own[:, None, :]) * own[None, :, :]
+    Xij = both * X[:, None, :] + fill * X[None, :, :]
+    Pij = (both[..., :, None] * both[..., None, :]) * P[:, None] + \
+          (fill[..., :, None] * fill[..., None, :]) * P[None, :]
+    X0 = np.einsum('ij,ijn->jn', mix, Xij)
+    D = Xij - X0[None]
+    P0 = np.einsum('ij,ijab->jab', mix, Pij + D[..., :, None] * D[..., None, :])
+    return cbar, X0, P0
+
+
+@dataclass
+class StepResult:
+    """What one measurement did to the bank.  Arrays are the bank's own: copy to keep them."""
+
+    status: str                       # 'updated', 'initialized', 'gated'
+    innovation: np.ndarray | None     # (J, m) ỹ^j
+    innovation_covariance: np.ndarray | None   # (J, m, m) P^{yj}
+    nis: np.ndarray | None            # (J,) ỹ^T (P^y)^{-1} ỹ
+    log_likelihood: np.ndarray | None  # (J,) log p(ỹ|m^j)
+
+
+class FilterBank:
+    """J Kalman filters on a union state space, with static, floored or IMM model probabilities."""
+
+    def __init__(self, models: Sequence[MotionModel], priors: np.ndarray, fused_state: Sequence[str],
+                 mode: str = 'static', min_probability: float = 0.0,
+                 transition_matrix: np.ndarray | None = None):
+        if mode not in ('static', 'floored', 'imm'):
+            raise ValueError(f'mode must be static, floored or imm, got {mode!r}')
+        if mode == 'imm' and transition_matrix is None:
+            raise ValueError('mode imm needs a transition matrix')
+        self.models = tuple(models)
+        self.mode = mode
+        self.floor = min_probability if mode != 'static' else 0.0
+        self.transition = None if transition_matrix is None else np.asarray(transition_matrix, float)
+        self.fused_state = tuple(fused_state)
+        names = list(self.fused_state)
+        for m in self.models:
+            names += [s for s in m.states if s not in names]
+        self.state_names = tuple(names)
+        self.index = {s: i for i, s in enumerate(names)}
+        J, n = len(self.models), len(names)
+        self.J, self.n, self.nf = J, n, len(self.fused_state)
+        self.own = np.zeros((J, n))
+        self._slots = []
+        for j, m in enumerate(self.models):
+            slots = np.array([self.index[s] for s in m.states])
+            self._slots.append(slots)
+            self.own[j, slots] = 1.0
+        self.priors = np.asarray(priors, float) / np.sum(priors)
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+
+    def reset(self) -> None:
+        """Filters and probabilities back to their priors; time forgotten."""
+        J, n = self.J, self.n
+        self.x = np.zeros((J, n))
+        self.P = np.zeros((J, n, n))
+        self.pending = np.zeros((J, n), bool)   # states still to be taken from a first measurement
+        for j, (m, s) in enumerate(zip(self.models, self._slots)):
+            self.x[j, s] = m.initial_state
+            self.P[j][np.ix_(s, s)] = m.initial_covariance
+            if m.initialize_from_first_measurement:
+                self.pending[j, s] = True
+        self.probabilities = self.priors.copy()
+        self.t_ns: int | None = None
+        self.steps = 0
+
+    def transition_matrices(self, dt_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """Stacked union-space F (J, n, n) and Q (J, n, n) for a step of dt_ns nanoseconds (cached)."""
+        hit = self._cache.get(dt_ns)
+        if hit is not None:
+            return hit
+        dt = dt_ns * 1e-9
+        F = np.zeros((self.J, self.n, self.n))
+        Q = np.zeros_like(F)
+        for j, (m, s) in enumerate(zip(self.models, self._slots)):
+            Fj, Qj = m.discretise(dt)
+            F[j][np.ix_(s, s)] = Fj
+            Q[j][np.ix_(s, s)] = Qj
+        if len(self._cache) >= 512:
+            self._cache.clear()
+        self._cache[dt_ns] = (F, Q)
+        return F, Q
+
+    def measurement_indices(self, states: Sequence[str]) -> np.ndarray:
+        """H as indices into the union state: H = I[idx]."""
+        return np.array([self.index[s] for s in states])
+
+    # ------------------------------------------------------------------ one measurement
+
+    def step(self, t_ns: int, idx: np.ndarray, z: np.ndarray, R: np.ndarray,
+             angle: np.ndarray | None = None, gate: float = 0.0) -> StepResult:
+        """Predict every model to t_ns, update with z = H x + v, v ~ N(0, R), update the probabilities.
+
+        ``idx`` selects the measured states (H = I[idx]); ``angle`` marks components whose innovation is
+        wrapped to [−π, π).  With ``gate`` > 0 the measurement is rejected, changing nothing, when its
+        Mahalanobis distance exceeds ``gate`` for every model.  Raises ValueError for t_ns earlier than
+        the last processed stamp.
+        """
+        if self.t_ns is not None and t_ns < self.t_ns:
+            raise ValueError(f'stamp {t_ns} ns is before the last processed stamp {self.t_ns} ns')
+        pending = self.pending[:, idx]
+        if pending.any():
+            if self.t_ns is not None and t_ns > self.t_ns:
+                self._predict_commit(t_ns)
+            self._initialize(idx, z, R, pending)
+            self.t_ns = t_ns
+            return StepResult('initialized', None, None, None, None)
+
+        X, P = self.x, self.P
+        cbar = None
+        if self.mode == 'imm' and self.t_ns is not None:
+            cbar, X, P = imm_mixing(self.probabilities, self.transition, X, P, self.own)
+        if self.t_ns is not None and t_ns > self.t_ns:
+            F, Q = self.transition_matrices(t_ns - self.t_ns)
+            X = np.einsum('jab,jb->ja', F, X)
+            P = F @ P @ F.transpose(0, 2, 1) + Q
+
+        # innovation ỹ = z − H x̂,  P^y = H P H^T + R,  K = P H^T (P^y)^{-1}
+        y = z - X[:, idx]
+        if angle is not None and angle.any():
+            y[:, angle] = (y[:, angle] + math.pi) % (2.0 * math.pi) - math.pi
+        PHt = P[:, :, idx]
+        S = PHt[:, idx, :] + R
+        L = np.linalg.cholesky(S)
+        Sinv = np.linalg.inv(S)
+        Sinv_y = np.einsum('jab,jb->ja', Sinv, y)
+        nis = np.einsum('ja,ja->j', y, Sinv_y)
+        if not np.isfinite(nis).all():
+            raise ValueError('innovation or its covariance is not finite; measurement not used')
+        if gate > 0.0 and nis.min() > gate * gate:
+            return StepResult('gated', y, S, nis, None)
+        log_det = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
+        loglik = -0.5 * (nis + log_det + len(idx) * LOG_2PI)
+
+        K = PHt @ Sinv
+        X = X + np.einsum('jam,jm->ja', K, y)
+        # Joseph form: P = (I − K H) P (I − K H)^T + K R K^T
+        IKH = np.broadcast_to(np.eye(self.n), P.shape).copy()
+        IKH[:, :, idx] -= K
+        P = IKH @ P @ IKH.transpose(0, 2, 1) + K @ R @ K.transpose(0, 2, 1)
+        P = 0.5 * (P + P.transpose(0, 2, 1))
+        if not (np.isfinite(X).all() and np.isfinite(P).all()):
+            raise ValueError('the update gave a non-finite state; measurement not used')
+
+        if cbar is None:
+            prior = self.probabilities
+        else:
+            prior = cbar
+        with np.errstate(divide='ignore'):
+            post = bayes_update(np.log(prior), loglik)
+        self.probabilities = apply_floor(post, self.floor)
+        self.x, self.P, self.t_ns = X, P, t_ns
+        self.steps += 1
+        return StepResult('updated', y, S, nis, loglik)
+
+    def _predict_commit(self, t_ns: int) -> None:
+        F, Q = self.transition_matrices(t_ns - self.t_ns)
+        self.x = np.einsum('jab,jb->ja', F, self.x)
+        self.P = F @ self.P @ F.transpose(0, 2, 1) + Q
+        self.t_ns = t_ns
+
+    def _initialize(self, idx: np.ndarray, z: np.ndarray, R: np.ndarray, pending: np.ndarray) -> None:
+        """States still pending are set from the measurement: x̂ = z, P = R on those states."""
+        for j in np.flatnonzero(pending.any(axis=1)):
+            k = np.flatnonzero(pending[j])
+            s = idx[k]
+            self.P[j][s, :] = 0.0
+            self.P[j][:, s] = 0.0
+            self.x[j, s] = z[k]
+            self.P[j][np.ix_(s, s)] = R[np.ix_(k, k)]
+            self.pending[j, s] = False
+
+    # ------------------------------------------------------------------ outputs
+
+    def fused(self) -> tuple[np.ndarray, np.ndarray]:
+        """Fused mean Σ p_j x̂_j and covariance Σ p_j (P_j + d_j d_j^T), d_j = x̂_j − x̂, on the fused states."""
+        nf = self.nf
+        p = self.probabilities
+        Xf = self.x[:, :nf]
+        mean = p @ Xf
+        D = Xf - mean
+        cov = np.einsum('j,jab->ab', p, self.P[:, :nf, :nf]) + np.einsum('j,ja,jb->ab', p, D, D)
+        return mean, 0.5 * (cov + cov.T)
+
+    def model_estimate(self, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """Model j's own mean and covariance, in its own state order."""
+        s = self._slots[j]
+        return self.x[j, s].copy(), self.P[j][np.ix_(s, s)].copy()

@@ -1,0 +1,211 @@
+"""Candidate motion models: x_{k+1} = F(dt) x_k + w_k, w_k ~ N(0, Q(dt)).
+
+Every model has ordered state names; the bank maps it to the fused state by name.
+Continuous-time models dx = A x dt + dw, E[dw dw^T] = Q_c dt are discretised exactly for each
+step's dt (matrix exponential, Van Loan's method for Q); the kinematic kinds have closed forms.
+"""
+from __future__ import annotations
+
+import ast
+import math
+from dataclasses import dataclass, replace
+from typing import Any, Callable
+
+import numpy as np
+import scipy.linalg
+
+MODEL_KINDS = ('constant_position', 'constant_velocity', 'constant_acceleration', 'coordinated_turn',
+               'linear')
+
+
+def van_loan(A: np.ndarray, Qc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact discretisation: F = e^{A dt}, Q = int_0^dt e^{A s} Q_c e^{A^T s} ds (Van Loan, 1978).
+
+    expm([[-A, Q_c], [0, A^T]] dt) = [[., F^{-1} Q], [0, F^T]], so Q = F (F^{-1} Q).
+    """
+    n = A.shape[0]
+    M = np.zeros((2 * n, 2 * n))
+    M[:n, :n] = -A
+    M[:n, n:] = Qc
+    M[n:, n:] = A.T
+    E = scipy.linalg.expm(M * dt)
+    F = E[n:, n:].T
+    Q = F @ E[:n, n:]
+    return F, 0.5 * (Q + Q.T)
+
+
+def kinematic_fq(order: int, q: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """One axis of an integrated white-noise model of the given order (1: position, 2: +velocity, 3: +acceleration).
+
+    F_ij = dt^(j-i) / (j-i)!, Q_ij = q dt^(2r-i-j+1) / ((2r-i-j+1) (r-i)! (r-j)!), r = order - 1
+    (the exact discretisation of a chain of integrators driven by white noise of PSD q).
+    """
+    r = order - 1
+    F = np.zeros((order, order))
+    Q = np.zeros((order, order))
+    for i in range(order):
+        for j in range(order):
+            if j >= i:
+                F[i, j] = dt ** (j - i) / math.factorial(j - i)
+            p = 2 * r - i - j + 1
+            Q[i, j] = q * dt ** p / (p * math.factorial(r - i) * math.factorial(r - j))
+    return F, Q
+
+
+@dataclass(frozen=True)
+class MotionModel:
+    """A linear Gaussian model with named states and a discretisation F(dt), Q(dt)."""
+
+    name: str
+    kind: str
+    states: tuple[str, ...]
+    discretise: Callable[[float], tuple[np.ndarray, np.ndarray]]
+    initial_state: np.ndarray
+    initial_covariance: np.ndarray
+    initialize_from_first_measurement: bool = False
+    spec: dict[str, Any] | None = None
+
+    @property
+    def dim(self) -> int:
+        return len(self.states)
+
+    def with_initial(self, x0: np.ndarray, P0: np.ndarray, from_first: bool) -> 'MotionModel':
+        return replace(self, initial_state=np.asarray(x0, float), initial_covariance=np.asarray(P0, float),
+                       initialize_from_first_measurement=from_first)
+
+
+def _kinematic(name: str, kind: str, axes: tuple[str, ...], q: float) -> MotionModel:
+    order = {'constant_position': 1, 'constant_velocity': 2, 'constant_acceleration': 3}[kind]
+    if not 1 <= len(axes) <= 3:
+        raise ValueError(f'axes must name 1 to 3 position states, got {list(axes)}')
+    if q < 0:
+        raise ValueError(f'q is a noise PSD and must be >= 0, got {q}')
+    prefixes = ('', 'v', 'a')[:order]
+    states = tuple(f'{pre}{ax}' for pre in prefixes for ax in axes)
+    na = len(axes)
+    # state order: [positions, velocities, accelerations]; axis a, derivative i sits at i * na + a
+    perm = np.array([i * na + a for a in range(na) for i in range(order)])
+
+    def discretise(dt: float) -> tuple[np.ndarray, np.ndarray]:
+        F1, Q1 = kinematic_fq(order, q, dt)
+        F = np.zeros((order * na, order * na))
+        Q = np.zeros_like(F)
+        F[np.ix_(perm, perm)] = np.kron(np.eye(na), F1)
+        Q[np.ix_(perm, perm)] = np.kron(np.eye(na), Q1)
+        return F, Q
+
+    n = len(states)
+    return MotionModel(name, kind, states, discretise, np.zeros(n), 100.0 * np.eye(n),
+                       spec={'axes': axes, 'q': q})
+
+
+def coordinated_turn_matrices(turn_rate: float, q: float) -> tuple[np.ndarray, np.ndarray]:
+    """Coordinated turn with known rate w, states [x, y, vx, vy]: dx = v, dv = w J v + a, J = [[0,-1],[1,0]]."""
+    A = np.zeros((4, 4))
+    A[0, 2] = A[1, 3] = 1.0
+    A[2, 3] = -turn_rate
+    A[3, 2] = turn_rate
+    return A, np.diag([0.0, 0.0, q, q])
+
+
+def _coordinated_turn(name: str, axes: tuple[str, ...], turn_rate: float, q: float) -> MotionModel:
+    if len(axes) != 2:
+        raise ValueError(f'a coordinated turn is 2-D: axes must name two positions, got {list(axes)}')
+    if q < 0:
+        raise ValueError(f'q is a noise PSD and must be >= 0, got {q}')
+    A, Qc = coordinated_turn_matrices(turn_rate, q)
+    states = (axes[0], axes[1], 'v' + axes[0], 'v' + axes[1])
+    return MotionModel(name, 'coordinated_turn', states, lambda dt: van_loan(A, Qc, dt), np.zeros(4),
+                       100.0 * np.eye(4), spec={'axes': axes, 'q': q, 'turn_rate': turn_rate})
+
+
+# ----------------------------------------------------------------------------- linear (grey-box)
+
+_MATH_NAMES = {k: getattr(math, k) for k in ('sqrt', 'exp', 'log', 'sin', 'cos', 'tan', 'pi', 'e')}
+_ALLOWED_NODES = (ast.Expression, ast.BinOp, ast.UnaryOp, ast.Constant, ast.Name, ast.Load, ast.Call,
+                  ast.Add, ast.Sub, ast.Mult, ast.Div, ast.Pow, ast.USub, ast.UAdd)
+
+
+def compile_entries(entries: list[Any], n: int, parameter_names: tuple[str, ...], what: str
+                    ) -> Callable[[np.ndarray], np.ndarray]:
+    """Matrix entries (numbers, or arithmetic expressions of the named parameters) to theta -> n x n matrix."""
+    if len(entries) != n * n:
+        raise ValueError(f'{what} has {len(entries)} entries; expected {n * n} ({n}x{n} row-major)')
+    allowed = set(parameter_names) | set(_MATH_NAMES)
+    codes = []
+    for idx, entry in enumerate(entries):
+        if not isinstance(entry, str):
+            codes.append(float(entry))
+            continue
+        try:
+            tree = ast.parse(entry, mode='eval')
+        except SyntaxError as exc:
+            raise ValueError(f'{what}[{idx}] = {entry!r} is not an expression: {exc.msg}') from exc
+        for node in ast.walk(tree):
+            if not isinstance(node, _ALLOWED_NODES):
+                raise ValueError(f'{what}[{idx}] = {entry!r} uses {type(node).__name__}; only arithmetic, '
+                                 f'numbers, parameters and {sorted(_MATH_NAMES)} are allowed')
+            if isinstance(node, ast.Name) and node.id not in allowed:
+                raise ValueError(f'{what}[{idx}] = {entry!r} uses {node.id!r}, which is not in '
+                                 f'parameter_names {list(parameter_names)}')
+        codes.append(compile(tree, what, 'eval'))
+
+    def evaluate(theta: np.ndarray) -> np.ndarray:
+        env = dict(_MATH_NAMES, **dict(zip(parameter_names, map(float, theta))))
+        out = np.empty(n * n)
+        for i, c in enumerate(codes):
+            out[i] = c if isinstance(c, float) else eval(c, {'__builtins__': {}}, env)  # noqa: S307
+        return out.reshape(n, n)
+
+    return evaluate
+
+
+def uses_parameter(entries: list[Any], name: str) -> bool:
+    """Whether any expression entry names the parameter."""
+    return any(isinstance(e, str) and any(isinstance(nd, ast.Name) and nd.id == name
+                                          for nd in ast.walk(ast.parse(e, mode='eval'))) for e in entries)
+
+
+def linear_discretiser(spec: dict[str, Any], theta: np.ndarray
+                       ) -> Callable[[float], tuple[np.ndarray, np.ndarray]]:
+    """F(dt), Q(dt) of a linear model for the parameter vector theta."""
+    n = len(spec['states'])
+    names = tuple(spec['parameter_names'])
+    if spec['time'] == 'continuous':
+        A = compile_entries(spec['A'], n, names, 'A')(theta)
+        Qc = compile_entries(spec['Q_c'], n, names, 'Q_c')(theta)
+        _check_psd(Qc, 'Q_c')
+        return lambda dt: van_loan(A, Qc, dt)
+    F = compile_entries(spec['F'], n, names, 'F')(theta)
+    Q = compile_entries(spec['Q'], n, names, 'Q')(theta)
+    _check_psd(Q, 'Q')
+    return lambda dt: (F, Q)
+
+
+def _check_psd(M: np.ndarray, what: str) -> None:
+    if not np.allclose(M, M.T, atol=1e-12) or np.linalg.eigvalsh(0.5 * (M + M.T)).min() < -1e-12:
+        raise ValueError(f'{what} must be symmetric positive semidefinite, got {M.tolist()}')
+
+
+def _linear(name: str, spec: dict[str, Any]) -> MotionModel:
+    states = tuple(spec['states'])
+    if not states:
+        raise ValueError('states must name the model\'s states')
+    if len(spec['parameter_names']) != len(spec['parameter_values']):
+        raise ValueError(f'parameter_names {list(spec["parameter_names"])} and parameter_values '
+                         f'{list(spec["parameter_values"])} must have equal length')
+    theta = np.asarray(spec['parameter_values'], float)
+    n = len(states)
+    return MotionModel(name, 'linear', states, linear_discretiser(spec, theta), np.zeros(n),
+                       100.0 * np.eye(n), spec=dict(spec))
+
+
+def build_model(name: str, kind: str, spec: dict[str, Any]) -> MotionModel:
+    """A model of the given kind from its parameters (see the README's parameter table)."""
+    if kind == 'linear':
+        return _linear(name, spec)
+    if kind == 'coordinated_turn':
+        return _coordinated_turn(name, tuple(spec['axes']), spec['turn_rate'], spec['q'])
+    if kind in ('constant_position', 'constant_velocity', 'constant_acceleration'):
+        return _kinematic(name, kind, tuple(spec['axes']), spec['q'])
+    raise ValueError(f'unknown kind {kind!r}; allowed: {", ".join(MODEL_KINDS)}')

@@ -1,0 +1,142 @@
+"""Offline replay: a bag through the same Estimator as the node, the output contract into an MCAP bag."""
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+from scipy import stats
+
+from .bagio import BagWriter, read_sorted, typestore_types
+from .estimator import Estimator, Processed
+from .outputs import TOPICS, OutputBuilder, topic_names
+from .params import Config
+
+
+@dataclass
+class ReplayResult:
+    """Per processed measurement: stamps, probabilities (N, J), fused means (N, n), covariances (N, n, n)."""
+
+    models: tuple[str, ...]
+    state: tuple[str, ...]
+    stamps_ns: np.ndarray
+    probabilities: np.ndarray
+    means: np.ndarray
+    covariances: np.ndarray
+    measurement: list[str]
+    status: list[str]
+    nis_sum: np.ndarray
+    nis_dof: int
+    nis_count: int
+    rejected: dict[str, dict[str, int]]
+    corrupt: int
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def processed(self) -> int:
+        return len(self.stamps_ns)
+
+    def summary(self) -> dict[str, Any]:
+        """final_probabilities, most_probable_share, mean_nis (with chi-square 95% interval), counts."""
+        J = len(self.models)
+        if self.processed:
+            best = np.argmax(self.probabilities, axis=1)
+            share = np.bincount(best, minlength=J) / self.processed
+            final = self.probabilities[-1]
+        else:
+            share = np.zeros(J)
+            final = np.full(J, np.nan)
+        N, M = self.nis_count, self.nis_dof
+        mean_nis = self.nis_sum / N if N else np.full(J, np.nan)
+        lo, hi = (stats.chi2.ppf([0.025, 0.975], M) / N) if N else (np.nan, np.nan)
+        rejected_total = sum(sum(c.values()) for c in self.rejected.values()) + self.corrupt
+        return {'models': list(self.models),
+                'final_probabilities': [float(v) for v in final],
+                'most_probable_share': [float(v) for v in share],
+                'mean_nis': [float(v) for v in mean_nis],
+                'mean_nis_interval_95': [float(lo), float(hi)],
+                'mean_nis_dof_per_step': M / N if N else None,
+                'processed': self.processed,
+                'rejected': rejected_total,
+                'rejected_by_reason': {k: dict(v) for k, v in self.rejected.items() if v},
+                'corrupt_messages': self.corrupt}
+
+
+def process_bag(bag: str | Path, cfg: Config, progress: bool = False,
+                on_step: Callable[[Processed], None] | None = None) -> tuple[Estimator, Iterator[Processed], int]:
+    """Read the bag's configured topics in stamp order; returns (estimator, processed-measurement iterator, corrupt)."""
+    est = Estimator(cfg)
+    items, corrupt = read_sorted(bag, est.topic_types)
+    if progress and len(items) > 20000:
+        from tqdm import tqdm
+        items = tqdm(items, desc=f'replay {Path(bag).name}', unit='msg', file=sys.stderr)
+
+    def run() -> Iterator[Processed]:
+        for _, _, topic, msg in items:
+            for p in est.handle(topic, msg):
+                if on_step is not None:
+                    on_step(p)
+                yield p
+
+    return est, run(), corrupt
+
+
+def replay(bag: str | Path, cfg: Config, output: str | Path | None = None, overwrite: bool = False,
+           progress: bool = False, on_step: Callable[[Processed], None] | None = None) -> ReplayResult:
+    """Replay a bag; write the output contract to ``output`` (MCAP rosbag2) when given."""
+    est, steps, corrupt = process_bag(bag, cfg, progress, on_step)
+    topics = topic_names(cfg.output.namespace)
+    writer = None
+    if output is not None:
+        writer = BagWriter(output, {topics[k]: t for k, t in TOPICS.items()}, overwrite=overwrite)
+        builder = OutputBuilder(typestore_types, cfg.model_names, cfg.state, cfg.output.frame_id,
+                                cfg.output.child_frame_id)
+    stamps, probs, means, covs, names, status = [], [], [], [], [], []
+    J = len(cfg.models)
+    nis_sum = np.zeros(J)
+    nis_dof = nis_count = 0
+    try:
+        for p in steps:
+            stamps.append(p.stamp_ns)
+            probs.append(p.probabilities.copy())
+            means.append(p.mean)
+            covs.append(p.covariance)
+            names.append(p.measurement)
+            status.append(p.status)
+            if p.step.nis is not None:
+                nis_sum += p.step.nis
+                nis_dof += p.step.innovation.shape[1]
+                nis_count += 1
+            if writer is not None:
+                for key, msg in builder.messages(p.stamp_ns, p.probabilities, p.mean, p.covariance).items():
+                    writer.write(topics[key], p.stamp_ns, msg)
+    finally:
+        if writer is not None:
+            writer.close()
+    n = len(cfg.state)
+    return ReplayResult(cfg.model_names, cfg.state, np.array(stamps, dtype=np.int64),
+                        np.array(probs).reshape(-1, J), np.array(means).reshape(-1, n),
+                        np.array(covs).reshape(-1, n, n), names, status, nis_sum, nis_dof, nis_count,
+                        {name: dict(c.rejected) for name, c in est.counts.items()}, corrupt)
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """The replay table: per model final probability, most-probable share, mean NIS and its interval."""
+    lo, hi = summary['mean_nis_interval_95']
+    width = max(8, *(len(m) for m in summary['models']))
+    lines = [f'{"model":<{width}}  {"final p":>9}  {"most prob.":>10}  {"mean NIS":>9}  95% interval',
+             '-' * (width + 48)]
+    for m, p, s, nis in zip(summary['models'], summary['final_probabilities'], summary['most_probable_share'],
+                            summary['mean_nis']):
+        inside = 'inside' if lo <= nis <= hi else 'outside'
+        lines.append(f'{m:<{width}}  {p:9.4f}  {100 * s:9.1f}%  {nis:9.3f}  [{lo:.3f}, {hi:.3f}] {inside}')
+    lines.append(f'processed {summary["processed"]} measurements, rejected {summary["rejected"]}'
+                 + (f' {summary["rejected_by_reason"]}' if summary['rejected_by_reason'] else ''))
+    return '\n'.join(lines)
+
+
+def write_summary(path: str | Path, summary: dict[str, Any]) -> None:
+    Path(path).write_text(json.dumps(summary, indent=2) + '\n')

@@ -1,0 +1,40 @@
+"""ament_python package mm_estimator (also installable with pip install -e .)."""
+from glob import glob
+from pathlib import Path
+
+from setuptools import find_packages, setup
+
+package_name = 'mm_estimator'
+here = Path(__file__).parent
+# The one place with pinned versions is requirements.txt; the ROS packages come from the ROS install
+# under colcon, so only the pure-Python libraries are declared here.
+requirements = [line.split('#')[0].strip() for line in (here / 'requirements.txt').read_text().splitlines()]
+install_requires = [r for r in requirements if r and not r.startswith(('ros-jazzy', 'pytest'))]
+
+data_files = [
+    ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+    ('share/' + package_name, ['package.xml']),
+    ('share/' + package_name + '/config', sorted(glob('config/*.yaml'))),
+]
+if glob('launch/*.py'):
+    data_files.append(('share/' + package_name + '/launch', sorted(glob('launch/*.py'))))
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=data_files,
+    install_requires=install_requires,
+    zip_safe=True,
+    maintainer='mm_estimator developers',
+    maintainer_email='mm_estimator@example.com',
+    description='Multi-model state estimator for ROS 2 with model probabilities and validation',
+    license='Apache-2.0',
+    python_requires='>=3.10',
+    entry_points={
+        'console_scripts': [
+            'mm-estimator = mm_estimator.cli:main',
+            'mm_estimator_node = mm_estimator.node:main',
+        ],
+    },
+)
