@@ -34,7 +34,7 @@ def apply_floor(p: np.ndarray, floor: float) -> np.ndarray:
     Models under the floor sit exactly at it; the others share 1 − (count at floor)·floor in
     proportion to their probabilities (repeated until no model is pushed under the floor).
     """
-    if floor <= 0.0:
+    if floor <= 0.0 or p.min() >= floor:
         return p
     p = p.copy()
     fixed = np.zeros(p.shape, bool)
@@ -54,12 +54,45 @@ def bayes_update(log_prior: np.ndarray, log_likelihood: np.ndarray) -> np.ndarra
     Non-finite log-likelihoods count as zero likelihood; if no model has a finite one the
     prior is returned unchanged.
     """
-    a = np.where(np.isfinite(log_likelihood), log_prior + log_likelihood, -np.inf)
+    a = log_prior + log_likelihood
     top = a.max()
-    if not np.isfinite(top):
-        return np.exp(log_prior - log_prior.max()) / np.exp(log_prior - log_prior.max()).sum()
+    if not np.isfinite(top) or np.isnan(a).any():
+        a = np.where(np.isfinite(log_likelihood), a, -np.inf)
+        top = a.max()
+        if not np.isfinite(top):
+            a, top = log_prior, log_prior.max()
     w = np.exp(a - top)
     return w / w.sum()
+
+
+def inverse_and_log_det(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """S^{-1} and log|S| of a stack (J, m, m) of innovation covariances.
+
+    Closed forms for m = 1 and m = 2 (the common cases, a fraction of LAPACK's call overhead);
+    Cholesky otherwise.  Raises ValueError when some S is not positive definite.
+    """
+    m = S.shape[-1]
+    if m == 1:
+        d = S[:, 0, 0]
+        if not (d > 0).all():
+            raise ValueError('innovation covariance is not positive definite')
+        return 1.0 / S, np.log(d)
+    if m == 2:
+        a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
+        det = a * c - b * b
+        if not ((det > 0) & (a > 0)).all():
+            raise ValueError('innovation covariance is not positive definite')
+        inv = np.empty_like(S)
+        inv[:, 0, 0] = c / det
+        inv[:, 1, 1] = a / det
+        inv[:, 0, 1] = inv[:, 1, 0] = -b / det
+        return inv, np.log(det)
+    try:
+        L = np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        raise ValueError('innovation covariance is not positive definite') from None
+    Linv = np.linalg.inv(L)
+    return Linv.transpose(0, 2, 1) @ Linv, 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
 
 
 def imm_mixing(mu: np.ndarray, M: np.ndarray, X: np.ndarray, P: np.ndarray, own: np.ndarray
@@ -126,6 +159,7 @@ class FilterBank:
             self._slots.append(slots)
             self.own[j, slots] = 1.0
         self.priors = np.asarray(priors, float) / np.sum(priors)
+        self._eye = np.broadcast_to(np.eye(n), (J, n, n)).copy()
         self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.reset()
 
@@ -163,13 +197,16 @@ class FilterBank:
         self._cache[dt_ns] = (F, Q)
         return F, Q
 
-    def measurement_indices(self, states: Sequence[str]) -> np.ndarray:
-        """H as indices into the union state: H = I[idx]."""
-        return np.array([self.index[s] for s in states])
+    def measurement_indices(self, states: Sequence[str]) -> np.ndarray | slice:
+        """H as indices into the union state: H = I[idx] (a slice when the states are contiguous)."""
+        idx = np.array([self.index[s] for s in states])
+        if (np.diff(idx) == 1).all():
+            return slice(int(idx[0]), int(idx[-1]) + 1)
+        return idx
 
     # ------------------------------------------------------------------ one measurement
 
-    def step(self, t_ns: int, idx: np.ndarray, z: np.ndarray, R: np.ndarray,
+    def step(self, t_ns: int, idx: np.ndarray | slice, z: np.ndarray, R: np.ndarray,
              angle: np.ndarray | None = None, gate: float = 0.0) -> StepResult:
         """Predict every model to t_ns, update with z = H x + v, v ~ N(0, R), update the probabilities.
 
@@ -181,6 +218,7 @@ class FilterBank:
         if self.t_ns is not None and t_ns < self.t_ns:
             raise ValueError(f'stamp {t_ns} ns is before the last processed stamp {self.t_ns} ns')
         pending = self.pending[:, idx]
+        m = z.shape[0]
         if pending.any():
             if self.t_ns is not None and t_ns > self.t_ns:
                 self._predict_commit(t_ns)
@@ -194,43 +232,37 @@ class FilterBank:
             cbar, X, P = imm_mixing(self.probabilities, self.transition, X, P, self.own)
         if self.t_ns is not None and t_ns > self.t_ns:
             F, Q = self.transition_matrices(t_ns - self.t_ns)
-            X = np.einsum('jab,jb->ja', F, X)
+            X = (F @ X[:, :, None])[:, :, 0]
             P = F @ P @ F.transpose(0, 2, 1) + Q
 
         # innovation ỹ = z − H x̂,  P^y = H P H^T + R,  K = P H^T (P^y)^{-1}
         y = z - X[:, idx]
-        if angle is not None and angle.any():
+        if angle is not None:
             y[:, angle] = (y[:, angle] + math.pi) % (2.0 * math.pi) - math.pi
         PHt = P[:, :, idx]
         S = PHt[:, idx, :] + R
-        L = np.linalg.cholesky(S)
-        Sinv = np.linalg.inv(S)
-        Sinv_y = np.einsum('jab,jb->ja', Sinv, y)
-        nis = np.einsum('ja,ja->j', y, Sinv_y)
+        Sinv, log_det = inverse_and_log_det(S)
+        Sinv_y = (Sinv @ y[:, :, None])[:, :, 0]
+        nis = (y * Sinv_y).sum(axis=1)
         if not np.isfinite(nis).all():
             raise ValueError('innovation or its covariance is not finite; measurement not used')
         if gate > 0.0 and nis.min() > gate * gate:
             return StepResult('gated', y, S, nis, None)
-        log_det = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
-        loglik = -0.5 * (nis + log_det + len(idx) * LOG_2PI)
+        loglik = -0.5 * (nis + log_det + m * LOG_2PI)
 
         K = PHt @ Sinv
-        X = X + np.einsum('jam,jm->ja', K, y)
+        X = X + (K @ y[:, :, None])[:, :, 0]
         # Joseph form: P = (I − K H) P (I − K H)^T + K R K^T
-        IKH = np.broadcast_to(np.eye(self.n), P.shape).copy()
+        IKH = self._eye.copy()
         IKH[:, :, idx] -= K
         P = IKH @ P @ IKH.transpose(0, 2, 1) + K @ R @ K.transpose(0, 2, 1)
         P = 0.5 * (P + P.transpose(0, 2, 1))
-        if not (np.isfinite(X).all() and np.isfinite(P).all()):
+        if not np.isfinite(X).all():
             raise ValueError('the update gave a non-finite state; measurement not used')
 
-        if cbar is None:
-            prior = self.probabilities
-        else:
-            prior = cbar
-        with np.errstate(divide='ignore'):
-            post = bayes_update(np.log(prior), loglik)
-        self.probabilities = apply_floor(post, self.floor)
+        prior = self.probabilities if cbar is None else cbar
+        log_prior = np.log(prior, out=np.full(self.J, -np.inf), where=prior > 0.0)
+        self.probabilities = apply_floor(bayes_update(log_prior, loglik), self.floor)
         self.x, self.P, self.t_ns = X, P, t_ns
         self.steps += 1
         return StepResult('updated', y, S, nis, loglik)
@@ -243,6 +275,7 @@ class FilterBank:
 
     def _initialize(self, idx: np.ndarray, z: np.ndarray, R: np.ndarray, pending: np.ndarray) -> None:
         """States still pending are set from the measurement: x̂ = z, P = R on those states."""
+        idx = np.arange(self.n)[idx]
         for j in np.flatnonzero(pending.any(axis=1)):
             k = np.flatnonzero(pending[j])
             s = idx[k]
@@ -261,7 +294,7 @@ class FilterBank:
         Xf = self.x[:, :nf]
         mean = p @ Xf
         D = Xf - mean
-        cov = np.einsum('j,jab->ab', p, self.P[:, :nf, :nf]) + np.einsum('j,ja,jb->ab', p, D, D)
+        cov = (p @ self.P[:, :nf, :nf].reshape(self.J, nf * nf)).reshape(nf, nf) + (D.T * p) @ D
         return mean, 0.5 * (cov + cov.T)
 
     def model_estimate(self, j: int) -> tuple[np.ndarray, np.ndarray]:

@@ -22,14 +22,6 @@ rosbag2_bagfile_information:
     nanoseconds_since_epoch: 1700000000000000000
   storage_identifier: mcap
   topics_with_message_count:
-  - message_count: 1200
-    topic_metadata:
-      name: /wheel/odom
-      offered_qos_profiles: []
-      serialization_format: cdr
-      type: nav_msgs/msg/Odometry
-      type_description_hash: 
-        RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0
   - message_count: 3000
     topic_metadata:
       name: /imu
@@ -38,6 +30,14 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/Imu
       type_description_hash: 
         RIHS01_7d9a00ff131080897a5ec7e26e315954b8eae3353c3f995c55faf71574000b5b
+  - message_count: 1200
+    topic_metadata:
+      name: /wheel/odom
+      offered_qos_profiles: []
+      serialization_format: cdr
+      type: nav_msgs/msg/Odometry
+      type_description_hash: 
+        RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0
   - message_count: 60
     topic_metadata:
       name: /gps

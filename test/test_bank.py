@@ -1,0 +1,267 @@
+"""The batched bank against an oracle written plainly: one filterpy KalmanFilter per model + the lecture's formulas."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from filterpy.kalman import KalmanFilter
+from scipy.stats import multivariate_normal
+
+from mm_estimator.bank import FilterBank, apply_floor, bayes_update
+from mm_estimator.models import build_model, kinematic_fq, van_loan
+
+FUSED = ('x', 'y', 'vx', 'vy', 'ax', 'ay')
+
+
+def make_models():
+    """Different dimensions: constant position (2), constant velocity (4), constant acceleration (6), turn (4)."""
+    specs = [('cp', 'constant_position', {'axes': ('x', 'y'), 'q': 0.5}),
+             ('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.2}),
+             ('ca', 'constant_acceleration', {'axes': ('x', 'y'), 'q': 0.05}),
+             ('ct', 'coordinated_turn', {'axes': ('x', 'y'), 'q': 0.2, 'turn_rate': 0.25})]
+    models = []
+    rng = np.random.default_rng(3)
+    for name, kind, spec in specs:
+        m = build_model(name, kind, spec)
+        n = m.dim
+        A = rng.normal(size=(n, n))
+        models.append(m.with_initial(rng.normal(size=n), A @ A.T + n * np.eye(n), False))
+    return models
+
+
+def data(steps=120, seed=0):
+    """Irregular stamps; position fixes and, every third step, a velocity measurement."""
+    rng = np.random.default_rng(seed)
+    t = 1_000_000_000 + np.cumsum(rng.integers(20, 150, size=steps)) * 1_000_000
+    out = []
+    x = np.array([0.0, 0.0, 3.0, -1.0])
+    for k in range(steps):
+        x[:2] += x[2:] * 0.08
+        x[2:] += rng.normal(scale=0.3, size=2)
+        if k % 3 == 2:
+            out.append((int(t[k]), ('vx', 'vy'), x[2:] + rng.normal(scale=0.2, size=2), 0.04 * np.eye(2)))
+        else:
+            R = np.array([[1.0, 0.3], [0.3, 2.0]])
+            out.append((int(t[k]), ('x', 'y'), x[:2] + rng.multivariate_normal(np.zeros(2), R), R))
+    return out
+
+
+class Oracle:
+    """One filterpy KalmanFilter per model in its own state space; the lecture's formulas by loops."""
+
+    def __init__(self, models, priors, mode, floor=0.0, M=None):
+        self.models, self.mode, self.floor, self.M = models, mode, floor, M
+        self.p = np.array(priors, float)
+        self.kfs = []
+        for m in models:
+            kf = KalmanFilter(dim_x=m.dim, dim_z=2)
+            kf.x = m.initial_state.copy()
+            kf.P = m.initial_covariance.copy()
+            self.kfs.append(kf)
+        self.t = None
+
+    def step(self, t, states, z, R):
+        J = len(self.models)
+        if self.mode == 'imm' and self.t is not None:
+            self._mix()
+        for m, kf in zip(self.models, self.kfs):
+            if self.t is not None:
+                F, Q = m.discretise((t - self.t) * 1e-9)
+                kf.predict(F=F, Q=Q)
+        lik = np.zeros(J)
+        for j, (m, kf) in enumerate(zip(self.models, self.kfs)):
+            H = np.zeros((2, m.dim))
+            for r, s in enumerate(states):
+                if s in m.states:
+                    H[r, m.states.index(s)] = 1.0
+            S = H @ kf.P @ H.T + R                      # P^y = H P H^T + R
+            y = z - H @ kf.x
+            lik[j] = multivariate_normal(np.zeros(2), S).logpdf(y)   # log p(ỹ|m^j)
+            kf.update(z, R=R, H=H)
+        prior = self.p if self.mode != 'imm' or self.t is None else self.cbar
+        if self.mode == 'imm' and self.t is None:
+            prior = self.p
+        w = prior * np.exp(lik - lik.max())
+        p = w / w.sum()                                 # Bayes: p(m|Y_k) ∝ p(ỹ|m) p(m|Y_{k-1})
+        if self.floor > 0:
+            p = floor_by_loop(p, self.floor)
+        self.p = p
+        self.t = t
+
+    def _mix(self):
+        J = len(self.models)
+        self.cbar = np.array([sum(self.M[i, j] * self.p[i] for i in range(J)) for j in range(J)])
+        new = []
+        for j, mj in enumerate(self.models):
+            xs, Ps, ws = [], [], []
+            for i, mi in enumerate(self.models):
+                # model i's estimate in model j's states; states i lacks are taken from model j
+                x = self.kfs[j].x.copy()
+                P = np.zeros((mj.dim, mj.dim))
+                own_i = [a for a, s in enumerate(mj.states) if s in mi.states]
+                from_j = [a for a, s in enumerate(mj.states) if s not in mi.states]
+                src = [mi.states.index(mj.states[a]) for a in own_i]
+                x[own_i] = self.kfs[i].x[src]
+                P[np.ix_(own_i, own_i)] = self.kfs[i].P[np.ix_(src, src)]
+                P[np.ix_(from_j, from_j)] = self.kfs[j].P[np.ix_(from_j, from_j)]
+                xs.append(x)
+                Ps.append(P)
+                ws.append(self.M[i, j] * self.p[i] / self.cbar[j])
+            x0 = sum(w * x for w, x in zip(ws, xs))
+            P0 = sum(w * (P + np.outer(x - x0, x - x0)) for w, x, P in zip(ws, xs, Ps))
+            new.append((x0, P0))
+        for kf, (x0, P0) in zip(self.kfs, new):
+            kf.x, kf.P = x0, P0
+
+    def fused(self):
+        xs, Ps = [], []
+        for m, kf in zip(self.models, self.kfs):
+            x = np.zeros(len(FUSED))
+            P = np.zeros((len(FUSED), len(FUSED)))
+            idx = [FUSED.index(s) for s in m.states]
+            x[idx] = kf.x
+            P[np.ix_(idx, idx)] = kf.P
+            xs.append(x)
+            Ps.append(P)
+        mean = sum(p * x for p, x in zip(self.p, xs))
+        cov = sum(p * (P + np.outer(x - mean, x - mean)) for p, x, P in zip(self.p, xs, Ps))
+        return mean, cov
+
+
+def floor_by_loop(p, floor):
+    p = list(p)
+    at_floor = set()
+    while True:
+        low = [j for j, v in enumerate(p) if v < floor and j not in at_floor]
+        if not low:
+            return np.array(p)
+        at_floor.update(low)
+        rest = sum(v for j, v in enumerate(p) if j not in at_floor)
+        for j in range(len(p)):
+            p[j] = floor if j in at_floor else p[j] * (1 - floor * len(at_floor)) / rest
+
+
+def close(a, b, rel=1e-9):
+    scale = max(1.0, float(np.abs(b).max()))
+    return float(np.abs(np.asarray(a) - np.asarray(b)).max()) <= rel * scale
+
+
+@pytest.mark.parametrize('mode', ['static', 'floored', 'imm'])
+def test_bank_equals_oracle(mode):
+    models = make_models()
+    J = len(models)
+    priors = np.array([0.1, 0.4, 0.3, 0.2])
+    floor = 0.02 if mode != 'static' else 0.0
+    M = np.full((J, J), 0.03) + np.eye(J) * (1 - 0.03 * J)
+    bank = FilterBank(models, priors, FUSED, mode, floor, M if mode == 'imm' else None)
+    oracle = Oracle(models, priors, mode, floor, M)
+    at_floor = 0
+    for t, states, z, R in data():
+        bank.step(t, bank.measurement_indices(states), z, R)
+        oracle.step(t, states, z, R)
+        assert close(bank.probabilities, oracle.p), (bank.probabilities, oracle.p)
+        mean, cov = bank.fused()
+        m2, c2 = oracle.fused()
+        assert close(mean, m2) and close(cov, c2)
+        at_floor += int(np.isclose(bank.probabilities, floor).any())
+    if mode == 'floored':
+        assert at_floor > 10   # the floor was exercised, not only present
+
+
+def test_fused_covariance_is_lecture_formula_not_filterpy_mmae():
+    """3 filters, 2-D state: the case where filterpy's MMAEFilterBank is known to be wrong (shared/)."""
+    m = build_model('a', 'constant_position', {'axes': ('x', 'y'), 'q': 0.0})
+    models = [m.with_initial(np.array(x), np.diag(d), False) for x, d in
+              [([0.0, 1.0], [0.5, 0.6]), ([1.0, 0.0], [0.4, 0.7]), ([0.5, 0.5], [0.9, 0.2])]]
+    bank = FilterBank(models, np.array([0.5, 0.3, 0.2]), ('x', 'y'), 'static')
+    mean, cov = bank.fused()
+    p = np.array([0.5, 0.3, 0.2])
+    xs = np.array([[0.0, 1.0], [1.0, 0.0], [0.5, 0.5]])
+    expect_mean = p @ xs
+    expect_var = np.array([sum(p[j] * (models[j].initial_covariance[i, i] + (xs[j, i] - expect_mean[i]) ** 2)
+                               for j in range(3)) for i in range(2)])
+    assert np.allclose(np.diag(cov), expect_var)
+    assert np.allclose(mean, expect_mean)
+
+
+def test_floor_rule():
+    p = apply_floor(np.array([0.9, 0.095, 0.005]), 0.01)
+    assert p[2] == 0.01 and math.isclose(p.sum(), 1.0)
+    assert math.isclose(p[0] / p[1], 0.9 / 0.095)
+    # proportional sharing pushes another one under the floor: both end at it
+    p = apply_floor(np.array([0.985, 0.0099, 0.0051]), 0.01)
+    assert np.allclose(p, [0.98, 0.01, 0.01])
+
+
+def test_probabilities_survive_underflow():
+    """Every likelihood underflows in the linear domain; the log-domain recursion still gives a distribution."""
+    post = bayes_update(np.log([0.2, 0.3, 0.5]), np.array([-2000.0, -2001.0, -2005.0]))
+    assert np.isfinite(post).all() and math.isclose(post.sum(), 1.0) and post[0] > post[1] > post[2]
+    keep = bayes_update(np.log([0.2, 0.3, 0.5]), np.array([-np.inf, -np.inf, np.nan]))
+    assert np.allclose(keep, [0.2, 0.3, 0.5])
+    models = make_models()[:2]
+    bank = FilterBank(models, np.array([0.5, 0.5]), ('x', 'y'), 'floored', 0.01)
+    idx = bank.measurement_indices(('x', 'y'))
+    bank.step(1_000_000_000, idx, np.zeros(2), np.eye(2))
+    bank.step(1_100_000_000, idx, np.array([1e5, -1e5]), 1e-6 * np.eye(2))   # absurd: loglik ~ -1e16
+    assert np.isfinite(bank.probabilities).all() and math.isclose(bank.probabilities.sum(), 1.0)
+    assert bank.probabilities.min() >= 0.01 - 1e-15
+
+
+def test_gated_measurement_changes_nothing():
+    models = make_models()
+    bank = FilterBank(models, np.full(4, 0.25), FUSED, 'floored', 0.01)
+    idx = bank.measurement_indices(('x', 'y'))
+    for t, states, z, R in data(30):
+        bank.step(t, bank.measurement_indices(states), z, R)
+    before = (bank.x.copy(), bank.P.copy(), bank.probabilities.copy(), bank.t_ns)
+    r = bank.step(bank.t_ns + 50_000_000, idx, np.array([1e4, 1e4]), np.eye(2), gate=5.0)
+    assert r.status == 'gated'
+    assert np.array_equal(bank.x, before[0]) and np.array_equal(bank.P, before[1])
+    assert np.array_equal(bank.probabilities, before[2]) and bank.t_ns == before[3]
+    assert bank.step(bank.t_ns + 50_000_000, idx, bank.fused()[0][:2], np.eye(2), gate=5.0).status == 'updated'
+
+
+def test_covariances_stay_symmetric_positive_definite_over_a_million_steps():
+    """10^6 measurements (vectorised over 200 independent banks would change the code path, so one bank,
+    steps at 1 ms with a tiny measurement noise: the hard case for the Riccati recursion)."""
+    m = build_model('cv', 'constant_velocity', {'axes': ('x',), 'q': 1e-4})
+    m2 = build_model('ca', 'constant_acceleration', {'axes': ('x',), 'q': 1e-6})
+    bank = FilterBank([m.with_initial(np.zeros(2), np.eye(2) * 1e4, False),
+                       m2.with_initial(np.zeros(3), np.eye(3) * 1e4, False)],
+                      np.array([0.5, 0.5]), ('x', 'vx', 'ax'), 'floored', 0.001)
+    idx = bank.measurement_indices(('x',))
+    R = np.array([[1e-8]])
+    rng = np.random.default_rng(5)
+    noise = rng.normal(scale=1e-4, size=1_000_000)
+    z = np.empty(1)
+    t = 1_000_000_000
+    for k in range(1_000_000):
+        t += 1_000_000
+        z[0] = 0.5 * (k * 1e-3) + noise[k]
+        bank.step(t, idx, z, R)
+        if k % 100_000 == 0:
+            for j in range(2):
+                _, P = bank.model_estimate(j)
+                assert np.array_equal(P, P.T) and np.linalg.eigvalsh(P).min() > 0
+    for j in range(2):
+        _, P = bank.model_estimate(j)
+        assert np.array_equal(P, P.T) and np.linalg.eigvalsh(P).min() > 0
+    assert np.isfinite(bank.probabilities).all() and bank.probabilities.min() >= 0.001 - 1e-15
+
+
+def test_kinematic_discretisation_is_exact():
+    """Closed forms against Van Loan on the continuous chain of integrators."""
+    for order in (1, 2, 3):
+        A = np.diag(np.ones(order - 1), 1)
+        Qc = np.zeros((order, order))
+        Qc[-1, -1] = 0.7
+        F, Q = van_loan(A, Qc, 0.37)
+        F2, Q2 = kinematic_fq(order, 0.7, 0.37)
+        assert np.allclose(F, F2, atol=1e-12) and np.allclose(Q, Q2, atol=1e-12)
+    ct = build_model('ct', 'coordinated_turn', {'axes': ('x', 'y'), 'q': 0.1, 'turn_rate': 0.3})
+    F, _ = ct.discretise(2.0)
+    w, T = 0.3, 2.0
+    assert np.allclose(F[0], [1, 0, math.sin(w * T) / w, -(1 - math.cos(w * T)) / w])
+    assert np.allclose(F[2], [0, 0, math.cos(w * T), -math.sin(w * T)])
