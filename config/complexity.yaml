@@ -12,7 +12,7 @@ mm_estimator:
       cv:
         kind: constant_velocity
         axes: [x, y]
-        q: 0.01
+        q: 0.1
         prior: 0.5
         initial_state: [0.0, 0.0, 0.0, 0.0]
         initial_covariance: [100.0, 100.0, 400.0, 400.0]
@@ -20,7 +20,7 @@ mm_estimator:
       ca:
         kind: constant_acceleration
         axes: [x, y]
-        q: 0.001
+        q: 0.1
         prior: 0.5
         initial_state: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
         initial_covariance: [100.0, 100.0, 400.0, 400.0, 4.0, 4.0]

@@ -378,7 +378,7 @@ def scenario_damper_drift(rng: np.random.Generator, duration: float | None = Non
 MANEUVER_DT = 0.1
 MANEUVER_TURN_RATE = 0.3
 MANEUVER_Q = 0.02
-MANEUVER_SIGMA = 1.0
+MANEUVER_SIGMA = 0.25
 MANEUVER_X0 = (0.0, 0.0, 10.0, 0.0)
 MANEUVER_PHASES = (
     _Phase('cv', 15_000, (0.0,)),
@@ -403,7 +403,7 @@ def scenario_maneuver(rng: np.random.Generator, duration: float | None = None) -
     (w = 0), 8 s ``ct_left`` (w = +0.3 rad/s), 15 s ``cv``, 8 s ``ct_right``
     (w = -0.3 rad/s); default 120 s. Measurement ``/fix``
     (PoseWithCovarianceStamped, 10 Hz, frame ``odom``): position x, y plus
-    N(0, 1.0^2) each; covariance diag (1, 1, 1e6, 1e6, 1e6, 1e6).
+    N(0, 0.25^2) each; covariance diag (0.0625, 0.0625, 1e6, 1e6, 1e6, 1e6).
     """
     duration = 120.0 if duration is None else duration
     ts = get_typestore(Stores.ROS2_JAZZY)

@@ -231,10 +231,10 @@ def test_maneuver(bags: dict[str, Bag]) -> None:
     fixes = bag.msgs['/fix']
     zx = np.array([m.pose.pose.position.x for m in fixes])
     zy = np.array([m.pose.pose.position.y for m in fixes])
-    _assert_std(zx - tr['x'], 1.0)
-    _assert_std(zy - tr['y'], 1.0)
+    _assert_std(zx - tr['x'], sim.MANEUVER_SIGMA)
+    _assert_std(zy - tr['y'], sim.MANEUVER_SIGMA)
     cov = np.array(fixes[0].pose.covariance).reshape(6, 6)
-    assert cov[0, 0] == 1.0 and cov[1, 1] == 1.0 and np.all(np.diag(cov)[2:] >= 1e5)
+    assert cov[0, 0] == sim.MANEUVER_SIGMA ** 2 and cov[1, 1] == sim.MANEUVER_SIGMA ** 2 and np.all(np.diag(cov)[2:] >= 1e5)
     assert np.count_nonzero(cov - np.diag(np.diag(cov))) == 0
     assert np.allclose(tr['by'], 0.0, atol=1e-9)  # body frame: all velocity along x
     speed = np.hypot(tr['vx'], tr['vy'])
