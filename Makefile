@@ -7,7 +7,7 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 export ROS_DOMAIN_ID ?= 42
 export PYTHONDONTWRITEBYTECODE := 1
 
-.PHONY: venv test demo bench bags clean
+.PHONY: venv test demo demo-replay bench bags clean
 
 venv: $(VENV)/.installed
 
@@ -22,6 +22,9 @@ test: venv
 	$(PY) -m pytest -q test
 
 demo: venv
+	$(PY) -m mm_estimator.demo
+
+demo-replay: venv
 	$(PY) -m mm_estimator.demo
 
 bench: venv
