@@ -38,7 +38,8 @@ import numpy as np
 from numpy.typing import NDArray
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
-from scipy.linalg import expm
+
+from .models import van_loan  # the estimator's own exact discretisation
 
 __all__ = [
     'SCENARIOS',
@@ -204,24 +205,6 @@ def _truth_planar_from_velocity(rec: Recording, m: _Msgs, t_ns: int, x: float, y
 # --------------------------------------------------------------------------
 # maths helpers
 # --------------------------------------------------------------------------
-
-def van_loan(a: Array, q_c: Array, dt: float) -> tuple[Array, Array]:
-    """Exact discretisation of ``dx = A x dt + dW``, ``Cov(dW) = Q_c dt``.
-
-    Returns ``F = expm(A dt)`` and ``Q = int_0^dt expm(A s) Q_c expm(A s)^T ds``.
-    """
-    a = np.asarray(a, dtype=float)
-    q_c = np.asarray(q_c, dtype=float)
-    n = a.shape[0]
-    big = np.zeros((2 * n, 2 * n))
-    big[:n, :n] = -a
-    big[:n, n:] = q_c
-    big[n:, n:] = a.T
-    e = expm(big * dt)
-    f = e[n:, n:].T
-    q = f @ e[:n, n:]
-    return f, 0.5 * (q + q.T)
-
 
 def _sqrt_psd(q: Array) -> Array:
     """A matrix ``L`` with ``L L^T = q`` (Cholesky, eigen fallback)."""
