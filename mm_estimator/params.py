@@ -251,8 +251,11 @@ def parse_config(flat: Mapping[str, Any]) -> Config:
     priors_arr = priors_arr / priors_arr.sum()
 
     floor = r.float('min_probability', 0.0 if mode == 'static' else 1e-3)
-    if mode != 'static' and not 0.0 < floor < 1.0 / J:
-        raise ConfigError(f'parameter min_probability is {floor}; in mode {mode} it must be above 0 '
+    if mode == 'floored' and not 0.0 < floor < 1.0 / J:
+        raise ConfigError(f'parameter min_probability is {floor}; in mode floored it must be above 0 '
+                          f'and below 1/J = {1.0 / J:.6g} (J = {J} models)')
+    if mode == 'imm' and not 0.0 <= floor < 1.0 / J:
+        raise ConfigError(f'parameter min_probability is {floor}; in mode imm it must be at least 0 (0 = no floor) '
                           f'and below 1/J = {1.0 / J:.6g} (J = {J} models)')
     if mode == 'static' and r.has('min_probability') and floor != 0.0:
         raise ConfigError('parameter min_probability applies to modes floored and imm; '
