@@ -161,6 +161,7 @@ class FilterBank:
         self.priors = np.asarray(priors, float) / np.sum(priors)
         self._eye = np.broadcast_to(np.eye(n), (J, n, n)).copy()
         self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._memo: dict[tuple, tuple[np.ndarray, ...]] = {}
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -228,35 +229,37 @@ class FilterBank:
 
         X, P = self.x, self.P
         cbar = None
+        dt_ns = 0 if self.t_ns is None else t_ns - self.t_ns
         if self.mode == 'imm' and self.t_ns is not None:
             cbar, X, P = imm_mixing(self.probabilities, self.transition, X, P, self.own)
-        if self.t_ns is not None and t_ns > self.t_ns:
-            F, Q = self.transition_matrices(t_ns - self.t_ns)
+            S, Sinv, log_det, K, P = self._riccati(P, dt_ns, idx, R)
+        else:
+            # The covariance recursion does not depend on the data: memoise it on its exact inputs, so a
+            # filter in steady state (the same P, dt, H and R again) skips it with bitwise-equal results.
+            key = (dt_ns, (idx.start, idx.stop) if isinstance(idx, slice) else idx.tobytes(), R.tobytes(),
+                   P.tobytes())
+            hit = self._memo.get(key)
+            if hit is None:
+                hit = self._riccati(P, dt_ns, idx, R)
+                if len(self._memo) >= 256:
+                    self._memo.clear()
+                self._memo[key] = hit
+            S, Sinv, log_det, K, P = hit
+        if dt_ns > 0:
+            F = self.transition_matrices(dt_ns)[0]
             X = (F @ X[:, :, None])[:, :, 0]
-            P = F @ P @ F.transpose(0, 2, 1) + Q
 
-        # innovation ỹ = z − H x̂,  P^y = H P H^T + R,  K = P H^T (P^y)^{-1}
+        # innovation ỹ = z − H x̂⁻,  x̂⁺ = x̂⁻ + K ỹ
         y = z - X[:, idx]
         if angle is not None:
             y[:, angle] = (y[:, angle] + math.pi) % (2.0 * math.pi) - math.pi
-        PHt = P[:, :, idx]
-        S = PHt[:, idx, :] + R
-        Sinv, log_det = inverse_and_log_det(S)
-        Sinv_y = (Sinv @ y[:, :, None])[:, :, 0]
-        nis = (y * Sinv_y).sum(axis=1)
+        nis = (y * (Sinv @ y[:, :, None])[:, :, 0]).sum(axis=1)
         if not np.isfinite(nis).all():
             raise ValueError('innovation or its covariance is not finite; measurement not used')
         if gate > 0.0 and nis.min() > gate * gate:
             return StepResult('gated', y, S, nis, None)
         loglik = -0.5 * (nis + log_det + m * LOG_2PI)
-
-        K = PHt @ Sinv
         X = X + (K @ y[:, :, None])[:, :, 0]
-        # Joseph form: P = (I − K H) P (I − K H)^T + K R K^T
-        IKH = self._eye.copy()
-        IKH[:, :, idx] -= K
-        P = IKH @ P @ IKH.transpose(0, 2, 1) + K @ R @ K.transpose(0, 2, 1)
-        P = 0.5 * (P + P.transpose(0, 2, 1))
         if not np.isfinite(X).all():
             raise ValueError('the update gave a non-finite state; measurement not used')
 
@@ -267,6 +270,22 @@ class FilterBank:
         self.steps += 1
         return StepResult('updated', y, S, nis, loglik)
 
+    def _riccati(self, P: np.ndarray, dt_ns: int, idx: np.ndarray | slice, R: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The covariance half of a step: P⁻ = F P Fᵀ + Q;  P^y = H P⁻ Hᵀ + R;  K = P⁻ Hᵀ (P^y)⁻¹;
+        P⁺ = (I − K H) P⁻ (I − K H)ᵀ + K R Kᵀ (Joseph form, symmetrised).  Returns (P^y, (P^y)⁻¹, log|P^y|, K, P⁺)."""
+        if dt_ns > 0:
+            F, Q = self.transition_matrices(dt_ns)
+            P = F @ P @ F.transpose(0, 2, 1) + Q
+        PHt = P[:, :, idx]
+        S = PHt[:, idx, :] + R
+        Sinv, log_det = inverse_and_log_det(S)
+        K = PHt @ Sinv
+        IKH = self._eye.copy()
+        IKH[:, :, idx] -= K
+        P = IKH @ P @ IKH.transpose(0, 2, 1) + K @ R @ K.transpose(0, 2, 1)
+        return S, Sinv, log_det, K, 0.5 * (P + P.transpose(0, 2, 1))
+
     def _predict_commit(self, t_ns: int) -> None:
         F, Q = self.transition_matrices(t_ns - self.t_ns)
         self.x = np.einsum('jab,jb->ja', F, self.x)
@@ -276,6 +295,7 @@ class FilterBank:
     def _initialize(self, idx: np.ndarray, z: np.ndarray, R: np.ndarray, pending: np.ndarray) -> None:
         """States still pending are set from the measurement: x̂ = z, P = R on those states."""
         idx = np.arange(self.n)[idx]
+        self.P = self.P.copy()     # never modify an array the covariance memo may hold
         for j in np.flatnonzero(pending.any(axis=1)):
             k = np.flatnonzero(pending[j])
             s = idx[k]
