@@ -92,6 +92,10 @@ class BagWriter:
     def write(self, topic: str, t_ns: int, msg: Any) -> None:
         self.writer.write(self.conns[topic], t_ns, TYPESTORE.serialize_cdr(msg, self._types[topic]))
 
+    def write_raw(self, topic: str, t_ns: int, data: bytes) -> None:
+        """Write an already serialised (CDR) message."""
+        self.writer.write(self.conns[topic], t_ns, data)
+
     def close(self) -> None:
         self.writer.close()
 

@@ -184,6 +184,8 @@ class MeasurementReader:
                     self._getters.append(attrgetter(f))
             cov_fields = list(cfg.fields)
         self._cov_path = None
+        self._last_key: bytes | None = None
+        self._last_R = np.zeros((0, 0))
         if cfg.noise == 'message':
             infos = [mt.covariance_for(f) for f in cov_fields]
             self._cov_path = attrgetter(infos[0][0])
@@ -198,19 +200,27 @@ class MeasurementReader:
         self._m = m
 
     def covariance(self, msg: Any) -> np.ndarray:
+        """R from the message (checked: finite, symmetric, positive definite) or from the configuration.
+
+        A message covariance equal to the previous one is not checked again (sensors usually send a
+        constant covariance)."""
         if self._cov_path is None:
             return self._R
-        flat = np.asarray(self._cov_path(msg), dtype=float)
-        R = flat[self._cov_flat].reshape(self._cov_m, self._cov_m)
+        R = np.asarray(self._cov_path(msg), dtype=float)[self._cov_flat]
+        key = R.tobytes()
+        if key == self._last_key:
+            return self._last_R
+        R = R.reshape(self._cov_m, self._cov_m)
         if not np.isfinite(R).all():
             raise BadMessage('bad_covariance', f'{self.cfg.topic}: covariance has NaN or Inf')
-        if not np.allclose(R, R.T, rtol=1e-6, atol=1e-12):
+        if np.abs(R - R.T).max() > 1e-9 * np.abs(R).max():
             raise BadMessage('bad_covariance', f'{self.cfg.topic}: covariance is not symmetric')
         try:
             np.linalg.cholesky(R)
         except np.linalg.LinAlgError:
             raise BadMessage('bad_covariance', f'{self.cfg.topic}: covariance of {list(self.cfg.fields)} is '
                              f'not positive definite (diagonal {np.diag(R).tolist()})') from None
+        self._last_key, self._last_R = key, R
         return R
 
     def read(self, msg: Any, rotation: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -44,16 +44,20 @@ class OutputBuilder:
         self.T = types
         self.state = tuple(state)
         n = len(self.state)
-        self._layouts = {
-            'model_probabilities': self._layout([('models', len(model_names), len(model_names))]),
-            'state': self._layout([('state', n, n)]),
-            'covariance': self._layout([('rows', n, n * n), ('cols', n, n)]),
-        }
+        self.model_names = tuple(model_names)
+        self.dims = {'model_probabilities': [('models', len(model_names), len(model_names))],
+                     'state': [('state', n, n)],
+                     'covariance': [('rows', n, n * n), ('cols', n, n)]}
+        self._layouts = {key: self._layout(dims) for key, dims in self.dims.items()}
         self.frame_id, self.child_frame_id = frame_id, child_frame_id
         index = {s: i for i, s in enumerate(self.state)}
-        self._pose_idx = [index.get(s, -1) for s in POSE_STATES]
-        self._twist_idx = [index.get(s, -1) for s in TWIST_STATES]
-        self._has_yaw = 'yaw' in index
+        pose_idx = [index.get(s, -1) for s in POSE_STATES]
+        twist_idx = [index.get(s, -1) for s in TWIST_STATES]
+        self._sel = np.array([max(i, 0) for i in pose_idx + twist_idx])
+        self._known = np.array([i >= 0 for i in pose_idx + twist_idx])
+        self._known2 = np.outer(self._known, self._known)
+        self._rpy = [i for i in pose_idx[3:]]
+        self._yaw = index.get('yaw')
 
     def _layout(self, dims: list[tuple[str, int, int]]) -> Any:
         T = self.T
@@ -68,37 +72,48 @@ class OutputBuilder:
     def stamp(self, t_ns: int) -> Any:
         return self.T('builtin_interfaces/msg/Time')(sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000)
 
-    def odometry(self, t_ns: int, mean: np.ndarray, cov: np.ndarray) -> Any:
-        """Pose and twist with 6x6 covariances from the fused state; twist in the child (body) frame.
+    def odometry_values(self, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        """The 85 doubles of an Odometry after its header, in message order: position (3), orientation
+        quaternion (4), pose covariance (36), linear and angular twist (6), twist covariance (36).
 
-        Orientation comes from roll/pitch/yaw states when present (identity otherwise, marked unknown).
-        The world-frame velocity [vx, vy, vz] is rotated into the body frame by −yaw when the fused
-        state has yaw; without yaw the published orientation is the identity, so body = world axes.
+        Components the fused state lacks are 0 with variance −1 (rows and columns otherwise 0).
+        Orientation comes from roll/pitch/yaw states (identity otherwise).  The twist is in the child
+        (body) frame: the world-frame velocity is rotated by −yaw when the state has yaw; without yaw the
+        orientation is the identity, so body axes are world axes.
         """
+        v = np.where(self._known, mean[self._sel], 0.0)
+        c = np.where(self._known2, cov[np.ix_(self._sel, self._sel)], 0.0)
+        if self._yaw is not None:
+            cy, sy = math.cos(mean[self._yaw]), math.sin(mean[self._yaw])
+            Rt = np.eye(12)
+            Rt[6:8, 6:8] = Rt[9:11, 9:11] = [[cy, sy], [-sy, cy]]   # linear and angular, world -> body
+            v = Rt @ v
+            c = Rt @ c @ Rt.T
+        c[np.diag_indices(12)] = np.where(self._known, np.diag(c), UNKNOWN_VARIANCE)
+        out = np.empty(85)
+        out[0:3] = v[0:3]
+        out[3:7] = rpy_to_quaternion(*(0.0 if i < 0 else float(mean[i]) for i in self._rpy))
+        out[7:43] = c[:6, :6].ravel()
+        out[43:49] = v[6:12]
+        out[49:85] = c[6:, 6:].ravel()
+        return out
+
+    def odometry(self, t_ns: int, mean: np.ndarray, cov: np.ndarray) -> Any:
+        """nav_msgs/msg/Odometry from :meth:`odometry_values`."""
         T = self.T
-        pose_v, pose_c = _block(mean, cov, self._pose_idx)
-        twist_v, twist_c = _block(mean, cov, self._twist_idx)
-        if self._has_yaw:
-            yaw = pose_v[5]
-            c, s = math.cos(yaw), math.sin(yaw)
-            Rt = np.eye(6)
-            Rt[:2, :2] = [[c, s], [-s, c]]
-            known = np.diag(twist_c) >= 0
-            twist_v = Rt @ twist_v
-            twist_c = np.where(np.outer(known, known), Rt @ np.where(np.outer(known, known), twist_c, 0) @ Rt.T,
-                               twist_c)
-        qx, qy, qz, qw = rpy_to_quaternion(*(0.0 if i < 0 else float(mean[i]) for i in self._pose_idx[3:]))
+        o = self.odometry_values(mean, cov)
         Vec = T('geometry_msgs/msg/Vector3')
         header = T('std_msgs/msg/Header')(stamp=self.stamp(t_ns), frame_id=self.frame_id)
         pose = T('geometry_msgs/msg/PoseWithCovariance')(
             pose=T('geometry_msgs/msg/Pose')(
-                position=T('geometry_msgs/msg/Point')(x=float(pose_v[0]), y=float(pose_v[1]), z=float(pose_v[2])),
-                orientation=T('geometry_msgs/msg/Quaternion')(x=qx, y=qy, z=qz, w=qw)),
-            covariance=pose_c.ravel())
+                position=T('geometry_msgs/msg/Point')(x=float(o[0]), y=float(o[1]), z=float(o[2])),
+                orientation=T('geometry_msgs/msg/Quaternion')(x=float(o[3]), y=float(o[4]), z=float(o[5]),
+                                                               w=float(o[6]))),
+            covariance=o[7:43].copy())
         twist = T('geometry_msgs/msg/TwistWithCovariance')(
-            twist=T('geometry_msgs/msg/Twist')(linear=Vec(x=float(twist_v[0]), y=float(twist_v[1]), z=float(twist_v[2])),
-                                               angular=Vec(x=float(twist_v[3]), y=float(twist_v[4]), z=float(twist_v[5]))),
-            covariance=twist_c.ravel())
+            twist=T('geometry_msgs/msg/Twist')(linear=Vec(x=float(o[43]), y=float(o[44]), z=float(o[45])),
+                                               angular=Vec(x=float(o[46]), y=float(o[47]), z=float(o[48]))),
+            covariance=o[49:85].copy())
         return T('nav_msgs/msg/Odometry')(header=header, child_frame_id=self.child_frame_id, pose=pose, twist=twist)
 
     def messages(self, t_ns: int, probabilities: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict[str, Any]:
@@ -109,11 +124,45 @@ class OutputBuilder:
                 'odometry': self.odometry(t_ns, mean, cov)}
 
 
-def _block(mean: np.ndarray, cov: np.ndarray, idx: list[int]) -> tuple[np.ndarray, np.ndarray]:
-    """Values and 6x6 covariance of the components idx (−1: unknown -> 0 value, variance −1)."""
-    sel = np.array([max(i, 0) for i in idx])
-    known = np.array([i >= 0 for i in idx])
-    v = np.where(known, mean[sel], 0.0)
-    c = np.where(np.outer(known, known), cov[np.ix_(sel, sel)], 0.0)
-    c[np.diag_indices(6)] = np.where(known, np.diag(c), UNKNOWN_VARIANCE)
-    return v, c
+class CdrOutputs:
+    """The contract messages serialised to CDR without building message objects (the replay hot path).
+
+    Each message's bytes are a fixed prefix followed by float64 data: the prefix is taken from the
+    serialisation of a template message by ``serialize`` (rosbags' serialize_cdr), and the split is
+    checked against a second template, so the result is byte-identical to serialising the message.
+    """
+
+    def __init__(self, builder: OutputBuilder, serialize: Callable[[Any, str], bytes]):
+        self.builder = builder
+        n, J = len(builder.state), len(builder.model_names)
+        self._prefix: dict[str, bytes] = {}
+        for key, size in (('model_probabilities', J), ('state', n), ('covariance', n * n)):
+            self._prefix[key] = self._split(serialize, key, size,
+                                            lambda d, key=key: builder.array(key, d), TOPICS[key])
+        t0 = 1_000_000_007
+        tmpl = bytes(serialize(builder.odometry(t0, np.zeros(n), np.eye(n)), TOPICS["odometry"]))
+        head = len(tmpl) - 85 * 8
+        check = bytes(serialize(builder.odometry(t0, np.arange(1.0, n + 1), np.eye(n) * 2.0), TOPICS["odometry"]))
+        if tmpl[:head] != check[:head] or tmpl[4:12] != np.array([1, 7], '<i4').tobytes():
+            raise RuntimeError('unexpected CDR layout of nav_msgs/msg/Odometry')
+        self._odom_head = bytearray(tmpl[:head])
+
+    @staticmethod
+    def _split(serialize: Callable[[Any, str], bytes], key: str, size: int, build: Callable, type_: str) -> bytes:
+        a = bytes(serialize(build(np.zeros(size)), type_))
+        b = bytes(serialize(build(np.arange(1.0, size + 1)), type_))
+        head = len(a) - 8 * size
+        if a[:head] != b[:head] or b[head:] != np.arange(1.0, size + 1).astype('<f8').tobytes():
+            raise RuntimeError(f'unexpected CDR layout of {type_}')
+        return a[:head]
+
+    def serialize(self, t_ns: int, probabilities: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict[str, bytes]:
+        """CDR bytes of the four contract messages, by topic key."""
+        p = self._prefix
+        head = self._odom_head
+        head[4:8] = (t_ns // 1_000_000_000).to_bytes(4, 'little', signed=True)
+        head[8:12] = (t_ns % 1_000_000_000).to_bytes(4, 'little')
+        return {'model_probabilities': p['model_probabilities'] + probabilities.astype('<f8').tobytes(),
+                'state': p['state'] + mean.astype('<f8').tobytes(),
+                'covariance': p['covariance'] + cov.astype('<f8').tobytes(),
+                'odometry': bytes(head) + self.builder.odometry_values(mean, cov).astype('<f8').tobytes()}

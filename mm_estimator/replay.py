@@ -10,9 +10,9 @@ from typing import Any, Callable, Iterator
 import numpy as np
 from scipy import stats
 
-from .bagio import BagWriter, read_sorted, typestore_types
+from .bagio import TYPESTORE, BagWriter, read_sorted, typestore_types
 from .estimator import Estimator, Processed
-from .outputs import TOPICS, OutputBuilder, topic_names
+from .outputs import TOPICS, CdrOutputs, OutputBuilder, topic_names
 from .params import Config
 
 
@@ -92,8 +92,9 @@ def replay(bag: str | Path, cfg: Config, output: str | Path | None = None, overw
     writer = None
     if output is not None:
         writer = BagWriter(output, {topics[k]: t for k, t in TOPICS.items()}, overwrite=overwrite)
-        builder = OutputBuilder(typestore_types, cfg.model_names, cfg.state, cfg.output.frame_id,
-                                cfg.output.child_frame_id)
+        cdr = CdrOutputs(OutputBuilder(typestore_types, cfg.model_names, cfg.state, cfg.output.frame_id,
+                                       cfg.output.child_frame_id), TYPESTORE.serialize_cdr)
+        conns = [(key, topics[key]) for key in TOPICS]
     stamps, probs, means, covs, names, status = [], [], [], [], [], []
     J = len(cfg.models)
     nis_sum = np.zeros(J)
@@ -111,8 +112,9 @@ def replay(bag: str | Path, cfg: Config, output: str | Path | None = None, overw
                 nis_dof += p.step.innovation.shape[1]
                 nis_count += 1
             if writer is not None:
-                for key, msg in builder.messages(p.stamp_ns, p.probabilities, p.mean, p.covariance).items():
-                    writer.write(topics[key], p.stamp_ns, msg)
+                data = cdr.serialize(p.stamp_ns, p.probabilities, p.mean, p.covariance)
+                for key, topic in conns:
+                    writer.write_raw(topic, p.stamp_ns, data[key])
     finally:
         if writer is not None:
             writer.close()
