@@ -45,7 +45,18 @@ def run_replay(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_simulate, _replay]
+def _validate(sub: argparse._SubParsersAction) -> None:
+    from . import validate
+    p = sub.add_parser('validate', help="test each model's innovations for whiteness (run test, portmanteau, ACF, "
+                                        'normality, NIS)',
+                       description='Replay a bag through the bank and test, per model and measurement channel, '
+                                   'whether the whitened innovations are white; optional figures + index.html, '
+                                   'JSON, and an exit status for CI.')
+    validate.add_arguments(p)
+    p.set_defaults(run=validate.main)
+
+
+COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_simulate, _replay, _validate]
 
 
 def build_parser() -> argparse.ArgumentParser:

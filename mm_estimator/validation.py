@@ -11,6 +11,9 @@ error is white noise."  This module checks that claim on a residual series
 * :func:`normality`     - normal probability plot data + normality test
 * :func:`whiten`, :func:`nis`, :func:`nis_test` - vector innovations
 * :func:`whiteness_report` - all single-channel tests with a verdict
+* :func:`mismatched_innovation_acf`, :func:`portmanteau_power` - what the
+  tests can detect: the exact stationary innovation ACF of a steady-state
+  Kalman filter built on a wrong model, and the power of the Box-Pierce test
 
 Pure numpy/scipy; no ROS imports.
 """
@@ -22,13 +25,14 @@ from numbers import Integral
 from typing import Any, Optional
 
 import numpy as np
-from scipy import stats
+from scipy import linalg, stats
 
 __all__ = [
     "RunTestResult", "AcfResult", "PortmanteauResult", "NormalityResult",
     "NisTestResult", "WhitenessReport",
     "run_test", "acf", "default_lags", "portmanteau", "ljung_box",
     "normality", "whiten", "nis", "nis_test", "whiteness_report",
+    "mismatched_innovation_acf", "portmanteau_power",
 ]
 
 
@@ -405,3 +409,76 @@ def whiteness_report(e: Any, m: Optional[int] = None,
     return WhitenessReport(n=e.size, m=m, level=level, run=run,
                            acf=acf(e, m, level=1.0 - level), box_pierce=bp,
                            ljung_box=lb, normality=normality(e), white=white)
+
+
+# --------------------------------------------------------------------------
+# power: what a wrong model does to the innovations
+# --------------------------------------------------------------------------
+def mismatched_innovation_acf(F: Any, Q: Any, F_model: Any, Q_model: Any,
+                              H: Any, R: Any, nlags: int) -> np.ndarray:
+    """Exact stationary ACF of the innovations of a Kalman filter on a wrong model.
+
+    True system x_{k+1} = F x_k + w_k, w ~ N(0, Q); y_k = H x_k + v_k, v ~ N(0, R).
+    The filter uses (F_m, Q_m) = (F_model, Q_model) with its steady-state predicted covariance
+    P (discrete Riccati equation), S = H P H^T + R, K = P H^T S^-1.  Its prediction error
+    x~_k = x_k - x_hat_{k|k-1} and innovation e_k = H x~_k + v_k follow
+
+        x~_{k+1} = (F - F_m) x_k + F_m (I - K H) x~_k + w_k - F_m K v_k.
+
+    With F = F_m this is autonomous: z = x~, A = F_m (I - K H), G = -F_m K; otherwise
+    z = [x; x~], A = [[F, 0], [F - F_m, F_m (I - K H)]], G = [0; -F_m K] and F must be
+    stable (else e_k is not stationary).  With Pz = A Pz A^T + cov(noise) (Lyapunov), C e = z:
+
+        Gamma(0) = C Pz C^T + R,   Gamma(l) = C A^l Pz C^T + C A^(l-1) G R,  l >= 1.
+
+    Returns rho (nlags + 1, p, p) of the *whitened* innovation L^-1 e (S = L L^T, the
+    filter's own normalisation): rho(l)_ab = Gamma_w(l)_ab / sqrt(Gamma_w(0)_aa Gamma_w(0)_bb).
+    A correct model (F_m = F, Q_m = Q) gives rho(l) = 0 for l >= 1.
+    """
+    F, Q, Fm, Qm, H, R = (np.atleast_2d(np.asarray(a, dtype=float))
+                          for a in (F, Q, F_model, Q_model, H, R))
+    nlags = _check_int(nlags, "nlags", 0)
+    n, p = F.shape[0], H.shape[0]
+    P = linalg.solve_discrete_are(Fm.T, H.T, Qm, R)
+    S = H @ P @ H.T + R
+    K = P @ H.T @ np.linalg.inv(S)
+    Acl = Fm @ (np.eye(n) - K @ H)
+    if np.allclose(F, Fm):
+        A, C, G = Acl, H, -Fm @ K
+        W = Q + Fm @ K @ R @ K.T @ Fm.T
+    else:
+        if np.max(np.abs(np.linalg.eigvals(F))) >= 1.0:
+            raise ValueError("F_model differs from F and F is not stable: the innovations "
+                             "are not stationary, so they have no ACF")
+        A = np.block([[F, np.zeros((n, n))], [F - Fm, Acl]])
+        C = np.hstack([np.zeros((p, n)), H])
+        G = np.vstack([np.zeros((n, p)), -Fm @ K])
+        W = np.block([[Q, Q], [Q, Q + Fm @ K @ R @ K.T @ Fm.T]])
+    Pz = linalg.solve_discrete_lyapunov(A, W)
+    Linv = np.linalg.inv(np.linalg.cholesky(S))
+    gam = [C @ Pz @ C.T + R]
+    Al = np.eye(A.shape[0])
+    for _ in range(nlags):
+        gam.append(C @ Al @ A @ Pz @ C.T + C @ Al @ G @ R)
+        Al = Al @ A
+    gw = np.array([Linv @ g @ Linv.T for g in gam])
+    d = np.sqrt(np.diagonal(gw[0]))
+    return gw / np.outer(d, d)[None]
+
+
+def portmanteau_power(rho: Any, n: int, level: float = 0.05) -> float:
+    """Approximate power of the Box-Pierce test against a given ACF.
+
+    Under the alternative Q = N sum_{i=1}^{m} rho_hat(i)^2 is approximately
+    noncentral chi2(m, lambda), lambda = N sum_{i=1}^{m} rho(i)^2 (rho(0)
+    excluded); power = P(chi2(m, lambda) > chi2.ppf(1 - level, m)).
+    ``rho`` is the 1-D ACF rho(0..m) of one channel.
+    """
+    rho = _as_1d(rho, "rho")
+    n = _check_int(n, "n", 1)
+    level = _check_level(level)
+    m = rho.size - 1
+    if m < 1:
+        raise ValueError("rho needs at least lags 0 and 1")
+    lam = n * float(np.sum(rho[1:] ** 2))
+    return float(stats.ncx2.sf(stats.chi2.ppf(1.0 - level, m), m, lam))

@@ -198,3 +198,70 @@ def test_errors():
         v.nis(np.zeros((2, 2)), np.array([np.eye(2), -np.eye(2)]))
     with pytest.raises(ValueError, match="nis_values must be 1-D"):
         v.nis_test(np.ones((3, 2)), 2)
+
+
+# ---------------------------------------------------- power against a wrong model
+def _cv(q, dt=0.1):
+    """Constant velocity, one axis: F = [[1, dt], [0, 1]], Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]."""
+    F = np.array([[1.0, dt], [0.0, 1.0]])
+    Q = q * np.array([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]])
+    return F, Q
+
+
+def _damper(c, dt=0.05):
+    from scipy.linalg import expm
+    A = np.array([[0.0, 1.0], [-4.0, -c]])
+    Qc = np.diag([0.0, 1.0])
+    M = expm(np.block([[-A, Qc], [np.zeros((2, 2)), A.T]]) * dt)   # Van Loan
+    F = M[2:, 2:].T
+    return F, F @ M[:2, 2:]
+
+
+def test_mismatched_acf_zero_for_true_model_and_matches_simulation():
+    H, R = np.array([[1.0, 0.0]]), np.array([[0.0025]])
+    F, Q = _damper(1.2)
+    rho = v.mismatched_innovation_acf(F, Q, F, Q, H, R, 10)
+    np.testing.assert_allclose(rho[1:], 0.0, atol=1e-9)
+    assert rho[0, 0, 0] == pytest.approx(1.0)
+    assert v.portmanteau_power(rho[:, 0, 0], 1000) == pytest.approx(0.05)
+
+    # a filter with c = 3.0 on the c = 1.2 system: theory against a long seeded simulation
+    Fm, Qm = _damper(3.0)
+    theory = v.mismatched_innovation_acf(F, Q, Fm, Qm, H, R, 5)[:, 0, 0]
+    from scipy.linalg import solve_discrete_are
+    P = solve_discrete_are(Fm.T, H.T, Qm, R)
+    K = P @ H.T / (H @ P @ H.T + R)
+    rng = np.random.default_rng(9)
+    n = 20000
+    Lq = np.linalg.cholesky(Q + 1e-15 * np.eye(2))
+    x, xh, e = np.zeros(2), np.zeros(2), np.empty(n)
+    for k in range(n):
+        y = H @ x + np.sqrt(R[0, 0]) * rng.standard_normal(1)
+        e[k] = (y - H @ xh)[0]
+        xh = Fm @ (xh + K[:, 0] * e[k])
+        x = F @ x + Lq @ rng.standard_normal(2)
+    sample = v.acf(e[1000:], 5).rho
+    np.testing.assert_allclose(sample[1:], theory[1:], atol=0.025)   # 3.5 standard errors
+    assert theory[1] > 0.1
+
+
+def test_damper_brand_power():
+    """Why brand_a (c = 0.4) passes and brand_c (c = 3.0) fails on the 1199-sample damper bag (truth 1.2)."""
+    H, R = np.array([[1.0, 0.0]]), np.array([[0.0025]])
+    F, Q = _damper(1.2)
+    pw = {c: v.portmanteau_power(v.mismatched_innovation_acf(F, Q, *_damper(c), H, R, 25)[:, 0, 0], 1199)
+          for c in (0.4, 3.0)}
+    assert pw[0.4] < 0.25 and pw[3.0] > 0.999
+
+
+def test_q_margin_power():
+    """cv with q = 0.1 on a q = 0.02 straight track, sigma 0.25 m: negatively correlated innovations."""
+    F, Q = _cv(0.02)
+    Fm, Qm = _cv(0.1)
+    H, R = np.array([[1.0, 0.0]]), np.array([[0.0625]])
+    rho = v.mismatched_innovation_acf(F, Q, Fm, Qm, H, R, 25)[:, 0, 0]
+    assert -0.07 < rho[1] < -0.05 and np.all(rho[1:10] < 0)
+    assert 0.2 < v.portmanteau_power(rho, 500) < 0.4
+    # a wrong F on an unstable (integrating) truth has no stationary ACF
+    with pytest.raises(ValueError, match="not stationary"):
+        v.mismatched_innovation_acf(F, Q, np.array([[1.0, 0.1], [0.0, 0.9]]), Qm, H, R, 3)

@@ -1,0 +1,202 @@
+"""Online whiteness monitor: sliding windows of each model's whitened innovations, for diagnostics.
+
+The node calls :meth:`WhitenessMonitor.add` once per processed measurement (cheap: one batched
+Cholesky solve, w^j = L_j^{-1} ỹ^j with P^{yj} = L_j L_j^T, written into a ring buffer) and
+:meth:`WhitenessMonitor.status` at the diagnostics rate (the run test and Box-Pierce / Ljung-Box
+portmanteau tests of :mod:`mm_estimator.validation` over the window of every channel).
+
+Parameters (read by :meth:`WhitenessMonitor.from_params`; ``parse_config`` ignores the prefix):
+
+* ``validation.window`` (int, default 200): samples kept per channel;
+* ``validation.level`` (float, default 0.05): family-wise significance level of a model's verdict
+  (Bonferroni over its channels and the three tests);
+* ``validation.lags`` (int, default 0 = min(25, largest integer below N/10)): portmanteau lags m.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from .params import ConfigError
+from .validation import default_lags, ljung_box, portmanteau, run_test
+
+MIN_SAMPLES = 20
+"""No verdict (white None) before a channel holds this many samples."""
+
+
+class _Ring:
+    """Fixed-size ring buffer of the last ``window`` whitened innovations of all J models, shape (J, m)."""
+
+    def __init__(self, J: int, m: int, window: int):
+        self.buf = np.zeros((window, J, m))
+        self.count = 0          # samples ever written
+        self.window = window
+
+    def push(self, w: np.ndarray) -> None:
+        self.buf[self.count % self.window] = w
+        self.count += 1
+
+    @property
+    def size(self) -> int:
+        return min(self.count, self.window)
+
+    def series(self, j: int) -> np.ndarray:
+        """Model j's window in time order, shape (size, m)."""
+        n = self.size
+        if self.count <= self.window:
+            return self.buf[:n, j]
+        k = self.count % self.window
+        return np.concatenate([self.buf[k:, j], self.buf[:k, j]])
+
+
+class WhitenessMonitor:
+    """Sliding-window whiteness of every model's innovations, per channel ``<measurement>.<component>``."""
+
+    def __init__(self, model_names: Sequence[str], window: int = 200, level: float = 0.05,
+                 lags: int | None = None, states: Mapping[str, Sequence[str]] | None = None):
+        if isinstance(window, bool) or int(window) != window or window < MIN_SAMPLES:
+            raise ValueError(f'validation.window must be an integer >= {MIN_SAMPLES}, got {window!r}')
+        if not 0.0 < level < 1.0:
+            raise ValueError(f'validation.level must be in (0, 1), got {level!r}')
+        if lags is not None and not 1 <= lags < window:
+            raise ValueError(f'validation.lags must be in [1, window), got {lags!r}')
+        self.model_names = tuple(model_names)
+        self.J = len(self.model_names)
+        self.window = int(window)
+        self.level = float(level)
+        self.lags = lags
+        self.states = {k: tuple(v) for k, v in (states or {}).items()}
+        self.rings: dict[str, _Ring] = {}
+        self.rejected = 0       # innovations that could not be whitened (covariance not PD / not finite)
+
+    @classmethod
+    def from_params(cls, model_names: Sequence[str], flat: Mapping[str, Any],
+                    states: Mapping[str, Sequence[str]] | None = None) -> 'WhitenessMonitor':
+        """Build from flat parameters: ``validation.window``, ``validation.level``, ``validation.lags``
+        (0 = default).  Raises ConfigError naming the parameter."""
+        values = {}
+        for key, kind, default in (('window', int, 200), ('level', float, 0.05), ('lags', int, 0)):
+            v = flat.get(f'validation.{key}', default)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or (kind is int and int(v) != v):
+                raise ConfigError(f'parameter validation.{key} must be {"an integer" if kind is int else "a number"}'
+                                  f', got {v!r}')
+            values[key] = kind(v)
+        try:
+            return cls(model_names, values['window'], values['level'], values['lags'] or None, states)
+        except ValueError as exc:
+            raise ConfigError(f'parameter {exc}') from exc
+
+    @classmethod
+    def from_config(cls, cfg: Any) -> 'WhitenessMonitor':
+        """From a :class:`~mm_estimator.params.Config`: its models, measurement states and ``validation.*``."""
+        return cls.from_params(cfg.model_names, cfg.raw, {m.name: m.states for m in cfg.measurements})
+
+    def reset(self) -> None:
+        """Forget every window (after a bank reset)."""
+        self.rings.clear()
+
+    def add(self, measurement: str, innovation: np.ndarray, covariance: np.ndarray) -> bool:
+        """Whiten w^j = L_j^{-1} ỹ^j (P^{yj} = L_j L_j^T) for all J models and append to the window.
+
+        innovation (J, m), covariance (J, m, m).  Returns False (and counts it) when a covariance is
+        not positive definite or a value is not finite; nothing is appended then.
+        """
+        y = np.asarray(innovation, dtype=float)
+        S = np.asarray(covariance, dtype=float)
+        if y.ndim != 2 or y.shape[0] != self.J or S.shape != y.shape + y.shape[1:]:
+            raise ValueError(f'innovation must be (J={self.J}, m) and covariance (J, m, m); '
+                             f'got {y.shape} and {S.shape}')
+        try:
+            L = np.linalg.cholesky(S)
+            w = np.linalg.solve(L, y[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            self.rejected += 1
+            return False
+        if not np.isfinite(w).all():
+            self.rejected += 1
+            return False
+        ring = self.rings.get(measurement)
+        if ring is None or ring.buf.shape[2] != y.shape[1]:
+            ring = self.rings[measurement] = _Ring(self.J, y.shape[1], self.window)
+        ring.push(w)
+        return True
+
+    def channel_name(self, measurement: str, c: int) -> str:
+        """``<measurement>.<state>`` when the states are known, else ``<measurement>.<component index>``."""
+        states = self.states.get(measurement, ())
+        return f'{measurement}.{states[c] if c < len(states) else c}'
+
+    def channel_series(self, j: int) -> dict[str, np.ndarray]:
+        """Model j's window per channel, in time order."""
+        out = {}
+        for name, ring in self.rings.items():
+            s = ring.series(j)
+            for c in range(s.shape[1]):
+                out[self.channel_name(name, c)] = s[:, c]
+        return out
+
+    def status(self, j: int) -> dict[str, Any]:
+        """Whiteness of model j over the window.
+
+        Returns n (smallest window among the tested channels), channels (tested C), run_p,
+        portmanteau_p (Box-Pierce) and ljung_box_p (each the minimum over the channels), lags, worst
+        (channel of the smallest p), nis_per_dof (mean of w² over the window, 1 under the model),
+        test_level and white.  ``level`` is the family-wise level of the verdict (Bonferroni):
+        white = every one of the 3·C p-values >= test_level = level / (3·C); without the correction a
+        white 2-channel model is flagged about 20 % of the time at level 0.05, with it about 5 %.
+        white is None until a channel has MIN_SAMPLES samples.
+        """
+        if not 0 <= j < self.J:
+            raise IndexError(f'model index {j} out of range for {self.J} models')
+        out: dict[str, Any] = {'model': self.model_names[j], 'window': self.window, 'level': self.level,
+                               'n': 0, 'channels': 0, 'run_p': None, 'portmanteau_p': None,
+                               'ljung_box_p': None, 'lags': None, 'worst': None, 'nis_per_dof': None,
+                               'test_level': None, 'white': None}
+        worst_p = math.inf
+        total, count, ns, lags_used = 0.0, 0, [], []
+        for name, e in self.channel_series(j).items():
+            if e.size < MIN_SAMPLES:
+                continue
+            total += float(e @ e)
+            count += e.size
+            m = self.lags if self.lags is not None else default_lags(e.size)
+            try:
+                p = (run_test(e).p_value_exact, portmanteau(e, m).p_value, ljung_box(e, m).p_value)
+            except ValueError:      # constant window: no sign changes, undefined ACF
+                continue
+            ns.append(e.size)
+            lags_used.append(m)
+            for key, v in zip(('run_p', 'portmanteau_p', 'ljung_box_p'), p):
+                out[key] = v if out[key] is None else min(out[key], v)
+            if min(p) < worst_p:
+                worst_p, out['worst'] = min(p), name
+        if not ns:
+            return out
+        test_level = self.level / (3 * len(ns))
+        out.update(n=min(ns), channels=len(ns), lags=max(lags_used), nis_per_dof=total / count,
+                   test_level=test_level,
+                   white=bool(min(out['run_p'], out['portmanteau_p'], out['ljung_box_p']) >= test_level))
+        return out
+
+
+def diagnostic_values(status: Mapping[str, Any]) -> list[tuple[str, str]]:
+    """(key, value) pairs of a :meth:`WhitenessMonitor.status` for diagnostic_msgs/KeyValue."""
+    white = status.get('white')
+    verdict = 'insufficient data' if white is None else ('white' if white else 'not white')
+
+    def num(v: Any) -> str:
+        return '' if v is None else f'{v:.4g}'
+
+    return [('whiteness', verdict),
+            ('whiteness samples', str(status.get('n', 0))),
+            ('whiteness window', str(status.get('window', ''))),
+            ('whiteness level', num(status.get('level'))),
+            ('whiteness level per test', num(status.get('test_level'))),
+            ('run test p', num(status.get('run_p'))),
+            ('portmanteau p', num(status.get('portmanteau_p'))),
+            ('ljung-box p', num(status.get('ljung_box_p'))),
+            ('portmanteau lags', '' if status.get('lags') is None else str(status['lags'])),
+            ('worst channel', status.get('worst') or ''),
+            ('NIS per dof (window)', num(status.get('nis_per_dof')))]
