@@ -56,7 +56,17 @@ def _validate(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=validate.main)
 
 
-COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_simulate, _replay, _validate]
+def _fit(sub: argparse._SubParsersAction) -> None:
+    from . import fit
+    p = sub.add_parser('fit', help="maximum-likelihood estimate of a linear model's parameters from a bag",
+                       description='Estimate parameters of one linear model by maximum likelihood of the Kalman '
+                                   'filter innovations over a bag; report standard errors, correlations, AIC/BIC '
+                                   'and a likelihood-ratio test; optionally write the fitted parameters file.')
+    fit.add_arguments(p)
+    p.set_defaults(run=fit.main)
+
+
+COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_simulate, _replay, _validate, _fit]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from .bank import FilterBank, StepResult
+from .augmented import make_bank
+from .bank import StepResult
 from .messages import BadMessage, MeasurementReader, orientation_reader, stamp_ns
 from .params import Config, ConfigError, MeasurementConfig
 
@@ -57,8 +58,8 @@ class Estimator:
 
     def __init__(self, cfg: Config, backward_jump_reset: float = math.inf):
         self.cfg = cfg
-        self.bank = FilterBank(cfg.models, cfg.priors, cfg.state, cfg.mode, cfg.min_probability,
-                               cfg.transition_matrix)
+        self.bank = make_bank(cfg.models, cfg.priors, cfg.state, cfg.mode, cfg.min_probability,
+                              cfg.transition_matrix)
         self.backward_jump_reset_ns = backward_jump_reset * 1e9
         self.streams: dict[str, list[Stream]] = {}
         self.topic_types: dict[str, str] = {}

@@ -15,7 +15,7 @@ import numpy as np
 import scipy.linalg
 
 MODEL_KINDS = ('constant_position', 'constant_velocity', 'constant_acceleration', 'coordinated_turn',
-               'linear')
+               'linear', 'augmented_linear')
 
 
 def van_loan(A: np.ndarray, Qc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:

@@ -31,23 +31,43 @@ UNKNOWN_VARIANCE = -1.0
 convention for 'not provided'); its row and column are otherwise zero."""
 
 
+PARAMETERS_TOPIC = ('parameters', 'std_msgs/msg/Float64MultiArray')
+"""Published only when some model estimates parameters online (kind augmented_linear): the estimates
+followed by their standard deviations; dims ``estimate_std`` (2) x ``<model>.<parameter>,...`` (p)."""
+
+
 def topic_names(namespace: str) -> dict[str, str]:
     ns = namespace.rstrip('/')
-    return {key: f'{ns}/{key}' for key in TOPICS}
+    return {key: f'{ns}/{key}' for key in (*TOPICS, PARAMETERS_TOPIC[0])}
+
+
+def parameter_labels(models: Sequence[Any]) -> list[str]:
+    """``<model>.<parameter>`` of every parameter estimated online, in model order."""
+    return [f'{m.name}.{n}' for m in models for n in getattr(m, 'estimate', ())]
+
+
+def parameter_vector(estimates: dict[str, dict[str, tuple[float, float]]], labels: Sequence[str]) -> np.ndarray:
+    """[θ̂..., std...] in label order from a bank's parameter_estimates()."""
+    pairs = [estimates[label.split('.', 1)[0]][label.split('.', 1)[1]] for label in labels]
+    return np.array([v for v, _ in pairs] + [s for _, s in pairs])
 
 
 class OutputBuilder:
     """Builds the four contract messages from (stamp, probabilities, fused mean, fused covariance)."""
 
     def __init__(self, types: Callable[[str], Any], model_names: Sequence[str], state: Sequence[str],
-                 frame_id: str, child_frame_id: str):
+                 frame_id: str, child_frame_id: str, parameters: Sequence[str] = ()):
         self.T = types
         self.state = tuple(state)
         n = len(self.state)
         self.model_names = tuple(model_names)
+        self.parameters = tuple(parameters)
+        p = len(self.parameters)
         self.dims = {'model_probabilities': [('models', len(model_names), len(model_names))],
                      'state': [('state', n, n)],
                      'covariance': [('rows', n, n * n), ('cols', n, n)]}
+        if p:
+            self.dims['parameters'] = [('estimate_std', 2, 2 * p), (','.join(self.parameters), p, p)]
         self._layouts = {key: self._layout(dims) for key, dims in self.dims.items()}
         self.frame_id, self.child_frame_id = frame_id, child_frame_id
         index = {s: i for i, s in enumerate(self.state)}
@@ -136,9 +156,13 @@ class CdrOutputs:
         self.builder = builder
         n, J = len(builder.state), len(builder.model_names)
         self._prefix: dict[str, bytes] = {}
-        for key, size in (('model_probabilities', J), ('state', n), ('covariance', n * n)):
+        sizes = [('model_probabilities', J), ('state', n), ('covariance', n * n)]
+        if builder.parameters:
+            sizes.append(('parameters', 2 * len(builder.parameters)))
+        for key, size in sizes:
             self._prefix[key] = self._split(serialize, key, size,
-                                            lambda d, key=key: builder.array(key, d), TOPICS[key])
+                                            lambda d, key=key: builder.array(key, d),
+                                            'std_msgs/msg/Float64MultiArray')
         t0 = 1_000_000_007
         tmpl = bytes(serialize(builder.odometry(t0, np.zeros(n), np.eye(n)), TOPICS["odometry"]))
         head = len(tmpl) - 85 * 8
@@ -155,6 +179,10 @@ class CdrOutputs:
         if a[:head] != b[:head] or b[head:] != np.arange(1.0, size + 1).astype('<f8').tobytes():
             raise RuntimeError(f'unexpected CDR layout of {type_}')
         return a[:head]
+
+    def array(self, key: str, data: np.ndarray) -> bytes:
+        """CDR bytes of the Float64MultiArray ``key`` holding ``data``."""
+        return self._prefix[key] + data.astype('<f8').tobytes()
 
     def serialize(self, t_ns: int, probabilities: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict[str, bytes]:
         """CDR bytes of the four contract messages, by topic key."""

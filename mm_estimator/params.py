@@ -244,6 +244,9 @@ def parse_config(flat: Mapping[str, Any]) -> Config:
         kind = r.str(p + 'kind', choices=MODEL_KINDS)
         models.append(_model(r, p, name, kind))
         priors.append(r.float(p + 'prior', 1.0 / J))
+    if mode == 'imm' and any(m.kind == 'augmented_linear' for m in models):
+        raise ConfigError('parameter mode imm is not supported with models of kind augmented_linear; '
+                          'use static or floored')
     priors_arr = np.asarray(priors)
     if (priors_arr <= 0).any() or abs(priors_arr.sum() - 1.0) > 1e-6:
         raise ConfigError(f'parameters model.<name>.prior must be positive and sum to 1; they are '
@@ -316,7 +319,7 @@ def _is_ros_builtin(name: str) -> bool:
 
 def _model(r: _Reader, p: str, name: str, kind: str) -> MotionModel:
     spec: dict[str, Any] = {}
-    if kind == 'linear':
+    if kind in ('linear', 'augmented_linear'):
         spec['states'] = r.strings(p + 'states')
         spec['time'] = r.str(p + 'time', 'continuous', ('continuous', 'discrete'))
         spec['parameter_names'] = r.strings(p + 'parameter_names', ())
@@ -335,7 +338,7 @@ def _model(r: _Reader, p: str, name: str, kind: str) -> MotionModel:
         if kind == 'coordinated_turn':
             spec['turn_rate'] = r.float(p + 'turn_rate')
     try:
-        model = build_model(name, kind, spec)
+        model = build_model(name, 'linear' if kind == 'augmented_linear' else kind, spec)
     except ValueError as exc:
         raise ConfigError(f'model {name} ({p}*): {exc}') from exc
     n = model.dim
@@ -347,7 +350,12 @@ def _model(r: _Reader, p: str, name: str, kind: str) -> MotionModel:
                        square(p + 'initial_covariance', r.floats(p + 'initial_covariance', (100.0,) * n), n),
                        definite=True)
     from_first = r.bool(p + 'initialize_from_first_measurement', False)
-    return model.with_initial(np.asarray(x0), P0, from_first)
+    model = model.with_initial(np.asarray(x0), P0, from_first)
+    if kind == 'augmented_linear':
+        from .augmented import parse_augmented      # lazy: augmented imports this module
+        model, used = parse_augmented(r.flat, p, model)
+        r.used |= used
+    return model
 
 
 def _measurement(r: _Reader, name: str, all_states: set[str], sources: set[str]) -> MeasurementConfig:

@@ -12,7 +12,8 @@ from scipy import stats
 
 from .bagio import TYPESTORE, BagWriter, read_sorted, typestore_types
 from .estimator import Estimator, Processed
-from .outputs import TOPICS, CdrOutputs, OutputBuilder, topic_names
+from .outputs import (PARAMETERS_TOPIC, TOPICS, CdrOutputs, OutputBuilder, parameter_labels, parameter_vector,
+                      topic_names)
 from .params import Config
 
 
@@ -53,6 +54,10 @@ class ReplayResult:
         mean_nis = self.nis_sum / N if N else np.full(J, np.nan)
         lo, hi = (stats.chi2.ppf([0.025, 0.975], M) / N) if N else (np.nan, np.nan)
         rejected_total = sum(sum(c.values()) for c in self.rejected.values()) + self.corrupt
+        labels = self.extra.get('parameter_labels', [])
+        last = self.extra['parameters'][-1] if labels and len(self.extra['parameters']) else []
+        parameters = {label: {'estimate': float(last[i]), 'std': float(last[len(labels) + i])}
+                      for i, label in enumerate(labels) if len(last)}
         return {'models': list(self.models),
                 'final_probabilities': [float(v) for v in final],
                 'most_probable_share': [float(v) for v in share],
@@ -62,7 +67,8 @@ class ReplayResult:
                 'processed': self.processed,
                 'rejected': rejected_total,
                 'rejected_by_reason': {k: dict(v) for k, v in self.rejected.items() if v},
-                'corrupt_messages': self.corrupt}
+                'corrupt_messages': self.corrupt,
+                'parameters': parameters}
 
 
 def process_bag(bag: str | Path, cfg: Config, progress: bool = False,
@@ -90,10 +96,13 @@ def replay(bag: str | Path, cfg: Config, output: str | Path | None = None, overw
     est, steps, corrupt = process_bag(bag, cfg, progress, on_step)
     topics = topic_names(cfg.output.namespace)
     writer = None
+    labels = parameter_labels(cfg.models)
+    track: list[np.ndarray] = []
     if output is not None:
-        writer = BagWriter(output, {topics[k]: t for k, t in TOPICS.items()}, overwrite=overwrite)
+        types = dict(TOPICS, **({PARAMETERS_TOPIC[0]: PARAMETERS_TOPIC[1]} if labels else {}))
+        writer = BagWriter(output, {topics[k]: t for k, t in types.items()}, overwrite=overwrite)
         cdr = CdrOutputs(OutputBuilder(typestore_types, cfg.model_names, cfg.state, cfg.output.frame_id,
-                                       cfg.output.child_frame_id), TYPESTORE.serialize_cdr)
+                                       cfg.output.child_frame_id, labels), TYPESTORE.serialize_cdr)
         conns = [(key, topics[key]) for key in TOPICS]
     stamps, probs, means, covs, names, status = [], [], [], [], [], []
     J = len(cfg.models)
@@ -111,10 +120,14 @@ def replay(bag: str | Path, cfg: Config, output: str | Path | None = None, overw
                 nis_sum += p.step.nis
                 nis_dof += p.step.innovation.shape[1]
                 nis_count += 1
+            if labels:
+                track.append(parameter_vector(est.bank.parameter_estimates(), labels))
             if writer is not None:
                 data = cdr.serialize(p.stamp_ns, p.probabilities, p.mean, p.covariance)
                 for key, topic in conns:
                     writer.write_raw(topic, p.stamp_ns, data[key])
+                if labels:
+                    writer.write_raw(topics['parameters'], p.stamp_ns, cdr.array('parameters', track[-1]))
     finally:
         if writer is not None:
             writer.close()
@@ -122,7 +135,9 @@ def replay(bag: str | Path, cfg: Config, output: str | Path | None = None, overw
     return ReplayResult(cfg.model_names, cfg.state, np.array(stamps, dtype=np.int64),
                         np.array(probs).reshape(-1, J), np.array(means).reshape(-1, n),
                         np.array(covs).reshape(-1, n, n), names, status, nis_sum, nis_dof, nis_count,
-                        {name: dict(c.rejected) for name, c in est.counts.items()}, corrupt)
+                        {name: dict(c.rejected) for name, c in est.counts.items()}, corrupt,
+                        {'parameter_labels': labels, 'parameters': np.array(track).reshape(-1, 2 * len(labels))}
+                        if labels else {})
 
 
 def format_summary(summary: dict[str, Any]) -> str:
@@ -135,6 +150,8 @@ def format_summary(summary: dict[str, Any]) -> str:
                             summary['mean_nis']):
         inside = 'inside' if lo <= nis <= hi else 'outside'
         lines.append(f'{m:<{width}}  {p:9.4f}  {100 * s:9.1f}%  {nis:9.3f}  [{lo:.3f}, {hi:.3f}] {inside}')
+    for label, v in summary.get('parameters', {}).items():
+        lines.append(f'parameter {label}: {v["estimate"]:.6g} ± {v["std"]:.3g} (1 std)')
     lines.append(f'processed {summary["processed"]} measurements, rejected {summary["rejected"]}'
                  + (f' {summary["rejected_by_reason"]}' if summary['rejected_by_reason'] else ''))
     return '\n'.join(lines)

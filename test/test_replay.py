@@ -258,3 +258,19 @@ def test_bag_errors(tmp_path, capsys):
     with pytest.raises(BagError, match=r'/damper/position .*PoseWithCovarianceStamped.*PointStamped'):
         replay(tmp_path / 'typed', damper_cfg)
     assert cli_main(['replay', str(tmp_path / 'typed'), '--params', str(ROOT / 'config' / 'damper.yaml')]) == 3
+
+
+def test_online_parameter_estimates_in_output_and_summary(tmp_path):
+    """Three brands beside a model that estimates c online: p(brand_b) dominates, the estimate is
+    within 3 std of the truth (1.2), and it is published on <ns>/parameters every step."""
+    cfg = load_config(ROOT / 'config' / 'damper_augmented.yaml')
+    r = replay(BAGS / 'damper', cfg, tmp_path / 'out')
+    s = r.summary()
+    c = s['parameters']['estimated.c']
+    assert abs(c['estimate'] - 1.2) < 3 * c['std'] and 0 < c['std'] < 1.0
+    assert s['most_probable_share'][1] > 0.9
+    assert min(s['final_probabilities']) >= 0.01 - 1e-12
+    msgs = [m for _, _, m in iter_bag(tmp_path / 'out', {'/mm_estimator/parameters': 1})]
+    assert len(msgs) == r.processed
+    assert [d.label for d in msgs[-1].layout.dim] == ['estimate_std', 'estimated.c']
+    assert np.allclose(msgs[-1].data, [c['estimate'], c['std']])

@@ -1,0 +1,774 @@
+"""Online parameter estimation: unknown parameters appended to the state, filtered by a UKF or an EKF.
+
+The lecture's state model of a parameter vector θ, appended to the model's state x:
+
+    θ_{k+1} = A_θ θ_k + ν_k,   ν_k ~ N(0, Σ),   Cov(θ_0) = Π,
+
+per parameter (A_θ, Σ, Π diagonal), with three presets for a step of dt seconds:
+
+* ``constant``     A_θ = 1, Σ = 0                         (unknown but constant)
+* ``random_walk``  A_θ = 1, Var ν = σ² dt                 (varying, can end up anywhere)
+* ``bounded``      θ − θ̄ decays: A_θ = e^{−dt/τ} < 1 towards θ̄ (the configured value),
+                   Var ν = σ² τ/2 (1 − e^{−2dt/τ})        (varying within ≈ θ̄ ± σ √(τ/2))
+
+σ² (``parameter_noise``) is a power spectral density (units of θ² per second), so irregular
+sampling is exact; Π is ``parameter_variance``.  The augmented transition over dt is
+
+    x' = F(θ, dt) x,   θ' = θ̄ + A_θ (θ − θ̄),   F(θ, dt) = e^{A(θ) dt} (time: continuous) or F(θ),
+
+with process noise blockdiag(Q(θ̂, dt), Var ν): Q from Van Loan's method at the current mean θ̂.
+The UKF (filterpy UnscentedKalmanFilter, MerweScaledSigmaPoints α = 1, β = 2, κ = 0) propagates
+every sigma point through F(θ_i, dt); the EKF (filterpy ExtendedKalmanFilter) uses the Jacobian
+[[F(θ̂), ∂(F(θ)x̂)/∂θ], [0, A_θ]] with ∂/∂θ by central differences of the discretised transition
+(the x columns are exactly F(θ̂): the transition is linear in x).  Measurements are linear,
+z = H x + v, and each gives the innovation ỹ, its covariance P^y and log p(ỹ) — which is what lets
+an augmented model sit in a bank beside fixed linear models (:class:`AugmentedBank`): its
+probability follows the lecture's recursion from its own innovation likelihood.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+import scipy.linalg
+from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
+
+from .bank import LOG_2PI, FilterBank, StepResult, apply_floor, bayes_update
+from .models import MotionModel, compile_entries, uses_parameter
+from .params import Config, ConfigError
+
+KIND = 'augmented_linear'
+PRESETS = ('constant', 'random_walk', 'bounded')
+FILTERS = ('ukf', 'ekf')
+JACOBIAN_STEP = 1e-6
+"""Relative step of the EKF's central-difference Jacobian in θ."""
+
+
+# ----------------------------------------------------------------------------- parameter state models
+
+@dataclass(frozen=True)
+class ParameterModel:
+    """θ_{k+1} − θ̄ = a(dt) (θ_k − θ̄) + ν_k, Var ν_k = s(dt), Var θ_0 = Π (see the module docstring)."""
+
+    name: str
+    preset: str
+    mean: float
+    variance: float
+    noise: float = 0.0
+    time_constant: float = math.inf
+
+    def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            raise ValueError(f'parameter model of {self.name} is {self.preset!r}; allowed: {", ".join(PRESETS)}')
+        if not (self.variance > 0 and math.isfinite(self.variance)):
+            raise ValueError(f'initial variance Π of {self.name} must be positive, got {self.variance}')
+        if self.preset == 'constant' and self.noise != 0.0:
+            raise ValueError(f'{self.name} is constant (Σ = 0); a noise {self.noise} needs random_walk or bounded')
+        if self.preset != 'constant' and not (self.noise > 0 and math.isfinite(self.noise)):
+            raise ValueError(f'{self.name} is {self.preset}: its noise PSD σ² must be positive, got {self.noise}')
+        if self.preset == 'bounded' and not (0 < self.time_constant < math.inf):
+            raise ValueError(f'{self.name} is bounded: its time constant τ must be positive and finite, '
+                             f'got {self.time_constant}')
+
+    def transition(self, dt: float) -> tuple[float, float]:
+        """(a, s): a = 1 (constant, random_walk) or e^{−dt/τ} (bounded); s = 0, σ² dt, σ² τ/2 (1 − a²)."""
+        if self.preset == 'constant':
+            return 1.0, 0.0
+        if self.preset == 'random_walk':
+            return 1.0, self.noise * dt
+        a = math.exp(-dt / self.time_constant)
+        return a, self.noise * self.time_constant / 2.0 * (1.0 - a * a)
+
+
+def parameter_model(name: str, preset: str, mean: float, variance: float | None = None,
+                    noise: float = 0.0, time_constant: float = math.inf) -> ParameterModel:
+    """A parameter model; the default Π is θ̄² (θ̄ ≠ 0) or 1."""
+    if variance is None:
+        variance = mean * mean if mean != 0.0 else 1.0
+    return ParameterModel(name, preset, float(mean), float(variance), float(noise), float(time_constant))
+
+
+# ----------------------------------------------------------------------------- the filter
+
+_TAYLOR = np.array([1.0 / math.factorial(k) for k in range(13)])
+
+
+def expm_small(A: np.ndarray) -> np.ndarray:
+    """e^A for a stack (..., n, n) of small matrices: scaling and squaring with a degree-12 Taylor series.
+
+    e^A = (T_12(A / 2^s))^(2^s), ‖A / 2^s‖₁ ≤ 1/2, so the truncation error is below 0.5^13/13! ≈ 2e-14
+    (relative).  Matrix products only (no LAPACK): fast and predictable for the 2n ≤ ~12 sizes here.
+    """
+    A = np.asarray(A, float)
+    norm = np.abs(A).sum(axis=-2).max(initial=0.0)
+    s = max(0, int(math.ceil(math.log2(norm / 0.5)))) if norm > 0.5 else 0
+    B = A / (2.0 ** s)
+    n = A.shape[-1]
+    eye = np.broadcast_to(np.eye(n), A.shape)
+    E = eye * _TAYLOR[12]
+    for k in range(11, -1, -1):          # Horner: E = I/k! + B E
+        E = B @ E + eye * _TAYLOR[k]
+    for _ in range(s):
+        E = E @ E
+    return E
+
+
+def van_loan_small(A: np.ndarray, Qc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """models.van_loan with :func:`expm_small`: F = e^{A dt}, Q = ∫_0^dt e^{As} Q_c e^{A^T s} ds."""
+    n = A.shape[0]
+    M = np.zeros((2 * n, 2 * n))
+    M[:n, :n] = -A
+    M[:n, n:] = Qc
+    M[n:, n:] = A.T
+    E = expm_small(M * dt)
+    F = E[n:, n:].T
+    Q = F @ E[:n, n:]
+    return F, 0.5 * (Q + Q.T)
+
+
+_NUMPY_MATH = {'sqrt': np.sqrt, 'exp': np.exp, 'log': np.log, 'sin': np.sin, 'cos': np.cos, 'tan': np.tan,
+               'pi': math.pi, 'e': math.e}
+
+
+def compile_stacked(entries: Sequence[Any], n: int, names: tuple[str, ...], what: str):
+    """models.compile_entries (same checks), evaluated for a stack of parameter vectors (K, q) -> (K, n, n)."""
+    compile_entries(list(entries), n, names, what)           # validates, raises ValueError naming the entry
+    codes = [float(e) if not isinstance(e, str) else compile(e, what, 'eval') for e in entries]
+
+    def evaluate(thetas: np.ndarray) -> np.ndarray:
+        thetas = np.atleast_2d(np.asarray(thetas, float))
+        env = dict(_NUMPY_MATH, **{name: thetas[:, i] for i, name in enumerate(names)})
+        out = np.empty((thetas.shape[0], n * n))
+        for i, c in enumerate(codes):
+            out[:, i] = c if isinstance(c, float) else eval(c, {'__builtins__': {}}, env)  # noqa: S307
+        return out.reshape(-1, n, n)
+
+    return evaluate
+
+
+class _Transition:
+    """F(θ, dt), Q(θ, dt) of a linear model spec, with its matrix expressions compiled once."""
+
+    def __init__(self, spec: Mapping[str, Any]):
+        self.n = len(spec['states'])
+        names = tuple(spec['parameter_names'])
+        self.continuous = spec['time'] == 'continuous'
+        keys = ('A', 'Q_c') if self.continuous else ('F', 'Q')
+        self._M = compile_stacked(list(spec[keys[0]]), self.n, names, keys[0])
+        self._N = compile_stacked(list(spec[keys[1]]), self.n, names, keys[1])
+
+    def M(self, theta: np.ndarray) -> np.ndarray:
+        return self._M(theta)[0]
+
+    def N(self, theta: np.ndarray) -> np.ndarray:
+        return self._N(theta)[0]
+
+    def F(self, thetas: np.ndarray, dt: float) -> np.ndarray:
+        """e^{A(θ) dt} (continuous) or F(θ) (discrete) for a stack of parameter vectors (K, q) -> (K, n, n)."""
+        M = self._M(thetas)
+        if not self.continuous:
+            return M
+        if dt == 0.0:
+            return np.broadcast_to(np.eye(self.n), M.shape).copy()
+        return expm_small(M * dt)
+
+    def FQ(self, theta: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """(F, Q) by Van Loan (continuous) or (F(θ), Q(θ)) (discrete)."""
+        if not self.continuous:
+            return self.M(theta), self.N(theta)
+        if dt == 0.0:
+            return np.eye(self.n), np.zeros((self.n, self.n))
+        return van_loan_small(self.M(theta), self.N(theta), dt)
+
+
+class _UKF(UnscentedKalmanFilter):
+    """filterpy's UKF with all sigma points propagated in one batched call of ``fx_batch``."""
+
+    fx_batch = None
+
+    def compute_process_sigmas(self, dt: float, fx: Any = None, **fx_args: Any) -> None:
+        sigmas = self.points_fn.sigma_points(self.x, self.P)
+        self.sigmas_f = self.fx_batch(sigmas, dt)
+
+
+def _cholesky_upper(M: np.ndarray) -> np.ndarray:
+    """U with U^T U = M (what filterpy's sigma points expect), by numpy's Cholesky."""
+    return np.linalg.cholesky(M).T
+
+
+class _EKF(ExtendedKalmanFilter):
+    """filterpy's EKF with a nonlinear mean prediction x ← f(x) (P ← F P F^T + Q as filterpy does)."""
+
+    fx = None
+
+    def predict_x(self, u: Any = 0) -> None:
+        self.x = self.fx(self.x)
+
+
+class AugmentedFilter:
+    """A UKF or EKF on [x; θ_est] for a linear model whose parameters ``estimate`` are unknown."""
+
+    def __init__(self, spec: Mapping[str, Any], estimate: Sequence[str],
+                 presets: Mapping[str, ParameterModel] | Sequence[ParameterModel], method: str = 'ukf',
+                 x0: np.ndarray | None = None, P0: np.ndarray | None = None,
+                 alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0):
+        if method not in FILTERS:
+            raise ValueError(f'filter must be one of {", ".join(FILTERS)}, got {method!r}')
+        self.spec = dict(spec)
+        self.names = tuple(spec['parameter_names'])
+        self.estimate = tuple(estimate)
+        if not self.estimate:
+            raise ValueError('estimate must name at least one parameter')
+        unknown = [e for e in self.estimate if e not in self.names]
+        if unknown:
+            raise ValueError(f'estimate names {unknown}, not in parameter_names {list(self.names)}')
+        if not isinstance(presets, Mapping):
+            presets = {pm.name: pm for pm in presets}
+        missing = [e for e in self.estimate if e not in presets]
+        if missing:
+            raise ValueError(f'no parameter model for {missing}')
+        self.parameter_models = tuple(presets[e] for e in self.estimate)
+        self.method = method
+        self.transition = _Transition(self.spec)
+        self.base = np.asarray(spec['parameter_values'], float)
+        self.slots = np.array([self.names.index(e) for e in self.estimate])
+        self.mean_theta = np.array([pm.mean for pm in self.parameter_models])
+        self.n = self.transition.n
+        self.p = len(self.estimate)
+        self.dim = self.n + self.p
+        self.x0 = np.zeros(self.n) if x0 is None else np.asarray(x0, float)
+        self.P0 = 100.0 * np.eye(self.n) if P0 is None else np.asarray(P0, float)
+        self._sigma = (alpha, beta, kappa)
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+
+    def reset(self) -> None:
+        """x = x0, θ = θ̄, P = blockdiag(P0, Π)."""
+        x = np.concatenate([self.x0, self.mean_theta])
+        P = scipy.linalg.block_diag(self.P0, np.diag([pm.variance for pm in self.parameter_models]))
+        if self.method == 'ukf':
+            points = MerweScaledSigmaPoints(self.dim, *self._sigma, sqrt_method=_cholesky_upper)
+            self.kf = _UKF(self.dim, 1, 0.0, None, self._fx, points)
+            self.kf.fx_batch = self._fx_batch
+        else:
+            self.kf = _EKF(self.dim, 1)
+        self.kf.x = x
+        self.kf.P = P
+
+    @property
+    def x(self) -> np.ndarray:
+        """The augmented mean [x̂; θ̂]."""
+        return self.kf.x
+
+    @x.setter
+    def x(self, value: np.ndarray) -> None:
+        self.kf.x = np.asarray(value, float)
+
+    @property
+    def P(self) -> np.ndarray:
+        return self.kf.P
+
+    @P.setter
+    def P(self, value: np.ndarray) -> None:
+        self.kf.P = np.asarray(value, float)
+
+    @property
+    def theta(self) -> np.ndarray:
+        """θ̂ of the estimated parameters (order of ``estimate``)."""
+        return self.kf.x[self.n:].copy()
+
+    @property
+    def theta_std(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.kf.P)[self.n:])
+
+    def parameters(self, xa: np.ndarray | None = None) -> np.ndarray:
+        """The full parameter vector (parameter_names order) with the estimated ones from [x; θ]."""
+        theta = self.base.copy()
+        theta[self.slots] = (self.kf.x if xa is None else xa)[self.n:]
+        return theta
+
+    # ------------------------------------------------------------------ predict
+
+    def _fx(self, xa: np.ndarray, dt: float) -> np.ndarray:
+        """f([x; θ], dt) = [F(θ, dt) x; θ̄ + A_θ(dt) (θ − θ̄)]."""
+        return self._fx_batch(np.asarray(xa, float)[None], dt)[0]
+
+    def _fx_batch(self, XA: np.ndarray, dt: float) -> np.ndarray:
+        """f for a stack of augmented states (K, n + p), one batched e^{A(θ_k) dt}."""
+        XA = np.asarray(XA, float)
+        if dt == 0.0:
+            return XA.copy()
+        thetas = np.repeat(self.base[None], len(XA), axis=0)
+        thetas[:, self.slots] = XA[:, self.n:]
+        out = np.empty_like(XA)
+        out[:, :self.n] = (self.transition.F(thetas, dt) @ XA[:, :self.n, None])[:, :, 0]
+        a = np.array([pm.transition(dt)[0] for pm in self.parameter_models])
+        out[:, self.n:] = self.mean_theta + a * (XA[:, self.n:] - self.mean_theta)
+        return out
+
+    def process_noise(self, dt: float) -> np.ndarray:
+        """blockdiag(Q(θ̂, dt), diag Var ν(dt))."""
+        Q = np.zeros((self.dim, self.dim))
+        Q[:self.n, :self.n] = self.transition.FQ(self.parameters(), dt)[1]
+        Q[self.n:, self.n:] = np.diag([pm.transition(dt)[1] for pm in self.parameter_models])
+        return Q
+
+    def jacobian(self, dt: float) -> np.ndarray:
+        """∂f/∂[x; θ] at the mean: x columns F(θ̂, dt) (exact), θ columns by central differences."""
+        xa = self.kf.x
+        J = np.zeros((self.dim, self.dim))
+        J[:self.n, :self.n] = self.transition.F(self.parameters(), dt)[0]
+        h = JACOBIAN_STEP * np.maximum(1.0, np.abs(xa[self.n:]))
+        points = np.repeat(xa[None], 2 * self.p, axis=0)
+        for i in range(self.p):
+            points[2 * i, self.n + i] += h[i]
+            points[2 * i + 1, self.n + i] -= h[i]
+        f = self._fx_batch(points, dt)
+        for i in range(self.p):
+            J[:, self.n + i] = (f[2 * i] - f[2 * i + 1]) / (2.0 * h[i])
+        if dt == 0.0:
+            J[self.n:, self.n:] = np.eye(self.p)
+        return J
+
+    def predict(self, dt: float) -> None:
+        """Time update over dt seconds (dt = 0: nothing moves; the UKF redraws its sigma points)."""
+        if dt < 0:
+            raise ValueError(f'dt must be >= 0, got {dt}')
+        kf = self.kf
+        if self.method == 'ukf':
+            kf.Q = self.process_noise(dt)
+            kf.predict(dt=dt)
+        else:
+            if dt == 0.0:
+                return
+            kf.F = self.jacobian(dt)
+            kf.Q = self.process_noise(dt)
+            kf.fx = lambda xa: self._fx(xa, dt)
+            kf.predict()
+        kf.P = 0.5 * (kf.P + kf.P.T)
+
+    # ------------------------------------------------------------------ update
+
+    def measurement_matrix(self, idx: np.ndarray) -> np.ndarray:
+        """H (m, n + p): H[r, idx[r]] = 1; idx[r] = −1 means a quantity this model lacks (predicted 0)."""
+        idx = np.asarray(idx)
+        H = np.zeros((len(idx), self.dim))
+        rows = np.flatnonzero(idx >= 0)
+        H[rows, idx[rows]] = 1.0
+        return H
+
+    def update(self, z: np.ndarray, R: np.ndarray, idx: np.ndarray, angle: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray, float]:
+        """Measurement update with z = H x + v; returns (ỹ, P^y, log p(ỹ)) of the lecture's formula.
+
+        log p(ỹ) = −½ (m log 2π + log|P^y| + ỹ^T (P^y)^{−1} ỹ), P^y = H P_{k|k−1} H^T + R.
+        """
+        z = np.asarray(z, float)
+        R = np.asarray(R, float)
+        H = self.measurement_matrix(idx)
+        residual = _residual(angle)
+        kf = self.kf
+        if self.method == 'ukf':
+            # sigma points of the current (x, P): what predict() leaves, and right after reset/initialize/restore
+            kf.sigmas_f = kf.points_fn.sigma_points(kf.x, kf.P)
+            kf.residual_z = residual
+            kf.update(z, R=R, hx=lambda s: H @ s)
+        else:
+            kf.update(z, lambda s: H, lambda s: H @ s, R=R, residual=residual)
+        kf.P = 0.5 * (kf.P + kf.P.T)
+        y = np.array(kf.y, float).reshape(-1)
+        S = np.array(kf.S, float).reshape(len(z), len(z))
+        sign, log_det = np.linalg.slogdet(S)
+        if sign <= 0 or not (np.isfinite(kf.x).all() and np.isfinite(kf.P).all()):
+            raise ValueError('augmented filter: the innovation covariance is not positive definite or the '
+                             'state is not finite')
+        nis = float(y @ np.linalg.solve(S, y))
+        return y, S, -0.5 * (nis + log_det + len(z) * LOG_2PI)
+
+    def initialize(self, idx: np.ndarray, z: np.ndarray, R: np.ndarray) -> None:
+        """States measured by z (idx ≥ 0) set from it: x̂ = z, P = R on them, cross-covariances 0."""
+        idx = np.asarray(idx)
+        k = np.flatnonzero(idx >= 0)
+        s = idx[k]
+        x, P = self.kf.x.copy(), self.kf.P.copy()
+        P[s, :] = 0.0
+        P[:, s] = 0.0
+        x[s] = np.asarray(z, float)[k]
+        P[np.ix_(s, s)] = np.asarray(R, float)[np.ix_(k, k)]
+        self.kf.x, self.kf.P = x, P
+
+
+def _residual(angle: np.ndarray | None):
+    """z − ẑ, with the marked components wrapped to [−π, π)."""
+    if angle is None or not np.any(angle):
+        return np.subtract
+    mask = np.asarray(angle, bool)
+
+    def residual(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        d = np.subtract(a, b)
+        d[..., mask] = (d[..., mask] + math.pi) % (2.0 * math.pi) - math.pi
+        return d
+
+    return residual
+
+
+# ----------------------------------------------------------------------------- a model of the bank
+
+@dataclass(frozen=True)
+class AugmentedModel(MotionModel):
+    """A linear model whose parameters ``estimate`` are states (kind augmented_linear).
+
+    ``discretise`` is the linear model at the configured parameter values, so it is a MotionModel too.
+    """
+
+    estimate: tuple[str, ...] = ()
+    parameter_models: tuple[ParameterModel, ...] = ()
+    filter: str = 'ukf'
+
+    def new_filter(self) -> AugmentedFilter:
+        return AugmentedFilter(self.spec, self.estimate, self.parameter_models, self.filter,
+                               self.initial_state, self.initial_covariance)
+
+
+def augmented_model(model: MotionModel, estimate: Sequence[str], parameter_models: Sequence[ParameterModel],
+                    method: str = 'ukf') -> AugmentedModel:
+    """A linear MotionModel turned into an augmented one (same name, states, initial state)."""
+    if model.kind not in ('linear', KIND):
+        raise ValueError(f'model {model.name} is of kind {model.kind}; parameters can be estimated only in a '
+                         'linear model')
+    return AugmentedModel(model.name, KIND, model.states, model.discretise, model.initial_state,
+                          model.initial_covariance, model.initialize_from_first_measurement, dict(model.spec),
+                          tuple(estimate), tuple(parameter_models), method)
+
+
+AUGMENTED_KEYS = ('estimate', 'filter')
+AUGMENTED_BLOCKS = ('parameter_model', 'parameter_noise', 'parameter_variance', 'parameter_time_constant')
+
+
+def augmented_keys(flat: Mapping[str, Any], prefix: str) -> set[str]:
+    """The augmented_linear parameter names present under ``prefix`` (model.<name>.)."""
+    return {k for k in flat if k in {prefix + a for a in AUGMENTED_KEYS}
+            or any(k.startswith(f'{prefix}{b}.') for b in AUGMENTED_BLOCKS)}
+
+
+def parse_augmented(flat: Mapping[str, Any], prefix: str, model: MotionModel) -> tuple[AugmentedModel, set[str]]:
+    """Read the augmented_linear keys of ``prefix`` = 'model.<name>.' for a linear model; ConfigError naming the key.
+
+    Keys: estimate [names] (required), filter ukf|ekf (ukf), parameter_model.<θ> constant|random_walk|bounded
+    (constant), parameter_variance.<θ> Π (θ₀², or 1 when θ₀ = 0), parameter_noise.<θ> σ² per second
+    (required for random_walk and bounded), parameter_time_constant.<θ> τ in s (required for bounded).
+    Returns the model and the keys used.
+    """
+    used = augmented_keys(flat, prefix)
+    spec = model.spec or {}
+    names = tuple(spec.get('parameter_names', ()))
+    estimate = flat.get(prefix + 'estimate')
+    if not isinstance(estimate, (list, tuple)) or not estimate or not all(isinstance(e, str) for e in estimate):
+        raise ConfigError(f'parameter {prefix}estimate must list the parameters to estimate (from '
+                          f'{prefix}parameter_names {list(names)}), got {estimate!r}')
+    if len(set(estimate)) != len(estimate):
+        raise ConfigError(f'parameter {prefix}estimate has duplicates: {list(estimate)}')
+    keys = ('A', 'Q_c') if spec.get('time') == 'continuous' else ('F', 'Q')
+    for e in estimate:
+        if e not in names:
+            raise ConfigError(f'parameter {prefix}estimate names {e!r}, which is not in {prefix}parameter_names '
+                              f'{list(names)}')
+        if not any(uses_parameter(spec[k], e) for k in keys):
+            raise ConfigError(f'parameter {prefix}estimate names {e!r}, which does not enter '
+                              f'{prefix}{" or ".join(keys)}')
+    method = flat.get(prefix + 'filter', 'ukf')
+    if method not in FILTERS:
+        raise ConfigError(f'parameter {prefix}filter is {method!r}; allowed: {", ".join(FILTERS)}')
+    for key in used:
+        for block in AUGMENTED_BLOCKS:
+            if key.startswith(f'{prefix}{block}.') and key[len(prefix) + len(block) + 1:] not in estimate:
+                raise ConfigError(f'parameter {key}: {key.rsplit(".", 1)[1]!r} is not in {prefix}estimate '
+                                  f'{list(estimate)}')
+    pms = []
+    for e in estimate:
+        mean = float(spec['parameter_values'][names.index(e)])
+        preset = flat.get(f'{prefix}parameter_model.{e}', 'constant')
+        if preset not in PRESETS:
+            raise ConfigError(f'parameter {prefix}parameter_model.{e} is {preset!r}; allowed: {", ".join(PRESETS)}')
+        values = {}
+        for block, default in (('parameter_variance', None), ('parameter_noise', 0.0),
+                               ('parameter_time_constant', math.inf)):
+            key = f'{prefix}{block}.{e}'
+            v = flat.get(key, default)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v)):
+                raise ConfigError(f'parameter {key} must be a number, got {v!r}')
+            values[block] = v
+        if preset != 'bounded' and f'{prefix}parameter_time_constant.{e}' in flat:
+            raise ConfigError(f'parameter {prefix}parameter_time_constant.{e} applies to parameter_model bounded '
+                              f'(it is {preset})')
+        try:
+            pms.append(parameter_model(e, preset, mean, values['parameter_variance'], values['parameter_noise'],
+                                       values['parameter_time_constant']))
+        except ValueError as exc:
+            key = {'initial variance': 'parameter_variance', 'noise': 'parameter_noise',
+                   'time constant': 'parameter_time_constant'}
+            which = next((v for k, v in key.items() if k in str(exc)), 'parameter_model')
+            raise ConfigError(f'parameter {prefix}{which}.{e}: {exc}') from exc
+    return augmented_model(model, estimate, pms, method), used
+
+
+# ----------------------------------------------------------------------------- the bank
+
+def make_bank(models: Sequence[MotionModel], priors: np.ndarray, fused_state: Sequence[str],
+              mode: str = 'static', min_probability: float = 0.0,
+              transition_matrix: np.ndarray | None = None) -> FilterBank | 'AugmentedBank':
+    """A FilterBank, or an AugmentedBank when some model is an AugmentedModel (same interface)."""
+    if any(isinstance(m, AugmentedModel) for m in models):
+        return AugmentedBank(models, priors, fused_state, mode, min_probability, transition_matrix)
+    return FilterBank(models, priors, fused_state, mode, min_probability, transition_matrix)
+
+
+class _Member:
+    """An AugmentedFilter placed in the bank's union state space."""
+
+    def __init__(self, model: AugmentedModel, union: dict[str, int], n: int):
+        self.model = model
+        self.filter = model.new_filter()
+        self.local = np.full(n, -1)           # union index -> own state index, −1 if not a state of it
+        for i, s in enumerate(model.states):
+            self.local[union[s]] = i
+        self.slots = np.array([union[s] for s in model.states])
+        self.reset()
+
+    def reset(self) -> None:
+        self.filter.reset()
+        self.pending = np.zeros(len(self.model.states), bool)
+        if self.model.initialize_from_first_measurement:
+            self.pending[:] = True
+
+    def snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.filter.x.copy(), self.filter.P.copy(), self.pending.copy()
+
+    def restore(self, snap: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+        self.filter.x, self.filter.P, self.pending = snap[0].copy(), snap[1].copy(), snap[2].copy()
+
+
+class AugmentedBank:
+    """Fixed linear models (one batched FilterBank) beside augmented models, with the lecture's probabilities.
+
+    p(m^j|Y_k) ∝ p(ỹ_k|m^j) p(m^j|Y_{k−1}) (bayes_update), floored in mode floored (apply_floor); each
+    model's p(ỹ|m^j) from its own filter.  Same interface as FilterBank (step, fused, probabilities,
+    measurement_indices, model_estimate, reset, t_ns); mode imm is not supported.  Fusion as in
+    FilterBank, on the fused states (a state a model lacks is its assertion "0").
+    """
+
+    def __init__(self, models: Sequence[MotionModel], priors: np.ndarray, fused_state: Sequence[str],
+                 mode: str = 'static', min_probability: float = 0.0,
+                 transition_matrix: np.ndarray | None = None):
+        if mode not in ('static', 'floored'):
+            raise ValueError(f'mode {mode!r} is not supported with augmented models; use static or floored')
+        self.models = tuple(models)
+        self.mode = mode
+        self.floor = min_probability if mode != 'static' else 0.0
+        self.transition = None
+        self.fused_state = tuple(fused_state)
+        names = list(self.fused_state)
+        for m in self.models:
+            names += [s for s in m.states if s not in names]
+        self.state_names = tuple(names)
+        self.index = {s: i for i, s in enumerate(names)}
+        self.J, self.n, self.nf = len(self.models), len(names), len(self.fused_state)
+        self.priors = np.asarray(priors, float) / np.sum(priors)
+        self.linear = [j for j, m in enumerate(self.models) if not isinstance(m, AugmentedModel)]
+        self.augmented = [j for j, m in enumerate(self.models) if isinstance(m, AugmentedModel)]
+        self.inner = (FilterBank([self.models[j] for j in self.linear], np.ones(len(self.linear)), self.state_names,
+                                 'static') if self.linear else None)
+        self.members = [_Member(self.models[j], self.index, self.n) for j in self.augmented]
+        self.reset()
+
+    def reset(self) -> None:
+        """Filters and probabilities back to their priors; time forgotten."""
+        if self.inner is not None:
+            self.inner.reset()
+        for m in self.members:
+            m.reset()
+        self.probabilities = self.priors.copy()
+        self.t_ns: int | None = None
+        self.steps = 0
+
+    def measurement_indices(self, states: Sequence[str]) -> np.ndarray:
+        """H as indices into the union state: H = I[idx]."""
+        return np.array([self.index[s] for s in states])
+
+    # ------------------------------------------------------------------ one measurement
+
+    def step(self, t_ns: int, idx: np.ndarray | slice, z: np.ndarray, R: np.ndarray,
+             angle: np.ndarray | None = None, gate: float = 0.0) -> StepResult:
+        """Predict every model to t_ns, update with z = H x + v, update the probabilities (FilterBank.step)."""
+        if self.t_ns is not None and t_ns < self.t_ns:
+            raise ValueError(f'stamp {t_ns} ns is before the last processed stamp {self.t_ns} ns')
+        idx = np.arange(self.n)[idx]
+        snap = self._snapshot()
+        try:
+            result = self._step(t_ns, idx, np.asarray(z, float), np.asarray(R, float), angle, gate)
+        except (ValueError, np.linalg.LinAlgError):
+            self._restore(snap)
+            raise
+        if result.status == 'gated':
+            self._restore(snap)
+        return result
+
+    def _step(self, t_ns: int, idx: np.ndarray, z: np.ndarray, R: np.ndarray, angle: np.ndarray | None,
+              gate: float) -> StepResult:
+        dt = 0.0 if self.t_ns is None else (t_ns - self.t_ns) * 1e-9
+        pending_lin = self.inner is not None and bool(self.inner.pending[:, idx].any())
+        pending_aug = [bool(m.pending[m.local[idx][m.local[idx] >= 0]].any()) for m in self.members]
+        if pending_lin or any(pending_aug):
+            if self.inner is not None:
+                if pending_lin:
+                    self.inner.step(t_ns, idx, z, R, angle, 0.0)
+                else:
+                    self._inner_predict(t_ns)
+            for m, pend in zip(self.members, pending_aug):
+                m.filter.predict(dt)
+                if pend:
+                    local = m.local[idx]
+                    keep = np.where(local >= 0, m.pending[np.maximum(local, 0)], False)
+                    m.filter.initialize(np.where(keep, local, -1), z, R)
+                    m.pending[local[keep]] = False
+            self.t_ns = t_ns
+            return StepResult('initialized', None, None, None, None)
+
+        J, mdim = self.J, len(z)
+        y = np.zeros((J, mdim))
+        S = np.zeros((J, mdim, mdim))
+        loglik = np.zeros(J)
+        if self.inner is not None:
+            res = self.inner.step(t_ns, idx, z, R, angle, 0.0)
+            y[self.linear], S[self.linear], loglik[self.linear] = res.innovation, res.innovation_covariance, \
+                res.log_likelihood
+        for j, m in zip(self.augmented, self.members):
+            m.filter.predict(dt)
+            y[j], S[j], loglik[j] = m.filter.update(z, R, m.local[idx], angle)
+        nis = np.einsum('ja,ja->j', y, np.linalg.solve(S, y[:, :, None])[:, :, 0])
+        if not np.isfinite(nis).all():
+            raise ValueError('innovation or its covariance is not finite; measurement not used')
+        if gate > 0.0 and nis.min() > gate * gate:
+            return StepResult('gated', y, S, nis, None)
+        log_prior = np.log(self.probabilities, out=np.full(J, -np.inf), where=self.probabilities > 0.0)
+        self.probabilities = apply_floor(bayes_update(log_prior, loglik), self.floor)
+        self.t_ns = t_ns
+        self.steps += 1
+        return StepResult('updated', y, S, nis, loglik)
+
+    def _inner_predict(self, t_ns: int) -> None:
+        """Predict the linear models to t_ns without an update (another model initialises from this measurement)."""
+        inner = self.inner
+        if inner.t_ns is not None and t_ns > inner.t_ns:
+            F, Q = inner.transition_matrices(t_ns - inner.t_ns)
+            inner.x = np.einsum('jab,jb->ja', F, inner.x)
+            inner.P = F @ inner.P @ F.transpose(0, 2, 1) + Q
+        inner.t_ns = t_ns
+
+    def _snapshot(self) -> tuple[Any, ...]:
+        inner = None if self.inner is None else (self.inner.x.copy(), self.inner.P.copy(), self.inner.pending.copy(),
+                                                 self.inner.t_ns, self.inner.steps, self.inner.probabilities.copy())
+        return inner, [m.snapshot() for m in self.members], self.probabilities.copy(), self.t_ns, self.steps
+
+    def _restore(self, snap: tuple[Any, ...]) -> None:
+        inner, members, self.probabilities, self.t_ns, self.steps = snap
+        if inner is not None:
+            (self.inner.x, self.inner.P, self.inner.pending, self.inner.t_ns, self.inner.steps,
+             self.inner.probabilities) = inner
+        for m, s in zip(self.members, members):
+            m.restore(s)
+
+    # ------------------------------------------------------------------ outputs
+
+    def union_estimates(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every model's mean (J, n) and covariance (J, n, n) in the union state space (0 outside its states)."""
+        X = np.zeros((self.J, self.n))
+        P = np.zeros((self.J, self.n, self.n))
+        if self.inner is not None:
+            X[self.linear], P[self.linear] = self.inner.x, self.inner.P
+        for j, m in zip(self.augmented, self.members):
+            k = len(m.slots)
+            X[j, m.slots] = m.filter.x[:k]
+            P[j][np.ix_(m.slots, m.slots)] = m.filter.P[:k, :k]
+        return X, P
+
+    def fused(self) -> tuple[np.ndarray, np.ndarray]:
+        """Fused mean Σ p_j x̂_j and covariance Σ p_j (P_j + d_j d_j^T), d_j = x̂_j − x̂, on the fused states."""
+        X, P = self.union_estimates()
+        nf, p = self.nf, self.probabilities
+        Xf = X[:, :nf]
+        mean = p @ Xf
+        D = Xf - mean
+        cov = np.einsum('j,jab->ab', p, P[:, :nf, :nf]) + (D.T * p) @ D
+        return mean, 0.5 * (cov + cov.T)
+
+    def model_estimate(self, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """Model j's own mean and covariance, in its own state order (without its parameter states)."""
+        if j in self.augmented:
+            f = self.members[self.augmented.index(j)].filter
+            k = f.n
+            return f.x[:k].copy(), f.P[:k, :k].copy()
+        return self.inner.model_estimate(self.linear.index(j))
+
+    def parameter_estimates(self) -> dict[str, dict[str, tuple[float, float]]]:
+        """{model: {parameter: (θ̂, std)}} of the augmented models."""
+        return {m.model.name: {n: (float(v), float(s)) for n, v, s in
+                               zip(m.filter.estimate, m.filter.theta, m.filter.theta_std)} for m in self.members}
+
+
+# ----------------------------------------------------------------------------- running a bag
+
+@dataclass
+class ParameterTrack:
+    """Per processed measurement: stamps, probabilities (N, J), and per augmented model θ̂ and std (N, p)."""
+
+    models: tuple[str, ...]
+    stamps_ns: np.ndarray
+    probabilities: np.ndarray
+    theta: dict[str, np.ndarray]
+    theta_std: dict[str, np.ndarray]
+    names: dict[str, tuple[str, ...]]
+    log_likelihood: np.ndarray
+
+    def summary(self) -> dict[str, Any]:
+        """Final θ̂ ± std per augmented model and parameter, final probabilities (the replay summary's part)."""
+        return {'final_probabilities': dict(zip(self.models, map(float, self.probabilities[-1]))),
+                'parameters': {m: {n: {'estimate': float(self.theta[m][-1, i]), 'std': float(self.theta_std[m][-1, i])}
+                                   for i, n in enumerate(self.names[m])} for m in self.theta}}
+
+
+def run_bag(bag: Any, cfg: Config) -> ParameterTrack:
+    """Replay a bag through an Estimator whose bank is :func:`make_bank` of the config; track θ̂."""
+    from .bagio import read_sorted
+    from .estimator import Estimator
+    est = Estimator(cfg)
+    bank = make_bank(cfg.models, cfg.priors, cfg.state, cfg.mode, cfg.min_probability, cfg.transition_matrix)
+    if bank.state_names != est.bank.state_names:
+        raise RuntimeError('augmented bank and estimator disagree on the state space')
+    est.bank = bank
+    items, _ = read_sorted(bag, est.topic_types)
+    aug = [m for m in cfg.models if isinstance(m, AugmentedModel)]
+    stamps, probs, ll = [], [], []
+    theta: dict[str, list[np.ndarray]] = {m.name: [] for m in aug}
+    std: dict[str, list[np.ndarray]] = {m.name: [] for m in aug}
+    J = len(cfg.models)
+    for _, _, topic, msg in items:
+        for p in est.handle(topic, msg):
+            stamps.append(p.stamp_ns)
+            probs.append(p.probabilities.copy())
+            ll.append(p.step.log_likelihood if p.step.log_likelihood is not None else np.full(J, np.nan))
+            if isinstance(bank, AugmentedBank):
+                for m in bank.members:
+                    theta[m.model.name].append(m.filter.theta)
+                    std[m.model.name].append(m.filter.theta_std)
+    return ParameterTrack(cfg.model_names, np.array(stamps, np.int64), np.array(probs).reshape(-1, J),
+                          {k: np.array(v) for k, v in theta.items()}, {k: np.array(v) for k, v in std.items()},
+                          {m.name: m.estimate for m in aug}, np.array(ll).reshape(-1, J))
+
+
+def models_of(cfg: Config) -> Iterable[AugmentedModel]:
+    """The augmented models of a config."""
+    return (m for m in cfg.models if isinstance(m, AugmentedModel))
