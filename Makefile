@@ -6,6 +6,9 @@ PY     := $(VENV)/bin/python
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 export ROS_DOMAIN_ID ?= 42
 export PYTHONDONTWRITEBYTECODE := 1
+# The estimator's matrices are tiny: threaded BLAS only adds overhead (measured: 3x3 inverse 130 us
+# threaded vs 10 us single-threaded on a loaded 2-core machine).
+export OPENBLAS_NUM_THREADS ?= 1
 
 .PHONY: venv test demo demo-replay bench bags clean
 
