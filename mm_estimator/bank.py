@@ -32,20 +32,21 @@ def apply_floor(p: np.ndarray, floor: float) -> np.ndarray:
     """The lecture's adaptive method: no probability below ``floor``.
 
     Models under the floor sit exactly at it; the others share 1 − (count at floor)·floor in
-    proportion to their probabilities (repeated until no model is pushed under the floor).
+    proportion to their probabilities, and a model that this pushes under the floor joins those at
+    it.  In sorted order p_(1) ≤ … ≤ p_(J) the models at the floor are the first k, k the smallest
+    count with p_(k+1) (1 − k·floor) / Σ_{i>k} p_(i) ≥ floor.
     """
     if floor <= 0.0 or p.min() >= floor:
         return p
-    p = p.copy()
-    fixed = np.zeros(p.shape, bool)
-    while True:
-        low = (p < floor) & ~fixed
-        if not low.any():
-            return p
-        fixed |= low
-        p[fixed] = floor
-        free = ~fixed
-        p[free] *= (1.0 - floor * fixed.sum()) / p[free].sum()
+    order = np.argsort(p)
+    ps = p[order]
+    tail = np.cumsum(ps[::-1])[::-1]                      # Σ_{i ≥ k} p_(i)
+    kept = ps * (1.0 - floor * np.arange(len(p))) >= floor * tail
+    k = int(np.argmax(kept))
+    out = np.empty_like(p)
+    out[order[:k]] = floor
+    out[order[k:]] = ps[k:] * ((1.0 - floor * k) / tail[k])
+    return out
 
 
 def bayes_update(log_prior: np.ndarray, log_likelihood: np.ndarray) -> np.ndarray:
@@ -171,15 +172,26 @@ class FilterBank:
         J, n = self.J, self.n
         self.x = np.zeros((J, n))
         self.P = np.zeros((J, n, n))
-        self.pending = np.zeros((J, n), bool)   # states still to be taken from a first measurement
+        pending = np.zeros((J, n), bool)
         for j, (m, s) in enumerate(zip(self.models, self._slots)):
             self.x[j, s] = m.initial_state
             self.P[j][np.ix_(s, s)] = m.initial_covariance
             if m.initialize_from_first_measurement:
-                self.pending[j, s] = True
+                pending[j, s] = True
+        self.pending = pending
         self.probabilities = self.priors.copy()
         self.t_ns: int | None = None
         self.steps = 0
+
+    @property
+    def pending(self) -> np.ndarray:
+        """(J, n) bool: states still to be taken from the first measurement that measures them."""
+        return self._pending
+
+    @pending.setter
+    def pending(self, value: np.ndarray) -> None:
+        self._pending = value
+        self._any_pending = bool(value.any())
 
     def transition_matrices(self, dt_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """Stacked union-space F (J, n, n) and Q (J, n, n) for a step of dt_ns nanoseconds (cached)."""
@@ -218,9 +230,9 @@ class FilterBank:
         """
         if self.t_ns is not None and t_ns < self.t_ns:
             raise ValueError(f'stamp {t_ns} ns is before the last processed stamp {self.t_ns} ns')
-        pending = self.pending[:, idx]
         m = z.shape[0]
-        if pending.any():
+        pending = self.pending[:, idx] if self._any_pending else None
+        if pending is not None and pending.any():
             if self.t_ns is not None and t_ns > self.t_ns:
                 self._predict_commit(t_ns)
             self._initialize(idx, z, R, pending)
@@ -304,6 +316,7 @@ class FilterBank:
             self.x[j, s] = z[k]
             self.P[j][np.ix_(s, s)] = R[np.ix_(k, k)]
             self.pending[j, s] = False
+        self._any_pending = bool(self.pending.any())
 
     # ------------------------------------------------------------------ outputs
 
