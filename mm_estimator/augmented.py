@@ -35,7 +35,7 @@ import numpy as np
 import scipy.linalg
 from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
-from .bank import LOG_2PI, FilterBank, StepResult, apply_floor, bayes_update
+from .bank import LOG_2PI, FilterBank, StepResult, apply_floor, bayes_update, union_state
 from .models import MotionModel, compile_entries, uses_parameter
 from .params import Config, ConfigError
 
@@ -570,12 +570,9 @@ class AugmentedBank:
         self.floor = min_probability if mode != 'static' else 0.0
         self.transition = None
         self.fused_state = tuple(fused_state)
-        names = list(self.fused_state)
-        for m in self.models:
-            names += [s for s in m.states if s not in names]
-        self.state_names = tuple(names)
-        self.index = {s: i for i, s in enumerate(names)}
-        self.J, self.n, self.nf = len(self.models), len(names), len(self.fused_state)
+        self.state_names = union_state(self.fused_state, self.models)
+        self.index = {s: i for i, s in enumerate(self.state_names)}
+        self.J, self.n, self.nf = len(self.models), len(self.state_names), len(self.fused_state)
         self.priors = np.asarray(priors, float) / np.sum(priors)
         self.linear = [j for j, m in enumerate(self.models) if not isinstance(m, AugmentedModel)]
         self.augmented = [j for j, m in enumerate(self.models) if isinstance(m, AugmentedModel)]

@@ -120,6 +120,14 @@ def imm_mixing(mu: np.ndarray, M: np.ndarray, X: np.ndarray, P: np.ndarray, own:
     return cbar, X0, P0
 
 
+def union_state(fused_state: Sequence[str], models: Sequence[MotionModel]) -> tuple[str, ...]:
+    """The bank's state space: the fused states first, then every other state of any model, in model order."""
+    names = list(fused_state)
+    for m in models:
+        names += [s for s in m.states if s not in names]
+    return tuple(names)
+
+
 @dataclass
 class StepResult:
     """What one measurement did to the bank.  Arrays are the bank's own: copy to keep them."""
@@ -146,12 +154,9 @@ class FilterBank:
         self.floor = min_probability if mode != 'static' else 0.0
         self.transition = None if transition_matrix is None else np.asarray(transition_matrix, float)
         self.fused_state = tuple(fused_state)
-        names = list(self.fused_state)
-        for m in self.models:
-            names += [s for s in m.states if s not in names]
-        self.state_names = tuple(names)
-        self.index = {s: i for i, s in enumerate(names)}
-        J, n = len(self.models), len(names)
+        self.state_names = union_state(self.fused_state, self.models)
+        self.index = {s: i for i, s in enumerate(self.state_names)}
+        J, n = len(self.models), len(self.state_names)
         self.J, self.n, self.nf = J, n, len(self.fused_state)
         self.own = np.zeros((J, n))
         self._slots = []

@@ -22,23 +22,6 @@ ROOT = Path(__file__).resolve().parents[1]
 TRUE_C = 1.2
 
 
-def _bundled_or_simulated(name: str, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    bag = ROOT / 'bags' / name
-    if (bag / 'metadata.yaml').is_file():
-        return bag
-    from mm_estimator.simulate import simulate
-    return Path(simulate(name, 1, tmp_path_factory.mktemp(name) / name))
-
-
-@pytest.fixture(scope='module')
-def damper_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _bundled_or_simulated('damper', tmp_path_factory)
-
-
-@pytest.fixture(scope='module')
-def drift_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _bundled_or_simulated('damper_drift', tmp_path_factory)
-
 
 def _single(config: str, keep: str, **augmented: Any) -> dict[str, Any]:
     """The config's model ``keep`` alone, turned into kind augmented_linear with the given keys."""

@@ -22,24 +22,6 @@ ROOT = Path(__file__).resolve().parents[1]
 TRUE_C = 1.2
 
 
-def _bundled_or_simulated(name: str, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The bundled bag bags/<name>, or the same scenario simulated with seed 1 when it is not there."""
-    bag = ROOT / 'bags' / name
-    if (bag / 'metadata.yaml').is_file():
-        return bag
-    from mm_estimator.simulate import simulate
-    return Path(simulate(name, 1, tmp_path_factory.mktemp(name) / name))
-
-
-@pytest.fixture(scope='module')
-def damper_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _bundled_or_simulated('damper', tmp_path_factory)
-
-
-@pytest.fixture(scope='module')
-def drift_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _bundled_or_simulated('damper_drift', tmp_path_factory)
-
 
 @pytest.fixture(scope='module')
 def damper_cfg():
