@@ -7,9 +7,9 @@ from setuptools import find_packages, setup
 package_name = 'mm_estimator'
 here = Path(__file__).parent
 # The one place with pinned versions is requirements.txt; the ROS packages come from the ROS install
-# under colcon, so only the pure-Python libraries are declared here.
+# under colcon, so only the pure-Python libraries are declared here (test tools excluded).
 requirements = [line.split('#')[0].strip() for line in (here / 'requirements.txt').read_text().splitlines()]
-install_requires = [r for r in requirements if r and not r.startswith(('ros-jazzy', 'pytest'))]
+install_requires = [r for r in requirements if r and not r.startswith(('ros-jazzy', 'pytest', 'colcon'))]
 
 data_files = [
     ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
