@@ -24,14 +24,16 @@ $(VENV)/.installed: requirements.txt setup.py package.xml
 test: venv
 	$(PY) -m pytest -q test
 
+# The live node on the maneuver parameters, the bag played into it, the probabilities as they arrive.
 demo: venv
-	$(PY) -m mm_estimator.demo
+	$(PY) -m mm_estimator.live_demo
 
 demo-replay: venv
 	$(PY) -m mm_estimator.demo
 
 bench: venv
 	$(PY) bench/bench_replay.py
+	$(PY) bench/bench_node.py
 
 # Re-record the bundled bags from the simulator (seed 1).
 bags: venv

@@ -1,4 +1,4 @@
-"""The ``mm-estimator`` command: simulate, replay (and the other offline commands)."""
+"""The ``mm-estimator`` command: simulate, replay, validate, fit, play and echo."""
 from __future__ import annotations
 
 import argparse
@@ -66,7 +66,25 @@ def _fit(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=fit.main)
 
 
-COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_simulate, _replay, _validate, _fit]
+def _play(sub: argparse._SubParsersAction) -> None:
+    from . import player
+    p = sub.add_parser('play', help="publish a bag's messages with their recorded timing (ros2 bag play)",
+                       description='Publish the messages of a bag on their recorded topics with their recorded '
+                                   'timing, optionally /clock; for users and tests without ros2 bag play.')
+    player.add_arguments(p)
+    p.set_defaults(run=player.main)
+
+
+def _echo(sub: argparse._SubParsersAction) -> None:
+    from . import echo
+    p = sub.add_parser('echo', help='print the messages of a topic (ros2 topic echo)',
+                       description='Print the messages of a topic as ros2 topic echo does; the type is found '
+                                   'in the ROS graph.')
+    echo.add_arguments(p)
+    p.set_defaults(run=echo.main)
+
+
+COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_simulate, _replay, _validate, _fit, _play, _echo]
 
 
 def build_parser() -> argparse.ArgumentParser:
