@@ -21,17 +21,18 @@ from __future__ import annotations
 
 import math
 import sys
-from collections import Counter
 from dataclasses import dataclass, replace
-from typing import Any, Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
 import numpy as np
 
 from .echo import message_types
-from .estimator import Estimator, Processed, StreamCounts
 from .outputs import (PARAMETERS_TOPIC, TOPICS, CdrOutputs, OutputBuilder, parameter_labels, parameter_vector,
                       topic_names)
 from .params import NODE_NAME, Config, ConfigError, parse_config
+
+if TYPE_CHECKING:   # the estimator (filterpy, scipy.stats) is imported when the node is configured
+    from .estimator import Estimator, Processed, StreamCounts
 
 NODE_DEFAULTS: dict[str, Any] = {
     'node.sensor_timeout': 1.0,
@@ -331,6 +332,7 @@ class EstimatorRuntime:
         self.wrong_types: dict[str, list[str]] = {}
         self._reported_wrong: set[tuple[str, str, str]] = set()
         self.active_since_ns = 0
+        self._declaring = False
         self._log = node.get_logger()
 
     # ------------------------------------------------------------------ parameters
@@ -375,8 +377,12 @@ class EstimatorRuntime:
         wanted.update({f'measurement.{m.name}.gate': float(m.gate) for m in cfg.measurements})
         for name, value in wanted.items():
             if not self.node.has_parameter(name):
-                self.node.declare_parameter(name, value, ParameterDescriptor(
-                    description=describe(name), read_only=False, dynamic_typing=True))
+                self._declaring = True
+                try:
+                    self.node.declare_parameter(name, value, ParameterDescriptor(
+                        description=describe(name), read_only=False, dynamic_typing=True))
+                finally:
+                    self._declaring = False
                 self.declared.append(name)
 
     def _validate_parameters(self, params: list[Any]) -> Any:
@@ -410,7 +416,7 @@ class EstimatorRuntime:
 
     def _apply_parameters(self, params: list[Any]) -> None:
         """Apply accepted run-time changes to the bank, the streams and the options."""
-        if self.est is None or self.cfg is None:
+        if self.est is None or self.cfg is None or self._declaring:
             return
         for p in params:
             if p.name == 'min_probability':
@@ -435,6 +441,7 @@ class EstimatorRuntime:
         from std_srvs.srv import Trigger
 
         from .bagio import TYPESTORE, typestore_types
+        from .estimator import Estimator
         from .monitor import WhitenessMonitor
         flat = self.flat_parameters()
         opts = node_options(flat)

@@ -167,9 +167,10 @@ def play(bag: str | Path, rate: float = 1.0, clock: bool = False, loop: bool = F
          topics: Sequence[str] | None = None, start_delay: float = 0.5, wait_timeout: float = 10.0,
          wait_for: Sequence[str] | None = None, duration: float | None = None, depth: int = DEFAULT_DEPTH,
          convert: bool = False, context: Any = None, log: Callable[[str], None] | None = None,
-         should_stop: Callable[[], bool] = lambda: False) -> PlayStats:
+         should_stop: Callable[[], bool] = lambda: False, start_paused: bool = False) -> PlayStats:
     """Publish the bag with log-time spacing / rate; returns what was sent.  Uses its own rclpy context
-    unless one is given; waits (at most 5 s) for reliable subscribers to acknowledge everything at the end."""
+    unless one is given; waits (at most 5 s) for reliable subscribers to acknowledge everything at the end.
+    ``start_paused``: after the wait for subscribers, start only when a line arrives on stdin."""
     import rclpy
     from rclpy.duration import Duration
     from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -193,6 +194,9 @@ def play(bag: str | Path, rate: float = 1.0, clock: bool = False, loop: bool = F
             clock_pub = node.create_publisher(Clock, '/clock', qos)
         if wait_timeout > 0:
             stats.unmatched = wait_for_subscribers(pubs, list(wait_for) if wait_for else list(types), wait_timeout, log)
+        if start_paused:
+            log('play: paused; press Enter to start')
+            sys.stdin.readline()
         time.sleep(max(0.0, start_delay))
         t0 = time.perf_counter()
         offset_ns = 0
@@ -260,6 +264,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='at most this many seconds of waiting for subscribers (0: do not wait; default 10)')
     parser.add_argument('--depth', type=int, default=DEFAULT_DEPTH,
                         help=f'history depth of the reliable publishers (default {DEFAULT_DEPTH})')
+    parser.add_argument('--start-paused', action='store_true',
+                        help='after the wait for subscribers, start when a line (Enter) arrives on stdin')
     parser.add_argument('--convert', action='store_true', help='deserialise and convert each message to rclpy '
                         'instead of publishing the recorded CDR bytes (always done for ROS 1 bags)')
     parser.add_argument('--quiet', action='store_true', help='no summary line')
@@ -277,7 +283,7 @@ def main(args: argparse.Namespace) -> int:
         stats = play(args.bag, rate=args.rate, clock=args.clock, loop=args.loop, topics=args.topics,
                      start_delay=args.start_delay, wait_timeout=args.wait_timeout, wait_for=args.wait_for,
                      duration=args.duration, depth=args.depth, convert=args.convert,
-                     should_stop=lambda: bool(stop))
+                     should_stop=lambda: bool(stop), start_paused=args.start_paused)
     except (BagError, ValueError) as exc:
         print(f'play: {exc}', file=sys.stderr)
         return 3

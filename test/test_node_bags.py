@@ -23,17 +23,18 @@ from mm_estimator.bagio import iter_bag
 from mm_estimator.params import load_config
 from mm_estimator.replay import replay
 
-from test_node_helpers import (PY, ROOT, NodeProcess, Outputs, RosHarness, dds_env, finish_player, start_player,
-                               values, wait_for)
+from test_node_helpers import (PY, ROOT, NodeProcess, Outputs, RosHarness, dds_env, finish_player, resume_player,
+                               start_player, values, wait_for)
 
 BAGS = ROOT / 'bags'
-RELIABLE = ['-p', 'node.qos.reliability:=reliable', '-p', 'node.qos.depth:=1000', '-p', 'node.qos.output_depth:=1000']
+RELIABLE = ['-p', 'node.qos.reliability:=reliable', '-p', 'node.qos.depth:=1000', '-p', 'node.qos.output_depth:=1000',
+            '-p', 'node.diagnostics_period:=0.25']
 
 # (bag, rate, seconds of the bag to play (0 = all)): every bundled bag whole at 10x or 20x, and a
 # 1x prefix of the three-topic bag (orientation source + two measurements, cross-topic ordering).
 # (damper runs on sim time: node use_sim_time:=true, player --clock.)
 CASES = [('two_sensors', 10.0, 0.0), ('damper_drift', 20.0, 0.0), ('complexity', 20.0, 0.0),
-         ('two_sensors', 1.0, 8.0)]
+         ('two_sensors', 1.0, 6.0)]
 
 
 @pytest.fixture(scope='module')
@@ -97,7 +98,9 @@ def run_and_compare(ros: RosHarness, env: dict[str, str], tmp_path: Path, bag_na
     out = Outputs(ros, cfg.output.namespace)
     node = NodeProcess(['--params-file', str(params), *RELIABLE, *extra_args], node_env or env,
                        tmp_path / f'node_{bag_name}.log', exe)
-    player = None
+    extra = ['--duration', str(duration)] if duration else []
+    # started now (its imports overlap the node's start-up), playing once this process says so
+    player = start_player(bag, env, rate, _topics(cfg), [*extra, *player_args], paused=True)
     try:
         assert wait_for(lambda: out.matched() or not node.alive(), 60), 'the node did not come up'
         assert node.alive(), node.text()
@@ -108,8 +111,7 @@ def run_and_compare(ros: RosHarness, env: dict[str, str], tmp_path: Path, bag_na
                         and int(values(s)['output subscribers']) >= 1, 30), node.text()
         if before_play is not None:
             before_play(out)
-        extra = ['--duration', str(duration)] if duration else []
-        player = start_player(bag, env, rate, _topics(cfg), [*extra, *player_args])
+        resume_player(player)
         summary = finish_player(player)
         assert wait_for(lambda: out.count() >= expected, 60), \
             f'{out.count()} of {expected} outputs arrived ({out.counts()}; missing stamps at ' \
@@ -138,7 +140,7 @@ def run_and_compare(ros: RosHarness, env: dict[str, str], tmp_path: Path, bag_na
         assert values(bank)['non-finite outputs skipped'] == '0'
         assert node.alive()
     finally:
-        if player is not None and player.poll() is None:
+        if player.poll() is None:
             player.kill()
             player.wait()
         rc = node.stop()

@@ -208,15 +208,23 @@ def level(status: Any) -> int:
 
 
 def start_player(bag: Path, env: dict[str, str], rate: float, topics: Sequence[str],
-                 extra: Sequence[str] = ()) -> subprocess.Popen:
-    """The player as a subprocess; it waits (up to 60 s) for a subscriber on every topic, then 1 s more."""
+                 extra: Sequence[str] = (), paused: bool = False) -> subprocess.Popen:
+    """The player as a subprocess; it waits (up to 60 s) for a subscriber on every topic, then 0.5 s more
+    (``paused``: and for a line on its stdin, :func:`resume_player`, before that)."""
     cmd = [PY, '-m', 'mm_estimator.player', str(bag), '--rate', str(rate), '--topics', *topics,
-           '--wait-timeout', '60', '--start-delay', '1.0', *extra]
-    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+           '--wait-timeout', '60', '--start-delay', '0.5', *(['--start-paused'] if paused else []), *extra]
+    return subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+def resume_player(player: subprocess.Popen) -> None:
+    player.stdin.write('\n')
+    player.stdin.flush()
 
 
 def finish_player(player: subprocess.Popen, timeout: float = 240.0) -> str:
     """Wait for the player; its output (AssertionError when it failed)."""
-    out = player.communicate(timeout=timeout)[0]
+    out = player.communicate(timeout=timeout)[0] if player.stdin is None or player.stdin.closed else \
+        player.communicate(input='', timeout=timeout)[0]
     assert player.returncode == 0, f'player failed ({player.returncode}): {out}'
     return out.strip()

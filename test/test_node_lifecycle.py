@@ -1,7 +1,6 @@
 """The node as a managed lifecycle node (node.lifecycle: true), and the node refusing bad parameters files."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -41,10 +40,11 @@ def _subscribers(ros) -> list[str]:
 
 
 def test_lifecycle_transitions(ros, env, tmp_path):
+    """configure / activate / deactivate / cleanup through /mm_estimator/change_state (SingleThreadedExecutor)."""
     from geometry_msgs.msg import PoseWithCovarianceStamped
     from lifecycle_msgs.msg import Transition
     params = tmp_path / 'lifecycle.yaml'
-    write_rcl_params_file(params, dict(PARAMS, **{'node.lifecycle': True}))
+    write_rcl_params_file(params, dict(PARAMS, **{'node.lifecycle': True, 'node.executor': 'single'}))
     node = NodeProcess(['--params-file', str(params)], env, tmp_path / 'node.log')
     out = Outputs(ros)
     pub = ros.publisher(PoseWithCovarianceStamped, TOPIC)

@@ -1,0 +1,415 @@
+"""Live node throughput, loss, latency and CPU: a publisher process at 1, 2, 5, 10 kHz into the node.
+
+For J = 3 (cv + coordinated turns at +-0.3 rad/s) and J = 8 (cv + seven turn rates), and for a
+null-callback node (same executor, same QoS, the callback only counts), a publisher process sends
+geometry_msgs/msg/PointStamped for a few seconds at each rate.  Reported per run:
+
+* sent, received and processed by the node (its /diagnostics counters), lost = sent - received;
+* throughput = processed / publishing time, and its share of the null node's throughput at that rate;
+* latency publish -> receipt of the node's odometry output here (p50, p99): the publisher records the
+  send time (CLOCK_MONOTONIC, shared by the processes) of every sequence number, the header stamp
+  encodes the sequence number, and this process matches the outputs' stamps to it;
+* CPU of the node process over the publishing window (utime + stime from /proc/<pid>/stat).
+
+Subscriptions use the node's defaults (best effort, SensorDataQoS depth 5), as on a robot.  Prints a
+table, asserts nothing; about 2 minutes.  Run: ``python bench/bench_node.py [--seconds 3]``.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+TOPIC = '/bench/fix'
+NAMESPACE = '/bench'
+BASE_NS = 1_000_000_000_000       # header stamp of sequence 0 (1000 s)
+RATES = (1000, 2000, 5000, 10000)
+
+
+QOS = {'reliability': 'best_effort'}     # set by --qos
+
+
+def params(J: int) -> dict:
+    """cv plus J - 1 coordinated turns (rates spread over +-0.5 rad/s); one 2-D position measurement."""
+    rates = {3: [0.3, -0.3], 8: [0.1, -0.1, 0.2, -0.2, 0.3, -0.3, 0.5]}[J]
+    names = ['cv'] + [f'ct{k}' for k in range(len(rates))]
+    flat = {'state': ['x', 'y', 'vx', 'vy'], 'mode': 'floored', 'min_probability': 0.001, 'models': names,
+            'model.cv.kind': 'constant_velocity', 'model.cv.q': 0.1, 'model.cv.prior': 1.0 / J,
+            'model.cv.initialize_from_first_measurement': True,
+            'measurements': ['fix'], 'measurement.fix.topic': TOPIC, 'measurement.fix.type': 'geometry_msgs/msg/PointStamped',
+            'measurement.fix.fields': ['point.x', 'point.y'], 'measurement.fix.states': ['x', 'y'],
+            'measurement.fix.noise': 'variances', 'measurement.fix.variances': [1.0, 1.0],
+            'output.namespace': NAMESPACE, 'node.diagnostics_period': 0.5,
+            'node.qos.reliability': QOS['reliability']}
+    if QOS['reliability'] == 'reliable':
+        flat['node.qos.depth'] = 1000
+    for name, w in zip(names[1:], rates):
+        flat.update({f'model.{name}.kind': 'coordinated_turn', f'model.{name}.turn_rate': w,
+                     f'model.{name}.q': 0.1, f'model.{name}.prior': 1.0 / J,
+                     f'model.{name}.initialize_from_first_measurement': True})
+    return flat
+
+
+# ----------------------------------------------------------------------------- helper processes
+
+def run_publisher(rates: list[float], seconds: float, out_dir: str) -> None:
+    """Publish PointStamped at each rate in turn for ``seconds``; sequence k has header stamp BASE + k ms (the
+    same dt at every rate) and its send time (CLOCK_MONOTONIC ns) is saved in <out_dir>/sent_<rate>.npy.
+
+    After each rate it prints ``done <rate>`` and waits for a line on stdin before the next one.
+    QoS: best effort (as the node's default subscription), history 1000 so that nothing is dropped here.
+    """
+    import rclpy
+    from geometry_msgs.msg import PointStamped
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node(f'bench_publisher_{os.getpid()}', context=ctx)
+    reliability = ReliabilityPolicy.RELIABLE if QOS['reliability'] == 'reliable' else ReliabilityPolicy.BEST_EFFORT
+    pub = node.create_publisher(PointStamped, TOPIC, QoSProfile(depth=1000, reliability=reliability))
+    deadline = time.monotonic() + 30
+    while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    time.sleep(1.0)
+    msg = PointStamped()
+    msg.header.frame_id = 'odom'
+    seq = 0
+    for rate in rates:
+        n = int(rate * seconds)
+        sent = np.zeros((2, n), dtype=np.int64)
+        t0 = time.monotonic_ns()
+        period = 1e9 / rate
+        for k in range(n):
+            target = t0 + int(k * period)
+            while True:
+                now = time.monotonic_ns()
+                if now >= target:
+                    break
+                if target - now > 200_000:
+                    time.sleep((target - now - 100_000) * 1e-9)
+            stamp = BASE_NS + seq * 1_000_000
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+            msg.point.x = 0.01 * seq                     # 10 m/s along x
+            sent[:, k] = seq, time.monotonic_ns()
+            pub.publish(msg)
+            seq += 1
+        np.save(Path(out_dir) / f'sent_{int(rate)}.npy', sent)
+        print(f'done {int(rate)}', flush=True)
+        sys.stdin.readline()
+        seq += 10_000
+    node.destroy_node()
+    ctx.try_shutdown()
+
+
+def run_null_node() -> None:
+    """Subscribe with the node's executor and QoS; count; print the count on SIGINT."""
+    import rclpy
+    from geometry_msgs.msg import PointStamped
+    from rclpy.experimental import EventsExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    from mm_estimator.node import node_options, subscription_qos
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node('mm_estimator', context=ctx)
+    count = [0]
+    from std_msgs.msg import Int64
+    report = node.create_publisher(Int64, '/bench/null_count', 10)
+
+    def cb(msg) -> None:
+        count[0] += 1
+
+    node.create_subscription(PointStamped, TOPIC, cb, subscription_qos(node_options(
+        {k: v for k, v in params(3).items() if k.startswith('node.qos.')})))
+    node.create_timer(0.25, lambda: report.publish(Int64(data=count[0])))
+    stop = []
+    signal.signal(signal.SIGINT, lambda *a: stop.append(1))
+    ex = EventsExecutor(context=ctx)
+    ex.add_node(node)
+    while not stop:
+        ex.spin_once(timeout_sec=0.1)
+    node.destroy_node()
+    ctx.try_shutdown()
+
+
+# ----------------------------------------------------------------------------- the bench
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+class Observer:
+    """This process: the node's odometry (receipt times by stamp) and /diagnostics, or the null count."""
+
+    def __init__(self, env: dict) -> None:
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from nav_msgs.msg import Odometry
+        from rclpy.experimental import EventsExecutor
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from rclpy.signals import SignalHandlerOptions
+        from std_msgs.msg import Int64
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx, domain_id=int(env['ROS_DOMAIN_ID']), signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(f'bench_observer_{os.getpid()}', context=self.ctx)
+        self.receipts: list[tuple[int, int]] = []
+        self.diag = None
+        self.null_count = 0
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        self.odom = self.node.create_subscription(Odometry, f'{NAMESPACE}/odometry', self._odom, qos)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._diag, 10)
+        self.node.create_subscription(Int64, '/bench/null_count', self._null, 10)
+        self.ex = EventsExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _spin(self) -> None:
+        while not self.stop.is_set():
+            self.ex.spin_once(timeout_sec=0.05)
+
+    def _odom(self, msg) -> None:
+        self.receipts.append((msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, time.monotonic_ns()))
+
+    def _diag(self, msg) -> None:
+        self.diag = msg
+
+    def _null(self, msg) -> None:
+        self.null_count = msg.data
+
+    def counts(self) -> tuple[int, int]:
+        for s in self.diag.status if self.diag is not None else ():
+            if s.name.startswith('mm_estimator: measurement fix'):
+                v = {kv.key: kv.value for kv in s.values}
+                return int(v['received']), int(v['processed'])
+        return 0, 0
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(2)
+        self.node.destroy_node()
+        self.ctx.try_shutdown()
+
+
+def start(cmd: list[str], env: dict) -> subprocess.Popen:
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def settle(read, quiet_s: float = 1.2, limit_s: float = 20.0):
+    """Wait until ``read()`` stops changing for ``quiet_s``; its last value."""
+    last, since, t_end = read(), time.monotonic(), time.monotonic() + limit_s
+    while time.monotonic() - since < quiet_s and time.monotonic() < t_end:
+        time.sleep(0.1)
+        value = read()
+        if value != last:
+            last, since = value, time.monotonic()
+    return last
+
+
+def bench_target(kind: str, J: int, seconds: float, env: dict, tmp: Path, obs: Observer) -> list[dict]:
+    """One node (or the null node), every rate in turn from one publisher process; a row per rate."""
+    if kind == 'node':
+        from mm_estimator.node import write_rcl_params_file
+        path = tmp / f'bench_J{J}.yaml'
+        write_rcl_params_file(path, params(J))
+        proc = start([sys.executable, '-m', 'mm_estimator.node', '--ros-args', '--params-file', str(path),
+                      '--log-level', 'error'], env)
+    else:
+        proc = start([sys.executable, __file__, '--qos', QOS['reliability'], '--null-node'], env)
+    obs.diag, obs.null_count = None, 0
+    rows = []
+    sampler = CpuSampler(proc.pid)
+    out_dir = tmp / f'{kind}{J}'
+    out_dir.mkdir()
+    pub = None
+    try:
+        deadline = time.monotonic() + 60
+        ready = (lambda: obs.diag is not None and obs.odom.get_publisher_count() > 0) if kind == 'node' \
+            else (lambda: obs.node.count_subscribers(TOPIC) > 0)
+        while time.monotonic() < deadline and not ready():
+            time.sleep(0.1)
+        pub = subprocess.Popen([sys.executable, __file__, '--qos', QOS['reliability'], '--publisher',
+                                ','.join(map(str, RATES)), str(seconds), str(out_dir)], env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        for rate in RATES:
+            received0, processed0 = obs.counts() if kind == 'node' else (obs.null_count, 0)
+            receipts0 = len(obs.receipts)
+            line = pub.stdout.readline()
+            if not line.startswith('done'):
+                break
+            sends = np.load(out_dir / f'sent_{rate}.npy')
+            n = sends.shape[1]
+            window_s = (sends[1, -1] - sends[1, 0]) * 1e-9
+            time.sleep(0.1)
+            cpu = sampler.share(int(sends[1, 0]), int(sends[1, -1]))     # over the publishing window
+            if kind == 'node':   # until the backlog is worked off: no new output and no new count
+                settle(lambda: (len(obs.receipts), obs.counts()), quiet_s=1.5, limit_s=30.0)
+                received, processed = obs.counts()
+                received, processed = received - received0, processed - processed0
+            else:
+                received = processed = settle(lambda: obs.null_count) - received0
+            rows.append(row(kind, J, rate, n, received, processed, window_s, cpu, sends,
+                            obs.receipts[receipts0:] if kind == 'node' else []))
+            pub.stdin.write('next\n')
+            pub.stdin.flush()
+    finally:
+        if pub is not None:
+            pub.stdin.close()
+            pub.wait(30)
+        sampler.stop()
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    return rows
+
+
+class CpuSampler:
+    """(CLOCK_MONOTONIC ns, CPU seconds) of one process every 20 ms, to take its CPU share over a window."""
+
+    def __init__(self, pid: int) -> None:
+        self.pid = pid
+        self.samples: list[tuple[int, float]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.samples.append((time.monotonic_ns(), cpu_seconds(self.pid)))
+            except (OSError, ValueError, IndexError):
+                return
+            time.sleep(0.02)
+
+    def share(self, t0_ns: int, t1_ns: int) -> float:
+        """CPU seconds used between t0 and t1 per wall second (1.0 = one core)."""
+        if len(self.samples) < 2 or t1_ns <= t0_ns:
+            return float('nan')
+        t, c = np.array(self.samples, dtype=float).T
+        return float((np.interp(t1_ns, t, c) - np.interp(t0_ns, t, c)) / ((t1_ns - t0_ns) * 1e-9))
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(1)
+
+
+def row(kind: str, J: int, rate: int, sent: int, received: int, processed: int, window_s: float, cpu: float,
+        sends: np.ndarray, receipts: list[tuple[int, int]]) -> dict:
+    latency = np.array([])
+    if receipts:
+        stamps = np.array([r[0] for r in receipts])
+        got = np.array([r[1] for r in receipts])
+        seq = (stamps - BASE_NS) // 1_000_000
+        index = {int(s): i for i, s in enumerate(sends[0])}
+        pairs = [(got[i], sends[1, index[int(s)]]) for i, s in enumerate(seq) if int(s) in index]
+        latency = np.array([g - s for g, s in pairs]) * 1e-6
+    return {'kind': kind, 'J': J, 'rate': rate, 'sent': sent, 'received': received, 'processed': processed,
+            'lost': sent - received, 'throughput': processed / window_s if window_s > 0 else float('nan'),
+            'p50': float(np.percentile(latency, 50)) if latency.size else float('nan'),
+            'p99': float(np.percentile(latency, 99)) if latency.size else float('nan'),
+            'cpu': cpu}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--seconds', type=float, default=3.0, help='publishing time per rate (default 3)')
+    ap.add_argument('--qos', choices=('best_effort', 'reliable'), default='best_effort',
+                    help='subscription reliability of the node and the null node (default: the node default, '
+                         'best_effort SensorDataQoS; reliable: depth 1000 both ends)')
+    ap.add_argument('--publisher', nargs=3, metavar=('RATES', 'SECONDS', 'OUT_DIR'), help=argparse.SUPPRESS)
+    ap.add_argument('--null-node', action='store_true', help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    QOS['reliability'] = args.qos
+    if args.publisher:
+        rates, seconds, out_dir = args.publisher
+        run_publisher([float(r) for r in rates.split(',')], float(seconds), out_dir)
+        return 0
+    if args.null_node:
+        run_null_node()
+        return 0
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONPATH=str(ROOT))
+    env.setdefault('ROS_DOMAIN_ID', str(60 + os.getpid() % 40))
+    print(f'bench_node: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at start; '
+          f'{args.seconds:g} s per rate; QoS {args.qos}; ROS_DOMAIN_ID {env["ROS_DOMAIN_ID"]}', flush=True)
+    obs = Observer(env)
+    rows = []
+    try:
+        with tempfile.TemporaryDirectory(prefix='bench_node_') as tmp:
+            for kind, J in (('null', 0), ('node', 3), ('node', 8)):
+                rows += bench_target(kind, J, args.seconds, env, Path(tmp), obs)
+    finally:
+        obs.close()
+    print_table(rows)
+    print(f'load average {os.getloadavg()[0]:.2f} at the end (other processes share these cores)')
+    for J in (3, 8):
+        wall, cpu = callback_cost(J, env)
+        print(f'node callback J={J}: {cpu:.0f} us CPU ({wall:.0f} us wall) per message in-process: '
+              f'at most {1e6 / cpu:.0f} msgs/s on a free core')
+    return 0
+
+
+def callback_cost(J: int, env: dict, n: int = 3000) -> tuple[float, float]:
+    """(wall, CPU) microseconds per message of the node's callback (EstimatorRuntime.on_message: Estimator.handle, CDR
+    outputs, four publishes; no subscriber), measured in this process on the same parameters."""
+    import rclpy
+    from geometry_msgs.msg import PointStamped
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+
+    from mm_estimator.node import EstimatorRuntime
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=int(env['ROS_DOMAIN_ID']) + 1)
+    node = Node('mm_estimator_cost', context=ctx,
+                parameter_overrides=[Parameter(k, value=v) for k, v in params(J).items()])
+    from rclpy.logging import LoggingSeverity
+    node.get_logger().set_level(LoggingSeverity.ERROR)
+    try:
+        runtime = EstimatorRuntime(node)
+        runtime.declare()
+        runtime.configure()
+        runtime.activate()
+        msgs = []
+        for k in range(n):
+            m = PointStamped()
+            m.header.stamp.sec, m.header.stamp.nanosec = divmod(BASE_NS + k * 1_000_000, 1_000_000_000)
+            m.header.frame_id = 'odom'
+            m.point.x = 0.01 * k
+            msgs.append(m)
+        t0, c0 = time.perf_counter(), time.process_time()
+        for m in msgs:
+            runtime.on_message(TOPIC, m)
+        return (time.perf_counter() - t0) / n * 1e6, (time.process_time() - c0) / n * 1e6
+    finally:
+        node.destroy_node()
+        ctx.try_shutdown()
+
+
+def print_table(rows: list[dict]) -> None:
+    null = {r['rate']: r['throughput'] for r in rows if r['kind'] == 'null'}
+    print(f'{"target":<10} {"rate/s":>7} {"sent":>7} {"recv":>7} {"proc":>7} {"lost":>6} {"thru/s":>8} '
+          f'{"of null":>8} {"p50 ms":>8} {"p99 ms":>8} {"CPU %":>6}')
+    for r in rows:
+        name = 'null' if r['kind'] == 'null' else f'node J={r["J"]}'
+        share = (f'{100 * r["throughput"] / null[r["rate"]]:.0f}%' if r['kind'] == 'node' and null.get(r['rate'])
+                 else '-')
+        p50, p99 = (f'{r[k]:.2f}' if r[k] == r[k] else '-' for k in ('p50', 'p99'))
+        print(f'{name:<10} {r["rate"]:>7} {r["sent"]:>7} {r["received"]:>7} {r["processed"]:>7} {r["lost"]:>6} '
+              f'{r["throughput"]:>8.0f} {share:>8} {p50:>8} {p99:>8} {100 * r["cpu"]:>6.0f}')
+
+
+if __name__ == '__main__':
+    sys.exit(main())
