@@ -4,7 +4,7 @@
 # cv: acceleration PSD 0.01 m^2/s^3; ca: jerk PSD 0.001 m^2/s^5; /fix 10 Hz, sigma 0.5 m.
 mm_estimator:
   ros__parameters:
-    state: [x, y, vx, vy, ax, ay]
+    state: [x, "y", vx, vy, ax, ay]
     mode: imm
     min_probability: 0.001
     transition_matrix: [0.98, 0.02, 0.02, 0.98]   # row i = from model i
@@ -12,7 +12,7 @@ mm_estimator:
     model:
       cv:
         kind: constant_velocity
-        axes: [x, y]
+        axes: [x, "y"]
         q: 0.1
         prior: 0.5
         initial_state: [0.0, 0.0, 0.0, 0.0]
@@ -20,7 +20,7 @@ mm_estimator:
         initialize_from_first_measurement: true
       ca:
         kind: constant_acceleration
-        axes: [x, y]
+        axes: [x, "y"]
         q: 0.1
         prior: 0.5
         initial_state: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
@@ -32,7 +32,7 @@ mm_estimator:
         topic: /fix
         type: geometry_msgs/msg/PoseWithCovarianceStamped
         fields: [pose.pose.position.x, pose.pose.position.y]
-        states: [x, y]
+        states: [x, "y"]
         noise: message
         gate: 0.0
         frame_id: odom

@@ -5,14 +5,14 @@
 # 0.02: a margin that keeps the filters of the models not in force close to the track.
 mm_estimator:
   ros__parameters:
-    state: [x, y, vx, vy]
+    state: [x, "y", vx, vy]
     mode: floored
     min_probability: 0.01
     models: [cv, ct_left, ct_right]
     model:
       cv:
         kind: constant_velocity
-        axes: [x, y]
+        axes: [x, "y"]
         q: 0.1
         prior: 0.5
         initial_state: [0.0, 0.0, 0.0, 0.0]
@@ -40,7 +40,7 @@ mm_estimator:
         topic: /fix
         type: geometry_msgs/msg/PoseWithCovarianceStamped
         fields: [pose.pose.position.x, pose.pose.position.y]
-        states: [x, y]
+        states: [x, "y"]
         noise: message
         gate: 0.0
         frame_id: odom

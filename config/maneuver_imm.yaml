@@ -5,7 +5,7 @@
 # 0.02: a margin that keeps the filters of the models not in force close to the track.
 mm_estimator:
   ros__parameters:
-    state: [x, y, vx, vy]
+    state: [x, "y", vx, vy]
     mode: imm
     min_probability: 0.01
     # 10 Hz: diagonal 0.98 -> expected sojourn 5 s (legs are 8 s and 15 s)
@@ -16,7 +16,7 @@ mm_estimator:
     model:
       cv:
         kind: constant_velocity
-        axes: [x, y]
+        axes: [x, "y"]
         q: 0.1
         prior: 0.5
         initial_state: [0.0, 0.0, 0.0, 0.0]
@@ -44,7 +44,7 @@ mm_estimator:
         topic: /fix
         type: geometry_msgs/msg/PoseWithCovarianceStamped
         fields: [pose.pose.position.x, pose.pose.position.y]
-        states: [x, y]
+        states: [x, "y"]
         noise: message
         gate: 0.0
         frame_id: odom

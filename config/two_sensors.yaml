@@ -4,14 +4,14 @@
 # /imu 50 Hz, mounted with yaw 0.5 rad, yaw sigma 0.01; /gps 1 Hz position sigma 0.5.
 mm_estimator:
   ros__parameters:
-    state: [x, y, vx, vy]
+    state: [x, "y", vx, vy]
     mode: floored
     min_probability: 0.01
     models: [moving, stopped]
     model:
       moving:
         kind: constant_velocity
-        axes: [x, y]
+        axes: [x, "y"]
         q: 0.2                       # covers |a| up to ~0.5 m/s^2 (speed ramps, turns)
         prior: 0.5
         initial_state: [0.0, 0.0, 0.0, 0.0]
@@ -19,7 +19,7 @@ mm_estimator:
         initialize_from_first_measurement: true
       stopped:
         kind: constant_position
-        axes: [x, y]
+        axes: [x, "y"]
         q: 0.0001                    # truth: position exactly constant while stopped
         prior: 0.5
         initial_state: [0.0, 0.0]
@@ -41,7 +41,7 @@ mm_estimator:
         topic: /gps
         type: geometry_msgs/msg/PointStamped
         fields: [point.x, point.y]
-        states: [x, y]
+        states: [x, "y"]
         noise: variances
         variances: [0.25, 0.25]
         gate: 0.0

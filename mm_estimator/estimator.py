@@ -65,9 +65,9 @@ class Estimator:
         self.topic_types: dict[str, str] = {}
         for m in cfg.measurements:
             self._add_topic(m.topic, m.type, f'measurement.{m.name}.topic')
-            angle = MeasurementReader(m).angle
-            stream = Stream(m, MeasurementReader(m), self.bank.measurement_indices(m.states),
-                            angle if angle.any() else None, StreamCounts())
+            reader = MeasurementReader(m)
+            stream = Stream(m, reader, self.bank.measurement_indices(m.states),
+                            reader.angle if reader.angle.any() else None, StreamCounts())
             self.streams.setdefault(m.topic, []).append(stream)
         self.orientation_readers: dict[str, list[tuple[str, Any]]] = {}
         self.orientation_counts: dict[str, StreamCounts] = {}

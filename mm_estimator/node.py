@@ -29,7 +29,7 @@ import numpy as np
 from .echo import message_types
 from .outputs import (PARAMETERS_TOPIC, TOPICS, CdrOutputs, OutputBuilder, parameter_labels, parameter_vector,
                       topic_names)
-from .params import NODE_NAME, Config, ConfigError, parse_config
+from .params import NODE_NAME, Config, ConfigError, parse_config, write_params_file
 
 if TYPE_CHECKING:   # the estimator (filterpy, scipy.stats) is imported when the node is configured
     from .estimator import Estimator, Processed, StreamCounts
@@ -806,44 +806,17 @@ def quote_params_files(argv: Sequence[str], tmpdir: str) -> tuple[list[str], lis
 
 
 def _dump_quoted(path: Any, doc: Any) -> None:
-    """Write a YAML document with every string value double-quoted."""
-    import yaml
-
-    class Quoted(str):
-        pass
-
-    class Dumper(yaml.SafeDumper):
-        pass
-
-    Dumper.add_representer(Quoted, lambda d, v: d.represent_scalar('tag:yaml.org,2002:str', str(v), style='"'))
-
-    def quote(value: Any) -> Any:
-        if isinstance(value, np.ndarray):
-            value = value.tolist()
-        if isinstance(value, Mapping):
-            return {k: quote(v) for k, v in value.items()}
-        if isinstance(value, str):
-            return Quoted(value)
-        if isinstance(value, (list, tuple)):
-            return [quote(v) for v in value]
-        return value
-
+    """Write a parameters document with every string value double-quoted (as params.write_params_file)."""
     from pathlib import Path
-    Path(path).write_text(yaml.dump(quote(doc), Dumper=Dumper, sort_keys=False, default_flow_style=None,
+
+    import yaml
+    from .params import _QuotingDumper, _quoted
+    Path(path).write_text(yaml.dump(_quoted(doc), Dumper=_QuotingDumper, sort_keys=False, default_flow_style=None,
                                     width=10 ** 6))
 
 
-def write_rcl_params_file(path: Any, flat: Mapping[str, Any], node_name: str = NODE_NAME) -> None:
-    """Write a flat parameter dict as a ROS 2 parameters file that rcl reads back unchanged: every string
-    double-quoted (rcl's YAML 1.1 parser would read an unquoted y as true), nested blocks by dotted name."""
-    tree: dict[str, Any] = {}
-    for name, value in flat.items():
-        branch = tree
-        *parents, leaf = name.split('.')
-        for part in parents:
-            branch = branch.setdefault(part, {})
-        branch[leaf] = value
-    _dump_quoted(path, {node_name: {'ros__parameters': tree}})
+write_rcl_params_file = write_params_file
+"""rcl-safe parameters file writer (every string double-quoted): params.write_params_file."""
 
 
 def spin(executor: Any, context: Any, stop: Callable[[], bool]) -> None:

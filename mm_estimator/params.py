@@ -120,16 +120,39 @@ def load_config(path: str | Path, node_name: str = NODE_NAME) -> Config:
     return parse_config(load_params_file(path, node_name))
 
 
+class _Quoted(str):
+    """A string written double-quoted: rcl's YAML 1.1 parser reads a plain y or n as a boolean."""
+
+
+class _QuotingDumper(yaml.SafeDumper):
+    pass
+
+
+_QuotingDumper.add_representer(_Quoted, lambda d, v: d.represent_scalar('tag:yaml.org,2002:str', str(v), style='"'))
+
+
+def _quoted(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    if isinstance(value, Mapping):
+        return {k: _quoted(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_quoted(v) for v in value]
+    return _Quoted(value) if isinstance(value, str) else value
+
+
 def write_params_file(path: str | Path, flat: Mapping[str, Any], node_name: str = NODE_NAME) -> None:
-    """Write a flat parameter dict back as a ROS 2 parameters file (nested blocks)."""
+    """Write a flat parameter dict as a ROS 2 parameters file (nested blocks) that rcl and this module
+    read back unchanged: every string value double-quoted."""
     tree: dict[str, Any] = {}
     for name, value in flat.items():
         node = tree
         *parents, leaf = name.split('.')
         for part in parents:
             node = node.setdefault(part, {})
-        node[leaf] = value.tolist() if isinstance(value, np.ndarray) else value
-    Path(path).write_text(yaml.safe_dump({node_name: {'ros__parameters': tree}}, sort_keys=False))
+        node[leaf] = value
+    Path(path).write_text(yaml.dump(_quoted({node_name: {'ros__parameters': tree}}), Dumper=_QuotingDumper,
+                                    sort_keys=False, default_flow_style=None, width=10 ** 6))
 
 
 # ----------------------------------------------------------------------------- typed readers

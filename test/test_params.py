@@ -133,3 +133,17 @@ def test_bad_file_fails_at_start_up_before_any_data(tmp_path, flat):
                         '--params', str(p)], capture_output=True, text=True)
     assert r.returncode == 2
     assert 'min_probability' in r.stderr and 'below 1/J' in r.stderr
+
+
+@pytest.mark.parametrize('path', CONFIGS, ids=lambda p: p.name)
+def test_bundled_configs_have_no_yaml11_booleans(path):
+    """rcl reads a plain y or n as a boolean (state: [x, y] would be a mixed list): the files quote them."""
+    from mm_estimator.node import yaml11_booleans
+    assert yaml11_booleans(path.read_text()) == []
+
+
+def test_written_params_files_quote_strings(tmp_path, flat):
+    from mm_estimator.node import yaml11_booleans
+    out = tmp_path / 'w.yaml'
+    write_params_file(out, flat)
+    assert yaml11_booleans(out.read_text()) == [] and '"y"' in out.read_text()
