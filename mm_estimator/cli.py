@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from pathlib import Path
 from typing import Callable, Sequence
@@ -10,12 +11,15 @@ from .bagio import BagError
 from .params import ConfigError, load_config
 
 
-def _simulate(sub: argparse._SubParsersAction) -> None:
-    from . import simulate
-    p = sub.add_parser('simulate', help='record a scenario of the simulator as an MCAP rosbag2',
-                       description='Simulate a scenario and write it, with ground truth, as a rosbag2 (MCAP).')
-    simulate.add_arguments(p)
-    p.set_defaults(run=simulate.main)
+def _module_command(name: str, module: str, help_: str, description: str
+                    ) -> Callable[[argparse._SubParsersAction], None]:
+    """A subcommand whose module provides ``add_arguments(parser)`` and ``main(args) -> int``."""
+    def add(sub: argparse._SubParsersAction) -> None:
+        mod = importlib.import_module(f'.{module}', __package__)
+        p = sub.add_parser(name, help=help_, description=description)
+        mod.add_arguments(p)
+        p.set_defaults(run=mod.main)
+    return add
 
 
 def _replay(sub: argparse._SubParsersAction) -> None:
@@ -24,8 +28,7 @@ def _replay(sub: argparse._SubParsersAction) -> None:
                                    'header-stamp order; write the output topics to an MCAP rosbag2.')
     p.add_argument('bag', type=Path, help='input bag (directory, .mcap, .db3 or ROS 1 .bag)')
     p.add_argument('--params', required=True, type=Path, help='ROS 2 parameters file (see README)')
-    p.add_argument('--output', type=Path, help='output bag directory (default: <bag>_estimate next to the bag '
-                                                'is NOT assumed: without --output nothing is written)')
+    p.add_argument('--output', type=Path, help='output bag directory (MCAP rosbag2); without it nothing is written')
     p.add_argument('--overwrite', action='store_true', help='replace an existing output bag')
     p.add_argument('--summary', type=Path, help='write the summary as JSON')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
@@ -45,46 +48,24 @@ def run_replay(args: argparse.Namespace) -> int:
     return 0
 
 
-def _validate(sub: argparse._SubParsersAction) -> None:
-    from . import validate
-    p = sub.add_parser('validate', help="test each model's innovations for whiteness (run test, portmanteau, ACF, "
-                                        'normality, NIS)',
-                       description='Replay a bag through the bank and test, per model and measurement channel, '
-                                   'whether the whitened innovations are white; optional figures + index.html, '
-                                   'JSON, and an exit status for CI.')
-    validate.add_arguments(p)
-    p.set_defaults(run=validate.main)
-
-
-def _fit(sub: argparse._SubParsersAction) -> None:
-    from . import fit
-    p = sub.add_parser('fit', help="maximum-likelihood estimate of a linear model's parameters from a bag",
-                       description='Estimate parameters of one linear model by maximum likelihood of the Kalman '
-                                   'filter innovations over a bag; report standard errors, correlations, AIC/BIC '
-                                   'and a likelihood-ratio test; optionally write the fitted parameters file.')
-    fit.add_arguments(p)
-    p.set_defaults(run=fit.main)
-
-
-def _play(sub: argparse._SubParsersAction) -> None:
-    from . import player
-    p = sub.add_parser('play', help="publish a bag's messages with their recorded timing (ros2 bag play)",
-                       description='Publish the messages of a bag on their recorded topics with their recorded '
-                                   'timing, optionally /clock; for users and tests without ros2 bag play.')
-    player.add_arguments(p)
-    p.set_defaults(run=player.main)
-
-
-def _echo(sub: argparse._SubParsersAction) -> None:
-    from . import echo
-    p = sub.add_parser('echo', help='print the messages of a topic (ros2 topic echo)',
-                       description='Print the messages of a topic as ros2 topic echo does; the type is found '
-                                   'in the ROS graph.')
-    echo.add_arguments(p)
-    p.set_defaults(run=echo.main)
-
-
-COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_simulate, _replay, _validate, _fit, _play, _echo]
+COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
+    _module_command('simulate', 'simulate', 'record a scenario of the simulator as an MCAP rosbag2',
+                    'Simulate a scenario and write it, with ground truth, as a rosbag2 (MCAP).'),
+    _replay,
+    _module_command('validate', 'validate', "test each model's innovations for whiteness (run test, portmanteau, "
+                    'ACF, normality, NIS)',
+                    'Replay a bag through the bank and test, per model and measurement channel, whether the '
+                    'whitened innovations are white; optional figures + index.html, JSON, and an exit status for CI.'),
+    _module_command('fit', 'fit', "maximum-likelihood estimate of a linear model's parameters from a bag",
+                    'Estimate parameters of one linear model by maximum likelihood of the Kalman filter innovations '
+                    'over a bag; report standard errors, correlations, AIC/BIC and a likelihood-ratio test; '
+                    'optionally write the fitted parameters file.'),
+    _module_command('play', 'player', "publish a bag's messages with their recorded timing (ros2 bag play)",
+                    'Publish the messages of a bag on their recorded topics with their recorded timing, optionally '
+                    '/clock; for users and tests without ros2 bag play.'),
+    _module_command('echo', 'echo', 'print the messages of a topic (ros2 topic echo)',
+                    'Print the messages of a topic as ros2 topic echo does; the type is found in the ROS graph.'),
+]
 
 
 def build_parser() -> argparse.ArgumentParser:
