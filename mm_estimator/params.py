@@ -336,8 +336,10 @@ def parse_config(flat: Mapping[str, Any]) -> Config:
 
 
 def _is_ros_builtin(name: str) -> bool:
+    """Names parse_config leaves to others: rclpy's own, the node's (``node.*``, checked by node_options) and
+    the online monitor's (``validation.*``, checked by WhitenessMonitor.from_config)."""
     return name in ('use_sim_time', 'start_type_description_service') or name.startswith(
-        ('qos_overrides.', 'node.', 'diagnostics.', 'validation.', 'lifecycle', 'qos.'))
+        ('qos_overrides.', 'node.', 'validation.'))
 
 
 def _model(r: _Reader, p: str, name: str, kind: str) -> MotionModel:

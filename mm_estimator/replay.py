@@ -111,7 +111,7 @@ def replay(bag: str | Path, cfg: Config, output: str | Path | None = None, overw
     try:
         for p in steps:
             stamps.append(p.stamp_ns)
-            probs.append(p.probabilities.copy())
+            probs.append(p.probabilities)     # the bank replaces, never mutates, its probability array
             means.append(p.mean)
             covs.append(p.covariance)
             names.append(p.measurement)

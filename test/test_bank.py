@@ -80,8 +80,6 @@ class Oracle:
             lik[j] = multivariate_normal(np.zeros(2), S).logpdf(y)   # log p(ỹ|m^j)
             kf.update(z, R=R, H=H)
         prior = self.p if self.mode != 'imm' or self.t is None else self.cbar
-        if self.mode == 'imm' and self.t is None:
-            prior = self.p
         w = prior * np.exp(lik - lik.max())
         p = w / w.sum()                                 # Bayes: p(m|Y_k) ∝ p(ỹ|m) p(m|Y_{k-1})
         if self.floor > 0:

@@ -91,6 +91,7 @@ def test_other_bad_values(flat):
     bad(flat, r'mode is \'bank\'; allowed: static, floored, imm', mode='bank')
     bad(flat, r'model\.cv\.kind is \'spline\'; allowed', model__cv__kind='spline')
     bad(flat, r'unknown parameters \[\'model\.cv\.qq\'\]', model__cv__qq=1.0)
+    bad(flat, r'unknown parameters \[\'qos\.depth\'\]', qos__depth=5)     # node options live under node.
     bad(flat, r'model\.cv\.q must be a finite number', model__cv__q='high')
     bad(flat, r'measurement\.fix\.gate is a Mahalanobis distance', measurement__fix__gate=-1.0)
     bad(flat, r'parameter model\.ct_left\.turn_rate is required', model__ct_left__turn_rate=None)
