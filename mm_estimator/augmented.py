@@ -650,8 +650,8 @@ class AugmentedBank:
             raise ValueError('innovation or its covariance is not finite; measurement not used')
         if gate > 0.0 and nis.min() > gate * gate:
             return StepResult('gated', y, S, nis, None)
-        log_prior = np.log(self.probabilities, out=np.full(J, -np.inf), where=self.probabilities > 0.0)
-        self.probabilities = apply_floor(bayes_update(log_prior, loglik), self.floor)
+        self.probabilities = np.array(apply_floor(bayes_update(self.probabilities.tolist(), loglik.tolist()),
+                                                    self.floor))
         self.t_ns = t_ns
         self.steps += 1
         return StepResult('updated', y, S, nis, loglik)

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any, Iterator, Mapping
 
 from rosbags.highlevel import AnyReader
-from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -22,11 +22,46 @@ def typestore_types(name: str) -> Any:
     return TYPESTORE.types[name]
 
 
-def open_reader(path: str | Path) -> AnyReader:
+class _Rosbag2Reader:
+    """A rosbag2 bag (sqlite3 or MCAP) through rosbags.rosbag2.Reader, deserialised with the shared Jazzy
+    typestore, whose generated deserialisers are made once per process (AnyReader builds a typestore,
+    and its code, from the bag's embedded definitions at every open).  Same interface as AnyReader."""
+
+    is2 = True
+
+    def __init__(self, reader: Reader):
+        self.reader = reader
+        self.connections = reader.connections
+        self.deserialize = TYPESTORE.deserialize_cdr
+
+    def messages(self, connections: Any = ()) -> Iterator[tuple[Any, int, bytes]]:
+        return self.reader.messages(connections=connections)
+
+    def close(self) -> None:
+        self.reader.close()
+
+    def __enter__(self) -> '_Rosbag2Reader':
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def open_reader(path: str | Path) -> Any:
+    """An open reader (``connections``, ``messages(connections=...)``, ``deserialize(raw, type)``, ``close``).
+
+    rosbag2 bags whose types are all in the Jazzy typestore use :class:`_Rosbag2Reader`; ROS 1 bags and
+    bags with other types use rosbags' AnyReader (types from the bag's own definitions)."""
     path = Path(path)
     if not path.exists():
         raise BagError(f'bag {path} does not exist')
     try:
+        if path.suffix != '.bag':
+            reader = Reader(path)
+            reader.open()
+            if all(c.msgtype in TYPESTORE.fielddefs for c in reader.connections):
+                return _Rosbag2Reader(reader)
+            reader.close()
         reader = AnyReader([path], default_typestore=TYPESTORE)
         reader.open()
     except Exception as exc:  # rosbags raises several reader-specific errors

@@ -26,74 +26,89 @@ import numpy as np
 from .models import MotionModel
 
 LOG_2PI = math.log(2.0 * math.pi)
+_INF = math.inf
+_MANTISSA_MASK = np.int64(~0xFFF)
 
 
-def apply_floor(p: np.ndarray, floor: float) -> np.ndarray:
+def apply_floor(p: Sequence[float], floor: float) -> list[float]:
     """The lecture's adaptive method: no probability below ``floor``.
 
     Models under the floor sit exactly at it; the others share 1 − (count at floor)·floor in
     proportion to their probabilities, and a model that this pushes under the floor joins those at
     it.  In sorted order p_(1) ≤ … ≤ p_(J) the models at the floor are the first k, k the smallest
-    count with p_(k+1) (1 − k·floor) / Σ_{i>k} p_(i) ≥ floor.
+    count with p_(k+1) (1 − k·floor) ≥ floor Σ_{i>k} p_(i).
+
+    The J probabilities are Python floats here and in :func:`bayes_update`: the work is a few
+    operations on J numbers, and for the bank sizes of a robot (J up to a few tens) numpy's
+    per-call overhead exceeds it.
     """
-    if floor <= 0.0 or p.min() >= floor:
-        return p
-    order = np.argsort(p)
-    ps = p[order]
-    tail = np.cumsum(ps[::-1])[::-1]                      # Σ_{i ≥ k} p_(i)
-    kept = ps * (1.0 - floor * np.arange(len(p))) >= floor * tail
-    k = int(np.argmax(kept))
-    out = np.empty_like(p)
-    out[order[:k]] = floor
-    out[order[k:]] = ps[k:] * ((1.0 - floor * k) / tail[k])
+    vals = list(p)
+    if floor <= 0.0 or min(vals) >= floor:
+        return vals
+    order = sorted(range(len(vals)), key=vals.__getitem__)
+    tail = sum(vals)                                       # Σ_{i ≥ k} p_(i), k = 0 first
+    k = 0
+    for j in order:
+        v = vals[j]
+        if v * (1.0 - floor * k) >= floor * tail:
+            break
+        tail -= v
+        k += 1
+    scale = (1.0 - floor * k) / tail
+    out = [v * scale for v in vals]
+    for j in order[:k]:
+        out[j] = floor
     return out
 
 
-def bayes_update(log_prior: np.ndarray, log_likelihood: np.ndarray) -> np.ndarray:
-    """p(m^j|Y_k) ∝ p(ỹ_k|m^j) p(m^j|Y_{k−1}), computed in the log domain (no underflow).
+def bayes_update(prior: Sequence[float], log_likelihood: Sequence[float]) -> list[float]:
+    """p(m^j|Y_k) = p(ỹ_k|m^j) p(m^j|Y_{k−1}) / Σ_i p(ỹ_k|m^i) p(m^i|Y_{k−1}), in the log domain.
 
-    Non-finite log-likelihoods count as zero likelihood; if no model has a finite one the
-    prior is returned unchanged.
+    a_j = log p(m^j|Y_{k−1}) + log p(ỹ_k|m^j);  p(m^j|Y_k) = exp(a_j − max a) / Σ_i exp(a_i − max a),
+    so nothing underflows however small the likelihoods.  A non-finite log-likelihood counts as zero
+    likelihood; if no model has a finite one the prior is returned unchanged.
     """
-    a = log_prior + log_likelihood
-    top = a.max()
-    if not np.isfinite(top) or np.isnan(a).any():
-        a = np.where(np.isfinite(log_likelihood), a, -np.inf)
-        top = a.max()
-        if not np.isfinite(top):
-            a, top = log_prior, log_prior.max()
-    w = np.exp(a - top)
-    return w / w.sum()
+    a = [math.log(p) + v if p > 0.0 and -_INF < v < _INF else -_INF for p, v in zip(prior, log_likelihood)]
+    top = max(a)
+    if top == -_INF:
+        return [float(p) for p in prior]
+    w = [math.exp(v - top) for v in a]
+    s = math.fsum(w)
+    return [v / s for v in w]
 
 
-def inverse_and_log_det(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """S^{-1} and log|S| of a stack (J, m, m) of innovation covariances.
+def inverse_cholesky(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """L^{-1} and log|S| of a stack (J, m, m) of innovation covariances S = L L^T (L lower triangular).
 
     Closed forms for m = 1 and m = 2 (the common cases, a fraction of LAPACK's call overhead);
-    Cholesky otherwise.  Raises ValueError when some S is not positive definite.
+    numpy's Cholesky otherwise.  Raises ValueError when some S is not positive definite.
     """
     m = S.shape[-1]
     if m == 1:
         d = S[:, 0, 0]
         if not (d > 0).all():
             raise ValueError('innovation covariance is not positive definite')
-        return 1.0 / S, np.log(d)
+        return 1.0 / np.sqrt(S), np.log(d)
     if m == 2:
-        a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
-        det = a * c - b * b
-        if not ((det > 0) & (a > 0)).all():
+        a2, b, c = S[:, 0, 0], S[:, 1, 0], S[:, 1, 1]
+        if not (a2 > 0).all():
             raise ValueError('innovation covariance is not positive definite')
-        inv = np.empty_like(S)
-        inv[:, 0, 0] = c / det
-        inv[:, 1, 1] = a / det
-        inv[:, 0, 1] = inv[:, 1, 0] = -b / det
-        return inv, np.log(det)
+        a = np.sqrt(a2)
+        l10 = b / a
+        d2 = c - l10 * l10
+        if not (d2 > 0).all():
+            raise ValueError('innovation covariance is not positive definite')
+        d = np.sqrt(d2)
+        Linv = np.zeros_like(S)
+        Linv[:, 0, 0] = 1.0 / a
+        Linv[:, 1, 1] = 1.0 / d
+        Linv[:, 1, 0] = -l10 / (a * d)
+        return Linv, np.log(a2 * d2)
     try:
         L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
         raise ValueError('innovation covariance is not positive definite') from None
-    Linv = np.linalg.inv(L)
-    return Linv.transpose(0, 2, 1) @ Linv, 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
+    return np.linalg.inv(L), 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
 
 
 def imm_mixing(mu: np.ndarray, M: np.ndarray, X: np.ndarray, P: np.ndarray, own: np.ndarray
@@ -137,10 +152,34 @@ class StepResult:
     innovation_covariance: np.ndarray | None   # (J, m, m) P^{yj}
     nis: np.ndarray | None            # (J,) ỹ^T (P^y)^{-1} ỹ
     log_likelihood: np.ndarray | None  # (J,) log p(ỹ|m^j)
+    whitened: np.ndarray | None = None  # (J, m) L_j^{-1} ỹ^j with P^{yj} = L_j L_j^T (lower Cholesky)
+
+
+class _Gain:
+    """The data-independent half of one step for all J models (it depends on P, dt, H and R only).
+
+    ``G`` (J, n + 2m, n + m) is the step's affine map of [x̂_{k−1}; y_k] (the union state, then the
+    measurement) to [x̂_k; L^{-1} ỹ_k; ỹ_k]:
+
+        x̂_k = (I − K H) F x̂_{k−1} + K y_k  (= F x̂ + K ỹ),   ỹ_k = y_k − H F x̂_{k−1}
+
+    so the mean half of a step is one batched product.
+    """
+
+    __slots__ = ('G', 'S', 'log_norm_list', 'P', 'Pf', 'token')
+
+    def __init__(self, G: np.ndarray, S: np.ndarray, log_norm: np.ndarray, P: np.ndarray, nf: int):
+        if not (np.isfinite(G).all() and np.isfinite(P).all()):
+            raise ValueError('the Kalman gain or the covariance is not finite; measurement not used')
+        self.G, self.S, self.log_norm_list, self.P = G, S, log_norm.tolist(), P
+        self.Pf = P[:, :nf, :nf].reshape(P.shape[0], nf * nf)     # fused block, flattened for the fusion
+        self.token: int | None = None
 
 
 class FilterBank:
     """J Kalman filters on a union state space, with static, floored or IMM model probabilities."""
+
+    MEMO_SIZE = 256
 
     def __init__(self, models: Sequence[MotionModel], priors: np.ndarray, fused_state: Sequence[str],
                  mode: str = 'static', min_probability: float = 0.0,
@@ -166,8 +205,10 @@ class FilterBank:
             self.own[j, slots] = 1.0
         self.priors = np.asarray(priors, float) / np.sum(priors)
         self._eye = np.broadcast_to(np.eye(n), (J, n, n)).copy()
-        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._memo: dict[tuple, tuple[np.ndarray, ...]] = {}
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {0: (self._eye.copy(), np.zeros((J, n, n)))}
+        self._memo: dict[tuple, _Gain] = {}
+        self._intern: dict[bytes, int] = {}
+        self._next_token = 0
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -176,17 +217,29 @@ class FilterBank:
         """Filters and probabilities back to their priors; time forgotten."""
         J, n = self.J, self.n
         self.x = np.zeros((J, n))
-        self.P = np.zeros((J, n, n))
+        P = np.zeros((J, n, n))
         pending = np.zeros((J, n), bool)
         for j, (m, s) in enumerate(zip(self.models, self._slots)):
             self.x[j, s] = m.initial_state
-            self.P[j][np.ix_(s, s)] = m.initial_covariance
+            P[j][np.ix_(s, s)] = m.initial_covariance
             if m.initialize_from_first_measurement:
                 pending[j, s] = True
+        self.P = 0.5 * (P + P.transpose(0, 2, 1))     # bitwise symmetric from the start
         self.pending = pending
         self.probabilities = self.priors.copy()
         self.t_ns: int | None = None
         self.steps = 0
+
+    @property
+    def P(self) -> np.ndarray:
+        """(J, n, n) the models' covariances.  Assign a new array to change it (the memo keys on it)."""
+        return self._P
+
+    @P.setter
+    def P(self, value: np.ndarray) -> None:
+        self._P = value
+        self._P_token: int | None = None      # P's content is known to the memo only through a token
+        self._Pf: np.ndarray | None = None
 
     @property
     def pending(self) -> np.ndarray:
@@ -196,7 +249,8 @@ class FilterBank:
     @pending.setter
     def pending(self, value: np.ndarray) -> None:
         self._pending = value
-        self._any_pending = bool(value.any())
+        self._pending_states = value.any(axis=0).tolist()     # per union state: some model still pending
+        self._any_pending = any(self._pending_states)
 
     def transition_matrices(self, dt_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """Stacked union-space F (J, n, n) and Q (J, n, n) for a step of dt_ns nanoseconds (cached)."""
@@ -211,7 +265,7 @@ class FilterBank:
             F[j][np.ix_(s, s)] = Fj
             Q[j][np.ix_(s, s)] = Qj
         if len(self._cache) >= 512:
-            self._cache.clear()
+            self._cache = {0: self._cache[0]}
         self._cache[dt_ns] = (F, Q)
         return F, Q
 
@@ -229,113 +283,153 @@ class FilterBank:
         """Predict every model to t_ns, update with z = H x + v, v ~ N(0, R), update the probabilities.
 
         ``idx`` selects the measured states (H = I[idx]); ``angle`` marks components whose innovation is
-        wrapped to [−π, π).  With ``gate`` > 0 the measurement is rejected, changing nothing, when its
-        Mahalanobis distance exceeds ``gate`` for every model.  Raises ValueError for t_ns earlier than
-        the last processed stamp.
+        wrapped to [−π, π).  ``R`` is (m, m), or (J, m, m) for one per model.  With ``gate`` > 0 the
+        measurement is rejected, changing nothing, when its Mahalanobis distance exceeds ``gate`` for
+        every model.  Raises ValueError for t_ns earlier than the last processed stamp.
         """
-        if self.t_ns is not None and t_ns < self.t_ns:
-            raise ValueError(f'stamp {t_ns} ns is before the last processed stamp {self.t_ns} ns')
-        m = z.shape[0]
-        pending = self.pending[:, idx] if self._any_pending else None
-        if pending is not None and pending.any():
-            if self.t_ns is not None and t_ns > self.t_ns:
+        last = self.t_ns
+        if last is not None and t_ns < last:
+            raise ValueError(f'stamp {t_ns} ns is before the last processed stamp {last} ns')
+        if self._any_pending and any(self._pending_states[idx] if isinstance(idx, slice) else
+                                     [self._pending_states[i] for i in idx.tolist()]):
+            if last is not None and t_ns > last:
                 self._predict_commit(t_ns)
-            self._initialize(idx, z, R, pending)
+            self._initialize(idx, z, R, self._pending[:, idx])
             self.t_ns = t_ns
             return StepResult('initialized', None, None, None, None)
 
-        X, P = self.x, self.P
-        cbar = None
-        dt_ns = 0 if self.t_ns is None else t_ns - self.t_ns
-        if self.mode == 'imm' and self.t_ns is not None:
-            cbar, X, P = imm_mixing(self.probabilities, self.transition, X, P, self.own)
-            S, Sinv, log_det, K, P = self._riccati(P, dt_ns, idx, R)
+        J, n, m = self.J, self.n, z.shape[0]
+        dt_ns = 0 if last is None else t_ns - last
+        if self.mode == 'imm' and last is not None:
+            prior, X, P = imm_mixing(self.probabilities, self.transition, self.x, self._P, self.own)
+            gain = self._gain(P, dt_ns, idx, R)
         else:
-            # The covariance recursion does not depend on the data: memoise it on its exact inputs, so a
-            # filter in steady state (the same P, dt, H and R again) skips it with bitwise-equal results.
-            key = (dt_ns, (idx.start, idx.stop) if isinstance(idx, slice) else idx.tobytes(), R.tobytes(),
-                   P.tobytes())
-            hit = self._memo.get(key)
-            if hit is None:
-                hit = self._riccati(P, dt_ns, idx, R)
-                if len(self._memo) >= 256:
-                    self._memo.clear()
-                self._memo[key] = hit
-            S, Sinv, log_det, K, P = hit
-        if dt_ns > 0:
-            F = self.transition_matrices(dt_ns)[0]
-            X = (F @ X[:, :, None])[:, :, 0]
+            # The covariance half does not depend on the data: memoise it on its inputs (P through the token
+            # of its content, see _remember), so a filter in steady state skips it.
+            prior, X, token = self.probabilities, self.x, self._P_token
+            key = None if token is None else (
+                dt_ns, (idx.start, idx.stop) if isinstance(idx, slice) else idx.tobytes(), R.tobytes(), token)
+            gain = None if key is None else self._memo.get(key)
+            if gain is None:
+                gain = self._gain(self._P, dt_ns, idx, R)
+                self._remember(key, gain)
 
-        # innovation ỹ = z − H x̂⁻,  x̂⁺ = x̂⁻ + K ỹ
-        y = z - X[:, idx]
+        u = np.empty((J, n + m, 1))
+        u[:, :n, 0] = X
+        u[:, n:, 0] = z
         if angle is not None:
-            y[:, angle] = (y[:, angle] + math.pi) % (2.0 * math.pi) - math.pi
-        nis = (y * (Sinv @ y[:, :, None])[:, :, 0]).sum(axis=1)
-        if not np.isfinite(nis).all():
-            raise ValueError('innovation or its covariance is not finite; measurement not used')
-        if gate > 0.0 and nis.min() > gate * gate:
-            return StepResult('gated', y, S, nis, None)
-        loglik = -0.5 * (nis + log_det + m * LOG_2PI)
-        X = X + (K @ y[:, :, None])[:, :, 0]
-        if not np.isfinite(X).all():
-            raise ValueError('the update gave a non-finite state; measurement not used')
-
-        prior = self.probabilities if cbar is None else cbar
-        log_prior = np.log(prior, out=np.full(self.J, -np.inf), where=prior > 0.0)
-        self.probabilities = apply_floor(bayes_update(log_prior, loglik), self.floor)
-        self.x, self.P, self.t_ns = X, P, t_ns
+            # wrap ỹ to [−π, π): replace the measured angle by the one nearest each model's prediction
+            rows = np.arange(n)[idx][angle]
+            pred = (self.transition_matrices(dt_ns)[0][:, rows, :] @ X[:, :, None])[:, :, 0]
+            u[:, n:, 0][:, angle] = pred + (z[angle] - pred + math.pi) % (2.0 * math.pi) - math.pi
+        out = gain.G @ u
+        white = out[:, n:n + m, 0]
+        nis = np.add.reduce(white * white, axis=1)          # ỹ^T (P^y)^{-1} ỹ = |L^{-1} ỹ|²
+        nis_list = nis.tolist()
+        # x̂⁺ and ỹ are finite when x̂⁻, y and G are (G is checked where it is made), unless they overflow,
+        # and then the NIS overflows too: checking it covers the whole step.
+        if not math.isfinite(math.fsum(nis_list)):
+            raise ValueError('innovation, its covariance or the update is not finite; measurement not used')
+        innovation = out[:, n + m:, 0]
+        if gate > 0.0 and min(nis_list) > gate * gate:
+            return StepResult('gated', innovation, gain.S, nis, None, white)
+        loglik = [c - 0.5 * v for c, v in zip(gain.log_norm_list, nis_list)]
+        self.probabilities = np.array(apply_floor(bayes_update(prior.tolist(), loglik), self.floor))
+        self.x = out[:, :n, 0]
+        self._P, self._P_token, self._Pf = gain.P, gain.token, gain.Pf
+        self.t_ns = t_ns
         self.steps += 1
-        return StepResult('updated', y, S, nis, loglik)
+        return StepResult('updated', innovation, gain.S, nis, np.array(loglik), white)
 
-    def _riccati(self, P: np.ndarray, dt_ns: int, idx: np.ndarray | slice, R: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The covariance half of a step: P⁻ = F P Fᵀ + Q;  P^y = H P⁻ Hᵀ + R;  K = P⁻ Hᵀ (P^y)⁻¹;
-        P⁺ = (I − K H) P⁻ (I − K H)ᵀ + K R Kᵀ (Joseph form, symmetrised).  Returns (P^y, (P^y)⁻¹, log|P^y|, K, P⁺)."""
+    def _gain(self, P: np.ndarray, dt_ns: int, idx: np.ndarray | slice, R: np.ndarray) -> _Gain:
+        """The covariance half of a step: P⁻ = F P Fᵀ + Q;  P^y = H P⁻ Hᵀ + R = L Lᵀ;  K = P⁻ Hᵀ (P^y)⁻¹;
+        P⁺ = (I − K H) P⁻ (I − K H)ᵀ + K R Kᵀ (Joseph form, symmetrised); log p(ỹ|m) = log_norm − ½ ỹᵀ(P^y)⁻¹ỹ
+        with log_norm = −½ (log|P^y| + m log 2π); and the mean half's affine map G (see _Gain)."""
+        J, n, m = self.J, self.n, R.shape[-1]
+        F, Q = self.transition_matrices(dt_ns)
         if dt_ns > 0:
-            F, Q = self.transition_matrices(dt_ns)
             P = F @ P @ F.transpose(0, 2, 1) + Q
         PHt = P[:, :, idx]
         S = PHt[:, idx, :] + R
-        Sinv, log_det = inverse_and_log_det(S)
-        K = PHt @ Sinv
+        Linv, log_det = inverse_cholesky(S)
+        K = PHt @ (Linv.transpose(0, 2, 1) @ Linv)
         IKH = self._eye.copy()
         IKH[:, :, idx] -= K
         P = IKH @ P @ IKH.transpose(0, 2, 1) + K @ R @ K.transpose(0, 2, 1)
-        return S, Sinv, log_det, K, 0.5 * (P + P.transpose(0, 2, 1))
+        HF = F[:, idx, :]
+        G = np.zeros((J, n + 2 * m, n + m))
+        G[:, :n, :n] = IKH @ F
+        G[:, :n, n:] = K
+        G[:, n:n + m, :n] = -(Linv @ HF)
+        G[:, n:n + m, n:] = Linv
+        G[:, n + m:, :n] = -HF
+        G[:, n + m:, n:] = np.eye(m)
+        return _Gain(G, S, -0.5 * (log_det + m * LOG_2PI), 0.5 * (P + P.transpose(0, 2, 1)), self.nf)
+
+    def _remember(self, key: tuple | None, gain: _Gain) -> None:
+        """Give the gain's P⁺ the token of its content and memoise the gain.
+
+        Contents equal to 2^-40 relative (the low 12 of 52 mantissa bits cleared) share a token: in
+        floating point the Riccati recursion of a filter in steady state often ends in a cycle of
+        values a few ulps apart rather than a fixed point, and J models together would rarely repeat
+        bitwise.  So a steady-state bank reuses its gain, with a covariance within ~1e-12 relative of
+        the exact recursion's (which is contractive: the difference does not grow)."""
+        if self.mode == 'imm':
+            return
+        content = (gain.P.view(np.int64) & _MANTISSA_MASK).tobytes()
+        token = self._intern.get(content)
+        if token is None:
+            if len(self._intern) >= 4 * self.MEMO_SIZE:
+                self._intern.clear()        # tokens stay unique: the counter never repeats
+            token = self._intern[content] = self._next_token
+            self._next_token += 1
+        gain.token = token
+        if key is not None:
+            if len(self._memo) >= self.MEMO_SIZE:
+                self._memo.clear()
+            self._memo[key] = gain
 
     def _predict_commit(self, t_ns: int) -> None:
         F, Q = self.transition_matrices(t_ns - self.t_ns)
         self.x = np.einsum('jab,jb->ja', F, self.x)
-        self.P = F @ self.P @ F.transpose(0, 2, 1) + Q
+        P = F @ self._P @ F.transpose(0, 2, 1) + Q
+        self.P = 0.5 * (P + P.transpose(0, 2, 1))
         self.t_ns = t_ns
 
     def _initialize(self, idx: np.ndarray, z: np.ndarray, R: np.ndarray, pending: np.ndarray) -> None:
         """States still pending are set from the measurement: x̂ = z, P = R on those states."""
         idx = np.arange(self.n)[idx]
-        self.P = self.P.copy()     # never modify an array the covariance memo may hold
+        P = self._P.copy()     # never modify an array the memo may hold
+        x = self.x.copy()
+        pend = self._pending.copy()
         for j in np.flatnonzero(pending.any(axis=1)):
             k = np.flatnonzero(pending[j])
             s = idx[k]
-            self.P[j][s, :] = 0.0
-            self.P[j][:, s] = 0.0
-            self.x[j, s] = z[k]
-            self.P[j][np.ix_(s, s)] = R[np.ix_(k, k)]
-            self.pending[j, s] = False
-        self._any_pending = bool(self.pending.any())
+            P[j][s, :] = 0.0
+            P[j][:, s] = 0.0
+            x[j, s] = z[k]
+            Rk = R[np.ix_(k, k)]
+            P[j][np.ix_(s, s)] = 0.5 * (Rk + Rk.T)
+            pend[j, s] = False
+        self.x, self.P, self.pending = x, P, pend
 
     # ------------------------------------------------------------------ outputs
 
     def fused(self) -> tuple[np.ndarray, np.ndarray]:
-        """Fused mean Σ p_j x̂_j and covariance Σ p_j (P_j + d_j d_j^T), d_j = x̂_j − x̂, on the fused states."""
+        """Fused mean Σ p_j x̂_j and covariance Σ p_j (P_j + d_j d_j^T), d_j = x̂_j − x̂, on the fused states.
+
+        The spread term is computed as Wᵀ W with W_j = √p_j d_j (exactly symmetric)."""
         nf = self.nf
         p = self.probabilities
         Xf = self.x[:, :nf]
         mean = p @ Xf
-        D = Xf - mean
-        cov = (p @ self.P[:, :nf, :nf].reshape(self.J, nf * nf)).reshape(nf, nf) + (D.T * p) @ D
-        return mean, 0.5 * (cov + cov.T)
+        W = (Xf - mean) * np.sqrt(p)[:, None]
+        Pf = self._Pf
+        if Pf is None:
+            Pf = self._Pf = self._P[:, :nf, :nf].reshape(self.J, nf * nf)
+        return mean, (p @ Pf).reshape(nf, nf) + W.T @ W
 
     def model_estimate(self, j: int) -> tuple[np.ndarray, np.ndarray]:
         """Model j's own mean and covariance, in its own state order."""
         s = self._slots[j]
-        return self.x[j, s].copy(), self.P[j][np.ix_(s, s)].copy()
+        return self.x[j, s].copy(), self._P[j][np.ix_(s, s)].copy()

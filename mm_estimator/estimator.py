@@ -16,11 +16,9 @@ import numpy as np
 
 from .augmented import make_bank
 from .bank import StepResult
-from .messages import BadMessage, MeasurementReader, orientation_reader, stamp_ns
+from .messages import MAX_ABS_VALUE, BadMessage, MeasurementReader, orientation_reader  # noqa: F401 (re-export)
 from .params import Config, ConfigError, MeasurementConfig
 
-MAX_ABS_VALUE = 1e9
-"""Measured values beyond this magnitude are rejected as absurd ('absurd_value')."""
 
 
 @dataclass
@@ -117,7 +115,8 @@ class Estimator:
         counts.received += 1
         cfg = stream.cfg
         try:
-            t = stamp_ns(msg)
+            stamp = msg.header.stamp
+            t = stamp.sec * 1_000_000_000 + stamp.nanosec
             if t <= 0:
                 raise BadMessage('zero_stamp', f'{cfg.topic}: header.stamp is zero or negative; '
                                  'the filters are driven by header stamps')
@@ -134,9 +133,6 @@ class Estimator:
                     raise BadMessage('out_of_order', f'{cfg.topic}: stamp {t * 1e-9:.9f} is older than the last '
                                      f'processed stamp {last * 1e-9:.9f}')
             z, R = stream.reader.read(msg, self.rotation.get(cfg.rotate_by) if cfg.rotate_by else None)
-            if np.abs(z).max() > MAX_ABS_VALUE:
-                raise BadMessage('absurd_value', f'{cfg.topic}: |value| {np.abs(z).max():.3g} exceeds '
-                                 f'{MAX_ABS_VALUE:g}')
             step = self.bank.step(t, stream.idx, z, R, stream.angle, cfg.gate)
         except BadMessage as exc:
             counts.rejected[exc.reason] += 1

@@ -220,10 +220,12 @@ class FitProblem:
         pending = bank.pending[:, s.idx].copy()
         bank.step(s.t_ns, s.idx, s.z, R[0], s.angle, 0.0)
         idx = np.arange(bank.n)[s.idx]
+        P = bank.P.copy()            # assigned whole: the bank's memo keys on P
         for j in range(1, bank.J):
             k = np.flatnonzero(pending[j])
             slots = idx[k]
-            bank.P[j][np.ix_(slots, slots)] = R[j][np.ix_(k, k)]
+            P[j][np.ix_(slots, slots)] = R[j][np.ix_(k, k)]
+        bank.P = P
 
 
 def linear_model(cfg: Config, model: str | None = None) -> MotionModel:

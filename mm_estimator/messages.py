@@ -11,11 +11,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from operator import attrgetter
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
 ANGLES = ('roll', 'pitch', 'yaw')
+
+MAX_ABS_VALUE = 1e9
+"""Measured values beyond this magnitude are rejected as absurd ('absurd_value')."""
 
 
 @dataclass(frozen=True)
@@ -202,15 +205,18 @@ class MeasurementReader:
     def covariance(self, msg: Any) -> np.ndarray:
         """R from the message (checked: finite, symmetric, positive definite) or from the configuration.
 
-        A message covariance equal to the previous one is not checked again (sensors usually send a
-        constant covariance)."""
+        A message covariance equal to the previous one is neither converted nor checked again (sensors
+        usually send a constant covariance)."""
         if self._cov_path is None:
             return self._R
-        R = np.asarray(self._cov_path(msg), dtype=float)[self._cov_flat]
-        key = R.tobytes()
+        raw = self._cov_path(msg)
+        try:
+            key = raw.tobytes()           # numpy array (rosbags) or array.array (rclpy)
+        except AttributeError:
+            key = np.asarray(raw, dtype=float).tobytes()
         if key == self._last_key:
             return self._last_R
-        R = R.reshape(self._cov_m, self._cov_m)
+        R = np.asarray(raw, dtype=float)[self._cov_flat].reshape(self._cov_m, self._cov_m)
         if not np.isfinite(R).all():
             raise BadMessage('bad_covariance', f'{self.cfg.topic}: covariance has NaN or Inf')
         if np.abs(R - R.T).max() > 1e-9 * np.abs(R).max():
@@ -224,24 +230,35 @@ class MeasurementReader:
         return R
 
     def read(self, msg: Any, rotation: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """msg -> (z, R) in the world frame; raises BadMessage."""
+        """msg -> (z, R) in the world frame; raises BadMessage ('not_finite', 'absurd_value', ...)."""
         R = self.covariance(msg)
         if self.rotated:
             if rotation is None:
                 raise BadMessage('no_orientation', f'{self.cfg.topic}: no orientation from '
                                  f'{self.cfg.rotate_by} yet to rotate it into the world frame')
             v = self._vector(msg)
-            z = rotation @ np.array((v.x, v.y, v.z), dtype=float)
-            R = rotation @ R @ rotation.T
+            vals = [v.x, v.y, v.z]
+            self._check(vals, [f'{self.cfg.fields[0].rsplit(".", 1)[0]}.{c}' for c in 'xyz'])
             sel = self._select
-            z = z[sel]
-            R = R[np.ix_(sel, sel)]
+            z = (rotation @ np.array(vals, dtype=float))[sel]
+            R = (rotation @ R @ rotation.T)[np.ix_(sel, sel)]
+            return z, R
+        vals = [g(msg) for g in self._getters]
+        self._check(vals, self.cfg.fields)
+        return np.array(vals, dtype=float), R
+
+    def _check(self, vals: list[float], fields: Sequence[str]) -> None:
+        """Every value finite and at most MAX_ABS_VALUE in magnitude (one comparison each; NaN fails it)."""
+        for v in vals:
+            if not -MAX_ABS_VALUE <= v <= MAX_ABS_VALUE:
+                break
         else:
-            z = np.array([g(msg) for g in self._getters], dtype=float)
-        if not np.isfinite(z).all():
-            bad = [f for f, ok in zip(self.cfg.fields, np.isfinite(z)) if not ok]
+            return
+        bad = [f for f, v in zip(fields, vals) if not math.isfinite(v)]
+        if bad:
             raise BadMessage('not_finite', f'{self.cfg.topic}: fields {bad} are NaN or Inf')
-        return z, R
+        big = max(abs(v) for v in vals)
+        raise BadMessage('absurd_value', f'{self.cfg.topic}: |value| {big:.3g} exceeds {MAX_ABS_VALUE:g}')
 
 
 def _quat(q: Any) -> tuple[float, float, float, float]:

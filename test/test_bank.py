@@ -184,19 +184,19 @@ def test_fused_covariance_is_lecture_formula_not_filterpy_mmae():
 
 
 def test_floor_rule():
-    p = apply_floor(np.array([0.9, 0.095, 0.005]), 0.01)
+    p = np.array(apply_floor([0.9, 0.095, 0.005], 0.01))
     assert p[2] == 0.01 and math.isclose(p.sum(), 1.0)
     assert math.isclose(p[0] / p[1], 0.9 / 0.095)
     # proportional sharing pushes another one under the floor: both end at it
-    p = apply_floor(np.array([0.985, 0.0099, 0.0051]), 0.01)
+    p = np.array(apply_floor([0.985, 0.0099, 0.0051], 0.01))
     assert np.allclose(p, [0.98, 0.01, 0.01])
 
 
 def test_probabilities_survive_underflow():
     """Every likelihood underflows in the linear domain; the log-domain recursion still gives a distribution."""
-    post = bayes_update(np.log([0.2, 0.3, 0.5]), np.array([-2000.0, -2001.0, -2005.0]))
+    post = np.array(bayes_update([0.2, 0.3, 0.5], [-2000.0, -2001.0, -2005.0]))
     assert np.isfinite(post).all() and math.isclose(post.sum(), 1.0) and post[0] > post[1] > post[2]
-    keep = bayes_update(np.log([0.2, 0.3, 0.5]), np.array([-np.inf, -np.inf, np.nan]))
+    keep = np.array(bayes_update([0.2, 0.3, 0.5], [-np.inf, -np.inf, np.nan]))
     assert np.allclose(keep, [0.2, 0.3, 0.5])
     models = make_models()[:2]
     bank = FilterBank(models, np.array([0.5, 0.5]), ('x', 'y'), 'floored', 0.01)
