@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -90,20 +90,20 @@ def inverse_cholesky(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             raise ValueError('innovation covariance is not positive definite')
         return 1.0 / np.sqrt(S), np.log(d)
     if m == 2:
-        a2, b, c = S[:, 0, 0], S[:, 1, 0], S[:, 1, 1]
-        if not (a2 > 0).all():
+        # S = [[a, b], [b, c]]:  L = [[√a, 0], [b/√a, d]],  d² = |S|/a;  L⁻¹ = [[1/√a, 0], [−b/(a d), 1/d]]
+        f = S.reshape(-1, 4)
+        a, b = f[:, 0], f[:, 2]
+        det = a * f[:, 3] - b * b
+        if not (a.min() > 0.0 and det.min() > 0.0):
             raise ValueError('innovation covariance is not positive definite')
-        a = np.sqrt(a2)
-        l10 = b / a
-        d2 = c - l10 * l10
-        if not (d2 > 0).all():
-            raise ValueError('innovation covariance is not positive definite')
-        d = np.sqrt(d2)
-        Linv = np.zeros_like(S)
-        Linv[:, 0, 0] = 1.0 / a
-        Linv[:, 1, 1] = 1.0 / d
-        Linv[:, 1, 0] = -l10 / (a * d)
-        return Linv, np.log(a2 * d2)
+        rd = np.sqrt(a / det)
+        Linv = np.empty_like(S)
+        g = Linv.reshape(-1, 4)
+        g[:, 0] = a ** -0.5
+        g[:, 1] = 0.0
+        g[:, 2] = -b * rd / a
+        g[:, 3] = rd
+        return Linv, np.log(det)
     try:
         L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
@@ -169,7 +169,7 @@ class _Gain:
     __slots__ = ('G', 'S', 'log_norm_list', 'P', 'Pf', 'token')
 
     def __init__(self, G: np.ndarray, S: np.ndarray, log_norm: np.ndarray, P: np.ndarray, nf: int):
-        if not (np.isfinite(G).all() and np.isfinite(P).all()):
+        if not math.isfinite(G.sum() + P.sum()):
             raise ValueError('the Kalman gain or the covariance is not finite; measurement not used')
         self.G, self.S, self.log_norm_list, self.P = G, S, log_norm.tolist(), P
         self.Pf = P[:, :nf, :nf].reshape(P.shape[0], nf * nf)     # fused block, flattened for the fusion
@@ -205,7 +205,7 @@ class FilterBank:
             self.own[j, slots] = 1.0
         self.priors = np.asarray(priors, float) / np.sum(priors)
         self._eye = np.broadcast_to(np.eye(n), (J, n, n)).copy()
-        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {0: (self._eye.copy(), np.zeros((J, n, n)))}
+        self._cache: dict[Any, Any] = {0: (self._eye.copy(), np.zeros((J, n, n)))}
         self._memo: dict[tuple, _Gain] = {}
         self._intern: dict[bytes, int] = {}
         self._next_token = 0
@@ -342,9 +342,14 @@ class FilterBank:
         return StepResult('updated', innovation, gain.S, nis, np.array(loglik), white)
 
     def _gain(self, P: np.ndarray, dt_ns: int, idx: np.ndarray | slice, R: np.ndarray) -> _Gain:
-        """The covariance half of a step: P⁻ = F P Fᵀ + Q;  P^y = H P⁻ Hᵀ + R = L Lᵀ;  K = P⁻ Hᵀ (P^y)⁻¹;
-        P⁺ = (I − K H) P⁻ (I − K H)ᵀ + K R Kᵀ (Joseph form, symmetrised); log p(ỹ|m) = log_norm − ½ ỹᵀ(P^y)⁻¹ỹ
-        with log_norm = −½ (log|P^y| + m log 2π); and the mean half's affine map G (see _Gain)."""
+        """The covariance half of a step, and the mean half's affine map G (see _Gain):
+
+            P⁻ = F P Fᵀ + Q,   P^y = H P⁻ Hᵀ + R = L Lᵀ,   K = P⁻ Hᵀ (P^y)⁻¹,
+            P⁺ = (I − K H) P⁻ (I − K H)ᵀ + K R Kᵀ   (Joseph form, symmetrised),
+            log p(ỹ|m) = log_norm − ½ ỹᵀ (P^y)⁻¹ ỹ,   log_norm = −½ (log|P^y| + m log 2π).
+
+        With E = [H, −I] and V = [K; L⁻¹; I]:  M = [[I, 0]; 0; 0] − V E = [[I − KH, K]; [−L⁻¹H, L⁻¹]; [−H, I]],
+        so G = M · blockdiag(F, I) and the Joseph form is T · blockdiag(P⁻, R) · Tᵀ with T = [I − KH, K]."""
         J, n, m = self.J, self.n, R.shape[-1]
         F, Q = self.transition_matrices(dt_ns)
         if dt_ns > 0:
@@ -353,18 +358,41 @@ class FilterBank:
         S = PHt[:, idx, :] + R
         Linv, log_det = inverse_cholesky(S)
         K = PHt @ (Linv.transpose(0, 2, 1) @ Linv)
-        IKH = self._eye.copy()
-        IKH[:, :, idx] -= K
-        P = IKH @ P @ IKH.transpose(0, 2, 1) + K @ R @ K.transpose(0, 2, 1)
-        HF = F[:, idx, :]
-        G = np.zeros((J, n + 2 * m, n + m))
-        G[:, :n, :n] = IKH @ F
-        G[:, :n, n:] = K
-        G[:, n:n + m, :n] = -(Linv @ HF)
-        G[:, n:n + m, n:] = Linv
-        G[:, n + m:, :n] = -HF
-        G[:, n + m:, n:] = np.eye(m)
-        return _Gain(G, S, -0.5 * (log_det + m * LOG_2PI), 0.5 * (P + P.transpose(0, 2, 1)), self.nf)
+        E, B0, eye_m = self._structure(idx, m)
+        M = B0 - np.concatenate((K, Linv, eye_m), axis=1) @ E
+        T = M[:, :n]
+        D = np.zeros((J, n + m, n + m))
+        D[:, :n, :n] = P
+        D[:, n:, n:] = R
+        P = T @ D @ T.transpose(0, 2, 1)
+        return _Gain(M @ self._augmented_transition(dt_ns, m), S, -0.5 * (log_det + m * LOG_2PI),
+                     0.5 * (P + P.transpose(0, 2, 1)), self.nf)
+
+    def _structure(self, idx: np.ndarray | slice, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(E = [H, −I] (m, n+m), [[I, 0]; 0; 0] (n+2m, n+m), I_m stacked (J, m, m)) for a measurement (cached)."""
+        key = ('structure', (idx.start, idx.stop) if isinstance(idx, slice) else idx.tobytes(), m)
+        hit = self._cache.get(key)
+        if hit is None:
+            n = self.n
+            E = np.zeros((m, n + m))
+            E[:, :n] = np.eye(n)[idx]
+            E[:, n:] = -np.eye(m)
+            B0 = np.zeros((n + 2 * m, n + m))
+            B0[:n, :n] = np.eye(n)
+            hit = self._cache[key] = (E, B0, np.broadcast_to(np.eye(m), (self.J, m, m)))
+        return hit
+
+    def _augmented_transition(self, dt_ns: int, m: int) -> np.ndarray:
+        """blockdiag(F, I_m) stacked (J, n+m, n+m) (cached with F)."""
+        key = ('augmented', dt_ns, m)
+        hit = self._cache.get(key)
+        if hit is None:
+            n = self.n
+            hit = np.zeros((self.J, n + m, n + m))
+            hit[:, :n, :n] = self.transition_matrices(dt_ns)[0]
+            hit[:, n:, n:] = np.eye(m)
+            self._cache[key] = hit
+        return hit
 
     def _remember(self, key: tuple | None, gain: _Gain) -> None:
         """Give the gain's P⁺ the token of its content and memoise the gain.

@@ -1,7 +1,8 @@
 """Online whiteness monitor: sliding windows of each model's whitened innovations, for diagnostics.
 
-The node calls :meth:`WhitenessMonitor.add` once per processed measurement (cheap: one batched
-Cholesky solve, w^j = L_j^{-1} ỹ^j with P^{yj} = L_j L_j^T, written into a ring buffer) and
+The node calls :meth:`WhitenessMonitor.add_whitened` once per processed measurement with the bank's
+whitened innovations w^j = L_j^{-1} ỹ^j, P^{yj} = L_j L_j^T (:meth:`WhitenessMonitor.add` whitens
+them itself; either writes into a ring buffer) and
 :meth:`WhitenessMonitor.status` at the diagnostics rate (the run test and Box-Pierce / Ljung-Box
 portmanteau tests of :mod:`mm_estimator.validation` over the window of every channel).
 
@@ -114,12 +115,21 @@ class WhitenessMonitor:
         except np.linalg.LinAlgError:
             self.rejected += 1
             return False
-        if not np.isfinite(w).all():
+        return self.add_whitened(measurement, w)
+
+    def add_whitened(self, measurement: str, whitened: np.ndarray) -> bool:
+        """Append already whitened innovations w^j = L_j^{-1} ỹ^j, (J, m) (the bank's StepResult.whitened).
+
+        Returns False (and counts it) when a value is not finite; nothing is appended then."""
+        w = whitened
+        if not math.isfinite(w.sum()):
             self.rejected += 1
             return False
         ring = self.rings.get(measurement)
-        if ring is None or ring.buf.shape[2] != y.shape[1]:
-            ring = self.rings[measurement] = _Ring(self.J, y.shape[1], self.window)
+        if ring is None or ring.buf.shape[2] != w.shape[1]:
+            if w.ndim != 2 or w.shape[0] != self.J:
+                raise ValueError(f'whitened innovations must be (J={self.J}, m); got {w.shape}')
+            ring = self.rings[measurement] = _Ring(self.J, w.shape[1], self.window)
         ring.push(w)
         return True
 

@@ -533,10 +533,14 @@ class EstimatorRuntime:
         step = p.step
         if step.nis is not None:
             self.nis.add(step.nis, step.innovation.shape[1])
-            self.monitor.add(p.measurement, step.innovation, step.innovation_covariance)
+            if step.whitened is not None:
+                self.monitor.add_whitened(p.measurement, step.whitened)
+            else:
+                self.monitor.add(p.measurement, step.innovation, step.innovation_covariance)
         params = parameter_vector(self.est.bank.parameter_estimates(), self.labels) if self.labels else None
-        if not (np.isfinite(p.probabilities).all() and np.isfinite(p.mean).all() and np.isfinite(p.covariance).all()
-                and (params is None or np.isfinite(params).all())):
+        # one sum is finite exactly when every term is (or when they overflow it: not published either)
+        if not math.isfinite(p.probabilities.sum() + p.mean.sum() + p.covariance.sum()
+                             + (0.0 if params is None else params.sum())):
             self.skipped_outputs += 1
             self._log.error(f'non-finite estimate after {p.measurement} at {p.stamp_ns * 1e-9:.9f}; not published',
                             throttle_duration_sec=WARN_THROTTLE_S)

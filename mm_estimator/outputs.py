@@ -73,11 +73,26 @@ class OutputBuilder:
         index = {s: i for i, s in enumerate(self.state)}
         pose_idx = [index.get(s, -1) for s in POSE_STATES]
         twist_idx = [index.get(s, -1) for s in TWIST_STATES]
-        self._sel = np.array([max(i, 0) for i in pose_idx + twist_idx])
-        self._known = np.array([i >= 0 for i in pose_idx + twist_idx])
-        self._known2 = np.outer(self._known, self._known)
         self._rpy = [i for i in pose_idx[3:]]
+        self._has_rpy = any(i >= 0 for i in self._rpy)
         self._yaw = index.get('yaw')
+        # The 85 values are gathered in one indexing from [mean, cov (row-major), 0, -1, 1]; with yaw the
+        # twist block is gathered with 0 on the unknown diagonal, rotated, and then marked unknown.
+        ZERO, UNKNOWN, ONE = n + n * n, n + n * n + 1, n + n * n + 2
+        self._consts = np.array([0.0, UNKNOWN_VARIANCE, 1.0])
+
+        def vec(ids: list[int]) -> list[int]:
+            return [i if i >= 0 else ZERO for i in ids]
+
+        def block(ids: list[int], unknown: int) -> list[int]:
+            return [n + a * n + b if a >= 0 and b >= 0 else (unknown if r == c else ZERO)
+                    for r, a in enumerate(ids) for c, b in enumerate(ids)]
+
+        quaternion = [ZERO, ZERO, ZERO, ONE]
+        twist_unknown = ZERO if self._yaw is not None else UNKNOWN
+        self._gather = np.array(vec(pose_idx[:3]) + quaternion + block(pose_idx, UNKNOWN) + vec(twist_idx)
+                                + block(twist_idx, twist_unknown))
+        self._twist_unknown_diag = [49 + 7 * r for r, i in enumerate(twist_idx) if i < 0]
 
     def _layout(self, dims: list[tuple[str, int, int]]) -> Any:
         T = self.T
@@ -101,21 +116,16 @@ class OutputBuilder:
         (body) frame: the world-frame velocity is rotated by −yaw when the state has yaw; without yaw the
         orientation is the identity, so body axes are world axes.
         """
-        v = np.where(self._known, mean[self._sel], 0.0)
-        c = np.where(self._known2, cov[np.ix_(self._sel, self._sel)], 0.0)
+        out = np.concatenate((mean, cov.ravel(), self._consts))[self._gather]
+        if self._has_rpy:
+            out[3:7] = rpy_to_quaternion(*(0.0 if i < 0 else float(mean[i]) for i in self._rpy))
         if self._yaw is not None:
             cy, sy = math.cos(mean[self._yaw]), math.sin(mean[self._yaw])
-            Rt = np.eye(12)
-            Rt[6:8, 6:8] = Rt[9:11, 9:11] = [[cy, sy], [-sy, cy]]   # linear and angular, world -> body
-            v = Rt @ v
-            c = Rt @ c @ Rt.T
-        c[np.diag_indices(12)] = np.where(self._known, np.diag(c), UNKNOWN_VARIANCE)
-        out = np.empty(85)
-        out[0:3] = v[0:3]
-        out[3:7] = rpy_to_quaternion(*(0.0 if i < 0 else float(mean[i]) for i in self._rpy))
-        out[7:43] = c[:6, :6].ravel()
-        out[43:49] = v[6:12]
-        out[49:85] = c[6:, 6:].ravel()
+            Rb = np.eye(6)
+            Rb[0:2, 0:2] = Rb[3:5, 3:5] = [[cy, sy], [-sy, cy]]    # linear and angular, world -> body
+            out[43:49] = Rb @ out[43:49]
+            out[49:85] = (Rb @ out[49:85].reshape(6, 6) @ Rb.T).ravel()
+            out[self._twist_unknown_diag] = UNKNOWN_VARIANCE
         return out
 
     def odometry(self, t_ns: int, mean: np.ndarray, cov: np.ndarray) -> Any:
@@ -182,7 +192,7 @@ class CdrOutputs:
 
     def array(self, key: str, data: np.ndarray) -> bytes:
         """CDR bytes of the Float64MultiArray ``key`` holding ``data``."""
-        return self._prefix[key] + data.astype('<f8').tobytes()
+        return self._prefix[key] + data.astype('<f8', copy=False).tobytes()
 
     def serialize(self, t_ns: int, probabilities: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict[str, bytes]:
         """CDR bytes of the four contract messages, by topic key."""
@@ -190,7 +200,7 @@ class CdrOutputs:
         head = self._odom_head
         head[4:8] = (t_ns // 1_000_000_000).to_bytes(4, 'little', signed=True)
         head[8:12] = (t_ns % 1_000_000_000).to_bytes(4, 'little')
-        return {'model_probabilities': p['model_probabilities'] + probabilities.astype('<f8').tobytes(),
-                'state': p['state'] + mean.astype('<f8').tobytes(),
-                'covariance': p['covariance'] + cov.astype('<f8').tobytes(),
-                'odometry': bytes(head) + self.builder.odometry_values(mean, cov).astype('<f8').tobytes()}
+        return {'model_probabilities': p['model_probabilities'] + probabilities.astype('<f8', copy=False).tobytes(),
+                'state': p['state'] + mean.astype('<f8', copy=False).tobytes(),
+                'covariance': p['covariance'] + cov.astype('<f8', copy=False).tobytes(),
+                'odometry': bytes(head) + self.builder.odometry_values(mean, cov).astype('<f8', copy=False).tobytes()}
