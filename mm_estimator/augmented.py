@@ -27,13 +27,13 @@ probability follows the lecture's recursion from its own innovation likelihood.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 import scipy.linalg
-from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from .bank import LOG_2PI, FilterBank, StepResult, apply_floor, bayes_update, union_state
 from .models import MotionModel, compile_entries, uses_parameter
@@ -183,28 +183,34 @@ class _Transition:
         return van_loan_small(self.M(theta), self.N(theta), dt)
 
 
-class _UKF(UnscentedKalmanFilter):
-    """filterpy's UKF with all sigma points propagated in one batched call of ``fx_batch``."""
+@functools.lru_cache(maxsize=None)
+def _filterpy_classes() -> tuple[type, type, type]:
+    """(UKF, EKF, MerweScaledSigmaPoints), imported on first use: only banks with augmented models need filterpy."""
+    from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
-    fx_batch = None
+    class _UKF(UnscentedKalmanFilter):
+        """filterpy's UKF with all sigma points propagated in one batched call of ``fx_batch``."""
 
-    def compute_process_sigmas(self, dt: float, fx: Any = None, **fx_args: Any) -> None:
-        sigmas = self.points_fn.sigma_points(self.x, self.P)
-        self.sigmas_f = self.fx_batch(sigmas, dt)
+        fx_batch = None
+
+        def compute_process_sigmas(self, dt: float, fx: Any = None, **fx_args: Any) -> None:
+            sigmas = self.points_fn.sigma_points(self.x, self.P)
+            self.sigmas_f = self.fx_batch(sigmas, dt)
+
+    class _EKF(ExtendedKalmanFilter):
+        """filterpy's EKF with a nonlinear mean prediction x ← f(x) (P ← F P F^T + Q as filterpy does)."""
+
+        fx = None
+
+        def predict_x(self, u: Any = 0) -> None:
+            self.x = self.fx(self.x)
+
+    return _UKF, _EKF, MerweScaledSigmaPoints
 
 
 def _cholesky_upper(M: np.ndarray) -> np.ndarray:
     """U with U^T U = M (what filterpy's sigma points expect), by numpy's Cholesky."""
     return np.linalg.cholesky(M).T
-
-
-class _EKF(ExtendedKalmanFilter):
-    """filterpy's EKF with a nonlinear mean prediction x ← f(x) (P ← F P F^T + Q as filterpy does)."""
-
-    fx = None
-
-    def predict_x(self, u: Any = 0) -> None:
-        self.x = self.fx(self.x)
 
 
 class AugmentedFilter:
@@ -249,12 +255,13 @@ class AugmentedFilter:
         """x = x0, θ = θ̄, P = blockdiag(P0, Π)."""
         x = np.concatenate([self.x0, self.mean_theta])
         P = scipy.linalg.block_diag(self.P0, np.diag([pm.variance for pm in self.parameter_models]))
+        ukf, ekf, sigma_points = _filterpy_classes()
         if self.method == 'ukf':
-            points = MerweScaledSigmaPoints(self.dim, *self._sigma, sqrt_method=_cholesky_upper)
-            self.kf = _UKF(self.dim, 1, 0.0, None, self._fx, points)
+            points = sigma_points(self.dim, *self._sigma, sqrt_method=_cholesky_upper)
+            self.kf = ukf(self.dim, 1, 0.0, None, self._fx, points)
             self.kf.fx_batch = self._fx_batch
         else:
-            self.kf = _EKF(self.dim, 1)
+            self.kf = ekf(self.dim, 1)
         self.kf.x = x
         self.kf.P = P
 
