@@ -1,10 +1,13 @@
 """Replay throughput, side by side in one run (prints ratios; asserts nothing).
 
-1. rosbags' plain read-and-deserialise of the maneuver bag (all its messages, and the /fix topic alone);
+1. rosbags' plain read-and-deserialise of the maneuver bag (all its messages, and the /fix topic alone), the
+   fastest plain way: ``rosbags.rosbag2.Reader`` + ``Typestore.deserialize_cdr`` with one typestore (AnyReader,
+   which builds a typestore from the bag's definitions at every open, is shown too);
 2. `replay()` of that bag with J = 3 (without and with writing the output bag);
 3. filterpy's MMAEFilterBank of the same three models on the same measurements (arrays extracted
    beforehand, so it is charged for filtering only);
-4. the bank's cost per measurement for J = 1, 3, 8, 32 (coordinated-turn models of different rates).
+4. the bank's cost per measurement for J = 1, 3, 8, 32 (coordinated-turn models of different rates), from a
+   fresh bank (the covariance transient included) and in steady state.
 """
 from __future__ import annotations
 
@@ -22,6 +25,7 @@ sys.path.insert(0, str(ROOT))
 
 from filterpy.kalman import KalmanFilter, MMAEFilterBank  # noqa: E402
 from rosbags.highlevel import AnyReader  # noqa: E402
+from rosbags.rosbag2 import Reader  # noqa: E402
 
 from mm_estimator.bagio import TYPESTORE, iter_bag  # noqa: E402
 from mm_estimator.bank import FilterBank  # noqa: E402
@@ -43,6 +47,17 @@ def best_of(fn, repeat=5):
 
 
 def read_all(topics=None):
+    """rosbags' plain read: Reader + deserialize_cdr (one typestore, its generated code reused)."""
+    n = 0
+    with Reader(BAG) as reader:
+        conns = [c for c in reader.connections if topics is None or c.topic in topics]
+        for conn, _, raw in reader.messages(connections=conns):
+            TYPESTORE.deserialize_cdr(raw, conn.msgtype)
+            n += 1
+    return n
+
+
+def read_all_anyreader(topics=None):
     n = 0
     with AnyReader([BAG], default_typestore=TYPESTORE) as reader:
         conns = [c for c in reader.connections if topics is None or c.topic in topics]
@@ -69,23 +84,32 @@ def filterpy_bank(cfg, zs, dt, R):
 
 
 def bank_cost(J, steps=3000):
+    """(us per measurement from a fresh bank, us in steady state, steps that computed the covariance)."""
     rates = np.linspace(-0.5, 0.5, J)
     models = [build_model(f'ct{j}', 'coordinated_turn', {'axes': ('x', 'y'), 'q': 0.1, 'turn_rate': float(w)})
               for j, w in enumerate(rates)]
-    bank = FilterBank(models, np.full(J, 1.0 / J), ('x', 'y', 'vx', 'vy'), 'floored', 0.1 / J)
-    idx = bank.measurement_indices(('x', 'y'))
     rng = np.random.default_rng(0)
     Z = rng.normal(size=(steps, 2))
     R = np.eye(2)
+    computed = []
 
-    def go():
-        bank.reset()
-        t = 1_000_000_000
+    def go(bank):
+        t = bank.t_ns or 1_000_000_000
+        idx = bank.measurement_indices(('x', 'y'))
         for k in range(steps):
             t += 100_000_000
             bank.step(t, idx, Z[k], R)
             bank.fused()
-    return best_of(go, 3) / steps
+        computed.append(bank._next_token)        # one token per covariance the bank computed
+
+    def fresh():
+        return FilterBank(models, np.full(J, 1.0 / J), ('x', 'y', 'vx', 'vy'), 'floored', 0.1 / J)
+    cold = best_of(lambda: go(fresh()), 3) / steps
+    warm_bank = fresh()
+    go(warm_bank)
+    go(warm_bank)                                  # converged: the same covariance step after step
+    warm = best_of(lambda: go(warm_bank), 3) / steps
+    return cold, warm, computed[0]
 
 
 def main() -> int:
@@ -97,6 +121,7 @@ def main() -> int:
     n_all = read_all()
     t_read_all = best_of(read_all)
     t_read_fix = best_of(lambda: read_all({'/fix'}))
+    t_read_any = best_of(read_all_anyreader)
     t_replay = best_of(lambda: replay(BAG, cfg))
     with tempfile.TemporaryDirectory() as tmp:
         t_replay_out = best_of(lambda: replay(BAG, cfg, Path(tmp) / 'out', overwrite=True))
@@ -105,6 +130,7 @@ def main() -> int:
     print(f'maneuver bag: {n_all} messages, {n_fix} measurements on /fix, J = {len(cfg.models)}')
     print(f'{"":44s} {"time":>9s} {"rate":>14s}')
     rows = [('rosbags read+deserialise, whole bag', t_read_all, n_all, 'msg/s'),
+            ('  (the same with AnyReader)', t_read_any, n_all, 'msg/s'),
             ('rosbags read+deserialise, /fix only', t_read_fix, n_fix, 'msg/s'),
             ('replay (no output bag)', t_replay, n_fix, 'meas/s'),
             ('replay (writing the output bag)', t_replay_out, n_fix, 'meas/s'),
@@ -118,9 +144,11 @@ def main() -> int:
           f'(with output bag {t_read_all / t_replay_out:.2f}; target >= 0.5)')
     print(f'replay rate vs rosbags read rate of the measured topic: {(n_fix / t_replay) / (n_fix / t_read_fix):5.2f}')
     print()
-    print('bank cost per measurement (predict + update + probabilities + fuse), coordinated-turn models:')
+    print('bank cost per measurement (predict + update + probabilities + fuse), coordinated-turn models, 3000 steps:')
     for J in (1, 3, 8, 32):
-        print(f'  J = {J:2d}: {bank_cost(J) * 1e6:7.1f} us')
+        cold, warm, computed = bank_cost(J)
+        print(f'  J = {J:2d}: {cold * 1e6:7.1f} us from a fresh bank ({computed} steps computed the covariance), '
+              f'{warm * 1e6:6.1f} us in steady state')
     return 0
 
 
