@@ -181,6 +181,12 @@ def run_test(e: Any) -> RunTestResult:
     Exact zeros carry no sign and are dropped first; N is the number of
     remaining samples. The residual is used as is (not de-meaned), so a
     biased residual fails the test.
+
+    The exact two-sided p-value is scipy's binomtest's (the probability of
+    every count no more likely than s); Binomial(N-1, 1/2) is symmetric, so
+    it is min(1, 2 P(S <= min(s, N-1-s))), computed so (binomtest's generic
+    search costs ten times more, and the node runs this at its diagnostics
+    rate for every model and channel).
     """
     e = _as_1d(e, "e")
     if e.size and np.ptp(e) == 0.0:
@@ -197,7 +203,7 @@ def run_test(e: Any) -> RunTestResult:
     z = (k - expected) / np.sqrt(trials / 4.0)
     return RunTestResult(
         n=n, sign_changes=k, expected=expected,
-        p_value_exact=float(stats.binomtest(k, trials, 0.5).pvalue),
+        p_value_exact=float(min(1.0, 2.0 * stats.binom.cdf(min(k, trials - k), trials, 0.5))),
         p_value_normal=float(2.0 * stats.norm.sf(abs(z))), z=float(z))
 
 

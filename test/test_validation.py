@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+from scipy import stats
 
 sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..")))
 
@@ -265,3 +266,17 @@ def test_q_margin_power():
     # a wrong F on an unstable (integrating) truth has no stationary ACF
     with pytest.raises(ValueError, match="not stationary"):
         v.mismatched_innovation_acf(F, Q, np.array([[1.0, 0.1], [0.0, 0.9]]), Qm, H, R, 3)
+
+
+def test_run_test_exact_p_value_is_binomtests():
+    """The symmetric closed form equals scipy's binomtest(s, N-1, 1/2) for every count."""
+    rng = np.random.default_rng(11)
+    for n in (3, 4, 9, 30, 201):
+        for k in range(n):
+            e = np.linspace(1.0, 2.0, n)
+            flips = np.sort(rng.choice(np.arange(1, n), size=k, replace=False))
+            for f in flips:
+                e[f:] *= -1.0
+            r = v.run_test(e)
+            assert r.sign_changes == k
+            assert r.p_value_exact == pytest.approx(stats.binomtest(k, n - 1, 0.5).pvalue, rel=1e-12, abs=1e-300)
