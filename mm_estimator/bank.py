@@ -325,11 +325,9 @@ class FilterBank:
         out = gain.G @ u
         white = out[:, n:n + m, 0]
         nis = np.add.reduce(white * white, axis=1)          # ỹ^T (P^y)^{-1} ỹ = |L^{-1} ỹ|²
-        nis_list = nis.tolist()
-        # x̂⁺ and ỹ are finite when x̂⁻, y and G are (G is checked where it is made), unless they overflow,
-        # and then the NIS overflows too: checking it covers the whole step.
-        if not math.isfinite(math.fsum(nis_list)):
+        if not math.isfinite(out.sum()):        # x̂⁺, L⁻¹ỹ and ỹ: a NaN or Inf anywhere makes the sum non-finite
             raise ValueError('innovation, its covariance or the update is not finite; measurement not used')
+        nis_list = nis.tolist()
         innovation = out[:, n + m:, 0]
         if gate > 0.0 and min(nis_list) > gate * gate:
             return StepResult('gated', innovation, gain.S, nis, None, white)

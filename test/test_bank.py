@@ -263,3 +263,27 @@ def test_kinematic_discretisation_is_exact():
     w, T = 0.3, 2.0
     assert np.allclose(F[0], [1, 0, math.sin(w * T) / w, -(1 - math.cos(w * T)) / w])
     assert np.allclose(F[2], [0, 0, math.cos(w * T), -math.sin(w * T)])
+
+
+def test_angle_innovation_is_wrapped():
+    """A heading measured across ±π: the innovation is the short way round, and the step equals the one
+    with the measurement unwrapped by hand (no wrapping asked)."""
+    models = [build_model('cv', 'constant_velocity', {'axes': ('yaw',), 'q': 0.1}).with_initial(
+                  np.array([-math.pi + 0.01, 0.0]), np.diag([0.04, 0.01]), False),
+              build_model('cp', 'constant_position', {'axes': ('yaw',), 'q': 0.2}).with_initial(
+                  np.array([-math.pi + 0.03]), np.array([[0.05]]), False)]
+    wrapped = FilterBank(models, np.array([0.5, 0.5]), ('yaw', 'vyaw'), 'floored', 0.01)
+    plain = FilterBank(models, np.array([0.5, 0.5]), ('yaw', 'vyaw'), 'floored', 0.01)
+    idx = wrapped.measurement_indices(('yaw',))
+    R = np.array([[0.01]])
+    t = 1_000_000_000
+    for k, z in enumerate((math.pi - 0.01, math.pi - 0.02, -math.pi + 0.005)):
+        t += 100_000_000
+        a = wrapped.step(t, idx, np.array([z]), R, angle=np.array([True]))
+        near = z - 2.0 * math.pi if z > 0 else z         # the same heading on the side of the estimates
+        b = plain.step(t, idx, np.array([near]), R)
+        assert np.abs(a.innovation).max() < 0.1           # not ~2π
+        np.testing.assert_allclose(a.innovation, b.innovation, atol=1e-12)
+        np.testing.assert_allclose(wrapped.x, plain.x, atol=1e-12)
+        np.testing.assert_allclose(wrapped.probabilities, plain.probabilities, rtol=1e-12)
+        np.testing.assert_allclose(a.whitened[:, 0] ** 2, a.nis, rtol=1e-12)
