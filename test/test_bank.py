@@ -287,3 +287,18 @@ def test_angle_innovation_is_wrapped():
         np.testing.assert_allclose(wrapped.x, plain.x, atol=1e-12)
         np.testing.assert_allclose(wrapped.probabilities, plain.probabilities, rtol=1e-12)
         np.testing.assert_allclose(a.whitened[:, 0] ** 2, a.nis, rtol=1e-12)
+
+
+def test_whitened_innovations_are_the_cholesky_whitening():
+    """StepResult.whitened = L⁻¹ ỹ with P^y = L Lᵀ (numpy's lower Cholesky), as the whiteness monitor and
+    `validate` whiten; its squared norm is the NIS."""
+    models = make_models()
+    bank = FilterBank(models, np.full(4, 0.25), FUSED, 'floored', 0.01)
+    for t, states, z, R in data(40):
+        r = bank.step(t, bank.measurement_indices(states), z, R)
+        if r.status != 'updated':
+            continue
+        L = np.linalg.cholesky(r.innovation_covariance)
+        w = np.linalg.solve(L, r.innovation[:, :, None])[:, :, 0]
+        np.testing.assert_allclose(r.whitened, w, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose((w * w).sum(axis=1), r.nis, rtol=1e-9)
