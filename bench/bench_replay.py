@@ -100,7 +100,7 @@ def bank_cost(J, steps=3000):
             t += 100_000_000
             bank.step(t, idx, Z[k], R)
             bank.fused()
-        computed.append(bank._next_token)        # one token per covariance the bank computed
+        computed.append(bank.covariance_steps)
 
     def fresh():
         return FilterBank(models, np.full(J, 1.0 / J), ('x', 'y', 'vx', 'vy'), 'floored', 0.1 / J)

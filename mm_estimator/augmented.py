@@ -35,7 +35,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 import scipy.linalg
 
-from .bank import LOG_2PI, FilterBank, StepResult, apply_floor, bayes_update, union_state
+from .bank import LOG_2PI, FilterBank, StepResult, posterior, union_state
 from .models import MotionModel, compile_entries, uses_parameter
 from .params import Config, ConfigError
 
@@ -657,8 +657,7 @@ class AugmentedBank:
             raise ValueError('innovation or its covariance is not finite; measurement not used')
         if gate > 0.0 and nis.min() > gate * gate:
             return StepResult('gated', y, S, nis, None)
-        self.probabilities = np.array(apply_floor(bayes_update(self.probabilities.tolist(), loglik.tolist()),
-                                                    self.floor))
+        self.probabilities = posterior(self.probabilities.tolist(), loglik.tolist(), self.floor)
         self.t_ns = t_ns
         self.steps += 1
         return StepResult('updated', y, S, nis, loglik)

@@ -77,6 +77,11 @@ def bayes_update(prior: Sequence[float], log_likelihood: Sequence[float]) -> lis
     return [v / s for v in w]
 
 
+def posterior(prior: Sequence[float], log_likelihood: Sequence[float], floor: float) -> np.ndarray:
+    """The model probabilities after one measurement: :func:`bayes_update`, then :func:`apply_floor`."""
+    return np.array(apply_floor(bayes_update(prior, log_likelihood), floor))
+
+
 def inverse_cholesky(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """L^{-1} and log|S| of a stack (J, m, m) of innovation covariances S = L L^T (L lower triangular).
 
@@ -209,6 +214,7 @@ class FilterBank:
         self._memo: dict[tuple, _Gain] = {}
         self._intern: dict[bytes, int] = {}
         self._next_token = 0
+        self.covariance_steps = 0     # steps since construction that computed the covariance half (others reused a gain)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -332,7 +338,7 @@ class FilterBank:
         if gate > 0.0 and min(nis_list) > gate * gate:
             return StepResult('gated', innovation, gain.S, nis, None, white)
         loglik = [c - 0.5 * v for c, v in zip(gain.log_norm_list, nis_list)]
-        self.probabilities = np.array(apply_floor(bayes_update(prior.tolist(), loglik), self.floor))
+        self.probabilities = posterior(prior.tolist(), loglik, self.floor)
         self.x = out[:, :n, 0]
         self._P, self._P_token, self._Pf = gain.P, gain.token, gain.Pf
         self.t_ns = t_ns
@@ -349,6 +355,7 @@ class FilterBank:
         With E = [H, −I] and V = [K; L⁻¹; I]:  M = [[I, 0]; 0; 0] − V E = [[I − KH, K]; [−L⁻¹H, L⁻¹]; [−H, I]],
         so G = M · blockdiag(F, I) and the Joseph form is T · blockdiag(P⁻, R) · Tᵀ with T = [I − KH, K]."""
         J, n, m = self.J, self.n, R.shape[-1]
+        self.covariance_steps += 1
         F, Q = self.transition_matrices(dt_ns)
         if dt_ns > 0:
             P = F @ P @ F.transpose(0, 2, 1) + Q

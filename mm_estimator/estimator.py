@@ -16,7 +16,7 @@ import numpy as np
 
 from .augmented import make_bank
 from .bank import StepResult
-from .messages import MAX_ABS_VALUE, BadMessage, MeasurementReader, orientation_reader  # noqa: F401 (re-export)
+from .messages import BadMessage, MeasurementReader, orientation_reader
 from .params import Config, ConfigError, MeasurementConfig
 
 

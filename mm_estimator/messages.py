@@ -175,6 +175,7 @@ class MeasurementReader:
             self._vector = attrgetter(vector)
             self._select = np.array(['xyz'.index(f.rsplit('.', 1)[1]) for f in cfg.fields])
             cov_fields = [f'{vector}.{c}' for c in 'xyz']
+            self._vector_fields = cov_fields
         else:
             self._getters = []
             for f in cfg.fields:
@@ -238,7 +239,7 @@ class MeasurementReader:
                                  f'{self.cfg.rotate_by} yet to rotate it into the world frame')
             v = self._vector(msg)
             vals = [v.x, v.y, v.z]
-            self._check(vals, [f'{self.cfg.fields[0].rsplit(".", 1)[0]}.{c}' for c in 'xyz'])
+            self._check(vals, self._vector_fields)
             sel = self._select
             z = (rotation @ np.array(vals, dtype=float))[sel]
             R = (rotation @ R @ rotation.T)[np.ix_(sel, sel)]
