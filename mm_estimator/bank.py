@@ -82,38 +82,43 @@ def posterior(prior: Sequence[float], log_likelihood: Sequence[float], floor: fl
     return np.array(apply_floor(bayes_update(prior, log_likelihood), floor))
 
 
-def inverse_cholesky(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def inverse_cholesky(S: np.ndarray, out: np.ndarray | None = None) -> tuple[np.ndarray, list[float]]:
     """L^{-1} and log|S| of a stack (J, m, m) of innovation covariances S = L L^T (L lower triangular).
 
     Closed forms for m = 1 and m = 2 (the common cases, a fraction of LAPACK's call overhead);
-    numpy's Cholesky otherwise.  Raises ValueError when some S is not positive definite.
+    numpy's Cholesky otherwise.  L^{-1} is written to ``out`` when given (any (J, m, m) view that is
+    zero above the diagonal), and the log-determinants are returned as Python floats.  Raises
+    ValueError when some S is not positive definite (or not finite).
     """
-    m = S.shape[-1]
-    if m == 1:
-        d = S[:, 0, 0]
-        if not (d > 0).all():
+    J, m = S.shape[0], S.shape[-1]
+    Linv = np.zeros_like(S) if out is None else out     # ``out``'s upper triangle must be zero already
+    if m <= 2:
+        f = S.reshape(J, m * m)
+        a = f[:, 0]
+        if m == 1:
+            det = a
+        else:
+            b = f[:, 2]
+            det = a * f[:, 3] - b * b
+        al, dl = a.tolist(), det.tolist()
+        # min() of a list skips a NaN unless it comes first: the sum catches it (and an Inf)
+        if not (min(al) > 0.0 and min(dl) > 0.0 and sum(dl) < _INF):
             raise ValueError('innovation covariance is not positive definite')
-        return 1.0 / np.sqrt(S), np.log(d)
-    if m == 2:
-        # S = [[a, b], [b, c]]:  L = [[√a, 0], [b/√a, d]],  d² = |S|/a;  L⁻¹ = [[1/√a, 0], [−b/(a d), 1/d]]
-        f = S.reshape(-1, 4)
-        a, b = f[:, 0], f[:, 2]
-        det = a * f[:, 3] - b * b
-        if not (a.min() > 0.0 and det.min() > 0.0):
-            raise ValueError('innovation covariance is not positive definite')
-        rd = np.sqrt(a / det)
-        Linv = np.empty_like(S)
-        g = Linv.reshape(-1, 4)
-        g[:, 0] = a ** -0.5
-        g[:, 1] = 0.0
-        g[:, 2] = -b * rd / a
-        g[:, 3] = rd
-        return Linv, np.log(det)
+        if m == 1:
+            Linv[:, 0, 0] = a ** -0.5
+        else:
+            # S = [[a, b], [b, c]]:  L = [[√a, 0], [b/√a, d]],  d² = |S|/a;  L⁻¹ = [[1/√a, 0], [−b/(a d), 1/d]]
+            rd = np.sqrt(a / det)
+            Linv[:, 0, 0] = a ** -0.5
+            Linv[:, 1, 0] = -b * rd / a
+            Linv[:, 1, 1] = rd
+        return Linv, np.log(det).tolist()
     try:
         L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
         raise ValueError('innovation covariance is not positive definite') from None
-    return np.linalg.inv(L), 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
+    Linv[...] = np.linalg.inv(L)
+    return Linv, (2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)).tolist()
 
 
 def imm_mixing(mu: np.ndarray, M: np.ndarray, X: np.ndarray, P: np.ndarray, own: np.ndarray
@@ -173,10 +178,11 @@ class _Gain:
 
     __slots__ = ('G', 'S', 'log_norm_list', 'P', 'Pf', 'token')
 
-    def __init__(self, G: np.ndarray, S: np.ndarray, log_norm: np.ndarray, P: np.ndarray, nf: int):
-        if not math.isfinite(G.sum() + P.sum()):
-            raise ValueError('the Kalman gain or the covariance is not finite; measurement not used')
-        self.G, self.S, self.log_norm_list, self.P = G, S, log_norm.tolist(), P
+    def __init__(self, G: np.ndarray, S: np.ndarray, log_norm: list[float], P: np.ndarray, nf: int):
+        # G need not be checked: a NaN or Inf in G makes the step's output non-finite, which the step rejects
+        if not math.isfinite(P.sum()):
+            raise ValueError('the updated covariance is not finite; measurement not used')
+        self.G, self.S, self.log_norm_list, self.P = G, S, log_norm, P
         self.Pf = P[:, :nf, :nf].reshape(P.shape[0], nf * nf)     # fused block, flattened for the fusion
         self.token: int | None = None
 
@@ -353,38 +359,53 @@ class FilterBank:
             log p(ỹ|m) = log_norm − ½ ỹᵀ (P^y)⁻¹ ỹ,   log_norm = −½ (log|P^y| + m log 2π).
 
         With E = [H, −I] and V = [K; L⁻¹; I]:  M = [[I, 0]; 0; 0] − V E = [[I − KH, K]; [−L⁻¹H, L⁻¹]; [−H, I]],
-        so G = M · blockdiag(F, I) and the Joseph form is T · blockdiag(P⁻, R) · Tᵀ with T = [I − KH, K]."""
-        J, n, m = self.J, self.n, R.shape[-1]
+        so G = M · blockdiag(F, I) and the Joseph form is T · blockdiag(P⁻, R) · Tᵀ with T = [I − KH, K].
+        K and L⁻¹ are written straight into V, and P⁻ and R into blockdiag(P⁻, R): two scratch arrays
+        kept per measurement layout (their other entries never change)."""
+        n, m = self.n, R.shape[-1]
         self.covariance_steps += 1
-        F, Q = self.transition_matrices(dt_ns)
         if dt_ns > 0:
-            P = F @ P @ F.transpose(0, 2, 1) + Q
+            F, Ft, Q = self._prediction(dt_ns)
+            P = F @ P @ Ft + Q
+        E, B0, V, D = self._scratch(idx, m)
         PHt = P[:, :, idx]
         S = PHt[:, idx, :] + R
-        Linv, log_det = inverse_cholesky(S)
-        K = PHt @ (Linv.transpose(0, 2, 1) @ Linv)
-        E, B0, eye_m = self._structure(idx, m)
-        M = B0 - np.concatenate((K, Linv, eye_m), axis=1) @ E
+        Linv, log_det = inverse_cholesky(S, V[:, n:n + m])
+        np.matmul(PHt, Linv.transpose(0, 2, 1) @ Linv, out=V[:, :n])       # K = P⁻Hᵀ L⁻ᵀ L⁻¹
+        M = B0 - V @ E
         T = M[:, :n]
-        D = np.zeros((J, n + m, n + m))
         D[:, :n, :n] = P
         D[:, n:, n:] = R
-        P = T @ D @ T.transpose(0, 2, 1)
-        return _Gain(M @ self._augmented_transition(dt_ns, m), S, -0.5 * (log_det + m * LOG_2PI),
-                     0.5 * (P + P.transpose(0, 2, 1)), self.nf)
+        P = (T @ D) @ T.transpose(0, 2, 1)
+        P += P.transpose(0, 2, 1)          # numpy buffers the overlapping operand
+        P *= 0.5
+        c = 0.5 * m * LOG_2PI
+        return _Gain(M @ self._augmented_transition(dt_ns, m), S, [-0.5 * v - c for v in log_det], P, self.nf)
 
-    def _structure(self, idx: np.ndarray | slice, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(E = [H, −I] (m, n+m), [[I, 0]; 0; 0] (n+2m, n+m), I_m stacked (J, m, m)) for a measurement (cached)."""
-        key = ('structure', (idx.start, idx.stop) if isinstance(idx, slice) else idx.tobytes(), m)
+    def _scratch(self, idx: np.ndarray | slice, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """For a measurement layout (cached): E = [H, −I] (m, n+m), B0 = [[I, 0]; 0; 0] (n+2m, n+m), and the scratch
+        arrays V = [K; L⁻¹; I] (J, n+2m, m) and blockdiag(P⁻, R) (J, n+m, n+m)."""
+        key = ('scratch', (idx.start, idx.stop) if isinstance(idx, slice) else idx.tobytes(), m)
         hit = self._cache.get(key)
         if hit is None:
-            n = self.n
+            J, n = self.J, self.n
             E = np.zeros((m, n + m))
             E[:, :n] = np.eye(n)[idx]
             E[:, n:] = -np.eye(m)
             B0 = np.zeros((n + 2 * m, n + m))
             B0[:n, :n] = np.eye(n)
-            hit = self._cache[key] = (E, B0, np.broadcast_to(np.eye(m), (self.J, m, m)))
+            V = np.zeros((J, n + 2 * m, m))
+            V[:, n + m:] = np.eye(m)
+            hit = self._cache[key] = (E, B0, V, np.zeros((J, n + m, n + m)))
+        return hit
+
+    def _prediction(self, dt_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(F, Fᵀ contiguous, Q) for a step of dt_ns (cached with F)."""
+        key = ('prediction', dt_ns)
+        hit = self._cache.get(key)
+        if hit is None:
+            F, Q = self.transition_matrices(dt_ns)
+            hit = self._cache[key] = (F, F.transpose(0, 2, 1).copy(), Q)
         return hit
 
     def _augmented_transition(self, dt_ns: int, m: int) -> np.ndarray:
