@@ -5,7 +5,7 @@
    which builds a typestore from the bag's definitions at every open, is shown too);
 2. `replay()` of that bag with J = 3 (without and with writing the output bag);
 3. filterpy's MMAEFilterBank of the same three models on the same measurements (arrays extracted
-   beforehand, so it is charged for filtering only);
+   beforehand, so it is charged for filtering only), and our FilterBank on the same arrays (step + fusion);
 4. the bank's cost per measurement for J = 1, 3, 8, 32 (coordinated-turn models of different rates), from a
    fresh bank (the covariance transient included) and in steady state.
 """
@@ -83,6 +83,17 @@ def filterpy_bank(cfg, zs, dt, R):
         bank.update(z)
 
 
+def our_bank(cfg, zs, dt_ns, R):
+    """The estimator's FilterBank on the same extracted arrays as filterpy's bank: step + fusion per measurement."""
+    bank = FilterBank(cfg.models, np.array(cfg.priors), cfg.state, cfg.mode, cfg.min_probability)
+    idx = bank.measurement_indices(('x', 'y'))
+    t = 1_000_000_000
+    for z in zs:
+        t += dt_ns
+        bank.step(t, idx, z, R)
+        bank.fused()
+
+
 def bank_cost(J, steps=3000):
     """(us per measurement from a fresh bank, us in steady state, steps that computed the covariance)."""
     rates = np.linspace(-0.5, 0.5, J)
@@ -126,6 +137,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         t_replay_out = best_of(lambda: replay(BAG, cfg, Path(tmp) / 'out', overwrite=True))
     t_filterpy = best_of(lambda: filterpy_bank(cfg, zs, 0.1, R), 3)
+    t_bank = best_of(lambda: our_bank(cfg, zs, 100_000_000, R))
 
     print(f'maneuver bag: {n_all} messages, {n_fix} measurements on /fix, J = {len(cfg.models)}')
     print(f'{"":44s} {"time":>9s} {"rate":>14s}')
@@ -134,12 +146,15 @@ def main() -> int:
             ('rosbags read+deserialise, /fix only', t_read_fix, n_fix, 'msg/s'),
             ('replay (no output bag)', t_replay, n_fix, 'meas/s'),
             ('replay (writing the output bag)', t_replay_out, n_fix, 'meas/s'),
-            ('filterpy MMAEFilterBank (filtering only)', t_filterpy, n_fix, 'meas/s')]
+            ('filterpy MMAEFilterBank (filtering only)', t_filterpy, n_fix, 'meas/s'),
+            ('our FilterBank, same arrays (filtering only)', t_bank, n_fix, 'meas/s')]
     for name, t, n, unit in rows:
         print(f'{name:44s} {t * 1e3:7.1f}ms {n / t:10.0f} {unit}')
     print()
     print(f'replay vs filterpy MMAEFilterBank throughput:         {t_filterpy / t_replay:5.1f}x '
           f'(with output bag {t_filterpy / t_replay_out:.1f}x; target >= 10x)')
+    print(f'filtering only, our bank vs filterpy MMAEFilterBank:   {t_filterpy / t_bank:5.1f}x (the same arrays, '
+          'no bag reading on either side)')
     print(f'replay time vs rosbags read of the whole bag:           {t_read_all / t_replay:5.2f} '
           f'(with output bag {t_read_all / t_replay_out:.2f}; target >= 0.5)')
     print(f'replay rate vs rosbags read rate of the measured topic: {(n_fix / t_replay) / (n_fix / t_read_fix):5.2f}')

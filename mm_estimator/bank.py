@@ -117,8 +117,11 @@ def inverse_cholesky(S: np.ndarray, out: np.ndarray | None = None) -> tuple[np.n
         L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
         raise ValueError('innovation covariance is not positive definite') from None
+    log_det = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
+    if not math.isfinite(log_det.sum()):           # LAPACK passes a NaN through
+        raise ValueError('innovation covariance is not positive definite')
     Linv[...] = np.linalg.inv(L)
-    return Linv, (2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)).tolist()
+    return Linv, log_det.tolist()
 
 
 def imm_mixing(mu: np.ndarray, M: np.ndarray, X: np.ndarray, P: np.ndarray, own: np.ndarray

@@ -8,7 +8,7 @@ import pytest
 from filterpy.kalman import KalmanFilter
 from scipy.stats import multivariate_normal
 
-from mm_estimator.bank import FilterBank, apply_floor, bayes_update
+from mm_estimator.bank import FilterBank, apply_floor, bayes_update, inverse_cholesky
 from mm_estimator.models import build_model, kinematic_fq, van_loan
 
 FUSED = ('x', 'y', 'vx', 'vy', 'ax', 'ay')
@@ -302,3 +302,27 @@ def test_whitened_innovations_are_the_cholesky_whitening():
         w = np.linalg.solve(L, r.innovation[:, :, None])[:, :, 0]
         np.testing.assert_allclose(r.whitened, w, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose((w * w).sum(axis=1), r.nis, rtol=1e-9)
+
+
+@pytest.mark.parametrize('m', [1, 2, 3])
+def test_inverse_cholesky_closed_forms_equal_lapack(m):
+    """L⁻¹ and log|S| of the closed forms (m = 1, 2) and of the LAPACK path equal numpy's Cholesky; written into a
+    strided view when one is given; a stack with a non-positive-definite or NaN member (anywhere in the stack,
+    also after the first) is refused."""
+    rng = np.random.default_rng(m)
+    A = rng.normal(size=(5, m, m))
+    S = A @ A.transpose(0, 2, 1) + 0.1 * np.eye(m)
+    L = np.linalg.cholesky(S)
+    Linv, log_det = inverse_cholesky(S)
+    np.testing.assert_allclose(Linv, np.linalg.inv(L), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(log_det, np.linalg.slogdet(S)[1], rtol=1e-10)
+    buffer = np.zeros((5, m + 3, m))
+    out, _ = inverse_cholesky(S, buffer[:, 2:2 + m])
+    assert np.shares_memory(out, buffer)
+    np.testing.assert_allclose(buffer[:, 2:2 + m], np.linalg.inv(L), rtol=1e-10, atol=1e-12)
+    assert not buffer[:, :2].any() and not buffer[:, 2 + m:].any()
+    for bad in (-1.0, math.nan):
+        T = S.copy()
+        T[3, m - 1, m - 1] = bad
+        with pytest.raises(ValueError, match='not positive definite'):
+            inverse_cholesky(T)
