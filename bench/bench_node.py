@@ -356,15 +356,18 @@ def main(argv: list[str] | None = None) -> int:
     print_table(rows)
     print(f'load average {os.getloadavg()[0]:.2f} at the end (other processes share these cores)')
     for J in (3, 8):
-        wall, cpu = callback_cost(J, env)
-        print(f'node callback J={J}: {cpu:.0f} us CPU ({wall:.0f} us wall) per message in-process: '
-              f'at most {1e6 / cpu:.0f} msgs/s on a free core')
+        for jitter_us in (0, 50):
+            wall, cpu = callback_cost(J, env, jitter_ns=jitter_us * 1000)
+            print(f'node callback J={J}, stamps 1 ms apart {"exactly" if not jitter_us else f"+-{jitter_us} us"}: '
+                  f'{cpu:.0f} us CPU ({wall:.0f} us wall) per message in-process: at most {1e6 / cpu:.0f} msgs/s '
+                  'on a free core')
     return 0
 
 
-def callback_cost(J: int, env: dict, n: int = 3000) -> tuple[float, float]:
+def callback_cost(J: int, env: dict, n: int = 3000, jitter_ns: int = 0) -> tuple[float, float]:
     """(wall, CPU) microseconds per message of the node's callback (EstimatorRuntime.on_message: Estimator.handle, CDR
-    outputs, four publishes; no subscriber), measured in this process on the same parameters."""
+    outputs, four publishes; no subscriber), measured in this process on the same parameters.  With ``jitter_ns``
+    the stamps are 1 ms +- up to jitter_ns apart (seeded), as a real sensor's are: every step has a new dt."""
     import rclpy
     from geometry_msgs.msg import PointStamped
     from rclpy.node import Node
@@ -383,9 +386,10 @@ def callback_cost(J: int, env: dict, n: int = 3000) -> tuple[float, float]:
         runtime.configure()
         runtime.activate()
         msgs = []
+        jitter = np.random.default_rng(0).integers(-jitter_ns, jitter_ns + 1, size=n) if jitter_ns else np.zeros(n, int)
         for k in range(n):
             m = PointStamped()
-            m.header.stamp.sec, m.header.stamp.nanosec = divmod(BASE_NS + k * 1_000_000, 1_000_000_000)
+            m.header.stamp.sec, m.header.stamp.nanosec = divmod(BASE_NS + k * 1_000_000 + int(jitter[k]), 1_000_000_000)
             m.header.frame_id = 'odom'
             m.point.x = 0.01 * k
             msgs.append(m)

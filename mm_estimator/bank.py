@@ -217,6 +217,8 @@ class FilterBank:
             slots = np.array([self.index[s] for s in m.states])
             self._slots.append(slots)
             self.own[j, slots] = 1.0
+        self._block_flat = np.concatenate([(j * n * n + s[:, None] * n + s[None, :]).ravel()
+                                           for j, s in enumerate(self._slots)])
         self.priors = np.asarray(priors, float) / np.sum(priors)
         self._eye = np.broadcast_to(np.eye(n), (J, n, n)).copy()
         self._cache: dict[Any, Any] = {0: (self._eye.copy(), np.zeros((J, n, n)))}
@@ -273,12 +275,13 @@ class FilterBank:
         if hit is not None:
             return hit
         dt = dt_ns * 1e-9
-        F = np.zeros((self.J, self.n, self.n))
-        Q = np.zeros_like(F)
-        for j, (m, s) in enumerate(zip(self.models, self._slots)):
-            Fj, Qj = m.discretise(dt)
-            F[j][np.ix_(s, s)] = Fj
-            Q[j][np.ix_(s, s)] = Qj
+        J, n = self.J, self.n
+        FQ = [m.discretise(dt) for m in self.models]
+        F = np.zeros((J, n, n))
+        Q = np.zeros((J, n, n))
+        # model j's block sits at the flat positions _block_flat of the stack (its states' rows and columns)
+        F.reshape(-1)[self._block_flat] = np.concatenate([f for f, _ in FQ], axis=None)
+        Q.reshape(-1)[self._block_flat] = np.concatenate([q for _, q in FQ], axis=None)
         if len(self._cache) >= 512:
             self._cache = {0: self._cache[0]}
         self._cache[dt_ns] = (F, Q)

@@ -86,13 +86,19 @@ def _kinematic(name: str, kind: str, axes: tuple[str, ...], q: float) -> MotionM
     # state order: [positions, velocities, accelerations]; axis a, derivative i sits at i * na + a
     perm = np.array([i * na + a for a in range(na) for i in range(order)])
 
+    # Every entry of F and Q is one monomial c dt^p: kinematic_fq at dt = 1 gives the coefficients c, and the
+    # powers are j - i (F) and 2r - i - j + 1 (Q), so F(dt) = c_F * dt^p_F elementwise (the same for Q).
+    F1, Q1 = kinematic_fq(order, q, 1.0)
+    i, j = np.indices((order, order))
+    coef_F, coef_Q = (np.zeros((order * na, order * na)) for _ in range(2))
+    pow_F, pow_Q = (np.zeros((order * na, order * na), dtype=np.int64) for _ in range(2))
+    block = np.ix_(perm, perm)
+    coef_F[block], coef_Q[block] = np.kron(np.eye(na), F1), np.kron(np.eye(na), Q1)
+    pow_F[block] = np.kron(np.ones((na, na), np.int64), np.maximum(j - i, 0))
+    pow_Q[block] = np.kron(np.ones((na, na), np.int64), 2 * (order - 1) - i - j + 1)
+
     def discretise(dt: float) -> tuple[np.ndarray, np.ndarray]:
-        F1, Q1 = kinematic_fq(order, q, dt)
-        F = np.zeros((order * na, order * na))
-        Q = np.zeros_like(F)
-        F[np.ix_(perm, perm)] = np.kron(np.eye(na), F1)
-        Q[np.ix_(perm, perm)] = np.kron(np.eye(na), Q1)
-        return F, Q
+        return coef_F * dt ** pow_F, coef_Q * dt ** pow_Q
 
     n = len(states)
     return MotionModel(name, kind, states, discretise, np.zeros(n), 100.0 * np.eye(n),
@@ -108,15 +114,57 @@ def coordinated_turn_matrices(turn_rate: float, q: float) -> tuple[np.ndarray, n
     return A, np.diag([0.0, 0.0, q, q])
 
 
+# (x − sin x)/x³ = Σ_k (−1)^k x^{2k}/(2k+3)!: the series for |x| < 1 (9 terms: error below 1/21! relative), where
+# the direct form loses digits to cancellation
+_X_MINUS_SIN_SERIES = [(-1) ** k / math.factorial(2 * k + 3) for k in range(9)][::-1]
+
+
+def _x_minus_sin_over_x3(x: float) -> float:
+    if abs(x) >= 1.0:
+        return (x - math.sin(x)) / x ** 3
+    x2, acc = x * x, 0.0
+    for c in _X_MINUS_SIN_SERIES:
+        acc = acc * x2 + c
+    return acc
+
+
+def coordinated_turn_fq(turn_rate: float, q: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact discretisation of :func:`coordinated_turn_matrices` in closed form (equal to Van Loan's).
+
+    With x = ωT, h = x/2, R(T) = [[cos x, −sin x], [sin x, cos x]]:
+      F = [[I, Φ], [0, R]],  Φ = ∫_0^T R = [[T sin x/x, −(1 − cos x)/ω], [(1 − cos x)/ω, T sin x/x]];
+      Q = q [[α I, β I − γ J], [β I + γ J, T I]],  J = [[0, −1], [1, 0]],
+      α = 2(x − sin x)/ω³,  β = (1 − cos x)/ω²,  γ = (x − sin x)/ω²,
+    written without cancellation: 1 − cos x = 2 sin²h, and (x − sin x)/x³ by its series for |x| < 1 (ω = 0 is
+    the constant velocity model).
+    """
+    T = dt
+    x = turn_rate * T
+    h = 0.5 * x
+    sh = math.sin(h) / h if h != 0.0 else 1.0          # sin h / h
+    sinc = math.sin(x) / x if x != 0.0 else 1.0
+    f1 = _x_minus_sin_over_x3(x)
+    c, s = math.cos(x), math.sin(x)
+    a = T * sinc                                       # sin x / ω
+    b = T * h * sh * sh                                # (1 − cos x) / ω
+    alpha = 2.0 * T ** 3 * f1
+    beta = 0.5 * T * T * sh * sh
+    gamma = T * T * x * f1
+    F = np.array([[1.0, 0.0, a, -b], [0.0, 1.0, b, a], [0.0, 0.0, c, -s], [0.0, 0.0, s, c]])
+    alpha, beta, gamma, qT = q * alpha, q * beta, q * gamma, q * T
+    Q = np.array([[alpha, 0.0, beta, gamma], [0.0, alpha, -gamma, beta], [beta, -gamma, qT, 0.0],
+                  [gamma, beta, 0.0, qT]])
+    return F, Q
+
+
 def _coordinated_turn(name: str, axes: tuple[str, ...], turn_rate: float, q: float) -> MotionModel:
     if len(axes) != 2:
         raise ValueError(f'a coordinated turn is 2-D: axes must name two positions, got {list(axes)}')
     if q < 0:
         raise ValueError(f'q is a noise PSD and must be >= 0, got {q}')
-    A, Qc = coordinated_turn_matrices(turn_rate, q)
     states = (axes[0], axes[1], 'v' + axes[0], 'v' + axes[1])
-    return MotionModel(name, 'coordinated_turn', states, lambda dt: van_loan(A, Qc, dt), np.zeros(4),
-                       100.0 * np.eye(4), spec={'axes': axes, 'q': q, 'turn_rate': turn_rate})
+    return MotionModel(name, 'coordinated_turn', states, lambda dt: coordinated_turn_fq(turn_rate, q, dt),
+                       np.zeros(4), 100.0 * np.eye(4), spec={'axes': axes, 'q': q, 'turn_rate': turn_rate})
 
 
 # ----------------------------------------------------------------------------- linear (grey-box)

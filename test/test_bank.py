@@ -265,6 +265,41 @@ def test_kinematic_discretisation_is_exact():
     assert np.allclose(F[2], [0, 0, math.cos(w * T), -math.sin(w * T)])
 
 
+@pytest.mark.parametrize('kind', ['constant_position', 'constant_velocity', 'constant_acceleration'])
+def test_kinematic_models_equal_van_loan(kind):
+    """Each kinematic model's F(dt), Q(dt) (monomials c dt^p) equal Van Loan's on the model's own continuous system
+    (a chain of integrators per axis, white noise of PSD q on the last), for 1 to 3 axes and dt over 5 decades."""
+    order = {'constant_position': 1, 'constant_velocity': 2, 'constant_acceleration': 3}[kind]
+    for axes in (('x',), ('x', 'y'), ('x', 'y', 'z')):
+        m = build_model(kind, kind, {'axes': axes, 'q': 0.7})
+        na = len(axes)
+        A = np.zeros((m.dim, m.dim))
+        for d in range(order - 1):                 # states [positions, velocities, accelerations]
+            A[d * na:(d + 1) * na, (d + 1) * na:(d + 2) * na] = np.eye(na)
+        Qc = np.zeros((m.dim, m.dim))
+        Qc[-na:, -na:] = 0.7 * np.eye(na)
+        for dt in (1e-4, 1e-3, 0.1, 0.37, 2.0, 10.0):
+            F, Q = m.discretise(dt)
+            F_vl, Q_vl = van_loan(A, Qc, dt)
+            np.testing.assert_allclose(F, F_vl, rtol=1e-12, atol=1e-14 * np.abs(F_vl).max())
+            np.testing.assert_allclose(Q, Q_vl, rtol=1e-10, atol=1e-13 * np.abs(Q_vl).max())
+
+
+def test_coordinated_turn_closed_form_equals_van_loan():
+    """The coordinated turn's closed form F, Q equal Van Loan's on A = [[0, I], [0, ωJ]], Q_c = q diag(0, 0, 1, 1),
+    also at ω = 0 (constant velocity), tiny ωT (where the direct formula would cancel) and ωT > π."""
+    from mm_estimator.models import coordinated_turn_matrices
+    for w in (0.0, 1e-9, 1e-4, -0.3, 0.3, 0.99, 1.01, 2.5, -7.0):
+        m = build_model('ct', 'coordinated_turn', {'axes': ('x', 'y'), 'q': 0.7, 'turn_rate': w})
+        A, Qc = coordinated_turn_matrices(w, 0.7)
+        for dt in (1e-4, 1e-3, 0.1, 0.37, 2.0, 10.0):
+            F, Q = m.discretise(dt)
+            F_vl, Q_vl = van_loan(A, Qc, dt)
+            np.testing.assert_allclose(F, F_vl, rtol=1e-11, atol=1e-13 * np.abs(F_vl).max())
+            np.testing.assert_allclose(Q, Q_vl, rtol=1e-9, atol=1e-12 * np.abs(Q_vl).max())
+            assert np.array_equal(Q, Q.T)
+
+
 def test_angle_innovation_is_wrapped():
     """A heading measured across ±π: the innovation is the short way round, and the step equals the one
     with the measurement unwrapped by hand (no wrapping asked)."""
