@@ -88,17 +88,20 @@ def _kinematic(name: str, kind: str, axes: tuple[str, ...], q: float) -> MotionM
 
     # Every entry of F and Q is one monomial c dt^p: kinematic_fq at dt = 1 gives the coefficients c, and the
     # powers are j - i (F) and 2r - i - j + 1 (Q), so F(dt) = c_F * dt^p_F elementwise (the same for Q).
+    # (F and Q stacked, so that one evaluation gives both)
     F1, Q1 = kinematic_fq(order, q, 1.0)
     i, j = np.indices((order, order))
-    coef_F, coef_Q = (np.zeros((order * na, order * na)) for _ in range(2))
-    pow_F, pow_Q = (np.zeros((order * na, order * na), dtype=np.int64) for _ in range(2))
+    n = order * na
+    coef = np.zeros((2, n, n))
+    power = np.zeros((2, n, n), dtype=np.int64)
     block = np.ix_(perm, perm)
-    coef_F[block], coef_Q[block] = np.kron(np.eye(na), F1), np.kron(np.eye(na), Q1)
-    pow_F[block] = np.kron(np.ones((na, na), np.int64), np.maximum(j - i, 0))
-    pow_Q[block] = np.kron(np.ones((na, na), np.int64), 2 * (order - 1) - i - j + 1)
+    coef[0][block], coef[1][block] = np.kron(np.eye(na), F1), np.kron(np.eye(na), Q1)
+    power[0][block] = np.kron(np.ones((na, na), np.int64), np.maximum(j - i, 0))
+    power[1][block] = np.kron(np.ones((na, na), np.int64), 2 * (order - 1) - i - j + 1)
 
     def discretise(dt: float) -> tuple[np.ndarray, np.ndarray]:
-        return coef_F * dt ** pow_F, coef_Q * dt ** pow_Q
+        FQ = coef * dt ** power
+        return FQ[0], FQ[1]
 
     n = len(states)
     return MotionModel(name, kind, states, discretise, np.zeros(n), 100.0 * np.eye(n),
@@ -150,11 +153,11 @@ def coordinated_turn_fq(turn_rate: float, q: float, dt: float) -> tuple[np.ndarr
     alpha = 2.0 * T ** 3 * f1
     beta = 0.5 * T * T * sh * sh
     gamma = T * T * x * f1
-    F = np.array([[1.0, 0.0, a, -b], [0.0, 1.0, b, a], [0.0, 0.0, c, -s], [0.0, 0.0, s, c]])
     alpha, beta, gamma, qT = q * alpha, q * beta, q * gamma, q * T
-    Q = np.array([[alpha, 0.0, beta, gamma], [0.0, alpha, -gamma, beta], [beta, -gamma, qT, 0.0],
-                  [gamma, beta, 0.0, qT]])
-    return F, Q
+    FQ = np.array([[[1.0, 0.0, a, -b], [0.0, 1.0, b, a], [0.0, 0.0, c, -s], [0.0, 0.0, s, c]],
+                   [[alpha, 0.0, beta, gamma], [0.0, alpha, -gamma, beta], [beta, -gamma, qT, 0.0],
+                    [gamma, beta, 0.0, qT]]])
+    return FQ[0], FQ[1]
 
 
 def _coordinated_turn(name: str, axes: tuple[str, ...], turn_rate: float, q: float) -> MotionModel:
