@@ -2,7 +2,8 @@
 
 Every model has ordered state names; the bank maps it to the fused state by name.
 Continuous-time models dx = A x dt + dw, E[dw dw^T] = Q_c dt are discretised exactly for each
-step's dt (matrix exponential, Van Loan's method for Q); the kinematic kinds have closed forms.
+step's dt (matrix exponential, Van Loan's method for Q); the kinematic kinds and the coordinated
+turn have closed forms (equal to Van Loan's, tested).
 """
 from __future__ import annotations
 
