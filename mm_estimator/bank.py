@@ -27,7 +27,7 @@ from .models import MotionModel
 
 LOG_2PI = math.log(2.0 * math.pi)
 _INF = math.inf
-_MANTISSA_MASK = np.int64(~0xFFF)
+_CORRELATION_QUANTUM = 2.0 ** 20      # P_ab r_a r_b with r ≈ 2^20/√P_aa: the correlation in units of about 2^-40
 
 
 def apply_floor(p: Sequence[float], floor: float) -> list[float]:
@@ -256,6 +256,7 @@ class FilterBank:
     def P(self, value: np.ndarray) -> None:
         self._P = value
         self._P_token: int | None = None      # P's content is known to the memo only through a token
+        self._P_gain: _Gain | None = None     # the gain whose P⁺ this is (it keeps the token once made)
         self._Pf: np.ndarray | None = None
 
     @property
@@ -323,14 +324,22 @@ class FilterBank:
             gain = self._gain(P, dt_ns, idx, R)
         else:
             # The covariance half does not depend on the data: memoise it on its inputs (P through the token
-            # of its content, see _remember), so a filter in steady state skips it.
+            # of its content, see _token), so a filter in steady state skips it.  The token is made only for a
+            # dt seen before: with a new dt (a sensor's jittered stamps) the memo cannot know the step.
             prior, X, token = self.probabilities, self.x, self._P_token
+            if token is None and dt_ns in self._cache:
+                token = self._P_token = self._token(self._P)
+                if self._P_gain is not None:
+                    self._P_gain.token = token
             key = None if token is None else (
                 dt_ns, (idx.start, idx.stop) if isinstance(idx, slice) else idx.tobytes(), R.tobytes(), token)
             gain = None if key is None else self._memo.get(key)
             if gain is None:
                 gain = self._gain(self._P, dt_ns, idx, R)
-                self._remember(key, gain)
+                if key is not None:
+                    if len(self._memo) >= self.MEMO_SIZE:
+                        self._memo.clear()
+                    self._memo[key] = gain
 
         u = np.empty((J, n + m, 1))
         u[:, :n, 0] = X
@@ -352,7 +361,7 @@ class FilterBank:
         loglik = [c - 0.5 * v for c, v in zip(gain.log_norm_list, nis_list)]
         self.probabilities = posterior(prior.tolist(), loglik, self.floor)
         self.x = out[:, :n, 0]
-        self._P, self._P_token, self._Pf = gain.P, gain.token, gain.Pf
+        self._P, self._P_token, self._P_gain, self._Pf = gain.P, gain.token, gain, gain.Pf
         self.t_ns = t_ns
         self.steps += 1
         return StepResult('updated', innovation, gain.S, nis, np.array(loglik), white)
@@ -426,28 +435,28 @@ class FilterBank:
             self._cache[key] = hit
         return hit
 
-    def _remember(self, key: tuple | None, gain: _Gain) -> None:
-        """Give the gain's P⁺ the token of its content and memoise the gain.
+    def _token(self, P: np.ndarray) -> int:
+        """The token of P's content: contents equal to about 2^-40 relative share one.
 
-        Contents equal to 2^-40 relative (the low 12 of 52 mantissa bits cleared) share a token: in
-        floating point the Riccati recursion of a filter in steady state often ends in a cycle of
-        values a few ulps apart rather than a fixed point, and J models together would rarely repeat
-        bitwise.  So a steady-state bank reuses its gain, with a covariance within ~1e-12 relative of
-        the exact recursion's (which is contractive: the difference does not grow)."""
-        if self.mode == 'imm':
-            return
-        content = (gain.P.view(np.int64) & _MANTISSA_MASK).tobytes()
+        Each variance P_aa is kept to 2^-40 of itself, and each P_ab to 2^-40 of √(P_aa P_bb) (so the
+        correlations to 2^-40): P is scaled by powers of two r_a ≈ 2^20/√P_aa on both sides (exact) and
+        rounded to integers, and the exponents of the P_aa are kept beside.  In floating point the Riccati
+        recursion of a filter in steady state often ends in a cycle of values a few ulps apart rather than
+        a fixed point, J models together would rarely repeat bitwise, and an entry that is zero in exact
+        arithmetic (the x-y covariance of a turn model, say) wanders at 1e-17 with no relative precision at
+        all.  So a steady-state bank reuses its gain, with a covariance within ~1e-12 relative of the exact
+        recursion's (which is contractive: the difference does not grow)."""
+        J, n = P.shape[0], P.shape[1]
+        _, e = np.frexp(P.reshape(J, n * n)[:, ::n + 1])       # P_aa = m 2^e, m in [1/2, 1); 0 for a state a model lacks
+        r = np.ldexp(_CORRELATION_QUANTUM, -(e >> 1))
+        content = np.rint(P * (r[:, :, None] * r[:, None, :])).astype(np.int64).tobytes() + e.tobytes()
         token = self._intern.get(content)
         if token is None:
             if len(self._intern) >= 4 * self.MEMO_SIZE:
                 self._intern.clear()        # tokens stay unique: the counter never repeats
             token = self._intern[content] = self._next_token
             self._next_token += 1
-        gain.token = token
-        if key is not None:
-            if len(self._memo) >= self.MEMO_SIZE:
-                self._memo.clear()
-            self._memo[key] = gain
+        return token
 
     def _predict_commit(self, t_ns: int) -> None:
         F, Q = self.transition_matrices(t_ns - self.t_ns)

@@ -361,3 +361,33 @@ def test_inverse_cholesky_closed_forms_equal_lapack(m):
         T[3, m - 1, m - 1] = bad
         with pytest.raises(ValueError, match='not positive definite'):
             inverse_cholesky(T)
+
+
+def test_steady_state_reuses_the_gain_and_changes_nothing():
+    """A converged bank stops computing its covariance (the memo of the covariance half), also for turn models
+    whose x-y covariances are zero in exact arithmetic and wander at 1e-17 in floating point; and its numbers
+    equal those of the same bank computing the covariance at every step."""
+    J = 32
+    models = [build_model(f'ct{j}', 'coordinated_turn', {'axes': ('x', 'y'), 'q': 0.1, 'turn_rate': float(w)})
+              for j, w in enumerate(np.linspace(-0.5, 0.5, J))]
+
+    class AlwaysCompute(FilterBank):
+        def _token(self, P):                  # a new token for every covariance: the memo never knows a step
+            self._next_token += 1
+            return self._next_token
+
+    banks = [cls(models, np.full(J, 1.0 / J), ('x', 'y', 'vx', 'vy'), 'floored', 0.01)
+             for cls in (FilterBank, AlwaysCompute)]
+    Z = np.random.default_rng(5).normal(scale=3.0, size=(1500, 2))
+    halfway = []
+    for bank in banks:
+        idx = bank.measurement_indices(('x', 'y'))
+        for k, z in enumerate(Z):
+            bank.step(1_000_000_000 + 100_000_000 * k, idx, z, np.eye(2))
+            if k == 749:
+                halfway.append(bank.covariance_steps)
+    memo, always = banks
+    assert always.covariance_steps == 1500
+    assert memo.covariance_steps < 500 and memo.covariance_steps == halfway[0], (memo.covariance_steps, halfway)
+    assert close(memo.x, always.x, 1e-10) and close(memo.P, always.P, 1e-10)
+    assert close(memo.probabilities, always.probabilities, 1e-10)
