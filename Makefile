@@ -10,7 +10,7 @@ export PYTHONDONTWRITEBYTECODE := 1
 # threaded vs 10 us single-threaded on a loaded 2-core machine).
 export OPENBLAS_NUM_THREADS ?= 1
 
-.PHONY: venv test demo demo-replay bench bags clean
+.PHONY: venv test test-fast lint typecheck demo demo-replay bench bags clean
 
 venv: $(VENV)/.installed
 
@@ -24,12 +24,25 @@ $(VENV)/.installed: requirements.txt setup.py package.xml
 test: venv
 	$(PY) -m pytest -q test
 
+# The tests that start no DDS participant and no ROS 2 subprocess.
+test-fast: venv
+	$(PY) -m pytest -q -m "not ros" test
+
+# ruff (lint + format check) and the layer contract (import-linter, contracts in pyproject.toml).
+lint: venv
+	$(VENV)/bin/ruff check mm_estimator test bench launch
+	$(VENV)/bin/ruff format --check mm_estimator test bench launch
+	$(VENV)/bin/lint-imports
+
+typecheck: venv
+	$(VENV)/bin/mypy
+
 # The live node on the maneuver parameters, the bag played into it, the probabilities as they arrive.
 demo: venv
-	$(PY) -m mm_estimator.live_demo
+	$(PY) -m mm_estimator.demo.live
 
 demo-replay: venv
-	$(PY) -m mm_estimator.demo
+	$(PY) -m mm_estimator.demo.replay_demo
 
 bench: venv
 	$(PY) bench/bench_replay.py

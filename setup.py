@@ -7,9 +7,17 @@ from setuptools import find_packages, setup
 package_name = 'mm_estimator'
 here = Path(__file__).parent
 # The one place with pinned versions is requirements.txt; the ROS packages come from the ROS install
-# under colcon, so only the pure-Python libraries are declared here (test tools excluded).
-requirements = [line.split('#')[0].strip() for line in (here / 'requirements.txt').read_text().splitlines()]
-install_requires = [r for r in requirements if r and not r.startswith(('ros-jazzy', 'pytest', 'colcon'))]
+# under colcon, so only the pure-Python libraries are declared here (test and development tools excluded,
+# plotting and the progress bar in the extra 'offline': the node needs neither).
+requirements = [
+    line.split('#')[0].strip() for line in (here / 'requirements.txt').read_text().splitlines()
+]
+DEVELOPMENT = ('ros-jazzy', 'pytest', 'colcon', 'ruff', 'mypy', 'import-linter')
+OFFLINE = ('matplotlib', 'tqdm')
+install_requires = [
+    r for r in requirements if r and not r.startswith(DEVELOPMENT) and not r.startswith(OFFLINE)
+]
+extras_require = {'offline': [r for r in requirements if r.startswith(OFFLINE)]}
 
 data_files = [
     ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
@@ -25,6 +33,7 @@ setup(
     packages=find_packages(exclude=['test']),
     data_files=data_files,
     install_requires=install_requires,
+    extras_require=extras_require,
     zip_safe=True,
     maintainer='mm_estimator developers',
     maintainer_email='mm_estimator@example.com',
@@ -33,8 +42,8 @@ setup(
     python_requires='>=3.10',
     entry_points={
         'console_scripts': [
-            'mm-estimator = mm_estimator.cli:main',
-            'mm_estimator_node = mm_estimator.node:main',
+            'mm-estimator = mm_estimator.cli.main:main',
+            'mm_estimator_node = mm_estimator.ros.node:main',
         ],
     },
 )

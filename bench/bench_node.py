@@ -14,6 +14,7 @@ geometry_msgs/msg/PointStamped for a few seconds at each rate.  Reported per run
 Subscriptions use the node's defaults (best effort, SensorDataQoS depth 5), as on a robot.  Prints a
 table, asserts nothing; about 2 minutes.  Run: ``python bench/bench_node.py [--seconds 3]``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,35 +34,54 @@ sys.path.insert(0, str(ROOT))
 
 TOPIC = '/bench/fix'
 NAMESPACE = '/bench'
-BASE_NS = 1_000_000_000_000       # header stamp of sequence 0 (1000 s)
+BASE_NS = 1_000_000_000_000  # header stamp of sequence 0 (1000 s)
 RATES = (1000, 2000, 5000, 10000)
 
 
-QOS = {'reliability': 'best_effort'}     # set by --qos
+QOS = {'reliability': 'best_effort'}  # set by --qos
 
 
 def params(J: int) -> dict:
     """cv plus J - 1 coordinated turns (rates spread over +-0.5 rad/s); one 2-D position measurement."""
     rates = {3: [0.3, -0.3], 8: [0.1, -0.1, 0.2, -0.2, 0.3, -0.3, 0.5]}[J]
     names = ['cv'] + [f'ct{k}' for k in range(len(rates))]
-    flat = {'state': ['x', 'y', 'vx', 'vy'], 'mode': 'floored', 'min_probability': 0.001, 'models': names,
-            'model.cv.kind': 'constant_velocity', 'model.cv.q': 0.1, 'model.cv.prior': 1.0 / J,
-            'model.cv.initialize_from_first_measurement': True,
-            'measurements': ['fix'], 'measurement.fix.topic': TOPIC, 'measurement.fix.type': 'geometry_msgs/msg/PointStamped',
-            'measurement.fix.fields': ['point.x', 'point.y'], 'measurement.fix.states': ['x', 'y'],
-            'measurement.fix.noise': 'variances', 'measurement.fix.variances': [1.0, 1.0],
-            'output.namespace': NAMESPACE, 'node.diagnostics_period': 0.5,
-            'node.qos.reliability': QOS['reliability']}
+    flat = {
+        'state': ['x', 'y', 'vx', 'vy'],
+        'mode': 'floored',
+        'min_probability': 0.001,
+        'models': names,
+        'model.cv.kind': 'constant_velocity',
+        'model.cv.q': 0.1,
+        'model.cv.prior': 1.0 / J,
+        'model.cv.initialize_from_first_measurement': True,
+        'measurements': ['fix'],
+        'measurement.fix.topic': TOPIC,
+        'measurement.fix.type': 'geometry_msgs/msg/PointStamped',
+        'measurement.fix.fields': ['point.x', 'point.y'],
+        'measurement.fix.states': ['x', 'y'],
+        'measurement.fix.noise': 'variances',
+        'measurement.fix.variances': [1.0, 1.0],
+        'output.namespace': NAMESPACE,
+        'node.diagnostics_period': 0.5,
+        'node.qos.reliability': QOS['reliability'],
+    }
     if QOS['reliability'] == 'reliable':
         flat['node.qos.depth'] = 1000
     for name, w in zip(names[1:], rates):
-        flat.update({f'model.{name}.kind': 'coordinated_turn', f'model.{name}.turn_rate': w,
-                     f'model.{name}.q': 0.1, f'model.{name}.prior': 1.0 / J,
-                     f'model.{name}.initialize_from_first_measurement': True})
+        flat.update(
+            {
+                f'model.{name}.kind': 'coordinated_turn',
+                f'model.{name}.turn_rate': w,
+                f'model.{name}.q': 0.1,
+                f'model.{name}.prior': 1.0 / J,
+                f'model.{name}.initialize_from_first_measurement': True,
+            }
+        )
     return flat
 
 
 # ----------------------------------------------------------------------------- helper processes
+
 
 def run_publisher(rates: list[float], seconds: float, out_dir: str) -> None:
     """Publish PointStamped at each rate in turn for ``seconds``; sequence k has header stamp BASE + k ms (the
@@ -73,11 +93,18 @@ def run_publisher(rates: list[float], seconds: float, out_dir: str) -> None:
     import rclpy
     from geometry_msgs.msg import PointStamped
     from rclpy.qos import QoSProfile, ReliabilityPolicy
+
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     node = rclpy.create_node(f'bench_publisher_{os.getpid()}', context=ctx)
-    reliability = ReliabilityPolicy.RELIABLE if QOS['reliability'] == 'reliable' else ReliabilityPolicy.BEST_EFFORT
-    pub = node.create_publisher(PointStamped, TOPIC, QoSProfile(depth=1000, reliability=reliability))
+    reliability = (
+        ReliabilityPolicy.RELIABLE
+        if QOS['reliability'] == 'reliable'
+        else ReliabilityPolicy.BEST_EFFORT
+    )
+    pub = node.create_publisher(
+        PointStamped, TOPIC, QoSProfile(depth=1000, reliability=reliability)
+    )
     deadline = time.monotonic() + 30
     while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
         time.sleep(0.02)
@@ -100,7 +127,7 @@ def run_publisher(rates: list[float], seconds: float, out_dir: str) -> None:
                     time.sleep((target - now - 100_000) * 1e-9)
             stamp = BASE_NS + seq * 1_000_000
             msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
-            msg.point.x = 0.01 * seq                     # 10 m/s along x
+            msg.point.x = 0.01 * seq  # 10 m/s along x
             sent[:, k] = seq, time.monotonic_ns()
             pub.publish(msg)
             seq += 1
@@ -119,19 +146,28 @@ def run_null_node() -> None:
     from rclpy.experimental import EventsExecutor
     from rclpy.signals import SignalHandlerOptions
 
-    from mm_estimator.node import node_options, subscription_qos
+    from mm_estimator.config.node_options import node_options
+    from mm_estimator.ros.node import subscription_qos
+
     ctx = rclpy.Context()
     rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node('mm_estimator', context=ctx)
     count = [0]
     from std_msgs.msg import Int64
+
     report = node.create_publisher(Int64, '/bench/null_count', 10)
 
     def cb(msg) -> None:
         count[0] += 1
 
-    node.create_subscription(PointStamped, TOPIC, cb, subscription_qos(node_options(
-        {k: v for k, v in params(3).items() if k.startswith('node.qos.')})))
+    node.create_subscription(
+        PointStamped,
+        TOPIC,
+        cb,
+        subscription_qos(
+            node_options({k: v for k, v in params(3).items() if k.startswith('node.qos.')})
+        ),
+    )
     node.create_timer(0.25, lambda: report.publish(Int64(data=count[0])))
     stop = []
     signal.signal(signal.SIGINT, lambda *a: stop.append(1))
@@ -144,6 +180,7 @@ def run_null_node() -> None:
 
 
 # ----------------------------------------------------------------------------- the bench
+
 
 def cpu_seconds(pid: int) -> float:
     fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
@@ -161,14 +198,21 @@ class Observer:
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from rclpy.signals import SignalHandlerOptions
         from std_msgs.msg import Int64
+
         self.ctx = rclpy.Context()
-        rclpy.init(context=self.ctx, domain_id=int(env['ROS_DOMAIN_ID']), signal_handler_options=SignalHandlerOptions.NO)
+        rclpy.init(
+            context=self.ctx,
+            domain_id=int(env['ROS_DOMAIN_ID']),
+            signal_handler_options=SignalHandlerOptions.NO,
+        )
         self.node = rclpy.create_node(f'bench_observer_{os.getpid()}', context=self.ctx)
         self.receipts: list[tuple[int, int]] = []
         self.diag = None
         self.null_count = 0
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-        self.odom = self.node.create_subscription(Odometry, f'{NAMESPACE}/odometry', self._odom, qos)
+        self.odom = self.node.create_subscription(
+            Odometry, f'{NAMESPACE}/odometry', self._odom, qos
+        )
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._diag, 10)
         self.node.create_subscription(Int64, '/bench/null_count', self._null, 10)
         self.ex = EventsExecutor(context=self.ctx)
@@ -182,7 +226,9 @@ class Observer:
             self.ex.spin_once(timeout_sec=0.05)
 
     def _odom(self, msg) -> None:
-        self.receipts.append((msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, time.monotonic_ns()))
+        self.receipts.append(
+            (msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, time.monotonic_ns())
+        )
 
     def _diag(self, msg) -> None:
         self.diag = msg
@@ -219,14 +265,28 @@ def settle(read, quiet_s: float = 1.2, limit_s: float = 20.0):
     return last
 
 
-def bench_target(kind: str, J: int, seconds: float, env: dict, tmp: Path, obs: Observer) -> list[dict]:
+def bench_target(
+    kind: str, J: int, seconds: float, env: dict, tmp: Path, obs: Observer
+) -> list[dict]:
     """One node (or the null node), every rate in turn from one publisher process; a row per rate."""
     if kind == 'node':
-        from mm_estimator.node import write_rcl_params_file
+        from mm_estimator.config.params import write_params_file as write_rcl_params_file
+
         path = tmp / f'bench_J{J}.yaml'
         write_rcl_params_file(path, params(J))
-        proc = start([sys.executable, '-m', 'mm_estimator.node', '--ros-args', '--params-file', str(path),
-                      '--log-level', 'error'], env)
+        proc = start(
+            [
+                sys.executable,
+                '-m',
+                'mm_estimator.ros.node',
+                '--ros-args',
+                '--params-file',
+                str(path),
+                '--log-level',
+                'error',
+            ],
+            env,
+        )
     else:
         proc = start([sys.executable, __file__, '--qos', QOS['reliability'], '--null-node'], env)
     obs.diag, obs.null_count = None, 0
@@ -237,12 +297,29 @@ def bench_target(kind: str, J: int, seconds: float, env: dict, tmp: Path, obs: O
     pub = None
     try:
         deadline = time.monotonic() + 60
-        ready = (lambda: obs.diag is not None and obs.odom.get_publisher_count() > 0) if kind == 'node' \
+        ready = (
+            (lambda: obs.diag is not None and obs.odom.get_publisher_count() > 0)
+            if kind == 'node'
             else (lambda: obs.node.count_subscribers(TOPIC) > 0)
+        )
         while time.monotonic() < deadline and not ready():
             time.sleep(0.1)
-        pub = subprocess.Popen([sys.executable, __file__, '--qos', QOS['reliability'], '--publisher',
-                                ','.join(map(str, RATES)), str(seconds), str(out_dir)], env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        pub = subprocess.Popen(
+            [
+                sys.executable,
+                __file__,
+                '--qos',
+                QOS['reliability'],
+                '--publisher',
+                ','.join(map(str, RATES)),
+                str(seconds),
+                str(out_dir),
+            ],
+            env=env,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         for rate in RATES:
             received0, processed0 = obs.counts() if kind == 'node' else (obs.null_count, 0)
             receipts0 = len(obs.receipts)
@@ -253,15 +330,27 @@ def bench_target(kind: str, J: int, seconds: float, env: dict, tmp: Path, obs: O
             n = sends.shape[1]
             window_s = (sends[1, -1] - sends[1, 0]) * 1e-9
             time.sleep(0.1)
-            cpu = sampler.share(int(sends[1, 0]), int(sends[1, -1]))     # over the publishing window
-            if kind == 'node':   # until the backlog is worked off: no new output and no new count
+            cpu = sampler.share(int(sends[1, 0]), int(sends[1, -1]))  # over the publishing window
+            if kind == 'node':  # until the backlog is worked off: no new output and no new count
                 settle(lambda: (len(obs.receipts), obs.counts()), quiet_s=1.5, limit_s=30.0)
                 received, processed = obs.counts()
                 received, processed = received - received0, processed - processed0
             else:
                 received = processed = settle(lambda: obs.null_count) - received0
-            rows.append(row(kind, J, rate, n, received, processed, window_s, cpu, sends,
-                            obs.receipts[receipts0:] if kind == 'node' else []))
+            rows.append(
+                row(
+                    kind,
+                    J,
+                    rate,
+                    n,
+                    received,
+                    processed,
+                    window_s,
+                    cpu,
+                    sends,
+                    obs.receipts[receipts0:] if kind == 'node' else [],
+                )
+            )
             pub.stdin.write('next\n')
             pub.stdin.flush()
     finally:
@@ -307,8 +396,18 @@ class CpuSampler:
         self._thread.join(1)
 
 
-def row(kind: str, J: int, rate: int, sent: int, received: int, processed: int, window_s: float, cpu: float,
-        sends: np.ndarray, receipts: list[tuple[int, int]]) -> dict:
+def row(
+    kind: str,
+    J: int,
+    rate: int,
+    sent: int,
+    received: int,
+    processed: int,
+    window_s: float,
+    cpu: float,
+    sends: np.ndarray,
+    receipts: list[tuple[int, int]],
+) -> dict:
     latency = np.array([])
     if receipts:
         stamps = np.array([r[0] for r in receipts])
@@ -317,20 +416,36 @@ def row(kind: str, J: int, rate: int, sent: int, received: int, processed: int, 
         index = {int(s): i for i, s in enumerate(sends[0])}
         pairs = [(got[i], sends[1, index[int(s)]]) for i, s in enumerate(seq) if int(s) in index]
         latency = np.array([g - s for g, s in pairs]) * 1e-6
-    return {'kind': kind, 'J': J, 'rate': rate, 'sent': sent, 'received': received, 'processed': processed,
-            'lost': sent - received, 'throughput': processed / window_s if window_s > 0 else float('nan'),
-            'p50': float(np.percentile(latency, 50)) if latency.size else float('nan'),
-            'p99': float(np.percentile(latency, 99)) if latency.size else float('nan'),
-            'cpu': cpu}
+    return {
+        'kind': kind,
+        'J': J,
+        'rate': rate,
+        'sent': sent,
+        'received': received,
+        'processed': processed,
+        'lost': sent - received,
+        'throughput': processed / window_s if window_s > 0 else float('nan'),
+        'p50': float(np.percentile(latency, 50)) if latency.size else float('nan'),
+        'p99': float(np.percentile(latency, 99)) if latency.size else float('nan'),
+        'cpu': cpu,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument('--seconds', type=float, default=3.0, help='publishing time per rate (default 3)')
-    ap.add_argument('--qos', choices=('best_effort', 'reliable'), default='best_effort',
-                    help='subscription reliability of the node and the null node (default: the node default, '
-                         'best_effort SensorDataQoS; reliable: depth 1000 both ends)')
-    ap.add_argument('--publisher', nargs=3, metavar=('RATES', 'SECONDS', 'OUT_DIR'), help=argparse.SUPPRESS)
+    ap.add_argument(
+        '--seconds', type=float, default=3.0, help='publishing time per rate (default 3)'
+    )
+    ap.add_argument(
+        '--qos',
+        choices=('best_effort', 'reliable'),
+        default='best_effort',
+        help='subscription reliability of the node and the null node (default: the node default, '
+        'best_effort SensorDataQoS; reliable: depth 1000 both ends)',
+    )
+    ap.add_argument(
+        '--publisher', nargs=3, metavar=('RATES', 'SECONDS', 'OUT_DIR'), help=argparse.SUPPRESS
+    )
     ap.add_argument('--null-node', action='store_true', help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     QOS['reliability'] = args.qos
@@ -343,8 +458,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONPATH=str(ROOT))
     env.setdefault('ROS_DOMAIN_ID', str(60 + os.getpid() % 40))
-    print(f'bench_node: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at start; '
-          f'{args.seconds:g} s per rate; QoS {args.qos}; ROS_DOMAIN_ID {env["ROS_DOMAIN_ID"]}', flush=True)
+    print(
+        f'bench_node: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at start; '
+        f'{args.seconds:g} s per rate; QoS {args.qos}; ROS_DOMAIN_ID {env["ROS_DOMAIN_ID"]}',
+        flush=True,
+    )
     obs = Observer(env)
     rows = []
     try:
@@ -358,9 +476,11 @@ def main(argv: list[str] | None = None) -> int:
     for J in (3, 8):
         for jitter_us in (0, 50):
             wall, cpu = callback_cost(J, env, jitter_ns=jitter_us * 1000)
-            print(f'node callback J={J}, stamps 1 ms apart {"exactly" if not jitter_us else f"+-{jitter_us} us"}: '
-                  f'{cpu:.0f} us CPU ({wall:.0f} us wall) per message in-process: at most {1e6 / cpu:.0f} msgs/s '
-                  'on a free core')
+            print(
+                f'node callback J={J}, stamps 1 ms apart {"exactly" if not jitter_us else f"+-{jitter_us} us"}: '
+                f'{cpu:.0f} us CPU ({wall:.0f} us wall) per message in-process: at most {1e6 / cpu:.0f} msgs/s '
+                'on a free core'
+            )
     return 0
 
 
@@ -373,12 +493,17 @@ def callback_cost(J: int, env: dict, n: int = 3000, jitter_ns: int = 0) -> tuple
     from rclpy.node import Node
     from rclpy.parameter import Parameter
 
-    from mm_estimator.node import EstimatorRuntime
+    from mm_estimator.ros.node import EstimatorRuntime
+
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=int(env['ROS_DOMAIN_ID']) + 1)
-    node = Node('mm_estimator_cost', context=ctx,
-                parameter_overrides=[Parameter(k, value=v) for k, v in params(J).items()])
+    node = Node(
+        'mm_estimator_cost',
+        context=ctx,
+        parameter_overrides=[Parameter(k, value=v) for k, v in params(J).items()],
+    )
     from rclpy.logging import LoggingSeverity
+
     node.get_logger().set_level(LoggingSeverity.ERROR)
     try:
         runtime = EstimatorRuntime(node)
@@ -386,10 +511,16 @@ def callback_cost(J: int, env: dict, n: int = 3000, jitter_ns: int = 0) -> tuple
         runtime.configure()
         runtime.activate()
         msgs = []
-        jitter = np.random.default_rng(0).integers(-jitter_ns, jitter_ns + 1, size=n) if jitter_ns else np.zeros(n, int)
+        jitter = (
+            np.random.default_rng(0).integers(-jitter_ns, jitter_ns + 1, size=n)
+            if jitter_ns
+            else np.zeros(n, int)
+        )
         for k in range(n):
             m = PointStamped()
-            m.header.stamp.sec, m.header.stamp.nanosec = divmod(BASE_NS + k * 1_000_000 + int(jitter[k]), 1_000_000_000)
+            m.header.stamp.sec, m.header.stamp.nanosec = divmod(
+                BASE_NS + k * 1_000_000 + int(jitter[k]), 1_000_000_000
+            )
             m.header.frame_id = 'odom'
             m.point.x = 0.01 * k
             msgs.append(m)
@@ -404,15 +535,22 @@ def callback_cost(J: int, env: dict, n: int = 3000, jitter_ns: int = 0) -> tuple
 
 def print_table(rows: list[dict]) -> None:
     null = {r['rate']: r['throughput'] for r in rows if r['kind'] == 'null'}
-    print(f'{"target":<10} {"rate/s":>7} {"sent":>7} {"recv":>7} {"proc":>7} {"lost":>6} {"thru/s":>8} '
-          f'{"of null":>8} {"p50 ms":>8} {"p99 ms":>8} {"CPU %":>6}')
+    print(
+        f'{"target":<10} {"rate/s":>7} {"sent":>7} {"recv":>7} {"proc":>7} {"lost":>6} {"thru/s":>8} '
+        f'{"of null":>8} {"p50 ms":>8} {"p99 ms":>8} {"CPU %":>6}'
+    )
     for r in rows:
         name = 'null' if r['kind'] == 'null' else f'node J={r["J"]}'
-        share = (f'{100 * r["throughput"] / null[r["rate"]]:.0f}%' if r['kind'] == 'node' and null.get(r['rate'])
-                 else '-')
+        share = (
+            f'{100 * r["throughput"] / null[r["rate"]]:.0f}%'
+            if r['kind'] == 'node' and null.get(r['rate'])
+            else '-'
+        )
         p50, p99 = (f'{r[k]:.2f}' if r[k] == r[k] else '-' for k in ('p50', 'p99'))
-        print(f'{name:<10} {r["rate"]:>7} {r["sent"]:>7} {r["received"]:>7} {r["processed"]:>7} {r["lost"]:>6} '
-              f'{r["throughput"]:>8.0f} {share:>8} {p50:>8} {p99:>8} {100 * r["cpu"]:>6.0f}')
+        print(
+            f'{name:<10} {r["rate"]:>7} {r["sent"]:>7} {r["received"]:>7} {r["processed"]:>7} {r["lost"]:>6} '
+            f'{r["throughput"]:>8.0f} {share:>8} {p50:>8} {p99:>8} {100 * r["cpu"]:>6.0f}'
+        )
 
 
 if __name__ == '__main__':

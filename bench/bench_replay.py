@@ -9,6 +9,7 @@
 4. the bank's cost per measurement for J = 1, 3, 8, 32 (coordinated-turn models of different rates), from a
    fresh bank (the covariance transient included) and in steady state.
 """
+
 from __future__ import annotations
 
 import os
@@ -27,11 +28,11 @@ from filterpy.kalman import KalmanFilter, MMAEFilterBank  # noqa: E402
 from rosbags.highlevel import AnyReader  # noqa: E402
 from rosbags.rosbag2 import Reader  # noqa: E402
 
-from mm_estimator.bagio import TYPESTORE, iter_bag  # noqa: E402
-from mm_estimator.bank import FilterBank  # noqa: E402
-from mm_estimator.models import build_model  # noqa: E402
-from mm_estimator.params import load_config  # noqa: E402
-from mm_estimator.replay import replay  # noqa: E402
+from mm_estimator.config.params import load_config  # noqa: E402
+from mm_estimator.core.bank import FilterBank  # noqa: E402
+from mm_estimator.core.models import build_model  # noqa: E402
+from mm_estimator.io.bagio import TYPESTORE, iter_bag  # noqa: E402
+from mm_estimator.offline.replay import replay  # noqa: E402
 
 BAG = ROOT / 'bags' / 'maneuver'
 PARAMS = ROOT / 'config' / 'maneuver.yaml'
@@ -97,8 +98,12 @@ def our_bank(cfg, zs, dt_ns, R):
 def bank_cost(J, steps=3000):
     """(us per measurement from a fresh bank, us in steady state, steps that computed the covariance)."""
     rates = np.linspace(-0.5, 0.5, J)
-    models = [build_model(f'ct{j}', 'coordinated_turn', {'axes': ('x', 'y'), 'q': 0.1, 'turn_rate': float(w)})
-              for j, w in enumerate(rates)]
+    models = [
+        build_model(
+            f'ct{j}', 'coordinated_turn', {'axes': ('x', 'y'), 'q': 0.1, 'turn_rate': float(w)}
+        )
+        for j, w in enumerate(rates)
+    ]
     rng = np.random.default_rng(0)
     Z = rng.normal(size=(steps, 2))
     R = np.eye(2)
@@ -115,10 +120,11 @@ def bank_cost(J, steps=3000):
 
     def fresh():
         return FilterBank(models, np.full(J, 1.0 / J), ('x', 'y', 'vx', 'vy'), 'floored', 0.1 / J)
+
     cold = best_of(lambda: go(fresh()), 3) / steps
     warm_bank = fresh()
     go(warm_bank)
-    go(warm_bank)                                  # converged: the same covariance step after step
+    go(warm_bank)  # converged: the same covariance step after step
     warm = best_of(lambda: go(warm_bank), 3) / steps
     return cold, warm, computed[0]
 
@@ -141,29 +147,43 @@ def main() -> int:
 
     print(f'maneuver bag: {n_all} messages, {n_fix} measurements on /fix, J = {len(cfg.models)}')
     print(f'{"":44s} {"time":>9s} {"rate":>14s}')
-    rows = [('rosbags read+deserialise, whole bag', t_read_all, n_all, 'msg/s'),
-            ('  (the same with AnyReader)', t_read_any, n_all, 'msg/s'),
-            ('rosbags read+deserialise, /fix only', t_read_fix, n_fix, 'msg/s'),
-            ('replay (no output bag)', t_replay, n_fix, 'meas/s'),
-            ('replay (writing the output bag)', t_replay_out, n_fix, 'meas/s'),
-            ('filterpy MMAEFilterBank (filtering only)', t_filterpy, n_fix, 'meas/s'),
-            ('our FilterBank, same arrays (filtering only)', t_bank, n_fix, 'meas/s')]
+    rows = [
+        ('rosbags read+deserialise, whole bag', t_read_all, n_all, 'msg/s'),
+        ('  (the same with AnyReader)', t_read_any, n_all, 'msg/s'),
+        ('rosbags read+deserialise, /fix only', t_read_fix, n_fix, 'msg/s'),
+        ('replay (no output bag)', t_replay, n_fix, 'meas/s'),
+        ('replay (writing the output bag)', t_replay_out, n_fix, 'meas/s'),
+        ('filterpy MMAEFilterBank (filtering only)', t_filterpy, n_fix, 'meas/s'),
+        ('our FilterBank, same arrays (filtering only)', t_bank, n_fix, 'meas/s'),
+    ]
     for name, t, n, unit in rows:
         print(f'{name:44s} {t * 1e3:7.1f}ms {n / t:10.0f} {unit}')
     print()
-    print(f'replay vs filterpy MMAEFilterBank throughput:         {t_filterpy / t_replay:5.1f}x '
-          f'(with output bag {t_filterpy / t_replay_out:.1f}x; target >= 10x)')
-    print(f'filtering only, our bank vs filterpy MMAEFilterBank:   {t_filterpy / t_bank:5.1f}x (the same arrays, '
-          'no bag reading on either side)')
-    print(f'replay time vs rosbags read of the whole bag:           {t_read_all / t_replay:5.2f} '
-          f'(with output bag {t_read_all / t_replay_out:.2f}; target >= 0.5)')
-    print(f'replay rate vs rosbags read rate of the measured topic: {(n_fix / t_replay) / (n_fix / t_read_fix):5.2f}')
+    print(
+        f'replay vs filterpy MMAEFilterBank throughput:         {t_filterpy / t_replay:5.1f}x '
+        f'(with output bag {t_filterpy / t_replay_out:.1f}x; target >= 10x)'
+    )
+    print(
+        f'filtering only, our bank vs filterpy MMAEFilterBank:   {t_filterpy / t_bank:5.1f}x (the same arrays, '
+        'no bag reading on either side)'
+    )
+    print(
+        f'replay time vs rosbags read of the whole bag:           {t_read_all / t_replay:5.2f} '
+        f'(with output bag {t_read_all / t_replay_out:.2f}; target >= 0.5)'
+    )
+    print(
+        f'replay rate vs rosbags read rate of the measured topic: {(n_fix / t_replay) / (n_fix / t_read_fix):5.2f}'
+    )
     print()
-    print('bank cost per measurement (predict + update + probabilities + fuse), coordinated-turn models, 3000 steps:')
+    print(
+        'bank cost per measurement (predict + update + probabilities + fuse), coordinated-turn models, 3000 steps:'
+    )
     for J in (1, 3, 8, 32):
         cold, warm, computed = bank_cost(J)
-        print(f'  J = {J:2d}: {cold * 1e6:7.1f} us from a fresh bank ({computed} steps computed the covariance), '
-              f'{warm * 1e6:6.1f} us in steady state')
+        print(
+            f'  J = {J:2d}: {cold * 1e6:7.1f} us from a fresh bank ({computed} steps computed the covariance), '
+            f'{warm * 1e6:6.1f} us in steady state'
+        )
     return 0
 
 

@@ -1,10 +1,11 @@
 """The estimator: configured message streams in, bank steps out.  Shared by the node and offline replay.
 
-It owns the filter bank, one :class:`~mm_estimator.messages.MeasurementReader` per measurement,
+It owns the filter bank, one :class:`~mm_estimator.io.messages.MeasurementReader` per measurement,
 the latest orientation of each orientation source, and the counters of what was received,
 processed and rejected (by reason).  It never raises on a message: a bad one is rejected,
 counted and described in :attr:`Estimator.last_error`.
 """
+
 from __future__ import annotations
 
 import math
@@ -14,11 +15,11 @@ from typing import Any
 
 import numpy as np
 
-from .augmented import make_bank
-from .bank import StepResult
-from .messages import BadMessage, MeasurementReader, orientation_reader
-from .params import Config, ConfigError, MeasurementConfig
-
+from mm_estimator.config.params import Config, ConfigError, MeasurementConfig
+from mm_estimator.core.augmented import make_bank
+from mm_estimator.core.bank import StepResult
+from mm_estimator.core.monitor import WhitenessMonitor
+from mm_estimator.io.messages import BadMessage, MeasurementReader, orientation_reader
 
 
 @dataclass
@@ -56,22 +57,30 @@ class Estimator:
 
     def __init__(self, cfg: Config, backward_jump_reset: float = math.inf):
         self.cfg = cfg
-        self.bank = make_bank(cfg.models, cfg.priors, cfg.state, cfg.mode, cfg.min_probability,
-                              cfg.transition_matrix)
+        self.bank = make_bank(
+            cfg.models, cfg.priors, cfg.state, cfg.mode, cfg.min_probability, cfg.transition_matrix
+        )
         self.backward_jump_reset_ns = backward_jump_reset * 1e9
         self.streams: dict[str, list[Stream]] = {}
         self.topic_types: dict[str, str] = {}
         for m in cfg.measurements:
             self._add_topic(m.topic, m.type, f'measurement.{m.name}.topic')
             reader = MeasurementReader(m)
-            stream = Stream(m, reader, self.bank.measurement_indices(m.states),
-                            reader.angle if reader.angle.any() else None, StreamCounts())
+            stream = Stream(
+                m,
+                reader,
+                self.bank.measurement_indices(m.states),
+                reader.angle if reader.angle.any() else None,
+                StreamCounts(),
+            )
             self.streams.setdefault(m.topic, []).append(stream)
         self.orientation_readers: dict[str, list[tuple[str, Any]]] = {}
         self.orientation_counts: dict[str, StreamCounts] = {}
         for s in cfg.orientation_sources:
             self._add_topic(s.topic, s.type, f'orientation_source.{s.name}.topic')
-            self.orientation_readers.setdefault(s.topic, []).append((s.name, orientation_reader(s.type, s.mounting_rpy)))
+            self.orientation_readers.setdefault(s.topic, []).append(
+                (s.name, orientation_reader(s.type, s.mounting_rpy))
+            )
             self.orientation_counts[s.name] = StreamCounts()
         self.rotation: dict[str, np.ndarray] = {}
         self.last_error = ''
@@ -79,8 +88,10 @@ class Estimator:
 
     def _add_topic(self, topic: str, type_: str, param: str) -> None:
         if self.topic_types.setdefault(topic, type_) != type_:
-            raise ConfigError(f'parameter {param}: topic {topic} is configured as {type_} and as '
-                              f'{self.topic_types[topic]}; one topic has one type')
+            raise ConfigError(
+                f'parameter {param}: topic {topic} is configured as {type_} and as '
+                f'{self.topic_types[topic]}; one topic has one type'
+            )
 
     @property
     def counts(self) -> dict[str, StreamCounts]:
@@ -118,21 +129,34 @@ class Estimator:
             stamp = msg.header.stamp
             t = stamp.sec * 1_000_000_000 + stamp.nanosec
             if t <= 0:
-                raise BadMessage('zero_stamp', f'{cfg.topic}: header.stamp is zero or negative; '
-                                 'the filters are driven by header stamps')
+                raise BadMessage(
+                    'zero_stamp',
+                    f'{cfg.topic}: header.stamp is zero or negative; '
+                    'the filters are driven by header stamps',
+                )
             if cfg.frame_id and msg.header.frame_id != cfg.frame_id:
-                raise BadMessage('wrong_frame', f'{cfg.topic}: header.frame_id is {msg.header.frame_id!r}, '
-                                 f'measurement.{cfg.name}.frame_id expects {cfg.frame_id!r}')
+                raise BadMessage(
+                    'wrong_frame',
+                    f'{cfg.topic}: header.frame_id is {msg.header.frame_id!r}, '
+                    f'measurement.{cfg.name}.frame_id expects {cfg.frame_id!r}',
+                )
             last = self.bank.t_ns
             if last is not None and t < last:
                 if last - t > self.backward_jump_reset_ns:
                     self.reset()
-                    self.last_error = (f'{cfg.topic}: time jumped back by {(last - t) * 1e-9:.3f} s; '
-                                       'bank reset to its priors')
+                    self.last_error = (
+                        f'{cfg.topic}: time jumped back by {(last - t) * 1e-9:.3f} s; '
+                        'bank reset to its priors'
+                    )
                 else:
-                    raise BadMessage('out_of_order', f'{cfg.topic}: stamp {t * 1e-9:.9f} is older than the last '
-                                     f'processed stamp {last * 1e-9:.9f}')
-            z, R = stream.reader.read(msg, self.rotation.get(cfg.rotate_by) if cfg.rotate_by else None)
+                    raise BadMessage(
+                        'out_of_order',
+                        f'{cfg.topic}: stamp {t * 1e-9:.9f} is older than the last '
+                        f'processed stamp {last * 1e-9:.9f}',
+                    )
+            z, R = stream.reader.read(
+                msg, self.rotation.get(cfg.rotate_by) if cfg.rotate_by else None
+            )
             step = self.bank.step(t, stream.idx, z, R, stream.angle, cfg.gate)
         except BadMessage as exc:
             counts.rejected[exc.reason] += 1
@@ -154,3 +178,11 @@ class Estimator:
         counts.last_stamp_ns = t
         mean, cov = self.bank.fused()
         return Processed(t, cfg.name, step.status, self.bank.probabilities, mean, cov, step)
+
+
+def whiteness_monitor(cfg: Config) -> WhitenessMonitor:
+    """The online whiteness monitor of a configuration: its models, measurement states and ``validation.*``."""
+    v = cfg.validation
+    return WhitenessMonitor(
+        cfg.model_names, v.window, v.level, v.lags, {m.name: m.states for m in cfg.measurements}
+    )

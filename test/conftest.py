@@ -1,4 +1,5 @@
 """Shared test set-up: DDS stays on this machine, in a domain of the suite's own; the bundled damper bags."""
+
 from __future__ import annotations
 
 import os
@@ -18,7 +19,8 @@ def _bundled_or_simulated(name: str, tmp_path_factory: pytest.TempPathFactory) -
     bag = ROOT / 'bags' / name
     if (bag / 'metadata.yaml').is_file():
         return bag
-    from mm_estimator.simulate import simulate
+    from mm_estimator.offline.simulate import simulate
+
     return Path(simulate(name, 1, tmp_path_factory.mktemp(name) / name))
 
 

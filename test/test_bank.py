@@ -1,4 +1,5 @@
 """The batched bank against an oracle written plainly: one filterpy KalmanFilter per model + the lecture's formulas."""
+
 from __future__ import annotations
 
 import math
@@ -8,18 +9,20 @@ import pytest
 from filterpy.kalman import KalmanFilter
 from scipy.stats import multivariate_normal
 
-from mm_estimator.bank import FilterBank, apply_floor, bayes_update, inverse_cholesky
-from mm_estimator.models import build_model, kinematic_fq, van_loan
+from mm_estimator.core.bank import FilterBank, apply_floor, bayes_update, inverse_cholesky
+from mm_estimator.core.models import build_model, kinematic_fq, van_loan
 
 FUSED = ('x', 'y', 'vx', 'vy', 'ax', 'ay')
 
 
 def make_models():
     """Different dimensions: constant position (2), constant velocity (4), constant acceleration (6), turn (4)."""
-    specs = [('cp', 'constant_position', {'axes': ('x', 'y'), 'q': 0.5}),
-             ('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.2}),
-             ('ca', 'constant_acceleration', {'axes': ('x', 'y'), 'q': 0.05}),
-             ('ct', 'coordinated_turn', {'axes': ('x', 'y'), 'q': 0.2, 'turn_rate': 0.25})]
+    specs = [
+        ('cp', 'constant_position', {'axes': ('x', 'y'), 'q': 0.5}),
+        ('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.2}),
+        ('ca', 'constant_acceleration', {'axes': ('x', 'y'), 'q': 0.05}),
+        ('ct', 'coordinated_turn', {'axes': ('x', 'y'), 'q': 0.2, 'turn_rate': 0.25}),
+    ]
     models = []
     rng = np.random.default_rng(3)
     for name, kind, spec in specs:
@@ -40,7 +43,9 @@ def data(steps=120, seed=0):
         x[:2] += x[2:] * 0.08
         x[2:] += rng.normal(scale=0.3, size=2)
         if k % 3 == 2:
-            out.append((int(t[k]), ('vx', 'vy'), x[2:] + rng.normal(scale=0.2, size=2), 0.04 * np.eye(2)))
+            out.append(
+                (int(t[k]), ('vx', 'vy'), x[2:] + rng.normal(scale=0.2, size=2), 0.04 * np.eye(2))
+            )
         else:
             R = np.array([[1.0, 0.3], [0.3, 2.0]])
             out.append((int(t[k]), ('x', 'y'), x[:2] + rng.multivariate_normal(np.zeros(2), R), R))
@@ -75,13 +80,13 @@ class Oracle:
             for r, s in enumerate(states):
                 if s in m.states:
                     H[r, m.states.index(s)] = 1.0
-            S = H @ kf.P @ H.T + R                      # P^y = H P H^T + R
+            S = H @ kf.P @ H.T + R  # P^y = H P H^T + R
             y = z - H @ kf.x
-            lik[j] = multivariate_normal(np.zeros(2), S).logpdf(y)   # log p(ỹ|m^j)
+            lik[j] = multivariate_normal(np.zeros(2), S).logpdf(y)  # log p(ỹ|m^j)
             kf.update(z, R=R, H=H)
         prior = self.p if self.mode != 'imm' or self.t is None else self.cbar
         w = prior * np.exp(lik - lik.max())
-        p = w / w.sum()                                 # Bayes: p(m|Y_k) ∝ p(ỹ|m) p(m|Y_{k-1})
+        p = w / w.sum()  # Bayes: p(m|Y_k) ∝ p(ỹ|m) p(m|Y_{k-1})
         if self.floor > 0:
             p = floor_by_loop(p, self.floor)
         self.p = p
@@ -164,21 +169,30 @@ def test_bank_equals_oracle(mode):
         assert close(mean, m2) and close(cov, c2)
         at_floor += int(np.isclose(bank.probabilities, floor).any())
     if mode == 'floored':
-        assert at_floor > 10   # the floor was exercised, not only present
+        assert at_floor > 10  # the floor was exercised, not only present
 
 
 def test_fused_covariance_is_lecture_formula_not_filterpy_mmae():
     """3 filters, 2-D state: the case where filterpy's MMAEFilterBank is known to be wrong (shared/)."""
     m = build_model('a', 'constant_position', {'axes': ('x', 'y'), 'q': 0.0})
-    models = [m.with_initial(np.array(x), np.diag(d), False) for x, d in
-              [([0.0, 1.0], [0.5, 0.6]), ([1.0, 0.0], [0.4, 0.7]), ([0.5, 0.5], [0.9, 0.2])]]
+    models = [
+        m.with_initial(np.array(x), np.diag(d), False)
+        for x, d in [([0.0, 1.0], [0.5, 0.6]), ([1.0, 0.0], [0.4, 0.7]), ([0.5, 0.5], [0.9, 0.2])]
+    ]
     bank = FilterBank(models, np.array([0.5, 0.3, 0.2]), ('x', 'y'), 'static')
     mean, cov = bank.fused()
     p = np.array([0.5, 0.3, 0.2])
     xs = np.array([[0.0, 1.0], [1.0, 0.0], [0.5, 0.5]])
     expect_mean = p @ xs
-    expect_var = np.array([sum(p[j] * (models[j].initial_covariance[i, i] + (xs[j, i] - expect_mean[i]) ** 2)
-                               for j in range(3)) for i in range(2)])
+    expect_var = np.array(
+        [
+            sum(
+                p[j] * (models[j].initial_covariance[i, i] + (xs[j, i] - expect_mean[i]) ** 2)
+                for j in range(3)
+            )
+            for i in range(2)
+        ]
+    )
     assert np.allclose(np.diag(cov), expect_var)
     assert np.allclose(mean, expect_mean)
 
@@ -195,14 +209,18 @@ def test_floor_rule():
 def test_probabilities_survive_underflow():
     """Every likelihood underflows in the linear domain; the log-domain recursion still gives a distribution."""
     post = np.array(bayes_update([0.2, 0.3, 0.5], [-2000.0, -2001.0, -2005.0]))
-    assert np.isfinite(post).all() and math.isclose(post.sum(), 1.0) and post[0] > post[1] > post[2]
+    assert (
+        np.isfinite(post).all() and math.isclose(post.sum(), 1.0) and post[0] > post[1] > post[2]
+    )
     keep = np.array(bayes_update([0.2, 0.3, 0.5], [-np.inf, -np.inf, np.nan]))
     assert np.allclose(keep, [0.2, 0.3, 0.5])
     models = make_models()[:2]
     bank = FilterBank(models, np.array([0.5, 0.5]), ('x', 'y'), 'floored', 0.01)
     idx = bank.measurement_indices(('x', 'y'))
     bank.step(1_000_000_000, idx, np.zeros(2), np.eye(2))
-    bank.step(1_100_000_000, idx, np.array([1e5, -1e5]), 1e-6 * np.eye(2))   # absurd: loglik ~ -1e16
+    bank.step(
+        1_100_000_000, idx, np.array([1e5, -1e5]), 1e-6 * np.eye(2)
+    )  # absurd: loglik ~ -1e16
     assert np.isfinite(bank.probabilities).all() and math.isclose(bank.probabilities.sum(), 1.0)
     assert bank.probabilities.min() >= 0.01 - 1e-15
 
@@ -218,7 +236,10 @@ def test_gated_measurement_changes_nothing():
     assert r.status == 'gated'
     assert np.array_equal(bank.x, before[0]) and np.array_equal(bank.P, before[1])
     assert np.array_equal(bank.probabilities, before[2]) and bank.t_ns == before[3]
-    assert bank.step(bank.t_ns + 50_000_000, idx, bank.fused()[0][:2], np.eye(2), gate=5.0).status == 'updated'
+    assert (
+        bank.step(bank.t_ns + 50_000_000, idx, bank.fused()[0][:2], np.eye(2), gate=5.0).status
+        == 'updated'
+    )
 
 
 def test_covariances_stay_symmetric_positive_definite_over_a_million_steps():
@@ -226,9 +247,16 @@ def test_covariances_stay_symmetric_positive_definite_over_a_million_steps():
     steps at 1 ms with a tiny measurement noise: the hard case for the Riccati recursion)."""
     m = build_model('cv', 'constant_velocity', {'axes': ('x',), 'q': 1e-4})
     m2 = build_model('ca', 'constant_acceleration', {'axes': ('x',), 'q': 1e-6})
-    bank = FilterBank([m.with_initial(np.zeros(2), np.eye(2) * 1e4, False),
-                       m2.with_initial(np.zeros(3), np.eye(3) * 1e4, False)],
-                      np.array([0.5, 0.5]), ('x', 'vx', 'ax'), 'floored', 0.001)
+    bank = FilterBank(
+        [
+            m.with_initial(np.zeros(2), np.eye(2) * 1e4, False),
+            m2.with_initial(np.zeros(3), np.eye(3) * 1e4, False),
+        ],
+        np.array([0.5, 0.5]),
+        ('x', 'vx', 'ax'),
+        'floored',
+        0.001,
+    )
     idx = bank.measurement_indices(('x',))
     R = np.array([[1e-8]])
     rng = np.random.default_rng(5)
@@ -265,7 +293,9 @@ def test_kinematic_discretisation_is_exact():
     assert np.allclose(F[2], [0, 0, math.cos(w * T), -math.sin(w * T)])
 
 
-@pytest.mark.parametrize('kind', ['constant_position', 'constant_velocity', 'constant_acceleration'])
+@pytest.mark.parametrize(
+    'kind', ['constant_position', 'constant_velocity', 'constant_acceleration']
+)
 def test_kinematic_models_equal_van_loan(kind):
     """Each kinematic model's F(dt), Q(dt) (monomials c dt^p) equal Van Loan's on the model's own continuous system
     (a chain of integrators per axis, white noise of PSD q on the last), for 1 to 3 axes and dt over 5 decades."""
@@ -274,8 +304,8 @@ def test_kinematic_models_equal_van_loan(kind):
         m = build_model(kind, kind, {'axes': axes, 'q': 0.7})
         na = len(axes)
         A = np.zeros((m.dim, m.dim))
-        for d in range(order - 1):                 # states [positions, velocities, accelerations]
-            A[d * na:(d + 1) * na, (d + 1) * na:(d + 2) * na] = np.eye(na)
+        for d in range(order - 1):  # states [positions, velocities, accelerations]
+            A[d * na : (d + 1) * na, (d + 1) * na : (d + 2) * na] = np.eye(na)
         Qc = np.zeros((m.dim, m.dim))
         Qc[-na:, -na:] = 0.7 * np.eye(na)
         for dt in (1e-4, 1e-3, 0.1, 0.37, 2.0, 10.0):
@@ -288,7 +318,8 @@ def test_kinematic_models_equal_van_loan(kind):
 def test_coordinated_turn_closed_form_equals_van_loan():
     """The coordinated turn's closed form F, Q equal Van Loan's on A = [[0, I], [0, ωJ]], Q_c = q diag(0, 0, 1, 1),
     also at ω = 0 (constant velocity), tiny ωT (where the direct formula would cancel) and ωT > π."""
-    from mm_estimator.models import coordinated_turn_matrices
+    from mm_estimator.core.models import coordinated_turn_matrices
+
     for w in (0.0, 1e-9, 1e-4, -0.3, 0.3, 0.99, 1.01, 2.5, -7.0):
         m = build_model('ct', 'coordinated_turn', {'axes': ('x', 'y'), 'q': 0.7, 'turn_rate': w})
         A, Qc = coordinated_turn_matrices(w, 0.7)
@@ -303,21 +334,25 @@ def test_coordinated_turn_closed_form_equals_van_loan():
 def test_angle_innovation_is_wrapped():
     """A heading measured across ±π: the innovation is the short way round, and the step equals the one
     with the measurement unwrapped by hand (no wrapping asked)."""
-    models = [build_model('cv', 'constant_velocity', {'axes': ('yaw',), 'q': 0.1}).with_initial(
-                  np.array([-math.pi + 0.01, 0.0]), np.diag([0.04, 0.01]), False),
-              build_model('cp', 'constant_position', {'axes': ('yaw',), 'q': 0.2}).with_initial(
-                  np.array([-math.pi + 0.03]), np.array([[0.05]]), False)]
+    models = [
+        build_model('cv', 'constant_velocity', {'axes': ('yaw',), 'q': 0.1}).with_initial(
+            np.array([-math.pi + 0.01, 0.0]), np.diag([0.04, 0.01]), False
+        ),
+        build_model('cp', 'constant_position', {'axes': ('yaw',), 'q': 0.2}).with_initial(
+            np.array([-math.pi + 0.03]), np.array([[0.05]]), False
+        ),
+    ]
     wrapped = FilterBank(models, np.array([0.5, 0.5]), ('yaw', 'vyaw'), 'floored', 0.01)
     plain = FilterBank(models, np.array([0.5, 0.5]), ('yaw', 'vyaw'), 'floored', 0.01)
     idx = wrapped.measurement_indices(('yaw',))
     R = np.array([[0.01]])
     t = 1_000_000_000
-    for k, z in enumerate((math.pi - 0.01, math.pi - 0.02, -math.pi + 0.005)):
+    for _k, z in enumerate((math.pi - 0.01, math.pi - 0.02, -math.pi + 0.005)):
         t += 100_000_000
         a = wrapped.step(t, idx, np.array([z]), R, angle=np.array([True]))
-        near = z - 2.0 * math.pi if z > 0 else z         # the same heading on the side of the estimates
+        near = z - 2.0 * math.pi if z > 0 else z  # the same heading on the side of the estimates
         b = plain.step(t, idx, np.array([near]), R)
-        assert np.abs(a.innovation).max() < 0.1           # not ~2π
+        assert np.abs(a.innovation).max() < 0.1  # not ~2π
         np.testing.assert_allclose(a.innovation, b.innovation, atol=1e-12)
         np.testing.assert_allclose(wrapped.x, plain.x, atol=1e-12)
         np.testing.assert_allclose(wrapped.probabilities, plain.probabilities, rtol=1e-12)
@@ -352,10 +387,10 @@ def test_inverse_cholesky_closed_forms_equal_lapack(m):
     np.testing.assert_allclose(Linv, np.linalg.inv(L), rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(log_det, np.linalg.slogdet(S)[1], rtol=1e-10)
     buffer = np.zeros((5, m + 3, m))
-    out, _ = inverse_cholesky(S, buffer[:, 2:2 + m])
+    out, _ = inverse_cholesky(S, buffer[:, 2 : 2 + m])
     assert np.shares_memory(out, buffer)
-    np.testing.assert_allclose(buffer[:, 2:2 + m], np.linalg.inv(L), rtol=1e-10, atol=1e-12)
-    assert not buffer[:, :2].any() and not buffer[:, 2 + m:].any()
+    np.testing.assert_allclose(buffer[:, 2 : 2 + m], np.linalg.inv(L), rtol=1e-10, atol=1e-12)
+    assert not buffer[:, :2].any() and not buffer[:, 2 + m :].any()
     for bad in (-1.0, math.nan):
         T = S.copy()
         T[3, m - 1, m - 1] = bad
@@ -368,16 +403,22 @@ def test_steady_state_reuses_the_gain_and_changes_nothing():
     whose x-y covariances are zero in exact arithmetic and wander at 1e-17 in floating point; and its numbers
     equal those of the same bank computing the covariance at every step."""
     J = 32
-    models = [build_model(f'ct{j}', 'coordinated_turn', {'axes': ('x', 'y'), 'q': 0.1, 'turn_rate': float(w)})
-              for j, w in enumerate(np.linspace(-0.5, 0.5, J))]
+    models = [
+        build_model(
+            f'ct{j}', 'coordinated_turn', {'axes': ('x', 'y'), 'q': 0.1, 'turn_rate': float(w)}
+        )
+        for j, w in enumerate(np.linspace(-0.5, 0.5, J))
+    ]
 
     class AlwaysCompute(FilterBank):
-        def _token(self, P):                  # a new token for every covariance: the memo never knows a step
+        def _token(self, P):  # a new token for every covariance: the memo never knows a step
             self._next_token += 1
             return self._next_token
 
-    banks = [cls(models, np.full(J, 1.0 / J), ('x', 'y', 'vx', 'vy'), 'floored', 0.01)
-             for cls in (FilterBank, AlwaysCompute)]
+    banks = [
+        cls(models, np.full(J, 1.0 / J), ('x', 'y', 'vx', 'vy'), 'floored', 0.01)
+        for cls in (FilterBank, AlwaysCompute)
+    ]
     Z = np.random.default_rng(5).normal(scale=3.0, size=(1500, 2))
     halfway = []
     for bank in banks:
@@ -388,6 +429,9 @@ def test_steady_state_reuses_the_gain_and_changes_nothing():
                 halfway.append(bank.covariance_steps)
     memo, always = banks
     assert always.covariance_steps == 1500
-    assert memo.covariance_steps < 500 and memo.covariance_steps == halfway[0], (memo.covariance_steps, halfway)
+    assert memo.covariance_steps < 500 and memo.covariance_steps == halfway[0], (
+        memo.covariance_steps,
+        halfway,
+    )
     assert close(memo.x, always.x, 1e-10) and close(memo.P, always.P, 1e-10)
     assert close(memo.probabilities, always.probabilities, 1e-10)

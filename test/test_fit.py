@@ -1,8 +1,9 @@
-"""Maximum-likelihood parameter estimation (mm_estimator.fit) on the damper bags and simulated ones.
+"""Maximum-likelihood parameter estimation (mm_estimator.offline.fit) on the damper bags and simulated ones.
 
 Truth of the damper scenario: m = 1, k = 4, c = 1.2 (brand_b), q = 1, sigma = 0.05 (variance 0.0025),
 dt = 0.05 s.  The damper_drift scenario has c(t) = 1.4 - 0.6 cos(pi t / 120) (0.8 -> 2.0 over 120 s).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -13,14 +14,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mm_estimator import fit
-from mm_estimator.bagio import TYPESTORE, BagWriter
-from mm_estimator.params import load_config, load_params_file, parse_config
-from mm_estimator.replay import replay
+from mm_estimator.cli import fit as fit_cli
+from mm_estimator.config.params import load_config, load_params_file, parse_config
+from mm_estimator.io.bagio import TYPESTORE, BagWriter
+from mm_estimator.offline import fit
+from mm_estimator.offline.replay import replay
 
 ROOT = Path(__file__).resolve().parents[1]
 TRUE_C = 1.2
-
 
 
 @pytest.fixture(scope='module')
@@ -42,9 +43,12 @@ def damper_fit(damper_problem):
 
 # ----------------------------------------------------------------------------- the likelihood itself
 
+
 def _damper_flat(topic: str = '/damper/position') -> dict:
     flat = load_params_file(ROOT / 'config' / 'damper.yaml')
-    flat = {k: v for k, v in flat.items() if not k.startswith(('model.brand_a.', 'model.brand_c.'))}
+    flat = {
+        k: v for k, v in flat.items() if not k.startswith(('model.brand_a.', 'model.brand_c.'))
+    }
     flat['models'] = ['brand_b']
     flat['model.brand_b.prior'] = 1.0
     flat['measurement.position.topic'] = topic
@@ -68,10 +72,12 @@ def _write_irregular_bag(path: Path, seed: int = 3, n: int = 150) -> tuple[np.nd
                 x = F @ x + np.linalg.cholesky(Q + 1e-15 * np.eye(2)) @ rng.standard_normal(2)
             z[k] = x[0] + 0.05 * rng.standard_normal()
             sec, nsec = divmod(int(t_ns[k]), 10**9)
-            header = T['std_msgs/msg/Header'](stamp=T['builtin_interfaces/msg/Time'](sec=sec, nanosec=nsec),
-                                              frame_id='odom')
-            msg = T['geometry_msgs/msg/PointStamped'](header=header,
-                                                      point=T['geometry_msgs/msg/Point'](x=z[k], y=0.0, z=0.0))
+            header = T['std_msgs/msg/Header'](
+                stamp=T['builtin_interfaces/msg/Time'](sec=sec, nanosec=nsec), frame_id='odom'
+            )
+            msg = T['geometry_msgs/msg/PointStamped'](
+                header=header, point=T['geometry_msgs/msg/Point'](x=z[k], y=0.0, z=0.0)
+            )
             w.write('/damper/position', int(t_ns[k]), msg)
     return t_ns, z
 
@@ -112,13 +118,15 @@ def _reference_log_likelihood(t_ns: np.ndarray, z: np.ndarray, c: float, r: floa
     return L
 
 
-def test_log_likelihood_is_the_kalman_prediction_error_likelihood_on_irregular_samples(tmp_path: Path) -> None:
+def test_log_likelihood_is_the_kalman_prediction_error_likelihood_on_irregular_samples(
+    tmp_path: Path,
+) -> None:
     t_ns, z = _write_irregular_bag(tmp_path / 'irregular')
     problem = fit.prepare(tmp_path / 'irregular', parse_config(_damper_flat()), 'brand_b')
     assert len(problem.steps) == len(z)
     thetas = np.array([[1.2, 0.0025], [0.5, 0.0025], [2.5, 0.01]])
     L, n = problem.log_likelihoods(['c', 'r:position'], thetas)
-    assert n == len(z) - 1               # the first measurement initialises, it does not contribute
+    assert n == len(z) - 1  # the first measurement initialises, it does not contribute
     for (c, r), value in zip(thetas, L):
         assert value == pytest.approx(_reference_log_likelihood(t_ns, z, c, r), rel=1e-9, abs=1e-7)
     # the single-θ entry point agrees with the batched one
@@ -127,12 +135,13 @@ def test_log_likelihood_is_the_kalman_prediction_error_likelihood_on_irregular_s
 
 # ----------------------------------------------------------------------------- the estimate on the bags
 
+
 def test_fit_recovers_the_true_damping_from_a_wrong_start(damper_fit, damper_problem) -> None:
     r = damper_fit
     assert r.names == ('c',) and r.converged
     c, se = r.values[0], r.std_errors[0]
     assert 0.05 < se < 0.5
-    assert abs(c - TRUE_C) < 2 * se                     # within 2 standard errors of the truth
+    assert abs(c - TRUE_C) < 2 * se  # within 2 standard errors of the truth
     # the SE matches the likelihood's own curvature: moving one SE away costs 2ΔL ≈ 1 (χ²(1) scale)
     for sign in (-1.0, 1.0):
         drop = 2 * (r.log_likelihood - fit.log_likelihood(damper_problem, {'c': c + sign * se}))
@@ -148,7 +157,9 @@ def test_fit_recovers_the_true_damping_from_a_wrong_start(damper_fit, damper_pro
     assert lr.p_value < 1e-4
 
 
-def test_fit_of_a_constant_damping_on_the_drifting_bag_lies_inside_the_drift(drift_bag: Path) -> None:
+def test_fit_of_a_constant_damping_on_the_drifting_bag_lies_inside_the_drift(
+    drift_bag: Path,
+) -> None:
     """A constant c fitted to c(t) rising 0.8 -> 2.0 must be a compromise inside [0.8, 2.0]; its ±2 SE
     interval must not contain both ends (the data do tell c apart over that range)."""
     cfg = load_config(ROOT / 'config' / 'damper_drift.yaml')
@@ -163,7 +174,8 @@ def test_fit_of_a_constant_damping_on_the_drifting_bag_lies_inside_the_drift(dri
 
 def test_standard_errors_agree_with_the_spread_over_seeds(tmp_path: Path, damper_cfg) -> None:
     """Six independent 20 s damper bags: the sample std of ĉ is within a factor 2 of the mean reported SE."""
-    from mm_estimator.simulate import simulate
+    from mm_estimator.offline.simulate import simulate
+
     values, ses = [], []
     for seed in range(101, 107):
         bag = simulate('damper', seed, tmp_path / f'seed{seed}', duration=20.0)
@@ -176,7 +188,9 @@ def test_standard_errors_agree_with_the_spread_over_seeds(tmp_path: Path, damper
     assert abs(np.mean(values) - TRUE_C) < 3 * mean_se / math.sqrt(len(values))
 
 
-def test_likelihood_ratio_does_not_prefer_a_free_spring_when_the_spring_is_right(damper_problem) -> None:
+def test_likelihood_ratio_does_not_prefer_a_free_spring_when_the_spring_is_right(
+    damper_problem,
+) -> None:
     r = fit.fit_problem(damper_problem, ['k', 'c'], compare=['c'])
     lr = r.comparison
     assert lr.free == ('c',) and lr.fixed == {'k': 4.0} and lr.df == 1
@@ -188,7 +202,7 @@ def test_likelihood_ratio_does_not_prefer_a_free_spring_when_the_spring_is_right
     assert np.allclose(np.diag(r.correlation), 1.0) and np.allclose(r.correlation, r.correlation.T)
     # the nested fit and the full fit agree on c
     assert abs(lr.nested.values[0] - r.values[1]) < 0.2 * r.std_errors[1]
-    assert r.aic > lr.nested.aic                       # AIC prefers the true (smaller) structure
+    assert r.aic > lr.nested.aic  # AIC prefers the true (smaller) structure
 
 
 def test_process_and_measurement_noise_are_estimated(damper_bag: Path) -> None:
@@ -198,36 +212,59 @@ def test_process_and_measurement_noise_are_estimated(damper_bag: Path) -> None:
     flat['model.brand_b.parameter_values'] = [4.0, 1.0, 1.2, 0.5]
     flat['model.brand_b.Q_c'] = ['0', '0', '0', 'q']
     flat['measurement.position.variances'] = [0.01]
-    r = fit.fit_bag(damper_bag, parse_config(flat), ['c', 'q', 'r:position'], 'brand_b', method='trust-exact')
+    r = fit.fit_bag(
+        damper_bag, parse_config(flat), ['c', 'q', 'r:position'], 'brand_b', method='trust-exact'
+    )
     assert r.converged
     for value, se, truth in zip(r.values, r.std_errors, (TRUE_C, 1.0, 0.0025)):
         assert abs(value - truth) < 3 * se, r.format()
-    assert r.std_errors[2] < 0.0025 * 0.1               # the variance is well determined
+    assert r.std_errors[2] < 0.0025 * 0.1  # the variance is well determined
 
 
-def test_fitted_params_file_replays_to_the_same_log_likelihood(tmp_path: Path, damper_bag: Path) -> None:
+def test_fitted_params_file_replays_to_the_same_log_likelihood(
+    tmp_path: Path, damper_bag: Path
+) -> None:
     out, summary = tmp_path / 'fitted.yaml', tmp_path / 'fit.json'
     parser = argparse.ArgumentParser()
-    fit.add_arguments(parser)
-    args = parser.parse_args([str(damper_bag), '--params', str(ROOT / 'config' / 'damper.yaml'),
-                              '--estimate', 'c,r:position', '--model', 'brand_a', '--output', str(out),
-                              '--summary', str(summary), '--quiet'])
-    assert fit.main(args) == 0
+    fit_cli.add_arguments(parser)
+    args = parser.parse_args(
+        [
+            str(damper_bag),
+            '--params',
+            str(ROOT / 'config' / 'damper.yaml'),
+            '--estimate',
+            'c,r:position',
+            '--model',
+            'brand_a',
+            '--output',
+            str(out),
+            '--summary',
+            str(summary),
+            '--quiet',
+        ]
+    )
+    assert fit_cli.main(args) == 0
     result = json.loads(summary.read_text())
     c_hat, r_hat = result['values']
-    cfg = load_config(out)                                  # parse_config accepts the file unchanged
+    cfg = load_config(out)  # parse_config accepts the file unchanged
     brand_a = cfg.models[cfg.model_names.index('brand_a')]
     assert brand_a.spec['parameter_values'][2] == pytest.approx(c_hat)
     assert cfg.measurements[0].variances[0] == pytest.approx(r_hat)
-    assert cfg.models[1].spec['parameter_values'][2] == 1.2       # other models untouched
+    assert cfg.models[1].spec['parameter_values'][2] == 1.2  # other models untouched
     j = cfg.model_names.index('brand_a')
     total = []
-    replay(damper_bag, cfg, on_step=lambda p: total.append(p.step.log_likelihood[j])
-           if p.step.log_likelihood is not None else None)
+    replay(
+        damper_bag,
+        cfg,
+        on_step=lambda p: (
+            total.append(p.step.log_likelihood[j]) if p.step.log_likelihood is not None else None
+        ),
+    )
     assert sum(total) == pytest.approx(result['log_likelihood'], rel=1e-10)
 
 
 # ----------------------------------------------------------------------------- bad requests
+
 
 def test_unknown_parameter_lists_the_known_ones(damper_problem) -> None:
     with pytest.raises(fit.FitError, match=r"unknown parameter 'd'.*'k', 'm', 'c'.*r:position"):
@@ -243,7 +280,9 @@ def test_parameter_that_does_not_enter_the_model(damper_bag: Path) -> None:
 
 
 def test_bag_without_the_measured_topic(damper_bag: Path) -> None:
-    with pytest.raises(fit.FitError, match=r"no messages on the measured topic.*'/elsewhere/position'"):
+    with pytest.raises(
+        fit.FitError, match=r"no messages on the measured topic.*'/elsewhere/position'"
+    ):
         fit.fit_bag(damper_bag, parse_config(_damper_flat('/elsewhere/position')), ['c'])
 
 
@@ -256,20 +295,39 @@ def test_other_bad_requests(damper_problem, damper_bag: Path, damper_cfg) -> Non
         fit.prepare(damper_bag, damper_cfg, 'brand_z')
     with pytest.raises(fit.FitError, match='outside its bounds'):
         fit.fit_problem(damper_problem, ['c'], bounds={'c': (1.0, 2.0)})
-    cv = parse_config({'state': ['x', 'vx'], 'models': ['cv'], 'model.cv.kind': 'constant_velocity',
-                       'model.cv.q': 1.0, 'measurements': ['position'],
-                       'measurement.position.topic': '/damper/position',
-                       'measurement.position.type': 'geometry_msgs/msg/PointStamped',
-                       'measurement.position.fields': ['point.x'], 'measurement.position.states': ['x'],
-                       'measurement.position.noise': 'variances', 'measurement.position.variances': [0.01]})
+    cv = parse_config(
+        {
+            'state': ['x', 'vx'],
+            'models': ['cv'],
+            'model.cv.kind': 'constant_velocity',
+            'model.cv.q': 1.0,
+            'measurements': ['position'],
+            'measurement.position.topic': '/damper/position',
+            'measurement.position.type': 'geometry_msgs/msg/PointStamped',
+            'measurement.position.fields': ['point.x'],
+            'measurement.position.states': ['x'],
+            'measurement.position.noise': 'variances',
+            'measurement.position.variances': [0.01],
+        }
+    )
     with pytest.raises(fit.FitError, match='no model of kind linear'):
         fit.prepare(damper_bag, cv)
 
 
-def test_cli_reports_a_bad_request_with_exit_code_2(damper_bag: Path, capsys: pytest.CaptureFixture) -> None:
+def test_cli_reports_a_bad_request_with_exit_code_2(
+    damper_bag: Path, capsys: pytest.CaptureFixture
+) -> None:
     parser = argparse.ArgumentParser()
-    fit.add_arguments(parser)
-    args = parser.parse_args([str(damper_bag), '--params', str(ROOT / 'config' / 'damper.yaml'),
-                              '--estimate', 'z', '--quiet'])
-    assert fit.main(args) == 2
+    fit_cli.add_arguments(parser)
+    args = parser.parse_args(
+        [
+            str(damper_bag),
+            '--params',
+            str(ROOT / 'config' / 'damper.yaml'),
+            '--estimate',
+            'z',
+            '--quiet',
+        ]
+    )
+    assert fit_cli.main(args) == 2
     assert "unknown parameter 'z'" in capsys.readouterr().err

@@ -9,6 +9,7 @@ depth 1000 (``node.qos.output_depth``): with the defaults (best-effort SensorDat
 a loaded 2-core machine dropped a few messages at start-up in about one run of three, and outputs when
 this test process fell behind at 400 outputs/s; these tests assert that none is lost.
 """
+
 from __future__ import annotations
 
 import os
@@ -18,23 +19,45 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_node_helpers import (
+    PY,
+    ROOT,
+    NodeProcess,
+    Outputs,
+    RosHarness,
+    dds_env,
+    finish_player,
+    resume_player,
+    start_player,
+    values,
+    wait_for,
+)
 
-from mm_estimator.bagio import iter_bag
-from mm_estimator.params import load_config
-from mm_estimator.replay import replay
-
-from test_node_helpers import (PY, ROOT, NodeProcess, Outputs, RosHarness, dds_env, finish_player, resume_player,
-                               start_player, values, wait_for)
+from mm_estimator.config.params import load_config
+from mm_estimator.io.bagio import iter_bag
+from mm_estimator.offline.replay import replay
 
 BAGS = ROOT / 'bags'
-RELIABLE = ['-p', 'node.qos.reliability:=reliable', '-p', 'node.qos.depth:=1000', '-p', 'node.qos.output_depth:=1000',
-            '-p', 'node.diagnostics_period:=0.25']
+RELIABLE = [
+    '-p',
+    'node.qos.reliability:=reliable',
+    '-p',
+    'node.qos.depth:=1000',
+    '-p',
+    'node.qos.output_depth:=1000',
+    '-p',
+    'node.diagnostics_period:=0.25',
+]
 
 # (bag, rate, seconds of the bag to play (0 = all)): every bundled bag whole at 10x or 20x, and a
 # 1x prefix of the three-topic bag (orientation source + two measurements, cross-topic ordering).
 # (damper runs on sim time: node use_sim_time:=true, player --clock.)
-CASES = [('two_sensors', 10.0, 0.0), ('damper_drift', 20.0, 0.0), ('complexity', 20.0, 0.0),
-         ('two_sensors', 1.0, 6.0)]
+CASES = [
+    ('two_sensors', 10.0, 0.0),
+    ('damper_drift', 20.0, 0.0),
+    ('complexity', 20.0, 0.0),
+    ('two_sensors', 1.0, 6.0),
+]
 
 
 @pytest.fixture(scope='module')
@@ -81,10 +104,21 @@ def _played_counts(bag: Path, cfg, duration: float) -> dict[str, int]:
     return counts
 
 
-def run_and_compare(ros: RosHarness, env: dict[str, str], tmp_path: Path, bag_name: str, rate: float,
-                    duration: float, exe: list[str] | None = None, node_env: dict[str, str] | None = None,
-                    extra_args: tuple[str, ...] = (), player_args: tuple[str, ...] = (),
-                    before_play=None, after_play=None, sim_time_from: int | None = None) -> Outputs:
+def run_and_compare(
+    ros: RosHarness,
+    env: dict[str, str],
+    tmp_path: Path,
+    bag_name: str,
+    rate: float,
+    duration: float,
+    exe: list[str] | None = None,
+    node_env: dict[str, str] | None = None,
+    extra_args: tuple[str, ...] = (),
+    player_args: tuple[str, ...] = (),
+    before_play=None,
+    after_play=None,
+    sim_time_from: int | None = None,
+) -> Outputs:
     """Start the node, play the bag, and compare every output with replay to 1e-9; returns the outputs.
 
     ``before_play(out)`` runs once the node is up, ``after_play(out)`` once every output arrived.  With
@@ -96,8 +130,12 @@ def run_and_compare(ros: RosHarness, env: dict[str, str], tmp_path: Path, bag_na
     cfg = load_config(params)
     ref, expected = _expected(bag, cfg, duration)
     out = Outputs(ros, cfg.output.namespace)
-    node = NodeProcess(['--params-file', str(params), *RELIABLE, *extra_args], node_env or env,
-                       tmp_path / f'node_{bag_name}.log', exe)
+    node = NodeProcess(
+        ['--params-file', str(params), *RELIABLE, *extra_args],
+        node_env or env,
+        tmp_path / f'node_{bag_name}.log',
+        exe,
+    )
     extra = ['--duration', str(duration)] if duration else []
     # started now (its imports overlap the node's start-up), playing once this process says so
     player = start_player(bag, env, rate, _topics(cfg), [*extra, *player_args], paused=True)
@@ -107,23 +145,33 @@ def run_and_compare(ros: RosHarness, env: dict[str, str], tmp_path: Path, bag_na
         if sim_time_from is not None:
             tick_clock(ros, [sim_time_from, sim_time_from + 1_100_000_000])
         # the node's side of the match: its output publishers see this process's subscriptions
-        assert wait_for(lambda: (s := out.status('mm_estimator: bank')) is not None
-                        and int(values(s)['output subscribers']) >= 1, 30), node.text()
+        assert wait_for(
+            lambda: (
+                (s := out.status('mm_estimator: bank')) is not None
+                and int(values(s)['output subscribers']) >= 1
+            ),
+            30,
+        ), node.text()
         if before_play is not None:
             before_play(out)
         resume_player(player)
         summary = finish_player(player)
-        assert wait_for(lambda: out.count() >= expected, 60), \
-            f'{out.count()} of {expected} outputs arrived ({out.counts()}; missing stamps at ' \
-            f'{out.missing(ref.stamps_ns[:expected])}; node: {[values(s) for s in out.statuses()]}); ' \
+        assert wait_for(lambda: out.count() >= expected, 60), (
+            f'{out.count()} of {expected} outputs arrived ({out.counts()}; missing stamps at '
+            f'{out.missing(ref.stamps_ns[:expected])}; node: {[values(s) for s in out.statuses()]}); '
             f'player: {summary}; node log:\n{node.text()}'
-        wait_for(lambda: False, 0.5)   # late extra outputs (there must be none) would arrive now
+        )
+        wait_for(lambda: False, 0.5)  # late extra outputs (there must be none) would arrive now
         n = out.count()
         assert n == expected, f'{n} outputs, replay processed {expected}'
         np.testing.assert_array_equal(out.stamps()[:n], ref.stamps_ns[:n])
-        np.testing.assert_allclose(np.array(out.probabilities), ref.probabilities[:n], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(
+            np.array(out.probabilities), ref.probabilities[:n], rtol=0, atol=1e-9
+        )
         np.testing.assert_allclose(np.array(out.state), ref.means[:n], rtol=0, atol=1e-9)
-        np.testing.assert_allclose(np.array(out.covariance), ref.covariances[:n].reshape(n, -1), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(
+            np.array(out.covariance), ref.covariances[:n].reshape(n, -1), rtol=0, atol=1e-9
+        )
         if after_play is not None:
             after_play(out)
         # none lost: the node's own counters (from /diagnostics) say every played measurement was received
@@ -131,10 +179,14 @@ def run_and_compare(ros: RosHarness, env: dict[str, str], tmp_path: Path, bag_na
 
         def counted() -> bool:
             st = [out.status(f'mm_estimator: measurement {m.name} ') for m in cfg.measurements]
-            return all(s is not None and int(values(s)['received']) == played[m.topic]
-                       for s, m in zip(st, cfg.measurements))
-        assert wait_for(counted, 10), [values(out.status(f'mm_estimator: measurement {m.name} '))
-                                       for m in cfg.measurements]
+            return all(
+                s is not None and int(values(s)['received']) == played[m.topic]
+                for s, m in zip(st, cfg.measurements)
+            )
+
+        assert wait_for(counted, 10), [
+            values(out.status(f'mm_estimator: measurement {m.name} ')) for m in cfg.measurements
+        ]
         bank = out.status('mm_estimator: bank')
         assert int(values(bank)['processed measurements']) == expected
         assert values(bank)['non-finite outputs skipped'] == '0'
@@ -149,8 +201,11 @@ def run_and_compare(ros: RosHarness, env: dict[str, str], tmp_path: Path, bag_na
     return out
 
 
-@pytest.mark.parametrize('bag_name,rate,duration', CASES, ids=[f'{b}-{r:g}x' + (f'-{d:g}s' if d else '')
-                                                                for b, r, d in CASES])
+@pytest.mark.parametrize(
+    'bag_name,rate,duration',
+    CASES,
+    ids=[f'{b}-{r:g}x' + (f'-{d:g}s' if d else '') for b, r, d in CASES],
+)
 def test_bag_into_node_equals_replay(ros, env, tmp_path, bag_name, rate, duration):
     run_and_compare(ros, env, tmp_path, bag_name, rate, duration)
 
@@ -158,13 +213,14 @@ def test_bag_into_node_equals_replay(ros, env, tmp_path, bag_name, rate, duratio
 def tick_clock(ros: RosHarness, times_ns: list[int]) -> None:
     """Publish /clock at these times (once the node subscribes to /clock)."""
     from rosgraph_msgs.msg import Clock
+
     pub = ros.publisher(Clock, '/clock', 10)
     try:
         assert wait_for(lambda: pub.get_subscription_count() > 0, 20)
         wait_for(lambda: False, 0.3)
         for t in times_ns:
             msg = Clock()
-            msg.clock.sec, msg.clock.nanosec = divmod(t, 10 ** 9)
+            msg.clock.sec, msg.clock.nanosec = divmod(t, 10**9)
             pub.publish(msg)
             wait_for(lambda: False, 0.05)
     finally:
@@ -175,18 +231,30 @@ def test_damper_on_sim_time_equals_replay(ros, env, tmp_path):
     """use_sim_time:=true with the player's /clock at 10x: the filters are unchanged (header stamps drive
     them) and the diagnostics are stamped with bag time (the timer runs on /clock)."""
     bag_start = next(iter_bag(_bag('damper')))[1]
-    before, bag_end = bag_start - 2 * 10 ** 9, bag_start + 60 * 10 ** 9
+    before, bag_end = bag_start - 2 * 10**9, bag_start + 60 * 10**9
 
     def final_report(out: Outputs) -> None:
         # the bag's /clock stops with the bag: advance it once more so the node reports its final counts
         out.diagnostics.clear()
-        tick_clock(ros, [bag_end + 2 * 10 ** 9])
-        assert wait_for(lambda: len(out.diagnostics) > 0, 10), 'no diagnostics after the last /clock'
+        tick_clock(ros, [bag_end + 2 * 10**9])
+        assert wait_for(lambda: len(out.diagnostics) > 0, 10), (
+            'no diagnostics after the last /clock'
+        )
 
-    out = run_and_compare(ros, env, tmp_path, 'damper', 10.0, 0.0, extra_args=('-p', 'use_sim_time:=true'),
-                          player_args=('--clock',), after_play=final_report, sim_time_from=before)
+    out = run_and_compare(
+        ros,
+        env,
+        tmp_path,
+        'damper',
+        10.0,
+        0.0,
+        extra_args=('-p', 'use_sim_time:=true'),
+        player_args=('--clock',),
+        after_play=final_report,
+        sim_time_from=before,
+    )
     stamps = [m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in out.diagnostics]
-    assert stamps and all(before <= s <= bag_end + 2 * 10 ** 9 for s in stamps), stamps[:5]
+    assert stamps and all(before <= s <= bag_end + 2 * 10**9 for s in stamps), stamps[:5]
 
 
 # ----------------------------------------------------------------------------- as ros2 run finds it
@@ -206,12 +274,28 @@ def colcon_install(tmp_path_factory: pytest.TempPathFactory) -> Path:
             shutil.copy2(ROOT / name, src / name)
     for name in PACKAGE_DIRS:
         if (ROOT / name).is_dir():
-            shutil.copytree(ROOT / name, src / name, ignore=shutil.ignore_patterns('__pycache__', '*.pyc'))
-    cmd = [PY, '-m', 'colcon', '--log-base', str(ws / 'log'), 'build', '--base-paths', str(ws / 'src'),
-           '--build-base', str(ws / 'build'), '--install-base', str(ws / 'install')]
+            shutil.copytree(
+                ROOT / name, src / name, ignore=shutil.ignore_patterns('__pycache__', '*.pyc')
+            )
+    cmd = [
+        PY,
+        '-m',
+        'colcon',
+        '--log-base',
+        str(ws / 'log'),
+        'build',
+        '--base-paths',
+        str(ws / 'src'),
+        '--build-base',
+        str(ws / 'build'),
+        '--install-base',
+        str(ws / 'install'),
+    ]
     done = subprocess.run(cmd, cwd=ws, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, f'colcon build failed (is colcon-common-extensions installed?):\n' \
-                                 f'{done.stdout}\n{done.stderr}'
+    assert done.returncode == 0, (
+        f'colcon build failed (is colcon-common-extensions installed?):\n'
+        f'{done.stdout}\n{done.stderr}'
+    )
     return ws / 'install'
 
 
@@ -226,8 +310,17 @@ def _prefix_env(env: dict[str, str], install: Path) -> tuple[dict[str, str], Pat
 def test_colcon_install_layout(colcon_install, env):
     """ament_index finds the package; the executable, the launch file and the configs are installed."""
     node_env, prefix = _prefix_env(env, colcon_install)
-    found = subprocess.run([PY, '-c', "from ament_index_python.packages import get_package_prefix as g; "
-                            "print(g('mm_estimator'))"], env=node_env, capture_output=True, text=True)
+    found = subprocess.run(
+        [
+            PY,
+            '-c',
+            'from ament_index_python.packages import get_package_prefix as g; '
+            "print(g('mm_estimator'))",
+        ],
+        env=node_env,
+        capture_output=True,
+        text=True,
+    )
     assert found.returncode == 0, found.stderr
     assert Path(found.stdout.strip()) == prefix
     exe = prefix / 'lib' / 'mm_estimator' / 'mm_estimator_node'
@@ -235,11 +328,17 @@ def test_colcon_install_layout(colcon_install, env):
     launch = prefix / 'share' / 'mm_estimator' / 'launch' / 'mm_estimator.launch.py'
     assert launch.is_file()
     import re
+
     default = re.search(r"DEFAULT_CONFIG = '([^']+)'", launch.read_text()).group(1)
     assert (prefix / 'share' / 'mm_estimator' / 'config' / default).is_file()
     # the built copy is what the installed executable imports, not the repository
-    where = subprocess.run([PY, '-c', 'import mm_estimator; print(mm_estimator.__file__)'], env=node_env,
-                           capture_output=True, text=True, cwd=colcon_install)
+    where = subprocess.run(
+        [PY, '-c', 'import mm_estimator; print(mm_estimator.__file__)'],
+        env=node_env,
+        capture_output=True,
+        text=True,
+        cwd=colcon_install,
+    )
     assert str(colcon_install) in where.stdout, where.stdout + where.stderr
 
 
@@ -247,11 +346,14 @@ def test_ros2_run_node_in_graph_and_maneuver_equals_replay(colcon_install, ros, 
     """The installed executable (resolved as ros2 run does) on config/maneuver.yaml: in the graph with the
     contract publishers and the /fix subscription, and the maneuver bag at 20x equals replay."""
     from ament_index_python.packages import get_package_prefix
+
     node_env, prefix = _prefix_env(env, colcon_install)
     saved = os.environ.get('AMENT_PREFIX_PATH')
     os.environ['AMENT_PREFIX_PATH'] = str(prefix)
     try:
-        exe = Path(get_package_prefix('mm_estimator')) / 'lib' / 'mm_estimator' / 'mm_estimator_node'
+        exe = (
+            Path(get_package_prefix('mm_estimator')) / 'lib' / 'mm_estimator' / 'mm_estimator_node'
+        )
     finally:
         if saved is None:
             os.environ.pop('AMENT_PREFIX_PATH')
@@ -266,11 +368,25 @@ def test_ros2_run_node_in_graph_and_maneuver_equals_replay(colcon_install, ros, 
         for key in ('model_probabilities', 'state', 'covariance', 'odometry'):
             infos = g.get_publishers_info_by_topic(f'/mm_estimator/{key}')
             assert [i.node_name for i in infos] == ['mm_estimator'], (key, infos)
-        assert wait_for(lambda: [i.node_name for i in g.get_subscriptions_info_by_topic('/fix')]
-                        == ['mm_estimator'], 10)
+        assert wait_for(
+            lambda: (
+                [i.node_name for i in g.get_subscriptions_info_by_topic('/fix')]
+                == ['mm_estimator']
+            ),
+            10,
+        )
         assert wait_for(lambda: out.status('mm_estimator: measurement fix') is not None, 10)
         seen['status'] = out.status('mm_estimator: measurement fix')
 
-    run_and_compare(ros, env, tmp_path, 'maneuver', 20.0, 0.0, exe=[str(exe)], node_env=node_env,
-                    before_play=in_graph)
+    run_and_compare(
+        ros,
+        env,
+        tmp_path,
+        'maneuver',
+        20.0,
+        0.0,
+        exe=[str(exe)],
+        node_env=node_env,
+        before_play=in_graph,
+    )
     assert seen['status'] is not None

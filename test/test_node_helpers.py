@@ -3,6 +3,7 @@
 Every DDS participant of these tests runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a
 ROS_DOMAIN_ID of the test module's own (:func:`dds_env`), passed explicitly to each subprocess.
 """
+
 from __future__ import annotations
 
 import os
@@ -11,8 +12,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -48,9 +50,13 @@ class RosHarness:
         import rclpy
         from rclpy.experimental import EventsExecutor
         from rclpy.signals import SignalHandlerOptions
+
         self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=int(env['ROS_DOMAIN_ID']),
-                   signal_handler_options=SignalHandlerOptions.NO)
+        rclpy.init(
+            context=self.context,
+            domain_id=int(env['ROS_DOMAIN_ID']),
+            signal_handler_options=SignalHandlerOptions.NO,
+        )
         self.node = rclpy.create_node(f'{name}_{os.getpid()}', context=self.context)
         self.executor = EventsExecutor(context=self.context)
         self.executor.add_node(self.node)
@@ -62,19 +68,33 @@ class RosHarness:
         while not self._stop.is_set():
             self.executor.spin_once(timeout_sec=0.05)
 
-    def collect(self, msg_type: Any, topic: str, depth: int = 1000, reliable: bool = True,
-                convert: Callable[[Any], Any] | None = None) -> tuple[list[Any], Any]:
+    def collect(
+        self,
+        msg_type: Any,
+        topic: str,
+        depth: int = 1000,
+        reliable: bool = True,
+        convert: Callable[[Any], Any] | None = None,
+    ) -> tuple[list[Any], Any]:
         """Subscribe; returns (the list the messages are appended to, the subscription)."""
         from rclpy.qos import QoSProfile, ReliabilityPolicy
+
         got: list[Any] = []
-        qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE if reliable
-                         else ReliabilityPolicy.BEST_EFFORT)
-        sub = self.node.create_subscription(msg_type, topic, lambda m: got.append(convert(m) if convert else m), qos)
+        qos = QoSProfile(
+            depth=depth,
+            reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        )
+        sub = self.node.create_subscription(
+            msg_type, topic, lambda m: got.append(convert(m) if convert else m), qos
+        )
         return got, sub
 
     def publisher(self, msg_type: Any, topic: str, depth: int = 1000) -> Any:
         from rclpy.qos import QoSProfile, ReliabilityPolicy
-        return self.node.create_publisher(msg_type, topic, QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE))
+
+        return self.node.create_publisher(
+            msg_type, topic, QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
+        )
 
     def call(self, srv_type: Any, name: str, request: Any, timeout: float = 20.0) -> Any:
         """Call a service (waiting for it); the response, or AssertionError on timeout."""
@@ -98,11 +118,17 @@ class RosHarness:
 
 
 class NodeProcess:
-    """``mm_estimator_node`` in a subprocess (``python -m mm_estimator.node`` unless ``exe`` is given)."""
+    """``mm_estimator_node`` in a subprocess (``python -m mm_estimator.ros.node`` unless ``exe`` is given)."""
 
-    def __init__(self, ros_args: Sequence[str], env: dict[str, str], log: Path, exe: Sequence[str] | None = None):
+    def __init__(
+        self,
+        ros_args: Sequence[str],
+        env: dict[str, str],
+        log: Path,
+        exe: Sequence[str] | None = None,
+    ):
         self.log = log
-        cmd = list(exe or [PY, '-m', 'mm_estimator.node']) + ['--ros-args', *ros_args]
+        cmd = list(exe or [PY, '-m', 'mm_estimator.ros.node']) + ['--ros-args', *ros_args]
         self._file = open(log, 'w')
         self.proc = subprocess.Popen(cmd, env=env, stdout=self._file, stderr=subprocess.STDOUT)
 
@@ -140,11 +166,16 @@ class Outputs:
         from diagnostic_msgs.msg import DiagnosticArray
         from nav_msgs.msg import Odometry
         from std_msgs.msg import Float64MultiArray
+
         ns = namespace.rstrip('/')
         arr = lambda m: np.array(m.data)  # noqa: E731
-        self.probabilities, s1 = ros.collect(Float64MultiArray, f'{ns}/model_probabilities', 10000, convert=arr)
+        self.probabilities, s1 = ros.collect(
+            Float64MultiArray, f'{ns}/model_probabilities', 10000, convert=arr
+        )
         self.state, s2 = ros.collect(Float64MultiArray, f'{ns}/state', 10000, convert=arr)
-        self.covariance, s3 = ros.collect(Float64MultiArray, f'{ns}/covariance', 10000, convert=arr)
+        self.covariance, s3 = ros.collect(
+            Float64MultiArray, f'{ns}/covariance', 10000, convert=arr
+        )
         self.odometry, s4 = ros.collect(Odometry, f'{ns}/odometry', 10000)
         self.diagnostics, s5 = ros.collect(DiagnosticArray, '/diagnostics', 1000)
         self.subs = [s1, s2, s3, s4]
@@ -161,8 +192,12 @@ class Outputs:
         return all(s.get_publisher_count() > 0 for s in self.subs)
 
     def counts(self) -> dict[str, int]:
-        return {'probabilities': len(self.probabilities), 'state': len(self.state),
-                'covariance': len(self.covariance), 'odometry': len(self.odometry)}
+        return {
+            'probabilities': len(self.probabilities),
+            'state': len(self.state),
+            'covariance': len(self.covariance),
+            'odometry': len(self.odometry),
+        }
 
     def missing(self, expected_stamps: np.ndarray) -> list[int]:
         """Indices of the expected stamps no odometry arrived for (the first 20)."""
@@ -173,14 +208,24 @@ class Outputs:
         return list(self.diagnostics[-1].status) if self.diagnostics else []
 
     def count(self) -> int:
-        return min(len(self.probabilities), len(self.state), len(self.covariance), len(self.odometry))
+        return min(
+            len(self.probabilities), len(self.state), len(self.covariance), len(self.odometry)
+        )
 
     def stamps(self) -> np.ndarray:
-        return np.array([m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in self.odometry],
-                        dtype=np.int64)
+        return np.array(
+            [m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in self.odometry],
+            dtype=np.int64,
+        )
 
     def clear(self) -> None:
-        for lst in (self.probabilities, self.state, self.covariance, self.odometry, self.diagnostics):
+        for lst in (
+            self.probabilities,
+            self.state,
+            self.covariance,
+            self.odometry,
+            self.diagnostics,
+        ):
             lst.clear()
 
     def status(self, prefix: str) -> Any:
@@ -193,8 +238,17 @@ class Outputs:
 
     def all_finite(self) -> bool:
         arrays = [*self.probabilities, *self.state, *self.covariance]
-        odom = [np.r_[m.pose.covariance, m.twist.covariance, m.pose.pose.position.x, m.pose.pose.position.y,
-                      m.twist.twist.linear.x, m.twist.twist.linear.y] for m in self.odometry]
+        odom = [
+            np.r_[
+                m.pose.covariance,
+                m.twist.covariance,
+                m.pose.pose.position.x,
+                m.pose.pose.position.y,
+                m.twist.twist.linear.x,
+                m.twist.twist.linear.y,
+            ]
+            for m in self.odometry
+        ]
         return all(np.isfinite(a).all() for a in arrays + odom)
 
 
@@ -207,14 +261,41 @@ def level(status: Any) -> int:
     return status.level[0] if isinstance(status.level, (bytes, bytearray)) else int(status.level)
 
 
-def start_player(bag: Path, env: dict[str, str], rate: float, topics: Sequence[str],
-                 extra: Sequence[str] = (), paused: bool = False) -> subprocess.Popen:
+def start_player(
+    bag: Path,
+    env: dict[str, str],
+    rate: float,
+    topics: Sequence[str],
+    extra: Sequence[str] = (),
+    paused: bool = False,
+) -> subprocess.Popen:
     """The player as a subprocess; it waits (up to 60 s) for a subscriber on every topic, then 0.5 s more
     (``paused``: and for a line on its stdin, :func:`resume_player`, before that)."""
-    cmd = [PY, '-m', 'mm_estimator.player', str(bag), '--rate', str(rate), '--topics', *topics,
-           '--wait-timeout', '60', '--start-delay', '0.5', *(['--start-paused'] if paused else []), *extra]
-    return subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    cmd = [
+        PY,
+        '-m',
+        'mm_estimator.cli.main',
+        'play',
+        str(bag),
+        '--rate',
+        str(rate),
+        '--topics',
+        *topics,
+        '--wait-timeout',
+        '60',
+        '--start-delay',
+        '0.5',
+        *(['--start-paused'] if paused else []),
+        *extra,
+    ]
+    return subprocess.Popen(
+        cmd,
+        env=env,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
 
 
 def resume_player(player: subprocess.Popen) -> None:
@@ -224,7 +305,10 @@ def resume_player(player: subprocess.Popen) -> None:
 
 def finish_player(player: subprocess.Popen, timeout: float = 240.0) -> str:
     """Wait for the player; its output (AssertionError when it failed)."""
-    out = player.communicate(timeout=timeout)[0] if player.stdin is None or player.stdin.closed else \
-        player.communicate(input='', timeout=timeout)[0]
+    out = (
+        player.communicate(timeout=timeout)[0]
+        if player.stdin is None or player.stdin.closed
+        else player.communicate(input='', timeout=timeout)[0]
+    )
     assert player.returncode == 0, f'player failed ({player.returncode}): {out}'
     return out.strip()

@@ -1,4 +1,5 @@
 """The output contract: the CDR fast path is byte-identical to rosbags' serialisation; odometry conventions."""
+
 from __future__ import annotations
 
 import math
@@ -6,12 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from mm_estimator.bagio import TYPESTORE, typestore_types
-from mm_estimator.messages import quaternion_to_rpy
-from mm_estimator.outputs import TOPICS, CdrOutputs, OutputBuilder
+from mm_estimator.io.bagio import TYPESTORE, typestore_types
+from mm_estimator.io.messages import quaternion_to_rpy
+from mm_estimator.io.outputs import TOPICS, CdrOutputs, OutputBuilder
 
 
-@pytest.mark.parametrize('state', [('x', 'y', 'vx', 'vy'), ('x', 'y', 'yaw', 'vx', 'vy', 'wz', 'ax'), ('p', 'v')])
+@pytest.mark.parametrize(
+    'state', [('x', 'y', 'vx', 'vy'), ('x', 'y', 'yaw', 'vx', 'vy', 'wz', 'ax'), ('p', 'v')]
+)
 def test_cdr_fast_path_equals_rosbags(state):
     rng = np.random.default_rng(1)
     b = OutputBuilder(typestore_types, ('a', 'b', 'c'), state, 'map', 'robot')

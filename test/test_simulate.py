@@ -1,4 +1,4 @@
-"""Tests of mm_estimator.simulate: bag format, determinism and physics of each scenario."""
+"""Tests of mm_estimator.offline.simulate: bag format, determinism and physics of each scenario."""
 
 from __future__ import annotations
 
@@ -15,10 +15,10 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 try:
-    from mm_estimator import simulate as sim
+    from mm_estimator.offline import simulate as sim
 except ImportError:  # running from a source checkout without the package installed
     sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
-    from mm_estimator import simulate as sim
+    from mm_estimator.offline import simulate as sim
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 MEASUREMENT_TOPICS = {
@@ -82,8 +82,9 @@ def _assert_std(residual: np.ndarray, sigma: float) -> None:
 
 def _neg_log_likelihood(e: np.ndarray, q: np.ndarray) -> float:
     """-2 log-likelihood (up to a constant) of zero-mean residuals e with covariance q."""
-    return float(np.einsum('ki,ij,kj->', e, np.linalg.inv(q), e)
-                 + len(e) * np.linalg.slogdet(q)[1])
+    return float(
+        np.einsum('ki,ij,kj->', e, np.linalg.inv(q), e) + len(e) * np.linalg.slogdet(q)[1]
+    )
 
 
 @pytest.fixture(scope='module')
@@ -94,9 +95,15 @@ def bags(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Bag]:
 
 # ---------------------------------------------------------------- API / format
 
+
 def test_scenario_names() -> None:
-    assert set(sim.SCENARIOS) == {'damper', 'maneuver', 'complexity', 'two_sensors',
-                                  'damper_drift'}
+    assert set(sim.SCENARIOS) == {
+        'damper',
+        'maneuver',
+        'complexity',
+        'two_sensors',
+        'damper_drift',
+    }
 
 
 @pytest.mark.parametrize('scenario', ['damper', 'two_sensors'])
@@ -125,13 +132,16 @@ def test_output_exists(tmp_path: pathlib.Path) -> None:
 def test_cli(tmp_path: pathlib.Path) -> None:
     import argparse
 
+    from mm_estimator.cli import simulate as sim_cli
+
     parser = argparse.ArgumentParser()
-    sim.add_arguments(parser)
-    args = parser.parse_args(['complexity', '--seed', '3', '--output', str(tmp_path / 'b'),
-                              '--duration', '2.0'])
-    assert sim.main(args) == 0
+    sim_cli.add_arguments(parser)
+    args = parser.parse_args(
+        ['complexity', '--seed', '3', '--output', str(tmp_path / 'b'), '--duration', '2.0']
+    )
+    assert sim_cli.main(args) == 0
     assert len(Bag(tmp_path / 'b').t['/fix']) == 20
-    assert sim.main(args) == 1  # exists now
+    assert sim_cli.main(args) == 1  # exists now
 
 
 @pytest.mark.parametrize('scenario', list(sim.SCENARIOS))
@@ -160,6 +170,7 @@ def test_bag_format(bags: dict[str, Bag], scenario: str) -> None:
 
 
 # ---------------------------------------------------------------- physics
+
 
 def test_damper(bags: dict[str, Bag]) -> None:
     bag = bags['damper']
@@ -234,7 +245,11 @@ def test_maneuver(bags: dict[str, Bag]) -> None:
     _assert_std(zx - tr['x'], sim.MANEUVER_SIGMA)
     _assert_std(zy - tr['y'], sim.MANEUVER_SIGMA)
     cov = np.array(fixes[0].pose.covariance).reshape(6, 6)
-    assert cov[0, 0] == sim.MANEUVER_SIGMA ** 2 and cov[1, 1] == sim.MANEUVER_SIGMA ** 2 and np.all(np.diag(cov)[2:] >= 1e5)
+    assert (
+        cov[0, 0] == sim.MANEUVER_SIGMA**2
+        and cov[1, 1] == sim.MANEUVER_SIGMA**2
+        and np.all(np.diag(cov)[2:] >= 1e5)
+    )
     assert np.count_nonzero(cov - np.diag(np.diag(cov))) == 0
     assert np.allclose(tr['by'], 0.0, atol=1e-9)  # body frame: all velocity along x
     speed = np.hypot(tr['vx'], tr['vy'])
@@ -285,15 +300,22 @@ def test_two_sensors(bags: dict[str, Bag]) -> None:
     assert len(bag.t['/gps']) == 60
     # at a shared stamp the IMU (orientation source) comes before the wheel odometry
     with open(bag.path / 'two_sensors.mcap', 'rb') as f:
-        first = [ch.topic for _, ch, msg in make_reader(f).iter_messages(log_time_order=False)
-                 if msg.log_time == sim.T0_NS]
+        first = [
+            ch.topic
+            for _, ch, msg in make_reader(f).iter_messages(log_time_order=False)
+            if msg.log_time == sim.T0_NS
+        ]
     assert first.index('/imu') < first.index('/wheel/odom')
     # IMU: yaw - mounting yaw = heading; gyro z = yaw rate
     imu_idx = np.array([index[t] for t in bag.t['/imu']])
     imu = bag.msgs['/imu']
     assert all(m.header.frame_id == 'imu_link' for m in imu)
-    yaw_err = np.array([math.remainder(_yaw(m.orientation) - 0.5 - tr['yaw'][i], math.tau)
-                        for m, i in zip(imu, imu_idx)])
+    yaw_err = np.array(
+        [
+            math.remainder(_yaw(m.orientation) - 0.5 - tr['yaw'][i], math.tau)
+            for m, i in zip(imu, imu_idx)
+        ]
+    )
     _assert_std(yaw_err, 0.01)
     _assert_std(np.array([m.angular_velocity.z for m in imu]) - tr['wz'][imu_idx], 0.01)
     assert imu[0].linear_acceleration_covariance[0] == -1.0
@@ -310,8 +332,11 @@ def test_two_sensors(bags: dict[str, Bag]) -> None:
     # gps
     g_idx = np.array([index[t] for t in bag.t['/gps']])
     gps = bag.msgs['/gps']
-    _assert_std(np.array([[m.point.x, m.point.y] for m in gps])
-                - np.stack([tr['x'][g_idx], tr['y'][g_idx]], axis=1), 0.5)
+    _assert_std(
+        np.array([[m.point.x, m.point.y] for m in gps])
+        - np.stack([tr['x'][g_idx], tr['y'][g_idx]], axis=1),
+        0.5,
+    )
     # no side slip, forward speed >= 0, motion consistent with heading
     assert np.allclose(tr['by'], 0.0) and tr['bx'].min() >= 0.0
     dt = np.diff(tr['t'])

@@ -1,4 +1,4 @@
-"""Tests for mm_estimator.validation (pure numpy/scipy, no ROS)."""
+"""Tests for mm_estimator.core.whiteness (pure numpy/scipy, no ROS)."""
 
 import json
 import math
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..")))
+sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), '..')))
 
-from mm_estimator import validation as v  # noqa: E402
+from mm_estimator.core import whiteness as v  # noqa: E402
 
 
 # ---------------------------------------------------------------- helpers
@@ -70,8 +70,9 @@ def test_portmanteau_against_loop():
     bp, lb = v.portmanteau(e, m=7), v.ljung_box(e, m=7)
     assert bp.statistic == pytest.approx(loop_box_pierce(e, 7))
     assert lb.statistic == pytest.approx(loop_ljung_box(e, 7))
-    assert (bp.method, lb.method, bp.m, bp.dof) == ("box-pierce", "ljung-box", 7, 7)
+    assert (bp.method, lb.method, bp.m, bp.dof) == ('box-pierce', 'ljung-box', 7, 7)
     from scipy.stats import chi2
+
     assert bp.p_value == pytest.approx(chi2.sf(bp.statistic, 7))
     assert v.portmanteau(e).m == v.default_lags(80)
     assert v.ljung_box(e, m=7, n_params=2).dof == 5
@@ -81,11 +82,11 @@ def test_normality():
     e = np.random.default_rng(3).standard_normal(200)
     e[17] = 8.0
     r = v.normality(e)
-    assert r.test == "normaltest" and r.n == 200
+    assert r.test == 'normaltest' and r.n == 200
     assert r.outliers.tolist() == [17] and r.n_outliers == 1
     np.testing.assert_array_equal(r.ordered_values, np.sort(e))
     assert r.r > 0.95 and r.slope == pytest.approx(np.std(e), rel=0.2)
-    assert v.normality(e[:15]).test == "shapiro"
+    assert v.normality(e[:15]).test == 'shapiro'
 
 
 # ---------------------------------------------------- white vs coloured
@@ -114,9 +115,18 @@ def test_alternating_fails_run_test():
 
 def test_report_to_dict_json():
     d = v.whiteness_report(np.random.default_rng(6).standard_normal(100)).to_dict()
-    assert set(d) == {"n", "m", "level", "run", "acf", "box_pierce",
-                      "ljung_box", "normality", "white"}
-    assert isinstance(d["acf"]["rho"], list) and isinstance(d["white"], bool)
+    assert set(d) == {
+        'n',
+        'm',
+        'level',
+        'run',
+        'acf',
+        'box_pierce',
+        'ljung_box',
+        'normality',
+        'white',
+    }
+    assert isinstance(d['acf']['rho'], list) and isinstance(d['white'], bool)
     assert json.loads(json.dumps(d)) == d
 
 
@@ -126,7 +136,7 @@ def test_whiten_and_nis():
     n, m = 20000, 3
     A = rng.standard_normal((n, m, m))
     S = A @ np.swapaxes(A, 1, 2) + 0.5 * np.eye(m)
-    y = np.einsum("nij,nj->ni", np.linalg.cholesky(S), rng.standard_normal((n, m)))
+    y = np.einsum('nij,nj->ni', np.linalg.cholesky(S), rng.standard_normal((n, m)))
     w = v.whiten(y, S)
     assert w.shape == (n, m)
     np.testing.assert_allclose(np.cov(w.T), np.eye(m), atol=0.1)
@@ -148,8 +158,9 @@ def test_whiten_single_covariance_and_scalar():
 
 
 # ---------------------------------------------------- default lags
-@pytest.mark.parametrize("n, m", [(30, 2), (100, 9), (200, 19), (1000, 25),
-                                  (10, 1), (160, 15), (161, 16)])
+@pytest.mark.parametrize(
+    'n, m', [(30, 2), (100, 9), (200, 19), (1000, 25), (10, 1), (160, 15), (161, 16)]
+)
 def test_default_lags(n, m):
     assert v.default_lags(n) == m
     assert m < n / 10 or m == 1
@@ -164,40 +175,40 @@ def test_errors():
     inf[5] = np.inf
     const = np.full(40, 2.0)
     for f in (v.run_test, v.portmanteau, v.ljung_box, v.normality, v.whiteness_report):
-        with pytest.raises(ValueError, match="e contains NaN at index 3"):
+        with pytest.raises(ValueError, match='e contains NaN at index 3'):
             f(nan)
-        with pytest.raises(ValueError, match="e contains Inf at index 5"):
+        with pytest.raises(ValueError, match='e contains Inf at index 5'):
             f(inf)
-        with pytest.raises(ValueError, match="e must be 1-D"):
+        with pytest.raises(ValueError, match='e must be 1-D'):
             f(e.reshape(4, 10))
-        with pytest.raises(ValueError, match="e is constant"):
+        with pytest.raises(ValueError, match='e is constant'):
             f(const)
-    with pytest.raises(ValueError, match="e is constant"):
+    with pytest.raises(ValueError, match='e is constant'):
         v.acf(const, 5)
-    with pytest.raises(ValueError, match="e contains NaN at index 3"):
+    with pytest.raises(ValueError, match='e contains NaN at index 3'):
         v.acf(nan, 5)
-    with pytest.raises(ValueError, match="at least 3 non-zero"):
+    with pytest.raises(ValueError, match='at least 3 non-zero'):
         v.run_test([1.0, -1.0, 0.0])
-    with pytest.raises(ValueError, match="m must be < N"):
+    with pytest.raises(ValueError, match='m must be < N'):
         v.portmanteau(e[:5], m=10)
-    with pytest.raises(ValueError, match="m must be < N"):
+    with pytest.raises(ValueError, match='m must be < N'):
         v.ljung_box(e[:5], m=5)
-    with pytest.raises(ValueError, match="nlags must be < N"):
+    with pytest.raises(ValueError, match='nlags must be < N'):
         v.acf(e[:5], nlags=5)
     for bad in (0.0, 1.0, 1.5):
-        with pytest.raises(ValueError, match="level must be in"):
+        with pytest.raises(ValueError, match='level must be in'):
             v.acf(e, 3, level=bad)
-        with pytest.raises(ValueError, match="level must be in"):
+        with pytest.raises(ValueError, match='level must be in'):
             v.whiteness_report(e, level=bad)
-        with pytest.raises(ValueError, match="level must be in"):
+        with pytest.raises(ValueError, match='level must be in'):
             v.nis_test(np.ones(10), 1, level=bad)
-    with pytest.raises(ValueError, match="innovations contains NaN"):
+    with pytest.raises(ValueError, match='innovations contains NaN'):
         v.whiten([[np.nan, 0.0]], np.eye(2))
-    with pytest.raises(ValueError, match="covariances must have shape"):
+    with pytest.raises(ValueError, match='covariances must have shape'):
         v.whiten(np.zeros((3, 2)), np.ones((3, 3, 3)))
-    with pytest.raises(ValueError, match="positive definite"):
+    with pytest.raises(ValueError, match='positive definite'):
         v.nis(np.zeros((2, 2)), np.array([np.eye(2), -np.eye(2)]))
-    with pytest.raises(ValueError, match="nis_values must be 1-D"):
+    with pytest.raises(ValueError, match='nis_values must be 1-D'):
         v.nis_test(np.ones((3, 2)), 2)
 
 
@@ -205,15 +216,16 @@ def test_errors():
 def _cv(q, dt=0.1):
     """Constant velocity, one axis: F = [[1, dt], [0, 1]], Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]."""
     F = np.array([[1.0, dt], [0.0, 1.0]])
-    Q = q * np.array([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]])
+    Q = q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
     return F, Q
 
 
 def _damper(c, dt=0.05):
     from scipy.linalg import expm
+
     A = np.array([[0.0, 1.0], [-4.0, -c]])
     Qc = np.diag([0.0, 1.0])
-    M = expm(np.block([[-A, Qc], [np.zeros((2, 2)), A.T]]) * dt)   # Van Loan
+    M = expm(np.block([[-A, Qc], [np.zeros((2, 2)), A.T]]) * dt)  # Van Loan
     F = M[2:, 2:].T
     return F, F @ M[:2, 2:]
 
@@ -230,6 +242,7 @@ def test_mismatched_acf_zero_for_true_model_and_matches_simulation():
     Fm, Qm = _damper(3.0)
     theory = v.mismatched_innovation_acf(F, Q, Fm, Qm, H, R, 5)[:, 0, 0]
     from scipy.linalg import solve_discrete_are
+
     P = solve_discrete_are(Fm.T, H.T, Qm, R)
     K = P @ H.T / (H @ P @ H.T + R)
     rng = np.random.default_rng(9)
@@ -242,7 +255,7 @@ def test_mismatched_acf_zero_for_true_model_and_matches_simulation():
         xh = Fm @ (xh + K[:, 0] * e[k])
         x = F @ x + Lq @ rng.standard_normal(2)
     sample = v.acf(e[1000:], 5).rho
-    np.testing.assert_allclose(sample[1:], theory[1:], atol=0.025)   # 3.5 standard errors
+    np.testing.assert_allclose(sample[1:], theory[1:], atol=0.025)  # 3.5 standard errors
     assert theory[1] > 0.1
 
 
@@ -250,8 +263,12 @@ def test_damper_brand_power():
     """Why brand_a (c = 0.4) passes and brand_c (c = 3.0) fails on the 1199-sample damper bag (truth 1.2)."""
     H, R = np.array([[1.0, 0.0]]), np.array([[0.0025]])
     F, Q = _damper(1.2)
-    pw = {c: v.portmanteau_power(v.mismatched_innovation_acf(F, Q, *_damper(c), H, R, 25)[:, 0, 0], 1199)
-          for c in (0.4, 3.0)}
+    pw = {
+        c: v.portmanteau_power(
+            v.mismatched_innovation_acf(F, Q, *_damper(c), H, R, 25)[:, 0, 0], 1199
+        )
+        for c in (0.4, 3.0)
+    }
     assert pw[0.4] < 0.25 and pw[3.0] > 0.999
 
 
@@ -264,7 +281,7 @@ def test_q_margin_power():
     assert -0.07 < rho[1] < -0.05 and np.all(rho[1:10] < 0)
     assert 0.2 < v.portmanteau_power(rho, 500) < 0.4
     # a wrong F on an unstable (integrating) truth has no stationary ACF
-    with pytest.raises(ValueError, match="not stationary"):
+    with pytest.raises(ValueError, match='not stationary'):
         v.mismatched_innovation_acf(F, Q, np.array([[1.0, 0.1], [0.0, 0.9]]), Qm, H, R, 3)
 
 
@@ -279,4 +296,6 @@ def test_run_test_exact_p_value_is_binomtests():
                 e[f:] *= -1.0
             r = v.run_test(e)
             assert r.sign_changes == k
-            assert r.p_value_exact == pytest.approx(stats.binomtest(k, n - 1, 0.5).pvalue, rel=1e-12, abs=1e-300)
+            assert r.p_value_exact == pytest.approx(
+                stats.binomtest(k, n - 1, 0.5).pvalue, rel=1e-12, abs=1e-300
+            )

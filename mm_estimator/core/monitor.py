@@ -4,24 +4,25 @@ The node calls :meth:`WhitenessMonitor.add_whitened` once per processed measurem
 whitened innovations w^j = L_j^{-1} ỹ^j, P^{yj} = L_j L_j^T (:meth:`WhitenessMonitor.add` whitens
 them itself; either writes into a ring buffer) and
 :meth:`WhitenessMonitor.status` at the diagnostics rate (the run test and Box-Pierce / Ljung-Box
-portmanteau tests of :mod:`mm_estimator.validation` over the window of every channel).
+portmanteau tests of :mod:`mm_estimator.core.whiteness` over the window of every channel).
 
-Parameters (read by :meth:`WhitenessMonitor.from_params`; ``parse_config`` ignores the prefix):
+Parameters (``validation.*`` of the schema, :class:`~mm_estimator.config.params.ValidationConfig`):
 
 * ``validation.window`` (int, default 200): samples kept per channel;
 * ``validation.level`` (float, default 0.05): family-wise significance level of a model's verdict
   (Bonferroni over its channels and the three tests);
 * ``validation.lags`` (int, default 0 = min(25, largest integer below N/10)): portmanteau lags m.
 """
+
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
-from .params import ConfigError
-from .validation import default_lags, ljung_box, portmanteau, run_test
+from mm_estimator.core.whiteness import default_lags, ljung_box, portmanteau, run_test
 
 MIN_SAMPLES = 20
 """No verdict (white None) before a channel holds this many samples."""
@@ -32,7 +33,7 @@ class _Ring:
 
     def __init__(self, J: int, m: int, window: int):
         self.buf = np.zeros((window, J, m))
-        self.count = 0          # samples ever written
+        self.count = 0  # samples ever written
         self.window = window
 
     def push(self, w: np.ndarray) -> None:
@@ -55,10 +56,18 @@ class _Ring:
 class WhitenessMonitor:
     """Sliding-window whiteness of every model's innovations, per channel ``<measurement>.<component>``."""
 
-    def __init__(self, model_names: Sequence[str], window: int = 200, level: float = 0.05,
-                 lags: int | None = None, states: Mapping[str, Sequence[str]] | None = None):
+    def __init__(
+        self,
+        model_names: Sequence[str],
+        window: int = 200,
+        level: float = 0.05,
+        lags: int | None = None,
+        states: Mapping[str, Sequence[str]] | None = None,
+    ):
         if isinstance(window, bool) or int(window) != window or window < MIN_SAMPLES:
-            raise ValueError(f'validation.window must be an integer >= {MIN_SAMPLES}, got {window!r}')
+            raise ValueError(
+                f'validation.window must be an integer >= {MIN_SAMPLES}, got {window!r}'
+            )
         if not 0.0 < level < 1.0:
             raise ValueError(f'validation.level must be in (0, 1), got {level!r}')
         if lags is not None and not 1 <= lags < window:
@@ -70,29 +79,9 @@ class WhitenessMonitor:
         self.lags = lags
         self.states = {k: tuple(v) for k, v in (states or {}).items()}
         self.rings: dict[str, _Ring] = {}
-        self.rejected = 0       # innovations that could not be whitened (covariance not PD / not finite)
-
-    @classmethod
-    def from_params(cls, model_names: Sequence[str], flat: Mapping[str, Any],
-                    states: Mapping[str, Sequence[str]] | None = None) -> 'WhitenessMonitor':
-        """Build from flat parameters: ``validation.window``, ``validation.level``, ``validation.lags``
-        (0 = default).  Raises ConfigError naming the parameter."""
-        values = {}
-        for key, kind, default in (('window', int, 200), ('level', float, 0.05), ('lags', int, 0)):
-            v = flat.get(f'validation.{key}', default)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or (kind is int and int(v) != v):
-                raise ConfigError(f'parameter validation.{key} must be {"an integer" if kind is int else "a number"}'
-                                  f', got {v!r}')
-            values[key] = kind(v)
-        try:
-            return cls(model_names, values['window'], values['level'], values['lags'] or None, states)
-        except ValueError as exc:
-            raise ConfigError(f'parameter {exc}') from exc
-
-    @classmethod
-    def from_config(cls, cfg: Any) -> 'WhitenessMonitor':
-        """From a :class:`~mm_estimator.params.Config`: its models, measurement states and ``validation.*``."""
-        return cls.from_params(cfg.model_names, cfg.raw, {m.name: m.states for m in cfg.measurements})
+        self.rejected = (
+            0  # innovations that could not be whitened (covariance not PD / not finite)
+        )
 
     def reset(self) -> None:
         """Forget every window (after a bank reset)."""
@@ -107,8 +96,10 @@ class WhitenessMonitor:
         y = np.asarray(innovation, dtype=float)
         S = np.asarray(covariance, dtype=float)
         if y.ndim != 2 or y.shape[0] != self.J or S.shape != y.shape + y.shape[1:]:
-            raise ValueError(f'innovation must be (J={self.J}, m) and covariance (J, m, m); '
-                             f'got {y.shape} and {S.shape}')
+            raise ValueError(
+                f'innovation must be (J={self.J}, m) and covariance (J, m, m); '
+                f'got {y.shape} and {S.shape}'
+            )
         try:
             L = np.linalg.cholesky(S)
             w = np.linalg.solve(L, y[..., None])[..., 0]
@@ -160,10 +151,21 @@ class WhitenessMonitor:
         """
         if not 0 <= j < self.J:
             raise IndexError(f'model index {j} out of range for {self.J} models')
-        out: dict[str, Any] = {'model': self.model_names[j], 'window': self.window, 'level': self.level,
-                               'n': 0, 'channels': 0, 'run_p': None, 'portmanteau_p': None,
-                               'ljung_box_p': None, 'lags': None, 'worst': None, 'nis_per_dof': None,
-                               'test_level': None, 'white': None}
+        out: dict[str, Any] = {
+            'model': self.model_names[j],
+            'window': self.window,
+            'level': self.level,
+            'n': 0,
+            'channels': 0,
+            'run_p': None,
+            'portmanteau_p': None,
+            'ljung_box_p': None,
+            'lags': None,
+            'worst': None,
+            'nis_per_dof': None,
+            'test_level': None,
+            'white': None,
+        }
         worst_p = math.inf
         total, count, ns, lags_used = 0.0, 0, [], []
         for name, e in self.channel_series(j).items():
@@ -174,7 +176,7 @@ class WhitenessMonitor:
             m = self.lags if self.lags is not None else default_lags(e.size)
             try:
                 p = (run_test(e).p_value_exact, portmanteau(e, m).p_value, ljung_box(e, m).p_value)
-            except ValueError:      # constant window: no sign changes, undefined ACF
+            except ValueError:  # constant window: no sign changes, undefined ACF
                 continue
             ns.append(e.size)
             lags_used.append(m)
@@ -185,9 +187,14 @@ class WhitenessMonitor:
         if not ns:
             return out
         test_level = self.level / (3 * len(ns))
-        out.update(n=min(ns), channels=len(ns), lags=max(lags_used), nis_per_dof=total / count,
-                   test_level=test_level,
-                   white=bool(min(out['run_p'], out['portmanteau_p'], out['ljung_box_p']) >= test_level))
+        out.update(
+            n=min(ns),
+            channels=len(ns),
+            lags=max(lags_used),
+            nis_per_dof=total / count,
+            test_level=test_level,
+            white=bool(min(out['run_p'], out['portmanteau_p'], out['ljung_box_p']) >= test_level),
+        )
         return out
 
 
@@ -199,14 +206,16 @@ def diagnostic_values(status: Mapping[str, Any]) -> list[tuple[str, str]]:
     def num(v: Any) -> str:
         return '' if v is None else f'{v:.4g}'
 
-    return [('whiteness', verdict),
-            ('whiteness samples', str(status.get('n', 0))),
-            ('whiteness window', str(status.get('window', ''))),
-            ('whiteness level', num(status.get('level'))),
-            ('whiteness level per test', num(status.get('test_level'))),
-            ('run test p', num(status.get('run_p'))),
-            ('portmanteau p', num(status.get('portmanteau_p'))),
-            ('ljung-box p', num(status.get('ljung_box_p'))),
-            ('portmanteau lags', '' if status.get('lags') is None else str(status['lags'])),
-            ('worst channel', status.get('worst') or ''),
-            ('NIS per dof (window)', num(status.get('nis_per_dof')))]
+    return [
+        ('whiteness', verdict),
+        ('whiteness samples', str(status.get('n', 0))),
+        ('whiteness window', str(status.get('window', ''))),
+        ('whiteness level', num(status.get('level'))),
+        ('whiteness level per test', num(status.get('test_level'))),
+        ('run test p', num(status.get('run_p'))),
+        ('portmanteau p', num(status.get('portmanteau_p'))),
+        ('ljung-box p', num(status.get('ljung_box_p'))),
+        ('portmanteau lags', '' if status.get('lags') is None else str(status['lags'])),
+        ('worst channel', status.get('worst') or ''),
+        ('NIS per dof (window)', num(status.get('nis_per_dof'))),
+    ]

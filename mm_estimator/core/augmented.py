@@ -25,19 +25,20 @@ z = H x + v, and each gives the innovation ỹ, its covariance P^y and log p(ỹ
 an augmented model sit in a bank beside fixed linear models (:class:`AugmentedBank`): its
 probability follows the lecture's recursion from its own innovation likelihood.
 """
+
 from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import scipy.linalg
 
-from .bank import LOG_2PI, FilterBank, StepResult, posterior, union_state
-from .models import MotionModel, compile_entries, uses_parameter
-from .params import Config, ConfigError
+from mm_estimator.core.bank import LOG_2PI, FilterBank, StepResult, posterior, union_state
+from mm_estimator.core.models import MotionModel, compile_entries
 
 KIND = 'augmented_linear'
 PRESETS = ('constant', 'random_walk', 'bounded')
@@ -47,6 +48,7 @@ JACOBIAN_STEP = 1e-6
 
 
 # ----------------------------------------------------------------------------- parameter state models
+
 
 @dataclass(frozen=True)
 class ParameterModel:
@@ -61,16 +63,26 @@ class ParameterModel:
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
-            raise ValueError(f'parameter model of {self.name} is {self.preset!r}; allowed: {", ".join(PRESETS)}')
+            raise ValueError(
+                f'parameter model of {self.name} is {self.preset!r}; allowed: {", ".join(PRESETS)}'
+            )
         if not (self.variance > 0 and math.isfinite(self.variance)):
-            raise ValueError(f'initial variance Π of {self.name} must be positive, got {self.variance}')
+            raise ValueError(
+                f'initial variance Π of {self.name} must be positive, got {self.variance}'
+            )
         if self.preset == 'constant' and self.noise != 0.0:
-            raise ValueError(f'{self.name} is constant (Σ = 0); a noise {self.noise} needs random_walk or bounded')
+            raise ValueError(
+                f'{self.name} is constant (Σ = 0); a noise {self.noise} needs random_walk or bounded'
+            )
         if self.preset != 'constant' and not (self.noise > 0 and math.isfinite(self.noise)):
-            raise ValueError(f'{self.name} is {self.preset}: its noise PSD σ² must be positive, got {self.noise}')
+            raise ValueError(
+                f'{self.name} is {self.preset}: its noise PSD σ² must be positive, got {self.noise}'
+            )
         if self.preset == 'bounded' and not (0 < self.time_constant < math.inf):
-            raise ValueError(f'{self.name} is bounded: its time constant τ must be positive and finite, '
-                             f'got {self.time_constant}')
+            raise ValueError(
+                f'{self.name} is bounded: its time constant τ must be positive and finite, '
+                f'got {self.time_constant}'
+            )
 
     def transition(self, dt: float) -> tuple[float, float]:
         """(a, s): a = 1 (constant, random_walk) or e^{−dt/τ} (bounded); s = 0, σ² dt, σ² τ/2 (1 − a²)."""
@@ -82,12 +94,20 @@ class ParameterModel:
         return a, self.noise * self.time_constant / 2.0 * (1.0 - a * a)
 
 
-def parameter_model(name: str, preset: str, mean: float, variance: float | None = None,
-                    noise: float = 0.0, time_constant: float = math.inf) -> ParameterModel:
+def parameter_model(
+    name: str,
+    preset: str,
+    mean: float,
+    variance: float | None = None,
+    noise: float = 0.0,
+    time_constant: float = math.inf,
+) -> ParameterModel:
     """A parameter model; the default Π is θ̄² (θ̄ ≠ 0) or 1."""
     if variance is None:
         variance = mean * mean if mean != 0.0 else 1.0
-    return ParameterModel(name, preset, float(mean), float(variance), float(noise), float(time_constant))
+    return ParameterModel(
+        name, preset, float(mean), float(variance), float(noise), float(time_constant)
+    )
 
 
 # ----------------------------------------------------------------------------- the filter
@@ -104,11 +124,11 @@ def expm_small(A: np.ndarray) -> np.ndarray:
     A = np.asarray(A, float)
     norm = np.abs(A).sum(axis=-2).max(initial=0.0)
     s = max(0, int(math.ceil(math.log2(norm / 0.5)))) if norm > 0.5 else 0
-    B = A / (2.0 ** s)
+    B = A / (2.0**s)
     n = A.shape[-1]
     eye = np.broadcast_to(np.eye(n), A.shape)
     E = eye * _TAYLOR[12]
-    for k in range(11, -1, -1):          # Horner: E = I/k! + B E
+    for k in range(11, -1, -1):  # Horner: E = I/k! + B E
         E = B @ E + eye * _TAYLOR[k]
     for _ in range(s):
         E = E @ E
@@ -128,13 +148,21 @@ def van_loan_small(A: np.ndarray, Qc: np.ndarray, dt: float) -> tuple[np.ndarray
     return F, 0.5 * (Q + Q.T)
 
 
-_NUMPY_MATH = {'sqrt': np.sqrt, 'exp': np.exp, 'log': np.log, 'sin': np.sin, 'cos': np.cos, 'tan': np.tan,
-               'pi': math.pi, 'e': math.e}
+_NUMPY_MATH = {
+    'sqrt': np.sqrt,
+    'exp': np.exp,
+    'log': np.log,
+    'sin': np.sin,
+    'cos': np.cos,
+    'tan': np.tan,
+    'pi': math.pi,
+    'e': math.e,
+}
 
 
 def compile_stacked(entries: Sequence[Any], n: int, names: tuple[str, ...], what: str):
     """models.compile_entries (same checks), evaluated for a stack of parameter vectors (K, q) -> (K, n, n)."""
-    compile_entries(list(entries), n, names, what)           # validates, raises ValueError naming the entry
+    compile_entries(list(entries), n, names, what)  # validates, raises ValueError naming the entry
     codes = [float(e) if not isinstance(e, str) else compile(e, what, 'eval') for e in entries]
 
     def evaluate(thetas: np.ndarray) -> np.ndarray:
@@ -183,10 +211,14 @@ class _Transition:
         return van_loan_small(self.M(theta), self.N(theta), dt)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _filterpy_classes() -> tuple[type, type, type]:
     """(UKF, EKF, MerweScaledSigmaPoints), imported on first use: only banks with augmented models need filterpy."""
-    from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
+    from filterpy.kalman import (  # noqa: PLC0415  start-up cost (0.4 s): only augmented models need it
+        ExtendedKalmanFilter,
+        MerweScaledSigmaPoints,
+        UnscentedKalmanFilter,
+    )
 
     class _UKF(UnscentedKalmanFilter):
         """filterpy's UKF with all sigma points propagated in one batched call of ``fx_batch``."""
@@ -216,10 +248,18 @@ def _cholesky_upper(M: np.ndarray) -> np.ndarray:
 class AugmentedFilter:
     """A UKF or EKF on [x; θ_est] for a linear model whose parameters ``estimate`` are unknown."""
 
-    def __init__(self, spec: Mapping[str, Any], estimate: Sequence[str],
-                 presets: Mapping[str, ParameterModel] | Sequence[ParameterModel], method: str = 'ukf',
-                 x0: np.ndarray | None = None, P0: np.ndarray | None = None,
-                 alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0):
+    def __init__(
+        self,
+        spec: Mapping[str, Any],
+        estimate: Sequence[str],
+        presets: Mapping[str, ParameterModel] | Sequence[ParameterModel],
+        method: str = 'ukf',
+        x0: np.ndarray | None = None,
+        P0: np.ndarray | None = None,
+        alpha: float = 1.0,
+        beta: float = 2.0,
+        kappa: float = 0.0,
+    ):
         if method not in FILTERS:
             raise ValueError(f'filter must be one of {", ".join(FILTERS)}, got {method!r}')
         self.spec = dict(spec)
@@ -229,7 +269,9 @@ class AugmentedFilter:
             raise ValueError('estimate must name at least one parameter')
         unknown = [e for e in self.estimate if e not in self.names]
         if unknown:
-            raise ValueError(f'estimate names {unknown}, not in parameter_names {list(self.names)}')
+            raise ValueError(
+                f'estimate names {unknown}, not in parameter_names {list(self.names)}'
+            )
         if not isinstance(presets, Mapping):
             presets = {pm.name: pm for pm in presets}
         missing = [e for e in self.estimate if e not in presets]
@@ -254,7 +296,9 @@ class AugmentedFilter:
     def reset(self) -> None:
         """x = x0, θ = θ̄, P = blockdiag(P0, Π)."""
         x = np.concatenate([self.x0, self.mean_theta])
-        P = scipy.linalg.block_diag(self.P0, np.diag([pm.variance for pm in self.parameter_models]))
+        P = scipy.linalg.block_diag(
+            self.P0, np.diag([pm.variance for pm in self.parameter_models])
+        )
         ukf, ekf, sigma_points = _filterpy_classes()
         if self.method == 'ukf':
             points = sigma_points(self.dim, *self._sigma, sqrt_method=_cholesky_upper)
@@ -285,16 +329,16 @@ class AugmentedFilter:
     @property
     def theta(self) -> np.ndarray:
         """θ̂ of the estimated parameters (order of ``estimate``)."""
-        return self.kf.x[self.n:].copy()
+        return self.kf.x[self.n :].copy()
 
     @property
     def theta_std(self) -> np.ndarray:
-        return np.sqrt(np.diag(self.kf.P)[self.n:])
+        return np.sqrt(np.diag(self.kf.P)[self.n :])
 
     def parameters(self, xa: np.ndarray | None = None) -> np.ndarray:
         """The full parameter vector (parameter_names order) with the estimated ones from [x; θ]."""
         theta = self.base.copy()
-        theta[self.slots] = (self.kf.x if xa is None else xa)[self.n:]
+        theta[self.slots] = (self.kf.x if xa is None else xa)[self.n :]
         return theta
 
     # ------------------------------------------------------------------ predict
@@ -309,26 +353,26 @@ class AugmentedFilter:
         if dt == 0.0:
             return XA.copy()
         thetas = np.repeat(self.base[None], len(XA), axis=0)
-        thetas[:, self.slots] = XA[:, self.n:]
+        thetas[:, self.slots] = XA[:, self.n :]
         out = np.empty_like(XA)
-        out[:, :self.n] = (self.transition.F(thetas, dt) @ XA[:, :self.n, None])[:, :, 0]
+        out[:, : self.n] = (self.transition.F(thetas, dt) @ XA[:, : self.n, None])[:, :, 0]
         a = np.array([pm.transition(dt)[0] for pm in self.parameter_models])
-        out[:, self.n:] = self.mean_theta + a * (XA[:, self.n:] - self.mean_theta)
+        out[:, self.n :] = self.mean_theta + a * (XA[:, self.n :] - self.mean_theta)
         return out
 
     def process_noise(self, dt: float) -> np.ndarray:
         """blockdiag(Q(θ̂, dt), diag Var ν(dt))."""
         Q = np.zeros((self.dim, self.dim))
-        Q[:self.n, :self.n] = self.transition.FQ(self.parameters(), dt)[1]
-        Q[self.n:, self.n:] = np.diag([pm.transition(dt)[1] for pm in self.parameter_models])
+        Q[: self.n, : self.n] = self.transition.FQ(self.parameters(), dt)[1]
+        Q[self.n :, self.n :] = np.diag([pm.transition(dt)[1] for pm in self.parameter_models])
         return Q
 
     def jacobian(self, dt: float) -> np.ndarray:
         """∂f/∂[x; θ] at the mean: x columns F(θ̂, dt) (exact), θ columns by central differences."""
         xa = self.kf.x
         J = np.zeros((self.dim, self.dim))
-        J[:self.n, :self.n] = self.transition.F(self.parameters(), dt)[0]
-        h = JACOBIAN_STEP * np.maximum(1.0, np.abs(xa[self.n:]))
+        J[: self.n, : self.n] = self.transition.F(self.parameters(), dt)[0]
+        h = JACOBIAN_STEP * np.maximum(1.0, np.abs(xa[self.n :]))
         points = np.repeat(xa[None], 2 * self.p, axis=0)
         for i in range(self.p):
             points[2 * i, self.n + i] += h[i]
@@ -337,7 +381,7 @@ class AugmentedFilter:
         for i in range(self.p):
             J[:, self.n + i] = (f[2 * i] - f[2 * i + 1]) / (2.0 * h[i])
         if dt == 0.0:
-            J[self.n:, self.n:] = np.eye(self.p)
+            J[self.n :, self.n :] = np.eye(self.p)
         return J
 
     def predict(self, dt: float) -> None:
@@ -367,8 +411,9 @@ class AugmentedFilter:
         H[rows, idx[rows]] = 1.0
         return H
 
-    def update(self, z: np.ndarray, R: np.ndarray, idx: np.ndarray, angle: np.ndarray | None = None
-               ) -> tuple[np.ndarray, np.ndarray, float]:
+    def update(
+        self, z: np.ndarray, R: np.ndarray, idx: np.ndarray, angle: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, float]:
         """Measurement update with z = H x + v; returns (ỹ, P^y, log p(ỹ)) of the lecture's formula.
 
         log p(ỹ) = −½ (m log 2π + log|P^y| + ỹ^T (P^y)^{−1} ỹ), P^y = H P_{k|k−1} H^T + R.
@@ -390,8 +435,10 @@ class AugmentedFilter:
         S = np.array(kf.S, float).reshape(len(z), len(z))
         sign, log_det = np.linalg.slogdet(S)
         if sign <= 0 or not (np.isfinite(kf.x).all() and np.isfinite(kf.P).all()):
-            raise ValueError('augmented filter: the innovation covariance is not positive definite or the '
-                             'state is not finite')
+            raise ValueError(
+                'augmented filter: the innovation covariance is not positive definite or the '
+                'state is not finite'
+            )
         nis = float(y @ np.linalg.solve(S, y))
         return y, S, -0.5 * (nis + log_det + len(z) * LOG_2PI)
 
@@ -424,6 +471,7 @@ def _residual(angle: np.ndarray | None):
 
 # ----------------------------------------------------------------------------- a model of the bank
 
+
 @dataclass(frozen=True)
 class AugmentedModel(MotionModel):
     """A linear model whose parameters ``estimate`` are states (kind augmented_linear).
@@ -436,97 +484,54 @@ class AugmentedModel(MotionModel):
     filter: str = 'ukf'
 
     def new_filter(self) -> AugmentedFilter:
-        return AugmentedFilter(self.spec, self.estimate, self.parameter_models, self.filter,
-                               self.initial_state, self.initial_covariance)
+        return AugmentedFilter(
+            self.spec,
+            self.estimate,
+            self.parameter_models,
+            self.filter,
+            self.initial_state,
+            self.initial_covariance,
+        )
 
 
-def augmented_model(model: MotionModel, estimate: Sequence[str], parameter_models: Sequence[ParameterModel],
-                    method: str = 'ukf') -> AugmentedModel:
+def augmented_model(
+    model: MotionModel,
+    estimate: Sequence[str],
+    parameter_models: Sequence[ParameterModel],
+    method: str = 'ukf',
+) -> AugmentedModel:
     """A linear MotionModel turned into an augmented one (same name, states, initial state)."""
     if model.kind not in ('linear', KIND):
-        raise ValueError(f'model {model.name} is of kind {model.kind}; parameters can be estimated only in a '
-                         'linear model')
-    return AugmentedModel(model.name, KIND, model.states, model.discretise, model.initial_state,
-                          model.initial_covariance, model.initialize_from_first_measurement, dict(model.spec),
-                          tuple(estimate), tuple(parameter_models), method)
-
-
-AUGMENTED_KEYS = ('estimate', 'filter')
-AUGMENTED_BLOCKS = ('parameter_model', 'parameter_noise', 'parameter_variance', 'parameter_time_constant')
-
-
-def augmented_keys(flat: Mapping[str, Any], prefix: str) -> set[str]:
-    """The augmented_linear parameter names present under ``prefix`` (model.<name>.)."""
-    return {k for k in flat if k in {prefix + a for a in AUGMENTED_KEYS}
-            or any(k.startswith(f'{prefix}{b}.') for b in AUGMENTED_BLOCKS)}
-
-
-def parse_augmented(flat: Mapping[str, Any], prefix: str, model: MotionModel) -> tuple[AugmentedModel, set[str]]:
-    """Read the augmented_linear keys of ``prefix`` = 'model.<name>.' for a linear model; ConfigError naming the key.
-
-    Keys: estimate [names] (required), filter ukf|ekf (ukf), parameter_model.<θ> constant|random_walk|bounded
-    (constant), parameter_variance.<θ> Π (θ₀², or 1 when θ₀ = 0), parameter_noise.<θ> σ² per second
-    (required for random_walk and bounded), parameter_time_constant.<θ> τ in s (required for bounded).
-    Returns the model and the keys used.
-    """
-    used = augmented_keys(flat, prefix)
-    spec = model.spec or {}
-    names = tuple(spec.get('parameter_names', ()))
-    estimate = flat.get(prefix + 'estimate')
-    if not isinstance(estimate, (list, tuple)) or not estimate or not all(isinstance(e, str) for e in estimate):
-        raise ConfigError(f'parameter {prefix}estimate must list the parameters to estimate (from '
-                          f'{prefix}parameter_names {list(names)}), got {estimate!r}')
-    if len(set(estimate)) != len(estimate):
-        raise ConfigError(f'parameter {prefix}estimate has duplicates: {list(estimate)}')
-    keys = ('A', 'Q_c') if spec.get('time') == 'continuous' else ('F', 'Q')
-    for e in estimate:
-        if e not in names:
-            raise ConfigError(f'parameter {prefix}estimate names {e!r}, which is not in {prefix}parameter_names '
-                              f'{list(names)}')
-        if not any(uses_parameter(spec[k], e) for k in keys):
-            raise ConfigError(f'parameter {prefix}estimate names {e!r}, which does not enter '
-                              f'{prefix}{" or ".join(keys)}')
-    method = flat.get(prefix + 'filter', 'ukf')
-    if method not in FILTERS:
-        raise ConfigError(f'parameter {prefix}filter is {method!r}; allowed: {", ".join(FILTERS)}')
-    for key in used:
-        for block in AUGMENTED_BLOCKS:
-            if key.startswith(f'{prefix}{block}.') and key[len(prefix) + len(block) + 1:] not in estimate:
-                raise ConfigError(f'parameter {key}: {key.rsplit(".", 1)[1]!r} is not in {prefix}estimate '
-                                  f'{list(estimate)}')
-    pms = []
-    for e in estimate:
-        mean = float(spec['parameter_values'][names.index(e)])
-        preset = flat.get(f'{prefix}parameter_model.{e}', 'constant')
-        if preset not in PRESETS:
-            raise ConfigError(f'parameter {prefix}parameter_model.{e} is {preset!r}; allowed: {", ".join(PRESETS)}')
-        values = {}
-        for block, default in (('parameter_variance', None), ('parameter_noise', 0.0),
-                               ('parameter_time_constant', math.inf)):
-            key = f'{prefix}{block}.{e}'
-            v = flat.get(key, default)
-            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v)):
-                raise ConfigError(f'parameter {key} must be a number, got {v!r}')
-            values[block] = v
-        if preset != 'bounded' and f'{prefix}parameter_time_constant.{e}' in flat:
-            raise ConfigError(f'parameter {prefix}parameter_time_constant.{e} applies to parameter_model bounded '
-                              f'(it is {preset})')
-        try:
-            pms.append(parameter_model(e, preset, mean, values['parameter_variance'], values['parameter_noise'],
-                                       values['parameter_time_constant']))
-        except ValueError as exc:
-            key = {'initial variance': 'parameter_variance', 'noise': 'parameter_noise',
-                   'time constant': 'parameter_time_constant'}
-            which = next((v for k, v in key.items() if k in str(exc)), 'parameter_model')
-            raise ConfigError(f'parameter {prefix}{which}.{e}: {exc}') from exc
-    return augmented_model(model, estimate, pms, method), used
+        raise ValueError(
+            f'model {model.name} is of kind {model.kind}; parameters can be estimated only in a '
+            'linear model'
+        )
+    return AugmentedModel(
+        model.name,
+        KIND,
+        model.states,
+        model.discretise,
+        model.initial_state,
+        model.initial_covariance,
+        model.initialize_from_first_measurement,
+        dict(model.spec),
+        tuple(estimate),
+        tuple(parameter_models),
+        method,
+    )
 
 
 # ----------------------------------------------------------------------------- the bank
 
-def make_bank(models: Sequence[MotionModel], priors: np.ndarray, fused_state: Sequence[str],
-              mode: str = 'static', min_probability: float = 0.0,
-              transition_matrix: np.ndarray | None = None) -> FilterBank | 'AugmentedBank':
+
+def make_bank(
+    models: Sequence[MotionModel],
+    priors: np.ndarray,
+    fused_state: Sequence[str],
+    mode: str = 'static',
+    min_probability: float = 0.0,
+    transition_matrix: np.ndarray | None = None,
+) -> FilterBank | AugmentedBank:
     """A FilterBank, or an AugmentedBank when some model is an AugmentedModel (same interface)."""
     if any(isinstance(m, AugmentedModel) for m in models):
         return AugmentedBank(models, priors, fused_state, mode, min_probability, transition_matrix)
@@ -539,7 +544,7 @@ class _Member:
     def __init__(self, model: AugmentedModel, union: dict[str, int], n: int):
         self.model = model
         self.filter = model.new_filter()
-        self.local = np.full(n, -1)           # union index -> own state index, −1 if not a state of it
+        self.local = np.full(n, -1)  # union index -> own state index, −1 if not a state of it
         for i, s in enumerate(model.states):
             self.local[union[s]] = i
         self.slots = np.array([union[s] for s in model.states])
@@ -567,11 +572,19 @@ class AugmentedBank:
     FilterBank, on the fused states (a state a model lacks is its assertion "0").
     """
 
-    def __init__(self, models: Sequence[MotionModel], priors: np.ndarray, fused_state: Sequence[str],
-                 mode: str = 'static', min_probability: float = 0.0,
-                 transition_matrix: np.ndarray | None = None):
+    def __init__(
+        self,
+        models: Sequence[MotionModel],
+        priors: np.ndarray,
+        fused_state: Sequence[str],
+        mode: str = 'static',
+        min_probability: float = 0.0,
+        transition_matrix: np.ndarray | None = None,
+    ):
         if mode not in ('static', 'floored'):
-            raise ValueError(f'mode {mode!r} is not supported with augmented models; use static or floored')
+            raise ValueError(
+                f'mode {mode!r} is not supported with augmented models; use static or floored'
+            )
         self.models = tuple(models)
         self.mode = mode
         self.floor = min_probability if mode != 'static' else 0.0
@@ -583,8 +596,16 @@ class AugmentedBank:
         self.priors = np.asarray(priors, float) / np.sum(priors)
         self.linear = [j for j, m in enumerate(self.models) if not isinstance(m, AugmentedModel)]
         self.augmented = [j for j, m in enumerate(self.models) if isinstance(m, AugmentedModel)]
-        self.inner = (FilterBank([self.models[j] for j in self.linear], np.ones(len(self.linear)), self.state_names,
-                                 'static') if self.linear else None)
+        self.inner = (
+            FilterBank(
+                [self.models[j] for j in self.linear],
+                np.ones(len(self.linear)),
+                self.state_names,
+                'static',
+            )
+            if self.linear
+            else None
+        )
         self.members = [_Member(self.models[j], self.index, self.n) for j in self.augmented]
         self.reset()
 
@@ -604,8 +625,15 @@ class AugmentedBank:
 
     # ------------------------------------------------------------------ one measurement
 
-    def step(self, t_ns: int, idx: np.ndarray | slice, z: np.ndarray, R: np.ndarray,
-             angle: np.ndarray | None = None, gate: float = 0.0) -> StepResult:
+    def step(
+        self,
+        t_ns: int,
+        idx: np.ndarray | slice,
+        z: np.ndarray,
+        R: np.ndarray,
+        angle: np.ndarray | None = None,
+        gate: float = 0.0,
+    ) -> StepResult:
         """Predict every model to t_ns, update with z = H x + v, update the probabilities (FilterBank.step)."""
         if self.t_ns is not None and t_ns < self.t_ns:
             raise ValueError(f'stamp {t_ns} ns is before the last processed stamp {self.t_ns} ns')
@@ -620,11 +648,20 @@ class AugmentedBank:
             self._restore(snap)
         return result
 
-    def _step(self, t_ns: int, idx: np.ndarray, z: np.ndarray, R: np.ndarray, angle: np.ndarray | None,
-              gate: float) -> StepResult:
+    def _step(
+        self,
+        t_ns: int,
+        idx: np.ndarray,
+        z: np.ndarray,
+        R: np.ndarray,
+        angle: np.ndarray | None,
+        gate: float,
+    ) -> StepResult:
         dt = 0.0 if self.t_ns is None else (t_ns - self.t_ns) * 1e-9
         pending_lin = self.inner is not None and bool(self.inner.pending[:, idx].any())
-        pending_aug = [bool(m.pending[m.local[idx][m.local[idx] >= 0]].any()) for m in self.members]
+        pending_aug = [
+            bool(m.pending[m.local[idx][m.local[idx] >= 0]].any()) for m in self.members
+        ]
         if pending_lin or any(pending_aug):
             if self.inner is not None:
                 if pending_lin:
@@ -647,8 +684,11 @@ class AugmentedBank:
         loglik = np.zeros(J)
         if self.inner is not None:
             res = self.inner.step(t_ns, idx, z, R, angle, 0.0)
-            y[self.linear], S[self.linear], loglik[self.linear] = res.innovation, res.innovation_covariance, \
-                res.log_likelihood
+            y[self.linear], S[self.linear], loglik[self.linear] = (
+                res.innovation,
+                res.innovation_covariance,
+                res.log_likelihood,
+            )
         for j, m in zip(self.augmented, self.members):
             m.filter.predict(dt)
             y[j], S[j], loglik[j] = m.filter.update(z, R, m.local[idx], angle)
@@ -672,15 +712,37 @@ class AugmentedBank:
         inner.t_ns = t_ns
 
     def _snapshot(self) -> tuple[Any, ...]:
-        inner = None if self.inner is None else (self.inner.x.copy(), self.inner.P.copy(), self.inner.pending.copy(),
-                                                 self.inner.t_ns, self.inner.steps, self.inner.probabilities.copy())
-        return inner, [m.snapshot() for m in self.members], self.probabilities.copy(), self.t_ns, self.steps
+        inner = (
+            None
+            if self.inner is None
+            else (
+                self.inner.x.copy(),
+                self.inner.P.copy(),
+                self.inner.pending.copy(),
+                self.inner.t_ns,
+                self.inner.steps,
+                self.inner.probabilities.copy(),
+            )
+        )
+        return (
+            inner,
+            [m.snapshot() for m in self.members],
+            self.probabilities.copy(),
+            self.t_ns,
+            self.steps,
+        )
 
     def _restore(self, snap: tuple[Any, ...]) -> None:
         inner, members, self.probabilities, self.t_ns, self.steps = snap
         if inner is not None:
-            (self.inner.x, self.inner.P, self.inner.pending, self.inner.t_ns, self.inner.steps,
-             self.inner.probabilities) = inner
+            (
+                self.inner.x,
+                self.inner.P,
+                self.inner.pending,
+                self.inner.t_ns,
+                self.inner.steps,
+                self.inner.probabilities,
+            ) = inner
         for m, s in zip(self.members, members):
             m.restore(s)
 
@@ -718,60 +780,10 @@ class AugmentedBank:
 
     def parameter_estimates(self) -> dict[str, dict[str, tuple[float, float]]]:
         """{model: {parameter: (θ̂, std)}} of the augmented models."""
-        return {m.model.name: {n: (float(v), float(s)) for n, v, s in
-                               zip(m.filter.estimate, m.filter.theta, m.filter.theta_std)} for m in self.members}
-
-
-# ----------------------------------------------------------------------------- running a bag
-
-@dataclass
-class ParameterTrack:
-    """Per processed measurement: stamps, probabilities (N, J), and per augmented model θ̂ and std (N, p)."""
-
-    models: tuple[str, ...]
-    stamps_ns: np.ndarray
-    probabilities: np.ndarray
-    theta: dict[str, np.ndarray]
-    theta_std: dict[str, np.ndarray]
-    names: dict[str, tuple[str, ...]]
-    log_likelihood: np.ndarray
-
-    def summary(self) -> dict[str, Any]:
-        """Final θ̂ ± std per augmented model and parameter, final probabilities (the replay summary's part)."""
-        return {'final_probabilities': dict(zip(self.models, map(float, self.probabilities[-1]))),
-                'parameters': {m: {n: {'estimate': float(self.theta[m][-1, i]), 'std': float(self.theta_std[m][-1, i])}
-                                   for i, n in enumerate(self.names[m])} for m in self.theta}}
-
-
-def run_bag(bag: Any, cfg: Config) -> ParameterTrack:
-    """Replay a bag through an Estimator whose bank is :func:`make_bank` of the config; track θ̂."""
-    from .bagio import read_sorted
-    from .estimator import Estimator
-    est = Estimator(cfg)
-    bank = make_bank(cfg.models, cfg.priors, cfg.state, cfg.mode, cfg.min_probability, cfg.transition_matrix)
-    if bank.state_names != est.bank.state_names:
-        raise RuntimeError('augmented bank and estimator disagree on the state space')
-    est.bank = bank
-    items, _ = read_sorted(bag, est.topic_types)
-    aug = [m for m in cfg.models if isinstance(m, AugmentedModel)]
-    stamps, probs, ll = [], [], []
-    theta: dict[str, list[np.ndarray]] = {m.name: [] for m in aug}
-    std: dict[str, list[np.ndarray]] = {m.name: [] for m in aug}
-    J = len(cfg.models)
-    for _, _, topic, msg in items:
-        for p in est.handle(topic, msg):
-            stamps.append(p.stamp_ns)
-            probs.append(p.probabilities.copy())
-            ll.append(p.step.log_likelihood if p.step.log_likelihood is not None else np.full(J, np.nan))
-            if isinstance(bank, AugmentedBank):
-                for m in bank.members:
-                    theta[m.model.name].append(m.filter.theta)
-                    std[m.model.name].append(m.filter.theta_std)
-    return ParameterTrack(cfg.model_names, np.array(stamps, np.int64), np.array(probs).reshape(-1, J),
-                          {k: np.array(v) for k, v in theta.items()}, {k: np.array(v) for k, v in std.items()},
-                          {m.name: m.estimate for m in aug}, np.array(ll).reshape(-1, J))
-
-
-def models_of(cfg: Config) -> Iterable[AugmentedModel]:
-    """The augmented models of a config."""
-    return (m for m in cfg.models if isinstance(m, AugmentedModel))
+        return {
+            m.model.name: {
+                n: (float(v), float(s))
+                for n, v, s in zip(m.filter.estimate, m.filter.theta, m.filter.theta_std)
+            }
+            for m in self.members
+        }

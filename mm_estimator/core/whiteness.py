@@ -22,17 +22,30 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 from numbers import Integral
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 from scipy import linalg, stats
 
 __all__ = [
-    "RunTestResult", "AcfResult", "PortmanteauResult", "NormalityResult",
-    "NisTestResult", "WhitenessReport",
-    "run_test", "acf", "default_lags", "portmanteau", "ljung_box",
-    "normality", "whiten", "nis", "nis_test", "whiteness_report",
-    "mismatched_innovation_acf", "portmanteau_power",
+    'RunTestResult',
+    'AcfResult',
+    'PortmanteauResult',
+    'NormalityResult',
+    'NisTestResult',
+    'WhitenessReport',
+    'run_test',
+    'acf',
+    'default_lags',
+    'portmanteau',
+    'ljung_box',
+    'normality',
+    'whiten',
+    'nis',
+    'nis_test',
+    'whiteness_report',
+    'mismatched_innovation_acf',
+    'portmanteau_power',
 ]
 
 
@@ -44,37 +57,36 @@ def _check_finite(a: np.ndarray, name: str) -> None:
     if bad.any():
         idx = np.unravel_index(int(np.argmax(bad)), a.shape)
         where = int(idx[0]) if a.ndim == 1 else tuple(int(i) for i in idx)
-        kind = "NaN" if np.isnan(a[idx]) else "Inf"
-        raise ValueError(f"{name} contains {kind} at index {where}")
+        kind = 'NaN' if np.isnan(a[idx]) else 'Inf'
+        raise ValueError(f'{name} contains {kind} at index {where}')
 
 
 def _as_1d(x: Any, name: str) -> np.ndarray:
     a = np.asarray(x, dtype=float)
     if a.ndim != 1:
-        raise ValueError(f"{name} must be 1-D, got shape {a.shape}")
+        raise ValueError(f'{name} must be 1-D, got shape {a.shape}')
     _check_finite(a, name)
     return a
 
 
-def _check_level(level: float, name: str = "level") -> float:
+def _check_level(level: float, name: str = 'level') -> float:
     level = float(level)
     if not 0.0 < level < 1.0:
-        raise ValueError(f"{name} must be in (0, 1), got {level}")
+        raise ValueError(f'{name} must be in (0, 1), got {level}')
     return level
 
 
 def _check_int(v: Any, name: str, minimum: int) -> int:
     if isinstance(v, bool) or not isinstance(v, Integral):
-        raise ValueError(f"{name} must be an integer, got {v!r}")
+        raise ValueError(f'{name} must be an integer, got {v!r}')
     if v < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {v}")
+        raise ValueError(f'{name} must be >= {minimum}, got {v}')
     return int(v)
 
 
 def _check_variance(e: np.ndarray, name: str) -> None:
     if np.ptp(e) == 0.0:
-        raise ValueError(f"{name} is constant (zero variance); "
-                         "its autocorrelation is undefined")
+        raise ValueError(f'{name} is constant (zero variance); its autocorrelation is undefined')
 
 
 def _tolist(v: Any) -> Any:
@@ -102,20 +114,20 @@ class _DictMixin:
 # --------------------------------------------------------------------------
 @dataclass(frozen=True)
 class RunTestResult(_DictMixin):
-    n: int                  # number of non-zero samples used
+    n: int  # number of non-zero samples used
     sign_changes: int
-    expected: float         # (n-1)/2
-    p_value_exact: float    # two-sided binomial
-    p_value_normal: float   # two-sided normal approximation
+    expected: float  # (n-1)/2
+    p_value_exact: float  # two-sided binomial
+    p_value_normal: float  # two-sided normal approximation
     z: float
 
 
 @dataclass(frozen=True)
 class AcfResult(_DictMixin):
-    lags: np.ndarray        # 0..nlags
-    rho: np.ndarray         # rho_hat(k), rho[0] == 1
-    limit: float            # z_{(1+level)/2} / sqrt(N)
-    outside: np.ndarray     # lags k >= 1 with |rho_hat(k)| > limit
+    lags: np.ndarray  # 0..nlags
+    rho: np.ndarray  # rho_hat(k), rho[0] == 1
+    limit: float  # z_{(1+level)/2} / sqrt(N)
+    outside: np.ndarray  # lags k >= 1 with |rho_hat(k)| > limit
     level: float
 
 
@@ -125,7 +137,7 @@ class PortmanteauResult(_DictMixin):
     m: int
     dof: int
     p_value: float
-    method: str             # "box-pierce" or "ljung-box"
+    method: str  # "box-pierce" or "ljung-box"
 
 
 @dataclass(frozen=True)
@@ -135,12 +147,12 @@ class NormalityResult(_DictMixin):
     ordered_values: np.ndarray
     slope: float
     intercept: float
-    r: float                # correlation of the probability plot
-    test: str               # "normaltest" (N >= 20) or "shapiro"
+    r: float  # correlation of the probability plot
+    test: str  # "normaltest" (N >= 20) or "shapiro"
     statistic: float
     p_value: float
     z_outlier: float
-    outliers: np.ndarray    # indices with |e - mean| / std > z_outlier
+    outliers: np.ndarray  # indices with |e - mean| / std > z_outlier
     n_outliers: int
 
 
@@ -188,23 +200,27 @@ def run_test(e: Any) -> RunTestResult:
     search costs ten times more, and the node runs this at its diagnostics
     rate for every model and channel).
     """
-    e = _as_1d(e, "e")
+    e = _as_1d(e, 'e')
     if e.size and np.ptp(e) == 0.0:
-        raise ValueError("e is constant, so it has no sign changes and the "
-                         "run test is meaningless")
+        raise ValueError(
+            'e is constant, so it has no sign changes and the run test is meaningless'
+        )
     s = np.sign(e[e != 0.0])
     n = s.size
     if n < 3:
-        raise ValueError(f"e needs at least 3 non-zero samples for the run "
-                         f"test, got {n}")
+        raise ValueError(f'e needs at least 3 non-zero samples for the run test, got {n}')
     k = int(np.count_nonzero(s[1:] != s[:-1]))
     trials = n - 1
     expected = trials / 2.0
     z = (k - expected) / np.sqrt(trials / 4.0)
     return RunTestResult(
-        n=n, sign_changes=k, expected=expected,
+        n=n,
+        sign_changes=k,
+        expected=expected,
         p_value_exact=float(min(1.0, 2.0 * stats.binom.cdf(min(k, trials - k), trials, 0.5))),
-        p_value_normal=float(2.0 * stats.norm.sf(abs(z))), z=float(z))
+        p_value_normal=float(2.0 * stats.norm.sf(abs(z))),
+        z=float(z),
+    )
 
 
 def _rho(e: np.ndarray, nlags: int) -> np.ndarray:
@@ -220,18 +236,17 @@ def acf(e: Any, nlags: int, level: float = 0.95) -> AcfResult:
                  / sum_{t=1}^{N} (e_t - mean)^2,        k = 0..nlags
     Under whiteness rho_hat(k) ~ N(0, 1/N), limit = z_{(1+level)/2} / sqrt(N).
     """
-    e = _as_1d(e, "e")
-    nlags = _check_int(nlags, "nlags", 0)
+    e = _as_1d(e, 'e')
+    nlags = _check_int(nlags, 'nlags', 0)
     level = _check_level(level)
     if nlags >= e.size:
-        raise ValueError(f"nlags must be < N (N={e.size}), got {nlags}")
-    _check_variance(e, "e")
+        raise ValueError(f'nlags must be < N (N={e.size}), got {nlags}')
+    _check_variance(e, 'e')
     rho = _rho(e, nlags)
     limit = float(stats.norm.ppf((1.0 + level) / 2.0) / np.sqrt(e.size))
     lags = np.arange(nlags + 1)
     outside = lags[1:][np.abs(rho[1:]) > limit]
-    return AcfResult(lags=lags, rho=rho, limit=limit, outside=outside,
-                     level=level)
+    return AcfResult(lags=lags, rho=rho, limit=limit, outside=outside, level=level)
 
 
 def default_lags(n: int) -> int:
@@ -241,50 +256,47 @@ def default_lags(n: int) -> int:
     capped at 25 and at least 1. Hence 15 <= m <= 25 whenever N > 160
     (the lecture's "15..25 but less than N/10"), and m < N/10 otherwise.
     """
-    n = _check_int(n, "n", 1)
+    n = _check_int(n, 'n', 1)
     return int(min(25, max(1, -(-n // 10) - 1)))
 
 
-def _portmanteau(e: Any, m: Optional[int], n_params: int,
-                 method: str) -> PortmanteauResult:
-    e = _as_1d(e, "e")
+def _portmanteau(e: Any, m: int | None, n_params: int, method: str) -> PortmanteauResult:
+    e = _as_1d(e, 'e')
     n = e.size
-    m = default_lags(n) if m is None else _check_int(m, "m", 1)
+    m = default_lags(n) if m is None else _check_int(m, 'm', 1)
     if m >= n:
-        raise ValueError(f"m must be < N (N={n}), got m={m}")
-    n_params = _check_int(n_params, "n_params", 0)
+        raise ValueError(f'm must be < N (N={n}), got m={m}')
+    n_params = _check_int(n_params, 'n_params', 0)
     dof = m - n_params
     if dof < 1:
-        raise ValueError(f"n_params must be < m (m={m}), got {n_params}")
-    _check_variance(e, "e")
+        raise ValueError(f'n_params must be < m (m={m}), got {n_params}')
+    _check_variance(e, 'e')
     r = _rho(e, m)[1:]
-    if method == "box-pierce":
-        q = n * np.sum(r ** 2)
+    if method == 'box-pierce':
+        q = n * np.sum(r**2)
     else:
-        q = n * (n + 2) * np.sum(r ** 2 / (n - np.arange(1, m + 1)))
-    return PortmanteauResult(statistic=float(q), m=m, dof=dof,
-                             p_value=float(stats.chi2.sf(q, dof)),
-                             method=method)
+        q = n * (n + 2) * np.sum(r**2 / (n - np.arange(1, m + 1)))
+    return PortmanteauResult(
+        statistic=float(q), m=m, dof=dof, p_value=float(stats.chi2.sf(q, dof)), method=method
+    )
 
 
-def portmanteau(e: Any, m: Optional[int] = None,
-                n_params: int = 0) -> PortmanteauResult:
+def portmanteau(e: Any, m: int | None = None, n_params: int = 0) -> PortmanteauResult:
     """Box-Pierce portmanteau test.
 
     Q = N sum_{i=1}^{m} rho_hat(i)^2  ~  chi2(m - n_params)
     m defaults to :func:`default_lags` (N); n_params (default 0) is the
     number of fitted model parameters subtracted from the degrees of freedom.
     """
-    return _portmanteau(e, m, n_params, "box-pierce")
+    return _portmanteau(e, m, n_params, 'box-pierce')
 
 
-def ljung_box(e: Any, m: Optional[int] = None,
-              n_params: int = 0) -> PortmanteauResult:
+def ljung_box(e: Any, m: int | None = None, n_params: int = 0) -> PortmanteauResult:
     """Ljung-Box portmanteau test.
 
     Q = N (N+2) sum_{i=1}^{m} rho_hat(i)^2 / (N - i)  ~  chi2(m - n_params)
     """
-    return _portmanteau(e, m, n_params, "ljung-box")
+    return _portmanteau(e, m, n_params, 'ljung-box')
 
 
 def normality(e: Any, z_outlier: float = 3.0) -> NormalityResult:
@@ -295,28 +307,35 @@ def normality(e: Any, z_outlier: float = 3.0) -> NormalityResult:
     Test: D'Agostino-Pearson (scipy.stats.normaltest) if N >= 20, else
     Shapiro-Wilk. Outliers: |e_t - mean| / std > z_outlier (std with ddof=1).
     """
-    e = _as_1d(e, "e")
+    e = _as_1d(e, 'e')
     z_outlier = float(z_outlier)
     if not z_outlier > 0.0 or not np.isfinite(z_outlier):
-        raise ValueError(f"z_outlier must be a positive finite number, "
-                         f"got {z_outlier}")
+        raise ValueError(f'z_outlier must be a positive finite number, got {z_outlier}')
     if e.size < 3:
-        raise ValueError(f"e needs at least 3 samples, got {e.size}")
+        raise ValueError(f'e needs at least 3 samples, got {e.size}')
     if np.ptp(e) == 0.0:
-        raise ValueError("e is constant (zero variance); normality is undefined")
-    (osm, osr), (slope, intercept, r) = stats.probplot(e, dist="norm")
+        raise ValueError('e is constant (zero variance); normality is undefined')
+    (osm, osr), (slope, intercept, r) = stats.probplot(e, dist='norm')
     if e.size >= 20:
-        name, res = "normaltest", stats.normaltest(e)
+        name, res = 'normaltest', stats.normaltest(e)
     else:
-        name, res = "shapiro", stats.shapiro(e)
+        name, res = 'shapiro', stats.shapiro(e)
     dev = np.abs(e - e.mean()) / e.std(ddof=1)
     outliers = np.flatnonzero(dev > z_outlier)
     return NormalityResult(
-        n=e.size, theoretical_quantiles=np.asarray(osm),
-        ordered_values=np.asarray(osr), slope=float(slope),
-        intercept=float(intercept), r=float(r), test=name,
-        statistic=float(res.statistic), p_value=float(res.pvalue),
-        z_outlier=z_outlier, outliers=outliers, n_outliers=int(outliers.size))
+        n=e.size,
+        theoretical_quantiles=np.asarray(osm),
+        ordered_values=np.asarray(osr),
+        slope=float(slope),
+        intercept=float(intercept),
+        r=float(r),
+        test=name,
+        statistic=float(res.statistic),
+        p_value=float(res.pvalue),
+        z_outlier=z_outlier,
+        outliers=outliers,
+        n_outliers=int(outliers.size),
+    )
 
 
 # --------------------------------------------------------------------------
@@ -325,26 +344,26 @@ def normality(e: Any, z_outlier: float = 3.0) -> NormalityResult:
 def _innovations(innovations: Any, covariances: Any) -> tuple:
     y = np.asarray(innovations, dtype=float)
     S = np.asarray(covariances, dtype=float)
-    if y.ndim == 1:                         # scalar measurements
+    if y.ndim == 1:  # scalar measurements
         y = y[:, None]
         if S.ndim == 1:
             S = S[:, None, None]
     if y.ndim != 2:
-        raise ValueError(f"innovations must have shape (N, m), got {y.shape}")
+        raise ValueError(f'innovations must have shape (N, m), got {y.shape}')
     n, m = y.shape
-    if S.shape == (m, m):                   # one covariance for all steps
+    if S.shape == (m, m):  # one covariance for all steps
         S = np.broadcast_to(S, (n, m, m))
     if S.shape != (n, m, m):
-        raise ValueError(f"covariances must have shape (N, m, m) = "
-                         f"{(n, m, m)}, got {S.shape}")
-    _check_finite(y, "innovations")
-    _check_finite(S, "covariances")
+        raise ValueError(f'covariances must have shape (N, m, m) = {(n, m, m)}, got {S.shape}')
+    _check_finite(y, 'innovations')
+    _check_finite(S, 'covariances')
     try:
         L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
         bad = [i for i in range(n) if np.any(np.linalg.eigvalsh(S[i]) <= 0)]
-        raise ValueError(f"covariances must be positive definite; not at "
-                         f"index {bad[0] if bad else '?'}") from None
+        raise ValueError(
+            f'covariances must be positive definite; not at index {bad[0] if bad else "?"}'
+        ) from None
     return y, L
 
 
@@ -373,31 +392,36 @@ def nis_test(nis_values: Any, m: int, level: float = 0.95) -> NisTestResult:
     [chi2.ppf((1-level)/2, N m) / N, chi2.ppf((1+level)/2, N m) / N].
     p_value = 2 min(F(sum), 1 - F(sum)).
     """
-    eps = _as_1d(nis_values, "nis_values")
-    m = _check_int(m, "m", 1)
+    eps = _as_1d(nis_values, 'nis_values')
+    m = _check_int(m, 'm', 1)
     level = _check_level(level)
     n = eps.size
     if n < 1:
-        raise ValueError("nis_values must not be empty")
+        raise ValueError('nis_values must not be empty')
     if np.any(eps < 0):
-        raise ValueError(f"nis_values must be >= 0; negative at index "
-                         f"{int(np.argmax(eps < 0))}")
+        raise ValueError(f'nis_values must be >= 0; negative at index {int(np.argmax(eps < 0))}')
     dof = n * m
     total = float(eps.sum())
     lower = float(stats.chi2.ppf((1 - level) / 2, dof) / n)
     upper = float(stats.chi2.ppf((1 + level) / 2, dof) / n)
     p = min(1.0, 2.0 * min(stats.chi2.cdf(total, dof), stats.chi2.sf(total, dof)))
     mean = total / n
-    return NisTestResult(n=n, m=m, mean=mean, lower=lower, upper=upper,
-                         p_value=float(p), inside=bool(lower <= mean <= upper),
-                         level=level)
+    return NisTestResult(
+        n=n,
+        m=m,
+        mean=mean,
+        lower=lower,
+        upper=upper,
+        p_value=float(p),
+        inside=bool(lower <= mean <= upper),
+        level=level,
+    )
 
 
 # --------------------------------------------------------------------------
 # report
 # --------------------------------------------------------------------------
-def whiteness_report(e: Any, m: Optional[int] = None,
-                     level: float = 0.05) -> WhitenessReport:
+def whiteness_report(e: Any, m: int | None = None, level: float = 0.05) -> WhitenessReport:
     """All single-channel whiteness tests at significance ``level``.
 
     white = (run-test exact p >= level) and (Box-Pierce p >= level)
@@ -405,23 +429,31 @@ def whiteness_report(e: Any, m: Optional[int] = None,
     The ACF limits use confidence 1 - level; normality is reported but does
     not enter the verdict.
     """
-    e = _as_1d(e, "e")
+    e = _as_1d(e, 'e')
     level = _check_level(level)
-    m = default_lags(e.size) if m is None else _check_int(m, "m", 1)
+    m = default_lags(e.size) if m is None else _check_int(m, 'm', 1)
     run = run_test(e)
     bp, lb = portmanteau(e, m), ljung_box(e, m)
-    white = bool(run.p_value_exact >= level and bp.p_value >= level
-                 and lb.p_value >= level)
-    return WhitenessReport(n=e.size, m=m, level=level, run=run,
-                           acf=acf(e, m, level=1.0 - level), box_pierce=bp,
-                           ljung_box=lb, normality=normality(e), white=white)
+    white = bool(run.p_value_exact >= level and bp.p_value >= level and lb.p_value >= level)
+    return WhitenessReport(
+        n=e.size,
+        m=m,
+        level=level,
+        run=run,
+        acf=acf(e, m, level=1.0 - level),
+        box_pierce=bp,
+        ljung_box=lb,
+        normality=normality(e),
+        white=white,
+    )
 
 
 # --------------------------------------------------------------------------
 # power: what a wrong model does to the innovations
 # --------------------------------------------------------------------------
-def mismatched_innovation_acf(F: Any, Q: Any, F_model: Any, Q_model: Any,
-                              H: Any, R: Any, nlags: int) -> np.ndarray:
+def mismatched_innovation_acf(
+    F: Any, Q: Any, F_model: Any, Q_model: Any, H: Any, R: Any, nlags: int
+) -> np.ndarray:
     """Exact stationary ACF of the innovations of a Kalman filter on a wrong model.
 
     True system x_{k+1} = F x_k + w_k, w ~ N(0, Q); y_k = H x_k + v_k, v ~ N(0, R).
@@ -441,9 +473,10 @@ def mismatched_innovation_acf(F: Any, Q: Any, F_model: Any, Q_model: Any,
     filter's own normalisation): rho(l)_ab = Gamma_w(l)_ab / sqrt(Gamma_w(0)_aa Gamma_w(0)_bb).
     A correct model (F_m = F, Q_m = Q) gives rho(l) = 0 for l >= 1.
     """
-    F, Q, Fm, Qm, H, R = (np.atleast_2d(np.asarray(a, dtype=float))
-                          for a in (F, Q, F_model, Q_model, H, R))
-    nlags = _check_int(nlags, "nlags", 0)
+    F, Q, Fm, Qm, H, R = (
+        np.atleast_2d(np.asarray(a, dtype=float)) for a in (F, Q, F_model, Q_model, H, R)
+    )
+    nlags = _check_int(nlags, 'nlags', 0)
     n, p = F.shape[0], H.shape[0]
     P = linalg.solve_discrete_are(Fm.T, H.T, Qm, R)
     S = H @ P @ H.T + R
@@ -454,8 +487,10 @@ def mismatched_innovation_acf(F: Any, Q: Any, F_model: Any, Q_model: Any,
         W = Q + Fm @ K @ R @ K.T @ Fm.T
     else:
         if np.max(np.abs(np.linalg.eigvals(F))) >= 1.0:
-            raise ValueError("F_model differs from F and F is not stable: the innovations "
-                             "are not stationary, so they have no ACF")
+            raise ValueError(
+                'F_model differs from F and F is not stable: the innovations '
+                'are not stationary, so they have no ACF'
+            )
         A = np.block([[F, np.zeros((n, n))], [F - Fm, Acl]])
         C = np.hstack([np.zeros((p, n)), H])
         G = np.vstack([np.zeros((n, p)), -Fm @ K])
@@ -480,11 +515,11 @@ def portmanteau_power(rho: Any, n: int, level: float = 0.05) -> float:
     excluded); power = P(chi2(m, lambda) > chi2.ppf(1 - level, m)).
     ``rho`` is the 1-D ACF rho(0..m) of one channel.
     """
-    rho = _as_1d(rho, "rho")
-    n = _check_int(n, "n", 1)
+    rho = _as_1d(rho, 'rho')
+    n = _check_int(n, 'n', 1)
     level = _check_level(level)
     m = rho.size - 1
     if m < 1:
-        raise ValueError("rho needs at least lags 0 and 1")
+        raise ValueError('rho needs at least lags 0 and 1')
     lam = n * float(np.sum(rho[1:] ** 2))
     return float(stats.ncx2.sf(stats.chi2.ppf(1.0 - level, m), m, lam))

@@ -11,6 +11,7 @@ Per model (the lecture's three looks at the output prediction error):
 and ``probabilities.png``, p(m^j | Y_k) against time (with the true model as a strip when the bag has it).
 Rendering uses matplotlib's Agg canvas directly (no pyplot, no global backend change).
 """
+
 from __future__ import annotations
 
 import html
@@ -23,7 +24,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from scipy import stats
 
-from .validate import ChannelResult, ValidationResult
+from mm_estimator.offline.validate import ChannelResult, ValidationResult
 
 DPI = 100
 
@@ -33,7 +34,9 @@ def safe_name(name: str) -> str:
     return re.sub(r'[^A-Za-z0-9_.-]', '_', name) or 'model'
 
 
-def _figure(rows: int, cols: int = 1, width: float = 9.0, height: float = 2.6) -> tuple[Figure, np.ndarray]:
+def _figure(
+    rows: int, cols: int = 1, width: float = 9.0, height: float = 2.6
+) -> tuple[Figure, np.ndarray]:
     fig = Figure(figsize=(width, max(2.8, height * rows)), dpi=DPI, layout='constrained')
     FigureCanvasAgg(fig)
     axes = np.atleast_1d(fig.subplots(rows, cols, squeeze=False).ravel())
@@ -44,8 +47,10 @@ def _title(c: ChannelResult) -> str:
     if c.report is None:
         return f'{c.name}: not tested ({c.reason})'
     r = c.report
-    return (f'{c.name}: {"white" if r.white else "NOT white"}  (N {r.n}, run p {r.run.p_value_exact:.3g}, '
-            f'Q({r.m}) p {r.box_pierce.p_value:.3g})')
+    return (
+        f'{c.name}: {"white" if r.white else "NOT white"}  (N {r.n}, run p {r.run.p_value_exact:.3g}, '
+        f'Q({r.m}) p {r.box_pierce.p_value:.3g})'
+    )
 
 
 def residual_figure(result: ValidationResult, model: str) -> Figure:
@@ -73,17 +78,27 @@ def normal_figure(result: ValidationResult, model: str) -> Figure:
     for ax, c in zip(axes, chans):
         ax.set_title(c.name, fontsize=9)
         if c.report is None:
-            ax.text(0.5, 0.5, c.reason, ha='center', va='center', transform=ax.transAxes, fontsize=8)
+            ax.text(
+                0.5, 0.5, c.reason, ha='center', va='center', transform=ax.transAxes, fontsize=8
+            )
             continue
         nr = c.report.normality
         q = nr.theoretical_quantiles
         ax.plot(q, nr.ordered_values, '.', ms=3, color='tab:blue', label='ordered residuals')
-        ax.plot(q, nr.intercept + nr.slope * q, color='tab:orange', lw=1, label=f'fit, slope {nr.slope:.2f}')
+        ax.plot(
+            q,
+            nr.intercept + nr.slope * q,
+            color='tab:orange',
+            lw=1,
+            label=f'fit, slope {nr.slope:.2f}',
+        )
         ax.plot(q, q, color='k', lw=0.8, ls=':', label='N(0, 1)')
         ax.set_xlabel('standard normal quantile')
         ax.set_ylabel('ordered residual')
         ax.legend(fontsize=7, loc='upper left')
-        ax.set_title(f'{c.name}: normality p {nr.p_value:.3g}, {nr.n_outliers} outliers', fontsize=9)
+        ax.set_title(
+            f'{c.name}: normality p {nr.p_value:.3g}, {nr.n_outliers} outliers', fontsize=9
+        )
     fig.suptitle(f'{model}: normal probability plot', fontsize=11)
     return fig
 
@@ -135,8 +150,12 @@ def probability_figure(result: ValidationResult) -> Figure:
         ax.plot(result.prob_t, result.probabilities[:, j], lw=1.2, color=colours[m], label=m)
     if result.truth is not None and result.truth[0].size:
         for name, t0, t1 in truth_legs(*result.truth):
-            ax.axvspan(t0, t1, ymin=1.01, ymax=1.06, color=colours.get(name, 'grey'), clip_on=False, lw=0)
-        ax.text(1.0, 1.07, 'true model', transform=ax.transAxes, ha='right', va='bottom', fontsize=8)
+            ax.axvspan(
+                t0, t1, ymin=1.01, ymax=1.06, color=colours.get(name, 'grey'), clip_on=False, lw=0
+            )
+        ax.text(
+            1.0, 1.07, 'true model', transform=ax.transAxes, ha='right', va='bottom', fontsize=8
+        )
     ax.set_ylim(-0.02, 1.02)
     ax.set_xlabel('time since first measurement [s]')
     ax.set_ylabel('model probability')
@@ -158,10 +177,20 @@ def _fmt(v: object) -> str:
     return html.escape('' if v is None else str(v))
 
 
-_COLUMNS = [('channel', 'channel'), ('n', 'N'), ('sign_changes', 'sign changes'),
-            ('expected_sign_changes', 'expected'), ('run_p', 'run p'), ('portmanteau_q', 'Q(m)'),
-            ('lags', 'm'), ('portmanteau_p', 'Box-Pierce p'), ('ljung_box_p', 'Ljung-Box p'),
-            ('lags_outside', 'lags outside'), ('normality_p', 'normality p'), ('white', 'verdict')]
+_COLUMNS = [
+    ('channel', 'channel'),
+    ('n', 'N'),
+    ('sign_changes', 'sign changes'),
+    ('expected_sign_changes', 'expected'),
+    ('run_p', 'run p'),
+    ('portmanteau_q', 'Q(m)'),
+    ('lags', 'm'),
+    ('portmanteau_p', 'Box-Pierce p'),
+    ('ljung_box_p', 'Ljung-Box p'),
+    ('lags_outside', 'lags outside'),
+    ('normality_p', 'normality p'),
+    ('white', 'verdict'),
+]
 
 
 def _model_html(result: ValidationResult, model: str, images: list[str]) -> str:
@@ -171,14 +200,18 @@ def _model_html(result: ValidationResult, model: str, images: list[str]) -> str:
     for c in result.model_channels(model):
         row = c.row()
         if c.report is None:
-            rows.append(f'<tr><td>{_fmt(c.name)}</td><td>{row["n"]}</td>'
-                        f'<td colspan="{len(_COLUMNS) - 2}">not tested: {_fmt(c.reason)}</td></tr>')
+            rows.append(
+                f'<tr><td>{_fmt(c.name)}</td><td>{row["n"]}</td>'
+                f'<td colspan="{len(_COLUMNS) - 2}">not tested: {_fmt(c.reason)}</td></tr>'
+            )
             continue
         cells = []
         for key, _ in _COLUMNS:
             val = row[key]
             if key == 'white':
-                cells.append(f'<td class="{"ok" if val else "bad"}">{"white" if val else "not white"}</td>')
+                cells.append(
+                    f'<td class="{"ok" if val else "bad"}">{"white" if val else "not white"}</td>'
+                )
             else:
                 cells.append(f'<td>{_fmt(val)}</td>')
         rows.append('<tr>' + ''.join(cells) + '</tr>')
@@ -188,15 +221,19 @@ def _model_html(result: ValidationResult, model: str, images: list[str]) -> str:
             nis.append(f'<li>{_fmt(n.measurement)}: {_fmt(n.reason)}</li>')
             continue
         t = n.test
-        nis.append(f'<li>NIS {_fmt(n.measurement)}: N {t.n}, m {t.m}, mean {t.mean:.3f}, '
-                   f'{100 * t.level:.0f}% interval [{t.lower:.3f}, {t.upper:.3f}] '
-                   f'<b class="{"ok" if t.inside else "bad"}">{"inside" if t.inside else "outside"}</b>, '
-                   f'p {t.p_value:.3g}</li>')
+        nis.append(
+            f'<li>NIS {_fmt(n.measurement)}: N {t.n}, m {t.m}, mean {t.mean:.3f}, '
+            f'{100 * t.level:.0f}% interval [{t.lower:.3f}, {t.upper:.3f}] '
+            f'<b class="{"ok" if t.inside else "bad"}">{"inside" if t.inside else "outside"}</b>, '
+            f'p {t.p_value:.3g}</li>'
+        )
     head = ''.join(f'<th>{h}</th>' for _, h in _COLUMNS)
     imgs = ''.join(f'<p><img src="{html.escape(i)}" alt="{html.escape(i)}"></p>' for i in images)
-    return (f'<h2 id="{html.escape(safe_name(model))}">{html.escape(model)}: '
-            f'<span class="{"ok" if v else "bad"}">{word}</span></h2>\n'
-            f'<table><tr>{head}</tr>{"".join(rows)}</table>\n<ul>{"".join(nis)}</ul>\n{imgs}\n')
+    return (
+        f'<h2 id="{html.escape(safe_name(model))}">{html.escape(model)}: '
+        f'<span class="{"ok" if v else "bad"}">{word}</span></h2>\n'
+        f'<table><tr>{head}</tr>{"".join(rows)}</table>\n<ul>{"".join(nis)}</ul>\n{imgs}\n'
+    )
 
 
 def write_report(result: ValidationResult, directory: str | Path) -> Path:
@@ -208,31 +245,37 @@ def write_report(result: ValidationResult, directory: str | Path) -> Path:
     for model in result.models:
         base = safe_name(model)
         images = []
-        for kind, make in (('residuals', residual_figure), ('normal', normal_figure), ('acf', acf_figure)):
+        for kind, make in (
+            ('residuals', residual_figure),
+            ('normal', normal_figure),
+            ('acf', acf_figure),
+        ):
             name = f'{base}_{kind}.png'
             _save(make(result, model), out / name)
             images.append(name)
         sections.append(_model_html(result, model, images))
     sel = result.selection
-    summary = ''.join(f'<li><a href="#{html.escape(safe_name(m))}">{html.escape(m)}</a>: '
-                      f'{ {True: "white", False: "rejected", None: "not tested"}[result.verdict(m)]}</li>'
-                      for m in result.models)
-    page = f'''<!DOCTYPE html>
+    summary = ''.join(
+        f'<li><a href="#{html.escape(safe_name(m))}">{html.escape(m)}</a>: '
+        f'{ {True: "white", False: "rejected", None: "not tested"}[result.verdict(m)] }</li>'
+        for m in result.models
+    )
+    page = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>mm_estimator validation: {html.escape(result.bag)}</title>
 <style>body{{font-family:sans-serif;max-width:1100px;margin:auto}} table{{border-collapse:collapse}}
 td,th{{border:1px solid #bbb;padding:2px 6px;text-align:right}} .ok{{color:#070}} .bad{{color:#b00}}
 img{{max-width:100%}}</style></head><body>
 <h1>Model validation</h1>
 <p>bag <code>{html.escape(result.bag)}</code>, mode {html.escape(result.mode)}, level {result.level:g}
-{"(Bonferroni: each test at level / (3 channels))" if result.bonferroni else ""}, lags {result.lags or "default"}</p>
+{'(Bonferroni: each test at level / (3 channels))' if result.bonferroni else ''}, lags {result.lags or 'default'}</p>
 <p>selection: <code>{html.escape(json.dumps(sel.to_dict()))}</code></p>
 <p>A model is rejected when the whitened innovations of any channel are not white: run test,
 Box-Pierce or Ljung-Box p below the level.</p>
 <ul>{summary}</ul>
 <p><img src="probabilities.png" alt="probabilities.png"></p>
-{"".join(sections)}
+{''.join(sections)}
 </body></html>
-'''
+"""
     index = out / 'index.html'
     index.write_text(page)
     return index

@@ -6,12 +6,14 @@ the ROS field names as attributes.  A field is an attribute path such as
 ``.yaw`` (intrinsic Z-Y-X Euler angles, as tf2's getRPY).  Covariances come from the message
 (row-major, as the ROS message definitions say) or from the configuration.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from operator import attrgetter
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -48,25 +50,50 @@ def _twist(prefix: str, cov: str | None) -> dict[str, tuple[str | None, int]]:
     return {f'{prefix}linear': (cov, 0), f'{prefix}angular': (cov, 3)}
 
 
-MESSAGE_TYPES: dict[str, MessageType] = {t.name: t for t in (
-    MessageType('geometry_msgs/msg/PoseWithCovarianceStamped', _pose('pose.pose.', 'pose.covariance'),
-                {'pose.covariance': 6}),
-    MessageType('geometry_msgs/msg/PoseStamped', _pose('pose.', None), {}),
-    MessageType('geometry_msgs/msg/PointStamped', {'point': (None, 0)}, {}),
-    MessageType('geometry_msgs/msg/TwistWithCovarianceStamped', _twist('twist.twist.', 'twist.covariance'),
-                {'twist.covariance': 6}),
-    MessageType('nav_msgs/msg/Odometry', {**_pose('pose.pose.', 'pose.covariance'),
-                                          **_twist('twist.twist.', 'twist.covariance')},
-                {'pose.covariance': 6, 'twist.covariance': 6}),
-    MessageType('sensor_msgs/msg/Imu', {'orientation': ('orientation_covariance', 0),
-                                        'angular_velocity': ('angular_velocity_covariance', 0),
-                                        'linear_acceleration': ('linear_acceleration_covariance', 0)},
-                {'orientation_covariance': 3, 'angular_velocity_covariance': 3,
-                 'linear_acceleration_covariance': 3}),
-)}
+MESSAGE_TYPES: dict[str, MessageType] = {
+    t.name: t
+    for t in (
+        MessageType(
+            'geometry_msgs/msg/PoseWithCovarianceStamped',
+            _pose('pose.pose.', 'pose.covariance'),
+            {'pose.covariance': 6},
+        ),
+        MessageType('geometry_msgs/msg/PoseStamped', _pose('pose.', None), {}),
+        MessageType('geometry_msgs/msg/PointStamped', {'point': (None, 0)}, {}),
+        MessageType(
+            'geometry_msgs/msg/TwistWithCovarianceStamped',
+            _twist('twist.twist.', 'twist.covariance'),
+            {'twist.covariance': 6},
+        ),
+        MessageType(
+            'nav_msgs/msg/Odometry',
+            {
+                **_pose('pose.pose.', 'pose.covariance'),
+                **_twist('twist.twist.', 'twist.covariance'),
+            },
+            {'pose.covariance': 6, 'twist.covariance': 6},
+        ),
+        MessageType(
+            'sensor_msgs/msg/Imu',
+            {
+                'orientation': ('orientation_covariance', 0),
+                'angular_velocity': ('angular_velocity_covariance', 0),
+                'linear_acceleration': ('linear_acceleration_covariance', 0),
+            },
+            {
+                'orientation_covariance': 3,
+                'angular_velocity_covariance': 3,
+                'linear_acceleration_covariance': 3,
+            },
+        ),
+    )
+}
 
 ORIENTATION_TYPES = ('sensor_msgs/msg/Imu', 'nav_msgs/msg/Odometry')
-ORIENTATION_PATH = {'sensor_msgs/msg/Imu': 'orientation', 'nav_msgs/msg/Odometry': 'pose.pose.orientation'}
+ORIENTATION_PATH = {
+    'sensor_msgs/msg/Imu': 'orientation',
+    'nav_msgs/msg/Odometry': 'pose.pose.orientation',
+}
 
 
 def check_field(type_name: str, field: str) -> None:
@@ -75,8 +102,10 @@ def check_field(type_name: str, field: str) -> None:
     vector, _, comp = field.rpartition('.')
     if vector not in mt.vectors:
         allowed = [f'{v}.{c}' for v in mt.vectors for c in ('x', 'y', 'z')]
-        raise ValueError(f'{field!r} is not a field of {type_name}; allowed: {allowed} '
-                         f'(orientations: .roll/.pitch/.yaw)')
+        raise ValueError(
+            f'{field!r} is not a field of {type_name}; allowed: {allowed} '
+            f'(orientations: .roll/.pitch/.yaw)'
+        )
     comps = ANGLES if vector.endswith('orientation') else ('x', 'y', 'z')
     if comp not in comps:
         raise ValueError(f'{field!r}: {vector} of {type_name} has components {list(comps)}')
@@ -100,18 +129,32 @@ def quaternion_to_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
     """Rotation matrix of a quaternion (normalised first)."""
     n = math.sqrt(x * x + y * y + z * z + w * w)
     x, y, z, w = x / n, y / n, z / n, w / n
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def rpy_to_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """R = Rz(yaw) Ry(pitch) Rx(roll), the rotation of a static transform given as rpy."""
-    cr, sr, cp, sp, cy, sy = (math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch),
-                              math.cos(yaw), math.sin(yaw))
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(roll),
+        math.sin(roll),
+        math.cos(pitch),
+        math.sin(pitch),
+        math.cos(yaw),
+        math.sin(yaw),
+    )
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
 
 
 def rpy_to_quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
@@ -119,8 +162,12 @@ def rpy_to_quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, flo
     cr, sr = math.cos(roll / 2), math.sin(roll / 2)
     cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
     cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return (sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy,
-            cr * cp * cy + sr * sp * sy)
+    return (
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+        cr * cp * cy + sr * sp * sy,
+    )
 
 
 class BadMessage(ValueError):
@@ -140,8 +187,9 @@ class Measurement:
     R: np.ndarray
 
 
-def orientation_reader(type_name: str, mounting_rpy: tuple[float, float, float]
-                       ) -> Callable[[Any], np.ndarray]:
+def orientation_reader(
+    type_name: str, mounting_rpy: tuple[float, float, float]
+) -> Callable[[Any], np.ndarray]:
     """msg -> R_world_body = R_world_sensor R_body_sensor^T.
 
     The sensor reports its own orientation (world <- sensor); ``mounting_rpy`` is the rotation of the
@@ -155,7 +203,9 @@ def orientation_reader(type_name: str, mounting_rpy: tuple[float, float, float]
         q = get(msg)
         vals = (q.x, q.y, q.z, q.w)
         if not all(math.isfinite(v) for v in vals) or abs(sum(v * v for v in vals) - 1.0) > 1e-3:
-            raise BadMessage('bad_orientation', f'orientation quaternion {vals} is not a finite unit quaternion')
+            raise BadMessage(
+                'bad_orientation', f'orientation quaternion {vals} is not a finite unit quaternion'
+            )
         return quaternion_to_matrix(*vals) @ R_body_sensor_T
 
     return read
@@ -183,7 +233,9 @@ class MeasurementReader:
                 if comp in ANGLES:
                     g = attrgetter(vector)
                     k = ANGLES.index(comp)
-                    self._getters.append(lambda msg, g=g, k=k: quaternion_to_rpy(*_quat(g(msg)))[k])
+                    self._getters.append(
+                        lambda msg, g=g, k=k: quaternion_to_rpy(*_quat(g(msg)))[k]
+                    )
                 else:
                     self._getters.append(attrgetter(f))
             cov_fields = list(cfg.fields)
@@ -212,7 +264,7 @@ class MeasurementReader:
             return self._R
         raw = self._cov_path(msg)
         try:
-            key = raw.tobytes()           # numpy array (rosbags) or array.array (rclpy)
+            key = raw.tobytes()  # numpy array (rosbags) or array.array (rclpy)
         except AttributeError:
             key = np.asarray(raw, dtype=float).tobytes()
         if key == self._last_key:
@@ -225,8 +277,11 @@ class MeasurementReader:
         try:
             np.linalg.cholesky(R)
         except np.linalg.LinAlgError:
-            raise BadMessage('bad_covariance', f'{self.cfg.topic}: covariance of {list(self.cfg.fields)} is '
-                             f'not positive definite (diagonal {np.diag(R).tolist()})') from None
+            raise BadMessage(
+                'bad_covariance',
+                f'{self.cfg.topic}: covariance of {list(self.cfg.fields)} is '
+                f'not positive definite (diagonal {np.diag(R).tolist()})',
+            ) from None
         self._last_key, self._last_R = key, R
         return R
 
@@ -235,8 +290,11 @@ class MeasurementReader:
         R = self.covariance(msg)
         if self.rotated:
             if rotation is None:
-                raise BadMessage('no_orientation', f'{self.cfg.topic}: no orientation from '
-                                 f'{self.cfg.rotate_by} yet to rotate it into the world frame')
+                raise BadMessage(
+                    'no_orientation',
+                    f'{self.cfg.topic}: no orientation from '
+                    f'{self.cfg.rotate_by} yet to rotate it into the world frame',
+                )
             v = self._vector(msg)
             vals = [v.x, v.y, v.z]
             self._check(vals, self._vector_fields)
@@ -259,11 +317,15 @@ class MeasurementReader:
         if bad:
             raise BadMessage('not_finite', f'{self.cfg.topic}: fields {bad} are NaN or Inf')
         big = max(abs(v) for v in vals)
-        raise BadMessage('absurd_value', f'{self.cfg.topic}: |value| {big:.3g} exceeds {MAX_ABS_VALUE:g}')
+        raise BadMessage(
+            'absurd_value', f'{self.cfg.topic}: |value| {big:.3g} exceeds {MAX_ABS_VALUE:g}'
+        )
 
 
 def _quat(q: Any) -> tuple[float, float, float, float]:
     vals = (q.x, q.y, q.z, q.w)
     if not all(math.isfinite(v) for v in vals) or abs(sum(v * v for v in vals) - 1.0) > 1e-3:
-        raise BadMessage('bad_orientation', f'orientation quaternion {vals} is not a finite unit quaternion')
+        raise BadMessage(
+            'bad_orientation', f'orientation quaternion {vals} is not a finite unit quaternion'
+        )
     return vals

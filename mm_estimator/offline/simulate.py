@@ -27,26 +27,23 @@ are discretised exactly: ``F = expm(A dt)`` and ``Q`` by Van Loan's method.
 
 from __future__ import annotations
 
-import argparse
 import math
 import pathlib
-import sys
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from .models import van_loan  # the estimator's own exact discretisation
+from mm_estimator.core.models import van_loan  # the estimator's own exact discretisation
 
 __all__ = [
     'SCENARIOS',
     'DEFAULT_DURATIONS',
     'T0_NS',
-    'add_arguments',
-    'main',
     'simulate',
 ]
 
@@ -62,6 +59,7 @@ Array = NDArray[np.float64]
 # --------------------------------------------------------------------------
 # recording helpers
 # --------------------------------------------------------------------------
+
 
 @dataclass
 class Recording:
@@ -114,49 +112,71 @@ class _Msgs:
 
     def yaw_quaternion(self, yaw: float) -> Any:
         return self.t['geometry_msgs/msg/Quaternion'](
-            x=0.0, y=0.0, z=math.sin(0.5 * yaw), w=math.cos(0.5 * yaw))
+            x=0.0, y=0.0, z=math.sin(0.5 * yaw), w=math.cos(0.5 * yaw)
+        )
 
-    def odometry(self, t_ns: int, frame_id: str, child_frame_id: str,
-                 position: Sequence[float], yaw: float | None,
-                 linear: Sequence[float], angular: Sequence[float],
-                 pose_cov: Array, twist_cov: Array) -> Any:
+    def odometry(
+        self,
+        t_ns: int,
+        frame_id: str,
+        child_frame_id: str,
+        position: Sequence[float],
+        yaw: float | None,
+        linear: Sequence[float],
+        angular: Sequence[float],
+        pose_cov: Array,
+        twist_cov: Array,
+    ) -> Any:
         t = self.t
-        orientation = (t['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0, w=1.0)
-                       if yaw is None else self.yaw_quaternion(yaw))
+        orientation = (
+            t['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0, w=1.0)
+            if yaw is None
+            else self.yaw_quaternion(yaw)
+        )
         return t['nav_msgs/msg/Odometry'](
             header=self.header(t_ns, frame_id),
             child_frame_id=child_frame_id,
             pose=t['geometry_msgs/msg/PoseWithCovariance'](
                 pose=t['geometry_msgs/msg/Pose'](
-                    position=self.point(*position), orientation=orientation),
+                    position=self.point(*position), orientation=orientation
+                ),
                 covariance=np.asarray(pose_cov, dtype=np.float64).reshape(36),
             ),
             twist=t['geometry_msgs/msg/TwistWithCovariance'](
                 twist=t['geometry_msgs/msg/Twist'](
-                    linear=self.vector3(*linear), angular=self.vector3(*angular)),
+                    linear=self.vector3(*linear), angular=self.vector3(*angular)
+                ),
                 covariance=np.asarray(twist_cov, dtype=np.float64).reshape(36),
             ),
         )
 
     def point_stamped(self, t_ns: int, frame_id: str, x: float, y: float, z: float) -> Any:
         return self.t['geometry_msgs/msg/PointStamped'](
-            header=self.header(t_ns, frame_id), point=self.point(x, y, z))
+            header=self.header(t_ns, frame_id), point=self.point(x, y, z)
+        )
 
-    def pose_cov_stamped(self, t_ns: int, frame_id: str, x: float, y: float,
-                         cov: Array) -> Any:
+    def pose_cov_stamped(self, t_ns: int, frame_id: str, x: float, y: float, cov: Array) -> Any:
         t = self.t
         return t['geometry_msgs/msg/PoseWithCovarianceStamped'](
             header=self.header(t_ns, frame_id),
             pose=t['geometry_msgs/msg/PoseWithCovariance'](
                 pose=t['geometry_msgs/msg/Pose'](
                     position=self.point(x, y, 0.0),
-                    orientation=t['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0, w=1.0)),
+                    orientation=t['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0, w=1.0),
+                ),
                 covariance=np.asarray(cov, dtype=np.float64).reshape(36),
             ),
         )
 
-    def imu(self, t_ns: int, frame_id: str, yaw: float, gyro: Sequence[float],
-            orientation_cov: Array, gyro_cov: Array) -> Any:
+    def imu(
+        self,
+        t_ns: int,
+        frame_id: str,
+        yaw: float,
+        gyro: Sequence[float],
+        orientation_cov: Array,
+        gyro_cov: Array,
+    ) -> Any:
         accel_cov = np.zeros(9)
         accel_cov[0] = -1.0  # sensor_msgs convention: not provided
         return self.t['sensor_msgs/msg/Imu'](
@@ -176,19 +196,50 @@ class _Msgs:
         return self.t['std_msgs/msg/Float64'](data=float(data))
 
 
-def _truth_planar(rec: Recording, m: _Msgs, t_ns: int, x: float, y: float,
-                  yaw: float, speed: float, yaw_rate: float, model: str) -> None:
+def _truth_planar(
+    rec: Recording,
+    m: _Msgs,
+    t_ns: int,
+    x: float,
+    y: float,
+    yaw: float,
+    speed: float,
+    yaw_rate: float,
+    model: str,
+) -> None:
     """Add ``/ground_truth`` (planar, body-frame twist) and ``/ground_truth/model``."""
     zeros = np.zeros(36)
-    rec.add('/ground_truth', 'nav_msgs/msg/Odometry', t_ns,
-            m.odometry(t_ns, 'odom', 'base_link', (x, y, 0.0), yaw,
-                       (speed, 0.0, 0.0), (0.0, 0.0, yaw_rate), zeros, zeros))
+    rec.add(
+        '/ground_truth',
+        'nav_msgs/msg/Odometry',
+        t_ns,
+        m.odometry(
+            t_ns,
+            'odom',
+            'base_link',
+            (x, y, 0.0),
+            yaw,
+            (speed, 0.0, 0.0),
+            (0.0, 0.0, yaw_rate),
+            zeros,
+            zeros,
+        ),
+    )
     rec.add('/ground_truth/model', 'std_msgs/msg/String', t_ns, m.string(model))
 
 
-def _truth_planar_from_velocity(rec: Recording, m: _Msgs, t_ns: int, x: float, y: float,
-                                vx: float, vy: float, ax: float, ay: float,
-                                model: str) -> None:
+def _truth_planar_from_velocity(
+    rec: Recording,
+    m: _Msgs,
+    t_ns: int,
+    x: float,
+    y: float,
+    vx: float,
+    vy: float,
+    ax: float,
+    ay: float,
+    model: str,
+) -> None:
     """Ground truth of a point target: heading = direction of the velocity.
 
     Body twist: ``linear = R(-yaw) [vx, vy] = [|v|, 0]``,
@@ -206,6 +257,7 @@ def _truth_planar_from_velocity(rec: Recording, m: _Msgs, t_ns: int, x: float, y
 # maths helpers
 # --------------------------------------------------------------------------
 
+
 def _sqrt_psd(q: Array) -> Array:
     """A matrix ``L`` with ``L L^T = q`` (Cholesky, eigen fallback)."""
     try:
@@ -217,10 +269,14 @@ def _sqrt_psd(q: Array) -> Array:
 
 def _cv_a(omega: float = 0.0) -> Array:
     """State matrix of CV (omega = 0) / coordinated turn, state [x, y, vx, vy]."""
-    return np.array([[0.0, 0.0, 1.0, 0.0],
-                     [0.0, 0.0, 0.0, 1.0],
-                     [0.0, 0.0, 0.0, -omega],
-                     [0.0, 0.0, omega, 0.0]])
+    return np.array(
+        [
+            [0.0, 0.0, 1.0, 0.0],
+            [0.0, 0.0, 0.0, 1.0],
+            [0.0, 0.0, 0.0, -omega],
+            [0.0, 0.0, omega, 0.0],
+        ]
+    )
 
 
 _G_VEL = np.diag([0.0, 0.0, 1.0, 1.0])
@@ -319,15 +375,36 @@ def _damper_run(rng: np.random.Generator, duration: float, drift: bool) -> Recor
     step_ms = int(round(dt * 1000))
     for k in range(n):
         t_ns = T0_NS + k * step_ms * _NS_PER_MS
-        rec.add('/damper/position', 'geometry_msgs/msg/PointStamped', t_ns,
-                m.point_stamped(t_ns, 'odom', x[0] + meas_noise[k], 0.0, 0.0))
-        rec.add('/ground_truth', 'nav_msgs/msg/Odometry', t_ns,
-                m.odometry(t_ns, 'odom', 'base_link', (x[0], 0.0, 0.0), None,
-                           (x[1], 0.0, 0.0), (0.0, 0.0, 0.0), zeros, zeros))
+        rec.add(
+            '/damper/position',
+            'geometry_msgs/msg/PointStamped',
+            t_ns,
+            m.point_stamped(t_ns, 'odom', x[0] + meas_noise[k], 0.0, 0.0),
+        )
+        rec.add(
+            '/ground_truth',
+            'nav_msgs/msg/Odometry',
+            t_ns,
+            m.odometry(
+                t_ns,
+                'odom',
+                'base_link',
+                (x[0], 0.0, 0.0),
+                None,
+                (x[1], 0.0, 0.0),
+                (0.0, 0.0, 0.0),
+                zeros,
+                zeros,
+            ),
+        )
         rec.add('/ground_truth/model', 'std_msgs/msg/String', t_ns, m.string(model))
         if drift:
-            rec.add('/ground_truth/damping', 'std_msgs/msg/Float64', t_ns,
-                    m.float64(float(drift_damping(k * dt))))
+            rec.add(
+                '/ground_truth/damping',
+                'std_msgs/msg/Float64',
+                t_ns,
+                m.float64(float(drift_damping(k * dt))),
+            )
             # c held at its mid-step value over [t_k, t_k + dt)
             f, q = van_loan(damper_a(float(drift_damping((k + 0.5) * dt))), q_c, dt)
             l_q = _sqrt_psd(q)
@@ -408,19 +485,25 @@ def scenario_maneuver(rng: np.random.Generator, duration: float | None = None) -
     for k in range(n):
         t_ms = k * step_ms
         t_ns = T0_NS + t_ms * _NS_PER_MS
-        rec.add('/fix', 'geometry_msgs/msg/PoseWithCovarianceStamped', t_ns,
-                m.pose_cov_stamped(t_ns, 'odom', x[0] + meas_noise[k, 0],
-                                   x[1] + meas_noise[k, 1], cov))
+        rec.add(
+            '/fix',
+            'geometry_msgs/msg/PoseWithCovarianceStamped',
+            t_ns,
+            m.pose_cov_stamped(
+                t_ns, 'odom', x[0] + meas_noise[k, 0], x[1] + meas_noise[k, 1], cov
+            ),
+        )
         w = sched.at(t_ms).params[0]
-        _truth_planar_from_velocity(rec, m, t_ns, x[0], x[1], x[2], x[3],
-                                    -w * x[3], w * x[2], sched.ending_at(t_ms).model)
+        _truth_planar_from_velocity(
+            rec, m, t_ns, x[0], x[1], x[2], x[3], -w * x[3], w * x[2], sched.ending_at(t_ms).model
+        )
         f, l_q = disc[w]
         x = f @ x + l_q @ proc_noise[k]
     return rec
 
 
 COMPLEXITY_DT = 0.1
-COMPLEXITY_Q_CV = 0.01   # acceleration PSD, m^2/s^3
+COMPLEXITY_Q_CV = 0.01  # acceleration PSD, m^2/s^3
 COMPLEXITY_Q_CA = 0.001  # jerk PSD, m^2/s^5
 COMPLEXITY_SIGMA = 0.5
 COMPLEXITY_X0 = (0.0, 0.0, 8.0, 6.0, 0.0, 0.0)
@@ -474,11 +557,17 @@ def scenario_complexity(rng: np.random.Generator, duration: float | None = None)
         else:
             x[4:6] = 0.0
         prev_phase = (cycle, i)
-        rec.add('/fix', 'geometry_msgs/msg/PoseWithCovarianceStamped', t_ns,
-                m.pose_cov_stamped(t_ns, 'odom', x[0] + meas_noise[k, 0],
-                                   x[1] + meas_noise[k, 1], cov))
-        _truth_planar_from_velocity(rec, m, t_ns, x[0], x[1], x[2], x[3], x[4], x[5],
-                                    sched.ending_at(t_ms).model)
+        rec.add(
+            '/fix',
+            'geometry_msgs/msg/PoseWithCovarianceStamped',
+            t_ns,
+            m.pose_cov_stamped(
+                t_ns, 'odom', x[0] + meas_noise[k, 0], x[1] + meas_noise[k, 1], cov
+            ),
+        )
+        _truth_planar_from_velocity(
+            rec, m, t_ns, x[0], x[1], x[2], x[3], x[4], x[5], sched.ending_at(t_ms).model
+        )
         if phase.model == 'ca':
             x = f_ca @ x + l_ca @ proc_noise[k]
         else:
@@ -500,7 +589,7 @@ TWO_SENSORS_PHASES = (
     _Phase('moving', 10_000, (1.5, 1.5, 0.2)),
     _Phase('moving', 8_000, (1.5, 1.0, -0.3)),
     _Phase('moving', 4_000, (1.0, 0.0, 0.0)),
-    _Phase('stopped', 5_000, (0.0, 0.0, 0.3)),   # turns on the spot
+    _Phase('stopped', 5_000, (0.0, 0.0, 0.3)),  # turns on the spot
     _Phase('moving', 5_000, (0.0, 2.0, 0.1)),
     _Phase('moving', 12_000, (2.0, 2.0, -0.15)),
     _Phase('moving', 4_000, (2.0, 0.0, 0.0)),
@@ -588,26 +677,55 @@ def scenario_two_sensors(rng: np.random.Generator, duration: float | None = None
         yaw = math.atan2(math.sin(yaw), math.cos(yaw))
         g = gyro_noise[j]
         # a rotation of the sensor about z leaves the z angular rate unchanged
-        rec.add('/imu', 'sensor_msgs/msg/Imu', t_ns,
-                m.imu(t_ns, 'imu_link', yaw, (g[0], g[1], r[t_ms] + g[2]),
-                      imu_ori_cov, imu_gyro_cov))
+        rec.add(
+            '/imu',
+            'sensor_msgs/msg/Imu',
+            t_ns,
+            m.imu(t_ns, 'imu_link', yaw, (g[0], g[1], r[t_ms] + g[2]), imu_ori_cov, imu_gyro_cov),
+        )
     for j, t_ms in enumerate(stamps['wheel']):
         t_ns = T0_NS + int(t_ms) * _NS_PER_MS
         nz = wheel_noise[j]
-        rec.add('/wheel/odom', 'nav_msgs/msg/Odometry', t_ns,
-                m.odometry(t_ns, 'odom', 'base_link', (0.0, 0.0, 0.0), None,
-                           (u[t_ms] + nz[0], nz[1], nz[2]), (0.0, 0.0, 0.0),
-                           wheel_pose_cov, wheel_twist_cov))
+        rec.add(
+            '/wheel/odom',
+            'nav_msgs/msg/Odometry',
+            t_ns,
+            m.odometry(
+                t_ns,
+                'odom',
+                'base_link',
+                (0.0, 0.0, 0.0),
+                None,
+                (u[t_ms] + nz[0], nz[1], nz[2]),
+                (0.0, 0.0, 0.0),
+                wheel_pose_cov,
+                wheel_twist_cov,
+            ),
+        )
     for j, t_ms in enumerate(stamps['gps']):
         t_ns = T0_NS + int(t_ms) * _NS_PER_MS
-        rec.add('/gps', 'geometry_msgs/msg/PointStamped', t_ns,
-                m.point_stamped(t_ns, 'odom', px[t_ms] + gps_noise[j, 0],
-                                py[t_ms] + gps_noise[j, 1], 0.0))
+        rec.add(
+            '/gps',
+            'geometry_msgs/msg/PointStamped',
+            t_ns,
+            m.point_stamped(
+                t_ns, 'odom', px[t_ms] + gps_noise[j, 0], py[t_ms] + gps_noise[j, 1], 0.0
+            ),
+        )
     for t_ms in np.unique(np.concatenate(list(stamps.values()))):
         t_ns = T0_NS + int(t_ms) * _NS_PER_MS
         yaw = math.atan2(math.sin(psi[t_ms]), math.cos(psi[t_ms]))
-        _truth_planar(rec, m, t_ns, px[t_ms], py[t_ms], yaw, u[t_ms], r[t_ms],
-                      sched.ending_at(int(t_ms)).model)
+        _truth_planar(
+            rec,
+            m,
+            t_ns,
+            px[t_ms],
+            py[t_ms],
+            yaw,
+            u[t_ms],
+            r[t_ms],
+            sched.ending_at(int(t_ms)).model,
+        )
     return rec
 
 
@@ -635,8 +753,10 @@ DEFAULT_DURATIONS: dict[str, float] = {
 # writing
 # --------------------------------------------------------------------------
 
-def simulate(scenario: str, seed: int, output: pathlib.Path,
-             duration: float | None = None) -> pathlib.Path:
+
+def simulate(
+    scenario: str, seed: int, output: pathlib.Path, duration: float | None = None
+) -> pathlib.Path:
     """Simulate ``scenario`` with ``seed`` and write a rosbag2 (MCAP) bag at ``output``.
 
     ``duration`` in seconds (``None``: the scenario's default, see
@@ -662,40 +782,14 @@ def simulate(scenario: str, seed: int, output: pathlib.Path,
     writer.set_custom_data('mm_estimator.seed', str(int(seed)))
     writer.set_custom_data(
         'mm_estimator.duration',
-        repr(float(DEFAULT_DURATIONS[scenario] if duration is None else duration)))
+        repr(float(DEFAULT_DURATIONS[scenario] if duration is None else duration)),
+    )
     with writer:
-        conns = [writer.add_connection(topic, msgtype, typestore=rec.typestore)
-                 for topic, msgtype in rec.topics]
+        conns = [
+            writer.add_connection(topic, msgtype, typestore=rec.typestore)
+            for topic, msgtype in rec.topics
+        ]
         for t_ns, idx, _, msg in rec.sorted_entries():
             data = rec.typestore.serialize_cdr(msg, rec.topics[idx][1])
             writer.write(conns[idx], t_ns, data)
     return output
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the ``simulate`` arguments: SCENARIO --seed N --output DIR [--duration S]."""
-    parser.add_argument('scenario', choices=list(SCENARIOS), metavar='SCENARIO',
-                        help='one of: ' + ', '.join(SCENARIOS))
-    parser.add_argument('--seed', type=int, default=1, help='random seed (default 1)')
-    parser.add_argument('--output', type=pathlib.Path, required=True,
-                        help='bag directory to create (must not exist)')
-    parser.add_argument('--duration', type=float, default=None,
-                        help='duration in seconds (default: the scenario default)')
-
-
-def main(args: argparse.Namespace) -> int:
-    """Run ``simulate`` from parsed arguments; 0 on success, 1 on error."""
-    try:
-        path = simulate(args.scenario, args.seed, args.output, args.duration)
-    except (ValueError, FileExistsError) as exc:
-        print(f'mm-estimator simulate: error: {exc}', file=sys.stderr)
-        return 1
-    print(f'wrote {path}')
-    return 0
-
-
-if __name__ == '__main__':  # python -m mm_estimator.simulate ...
-    _parser = argparse.ArgumentParser(prog='mm-estimator simulate',
-                                      description=__doc__.splitlines()[0])
-    add_arguments(_parser)
-    raise SystemExit(main(_parser.parse_args()))

@@ -1,10 +1,12 @@
 """Bag input and output with rosbags: rosbag2 (sqlite3, MCAP) and ROS 1 bags in, MCAP rosbag2 out."""
+
 from __future__ import annotations
 
 import shutil
 import sys
+from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any
 
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
@@ -40,7 +42,7 @@ class _Rosbag2Reader:
     def close(self) -> None:
         self.reader.close()
 
-    def __enter__(self) -> '_Rosbag2Reader':
+    def __enter__(self) -> _Rosbag2Reader:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -65,12 +67,16 @@ def open_reader(path: str | Path) -> Any:
         reader = AnyReader([path], default_typestore=TYPESTORE)
         reader.open()
     except Exception as exc:  # rosbags raises several reader-specific errors
-        raise BagError(f'bag {path} cannot be read ({type(exc).__name__}: {exc}); is it a rosbag2 '
-                       f'directory, an .mcap/.db3 file or a ROS 1 .bag?') from exc
+        raise BagError(
+            f'bag {path} cannot be read ({type(exc).__name__}: {exc}); is it a rosbag2 '
+            f'directory, an .mcap/.db3 file or a ROS 1 .bag?'
+        ) from exc
     return reader
 
 
-def read_sorted(path: str | Path, topics: Mapping[str, str], warn=None) -> tuple[list[tuple[int, int, str, Any]], int]:
+def read_sorted(
+    path: str | Path, topics: Mapping[str, str], warn=None
+) -> tuple[list[tuple[int, int, str, Any]], int]:
     """Messages of the configured topics (topic -> type), deserialised and sorted by header stamp.
 
     Returns ([(stamp_ns, order, topic, msg)], corrupt) where corrupt counts messages that could not
@@ -83,15 +89,19 @@ def read_sorted(path: str | Path, topics: Mapping[str, str], warn=None) -> tuple
         present = {c.topic: c.msgtype for c in reader.connections}
         for topic, type_ in topics.items():
             if topic not in present:
-                warn(f'topic {topic} ({type_}) is configured but not in bag {path}; bag topics: {sorted(present)}')
+                warn(
+                    f'topic {topic} ({type_}) is configured but not in bag {path}; bag topics: {sorted(present)}'
+                )
             elif present[topic] != type_:
-                raise BagError(f'topic {topic} in bag {path} has type {present[topic]}, but the parameters '
-                               f'configure {type_}')
+                raise BagError(
+                    f'topic {topic} in bag {path} has type {present[topic]}, but the parameters '
+                    f'configure {type_}'
+                )
         conns = [c for c in reader.connections if c.topic in topics]
         items: list[tuple[int, int, str, Any]] = []
         corrupt = 0
         try:
-            for order, (conn, log_ns, raw) in enumerate(reader.messages(connections=conns)):
+            for order, (conn, _log_ns, raw) in enumerate(reader.messages(connections=conns)):
                 try:
                     msg = reader.deserialize(raw, conn.msgtype)
                     st = msg.header.stamp
@@ -99,8 +109,10 @@ def read_sorted(path: str | Path, topics: Mapping[str, str], warn=None) -> tuple
                 except Exception:  # a corrupt message: counted, never fatal
                     corrupt += 1
         except Exception as exc:
-            raise BagError(f'bag {path} is corrupt: reading stopped after {len(items)} messages '
-                           f'({type(exc).__name__}: {exc})') from exc
+            raise BagError(
+                f'bag {path} is corrupt: reading stopped after {len(items)} messages '
+                f'({type(exc).__name__}: {exc})'
+            ) from exc
     finally:
         reader.close()
     items.sort(key=lambda it: (it[0], it[1]))
@@ -120,12 +132,16 @@ class BagWriter:
         self.path = path
         self.writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
         self.writer.open()
-        self.conns = {topic: self.writer.add_connection(topic, type_, typestore=TYPESTORE)
-                      for topic, type_ in topics.items()}
+        self.conns = {
+            topic: self.writer.add_connection(topic, type_, typestore=TYPESTORE)
+            for topic, type_ in topics.items()
+        }
         self._types = dict(topics)
 
     def write(self, topic: str, t_ns: int, msg: Any) -> None:
-        self.writer.write(self.conns[topic], t_ns, TYPESTORE.serialize_cdr(msg, self._types[topic]))
+        self.writer.write(
+            self.conns[topic], t_ns, TYPESTORE.serialize_cdr(msg, self._types[topic])
+        )
 
     def write_raw(self, topic: str, t_ns: int, data: bytes) -> None:
         """Write an already serialised (CDR) message."""
@@ -134,14 +150,16 @@ class BagWriter:
     def close(self) -> None:
         self.writer.close()
 
-    def __enter__(self) -> 'BagWriter':
+    def __enter__(self) -> BagWriter:
         return self
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
 
 
-def iter_bag(path: str | Path, topics: Mapping[str, str] | None = None) -> Iterator[tuple[str, int, Any]]:
+def iter_bag(
+    path: str | Path, topics: Mapping[str, str] | None = None
+) -> Iterator[tuple[str, int, Any]]:
     """(topic, log time ns, message) of a bag, in log order (for tests and tools)."""
     reader = open_reader(path)
     try:

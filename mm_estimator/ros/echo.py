@@ -4,6 +4,7 @@ Also the small rclpy message helpers the node and the player share: :func:`messa
 name such as ``nav_msgs/msg/Odometry`` to its rclpy class) and :func:`message_to_dict` (a message to
 plain nested Python values, field order kept).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -14,7 +15,11 @@ import sys
 import time
 from typing import Any
 
+import rclpy
 import yaml
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 
 def message_class(type_name: str) -> Any:
@@ -32,7 +37,7 @@ def message_class(type_name: str) -> Any:
 
 
 def message_types(type_names: Any) -> Any:
-    """A ``types`` callable for :class:`~mm_estimator.outputs.OutputBuilder`: cached class look-up."""
+    """A ``types`` callable for :class:`~mm_estimator.io.outputs.OutputBuilder`: cached class look-up."""
     cache: dict[str, Any] = {}
 
     def lookup(name: str) -> Any:
@@ -49,7 +54,9 @@ def message_types(type_names: Any) -> Any:
 def message_to_dict(msg: Any) -> Any:
     """A message as nested dicts (field order of the definition), arrays as lists, numbers as Python numbers."""
     if hasattr(msg, 'get_fields_and_field_types'):
-        return {name: message_to_dict(getattr(msg, name)) for name in msg.get_fields_and_field_types()}
+        return {
+            name: message_to_dict(getattr(msg, name)) for name in msg.get_fields_and_field_types()
+        }
     if isinstance(msg, (list, tuple, array.array)) or type(msg).__module__ == 'numpy':
         if hasattr(msg, 'tolist') and not isinstance(msg, (list, tuple)):
             msg = msg.tolist()
@@ -83,8 +90,14 @@ def format_message(msg: Any, no_arr: bool = False) -> str:
     data = message_to_dict(msg)
     if no_arr:
         data = _hide_arrays(data)
-    text = yaml.dump(data, Dumper=_EchoDumper, default_flow_style=False, sort_keys=False,
-                     allow_unicode=True, width=10 ** 9)
+    text = yaml.dump(
+        data,
+        Dumper=_EchoDumper,
+        default_flow_style=False,
+        sort_keys=False,
+        allow_unicode=True,
+        width=10**9,
+    )
     return text + '---'
 
 
@@ -105,17 +118,6 @@ def field_of(msg: Any, path: str) -> Any:
 
 # ----------------------------------------------------------------------------- the command
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument('topic', help='topic name, e.g. /mm_estimator/model_probabilities')
-    parser.add_argument('--count', type=int, default=0, help='exit after N messages (0: run until interrupted)')
-    parser.add_argument('--timeout', type=float, default=0.0,
-                        help='exit with status 1 after S seconds (0: no limit; also bounds the wait for the '
-                             'topic to appear in the graph)')
-    parser.add_argument('--field', default='', help='print only this field, e.g. pose.pose.position')
-    parser.add_argument('--no-arr', action='store_true', help='print arrays as their length only')
-    parser.add_argument('--type', dest='type_name', default='',
-                        help='message type (default: discovered from the publishers in the graph)')
-
 
 def discover_type(node: Any, topic: str, deadline: float | None) -> str | None:
     """The topic's type from the graph, waiting until a publisher appears (or the deadline passes)."""
@@ -124,27 +126,32 @@ def discover_type(node: Any, topic: str, deadline: float | None) -> str | None:
         if len(types) == 1:
             return types.pop()
         if len(types) > 1:
-            raise ValueError(f'topic {topic} has publishers of several types {sorted(types)}; pass --type')
+            raise ValueError(
+                f'topic {topic} has publishers of several types {sorted(types)}; pass --type'
+            )
         time.sleep(0.1)
     return None
 
 
 def subscriber_qos(node: Any, topic: str) -> Any:
     """Reliable (and transient local) when every publisher offers it, as ``ros2 topic echo`` adapts."""
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
     infos = node.get_publishers_info_by_topic(topic)
-    reliable = bool(infos) and all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
-    durable = bool(infos) and all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos)
-    return QoSProfile(depth=100,
-                      reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL if durable else DurabilityPolicy.VOLATILE)
+    reliable = bool(infos) and all(
+        i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos
+    )
+    durable = bool(infos) and all(
+        i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos
+    )
+    return QoSProfile(
+        depth=100,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if durable else DurabilityPolicy.VOLATILE,
+    )
 
 
-def main(args: argparse.Namespace) -> int:
+def echo_topic(args: argparse.Namespace) -> int:
     """Print messages until --count or --timeout; 0 when --count messages (or until Ctrl-C) arrived."""
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
-    from rclpy.experimental import EventsExecutor
 
     context = rclpy.Context()
     rclpy.init(context=context)
@@ -154,7 +161,10 @@ def main(args: argparse.Namespace) -> int:
     try:
         type_name = args.type_name or discover_type(node, args.topic, deadline)
         if type_name is None:
-            print(f'echo: no publisher of {args.topic} appeared within {args.timeout} s', file=sys.stderr)
+            print(
+                f'echo: no publisher of {args.topic} appeared within {args.timeout} s',
+                file=sys.stderr,
+            )
             return 1
         cls = message_class(type_name)
 
@@ -166,15 +176,28 @@ def main(args: argparse.Namespace) -> int:
             if hasattr(value, 'get_fields_and_field_types'):
                 print(format_message(value, args.no_arr), flush=True)
             else:
-                print(yaml.dump(message_to_dict(value), Dumper=_EchoDumper, default_flow_style=False,
-                                width=10 ** 9).rstrip('\n').removesuffix('\n...') + '\n---', flush=True)
+                print(
+                    yaml.dump(
+                        message_to_dict(value),
+                        Dumper=_EchoDumper,
+                        default_flow_style=False,
+                        width=10**9,
+                    )
+                    .rstrip('\n')
+                    .removesuffix('\n...')
+                    + '\n---',
+                    flush=True,
+                )
 
         node.create_subscription(cls, args.topic, show, subscriber_qos(node, args.topic))
         executor = EventsExecutor(context=context)
         executor.add_node(node)
         while context.ok() and (not args.count or received[0] < args.count):
             if deadline is not None and time.monotonic() > deadline:
-                print(f'echo: timeout after {args.timeout} s ({received[0]} messages)', file=sys.stderr)
+                print(
+                    f'echo: timeout after {args.timeout} s ({received[0]} messages)',
+                    file=sys.stderr,
+                )
                 return 1
             executor.spin_once(timeout_sec=0.1)
         return 0
@@ -186,9 +209,3 @@ def main(args: argparse.Namespace) -> int:
     finally:
         node.destroy_node()
         context.try_shutdown()
-
-
-if __name__ == '__main__':
-    _parser = argparse.ArgumentParser(prog='mm-estimator echo', description=__doc__.splitlines()[0])
-    add_arguments(_parser)
-    sys.exit(main(_parser.parse_args()))

@@ -9,7 +9,7 @@ output prediction errors (innovations) ỹ_k and their covariances P^y_k = H P_{
 
 The bag's measurements are read ONCE, through the same :class:`~mm_estimator.estimator.Estimator`
 as replay and the node (same readers, rotations and rejections), and replayed for every θ through a
-:class:`~mm_estimator.bank.FilterBank` whose J "models" are the one model at J different parameter
+:class:`~mm_estimator.core.bank.FilterBank` whose J "models" are the one model at J different parameter
 vectors: one pass over the data gives L at the centre and at all finite-difference points of a
 gradient or a Hessian (StepResult.log_likelihood is (J,)).  The bank predicts over each actual
 stamp difference, so irregular sampling and missing samples are handled exactly (F, Q cached per
@@ -28,24 +28,30 @@ Newton step |H⁻¹ g| is below 0.05 standard errors for every parameter.  AIC =
 measurement vectors.  A nested model (a subset left free, the others fixed at their configured
 values) is compared by LR = 2 (L_full − L_nested) ~ χ²(p_full − p_nested).
 """
+
 from __future__ import annotations
 
-import argparse
 import math
 import re
 import sys
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from scipy import optimize, stats
 
-from .bagio import read_sorted
-from .bank import FilterBank, StepResult
-from .estimator import Estimator
-from .models import MotionModel, linear_discretiser, uses_parameter
-from .params import Config, MeasurementConfig, load_config, parse_config, write_params_file
+from mm_estimator.config.params import (
+    Config,
+    MeasurementConfig,
+    parse_config,
+    write_params_file,
+)
+from mm_estimator.core.bank import FilterBank, StepResult
+from mm_estimator.core.models import MotionModel, linear_discretiser, uses_parameter
+from mm_estimator.estimator import Estimator
+from mm_estimator.io.bagio import read_sorted
 
 HESSIAN_STEP = 1e-3
 """Relative step of the central-difference Hessian (natural parameters)."""
@@ -66,6 +72,7 @@ class FitError(ValueError):
 
 # ----------------------------------------------------------------------------- the data, read once
 
+
 @dataclass(frozen=True)
 class Step:
     """One measurement as the bank used it: z = H x + v, v ~ N(0, R), H = I[idx] (model's own states)."""
@@ -83,14 +90,29 @@ class _Recorder:
 
     def __init__(self, bank: FilterBank, which: dict[int, int]):
         self._bank = bank
-        self._which = which          # id(the idx array of a stream) -> measurement index
+        self._which = which  # id(the idx array of a stream) -> measurement index
         self.steps: list[Step] = []
 
-    def step(self, t_ns: int, idx: np.ndarray, z: np.ndarray, R: np.ndarray,
-             angle: np.ndarray | None = None, gate: float = 0.0) -> StepResult:
+    def step(
+        self,
+        t_ns: int,
+        idx: np.ndarray,
+        z: np.ndarray,
+        R: np.ndarray,
+        angle: np.ndarray | None = None,
+        gate: float = 0.0,
+    ) -> StepResult:
         result = self._bank.step(t_ns, idx, z, R, angle, 0.0)
-        self.steps.append(Step(t_ns, self._which[id(idx)], idx, np.array(z, float), np.array(R, float),
-                               None if angle is None else np.array(angle)))
+        self.steps.append(
+            Step(
+                t_ns,
+                self._which[id(idx)],
+                idx,
+                np.array(z, float),
+                np.array(R, float),
+                None if angle is None else np.array(angle),
+            )
+        )
         return result
 
     def __getattr__(self, name: str) -> Any:
@@ -125,8 +147,10 @@ class FitProblem:
     def check_names(self, names: Sequence[str]) -> None:
         """FitError for an unknown name, a duplicate, or a parameter that does not enter the model."""
         if not names:
-            raise FitError('nothing to estimate: name at least one parameter '
-                           f'(known for model {self.model.name}: {list(self.known_names)})')
+            raise FitError(
+                'nothing to estimate: name at least one parameter '
+                f'(known for model {self.model.name}: {list(self.known_names)})'
+            )
         canonical = [self.noise_names.get(n, n) for n in names]
         if len(set(canonical)) != len(canonical):
             raise FitError(f'parameters to estimate name one quantity twice: {list(names)}')
@@ -134,13 +158,19 @@ class FitProblem:
         keys = ('A', 'Q_c') if spec.get('time') == 'continuous' else ('F', 'Q')
         for name in names:
             if name not in self.known_names:
-                raise FitError(f'unknown parameter {name!r} for model {self.model.name}; known: '
-                               f'{list(self.known_names)} (model.{self.model.name}.parameter_names, and '
-                               f'r:<measurement> for measurements with noise: variances)')
-            if name in self.parameter_names and not any(uses_parameter(spec[k], name) for k in keys):
-                raise FitError(f'parameter {name!r} does not enter model {self.model.name}: no entry of '
-                               f'model.{self.model.name}.{" or .".join(keys)} uses it, so the likelihood '
-                               f'does not depend on it')
+                raise FitError(
+                    f'unknown parameter {name!r} for model {self.model.name}; known: '
+                    f'{list(self.known_names)} (model.{self.model.name}.parameter_names, and '
+                    f'r:<measurement> for measurements with noise: variances)'
+                )
+            if name in self.parameter_names and not any(
+                uses_parameter(spec[k], name) for k in keys
+            ):
+                raise FitError(
+                    f'parameter {name!r} does not enter model {self.model.name}: no entry of '
+                    f'model.{self.model.name}.{" or .".join(keys)} uses it, so the likelihood '
+                    f'does not depend on it'
+                )
 
     def log_likelihoods(self, names: Sequence[str], thetas: np.ndarray) -> tuple[np.ndarray, int]:
         """L(θ_k) for each row θ_k (values of ``names``, natural units) in one pass; −inf where θ_k fails.
@@ -168,7 +198,7 @@ class FitProblem:
                 return np.full(1, -np.inf), 0
             out, n = np.full(K, -np.inf), 0
             for k in np.flatnonzero(ok):
-                Lk, nk = self.log_likelihoods(names, thetas[k:k + 1])
+                Lk, nk = self.log_likelihoods(names, thetas[k : k + 1])
                 out[k], n = Lk[0], max(n, nk)
             return out, n
         L = np.where(ok & np.isfinite(L), L, -np.inf)
@@ -196,7 +226,9 @@ class FitProblem:
             out[mi][:, comp, comp] = thetas[:, col]
         return out
 
-    def _run(self, models: list[MotionModel], R_by_meas: dict[int, np.ndarray]) -> tuple[np.ndarray, int]:
+    def _run(
+        self, models: list[MotionModel], R_by_meas: dict[int, np.ndarray]
+    ) -> tuple[np.ndarray, int]:
         """Σ_k log p(ỹ_k|θ_j) over the updated steps, for the J models at once."""
         J = len(models)
         bank = FilterBank(models, np.ones(J), self.model.states, 'static')
@@ -220,7 +252,7 @@ class FitProblem:
         pending = bank.pending[:, s.idx].copy()
         bank.step(s.t_ns, s.idx, s.z, R[0], s.angle, 0.0)
         idx = np.arange(bank.n)[s.idx]
-        P = bank.P.copy()            # assigned whole: the bank's memo keys on P
+        P = bank.P.copy()  # assigned whole: the bank's memo keys on P
         for j in range(1, bank.J):
             k = np.flatnonzero(pending[j])
             slots = idx[k]
@@ -233,15 +265,19 @@ def linear_model(cfg: Config, model: str | None = None) -> MotionModel:
     if model is None:
         linear = [m for m in cfg.models if m.kind == 'linear']
         if not linear:
-            raise FitError(f'no model of kind linear in the parameters (models: '
-                           f'{[(m.name, m.kind) for m in cfg.models]}); the fit estimates parameter_names '
-                           'of a linear model')
+            raise FitError(
+                f'no model of kind linear in the parameters (models: '
+                f'{[(m.name, m.kind) for m in cfg.models]}); the fit estimates parameter_names '
+                'of a linear model'
+            )
         return linear[0]
     for m in cfg.models:
         if m.name == model:
             if m.kind != 'linear':
-                raise FitError(f'model {model} is of kind {m.kind}; the fit needs a model of kind linear '
-                               '(with parameter_names)')
+                raise FitError(
+                    f'model {model} is of kind {m.kind}; the fit needs a model of kind linear '
+                    '(with parameter_names)'
+                )
             return m
     raise FitError(f'unknown model {model!r}; models: {list(cfg.model_names)}')
 
@@ -259,8 +295,9 @@ def _noise_names(measurements: Sequence[MeasurementConfig]) -> dict[str, tuple[i
     return out
 
 
-def prepare(bag: str | Path, cfg: Config, model: str | None = None,
-            warn: Progress | None = None) -> FitProblem:
+def prepare(
+    bag: str | Path, cfg: Config, model: str | None = None, warn: Progress | None = None
+) -> FitProblem:
     """Read the bag once through an Estimator of the one model; FitError if no measurement can be used.
 
     Measurements of states the model does not have are left out (with a warning); a measured topic
@@ -271,13 +308,25 @@ def prepare(bag: str | Path, cfg: Config, model: str | None = None,
     used = tuple(mc for mc in cfg.measurements if set(mc.states) <= set(m.states))
     for mc in cfg.measurements:
         if mc not in used:
-            warn(f'measurement {mc.name} measures {list(mc.states)}, not all states of model {m.name} '
-                 f'{list(m.states)}; it is left out of the fit')
+            warn(
+                f'measurement {mc.name} measures {list(mc.states)}, not all states of model {m.name} '
+                f'{list(m.states)}; it is left out of the fit'
+            )
     if not used:
-        raise FitError(f'no measurement measures states of model {m.name} {list(m.states)}; '
-                       f'measurements: {[(mc.name, list(mc.states)) for mc in cfg.measurements]}')
-    single = replace(cfg, state=m.states, mode='static', min_probability=0.0, transition_matrix=None,
-                     models=(m,), priors=np.ones(1), measurements=used)
+        raise FitError(
+            f'no measurement measures states of model {m.name} {list(m.states)}; '
+            f'measurements: {[(mc.name, list(mc.states)) for mc in cfg.measurements]}'
+        )
+    single = replace(
+        cfg,
+        state=m.states,
+        mode='static',
+        min_probability=0.0,
+        transition_matrix=None,
+        models=(m,),
+        priors=np.ones(1),
+        measurements=used,
+    )
     est = Estimator(single)
     warnings: list[str] = []
     items, _ = read_sorted(bag, est.topic_types, warn=warnings.append)
@@ -285,8 +334,10 @@ def prepare(bag: str | Path, cfg: Config, model: str | None = None,
     absent = sorted({mc.topic for mc in used} - present)
     if absent:
         detail = '; '.join(warnings) if warnings else 'the topic is there but has no messages'
-        raise FitError(f'bag {bag} has no messages on the measured topic(s) {absent} '
-                       f'(measurements {[mc.name for mc in used if mc.topic in absent]}): {detail}')
+        raise FitError(
+            f'bag {bag} has no messages on the measured topic(s) {absent} '
+            f'(measurements {[mc.name for mc in used if mc.topic in absent]}): {detail}'
+        )
     for text in warnings:
         warn(text)
     which = {id(s.idx): used.index(s.cfg) for streams in est.streams.values() for s in streams}
@@ -296,11 +347,20 @@ def prepare(bag: str | Path, cfg: Config, model: str | None = None,
         est.handle(topic, msg)
     rejected = {k: dict(c.rejected) for k, c in est.counts.items() if c.rejected}
     if not recorder.steps:
-        raise FitError(f'bag {bag}: none of the measurements {[mc.name for mc in used]} could be used '
-                       f'(rejected: {rejected or "none"}; {est.last_error})')
-    return FitProblem(str(bag), m, tuple(m.spec['parameter_names']),
-                      np.asarray(m.spec['parameter_values'], float), used, recorder.steps,
-                      _noise_names(used), rejected)
+        raise FitError(
+            f'bag {bag}: none of the measurements {[mc.name for mc in used]} could be used '
+            f'(rejected: {rejected or "none"}; {est.last_error})'
+        )
+    return FitProblem(
+        str(bag),
+        m,
+        tuple(m.spec['parameter_names']),
+        np.asarray(m.spec['parameter_values'], float),
+        used,
+        recorder.steps,
+        _noise_names(used),
+        rejected,
+    )
 
 
 def log_likelihood(problem: FitProblem, values: Mapping[str, float] | None = None) -> float:
@@ -315,6 +375,7 @@ def log_likelihood(problem: FitProblem, values: Mapping[str, float] | None = Non
 
 # ----------------------------------------------------------------------------- the estimate
 
+
 @dataclass
 class LikelihoodRatioTest:
     """LR = 2 (L_full − L_nested) ~ χ²(df) under the nested model; small p-value: the full model is better."""
@@ -325,13 +386,18 @@ class LikelihoodRatioTest:
     lr: float
     df: int
     p_value: float
-    nested: 'FitResult | None' = None
+    nested: FitResult | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return {'free_in_nested': list(self.free), 'fixed_in_nested': dict(self.fixed),
-                'log_likelihood_nested': self.log_likelihood_nested, 'lr': self.lr, 'df': self.df,
-                'p_value': self.p_value,
-                'nested': None if self.nested is None else self.nested.to_dict()}
+        return {
+            'free_in_nested': list(self.free),
+            'fixed_in_nested': dict(self.fixed),
+            'log_likelihood_nested': self.log_likelihood_nested,
+            'lr': self.lr,
+            'df': self.df,
+            'p_value': self.p_value,
+            'nested': None if self.nested is None else self.nested.to_dict(),
+        }
 
 
 @dataclass
@@ -362,40 +428,63 @@ class FitResult:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready: every array as a list, NaN as None."""
+
         def num(v: float) -> float | None:
             return float(v) if math.isfinite(v) else None
-        return {'model': self.model, 'names': list(self.names),
-                'values': [num(v) for v in self.values], 'std_errors': [num(v) for v in self.std_errors],
-                'correlation': [[num(v) for v in row] for row in self.correlation],
-                'start': [num(v) for v in self.start], 'log_likelihood': num(self.log_likelihood),
-                'log_likelihood_start': num(self.log_likelihood_start), 'aic': num(self.aic),
-                'bic': num(self.bic), 'n': self.n, 'iterations': self.iterations,
-                'evaluations': self.evaluations, 'converged': self.converged, 'message': self.message,
-                'comparison': None if self.comparison is None else self.comparison.to_dict()}
+
+        return {
+            'model': self.model,
+            'names': list(self.names),
+            'values': [num(v) for v in self.values],
+            'std_errors': [num(v) for v in self.std_errors],
+            'correlation': [[num(v) for v in row] for row in self.correlation],
+            'start': [num(v) for v in self.start],
+            'log_likelihood': num(self.log_likelihood),
+            'log_likelihood_start': num(self.log_likelihood_start),
+            'aic': num(self.aic),
+            'bic': num(self.bic),
+            'n': self.n,
+            'iterations': self.iterations,
+            'evaluations': self.evaluations,
+            'converged': self.converged,
+            'message': self.message,
+            'comparison': None if self.comparison is None else self.comparison.to_dict(),
+        }
 
     def format(self) -> str:
         """The fit table: estimate, standard error, 95% interval; correlations; L, AIC, BIC; the LR test."""
         w = max(9, *(len(n) for n in self.names))
-        lines = [f'model {self.model}: {len(self.names)} parameter(s) from N = {self.n} measurements'
-                 f' ({"converged" if self.converged else "NOT converged: " + self.message},'
-                 f' {self.iterations} iterations, {self.evaluations} passes)',
-                 f'{"parameter":<{w}}  {"start":>11}  {"estimate":>11}  {"std err":>10}  95% interval',
-                 '-' * (w + 64)]
+        lines = [
+            f'model {self.model}: {len(self.names)} parameter(s) from N = {self.n} measurements'
+            f' ({"converged" if self.converged else "NOT converged: " + self.message},'
+            f' {self.iterations} iterations, {self.evaluations} passes)',
+            f'{"parameter":<{w}}  {"start":>11}  {"estimate":>11}  {"std err":>10}  95% interval',
+            '-' * (w + 64),
+        ]
         for n, s, v, e in zip(self.names, self.start, self.values, self.std_errors):
-            lines.append(f'{n:<{w}}  {s:11.6g}  {v:11.6g}  {e:10.4g}  [{v - 1.96 * e:.6g}, {v + 1.96 * e:.6g}]')
+            lines.append(
+                f'{n:<{w}}  {s:11.6g}  {v:11.6g}  {e:10.4g}  [{v - 1.96 * e:.6g}, {v + 1.96 * e:.6g}]'
+            )
         if len(self.names) > 1:
             lines.append('correlation:')
             for n, row in zip(self.names, self.correlation):
                 lines.append(f'  {n:<{w}} ' + ' '.join(f'{c:7.3f}' for c in row))
-        lines.append(f'log-likelihood {self.log_likelihood:.4f} (start {self.log_likelihood_start:.4f}), '
-                     f'AIC {self.aic:.4f}, BIC {self.bic:.4f}')
+        lines.append(
+            f'log-likelihood {self.log_likelihood:.4f} (start {self.log_likelihood_start:.4f}), '
+            f'AIC {self.aic:.4f}, BIC {self.bic:.4f}'
+        )
         c = self.comparison
         if c is not None:
             fixed = ', '.join(f'{k}={v:.6g}' for k, v in c.fixed.items())
-            lines.append(f'likelihood ratio vs nested model (free: {list(c.free) or "none"}; fixed: {fixed}): '
-                         f'LR = {c.lr:.4f}, df = {c.df}, p = {c.p_value:.4g} -> '
-                         + ('the nested model is rejected at 5%' if c.p_value < 0.05 else
-                            'no significant improvement over the nested model at 5%'))
+            lines.append(
+                f'likelihood ratio vs nested model (free: {list(c.free) or "none"}; fixed: {fixed}): '
+                f'LR = {c.lr:.4f}, df = {c.df}, p = {c.p_value:.4g} -> '
+                + (
+                    'the nested model is rejected at 5%'
+                    if c.p_value < 0.05
+                    else 'no significant improvement over the nested model at 5%'
+                )
+            )
         return '\n'.join(lines)
 
 
@@ -412,26 +501,35 @@ class _Transform:
         return np.where(self.positive, np.log(np.where(self.positive, theta, 1.0)), theta)
 
 
-def _positivity(problem: FitProblem, names: Sequence[str], start: np.ndarray,
-                positive: Sequence[str] | None) -> np.ndarray:
+def _positivity(
+    problem: FitProblem, names: Sequence[str], start: np.ndarray, positive: Sequence[str] | None
+) -> np.ndarray:
     """Which parameters are optimised in log: the ``positive`` list (default: start > 0), variances always."""
     if positive is not None:
         unknown = [p for p in positive if p not in names]
         if unknown:
-            raise FitError(f'positive names {unknown} are not among the estimated parameters {list(names)}')
+            raise FitError(
+                f'positive names {unknown} are not among the estimated parameters {list(names)}'
+            )
     flags = []
     for name, s in zip(names, start):
         pos = (s > 0) if positive is None else (name in positive)
         pos = pos or name in problem.noise_names
         if pos and not s > 0:
-            raise FitError(f'parameter {name} is to be estimated as positive but starts at {s}; '
-                           'give a positive start value in parameter_values')
+            raise FitError(
+                f'parameter {name} is to be estimated as positive but starts at {s}; '
+                'give a positive start value in parameter_values'
+            )
         flags.append(bool(pos))
     return np.array(flags)
 
 
-def _bounds_u(names: Sequence[str], start: np.ndarray, tr: _Transform,
-              bounds: Mapping[str, tuple[float | None, float | None]] | None) -> list[tuple[float | None, float | None]]:
+def _bounds_u(
+    names: Sequence[str],
+    start: np.ndarray,
+    tr: _Transform,
+    bounds: Mapping[str, tuple[float | None, float | None]] | None,
+) -> list[tuple[float | None, float | None]]:
     """Bounds in the optimised coordinates (log for positive parameters)."""
     bounds = dict(bounds or {})
     unknown = [b for b in bounds if b not in names]
@@ -446,8 +544,10 @@ def _bounds_u(names: Sequence[str], start: np.ndarray, tr: _Transform,
             raise FitError(f'start value {name} = {s} is outside its bounds [{lo}, {hi}]')
         if pos:
             if lo is not None and lo <= 0:
-                lo = None if hi is None else min(s, hi) / DEFAULT_RANGE ** 2
-            out.append((None if lo is None else math.log(lo), None if hi is None else math.log(hi)))
+                lo = None if hi is None else min(s, hi) / DEFAULT_RANGE**2
+            out.append(
+                (None if lo is None else math.log(lo), None if hi is None else math.log(hi))
+            )
         else:
             out.append((lo, hi))
     return out
@@ -456,8 +556,13 @@ def _bounds_u(names: Sequence[str], start: np.ndarray, tr: _Transform,
 class _Objective:
     """−L(u) and its central-difference gradient from one batched pass; remembers every evaluation."""
 
-    def __init__(self, problem: FitProblem, names: Sequence[str], tr: _Transform,
-                 bounds: list[tuple[float | None, float | None]]):
+    def __init__(
+        self,
+        problem: FitProblem,
+        names: Sequence[str],
+        tr: _Transform,
+        bounds: list[tuple[float | None, float | None]],
+    ):
         self.problem, self.names, self.tr, self.bounds = problem, list(names), tr, bounds
         self.passes = 0
         self.n = 0
@@ -556,14 +661,15 @@ def _stencil_hessian(f: np.ndarray, h: np.ndarray) -> np.ndarray:
     k = 1 + 2 * p
     for i in range(p):
         for j in range(i + 1, p):
-            fpp, fpm, fmp, fmm = f[k:k + 4]
+            fpp, fpm, fmp, fmm = f[k : k + 4]
             H[i, j] = H[j, i] = (fpp - fpm - fmp + fmm) / (4 * h[i] * h[j])
             k += 4
     return H
 
 
-def hessian(problem: FitProblem, names: Sequence[str], theta: np.ndarray,
-            step: float = HESSIAN_STEP) -> tuple[np.ndarray, np.ndarray]:
+def hessian(
+    problem: FitProblem, names: Sequence[str], theta: np.ndarray, step: float = HESSIAN_STEP
+) -> tuple[np.ndarray, np.ndarray]:
     """Central-difference Hessian and gradient of −L at θ in the natural parameters, in one batched pass.
 
     h_i = step·|θ_i| (step when θ_i = 0); g_i = (f(θ+h_i) − f(θ−h_i)) / (2 h_i); H of :func:`_stencil_hessian`.
@@ -587,10 +693,17 @@ def _covariance(H: np.ndarray) -> np.ndarray:
     return 0.5 * (C + C.T)
 
 
-def fit_problem(problem: FitProblem, estimate: Sequence[str], *, positive: Sequence[str] | None = None,
-                bounds: Mapping[str, tuple[float | None, float | None]] | None = None,
-                compare: Sequence[str] | None = None, method: str = 'L-BFGS-B', maxiter: int = 200,
-                progress: Progress | None = None) -> FitResult:
+def fit_problem(
+    problem: FitProblem,
+    estimate: Sequence[str],
+    *,
+    positive: Sequence[str] | None = None,
+    bounds: Mapping[str, tuple[float | None, float | None]] | None = None,
+    compare: Sequence[str] | None = None,
+    method: str = 'L-BFGS-B',
+    maxiter: int = 200,
+    progress: Progress | None = None,
+) -> FitResult:
     """θ̂ = argmax L(θ) over the named parameters (the others at their configured values)."""
     names = list(estimate)
     problem.check_names(names)
@@ -603,8 +716,10 @@ def fit_problem(problem: FitProblem, estimate: Sequence[str], *, positive: Seque
     u0 = tr.to_u(start)
     f0 = obj.value(u0)
     if obj.last is None:
-        raise FitError(f'the likelihood cannot be computed at the configured values {dict(zip(names, start))} '
-                       f'of model {problem.model.name}')
+        raise FitError(
+            f'the likelihood cannot be computed at the configured values {dict(zip(names, start))} '
+            f'of model {problem.model.name}'
+        )
     iteration = [0]
 
     def callback(*args: Any) -> None:
@@ -615,38 +730,75 @@ def fit_problem(problem: FitProblem, estimate: Sequence[str], *, positive: Seque
             progress(f'fit {problem.model.name}: iteration {iteration[0]}  -L = {f:.6f}  {vals}')
 
     if method == 'L-BFGS-B':
-        res = optimize.minimize(obj.value_and_gradient, u0, jac=True, method='L-BFGS-B', bounds=ubounds,
-                                callback=callback, options={'maxiter': maxiter})
+        res = optimize.minimize(
+            obj.value_and_gradient,
+            u0,
+            jac=True,
+            method='L-BFGS-B',
+            bounds=ubounds,
+            callback=callback,
+            options={'maxiter': maxiter},
+        )
     elif method == 'trust-exact':
-        res = optimize.minimize(lambda u: obj.derivatives(u)[0], u0, method='trust-exact',
-                                jac=lambda u: obj.derivatives(u)[1], hess=lambda u: obj.derivatives(u)[2],
-                                callback=callback, options={'maxiter': maxiter, 'gtol': 1e-6})
+        res = optimize.minimize(
+            lambda u: obj.derivatives(u)[0],
+            u0,
+            method='trust-exact',
+            jac=lambda u: obj.derivatives(u)[1],
+            hess=lambda u: obj.derivatives(u)[2],
+            callback=callback,
+            options={'maxiter': maxiter, 'gtol': 1e-6},
+        )
     elif method in ('Nelder-Mead', 'Powell'):
-        res = optimize.minimize(obj.value, u0, method=method, bounds=ubounds, callback=callback,
-                                options={'maxiter': maxiter * len(names), 'xatol': 1e-6, 'fatol': 1e-8}
-                                if method == 'Nelder-Mead' else {'maxiter': maxiter, 'xtol': 1e-6})
+        res = optimize.minimize(
+            obj.value,
+            u0,
+            method=method,
+            bounds=ubounds,
+            callback=callback,
+            options={'maxiter': maxiter * len(names), 'xatol': 1e-6, 'fatol': 1e-8}
+            if method == 'Nelder-Mead'
+            else {'maxiter': maxiter, 'xtol': 1e-6},
+        )
     else:
         raise FitError(f'unknown method {method!r}; allowed: {", ".join(METHODS)}')
     u_hat = np.asarray(res.x, float)
     theta = tr.to_theta(u_hat)
     L_hat, n = problem.log_likelihoods(names, theta[None])
     L_hat = float(L_hat[0])
-    if L_hat < -f0:          # never report worse than the start
+    if L_hat < -f0:  # never report worse than the start
         theta, L_hat = start, -f0
     H, g = hessian(problem, names, theta)
     cov = _covariance(H)
     se = np.sqrt(np.diag(cov))
     with np.errstate(invalid='ignore', divide='ignore'):
         corr = cov / np.outer(se, se)
-        newton = np.abs(cov @ g) / se       # distance to the optimum of the local quadratic, in SEs
+        newton = np.abs(cov @ g) / se  # distance to the optimum of the local quadratic, in SEs
     converged, message = _verdict(res, se, newton)
     p = len(names)
     n = n or obj.n
-    result = FitResult(problem.model.name, tuple(names), theta, se, corr, cov, start, L_hat, -f0,
-                       2 * p - 2 * L_hat, p * math.log(max(n, 1)) - 2 * L_hat, n, int(res.get('nit', iteration[0])),
-                       obj.passes + 2, converged, message)
+    result = FitResult(
+        problem.model.name,
+        tuple(names),
+        theta,
+        se,
+        corr,
+        cov,
+        start,
+        L_hat,
+        -f0,
+        2 * p - 2 * L_hat,
+        p * math.log(max(n, 1)) - 2 * L_hat,
+        n,
+        int(res.get('nit', iteration[0])),
+        obj.passes + 2,
+        converged,
+        message,
+    )
     if compare is not None:
-        result.comparison = _compare(problem, result, list(compare), positive, bounds, method, maxiter, progress)
+        result.comparison = _compare(
+            problem, result, list(compare), positive, bounds, method, maxiter, progress
+        )
     return result
 
 
@@ -654,10 +806,15 @@ def _verdict(res: Any, se: np.ndarray, newton: np.ndarray) -> tuple[bool, str]:
     """Converged when the Hessian is positive definite and θ̂ is within CONVERGED_SE standard errors of the
     optimum of the local quadratic model (|H⁻¹ g|_i < CONVERGED_SE·SE_i), whatever the optimiser's own message."""
     if not np.isfinite(se).all():
-        return False, f'{res.message}; the Hessian of -L is not positive definite (no standard errors)'
+        return (
+            False,
+            f'{res.message}; the Hessian of -L is not positive definite (no standard errors)',
+        )
     if not (newton < CONVERGED_SE).all():
-        return False, (f'{res.message}; the gradient at the estimate is not zero (Newton step '
-                       f'{np.round(newton, 3).tolist()} standard errors: at a bound, or more iterations needed)')
+        return False, (
+            f'{res.message}; the gradient at the estimate is not zero (Newton step '
+            f'{np.round(newton, 3).tolist()} standard errors: at a bound, or more iterations needed)'
+        )
     return True, str(res.message)
 
 
@@ -665,13 +822,22 @@ def _check_nested(names: list[str], free: list[str]) -> None:
     """The nested model's free parameters must be a strict subset of the estimated ones."""
     extra = [n for n in free if n not in names]
     if extra or len(set(free)) != len(free) or len(free) >= len(names):
-        raise FitError(f'--compare names the parameters left free in the nested model: a strict subset of '
-                       f'the estimated {names}; got {free}' + (f' ({extra} not estimated)' if extra else ''))
+        raise FitError(
+            f'--compare names the parameters left free in the nested model: a strict subset of '
+            f'the estimated {names}; got {free}' + (f' ({extra} not estimated)' if extra else '')
+        )
 
 
-def _compare(problem: FitProblem, full: FitResult, free: list[str], positive: Sequence[str] | None,
-             bounds: Mapping[str, tuple[float | None, float | None]] | None, method: str, maxiter: int,
-             progress: Progress | None) -> LikelihoodRatioTest:
+def _compare(
+    problem: FitProblem,
+    full: FitResult,
+    free: list[str],
+    positive: Sequence[str] | None,
+    bounds: Mapping[str, tuple[float | None, float | None]] | None,
+    method: str,
+    maxiter: int,
+    progress: Progress | None,
+) -> LikelihoodRatioTest:
     """Fit the nested model (``free`` estimated, the other parameters of the full fit at their configured values)."""
     _check_nested(list(full.names), free)
     fixed = {n: problem.start_value(n) for n in full.names if n not in free}
@@ -679,28 +845,55 @@ def _compare(problem: FitProblem, full: FitResult, free: list[str], positive: Se
     if free:
         sub_pos = None if positive is None else [p for p in positive if p in free]
         sub_bounds = {k: v for k, v in (bounds or {}).items() if k in free}
-        nested = fit_problem(problem, free, positive=sub_pos, bounds=sub_bounds, method=method, maxiter=maxiter,
-                             progress=None if progress is None else (lambda text: progress('nested ' + text)))
+        nested = fit_problem(
+            problem,
+            free,
+            positive=sub_pos,
+            bounds=sub_bounds,
+            method=method,
+            maxiter=maxiter,
+            progress=None if progress is None else (lambda text: progress('nested ' + text)),
+        )
         L0 = nested.log_likelihood
     else:
         L0 = full.log_likelihood_start
     df = len(full.names) - len(free)
     lr = 2.0 * (full.log_likelihood - L0)
-    return LikelihoodRatioTest(tuple(free), fixed, L0, lr, df, float(stats.chi2.sf(max(lr, 0.0), df)), nested)
+    return LikelihoodRatioTest(
+        tuple(free), fixed, L0, lr, df, float(stats.chi2.sf(max(lr, 0.0), df)), nested
+    )
 
 
-def fit_bag(bag: str | Path, cfg: Config, estimate: Sequence[str], model: str | None = None, *,
-            positive: Sequence[str] | None = None,
-            bounds: Mapping[str, tuple[float | None, float | None]] | None = None,
-            compare: Sequence[str] | None = None, method: str = 'L-BFGS-B', maxiter: int = 200,
-            progress: Progress | None = None, warn: Progress | None = None) -> FitResult:
+def fit_bag(
+    bag: str | Path,
+    cfg: Config,
+    estimate: Sequence[str],
+    model: str | None = None,
+    *,
+    positive: Sequence[str] | None = None,
+    bounds: Mapping[str, tuple[float | None, float | None]] | None = None,
+    compare: Sequence[str] | None = None,
+    method: str = 'L-BFGS-B',
+    maxiter: int = 200,
+    progress: Progress | None = None,
+    warn: Progress | None = None,
+) -> FitResult:
     """Maximum-likelihood fit of ``estimate`` (names of the model's parameters / r:<measurement>) on a bag."""
     problem = prepare(bag, cfg, model, warn)
-    return fit_problem(problem, estimate, positive=positive, bounds=bounds, compare=compare, method=method,
-                       maxiter=maxiter, progress=progress)
+    return fit_problem(
+        problem,
+        estimate,
+        positive=positive,
+        bounds=bounds,
+        compare=compare,
+        method=method,
+        maxiter=maxiter,
+        progress=progress,
+    )
 
 
 # ----------------------------------------------------------------------------- the fitted params file
+
 
 def fitted_parameters(cfg: Config, result: FitResult) -> dict[str, Any]:
     """The flat parameters with model.<model>.parameter_values (and fitted variances) replaced; validated."""
@@ -725,74 +918,12 @@ def fitted_parameters(cfg: Config, result: FitResult) -> dict[str, Any]:
 def _parse_noise_name(name: str) -> tuple[str, int]:
     m = re.fullmatch(r'r:([^\[\]]+)(?:\[(\d+)\])?', name)
     if m is None:
-        raise FitError(f'{name!r} is not a measurement variance name (r:<measurement> or r:<measurement>[i])')
+        raise FitError(
+            f'{name!r} is not a measurement variance name (r:<measurement> or r:<measurement>[i])'
+        )
     return m.group(1), int(m.group(2) or 0)
 
 
 def write_fitted(path: str | Path, cfg: Config, result: FitResult) -> None:
     """Write the fitted parameters file (replay and the node accept it unchanged)."""
     write_params_file(path, fitted_parameters(cfg, result))
-
-
-# ----------------------------------------------------------------------------- command line
-
-def _names(text: str) -> list[str]:
-    text = text.strip()
-    if text.lower() in ('', 'none', '-'):
-        return []
-    return [t.strip() for t in text.split(',') if t.strip()]
-
-
-def _bound(text: str) -> tuple[str, tuple[float | None, float | None]]:
-    try:
-        name, rng = text.split('=', 1)
-        lo, hi = rng.split(':', 1)
-        return name.strip(), (float(lo) if lo.strip() else None, float(hi) if hi.strip() else None)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'--bound takes NAME=LOW:HIGH (either side may be empty), got {text!r}') from None
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """fit BAG --params FILE --estimate NAME[,NAME...] [--model M] [--output FITTED.yaml] [--compare ...]."""
-    parser.add_argument('bag', type=Path, help='input bag (rosbag2 directory, .mcap, .db3 or ROS 1 .bag)')
-    parser.add_argument('--params', required=True, type=Path, help='ROS 2 parameters file (see README)')
-    parser.add_argument('--estimate', required=True, type=_names,
-                        help='comma-separated parameters to estimate: names in model.<M>.parameter_names, '
-                             'or r:<measurement> for a measurement variance (noise: variances)')
-    parser.add_argument('--model', help='the linear model to fit (default: the first model of kind linear)')
-    parser.add_argument('--output', type=Path, help='write the parameters file with the fitted values')
-    parser.add_argument('--compare', type=_names, default=None, metavar='NAME[,NAME]|none',
-                        help='likelihood-ratio test against the nested model in which only these of the '
-                             'estimated parameters are free (the others at their configured values); '
-                             '"none": all fixed')
-    parser.add_argument('--positive', type=_names, default=None,
-                        help='parameters estimated through log (default: those with a start value > 0)')
-    parser.add_argument('--bound', type=_bound, action='append', default=[], metavar='NAME=LOW:HIGH',
-                        help='bounds of a parameter in its own units (repeatable); default for a positive '
-                             f'parameter: [start/{DEFAULT_RANGE:g}, start*{DEFAULT_RANGE:g}]')
-    parser.add_argument('--method', default='L-BFGS-B', choices=METHODS,
-                        help='optimiser of scipy.optimize.minimize on the (log-)transformed vector: L-BFGS-B '
-                             '(default; central-difference gradient), trust-exact (central-difference gradient '
-                             'and Hessian), Nelder-Mead or Powell (no derivatives)')
-    parser.add_argument('--summary', type=Path, help='write the result as JSON')
-    parser.add_argument('--quiet', action='store_true', help='no progress lines on stderr')
-
-
-def main(args: argparse.Namespace) -> int:
-    """Run the fit; print the table; exit 0, or 2 with a message for a request that cannot be fitted."""
-    import json
-    cfg = load_config(args.params)
-    progress = None if args.quiet else (lambda text: print(text, file=sys.stderr, flush=True))
-    try:
-        result = fit_bag(args.bag, cfg, args.estimate, args.model, positive=args.positive,
-                         bounds=dict(args.bound), compare=args.compare, method=args.method, progress=progress)
-    except FitError as exc:
-        print(f'mm-estimator fit: {exc}', file=sys.stderr)
-        return 2
-    print(result.format())
-    if args.output:
-        write_fitted(args.output, cfg, result)
-        print(f'fitted parameters: {args.output}')
-    if args.summary:
-        args.summary.write_text(json.dumps(result.to_dict(), indent=2) + '\n')
-    return 0

@@ -10,19 +10,23 @@ Under ``output.namespace`` (default ``/mm_estimator``):
 Messages are built from a ``types`` callable (type name -> class) so that the node (rclpy classes)
 and replay (rosbags classes) publish the same thing.  Every field is passed explicitly.
 """
+
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
-from .messages import rpy_to_quaternion
+from mm_estimator.io.messages import rpy_to_quaternion
 
-TOPICS = {'model_probabilities': 'std_msgs/msg/Float64MultiArray',
-          'state': 'std_msgs/msg/Float64MultiArray',
-          'covariance': 'std_msgs/msg/Float64MultiArray',
-          'odometry': 'nav_msgs/msg/Odometry'}
+TOPICS = {
+    'model_probabilities': 'std_msgs/msg/Float64MultiArray',
+    'state': 'std_msgs/msg/Float64MultiArray',
+    'covariance': 'std_msgs/msg/Float64MultiArray',
+    'odometry': 'nav_msgs/msg/Odometry',
+}
 
 POSE_STATES = ('x', 'y', 'z', 'roll', 'pitch', 'yaw')
 TWIST_STATES = ('vx', 'vy', 'vz', 'wx', 'wy', 'wz')
@@ -46,7 +50,9 @@ def parameter_labels(models: Sequence[Any]) -> list[str]:
     return [f'{m.name}.{n}' for m in models for n in getattr(m, 'estimate', ())]
 
 
-def parameter_vector(estimates: dict[str, dict[str, tuple[float, float]]], labels: Sequence[str]) -> np.ndarray:
+def parameter_vector(
+    estimates: dict[str, dict[str, tuple[float, float]]], labels: Sequence[str]
+) -> np.ndarray:
     """[θ̂..., std...] in label order from a bank's parameter_estimates()."""
     pairs = [estimates[label.split('.', 1)[0]][label.split('.', 1)[1]] for label in labels]
     return np.array([v for v, _ in pairs] + [s for _, s in pairs])
@@ -55,19 +61,31 @@ def parameter_vector(estimates: dict[str, dict[str, tuple[float, float]]], label
 class OutputBuilder:
     """Builds the four contract messages from (stamp, probabilities, fused mean, fused covariance)."""
 
-    def __init__(self, types: Callable[[str], Any], model_names: Sequence[str], state: Sequence[str],
-                 frame_id: str, child_frame_id: str, parameters: Sequence[str] = ()):
+    def __init__(
+        self,
+        types: Callable[[str], Any],
+        model_names: Sequence[str],
+        state: Sequence[str],
+        frame_id: str,
+        child_frame_id: str,
+        parameters: Sequence[str] = (),
+    ):
         self.T = types
         self.state = tuple(state)
         n = len(self.state)
         self.model_names = tuple(model_names)
         self.parameters = tuple(parameters)
         p = len(self.parameters)
-        self.dims = {'model_probabilities': [('models', len(model_names), len(model_names))],
-                     'state': [('state', n, n)],
-                     'covariance': [('rows', n, n * n), ('cols', n, n)]}
+        self.dims = {
+            'model_probabilities': [('models', len(model_names), len(model_names))],
+            'state': [('state', n, n)],
+            'covariance': [('rows', n, n * n), ('cols', n, n)],
+        }
         if p:
-            self.dims['parameters'] = [('estimate_std', 2, 2 * p), (','.join(self.parameters), p, p)]
+            self.dims['parameters'] = [
+                ('estimate_std', 2, 2 * p),
+                (','.join(self.parameters), p, p),
+            ]
         self._layouts = {key: self._layout(dims) for key, dims in self.dims.items()}
         self.frame_id, self.child_frame_id = frame_id, child_frame_id
         index = {s: i for i, s in enumerate(self.state)}
@@ -85,27 +103,42 @@ class OutputBuilder:
             return [i if i >= 0 else ZERO for i in ids]
 
         def block(ids: list[int], unknown: int) -> list[int]:
-            return [n + a * n + b if a >= 0 and b >= 0 else (unknown if r == c else ZERO)
-                    for r, a in enumerate(ids) for c, b in enumerate(ids)]
+            return [
+                n + a * n + b if a >= 0 and b >= 0 else (unknown if r == c else ZERO)
+                for r, a in enumerate(ids)
+                for c, b in enumerate(ids)
+            ]
 
         quaternion = [ZERO, ZERO, ZERO, ONE]
         twist_unknown = ZERO if self._yaw is not None else UNKNOWN
-        self._gather = np.array(vec(pose_idx[:3]) + quaternion + block(pose_idx, UNKNOWN) + vec(twist_idx)
-                                + block(twist_idx, twist_unknown))
+        self._gather = np.array(
+            vec(pose_idx[:3])
+            + quaternion
+            + block(pose_idx, UNKNOWN)
+            + vec(twist_idx)
+            + block(twist_idx, twist_unknown)
+        )
         self._twist_unknown_diag = [49 + 7 * r for r, i in enumerate(twist_idx) if i < 0]
 
     def _layout(self, dims: list[tuple[str, int, int]]) -> Any:
         T = self.T
         return T('std_msgs/msg/MultiArrayLayout')(
-            dim=[T('std_msgs/msg/MultiArrayDimension')(label=l, size=s, stride=st) for l, s, st in dims],
-            data_offset=0)
+            dim=[
+                T('std_msgs/msg/MultiArrayDimension')(label=name, size=s, stride=st)
+                for name, s, st in dims
+            ],
+            data_offset=0,
+        )
 
     def array(self, key: str, data: np.ndarray) -> Any:
-        return self.T('std_msgs/msg/Float64MultiArray')(layout=self._layouts[key],
-                                                          data=np.ascontiguousarray(data, dtype=np.float64).ravel())
+        return self.T('std_msgs/msg/Float64MultiArray')(
+            layout=self._layouts[key], data=np.ascontiguousarray(data, dtype=np.float64).ravel()
+        )
 
     def stamp(self, t_ns: int) -> Any:
-        return self.T('builtin_interfaces/msg/Time')(sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000)
+        return self.T('builtin_interfaces/msg/Time')(
+            sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000
+        )
 
     def odometry_values(self, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
         """The 85 doubles of an Odometry after its header, in message order: position (3), orientation
@@ -122,7 +155,10 @@ class OutputBuilder:
         if self._yaw is not None:
             cy, sy = math.cos(mean[self._yaw]), math.sin(mean[self._yaw])
             Rb = np.eye(6)
-            Rb[0:2, 0:2] = Rb[3:5, 3:5] = [[cy, sy], [-sy, cy]]    # linear and angular, world -> body
+            Rb[0:2, 0:2] = Rb[3:5, 3:5] = [
+                [cy, sy],
+                [-sy, cy],
+            ]  # linear and angular, world -> body
             out[43:49] = Rb @ out[43:49]
             out[49:85] = (Rb @ out[49:85].reshape(6, 6) @ Rb.T).ravel()
             out[self._twist_unknown_diag] = UNKNOWN_VARIANCE
@@ -137,21 +173,33 @@ class OutputBuilder:
         pose = T('geometry_msgs/msg/PoseWithCovariance')(
             pose=T('geometry_msgs/msg/Pose')(
                 position=T('geometry_msgs/msg/Point')(x=float(o[0]), y=float(o[1]), z=float(o[2])),
-                orientation=T('geometry_msgs/msg/Quaternion')(x=float(o[3]), y=float(o[4]), z=float(o[5]),
-                                                               w=float(o[6]))),
-            covariance=o[7:43].copy())
+                orientation=T('geometry_msgs/msg/Quaternion')(
+                    x=float(o[3]), y=float(o[4]), z=float(o[5]), w=float(o[6])
+                ),
+            ),
+            covariance=o[7:43].copy(),
+        )
         twist = T('geometry_msgs/msg/TwistWithCovariance')(
-            twist=T('geometry_msgs/msg/Twist')(linear=Vec(x=float(o[43]), y=float(o[44]), z=float(o[45])),
-                                               angular=Vec(x=float(o[46]), y=float(o[47]), z=float(o[48]))),
-            covariance=o[49:85].copy())
-        return T('nav_msgs/msg/Odometry')(header=header, child_frame_id=self.child_frame_id, pose=pose, twist=twist)
+            twist=T('geometry_msgs/msg/Twist')(
+                linear=Vec(x=float(o[43]), y=float(o[44]), z=float(o[45])),
+                angular=Vec(x=float(o[46]), y=float(o[47]), z=float(o[48])),
+            ),
+            covariance=o[49:85].copy(),
+        )
+        return T('nav_msgs/msg/Odometry')(
+            header=header, child_frame_id=self.child_frame_id, pose=pose, twist=twist
+        )
 
-    def messages(self, t_ns: int, probabilities: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict[str, Any]:
+    def messages(
+        self, t_ns: int, probabilities: np.ndarray, mean: np.ndarray, cov: np.ndarray
+    ) -> dict[str, Any]:
         """The four contract messages, by topic key."""
-        return {'model_probabilities': self.array('model_probabilities', probabilities),
-                'state': self.array('state', mean),
-                'covariance': self.array('covariance', cov),
-                'odometry': self.odometry(t_ns, mean, cov)}
+        return {
+            'model_probabilities': self.array('model_probabilities', probabilities),
+            'state': self.array('state', mean),
+            'covariance': self.array('covariance', cov),
+            'odometry': self.odometry(t_ns, mean, cov),
+        }
 
 
 class CdrOutputs:
@@ -170,19 +218,29 @@ class CdrOutputs:
         if builder.parameters:
             sizes.append(('parameters', 2 * len(builder.parameters)))
         for key, size in sizes:
-            self._prefix[key] = self._split(serialize, key, size,
-                                            lambda d, key=key: builder.array(key, d),
-                                            'std_msgs/msg/Float64MultiArray')
+            self._prefix[key] = self._split(
+                serialize,
+                key,
+                size,
+                lambda d, key=key: builder.array(key, d),
+                'std_msgs/msg/Float64MultiArray',
+            )
         t0 = 1_000_000_007
-        tmpl = bytes(serialize(builder.odometry(t0, np.zeros(n), np.eye(n)), TOPICS["odometry"]))
+        tmpl = bytes(serialize(builder.odometry(t0, np.zeros(n), np.eye(n)), TOPICS['odometry']))
         head = len(tmpl) - 85 * 8
-        check = bytes(serialize(builder.odometry(t0, np.arange(1.0, n + 1), np.eye(n) * 2.0), TOPICS["odometry"]))
+        check = bytes(
+            serialize(
+                builder.odometry(t0, np.arange(1.0, n + 1), np.eye(n) * 2.0), TOPICS['odometry']
+            )
+        )
         if tmpl[:head] != check[:head] or tmpl[4:12] != np.array([1, 7], '<i4').tobytes():
             raise RuntimeError('unexpected CDR layout of nav_msgs/msg/Odometry')
         self._odom_head = bytearray(tmpl[:head])
 
     @staticmethod
-    def _split(serialize: Callable[[Any, str], bytes], key: str, size: int, build: Callable, type_: str) -> bytes:
+    def _split(
+        serialize: Callable[[Any, str], bytes], key: str, size: int, build: Callable, type_: str
+    ) -> bytes:
         a = bytes(serialize(build(np.zeros(size)), type_))
         b = bytes(serialize(build(np.arange(1.0, size + 1)), type_))
         head = len(a) - 8 * size
@@ -194,13 +252,19 @@ class CdrOutputs:
         """CDR bytes of the Float64MultiArray ``key`` holding ``data``."""
         return self._prefix[key] + data.astype('<f8', copy=False).tobytes()
 
-    def serialize(self, t_ns: int, probabilities: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict[str, bytes]:
+    def serialize(
+        self, t_ns: int, probabilities: np.ndarray, mean: np.ndarray, cov: np.ndarray
+    ) -> dict[str, bytes]:
         """CDR bytes of the four contract messages, by topic key."""
         p = self._prefix
         head = self._odom_head
         head[4:8] = (t_ns // 1_000_000_000).to_bytes(4, 'little', signed=True)
         head[8:12] = (t_ns % 1_000_000_000).to_bytes(4, 'little')
-        return {'model_probabilities': p['model_probabilities'] + probabilities.astype('<f8', copy=False).tobytes(),
-                'state': p['state'] + mean.astype('<f8', copy=False).tobytes(),
-                'covariance': p['covariance'] + cov.astype('<f8', copy=False).tobytes(),
-                'odometry': bytes(head) + self.builder.odometry_values(mean, cov).astype('<f8', copy=False).tobytes()}
+        return {
+            'model_probabilities': p['model_probabilities']
+            + probabilities.astype('<f8', copy=False).tobytes(),
+            'state': p['state'] + mean.astype('<f8', copy=False).tobytes(),
+            'covariance': p['covariance'] + cov.astype('<f8', copy=False).tobytes(),
+            'odometry': bytes(head)
+            + self.builder.odometry_values(mean, cov).astype('<f8', copy=False).tobytes(),
+        }

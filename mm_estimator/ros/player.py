@@ -10,35 +10,55 @@ subscriber on the topics given by ``--wait-for`` (default: every played topic, a
 discovery.  ``--clock`` also publishes rosgraph_msgs/msg/Clock on /clock with each message's log time
 (for nodes with ``use_sim_time: true``).
 """
+
 from __future__ import annotations
 
-import argparse
 import array
 import os
 import sys
 import time
 from collections import Counter
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any
 
 import numpy as np
+import rclpy
+from rclpy.duration import Duration
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from rosgraph_msgs.msg import Clock
 
-from .echo import message_class
+from mm_estimator.io.bagio import BagError, open_reader
+from mm_estimator.ros.echo import message_class
 
 DEFAULT_DEPTH = 1000
-ARRAY_TYPECODES = {'float': 'f', 'double': 'd', 'float32': 'f', 'float64': 'd', 'int8': 'b', 'uint8': 'B',
-                   'int16': 'h', 'uint16': 'H', 'int32': 'l', 'uint32': 'L', 'int64': 'q', 'uint64': 'Q'}
+ARRAY_TYPECODES = {
+    'float': 'f',
+    'double': 'd',
+    'float32': 'f',
+    'float64': 'd',
+    'int8': 'b',
+    'uint8': 'B',
+    'int16': 'h',
+    'uint16': 'H',
+    'int32': 'l',
+    'uint32': 'L',
+    'int64': 'q',
+    'uint64': 'Q',
+}
 
 
 # ----------------------------------------------------------------------------- message conversion
 
+
 def _field_base(type_str: str) -> tuple[str, str]:
     """rclpy field type -> (element type, 'scalar' | 'fixed' | 'sequence')."""
     if type_str.startswith('sequence<'):
-        return type_str[len('sequence<'):-1].split(',')[0].strip(), 'sequence'
+        return type_str[len('sequence<') : -1].split(',')[0].strip(), 'sequence'
     if type_str.endswith(']'):
-        return type_str[:type_str.index('[')], 'fixed'
+        return type_str[: type_str.index('[')], 'fixed'
     return type_str, 'scalar'
 
 
@@ -80,7 +100,9 @@ def _convert(value: Any, type_str: str, current: Any) -> Any:
     if kind == 'fixed' and isinstance(current, np.ndarray):
         return np.asarray(value, dtype=current.dtype)
     if isinstance(current, array.array):
-        return array.array(current.typecode, np.asarray(value).astype(np.dtype(current.typecode)).tobytes())
+        return array.array(
+            current.typecode, np.asarray(value).astype(np.dtype(current.typecode)).tobytes()
+        )
     if base in ('octet', 'byte'):
         return [bytes([int(v)]) for v in value]
     if base == 'boolean':
@@ -91,6 +113,7 @@ def _convert(value: Any, type_str: str, current: Any) -> Any:
 
 
 # ----------------------------------------------------------------------------- playback
+
 
 @dataclass
 class PlayStats:
@@ -105,13 +128,15 @@ class PlayStats:
     def text(self) -> str:
         topics = ', '.join(f'{t} {n}' for t, n in sorted(self.sent.items()))
         late = f'; at most {self.max_late_s * 1e3:.1f} ms behind schedule'
-        return (f'played {sum(self.sent.values())} messages ({topics}) in {self.wall_s:.2f} s '
-                f'(bag {self.bag_s:.2f} s){late}')
+        return (
+            f'played {sum(self.sent.values())} messages ({topics}) in {self.wall_s:.2f} s '
+            f'(bag {self.bag_s:.2f} s){late}'
+        )
 
 
 def bag_topics(bag: str | Path, topics: Sequence[str] | None) -> dict[str, str]:
     """topic -> type of the bag's topics to play (all, or ``topics``; BagError names missing ones)."""
-    from .bagio import BagError, open_reader
+
     reader = open_reader(bag)
     try:
         present = {c.topic: c.msgtype for c in reader.connections}
@@ -124,11 +149,12 @@ def bag_topics(bag: str | Path, topics: Sequence[str] | None) -> dict[str, str]:
     return {t: present[t] for t in wanted}
 
 
-def bag_items(bag: str | Path, types: dict[str, str], convert: bool,
-              duration: float | None) -> Iterator[tuple[int, str, Any]]:
+def bag_items(
+    bag: str | Path, types: dict[str, str], convert: bool, duration: float | None
+) -> Iterator[tuple[int, str, Any]]:
     """(log_ns, topic, payload) in log order: payload is the recorded CDR bytes, or an rclpy message when
     converting (ROS 1 bags, ``convert``); only the first ``duration`` seconds when given."""
-    from .bagio import open_reader
+
     reader = open_reader(bag)
     try:
         conns = [c for c in reader.connections if c.topic in types]
@@ -149,8 +175,9 @@ def bag_items(bag: str | Path, types: dict[str, str], convert: bool,
         reader.close()
 
 
-def wait_for_subscribers(publishers: dict[str, Any], topics: Sequence[str], timeout: float,
-                         log: Callable[[str], None]) -> list[str]:
+def wait_for_subscribers(
+    publishers: dict[str, Any], topics: Sequence[str], timeout: float, log: Callable[[str], None]
+) -> list[str]:
     """Wait until each of ``topics`` has a subscriber (at most ``timeout`` s); returns those still without one."""
     deadline = time.monotonic() + timeout
     waiting = [t for t in topics if t in publishers]
@@ -163,18 +190,27 @@ def wait_for_subscribers(publishers: dict[str, Any], topics: Sequence[str], time
     return waiting
 
 
-def play(bag: str | Path, rate: float = 1.0, clock: bool = False, loop: bool = False,
-         topics: Sequence[str] | None = None, start_delay: float = 0.5, wait_timeout: float = 10.0,
-         wait_for: Sequence[str] | None = None, duration: float | None = None, depth: int = DEFAULT_DEPTH,
-         convert: bool = False, context: Any = None, log: Callable[[str], None] | None = None,
-         should_stop: Callable[[], bool] = lambda: False, start_paused: bool = False) -> PlayStats:
+def play(
+    bag: str | Path,
+    rate: float = 1.0,
+    clock: bool = False,
+    loop: bool = False,
+    topics: Sequence[str] | None = None,
+    start_delay: float = 0.5,
+    wait_timeout: float = 10.0,
+    wait_for: Sequence[str] | None = None,
+    duration: float | None = None,
+    depth: int = DEFAULT_DEPTH,
+    convert: bool = False,
+    context: Any = None,
+    log: Callable[[str], None] | None = None,
+    should_stop: Callable[[], bool] = lambda: False,
+    start_paused: bool = False,
+) -> PlayStats:
     """Publish the bag with log-time spacing / rate; returns what was sent.  Uses its own rclpy context
     unless one is given; waits (at most 5 s) for reliable subscribers to acknowledge everything at the end.
     ``start_paused``: after the wait for subscribers, start only when a line arrives on stdin."""
-    import rclpy
-    from rclpy.duration import Duration
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from rclpy.signals import SignalHandlerOptions
+
     if rate <= 0:
         raise ValueError(f'--rate must be positive, got {rate}')
     log = log or (lambda text: print(text, file=sys.stderr, flush=True))
@@ -182,7 +218,9 @@ def play(bag: str | Path, rate: float = 1.0, clock: bool = False, loop: bool = F
     if own:
         context = rclpy.Context()
         rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node(f'mm_estimator_player_{os.getpid()}', context=context, start_parameter_services=False)
+    node = rclpy.create_node(
+        f'mm_estimator_player_{os.getpid()}', context=context, start_parameter_services=False
+    )
     stats = PlayStats()
     try:
         types = bag_topics(bag, topics)
@@ -190,10 +228,11 @@ def play(bag: str | Path, rate: float = 1.0, clock: bool = False, loop: bool = F
         pubs = {t: node.create_publisher(message_class(ty), t, qos) for t, ty in types.items()}
         clock_pub = None
         if clock:
-            from rosgraph_msgs.msg import Clock
             clock_pub = node.create_publisher(Clock, '/clock', qos)
         if wait_timeout > 0:
-            stats.unmatched = wait_for_subscribers(pubs, list(wait_for) if wait_for else list(types), wait_timeout, log)
+            stats.unmatched = wait_for_subscribers(
+                pubs, list(wait_for) if wait_for else list(types), wait_timeout, log
+            )
         if start_paused:
             log('play: paused; press Enter to start')
             sys.stdin.readline()
@@ -201,11 +240,22 @@ def play(bag: str | Path, rate: float = 1.0, clock: bool = False, loop: bool = F
         t0 = time.perf_counter()
         offset_ns = 0
         while True:
-            last_ns = _play_once(bag, types, convert, duration, pubs, clock_pub, rate, t0, offset_ns, stats,
-                                 should_stop)
+            last_ns = _play_once(
+                bag,
+                types,
+                convert,
+                duration,
+                pubs,
+                clock_pub,
+                rate,
+                t0,
+                offset_ns,
+                stats,
+                should_stop,
+            )
             if not loop or should_stop() or last_ns is None:
                 break
-            offset_ns = last_ns + int(0.1 * 1e9 * rate)   # a 0.1 s (wall) pause between loops
+            offset_ns = last_ns + int(0.1 * 1e9 * rate)  # a 0.1 s (wall) pause between loops
         stats.wall_s = time.perf_counter() - t0
         for pub in [*pubs.values(), *([clock_pub] if clock_pub else [])]:
             pub.wait_for_all_acked(Duration(seconds=5))
@@ -216,11 +266,21 @@ def play(bag: str | Path, rate: float = 1.0, clock: bool = False, loop: bool = F
     return stats
 
 
-def _play_once(bag: str | Path, types: dict[str, str], convert: bool, duration: float | None,
-               pubs: dict[str, Any], clock_pub: Any, rate: float, t0: float, offset_ns: int, stats: PlayStats,
-               should_stop: Callable[[], bool]) -> int | None:
+def _play_once(
+    bag: str | Path,
+    types: dict[str, str],
+    convert: bool,
+    duration: float | None,
+    pubs: dict[str, Any],
+    clock_pub: Any,
+    rate: float,
+    t0: float,
+    offset_ns: int,
+    stats: PlayStats,
+    should_stop: Callable[[], bool],
+) -> int | None:
     """One pass over the bag: message k at wall t0 + (offset + log_k − log_0) / rate.  Returns the last offset time."""
-    from rosgraph_msgs.msg import Clock
+
     items = bag_items(bag, types, convert, duration)
     first = None
     at = None
@@ -244,55 +304,3 @@ def _play_once(bag: str | Path, types: dict[str, str], convert: bool, duration: 
         stats.bag_s = max(stats.bag_s, (log_ns - first) * 1e-9)
     items.close()
     return at
-
-
-# ----------------------------------------------------------------------------- the command
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument('bag', type=Path, help='bag to play (rosbag2 directory, .mcap, .db3 or ROS 1 .bag)')
-    parser.add_argument('--rate', type=float, default=1.0, help='playback speed factor (default 1.0)')
-    parser.add_argument('--clock', action='store_true', help='also publish /clock (rosgraph_msgs/msg/Clock) '
-                        'with the log time of each message')
-    parser.add_argument('--loop', action='store_true', help='play again from the start until interrupted')
-    parser.add_argument('--topics', nargs='+', metavar='TOPIC', help='play only these topics (default: all)')
-    parser.add_argument('--duration', type=float, default=0.0, help='play only the first S seconds of the bag')
-    parser.add_argument('--start-delay', type=float, default=0.5,
-                        help='seconds to wait after the subscribers are matched, before the first message (0.5)')
-    parser.add_argument('--wait-for', nargs='+', metavar='TOPIC',
-                        help='topics that must have a subscriber before playing (default: every played topic)')
-    parser.add_argument('--wait-timeout', type=float, default=10.0,
-                        help='at most this many seconds of waiting for subscribers (0: do not wait; default 10)')
-    parser.add_argument('--depth', type=int, default=DEFAULT_DEPTH,
-                        help=f'history depth of the reliable publishers (default {DEFAULT_DEPTH})')
-    parser.add_argument('--start-paused', action='store_true',
-                        help='after the wait for subscribers, start when a line (Enter) arrives on stdin')
-    parser.add_argument('--convert', action='store_true', help='deserialise and convert each message to rclpy '
-                        'instead of publishing the recorded CDR bytes (always done for ROS 1 bags)')
-    parser.add_argument('--quiet', action='store_true', help='no summary line')
-
-
-def main(args: argparse.Namespace) -> int:
-    """Play once (or with --loop until SIGINT); 0 when done, 3 for an unreadable bag or missing topics."""
-    import signal
-
-    from .bagio import BagError
-    stop: list[int] = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda signum, frame: stop.append(signum))
-    try:
-        stats = play(args.bag, rate=args.rate, clock=args.clock, loop=args.loop, topics=args.topics,
-                     start_delay=args.start_delay, wait_timeout=args.wait_timeout, wait_for=args.wait_for,
-                     duration=args.duration, depth=args.depth, convert=args.convert,
-                     should_stop=lambda: bool(stop), start_paused=args.start_paused)
-    except (BagError, ValueError) as exc:
-        print(f'play: {exc}', file=sys.stderr)
-        return 3
-    if not args.quiet:
-        print(stats.text(), flush=True)
-    return 0
-
-
-if __name__ == '__main__':
-    _parser = argparse.ArgumentParser(prog='mm-estimator play', description=__doc__.splitlines()[0])
-    add_arguments(_parser)
-    sys.exit(main(_parser.parse_args()))

@@ -1,7 +1,7 @@
 """The ``validate`` command: is each candidate model's innovation sequence white?
 
 "If the model structure is correct and observable then the output prediction error is white
-noise."  A bag is replayed through the same core as ``replay`` (:func:`~mm_estimator.replay.process_bag`);
+noise."  A bag is replayed through the same core as ``replay`` (:func:`~mm_estimator.offline.replay.process_bag`);
 for every model j and measurement stream the innovations ỹ^j_k (m components) and their covariances
 P^{yj}_k are collected, whitened
 
@@ -10,7 +10,7 @@ P^{yj}_k are collected, whitened
 and every component of w is one *channel*, named ``<measurement>.<state>`` (component i of L^{-1} ỹ
 is the innovation of state i decorrelated from the components before it).  Each channel gets the
 run test, Box-Pierce and Ljung-Box portmanteau tests, the ACF with its ±z/√N limits and a normality
-test (:func:`~mm_estimator.validation.whiteness_report`); each (model, stream) gets the chi-square
+test (:func:`~mm_estimator.core.whiteness.whiteness_report`); each (model, stream) gets the chi-square
 test of its mean NIS.  A model is *rejected* when any of its channels is not white at ``level``.
 
 The samples can be restricted to where the ground truth says a given model governs the motion
@@ -24,21 +24,27 @@ In ``imm`` mode each filter starts every step from the mixed estimate, so its in
 of the mixture rather than of its own model: validate the candidate models in ``static`` or
 ``floored`` mode.
 """
+
 from __future__ import annotations
 
-import argparse
 import json
-import sys
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
-from .bagio import open_reader
-from .params import Config, load_config
-from .replay import process_bag
-from .validation import NisTestResult, WhitenessReport, nis_test, whiten, whiteness_report
+from mm_estimator.config.params import Config
+from mm_estimator.core.whiteness import (
+    NisTestResult,
+    WhitenessReport,
+    nis_test,
+    whiten,
+    whiteness_report,
+)
+from mm_estimator.io.bagio import open_reader
+from mm_estimator.offline.replay import process_bag
 
 TRUTH_TOPIC = '/ground_truth/model'
 TRUTH_TYPE = 'std_msgs/msg/String'
@@ -52,6 +58,7 @@ class ValidationError(ValueError):
 
 # ----------------------------------------------------------------------------- results
 
+
 @dataclass(frozen=True)
 class Selection:
     """Which samples enter the tests: truth model in ``when``, ``settle`` s after a switch, [start, end) s."""
@@ -63,8 +70,13 @@ class Selection:
     truth_topic: str = TRUTH_TOPIC
 
     def to_dict(self) -> dict[str, Any]:
-        return {'when': list(self.when), 'settle': self.settle, 'start': self.start, 'end': self.end,
-                'truth_topic': self.truth_topic}
+        return {
+            'when': list(self.when),
+            'settle': self.settle,
+            'start': self.start,
+            'end': self.end,
+            'truth_topic': self.truth_topic,
+        }
 
 
 @dataclass
@@ -74,11 +86,11 @@ class ChannelResult:
     model: str
     measurement: str
     state: str
-    t: np.ndarray            # seconds since the first measurement
-    residual: np.ndarray     # whitened innovation component
-    level: float             # level the verdict used (level / (3 channels) with Bonferroni)
+    t: np.ndarray  # seconds since the first measurement
+    residual: np.ndarray  # whitened innovation component
+    level: float  # level the verdict used (level / (3 channels) with Bonferroni)
     report: WhitenessReport | None
-    reason: str = ''         # why not tested, when report is None
+    reason: str = ''  # why not tested, when report is None
 
     @property
     def name(self) -> str:
@@ -93,19 +105,42 @@ class ChannelResult:
         normality p, white."""
         r = self.report
         if r is None:
-            return {'channel': self.name, 'n': int(self.residual.size), 'white': None, 'reason': self.reason}
-        return {'channel': self.name, 'n': r.n, 'sign_changes': r.run.sign_changes,
-                'expected_sign_changes': r.run.expected, 'run_p': r.run.p_value_exact,
-                'portmanteau_q': r.box_pierce.statistic, 'lags': r.m, 'portmanteau_p': r.box_pierce.p_value,
-                'ljung_box_q': r.ljung_box.statistic, 'ljung_box_p': r.ljung_box.p_value,
-                'lags_outside': r.acf.outside.tolist(), 'acf_limit': r.acf.limit,
-                'normality_p': r.normality.p_value, 'outliers': r.normality.n_outliers,
-                'level': self.level, 'white': r.white}
+            return {
+                'channel': self.name,
+                'n': int(self.residual.size),
+                'white': None,
+                'reason': self.reason,
+            }
+        return {
+            'channel': self.name,
+            'n': r.n,
+            'sign_changes': r.run.sign_changes,
+            'expected_sign_changes': r.run.expected,
+            'run_p': r.run.p_value_exact,
+            'portmanteau_q': r.box_pierce.statistic,
+            'lags': r.m,
+            'portmanteau_p': r.box_pierce.p_value,
+            'ljung_box_q': r.ljung_box.statistic,
+            'ljung_box_p': r.ljung_box.p_value,
+            'lags_outside': r.acf.outside.tolist(),
+            'acf_limit': r.acf.limit,
+            'normality_p': r.normality.p_value,
+            'outliers': r.normality.n_outliers,
+            'level': self.level,
+            'white': r.white,
+        }
 
     def to_dict(self) -> dict[str, Any]:
-        return {'model': self.model, 'measurement': self.measurement, 'state': self.state, **self.row(),
-                'reason': self.reason, 'report': None if self.report is None else self.report.to_dict(),
-                't': self.t.tolist(), 'residual': self.residual.tolist()}
+        return {
+            'model': self.model,
+            'measurement': self.measurement,
+            'state': self.state,
+            **self.row(),
+            'reason': self.reason,
+            'report': None if self.report is None else self.report.to_dict(),
+            't': self.t.tolist(),
+            'residual': self.residual.tolist(),
+        }
 
 
 @dataclass
@@ -119,8 +154,13 @@ class NisResult:
     reason: str = ''
 
     def to_dict(self) -> dict[str, Any]:
-        return {'model': self.model, 'measurement': self.measurement, 'm': self.m, 'reason': self.reason,
-                **({} if self.test is None else self.test.to_dict())}
+        return {
+            'model': self.model,
+            'measurement': self.measurement,
+            'm': self.m,
+            'reason': self.reason,
+            **({} if self.test is None else self.test.to_dict()),
+        }
 
 
 @dataclass
@@ -138,9 +178,9 @@ class ValidationResult:
     channels: list[ChannelResult]
     nis: list[NisResult]
     t0_ns: int
-    prob_t: np.ndarray               # seconds since the first measurement
-    probabilities: np.ndarray        # (N, J) over all processed measurements
-    truth: tuple[np.ndarray, list[str]] | None = None   # (seconds, model names) when in the bag
+    prob_t: np.ndarray  # seconds since the first measurement
+    probabilities: np.ndarray  # (N, J) over all processed measurements
+    truth: tuple[np.ndarray, list[str]] | None = None  # (seconds, model names) when in the bag
     counts: dict[str, Any] = field(default_factory=dict)
 
     def model_channels(self, model: str) -> list[ChannelResult]:
@@ -156,18 +196,34 @@ class ValidationResult:
 
     def to_dict(self) -> dict[str, Any]:
         """Every field, JSON-ready (no NaN: missing values are null)."""
-        return _finite({
-            'bag': self.bag, 'mode': self.mode, 'level': self.level, 'lags': self.lags,
-            'bonferroni': self.bonferroni, 'selection': self.selection.to_dict(),
-            'all_models': list(self.all_models), 'models': list(self.models),
-            'verdicts': {m: {'white': self.verdict(m), 'rejected': self.rejected(m),
-                             'channels': [c.name for c in self.model_channels(m)]} for m in self.models},
-            'channels': [c.to_dict() for c in self.channels],
-            'nis': [n.to_dict() for n in self.nis],
-            't0_ns': self.t0_ns,
-            'probabilities': {'t': self.prob_t.tolist(), 'p': self.probabilities.tolist()},
-            'truth': None if self.truth is None else {'t': self.truth[0].tolist(), 'model': self.truth[1]},
-            'counts': self.counts})
+        return _finite(
+            {
+                'bag': self.bag,
+                'mode': self.mode,
+                'level': self.level,
+                'lags': self.lags,
+                'bonferroni': self.bonferroni,
+                'selection': self.selection.to_dict(),
+                'all_models': list(self.all_models),
+                'models': list(self.models),
+                'verdicts': {
+                    m: {
+                        'white': self.verdict(m),
+                        'rejected': self.rejected(m),
+                        'channels': [c.name for c in self.model_channels(m)],
+                    }
+                    for m in self.models
+                },
+                'channels': [c.to_dict() for c in self.channels],
+                'nis': [n.to_dict() for n in self.nis],
+                't0_ns': self.t0_ns,
+                'probabilities': {'t': self.prob_t.tolist(), 'p': self.probabilities.tolist()},
+                'truth': None
+                if self.truth is None
+                else {'t': self.truth[0].tolist(), 'model': self.truth[1]},
+                'counts': self.counts,
+            }
+        )
 
     def table(self) -> str:
         """The per-model text table (see :func:`format_table`)."""
@@ -187,14 +243,15 @@ def _finite(v: Any) -> Any:
 
 # ----------------------------------------------------------------------------- collection
 
+
 @dataclass
 class _Stream:
     """Innovations of all J models on one measurement stream, in stamp order."""
 
     states: tuple[str, ...]
     t_ns: list[int] = field(default_factory=list)
-    y: list[np.ndarray] = field(default_factory=list)      # (J, m) each
-    S: list[np.ndarray] = field(default_factory=list)      # (J, m, m) each
+    y: list[np.ndarray] = field(default_factory=list)  # (J, m) each
+    S: list[np.ndarray] = field(default_factory=list)  # (J, m, m) each
 
 
 def read_truth(bag: str | Path, topic: str = TRUTH_TOPIC) -> tuple[np.ndarray, list[str]] | None:
@@ -205,15 +262,22 @@ def read_truth(bag: str | Path, topic: str = TRUTH_TOPIC) -> tuple[np.ndarray, l
         if not conns:
             return None
         if conns[0].msgtype != TRUTH_TYPE:
-            raise ValidationError(f'truth topic {topic} has type {conns[0].msgtype}, expected {TRUTH_TYPE}')
-        rows = [(t, reader.deserialize(raw, c.msgtype).data) for c, t, raw in reader.messages(connections=conns)]
+            raise ValidationError(
+                f'truth topic {topic} has type {conns[0].msgtype}, expected {TRUTH_TYPE}'
+            )
+        rows = [
+            (t, reader.deserialize(raw, c.msgtype).data)
+            for c, t, raw in reader.messages(connections=conns)
+        ]
     finally:
         reader.close()
     rows.sort(key=lambda r: r[0])
     return np.array([r[0] for r in rows], dtype=np.int64), [r[1] for r in rows]
 
 
-def truth_labels(t_ns: np.ndarray, truth: tuple[np.ndarray, list[str]]) -> tuple[np.ndarray, np.ndarray]:
+def truth_labels(
+    t_ns: np.ndarray, truth: tuple[np.ndarray, list[str]]
+) -> tuple[np.ndarray, np.ndarray]:
     """For each stamp: the true model (latest truth sample at or before it; '' before the first) and the
     seconds since that model's leg began (the first truth sample of the run of equal names)."""
     tt, names = truth
@@ -230,7 +294,9 @@ def truth_labels(t_ns: np.ndarray, truth: tuple[np.ndarray, list[str]]) -> tuple
     return labels, since
 
 
-def _collect(bag: str | Path, cfg: Config) -> tuple[dict[str, _Stream], list[int], list[np.ndarray], dict]:
+def _collect(
+    bag: str | Path, cfg: Config
+) -> tuple[dict[str, _Stream], list[int], list[np.ndarray], dict]:
     """Replay the bag; innovations per measurement stream, and the probabilities of every measurement."""
     est, steps, corrupt = process_bag(bag, cfg)
     streams = {m.name: _Stream(m.states) for m in cfg.measurements}
@@ -245,14 +311,17 @@ def _collect(bag: str | Path, cfg: Config) -> tuple[dict[str, _Stream], list[int
         s.t_ns.append(p.stamp_ns)
         s.y.append(np.array(p.step.innovation, dtype=float))
         s.S.append(np.array(p.step.innovation_covariance, dtype=float))
-    counts = {name: {'received': c.received, 'processed': c.processed, 'rejected': dict(c.rejected)}
-              for name, c in est.counts.items()}
+    counts = {
+        name: {'received': c.received, 'processed': c.processed, 'rejected': dict(c.rejected)}
+        for name, c in est.counts.items()
+    }
     counts['corrupt_messages'] = corrupt
     return streams, prob_t, probs, counts
 
 
-def _mask(t_ns: np.ndarray, t0_ns: int, sel: Selection, truth: tuple[np.ndarray, list[str]] | None
-          ) -> np.ndarray:
+def _mask(
+    t_ns: np.ndarray, t0_ns: int, sel: Selection, truth: tuple[np.ndarray, list[str]] | None
+) -> np.ndarray:
     """Samples kept by the selection."""
     rel = (t_ns - t0_ns) * 1e-9
     keep = np.ones(t_ns.size, bool)
@@ -268,18 +337,36 @@ def _mask(t_ns: np.ndarray, t0_ns: int, sel: Selection, truth: tuple[np.ndarray,
 
 # ----------------------------------------------------------------------------- the tests
 
-def _channel(model: str, measurement: str, state: str, t: np.ndarray, w: np.ndarray, lags: int | None,
-             level: float) -> ChannelResult:
+
+def _channel(
+    model: str,
+    measurement: str,
+    state: str,
+    t: np.ndarray,
+    w: np.ndarray,
+    lags: int | None,
+    level: float,
+) -> ChannelResult:
     """Whiteness tests of one whitened channel, or the reason it cannot be tested."""
     n = w.size
     if n < MIN_SAMPLES:
-        return ChannelResult(model, measurement, state, t, w, level, None,
-                             f'{n} selected samples, at least {MIN_SAMPLES} needed')
+        return ChannelResult(
+            model,
+            measurement,
+            state,
+            t,
+            w,
+            level,
+            None,
+            f'{n} selected samples, at least {MIN_SAMPLES} needed',
+        )
     if lags is not None and lags >= n:
-        return ChannelResult(model, measurement, state, t, w, level, None, f'lags {lags} >= N = {n}')
+        return ChannelResult(
+            model, measurement, state, t, w, level, None, f'lags {lags} >= N = {n}'
+        )
     try:
         report = whiteness_report(w, m=lags, level=level)
-    except ValueError as exc:       # constant or all-zero residual
+    except ValueError as exc:  # constant or all-zero residual
         return ChannelResult(model, measurement, state, t, w, level, None, str(exc))
     return ChannelResult(model, measurement, state, t, w, level, report)
 
@@ -289,7 +376,7 @@ def _nis(model: str, measurement: str, w: np.ndarray, level: float) -> NisResult
     m = w.shape[1]
     if w.shape[0] == 0:
         return NisResult(model, measurement, m, None, 'no selected samples')
-    return NisResult(model, measurement, m, nis_test(np.sum(w ** 2, axis=1), m, level=1.0 - level))
+    return NisResult(model, measurement, m, nis_test(np.sum(w**2, axis=1), m, level=1.0 - level))
 
 
 def _resolve_models(cfg: Config, models: Iterable[str] | None) -> tuple[str, ...]:
@@ -298,17 +385,25 @@ def _resolve_models(cfg: Config, models: Iterable[str] | None) -> tuple[str, ...
     models = tuple(models)
     unknown = [m for m in models if m not in cfg.model_names]
     if unknown:
-        raise ValidationError(f'unknown model(s) {", ".join(unknown)}; the parameters define '
-                              f'{", ".join(cfg.model_names)}')
+        raise ValidationError(
+            f'unknown model(s) {", ".join(unknown)}; the parameters define '
+            f'{", ".join(cfg.model_names)}'
+        )
     return models
 
 
-def validate_bag(bag: str | Path, cfg: Config, models: Iterable[str] | None = None, level: float = 0.05,
-                 lags: int | None = None, selection: Selection | None = None,
-                 bonferroni: bool = False) -> ValidationResult:
+def validate_bag(
+    bag: str | Path,
+    cfg: Config,
+    models: Iterable[str] | None = None,
+    level: float = 0.05,
+    lags: int | None = None,
+    selection: Selection | None = None,
+    bonferroni: bool = False,
+) -> ValidationResult:
     """Replay ``bag`` with ``cfg`` and test each model's whitened innovations per channel.
 
-    ``lags`` is the portmanteau m (default: :func:`~mm_estimator.validation.default_lags` of each
+    ``lags`` is the portmanteau m (default: :func:`~mm_estimator.core.whiteness.default_lags` of each
     channel's N).  A channel is white when its run-test, Box-Pierce and Ljung-Box p-values are all
     >= the level; with ``bonferroni`` that level is level / (3 C) for a model with C channels, so the
     model's family-wise false rejection rate is at most ``level`` (without it, a correct model with
@@ -322,8 +417,10 @@ def validate_bag(bag: str | Path, cfg: Config, models: Iterable[str] | None = No
     sel = selection or Selection()
     truth = read_truth(bag, sel.truth_topic)
     if sel.when and truth is None:
-        raise ValidationError(f'selection by true model needs the topic {sel.truth_topic} ({TRUTH_TYPE}) '
-                              f'in bag {bag}; it is not there')
+        raise ValidationError(
+            f'selection by true model needs the topic {sel.truth_topic} ({TRUTH_TYPE}) '
+            f'in bag {bag}; it is not there'
+        )
     streams, prob_t, probs, counts = _collect(bag, cfg)
     t0 = prob_t[0] if prob_t else 0
     channels: list[ChannelResult] = []
@@ -347,12 +444,27 @@ def validate_bag(bag: str | Path, cfg: Config, models: Iterable[str] | None = No
             nis_results.append(_nis(model, name, w, level))
     J = len(cfg.model_names)
     truth_rel = None if truth is None else ((truth[0] - t0) * 1e-9, truth[1])
-    return ValidationResult(str(bag), cfg.mode, level, lags, bonferroni, sel, cfg.model_names, chosen,
-                            channels, nis_results, t0, (np.array(prob_t, dtype=np.int64) - t0) * 1e-9,
-                            np.array(probs).reshape(-1, J), truth_rel, counts)
+    return ValidationResult(
+        str(bag),
+        cfg.mode,
+        level,
+        lags,
+        bonferroni,
+        sel,
+        cfg.model_names,
+        chosen,
+        channels,
+        nis_results,
+        t0,
+        (np.array(prob_t, dtype=np.int64) - t0) * 1e-9,
+        np.array(probs).reshape(-1, J),
+        truth_rel,
+        counts,
+    )
 
 
 # ----------------------------------------------------------------------------- text table
+
 
 def _p(v: float) -> str:
     return f'{v:.3g}' if v >= 1e-3 else f'{v:.1e}'
@@ -362,109 +474,46 @@ def format_table(result: ValidationResult) -> str:
     """Per model: N, sign changes (expected), run-test p, Q(m), Box-Pierce p, Ljung-Box p, lags outside
     the ACF limits, normality p and the verdict per channel; then the NIS test per stream."""
     lines = []
-    head = (f'{"channel":<18} {"N":>6} {"signs":>6} {"exp.":>7} {"run p":>8} {"Q(m)":>9} {"m":>3} '
-            f'{"BP p":>8} {"LB p":>8} {"outside":>7} {"norm p":>8}  verdict')
+    head = (
+        f'{"channel":<18} {"N":>6} {"signs":>6} {"exp.":>7} {"run p":>8} {"Q(m)":>9} {"m":>3} '
+        f'{"BP p":>8} {"LB p":>8} {"outside":>7} {"norm p":>8}  verdict'
+    )
     for model in result.models:
         v = result.verdict(model)
         word = {True: 'white', False: 'NOT WHITE (rejected)', None: 'not tested'}[v]
-        lines += [f'model {model}: {word} at level {result.level:g}'
-                  + (f' (Bonferroni: each test at {result.channels[0].level:.3g})' if result.bonferroni and result.channels else ''), head, '-' * len(head)]
+        lines += [
+            f'model {model}: {word} at level {result.level:g}'
+            + (
+                f' (Bonferroni: each test at {result.channels[0].level:.3g})'
+                if result.bonferroni and result.channels
+                else ''
+            ),
+            head,
+            '-' * len(head),
+        ]
         for c in result.model_channels(model):
             r = c.report
             if r is None:
                 lines.append(f'{c.name:<18} {c.residual.size:>6}  not tested: {c.reason}')
                 continue
-            lines.append(f'{c.name:<18} {r.n:>6} {r.run.sign_changes:>6} {r.run.expected:>7.1f} '
-                         f'{_p(r.run.p_value_exact):>8} {r.box_pierce.statistic:>9.2f} {r.m:>3} '
-                         f'{_p(r.box_pierce.p_value):>8} {_p(r.ljung_box.p_value):>8} {r.acf.outside.size:>7} '
-                         f'{_p(r.normality.p_value):>8}  {"white" if r.white else "not white"}')
+            lines.append(
+                f'{c.name:<18} {r.n:>6} {r.run.sign_changes:>6} {r.run.expected:>7.1f} '
+                f'{_p(r.run.p_value_exact):>8} {r.box_pierce.statistic:>9.2f} {r.m:>3} '
+                f'{_p(r.box_pierce.p_value):>8} {_p(r.ljung_box.p_value):>8} {r.acf.outside.size:>7} '
+                f'{_p(r.normality.p_value):>8}  {"white" if r.white else "not white"}'
+            )
         for n in (x for x in result.nis if x.model == model):
             if n.test is None:
                 lines.append(f'NIS {n.measurement}: {n.reason}')
                 continue
             t = n.test
-            lines.append(f'NIS {n.measurement}: N {t.n}, m {t.m}, mean {t.mean:.3f}, '
-                         f'{100 * t.level:.0f}% interval [{t.lower:.3f}, {t.upper:.3f}] '
-                         f'{"inside" if t.inside else "OUTSIDE"}, p {_p(t.p_value)}')
+            lines.append(
+                f'NIS {n.measurement}: N {t.n}, m {t.m}, mean {t.mean:.3f}, '
+                f'{100 * t.level:.0f}% interval [{t.lower:.3f}, {t.upper:.3f}] '
+                f'{"inside" if t.inside else "OUTSIDE"}, p {_p(t.p_value)}'
+            )
         lines.append('')
     sel = result.selection
     if sel.when or sel.start is not None or sel.end is not None:
         lines.append(f'selection: {json.dumps(sel.to_dict())}')
     return '\n'.join(lines).rstrip() + '\n'
-
-
-# ----------------------------------------------------------------------------- command
-
-def _names(text: str) -> list[str]:
-    return [s.strip() for s in text.split(',') if s.strip()]
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``mm-estimator validate``."""
-    parser.add_argument('bag', type=Path, help='input bag (directory, .mcap, .db3 or ROS 1 .bag)')
-    parser.add_argument('--params', required=True, type=Path, help='ROS 2 parameters file (see README)')
-    parser.add_argument('--model', type=_names, help='validate only this model (NAME[,NAME])')
-    parser.add_argument('--report', type=Path, metavar='DIR',
-                        help='write PNG figures per model and index.html into DIR')
-    parser.add_argument('--json', type=Path, metavar='FILE', help='write every result field as JSON')
-    parser.add_argument('--level', type=float, default=0.05, help='significance level (default 0.05)')
-    parser.add_argument('--lags', type=int, metavar='M',
-                        help='portmanteau lags m (default: min(25, largest integer below N/10))')
-    parser.add_argument('--bonferroni', action='store_true',
-                        help="test a model's C channels at level / (3 C): --level becomes the family-wise level")
-    parser.add_argument('--fail-on-reject', type=_names, metavar='NAME[,NAME]', default=[],
-                        help='exit status 1 when one of these models is rejected (or cannot be tested)')
-    parser.add_argument('--when', type=_names, metavar='MODEL[,MODEL]', default=[],
-                        help='use only samples where the ground truth names one of these models')
-    parser.add_argument('--settle', type=float, default=0.0, metavar='SECONDS',
-                        help='with --when: skip this long after each switch of the true model (default 0)')
-    parser.add_argument('--start', type=float, metavar='SECONDS', help='use samples from this time on '
-                        '(seconds since the first measurement)')
-    parser.add_argument('--end', type=float, metavar='SECONDS', help='use samples before this time')
-    parser.add_argument('--truth-topic', default=TRUTH_TOPIC,
-                        help=f'std_msgs/msg/String topic naming the true model (default {TRUTH_TOPIC})')
-
-
-def main(args: argparse.Namespace) -> int:
-    """Run the validation; 0, or 1 when a --fail-on-reject model is rejected, 2 for a bad request."""
-    cfg = load_config(args.params)
-    try:
-        missing = [m for m in args.fail_on_reject if m not in (args.model or cfg.model_names)]
-        if missing:
-            raise ValidationError(f'--fail-on-reject {",".join(missing)}: not among the validated models '
-                                  f'{", ".join(args.model or cfg.model_names)}')
-        sel = Selection(tuple(args.when), args.settle, args.start, args.end, args.truth_topic)
-        result = validate_bag(args.bag, cfg, args.model, args.level, args.lags, sel, args.bonferroni)
-    except ValidationError as exc:
-        print(f'mm-estimator validate: {exc}', file=sys.stderr)
-        return 2
-    if cfg.mode == 'imm':
-        print('note: mode imm: each filter restarts from the mixed estimate, so its innovations are not '
-              "its own model's; validate in static or floored mode", file=sys.stderr)
-    print(result.table(), end='')
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result.to_dict()) + '\n')
-        print(f'json: {args.json}')
-    if args.report:
-        from .report import write_report
-        index = write_report(result, args.report)
-        print(f'report: {index}')
-    status = 0
-    for model in args.fail_on_reject:
-        v = result.verdict(model)
-        if v is not True:
-            print(f'model {model} {"is rejected" if v is False else "could not be tested"}', file=sys.stderr)
-            status = 1
-    return status
-
-
-def parse(argv: Sequence[str]) -> argparse.Namespace:
-    """The command's arguments alone (for tests and ``python -m mm_estimator.validate``)."""
-    parser = argparse.ArgumentParser(prog='mm-estimator validate')
-    add_arguments(parser)
-    return parser.parse_args(argv)
-
-
-if __name__ == '__main__':
-    sys.exit(main(parse(sys.argv[1:])))

@@ -7,6 +7,7 @@ share of steps each model was the most probable, and the node's received / proce
 ``/diagnostics``.  DDS stays on this machine: ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a
 ROS_DOMAIN_ID of its own are set when unset.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -20,10 +21,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
+from rclpy.experimental import EventsExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from std_msgs.msg import Float64MultiArray, String
 
-from .demo import bars
-from .params import ConfigError, load_config
-from .outputs import topic_names
+from mm_estimator.config.params import ConfigError, load_config
+from mm_estimator.demo.replay_demo.replay_demo import bars
+from mm_estimator.io.outputs import topic_names
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,10 +46,7 @@ class Listener:
     """Subscribes to the node's probabilities, odometry stamps, the bag's true model and /diagnostics."""
 
     def __init__(self, node: Any, namespace: str):
-        from diagnostic_msgs.msg import DiagnosticArray
-        from nav_msgs.msg import Odometry
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
-        from std_msgs.msg import Float64MultiArray, String
+
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         names = topic_names(namespace)
         self.lock = threading.Lock()
@@ -50,10 +55,13 @@ class Listener:
         self.truth = '?'
         self.diagnostics: Any = None
         self.subs = [
-            node.create_subscription(Float64MultiArray, names['model_probabilities'], self._p, qos),
+            node.create_subscription(
+                Float64MultiArray, names['model_probabilities'], self._p, qos
+            ),
             node.create_subscription(Odometry, names['odometry'], self._o, qos),
             node.create_subscription(String, '/ground_truth/model', self._t, qos),
-            node.create_subscription(DiagnosticArray, '/diagnostics', self._d, 10)]
+            node.create_subscription(DiagnosticArray, '/diagnostics', self._d, 10),
+        ]
 
     def _p(self, msg: Any) -> None:
         with self.lock:
@@ -85,7 +93,10 @@ def counts_from_diagnostics(msg: Any) -> dict[str, tuple[int, int]]:
     for s in msg.status if msg is not None else ():
         values = {kv.key: kv.value for kv in s.values}
         if ' measurement ' in s.name and 'received' in values:
-            out[s.name.replace('mm_estimator: measurement ', '')] = (int(values['received']), int(values['processed']))
+            out[s.name.replace('mm_estimator: measurement ', '')] = (
+                int(values['received']),
+                int(values['processed']),
+            )
     return out
 
 
@@ -95,9 +106,22 @@ def _spin(executor: Any, stop: threading.Event) -> None:
 
 
 def _start_node(params: Path) -> subprocess.Popen:
-    cmd = [sys.executable, '-m', 'mm_estimator.node', '--ros-args', '--params-file', str(params),
-           '-p', 'node.qos.reliability:=reliable', '-p', 'node.qos.depth:=1000', '-p', 'node.qos.output_depth:=1000',
-           '--log-level', 'warn']
+    cmd = [
+        sys.executable,
+        '-m',
+        'mm_estimator.ros.node',
+        '--ros-args',
+        '--params-file',
+        str(params),
+        '-p',
+        'node.qos.reliability:=reliable',
+        '-p',
+        'node.qos.depth:=1000',
+        '-p',
+        'node.qos.output_depth:=1000',
+        '--log-level',
+        'warn',
+    ]
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
 
@@ -112,22 +136,26 @@ def _stop(proc: subprocess.Popen) -> int:
     return proc.returncode
 
 
-def run_live_demo(bag: Path, params: Path, rate: float = 4.0, every: float = 0.5, timeout: float = 60.0) -> int:
+def run_live_demo(
+    bag: Path, params: Path, rate: float = 4.0, every: float = 0.5, timeout: float = 60.0
+) -> int:
     """Node + player + live view; 0 when every measurement played was processed, 1 otherwise, 2 bad parameters."""
     isolate_dds()
-    import rclpy
-    from rclpy.experimental import EventsExecutor
-    from rclpy.signals import SignalHandlerOptions
+
     try:
         cfg = load_config(params)
     except ConfigError as exc:
         print(f'live demo: bad parameters: {exc}', file=sys.stderr)
         return 2
     names = cfg.model_names
-    topics = sorted({m.topic for m in cfg.measurements} | {s.topic for s in cfg.orientation_sources})
-    print(f'live demo: mm_estimator_node on {params} (models {", ".join(names)}, mode {cfg.mode}); '
-          f'playing {bag} at {rate:g}x into {", ".join(topics)} (ROS_DOMAIN_ID {os.environ["ROS_DOMAIN_ID"]})',
-          flush=True)
+    topics = sorted(
+        {m.topic for m in cfg.measurements} | {s.topic for s in cfg.orientation_sources}
+    )
+    print(
+        f'live demo: mm_estimator_node on {params} (models {", ".join(names)}, mode {cfg.mode}); '
+        f'playing {bag} at {rate:g}x into {", ".join(topics)} (ROS_DOMAIN_ID {os.environ["ROS_DOMAIN_ID"]})',
+        flush=True,
+    )
     node_proc = _start_node(params)
     context = rclpy.Context()
     rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
@@ -143,15 +171,31 @@ def run_live_demo(bag: Path, params: Path, rate: float = 4.0, every: float = 0.5
         deadline = time.monotonic() + timeout
         while not listener.matched():
             if node_proc.poll() is not None:
-                print(f'live demo: the node exited with status {node_proc.returncode}:\n{node_proc.stderr.read()}',
-                      file=sys.stderr)
+                print(
+                    f'live demo: the node exited with status {node_proc.returncode}:\n{node_proc.stderr.read()}',
+                    file=sys.stderr,
+                )
                 return 2
             if time.monotonic() > deadline:
                 print('live demo: the node did not come up', file=sys.stderr)
                 return 1
             time.sleep(0.1)
-        player = subprocess.Popen([sys.executable, '-m', 'mm_estimator.player', str(bag), '--rate', str(rate),
-                                   '--wait-for', *topics], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        player = subprocess.Popen(
+            [
+                sys.executable,
+                '-m',
+                'mm_estimator.cli.main',
+                'play',
+                str(bag),
+                '--rate',
+                str(rate),
+                '--wait-for',
+                *topics,
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         shown = _live_view(listener, names, player, every)
         played = player.communicate()[0].strip()
         _drain(listener)
@@ -170,7 +214,9 @@ def run_live_demo(bag: Path, params: Path, rate: float = 4.0, every: float = 0.5
         context.try_shutdown()
 
 
-def _live_view(listener: Listener, names: tuple[str, ...], player: subprocess.Popen, every: float) -> int:
+def _live_view(
+    listener: Listener, names: tuple[str, ...], player: subprocess.Popen, every: float
+) -> int:
     """Print one line per ``every`` s of bag time while the player runs; returns the steps shown so far."""
     width = max(map(len, names))
     t0 = next_t = None
@@ -185,8 +231,11 @@ def _live_view(listener: Listener, names: tuple[str, ...], player: subprocess.Po
             if t >= next_t:
                 next_t += every * max(1, int((t - next_t) // every) + 1)
                 best = names[int(np.argmax(p))]
-                print(f'  t={t - t0:6.1f} s  {bars(names, p)}  most probable: {best:<{width}}  '
-                      f'true: {listener.truth}', flush=True)
+                print(
+                    f'  t={t - t0:6.1f} s  {bars(names, p)}  most probable: {best:<{width}}  '
+                    f'true: {listener.truth}',
+                    flush=True,
+                )
         k = len(steps)
         if not running:
             return k
@@ -231,7 +280,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--bag', type=Path, default=ROOT / 'bags' / 'maneuver')
     ap.add_argument('--params', type=Path, default=ROOT / 'config' / 'maneuver.yaml')
     ap.add_argument('--rate', type=float, default=4.0, help='playback speed (default 4x)')
-    ap.add_argument('--every', type=float, default=0.5, help='bag seconds between lines (default 0.5)')
+    ap.add_argument(
+        '--every', type=float, default=0.5, help='bag seconds between lines (default 0.5)'
+    )
     args = ap.parse_args(argv)
     return run_live_demo(args.bag, args.params, args.rate, args.every)
 

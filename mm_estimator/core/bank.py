@@ -15,19 +15,23 @@ its F and Q too, so each filter is exactly its own-space Kalman filter; a state 
 for the fusion, that model's assertion "this quantity is 0" (a constant velocity model asserts
 zero acceleration).  The measurement matrix H selects states by name and is shared.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
-from .models import MotionModel
+from mm_estimator.core.models import MotionModel
 
 LOG_2PI = math.log(2.0 * math.pi)
 _INF = math.inf
-_CORRELATION_QUANTUM = 2.0 ** 20      # P_ab r_a r_b with r ≈ 2^20/√P_aa: the correlation in units of about 2^-40
+_CORRELATION_QUANTUM = (
+    2.0**20
+)  # P_ab r_a r_b with r ≈ 2^20/√P_aa: the correlation in units of about 2^-40
 
 
 def apply_floor(p: Sequence[float], floor: float) -> list[float]:
@@ -46,7 +50,7 @@ def apply_floor(p: Sequence[float], floor: float) -> list[float]:
     if floor <= 0.0 or min(vals) >= floor:
         return vals
     order = sorted(range(len(vals)), key=vals.__getitem__)
-    tail = sum(vals)                                       # Σ_{i ≥ k} p_(i), k = 0 first
+    tail = sum(vals)  # Σ_{i ≥ k} p_(i), k = 0 first
     k = 0
     for j in order:
         v = vals[j]
@@ -68,7 +72,10 @@ def bayes_update(prior: Sequence[float], log_likelihood: Sequence[float]) -> lis
     so nothing underflows however small the likelihoods.  A non-finite log-likelihood counts as zero
     likelihood; if no model has a finite one the prior is returned unchanged.
     """
-    a = [math.log(p) + v if p > 0.0 and -_INF < v < _INF else -_INF for p, v in zip(prior, log_likelihood)]
+    a = [
+        math.log(p) + v if p > 0.0 and -_INF < v < _INF else -_INF
+        for p, v in zip(prior, log_likelihood)
+    ]
     top = max(a)
     if top == -_INF:
         return [float(p) for p in prior]
@@ -82,7 +89,9 @@ def posterior(prior: Sequence[float], log_likelihood: Sequence[float], floor: fl
     return np.array(apply_floor(bayes_update(prior, log_likelihood), floor))
 
 
-def inverse_cholesky(S: np.ndarray, out: np.ndarray | None = None) -> tuple[np.ndarray, list[float]]:
+def inverse_cholesky(
+    S: np.ndarray, out: np.ndarray | None = None
+) -> tuple[np.ndarray, list[float]]:
     """L^{-1} and log|S| of a stack (J, m, m) of innovation covariances S = L L^T (L lower triangular).
 
     Closed forms for m = 1 and m = 2 (the common cases, a fraction of LAPACK's call overhead);
@@ -91,7 +100,9 @@ def inverse_cholesky(S: np.ndarray, out: np.ndarray | None = None) -> tuple[np.n
     ValueError when some S is not positive definite (or not finite).
     """
     J, m = S.shape[0], S.shape[-1]
-    Linv = np.zeros_like(S) if out is None else out     # ``out``'s upper triangle must be zero already
+    Linv = (
+        np.zeros_like(S) if out is None else out
+    )  # ``out``'s upper triangle must be zero already
     if m <= 2:
         f = S.reshape(J, m * m)
         a = f[:, 0]
@@ -105,11 +116,11 @@ def inverse_cholesky(S: np.ndarray, out: np.ndarray | None = None) -> tuple[np.n
         if not (min(al) > 0.0 and min(dl) > 0.0 and sum(dl) < _INF):
             raise ValueError('innovation covariance is not positive definite')
         if m == 1:
-            Linv[:, 0, 0] = a ** -0.5
+            Linv[:, 0, 0] = a**-0.5
         else:
             # S = [[a, b], [b, c]]:  L = [[√a, 0], [b/√a, d]],  d² = |S|/a;  L⁻¹ = [[1/√a, 0], [−b/(a d), 1/d]]
             rd = np.sqrt(a / det)
-            Linv[:, 0, 0] = a ** -0.5
+            Linv[:, 0, 0] = a**-0.5
             Linv[:, 1, 0] = -b * rd / a
             Linv[:, 1, 1] = rd
         return Linv, np.log(det).tolist()
@@ -118,14 +129,15 @@ def inverse_cholesky(S: np.ndarray, out: np.ndarray | None = None) -> tuple[np.n
     except np.linalg.LinAlgError:
         raise ValueError('innovation covariance is not positive definite') from None
     log_det = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
-    if not math.isfinite(log_det.sum()):           # LAPACK passes a NaN through
+    if not math.isfinite(log_det.sum()):  # LAPACK passes a NaN through
         raise ValueError('innovation covariance is not positive definite')
     Linv[...] = np.linalg.inv(L)
     return Linv, log_det.tolist()
 
 
-def imm_mixing(mu: np.ndarray, M: np.ndarray, X: np.ndarray, P: np.ndarray, own: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def imm_mixing(
+    mu: np.ndarray, M: np.ndarray, X: np.ndarray, P: np.ndarray, own: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """IMM interaction: c̄_j = Σ_i M_ij μ_i, μ_{i|j} = M_ij μ_i / c̄_j, x̂^{0j} = Σ_i μ_{i|j} x̂^{i→j},
     P^{0j} = Σ_i μ_{i|j} (P^{i→j} + (x̂^{i→j} − x̂^{0j})(x̂^{i→j} − x̂^{0j})^T).
 
@@ -136,12 +148,13 @@ def imm_mixing(mu: np.ndarray, M: np.ndarray, X: np.ndarray, P: np.ndarray, own:
     Returns (c̄, x̂^0, P^0).
     """
     cbar = mu @ M
-    mix = M * mu[:, None] / np.where(cbar > 0, cbar, 1.0)[None, :]   # mix[i, j] = μ_{i|j}
-    both = own[:, None, :] * own[None, :, :]                           # (i, j, n)
+    mix = M * mu[:, None] / np.where(cbar > 0, cbar, 1.0)[None, :]  # mix[i, j] = μ_{i|j}
+    both = own[:, None, :] * own[None, :, :]  # (i, j, n)
     fill = (1.0 - own[:, None, :]) * own[None, :, :]
     Xij = both * X[:, None, :] + fill * X[None, :, :]
-    Pij = (both[..., :, None] * both[..., None, :]) * P[:, None] + \
-          (fill[..., :, None] * fill[..., None, :]) * P[None, :]
+    Pij = (both[..., :, None] * both[..., None, :]) * P[:, None] + (
+        fill[..., :, None] * fill[..., None, :]
+    ) * P[None, :]
     X0 = np.einsum('ij,ijn->jn', mix, Xij)
     D = Xij - X0[None]
     P0 = np.einsum('ij,ijab->jab', mix, Pij + D[..., :, None] * D[..., None, :])
@@ -160,12 +173,14 @@ def union_state(fused_state: Sequence[str], models: Sequence[MotionModel]) -> tu
 class StepResult:
     """What one measurement did to the bank.  Arrays are the bank's own: copy to keep them."""
 
-    status: str                       # 'updated', 'initialized', 'gated'
-    innovation: np.ndarray | None     # (J, m) ỹ^j
-    innovation_covariance: np.ndarray | None   # (J, m, m) P^{yj}
-    nis: np.ndarray | None            # (J,) ỹ^T (P^y)^{-1} ỹ
+    status: str  # 'updated', 'initialized', 'gated'
+    innovation: np.ndarray | None  # (J, m) ỹ^j
+    innovation_covariance: np.ndarray | None  # (J, m, m) P^{yj}
+    nis: np.ndarray | None  # (J,) ỹ^T (P^y)^{-1} ỹ
     log_likelihood: np.ndarray | None  # (J,) log p(ỹ|m^j)
-    whitened: np.ndarray | None = None  # (J, m) L_j^{-1} ỹ^j with P^{yj} = L_j L_j^T (lower Cholesky)
+    whitened: np.ndarray | None = (
+        None  # (J, m) L_j^{-1} ỹ^j with P^{yj} = L_j L_j^T (lower Cholesky)
+    )
 
 
 class _Gain:
@@ -181,12 +196,16 @@ class _Gain:
 
     __slots__ = ('G', 'S', 'log_norm_list', 'P', 'Pf', 'token')
 
-    def __init__(self, G: np.ndarray, S: np.ndarray, log_norm: list[float], P: np.ndarray, nf: int):
+    def __init__(
+        self, G: np.ndarray, S: np.ndarray, log_norm: list[float], P: np.ndarray, nf: int
+    ):
         # G need not be checked: a NaN or Inf in G makes the step's output non-finite, which the step rejects
         if not math.isfinite(P.sum()):
             raise ValueError('the updated covariance is not finite; measurement not used')
         self.G, self.S, self.log_norm_list, self.P = G, S, log_norm, P
-        self.Pf = P[:, :nf, :nf].reshape(P.shape[0], nf * nf)     # fused block, flattened for the fusion
+        self.Pf = P[:, :nf, :nf].reshape(
+            P.shape[0], nf * nf
+        )  # fused block, flattened for the fusion
         self.token: int | None = None
 
 
@@ -195,9 +214,15 @@ class FilterBank:
 
     MEMO_SIZE = 256
 
-    def __init__(self, models: Sequence[MotionModel], priors: np.ndarray, fused_state: Sequence[str],
-                 mode: str = 'static', min_probability: float = 0.0,
-                 transition_matrix: np.ndarray | None = None):
+    def __init__(
+        self,
+        models: Sequence[MotionModel],
+        priors: np.ndarray,
+        fused_state: Sequence[str],
+        mode: str = 'static',
+        min_probability: float = 0.0,
+        transition_matrix: np.ndarray | None = None,
+    ):
         if mode not in ('static', 'floored', 'imm'):
             raise ValueError(f'mode must be static, floored or imm, got {mode!r}')
         if mode == 'imm' and transition_matrix is None:
@@ -205,7 +230,9 @@ class FilterBank:
         self.models = tuple(models)
         self.mode = mode
         self.floor = min_probability if mode != 'static' else 0.0
-        self.transition = None if transition_matrix is None else np.asarray(transition_matrix, float)
+        self.transition = (
+            None if transition_matrix is None else np.asarray(transition_matrix, float)
+        )
         self.fused_state = tuple(fused_state)
         self.state_names = union_state(self.fused_state, self.models)
         self.index = {s: i for i, s in enumerate(self.state_names)}
@@ -217,15 +244,18 @@ class FilterBank:
             slots = np.array([self.index[s] for s in m.states])
             self._slots.append(slots)
             self.own[j, slots] = 1.0
-        self._block_flat = np.concatenate([(j * n * n + s[:, None] * n + s[None, :]).ravel()
-                                           for j, s in enumerate(self._slots)])
+        self._block_flat = np.concatenate(
+            [(j * n * n + s[:, None] * n + s[None, :]).ravel() for j, s in enumerate(self._slots)]
+        )
         self.priors = np.asarray(priors, float) / np.sum(priors)
         self._eye = np.broadcast_to(np.eye(n), (J, n, n)).copy()
         self._cache: dict[Any, Any] = {0: (self._eye.copy(), np.zeros((J, n, n)))}
         self._memo: dict[tuple, _Gain] = {}
         self._intern: dict[bytes, int] = {}
         self._next_token = 0
-        self.covariance_steps = 0     # steps since construction that computed the covariance half (others reused a gain)
+        self.covariance_steps = (
+            0  # steps since construction that computed the covariance half (others reused a gain)
+        )
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -241,7 +271,7 @@ class FilterBank:
             P[j][np.ix_(s, s)] = m.initial_covariance
             if m.initialize_from_first_measurement:
                 pending[j, s] = True
-        self.P = 0.5 * (P + P.transpose(0, 2, 1))     # bitwise symmetric from the start
+        self.P = 0.5 * (P + P.transpose(0, 2, 1))  # bitwise symmetric from the start
         self.pending = pending
         self.probabilities = self.priors.copy()
         self.t_ns: int | None = None
@@ -255,8 +285,10 @@ class FilterBank:
     @P.setter
     def P(self, value: np.ndarray) -> None:
         self._P = value
-        self._P_token: int | None = None      # P's content is known to the memo only through a token
-        self._P_gain: _Gain | None = None     # the gain whose P⁺ this is (it keeps the token once made)
+        self._P_token: int | None = None  # P's content is known to the memo only through a token
+        self._P_gain: _Gain | None = (
+            None  # the gain whose P⁺ this is (it keeps the token once made)
+        )
         self._Pf: np.ndarray | None = None
 
     @property
@@ -267,7 +299,9 @@ class FilterBank:
     @pending.setter
     def pending(self, value: np.ndarray) -> None:
         self._pending = value
-        self._pending_states = value.any(axis=0).tolist()     # per union state: some model still pending
+        self._pending_states = value.any(
+            axis=0
+        ).tolist()  # per union state: some model still pending
         self._any_pending = any(self._pending_states)
 
     def transition_matrices(self, dt_ns: int) -> tuple[np.ndarray, np.ndarray]:
@@ -297,8 +331,15 @@ class FilterBank:
 
     # ------------------------------------------------------------------ one measurement
 
-    def step(self, t_ns: int, idx: np.ndarray | slice, z: np.ndarray, R: np.ndarray,
-             angle: np.ndarray | None = None, gate: float = 0.0) -> StepResult:
+    def step(
+        self,
+        t_ns: int,
+        idx: np.ndarray | slice,
+        z: np.ndarray,
+        R: np.ndarray,
+        angle: np.ndarray | None = None,
+        gate: float = 0.0,
+    ) -> StepResult:
         """Predict every model to t_ns, update with z = H x + v, v ~ N(0, R), update the probabilities.
 
         ``idx`` selects the measured states (H = I[idx]); ``angle`` marks components whose innovation is
@@ -309,8 +350,11 @@ class FilterBank:
         last = self.t_ns
         if last is not None and t_ns < last:
             raise ValueError(f'stamp {t_ns} ns is before the last processed stamp {last} ns')
-        if self._any_pending and any(self._pending_states[idx] if isinstance(idx, slice) else
-                                     [self._pending_states[i] for i in idx.tolist()]):
+        if self._any_pending and any(
+            self._pending_states[idx]
+            if isinstance(idx, slice)
+            else [self._pending_states[i] for i in idx.tolist()]
+        ):
             if last is not None and t_ns > last:
                 self._predict_commit(t_ns)
             self._initialize(idx, z, R, self._pending[:, idx])
@@ -320,7 +364,9 @@ class FilterBank:
         J, n, m = self.J, self.n, z.shape[0]
         dt_ns = 0 if last is None else t_ns - last
         if self.mode == 'imm' and last is not None:
-            prior, X, P = imm_mixing(self.probabilities, self.transition, self.x, self._P, self.own)
+            prior, X, P = imm_mixing(
+                self.probabilities, self.transition, self.x, self._P, self.own
+            )
             gain = self._gain(P, dt_ns, idx, R)
         else:
             # The covariance half does not depend on the data: memoise it on its inputs (P through the token
@@ -331,8 +377,16 @@ class FilterBank:
                 token = self._P_token = self._token(self._P)
                 if self._P_gain is not None:
                     self._P_gain.token = token
-            key = None if token is None else (
-                dt_ns, (idx.start, idx.stop) if isinstance(idx, slice) else idx.tobytes(), R.tobytes(), token)
+            key = (
+                None
+                if token is None
+                else (
+                    dt_ns,
+                    (idx.start, idx.stop) if isinstance(idx, slice) else idx.tobytes(),
+                    R.tobytes(),
+                    token,
+                )
+            )
             gain = None if key is None else self._memo.get(key)
             if gain is None:
                 gain = self._gain(self._P, dt_ns, idx, R)
@@ -350,12 +404,16 @@ class FilterBank:
             pred = (self.transition_matrices(dt_ns)[0][:, rows, :] @ X[:, :, None])[:, :, 0]
             u[:, n:, 0][:, angle] = pred + (z[angle] - pred + math.pi) % (2.0 * math.pi) - math.pi
         out = gain.G @ u
-        white = out[:, n:n + m, 0]
-        nis = np.add.reduce(white * white, axis=1)          # ỹ^T (P^y)^{-1} ỹ = |L^{-1} ỹ|²
-        if not math.isfinite(out.sum()):        # x̂⁺, L⁻¹ỹ and ỹ: a NaN or Inf anywhere makes the sum non-finite
-            raise ValueError('innovation, its covariance or the update is not finite; measurement not used')
+        white = out[:, n : n + m, 0]
+        nis = np.add.reduce(white * white, axis=1)  # ỹ^T (P^y)^{-1} ỹ = |L^{-1} ỹ|²
+        if not math.isfinite(
+            out.sum()
+        ):  # x̂⁺, L⁻¹ỹ and ỹ: a NaN or Inf anywhere makes the sum non-finite
+            raise ValueError(
+                'innovation, its covariance or the update is not finite; measurement not used'
+            )
         nis_list = nis.tolist()
-        innovation = out[:, n + m:, 0]
+        innovation = out[:, n + m :, 0]
         if gate > 0.0 and min(nis_list) > gate * gate:
             return StepResult('gated', innovation, gain.S, nis, None, white)
         loglik = [c - 0.5 * v for c, v in zip(gain.log_norm_list, nis_list)]
@@ -385,19 +443,27 @@ class FilterBank:
         E, B0, V, D = self._scratch(idx, m)
         PHt = P[:, :, idx]
         S = PHt[:, idx, :] + R
-        Linv, log_det = inverse_cholesky(S, V[:, n:n + m])
-        np.matmul(PHt, Linv.transpose(0, 2, 1) @ Linv, out=V[:, :n])       # K = P⁻Hᵀ L⁻ᵀ L⁻¹
+        Linv, log_det = inverse_cholesky(S, V[:, n : n + m])
+        np.matmul(PHt, Linv.transpose(0, 2, 1) @ Linv, out=V[:, :n])  # K = P⁻Hᵀ L⁻ᵀ L⁻¹
         M = B0 - V @ E
         T = M[:, :n]
         D[:, :n, :n] = P
         D[:, n:, n:] = R
         P = (T @ D) @ T.transpose(0, 2, 1)
-        P += P.transpose(0, 2, 1)          # numpy buffers the overlapping operand
+        P += P.transpose(0, 2, 1)  # numpy buffers the overlapping operand
         P *= 0.5
         c = 0.5 * m * LOG_2PI
-        return _Gain(M @ self._augmented_transition(dt_ns, m), S, [-0.5 * v - c for v in log_det], P, self.nf)
+        return _Gain(
+            M @ self._augmented_transition(dt_ns, m),
+            S,
+            [-0.5 * v - c for v in log_det],
+            P,
+            self.nf,
+        )
 
-    def _scratch(self, idx: np.ndarray | slice, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _scratch(
+        self, idx: np.ndarray | slice, m: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """For a measurement layout (cached): E = [H, −I] (m, n+m), B0 = [[I, 0]; 0; 0] (n+2m, n+m), and the scratch
         arrays V = [K; L⁻¹; I] (J, n+2m, m) and blockdiag(P⁻, R) (J, n+m, n+m)."""
         key = ('scratch', (idx.start, idx.stop) if isinstance(idx, slice) else idx.tobytes(), m)
@@ -410,7 +476,7 @@ class FilterBank:
             B0 = np.zeros((n + 2 * m, n + m))
             B0[:n, :n] = np.eye(n)
             V = np.zeros((J, n + 2 * m, m))
-            V[:, n + m:] = np.eye(m)
+            V[:, n + m :] = np.eye(m)
             hit = self._cache[key] = (E, B0, V, np.zeros((J, n + m, n + m)))
         return hit
 
@@ -447,13 +513,17 @@ class FilterBank:
         all.  So a steady-state bank reuses its gain, with a covariance within ~1e-12 relative of the exact
         recursion's (which is contractive: the difference does not grow)."""
         J, n = P.shape[0], P.shape[1]
-        _, e = np.frexp(P.reshape(J, n * n)[:, ::n + 1])       # P_aa = m 2^e, m in [1/2, 1); 0 for a state a model lacks
+        _, e = np.frexp(
+            P.reshape(J, n * n)[:, :: n + 1]
+        )  # P_aa = m 2^e, m in [1/2, 1); 0 for a state a model lacks
         r = np.ldexp(_CORRELATION_QUANTUM, -(e >> 1))
-        content = np.rint(P * (r[:, :, None] * r[:, None, :])).astype(np.int64).tobytes() + e.tobytes()
+        content = (
+            np.rint(P * (r[:, :, None] * r[:, None, :])).astype(np.int64).tobytes() + e.tobytes()
+        )
         token = self._intern.get(content)
         if token is None:
             if len(self._intern) >= 4 * self.MEMO_SIZE:
-                self._intern.clear()        # tokens stay unique: the counter never repeats
+                self._intern.clear()  # tokens stay unique: the counter never repeats
             token = self._intern[content] = self._next_token
             self._next_token += 1
         return token
@@ -465,10 +535,12 @@ class FilterBank:
         self.P = 0.5 * (P + P.transpose(0, 2, 1))
         self.t_ns = t_ns
 
-    def _initialize(self, idx: np.ndarray, z: np.ndarray, R: np.ndarray, pending: np.ndarray) -> None:
+    def _initialize(
+        self, idx: np.ndarray, z: np.ndarray, R: np.ndarray, pending: np.ndarray
+    ) -> None:
         """States still pending are set from the measurement: x̂ = z, P = R on those states."""
         idx = np.arange(self.n)[idx]
-        P = self._P.copy()     # never modify an array the memo may hold
+        P = self._P.copy()  # never modify an array the memo may hold
         x = self.x.copy()
         pend = self._pending.copy()
         for j in np.flatnonzero(pending.any(axis=1)):

@@ -1,20 +1,30 @@
 """Offline replay: a bag through the same Estimator as the node, the output contract into an MCAP bag."""
+
 from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 from scipy import stats
+from tqdm import tqdm
 
-from .bagio import TYPESTORE, BagWriter, read_sorted, typestore_types
-from .estimator import Estimator, Processed
-from .outputs import (PARAMETERS_TOPIC, TOPICS, CdrOutputs, OutputBuilder, parameter_labels, parameter_vector,
-                      topic_names)
-from .params import Config
+from mm_estimator.config.params import Config
+from mm_estimator.estimator import Estimator, Processed
+from mm_estimator.io.bagio import TYPESTORE, BagWriter, read_sorted, typestore_types
+from mm_estimator.io.outputs import (
+    PARAMETERS_TOPIC,
+    TOPICS,
+    CdrOutputs,
+    OutputBuilder,
+    parameter_labels,
+    parameter_vector,
+    topic_names,
+)
 
 
 @dataclass
@@ -56,28 +66,36 @@ class ReplayResult:
         rejected_total = sum(sum(c.values()) for c in self.rejected.values()) + self.corrupt
         labels = self.extra.get('parameter_labels', [])
         last = self.extra['parameters'][-1] if labels and len(self.extra['parameters']) else []
-        parameters = {label: {'estimate': float(last[i]), 'std': float(last[len(labels) + i])}
-                      for i, label in enumerate(labels) if len(last)}
-        return {'models': list(self.models),
-                'final_probabilities': [float(v) for v in final],
-                'most_probable_share': [float(v) for v in share],
-                'mean_nis': [float(v) for v in mean_nis],
-                'mean_nis_interval_95': [float(lo), float(hi)],
-                'mean_nis_dof_per_step': M / N if N else None,
-                'processed': self.processed,
-                'rejected': rejected_total,
-                'rejected_by_reason': {k: dict(v) for k, v in self.rejected.items() if v},
-                'corrupt_messages': self.corrupt,
-                'parameters': parameters}
+        parameters = {
+            label: {'estimate': float(last[i]), 'std': float(last[len(labels) + i])}
+            for i, label in enumerate(labels)
+            if len(last)
+        }
+        return {
+            'models': list(self.models),
+            'final_probabilities': [float(v) for v in final],
+            'most_probable_share': [float(v) for v in share],
+            'mean_nis': [float(v) for v in mean_nis],
+            'mean_nis_interval_95': [float(lo), float(hi)],
+            'mean_nis_dof_per_step': M / N if N else None,
+            'processed': self.processed,
+            'rejected': rejected_total,
+            'rejected_by_reason': {k: dict(v) for k, v in self.rejected.items() if v},
+            'corrupt_messages': self.corrupt,
+            'parameters': parameters,
+        }
 
 
-def process_bag(bag: str | Path, cfg: Config, progress: bool = False,
-                on_step: Callable[[Processed], None] | None = None) -> tuple[Estimator, Iterator[Processed], int]:
+def process_bag(
+    bag: str | Path,
+    cfg: Config,
+    progress: bool = False,
+    on_step: Callable[[Processed], None] | None = None,
+) -> tuple[Estimator, Iterator[Processed], int]:
     """Read the bag's configured topics in stamp order; returns (estimator, processed-measurement iterator, corrupt)."""
     est = Estimator(cfg)
     items, corrupt = read_sorted(bag, est.topic_types)
     if progress and len(items) > 20000:
-        from tqdm import tqdm
         items = tqdm(items, desc=f'replay {Path(bag).name}', unit='msg', file=sys.stderr)
 
     def run() -> Iterator[Processed]:
@@ -90,8 +108,14 @@ def process_bag(bag: str | Path, cfg: Config, progress: bool = False,
     return est, run(), corrupt
 
 
-def replay(bag: str | Path, cfg: Config, output: str | Path | None = None, overwrite: bool = False,
-           progress: bool = False, on_step: Callable[[Processed], None] | None = None) -> ReplayResult:
+def replay(
+    bag: str | Path,
+    cfg: Config,
+    output: str | Path | None = None,
+    overwrite: bool = False,
+    progress: bool = False,
+    on_step: Callable[[Processed], None] | None = None,
+) -> ReplayResult:
     """Replay a bag; write the output contract to ``output`` (MCAP rosbag2) when given."""
     est, steps, corrupt = process_bag(bag, cfg, progress, on_step)
     topics = topic_names(cfg.output.namespace)
@@ -101,8 +125,17 @@ def replay(bag: str | Path, cfg: Config, output: str | Path | None = None, overw
     if output is not None:
         types = dict(TOPICS, **({PARAMETERS_TOPIC[0]: PARAMETERS_TOPIC[1]} if labels else {}))
         writer = BagWriter(output, {topics[k]: t for k, t in types.items()}, overwrite=overwrite)
-        cdr = CdrOutputs(OutputBuilder(typestore_types, cfg.model_names, cfg.state, cfg.output.frame_id,
-                                       cfg.output.child_frame_id, labels), TYPESTORE.serialize_cdr)
+        cdr = CdrOutputs(
+            OutputBuilder(
+                typestore_types,
+                cfg.model_names,
+                cfg.state,
+                cfg.output.frame_id,
+                cfg.output.child_frame_id,
+                labels,
+            ),
+            TYPESTORE.serialize_cdr,
+        )
         conns = [(key, topics[key]) for key in TOPICS]
     stamps, probs, means, covs, names, status = [], [], [], [], [], []
     J = len(cfg.models)
@@ -111,7 +144,9 @@ def replay(bag: str | Path, cfg: Config, output: str | Path | None = None, overw
     try:
         for p in steps:
             stamps.append(p.stamp_ns)
-            probs.append(p.probabilities)     # the bank replaces, never mutates, its probability array
+            probs.append(
+                p.probabilities
+            )  # the bank replaces, never mutates, its probability array
             means.append(p.mean)
             covs.append(p.covariance)
             names.append(p.measurement)
@@ -127,33 +162,57 @@ def replay(bag: str | Path, cfg: Config, output: str | Path | None = None, overw
                 for key, topic in conns:
                     writer.write_raw(topic, p.stamp_ns, data[key])
                 if labels:
-                    writer.write_raw(topics['parameters'], p.stamp_ns, cdr.array('parameters', track[-1]))
+                    writer.write_raw(
+                        topics['parameters'], p.stamp_ns, cdr.array('parameters', track[-1])
+                    )
     finally:
         if writer is not None:
             writer.close()
     n = len(cfg.state)
-    return ReplayResult(cfg.model_names, cfg.state, np.array(stamps, dtype=np.int64),
-                        np.array(probs).reshape(-1, J), np.array(means).reshape(-1, n),
-                        np.array(covs).reshape(-1, n, n), names, status, nis_sum, nis_dof, nis_count,
-                        {name: dict(c.rejected) for name, c in est.counts.items()}, corrupt,
-                        {'parameter_labels': labels, 'parameters': np.array(track).reshape(-1, 2 * len(labels))}
-                        if labels else {})
+    return ReplayResult(
+        cfg.model_names,
+        cfg.state,
+        np.array(stamps, dtype=np.int64),
+        np.array(probs).reshape(-1, J),
+        np.array(means).reshape(-1, n),
+        np.array(covs).reshape(-1, n, n),
+        names,
+        status,
+        nis_sum,
+        nis_dof,
+        nis_count,
+        {name: dict(c.rejected) for name, c in est.counts.items()},
+        corrupt,
+        {'parameter_labels': labels, 'parameters': np.array(track).reshape(-1, 2 * len(labels))}
+        if labels
+        else {},
+    )
 
 
 def format_summary(summary: dict[str, Any]) -> str:
     """The replay table: per model final probability, most-probable share, mean NIS and its interval."""
     lo, hi = summary['mean_nis_interval_95']
     width = max(8, *(len(m) for m in summary['models']))
-    lines = [f'{"model":<{width}}  {"final p":>9}  {"most prob.":>10}  {"mean NIS":>9}  95% interval',
-             '-' * (width + 48)]
-    for m, p, s, nis in zip(summary['models'], summary['final_probabilities'], summary['most_probable_share'],
-                            summary['mean_nis']):
+    lines = [
+        f'{"model":<{width}}  {"final p":>9}  {"most prob.":>10}  {"mean NIS":>9}  95% interval',
+        '-' * (width + 48),
+    ]
+    for m, p, s, nis in zip(
+        summary['models'],
+        summary['final_probabilities'],
+        summary['most_probable_share'],
+        summary['mean_nis'],
+    ):
         inside = 'inside' if lo <= nis <= hi else 'outside'
-        lines.append(f'{m:<{width}}  {p:9.4f}  {100 * s:9.1f}%  {nis:9.3f}  [{lo:.3f}, {hi:.3f}] {inside}')
+        lines.append(
+            f'{m:<{width}}  {p:9.4f}  {100 * s:9.1f}%  {nis:9.3f}  [{lo:.3f}, {hi:.3f}] {inside}'
+        )
     for label, v in summary.get('parameters', {}).items():
         lines.append(f'parameter {label}: {v["estimate"]:.6g} ± {v["std"]:.3g} (1 std)')
-    lines.append(f'processed {summary["processed"]} measurements, rejected {summary["rejected"]}'
-                 + (f' {summary["rejected_by_reason"]}' if summary['rejected_by_reason'] else ''))
+    lines.append(
+        f'processed {summary["processed"]} measurements, rejected {summary["rejected"]}'
+        + (f' {summary["rejected_by_reason"]}' if summary['rejected_by_reason'] else '')
+    )
     return '\n'.join(lines)
 
 

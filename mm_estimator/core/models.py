@@ -5,18 +5,26 @@ Continuous-time models dx = A x dt + dw, E[dw dw^T] = Q_c dt are discretised exa
 step's dt (matrix exponential, Van Loan's method for Q); the kinematic kinds and the coordinated
 turn have closed forms (equal to Van Loan's, tested).
 """
+
 from __future__ import annotations
 
 import ast
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import scipy.linalg
 
-MODEL_KINDS = ('constant_position', 'constant_velocity', 'constant_acceleration', 'coordinated_turn',
-               'linear', 'augmented_linear')
+MODEL_KINDS = (
+    'constant_position',
+    'constant_velocity',
+    'constant_acceleration',
+    'coordinated_turn',
+    'linear',
+    'augmented_linear',
+)
 
 
 def van_loan(A: np.ndarray, Qc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -49,7 +57,7 @@ def kinematic_fq(order: int, q: float, dt: float) -> tuple[np.ndarray, np.ndarra
             if j >= i:
                 F[i, j] = dt ** (j - i) / math.factorial(j - i)
             p = 2 * r - i - j + 1
-            Q[i, j] = q * dt ** p / (p * math.factorial(r - i) * math.factorial(r - j))
+            Q[i, j] = q * dt**p / (p * math.factorial(r - i) * math.factorial(r - j))
     return F, Q
 
 
@@ -70,9 +78,13 @@ class MotionModel:
     def dim(self) -> int:
         return len(self.states)
 
-    def with_initial(self, x0: np.ndarray, P0: np.ndarray, from_first: bool) -> 'MotionModel':
-        return replace(self, initial_state=np.asarray(x0, float), initial_covariance=np.asarray(P0, float),
-                       initialize_from_first_measurement=from_first)
+    def with_initial(self, x0: np.ndarray, P0: np.ndarray, from_first: bool) -> MotionModel:
+        return replace(
+            self,
+            initial_state=np.asarray(x0, float),
+            initial_covariance=np.asarray(P0, float),
+            initialize_from_first_measurement=from_first,
+        )
 
 
 def _kinematic(name: str, kind: str, axes: tuple[str, ...], q: float) -> MotionModel:
@@ -101,12 +113,13 @@ def _kinematic(name: str, kind: str, axes: tuple[str, ...], q: float) -> MotionM
     power[1][block] = np.kron(np.ones((na, na), np.int64), 2 * (order - 1) - i - j + 1)
 
     def discretise(dt: float) -> tuple[np.ndarray, np.ndarray]:
-        FQ = coef * dt ** power
+        FQ = coef * dt**power
         return FQ[0], FQ[1]
 
     n = len(states)
-    return MotionModel(name, kind, states, discretise, np.zeros(n), 100.0 * np.eye(n),
-                       spec={'axes': axes, 'q': q})
+    return MotionModel(
+        name, kind, states, discretise, np.zeros(n), 100.0 * np.eye(n), spec={'axes': axes, 'q': q}
+    )
 
 
 def coordinated_turn_matrices(turn_rate: float, q: float) -> tuple[np.ndarray, np.ndarray]:
@@ -125,7 +138,7 @@ _X_MINUS_SIN_SERIES = [(-1) ** k / math.factorial(2 * k + 3) for k in range(9)][
 
 def _x_minus_sin_over_x3(x: float) -> float:
     if abs(x) >= 1.0:
-        return (x - math.sin(x)) / x ** 3
+        return (x - math.sin(x)) / x**3
     x2, acc = x * x, 0.0
     for c in _X_MINUS_SIN_SERIES:
         acc = acc * x2 + c
@@ -145,44 +158,78 @@ def coordinated_turn_fq(turn_rate: float, q: float, dt: float) -> tuple[np.ndarr
     T = dt
     x = turn_rate * T
     h = 0.5 * x
-    sh = math.sin(h) / h if h != 0.0 else 1.0          # sin h / h
+    sh = math.sin(h) / h if h != 0.0 else 1.0  # sin h / h
     sinc = math.sin(x) / x if x != 0.0 else 1.0
     f1 = _x_minus_sin_over_x3(x)
     c, s = math.cos(x), math.sin(x)
-    a = T * sinc                                       # sin x / ω
-    b = T * h * sh * sh                                # (1 − cos x) / ω
-    alpha = 2.0 * T ** 3 * f1
+    a = T * sinc  # sin x / ω
+    b = T * h * sh * sh  # (1 − cos x) / ω
+    alpha = 2.0 * T**3 * f1
     beta = 0.5 * T * T * sh * sh
     gamma = T * T * x * f1
     alpha, beta, gamma, qT = q * alpha, q * beta, q * gamma, q * T
-    FQ = np.array([[[1.0, 0.0, a, -b], [0.0, 1.0, b, a], [0.0, 0.0, c, -s], [0.0, 0.0, s, c]],
-                   [[alpha, 0.0, beta, gamma], [0.0, alpha, -gamma, beta], [beta, -gamma, qT, 0.0],
-                    [gamma, beta, 0.0, qT]]])
+    FQ = np.array(
+        [
+            [[1.0, 0.0, a, -b], [0.0, 1.0, b, a], [0.0, 0.0, c, -s], [0.0, 0.0, s, c]],
+            [
+                [alpha, 0.0, beta, gamma],
+                [0.0, alpha, -gamma, beta],
+                [beta, -gamma, qT, 0.0],
+                [gamma, beta, 0.0, qT],
+            ],
+        ]
+    )
     return FQ[0], FQ[1]
 
 
 def _coordinated_turn(name: str, axes: tuple[str, ...], turn_rate: float, q: float) -> MotionModel:
     if len(axes) != 2:
-        raise ValueError(f'a coordinated turn is 2-D: axes must name two positions, got {list(axes)}')
+        raise ValueError(
+            f'a coordinated turn is 2-D: axes must name two positions, got {list(axes)}'
+        )
     if q < 0:
         raise ValueError(f'q is a noise PSD and must be >= 0, got {q}')
     states = (axes[0], axes[1], 'v' + axes[0], 'v' + axes[1])
-    return MotionModel(name, 'coordinated_turn', states, lambda dt: coordinated_turn_fq(turn_rate, q, dt),
-                       np.zeros(4), 100.0 * np.eye(4), spec={'axes': axes, 'q': q, 'turn_rate': turn_rate})
+    return MotionModel(
+        name,
+        'coordinated_turn',
+        states,
+        lambda dt: coordinated_turn_fq(turn_rate, q, dt),
+        np.zeros(4),
+        100.0 * np.eye(4),
+        spec={'axes': axes, 'q': q, 'turn_rate': turn_rate},
+    )
 
 
 # ----------------------------------------------------------------------------- linear (grey-box)
 
 _MATH_NAMES = {k: getattr(math, k) for k in ('sqrt', 'exp', 'log', 'sin', 'cos', 'tan', 'pi', 'e')}
-_ALLOWED_NODES = (ast.Expression, ast.BinOp, ast.UnaryOp, ast.Constant, ast.Name, ast.Load, ast.Call,
-                  ast.Add, ast.Sub, ast.Mult, ast.Div, ast.Pow, ast.USub, ast.UAdd)
+_ALLOWED_NODES = (
+    ast.Expression,
+    ast.BinOp,
+    ast.UnaryOp,
+    ast.Constant,
+    ast.Name,
+    ast.Load,
+    ast.Call,
+    ast.Add,
+    ast.Sub,
+    ast.Mult,
+    ast.Div,
+    ast.Pow,
+    ast.USub,
+    ast.UAdd,
+)
 
 
-def compile_entries(entries: list[Any], n: int, parameter_names: tuple[str, ...], what: str
-                    ) -> Callable[[np.ndarray], np.ndarray]:
+def compile_entries(
+    entries: list[Any], n: int, parameter_names: tuple[str, ...], what: str
+) -> Callable[[np.ndarray], np.ndarray]:
     """Matrix entries (numbers, or arithmetic expressions of the named parameters) to theta -> n x n matrix."""
     if len(entries) != n * n:
-        raise ValueError(f'{what} has {len(entries)} entries; expected {n * n} ({n}x{n} row-major)')
+        raise ValueError(
+            f'{what} has {len(entries)} entries; expected {n * n} ({n}x{n} row-major)'
+        )
     allowed = set(parameter_names) | set(_MATH_NAMES)
     codes = []
     for idx, entry in enumerate(entries):
@@ -195,11 +242,15 @@ def compile_entries(entries: list[Any], n: int, parameter_names: tuple[str, ...]
             raise ValueError(f'{what}[{idx}] = {entry!r} is not an expression: {exc.msg}') from exc
         for node in ast.walk(tree):
             if not isinstance(node, _ALLOWED_NODES):
-                raise ValueError(f'{what}[{idx}] = {entry!r} uses {type(node).__name__}; only arithmetic, '
-                                 f'numbers, parameters and {sorted(_MATH_NAMES)} are allowed')
+                raise ValueError(
+                    f'{what}[{idx}] = {entry!r} uses {type(node).__name__}; only arithmetic, '
+                    f'numbers, parameters and {sorted(_MATH_NAMES)} are allowed'
+                )
             if isinstance(node, ast.Name) and node.id not in allowed:
-                raise ValueError(f'{what}[{idx}] = {entry!r} uses {node.id!r}, which is not in '
-                                 f'parameter_names {list(parameter_names)}')
+                raise ValueError(
+                    f'{what}[{idx}] = {entry!r} uses {node.id!r}, which is not in '
+                    f'parameter_names {list(parameter_names)}'
+                )
         codes.append(compile(tree, what, 'eval'))
 
     def evaluate(theta: np.ndarray) -> np.ndarray:
@@ -214,12 +265,19 @@ def compile_entries(entries: list[Any], n: int, parameter_names: tuple[str, ...]
 
 def uses_parameter(entries: list[Any], name: str) -> bool:
     """Whether any expression entry names the parameter."""
-    return any(isinstance(e, str) and any(isinstance(nd, ast.Name) and nd.id == name
-                                          for nd in ast.walk(ast.parse(e, mode='eval'))) for e in entries)
+    return any(
+        isinstance(e, str)
+        and any(
+            isinstance(nd, ast.Name) and nd.id == name
+            for nd in ast.walk(ast.parse(e, mode='eval'))
+        )
+        for e in entries
+    )
 
 
-def linear_discretiser(spec: dict[str, Any], theta: np.ndarray
-                       ) -> Callable[[float], tuple[np.ndarray, np.ndarray]]:
+def linear_discretiser(
+    spec: dict[str, Any], theta: np.ndarray
+) -> Callable[[float], tuple[np.ndarray, np.ndarray]]:
     """F(dt), Q(dt) of a linear model for the parameter vector theta."""
     n = len(spec['states'])
     names = tuple(spec['parameter_names'])
@@ -242,14 +300,23 @@ def _check_psd(M: np.ndarray, what: str) -> None:
 def _linear(name: str, spec: dict[str, Any]) -> MotionModel:
     states = tuple(spec['states'])
     if not states:
-        raise ValueError('states must name the model\'s states')
+        raise ValueError("states must name the model's states")
     if len(spec['parameter_names']) != len(spec['parameter_values']):
-        raise ValueError(f'parameter_names {list(spec["parameter_names"])} and parameter_values '
-                         f'{list(spec["parameter_values"])} must have equal length')
+        raise ValueError(
+            f'parameter_names {list(spec["parameter_names"])} and parameter_values '
+            f'{list(spec["parameter_values"])} must have equal length'
+        )
     theta = np.asarray(spec['parameter_values'], float)
     n = len(states)
-    return MotionModel(name, 'linear', states, linear_discretiser(spec, theta), np.zeros(n),
-                       100.0 * np.eye(n), spec=dict(spec))
+    return MotionModel(
+        name,
+        'linear',
+        states,
+        linear_discretiser(spec, theta),
+        np.zeros(n),
+        100.0 * np.eye(n),
+        spec=dict(spec),
+    )
 
 
 def build_model(name: str, kind: str, spec: dict[str, Any]) -> MotionModel:

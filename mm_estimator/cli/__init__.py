@@ -1,0 +1,1 @@
+"""The ``mm-estimator`` command line: one module per command."""

@@ -1,0 +1,37 @@
+"""``mm-estimator replay BAG``: run the bank over a bag and write the output contract."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from mm_estimator.config.params import load_config
+from mm_estimator.offline.replay import format_summary, replay, write_summary
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument('bag', type=Path, help='input bag (directory, .mcap, .db3 or ROS 1 .bag)')
+    parser.add_argument(
+        '--params', required=True, type=Path, help='ROS 2 parameters file (see README)'
+    )
+    parser.add_argument(
+        '--output',
+        type=Path,
+        help='output bag directory (MCAP rosbag2); without it nothing is written',
+    )
+    parser.add_argument('--overwrite', action='store_true', help='replace an existing output bag')
+    parser.add_argument('--summary', type=Path, help='write the summary as JSON')
+    parser.add_argument('--quiet', action='store_true', help='no progress bar')
+
+
+def main(args: argparse.Namespace) -> int:
+    """Replay the bag; print the summary; 0 on success."""
+    cfg = load_config(args.params)
+    result = replay(args.bag, cfg, args.output, overwrite=args.overwrite, progress=not args.quiet)
+    summary = result.summary()
+    print(format_summary(summary))
+    if args.output:
+        print(f'output bag: {args.output}')
+    if args.summary:
+        write_summary(args.summary, summary)
+    return 0

@@ -1,0 +1,1 @@
+"""The parameter schema and the ROS 2 parameters-file reader and writer."""

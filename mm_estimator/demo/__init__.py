@@ -1,0 +1,1 @@
+"""Demonstrations (make demo, make demo-replay); not part of the estimator."""

@@ -1,0 +1,1 @@
+"""Measurement decoding from messages, the output contract, bag reading and writing."""

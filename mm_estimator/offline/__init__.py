@@ -1,0 +1,1 @@
+"""Offline commands on recorded bags: replay, validate, report, fit, simulate."""

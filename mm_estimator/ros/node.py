@@ -1,0 +1,704 @@
+"""The live ROS 2 node ``mm_estimator``: configured topics in, the output contract and /diagnostics out.
+
+Run it as ``ros2 run mm_estimator mm_estimator_node --ros-args --params-file FILE`` (or the console
+script ``mm_estimator_node``, or ``python -m mm_estimator.ros.node``).  It reads the same parameters file as
+``mm-estimator replay`` and runs the same :class:`~mm_estimator.estimator.Estimator`, so a bag played
+into the node gives what replay gives.
+
+* One subscription per configured topic (measurements and orientation sources), QoS from
+  ``node.qos.reliability`` / ``node.qos.depth``; each message goes to ``Estimator.handle`` and every
+  processed measurement publishes ``<output.namespace>/model_probabilities|state|covariance|odometry``
+  (reliable, depth ``node.qos.output_depth``, 10).  A non-finite output is counted and never published.
+* ``/diagnostics`` every ``node.diagnostics_period`` seconds: one status per model, per measurement,
+  per orientation source and one for the bank (see :func:`model_status`, :func:`stream_status`).
+* ``~/reset`` (std_srvs/srv/Trigger): filters and probabilities back to their priors.
+* ``min_probability`` and ``measurement.<name>.gate`` (and ``node.sensor_timeout``) can be set at run
+  time; everything else is read-only.
+* ``node.lifecycle: true`` makes it a managed (lifecycle) node: configure parses the parameters and
+  builds the estimator, activate creates the subscriptions and publishers, deactivate removes them.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import tempfile
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.executors import (
+    ExternalShutdownException,
+    MultiThreadedExecutor,
+    SingleThreadedExecutor,
+)
+from rclpy.experimental import EventsExecutor
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.signals import SignalHandlerOptions
+from std_msgs.msg import Header
+from std_srvs.srv import Trigger
+
+from mm_estimator.config.node_options import (
+    NODE_DEFAULTS,
+    NodeOptions,
+    describe,
+    is_dynamic,
+    node_options,
+)
+from mm_estimator.config.params import NODE_NAME, Config, ConfigError, parse_config
+from mm_estimator.config.rcl_yaml import quote_params_files, rcl_hint
+from mm_estimator.core.monitor import diagnostic_values
+from mm_estimator.estimator import Estimator, Processed, whiteness_monitor
+from mm_estimator.io.bagio import TYPESTORE, typestore_types
+from mm_estimator.io.outputs import (
+    PARAMETERS_TOPIC,
+    TOPICS,
+    CdrOutputs,
+    OutputBuilder,
+    parameter_labels,
+    parameter_vector,
+    topic_names,
+)
+from mm_estimator.ros.diagnostics import (
+    NisWindow,
+    StreamWindow,
+    bank_status,
+    key_values,
+    model_status,
+    stream_status,
+)
+from mm_estimator.ros.echo import message_types
+
+WARN_THROTTLE_S = 5.0
+
+
+def subscription_qos(opts: NodeOptions) -> Any:
+    """best_effort: SensorDataQoS (depth 5 unless node.qos.depth is set); reliable: reliable, depth (10)."""
+    if opts.reliability == 'best_effort':
+        qos = QoSProfile(
+            **{
+                k: getattr(qos_profile_sensor_data, k)
+                for k in ('history', 'depth', 'reliability', 'durability')
+            }
+        )
+        if opts.depth is not None:
+            qos.depth = opts.depth
+        return qos
+    return QoSProfile(
+        depth=opts.depth or NODE_DEFAULTS['node.qos.depth'], reliability=ReliabilityPolicy.RELIABLE
+    )
+
+
+# ----------------------------------------------------------------------------- the runtime
+
+
+class EstimatorRuntime:
+    """Everything the node does, on a given rclpy Node (plain or lifecycle).
+
+    Life cycle: :meth:`declare` (constructor), :meth:`configure` (parse parameters, build the estimator;
+    ConfigError), :meth:`activate` (subscriptions, publishers, timer), :meth:`deactivate`, :meth:`cleanup`.
+    ``model_status_extra(j)`` may return further KeyValues for model j's diagnostic status.
+    """
+
+    def __init__(
+        self,
+        node: Any,
+        lifecycle: bool = False,
+        model_status_extra: Callable[[int], list[Any]] | None = None,
+    ):
+        self.node = node
+        self.lifecycle = lifecycle
+        self.model_status_extra = model_status_extra
+        self.declared: list[str] = []
+        self.cfg: Config | None = None
+        self.opts: NodeOptions | None = None
+        self.est: Estimator | None = None
+        self.cdr: CdrOutputs | None = None
+        self.labels: list[str] = []
+        self.monitor: Any = None
+        self.subscriptions: list[Any] = []
+        self.publishers: dict[str, Any] = {}
+        self.diagnostics_pub: Any = None
+        self.timer: Any = None
+        self.reset_service: Any = None
+        self.skipped_outputs = 0
+        self.bank_resets = 0
+        self.last_receipt_ns: dict[str, int] = {}
+        self.windows: dict[tuple[str, str], StreamWindow] = {}
+        self.nis: NisWindow | None = None
+        self.wrong_types: dict[str, list[str]] = {}
+        self._reported_wrong: set[tuple[str, str, str]] = set()
+        self.active_since_ns = 0
+        self._declaring = False
+        self._log = node.get_logger()
+
+    # ------------------------------------------------------------------ parameters
+
+    def declare(self) -> None:
+        """Declare every parameter of the overrides (params file, -p) and the node.* defaults.
+
+        All are dynamically typed (a file's ``q: 1`` is an integer, ``q: 1.0`` a double: both are
+        numbers for parse_config); all but :func:`is_dynamic` ones are read-only.
+        """
+        overrides = {
+            name: p.value for name, p in getattr(self.node, '_parameter_overrides', {}).items()
+        }
+        values = {**NODE_DEFAULTS, **overrides}
+        for name, value in values.items():
+            if self.node.has_parameter(name):
+                continue
+            if value is None:  # an empty list in a params file comes without a type
+                value = []
+            self.node.declare_parameter(
+                name,
+                value,
+                ParameterDescriptor(
+                    description=describe(name), read_only=not is_dynamic(name), dynamic_typing=True
+                ),
+            )
+            self.declared.append(name)
+        self.node.add_on_set_parameters_callback(self._validate_parameters)
+        self.node.add_post_set_parameters_callback(self._apply_parameters)
+
+    def flat_parameters(self) -> dict[str, Any]:
+        """The declared parameters as the flat dict parse_config reads (empty lists stay lists)."""
+        flat = {}
+        for p in self.node.get_parameters(self.declared):
+            value = p.value
+            if value is None:
+                value = []
+            elif not isinstance(value, (str, bytes)) and hasattr(value, '__len__'):
+                value = list(value)
+            flat[p.name] = value
+        return flat
+
+    def _declare_runtime(self, cfg: Config) -> None:
+        """Declare min_probability and measurement.<name>.gate with their parsed values when not set."""
+        wanted = {'min_probability': float(cfg.min_probability)}
+        wanted.update({f'measurement.{m.name}.gate': float(m.gate) for m in cfg.measurements})
+        for name, value in wanted.items():
+            if not self.node.has_parameter(name):
+                self._declaring = True
+                try:
+                    self.node.declare_parameter(
+                        name,
+                        value,
+                        ParameterDescriptor(
+                            description=describe(name), read_only=False, dynamic_typing=True
+                        ),
+                    )
+                finally:
+                    self._declaring = False
+                self.declared.append(name)
+
+    def _validate_parameters(self, params: list[Any]) -> Any:
+        """Reject a run-time change with a reason: min_probability 0 < p < 1/J (0 in static), gate >= 0."""
+        for p in params:
+            reason = self._check(p.name, p.value)
+            if reason:
+                return SetParametersResult(successful=False, reason=reason)
+        return SetParametersResult(successful=True)
+
+    def _check(self, name: str, value: Any) -> str:
+        if self.cfg is None or not is_dynamic(name):
+            return ''
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, (int, float))
+            or not math.isfinite(value)
+        ):
+            return f'{name} must be a finite number, got {value!r}'
+        if name == 'min_probability':
+            J = len(self.cfg.models)
+            if self.cfg.mode == 'static':
+                return (
+                    ''
+                    if value == 0
+                    else 'min_probability applies to modes floored and imm; mode is static'
+                )
+            if self.cfg.mode == 'floored' and not 0.0 < value < 1.0 / J:
+                return f'min_probability in mode floored must satisfy 0 < p < 1/J = {1.0 / J:.6g} (J = {J}), got {value}'
+            if self.cfg.mode == 'imm' and not 0.0 <= value < 1.0 / J:
+                return f'min_probability in mode imm must satisfy 0 <= p < 1/J = {1.0 / J:.6g} (J = {J}), got {value}'
+        elif name == 'node.sensor_timeout':
+            if value <= 0:
+                return f'node.sensor_timeout must be positive, got {value}'
+        elif value < 0:
+            return (
+                f'{name} is a Mahalanobis distance in sigmas (0 = off), must be >= 0, got {value}'
+            )
+        return ''
+
+    def _apply_parameters(self, params: list[Any]) -> None:
+        """Apply accepted run-time changes to the bank, the streams and the options."""
+        if self.est is None or self.cfg is None or self._declaring:
+            return
+        for p in params:
+            if p.name == 'min_probability':
+                self.est.bank.floor = float(p.value) if self.cfg.mode != 'static' else 0.0
+                self.cfg = replace(self.cfg, min_probability=float(p.value))
+                self._log.info(f'min_probability set to {p.value}')
+            elif p.name == 'node.sensor_timeout' and self.opts is not None:
+                self.opts = replace(self.opts, sensor_timeout=float(p.value))
+            elif p.name.startswith('measurement.') and p.name.endswith('.gate'):
+                name = p.name[len('measurement.') : -len('.gate')]
+                for streams in self.est.streams.values():
+                    for s in streams:
+                        if s.cfg.name == name:
+                            s.cfg = replace(s.cfg, gate=float(p.value))
+                self._log.info(f'{p.name} set to {p.value}')
+
+    # ------------------------------------------------------------------ life cycle
+
+    def configure(self) -> None:
+        """Parse the parameters (ConfigError) and build the estimator, the CDR output path, the whiteness
+        monitor and ~/reset."""
+
+        flat = self.flat_parameters()
+        opts = node_options(flat)
+        cfg = parse_config(flat)
+        est = Estimator(cfg, backward_jump_reset=opts.backward_jump_reset)
+        monitor = whiteness_monitor(cfg)
+        self.cfg, self.opts, self.est, self.monitor = cfg, opts, est, monitor
+        self._declare_runtime(cfg)
+        self.labels = parameter_labels(cfg.models)
+        # The contract is serialised once by rosbags (as replay writes it) and published as CDR bytes.
+        builder = OutputBuilder(
+            typestore_types,
+            cfg.model_names,
+            cfg.state,
+            cfg.output.frame_id,
+            cfg.output.child_frame_id,
+            self.labels,
+        )
+        self.cdr = CdrOutputs(builder, TYPESTORE.serialize_cdr)
+        self.nis = NisWindow(len(cfg.models), opts.nis_window)
+        self.windows = {}
+        self.reset_service = self.node.create_service(Trigger, '~/reset', self._on_reset)
+        self._log.info(
+            f'configured: {len(cfg.models)} models {list(cfg.model_names)}, mode {cfg.mode}, '
+            f'topics {sorted(est.topic_types)}'
+        )
+
+    def activate(self) -> None:
+        """Publishers (outputs reliable, depth node.qos.output_depth; /diagnostics), one subscription per
+        configured topic, the diagnostics timer."""
+        assert self.cfg is not None and self.est is not None and self.opts is not None
+        types = message_types(())
+        out_qos = QoSProfile(depth=self.opts.output_depth, reliability=ReliabilityPolicy.RELIABLE)
+        names = topic_names(self.cfg.output.namespace)
+        keys = dict(TOPICS, **({PARAMETERS_TOPIC[0]: PARAMETERS_TOPIC[1]} if self.labels else {}))
+        self.publishers = {
+            key: self.node.create_publisher(types(t), names[key], out_qos)
+            for key, t in keys.items()
+        }
+        self.diagnostics_pub = self.node.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        qos = subscription_qos(self.opts)
+        for topic, type_name in self.est.topic_types.items():
+            self.subscriptions.append(
+                self.node.create_subscription(
+                    types(type_name),
+                    topic,
+                    lambda msg, topic=topic: self.on_message(topic, msg),
+                    qos,
+                )
+            )
+        self.active_since_ns = self.node.get_clock().now().nanoseconds
+        self.timer = self.node.create_timer(self.opts.diagnostics_period, self.publish_diagnostics)
+        self._log.info(
+            f'active: subscribed to {sorted(self.est.topic_types)} ({self.opts.reliability}), '
+            f'publishing under {self.cfg.output.namespace}'
+        )
+
+    def deactivate(self) -> None:
+        """Subscriptions, publishers and the timer removed (the estimator keeps its state)."""
+        for sub in self.subscriptions:
+            self.node.destroy_subscription(sub)
+        self.subscriptions = []
+        for pub in self.publishers.values():
+            self.node.destroy_publisher(pub)
+        self.publishers = {}
+        if self.diagnostics_pub is not None:
+            self.node.destroy_publisher(self.diagnostics_pub)
+            self.diagnostics_pub = None
+        if self.timer is not None:
+            self.node.destroy_timer(self.timer)
+            self.timer = None
+
+    def cleanup(self) -> None:
+        """Back to unconfigured: the estimator and ~/reset are dropped."""
+        self.deactivate()
+        if self.reset_service is not None:
+            self.node.destroy_service(self.reset_service)
+            self.reset_service = None
+        self.est = self.cfg = self.cdr = self.nis = self.monitor = None
+
+    # ------------------------------------------------------------------ data path
+
+    def on_message(self, topic: str, msg: Any) -> None:
+        """One message: Estimator.handle, then the output contract for each processed measurement. Never raises."""
+        est = self.est
+        if est is None:
+            return
+        self.last_receipt_ns[topic] = self.node.get_clock().now().nanoseconds
+        est.last_error = ''
+        resets = est.resets
+        try:
+            processed = est.handle(topic, msg)
+        except Exception as exc:  # the Estimator never raises; a bug must not stop the node
+            self._log.error(
+                f'{topic}: unexpected {type(exc).__name__}: {exc}',
+                throttle_duration_sec=WARN_THROTTLE_S,
+            )
+            return
+        if est.resets != resets:
+            self.bank_resets += est.resets - resets
+            self._log.warning(est.last_error or f'{topic}: bank reset')
+        elif est.last_error:
+            self._log.warning(est.last_error, throttle_duration_sec=WARN_THROTTLE_S)
+        for p in processed:
+            self.publish(p)
+
+    def publish(self, p: Processed) -> None:
+        """The contract messages of one processed measurement (CDR bytes); a non-finite one is counted, not published."""
+        step = p.step
+        if step.nis is not None:
+            self.nis.add(step.nis, step.innovation.shape[1])
+            if step.whitened is not None:
+                self.monitor.add_whitened(p.measurement, step.whitened)
+            else:
+                self.monitor.add(p.measurement, step.innovation, step.innovation_covariance)
+        params = (
+            parameter_vector(self.est.bank.parameter_estimates(), self.labels)
+            if self.labels
+            else None
+        )
+        # one sum is finite exactly when every term is (or when they overflow it: not published either)
+        if not math.isfinite(
+            p.probabilities.sum()
+            + p.mean.sum()
+            + p.covariance.sum()
+            + (0.0 if params is None else params.sum())
+        ):
+            self.skipped_outputs += 1
+            self._log.error(
+                f'non-finite estimate after {p.measurement} at {p.stamp_ns * 1e-9:.9f}; not published',
+                throttle_duration_sec=WARN_THROTTLE_S,
+            )
+            return
+        pubs = self.publishers
+        if not pubs:
+            return
+        for key, data in self.cdr.serialize(
+            p.stamp_ns, p.probabilities, p.mean, p.covariance
+        ).items():
+            pubs[key].publish(data)
+        if params is not None:
+            pubs['parameters'].publish(self.cdr.array('parameters', params))
+
+    def _on_reset(self, request: Any, response: Any) -> Any:
+        """~/reset: filters and probabilities back to their priors."""
+        if self.est is None:
+            response.success, response.message = False, 'not configured'
+            return response
+        self.est.reset()
+        self.bank_resets += 1
+        self.nis.clear()
+        self.monitor.reset()
+        response.success = True
+        response.message = (
+            f'bank reset to its priors {dict(zip(self.cfg.model_names, self.cfg.priors.tolist()))}'
+        )
+        self._log.info(response.message)
+        return response
+
+    # ------------------------------------------------------------------ diagnostics
+
+    def check_graph(self) -> None:
+        """Find publishers of another type on the configured topics (DDS never delivers them); log each once."""
+        assert self.est is not None
+        self.wrong_types = {}
+        for topic, type_name in self.est.topic_types.items():
+            try:
+                infos = self.node.get_publishers_info_by_topic(topic)
+            except Exception:  # graph queries can fail while shutting down
+                continue
+            for info in infos:
+                if info.topic_type == type_name:
+                    continue
+                who = f'{info.node_namespace.rstrip("/")}/{info.node_name}'
+                text = (
+                    f'topic {topic}: publisher {who} publishes {info.topic_type}, but the parameters '
+                    f'configure {type_name}; its messages cannot be received'
+                )
+                self.wrong_types.setdefault(topic, []).append(text)
+                key = (topic, info.topic_type, who)
+                if key not in self._reported_wrong:
+                    self._reported_wrong.add(key)
+                    self._log.error(text)
+
+    def model_extra(self, j: int, best: int) -> tuple[list[Any], bool]:
+        """Model j's whiteness KeyValues (and the hook's), and whether it warns: the most probable model
+        failing the whiteness tests (the wrong models of a bank are expected to fail)."""
+        status = self.monitor.status(j)
+        extra = key_values(diagnostic_values(status))
+        if self.model_status_extra is not None:
+            extra += list(self.model_status_extra(j))
+        return extra, j == best and status.get('white') is False
+
+    def diagnostics(self) -> Any:
+        """The DiagnosticArray of now: models, measurements, orientation sources, bank."""
+        est, cfg, opts = self.est, self.cfg, self.opts
+        assert est is not None and cfg is not None and opts is not None and self.nis is not None
+        now = self.node.get_clock().now()
+        hw = self.node.get_fully_qualified_name()
+        probabilities = est.bank.probabilities
+        best = int(np.argmax(probabilities))
+        mean_nis, dof, steps = self.nis.mean()
+        statuses = []
+        for j, name in enumerate(cfg.model_names):
+            extra, warn = self.model_extra(j, best)
+            statuses.append(
+                model_status(
+                    name,
+                    float(probabilities[j]),
+                    float(mean_nis[j]),
+                    dof,
+                    steps,
+                    j == best,
+                    hw,
+                    extra,
+                    warn,
+                )
+            )
+        streams = [
+            (
+                'measurement',
+                m.name,
+                m.topic,
+                m.type,
+                est.counts[m.name],
+                [('gate', m_gate(est, m.name))],
+            )
+            for m in cfg.measurements
+        ]
+        streams += [
+            ('orientation', s.name, s.topic, s.type, est.orientation_counts[s.name], [])
+            for s in cfg.orientation_sources
+        ]
+        since_active = (now.nanoseconds - self.active_since_ns) * 1e-9
+        for kind, name, topic, type_name, counts, extra in streams:
+            seen = self.last_receipt_ns.get(topic)
+            age = None if seen is None else (now.nanoseconds - seen) * 1e-9
+            window = self.windows.setdefault((kind, name), StreamWindow())
+            statuses.append(
+                stream_status(
+                    kind,
+                    name,
+                    topic,
+                    type_name,
+                    counts,
+                    window,
+                    age,
+                    opts.sensor_timeout,
+                    hw,
+                    self.wrong_types.get(topic, ()),
+                    extra,
+                    since_active,
+                )
+            )
+            window.received, window.processed = counts.received, counts.processed
+        statuses.append(
+            bank_status(
+                cfg,
+                probabilities,
+                self.bank_resets,
+                sum(c.processed for c in est.counts.values()),
+                self.skipped_outputs,
+                hw,
+                [
+                    ('executor', opts.executor),
+                    ('subscription reliability', opts.reliability),
+                    ('output subscribers', self.output_subscribers()),
+                ],
+            )
+        )
+        return DiagnosticArray(header=Header(stamp=now.to_msg()), status=statuses)
+
+    def output_subscribers(self) -> int:
+        """The fewest matched subscriptions over the contract publishers (0 when not active)."""
+        counts = [
+            pub.get_subscription_count() for key, pub in self.publishers.items() if key in TOPICS
+        ]
+        return min(counts) if counts else 0
+
+    def publish_diagnostics(self) -> None:
+        if self.est is None or self.diagnostics_pub is None:
+            return
+        try:
+            self.check_graph()
+            self.diagnostics_pub.publish(self.diagnostics())
+        except Exception as exc:  # diagnostics must never take the node down
+            self._log.error(
+                f'diagnostics failed: {type(exc).__name__}: {exc}',
+                throttle_duration_sec=WARN_THROTTLE_S,
+            )
+
+
+def m_gate(est: Estimator, name: str) -> float:
+    """The gate in force for measurement ``name`` (it may have been changed at run time)."""
+    for streams in est.streams.values():
+        for s in streams:
+            if s.cfg.name == name:
+                return float(s.cfg.gate)
+    return math.nan
+
+
+# ----------------------------------------------------------------------------- node classes
+
+
+def make_node(
+    context: Any,
+    node_name: str,
+    lifecycle: bool,
+    model_status_extra: Callable[[int], list[Any]] | None = None,
+) -> tuple[Any, EstimatorRuntime]:
+    """A configured, active plain Node (ConfigError before any subscription) or an unconfigured LifecycleNode."""
+    if not lifecycle:
+        node = Node(node_name, context=context)
+        runtime = EstimatorRuntime(node, False, model_status_extra)
+        runtime.declare()
+        try:
+            runtime.configure()
+        except Exception:
+            node.destroy_node()
+            raise
+        runtime.activate()
+        return node, runtime
+    node = _lifecycle_class()(node_name, context=context, model_status_extra=model_status_extra)
+    return node, node.runtime
+
+
+def _lifecycle_class() -> type:
+
+    class LifecycleEstimatorNode(LifecycleNode):
+        """The estimator as a managed node: configure builds it, activate connects it."""
+
+        def __init__(self, node_name: str, *, context: Any, model_status_extra: Any = None):
+            super().__init__(node_name, context=context)
+            self.runtime = EstimatorRuntime(self, True, model_status_extra)
+            self.runtime.declare()
+
+        def on_configure(self, state: Any) -> Any:
+            try:
+                self.runtime.configure()
+            except ConfigError as exc:
+                self.get_logger().error(f'bad parameters: {exc}')
+                return TransitionCallbackReturn.FAILURE
+            return super().on_configure(state)
+
+        def on_activate(self, state: Any) -> Any:
+            self.runtime.activate()
+            return super().on_activate(state)
+
+        def on_deactivate(self, state: Any) -> Any:
+            self.runtime.deactivate()
+            return super().on_deactivate(state)
+
+        def on_cleanup(self, state: Any) -> Any:
+            self.runtime.cleanup()
+            return super().on_cleanup(state)
+
+        def on_shutdown(self, state: Any) -> Any:
+            self.runtime.cleanup()
+            return super().on_shutdown(state)
+
+    return LifecycleEstimatorNode
+
+
+def make_executor(kind: str, context: Any) -> Any:
+    """events: rclpy.experimental.EventsExecutor (keeps up with ~11k msgs/s here); single; multi."""
+    if kind == 'events':
+        return EventsExecutor(context=context)
+    if kind == 'single':
+        return SingleThreadedExecutor(context=context)
+    return MultiThreadedExecutor(context=context)
+
+
+def probe_overrides(context: Any, node_name: str) -> dict[str, Any]:
+    """The parameter overrides (params files, -p) that apply to ``node_name``, read with a short-lived node.
+
+    Needed before the node exists: ``node.lifecycle`` chooses its class and ``node.executor`` the executor.
+    """
+    probe = Node(
+        node_name,
+        context=context,
+        enable_rosout=False,
+        start_parameter_services=False,
+        parameter_overrides=[],
+    )
+    try:
+        return {name: p.value for name, p in probe._parameter_overrides.items()}
+    finally:
+        probe.destroy_node()
+
+
+def spin(executor: Any, context: Any, stop: Callable[[], bool]) -> None:
+    """Spin until ``stop()`` or shutdown: a spin_once loop, so that Python signal handlers run between events.
+
+    (Measured with rclpy 7.1.5 here: ``EventsExecutor.spin()`` busy-waits without dispatching anything,
+    and a signal cannot interrupt it; ``spin_once`` in a loop delivers 10k msgs/s.)
+    """
+    while not stop() and context.ok():
+        executor.spin_once(timeout_sec=0.1)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console script ``mm_estimator_node``: 0 on SIGINT / SIGTERM, 2 on bad parameters (before any subscription)."""
+
+    tmpdir = tempfile.TemporaryDirectory(prefix='mm_estimator_params_')
+    argv, notes = quote_params_files(list(sys.argv if argv is None else argv), tmpdir.name)
+    context = rclpy.Context()
+    try:
+        rclpy.init(args=argv, context=context, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:  # rcl rejects a params file it cannot parse (e.g. a mixed-type list)
+        print(f'mm_estimator_node: bad parameters: {exc}{rcl_hint(str(exc))}', file=sys.stderr)
+        tmpdir.cleanup()
+        return 2
+    for note in notes:
+        print(f'mm_estimator_node: {note}', file=sys.stderr)
+    stop: list[int] = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, frame: stop.append(signum))
+    node = None
+    try:
+        opts = node_options(probe_overrides(context, NODE_NAME))
+        node, _ = make_node(context, NODE_NAME, opts.lifecycle)
+        executor = make_executor(opts.executor, context)
+        executor.add_node(node)
+        spin(executor, context, lambda: bool(stop))
+        return 0
+    except ConfigError as exc:
+        print(f'mm_estimator_node: bad parameters: {exc}', file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    finally:
+        if node is not None:
+            try:
+                node.destroy_node()
+            except Exception:
+                pass
+        context.try_shutdown()
+        tmpdir.cleanup()
+
+
+if __name__ == '__main__':
+    sys.exit(main())
