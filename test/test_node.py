@@ -36,6 +36,8 @@ from mm_estimator.config.params import write_params_file as write_rcl_params_fil
 from mm_estimator.config.rcl_yaml import quote_params_files, yaml11_booleans
 from mm_estimator.ros.node import subscription_qos
 
+pytestmark = pytest.mark.ros  # DDS participants and ROS 2 subprocesses
+
 TOPIC = '/t/fix'
 PRIORS = [0.5, 0.5]
 PARAMS = {

@@ -37,6 +37,8 @@ from mm_estimator.config.params import load_config
 from mm_estimator.io.bagio import iter_bag
 from mm_estimator.offline.replay import replay
 
+pytestmark = pytest.mark.ros  # DDS participants and ROS 2 subprocesses
+
 BAGS = ROOT / 'bags'
 RELIABLE = [
     '-p',

@@ -10,6 +10,9 @@ from test_node_helpers import NodeProcess, Outputs, RosHarness, dds_env, wait_fo
 from mm_estimator.config.params import write_params_file as write_rcl_params_file
 
 
+pytestmark = pytest.mark.ros  # DDS participants and ROS 2 subprocesses
+
+
 @pytest.fixture(scope='module')
 def env() -> dict[str, str]:
     return dds_env(180)

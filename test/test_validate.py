@@ -419,5 +419,5 @@ def test_monitor_params():
         parse_config({**flat, 'validation.window': 5})
     with pytest.raises(ConfigError, match='validation.level'):
         parse_config({**flat, 'validation.level': 1.5})
-    with pytest.raises(ConfigError, match='validation.window must be a finite number'):
+    with pytest.raises(ConfigError, match='validation.window must be an integer'):
         parse_config({**flat, 'validation.window': 'big'})

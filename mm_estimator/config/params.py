@@ -18,23 +18,41 @@ from typing import Any
 import numpy as np
 import yaml
 
-from mm_estimator.core.augmented import (
-    FILTERS,
-    PRESETS,
-    AugmentedModel,
-    augmented_model,
-    parameter_model,
+from mm_estimator.config.schema import (
+    BANK,
+    MEASUREMENT,
+    MODEL,
+    MODEL_KINDS,
+    NODE,
+    NODE_NAME,
+    ORIENTATION_SOURCE,
+    OUTPUT,
+    REQUIRED,
+    ROS_BUILTINS,
+    VALIDATION,
+    Block,
+    ConfigError,
+    wildcard,
 )
-from mm_estimator.core.models import MODEL_KINDS, MotionModel, build_model, uses_parameter
-from mm_estimator.io.messages import MESSAGE_TYPES, ORIENTATION_TYPES, check_field
+from mm_estimator.core.augmented import AugmentedModel, augmented_model, parameter_model
+from mm_estimator.core.models import MotionModel, uses_parameter
+from mm_estimator.io.messages import MESSAGE_TYPES, check_field
 
-NODE_NAME = 'mm_estimator'
-MODES = ('static', 'floored', 'imm')
-NOISE_SOURCES = ('message', 'variances', 'matrix')
+__all__ = [
+    'NODE_NAME',
+    'Config',
+    'ConfigError',
+    'MeasurementConfig',
+    'OrientationSourceConfig',
+    'OutputConfig',
+    'ValidationConfig',
+    'load_config',
+    'load_params_file',
+    'parse_config',
+    'write_params_file',
+]
 
-
-class ConfigError(ValueError):
-    """A bad parameter: the message names it and says how to fix it."""
+_DECLARED: Any = object()
 
 
 @dataclass(frozen=True)
@@ -191,79 +209,38 @@ def write_params_file(
 # ----------------------------------------------------------------------------- typed readers
 
 
-class _Reader:
-    """Typed access to a flat parameter dict; remembers which names were used."""
+class _Values:
+    """Typed access to a flat parameter dict through the schema's declarations; remembers which names
+    were read (the rest are unknown parameters)."""
 
     def __init__(self, flat: Mapping[str, Any]):
         self.flat = dict(flat)
         self.used: set[str] = set()
 
-    def _get(self, name: str, default: Any) -> Any:
-        self.used.add(name)
-        if name in self.flat:
-            return self.flat[name]
-        if default is _REQUIRED:
-            raise ConfigError(f'parameter {name} is required')
-        return default
+    def get(self, block: Block, name: str, instance: str = '', default: Any = _DECLARED) -> Any:
+        """The value of ``block``'s parameter ``name`` (of ``instance``), coerced to its declared type.
 
-    def str(self, name: str, default: Any = None, choices: tuple[str, ...] | None = None) -> str:
-        value = self._get(name, _REQUIRED if default is None else default)
-        if not isinstance(value, str):
-            raise ConfigError(f'parameter {name} must be a string, got {value!r}')
-        if choices is not None and value not in choices:
-            raise ConfigError(f'parameter {name} is {value!r}; allowed: {", ".join(choices)}')
-        return value
+        ``default`` overrides the declared default where it depends on other parameters (REQUIRED:
+        this parameter must be given here)."""
+        decl = block[name]
+        full = block.full_name(name, instance)
+        self.used.add(full)
+        if full in self.flat:
+            return decl.coerce(full, self.flat[full])
+        fallback = decl.default if default is _DECLARED else default
+        if fallback is REQUIRED:
+            raise ConfigError(f'parameter {full} is required')
+        return fallback
 
-    def float(self, name: str, default: Any = None) -> float:
-        value = self._get(name, _REQUIRED if default is None else default)
-        if (
-            isinstance(value, bool)
-            or not isinstance(value, (int, float))
-            or not math.isfinite(value)
-        ):
-            raise ConfigError(f'parameter {name} must be a finite number, got {value!r}')
-        return float(value)
+    def has(self, block: Block, name: str, instance: str = '') -> bool:
+        return block.full_name(name, instance) in self.flat
 
-    def bool(self, name: str, default: bool) -> bool:
-        value = self._get(name, default)
-        if not isinstance(value, bool):
-            raise ConfigError(f'parameter {name} must be true or false, got {value!r}')
-        return value
-
-    def strings(self, name: str, default: Any = None) -> tuple[str, ...]:
-        value = self._get(name, _REQUIRED if default is None else default)
-        if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
-            raise ConfigError(f'parameter {name} must be a list of strings, got {value!r}')
-        if len(set(value)) != len(value):
-            raise ConfigError(f'parameter {name} has duplicate entries: {list(value)}')
-        return tuple(value)
-
-    def floats(self, name: str, default: Any = None) -> tuple[float, ...]:
-        value = self._get(name, _REQUIRED if default is None else default)
-        if not isinstance(value, (list, tuple)) or not all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) for v in value
-        ):
-            raise ConfigError(f'parameter {name} must be a list of numbers, got {value!r}')
-        if not all(math.isfinite(v) for v in value):
-            raise ConfigError(f'parameter {name} must hold finite numbers, got {list(value)}')
-        return tuple(float(v) for v in value)
-
-    def entries(self, name: str) -> Any:
-        """A number list or an expression (string) list, for matrices of linear models."""
-        value = self._get(name, _REQUIRED)
-        if not isinstance(value, (list, tuple)) or not all(
-            isinstance(v, (int, float, str)) and not isinstance(v, bool) for v in value
-        ):
-            raise ConfigError(
-                f'parameter {name} must be a list of numbers or expressions, got {value!r}'
-            )
-        return list(value)
-
-    def has(self, name: str) -> bool:
-        return name in self.flat
-
-
-_REQUIRED = object()
+    def instances(self, block: Block, wildcard_name: str, instance: str = '') -> dict[str, Any]:
+        """{suffix: raw value} of a wildcard parameter (``parameter_noise.<θ>``), marked used."""
+        head = block.full_name(wildcard(wildcard_name), instance)
+        found = {k[len(head) :]: v for k, v in self.flat.items() if k.startswith(head)}
+        self.used.update(head + s for s in found)
+        return found
 
 
 def symmetric_psd(name: str, matrix: np.ndarray, definite: bool = False) -> np.ndarray:
@@ -288,17 +265,17 @@ def square(name: str, values: tuple[float, ...], n: int, diagonal_ok: bool = Tru
     raise ConfigError(f'parameter {name} has {len(values)} entries; expected {allowed}')
 
 
-# ----------------------------------------------------------------------------- the schema
+# ----------------------------------------------------------------------------- the bank
 
 
 def parse_config(flat: Mapping[str, Any]) -> Config:
     """Validate a flat parameter mapping into a :class:`Config`; raise ConfigError naming the parameter."""
-    r = _Reader(flat)
-    state = r.strings('state')
+    r = _Values(flat)
+    state = r.get(BANK, 'state')
     if not state:
         raise ConfigError('parameter state must list at least one state name, e.g. [x, y, vx, vy]')
-    mode = r.str('mode', 'floored', MODES)
-    names = r.strings('models')
+    mode = r.get(BANK, 'mode')
+    names = r.get(BANK, 'models')
     if not names:
         raise ConfigError('parameter models must list at least one model name')
     J = len(names)
@@ -306,10 +283,8 @@ def parse_config(flat: Mapping[str, Any]) -> Config:
     models = []
     priors = []
     for name in names:
-        p = f'model.{name}.'
-        kind = r.str(p + 'kind', choices=MODEL_KINDS)
-        models.append(_model(r, p, name, kind))
-        priors.append(r.float(p + 'prior', 1.0 / J))
+        models.append(_model(r, name))
+        priors.append(r.get(MODEL, 'prior', name, 1.0 / J))
     if mode == 'imm' and any(m.kind == 'augmented_linear' for m in models):
         raise ConfigError(
             'parameter mode imm is not supported with models of kind augmented_linear; '
@@ -323,33 +298,21 @@ def parse_config(flat: Mapping[str, Any]) -> Config:
         )
     priors_arr = priors_arr / priors_arr.sum()
 
-    floor = r.float('min_probability', 0.0 if mode == 'static' else 1e-3)
-    if mode == 'floored' and not 0.0 < floor < 1.0 / J:
-        raise ConfigError(
-            f'parameter min_probability is {floor}; in mode floored it must be above 0 '
-            f'and below 1/J = {1.0 / J:.6g} (J = {J} models)'
-        )
-    if mode == 'imm' and not 0.0 <= floor < 1.0 / J:
-        raise ConfigError(
-            f'parameter min_probability is {floor}; in mode imm it must be at least 0 (0 = no floor) '
-            f'and below 1/J = {1.0 / J:.6g} (J = {J} models)'
-        )
-    if mode == 'static' and r.has('min_probability') and floor != 0.0:
-        raise ConfigError(
-            'parameter min_probability applies to modes floored and imm; '
-            'in mode static set it to 0.0 or remove it'
-        )
+    floor = r.get(BANK, 'min_probability', default=0.0 if mode == 'static' else 1e-3)
+    problem = floor_problem(mode, J, floor)
+    if problem:
+        raise ConfigError(f'parameter {problem}')
     transition = None
     if mode == 'imm':
-        values = r.floats('transition_matrix')
+        values = r.get(BANK, 'transition_matrix')
         transition = square('transition_matrix', values, J, diagonal_ok=False)
         if (transition < 0).any() or not np.allclose(transition.sum(axis=1), 1.0, atol=1e-9):
             raise ConfigError(
                 f'parameter transition_matrix: row i holds P(model i -> model j) and must be '
                 f'non-negative and sum to 1; row sums are {transition.sum(axis=1).tolist()}'
             )
-    elif r.has('transition_matrix'):
-        r.used.add('transition_matrix')
+    elif r.has(BANK, 'transition_matrix'):
+        r.get(BANK, 'transition_matrix')
 
     all_states = set(state)
     model_states: set[str] = set()
@@ -363,36 +326,26 @@ def parse_config(flat: Mapping[str, Any]) -> Config:
         )
     all_states |= model_states
 
-    sources = []
-    for name in r.strings('orientation_sources', ()):
-        p = f'orientation_source.{name}.'
-        type_ = r.str(p + 'type', choices=ORIENTATION_TYPES)
-        rpy = r.floats(p + 'mounting_rpy', (0.0, 0.0, 0.0))
-        if len(rpy) != 3:
-            raise ConfigError(
-                f'parameter {p}mounting_rpy must be [roll, pitch, yaw], got {list(rpy)}'
-            )
-        sources.append(OrientationSourceConfig(name, r.str(p + 'topic'), type_, tuple(rpy)))
+    sources = [
+        OrientationSourceConfig(
+            name,
+            r.get(ORIENTATION_SOURCE, 'topic', name),
+            r.get(ORIENTATION_SOURCE, 'type', name),
+            r.get(ORIENTATION_SOURCE, 'mounting_rpy', name),
+        )
+        for name in r.get(BANK, 'orientation_sources')
+    ]
     source_names = {s.name for s in sources}
 
-    measurements = []
-    for name in r.strings('measurements'):
-        measurements.append(_measurement(r, name, all_states, source_names))
+    measurements = [
+        _measurement(r, name, all_states, source_names) for name in r.get(BANK, 'measurements')
+    ]
     if not measurements:
         raise ConfigError('parameter measurements must list at least one measurement name')
 
-    output = OutputConfig(
-        r.str('output.namespace', '/mm_estimator'),
-        r.str('output.frame_id', 'odom'),
-        r.str('output.child_frame_id', 'base_link'),
-    )
-    if not output.namespace.startswith('/'):
-        raise ConfigError(
-            f'parameter output.namespace must start with "/", got {output.namespace!r}'
-        )
-
+    output = OutputConfig(*(r.get(OUTPUT, p.name) for p in OUTPUT.parameters))
     validation = _validation(r)
-    unknown = sorted(k for k in flat if k not in r.used and not _is_ros_builtin(k))
+    unknown = sorted(k for k in flat if k not in r.used and not _left_to_others(k))
     if unknown:
         raise ConfigError(
             f'unknown parameters {unknown}; check their spelling against the README table '
@@ -413,61 +366,77 @@ def parse_config(flat: Mapping[str, Any]) -> Config:
     )
 
 
-def _is_ros_builtin(name: str) -> bool:
-    """Names parse_config leaves to others: rclpy's own and the node's (``node.*``, checked by node_options)."""
-    return name in ('use_sim_time', 'start_type_description_service') or name.startswith(
-        ('qos_overrides.', 'node.')
-    )
-
-
-MIN_WINDOW = 20
-
-
-def _validation(r: _Reader) -> ValidationConfig:
-    window = r.float('validation.window', 200)
-    if not window.is_integer() or window < MIN_WINDOW:
-        raise ConfigError(
-            f'parameter validation.window must be an integer >= {MIN_WINDOW}, got {r.flat["validation.window"]!r}'
+def floor_problem(mode: str, J: int, floor: float) -> str:
+    """'' when ``floor`` suits the mode (floored: 0 < p < 1/J; imm: 0 <= p < 1/J; static: 0), else why
+    not, starting with the parameter's name (also the node's run-time check of min_probability)."""
+    if mode == 'floored' and not 0.0 < floor < 1.0 / J:
+        return (
+            f'min_probability is {floor}; in mode floored it must be above 0 '
+            f'and below 1/J = {1.0 / J:.6g} (J = {J} models): 0 < p < 1/J'
         )
-    level = r.float('validation.level', 0.05)
-    if not 0.0 < level < 1.0:
-        raise ConfigError(f'parameter validation.level must be in (0, 1), got {level!r}')
-    lags = r.float('validation.lags', 0)
-    if not lags.is_integer() or not (lags == 0 or 1 <= lags < window):
+    if mode == 'imm' and not 0.0 <= floor < 1.0 / J:
+        return (
+            f'min_probability is {floor}; in mode imm it must be at least 0 (0 = no floor) '
+            f'and below 1/J = {1.0 / J:.6g} (J = {J} models): 0 <= p < 1/J'
+        )
+    if mode == 'static' and floor != 0.0:
+        return (
+            'min_probability applies to modes floored and imm; '
+            'in mode static set it to 0.0 or remove it'
+        )
+    return ''
+
+
+def _left_to_others(name: str) -> bool:
+    """Names parse_config leaves to others: rclpy's own and the node's (``node.*``, checked by
+    :func:`mm_estimator.config.node_options.node_options`)."""
+    return name in ROS_BUILTINS or name.startswith(('qos_overrides.', NODE.prefix))
+
+
+def _validation(r: _Values) -> ValidationConfig:
+    window = r.get(VALIDATION, 'window')
+    lags = r.get(VALIDATION, 'lags')
+    if lags >= window:
         raise ConfigError(
             f'parameter validation.lags must be 0 (default) or an integer in [1, window), got {lags!r}'
         )
-    return ValidationConfig(int(window), level, int(lags) or None)
+    return ValidationConfig(window, r.get(VALIDATION, 'level'), lags or None)
 
 
-def _model(r: _Reader, p: str, name: str, kind: str) -> MotionModel:
-    spec: dict[str, Any] = {}
-    if kind in ('linear', 'augmented_linear'):
-        spec['states'] = r.strings(p + 'states')
-        spec['time'] = r.str(p + 'time', 'continuous', ('continuous', 'discrete'))
-        spec['parameter_names'] = r.strings(p + 'parameter_names', ())
-        spec['parameter_values'] = r.floats(p + 'parameter_values', ())
-        keys = ('A', 'Q_c') if spec['time'] == 'continuous' else ('F', 'Q')
+# ----------------------------------------------------------------------------- models
+
+
+def _model(r: _Values, name: str) -> MotionModel:
+    kind = r.get(MODEL, 'kind', name)
+    if kind not in MODEL_KINDS:
+        raise ConfigError(
+            f'parameter model.{name}.kind is {kind!r}; allowed: {", ".join(MODEL_KINDS)}'
+        )
+    p = f'model.{name}.'
+    block = MODEL_KINDS[kind].block
+    values = {}
+    for decl in block.parameters:
+        if '.<' in decl.name:
+            continue
+        if decl.name in ('A', 'Q_c', 'F', 'Q'):
+            continue  # which pair applies depends on time
+        values[decl.name] = r.get(block, decl.name, name)
+    if 'time' in values:
+        keys = ('A', 'Q_c') if values['time'] == 'continuous' else ('F', 'Q')
         for key in keys:
-            spec[key] = r.entries(p + key)
+            values[key] = r.get(block, key, name)
         for other in {'A', 'Q_c', 'F', 'Q'} - set(keys):
-            if r.has(p + other):
+            if r.has(block, other, name):
                 raise ConfigError(
-                    f'parameter {p}{other} does not apply to time: {spec["time"]} '
+                    f'parameter {p}{other} does not apply to time: {values["time"]} '
                     f'(use {" and ".join(p + k for k in keys)})'
                 )
-    else:
-        default_axes = ('x', 'y') if kind == 'coordinated_turn' else ('x',)
-        spec['axes'] = r.strings(p + 'axes', default_axes)
-        spec['q'] = r.float(p + 'q')
-        if kind == 'coordinated_turn':
-            spec['turn_rate'] = r.float(p + 'turn_rate')
     try:
-        model = build_model(name, 'linear' if kind == 'augmented_linear' else kind, spec)
+        model = MODEL_KINDS[kind].build(name, values)
     except ValueError as exc:
         raise ConfigError(f'model {name} ({p}*): {exc}') from exc
     n = model.dim
-    x0 = r.floats(p + 'initial_state', (0.0,) * n)
+    x0 = r.get(MODEL, 'initial_state', name, (0.0,) * n)
     if len(x0) != n:
         raise ConfigError(
             f'parameter {p}initial_state has {len(x0)} entries; model {name} has {n} states '
@@ -475,29 +444,29 @@ def _model(r: _Reader, p: str, name: str, kind: str) -> MotionModel:
         )
     P0 = symmetric_psd(
         p + 'initial_covariance',
-        square(p + 'initial_covariance', r.floats(p + 'initial_covariance', (100.0,) * n), n),
+        square(
+            p + 'initial_covariance', r.get(MODEL, 'initial_covariance', name, (100.0,) * n), n
+        ),
         definite=True,
     )
-    from_first = r.bool(p + 'initialize_from_first_measurement', False)
+    from_first = r.get(MODEL, 'initialize_from_first_measurement', name)
     model = model.with_initial(np.asarray(x0), P0, from_first)
     if kind == 'augmented_linear':
-        model, used = parse_augmented(r.flat, p, model)
-        r.used |= used
+        model = _augmented(r, name, model)
     return model
 
 
+# ----------------------------------------------------------------------------- measurements
+
+
 def _measurement(
-    r: _Reader, name: str, all_states: set[str], sources: set[str]
+    r: _Values, name: str, all_states: set[str], sources: set[str]
 ) -> MeasurementConfig:
     p = f'measurement.{name}.'
-    topic = r.str(p + 'topic')
-    if not topic.startswith('/'):
-        raise ConfigError(
-            f'parameter {p}topic must be an absolute topic name (start with "/"), got {topic!r}'
-        )
-    type_ = r.str(p + 'type', choices=tuple(MESSAGE_TYPES))
-    fields = r.strings(p + 'fields')
-    states = r.strings(p + 'states')
+    topic = r.get(MEASUREMENT, 'topic', name)
+    type_ = r.get(MEASUREMENT, 'type', name)
+    fields = r.get(MEASUREMENT, 'fields', name)
+    states = r.get(MEASUREMENT, 'states', name)
     if not fields or len(fields) != len(states):
         raise ConfigError(
             f'parameters {p}fields and {p}states must be non-empty and of equal length; '
@@ -513,8 +482,8 @@ def _measurement(
         raise ConfigError(
             f'parameter {p}states names unknown states {unknown}; known: {sorted(all_states)}'
         )
-    noise = r.str(p + 'noise', 'message', NOISE_SOURCES)
-    rotate_by = r.str(p + 'rotate_by', '')
+    noise = r.get(MEASUREMENT, 'noise', name)
+    rotate_by = r.get(MEASUREMENT, 'rotate_by', name)
     if rotate_by and rotate_by not in sources:
         raise ConfigError(
             f'parameter {p}rotate_by is {rotate_by!r}, which is not in orientation_sources '
@@ -537,13 +506,13 @@ def _measurement(
                 f'{fields[0]}; use noise: variances or noise: matrix'
             )
         for other in ('variances', 'matrix'):
-            if r.floats(p + other, ()):
+            if r.get(MEASUREMENT, other, name):
                 raise ConfigError(
                     f'parameter {p}{other} is set but {p}noise is message; '
                     f'set noise: {other} to use it'
                 )
     elif noise == 'variances':
-        variances = r.floats(p + 'variances')
+        variances = r.get(MEASUREMENT, 'variances', name, REQUIRED)
         what = (
             'three (x, y, z: rotate_by rotates the whole vector)' if rotate_by else 'one per field'
         )
@@ -552,15 +521,9 @@ def _measurement(
                 f'parameter {p}variances must hold {what}, all positive; got {list(variances)}'
             )
     else:
+        values = r.get(MEASUREMENT, 'matrix', name, REQUIRED)
         matrix = symmetric_psd(
-            p + 'matrix',
-            square(p + 'matrix', r.floats(p + 'matrix'), m_noise, diagonal_ok=False),
-            definite=True,
-        )
-    gate = r.float(p + 'gate', 0.0)
-    if gate < 0:
-        raise ConfigError(
-            f'parameter {p}gate is a Mahalanobis distance in sigmas (0 = off); got {gate}'
+            p + 'matrix', square(p + 'matrix', values, m_noise, diagonal_ok=False), definite=True
         )
     return MeasurementConfig(
         name,
@@ -571,58 +534,28 @@ def _measurement(
         noise,
         variances,
         matrix,
-        gate,
-        r.str(p + 'frame_id', ''),
+        r.get(MEASUREMENT, 'gate', name),
+        r.get(MEASUREMENT, 'frame_id', name),
         rotate_by,
     )
 
 
 # ----------------------------------------------------------------------------- augmented_linear
 
-AUGMENTED_KEYS = ('estimate', 'filter')
-AUGMENTED_BLOCKS = (
-    'parameter_model',
-    'parameter_noise',
-    'parameter_variance',
-    'parameter_time_constant',
-)
 
-
-def augmented_keys(flat: Mapping[str, Any], prefix: str) -> set[str]:
-    """The augmented_linear parameter names present under ``prefix`` (model.<name>.)."""
-    return {
-        k
-        for k in flat
-        if k in {prefix + a for a in AUGMENTED_KEYS}
-        or any(k.startswith(f'{prefix}{b}.') for b in AUGMENTED_BLOCKS)
-    }
-
-
-def parse_augmented(
-    flat: Mapping[str, Any], prefix: str, model: MotionModel
-) -> tuple[AugmentedModel, set[str]]:
-    """Read the augmented_linear keys of ``prefix`` = 'model.<name>.' for a linear model; ConfigError naming the key.
-
-    Keys: estimate [names] (required), filter ukf|ekf (ukf), parameter_model.<θ> constant|random_walk|bounded
-    (constant), parameter_variance.<θ> Π (θ₀², or 1 when θ₀ = 0), parameter_noise.<θ> σ² per second
-    (required for random_walk and bounded), parameter_time_constant.<θ> τ in s (required for bounded).
-    Returns the model and the keys used.
-    """
-    used = augmented_keys(flat, prefix)
+def _augmented(r: _Values, name: str, model: MotionModel) -> AugmentedModel:
+    """The augmented_linear keys of model ``name`` (a linear model): the parameters it estimates as
+    states and the lecture's parameter state model of each; ConfigError naming the key."""
+    block = MODEL_KINDS['augmented_linear'].block
+    prefix = f'model.{name}.'
     spec = model.spec or {}
     names = tuple(spec.get('parameter_names', ()))
-    estimate = flat.get(prefix + 'estimate')
-    if (
-        not isinstance(estimate, (list, tuple))
-        or not estimate
-        or not all(isinstance(e, str) for e in estimate)
-    ):
+    estimate = r.get(block, 'estimate', name)
+    if not estimate:
         raise ConfigError(
             f'parameter {prefix}estimate must list the parameters to estimate (from '
-            f'{prefix}parameter_names {list(names)}), got {estimate!r}'
+            f'{prefix}parameter_names {list(names)}), got {list(estimate)!r}'
         )
-    if len(set(estimate)) != len(estimate):
-        raise ConfigError(f'parameter {prefix}estimate has duplicates: {list(estimate)}')
     keys = ('A', 'Q_c') if spec.get('time') == 'continuous' else ('F', 'Q')
     for e in estimate:
         if e not in names:
@@ -635,56 +568,40 @@ def parse_augmented(
                 f'parameter {prefix}estimate names {e!r}, which does not enter '
                 f'{prefix}{" or ".join(keys)}'
             )
-    method = flat.get(prefix + 'filter', 'ukf')
-    if method not in FILTERS:
-        raise ConfigError(f'parameter {prefix}filter is {method!r}; allowed: {", ".join(FILTERS)}')
-    for key in used:
-        for block in AUGMENTED_BLOCKS:
-            if (
-                key.startswith(f'{prefix}{block}.')
-                and key[len(prefix) + len(block) + 1 :] not in estimate
-            ):
+    method = r.get(block, 'filter', name)
+    per_parameter = {
+        decl.name: r.instances(block, decl.name, name)
+        for decl in block.parameters
+        if '.<' in decl.name
+    }
+    for wildcard_name, found in per_parameter.items():
+        for theta in found:
+            if theta not in estimate:
+                key = block.full_name(wildcard(wildcard_name), name) + theta
                 raise ConfigError(
-                    f'parameter {key}: {key.rsplit(".", 1)[1]!r} is not in {prefix}estimate '
-                    f'{list(estimate)}'
+                    f'parameter {key}: {theta!r} is not in {prefix}estimate {list(estimate)}'
                 )
     pms = []
     for e in estimate:
         mean = float(spec['parameter_values'][names.index(e)])
-        preset = flat.get(f'{prefix}parameter_model.{e}', 'constant')
-        if preset not in PRESETS:
-            raise ConfigError(
-                f'parameter {prefix}parameter_model.{e} is {preset!r}; allowed: {", ".join(PRESETS)}'
-            )
-        values = {}
-        for block, default in (
-            ('parameter_variance', None),
-            ('parameter_noise', 0.0),
-            ('parameter_time_constant', math.inf),
-        ):
-            key = f'{prefix}{block}.{e}'
-            v = flat.get(key, default)
-            if v is not None and (
-                isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v)
-            ):
-                raise ConfigError(f'parameter {key} must be a number, got {v!r}')
-            values[block] = v
-        if preset != 'bounded' and f'{prefix}parameter_time_constant.{e}' in flat:
+
+        def value(wildcard_name: str, default: Any, e: str = e) -> Any:
+            decl = block[wildcard_name]
+            full = block.full_name(wildcard(wildcard_name), name) + e
+            found = per_parameter[wildcard_name]
+            return decl.coerce(full, found[e]) if e in found else default
+
+        preset = value('parameter_model.<θ>', 'constant')
+        variance = value('parameter_variance.<θ>', None)
+        noise = value('parameter_noise.<θ>', 0.0)
+        tau = value('parameter_time_constant.<θ>', math.inf)
+        if preset != 'bounded' and e in per_parameter['parameter_time_constant.<θ>']:
             raise ConfigError(
                 f'parameter {prefix}parameter_time_constant.{e} applies to parameter_model bounded '
                 f'(it is {preset})'
             )
         try:
-            pms.append(
-                parameter_model(
-                    e,
-                    preset,
-                    mean,
-                    values['parameter_variance'],
-                    values['parameter_noise'],
-                    values['parameter_time_constant'],
-                )
-            )
+            pms.append(parameter_model(e, preset, mean, variance, noise, tau))
         except ValueError as exc:
             key = {
                 'initial variance': 'parameter_variance',
@@ -693,4 +610,4 @@ def parse_augmented(
             }
             which = next((v for k, v in key.items() if k in str(exc)), 'parameter_model')
             raise ConfigError(f'parameter {prefix}{which}.{e}: {exc}') from exc
-    return augmented_model(model, estimate, pms, method), used
+    return augmented_model(model, estimate, pms, method)

@@ -10,21 +10,12 @@ from __future__ import annotations
 
 import ast
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 import scipy.linalg
-
-MODEL_KINDS = (
-    'constant_position',
-    'constant_velocity',
-    'constant_acceleration',
-    'coordinated_turn',
-    'linear',
-    'augmented_linear',
-)
 
 
 def van_loan(A: np.ndarray, Qc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -87,7 +78,10 @@ class MotionModel:
         )
 
 
-def _kinematic(name: str, kind: str, axes: tuple[str, ...], q: float) -> MotionModel:
+def kinematic_model(name: str, kind: str, axes: Sequence[str], q: float) -> MotionModel:
+    """constant_position / constant_velocity / constant_acceleration along ``axes``: the white-noise
+    derivative of order 1 / 2 / 3 with PSD q, F and Q exact (:func:`kinematic_fq`)."""
+    axes = tuple(axes)
     order = {'constant_position': 1, 'constant_velocity': 2, 'constant_acceleration': 3}[kind]
     if not 1 <= len(axes) <= 3:
         raise ValueError(f'axes must name 1 to 3 position states, got {list(axes)}')
@@ -182,7 +176,11 @@ def coordinated_turn_fq(turn_rate: float, q: float, dt: float) -> tuple[np.ndarr
     return FQ[0], FQ[1]
 
 
-def _coordinated_turn(name: str, axes: tuple[str, ...], turn_rate: float, q: float) -> MotionModel:
+def coordinated_turn_model(
+    name: str, axes: Sequence[str], turn_rate: float, q: float
+) -> MotionModel:
+    """The coordinated turn with known rate ω: dv = ω J v dt + dw (:func:`coordinated_turn_fq`)."""
+    axes = tuple(axes)
     if len(axes) != 2:
         raise ValueError(
             f'a coordinated turn is 2-D: axes must name two positions, got {list(axes)}'
@@ -297,7 +295,8 @@ def _check_psd(M: np.ndarray, what: str) -> None:
         raise ValueError(f'{what} must be symmetric positive semidefinite, got {M.tolist()}')
 
 
-def _linear(name: str, spec: dict[str, Any]) -> MotionModel:
+def linear_model(name: str, spec: Mapping[str, Any]) -> MotionModel:
+    """A grey-box linear model: its states, and A, Q_c (continuous) or F, Q (discrete) entries."""
     states = tuple(spec['states'])
     if not states:
         raise ValueError("states must name the model's states")
@@ -319,12 +318,20 @@ def _linear(name: str, spec: dict[str, Any]) -> MotionModel:
     )
 
 
-def build_model(name: str, kind: str, spec: dict[str, Any]) -> MotionModel:
-    """A model of the given kind from its parameters (see the README's parameter table)."""
-    if kind == 'linear':
-        return _linear(name, spec)
-    if kind == 'coordinated_turn':
-        return _coordinated_turn(name, tuple(spec['axes']), spec['turn_rate'], spec['q'])
-    if kind in ('constant_position', 'constant_velocity', 'constant_acceleration'):
-        return _kinematic(name, kind, tuple(spec['axes']), spec['q'])
-    raise ValueError(f'unknown kind {kind!r}; allowed: {", ".join(MODEL_KINDS)}')
+BUILDERS: dict[str, Callable[[str, Mapping[str, Any]], MotionModel]] = {
+    'constant_position': lambda n, s: kinematic_model(n, 'constant_position', s['axes'], s['q']),
+    'constant_velocity': lambda n, s: kinematic_model(n, 'constant_velocity', s['axes'], s['q']),
+    'constant_acceleration': lambda n, s: kinematic_model(
+        n, 'constant_acceleration', s['axes'], s['q']
+    ),
+    'coordinated_turn': lambda n, s: coordinated_turn_model(n, s['axes'], s['turn_rate'], s['q']),
+    'linear': linear_model,
+}
+"""The builder of each model kind: ``builder(name, spec)``; the schema declares each kind's spec."""
+
+
+def build_model(name: str, kind: str, spec: Mapping[str, Any]) -> MotionModel:
+    """A model of the given kind from its spec (see the README's parameter tables)."""
+    if kind not in BUILDERS:
+        raise ValueError(f'unknown kind {kind!r}; allowed: {", ".join(BUILDERS)}')
+    return BUILDERS[kind](name, spec)

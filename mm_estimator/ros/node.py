@@ -45,15 +45,10 @@ from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
-from mm_estimator.config.node_options import (
-    NODE_DEFAULTS,
-    NodeOptions,
-    describe,
-    is_dynamic,
-    node_options,
-)
-from mm_estimator.config.params import NODE_NAME, Config, ConfigError, parse_config
+from mm_estimator.config.node_options import NODE_DEFAULTS, NodeOptions, node_options
+from mm_estimator.config.params import NODE_NAME, Config, ConfigError, floor_problem, parse_config
 from mm_estimator.config.rcl_yaml import quote_params_files, rcl_hint
+from mm_estimator.config.schema import declaration, describe, is_dynamic
 from mm_estimator.core.monitor import diagnostic_values
 from mm_estimator.estimator import Estimator, Processed, whiteness_monitor
 from mm_estimator.io.bagio import TYPESTORE, typestore_types
@@ -207,33 +202,17 @@ class EstimatorRuntime:
         return SetParametersResult(successful=True)
 
     def _check(self, name: str, value: Any) -> str:
-        if self.cfg is None or not is_dynamic(name):
+        """'' when a run-time change is valid: the declaration's type and check, and for
+        min_probability the mode's bounds (:func:`~mm_estimator.config.params.floor_problem`)."""
+        decl = declaration(name)
+        if self.cfg is None or decl is None or not decl.dynamic:
             return ''
-        if (
-            isinstance(value, bool)
-            or not isinstance(value, (int, float))
-            or not math.isfinite(value)
-        ):
-            return f'{name} must be a finite number, got {value!r}'
+        try:
+            value = decl.coerce(name, value)
+        except ConfigError as exc:
+            return str(exc)
         if name == 'min_probability':
-            J = len(self.cfg.models)
-            if self.cfg.mode == 'static':
-                return (
-                    ''
-                    if value == 0
-                    else 'min_probability applies to modes floored and imm; mode is static'
-                )
-            if self.cfg.mode == 'floored' and not 0.0 < value < 1.0 / J:
-                return f'min_probability in mode floored must satisfy 0 < p < 1/J = {1.0 / J:.6g} (J = {J}), got {value}'
-            if self.cfg.mode == 'imm' and not 0.0 <= value < 1.0 / J:
-                return f'min_probability in mode imm must satisfy 0 <= p < 1/J = {1.0 / J:.6g} (J = {J}), got {value}'
-        elif name == 'node.sensor_timeout':
-            if value <= 0:
-                return f'node.sensor_timeout must be positive, got {value}'
-        elif value < 0:
-            return (
-                f'{name} is a Mahalanobis distance in sigmas (0 = off), must be >= 0, got {value}'
-            )
+            return floor_problem(self.cfg.mode, len(self.cfg.models), value)
         return ''
 
     def _apply_parameters(self, params: list[Any]) -> None:

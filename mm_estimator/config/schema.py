@@ -1,0 +1,732 @@
+"""The parameter schema, declared once: one table of :class:`Parameter` declarations per block.
+
+A parameter is declared with its name, type, default, a one-line doc, an optional check and whether
+it may change at run time. Everything else comes from these tables: the offline reader
+(:func:`mm_estimator.config.params.parse_config`), the node's parameter descriptors and run-time
+checks, and the README's parameter tables (:mod:`mm_estimator.config.docs`; a test fails when the
+README and the schema disagree).
+
+Blocks have a prefix: ``''`` (the bank), ``'output.'``, ``'model.<name>.'``, ``'measurement.<name>.'``,
+``'orientation_source.<name>.'``, ``'validation.'``, ``'node.'``. Each model kind registers its own
+table and builder (:func:`register_model_kind`); adding a kind is one builder plus one table.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any
+
+from mm_estimator.core import models
+from mm_estimator.core.augmented import FILTERS, PRESETS
+from mm_estimator.io.messages import MESSAGE_TYPES, ORIENTATION_TYPES
+
+NODE_NAME = 'mm_estimator'
+MODES = ('static', 'floored', 'imm')
+NOISE_SOURCES = ('message', 'variances', 'matrix')
+
+
+class ConfigError(ValueError):
+    """A bad parameter: the message names it and says how to fix it."""
+
+
+class Type(Enum):
+    """The ROS 2 parameter type of a declaration (``entries``: numbers or expression strings)."""
+
+    STRING = 'string'
+    DOUBLE = 'double'
+    INTEGER = 'integer'
+    BOOL = 'bool'
+    STRING_ARRAY = 'string[]'
+    DOUBLE_ARRAY = 'double[]'
+    ENTRIES = 'double[] or string[]'
+
+
+class _Required:
+    def __repr__(self) -> str:
+        return 'required'
+
+
+REQUIRED: Any = _Required()
+"""The default of a parameter that must be given."""
+
+Check = Callable[[Any], str]
+"""A value check: '' when the value is fine, else what is wrong (e.g. 'must be positive, got -1')."""
+
+
+def positive(value: Any) -> str:
+    return '' if value > 0 else f'must be positive, got {value!r}'
+
+
+def non_negative(value: Any) -> str:
+    return '' if value >= 0 else f'must be >= 0, got {value!r}'
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """One declared parameter of a block."""
+
+    name: str
+    type: Type
+    default: Any = REQUIRED
+    doc: str = ''
+    choices: tuple[str, ...] = ()
+    check: Check | None = None
+    dynamic: bool = False
+    shown_default: str | None = None
+    """How the README shows a default that depends on other parameters (e.g. '1/J')."""
+
+    def coerce(self, full: str, value: Any) -> Any:
+        """The value as its declared type; ConfigError naming ``full`` when it is not one."""
+        t = self.type
+        if t is Type.STRING:
+            if not isinstance(value, str):
+                raise ConfigError(f'parameter {full} must be a string, got {value!r}')
+        elif t is Type.DOUBLE:
+            if not _is_number(value) or not math.isfinite(value):
+                raise ConfigError(f'parameter {full} must be a finite number, got {value!r}')
+            value = float(value)
+        elif t is Type.INTEGER:
+            if not _is_number(value) or not math.isfinite(value) or not float(value).is_integer():
+                raise ConfigError(f'parameter {full} must be an integer, got {value!r}')
+            value = int(value)
+        elif t is Type.BOOL:
+            if not isinstance(value, bool):
+                raise ConfigError(f'parameter {full} must be true or false, got {value!r}')
+        elif t is Type.STRING_ARRAY:
+            if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+                raise ConfigError(f'parameter {full} must be a list of strings, got {value!r}')
+            if len(set(value)) != len(value):
+                raise ConfigError(f'parameter {full} has duplicate entries: {list(value)}')
+            value = tuple(value)
+        elif t is Type.DOUBLE_ARRAY:
+            if not isinstance(value, (list, tuple)) or not all(_is_number(v) for v in value):
+                raise ConfigError(f'parameter {full} must be a list of numbers, got {value!r}')
+            if not all(math.isfinite(v) for v in value):
+                raise ConfigError(f'parameter {full} must hold finite numbers, got {list(value)}')
+            value = tuple(float(v) for v in value)
+        else:
+            if not isinstance(value, (list, tuple)) or not all(
+                isinstance(v, str) or _is_number(v) for v in value
+            ):
+                raise ConfigError(
+                    f'parameter {full} must be a list of numbers or expressions, got {value!r}'
+                )
+            value = list(value)
+        if self.choices and value not in self.choices:
+            raise ConfigError(f'parameter {full} is {value!r}; allowed: {", ".join(self.choices)}')
+        if self.check is not None:
+            problem = self.check(value)
+            if problem:
+                raise ConfigError(f'parameter {full} {problem}')
+        return value
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+@dataclass(frozen=True)
+class Block:
+    """A table of declarations under one prefix (``<name>`` stands for an instance name)."""
+
+    title: str
+    prefix: str
+    parameters: tuple[Parameter, ...]
+    doc: str = ''
+    _index: dict[str, Parameter] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, '_index', {p.name: p for p in self.parameters})
+
+    def __getitem__(self, name: str) -> Parameter:
+        return self._index[name]
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._index
+
+    def full_name(self, name: str, instance: str = '') -> str:
+        """The dotted name of parameter ``name`` (of instance ``instance``), e.g. model.cv.q."""
+        return self.prefix.replace('<name>', instance) + name
+
+
+def wildcard(name: str) -> str:
+    """A declaration name may end in ``.<θ>`` (one parameter per estimated quantity)."""
+    return name.split('.<', 1)[0] + '.' if '.<' in name else name
+
+
+# ----------------------------------------------------------------------------- the bank
+
+
+BANK = Block(
+    'Bank',
+    '',
+    (
+        Parameter(
+            'state',
+            Type.STRING_ARRAY,
+            doc='ordered names of the fused state the bank publishes, e.g. `[x, y, vx, vy]`; '
+            'each must be a state of some model',
+        ),
+        Parameter(
+            'mode',
+            Type.STRING,
+            'floored',
+            "`static` (the lecture's Bayes recursion), `floored` (no probability below "
+            '`min_probability`) or `imm` (Markov switching)',
+            choices=MODES,
+        ),
+        Parameter(
+            'min_probability',
+            Type.DOUBLE,
+            1e-3,
+            'the floor; floored mode needs 0 < floor < 1/J; imm mode needs 0 ≤ floor < 1/J; '
+            'static mode needs 0',
+            dynamic=True,
+            shown_default='`0.001` (`0.0` in static mode)',
+        ),
+        Parameter(
+            'transition_matrix',
+            Type.DOUBLE_ARRAY,
+            doc='J×J row-major; row i holds P(model i → model j); rows sum to 1, entries ≥ 0',
+            shown_default='required in imm mode',
+        ),
+        Parameter(
+            'models',
+            Type.STRING_ARRAY,
+            doc='ordered list of model names; each name has a `model.<name>.*` block',
+        ),
+        Parameter(
+            'measurements',
+            Type.STRING_ARRAY,
+            doc='ordered list of measurement names; each name has a `measurement.<name>.*` block',
+        ),
+        Parameter(
+            'orientation_sources',
+            Type.STRING_ARRAY,
+            (),
+            'names of orientation topics used to rotate body-frame vectors (see `rotate_by`)',
+        ),
+    ),
+)
+
+OUTPUT = Block(
+    'Outputs',
+    'output.',
+    (
+        Parameter(
+            'namespace',
+            Type.STRING,
+            '/mm_estimator',
+            'namespace of the output topics',
+            check=lambda v: '' if v.startswith('/') else f'must start with "/", got {v!r}',
+        ),
+        Parameter(
+            'frame_id',
+            Type.STRING,
+            'odom',
+            '`header.frame_id` of the odometry output (the common frame the bank estimates in)',
+        ),
+        Parameter(
+            'child_frame_id',
+            Type.STRING,
+            'base_link',
+            '`child_frame_id` of the odometry output (the frame its twist is expressed in)',
+        ),
+    ),
+)
+
+# ----------------------------------------------------------------------------- models
+
+MODEL = Block(
+    'Models',
+    'model.<name>.',
+    (
+        Parameter(
+            'kind', Type.STRING, doc="the model kind (the tables below list each kind's own keys)"
+        ),
+        Parameter(
+            'prior',
+            Type.DOUBLE,
+            doc='prior probability p_0(m^j); the priors must be positive and sum to 1',
+            shown_default='1/J',
+        ),
+        Parameter(
+            'initial_state',
+            Type.DOUBLE_ARRAY,
+            doc="initial mean in the model's state order, at the stamp of the first processed "
+            'measurement',
+            shown_default='zeros',
+        ),
+        Parameter(
+            'initial_covariance',
+            Type.DOUBLE_ARRAY,
+            doc='n variances (a diagonal) or n×n row-major; must be symmetric positive definite',
+            shown_default='100 on the diagonal',
+        ),
+        Parameter(
+            'initialize_from_first_measurement',
+            Type.BOOL,
+            False,
+            'take the measured states from the first measurement that measures them (x̂ = z, '
+            'P = R), instead of `initial_state`',
+        ),
+    ),
+)
+
+
+@dataclass(frozen=True)
+class ModelKind:
+    """A model kind: its own parameters (under ``model.<name>.``) and how they make its spec."""
+
+    name: str
+    doc: str
+    block: Block
+    builder: str
+    """The core builder (a key of :data:`mm_estimator.core.models.BUILDERS`)."""
+    spec: Callable[[Mapping[str, Any]], dict[str, Any]]
+    """The builder's spec from the values of the kind's parameters (by declared name)."""
+
+    def build(self, name: str, values: Mapping[str, Any]) -> models.MotionModel:
+        return models.build_model(name, self.builder, self.spec(values))
+
+
+MODEL_KINDS: dict[str, ModelKind] = {}
+"""Every registered model kind, in registration order."""
+
+
+def register_model_kind(
+    name: str,
+    doc: str,
+    parameters: Sequence[Parameter],
+    builder: str | None = None,
+    spec: Callable[[Mapping[str, Any]], dict[str, Any]] = dict,
+) -> ModelKind:
+    """Register a model kind built by core builder ``builder`` (default: the kind's name)."""
+    if name in MODEL_KINDS:
+        raise ValueError(f'model kind {name} is registered twice')
+    block = Block(f'kind `{name}`', 'model.<name>.', tuple(parameters))
+    kind = ModelKind(name, doc, block, builder or name, spec)
+    MODEL_KINDS[name] = kind
+    return kind
+
+
+def _axes(default: tuple[str, ...]) -> Parameter:
+    return Parameter(
+        'axes',
+        Type.STRING_ARRAY,
+        default,
+        '1 to 3 position names. Velocities are named `v<axis>` and accelerations `a<axis>`; the '
+        'state order is positions, then velocities, then accelerations, e.g. '
+        '`[x, y, vx, vy, ax, ay]`',
+    )
+
+
+def _q(what: str) -> Parameter:
+    return Parameter(
+        'q',
+        Type.DOUBLE,
+        doc=f'continuous white-noise PSD driving the {what}; discretised exactly',
+        check=non_negative,
+    )
+
+
+for _kind, _what, _doc in (
+    ('constant_position', 'velocity', 'random walk of the positions'),
+    ('constant_velocity', 'acceleration', 'white-noise acceleration'),
+    ('constant_acceleration', 'jerk', 'white-noise jerk'),
+):
+    register_model_kind(_kind, _doc, (_axes(('x',)), _q(_what)))
+
+register_model_kind(
+    'coordinated_turn',
+    'known turn rate ω: states `[x, y, vx, vy]`, dv = ω J v dt + dw',
+    (
+        _axes(('x', 'y')),
+        _q('acceleration'),
+        Parameter('turn_rate', Type.DOUBLE, doc='known turn rate ω in rad/s (+ left)'),
+    ),
+)
+
+LINEAR_PARAMETERS = (
+    Parameter('states', Type.STRING_ARRAY, doc='ordered state names of the linear model'),
+    Parameter(
+        'time',
+        Type.STRING,
+        'continuous',
+        '`continuous` (A, Q_c: dx = A x dt + dw with E[dw dwᵀ] = Q_c dt, discretised exactly for '
+        "each step's dt by matrix exponential and Van Loan) or `discrete` (F, Q applied once per "
+        'measurement, whatever dt is)',
+        choices=('continuous', 'discrete'),
+    ),
+    Parameter(
+        'parameter_names',
+        Type.STRING_ARRAY,
+        (),
+        "named parameters of the model's expressions (what `mm-estimator fit` estimates)",
+    ),
+    Parameter('parameter_values', Type.DOUBLE_ARRAY, (), 'the values of `parameter_names`'),
+    Parameter(
+        'A',
+        Type.ENTRIES,
+        doc='continuous-time system matrix, n×n row-major. Entries are numbers, or strings with '
+        'arithmetic expressions of `parameter_names` (and `sqrt exp log sin cos tan pi e`), e.g. '
+        '`["0", "1", "-k/m", "-c/m"]`',
+        shown_default='required (`time: continuous`)',
+    ),
+    Parameter(
+        'Q_c',
+        Type.ENTRIES,
+        doc='continuous-time process noise PSD, n×n row-major (numbers or expressions)',
+        shown_default='required (`time: continuous`)',
+    ),
+    Parameter(
+        'F',
+        Type.ENTRIES,
+        doc='discrete transition matrix, n×n row-major (numbers or expressions)',
+        shown_default='required (`time: discrete`)',
+    ),
+    Parameter(
+        'Q',
+        Type.ENTRIES,
+        doc='discrete process noise covariance, n×n row-major (numbers or expressions)',
+        shown_default='required (`time: discrete`)',
+    ),
+)
+
+
+def linear_spec(values: Mapping[str, Any]) -> dict[str, Any]:
+    """The spec of :func:`mm_estimator.core.models.linear_model` from a linear block's values."""
+    keys = ('A', 'Q_c') if values['time'] == 'continuous' else ('F', 'Q')
+    spec = {k: values[k] for k in ('states', 'time', 'parameter_names', 'parameter_values')}
+    spec.update({k: values[k] for k in keys})
+    return spec
+
+
+register_model_kind(
+    'linear',
+    'a linear model given by its matrices',
+    LINEAR_PARAMETERS,
+    spec=linear_spec,
+)
+
+AUGMENTED_PARAMETERS = (
+    Parameter(
+        'estimate',
+        Type.STRING_ARRAY,
+        doc='names from `parameter_names` to estimate; each must enter A/Q_c (or F/Q)',
+    ),
+    Parameter(
+        'filter',
+        Type.STRING,
+        'ukf',
+        '`ukf` (unscented, α = 1, β = 2, κ = 0) or `ekf`',
+        choices=FILTERS,
+    ),
+    Parameter(
+        'parameter_model.<θ>',
+        Type.STRING,
+        'constant',
+        "the lecture's presets: `constant` (A = I, Σ = 0: unknown but constant), `random_walk` "
+        '(A = I, Var ν = σ² dt: varying freely), `bounded` (A = e^(−dt/τ) < I towards the '
+        'configured value: varying within a range)',
+        choices=PRESETS,
+    ),
+    Parameter(
+        'parameter_variance.<θ>',
+        Type.DOUBLE,
+        doc='Π, the initial variance',
+        shown_default='θ₀² (1 if θ₀ = 0)',
+    ),
+    Parameter(
+        'parameter_noise.<θ>',
+        Type.DOUBLE,
+        0.0,
+        'σ², noise density in θ²/s; > 0 for `random_walk` and `bounded`',
+    ),
+    Parameter(
+        'parameter_time_constant.<θ>',
+        Type.DOUBLE,
+        doc='τ in s (`bounded` only); the stationary std is σ√(τ/2)',
+        shown_default='—',
+    ),
+)
+
+register_model_kind(
+    'augmented_linear',
+    'a `linear` model (all its keys) whose `estimate` parameters are states, filtered by a UKF or '
+    'EKF',
+    LINEAR_PARAMETERS + AUGMENTED_PARAMETERS,
+    builder='linear',
+    spec=linear_spec,
+)
+
+# ----------------------------------------------------------------------------- measurements
+
+MEASUREMENT = Block(
+    'Measurements',
+    'measurement.<name>.',
+    (
+        Parameter(
+            'topic',
+            Type.STRING,
+            doc='absolute topic name',
+            check=lambda v: (
+                ''
+                if v.startswith('/')
+                else f'must be an absolute topic name (start with "/"), got {v!r}'
+            ),
+        ),
+        Parameter('type', Type.STRING, doc='the message type', choices=tuple(MESSAGE_TYPES)),
+        Parameter(
+            'fields',
+            Type.STRING_ARRAY,
+            doc='message attribute paths, e.g. `pose.pose.position.x`, `twist.twist.linear.x`, '
+            '`point.y`, `angular_velocity.z`. An orientation quaternion offers `.roll`, `.pitch` '
+            "and `.yaw` (Z-Y-X Euler angles, as tf2's getRPY); the innovation of an angle is "
+            'wrapped to [−π, π)',
+        ),
+        Parameter(
+            'states',
+            Type.STRING_ARRAY,
+            doc='the state each field measures (same length as `fields`): H is built from these '
+            'names',
+        ),
+        Parameter(
+            'noise',
+            Type.STRING,
+            'message',
+            "`message` (the message's own covariance: the matching rows and columns of "
+            "`pose.covariance`, `twist.covariance` or the Imu's 3×3 covariances), `variances` or "
+            '`matrix`',
+            choices=NOISE_SOURCES,
+        ),
+        Parameter(
+            'variances',
+            Type.DOUBLE_ARRAY,
+            (),
+            '`noise: variances`: one variance per field (three, x y z, with `rotate_by`)',
+            shown_default='—',
+        ),
+        Parameter(
+            'matrix',
+            Type.DOUBLE_ARRAY,
+            (),
+            '`noise: matrix`: the m×m noise covariance, row-major, symmetric positive definite',
+            shown_default='—',
+        ),
+        Parameter(
+            'gate',
+            Type.DOUBLE,
+            0.0,
+            'Mahalanobis distance gate in sigmas (0 = off): reject a measurement that is farther '
+            "than this from every model's prediction",
+            check=lambda v: (
+                ''
+                if v >= 0
+                else f'is a Mahalanobis distance in sigmas and must be >= 0 (0 = off); got {v}'
+            ),
+            dynamic=True,
+        ),
+        Parameter(
+            'frame_id',
+            Type.STRING,
+            '',
+            "expected `header.frame_id` (`''` = any); other frames are rejected as `wrong_frame`",
+        ),
+        Parameter(
+            'rotate_by',
+            Type.STRING,
+            '',
+            'the name of an orientation source. The fields are the x/y/z components of one '
+            'body-frame vector (e.g. wheel-odometry `twist.twist.linear`), rotated into the world '
+            "frame by that source's latest orientation: z_w = R_wb z_b, R_w = R_wb R R_wbᵀ. "
+            'Measurements before the first orientation are rejected as `no_orientation`',
+        ),
+    ),
+)
+
+ORIENTATION_SOURCE = Block(
+    'Orientation sources',
+    'orientation_source.<name>.',
+    (
+        Parameter('topic', Type.STRING, doc='topic whose latest orientation is used'),
+        Parameter(
+            'type',
+            Type.STRING,
+            doc='`sensor_msgs/msg/Imu` (`orientation`) or `nav_msgs/msg/Odometry` '
+            '(`pose.pose.orientation`)',
+            choices=ORIENTATION_TYPES,
+        ),
+        Parameter(
+            'mounting_rpy',
+            Type.DOUBLE_ARRAY,
+            (0.0, 0.0, 0.0),
+            "the sensor's static mounting rotation relative to the body (see below)",
+            check=lambda v: '' if len(v) == 3 else f'must be [roll, pitch, yaw], got {list(v)}',
+        ),
+    ),
+)
+
+# ----------------------------------------------------------------------------- validation, node
+
+MIN_WINDOW = 20
+
+VALIDATION = Block(
+    'Online whiteness',
+    'validation.',
+    (
+        Parameter(
+            'window',
+            Type.INTEGER,
+            200,
+            f'samples per channel in the online window (≥ {MIN_WINDOW})',
+            check=lambda v: (
+                '' if v >= MIN_WINDOW else f'must be an integer >= {MIN_WINDOW}, got {v}'
+            ),
+        ),
+        Parameter(
+            'level',
+            Type.DOUBLE,
+            0.05,
+            "family-wise level of a model's online verdict: each of its 3·C tests runs at "
+            'level/(3·C) (Bonferroni)',
+            check=lambda v: '' if 0.0 < v < 1.0 else f'must be in (0, 1), got {v!r}',
+        ),
+        Parameter(
+            'lags',
+            Type.INTEGER,
+            0,
+            'portmanteau lags m (0 = min(25, the largest integer below N/10))',
+            check=non_negative,
+        ),
+    ),
+)
+
+RELIABILITIES = ('best_effort', 'reliable')
+EXECUTORS = ('events', 'single', 'multi')
+
+
+def _positive_integer(value: Any) -> str:
+    return '' if value > 0 else f'must be a positive integer, got {value!r}'
+
+
+NODE = Block(
+    'Node',
+    'node.',
+    (
+        Parameter(
+            'sensor_timeout',
+            Type.DOUBLE,
+            1.0,
+            "seconds without a message before that topic's diagnostic WARNs",
+            check=lambda v: '' if v > 0 else f'must be a positive number, got {v!r}',
+            dynamic=True,
+        ),
+        Parameter(
+            'qos.reliability',
+            Type.STRING,
+            'best_effort',
+            'subscriptions: `best_effort` (SensorDataQoS) or `reliable`',
+            choices=RELIABILITIES,
+        ),
+        Parameter(
+            'qos.depth',
+            Type.INTEGER,
+            10,
+            'subscription history depth',
+            check=_positive_integer,
+            shown_default="SensorDataQoS's 5 / `10`",
+        ),
+        Parameter(
+            'qos.output_depth',
+            Type.INTEGER,
+            10,
+            'history depth of the reliable output publishers',
+            check=_positive_integer,
+        ),
+        Parameter(
+            'executor',
+            Type.STRING,
+            'events',
+            '`events` (rclpy.experimental.EventsExecutor: kept up with 11k msgs/s here), `single` '
+            '(lost messages above about 2.6k msgs/s), `multi`',
+            choices=EXECUTORS,
+        ),
+        Parameter(
+            'lifecycle',
+            Type.BOOL,
+            False,
+            'run as a managed lifecycle node (configure: parse and build; activate: subscriptions '
+            'and publishers; deactivate; cleanup)',
+        ),
+        Parameter(
+            'diagnostics_period',
+            Type.DOUBLE,
+            1.0,
+            'seconds between `/diagnostics` messages',
+            check=lambda v: '' if v > 0 else f'must be a positive number, got {v!r}',
+        ),
+        Parameter(
+            'backward_jump_reset',
+            Type.DOUBLE,
+            1.0,
+            'seconds: a stamp older than the last processed one by more than this resets the bank; '
+            'by less, it is rejected as `out_of_order`',
+        ),
+        Parameter(
+            'nis_window',
+            Type.INTEGER,
+            100,
+            'steps in the windowed mean NIS of the model diagnostics',
+            check=_positive_integer,
+        ),
+    ),
+)
+
+ROS_BUILTINS = ('use_sim_time', 'start_type_description_service')
+"""rclpy's own parameters, which every node has."""
+
+BLOCKS: tuple[Block, ...] = (
+    BANK,
+    OUTPUT,
+    MODEL,
+    MEASUREMENT,
+    ORIENTATION_SOURCE,
+    VALIDATION,
+    NODE,
+)
+"""Every block but the model kinds' own (see :data:`MODEL_KINDS`)."""
+
+
+def declaration(name: str) -> Parameter | None:
+    """The declaration of a full dotted name (``model.cv.q``, ``node.qos.depth``), or None."""
+    for block in BLOCKS + tuple(k.block for k in MODEL_KINDS.values()):
+        head = block.prefix.split('<name>', 1)[0]
+        if not name.startswith(head):
+            continue
+        rest = name[len(head) :]
+        if '<name>' in block.prefix:
+            if '.' not in rest:
+                continue
+            rest = rest.split('.', 1)[1]
+        if rest in block:
+            return block[rest]
+        for p in block.parameters:
+            if '.<' in p.name and rest.startswith(wildcard(p.name)):
+                return p
+    return None
+
+
+def is_dynamic(name: str) -> bool:
+    """Whether the parameter of this full name may change while the node runs."""
+    decl = declaration(name)
+    return decl is not None and decl.dynamic
+
+
+def describe(name: str) -> str:
+    """The one-line doc of a full parameter name (its ParameterDescriptor.description)."""
+    decl = declaration(name)
+    return decl.doc if decl is not None else 'see the README parameter tables'
