@@ -17,8 +17,17 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <!-- Python libraries pinned in requirements.txt; where rosdep has no key for one, pip installs it
+       (pip install -r requirements.txt) -->
+  <exec_depend>python3-filterpy</exec_depend>
+  <exec_depend>python3-rosbags</exec_depend>
+  <exec_depend>python3-zstandard</exec_depend>
+  <!-- offline commands only (validate's figures, replay's progress bar): setup.py's extra "offline" -->
+  <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-mcap</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -320,7 +320,9 @@ def _axes(default: tuple[str, ...]) -> Parameter:
         default,
         '1 to 3 position names. Velocities are named `v<axis>` and accelerations `a<axis>`; the '
         'state order is positions, then velocities, then accelerations, e.g. '
-        '`[x, y, vx, vy, ax, ay]`',
+        '`[x, y, vx, vy, ax, ay]`'
+        if len(default) == 1
+        else 'the two position names; the states are `[x, y, vx, vy]` for axes `[x, y]`',
     )
 
 
