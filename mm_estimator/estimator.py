@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -22,11 +23,38 @@ from mm_estimator.core.monitor import WhitenessMonitor
 from mm_estimator.io.messages import BadMessage, MeasurementReader, orientation_reader
 
 
+class Bank(Protocol):
+    """What the Estimator drives: :class:`~mm_estimator.core.bank.FilterBank` and
+    :class:`~mm_estimator.core.augmented.AugmentedBank` both are one."""
+
+    t_ns: int | None
+    probabilities: np.ndarray
+    floor: float
+
+    def measurement_indices(self, states: Sequence[str]) -> np.ndarray: ...
+
+    def step(
+        self,
+        t_ns: int,
+        idx: np.ndarray,
+        z: np.ndarray,
+        R: np.ndarray,
+        angle: np.ndarray | None = None,
+        gate: float = 0.0,
+    ) -> StepResult: ...
+
+    def reset(self) -> None: ...
+
+    def fused(self) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def parameter_estimates(self) -> dict[str, dict[str, tuple[float, float]]]: ...
+
+
 @dataclass
 class StreamCounts:
     received: int = 0
     processed: int = 0
-    rejected: Counter = field(default_factory=Counter)
+    rejected: Counter[str] = field(default_factory=Counter)
     last_stamp_ns: int | None = None
 
 
@@ -37,6 +65,16 @@ class Stream:
     idx: np.ndarray
     angle: np.ndarray | None
     counts: StreamCounts
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """One measurement decoded from a message: z = H x + v, v ~ N(0, R), H = I[stream.idx], at t_ns."""
+
+    stream: Stream
+    t_ns: int
+    z: np.ndarray
+    R: np.ndarray
 
 
 @dataclass
@@ -55,9 +93,12 @@ class Processed:
 class Estimator:
     """Routes messages by topic to the bank; counts and rejects bad input."""
 
-    def __init__(self, cfg: Config, backward_jump_reset: float = math.inf):
+    def __init__(
+        self, cfg: Config, bank: Bank | None = None, backward_jump_reset: float = math.inf
+    ):
+        """Drive ``bank`` (default: the bank of ``cfg``'s models, :func:`make_bank`)."""
         self.cfg = cfg
-        self.bank = make_bank(
+        self.bank: Bank = bank or make_bank(
             cfg.models, cfg.priors, cfg.state, cfg.mode, cfg.min_probability, cfg.transition_matrix
         )
         self.backward_jump_reset_ns = backward_jump_reset * 1e9
@@ -105,6 +146,11 @@ class Estimator:
 
     def handle(self, topic: str, msg: Any) -> list[Processed]:
         """Process one message of a configured topic; returns one entry per processed measurement."""
+        return [p for d in self.decode(topic, msg) if (p := self._step(d)) is not None]
+
+    def decode(self, topic: str, msg: Any) -> list[Decoded]:
+        """The measurements of one message of a configured topic (an orientation source's message
+        updates its rotation and gives none); a bad one is counted and left out."""
         for name, read in self.orientation_readers.get(topic, ()):
             counts = self.orientation_counts[name]
             counts.received += 1
@@ -116,12 +162,12 @@ class Estimator:
                 self.last_error = f'orientation source {name}: {exc}'
         out = []
         for stream in self.streams.get(topic, ()):
-            result = self._measure(stream, msg)
-            if result is not None:
-                out.append(result)
+            decoded = self._decode(stream, msg)
+            if decoded is not None:
+                out.append(decoded)
         return out
 
-    def _measure(self, stream: Stream, msg: Any) -> Processed | None:
+    def _decode(self, stream: Stream, msg: Any) -> Decoded | None:
         counts = stream.counts
         counts.received += 1
         cfg = stream.cfg
@@ -140,24 +186,9 @@ class Estimator:
                     f'{cfg.topic}: header.frame_id is {msg.header.frame_id!r}, '
                     f'measurement.{cfg.name}.frame_id expects {cfg.frame_id!r}',
                 )
-            last = self.bank.t_ns
-            if last is not None and t < last:
-                if last - t > self.backward_jump_reset_ns:
-                    self.reset()
-                    self.last_error = (
-                        f'{cfg.topic}: time jumped back by {(last - t) * 1e-9:.3f} s; '
-                        'bank reset to its priors'
-                    )
-                else:
-                    raise BadMessage(
-                        'out_of_order',
-                        f'{cfg.topic}: stamp {t * 1e-9:.9f} is older than the last '
-                        f'processed stamp {last * 1e-9:.9f}',
-                    )
             z, R = stream.reader.read(
                 msg, self.rotation.get(cfg.rotate_by) if cfg.rotate_by else None
             )
-            step = self.bank.step(t, stream.idx, z, R, stream.angle, cfg.gate)
         except BadMessage as exc:
             counts.rejected[exc.reason] += 1
             self.last_error = str(exc)
@@ -166,13 +197,39 @@ class Estimator:
             counts.rejected['wrong_type'] += 1
             self.last_error = f'{cfg.topic}: message does not have the fields of {cfg.type}: {exc}'
             return None
+        return Decoded(stream, t, z, R)
+
+    def _step(self, d: Decoded) -> Processed | None:
+        """One decoded measurement through the bank (time order checked first)."""
+        stream, t = d.stream, d.t_ns
+        counts, cfg = stream.counts, stream.cfg
+        last = self.bank.t_ns
+        if last is not None and t < last:
+            if last - t > self.backward_jump_reset_ns:
+                self.reset()
+                self.last_error = (
+                    f'{cfg.topic}: time jumped back by {(last - t) * 1e-9:.3f} s; '
+                    'bank reset to its priors'
+                )
+            else:
+                counts.rejected['out_of_order'] += 1
+                self.last_error = (
+                    f'{cfg.topic}: stamp {t * 1e-9:.9f} is older than the last '
+                    f'processed stamp {last * 1e-9:.9f}'
+                )
+                return None
+        try:
+            step = self.bank.step(t, stream.idx, d.z, d.R, stream.angle, cfg.gate)
         except (ValueError, np.linalg.LinAlgError) as exc:
             counts.rejected['numerical'] += 1
             self.last_error = f'{cfg.topic}: {exc}'
             return None
         if step.status == 'gated':
             counts.rejected['gated'] += 1
-            self.last_error = f'{cfg.topic}: gated out (Mahalanobis distance {math.sqrt(step.nis.min()):.2f} > {cfg.gate})'
+            distance = math.sqrt(step.nis.min()) if step.nis is not None else math.nan
+            self.last_error = (
+                f'{cfg.topic}: gated out (Mahalanobis distance {distance:.2f} > {cfg.gate})'
+            )
             return None
         counts.processed += 1
         counts.last_stamp_ns = t

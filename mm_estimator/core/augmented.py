@@ -39,6 +39,7 @@ import scipy.linalg
 
 from mm_estimator.core.bank import LOG_2PI, FilterBank, StepResult, posterior, union_state
 from mm_estimator.core.models import MotionModel, compile_entries
+from mm_estimator.core.whiteness import whiten
 
 KIND = 'augmented_linear'
 PRESETS = ('constant', 'random_walk', 'bounded')
@@ -692,15 +693,19 @@ class AugmentedBank:
         for j, m in zip(self.augmented, self.members):
             m.filter.predict(dt)
             y[j], S[j], loglik[j] = m.filter.update(z, R, m.local[idx], angle)
-        nis = np.einsum('ja,ja->j', y, np.linalg.solve(S, y[:, :, None])[:, :, 0])
-        if not np.isfinite(nis).all():
-            raise ValueError('innovation or its covariance is not finite; measurement not used')
+        try:
+            w = whiten(y, S)  # w^j = L_j^{-1} ỹ^j, P^{yj} = L_j L_j^T
+        except ValueError:
+            raise ValueError(
+                'innovation or its covariance is not finite; measurement not used'
+            ) from None
+        nis = np.einsum('ja,ja->j', w, w)
         if gate > 0.0 and nis.min() > gate * gate:
-            return StepResult('gated', y, S, nis, None)
+            return StepResult('gated', y, S, nis, None, w)
         self.probabilities = posterior(self.probabilities.tolist(), loglik.tolist(), self.floor)
         self.t_ns = t_ns
         self.steps += 1
-        return StepResult('updated', y, S, nis, loglik)
+        return StepResult('updated', y, S, nis, loglik, w)
 
     def _inner_predict(self, t_ns: int) -> None:
         """Predict the linear models to t_ns without an update (another model initialises from this measurement)."""

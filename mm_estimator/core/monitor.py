@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from mm_estimator.core.whiteness import default_lags, ljung_box, portmanteau, run_test
+from mm_estimator.core.whiteness import default_lags, ljung_box, portmanteau, run_test, whiten
 
 MIN_SAMPLES = 20
 """No verdict (white None) before a channel holds this many samples."""
@@ -101,9 +101,8 @@ class WhitenessMonitor:
                 f'got {y.shape} and {S.shape}'
             )
         try:
-            L = np.linalg.cholesky(S)
-            w = np.linalg.solve(L, y[..., None])[..., 0]
-        except np.linalg.LinAlgError:
+            w = whiten(y, S)
+        except ValueError:  # not positive definite, or not finite
             self.rejected += 1
             return False
         return self.add_whitened(measurement, w)

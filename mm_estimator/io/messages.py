@@ -111,12 +111,6 @@ def check_field(type_name: str, field: str) -> None:
         raise ValueError(f'{field!r}: {vector} of {type_name} has components {list(comps)}')
 
 
-def stamp_ns(msg: Any) -> int:
-    """header.stamp as integer nanoseconds."""
-    s = msg.header.stamp
-    return s.sec * 1_000_000_000 + s.nanosec
-
-
 def quaternion_to_rpy(x: float, y: float, z: float, w: float) -> tuple[float, float, float]:
     """Roll, pitch, yaw (Z-Y-X intrinsic) of a unit quaternion."""
     roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
@@ -176,15 +170,6 @@ class BadMessage(ValueError):
     def __init__(self, reason: str, detail: str):
         super().__init__(detail)
         self.reason = reason
-
-
-@dataclass
-class Measurement:
-    """One measurement vector z with noise covariance R, at a header stamp."""
-
-    stamp_ns: int
-    z: np.ndarray
-    R: np.ndarray
 
 
 def orientation_reader(

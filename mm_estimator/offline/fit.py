@@ -48,7 +48,7 @@ from mm_estimator.config.params import (
     parse_config,
     write_params_file,
 )
-from mm_estimator.core.bank import FilterBank, StepResult
+from mm_estimator.core.bank import FilterBank
 from mm_estimator.core.models import MotionModel, linear_discretiser, uses_parameter
 from mm_estimator.estimator import Estimator
 from mm_estimator.io.bagio import read_sorted
@@ -83,40 +83,6 @@ class Step:
     z: np.ndarray
     R: np.ndarray
     angle: np.ndarray | None
-
-
-class _Recorder:
-    """Stands in for the Estimator's bank: forwards every step (ungated) and keeps the used ones."""
-
-    def __init__(self, bank: FilterBank, which: dict[int, int]):
-        self._bank = bank
-        self._which = which  # id(the idx array of a stream) -> measurement index
-        self.steps: list[Step] = []
-
-    def step(
-        self,
-        t_ns: int,
-        idx: np.ndarray,
-        z: np.ndarray,
-        R: np.ndarray,
-        angle: np.ndarray | None = None,
-        gate: float = 0.0,
-    ) -> StepResult:
-        result = self._bank.step(t_ns, idx, z, R, angle, 0.0)
-        self.steps.append(
-            Step(
-                t_ns,
-                self._which[id(idx)],
-                idx,
-                np.array(z, float),
-                np.array(R, float),
-                None if angle is None else np.array(angle),
-            )
-        )
-        return result
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._bank, name)
 
 
 @dataclass
@@ -340,13 +306,15 @@ def prepare(
         )
     for text in warnings:
         warn(text)
-    which = {id(s.idx): used.index(s.cfg) for streams in est.streams.values() for s in streams}
-    recorder = _Recorder(est.bank, which)
-    est.bank = recorder  # type: ignore[assignment]
-    for _, _, topic, msg in items:
-        est.handle(topic, msg)
+    steps = [
+        Step(
+            d.t_ns, used.index(d.stream.cfg), d.stream.idx, d.z.copy(), d.R.copy(), d.stream.angle
+        )
+        for _, _, topic, msg in items
+        for d in est.decode(topic, msg)
+    ]
     rejected = {k: dict(c.rejected) for k, c in est.counts.items() if c.rejected}
-    if not recorder.steps:
+    if not steps:
         raise FitError(
             f'bag {bag}: none of the measurements {[mc.name for mc in used]} could be used '
             f'(rejected: {rejected or "none"}; {est.last_error})'
@@ -357,7 +325,7 @@ def prepare(
         tuple(m.spec['parameter_names']),
         np.asarray(m.spec['parameter_values'], float),
         used,
-        recorder.steps,
+        steps,
         _noise_names(used),
         rejected,
     )

@@ -40,7 +40,6 @@ from mm_estimator.core.whiteness import (
     NisTestResult,
     WhitenessReport,
     nis_test,
-    whiten,
     whiteness_report,
 )
 from mm_estimator.io.bagio import open_reader
@@ -250,8 +249,7 @@ class _Stream:
 
     states: tuple[str, ...]
     t_ns: list[int] = field(default_factory=list)
-    y: list[np.ndarray] = field(default_factory=list)  # (J, m) each
-    S: list[np.ndarray] = field(default_factory=list)  # (J, m, m) each
+    w: list[np.ndarray] = field(default_factory=list)  # (J, m) each: the bank's whitened ỹ
 
 
 def read_truth(bag: str | Path, topic: str = TRUTH_TOPIC) -> tuple[np.ndarray, list[str]] | None:
@@ -305,12 +303,11 @@ def _collect(
     for p in steps:
         prob_t.append(p.stamp_ns)
         probs.append(np.array(p.probabilities, dtype=float))
-        if p.status != 'updated' or p.step.innovation is None:
+        if p.status != 'updated' or p.step.whitened is None:
             continue
         s = streams[p.measurement]
         s.t_ns.append(p.stamp_ns)
-        s.y.append(np.array(p.step.innovation, dtype=float))
-        s.S.append(np.array(p.step.innovation_covariance, dtype=float))
+        s.w.append(np.array(p.step.whitened, dtype=float))
     counts = {
         name: {'received': c.received, 'processed': c.processed, 'rejected': dict(c.rejected)}
         for name, c in est.counts.items()
@@ -427,17 +424,14 @@ def validate_bag(
     nis_results: list[NisResult] = []
     n_channels = sum(len(s.states) for s in streams.values())
     level_c = level / (3 * n_channels) if bonferroni and n_channels else level
+    J = len(cfg.model_names)
     for model in chosen:
         j = cfg.model_names.index(model)
         for name, s in streams.items():
             t_ns = np.array(s.t_ns, dtype=np.int64)
             m = len(s.states)
             keep = _mask(t_ns, t0, sel, truth)
-            if keep.any():
-                y = np.array(s.y)[keep, j]
-                w = whiten(y, np.array(s.S)[keep, j])
-            else:
-                w = np.zeros((0, m))
+            w = np.array(s.w).reshape(-1, J, m)[keep, j]
             t = (t_ns[keep] - t0) * 1e-9
             for c, state in enumerate(s.states):
                 channels.append(_channel(model, name, state, t, w[:, c], lags, level_c))

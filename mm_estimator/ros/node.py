@@ -603,7 +603,7 @@ def _lifecycle_class() -> type:
 
 
 def make_executor(kind: str, context: Any) -> Any:
-    """events: rclpy.experimental.EventsExecutor (keeps up with ~11k msgs/s here); single; multi."""
+    """events: rclpy.experimental.EventsExecutor (the README's node section says why); single; multi."""
     if kind == 'events':
         return EventsExecutor(context=context)
     if kind == 'single':
@@ -632,8 +632,7 @@ def probe_overrides(context: Any, node_name: str) -> dict[str, Any]:
 def spin(executor: Any, context: Any, stop: Callable[[], bool]) -> None:
     """Spin until ``stop()`` or shutdown: a spin_once loop, so that Python signal handlers run between events.
 
-    (Measured with rclpy 7.1.5 here: ``EventsExecutor.spin()`` busy-waits without dispatching anything,
-    and a signal cannot interrupt it; ``spin_once`` in a loop delivers 10k msgs/s.)
+    (``EventsExecutor.spin()`` did not dispatch here and a signal cannot interrupt it: see the README.)
     """
     while not stop() and context.ok():
         executor.spin_once(timeout_sec=0.1)

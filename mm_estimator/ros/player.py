@@ -34,20 +34,6 @@ from mm_estimator.io.bagio import BagError, open_reader
 from mm_estimator.ros.echo import message_class
 
 DEFAULT_DEPTH = 1000
-ARRAY_TYPECODES = {
-    'float': 'f',
-    'double': 'd',
-    'float32': 'f',
-    'float64': 'd',
-    'int8': 'b',
-    'uint8': 'B',
-    'int16': 'h',
-    'uint16': 'H',
-    'int32': 'l',
-    'uint32': 'L',
-    'int64': 'q',
-    'uint64': 'Q',
-}
 
 
 # ----------------------------------------------------------------------------- message conversion
