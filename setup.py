@@ -12,7 +12,7 @@ here = Path(__file__).parent
 requirements = [
     line.split('#')[0].strip() for line in (here / 'requirements.txt').read_text().splitlines()
 ]
-DEVELOPMENT = ('ros-jazzy', 'pytest', 'colcon', 'ruff', 'mypy', 'import-linter')
+DEVELOPMENT = ('ros-jazzy', 'pytest', 'colcon', 'ruff', 'mypy', 'types-', 'import-linter')
 OFFLINE = ('matplotlib', 'tqdm')
 install_requires = [
     r for r in requirements if r and not r.startswith(DEVELOPMENT) and not r.startswith(OFFLINE)

@@ -252,7 +252,8 @@ def symmetric_psd(name: str, matrix: np.ndarray, definite: bool = False) -> np.n
     if eig.min(initial=0.0) < -tol or (definite and eig.min(initial=1.0) <= 0.0):
         kind = 'positive definite' if definite else 'positive semidefinite'
         raise ConfigError(f'parameter {name} must be {kind}; its eigenvalues are {eig.tolist()}')
-    return 0.5 * (matrix + matrix.T)
+    symmetric: np.ndarray = 0.5 * (matrix + matrix.T)
+    return symmetric
 
 
 def square(name: str, values: tuple[float, ...], n: int, diagonal_ok: bool = True) -> np.ndarray:
@@ -603,11 +604,11 @@ def _augmented(r: _Values, name: str, model: MotionModel) -> AugmentedModel:
         try:
             pms.append(parameter_model(e, preset, mean, variance, noise, tau))
         except ValueError as exc:
-            key = {
+            blocks = {
                 'initial variance': 'parameter_variance',
                 'noise': 'parameter_noise',
                 'time constant': 'parameter_time_constant',
             }
-            which = next((v for k, v in key.items() if k in str(exc)), 'parameter_model')
+            which = next((v for k, v in blocks.items() if k in str(exc)), 'parameter_model')
             raise ConfigError(f'parameter {prefix}{which}.{e}: {exc}') from exc
     return augmented_model(model, estimate, pms, method)

@@ -56,7 +56,7 @@ def quote_params_files(argv: Sequence[str], tmpdir: str) -> tuple[list[str], lis
     and one note per rewritten file.
     """
 
-    out, notes = list(argv), []
+    out, notes = list(argv), list[str]()
     for i, arg in enumerate(out[:-1]):
         if arg != '--params-file':
             continue

@@ -11,7 +11,8 @@ from __future__ import annotations
 import ast
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
+from types import CodeType
 from typing import Any
 
 import numpy as np
@@ -63,7 +64,7 @@ class MotionModel:
     initial_state: np.ndarray
     initial_covariance: np.ndarray
     initialize_from_first_measurement: bool = False
-    spec: dict[str, Any] | None = None
+    spec: Mapping[str, Any] = field(default_factory=dict)
 
     @property
     def dim(self) -> int:
@@ -229,7 +230,7 @@ def compile_entries(
             f'{what} has {len(entries)} entries; expected {n * n} ({n}x{n} row-major)'
         )
     allowed = set(parameter_names) | set(_MATH_NAMES)
-    codes = []
+    codes: list[float | CodeType] = []
     for idx, entry in enumerate(entries):
         if not isinstance(entry, str):
             codes.append(float(entry))
@@ -274,7 +275,7 @@ def uses_parameter(entries: list[Any], name: str) -> bool:
 
 
 def linear_discretiser(
-    spec: dict[str, Any], theta: np.ndarray
+    spec: Mapping[str, Any], theta: np.ndarray
 ) -> Callable[[float], tuple[np.ndarray, np.ndarray]]:
     """F(dt), Q(dt) of a linear model for the parameter vector theta."""
     n = len(spec['states'])

@@ -100,7 +100,7 @@ def _tolist(v: Any) -> Any:
 
 
 class _DictMixin:
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         """All fields as plain JSON-serialisable Python types."""
         out = {}
         for f in fields(self):  # type: ignore[arg-type]
@@ -341,7 +341,7 @@ def normality(e: Any, z_outlier: float = 3.0) -> NormalityResult:
 # --------------------------------------------------------------------------
 # vector innovations
 # --------------------------------------------------------------------------
-def _innovations(innovations: Any, covariances: Any) -> tuple:
+def _innovations(innovations: Any, covariances: Any) -> tuple[np.ndarray, np.ndarray]:
     y = np.asarray(innovations, dtype=float)
     S = np.asarray(covariances, dtype=float)
     if y.ndim == 1:  # scalar measurements
@@ -382,7 +382,9 @@ def nis(innovations: Any, covariances: Any) -> np.ndarray:
 
     eps_t = y_t^T S_t^{-1} y_t = ||L_t^{-1} y_t||^2  ~  chi2(m) -> shape (N,).
     """
-    return np.sum(whiten(innovations, covariances) ** 2, axis=-1)
+    w = whiten(innovations, covariances)
+    eps: np.ndarray = np.einsum('...a,...a->...', w, w)
+    return eps
 
 
 def nis_test(nis_values: Any, m: int, level: float = 0.95) -> NisTestResult:

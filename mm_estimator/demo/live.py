@@ -24,7 +24,8 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
-from rclpy.experimental import EventsExecutor
+from rclpy.context import Context
+from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Float64MultiArray, String
@@ -157,7 +158,7 @@ def run_live_demo(
         flush=True,
     )
     node_proc = _start_node(params)
-    context = rclpy.Context()
+    context = Context()
     rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
     viewer = rclpy.create_node(f'mm_estimator_live_demo_{os.getpid()}', context=context)
     listener = Listener(viewer, cfg.output.namespace)
@@ -171,8 +172,9 @@ def run_live_demo(
         deadline = time.monotonic() + timeout
         while not listener.matched():
             if node_proc.poll() is not None:
+                err = node_proc.stderr.read() if node_proc.stderr is not None else ''
                 print(
-                    f'live demo: the node exited with status {node_proc.returncode}:\n{node_proc.stderr.read()}',
+                    f'live demo: the node exited with status {node_proc.returncode}:\n{err}',
                     file=sys.stderr,
                 )
                 return 2
@@ -226,7 +228,7 @@ def _live_view(
         steps = listener.steps()
         for stamp, p in steps[k:]:
             t = stamp * 1e-9
-            if t0 is None:
+            if t0 is None or next_t is None:
                 t0 = next_t = t
             if t >= next_t:
                 next_t += every * max(1, int((t - next_t) // every) + 1)

@@ -6,6 +6,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from mm_estimator.config.params import load_config
 from mm_estimator.io.bagio import iter_bag
@@ -42,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load_config(args.params)
     names = cfg.model_names
     width = max(map(len, names))
-    state = {'next': None, 't0': None, 'best': None}
+    state: dict[str, Any] = {'next': None, 't0': None, 'best': None}
     truth = {
         t: m.data for _, t, m in iter_bag(args.bag, {'/ground_truth/model': 'std_msgs/msg/String'})
     }

@@ -163,12 +163,12 @@ class FitProblem:
             if K == 1:
                 return np.full(1, -np.inf), 0
             out, n = np.full(K, -np.inf), 0
-            for k in np.flatnonzero(ok):
+            for k in np.flatnonzero(ok).tolist():
                 Lk, nk = self.log_likelihoods(names, thetas[k : k + 1])
-                out[k], n = Lk[0], max(n, nk)
+                out[k], n = Lk[0], int(max(n, nk))
             return out, n
         L = np.where(ok & np.isfinite(L), L, -np.inf)
-        return L, n
+        return L, int(n)
 
     def _model_at(self, names: Sequence[str], theta: np.ndarray) -> MotionModel:
         """The model with its parameter_values replaced by θ where named (F(dt), Q(dt) exact for θ)."""
@@ -207,7 +207,7 @@ class FitProblem:
                     self._initialize_per_model(bank, s, R)
                     continue
                 res = bank.step(s.t_ns, s.idx, s.z, R, s.angle, 0.0)
-                if res.status == 'updated':
+                if res.status == 'updated' and res.log_likelihood is not None:
                     total += res.log_likelihood
                     n += 1
         return total, n
@@ -732,10 +732,10 @@ def fit_problem(
         raise FitError(f'unknown method {method!r}; allowed: {", ".join(METHODS)}')
     u_hat = np.asarray(res.x, float)
     theta = tr.to_theta(u_hat)
-    L_hat, n = problem.log_likelihoods(names, theta[None])
-    L_hat = float(L_hat[0])
+    L_all, n = problem.log_likelihoods(names, theta[None])
+    L_hat = float(L_all[0])
     if L_hat < -f0:  # never report worse than the start
-        theta, L_hat = start, -f0
+        theta, L_hat = start, float(-f0)
     H, g = hessian(problem, names, theta)
     cov = _covariance(H)
     se = np.sqrt(np.diag(cov))

@@ -261,7 +261,7 @@ def _truth_planar_from_velocity(
 def _sqrt_psd(q: Array) -> Array:
     """A matrix ``L`` with ``L L^T = q`` (Cholesky, eigen fallback)."""
     try:
-        return np.linalg.cholesky(q)
+        return np.asarray(np.linalg.cholesky(q), dtype=np.float64)
     except np.linalg.LinAlgError:
         w, v = np.linalg.eigh(q)
         return v * np.sqrt(np.clip(w, 0.0, None))

@@ -294,7 +294,7 @@ def truth_labels(
 
 def _collect(
     bag: str | Path, cfg: Config
-) -> tuple[dict[str, _Stream], list[int], list[np.ndarray], dict]:
+) -> tuple[dict[str, _Stream], list[int], list[np.ndarray], dict[str, Any]]:
     """Replay the bag; innovations per measurement stream, and the probabilities of every measurement."""
     est, steps, corrupt = process_bag(bag, cfg)
     streams = {m.name: _Stream(m.states) for m in cfg.measurements}
@@ -308,7 +308,7 @@ def _collect(
         s = streams[p.measurement]
         s.t_ns.append(p.stamp_ns)
         s.w.append(np.array(p.step.whitened, dtype=float))
-    counts = {
+    counts: dict[str, Any] = {
         name: {'received': c.received, 'processed': c.processed, 'rejected': dict(c.rejected)}
         for name, c in est.counts.items()
     }
@@ -326,7 +326,7 @@ def _mask(
         keep &= rel >= sel.start
     if sel.end is not None:
         keep &= rel < sel.end
-    if sel.when:
+    if sel.when and truth is not None:  # validate_bag refuses a selection by truth without one
         labels, since = truth_labels(t_ns, truth)
         keep &= np.isin(labels, list(sel.when)) & (since >= sel.settle)
     return keep

@@ -17,8 +17,9 @@ from typing import Any
 
 import rclpy
 import yaml
+from rclpy.context import Context
 from rclpy.executors import ExternalShutdownException
-from rclpy.experimental import EventsExecutor
+from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 
@@ -153,7 +154,7 @@ def subscriber_qos(node: Any, topic: str) -> Any:
 def echo_topic(args: argparse.Namespace) -> int:
     """Print messages until --count or --timeout; 0 when --count messages (or until Ctrl-C) arrived."""
 
-    context = rclpy.Context()
+    context = Context()
     rclpy.init(context=context)
     node = rclpy.create_node('mm_estimator_echo', context=context, start_parameter_services=False)
     deadline = time.monotonic() + args.timeout if args.timeout > 0 else None

@@ -32,12 +32,13 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.context import Context
 from rclpy.executors import (
     ExternalShutdownException,
     MultiThreadedExecutor,
     SingleThreadedExecutor,
 )
-from rclpy.experimental import EventsExecutor
+from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -643,7 +644,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     tmpdir = tempfile.TemporaryDirectory(prefix='mm_estimator_params_')
     argv, notes = quote_params_files(list(sys.argv if argv is None else argv), tmpdir.name)
-    context = rclpy.Context()
+    context = Context()
     try:
         rclpy.init(args=argv, context=context, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # rcl rejects a params file it cannot parse (e.g. a mixed-type list)

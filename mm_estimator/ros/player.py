@@ -18,13 +18,14 @@ import os
 import sys
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Generator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import rclpy
+from rclpy.context import Context
 from rclpy.duration import Duration
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
@@ -105,7 +106,7 @@ def _convert(value: Any, type_str: str, current: Any) -> Any:
 class PlayStats:
     """What was played: messages per topic, wall seconds, bag seconds, worst lateness behind schedule."""
 
-    sent: Counter = field(default_factory=Counter)
+    sent: Counter[str] = field(default_factory=Counter)
     wall_s: float = 0.0
     bag_s: float = 0.0
     max_late_s: float = 0.0
@@ -137,7 +138,7 @@ def bag_topics(bag: str | Path, topics: Sequence[str] | None) -> dict[str, str]:
 
 def bag_items(
     bag: str | Path, types: dict[str, str], convert: bool, duration: float | None
-) -> Iterator[tuple[int, str, Any]]:
+) -> Generator[tuple[int, str, Any], None, None]:
     """(log_ns, topic, payload) in log order: payload is the recorded CDR bytes, or an rclpy message when
     converting (ROS 1 bags, ``convert``); only the first ``duration`` seconds when given."""
 
@@ -202,7 +203,7 @@ def play(
     log = log or (lambda text: print(text, file=sys.stderr, flush=True))
     own = context is None
     if own:
-        context = rclpy.Context()
+        context = Context()
         rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node(
         f'mm_estimator_player_{os.getpid()}', context=context, start_parameter_services=False
