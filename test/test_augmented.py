@@ -18,6 +18,7 @@ import scipy.linalg
 from mm_estimator.config.params import ConfigError, load_config, load_params_file, parse_config
 from mm_estimator.core import augmented as aug
 from mm_estimator.core.bank import FilterBank
+from mm_estimator.core.models import expm_small
 from mm_estimator.io.bagio import iter_bag
 from mm_estimator.offline.replay import replay
 
@@ -82,7 +83,7 @@ def test_expm_small_matches_scipy() -> None:
     for scale in (1e-3, 0.3, 3.0, 40.0):
         A = rng.standard_normal((3, 4, 4)) * scale
         ref = np.stack([scipy.linalg.expm(a) for a in A])
-        assert np.abs(aug.expm_small(A) - ref).max() <= 1e-11 * np.abs(ref).max()
+        assert np.abs(expm_small(A) - ref).max() <= 1e-11 * np.abs(ref).max()
 
 
 def test_parameter_presets_follow_the_lecture() -> None:

@@ -38,7 +38,7 @@ import numpy as np
 import scipy.linalg
 
 from mm_estimator.core.bank import LOG_2PI, FilterBank, StepResult, posterior, union_state
-from mm_estimator.core.models import MotionModel, compile_entries
+from mm_estimator.core.models import MotionModel, compile_entries, expm_small, van_loan
 from mm_estimator.core.whiteness import whiten
 
 KIND = 'augmented_linear'
@@ -113,42 +113,6 @@ def parameter_model(
 
 # ----------------------------------------------------------------------------- the filter
 
-_TAYLOR = np.array([1.0 / math.factorial(k) for k in range(13)])
-
-
-def expm_small(A: np.ndarray) -> np.ndarray:
-    """e^A for a stack (..., n, n) of small matrices: scaling and squaring with a degree-12 Taylor series.
-
-    e^A = (T_12(A / 2^s))^(2^s), ‖A / 2^s‖₁ ≤ 1/2, so the truncation error is below 0.5^13/13! ≈ 2e-14
-    (relative).  Matrix products only (no LAPACK): fast and predictable for the 2n ≤ ~12 sizes here.
-    """
-    A = np.asarray(A, float)
-    norm = np.abs(A).sum(axis=-2).max(initial=0.0)
-    s = max(0, int(math.ceil(math.log2(norm / 0.5)))) if norm > 0.5 else 0
-    B = A / (2.0**s)
-    n = A.shape[-1]
-    eye = np.broadcast_to(np.eye(n), A.shape)
-    E = eye * _TAYLOR[12]
-    for k in range(11, -1, -1):  # Horner: E = I/k! + B E
-        E = B @ E + eye * _TAYLOR[k]
-    for _ in range(s):
-        E = E @ E
-    return E
-
-
-def van_loan_small(A: np.ndarray, Qc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """models.van_loan with :func:`expm_small`: F = e^{A dt}, Q = ∫_0^dt e^{As} Q_c e^{A^T s} ds."""
-    n = A.shape[0]
-    M = np.zeros((2 * n, 2 * n))
-    M[:n, :n] = -A
-    M[:n, n:] = Qc
-    M[n:, n:] = A.T
-    E = expm_small(M * dt)
-    F = E[n:, n:].T
-    Q = F @ E[:n, n:]
-    return F, 0.5 * (Q + Q.T)
-
-
 _NUMPY_MATH = {
     'sqrt': np.sqrt,
     'exp': np.exp,
@@ -209,7 +173,7 @@ class _Transition:
             return self.M(theta), self.N(theta)
         if dt == 0.0:
             return np.eye(self.n), np.zeros((self.n, self.n))
-        return van_loan_small(self.M(theta), self.N(theta), dt)
+        return van_loan(self.M(theta), self.N(theta), dt, expm_small)
 
 
 @functools.cache

@@ -19,20 +19,50 @@ import numpy as np
 import scipy.linalg
 
 
-def van_loan(A: np.ndarray, Qc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+def van_loan(
+    A: np.ndarray,
+    Qc: np.ndarray,
+    dt: float,
+    expm: Callable[[np.ndarray], np.ndarray] = scipy.linalg.expm,
+) -> tuple[np.ndarray, np.ndarray]:
     """Exact discretisation: F = e^{A dt}, Q = int_0^dt e^{A s} Q_c e^{A^T s} ds (Van Loan, 1978).
 
-    expm([[-A, Q_c], [0, A^T]] dt) = [[., F^{-1} Q], [0, F^T]], so Q = F (F^{-1} Q).
+    expm([[-A, Q_c], [0, A^T]] dt) = [[., F^{-1} Q], [0, F^T]], so Q = F (F^{-1} Q).  ``expm`` is
+    scipy's (default) or :func:`expm_small` for the augmented filters' small matrices.
     """
     n = A.shape[0]
     M = np.zeros((2 * n, 2 * n))
     M[:n, :n] = -A
     M[:n, n:] = Qc
     M[n:, n:] = A.T
-    E = scipy.linalg.expm(M * dt)
+    E = expm(M * dt)
     F = E[n:, n:].T
     Q = F @ E[:n, n:]
     return F, 0.5 * (Q + Q.T)
+
+
+_TAYLOR = np.array([1.0 / math.factorial(k) for k in range(13)])
+
+
+def expm_small(A: np.ndarray) -> np.ndarray:
+    """e^A for a stack (..., n, n) of small matrices: scaling and squaring with a degree-12 Taylor series.
+
+    e^A = (T_12(A / 2^s))^(2^s), ‖A / 2^s‖₁ ≤ 1/2, so the truncation error is below 0.5^13/13! ≈ 2e-14
+    (relative).  Matrix products only: on stacks of the small matrices of an augmented filter's sigma
+    points it costs a fraction of scipy.linalg.expm's per-call overhead.
+    """
+    A = np.asarray(A, float)
+    norm = np.abs(A).sum(axis=-2).max(initial=0.0)
+    s = max(0, int(math.ceil(math.log2(norm / 0.5)))) if norm > 0.5 else 0
+    B = A / (2.0**s)
+    n = A.shape[-1]
+    eye = np.broadcast_to(np.eye(n), A.shape)
+    E: np.ndarray = eye * _TAYLOR[12]
+    for k in range(11, -1, -1):  # Horner: E = I/k! + B E
+        E = B @ E + eye * _TAYLOR[k]
+    for _ in range(s):
+        E = E @ E
+    return E
 
 
 def kinematic_fq(order: int, q: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
