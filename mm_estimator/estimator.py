@@ -31,12 +31,12 @@ class Bank(Protocol):
     probabilities: np.ndarray
     floor: float
 
-    def measurement_indices(self, states: Sequence[str]) -> np.ndarray: ...
+    def measurement_indices(self, states: Sequence[str]) -> np.ndarray | slice: ...
 
     def step(
         self,
         t_ns: int,
-        idx: np.ndarray,
+        idx: np.ndarray | slice,
         z: np.ndarray,
         R: np.ndarray,
         angle: np.ndarray | None = None,
@@ -62,7 +62,7 @@ class StreamCounts:
 class Stream:
     cfg: MeasurementConfig
     reader: MeasurementReader
-    idx: np.ndarray
+    idx: np.ndarray | slice
     angle: np.ndarray | None
     counts: StreamCounts
 

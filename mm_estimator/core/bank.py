@@ -556,6 +556,10 @@ class FilterBank:
 
     # ------------------------------------------------------------------ outputs
 
+    def parameter_estimates(self) -> dict[str, dict[str, tuple[float, float]]]:
+        """No model of a linear bank estimates parameters online (see AugmentedBank)."""
+        return {}
+
     def fused(self) -> tuple[np.ndarray, np.ndarray]:
         """Fused mean Σ p_j x̂_j and covariance Σ p_j (P_j + d_j d_j^T), d_j = x̂_j − x̂, on the fused states.
 
