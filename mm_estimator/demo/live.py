@@ -31,10 +31,10 @@ from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Float64MultiArray, String
 
 from mm_estimator.config.params import ConfigError, load_config
-from mm_estimator.demo.replay_demo.replay_demo import bars
+from mm_estimator.demo.replay_demo import bars
 from mm_estimator.io.outputs import topic_names
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def isolate_dds() -> None:

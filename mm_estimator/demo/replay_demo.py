@@ -12,7 +12,7 @@ from mm_estimator.config.params import load_config
 from mm_estimator.io.bagio import iter_bag
 from mm_estimator.offline.replay import format_summary, replay
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 BAR = 12
 
 
