@@ -118,11 +118,14 @@ class Oracle:
             kf.x, kf.P = x0, P0
 
     def fused(self):
+        return self.fused_on(FUSED)
+
+    def fused_on(self, fused):
         xs, Ps = [], []
         for m, kf in zip(self.models, self.kfs):
-            x = np.zeros(len(FUSED))
-            P = np.zeros((len(FUSED), len(FUSED)))
-            idx = [FUSED.index(s) for s in m.states]
+            x = np.zeros(len(fused))
+            P = np.zeros((len(fused), len(fused)))
+            idx = [fused.index(s) for s in m.states]
             x[idx] = kf.x
             P[np.ix_(idx, idx)] = kf.P
             xs.append(x)
@@ -398,40 +401,28 @@ def test_inverse_cholesky_closed_forms_equal_lapack(m):
             inverse_cholesky(T)
 
 
-def test_steady_state_reuses_the_gain_and_changes_nothing():
-    """A converged bank stops computing its covariance (the memo of the covariance half), also for turn models
-    whose x-y covariances are zero in exact arithmetic and wander at 1e-17 in floating point; and its numbers
-    equal those of the same bank computing the covariance at every step."""
+def test_many_turn_models_on_jittered_stamps_equal_the_oracle():
+    """32 coordinated-turn models (closed-form F, Q computed in the kernel for every new dt), stamps 100 ms
+    ± 5 %: the compiled step equals one filterpy KalmanFilter per model and the lecture's formulas."""
     J = 32
     models = [
         build_model(
             f'ct{j}', 'coordinated_turn', {'axes': ('x', 'y'), 'q': 0.1, 'turn_rate': float(w)}
-        )
+        ).with_initial(np.zeros(4), 100.0 * np.eye(4), False)
         for j, w in enumerate(np.linspace(-0.5, 0.5, J))
     ]
-
-    class AlwaysCompute(FilterBank):
-        def _token(self, P):  # a new token for every covariance: the memo never knows a step
-            self._next_token += 1
-            return self._next_token
-
-    banks = [
-        cls(models, np.full(J, 1.0 / J), ('x', 'y', 'vx', 'vy'), 'floored', 0.01)
-        for cls in (FilterBank, AlwaysCompute)
-    ]
-    Z = np.random.default_rng(5).normal(scale=3.0, size=(1500, 2))
-    halfway = []
-    for bank in banks:
-        idx = bank.measurement_indices(('x', 'y'))
-        for k, z in enumerate(Z):
-            bank.step(1_000_000_000 + 100_000_000 * k, idx, z, np.eye(2))
-            if k == 749:
-                halfway.append(bank.covariance_steps)
-    memo, always = banks
-    assert always.covariance_steps == 1500
-    assert memo.covariance_steps < 500 and memo.covariance_steps == halfway[0], (
-        memo.covariance_steps,
-        halfway,
-    )
-    assert close(memo.x, always.x, 1e-10) and close(memo.P, always.P, 1e-10)
-    assert close(memo.probabilities, always.probabilities, 1e-10)
+    priors = np.full(J, 1.0 / J)
+    bank = FilterBank(models, priors, ('x', 'y', 'vx', 'vy'), 'floored', 0.01)
+    oracle = Oracle(models, priors, 'floored', 0.01)
+    rng = np.random.default_rng(5)
+    idx = bank.measurement_indices(('x', 'y'))
+    t = 1_000_000_000
+    for _ in range(200):
+        t += int(100_000_000 * (1.0 + 0.05 * rng.uniform(-1.0, 1.0)))
+        z = rng.normal(scale=3.0, size=2)
+        bank.step(t, idx, z, np.eye(2))
+        oracle.step(t, ('x', 'y'), z, np.eye(2))
+        assert close(bank.probabilities, oracle.p)
+        mean, cov = bank.fused()
+        m2, c2 = oracle.fused_on(('x', 'y', 'vx', 'vy'))
+        assert close(mean, m2) and close(cov, c2)

@@ -704,12 +704,8 @@ class AugmentedBank:
 
     def _inner_predict(self, t_ns: int) -> None:
         """Predict the linear models to t_ns without an update (another model initialises from this measurement)."""
-        inner = self.inner
-        if inner.t_ns is not None and t_ns > inner.t_ns:
-            F, Q = inner.transition_matrices(t_ns - inner.t_ns)
-            inner.x = np.einsum('jab,jb->ja', F, inner.x)
-            inner.P = F @ inner.P @ F.transpose(0, 2, 1) + Q
-        inner.t_ns = t_ns
+        if self.inner is not None:
+            self.inner.predict_to(t_ns)
 
     def _snapshot(self) -> tuple[Any, ...]:
         inner = (

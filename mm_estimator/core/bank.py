@@ -20,145 +20,56 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from mm_estimator.core.models import MotionModel
+from mm_estimator.core import kernel
+from mm_estimator.core.models import MotionModel, kinematic_tables
 
-LOG_2PI = math.log(2.0 * math.pi)
-_INF = math.inf
-_CORRELATION_QUANTUM = (
-    2.0**20
-)  # P_ab r_a r_b with r ≈ 2^20/√P_aa: the correlation in units of about 2^-40
+LOG_2PI = kernel.LOG_2PI
+_MODES = {'static': kernel.STATIC, 'floored': kernel.FLOORED, 'imm': kernel.IMM}
 
 
-def apply_floor(p: Sequence[float], floor: float) -> list[float]:
-    """The lecture's adaptive method: no probability below ``floor``.
-
-    Models under the floor sit exactly at it; the others share 1 − (count at floor)·floor in
-    proportion to their probabilities, and a model that this pushes under the floor joins those at
-    it.  In sorted order p_(1) ≤ … ≤ p_(J) the models at the floor are the first k, k the smallest
-    count with p_(k+1) (1 − k·floor) ≥ floor Σ_{i>k} p_(i).
-
-    The J probabilities are Python floats here and in :func:`bayes_update`: the work is a few
-    operations on J numbers, and for the bank sizes of a robot (J up to a few tens) numpy's
-    per-call overhead exceeds it.
-    """
-    vals = list(p)
-    if floor <= 0.0 or min(vals) >= floor:
-        return vals
-    order = sorted(range(len(vals)), key=vals.__getitem__)
-    tail = sum(vals)  # Σ_{i ≥ k} p_(i), k = 0 first
-    k = 0
-    for j in order:
-        v = vals[j]
-        if v * (1.0 - floor * k) >= floor * tail:
-            break
-        tail -= v
-        k += 1
-    scale = (1.0 - floor * k) / tail
-    out = [v * scale for v in vals]
-    for j in order[:k]:
-        out[j] = floor
+def apply_floor(p: Sequence[float], floor: float) -> np.ndarray:
+    """The lecture's adaptive method: no probability below ``floor`` (:func:`kernel.apply_floor`)."""
+    out = np.array(p, dtype=float)
+    kernel.apply_floor(out, float(floor))
     return out
 
 
-def bayes_update(prior: Sequence[float], log_likelihood: Sequence[float]) -> list[float]:
-    """p(m^j|Y_k) = p(ỹ_k|m^j) p(m^j|Y_{k−1}) / Σ_i p(ỹ_k|m^i) p(m^i|Y_{k−1}), in the log domain.
-
-    a_j = log p(m^j|Y_{k−1}) + log p(ỹ_k|m^j);  p(m^j|Y_k) = exp(a_j − max a) / Σ_i exp(a_i − max a),
-    so nothing underflows however small the likelihoods.  A non-finite log-likelihood counts as zero
-    likelihood; if no model has a finite one the prior is returned unchanged.
-    """
-    a = [
-        math.log(p) + v if p > 0.0 and -_INF < v < _INF else -_INF
-        for p, v in zip(prior, log_likelihood)
-    ]
-    top = max(a)
-    if top == -_INF:
-        return [float(p) for p in prior]
-    w = [math.exp(v - top) for v in a]
-    s = math.fsum(w)
-    return [v / s for v in w]
-
-
 def posterior(prior: Sequence[float], log_likelihood: Sequence[float], floor: float) -> np.ndarray:
-    """The model probabilities after one measurement: :func:`bayes_update`, then :func:`apply_floor`."""
-    return np.array(apply_floor(bayes_update(prior, log_likelihood), floor))
+    """p(m^j|Y_k) = p(ỹ_k|m^j) p(m^j|Y_{k−1}) / Σ_i p(ỹ_k|m^i) p(m^i|Y_{k−1}) in the log domain, then the
+    floor (:func:`kernel.bayes_floor`: a non-finite log-likelihood counts as zero likelihood; if no model
+    has a finite one the prior is kept)."""
+    prior_a = np.array(prior, dtype=float)
+    out = np.empty_like(prior_a)
+    kernel.bayes_floor(prior_a, np.array(log_likelihood, dtype=float), float(floor), out)
+    return out
+
+
+def bayes_update(prior: Sequence[float], log_likelihood: Sequence[float]) -> np.ndarray:
+    """The Bayes update of the model probabilities alone (:func:`posterior` without a floor)."""
+    return posterior(prior, log_likelihood, 0.0)
 
 
 def inverse_cholesky(
     S: np.ndarray, out: np.ndarray | None = None
 ) -> tuple[np.ndarray, list[float]]:
-    """L^{-1} and log|S| of a stack (J, m, m) of innovation covariances S = L L^T (L lower triangular).
-
-    Closed forms for m = 1 and m = 2 (the common cases, a fraction of LAPACK's call overhead);
-    numpy's Cholesky otherwise.  L^{-1} is written to ``out`` when given (any (J, m, m) view that is
-    zero above the diagonal), and the log-determinants are returned as Python floats.  Raises
-    ValueError when some S is not positive definite (or not finite).
-    """
+    """L^{-1} and log|S| of a stack (J, m, m) of innovation covariances S = L L^T (L lower triangular),
+    by the step's own :func:`kernel.cholesky_inverse`; written to ``out`` when given.  Raises ValueError
+    when some S is not positive definite (or not finite)."""
     J, m = S.shape[0], S.shape[-1]
-    Linv = (
-        np.zeros_like(S) if out is None else out
-    )  # ``out``'s upper triangle must be zero already
-    if m <= 2:
-        f = S.reshape(J, m * m)
-        a = f[:, 0]
-        if m == 1:
-            det = a
-        else:
-            b = f[:, 2]
-            det = a * f[:, 3] - b * b
-        al, dl = a.tolist(), det.tolist()
-        # min() of a list skips a NaN unless it comes first: the sum catches it (and an Inf)
-        if not (min(al) > 0.0 and min(dl) > 0.0 and sum(dl) < _INF):
+    Linv = np.zeros_like(S) if out is None else out
+    work, L = np.empty((m, m)), np.empty((m, m))
+    log_det = []
+    for j in range(J):
+        v = kernel.cholesky_inverse(np.ascontiguousarray(S[j], dtype=float), work, L)
+        if math.isnan(v):
             raise ValueError('innovation covariance is not positive definite')
-        if m == 1:
-            Linv[:, 0, 0] = a**-0.5
-        else:
-            # S = [[a, b], [b, c]]:  L = [[√a, 0], [b/√a, d]],  d² = |S|/a;  L⁻¹ = [[1/√a, 0], [−b/(a d), 1/d]]
-            rd = np.sqrt(a / det)
-            Linv[:, 0, 0] = a**-0.5
-            Linv[:, 1, 0] = -b * rd / a
-            Linv[:, 1, 1] = rd
-        return Linv, np.log(det).tolist()
-    try:
-        L = np.linalg.cholesky(S)
-    except np.linalg.LinAlgError:
-        raise ValueError('innovation covariance is not positive definite') from None
-    log_det = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
-    if not math.isfinite(log_det.sum()):  # LAPACK passes a NaN through
-        raise ValueError('innovation covariance is not positive definite')
-    Linv[...] = np.linalg.inv(L)
-    return Linv, log_det.tolist()
-
-
-def imm_mixing(
-    mu: np.ndarray, M: np.ndarray, X: np.ndarray, P: np.ndarray, own: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """IMM interaction: c̄_j = Σ_i M_ij μ_i, μ_{i|j} = M_ij μ_i / c̄_j, x̂^{0j} = Σ_i μ_{i|j} x̂^{i→j},
-    P^{0j} = Σ_i μ_{i|j} (P^{i→j} + (x̂^{i→j} − x̂^{0j})(x̂^{i→j} − x̂^{0j})^T).
-
-    ``M[i, j]`` is P(model i → model j), rows summing to 1.  With unequal state spaces the
-    source estimate x̂^{i→j} is model i's estimate of the states both models have, with the states
-    only model j has filled in from model j's own estimate and covariance (cross-covariance zero);
-    states model j lacks are zero.  For equal state spaces this is the standard IMM.
-    Returns (c̄, x̂^0, P^0).
-    """
-    cbar = mu @ M
-    mix = M * mu[:, None] / np.where(cbar > 0, cbar, 1.0)[None, :]  # mix[i, j] = μ_{i|j}
-    both = own[:, None, :] * own[None, :, :]  # (i, j, n)
-    fill = (1.0 - own[:, None, :]) * own[None, :, :]
-    Xij = both * X[:, None, :] + fill * X[None, :, :]
-    Pij = (both[..., :, None] * both[..., None, :]) * P[:, None] + (
-        fill[..., :, None] * fill[..., None, :]
-    ) * P[None, :]
-    X0 = np.einsum('ij,ijn->jn', mix, Xij)
-    D = Xij - X0[None]
-    P0 = np.einsum('ij,ijab->jab', mix, Pij + D[..., :, None] * D[..., None, :])
-    return cbar, X0, P0
+        Linv[j] = work
+        log_det.append(v)
+    return Linv, log_det
 
 
 def union_state(fused_state: Sequence[str], models: Sequence[MotionModel]) -> tuple[str, ...]:
@@ -169,50 +80,90 @@ def union_state(fused_state: Sequence[str], models: Sequence[MotionModel]) -> tu
     return tuple(names)
 
 
-@dataclass
 class StepResult:
-    """What one measurement did to the bank.  Arrays are the bank's own: copy to keep them."""
+    """What one measurement did to the bank: ``status`` ('updated', 'initialized', 'gated') and, per model,
+    the innovation ỹ^j (J, m), its covariance P^{yj} (J, m, m), the NIS ỹᵀ (P^y)⁻¹ ỹ (J,), log p(ỹ|m^j)
+    (J,) and the whitened innovation L_j⁻¹ ỹ^j (J, m) with P^{yj} = L_j L_jᵀ (lower Cholesky).
 
-    status: str  # 'updated', 'initialized', 'gated'
-    innovation: np.ndarray | None  # (J, m) ỹ^j
-    innovation_covariance: np.ndarray | None  # (J, m, m) P^{yj}
-    nis: np.ndarray | None  # (J,) ỹ^T (P^y)^{-1} ỹ
-    log_likelihood: np.ndarray | None  # (J,) log p(ỹ|m^j)
-    whitened: np.ndarray | None = (
-        None  # (J, m) L_j^{-1} ỹ^j with P^{yj} = L_j L_j^T (lower Cholesky)
-    )
+    The arrays of a FilterBank step are views of that step's own output block (made on first access);
+    a later step never changes them."""
 
-
-class _Gain:
-    """The data-independent half of one step for all J models (it depends on P, dt, H and R only).
-
-    ``G`` (J, n + 2m, n + m) is the step's affine map of [x̂_{k−1}; y_k] (the union state, then the
-    measurement) to [x̂_k; L^{-1} ỹ_k; ỹ_k]:
-
-        x̂_k = (I − K H) F x̂_{k−1} + K y_k  (= F x̂ + K ỹ),   ỹ_k = y_k − H F x̂_{k−1}
-
-    so the mean half of a step is one batched product.
-    """
-
-    __slots__ = ('G', 'S', 'log_norm_list', 'P', 'Pf', 'token')
+    __slots__ = ('status', '_values', '_block', '_shape')
 
     def __init__(
-        self, G: np.ndarray, S: np.ndarray, log_norm: list[float], P: np.ndarray, nf: int
+        self,
+        status: str,
+        innovation: np.ndarray | None = None,
+        innovation_covariance: np.ndarray | None = None,
+        nis: np.ndarray | None = None,
+        log_likelihood: np.ndarray | None = None,
+        whitened: np.ndarray | None = None,
     ):
-        # G need not be checked: a NaN or Inf in G makes the step's output non-finite, which the step rejects
-        if not math.isfinite(P.sum()):
-            raise ValueError('the updated covariance is not finite; measurement not used')
-        self.G, self.S, self.log_norm_list, self.P = G, S, log_norm, P
-        self.Pf = P[:, :nf, :nf].reshape(
-            P.shape[0], nf * nf
-        )  # fused block, flattened for the fusion
-        self.token: int | None = None
+        self.status = status
+        self._values: tuple[Any, ...] | None = (
+            innovation,
+            innovation_covariance,
+            nis,
+            log_likelihood,
+            whitened,
+        )
+        self._block: np.ndarray | None = None
+        self._shape = (0, 0, 0)
+
+    @classmethod
+    def from_block(cls, status: str, block: np.ndarray, J: int, m: int, nf: int) -> StepResult:
+        """The result of a kernel step whose outputs are in ``block`` (layout of :func:`kernel.step`)."""
+        r = cls.__new__(cls)
+        r.status, r._values, r._block, r._shape = status, None, block, (J, m, nf)
+        return r
+
+    def _get(self, k: int) -> Any:
+        if self._values is None:
+            J, m, nf = self._shape
+            b = self._block
+            assert b is not None
+            o = J + nf + nf * nf
+            y = b[o : o + J * m].reshape(J, m)
+            o += J * m
+            S = b[o : o + J * m * m].reshape(J, m, m)
+            o += J * m * m
+            nis = b[o : o + J]
+            loglik = None if self.status == 'gated' else b[o + J : o + 2 * J]
+            o += 2 * J
+            self._values = (y, S, nis, loglik, b[o : o + J * m].reshape(J, m))
+        return self._values[k]
+
+    @property
+    def innovation(self) -> np.ndarray | None:
+        return self._get(0)  # type: ignore[no-any-return]
+
+    @property
+    def innovation_covariance(self) -> np.ndarray | None:
+        return self._get(1)  # type: ignore[no-any-return]
+
+    @property
+    def nis(self) -> np.ndarray | None:
+        return self._get(2)  # type: ignore[no-any-return]
+
+    @property
+    def log_likelihood(self) -> np.ndarray | None:
+        return self._get(3)  # type: ignore[no-any-return]
+
+    @property
+    def whitened(self) -> np.ndarray | None:
+        return self._get(4)  # type: ignore[no-any-return]
+
+
+_INITIALIZED = StepResult('initialized')
 
 
 class FilterBank:
-    """J Kalman filters on a union state space, with static, floored or IMM model probabilities."""
+    """J Kalman filters on a union state space, with static, floored or IMM model probabilities.
 
-    MEMO_SIZE = 256
+    One measurement is one call of the compiled :func:`kernel.step`.  ``x`` (J, n) and ``P`` (J, n, n)
+    are the bank's own arrays, updated in place (copy to keep them; assigning replaces them);
+    ``probabilities`` and the arrays of :meth:`fused` and of a :class:`StepResult` are new at every step.
+    """
 
     def __init__(
         self,
@@ -223,12 +174,13 @@ class FilterBank:
         min_probability: float = 0.0,
         transition_matrix: np.ndarray | None = None,
     ):
-        if mode not in ('static', 'floored', 'imm'):
+        if mode not in _MODES:
             raise ValueError(f'mode must be static, floored or imm, got {mode!r}')
         if mode == 'imm' and transition_matrix is None:
             raise ValueError('mode imm needs a transition matrix')
         self.models = tuple(models)
         self.mode = mode
+        self._mode = _MODES[mode]
         self.floor = min_probability if mode != 'static' else 0.0
         self.transition = (
             None if transition_matrix is None else np.asarray(transition_matrix, float)
@@ -238,39 +190,67 @@ class FilterBank:
         self.index = {s: i for i, s in enumerate(self.state_names)}
         J, n = len(self.models), len(self.state_names)
         self.J, self.n, self.nf = J, n, len(self.fused_state)
-        self.own = np.zeros((J, n))
-        self._slots = []
-        for j, m in enumerate(self.models):
-            slots = np.array([self.index[s] for s in m.states])
-            self._slots.append(slots)
-            self.own[j, slots] = 1.0
-        self._block_flat = np.concatenate(
-            [(j * n * n + s[:, None] * n + s[None, :]).ravel() for j, s in enumerate(self._slots)]
+        self._M = (
+            np.zeros((J, J)) if self.transition is None else np.ascontiguousarray(self.transition)
         )
+        self._build_tables()
         self.priors = np.asarray(priors, float) / np.sum(priors)
-        self._eye = np.broadcast_to(np.eye(n), (J, n, n)).copy()
-        self._cache: dict[Any, Any] = {0: (self._eye.copy(), np.zeros((J, n, n)))}
-        self._memo: dict[tuple, _Gain] = {}
-        self._intern: dict[bytes, int] = {}
-        self._next_token = 0
-        self.covariance_steps = (
-            0  # steps since construction that computed the covariance half (others reused a gain)
-        )
+        self._per_m: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
+        self._tables: dict[int, np.ndarray] = {}
         self.reset()
+
+    def _build_tables(self) -> None:
+        """The kernel's description of the models: kind, dimension, union slots of the own states,
+        union state -> own index (−1: not a state of the model), and per kind the monomials of F and Q
+        (kinematic), ω and q (coordinated turn), or nothing (linear: F, Q per dt in the table)."""
+        J, n = self.J, self.n
+        dmax = max(m.dim for m in self.models)
+        self._kind = np.full(J, kernel.TABLE, np.int64)
+        self._dims = np.array([m.dim for m in self.models], np.int64)
+        self._slots = np.zeros((J, dmax), np.int64)
+        self._local = np.full((J, n), -1, np.int64)
+        self._power = np.zeros((J, 2, dmax, dmax), np.int64)
+        self._table = np.zeros((J, 2, dmax, dmax))
+        self._par = np.zeros((J, 2))
+        self.own = np.zeros((J, n))
+        self._table_models = []
+        for j, m in enumerate(self.models):
+            slots = [self.index[s] for s in m.states]
+            d = len(slots)
+            self._slots[j, :d] = slots
+            self._local[j, slots] = np.arange(d)
+            self.own[j, slots] = 1.0
+            spec = m.spec or {}
+            if m.kind == 'coordinated_turn' and 'turn_rate' in spec:
+                self._kind[j] = kernel.TURN
+                self._par[j] = (float(spec['turn_rate']), float(spec['q']))
+            elif m.kind in (
+                'constant_position',
+                'constant_velocity',
+                'constant_acceleration',
+            ) and ('axes' in spec):
+                self._kind[j] = kernel.KINEMATIC
+                coef, power = kinematic_tables(m.kind, len(spec['axes']), float(spec['q']))
+                self._table[j, :, :d, :d] = coef
+                self._power[j, :, :d, :d] = power
+            else:
+                self._table_models.append(j)
 
     # ------------------------------------------------------------------ state
 
     def reset(self) -> None:
         """Filters and probabilities back to their priors; time forgotten."""
         J, n = self.J, self.n
-        self.x = np.zeros((J, n))
+        x = np.zeros((J, n))
         P = np.zeros((J, n, n))
         pending = np.zeros((J, n), bool)
-        for j, (m, s) in enumerate(zip(self.models, self._slots)):
-            self.x[j, s] = m.initial_state
+        for j, m in enumerate(self.models):
+            s = self._slots[j, : m.dim]
+            x[j, s] = m.initial_state
             P[j][np.ix_(s, s)] = m.initial_covariance
             if m.initialize_from_first_measurement:
                 pending[j, s] = True
+        self.x = x
         self.P = 0.5 * (P + P.transpose(0, 2, 1))  # bitwise symmetric from the start
         self.pending = pending
         self.probabilities = self.priors.copy()
@@ -278,18 +258,39 @@ class FilterBank:
         self.steps = 0
 
     @property
+    def x(self) -> np.ndarray:
+        """(J, n) the models' means (union space, 0 outside a model's states); updated in place."""
+        return self._x
+
+    @x.setter
+    def x(self, value: np.ndarray) -> None:
+        self._x = np.array(value, dtype=float, order='C')
+        self._stale()
+
+    @property
     def P(self) -> np.ndarray:
-        """(J, n, n) the models' covariances.  Assign a new array to change it (the memo keys on it)."""
+        """(J, n, n) the models' covariances; updated in place."""
         return self._P
 
     @P.setter
     def P(self, value: np.ndarray) -> None:
-        self._P = value
-        self._P_token: int | None = None  # P's content is known to the memo only through a token
-        self._P_gain: _Gain | None = (
-            None  # the gain whose P⁺ this is (it keeps the token once made)
-        )
-        self._Pf: np.ndarray | None = None
+        self._P = np.array(value, dtype=float, order='C')
+        self._stale()
+
+    @property
+    def probabilities(self) -> np.ndarray:
+        """(J,) p(m^j|Y_k); a new array at every update."""
+        return self._prob
+
+    @probabilities.setter
+    def probabilities(self, value: np.ndarray) -> None:
+        self._prob = np.array(value, dtype=float)
+        self._stale()
+
+    def _stale(self) -> None:
+        """The state changed outside a kernel update: fused() computes again."""
+        self._fused: tuple[np.ndarray, np.ndarray] | None = None
+        self._fused_block: np.ndarray | None = None
 
     @property
     def pending(self) -> np.ndarray:
@@ -299,42 +300,38 @@ class FilterBank:
     @pending.setter
     def pending(self, value: np.ndarray) -> None:
         self._pending = value
-        self._pending_states = value.any(
-            axis=0
-        ).tolist()  # per union state: some model still pending
-        self._any_pending = any(self._pending_states)
+        self._pending_states: np.ndarray = np.asarray(value.any(axis=0))  # per union state
+        self._any_pending = bool(self._pending_states.any())
 
-    def transition_matrices(self, dt_ns: int) -> tuple[np.ndarray, np.ndarray]:
-        """Stacked union-space F (J, n, n) and Q (J, n, n) for a step of dt_ns nanoseconds (cached)."""
-        hit = self._cache.get(dt_ns)
-        if hit is not None:
-            return hit
-        dt = dt_ns * 1e-9
-        J, n = self.J, self.n
-        FQ = [m.discretise(dt) for m in self.models]
-        F = np.zeros((J, n, n))
-        Q = np.zeros((J, n, n))
-        # model j's block sits at the flat positions _block_flat of the stack (its states' rows and columns)
-        F.reshape(-1)[self._block_flat] = np.concatenate([f for f, _ in FQ], axis=None)
-        Q.reshape(-1)[self._block_flat] = np.concatenate([q for _, q in FQ], axis=None)
-        if len(self._cache) >= 512:
-            self._cache = {0: self._cache[0]}
-        self._cache[dt_ns] = (F, Q)
-        return F, Q
+    def measurement_indices(self, states: Sequence[str]) -> np.ndarray:
+        """H as indices into the union state: H = I[idx]."""
+        return np.array([self.index[s] for s in states], np.int64)
 
-    def measurement_indices(self, states: Sequence[str]) -> np.ndarray | slice:
-        """H as indices into the union state: H = I[idx] (a slice when the states are contiguous)."""
-        idx = np.array([self.index[s] for s in states])
-        if (np.diff(idx) == 1).all():
-            return slice(int(idx[0]), int(idx[-1]) + 1)
-        return idx
+    def _table_for(self, dt_ns: int) -> np.ndarray:
+        """The kernel's F, Q table for a step of dt_ns: the linear models' F, Q computed here (once per
+        new dt, cached), the monomial coefficients of the kinematic ones."""
+        if not self._table_models or dt_ns <= 0:
+            return self._table
+        hit = self._tables.get(dt_ns)
+        if hit is None:
+            hit = self._table.copy()
+            dt = dt_ns * 1e-9
+            for j in self._table_models:
+                d = self.models[j].dim
+                F, Q = self.models[j].discretise(dt)
+                hit[j, 0, :d, :d] = F
+                hit[j, 1, :d, :d] = Q
+            if len(self._tables) >= 512:
+                self._tables.clear()
+            self._tables[dt_ns] = hit
+        return hit
 
     # ------------------------------------------------------------------ one measurement
 
     def step(
         self,
         t_ns: int,
-        idx: np.ndarray | slice,
+        idx: np.ndarray,
         z: np.ndarray,
         R: np.ndarray,
         angle: np.ndarray | None = None,
@@ -345,194 +342,85 @@ class FilterBank:
         ``idx`` selects the measured states (H = I[idx]); ``angle`` marks components whose innovation is
         wrapped to [−π, π).  ``R`` is (m, m), or (J, m, m) for one per model.  With ``gate`` > 0 the
         measurement is rejected, changing nothing, when its Mahalanobis distance exceeds ``gate`` for
-        every model.  Raises ValueError for t_ns earlier than the last processed stamp.
+        every model.  Raises ValueError for t_ns earlier than the last processed stamp, and (changing
+        nothing) for an innovation covariance that is not positive definite or a non-finite update.
         """
         last = self.t_ns
         if last is not None and t_ns < last:
             raise ValueError(f'stamp {t_ns} ns is before the last processed stamp {last} ns')
-        if self._any_pending and any(
-            self._pending_states[idx]
-            if isinstance(idx, slice)
-            else [self._pending_states[i] for i in idx.tolist()]
-        ):
+        if self._any_pending and self._pending_states[idx].any():
             if last is not None and t_ns > last:
-                self._predict_commit(t_ns)
+                self.predict_to(t_ns)
             self._initialize(idx, z, R, self._pending[:, idx])
             self.t_ns = t_ns
-            return StepResult('initialized', None, None, None, None)
-
-        J, n, m = self.J, self.n, z.shape[0]
+            return _INITIALIZED
+        J, nf, m = self.J, self.nf, z.shape[0]
         dt_ns = 0 if last is None else t_ns - last
-        if self.mode == 'imm' and last is not None:
-            prior, X, P = imm_mixing(
-                self.probabilities, self.transition, self.x, self._P, self.own
+        per_m = self._per_m.get(m)
+        if (
+            per_m is None
+        ):  # per measurement size: no wrapped angle, the kernel's scratch, the block size
+            per_m = self._per_m[m] = (
+                np.zeros(m, np.bool_),
+                np.empty(kernel.work_size(J, self.n, self._slots.shape[1], m)),
+                kernel.out_size(J, nf, m),
             )
-            gain = self._gain(P, dt_ns, idx, R)
-        else:
-            # The covariance half does not depend on the data: memoise it on its inputs (P through the token
-            # of its content, see _token), so a filter in steady state skips it.  The token is made only for a
-            # dt seen before: with a new dt (a sensor's jittered stamps) the memo cannot know the step.
-            prior, X, token = self.probabilities, self.x, self._P_token
-            if token is None and dt_ns in self._cache:
-                token = self._P_token = self._token(self._P)
-                if self._P_gain is not None:
-                    self._P_gain.token = token
-            key = (
-                None
-                if token is None
-                else (
-                    dt_ns,
-                    (idx.start, idx.stop) if isinstance(idx, slice) else idx.tobytes(),
-                    R.tobytes(),
-                    token,
-                )
-            )
-            gain = None if key is None else self._memo.get(key)
-            if gain is None:
-                gain = self._gain(self._P, dt_ns, idx, R)
-                if key is not None:
-                    if len(self._memo) >= self.MEMO_SIZE:
-                        self._memo.clear()
-                    self._memo[key] = gain
-
-        u = np.empty((J, n + m, 1))
-        u[:, :n, 0] = X
-        u[:, n:, 0] = z
-        if angle is not None:
-            # wrap ỹ to [−π, π): replace the measured angle by the one nearest each model's prediction
-            rows = np.arange(n)[idx][angle]
-            pred = (self.transition_matrices(dt_ns)[0][:, rows, :] @ X[:, :, None])[:, :, 0]
-            u[:, n:, 0][:, angle] = pred + (z[angle] - pred + math.pi) % (2.0 * math.pi) - math.pi
-        out = gain.G @ u
-        white = out[:, n : n + m, 0]
-        nis = np.add.reduce(white * white, axis=1)  # ỹ^T (P^y)^{-1} ỹ = |L^{-1} ỹ|²
-        if not math.isfinite(
-            out.sum()
-        ):  # x̂⁺, L⁻¹ỹ and ỹ: a NaN or Inf anywhere makes the sum non-finite
-            raise ValueError(
-                'innovation, its covariance or the update is not finite; measurement not used'
-            )
-        nis_list = nis.tolist()
-        innovation = out[:, n + m :, 0]
-        if gate > 0.0 and min(nis_list) > gate * gate:
-            return StepResult('gated', innovation, gain.S, nis, None, white)
-        loglik = [c - 0.5 * v for c, v in zip(gain.log_norm_list, nis_list)]
-        self.probabilities = posterior(prior.tolist(), loglik, self.floor)
-        self.x = out[:, :n, 0]
-        self._P, self._P_token, self._P_gain, self._Pf = gain.P, gain.token, gain, gain.Pf
-        self.t_ns = t_ns
-        self.steps += 1
-        return StepResult('updated', innovation, gain.S, nis, np.array(loglik), white)
-
-    def _gain(self, P: np.ndarray, dt_ns: int, idx: np.ndarray | slice, R: np.ndarray) -> _Gain:
-        """The covariance half of a step, and the mean half's affine map G (see _Gain):
-
-            P⁻ = F P Fᵀ + Q,   P^y = H P⁻ Hᵀ + R = L Lᵀ,   K = P⁻ Hᵀ (P^y)⁻¹,
-            P⁺ = (I − K H) P⁻ (I − K H)ᵀ + K R Kᵀ   (Joseph form, symmetrised),
-            log p(ỹ|m) = log_norm − ½ ỹᵀ (P^y)⁻¹ ỹ,   log_norm = −½ (log|P^y| + m log 2π).
-
-        With E = [H, −I] and V = [K; L⁻¹; I]:  M = [[I, 0]; 0; 0] − V E = [[I − KH, K]; [−L⁻¹H, L⁻¹]; [−H, I]],
-        so G = M · blockdiag(F, I) and the Joseph form is T · blockdiag(P⁻, R) · Tᵀ with T = [I − KH, K].
-        K and L⁻¹ are written straight into V, and P⁻ and R into blockdiag(P⁻, R): two scratch arrays
-        kept per measurement layout (their other entries never change)."""
-        n, m = self.n, R.shape[-1]
-        self.covariance_steps += 1
-        if dt_ns > 0:
-            F, Ft, Q = self._prediction(dt_ns)
-            P = F @ P @ Ft + Q
-        E, B0, V, D = self._scratch(idx, m)
-        PHt = P[:, :, idx]
-        S = PHt[:, idx, :] + R
-        Linv, log_det = inverse_cholesky(S, V[:, n : n + m])
-        np.matmul(PHt, Linv.transpose(0, 2, 1) @ Linv, out=V[:, :n])  # K = P⁻Hᵀ L⁻ᵀ L⁻¹
-        M = B0 - V @ E
-        T = M[:, :n]
-        D[:, :n, :n] = P
-        D[:, n:, n:] = R
-        P = (T @ D) @ T.transpose(0, 2, 1)
-        P += P.transpose(0, 2, 1)  # numpy buffers the overlapping operand
-        P *= 0.5
-        c = 0.5 * m * LOG_2PI
-        return _Gain(
-            M @ self._augmented_transition(dt_ns, m),
-            S,
-            [-0.5 * v - c for v in log_det],
-            P,
-            self.nf,
+        block = np.empty(per_m[2])
+        status = kernel.step(
+            self._x,
+            self._P,
+            self._prob,
+            self._kind,
+            self._dims,
+            self._slots,
+            self._local,
+            self._power,
+            self._table_for(dt_ns) if self._table_models else self._table,
+            self._par,
+            self._M,
+            self._mode,
+            self.floor,
+            nf,
+            dt_ns * 1e-9,
+            self._mode == kernel.IMM and last is not None,
+            idx,
+            z,
+            R,
+            per_m[0] if angle is None else angle,
+            gate,
+            block,
+            per_m[1],
+        )
+        if status == kernel.UPDATED:
+            self._prob = block[:J]
+            self._fused, self._fused_block = None, block
+            self.t_ns = t_ns
+            self.steps += 1
+            return StepResult.from_block('updated', block, J, m, nf)
+        if status == kernel.GATED:
+            return StepResult.from_block('gated', block, J, m, nf)
+        if status == kernel.NOT_POSITIVE_DEFINITE:
+            raise ValueError('innovation covariance is not positive definite')
+        raise ValueError(
+            'innovation, its covariance or the update is not finite; measurement not used'
         )
 
-    def _scratch(
-        self, idx: np.ndarray | slice, m: int
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """For a measurement layout (cached): E = [H, −I] (m, n+m), B0 = [[I, 0]; 0; 0] (n+2m, n+m), and the scratch
-        arrays V = [K; L⁻¹; I] (J, n+2m, m) and blockdiag(P⁻, R) (J, n+m, n+m)."""
-        key = ('scratch', (idx.start, idx.stop) if isinstance(idx, slice) else idx.tobytes(), m)
-        hit = self._cache.get(key)
-        if hit is None:
-            J, n = self.J, self.n
-            E = np.zeros((m, n + m))
-            E[:, :n] = np.eye(n)[idx]
-            E[:, n:] = -np.eye(m)
-            B0 = np.zeros((n + 2 * m, n + m))
-            B0[:n, :n] = np.eye(n)
-            V = np.zeros((J, n + 2 * m, m))
-            V[:, n + m :] = np.eye(m)
-            hit = self._cache[key] = (E, B0, V, np.zeros((J, n + m, n + m)))
-        return hit
-
-    def _prediction(self, dt_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(F, Fᵀ contiguous, Q) for a step of dt_ns (cached with F)."""
-        key = ('prediction', dt_ns)
-        hit = self._cache.get(key)
-        if hit is None:
-            F, Q = self.transition_matrices(dt_ns)
-            hit = self._cache[key] = (F, F.transpose(0, 2, 1).copy(), Q)
-        return hit
-
-    def _augmented_transition(self, dt_ns: int, m: int) -> np.ndarray:
-        """blockdiag(F, I_m) stacked (J, n+m, n+m) (cached with F)."""
-        key = ('augmented', dt_ns, m)
-        hit = self._cache.get(key)
-        if hit is None:
-            n = self.n
-            hit = np.zeros((self.J, n + m, n + m))
-            hit[:, :n, :n] = self.transition_matrices(dt_ns)[0]
-            hit[:, n:, n:] = np.eye(m)
-            self._cache[key] = hit
-        return hit
-
-    def _token(self, P: np.ndarray) -> int:
-        """The token of P's content: contents equal to about 2^-40 relative share one.
-
-        Each variance P_aa is kept to 2^-40 of itself, and each P_ab to 2^-40 of √(P_aa P_bb) (so the
-        correlations to 2^-40): P is scaled by powers of two r_a ≈ 2^20/√P_aa on both sides (exact) and
-        rounded to integers, and the exponents of the P_aa are kept beside.  In floating point the Riccati
-        recursion of a filter in steady state often ends in a cycle of values a few ulps apart rather than
-        a fixed point, J models together would rarely repeat bitwise, and an entry that is zero in exact
-        arithmetic (the x-y covariance of a turn model, say) wanders at 1e-17 with no relative precision at
-        all.  So a steady-state bank reuses its gain, with a covariance within ~1e-12 relative of the exact
-        recursion's (which is contractive: the difference does not grow)."""
-        J, n = P.shape[0], P.shape[1]
-        _, e = np.frexp(
-            P.reshape(J, n * n)[:, :: n + 1]
-        )  # P_aa = m 2^e, m in [1/2, 1); 0 for a state a model lacks
-        r = np.ldexp(_CORRELATION_QUANTUM, -(e >> 1))
-        content = (
-            np.rint(P * (r[:, :, None] * r[:, None, :])).astype(np.int64).tobytes() + e.tobytes()
-        )
-        token = self._intern.get(content)
-        if token is None:
-            if len(self._intern) >= 4 * self.MEMO_SIZE:
-                self._intern.clear()  # tokens stay unique: the counter never repeats
-            token = self._intern[content] = self._next_token
-            self._next_token += 1
-        return token
-
-    def _predict_commit(self, t_ns: int) -> None:
-        F, Q = self.transition_matrices(t_ns - self.t_ns)
-        self.x = np.einsum('jab,jb->ja', F, self.x)
-        P = F @ self._P @ F.transpose(0, 2, 1) + Q
-        self.P = 0.5 * (P + P.transpose(0, 2, 1))
+    def predict_to(self, t_ns: int) -> None:
+        """Predict every model to t_ns without a measurement (x̂ = F x̂, P = F P Fᵀ + Q)."""
+        if self.t_ns is not None and t_ns > self.t_ns:
+            dt_ns = t_ns - self.t_ns
+            kernel.predict(
+                self._x,
+                self._P,
+                self._kind,
+                self._dims,
+                self._slots,
+                self._power,
+                self._table_for(dt_ns),
+                self._par,
+                dt_ns * 1e-9,
+            )
+            self._stale()
         self.t_ns = t_ns
 
     def _initialize(
@@ -540,9 +428,7 @@ class FilterBank:
     ) -> None:
         """States still pending are set from the measurement: x̂ = z, P = R on those states."""
         idx = np.arange(self.n)[idx]
-        P = self._P.copy()  # never modify an array the memo may hold
-        x = self.x.copy()
-        pend = self._pending.copy()
+        P, x, pend = self._P, self._x, self._pending.copy()
         for j in np.flatnonzero(pending.any(axis=1)):
             k = np.flatnonzero(pending[j])
             s = idx[k]
@@ -552,25 +438,29 @@ class FilterBank:
             Rk = R[np.ix_(k, k)]
             P[j][np.ix_(s, s)] = 0.5 * (Rk + Rk.T)
             pend[j, s] = False
-        self.x, self.P, self.pending = x, P, pend
+        self.pending = pend
+        self._stale()
 
     # ------------------------------------------------------------------ outputs
 
     def fused(self) -> tuple[np.ndarray, np.ndarray]:
-        """Fused mean Σ p_j x̂_j and covariance Σ p_j (P_j + d_j d_j^T), d_j = x̂_j − x̂, on the fused states.
-
-        The spread term is computed as Wᵀ W with W_j = √p_j d_j (exactly symmetric)."""
-        nf = self.nf
-        p = self.probabilities
-        Xf = self.x[:, :nf]
-        mean = p @ Xf
-        W = (Xf - mean) * np.sqrt(p)[:, None]
-        Pf = self._Pf
-        if Pf is None:
-            Pf = self._Pf = self._P[:, :nf, :nf].reshape(self.J, nf * nf)
-        return mean, (p @ Pf).reshape(nf, nf) + W.T @ W
+        """Fused mean Σ p_j x̂_j and covariance Σ p_j (P_j + d_j d_j^T), d_j = x̂_j − x̂, on the fused states
+        (:func:`kernel.fuse`; computed by the step itself after an update)."""
+        hit = self._fused
+        if hit is None:
+            nf = self.nf
+            b = self._fused_block
+            if b is not None:
+                J = self.J
+                hit = (b[J : J + nf], b[J + nf : J + nf + nf * nf].reshape(nf, nf))
+            else:
+                mean, cov = np.empty(nf), np.empty((nf, nf))
+                kernel.fuse(self._x, self._P, np.ascontiguousarray(self._prob), nf, mean, cov)
+                hit = (mean, cov)
+            self._fused = hit
+        return hit
 
     def model_estimate(self, j: int) -> tuple[np.ndarray, np.ndarray]:
         """Model j's own mean and covariance, in its own state order."""
-        s = self._slots[j]
-        return self.x[j, s].copy(), self._P[j][np.ix_(s, s)].copy()
+        s = self._slots[j, : self.models[j].dim]
+        return self._x[j, s].copy(), self._P[j][np.ix_(s, s)].copy()

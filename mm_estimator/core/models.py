@@ -17,6 +17,8 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
+from mm_estimator.core.kernel import turn_fq
+
 MODEL_KINDS = (
     'constant_position',
     'constant_velocity',
@@ -87,21 +89,15 @@ class MotionModel:
         )
 
 
-def _kinematic(name: str, kind: str, axes: tuple[str, ...], q: float) -> MotionModel:
-    order = {'constant_position': 1, 'constant_velocity': 2, 'constant_acceleration': 3}[kind]
-    if not 1 <= len(axes) <= 3:
-        raise ValueError(f'axes must name 1 to 3 position states, got {list(axes)}')
-    if q < 0:
-        raise ValueError(f'q is a noise PSD and must be >= 0, got {q}')
-    prefixes = ('', 'v', 'a')[:order]
-    states = tuple(f'{pre}{ax}' for pre in prefixes for ax in axes)
-    na = len(axes)
-    # state order: [positions, velocities, accelerations]; axis a, derivative i sits at i * na + a
-    perm = np.array([i * na + a for a in range(na) for i in range(order)])
+def kinematic_tables(kind: str, na: int, q: float) -> tuple[np.ndarray, np.ndarray]:
+    """Coefficients c and integer powers p (both (2, n, n), F then Q) with F(dt) = c_F dt^p_F and
+    Q(dt) = c_Q dt^p_Q elementwise, for a kinematic model of ``na`` axes (states [positions, velocities,
+    accelerations]; axis a, derivative i at i * na + a).
 
-    # Every entry of F and Q is one monomial c dt^p: kinematic_fq at dt = 1 gives the coefficients c, and the
-    # powers are j - i (F) and 2r - i - j + 1 (Q), so F(dt) = c_F * dt^p_F elementwise (the same for Q).
-    # (F and Q stacked, so that one evaluation gives both)
+    Every entry of F and Q is one monomial c dt^p: kinematic_fq at dt = 1 gives the coefficients c, and the
+    powers are j - i (F) and 2r - i - j + 1 (Q)."""
+    order = {'constant_position': 1, 'constant_velocity': 2, 'constant_acceleration': 3}[kind]
+    perm = np.array([i * na + a for a in range(na) for i in range(order)])
     F1, Q1 = kinematic_fq(order, q, 1.0)
     i, j = np.indices((order, order))
     n = order * na
@@ -111,6 +107,18 @@ def _kinematic(name: str, kind: str, axes: tuple[str, ...], q: float) -> MotionM
     coef[0][block], coef[1][block] = np.kron(np.eye(na), F1), np.kron(np.eye(na), Q1)
     power[0][block] = np.kron(np.ones((na, na), np.int64), np.maximum(j - i, 0))
     power[1][block] = np.kron(np.ones((na, na), np.int64), 2 * (order - 1) - i - j + 1)
+    return coef, power
+
+
+def _kinematic(name: str, kind: str, axes: tuple[str, ...], q: float) -> MotionModel:
+    order = {'constant_position': 1, 'constant_velocity': 2, 'constant_acceleration': 3}[kind]
+    if not 1 <= len(axes) <= 3:
+        raise ValueError(f'axes must name 1 to 3 position states, got {list(axes)}')
+    if q < 0:
+        raise ValueError(f'q is a noise PSD and must be >= 0, got {q}')
+    prefixes = ('', 'v', 'a')[:order]
+    states = tuple(f'{pre}{ax}' for pre in prefixes for ax in axes)
+    coef, power = kinematic_tables(kind, len(axes), q)
 
     def discretise(dt: float) -> tuple[np.ndarray, np.ndarray]:
         FQ = coef * dt**power
@@ -131,20 +139,6 @@ def coordinated_turn_matrices(turn_rate: float, q: float) -> tuple[np.ndarray, n
     return A, np.diag([0.0, 0.0, q, q])
 
 
-# (x − sin x)/x³ = Σ_k (−1)^k x^{2k}/(2k+3)!: the series for |x| < 1 (9 terms: error below 1/21! relative), where
-# the direct form loses digits to cancellation
-_X_MINUS_SIN_SERIES = [(-1) ** k / math.factorial(2 * k + 3) for k in range(9)][::-1]
-
-
-def _x_minus_sin_over_x3(x: float) -> float:
-    if abs(x) >= 1.0:
-        return (x - math.sin(x)) / x**3
-    x2, acc = x * x, 0.0
-    for c in _X_MINUS_SIN_SERIES:
-        acc = acc * x2 + c
-    return acc
-
-
 def coordinated_turn_fq(turn_rate: float, q: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact discretisation of :func:`coordinated_turn_matrices` in closed form (equal to Van Loan's).
 
@@ -155,31 +149,9 @@ def coordinated_turn_fq(turn_rate: float, q: float, dt: float) -> tuple[np.ndarr
     written without cancellation: 1 − cos x = 2 sin²h, and (x − sin x)/x³ by its series for |x| < 1 (ω = 0 is
     the constant velocity model).
     """
-    T = dt
-    x = turn_rate * T
-    h = 0.5 * x
-    sh = math.sin(h) / h if h != 0.0 else 1.0  # sin h / h
-    sinc = math.sin(x) / x if x != 0.0 else 1.0
-    f1 = _x_minus_sin_over_x3(x)
-    c, s = math.cos(x), math.sin(x)
-    a = T * sinc  # sin x / ω
-    b = T * h * sh * sh  # (1 − cos x) / ω
-    alpha = 2.0 * T**3 * f1
-    beta = 0.5 * T * T * sh * sh
-    gamma = T * T * x * f1
-    alpha, beta, gamma, qT = q * alpha, q * beta, q * gamma, q * T
-    FQ = np.array(
-        [
-            [[1.0, 0.0, a, -b], [0.0, 1.0, b, a], [0.0, 0.0, c, -s], [0.0, 0.0, s, c]],
-            [
-                [alpha, 0.0, beta, gamma],
-                [0.0, alpha, -gamma, beta],
-                [beta, -gamma, qT, 0.0],
-                [gamma, beta, 0.0, qT],
-            ],
-        ]
-    )
-    return FQ[0], FQ[1]
+    F, Q = np.empty((4, 4)), np.empty((4, 4))
+    turn_fq(float(turn_rate), float(q), float(dt), F, Q)
+    return F, Q
 
 
 def _coordinated_turn(name: str, axes: tuple[str, ...], turn_rate: float, q: float) -> MotionModel:

@@ -1,0 +1,621 @@
+"""The bank's step for linear-Gaussian models, compiled with numba: the one implementation of the step.
+
+Written as plain loops beside the lecture's formulas (Knudsen, "Model uncertainty and validation");
+the node, replay, validate and fit all run it through :class:`~mm_estimator.core.bank.FilterBank`.
+For model j (its own states, union-space storage, see bank.py):
+
+* predict:      x̂⁻ = F x̂,   P⁻ = F P Fᵀ + Q            (F, Q of the step's dt)
+* innovation:   ỹ = y − H x̂⁻  (angles wrapped to [−π, π))
+* its covariance (the output prediction error's):    P^y = S = H P⁻ Hᵀ + R = L Lᵀ
+* gain:         K = P⁻ Hᵀ S⁻¹ = P⁻ Hᵀ L⁻ᵀ L⁻¹
+* update:       x̂⁺ = x̂⁻ + K ỹ,   P⁺ = (I − K H) P⁻ (I − K H)ᵀ + K R Kᵀ   (Joseph form, symmetrised)
+* likelihood:   log p(ỹ|m^j) = −½ (m log 2π + log|S|) − ½ ỹᵀ S⁻¹ ỹ,   ỹᵀ S⁻¹ ỹ = |L⁻¹ ỹ|²
+* Bayes:        p(m^j|Y_k) = p(ỹ_k|m^j) p(m^j|Y_{k−1}) / Σ_i p(ỹ_k|m^i) p(m^i|Y_{k−1})   (log domain)
+* floor:        no probability below the floor (the lecture's adaptive method)
+* IMM mixing:   c̄_j = Σ_i M_ij μ_i,  μ_{i|j} = M_ij μ_i / c̄_j,  x̂^{0j} = Σ_i μ_{i|j} x̂^{i→j},
+                P^{0j} = Σ_i μ_{i|j} (P^{i→j} + (x̂^{i→j} − x̂^{0j})(x̂^{i→j} − x̂^{0j})ᵀ)
+* fusion:       x̂ = Σ_j p_j x̂^j,   P = Σ_j p_j (P^j + (x̂^j − x̂)(x̂^j − x̂)ᵀ)
+
+``cache=True`` keeps the machine code beside the module (``__pycache__``); ``make venv`` compiles it
+once (:func:`warm_up`).  With ``NUMBA_DISABLE_JIT=1`` the same functions run as plain Python.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+# model kinds of the kernel: F, Q as monomials c dt^p (the kinematic kinds), the coordinated turn in
+# closed form, or F, Q given per step by the caller (``linear`` models, computed once per new dt)
+KINEMATIC, TURN, TABLE = 0, 1, 2
+# probability modes
+STATIC, FLOORED, IMM = 0, 1, 2
+# step status
+UPDATED, GATED, NOT_POSITIVE_DEFINITE, NOT_FINITE = 0, 1, 2, 3
+
+# (x − sin x)/x³ = Σ_k (−1)^k x^{2k}/(2k+3)!, Horner coefficients (highest power first)
+_SERIES = np.array([(-1) ** k / math.factorial(2 * k + 3) for k in range(9)][::-1])
+
+
+@njit(cache=True)
+def x_minus_sin_over_x3(x: float) -> float:
+    """(x − sin x)/x³, by its series for |x| < 1 (9 terms) where the direct form cancels."""
+    if abs(x) >= 1.0:
+        return (x - math.sin(x)) / x**3
+    x2 = x * x
+    acc = 0.0
+    for c in _SERIES:
+        acc = acc * x2 + c
+    return acc
+
+
+@njit(cache=True)
+def turn_fq(turn_rate: float, q: float, T: float, F: np.ndarray, Q: np.ndarray) -> None:
+    """The coordinated turn's exact F, Q (states [x, y, vx, vy]) into F, Q (4 x 4).
+
+    With x = ωT, h = x/2:  F = [[I, Φ], [0, R(x)]],  Φ = [[T sin x/x, −(1 − cos x)/ω], [(1 − cos x)/ω, T sin x/x]];
+    Q = q [[α I, β I − γ J], [β I + γ J, T I]],  α = 2(x − sin x)/ω³,  β = (1 − cos x)/ω²,  γ = (x − sin x)/ω²,
+    with 1 − cos x = 2 sin²h (no cancellation)."""
+    x = turn_rate * T
+    h = 0.5 * x
+    sh = math.sin(h) / h if h != 0.0 else 1.0
+    sinc = math.sin(x) / x if x != 0.0 else 1.0
+    f1 = x_minus_sin_over_x3(x)
+    c, s = math.cos(x), math.sin(x)
+    a = T * sinc
+    b = T * h * sh * sh
+    alpha = q * (2.0 * T**3 * f1)
+    beta = q * (0.5 * T * T * sh * sh)
+    gamma = q * (T * T * x * f1)
+    qT = q * T
+    F[:, :] = 0.0
+    F[0, 0] = F[1, 1] = 1.0
+    F[0, 2], F[0, 3], F[1, 2], F[1, 3] = a, -b, b, a
+    F[2, 2], F[2, 3], F[3, 2], F[3, 3] = c, -s, s, c
+    Q[0, 0], Q[0, 1], Q[0, 2], Q[0, 3] = alpha, 0.0, beta, gamma
+    Q[1, 0], Q[1, 1], Q[1, 2], Q[1, 3] = 0.0, alpha, -gamma, beta
+    Q[2, 0], Q[2, 1], Q[2, 2], Q[2, 3] = beta, -gamma, qT, 0.0
+    Q[3, 0], Q[3, 1], Q[3, 2], Q[3, 3] = gamma, beta, 0.0, qT
+
+
+@njit(cache=True)
+def model_fq(
+    kind: int,
+    d: int,
+    power: np.ndarray,
+    table: np.ndarray,
+    par: np.ndarray,
+    dt: float,
+    F: np.ndarray,
+    Q: np.ndarray,
+) -> None:
+    """Model's own F(dt), Q(dt) (d x d) into F, Q.  KINEMATIC: F_ab = c_ab dt^p_ab (c in ``table``);
+    TURN: :func:`turn_fq` with ω, q = par; TABLE: F, Q = table (the caller's, for this dt)."""
+    if kind == TURN:
+        turn_fq(par[0], par[1], dt, F, Q)
+    elif kind == KINEMATIC:
+        for a in range(d):
+            for b in range(d):
+                F[a, b] = table[0, a, b] * dt ** power[0, a, b]
+                Q[a, b] = table[1, a, b] * dt ** power[1, a, b]
+    else:
+        for a in range(d):
+            for b in range(d):
+                F[a, b] = table[0, a, b]
+                Q[a, b] = table[1, a, b]
+
+
+@njit(cache=True)
+def cholesky_inverse(S: np.ndarray, Linv: np.ndarray, L: np.ndarray) -> float:
+    """S = L Lᵀ (m x m): writes L and L⁻¹ (lower triangular) into L and Linv and returns
+    log|S| = 2 Σ log L_aa; NaN when S is not positive definite (or not finite)."""
+    m = S.shape[0]
+    log_det = 0.0
+    for a in range(m):
+        for b in range(a + 1):
+            v = S[a, b]
+            for c in range(b):
+                v -= L[a, c] * L[b, c]
+            if a == b:
+                if not v > 0.0 or not v < math.inf:  # also NaN
+                    return math.nan
+                L[a, a] = math.sqrt(v)
+                log_det += math.log(v)
+                for c in range(a + 1, m):
+                    L[a, c] = 0.0
+            else:
+                L[a, b] = v / L[b, b]
+    # L⁻¹ by forward substitution, column by column
+    for b in range(m):
+        for a in range(m):
+            Linv[a, b] = 0.0
+        Linv[b, b] = 1.0 / L[b, b]
+        for a in range(b + 1, m):
+            v = 0.0
+            for c in range(b, a):
+                v -= L[a, c] * Linv[c, b]
+            Linv[a, b] = v / L[a, a]
+    return log_det
+
+
+@njit(cache=True)
+def bayes_floor(
+    prior: np.ndarray, log_likelihood: np.ndarray, floor: float, out: np.ndarray
+) -> None:
+    """p(m^j|Y_k) ∝ p(ỹ_k|m^j) p(m^j|Y_{k−1}) in the log domain, then the floor, into ``out``.
+
+    a_j = log p(m^j|Y_{k−1}) + log p(ỹ_k|m^j);  p_j = exp(a_j − max a) / Σ_i exp(a_i − max a), so nothing
+    underflows.  A non-finite log-likelihood counts as zero likelihood; if no model has a finite one the
+    prior is kept.  Then no probability below ``floor`` (:func:`apply_floor`)."""
+    J = prior.shape[0]
+    top = -math.inf
+    for j in range(J):  # out holds a_j first
+        v = log_likelihood[j]
+        if prior[j] > 0.0 and -math.inf < v < math.inf:
+            out[j] = math.log(prior[j]) + v
+        else:
+            out[j] = -math.inf
+        if out[j] > top:
+            top = out[j]
+    if top == -math.inf:
+        for j in range(J):
+            out[j] = prior[j]
+    else:
+        s = 0.0
+        for j in range(J):
+            out[j] = math.exp(out[j] - top)
+            s += out[j]
+        for j in range(J):
+            out[j] /= s
+    apply_floor(out, floor)
+
+
+@njit(cache=True)
+def apply_floor(p: np.ndarray, floor: float) -> None:
+    """The lecture's adaptive method, in place: no probability below ``floor``.
+
+    Models under the floor sit exactly at it; the others share 1 − (count at floor)·floor in proportion to
+    their probabilities, and a model that this pushes under the floor joins those at it.  In sorted order
+    p_(1) ≤ … ≤ p_(J) the models at the floor are the first k, k the smallest count with
+    p_(k+1) (1 − k·floor) ≥ floor Σ_{i>k} p_(i)."""
+    J = p.shape[0]
+    if floor <= 0.0 or p.min() >= floor:
+        return
+    order = np.argsort(p, kind='mergesort')
+    tail = 0.0
+    for j in range(J):
+        tail += p[j]
+    k = 0
+    for j in order:
+        v = p[j]
+        if v * (1.0 - floor * k) >= floor * tail:
+            break
+        tail -= v
+        k += 1
+    scale = (1.0 - floor * k) / tail
+    for j in range(J):
+        p[j] *= scale
+    for i in range(k):
+        p[order[i]] = floor
+
+
+@njit(cache=True)
+def imm_mix(
+    prob: np.ndarray,
+    M: np.ndarray,
+    x: np.ndarray,
+    P: np.ndarray,
+    local: np.ndarray,
+    cbar: np.ndarray,
+    X0: np.ndarray,
+    P0: np.ndarray,
+) -> None:
+    """IMM interaction into c̄, x̂⁰, P⁰ (``M[i, j]`` = P(model i → model j), rows summing to 1).
+
+    c̄_j = Σ_i M_ij μ_i,  μ_{i|j} = M_ij μ_i / c̄_j,  x̂^{0j} = Σ_i μ_{i|j} x̂^{i→j},
+    P^{0j} = Σ_i μ_{i|j} (P^{i→j} + (x̂^{i→j} − x̂^{0j})(x̂^{i→j} − x̂^{0j})ᵀ).
+    x̂^{i→j} is model i's estimate of the states both models have, with the states only model j has
+    filled in from model j's own estimate and covariance (cross-covariance zero); states model j lacks
+    are zero.  For equal state spaces this is the standard IMM."""
+    J, n = x.shape
+    for j in range(J):
+        c = 0.0
+        for i in range(J):
+            c += M[i, j] * prob[i]
+        cbar[j] = c
+    X0[:, :] = 0.0
+    P0[:, :, :] = 0.0
+    xij = np.empty(n)
+    for j in range(J):
+        div = cbar[j] if cbar[j] > 0.0 else 1.0
+        for i in range(J):  # x̂^{0j} = Σ_i μ_{i|j} x̂^{i→j}
+            mu = M[i, j] * prob[i] / div
+            for a in range(n):
+                if local[j, a] >= 0:
+                    X0[j, a] += mu * (x[i, a] if local[i, a] >= 0 else x[j, a])
+        for i in range(J):
+            mu = M[i, j] * prob[i] / div
+            for a in range(n):
+                if local[j, a] >= 0:
+                    xij[a] = (x[i, a] if local[i, a] >= 0 else x[j, a]) - X0[j, a]
+            for a in range(n):
+                if local[j, a] < 0:
+                    continue
+                ia = local[i, a] >= 0
+                for b in range(n):
+                    if local[j, b] < 0:
+                        continue
+                    ib = local[i, b] >= 0
+                    if ia and ib:
+                        pab = P[i, a, b]
+                    elif not ia and not ib:
+                        pab = P[j, a, b]
+                    else:
+                        pab = 0.0
+                    P0[j, a, b] += mu * (pab + xij[a] * xij[b])
+
+
+@njit(cache=True)
+def predict(
+    x: np.ndarray,
+    P: np.ndarray,
+    kind: np.ndarray,
+    dims: np.ndarray,
+    slots: np.ndarray,
+    power: np.ndarray,
+    table: np.ndarray,
+    par: np.ndarray,
+    dt: float,
+) -> None:
+    """Every model predicted by dt in place (no measurement): x̂ = F x̂, P = F P Fᵀ + Q (symmetrised)."""
+    J = x.shape[0]
+    dmax = slots.shape[1]
+    F = np.empty((dmax, dmax))
+    Q = np.empty((dmax, dmax))
+    xo = np.empty(dmax)
+    Po = np.empty((dmax, dmax))
+    FP = np.empty((dmax, dmax))
+    for j in range(J):
+        d = dims[j]
+        s = slots[j]
+        model_fq(kind[j], d, power[j], table[j], par[j], dt, F, Q)
+        for a in range(d):
+            v = 0.0
+            for b in range(d):
+                v += F[a, b] * x[j, s[b]]
+            xo[a] = v
+        for a in range(d):
+            for b in range(d):
+                v = 0.0
+                for c in range(d):
+                    v += F[a, c] * P[j, s[c], s[b]]
+                FP[a, b] = v
+        for a in range(d):
+            for b in range(d):
+                v = Q[a, b]
+                for c in range(d):
+                    v += FP[a, c] * F[b, c]
+                Po[a, b] = v
+        for a in range(d):
+            x[j, s[a]] = xo[a]
+            for b in range(d):
+                P[j, s[a], s[b]] = 0.5 * (Po[a, b] + Po[b, a])
+
+
+@njit(cache=True)
+def step(
+    x: np.ndarray,
+    P: np.ndarray,
+    prob: np.ndarray,
+    kind: np.ndarray,
+    dims: np.ndarray,
+    slots: np.ndarray,
+    local: np.ndarray,
+    power: np.ndarray,
+    table: np.ndarray,
+    par: np.ndarray,
+    M: np.ndarray,
+    mode: int,
+    floor: float,
+    nf: int,
+    dt: float,
+    mix: bool,
+    idx: np.ndarray,
+    z: np.ndarray,
+    R: np.ndarray,
+    angle: np.ndarray,
+    gate: float,
+    out: np.ndarray,
+    work: np.ndarray,
+) -> int:
+    """One measurement y = H x + v, v ~ N(0, R), for all J models (see the module's formulas).
+
+    State (union space): ``x`` (J, n) and ``P`` (J, n, n), changed in place only when the step is
+    UPDATED; ``prob`` (J,) the prior probabilities (read only: the posterior goes to ``out``).  ``idx`` (m,) are the measured union states (H = I[idx]), ``R`` (1 or J, m, m),
+    ``angle`` (m,) marks wrapped components, ``dt`` the prediction (none when 0), ``mix`` the IMM
+    interaction (mode IMM, not at the first step).  ``out`` receives, in order: p (J), fused mean (nf),
+    fused covariance (nf²), ỹ (J m), S (J m²), ỹᵀ S⁻¹ ỹ (J), log p(ỹ|m^j) (J), L⁻¹ ỹ (J m); ``work``
+    is scratch of at least :func:`work_size` doubles.  ``R`` may be (m, m) or (J, m, m).
+    Returns UPDATED, GATED (every model's Mahalanobis distance above ``gate`` > 0), NOT_POSITIVE_DEFINITE
+    or NOT_FINITE (nothing changed for the last three)."""
+    J, n = x.shape
+    m = idx.shape[0]
+    dmax = slots.shape[1]
+    o = 0
+    p_out = out[o : o + J]
+    o += J
+    mean = out[o : o + nf]
+    o += nf
+    cov = out[o : o + nf * nf].reshape((nf, nf))
+    o += nf * nf
+    innov = out[o : o + J * m].reshape((J, m))
+    o += J * m
+    S_out = out[o : o + J * m * m].reshape((J, m, m))
+    o += J * m * m
+    nis = out[o : o + J]
+    o += J
+    loglik = out[o : o + J]
+    o += J
+    white = out[o : o + J * m].reshape((J, m))
+
+    R3 = R.reshape((-1, m, m))
+    # scratch, carved from work
+    w = 0
+    F, w = _take(work, w, dmax, dmax)
+    Q, w = _take(work, w, dmax, dmax)
+    FP, w = _take(work, w, dmax, dmax)
+    Pp, w = _take(work, w, dmax, dmax)
+    T, w = _take(work, w, dmax, dmax)
+    TP, w = _take(work, w, dmax, dmax)
+    Pu, w = _take(work, w, dmax, dmax)
+    PHt, w = _take(work, w, dmax, m)
+    K, w = _take(work, w, dmax, m)
+    Linv, w = _take(work, w, m, m)
+    Lw, w = _take(work, w, m, m)
+    Sinv, w = _take(work, w, m, m)
+    xn, w = _take(work, w, J, dmax)
+    Pn3, w = _take(work, w, J, dmax * dmax)
+    Pn = Pn3.reshape((J, dmax, dmax))
+    xp = work[w : w + dmax]
+    w += dmax
+
+    # IMM: the mixed initial conditions x̂⁰, P⁰, and the prior c̄ of the Bayes update
+    X, PP, prior = x, P, prob
+    if mix:
+        prior = work[w : w + J]
+        w += J
+        X, w = _take(work, w, J, n)
+        P0, w = _take(work, w, J, n * n)
+        PP = P0.reshape((J, n, n))
+        imm_mix(prob, M, x, P, local, prior, X, PP)
+
+    c = 0.5 * m * LOG_2PI
+    finite = True
+    for j in range(J):
+        d = dims[j]
+        s = slots[j]
+        Rj = R3[j] if R3.shape[0] > 1 else R3[0]
+        # predict:  x̂⁻ = F x̂,  P⁻ = F P Fᵀ + Q
+        if dt > 0.0:
+            model_fq(kind[j], d, power[j], table[j], par[j], dt, F, Q)
+            for a in range(d):
+                v = 0.0
+                for b in range(d):
+                    v += F[a, b] * X[j, s[b]]
+                xp[a] = v
+            for a in range(d):
+                for b in range(d):
+                    v = 0.0
+                    for e in range(d):
+                        v += F[a, e] * PP[j, s[e], s[b]]
+                    FP[a, b] = v
+            for a in range(d):
+                for b in range(d):
+                    v = Q[a, b]
+                    for e in range(d):
+                        v += FP[a, e] * F[b, e]
+                    Pp[a, b] = v
+        else:
+            for a in range(d):
+                xp[a] = X[j, s[a]]
+                for b in range(d):
+                    Pp[a, b] = PP[j, s[a], s[b]]
+        # H = I[idx] in model j's own states: row r measures own state local[j, idx[r]] (−1: a state it lacks, whose
+        # estimate is its assertion 0 with no uncertainty)
+        # ỹ = y − H x̂⁻ (an angle wrapped to [−π, π): the measured heading nearest the prediction)
+        for r in range(m):
+            hx = xp[local[j, idx[r]]] if local[j, idx[r]] >= 0 else 0.0
+            y = z[r] - hx
+            if angle[r]:
+                y = (y + math.pi) % (2.0 * math.pi) - math.pi
+            innov[j, r] = y
+        # P⁻ Hᵀ (d x m) and S = H P⁻ Hᵀ + R
+        for a in range(d):
+            for r in range(m):
+                PHt[a, r] = Pp[a, local[j, idx[r]]] if local[j, idx[r]] >= 0 else 0.0
+        for r in range(m):
+            for q in range(m):
+                hph = (
+                    Pp[local[j, idx[r]], local[j, idx[q]]]
+                    if local[j, idx[r]] >= 0 and local[j, idx[q]] >= 0
+                    else 0.0
+                )
+                S_out[j, r, q] = hph + Rj[r, q]
+        # S = L Lᵀ;  log|S|;  L⁻¹ ỹ (whitened);  ỹᵀ S⁻¹ ỹ = |L⁻¹ ỹ|²
+        log_det = cholesky_inverse(S_out[j], Linv, Lw)
+        if math.isnan(log_det):
+            return NOT_POSITIVE_DEFINITE
+        v2 = 0.0
+        for r in range(m):
+            wr = 0.0
+            for q in range(r + 1):
+                wr += Linv[r, q] * innov[j, q]
+            white[j, r] = wr
+            v2 += wr * wr
+        nis[j] = v2
+        loglik[j] = -0.5 * log_det - c - 0.5 * v2
+        # K = P⁻ Hᵀ S⁻¹,  S⁻¹ = L⁻ᵀ L⁻¹
+        for r in range(m):
+            for q in range(m):
+                v = 0.0
+                for e in range(max(r, q), m):
+                    v += Linv[e, r] * Linv[e, q]
+                Sinv[r, q] = v
+        for a in range(d):
+            for r in range(m):
+                v = 0.0
+                for q in range(m):
+                    v += PHt[a, q] * Sinv[q, r]
+                K[a, r] = v
+        # x̂⁺ = x̂⁻ + K ỹ
+        for a in range(d):
+            v = xp[a]
+            for r in range(m):
+                v += K[a, r] * innov[j, r]
+            xn[j, a] = v
+        # P⁺ = (I − K H) P⁻ (I − K H)ᵀ + K R Kᵀ, symmetrised
+        for a in range(d):
+            for b in range(d):
+                T[a, b] = 1.0 if a == b else 0.0
+        for r in range(m):
+            if local[j, idx[r]] >= 0:
+                for a in range(d):
+                    T[a, local[j, idx[r]]] -= K[a, r]
+        for a in range(d):
+            for b in range(d):
+                v = 0.0
+                for e in range(d):
+                    v += T[a, e] * Pp[e, b]
+                TP[a, b] = v
+        for a in range(d):
+            for b in range(d):
+                v = 0.0
+                for e in range(d):
+                    v += TP[a, e] * T[b, e]
+                for r in range(m):
+                    kr = 0.0
+                    for q in range(m):
+                        kr += Rj[r, q] * K[b, q]
+                    v += K[a, r] * kr
+                Pu[a, b] = v
+        for a in range(d):
+            for b in range(d):
+                Pn[j, a, b] = 0.5 * (Pu[a, b] + Pu[b, a])
+        # a NaN or Inf anywhere in x̂⁺, P⁺, L⁻¹ỹ or ỹ makes the sum non-finite
+        acc = v2
+        for a in range(d):
+            acc += xn[j, a]
+            for b in range(d):
+                acc += Pn[j, a, b]
+        for r in range(m):
+            acc += innov[j, r]
+        if not math.isfinite(acc):
+            finite = False
+    if not finite:
+        return NOT_FINITE
+    if gate > 0.0 and nis.min() > gate * gate:
+        return GATED
+
+    # the model probabilities: Bayes (log domain), the floor; then commit the filters
+    bayes_floor(prior, loglik, floor if mode != STATIC else 0.0, p_out)
+    for j in range(J):
+        d = dims[j]
+        s = slots[j]
+        for a in range(n):
+            x[j, a] = 0.0
+            for b in range(n):
+                P[j, a, b] = 0.0
+        for a in range(d):
+            x[j, s[a]] = xn[j, a]
+            for b in range(d):
+                P[j, s[a], s[b]] = Pn[j, a, b]
+    fuse(x, P, p_out, nf, mean, cov)
+    return UPDATED
+
+
+@njit(cache=True)
+def _take(work: np.ndarray, o: int, r: int, c: int) -> tuple[np.ndarray, int]:
+    """A (r, c) view of work at offset o, and the offset after it."""
+    return work[o : o + r * c].reshape((r, c)), o + r * c
+
+
+def work_size(J: int, n: int, dmax: int, m: int) -> int:
+    """Doubles of scratch :func:`step` needs."""
+    return (
+        7 * dmax * dmax
+        + 2 * dmax * m
+        + 3 * m * m
+        + J * dmax
+        + J * dmax * dmax
+        + dmax
+        + J
+        + J * n
+        + J * n * n
+    )
+
+
+def out_size(J: int, nf: int, m: int) -> int:
+    """Doubles of a step's output block (layout in :func:`step`)."""
+    return J * (3 + 2 * m + m * m) + nf + nf * nf
+
+
+@njit(cache=True)
+def fuse(
+    x: np.ndarray, P: np.ndarray, prob: np.ndarray, nf: int, mean: np.ndarray, cov: np.ndarray
+) -> None:
+    """Fused mean x̂ = Σ_j p_j x̂^j and covariance Σ_j p_j (P^j + d_j d_jᵀ), d_j = x̂^j − x̂, on the first
+    nf (fused) states: the spread term as Σ_j (√p_j d_j)(√p_j d_j)ᵀ, exactly symmetric."""
+    J = x.shape[0]
+    for a in range(nf):
+        v = 0.0
+        for j in range(J):
+            v += prob[j] * x[j, a]
+        mean[a] = v
+    for a in range(nf):
+        for b in range(nf):
+            cov[a, b] = 0.0
+    for j in range(J):
+        p = prob[j]
+        for a in range(nf):
+            da = x[j, a] - mean[a]
+            for b in range(nf):
+                cov[a, b] += p * (P[j, a, b] + da * (x[j, b] - mean[b]))
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel function with the types the bank calls it with."""
+    J, n, m, d = 2, 4, 2, 4
+    kind = np.array([KINEMATIC, TURN], np.int64)
+    dims = np.array([4, 4], np.int64)
+    slots = np.tile(np.arange(4, dtype=np.int64), (J, 1))
+    local = np.tile(np.arange(4, dtype=np.int64), (J, 1))
+    power = np.zeros((J, 2, d, d), np.int64)
+    table = np.zeros((J, 2, d, d))
+    table[:, 0] = np.eye(d)
+    par = np.array([[0.0, 0.1], [0.3, 0.1]])
+    x = np.zeros((J, n))
+    P = np.tile(np.eye(n), (J, 1, 1))
+    prob = np.full(J, 0.5)
+    M = np.full((J, J), 0.5)
+    out = np.empty(out_size(J, n, m))
+    work = np.empty(work_size(J, n, d, m))
+    idx = np.array([0, 1], np.int64)
+    R = np.eye(m)[None]
+    angle = np.zeros(m, np.bool_)
+    for mode, mix in ((FLOORED, False), (IMM, True)):
+        step(x, P, prob, kind, dims, slots, local, power, table, par, M, mode, 0.01, 4, 0.1, mix,
+             idx, np.zeros(m), R, angle, 0.0, out, work)  # fmt: skip
+        step(x, P, prob, kind, dims, slots, local, power, table, par, M, mode, 0.01, 4, 0.1, mix,
+             idx, np.zeros(m), R[0], angle, 0.0, out, work)  # fmt: skip
+    predict(x, P, kind, dims, slots, power, table, par, 0.1)
+    cholesky_inverse(np.eye(m), np.empty((m, m)), np.empty((m, m)))
+    bayes_floor(prob, np.zeros(J), 0.01, np.empty(J))
+    turn_fq(0.3, 0.1, 0.1, np.empty((4, 4)), np.empty((4, 4)))
+
+
+if __name__ == '__main__':
+    warm_up()
