@@ -1,0 +1,206 @@
+"""Raw CDR decoding of the six measured message types, compiled (numba), many messages per call.
+
+Every supported type is a header (``builtin_interfaces/Time stamp``, ``string frame_id``), for
+nav_msgs/msg/Odometry one more string (``child_frame_id``), then only float64 fields: the decoder
+reads the stamp, where the frame_id is, and the doubles, in the order of :data:`VALUES`.
+
+The serialised form (XCDR1 as ROS 2 writes it): a 4-byte encapsulation header (0x00 0x00: big
+endian, 0x00 0x01: little endian; two option bytes), then the body, every primitive aligned to its
+size counted from the body's start; a string is a uint32 length that includes the terminating NUL,
+then the bytes.  A buffer that is too short, has another encapsulation, a string whose length
+runs past the end or is not NUL-terminated, is rejected with a reason (never read past its end).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+OK, TRUNCATED, BAD_ENCAPSULATION, BAD_STRING = 0, 1, 2, 3
+REASONS = {
+    TRUNCATED: 'buffer too short for the message',
+    BAD_ENCAPSULATION: 'not a CDR buffer (encapsulation header is neither 00 00 nor 00 01)',
+    BAD_STRING: 'a string length runs past the end of the buffer or is not NUL-terminated',
+}
+
+VALUES: dict[str, tuple[int, tuple[tuple[str, int], ...]]] = {
+    'geometry_msgs/msg/PointStamped': (1, (('point', 3),)),
+    'geometry_msgs/msg/PoseStamped': (1, (('pose.position', 3), ('pose.orientation', 4))),
+    'geometry_msgs/msg/PoseWithCovarianceStamped': (
+        1,
+        (('pose.pose.position', 3), ('pose.pose.orientation', 4), ('pose.covariance', 36)),
+    ),
+    'geometry_msgs/msg/TwistWithCovarianceStamped': (
+        1,
+        (('twist.twist.linear', 3), ('twist.twist.angular', 3), ('twist.covariance', 36)),
+    ),
+    'nav_msgs/msg/Odometry': (
+        2,
+        (
+            ('pose.pose.position', 3),
+            ('pose.pose.orientation', 4),
+            ('pose.covariance', 36),
+            ('twist.twist.linear', 3),
+            ('twist.twist.angular', 3),
+            ('twist.covariance', 36),
+        ),
+    ),
+    'sensor_msgs/msg/Imu': (
+        1,
+        (
+            ('orientation', 4),
+            ('orientation_covariance', 9),
+            ('angular_velocity', 3),
+            ('angular_velocity_covariance', 9),
+            ('linear_acceleration', 3),
+            ('linear_acceleration_covariance', 9),
+        ),
+    ),
+}
+"""type -> (strings after the stamp, ((field path, number of doubles), ...) in serialised order)."""
+
+_COMPONENTS = {3: 'xyz', 4: 'xyzw'}
+
+
+def value_index(type_name: str) -> dict[str, int]:
+    """Attribute path -> column of the decoded values: vectors by component (``point.x``,
+    ``pose.pose.orientation.w``), covariances and quaternions also by their first column."""
+    out: dict[str, int] = {}
+    col = 0
+    for path, count in VALUES[type_name][1]:
+        out[path] = col
+        if count in _COMPONENTS and 'covariance' not in path:
+            for k, c in enumerate(_COMPONENTS[count]):
+                out[f'{path}.{c}'] = col + k
+        col += count
+    return out
+
+
+def value_count(type_name: str) -> int:
+    return sum(c for _, c in VALUES[type_name][1])
+
+
+@njit(cache=True)
+def _u32(buf: np.ndarray, o: int, big: bool) -> int:
+    if big:
+        return (
+            (np.int64(buf[o]) << 24)
+            | (np.int64(buf[o + 1]) << 16)
+            | (np.int64(buf[o + 2]) << 8)
+            | np.int64(buf[o + 3])
+        )
+    return (
+        (np.int64(buf[o + 3]) << 24)
+        | (np.int64(buf[o + 2]) << 16)
+        | (np.int64(buf[o + 1]) << 8)
+        | np.int64(buf[o])
+    )
+
+
+@njit(cache=True)
+def decode_into(
+    buf: np.ndarray,
+    starts: np.ndarray,
+    ends: np.ndarray,
+    strings: int,
+    values: np.ndarray,
+    stamps: np.ndarray,
+    frame: np.ndarray,
+    status: np.ndarray,
+) -> None:
+    """Decode messages k = buf[starts[k]:ends[k]] into values[k] (doubles), stamps[k] (ns), frame[k] =
+    (start, length) of the frame_id's bytes in buf (without the NUL), status[k] (OK or a reason)."""
+    V = values.shape[1]
+    scratch = np.empty(8, np.uint8)
+    for k in range(starts.shape[0]):
+        s, e = starts[k], ends[k]
+        status[k] = OK
+        if e - s < 8 + 4:
+            status[k] = TRUNCATED
+            continue
+        if buf[s] != 0 or buf[s + 1] > 1:
+            status[k] = BAD_ENCAPSULATION
+            continue
+        big = buf[s + 1] == 0
+        body = s + 4
+        sec = _u32(buf, body, big)
+        if sec >= 2**31:
+            sec -= 2**32  # int32
+        nsec = _u32(buf, body + 4, big)
+        stamps[k] = sec * 1_000_000_000 + nsec
+        o = 8  # offset in the body
+        bad = False
+        for i in range(strings):
+            o = (o + 3) & ~3
+            if body + o + 4 > e:
+                bad = True
+                status[k] = TRUNCATED
+                break
+            n = _u32(buf, body + o, big)
+            o += 4
+            if n < 1 or body + o + n > e or buf[body + o + n - 1] != 0:
+                bad = True
+                status[k] = BAD_STRING
+                break
+            if i == 0:
+                frame[k, 0] = body + o
+                frame[k, 1] = n - 1
+            o += n
+        if bad:
+            continue
+        o = (o + 7) & ~7
+        if body + o + 8 * V > e:
+            status[k] = TRUNCATED
+            continue
+        for v in range(V):
+            p = body + o + 8 * v
+            if big:
+                for b in range(8):
+                    scratch[b] = buf[p + 7 - b]
+            else:
+                for b in range(8):
+                    scratch[b] = buf[p + b]
+            values[k, v] = scratch.view(np.float64)[0]
+
+
+@dataclass
+class Decoded:
+    """Messages of one type: values (K, V), stamps (K,) ns, frame (K, 2) start and length of each
+    frame_id in ``buffer``, status (K,) (OK or a reason, see :data:`REASONS`)."""
+
+    buffer: np.ndarray
+    values: np.ndarray
+    stamps: np.ndarray
+    frame: np.ndarray
+    status: np.ndarray
+
+    def frame_id(self, k: int) -> str:
+        s, n = self.frame[k]
+        return bytes(self.buffer[s : s + n]).decode('utf-8', 'replace')
+
+
+def decode(type_name: str, raws: Sequence[bytes]) -> Decoded:
+    """Decode serialised messages of ``type_name`` (one of :data:`VALUES`)."""
+    strings, _ = VALUES[type_name]
+    K = len(raws)
+    lengths = np.fromiter((len(r) for r in raws), np.int64, K)
+    ends = np.cumsum(lengths)
+    buf = np.frombuffer(b''.join(raws), np.uint8)
+    values = np.zeros((K, value_count(type_name)))
+    stamps = np.zeros(K, np.int64)
+    frame = np.zeros((K, 2), np.int64)
+    status = np.zeros(K, np.int64)
+    decode_into(buf, ends - lengths, ends, strings, values, stamps, frame, status)
+    return Decoded(buf, values, stamps, frame, status)
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) the decoder."""
+    decode('geometry_msgs/msg/PointStamped', [bytes(48)])
+
+
+if __name__ == '__main__':
+    warm_up()
