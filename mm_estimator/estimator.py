@@ -19,7 +19,13 @@ from mm_estimator.config.params import Config, ConfigError, MeasurementConfig
 from mm_estimator.core.augmented import make_bank
 from mm_estimator.core.bank import StepResult
 from mm_estimator.core.monitor import WhitenessMonitor
-from mm_estimator.io.messages import BadMessage, MeasurementReader, orientation_reader
+from mm_estimator.io.cdr import OK, REASONS, Decoded, decode
+from mm_estimator.io.messages import (
+    BadMessage,
+    MeasurementReader,
+    orientation_reader,
+    values_getter,
+)
 
 
 @dataclass
@@ -83,6 +89,8 @@ class Estimator:
             )
             self.orientation_counts[s.name] = StreamCounts()
         self.rotation: dict[str, np.ndarray] = {}
+        self._values = {topic: values_getter(t) for topic, t in self.topic_types.items()}
+        self.corrupt = 0  # raw messages that could not be decoded
         self.last_error = ''
         self.resets = 0
 
@@ -104,40 +112,85 @@ class Estimator:
         self.resets += 1
 
     def handle(self, topic: str, msg: Any) -> list[Processed]:
-        """Process one message of a configured topic; returns one entry per processed measurement."""
+        """Process one message object (rclpy or rosbags) of a configured topic; one entry per processed
+        measurement."""
+        get = self._values.get(topic)
+        if get is None:
+            return []
+        try:
+            values = get(msg)
+            stamp = msg.header.stamp
+            t = stamp.sec * 1_000_000_000 + stamp.nanosec
+            frame_id = msg.header.frame_id
+        except (AttributeError, TypeError) as exc:
+            for stream in self.streams.get(topic, ()):
+                stream.counts.received += 1
+                stream.counts.rejected['wrong_type'] += 1
+                cfg = stream.cfg
+                self.last_error = (
+                    f'{cfg.topic}: message does not have the fields of {cfg.type}: {exc}'
+                )
+            return []
+        return self.handle_values(topic, t, lambda: frame_id, values)
+
+    def handle_raw(self, topic: str, raw: bytes) -> list[Processed]:
+        """Process one serialised (CDR) message of a configured topic."""
+        if topic not in self.topic_types:
+            return []
+        d = decode(self.topic_types[topic], (raw,))
+        return self.handle_decoded(topic, d, 0)
+
+    def handle_decoded(self, topic: str, d: Decoded, k: int) -> list[Processed]:
+        """Process message k of a decoded batch (:func:`mm_estimator.io.cdr.decode`); a message that
+        could not be decoded is counted as corrupt (and rejected as 'corrupt' by each of its streams)."""
+        status = int(d.status[k])
+        if status != OK:
+            self.corrupt += 1
+            for stream in self.streams.get(topic, ()):
+                stream.counts.received += 1
+                stream.counts.rejected['corrupt'] += 1
+            self.last_error = f'{topic}: corrupt message ({REASONS[status]}); not used'
+            return []
+        return self.handle_values(topic, int(d.stamps[k]), lambda: d.frame_id(k), d.values[k])
+
+    def handle_values(
+        self, topic: str, t: int, frame_id: Any, values: np.ndarray
+    ) -> list[Processed]:
+        """Process one message given as its stamp (ns), a callable returning its frame_id, and its doubles
+        (the io.cdr layout of its type)."""
         for name, read in self.orientation_readers.get(topic, ()):
             counts = self.orientation_counts[name]
             counts.received += 1
             try:
-                self.rotation[name] = read(msg)
+                self.rotation[name] = read(values)
                 counts.processed += 1
             except BadMessage as exc:
                 counts.rejected[exc.reason] += 1
                 self.last_error = f'orientation source {name}: {exc}'
         out = []
         for stream in self.streams.get(topic, ()):
-            result = self._measure(stream, msg)
+            result = self._measure(stream, t, frame_id, values)
             if result is not None:
                 out.append(result)
         return out
 
-    def _measure(self, stream: Stream, msg: Any) -> Processed | None:
+    def _measure(
+        self, stream: Stream, t: int, frame_id: Any, values: np.ndarray
+    ) -> Processed | None:
         counts = stream.counts
         counts.received += 1
         cfg = stream.cfg
         try:
-            stamp = msg.header.stamp
-            t = stamp.sec * 1_000_000_000 + stamp.nanosec
             if t <= 0:
                 raise BadMessage(
                     'zero_stamp',
                     f'{cfg.topic}: header.stamp is zero or negative; '
                     'the filters are driven by header stamps',
                 )
-            if cfg.frame_id and msg.header.frame_id != cfg.frame_id:
+            if cfg.frame_id and frame_id() != cfg.frame_id:
                 raise BadMessage(
                     'wrong_frame',
-                    f'{cfg.topic}: header.frame_id is {msg.header.frame_id!r}, '
+                    f'{cfg.topic}: header.frame_id is {frame_id()!r}, '
                     f'measurement.{cfg.name}.frame_id expects {cfg.frame_id!r}',
                 )
             last = self.bank.t_ns
@@ -155,16 +208,12 @@ class Estimator:
                         f'processed stamp {last * 1e-9:.9f}',
                     )
             z, R = stream.reader.read(
-                msg, self.rotation.get(cfg.rotate_by) if cfg.rotate_by else None
+                values, self.rotation.get(cfg.rotate_by) if cfg.rotate_by else None
             )
             step = self.bank.step(t, stream.idx, z, R, stream.angle, cfg.gate)
         except BadMessage as exc:
             counts.rejected[exc.reason] += 1
             self.last_error = str(exc)
-            return None
-        except (AttributeError, TypeError) as exc:
-            counts.rejected['wrong_type'] += 1
-            self.last_error = f'{cfg.topic}: message does not have the fields of {cfg.type}: {exc}'
             return None
         except (ValueError, np.linalg.LinAlgError) as exc:
             counts.rejected['numerical'] += 1
@@ -172,7 +221,9 @@ class Estimator:
             return None
         if step.status == 'gated':
             counts.rejected['gated'] += 1
-            self.last_error = f'{cfg.topic}: gated out (Mahalanobis distance {math.sqrt(step.nis.min()):.2f} > {cfg.gate})'
+            nis = step.nis
+            assert nis is not None
+            self.last_error = f'{cfg.topic}: gated out (Mahalanobis distance {math.sqrt(nis.min()):.2f} > {cfg.gate})'
             return None
         counts.processed += 1
         counts.last_stamp_ns = t

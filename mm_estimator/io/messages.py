@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from mm_estimator.io.cdr import VALUES, value_count, value_index
+
 ANGLES = ('roll', 'pitch', 'yaw')
 
 MAX_ABS_VALUE = 1e9
@@ -187,22 +189,47 @@ class Measurement:
     R: np.ndarray
 
 
+def values_getter(type_name: str) -> Callable[[Any], np.ndarray]:
+    """msg (rclpy or rosbags object) -> its doubles in the layout of the raw decoder (io.cdr.VALUES)."""
+    parts = []
+    for path, count in VALUES[type_name][1]:
+        get = attrgetter(path)
+        parts.append((get, 'covariance' in path, 'xyzw'[:count]))
+    V = value_count(type_name)
+
+    def values(msg: Any) -> np.ndarray:
+        out = np.empty(V)
+        col = 0
+        for get, is_array, comps in parts:
+            v = get(msg)
+            if is_array:
+                a = np.asarray(v, dtype=float)
+                out[col : col + a.size] = a
+                col += a.size
+            else:
+                for c in comps:
+                    out[col] = getattr(v, c)
+                    col += 1
+        return out
+
+    return values
+
+
 def orientation_reader(
     type_name: str, mounting_rpy: tuple[float, float, float]
-) -> Callable[[Any], np.ndarray]:
-    """msg -> R_world_body = R_world_sensor R_body_sensor^T.
+) -> Callable[[np.ndarray], np.ndarray]:
+    """values (io.cdr layout) -> R_world_body = R_world_sensor R_body_sensor^T.
 
     The sensor reports its own orientation (world <- sensor); ``mounting_rpy`` is the rotation of the
     static transform body -> sensor (tf2's static_transform_publisher --frame-id base_link
     --child-frame-id imu_link --roll r --pitch p --yaw y), i.e. R_body_sensor.
     """
-    get = attrgetter(ORIENTATION_PATH[type_name])
+    q0 = value_index(type_name)[ORIENTATION_PATH[type_name]]
     R_body_sensor_T = rpy_to_matrix(*mounting_rpy).T
 
-    def read(msg: Any) -> np.ndarray:
-        q = get(msg)
-        vals = (q.x, q.y, q.z, q.w)
-        if not all(math.isfinite(v) for v in vals) or abs(sum(v * v for v in vals) - 1.0) > 1e-3:
+    def read(v: np.ndarray) -> np.ndarray:
+        vals = tuple(float(c) for c in v[q0 : q0 + 4])
+        if not all(math.isfinite(c) for c in vals) or abs(sum(c * c for c in vals) - 1.0) > 1e-3:
             raise BadMessage(
                 'bad_orientation', f'orientation quaternion {vals} is not a finite unit quaternion'
             )
@@ -212,64 +239,58 @@ def orientation_reader(
 
 
 class MeasurementReader:
-    """Converts one configured message stream to (z, R), checking every number."""
+    """Converts one configured message stream's values (io.cdr layout) to (z, R), checking every number."""
 
     def __init__(self, cfg: Any):
         self.cfg = cfg
         mt = MESSAGE_TYPES[cfg.type]
+        col = value_index(cfg.type)
         self.angle = np.array([f.rsplit('.', 1)[1] in ANGLES for f in cfg.fields])
         self.rotated = bool(cfg.rotate_by)
-        m = len(cfg.fields)
         if self.rotated:
             vector = cfg.fields[0].rsplit('.', 1)[0]
-            self._vector = attrgetter(vector)
+            self._vector_cols = np.array([col[f'{vector}.{c}'] for c in 'xyz'])
             self._select = np.array(['xyz'.index(f.rsplit('.', 1)[1]) for f in cfg.fields])
             cov_fields = [f'{vector}.{c}' for c in 'xyz']
             self._vector_fields = cov_fields
         else:
-            self._getters = []
-            for f in cfg.fields:
-                vector, comp = f.rsplit('.', 1)
-                if comp in ANGLES:
-                    g = attrgetter(vector)
-                    k = ANGLES.index(comp)
-                    self._getters.append(
-                        lambda msg, g=g, k=k: quaternion_to_rpy(*_quat(g(msg)))[k]
-                    )
-                else:
-                    self._getters.append(attrgetter(f))
+            # per field: its column, or (quaternion's first column, angle index) for roll/pitch/yaw
+            self._cols = np.array([col.get(f, -1) for f in cfg.fields], np.int64)  # -1: an angle
+            self._angles = [
+                (i, col[f.rsplit('.', 1)[0] + '.x'], ANGLES.index(f.rsplit('.', 1)[1]))
+                for i, f in enumerate(cfg.fields)
+                if f.rsplit('.', 1)[1] in ANGLES
+            ]
+            self._plain = not self._angles
             cov_fields = list(cfg.fields)
-        self._cov_path = None
+        self._cov_cols: np.ndarray | None = None
         self._last_key: bytes | None = None
         self._last_R = np.zeros((0, 0))
         if cfg.noise == 'message':
             infos = [mt.covariance_for(f) for f in cov_fields]
-            self._cov_path = attrgetter(infos[0][0])
+            base = col[infos[0][0]]
             d = infos[0][2]
             idx = np.array([i[1] for i in infos])
-            self._cov_flat = (idx[:, None] * d + idx[None, :]).ravel()
+            self._cov_block = (base, base + d * d)
+            self._cov_cols = base + (idx[:, None] * d + idx[None, :]).ravel()
             self._cov_m = len(idx)
         elif cfg.noise == 'variances':
             self._R = np.diag(np.asarray(cfg.variances, float))
         else:
             self._R = np.asarray(cfg.matrix, float)
-        self._m = m
 
-    def covariance(self, msg: Any) -> np.ndarray:
+    def covariance(self, v: np.ndarray) -> np.ndarray:
         """R from the message (checked: finite, symmetric, positive definite) or from the configuration.
 
         A message covariance equal to the previous one is neither converted nor checked again (sensors
         usually send a constant covariance)."""
-        if self._cov_path is None:
+        if self._cov_cols is None:
             return self._R
-        raw = self._cov_path(msg)
-        try:
-            key = raw.tobytes()  # numpy array (rosbags) or array.array (rclpy)
-        except AttributeError:
-            key = np.asarray(raw, dtype=float).tobytes()
+        lo, hi = self._cov_block
+        key = v[lo:hi].tobytes()
         if key == self._last_key:
             return self._last_R
-        R = np.asarray(raw, dtype=float)[self._cov_flat].reshape(self._cov_m, self._cov_m)
+        R = v[self._cov_cols].reshape(self._cov_m, self._cov_m)
         if not np.isfinite(R).all():
             raise BadMessage('bad_covariance', f'{self.cfg.topic}: covariance has NaN or Inf')
         if np.abs(R - R.T).max() > 1e-9 * np.abs(R).max():
@@ -285,9 +306,11 @@ class MeasurementReader:
         self._last_key, self._last_R = key, R
         return R
 
-    def read(self, msg: Any, rotation: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """msg -> (z, R) in the world frame; raises BadMessage ('not_finite', 'absurd_value', ...)."""
-        R = self.covariance(msg)
+    def read(
+        self, v: np.ndarray, rotation: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """values -> (z, R) in the world frame; raises BadMessage ('not_finite', 'absurd_value', ...)."""
+        R = self.covariance(v)
         if self.rotated:
             if rotation is None:
                 raise BadMessage(
@@ -295,36 +318,38 @@ class MeasurementReader:
                     f'{self.cfg.topic}: no orientation from '
                     f'{self.cfg.rotate_by} yet to rotate it into the world frame',
                 )
-            v = self._vector(msg)
-            vals = [v.x, v.y, v.z]
+            vals = v[self._vector_cols]
             self._check(vals, self._vector_fields)
             sel = self._select
-            z = (rotation @ np.array(vals, dtype=float))[sel]
+            z = (rotation @ vals)[sel]
             R = (rotation @ R @ rotation.T)[np.ix_(sel, sel)]
             return z, R
-        vals = [g(msg) for g in self._getters]
-        self._check(vals, self.cfg.fields)
-        return np.array(vals, dtype=float), R
-
-    def _check(self, vals: list[float], fields: Sequence[str]) -> None:
-        """Every value finite and at most MAX_ABS_VALUE in magnitude (one comparison each; NaN fails it)."""
-        for v in vals:
-            if not -MAX_ABS_VALUE <= v <= MAX_ABS_VALUE:
-                break
+        if self._plain:
+            z = v[self._cols]
         else:
+            z = v[np.maximum(self._cols, 0)]
+            for i, q0, k in self._angles:
+                z[i] = quaternion_to_rpy(*_quat(v[q0 : q0 + 4]))[k]
+        self._check(z, self.cfg.fields)
+        return z, R
+
+    def _check(self, vals: np.ndarray, fields: Sequence[str]) -> None:
+        """Every value finite and at most MAX_ABS_VALUE in magnitude (NaN fails the comparison)."""
+        if (np.abs(vals) <= MAX_ABS_VALUE).all():
             return
-        bad = [f for f, v in zip(fields, vals) if not math.isfinite(v)]
+        bad = [f for f, v in zip(fields, vals.tolist()) if not math.isfinite(v)]
         if bad:
             raise BadMessage('not_finite', f'{self.cfg.topic}: fields {bad} are NaN or Inf')
-        big = max(abs(v) for v in vals)
+        big = float(np.abs(vals).max())
         raise BadMessage(
             'absurd_value', f'{self.cfg.topic}: |value| {big:.3g} exceeds {MAX_ABS_VALUE:g}'
         )
 
 
-def _quat(q: Any) -> tuple[float, float, float, float]:
-    vals = (q.x, q.y, q.z, q.w)
-    if not all(math.isfinite(v) for v in vals) or abs(sum(v * v for v in vals) - 1.0) > 1e-3:
+def _quat(q: np.ndarray) -> tuple[float, float, float, float]:
+    x, y, z, w = (float(c) for c in q)
+    vals = (x, y, z, w)
+    if not all(math.isfinite(c) for c in vals) or abs(sum(c * c for c in vals) - 1.0) > 1e-3:
         raise BadMessage(
             'bad_orientation', f'orientation quaternion {vals} is not a finite unit quaternion'
         )
