@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import heapq
 import shutil
 import sys
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -117,6 +118,100 @@ def read_sorted(
         reader.close()
     items.sort(key=lambda it: (it[0], it[1]))
     return items, corrupt
+
+
+def raw_stamp(raw: bytes) -> int | None:
+    """header.stamp (ns) of a serialised stamped message (the body's first 8 bytes), None when the buffer
+    is too short or is not CDR."""
+    if len(raw) < 12 or raw[0] != 0 or raw[1] > 1:
+        return None
+    order = 'little' if raw[1] == 1 else 'big'
+    sec = int.from_bytes(raw[4:8], order, signed=True)
+    return sec * 1_000_000_000 + int.from_bytes(raw[8:12], order)
+
+
+def stream_sorted(
+    path: str | Path,
+    topics: Mapping[str, str],
+    warn: Callable[[str], None] | None = None,
+    on_corrupt: Callable[[str], None] | None = None,
+    chunk: int = 2048,
+    max_buffer: int = 1 << 16,
+) -> Iterator[list[tuple[int, int, str, bytes]]]:
+    """The configured topics' serialised (CDR) messages merged by header stamp, in chunks of about
+    ``chunk`` messages: [(stamp_ns, order, topic, raw)], ties in stamp in the bag's order.
+
+    Streaming: messages are read in the bag's (log time) order and held in a heap until no topic can
+    still deliver an earlier stamp: a message is released once every topic with messages has delivered
+    one and its stamp is at most each topic's latest stamp (each topic's own stamps are taken to be non-decreasing, as a sensor's are; with them the
+    order is exactly that of sorting the whole bag).  At most ``max_buffer`` messages are held (a topic
+    that stops holds the others back only that far).  A message whose stamp cannot be read is passed to
+    ``on_corrupt``.  ROS 1 messages are converted to CDR by rosbags.  Errors as :func:`read_sorted`.
+    """
+    warn = warn or (lambda text: print(f'warning: {text}', file=sys.stderr))
+    reader = open_reader(path)
+    try:
+        present = {c.topic: c.msgtype for c in reader.connections}
+        for topic, type_ in topics.items():
+            if topic not in present:
+                warn(
+                    f'topic {topic} ({type_}) is configured but not in bag {path}; bag topics: {sorted(present)}'
+                )
+            elif present[topic] != type_:
+                raise BagError(
+                    f'topic {topic} in bag {path} has type {present[topic]}, but the parameters '
+                    f'configure {type_}'
+                )
+        conns = [c for c in reader.connections if c.topic in topics]
+        if not conns:  # rosbags reads every connection when given none
+            return
+        ros1 = not getattr(reader, 'is2', True)
+        # the topics that will deliver messages: none is released before each has delivered one
+        expected = len({c.topic for c in conns if getattr(c, 'msgcount', 1) > 0})
+        heap: list[tuple[int, int, str, bytes]] = []
+        latest: dict[str, int] = {}
+        out: list[tuple[int, int, str, bytes]] = []
+        order = 0
+        try:
+            for conn, _log_ns, raw in reader.messages(connections=conns):
+                topic = conn.topic
+                if ros1:
+                    try:
+                        raw = TYPESTORE.ros1_to_cdr(raw, conn.msgtype)
+                    except Exception:  # a corrupt ROS 1 message: counted, never fatal
+                        if on_corrupt is not None:
+                            on_corrupt(topic)
+                        continue
+                t = raw_stamp(raw)
+                if t is None:
+                    if on_corrupt is not None:
+                        on_corrupt(topic)
+                    continue
+                heapq.heappush(heap, (t, order, topic, bytes(raw)))
+                order += 1
+                if t > latest.get(topic, t - 1):
+                    latest[topic] = t
+                watermark = min(latest.values()) if len(latest) >= expected else None
+                while heap and (
+                    (watermark is not None and heap[0][0] <= watermark) or len(heap) > max_buffer
+                ):
+                    out.append(heapq.heappop(heap))
+                if len(out) >= chunk:
+                    yield out
+                    out = []
+        except BagError:
+            raise
+        except Exception as exc:
+            raise BagError(
+                f'bag {path} is corrupt: reading stopped after {order} messages '
+                f'({type(exc).__name__}: {exc})'
+            ) from exc
+        while heap:
+            out.append(heapq.heappop(heap))
+        if out:
+            yield out
+    finally:
+        reader.close()
 
 
 class BagWriter:

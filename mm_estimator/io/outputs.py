@@ -268,3 +268,58 @@ class CdrOutputs:
             'odometry': bytes(head)
             + self.builder.odometry_values(mean, cov).astype('<f8', copy=False).tobytes(),
         }
+
+    def odometry_values_batch(self, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
+        """:meth:`odometry_values` of K estimates at once (K, 85)."""
+        b = self.builder
+        K = means.shape[0]
+        if b._has_rpy or b._yaw is not None:  # orientation states: one at a time
+            return np.array([b.odometry_values(m, c) for m, c in zip(means, covs)]).reshape(K, 85)
+        full = np.concatenate(
+            (means, covs.reshape(K, -1), np.broadcast_to(b._consts, (K, 3))), axis=1
+        )
+        return full[:, b._gather]
+
+    def serialize_batch(
+        self,
+        stamps_ns: np.ndarray,
+        probabilities: np.ndarray,
+        means: np.ndarray,
+        covs: np.ndarray,
+    ) -> dict[str, list[bytes]]:
+        """CDR bytes of the four contract messages of K estimates (stamps (K,), probabilities (K, J),
+        means (K, n), covariances (K, n, n)), by topic key: all encoded in a few array operations."""
+        K = len(stamps_ns)
+        out: dict[str, list[bytes]] = {}
+        for key, data in (
+            ('model_probabilities', probabilities),
+            ('state', means),
+            ('covariance', covs.reshape(K, -1)),
+        ):
+            out[key] = self._rows(self._prefix[key], data.reshape(K, -1))
+        head = np.frombuffer(bytes(self._odom_head), np.uint8)
+        block = np.empty((K, len(head) + 85 * 8), np.uint8)
+        block[:, : len(head)] = head
+        stamps = np.asarray(stamps_ns, np.int64)
+        block[:, 4:8] = (stamps // 1_000_000_000).astype('<i4').view(np.uint8).reshape(K, 4)
+        block[:, 8:12] = (stamps % 1_000_000_000).astype('<u4').view(np.uint8).reshape(K, 4)
+        vals = np.ascontiguousarray(self.odometry_values_batch(means, covs), dtype='<f8')
+        block[:, len(head) :] = vals.view(np.uint8).reshape(K, 85 * 8)
+        out['odometry'] = self._split_rows(block)
+        return out
+
+    @staticmethod
+    def _rows(prefix: bytes, data: np.ndarray) -> list[bytes]:
+        K = data.shape[0]
+        block = np.empty((K, len(prefix) + 8 * data.shape[1]), np.uint8)
+        block[:, : len(prefix)] = np.frombuffer(prefix, np.uint8)
+        block[:, len(prefix) :] = (
+            np.ascontiguousarray(data, dtype='<f8').view(np.uint8).reshape(K, -1)
+        )
+        return CdrOutputs._split_rows(block)
+
+    @staticmethod
+    def _split_rows(block: np.ndarray) -> list[bytes]:
+        L = block.shape[1]
+        big = block.tobytes()
+        return [big[i : i + L] for i in range(0, len(big), L)]

@@ -15,7 +15,8 @@ from tqdm import tqdm
 
 from mm_estimator.config.params import Config
 from mm_estimator.estimator import Estimator, Processed
-from mm_estimator.io.bagio import TYPESTORE, BagWriter, read_sorted, typestore_types
+from mm_estimator.io.bagio import TYPESTORE, BagWriter, stream_sorted, typestore_types
+from mm_estimator.io.cdr import decode
 from mm_estimator.io.outputs import (
     PARAMETERS_TOPIC,
     TOPICS,
@@ -45,15 +46,21 @@ class ReplayResult:
     rejected: dict[str, dict[str, int]]
     corrupt: int
     extra: dict[str, Any] = field(default_factory=dict)
+    count: int | None = None  # processed measurements (when the per-step arrays were not kept)
+    best_counts: np.ndarray | None = None  # (J,) how often each model was the most probable
+    final: np.ndarray | None = None  # (J,) the last probabilities
 
     @property
     def processed(self) -> int:
-        return len(self.stamps_ns)
+        return len(self.stamps_ns) if self.count is None else self.count
 
     def summary(self) -> dict[str, Any]:
         """final_probabilities, most_probable_share, mean_nis (with chi-square 95% interval), counts."""
         J = len(self.models)
-        if self.processed:
+        if self.processed and self.best_counts is not None and self.final is not None:
+            share = self.best_counts / self.processed
+            final = self.final
+        elif self.processed:
             best = np.argmax(self.probabilities, axis=1)
             share = np.bincount(best, minlength=J) / self.processed
             final = self.probabilities[-1]
@@ -86,26 +93,54 @@ class ReplayResult:
         }
 
 
+def _messages(bag: str | Path, est: Estimator, progress: bool) -> Iterator[Processed]:
+    """The bag's configured topics through the estimator in header-stamp order, streamed: each chunk's
+    messages decoded per topic in one call (io.cdr), then handled one by one."""
+    types = est.topic_types
+
+    def corrupt(topic: str) -> None:
+        est.corrupt += 1
+
+    bar = tqdm(desc=f'replay {Path(bag).name}', unit='msg', file=sys.stderr) if progress else None
+    for chunk in stream_sorted(bag, types, on_corrupt=corrupt):
+        raws: dict[str, list[bytes]] = {}
+        where = []
+        for _, _, topic, raw in chunk:
+            lst = raws.setdefault(topic, [])
+            where.append(len(lst))
+            lst.append(raw)
+        decoded = {topic: decode(types[topic], lst) for topic, lst in raws.items()}
+        for (_, _, topic, _), k in zip(chunk, where):
+            yield from est.handle_decoded(topic, decoded[topic], k)
+        if bar is not None:
+            bar.update(len(chunk))
+    if bar is not None:
+        bar.close()
+
+
 def process_bag(
     bag: str | Path,
     cfg: Config,
     progress: bool = False,
     on_step: Callable[[Processed], None] | None = None,
-) -> tuple[Estimator, Iterator[Processed], int]:
-    """Read the bag's configured topics in stamp order; returns (estimator, processed-measurement iterator, corrupt)."""
+) -> tuple[Estimator, Iterator[Processed]]:
+    """The bag's configured topics in stamp order, streamed; returns (estimator, processed-measurement
+    iterator).  The estimator's ``corrupt`` counts the messages that could not be decoded."""
     est = Estimator(cfg)
-    items, corrupt = read_sorted(bag, est.topic_types)
-    if progress and len(items) > 20000:
-        items = tqdm(items, desc=f'replay {Path(bag).name}', unit='msg', file=sys.stderr)
+    steps = _messages(bag, est, progress)
+    if on_step is None:
+        return est, steps
 
     def run() -> Iterator[Processed]:
-        for _, _, topic, msg in items:
-            for p in est.handle(topic, msg):
-                if on_step is not None:
-                    on_step(p)
-                yield p
+        for p in steps:
+            on_step(p)
+            yield p
 
-    return est, run(), corrupt
+    return est, run()
+
+
+CHUNK = 2048
+"""Processed measurements collected before their outputs are encoded and written together."""
 
 
 def replay(
@@ -115,9 +150,14 @@ def replay(
     overwrite: bool = False,
     progress: bool = False,
     on_step: Callable[[Processed], None] | None = None,
+    keep: bool = True,
 ) -> ReplayResult:
-    """Replay a bag; write the output contract to ``output`` (MCAP rosbag2) when given."""
-    est, steps, corrupt = process_bag(bag, cfg, progress, on_step)
+    """Replay a bag; write the output contract to ``output`` (MCAP rosbag2) when given.
+
+    Streaming: the bag is read in chunks, and the outputs are encoded and written every CHUNK
+    measurements.  With ``keep`` False the per-measurement arrays of the result are not kept (memory
+    flat in bag length; the summary is accumulated as the replay goes)."""
+    est, steps = process_bag(bag, cfg, progress, on_step)
     topics = topic_names(cfg.output.namespace)
     writer = None
     labels = parameter_labels(cfg.models)
@@ -137,55 +177,86 @@ def replay(
             TYPESTORE.serialize_cdr,
         )
         conns = [(key, topics[key]) for key in TOPICS]
-    stamps, probs, means, covs, names, status = [], [], [], [], [], []
-    J = len(cfg.models)
+    J, n = len(cfg.models), len(cfg.state)
+    kept: list[tuple[np.ndarray, ...]] = []
+    names: list[str] = []
+    status: list[str] = []
     nis_sum = np.zeros(J)
-    nis_dof = nis_count = 0
+    nis_dof = nis_count = count = 0
+    best_counts = np.zeros(J, np.int64)
+    final = np.full(J, np.nan)
+    chunk: list[Processed] = []
+    params: list[np.ndarray] = []
+
+    def flush() -> None:
+        nonlocal count, final
+        if not chunk:
+            return
+        stamps = np.fromiter((p.stamp_ns for p in chunk), np.int64, len(chunk))
+        probs = np.array([p.probabilities for p in chunk]).reshape(-1, J)
+        means = np.array([p.mean for p in chunk]).reshape(-1, n)
+        covs = np.array([p.covariance for p in chunk]).reshape(-1, n, n)
+        count += len(chunk)
+        best_counts[:] += np.bincount(np.argmax(probs, axis=1), minlength=J)
+        final = probs[-1].copy()
+        if keep:
+            kept.append((stamps, probs, means, covs))
+            names.extend(p.measurement for p in chunk)
+            status.extend(p.status for p in chunk)
+        if writer is not None:
+            data = cdr.serialize_batch(stamps, probs, means, covs)
+            columns = [(topic, data[key]) for key, topic in conns]
+            if labels:
+                columns.append(
+                    (topics['parameters'], [cdr.array('parameters', v) for v in params])
+                )
+            write = writer.write_raw
+            for i, t in enumerate(stamps.tolist()):
+                for topic, rows in columns:
+                    write(topic, t, rows[i])
+        chunk.clear()
+        params.clear()
+
     try:
         for p in steps:
-            stamps.append(p.stamp_ns)
-            probs.append(
-                p.probabilities
-            )  # the bank replaces, never mutates, its probability array
-            means.append(p.mean)
-            covs.append(p.covariance)
-            names.append(p.measurement)
-            status.append(p.status)
-            if p.step.nis is not None:
-                nis_sum += p.step.nis
+            nis = p.step.nis
+            if nis is not None:
+                nis_sum += nis
                 nis_dof += p.step.innovation.shape[1]
                 nis_count += 1
             if labels:
-                track.append(parameter_vector(est.bank.parameter_estimates(), labels))
-            if writer is not None:
-                data = cdr.serialize(p.stamp_ns, p.probabilities, p.mean, p.covariance)
-                for key, topic in conns:
-                    writer.write_raw(topic, p.stamp_ns, data[key])
-                if labels:
-                    writer.write_raw(
-                        topics['parameters'], p.stamp_ns, cdr.array('parameters', track[-1])
-                    )
+                v = parameter_vector(est.bank.parameter_estimates(), labels)
+                params.append(v)
+                if keep:
+                    track.append(v)
+            chunk.append(p)
+            if len(chunk) >= CHUNK:
+                flush()
+        flush()
     finally:
         if writer is not None:
             writer.close()
-    n = len(cfg.state)
+    cat = [np.concatenate(c) for c in zip(*kept)] if kept else None
     return ReplayResult(
         cfg.model_names,
         cfg.state,
-        np.array(stamps, dtype=np.int64),
-        np.array(probs).reshape(-1, J),
-        np.array(means).reshape(-1, n),
-        np.array(covs).reshape(-1, n, n),
+        cat[0] if cat else np.zeros(0, np.int64),
+        cat[1] if cat else np.zeros((0, J)),
+        cat[2] if cat else np.zeros((0, n)),
+        cat[3] if cat else np.zeros((0, n, n)),
         names,
         status,
         nis_sum,
         nis_dof,
         nis_count,
         {name: dict(c.rejected) for name, c in est.counts.items()},
-        corrupt,
+        est.corrupt,
         {'parameter_labels': labels, 'parameters': np.array(track).reshape(-1, 2 * len(labels))}
         if labels
         else {},
+        None if keep else count,
+        best_counts,
+        final,
     )
 
 

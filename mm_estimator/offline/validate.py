@@ -298,7 +298,7 @@ def _collect(
     bag: str | Path, cfg: Config
 ) -> tuple[dict[str, _Stream], list[int], list[np.ndarray], dict]:
     """Replay the bag; innovations per measurement stream, and the probabilities of every measurement."""
-    est, steps, corrupt = process_bag(bag, cfg)
+    est, steps = process_bag(bag, cfg)
     streams = {m.name: _Stream(m.states) for m in cfg.measurements}
     prob_t: list[int] = []
     probs: list[np.ndarray] = []
@@ -315,7 +315,7 @@ def _collect(
         name: {'received': c.received, 'processed': c.processed, 'rejected': dict(c.rejected)}
         for name, c in est.counts.items()
     }
-    counts['corrupt_messages'] = corrupt
+    counts['corrupt_messages'] = est.corrupt
     return streams, prob_t, probs, counts
 
 
