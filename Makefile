@@ -20,6 +20,7 @@ $(VENV)/.installed: requirements.txt setup.py package.xml
 	$(PY) -m pip install --quiet -r requirements.txt
 	$(PY) -m pip install --quiet --no-deps -e .
 	$(PY) -m mm_estimator.core.kernel  # compile the numba kernels once (cache=True keeps them)
+	$(PY) -m mm_estimator.io.cdr
 	touch $@
 
 test: venv

@@ -379,7 +379,7 @@ class FilterBank:
             self._par,
             self._M,
             self._mode,
-            self.floor,
+            float(self.floor),
             nf,
             dt_ns * 1e-9,
             self._mode == kernel.IMM and last is not None,
@@ -387,7 +387,7 @@ class FilterBank:
             z,
             R,
             per_m[0] if angle is None else angle,
-            gate,
+            float(gate),
             block,
             per_m[1],
         )

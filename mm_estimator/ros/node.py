@@ -54,8 +54,10 @@ from mm_estimator.config.node_options import (
 )
 from mm_estimator.config.params import NODE_NAME, Config, ConfigError, parse_config
 from mm_estimator.config.rcl_yaml import quote_params_files, rcl_hint
+from mm_estimator.core import kernel
 from mm_estimator.core.monitor import diagnostic_values
 from mm_estimator.estimator import Estimator, Processed, whiteness_monitor
+from mm_estimator.io import cdr as cdr_decoder
 from mm_estimator.io.bagio import TYPESTORE, typestore_types
 from mm_estimator.io.outputs import (
     PARAMETERS_TOPIC,
@@ -261,6 +263,10 @@ class EstimatorRuntime:
         """Parse the parameters (ConfigError) and build the estimator, the CDR output path, the whiteness
         monitor and ~/reset."""
 
+        # the compiled kernels are loaded from numba's cache (compiled there when missing) before any
+        # subscription exists: no message waits for a compilation
+        kernel.warm_up()
+        cdr_decoder.warm_up()
         flat = self.flat_parameters()
         opts = node_options(flat)
         cfg = parse_config(flat)
@@ -302,12 +308,14 @@ class EstimatorRuntime:
         self.diagnostics_pub = self.node.create_publisher(DiagnosticArray, '/diagnostics', 10)
         qos = subscription_qos(self.opts)
         for topic, type_name in self.est.topic_types.items():
+            # raw: the serialised bytes, decoded by io.cdr (no message object is built)
             self.subscriptions.append(
                 self.node.create_subscription(
                     types(type_name),
                     topic,
                     lambda msg, topic=topic: self.on_message(topic, msg),
                     qos,
+                    raw=True,
                 )
             )
         self.active_since_ns = self.node.get_clock().now().nanoseconds
@@ -343,7 +351,8 @@ class EstimatorRuntime:
     # ------------------------------------------------------------------ data path
 
     def on_message(self, topic: str, msg: Any) -> None:
-        """One message: Estimator.handle, then the output contract for each processed measurement. Never raises."""
+        """One message (serialised bytes, or a message object): Estimator.handle_raw / handle, then the
+        output contract for each processed measurement. Never raises."""
         est = self.est
         if est is None:
             return
@@ -351,7 +360,10 @@ class EstimatorRuntime:
         est.last_error = ''
         resets = est.resets
         try:
-            processed = est.handle(topic, msg)
+            if isinstance(msg, (bytes, bytearray, memoryview)):
+                processed = est.handle_raw(topic, bytes(msg))
+            else:
+                processed = est.handle(topic, msg)
         except Exception as exc:  # the Estimator never raises; a bug must not stop the node
             self._log.error(
                 f'{topic}: unexpected {type(exc).__name__}: {exc}',
