@@ -96,7 +96,7 @@ def our_bank(cfg, zs, dt_ns, R):
 
 
 def bank_cost(J, steps=3000):
-    """(us per measurement from a fresh bank, us in steady state, steps that computed the covariance)."""
+    """us per measurement (step + fusion), coordinated-turn models, stamps 1 ms ± 5 % (every dt new)."""
     rates = np.linspace(-0.5, 0.5, J)
     models = [
         build_model(
@@ -106,84 +106,132 @@ def bank_cost(J, steps=3000):
     ]
     rng = np.random.default_rng(0)
     Z = rng.normal(size=(steps, 2))
+    dts = (1_000_000 * (1.0 + 0.05 * rng.uniform(-1, 1, steps))).astype(np.int64).tolist()
     R = np.eye(2)
-    computed = []
 
-    def go(bank):
-        t = bank.t_ns or 1_000_000_000
+    def go():
+        bank = FilterBank(models, np.full(J, 1.0 / J), ('x', 'y', 'vx', 'vy'), 'floored', 0.1 / J)
+        t = 1_000_000_000
         idx = bank.measurement_indices(('x', 'y'))
         for k in range(steps):
-            t += 100_000_000
+            t += dts[k]
             bank.step(t, idx, Z[k], R)
             bank.fused()
-        computed.append(bank.covariance_steps)
 
-    def fresh():
-        return FilterBank(models, np.full(J, 1.0 / J), ('x', 'y', 'vx', 'vy'), 'floored', 0.1 / J)
+    return best_of(go, 5) / steps
 
-    cold = best_of(lambda: go(fresh()), 3) / steps
-    warm_bank = fresh()
-    go(warm_bank)
-    go(warm_bank)  # converged: the same covariance step after step
-    warm = best_of(lambda: go(warm_bank), 3) / steps
-    return cold, warm, computed[0]
+
+def jittered_bag(path, n=20_000, dt=0.01, jitter=0.05, seed=3):
+    """n position fixes (PoseWithCovarianceStamped on /fix), dt ± jitter, a turning target."""
+    from mm_estimator.io.bagio import BagWriter
+
+    rng = np.random.default_rng(seed)
+    T = TYPESTORE.types
+    stamps = 1_700_000_000_000_000_000 + np.cumsum(
+        (dt * 1e9 * (1.0 + jitter * rng.uniform(-1, 1, n))).astype(np.int64)
+    )
+    heading = np.cumsum(rng.normal(scale=0.002, size=n))
+    xy = np.cumsum(np.stack([np.cos(heading), np.sin(heading)], 1) * 5.0 * dt, axis=0)
+    xy += rng.normal(scale=0.5, size=(n, 2))
+    cov = np.zeros(36)
+    cov[0] = cov[7] = 0.25
+    cov[14] = cov[21] = cov[28] = cov[35] = 1e3
+    with BagWriter(path, {'/fix': 'geometry_msgs/msg/PoseWithCovarianceStamped'}) as w:
+        for t, (x, y) in zip(stamps.tolist(), xy.tolist()):
+            msg = T['geometry_msgs/msg/PoseWithCovarianceStamped'](
+                header=T['std_msgs/msg/Header'](
+                    stamp=T['builtin_interfaces/msg/Time'](
+                        sec=t // 1_000_000_000, nanosec=t % 1_000_000_000
+                    ),
+                    frame_id='odom',
+                ),
+                pose=T['geometry_msgs/msg/PoseWithCovariance'](
+                    pose=T['geometry_msgs/msg/Pose'](
+                        position=T['geometry_msgs/msg/Point'](x=x, y=y, z=0.0),
+                        orientation=T['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0, w=1.0),
+                    ),
+                    covariance=cov,
+                ),
+            )
+            w.write('/fix', t, msg)
+    return n
+
+
+def filterpy_replay(cfg, bag):
+    """rosbags reading + filterpy's MMAEFilterBank, closed-form F and Q for each measurement's dt."""
+    filters = []
+    for m in cfg.models:
+        kf = KalmanFilter(dim_x=4, dim_z=2)
+        kf.H = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]])
+        kf.x = m.initial_state.copy()
+        kf.P = m.initial_covariance.copy()
+        filters.append(kf)
+    bank = MMAEFilterBank(filters, list(cfg.priors), dim_x=4)
+    last = None
+    with Reader(bag) as reader:
+        for conn, _, raw in reader.messages(connections=reader.connections):
+            msg = TYPESTORE.deserialize_cdr(raw, conn.msgtype)
+            st = msg.header.stamp
+            t = st.sec * 1_000_000_000 + st.nanosec
+            z = np.array([msg.pose.pose.position.x, msg.pose.pose.position.y])
+            R = np.array(msg.pose.covariance).reshape(6, 6)[:2, :2]
+            if last is not None:
+                for m, kf in zip(cfg.models, filters):
+                    kf.F, kf.Q = m.discretise((t - last) * 1e-9)
+                bank.predict()
+            for kf in filters:
+                kf.R = R
+            bank.update(z)
+            last = t
+
+
+def jittered_rows(tmp):
+    """The main workload: 20k fixes with ±5 % jitter, J = 3 (maneuver models), floored."""
+    cfg = load_config(PARAMS)
+    bag = Path(tmp) / 'jittered'
+    n = jittered_bag(bag)
+    global BAG
+    old, BAG = BAG, bag
+    t_read = best_of(read_all, 3)
+    BAG = old
+    t_replay = best_of(lambda: replay(bag, cfg, keep=False), 3)
+    t_out = best_of(lambda: replay(bag, cfg, Path(tmp) / 'jout', overwrite=True, keep=False), 3)
+    t_fp = best_of(lambda: filterpy_replay(cfg, bag), 1)
+    return n, t_read, t_replay, t_out, t_fp
 
 
 def main() -> int:
-    cfg = load_config(PARAMS)
-    fix = [m for _, _, m in iter_bag(BAG, {'/fix': 1})]
-    zs = np.array([[m.pose.pose.position.x, m.pose.pose.position.y] for m in fix])
-    R = np.array(fix[0].pose.covariance).reshape(6, 6)[:2, :2]
-    n_fix = len(fix)
-    n_all = read_all()
-    t_read_all = best_of(read_all)
-    t_read_fix = best_of(lambda: read_all({'/fix'}))
-    t_read_any = best_of(read_all_anyreader)
-    t_replay = best_of(lambda: replay(BAG, cfg))
     with tempfile.TemporaryDirectory() as tmp:
-        t_replay_out = best_of(lambda: replay(BAG, cfg, Path(tmp) / 'out', overwrite=True))
-    t_filterpy = best_of(lambda: filterpy_bank(cfg, zs, 0.1, R), 3)
-    t_bank = best_of(lambda: our_bank(cfg, zs, 100_000_000, R))
-
-    print(f'maneuver bag: {n_all} messages, {n_fix} measurements on /fix, J = {len(cfg.models)}')
-    print(f'{"":44s} {"time":>9s} {"rate":>14s}')
+        n, t_read, t_replay, t_out, t_fp = jittered_rows(tmp)
+    print(f'jittered bag: {n} PoseWithCovarianceStamped fixes, dt 10 ms ± 5 %, J = 3, floored')
     rows = [
-        ('rosbags read+deserialise, whole bag', t_read_all, n_all, 'msg/s'),
-        ('  (the same with AnyReader)', t_read_any, n_all, 'msg/s'),
-        ('rosbags read+deserialise, /fix only', t_read_fix, n_fix, 'msg/s'),
-        ('replay (no output bag)', t_replay, n_fix, 'meas/s'),
-        ('replay (writing the output bag)', t_replay_out, n_fix, 'meas/s'),
-        ('filterpy MMAEFilterBank (filtering only)', t_filterpy, n_fix, 'meas/s'),
-        ('our FilterBank, same arrays (filtering only)', t_bank, n_fix, 'meas/s'),
+        ('rosbags read+deserialise', t_read),
+        ('replay (no output bag)', t_replay),
+        ('replay (writing the output bag)', t_out),
+        ('rosbags + filterpy MMAEFilterBank', t_fp),
     ]
-    for name, t, n, unit in rows:
-        print(f'{name:44s} {t * 1e3:7.1f}ms {n / t:10.0f} {unit}')
+    for name, t in rows:
+        print(f'  {name:40s} {t * 1e3:8.1f} ms {n / t:10.0f} meas/s')
+    print(
+        f'  replay vs filterpy: {t_fp / t_replay:5.1f}x without output (target >= 30x), '
+        f'{t_fp / t_out:5.1f}x with the output bag (target >= 15x); '
+        f'replay / rosbags read time: {t_replay / t_read:.2f} (target <= 1)'
+    )
+    cfg = load_config(PARAMS)
+    n_fix = sum(1 for _ in iter_bag(BAG, {'/fix': 1}))
+    t_read_all = best_of(read_all)
+    t_r = best_of(lambda: replay(BAG, cfg))
+    with tempfile.TemporaryDirectory() as tmp:
+        t_ro = best_of(lambda: replay(BAG, cfg, Path(tmp) / 'out', overwrite=True))
+    print(f'maneuver bag (regular stamps): {n_fix} fixes, J = {len(cfg.models)}')
+    print(
+        f'  rosbags read+deserialise (whole bag) {t_read_all * 1e3:6.1f} ms, replay {t_r * 1e3:6.1f} ms, '
+        f'with output {t_ro * 1e3:6.1f} ms'
+    )
     print()
-    print(
-        f'replay vs filterpy MMAEFilterBank throughput:         {t_filterpy / t_replay:5.1f}x '
-        f'(with output bag {t_filterpy / t_replay_out:.1f}x; target >= 10x)'
-    )
-    print(
-        f'filtering only, our bank vs filterpy MMAEFilterBank:   {t_filterpy / t_bank:5.1f}x (the same arrays, '
-        'no bag reading on either side)'
-    )
-    print(
-        f'replay time vs rosbags read of the whole bag:           {t_read_all / t_replay:5.2f} '
-        f'(with output bag {t_read_all / t_replay_out:.2f}; target >= 0.5)'
-    )
-    print(
-        f'replay rate vs rosbags read rate of the measured topic: {(n_fix / t_replay) / (n_fix / t_read_fix):5.2f}'
-    )
-    print()
-    print(
-        'bank cost per measurement (predict + update + probabilities + fuse), coordinated-turn models, 3000 steps:'
-    )
+    print('bank step + fusion per measurement, coordinated-turn models, stamps 1 ms ± 5 %:')
     for J in (1, 3, 8, 32):
-        cold, warm, computed = bank_cost(J)
-        print(
-            f'  J = {J:2d}: {cold * 1e6:7.1f} us from a fresh bank ({computed} steps computed the covariance), '
-            f'{warm * 1e6:6.1f} us in steady state'
-        )
+        print(f'  J = {J:2d}: {bank_cost(J) * 1e6:6.1f} us')
     return 0
 
 
