@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -20,7 +20,13 @@ from mm_estimator.config.params import Config, ConfigError, MeasurementConfig
 from mm_estimator.core.augmented import make_bank
 from mm_estimator.core.bank import StepResult
 from mm_estimator.core.monitor import WhitenessMonitor
-from mm_estimator.io.messages import BadMessage, MeasurementReader, orientation_reader
+from mm_estimator.io.cdr import OK, REASONS, Decoded, decode
+from mm_estimator.io.messages import (
+    BadMessage,
+    MeasurementReader,
+    orientation_reader,
+    values_getter,
+)
 
 
 class Bank(Protocol):
@@ -68,8 +74,8 @@ class Stream:
 
 
 @dataclass(frozen=True)
-class Decoded:
-    """One measurement decoded from a message: z = H x + v, v ~ N(0, R), H = I[stream.idx], at t_ns."""
+class Measurement:
+    """One measurement read from a message: z = H x + v, v ~ N(0, R), H = I[stream.idx], at t_ns."""
 
     stream: Stream
     t_ns: int
@@ -124,6 +130,8 @@ class Estimator:
             )
             self.orientation_counts[s.name] = StreamCounts()
         self.rotation: dict[str, np.ndarray] = {}
+        self._values = {topic: values_getter(t) for topic, t in self.topic_types.items()}
+        self.corrupt = 0  # raw messages that could not be decoded
         self.last_error = ''
         self.resets = 0
 
@@ -144,64 +152,131 @@ class Estimator:
         self.rotation.clear()
         self.resets += 1
 
-    def handle(self, topic: str, msg: Any) -> list[Processed]:
-        """Process one message of a configured topic; returns one entry per processed measurement."""
-        return [p for d in self.decode(topic, msg) if (p := self._step(d)) is not None]
+    # ------------------------------------------------------------------ messages in
 
-    def decode(self, topic: str, msg: Any) -> list[Decoded]:
-        """The measurements of one message of a configured topic (an orientation source's message
-        updates its rotation and gives none); a bad one is counted and left out."""
+    def handle(self, topic: str, msg: Any) -> list[Processed]:
+        """Process one message object (rclpy or rosbags) of a configured topic; one entry per processed
+        measurement."""
+        got = self._message_values(topic, msg)
+        return [] if got is None else self.handle_values(topic, *got)
+
+    def handle_raw(self, topic: str, raw: bytes) -> list[Processed]:
+        """Process one serialised (CDR) message of a configured topic."""
+        if topic not in self.topic_types:
+            return []
+        d = decode(self.topic_types[topic], (raw,))
+        return self.handle_decoded(topic, d, 0)
+
+    def handle_decoded(self, topic: str, d: Decoded, k: int) -> list[Processed]:
+        """Process message k of a decoded batch (:func:`mm_estimator.io.cdr.decode`); a message that
+        could not be decoded is counted as corrupt (and rejected as 'corrupt' by each of its streams)."""
+        status = int(d.status[k])
+        if status != OK:
+            self.corrupt += 1
+            for stream in self.streams.get(topic, ()):
+                stream.counts.received += 1
+                stream.counts.rejected['corrupt'] += 1
+            self.last_error = f'{topic}: corrupt message ({REASONS[status]}); not used'
+            return []
+        return self.handle_values(topic, int(d.stamps[k]), lambda: d.frame_id(k), d.values[k])
+
+    def handle_values(
+        self, topic: str, t: int, frame_id: Callable[[], str], values: np.ndarray
+    ) -> list[Processed]:
+        """Process one message given as its stamp (ns), a callable returning its frame_id, and its doubles
+        (the io.cdr layout of its type)."""
+        return [
+            p
+            for m in self.decode_values(topic, t, frame_id, values)
+            if (p := self._step(m)) is not None
+        ]
+
+    def decode(self, topic: str, msg: Any) -> list[Measurement]:
+        """The measurements of one message object of a configured topic, without stepping the bank (an
+        orientation source's message updates its rotation and gives none); a bad one is counted and left
+        out."""
+        got = self._message_values(topic, msg)
+        return [] if got is None else self.decode_values(topic, *got)
+
+    def decode_values(
+        self, topic: str, t: int, frame_id: Callable[[], str], values: np.ndarray
+    ) -> list[Measurement]:
+        """:meth:`decode` of a message given as its stamp, frame_id callable and doubles."""
         for name, read in self.orientation_readers.get(topic, ()):
             counts = self.orientation_counts[name]
             counts.received += 1
             try:
-                self.rotation[name] = read(msg)
+                self.rotation[name] = read(values)
                 counts.processed += 1
             except BadMessage as exc:
                 counts.rejected[exc.reason] += 1
                 self.last_error = f'orientation source {name}: {exc}'
         out = []
         for stream in self.streams.get(topic, ()):
-            decoded = self._decode(stream, msg)
-            if decoded is not None:
-                out.append(decoded)
+            m = self._read(stream, t, frame_id, values)
+            if m is not None:
+                out.append(m)
         return out
 
-    def _decode(self, stream: Stream, msg: Any) -> Decoded | None:
+    def _message_values(
+        self, topic: str, msg: Any
+    ) -> tuple[int, Callable[[], str], np.ndarray] | None:
+        """(stamp ns, frame_id callable, doubles) of a message object; None (counted) when it lacks the
+        fields of its configured type."""
+        get = self._values.get(topic)
+        if get is None:
+            return None
+        try:
+            values = get(msg)
+            stamp = msg.header.stamp
+            t = stamp.sec * 1_000_000_000 + stamp.nanosec
+            frame_id = msg.header.frame_id
+        except (AttributeError, TypeError) as exc:
+            for stream in self.streams.get(topic, ()):
+                stream.counts.received += 1
+                stream.counts.rejected['wrong_type'] += 1
+                cfg = stream.cfg
+                self.last_error = (
+                    f'{cfg.topic}: message does not have the fields of {cfg.type}: {exc}'
+                )
+            return None
+        return t, lambda: frame_id, values
+
+    def _read(
+        self, stream: Stream, t: int, frame_id: Callable[[], str], values: np.ndarray
+    ) -> Measurement | None:
+        """One stream's measurement of a message: stamp and frame checked, z and R read (BadMessage
+        counted under its reason)."""
         counts = stream.counts
         counts.received += 1
         cfg = stream.cfg
         try:
-            stamp = msg.header.stamp
-            t = stamp.sec * 1_000_000_000 + stamp.nanosec
             if t <= 0:
                 raise BadMessage(
                     'zero_stamp',
                     f'{cfg.topic}: header.stamp is zero or negative; '
                     'the filters are driven by header stamps',
                 )
-            if cfg.frame_id and msg.header.frame_id != cfg.frame_id:
+            if cfg.frame_id and frame_id() != cfg.frame_id:
                 raise BadMessage(
                     'wrong_frame',
-                    f'{cfg.topic}: header.frame_id is {msg.header.frame_id!r}, '
+                    f'{cfg.topic}: header.frame_id is {frame_id()!r}, '
                     f'measurement.{cfg.name}.frame_id expects {cfg.frame_id!r}',
                 )
             z, R = stream.reader.read(
-                msg, self.rotation.get(cfg.rotate_by) if cfg.rotate_by else None
+                values, self.rotation.get(cfg.rotate_by) if cfg.rotate_by else None
             )
         except BadMessage as exc:
             counts.rejected[exc.reason] += 1
             self.last_error = str(exc)
             return None
-        except (AttributeError, TypeError) as exc:
-            counts.rejected['wrong_type'] += 1
-            self.last_error = f'{cfg.topic}: message does not have the fields of {cfg.type}: {exc}'
-            return None
-        return Decoded(stream, t, z, R)
+        return Measurement(stream, t, z, R)
 
-    def _step(self, d: Decoded) -> Processed | None:
-        """One decoded measurement through the bank (time order checked first)."""
-        stream, t = d.stream, d.t_ns
+    # ------------------------------------------------------------------ the bank
+
+    def _step(self, m: Measurement) -> Processed | None:
+        """One measurement through the bank (time order checked first)."""
+        stream, t = m.stream, m.t_ns
         counts, cfg = stream.counts, stream.cfg
         last = self.bank.t_ns
         if last is not None and t < last:
@@ -219,7 +294,7 @@ class Estimator:
                 )
                 return None
         try:
-            step = self.bank.step(t, stream.idx, d.z, d.R, stream.angle, cfg.gate)
+            step = self.bank.step(t, stream.idx, m.z, m.R, stream.angle, cfg.gate)
         except (ValueError, np.linalg.LinAlgError) as exc:
             counts.rejected['numerical'] += 1
             self.last_error = f'{cfg.topic}: {exc}'

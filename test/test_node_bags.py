@@ -298,6 +298,18 @@ def colcon_install(tmp_path_factory: pytest.TempPathFactory) -> Path:
         f'colcon build failed (is colcon-common-extensions installed?):\n'
         f'{done.stdout}\n{done.stderr}'
     )
+    # numba's cache is keyed by the source files' paths: compile the installed copy's kernels once, as
+    # the README tells a colcon user to (otherwise the node's first start compiles them)
+    site = next((ws / 'install' / 'mm_estimator').glob('lib/python3*/site-packages'))
+    for module in ('mm_estimator.core.kernel', 'mm_estimator.io.cdr'):
+        warm = subprocess.run(
+            [PY, '-m', module],
+            env=dict(os.environ, PYTHONPATH=str(site)),
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        assert warm.returncode == 0, warm.stdout + warm.stderr
     return ws / 'install'
 
 
