@@ -38,7 +38,7 @@ import numpy as np
 import scipy.linalg
 
 from mm_estimator.core.bank import LOG_2PI, FilterBank, StepResult, posterior, union_state
-from mm_estimator.core.models import MotionModel, compile_entries
+from mm_estimator.core.models import MotionModel, compile_entries, compile_expression
 
 KIND = 'augmented_linear'
 PRESETS = ('constant', 'random_walk', 'bounded')
@@ -163,7 +163,10 @@ _NUMPY_MATH = {
 def compile_stacked(entries: Sequence[Any], n: int, names: tuple[str, ...], what: str):
     """models.compile_entries (same checks), evaluated for a stack of parameter vectors (K, q) -> (K, n, n)."""
     compile_entries(list(entries), n, names, what)  # validates, raises ValueError naming the entry
-    codes = [float(e) if not isinstance(e, str) else compile(e, what, 'eval') for e in entries]
+    codes = [
+        float(e) if not isinstance(e, str) else compile_expression(e, names, f'{what}[{i}]')
+        for i, e in enumerate(entries)
+    ]
 
     def evaluate(thetas: np.ndarray) -> np.ndarray:
         thetas = np.atleast_2d(np.asarray(thetas, float))

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import ast
 import math
-from collections.abc import Callable
+import types
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -222,45 +223,138 @@ _ALLOWED_NODES = (
 )
 
 
+MAX_EXPRESSION_LENGTH = 500
+"""Characters of one matrix entry expression (bounds the number of operations)."""
+MAX_LITERAL = 1e300
+"""Largest magnitude of a number in an expression."""
+
+
+class ExpressionError(ValueError):
+    """A matrix entry that cannot be compiled or evaluated; the message names the entry."""
+
+
+class _Floats(ast.NodeTransformer):
+    """Every number of an expression becomes a float: each operation is then one float operation (constant
+    work: ``9**9**9`` overflows at once instead of computing an integer of 10^8 digits)."""
+
+    def __init__(self, label: str):
+        self.label = label
+
+    def visit_Constant(self, node: ast.Constant) -> ast.Constant:
+        v = node.value
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ExpressionError(
+                f'{self.label} has the constant {v!r}; only real numbers are allowed'
+            )
+        try:
+            f = float(v)
+        except OverflowError:
+            f = math.inf
+        if not abs(f) <= MAX_LITERAL:
+            raise ExpressionError(f'{self.label} has a number beyond {MAX_LITERAL:g} in magnitude')
+        return ast.copy_location(ast.Constant(f), node)
+
+
+def compile_expression(entry: str, parameter_names: Sequence[str], label: str) -> types.CodeType:
+    """One matrix entry (an arithmetic expression) to code whose every number is a float.
+
+    ``label`` names the entry in errors (``model.m.A[2] = '-k/m'``).  Raises ExpressionError for syntax, a
+    node outside the whitelist, an unknown name, a non-real or huge literal, or an entry longer than
+    MAX_EXPRESSION_LENGTH."""
+    allowed = set(parameter_names) | set(_MATH_NAMES)
+    if len(entry) > MAX_EXPRESSION_LENGTH:
+        raise ExpressionError(
+            f'{label} is longer than {MAX_EXPRESSION_LENGTH} characters ({len(entry)})'
+        )
+    try:
+        tree = ast.parse(entry, mode='eval')
+    except SyntaxError as exc:
+        raise ExpressionError(f'{label} is not an expression: {exc.msg}') from exc
+    except (ValueError, RecursionError, MemoryError) as exc:
+        raise ExpressionError(f'{label} cannot be parsed: {exc}') from exc
+    for node in ast.walk(tree):
+        if not isinstance(node, _ALLOWED_NODES):
+            raise ExpressionError(
+                f'{label} uses {type(node).__name__}; only arithmetic, '
+                f'numbers, parameters and {sorted(_MATH_NAMES)} are allowed'
+            )
+        if isinstance(node, ast.Name) and node.id not in allowed:
+            raise ExpressionError(
+                f'{label} uses {node.id!r}, which is not in parameter_names '
+                f'{list(parameter_names)}'
+            )
+        if isinstance(node, ast.Call) and (
+            not isinstance(node.func, ast.Name)
+            or not callable(_MATH_NAMES.get(node.func.id))
+            or len(node.args) != 1
+            or node.keywords
+        ):
+            raise ExpressionError(
+                f'{label} calls something other than one of '
+                f'{sorted(k for k, v in _MATH_NAMES.items() if callable(v))} with one argument'
+            )
+    tree = ast.fix_missing_locations(_Floats(label).visit(tree))
+    try:
+        return compile(tree, label, 'eval')
+    except (ValueError, RecursionError, MemoryError) as exc:
+        raise ExpressionError(f'{label} cannot be compiled: {exc}') from exc
+
+
 def compile_entries(
     entries: list[Any], n: int, parameter_names: tuple[str, ...], what: str
 ) -> Callable[[np.ndarray], np.ndarray]:
-    """Matrix entries (numbers, or arithmetic expressions of the named parameters) to theta -> n x n matrix."""
+    """Matrix entries (numbers, or arithmetic expressions of the named parameters) to theta -> n x n matrix.
+
+    ``what`` names the matrix in errors (``model.m.A``).  The evaluation raises ExpressionError naming the
+    entry and the parameter values when an entry fails (division by zero, overflow, a math domain error) or
+    is not a finite real number."""
     if len(entries) != n * n:
-        raise ValueError(
+        raise ExpressionError(
             f'{what} has {len(entries)} entries; expected {n * n} ({n}x{n} row-major)'
         )
-    allowed = set(parameter_names) | set(_MATH_NAMES)
-    codes = []
+    codes: list[float | types.CodeType] = []
     for idx, entry in enumerate(entries):
-        if not isinstance(entry, str):
+        if isinstance(entry, str):
+            codes.append(
+                compile_expression(entry, parameter_names, f'{what}[{idx}] = {_short(entry)}')
+            )
+        elif isinstance(entry, bool) or not math.isfinite(float(entry)):
+            raise ExpressionError(f'{what}[{idx}] = {entry!r} is not a finite number')
+        else:
             codes.append(float(entry))
-            continue
-        try:
-            tree = ast.parse(entry, mode='eval')
-        except SyntaxError as exc:
-            raise ValueError(f'{what}[{idx}] = {entry!r} is not an expression: {exc.msg}') from exc
-        for node in ast.walk(tree):
-            if not isinstance(node, _ALLOWED_NODES):
-                raise ValueError(
-                    f'{what}[{idx}] = {entry!r} uses {type(node).__name__}; only arithmetic, '
-                    f'numbers, parameters and {sorted(_MATH_NAMES)} are allowed'
-                )
-            if isinstance(node, ast.Name) and node.id not in allowed:
-                raise ValueError(
-                    f'{what}[{idx}] = {entry!r} uses {node.id!r}, which is not in '
-                    f'parameter_names {list(parameter_names)}'
-                )
-        codes.append(compile(tree, what, 'eval'))
 
     def evaluate(theta: np.ndarray) -> np.ndarray:
-        env = dict(_MATH_NAMES, **dict(zip(parameter_names, map(float, theta))))
+        values = dict(zip(parameter_names, map(float, theta)))
+        env = dict(_MATH_NAMES, **values)
         out = np.empty(n * n)
         for i, c in enumerate(codes):
-            out[i] = c if isinstance(c, float) else eval(c, {'__builtins__': {}}, env)  # noqa: S307
+            if isinstance(c, float):
+                out[i] = c
+                continue
+            try:
+                v = eval(c, {'__builtins__': {}}, env)  # noqa: S307  (whitelisted, floats only)
+            except (ArithmeticError, ValueError, TypeError) as exc:
+                raise ExpressionError(
+                    f'{what}[{i}] = {_short(entries[i])} cannot be evaluated with {_named(values)}: '
+                    f'{type(exc).__name__}: {exc}'
+                ) from None
+            if not isinstance(v, float) or not math.isfinite(v):
+                raise ExpressionError(
+                    f'{what}[{i}] = {_short(entries[i])} is {v!r} with {_named(values)}; '
+                    'entries must be finite real numbers'
+                )
+            out[i] = v
         return out.reshape(n, n)
 
     return evaluate
+
+
+def _short(entry: str) -> str:
+    return repr(entry) if len(entry) <= 60 else repr(entry[:57] + '...')
+
+
+def _named(values: dict[str, float]) -> str:
+    return ', '.join(f'{k} = {v!r}' for k, v in values.items()) or 'no parameters'
 
 
 def uses_parameter(entries: list[Any], name: str) -> bool:
@@ -276,25 +370,23 @@ def uses_parameter(entries: list[Any], name: str) -> bool:
 
 
 def linear_discretiser(
-    spec: dict[str, Any], theta: np.ndarray
+    spec: dict[str, Any], theta: np.ndarray, prefix: str = ''
 ) -> Callable[[float], tuple[np.ndarray, np.ndarray]]:
-    """F(dt), Q(dt) of a linear model for the parameter vector theta."""
+    """F(dt), Q(dt) of a linear model for the parameter vector theta (``prefix`` names the matrices in
+    errors: ``model.<name>.``)."""
     n = len(spec['states'])
     names = tuple(spec['parameter_names'])
+    keys = ('A', 'Q_c') if spec['time'] == 'continuous' else ('F', 'Q')
+    M, N = (compile_entries(spec[k], n, names, prefix + k)(theta) for k in keys)
+    _check_psd(N, prefix + keys[1])
     if spec['time'] == 'continuous':
-        A = compile_entries(spec['A'], n, names, 'A')(theta)
-        Qc = compile_entries(spec['Q_c'], n, names, 'Q_c')(theta)
-        _check_psd(Qc, 'Q_c')
-        return lambda dt: van_loan(A, Qc, dt)
-    F = compile_entries(spec['F'], n, names, 'F')(theta)
-    Q = compile_entries(spec['Q'], n, names, 'Q')(theta)
-    _check_psd(Q, 'Q')
-    return lambda dt: (F, Q)
+        return lambda dt: van_loan(M, N, dt)
+    return lambda dt: (M, N)
 
 
 def _check_psd(M: np.ndarray, what: str) -> None:
     if not np.allclose(M, M.T, atol=1e-12) or np.linalg.eigvalsh(0.5 * (M + M.T)).min() < -1e-12:
-        raise ValueError(f'{what} must be symmetric positive semidefinite, got {M.tolist()}')
+        raise ExpressionError(f'{what} must be symmetric positive semidefinite, got {M.tolist()}')
 
 
 def _linear(name: str, spec: dict[str, Any]) -> MotionModel:
@@ -312,7 +404,7 @@ def _linear(name: str, spec: dict[str, Any]) -> MotionModel:
         name,
         'linear',
         states,
-        linear_discretiser(spec, theta),
+        linear_discretiser(spec, theta, f'model.{name}.'),
         np.zeros(n),
         100.0 * np.eye(n),
         spec=dict(spec),
