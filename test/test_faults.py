@@ -4,6 +4,9 @@ output, hostile parameters files exit 2 with a message naming the parameter, num
 from __future__ import annotations
 
 import copy
+import json
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +19,7 @@ from mm_estimator.config.params import (
     parse_config,
     write_params_file,
 )
+from mm_estimator.config.rcl_yaml import quote_params_files
 
 ROOT = Path(__file__).resolve().parents[1]
 BAGS = ROOT / 'bags'
@@ -85,3 +89,119 @@ def test_expression_work_is_bounded(entry: str) -> None:
     # (on integers, 9**9**9 computes a number of 370 million digits: minutes of CPU, then memory)
     with pytest.raises(ConfigError, match=r'model\.brand_a\.A\[2\] = .*(Overflow|beyond|longer)'):
         parse_config(flat)
+
+
+# ----------------------------------------------------------------------------- parameters files as rcl reads them
+
+RCL_READ = r"""
+import json, sys
+import rclpy
+from rclpy.node import Node
+rclpy.init(args=['--ros-args', '--params-file', sys.argv[1]])
+node = Node('mm_estimator', automatically_declare_parameters_from_overrides=True)
+out = {}
+for name, p in node._parameter_overrides.items():
+    v = p.value
+    out[name] = [p.type_.name, list(v) if p.type_.name.endswith('ARRAY') else v]
+print(json.dumps(out))
+node.destroy_node()
+rclpy.shutdown()
+"""
+
+SCALARS = {
+    'a': '1e-9',
+    'b': '[1e-9, 2.0]',
+    'c': '010',
+    'd': '0x1F',
+    'e': '+1',
+    'f': '.5',
+    'g': '1.',
+    'h': '08',
+    'i': '.inf',
+    'j': '-.Inf',
+    'k': '1e400',
+    'l': '1e-310',
+    'm': '99999999999999999999',
+    'o': '1_000',
+    'p': '12:30',
+    'q': 'Yes',
+    'r': 'off',
+    's': '"1.0"',
+    't': '!!str 5',
+    'u': 'null',
+    'v': '~',
+    'w': '0x1p3',
+    'x': 'Infinity',
+    'z': '[x, "1"]',
+    'aa': '[true, false, on]',
+    'ab': '[0x10, 010, 5]',
+    'ac': '1E+2',
+    'ad': '0o17',
+}
+
+
+def rcl_reads(path: Path) -> dict[str, Any]:
+    """rcl's own reading of a parameters file (rclpy 7.1.6's node overrides), name -> value."""
+    done = subprocess.run(
+        [sys.executable, '-c', RCL_READ, str(path)], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+    return {k: v for k, (_, v) in json.loads(done.stdout).items()}
+
+
+def same(a: Any, b: Any) -> bool:
+    """Equal values of equal types (NaN equal to NaN; lists elementwise)."""
+    if isinstance(a, list) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+    return type(a) is type(b) and (a == b or (a != a and b != b))
+
+
+@pytest.mark.ros
+def test_params_file_scalars_read_as_rcl_reads_them(tmp_path: Path) -> None:
+    f = tmp_path / 'scalars.yaml'
+    body = ''.join(f'    {k}: {v}\n' for k, v in SCALARS.items())
+    f.write_text(f'mm_estimator:\n  ros__parameters:\n{body}')
+    rcl = rcl_reads(f)
+    mine = load_params_file(f)
+    assert set(rcl) == set(mine) == set(SCALARS)
+    assert {k: (mine[k], rcl[k]) for k in SCALARS if not same(mine[k], rcl[k])} == {}
+    assert (
+        mine['a'] == 1e-9 and mine['b'] == [1e-9, 2.0] and mine['c'] == 8 and mine['k'] == '1e400'
+    )
+
+
+@pytest.mark.ros
+def test_node_and_replay_read_y_and_numbers_alike(tmp_path: Path) -> None:
+    """A plain y is quoted by the node's copy (rcl alone would read a boolean); 1e-9 stays a double there."""
+    f = tmp_path / 'maneuver.yaml'
+    text = (CONFIG / 'maneuver.yaml').read_text().replace('"y"', 'y')
+    f.write_text(
+        text.replace('q: 0.1', 'q: 1e-1').replace('min_probability: 0.01', 'min_probability: 1e-2')
+    )
+    assert (
+        'q: 1e-1' in f.read_text()
+        and '1e-2' in f.read_text()
+        and '[x, y, vx, vy]' in f.read_text()
+    )
+    argv, notes = quote_params_files(['--params-file', str(f)], str(tmp_path))
+    assert len(notes) == 1
+    rcl = rcl_reads(Path(argv[1]))
+    mine = load_params_file(f)
+    assert {k: (mine[k], rcl.get(k)) for k in mine if not same(mine[k], rcl.get(k))} == {}
+    assert (
+        mine['min_probability'] == 0.01
+        and mine['model.cv.q'] == 0.1
+        and mine['state'] == ['x', 'y', 'vx', 'vy']
+    )
+    parse_config(mine)
+
+
+@pytest.mark.parametrize(
+    ('line', 'match'),
+    [('a: [1, 2.0]', 'same type'), ('a: &x 1.0\n    b: *x', 'alias'), ('a:', 'no value')],
+)
+def test_params_files_rcl_refuses_are_refused(tmp_path: Path, line: str, match: str) -> None:
+    f = tmp_path / 'bad.yaml'
+    f.write_text(f'mm_estimator:\n  ros__parameters:\n    {line}\n')
+    with pytest.raises(ConfigError, match=match):
+        load_params_file(f)

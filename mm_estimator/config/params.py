@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from mm_estimator.config.rcl_reader import RclYamlError, load_rcl_yaml
 from mm_estimator.core.augmented import (
     FILTERS,
     PRESETS,
@@ -122,9 +123,11 @@ def load_params_file(path: str | Path, node_name: str = NODE_NAME) -> dict[str, 
     if not path.is_file():
         raise ConfigError(f'parameters file {path} does not exist')
     try:
-        doc = yaml.safe_load(path.read_text())
+        doc = load_rcl_yaml(path.read_text())  # typed as rcl types it (1e-9 is a double)
     except yaml.YAMLError as exc:
         raise ConfigError(f'parameters file {path} is not valid YAML: {exc}') from exc
+    except RclYamlError as exc:
+        raise ConfigError(f'parameters file {path}: {exc}') from exc
     if not isinstance(doc, Mapping):
         raise ConfigError(f'parameters file {path}: expected "{node_name}: ros__parameters: ..."')
     for key in (node_name, '/' + node_name, '/**'):

@@ -10,6 +10,7 @@ from typing import Any
 import yaml
 
 from mm_estimator.config.params import QuotingDumper, quoted
+from mm_estimator.config.rcl_reader import YAML11_ONLY_BOOLEANS, RclYamlError, load_rcl_yaml
 
 
 def rcl_hint(error: str) -> str:
@@ -22,10 +23,6 @@ def rcl_hint(error: str) -> str:
     if 'Sequence should be of same type' in error:
         return '\nhint: every entry of a list parameter must have the same type (write 1.0, not 1, among doubles)'
     return ''
-
-
-YAML11_ONLY_BOOLEANS = frozenset(('y', 'Y', 'n', 'N'))
-"""Plain scalars rcl's YAML 1.1 parser reads as booleans but PyYAML (load_params_file, replay) as strings."""
 
 
 def yaml11_booleans(text: str) -> list[str]:
@@ -64,8 +61,8 @@ def quote_params_files(argv: Sequence[str], tmpdir: str) -> tuple[list[str], lis
         try:
             text = open(path).read()
             found = yaml11_booleans(text)
-            doc = yaml.safe_load(text)
-        except (OSError, yaml.YAMLError):
+            doc = load_rcl_yaml(text)  # as rcl types it, so that the copy changes only the y / n
+        except (OSError, yaml.YAMLError, RclYamlError):
             continue  # rcl reports it
         if not found or not isinstance(doc, Mapping):
             continue
