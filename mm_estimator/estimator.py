@@ -14,12 +14,18 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from scipy.sparse.csgraph import connected_components
 
 from mm_estimator.config.params import Config, ConfigError, MeasurementConfig
 from mm_estimator.core.augmented import make_bank
 from mm_estimator.core.bank import StepResult
 from mm_estimator.core.monitor import WhitenessMonitor
-from mm_estimator.io.messages import BadMessage, MeasurementReader, orientation_reader
+from mm_estimator.io.messages import (
+    BadMessage,
+    MeasurementReader,
+    absurd_variances,
+    orientation_reader,
+)
 
 
 @dataclass
@@ -56,7 +62,10 @@ class Estimator:
     """Routes messages by topic to the bank; counts and rejects bad input."""
 
     def __init__(self, cfg: Config, backward_jump_reset: float = math.inf):
+        check_noise_magnitudes(cfg)
         self.cfg = cfg
+        self.warnings = start_up_warnings(cfg)
+        """What the configuration makes doubtful, one line each (replay prints them, the node logs them)."""
         self.bank = make_bank(
             cfg.models, cfg.priors, cfg.state, cfg.mode, cfg.min_probability, cfg.transition_matrix
         )
@@ -178,6 +187,53 @@ class Estimator:
         counts.last_stamp_ns = t
         mean, cov = self.bank.fused()
         return Processed(t, cfg.name, step.status, self.bank.probabilities, mean, cov, step)
+
+
+def check_noise_magnitudes(cfg: Config) -> None:
+    """ConfigError for a configured noise covariance or an initial covariance with an absurd variance
+    (outside io.messages.VARIANCE_RANGE, where the filter's products over- or underflow)."""
+    for m in cfg.measurements:
+        R = np.diag(m.variances) if m.noise == 'variances' else m.matrix
+        why = None if R is None else absurd_variances(np.asarray(R, float))
+        if why is not None:
+            raise ConfigError(f'parameter measurement.{m.name}.{m.noise}: {why}')
+    for model in cfg.models:
+        why = absurd_variances(np.asarray(model.initial_covariance, float))
+        if why is not None:
+            raise ConfigError(f'parameter model.{model.name}.initial_covariance: {why}')
+
+
+def start_up_warnings(cfg: Config, dt: float = 0.1) -> list[str]:
+    """In static or floored mode, each model's fused states that no configured measurement ever reaches.
+
+    State s of a model is reached when it is coupled, through the model's F(dt), Q(dt) or initial
+    covariance, to some state that a measurement measures: otherwise its covariance with every measured
+    state stays zero, its gain is zero, and its estimate is its initial state propagated by the model alone
+    (a constant-position model beside velocity-only measurements keeps its initial position).  When that
+    model is the most probable, the fused state collapses to it; imm mode mixes the estimates instead."""
+    if cfg.mode == 'imm' or len(cfg.models) < 2:
+        return []
+    measured = {s for m in cfg.measurements for s in m.states}
+    out = []
+    for model in cfg.models:
+        try:
+            F, Q = model.discretise(dt)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+            continue
+        coupled = (np.abs(F) + np.abs(F.T) + np.abs(Q) + np.abs(model.initial_covariance)) > 0
+        _, label = connected_components(coupled, directed=False)
+        reached = {label[i] for i, s in enumerate(model.states) if s in measured}
+        lost = [
+            s for i, s in enumerate(model.states) if s in cfg.state and label[i] not in reached
+        ]
+        if lost:
+            out.append(
+                f'model {model.name} cannot observe {", ".join(lost)} from any configured measurement '
+                f'(measured: {", ".join(sorted(measured))}): its estimate stays at its initial_state, '
+                f'and in mode {cfg.mode} the fused {", ".join(lost)} collapse to it whenever '
+                f'{model.name} is the most probable; consider mode imm, or measure {", ".join(lost)}'
+            )
+    return out
 
 
 def whiteness_monitor(cfg: Config) -> WhitenessMonitor:

@@ -7,19 +7,28 @@ import copy
 import json
 import subprocess
 import sys
+import warnings
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
+import numpy as np
 import pytest
+from rosbags.rosbag2 import StoragePlugin, Writer
 
 from mm_estimator.cli.main import main as cli_main
 from mm_estimator.config.params import (
     ConfigError,
+    load_config,
     load_params_file,
     parse_config,
     write_params_file,
 )
 from mm_estimator.config.rcl_yaml import quote_params_files
+from mm_estimator.estimator import Estimator
+from mm_estimator.io.bagio import TYPESTORE, iter_bag
+from mm_estimator.io.messages import MeasurementReader
+from mm_estimator.offline.replay import replay
 
 ROOT = Path(__file__).resolve().parents[1]
 BAGS = ROOT / 'bags'
@@ -205,3 +214,116 @@ def test_params_files_rcl_refuses_are_refused(tmp_path: Path, line: str, match: 
     f.write_text(f'mm_estimator:\n  ros__parameters:\n    {line}\n')
     with pytest.raises(ConfigError, match=match):
         load_params_file(f)
+
+
+# ----------------------------------------------------------------------------- noise: message, per block
+
+
+def reader_for(type_: str, fields: list[str], states: list[str]) -> MeasurementReader:
+    flat = changed(
+        'maneuver.yaml',
+        measurement__fix__type=type_,
+        measurement__fix__fields=fields,
+        measurement__fix__states=states,
+    )
+    return MeasurementReader(parse_config(flat).measurements[0])
+
+
+def test_odometry_variances_come_from_each_fields_own_block() -> None:
+    pose_cov = np.diag([1e-3, 2e-3, 1e6, 4e-3, 5e-3, 6e-3])
+    pose_cov[0, 1] = pose_cov[1, 0] = 1e-4
+    twist_cov = np.diag([0.1, 0.2, 0.3, 0.4, 0.5, 0.6])
+    msg = SimpleNamespace(
+        pose=SimpleNamespace(covariance=pose_cov.ravel()),
+        twist=SimpleNamespace(covariance=twist_cov.ravel()),
+    )
+    r = reader_for(
+        'nav_msgs/msg/Odometry',
+        ['pose.pose.position.x', 'pose.pose.position.y', 'twist.twist.linear.z'],
+        ['x', 'y', 'vx'],
+    )
+    # cross-block covariance zero: the message has none
+    expected = [[1e-3, 1e-4, 0.0], [1e-4, 2e-3, 0.0], [0.0, 0.0, 0.3]]
+    assert np.array_equal(r.covariance(msg), np.array(expected))
+
+
+def test_imu_variances_come_from_each_fields_own_block() -> None:
+    msg = SimpleNamespace(
+        orientation_covariance=np.diag([0.01, 0.02, 0.03]).ravel(),
+        angular_velocity_covariance=np.diag([1e-4, 2e-4, 3e-4]).ravel(),
+        linear_acceleration_covariance=np.diag([1.0, 2.0, 3.0]).ravel(),
+    )
+    r = reader_for('sensor_msgs/msg/Imu', ['orientation.yaw', 'angular_velocity.z'], ['x', 'y'])
+    assert np.array_equal(
+        r.covariance(msg), np.diag([0.03, 3e-4])
+    )  # was singular: [[.03, .03], ...]
+    # the memo of the last covariance looks at every block
+    msg.angular_velocity_covariance = np.diag([1e-4, 2e-4, 5e-4]).ravel()
+    assert np.array_equal(r.covariance(msg), np.diag([0.03, 5e-4]))
+
+
+# ----------------------------------------------------------------------------- numbers at the edges
+
+
+def fixes(n: int) -> list[Any]:
+    return [m for _, _, m in iter_bag(BAGS / 'maneuver', {'/fix': 1})][:n]
+
+
+def write_fixes(path: Path, msgs: list[Any]) -> None:
+    typ = 'geometry_msgs/msg/PoseWithCovarianceStamped'
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conn = w.add_connection('/fix', typ, typestore=TYPESTORE)
+        for m in msgs:
+            st = m.header.stamp
+            w.write(conn, st.sec * 10**9 + st.nanosec, TYPESTORE.serialize_cdr(m, typ))
+
+
+def test_absurd_covariances_rejected_under_their_own_reason_without_warnings(
+    tmp_path: Path,
+) -> None:
+    msgs = fixes(120)
+    for i, var in ((40, 1e300), (41, 1e300), (80, 1e-300), (81, 1e-300), (82, 1e-300)):
+        c = np.array(msgs[i].pose.covariance, dtype=float)
+        c[0] = c[7] = var
+        msgs[i].pose.covariance = c
+    write_fixes(tmp_path / 'bag', msgs)
+    cfg = load_config(CONFIG / 'maneuver.yaml')
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        r = replay(tmp_path / 'bag', cfg)
+    assert r.rejected['fix'] == {'absurd_covariance': 5}
+    assert r.processed == 115 and np.isfinite(r.covariances).all()
+
+
+def test_configured_absurd_variances_are_refused_at_start_up() -> None:
+    for var in (1e300, 1e-300):
+        flat = changed('damper.yaml', measurement__position__variances=[var])
+        with pytest.raises(ConfigError, match=r'measurement\.position\.variances: .*outside'):
+            Estimator(parse_config(flat))
+
+
+def test_memo_token_of_tiny_and_huge_covariances_leaks_no_warning() -> None:
+    bank = Estimator(load_config(CONFIG / 'maneuver.yaml')).bank
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        for scale in (1e-300, 1e300, 1e-310):
+            P = np.broadcast_to(np.diag([1.0, 2.0, 3.0, 4.0]) * scale, (3, 4, 4)).copy()
+            assert bank._token(P) == bank._token(P * (1 + 1e-15)) != bank._token(P * 1.5)
+
+
+def test_a_model_that_cannot_observe_a_fused_state_is_warned_about() -> None:
+    """two_sensors without its position fixes: the constant-position model 'stopped' sees only velocities."""
+    flat = changed('two_sensors.yaml', measurements=['wheel'])
+    for key in [k for k in flat if k.startswith('measurement.gps.')]:
+        del flat[key]
+    (text,) = Estimator(parse_config(flat)).warnings
+    assert 'model stopped cannot observe x, y' in text and 'mode imm' in text
+    # the moving model integrates the measured velocity: not warned about; imm mixes: no warning
+    assert (
+        Estimator(
+            parse_config(dict(flat, mode='imm', transition_matrix=[0.9, 0.1, 0.1, 0.9]))
+        ).warnings
+        == []
+    )
+    for path in sorted(CONFIG.glob('*.yaml')):
+        assert Estimator(load_config(path)).warnings == [], path

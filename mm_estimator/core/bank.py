@@ -29,9 +29,9 @@ from mm_estimator.core.models import MotionModel
 
 LOG_2PI = math.log(2.0 * math.pi)
 _INF = math.inf
-_CORRELATION_QUANTUM = (
-    2.0**20
-)  # P_ab r_a r_b with r ≈ 2^20/√P_aa: the correlation in units of about 2^-40
+_CORRELATION_EXPONENT = (
+    20  # P_ab r_a r_b with r ≈ 2^20/√P_aa: the correlation in units of about 2^-40
+)
 
 
 def apply_floor(p: Sequence[float], floor: float) -> list[float]:
@@ -516,10 +516,10 @@ class FilterBank:
         _, e = np.frexp(
             P.reshape(J, n * n)[:, :: n + 1]
         )  # P_aa = m 2^e, m in [1/2, 1); 0 for a state a model lacks
-        r = np.ldexp(_CORRELATION_QUANTUM, -(e >> 1))
-        content = (
-            np.rint(P * (r[:, :, None] * r[:, None, :])).astype(np.int64).tobytes() + e.tobytes()
-        )
+        k = _CORRELATION_EXPONENT - (e >> 1)  # r_a = 2^k_a
+        # P_ab r_a r_b by one ldexp: r_a r_b itself overflows for variances near 1e-300 (and 1/r for 1e300)
+        scaled = np.ldexp(P, k[:, :, None] + k[:, None, :])
+        content = np.rint(scaled).astype(np.int64).tobytes() + e.tobytes()
         token = self._intern.get(content)
         if token is None:
             if len(self._intern) >= 4 * self.MEMO_SIZE:

@@ -21,6 +21,22 @@ ANGLES = ('roll', 'pitch', 'yaw')
 
 MAX_ABS_VALUE = 1e9
 """Measured values beyond this magnitude are rejected as absurd ('absurd_value')."""
+VARIANCE_RANGE = (1e-20, 1e18)
+"""Variances (a noise covariance's diagonal) outside this range are absurd ('absurd_covariance'): standard
+deviations of 1e-10 to 1e9 (MAX_ABS_VALUE).  Beyond them the filter's products over- or underflow
+(|S| of 1e300 variances is 1e600)."""
+
+
+def absurd_variances(R: np.ndarray) -> str | None:
+    """Why the positive variances on R's diagonal are absurd (outside VARIANCE_RANGE), or None.
+
+    Zero and negative variances are left to the positive-definiteness check."""
+    d = np.diagonal(R)
+    lo, hi = VARIANCE_RANGE
+    bad = [float(v) for v in d if v > 0.0 and not lo <= v <= hi]
+    if not bad:
+        return None
+    return f'variances {bad} are outside [{lo:g}, {hi:g}] (standard deviations 1e-10 to 1e9)'
 
 
 @dataclass(frozen=True)
@@ -239,21 +255,41 @@ class MeasurementReader:
                 else:
                     self._getters.append(attrgetter(f))
             cov_fields = list(cfg.fields)
-        self._cov_path = None
+        self._cov_path: Callable[[Any], Any] | None = None
+        self._cov_paths: list[Callable[[Any], Any]] = []
         self._last_key: bytes | None = None
         self._last_R = np.zeros((0, 0))
         if cfg.noise == 'message':
-            infos = [mt.covariance_for(f) for f in cov_fields]
-            self._cov_path = attrgetter(infos[0][0])
-            d = infos[0][2]
-            idx = np.array([i[1] for i in infos])
-            self._cov_flat = (idx[:, None] * d + idx[None, :]).ravel()
-            self._cov_m = len(idx)
+            self._message_covariance(mt, cov_fields)
         elif cfg.noise == 'variances':
             self._R = np.diag(np.asarray(cfg.variances, float))
         else:
             self._R = np.asarray(cfg.matrix, float)
         self._m = m
+
+    def _message_covariance(self, mt: MessageType, fields: Sequence[str]) -> None:
+        """Where each field's variance is: its own covariance block (Odometry's pose.covariance or
+        twist.covariance, an Imu's three 3x3 covariances).  R gathers the blocks' rows and columns from the
+        blocks concatenated, with zero between fields of different blocks (their cross-covariance is not in
+        the message)."""
+        found = [mt.covariance_for(f) for f in fields]
+        infos = [info for info in found if info is not None]
+        if len(infos) != len(found):
+            raise ValueError(f'{mt.name} has no covariance for some of {list(fields)}')
+        paths = list(dict.fromkeys(info[0] for info in infos))
+        offset, size = {}, 0
+        for path in paths:
+            offset[path] = size
+            size += mt.cov_dim[path] ** 2
+        flat = [
+            offset[pa] + ra * da + rb if pa == pb else size  # index ``size``: the appended zero
+            for pa, ra, da in infos
+            for pb, rb, _ in infos
+        ]
+        self._cov_path = attrgetter(paths[0])
+        self._cov_paths = [attrgetter(p) for p in paths]
+        self._cov_flat = np.array(flat)
+        self._cov_m = len(infos)
 
     def covariance(self, msg: Any) -> np.ndarray:
         """R from the message (checked: finite, symmetric, positive definite) or from the configuration.
@@ -262,16 +298,27 @@ class MeasurementReader:
         usually send a constant covariance)."""
         if self._cov_path is None:
             return self._R
-        raw = self._cov_path(msg)
-        try:
-            key = raw.tobytes()  # numpy array (rosbags) or array.array (rclpy)
-        except AttributeError:
-            key = np.asarray(raw, dtype=float).tobytes()
-        if key == self._last_key:
-            return self._last_R
-        R = np.asarray(raw, dtype=float)[self._cov_flat].reshape(self._cov_m, self._cov_m)
+        if len(self._cov_paths) == 1:
+            raw = self._cov_path(msg)
+            key = _bytes(raw)
+            if key == self._last_key:
+                return self._last_R
+            full = np.append(np.asarray(raw, dtype=float), 0.0)
+        else:
+            raws = [get(msg) for get in self._cov_paths]
+            key = b''.join(_bytes(r) for r in raws)
+            if key == self._last_key:
+                return self._last_R
+            full = np.concatenate([np.asarray(r, dtype=float).ravel() for r in raws] + [[0.0]])
+        R = full[self._cov_flat].reshape(self._cov_m, self._cov_m)
         if not np.isfinite(R).all():
             raise BadMessage('bad_covariance', f'{self.cfg.topic}: covariance has NaN or Inf')
+        absurd = absurd_variances(R)
+        if absurd is not None:
+            raise BadMessage(
+                'absurd_covariance',
+                f'{self.cfg.topic}: covariance of {list(self.cfg.fields)}: {absurd}',
+            )
         if np.abs(R - R.T).max() > 1e-9 * np.abs(R).max():
             raise BadMessage('bad_covariance', f'{self.cfg.topic}: covariance is not symmetric')
         try:
@@ -320,6 +367,14 @@ class MeasurementReader:
         raise BadMessage(
             'absurd_value', f'{self.cfg.topic}: |value| {big:.3g} exceeds {MAX_ABS_VALUE:g}'
         )
+
+
+def _bytes(raw: Any) -> bytes:
+    """The bytes of a covariance array: numpy (rosbags), array.array (rclpy) or a sequence."""
+    try:
+        return bytes(raw.tobytes())
+    except AttributeError:
+        return np.asarray(raw, dtype=float).tobytes()
 
 
 def _quat(q: Any) -> tuple[float, float, float, float]:

@@ -94,6 +94,8 @@ def process_bag(
 ) -> tuple[Estimator, Iterator[Processed], int]:
     """Read the bag's configured topics in stamp order; returns (estimator, processed-measurement iterator, corrupt)."""
     est = Estimator(cfg)
+    for text in est.warnings:
+        print(f'warning: {text}', file=sys.stderr)
     items, corrupt = read_sorted(bag, est.topic_types)
     if progress and len(items) > 20000:
         items = tqdm(items, desc=f'replay {Path(bag).name}', unit='msg', file=sys.stderr)

@@ -265,6 +265,8 @@ class EstimatorRuntime:
         opts = node_options(flat)
         cfg = parse_config(flat)
         est = Estimator(cfg, backward_jump_reset=opts.backward_jump_reset)
+        for text in est.warnings:
+            self._log.warning(text)
         monitor = whiteness_monitor(cfg)
         self.cfg, self.opts, self.est, self.monitor = cfg, opts, est, monitor
         self._declare_runtime(cfg)
