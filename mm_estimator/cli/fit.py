@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
 from mm_estimator.config.params import load_config
+from mm_estimator.io.safety import GUARD, check_output_file, write_text_atomic
 from mm_estimator.offline.fit import DEFAULT_RANGE, METHODS, FitError, fit_bag, write_fitted
+from mm_estimator.offline.replay import strict_json
 
 
 def _names(text: str) -> list[str]:
@@ -89,6 +92,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     """Run the fit; print the table; exit 0, or 2 with a message for a request that cannot be fitted."""
     cfg = load_config(args.params)
+    inputs = [args.bag, args.params]
+    if args.output:
+        check_output_file(args.output, '--output', inputs)
+    if args.summary:
+        check_output_file(
+            args.summary, '--summary', [*inputs, *([args.output] if args.output else [])]
+        )
     progress = None if args.quiet else (lambda text: print(text, file=sys.stderr, flush=True))
     try:
         result = fit_bag(
@@ -107,8 +117,14 @@ def main(args: argparse.Namespace) -> int:
         return 2
     print(result.format())
     if args.output:
-        write_fitted(args.output, cfg, result)
+        with GUARD:  # under a temporary name beside it, then moved into place
+            tmp = args.output.with_name(f'.{args.output.name}.tmp')
+            write_fitted(tmp, cfg, result)
+            os.replace(tmp, args.output)
         print(f'fitted parameters: {args.output}')
     if args.summary:
-        args.summary.write_text(json.dumps(result.to_dict(), indent=2) + '\n')
+        write_text_atomic(
+            args.summary,
+            json.dumps(strict_json(result.to_dict()), indent=2, allow_nan=False) + '\n',
+        )
     return 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -11,6 +12,7 @@ from types import ModuleType
 from mm_estimator.cli import echo, fit, play, replay, simulate, validate
 from mm_estimator.config.params import ConfigError
 from mm_estimator.io.bagio import BagError
+from mm_estimator.io.safety import Interrupted, OutputError, interruptible
 
 
 @dataclass(frozen=True)
@@ -82,16 +84,33 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+INTERRUPTIBLE = ('replay', 'validate', 'fit')
+"""Commands that SIGINT / SIGTERM stop cleanly: outputs finalised, one line, exit 130 / 143."""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Exit status: 0, 1 (validate --fail-on-reject), 2 bad parameters or a refused path, 3 an unusable bag,
+    130 / 143 interrupted by SIGINT / SIGTERM."""
     args = build_parser().parse_args(argv)
+    guard = interruptible() if args.command in INTERRUPTIBLE else contextlib.nullcontext()
     try:
-        return int(args.run(args) or 0)
+        with guard:
+            return int(args.run(args) or 0)
     except ConfigError as exc:
         print(f'mm-estimator: bad parameters: {exc}', file=sys.stderr)
+        return 2
+    except OutputError as exc:
+        print(f'mm-estimator {args.command}: {exc}', file=sys.stderr)
         return 2
     except BagError as exc:
         print(f'mm-estimator: {exc}', file=sys.stderr)
         return 3
+    except Interrupted as exc:
+        print(
+            f'mm-estimator {args.command}: interrupted by {exc.name} {exc.note or "; nothing written"}',
+            file=sys.stderr,
+        )
+        return exc.status
     except BrokenPipeError:
         return 0
 

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from mm_estimator.config.params import load_config
+from mm_estimator.io.safety import check_output_bag, check_output_file
 from mm_estimator.offline.replay import format_summary, replay, write_summary
 
 
@@ -19,7 +20,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         help='output bag directory (MCAP rosbag2); without it nothing is written',
     )
-    parser.add_argument('--overwrite', action='store_true', help='replace an existing output bag')
+    parser.add_argument(
+        '--overwrite',
+        action='store_true',
+        help='replace an existing output bag that replay wrote (never anything else)',
+    )
     parser.add_argument('--summary', type=Path, help='write the summary as JSON')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
 
@@ -27,6 +32,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     """Replay the bag; print the summary; 0 on success."""
     cfg = load_config(args.params)
+    inputs = [args.bag, args.params]
+    if args.output:
+        check_output_bag(args.output, args.overwrite, inputs)
+    if args.summary:
+        check_output_file(
+            args.summary, '--summary', [*inputs, *([args.output] if args.output else [])]
+        )
     result = replay(args.bag, cfg, args.output, overwrite=args.overwrite, progress=not args.quiet)
     summary = result.summary()
     print(format_summary(summary))

@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 
 from mm_estimator.config.params import load_config
+from mm_estimator.io.safety import check_output_dir, check_output_file, write_text_atomic
+from mm_estimator.offline.replay import strict_json
 from mm_estimator.offline.report import write_report
 from mm_estimator.offline.validate import TRUTH_TOPIC, Selection, ValidationError, validate_bag
 
@@ -86,6 +88,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     """Run the validation; 0, or 1 when a --fail-on-reject model is rejected, 2 for a bad request."""
     cfg = load_config(args.params)
+    inputs = [args.bag, args.params]
+    if args.json:
+        check_output_file(args.json, '--json', inputs, create_dirs=True)
+    if args.report:
+        check_output_dir(args.report, '--report', [*inputs, *([args.json] if args.json else [])])
     try:
         missing = [m for m in args.fail_on_reject if m not in (args.model or cfg.model_names)]
         if missing:
@@ -109,7 +116,9 @@ def main(args: argparse.Namespace) -> int:
     print(result.table(), end='')
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result.to_dict()) + '\n')
+        write_text_atomic(
+            args.json, json.dumps(strict_json(result.to_dict()), allow_nan=False) + '\n'
+        )
         print(f'json: {args.json}')
     if args.report:
         index = write_report(result, args.report)

@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
-import shutil
 import sys
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
+
+from mm_estimator.io.safety import GUARD, check_output_bag, commit_partial, mark, prepare_partial
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -120,23 +121,31 @@ def read_sorted(
 
 
 class BagWriter:
-    """An MCAP rosbag2 writer for messages built from rosbags types (log time = given stamp)."""
+    """An MCAP rosbag2 writer for messages built from rosbags types (log time = given stamp).
 
-    def __init__(self, path: str | Path, topics: Mapping[str, str], overwrite: bool = False):
-        path = Path(path)
-        if path.exists():
-            if not overwrite:
-                raise BagError(f'output {path} exists; remove it or pass --overwrite')
-            shutil.rmtree(path) if path.is_dir() else path.unlink()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.path = path
-        self.writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+    The bag is written as ``<name>.partial/<name>`` beside ``path`` and moved to ``path`` by
+    ``close(complete=True)``; ``close(complete=False)`` finalises it where it is (readable, marked
+    incomplete) and leaves ``path`` as it was.  ``overwrite`` replaces only a bag this tool wrote, and an
+    output equal to, inside or holding one of ``inputs`` is refused (see :mod:`mm_estimator.io.safety`)."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        topics: Mapping[str, str],
+        overwrite: bool = False,
+        inputs: Iterable[str | Path] = (),
+    ):
+        check_output_bag(path, overwrite, inputs)
+        self.path = Path(path)
+        self.partial = prepare_partial(path)
+        self.writer = Writer(self.partial, version=9, storage_plugin=StoragePlugin.MCAP)
         self.writer.open()
         self.conns = {
             topic: self.writer.add_connection(topic, type_, typestore=TYPESTORE)
             for topic, type_ in topics.items()
         }
         self._types = dict(topics)
+        self.closed = False
 
     def write(self, topic: str, t_ns: int, msg: Any) -> None:
         self.writer.write(
@@ -147,14 +156,23 @@ class BagWriter:
         """Write an already serialised (CDR) message."""
         self.writer.write(self.conns[topic], t_ns, data)
 
-    def close(self) -> None:
-        self.writer.close()
+    def close(self, complete: bool = True, **info: Any) -> None:
+        """Finalise the bag (metadata, MCAP summary and footer) and write the marker; when ``complete``,
+        move it into place.  SIGINT / SIGTERM wait until this is done."""
+        with GUARD:
+            if self.closed:
+                return
+            self.closed = True
+            self.writer.close()
+            mark(self.partial, complete, **info)
+            if complete:
+                commit_partial(self.path)
 
     def __enter__(self) -> BagWriter:
         return self
 
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
+    def __exit__(self, exc_type: Any, *exc: Any) -> None:
+        self.close(complete=exc_type is None)
 
 
 def iter_bag(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -25,6 +26,7 @@ from mm_estimator.io.outputs import (
     parameter_vector,
     topic_names,
 )
+from mm_estimator.io.safety import GUARD, Interrupted, check_output_bag, write_text_atomic
 
 
 @dataclass
@@ -83,6 +85,26 @@ class ReplayResult:
             'rejected_by_reason': {k: dict(v) for k, v in self.rejected.items() if v},
             'corrupt_messages': self.corrupt,
             'parameters': parameters,
+            **self.final_estimate(),
+        }
+
+    def final_estimate(self) -> dict[str, Any]:
+        """final_state and final_covariance_diagonal (state name -> value) and final_odometry_pose (the last
+        odometry output's position and orientation quaternion); None when nothing was processed."""
+        if not self.processed:
+            return dict.fromkeys(
+                ('final_state', 'final_covariance_diagonal', 'final_odometry_pose')
+            )
+        mean, cov = self.means[-1], self.covariances[-1]
+        builder = OutputBuilder(typestore_types, self.models, self.state, '', '')
+        o = builder.odometry_values(mean, cov)
+        return {
+            'final_state': dict(zip(self.state, map(float, mean))),
+            'final_covariance_diagonal': dict(zip(self.state, map(float, np.diagonal(cov)))),
+            'final_odometry_pose': {
+                'position': dict(zip('xyz', map(float, o[0:3]))),
+                'orientation': dict(zip('xyzw', map(float, o[3:7]))),
+            },
         }
 
 
@@ -118,7 +140,13 @@ def replay(
     progress: bool = False,
     on_step: Callable[[Processed], None] | None = None,
 ) -> ReplayResult:
-    """Replay a bag; write the output contract to ``output`` (MCAP rosbag2) when given."""
+    """Replay a bag; write the output contract to ``output`` (MCAP rosbag2) when given.
+
+    The output is checked before the bag is read (OutputError) and moved into place only when complete;
+    on SIGINT / SIGTERM (:class:`~mm_estimator.io.safety.Interrupted`, under ``interruptible()``) what was
+    written is finalised as ``<output>.partial/<name>`` and the exception says so in its ``note``."""
+    if output is not None:
+        check_output_bag(output, overwrite, [bag])
     est, steps, corrupt = process_bag(bag, cfg, progress, on_step)
     topics = topic_names(cfg.output.namespace)
     writer = None
@@ -126,7 +154,9 @@ def replay(
     track: list[np.ndarray] = []
     if output is not None:
         types = dict(TOPICS, **({PARAMETERS_TOPIC[0]: PARAMETERS_TOPIC[1]} if labels else {}))
-        writer = BagWriter(output, {topics[k]: t for k, t in types.items()}, overwrite=overwrite)
+        writer = BagWriter(
+            output, {topics[k]: t for k, t in types.items()}, overwrite=overwrite, inputs=[bag]
+        )
         cdr = CdrOutputs(
             OutputBuilder(
                 typestore_types,
@@ -142,7 +172,7 @@ def replay(
     stamps, probs, means, covs, names, status = [], [], [], [], [], []
     J = len(cfg.models)
     nis_sum = np.zeros(J)
-    nis_dof = nis_count = 0
+    nis_dof = nis_count = written = 0
     try:
         for p in steps:
             stamps.append(p.stamp_ns)
@@ -161,15 +191,27 @@ def replay(
                 track.append(parameter_vector(est.bank.parameter_estimates(), labels))
             if writer is not None:
                 data = cdr.serialize(p.stamp_ns, p.probabilities, p.mean, p.covariance)
-                for key, topic in conns:
-                    writer.write_raw(topic, p.stamp_ns, data[key])
-                if labels:
-                    writer.write_raw(
-                        topics['parameters'], p.stamp_ns, cdr.array('parameters', track[-1])
-                    )
-    finally:
+                with GUARD:  # a signal waits for the step's messages: no half record in the bag
+                    for key, topic in conns:
+                        writer.write_raw(topic, p.stamp_ns, data[key])
+                    if labels:
+                        writer.write_raw(
+                            topics['parameters'], p.stamp_ns, cdr.array('parameters', track[-1])
+                        )
+                    written += 1
+    except BaseException as exc:
         if writer is not None:
-            writer.close()
+            writer.close(complete=False, input=str(bag), processed=written)
+        if isinstance(exc, Interrupted):
+            exc.note = f'after {len(stamps)} measurements; ' + (
+                f'the output of {written} is in {writer.partial} (a finalised bag); '
+                f'{output} is left as it was'
+                if writer is not None
+                else 'nothing written'
+            )
+        raise
+    if writer is not None:
+        writer.close(complete=True, input=str(bag), processed=written)
     n = len(cfg.state)
     return ReplayResult(
         cfg.model_names,
@@ -218,5 +260,17 @@ def format_summary(summary: dict[str, Any]) -> str:
     return '\n'.join(lines)
 
 
+def strict_json(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by None (JSON null: strict parsers refuse NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: strict_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [strict_json(v) for v in value]
+    return value
+
+
 def write_summary(path: str | Path, summary: dict[str, Any]) -> None:
-    Path(path).write_text(json.dumps(summary, indent=2) + '\n')
+    """The summary as strict JSON (NaN as null), written under a temporary name and moved into place."""
+    write_text_atomic(path, json.dumps(strict_json(summary), indent=2, allow_nan=False) + '\n')
