@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import copy
 import json
+import os
+import signal
 import subprocess
 import sys
 import warnings
@@ -14,6 +16,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from mm_estimator.cli.main import main as cli_main
@@ -26,8 +29,11 @@ from mm_estimator.config.params import (
 )
 from mm_estimator.config.rcl_yaml import quote_params_files
 from mm_estimator.estimator import Estimator
-from mm_estimator.io.bagio import TYPESTORE, iter_bag
+from mm_estimator.io.bagio import TYPESTORE, BagWriter, iter_bag
 from mm_estimator.io.messages import MeasurementReader
+from mm_estimator.io.safety import MARKER
+from mm_estimator.offline import fit as fit_module
+from mm_estimator.offline import validate as validate_module
 from mm_estimator.offline.replay import replay
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -327,3 +333,204 @@ def test_a_model_that_cannot_observe_a_fused_state_is_warned_about() -> None:
     )
     for path in sorted(CONFIG.glob('*.yaml')):
         assert Estimator(load_config(path)).warnings == [], path
+
+
+# ----------------------------------------------------------------------------- outputs never destroy anything
+
+MANEUVER = ['--params', str(CONFIG / 'maneuver.yaml'), '--quiet']
+
+
+def replay_cli(*args: str | Path) -> int:
+    return cli_main(['replay', *map(str, args), *MANEUVER])
+
+
+def small_bag(path: Path, n: int = 100) -> Path:
+    write_fixes(path, fixes(n))
+    return path
+
+
+def test_overwrite_replaces_only_a_bag_replay_wrote(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bag = small_bag(tmp_path / 'in')
+    mine = tmp_path / 'mydata'
+    mine.mkdir()
+    (mine / 'precious.txt').write_text('keep\n')
+    assert replay_cli(bag, '--output', mine, '--overwrite') == 2
+    assert 'did not write' in one_line_error(capsys)
+    assert (mine / 'precious.txt').read_text() == 'keep\n'
+    # a bag replay wrote is replaced; one with a file added to it is not
+    out = tmp_path / 'out'
+    assert replay_cli(bag, '--output', out) == 0
+    assert replay_cli(bag, '--output', out) == 2
+    assert 'pass --overwrite' in one_line_error(capsys)
+    assert replay_cli(bag, '--output', out, '--overwrite') == 0
+    assert sum(1 for _ in iter_bag(out)) == 4 * 100
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['in', 'mydata', 'out']
+    (out / 'notes.txt').write_text('mine\n')
+    assert replay_cli(bag, '--output', out, '--overwrite') == 2
+    assert (out / 'notes.txt').exists()
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize('where', ['same', 'inside', 'holding'])
+def test_output_equal_to_inside_or_holding_the_input_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], where: str
+) -> None:
+    bag = small_bag(tmp_path / 'data' / 'inbag')
+    before = sorted((p.name, p.stat().st_size) for p in bag.iterdir())
+    out = {'same': bag, 'inside': bag / 'sub', 'holding': tmp_path / 'data'}[where]
+    assert replay_cli(bag, '--output', out, '--overwrite') == 2
+    assert 'would overwrite' in one_line_error(capsys)
+    assert sorted((p.name, p.stat().st_size) for p in bag.iterdir()) == before
+
+
+@pytest.mark.parametrize(
+    ('command', 'option'),
+    [
+        ('replay', '--output'),
+        ('replay', '--summary'),
+        ('validate', '--json'),
+        ('validate', '--report'),
+        ('fit', '--output'),
+        ('fit', '--summary'),
+    ],
+)
+def test_path_problems_are_found_before_the_bag_is_read(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], command: str, option: str
+) -> None:
+    """The bag does not exist: a path problem is reported first (exit 2, one line)."""
+    (tmp_path / 'afile').write_text('x')
+    params = CONFIG / ('damper.yaml' if command == 'fit' else 'maneuver.yaml')
+    extra = ['--estimate', 'c'] if command == 'fit' else []
+    base = [command, str(tmp_path / 'missing_bag'), '--params', str(params), *extra]
+    bad = [str(tmp_path / 'afile' / 'x'), str(params)]  # under a file; the parameters file itself
+    if option == '--summary' or (command, option) == ('fit', '--output'):
+        bad.append(str(tmp_path / 'no_dir' / 'x.json'))  # a file in a missing directory
+    # (directories are made for replay --output, validate --json and --report)
+    for path in bad:
+        assert cli_main([*base, option, path]) == 2, path
+        assert f'mm-estimator {command}: {option} {path}' in one_line_error(capsys)
+    # and then the missing bag: exit 3
+    assert cli_main(base) == 3
+
+
+def test_summary_of_an_empty_bag_is_strict_json(tmp_path: Path) -> None:
+    bag = tmp_path / 'empty'
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        w.add_connection(
+            '/fix', 'geometry_msgs/msg/PoseWithCovarianceStamped', typestore=TYPESTORE
+        )
+    summary = tmp_path / 's.json'
+    assert replay_cli(bag, '--summary', summary) == 0
+    s = json.loads(summary.read_text(), parse_constant=lambda c: pytest.fail(f'{c} in JSON'))
+    assert s['final_probabilities'] == [None, None, None] and s['mean_nis'] == [None, None, None]
+    assert s['final_state'] is None and s['final_odometry_pose'] is None
+
+
+def test_summary_holds_the_final_state_covariance_and_odometry_pose(tmp_path: Path) -> None:
+    bag, out, summary = small_bag(tmp_path / 'in'), tmp_path / 'out', tmp_path / 's.json'
+    assert replay_cli(bag, '--output', out, '--summary', summary) == 0
+    s = json.loads(summary.read_text())
+    odom = [m for topic, _, m in iter_bag(out) if topic == '/mm_estimator/odometry'][-1]
+    state = [m for topic, _, m in iter_bag(out) if topic == '/mm_estimator/state'][-1]
+    cov = [m for topic, _, m in iter_bag(out) if topic == '/mm_estimator/covariance'][-1]
+    assert list(s['final_state']) == ['x', 'y', 'vx', 'vy']
+    assert list(s['final_state'].values()) == list(state.data)
+    assert list(s['final_covariance_diagonal'].values()) == list(np.diag(cov.data.reshape(4, 4)))
+    p, q = odom.pose.pose.position, odom.pose.pose.orientation
+    assert s['final_odometry_pose'] == {
+        'position': {'x': p.x, 'y': p.y, 'z': p.z},
+        'orientation': {'x': q.x, 'y': q.y, 'z': q.z, 'w': q.w},
+    }
+
+
+# ----------------------------------------------------------------------------- signals
+
+
+class Terminated(Exception):
+    """What SIGTERM raises in these tests outside the commands' own handling (instead of ending pytest)."""
+
+
+@pytest.fixture(autouse=True)
+def sigterm_raises() -> Any:
+    def handler(signum: int, frame: Any) -> None:
+        raise Terminated(signum)
+
+    old = signal.signal(signal.SIGTERM, handler)
+    yield
+    signal.signal(signal.SIGTERM, old)
+
+
+def signal_at_write(monkeypatch: pytest.MonkeyPatch, signum: int, at: int) -> None:
+    """Send ``signum`` to this process during the at-th message write of the output bag."""
+    calls = [0]
+    write = BagWriter.write_raw
+
+    def write_and_signal(self: BagWriter, topic: str, t_ns: int, data: bytes) -> None:
+        calls[0] += 1
+        if calls[0] == at:
+            os.kill(os.getpid(), signum)
+        write(self, topic, t_ns, data)
+
+    monkeypatch.setattr(BagWriter, 'write_raw', write_and_signal)
+
+
+@pytest.mark.parametrize(('signum', 'status'), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_signal_finalises_the_partial_bag_and_keeps_the_previous_one(
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    signum: int,
+    status: int,
+) -> None:
+    bag, out = small_bag(tmp_path / 'in', 200), tmp_path / 'out'
+    assert replay_cli(bag, '--output', out) == 0
+    previous = (out / 'out.mcap').read_bytes()
+    signal_at_write(monkeypatch, signum, 4 * 50 + 2)  # in the middle of step 51's four messages
+    assert (
+        replay_cli(bag, '--output', out, '--overwrite', '--summary', tmp_path / 's.json') == status
+    )
+    err = one_line_error(capsys)
+    assert signal.Signals(signum).name in err and 'after 51 measurements' in err
+    assert (out / 'out.mcap').read_bytes() == previous and not (tmp_path / 's.json').exists()
+    partial = tmp_path / 'out.partial' / 'out'
+    assert str(partial) in err
+    assert sum(1 for _ in iter_bag(partial)) == 4 * 51  # the step being written is written whole
+    with (partial / 'out.mcap').open('rb') as f:
+        assert sum(1 for _ in make_reader(f).iter_messages()) == 4 * 51
+    assert json.loads((partial / MARKER).read_text())['complete'] is False
+    # the next run replaces the leftover partial and the previous bag
+    monkeypatch.undo()
+    assert replay_cli(bag, '--output', out, '--overwrite') == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['in', 'out']
+
+
+@pytest.mark.parametrize('command', ['validate', 'fit'])
+def test_validate_and_fit_stop_on_a_signal_with_one_line(
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    command: str,
+) -> None:
+    module = validate_module if command == 'validate' else fit_module
+    name = 'process_bag' if command == 'validate' else 'Estimator'
+    original = getattr(module, name)
+
+    def signalled(*args: Any, **kwargs: Any) -> Any:
+        os.kill(os.getpid(), signal.SIGTERM)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(module, name, signalled)
+    out = tmp_path / ('v.json' if command == 'validate' else 'fitted.yaml')
+    args = (
+        ['--json', str(out)]
+        if command == 'validate'
+        else ['--estimate', 'c', '--output', str(out)]
+    )
+    assert (
+        cli_main([command, str(BAGS / 'damper'), '--params', str(CONFIG / 'damper.yaml'), *args])
+        == 143
+    )
+    assert 'interrupted by SIGTERM' in one_line_error(capsys)
+    assert list(tmp_path.iterdir()) == []

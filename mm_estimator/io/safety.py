@@ -179,23 +179,23 @@ def check_output_bag(path: str | Path, overwrite: bool, inputs: Iterable[str | P
     """An output bag directory: not an input; replaced only with ``overwrite`` and only when this tool
     wrote it; its ``.partial`` beside it free or a leftover of this tool; its directory writable."""
     p = Path(path)
-    check_not_input(p, 'output', inputs)
+    check_not_input(p, '--output', inputs)
     if p.exists() or p.is_symlink():
         if not written_by_us(p):
             kind = 'directory' if p.is_dir() else 'file'
             raise OutputError(
-                f'output {path} exists and is a {kind} that mm-estimator did not write '
+                f'--output {path} exists and is a {kind} that mm-estimator did not write '
                 f'(no {MARKER}, or other files in it); it is never replaced: choose another --output'
             )
         if not overwrite:
-            raise OutputError(f'output {path} exists; pass --overwrite to replace it')
+            raise OutputError(f'--output {path} exists; pass --overwrite to replace it')
     holder = partial_path(p).parent
     if holder.exists() and not _leftover(holder):
         raise OutputError(
-            f'output {path}: {holder} exists and is not a partial output of mm-estimator; '
+            f'--output {path}: {holder} exists and is not a partial output of mm-estimator; '
             'move it away first'
         )
-    _writable_dir(p.absolute().parent, 'output', path, create=True)
+    _writable_dir(p.absolute().parent, '--output', path, create=True)
 
 
 def _leftover(holder: Path) -> bool:
@@ -260,7 +260,7 @@ def commit_partial(path: str | Path) -> None:
     if target.exists():
         if not written_by_us(target):
             raise OutputError(
-                f'output {path} changed during the run and is not replaced; the new bag is in {bag}'
+                f'--output {path} changed during the run and is not replaced; the new bag is in {bag}'
             )
         old = bag.parent / f'{target.name}.old'
         os.rename(target, old)
