@@ -6,6 +6,7 @@ from __future__ import annotations
 import copy
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -370,6 +371,16 @@ def test_overwrite_replaces_only_a_bag_replay_wrote(
     (out / 'notes.txt').write_text('mine\n')
     assert replay_cli(bag, '--output', out, '--overwrite') == 2
     assert (out / 'notes.txt').exists()
+    # a recording (its topics are not the output topics) is never replaced
+    other = tmp_path / 'recording'
+    shutil.copytree(BAGS / 'maneuver', other)
+    assert replay_cli(bag, '--output', other, '--overwrite') == 2
+    assert sum(1 for _ in iter_bag(other, {'/fix': 1})) == 1200
+    # an output bag of a version without the marker: only output topics, only its own files
+    (out / 'notes.txt').unlink()
+    (out / MARKER).unlink()
+    assert replay_cli(bag, '--output', out, '--overwrite') == 0
+    assert (out / MARKER).exists()
     capsys.readouterr()
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from mm_estimator.config.params import load_config
 from mm_estimator.io.safety import check_output_bag, check_output_file
-from mm_estimator.offline.replay import format_summary, replay, write_summary
+from mm_estimator.offline.replay import format_summary, output_topics, replay, write_summary
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -34,7 +34,7 @@ def main(args: argparse.Namespace) -> int:
     cfg = load_config(args.params)
     inputs = [args.bag, args.params]
     if args.output:
-        check_output_bag(args.output, args.overwrite, inputs)
+        check_output_bag(args.output, args.overwrite, inputs, output_topics(cfg))
     if args.summary:
         check_output_file(
             args.summary, '--summary', [*inputs, *([args.output] if args.output else [])]

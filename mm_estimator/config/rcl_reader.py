@@ -65,7 +65,7 @@ class RclYamlError(ValueError):
     """A file rcl's parameter parser refuses; the message says where (line numbers from 1)."""
 
 
-class _Loader(yaml.SafeLoader):
+class _Loader(yaml.SafeLoader):  # type: ignore[misc, unused-ignore]
     """PyYAML's parser and composer; implicit (untagged) scalars keep a marker tag instead of YAML 1.1's."""
 
     def resolve(self, kind: Any, value: Any, implicit: Any) -> str:
@@ -163,7 +163,7 @@ def _value(node: yaml.Node) -> Any:
                 raise RclYamlError(f'a key at line {key.start_mark.line + 1} is not a plain name')
             out[key.value] = _value(value)
         return out
-    items = []
+    items: list[Any] = []
     for item in node.value:
         if not isinstance(item, yaml.ScalarNode):
             raise RclYamlError(

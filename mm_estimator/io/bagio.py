@@ -135,7 +135,7 @@ class BagWriter:
         overwrite: bool = False,
         inputs: Iterable[str | Path] = (),
     ):
-        check_output_bag(path, overwrite, inputs)
+        check_output_bag(path, overwrite, inputs, topics)
         self.path = Path(path)
         self.partial = prepare_partial(path)
         self.writer = Writer(self.partial, version=9, storage_plugin=StoragePlugin.MCAP)
@@ -166,7 +166,7 @@ class BagWriter:
             self.writer.close()
             mark(self.partial, complete, **info)
             if complete:
-                commit_partial(self.path)
+                commit_partial(self.path, self._types)
 
     def __enter__(self) -> BagWriter:
         return self

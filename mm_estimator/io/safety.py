@@ -149,24 +149,25 @@ def check_output_dir(path: str | Path, what: str, inputs: Iterable[str | Path] =
     _writable_dir(p.absolute(), what, path, create=True)
 
 
-def written_by_us(path: str | Path) -> bool:
-    """Whether ``path`` is a bag directory this tool wrote, unchanged since: the marker, metadata.yaml and
-    the storage files metadata lists, and nothing else."""
+def written_by_us(path: str | Path, output_topics: Iterable[str] = ()) -> bool:
+    """Whether ``path`` is a bag directory this tool wrote, unchanged since: the marker (or, for a bag
+    written before the marker existed, metadata listing only ``output_topics``), metadata.yaml and the
+    storage files metadata lists, and nothing else."""
     p = Path(path)
     if not p.is_dir() or p.is_symlink():
         return False
     try:
-        marker = json.loads((p / MARKER).read_text())
-        meta = yaml.safe_load((p / 'metadata.yaml').read_text())
-        files = meta['rosbag2_bagfile_information']['relative_file_paths']
+        meta = yaml.safe_load((p / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+        files = {str(f) for f in meta['relative_file_paths']}
         names = {q.name for q in p.iterdir()}
+        if MARKER in names:
+            marker = json.loads((p / MARKER).read_text())
+            ours = isinstance(marker, dict) and marker.get('written_by') == WRITTEN_BY
+            return ours and names == {MARKER, 'metadata.yaml', *files}
+        topics = {t['topic_metadata']['name'] for t in meta['topics_with_message_count']}
     except (OSError, ValueError, yaml.YAMLError, KeyError, TypeError):
         return False
-    return (
-        isinstance(marker, dict)
-        and marker.get('written_by') == WRITTEN_BY
-        and names == {MARKER, 'metadata.yaml', *map(str, files)}
-    )
+    return bool(topics) and topics <= set(output_topics) and names == {'metadata.yaml', *files}
 
 
 def partial_path(path: str | Path) -> Path:
@@ -175,13 +176,19 @@ def partial_path(path: str | Path) -> Path:
     return p.parent / f'{p.name}.partial' / p.name
 
 
-def check_output_bag(path: str | Path, overwrite: bool, inputs: Iterable[str | Path] = ()) -> None:
+def check_output_bag(
+    path: str | Path,
+    overwrite: bool,
+    inputs: Iterable[str | Path] = (),
+    output_topics: Iterable[str] = (),
+) -> None:
     """An output bag directory: not an input; replaced only with ``overwrite`` and only when this tool
-    wrote it; its ``.partial`` beside it free or a leftover of this tool; its directory writable."""
+    wrote it (see :func:`written_by_us`); its ``.partial`` beside it free or a leftover of this tool; its
+    directory writable."""
     p = Path(path)
     check_not_input(p, '--output', inputs)
     if p.exists() or p.is_symlink():
-        if not written_by_us(p):
+        if not written_by_us(p, output_topics):
             kind = 'directory' if p.is_dir() else 'file'
             raise OutputError(
                 f'--output {path} exists and is a {kind} that mm-estimator did not write '
@@ -251,14 +258,14 @@ def mark(bag: Path, complete: bool, **info: Any) -> None:
     )
 
 
-def commit_partial(path: str | Path) -> None:
+def commit_partial(path: str | Path, output_topics: Iterable[str] = ()) -> None:
     """Move the complete bag ``<name>.partial/<name>`` to ``path``; an existing ``path`` (checked: this
     tool's) is moved aside first and removed only once the new bag is in place."""
     target = Path(path).absolute()
     bag = partial_path(target)
     old = None
     if target.exists():
-        if not written_by_us(target):
+        if not written_by_us(target, output_topics):
             raise OutputError(
                 f'--output {path} changed during the run and is not replaced; the new bag is in {bag}'
             )

@@ -146,7 +146,7 @@ def replay(
     on SIGINT / SIGTERM (:class:`~mm_estimator.io.safety.Interrupted`, under ``interruptible()``) what was
     written is finalised as ``<output>.partial/<name>`` and the exception says so in its ``note``."""
     if output is not None:
-        check_output_bag(output, overwrite, [bag])
+        check_output_bag(output, overwrite, [bag], output_topics(cfg))
     est, steps, corrupt = process_bag(bag, cfg, progress, on_step)
     topics = topic_names(cfg.output.namespace)
     writer = None
@@ -231,6 +231,11 @@ def replay(
         if labels
         else {},
     )
+
+
+def output_topics(cfg: Config) -> list[str]:
+    """The topics replay writes for ``cfg`` (what an output bag of an earlier version may hold)."""
+    return list(topic_names(cfg.output.namespace).values())
 
 
 def format_summary(summary: dict[str, Any]) -> str:
