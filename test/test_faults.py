@@ -545,3 +545,12 @@ def test_validate_and_fit_stop_on_a_signal_with_one_line(
     )
     assert 'interrupted by SIGTERM' in one_line_error(capsys)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_broken_params_file_is_one_line_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    f = tmp_path / 'broken.yaml'
+    f.write_text('mm_estimator:\n  ros__parameters:\n    state: [x, "y"\n')
+    assert cli_main(['replay', str(tmp_path / 'missing'), '--params', str(f)]) == 2
+    assert 'not valid YAML' in one_line_error(capsys)

@@ -125,7 +125,8 @@ def load_params_file(path: str | Path, node_name: str = NODE_NAME) -> dict[str, 
     try:
         doc = load_rcl_yaml(path.read_text())  # typed as rcl types it (1e-9 is a double)
     except yaml.YAMLError as exc:
-        raise ConfigError(f'parameters file {path} is not valid YAML: {exc}') from exc
+        where = ' '.join(str(exc).split())  # one line
+        raise ConfigError(f'parameters file {path} is not valid YAML: {where}') from exc
     except RclYamlError as exc:
         raise ConfigError(f'parameters file {path}: {exc}') from exc
     if not isinstance(doc, Mapping):
