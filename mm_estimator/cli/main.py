@@ -107,7 +107,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 3
     except Interrupted as exc:
         print(
-            f'mm-estimator {args.command}: interrupted by {exc.name} {exc.note or "; nothing written"}',
+            f'mm-estimator {args.command}: interrupted by {exc.name}'
+            + (f' {exc.note}' if exc.note else '; nothing written'),
             file=sys.stderr,
         )
         return exc.status

@@ -200,6 +200,9 @@ def replay(
                         )
                     written += 1
     except BaseException as exc:
+        close = getattr(steps, 'close', None)
+        if close is not None:
+            close()  # the reading generator, and with it the progress bar (its line ends first)
         if writer is not None:
             writer.close(complete=False, input=str(bag), processed=written)
         if isinstance(exc, Interrupted):
