@@ -375,7 +375,11 @@ LINEAR_PARAMETERS = (
         Type.ENTRIES,
         doc='continuous-time system matrix, n×n row-major. Entries are numbers, or strings with '
         'arithmetic expressions of `parameter_names` (and `sqrt exp log sin cos tan pi e`), e.g. '
-        '`["0", "1", "-k/m", "-c/m"]`',
+        '`["0", "1", "-k/m", "-c/m"]`. An expression has at most 500 characters and numbers up to '
+        '1e300, and is evaluated in floating point (so `9**9**9` overflows at once). Every entry '
+        'must evaluate to a finite real number: a division by zero, an overflow, a math domain '
+        'error or a non-finite entry (`.inf`, `"1e400"`) exits 2 naming the entry '
+        "(`model.<m>.A[2] = '-k/m'`) and the parameter values",
         shown_default='required (`time: continuous`)',
     ),
     Parameter(
@@ -501,8 +505,10 @@ MEASUREMENT = Block(
             Type.STRING,
             'message',
             "`message` (the message's own covariance: the matching rows and columns of "
-            "`pose.covariance`, `twist.covariance` or the Imu's 3×3 covariances), `variances` or "
-            '`matrix`',
+            "`pose.covariance`, `twist.covariance` or the Imu's 3×3 covariances, each field's "
+            "from its own block; between fields of different blocks, e.g. Odometry's "
+            '`pose.pose.position.x` and `twist.twist.linear.x`, the covariance is zero, as the '
+            'message has none), `variances` or `matrix`',
             choices=NOISE_SOURCES,
         ),
         Parameter(

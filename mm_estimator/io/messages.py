@@ -10,7 +10,7 @@ the ROS field names as attributes.  A field is an attribute path such as
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from operator import attrgetter
 from typing import Any
@@ -23,6 +23,22 @@ ANGLES = ('roll', 'pitch', 'yaw')
 
 MAX_ABS_VALUE = 1e9
 """Measured values beyond this magnitude are rejected as absurd ('absurd_value')."""
+VARIANCE_RANGE = (1e-20, 1e18)
+"""Variances (a noise covariance's diagonal) outside this range are absurd ('absurd_covariance'): standard
+deviations of 1e-10 to 1e9 (MAX_ABS_VALUE).  Beyond them the filter's products over- or underflow
+(|S| of 1e300 variances is 1e600)."""
+
+
+def absurd_variances(R: np.ndarray) -> str | None:
+    """Why the positive variances on R's diagonal are absurd (outside VARIANCE_RANGE), or None.
+
+    Zero and negative variances are left to the positive-definiteness check."""
+    d = np.diagonal(R)
+    lo, hi = VARIANCE_RANGE
+    bad = [float(v) for v in d if v > 0.0 and not lo <= v <= hi]
+    if not bad:
+        return None
+    return f'variances {bad} are outside [{lo:g}, {hi:g}] (standard deviations 1e-10 to 1e9)'
 
 
 @dataclass(frozen=True)
@@ -252,17 +268,33 @@ class MeasurementReader:
         self._last_key: bytes | None = None
         self._last_R = np.zeros((0, 0))
         if cfg.noise == 'message':
-            infos = [mt.covariance_for(f) for f in cov_fields]
-            base = col[infos[0][0]]
-            d = infos[0][2]
-            idx = np.array([i[1] for i in infos])
-            self._cov_block = (base, base + d * d)
-            self._cov_cols = base + (idx[:, None] * d + idx[None, :]).ravel()
-            self._cov_m = len(idx)
+            self._message_covariance(mt, col, cov_fields)
         elif cfg.noise == 'variances':
             self._R = np.diag(np.asarray(cfg.variances, float))
         else:
             self._R = np.asarray(cfg.matrix, float)
+
+    def _message_covariance(
+        self, mt: MessageType, col: Mapping[str, int], fields: Sequence[str]
+    ) -> None:
+        """Where each field's variance is in the values: its own covariance block (Odometry's
+        pose.covariance or twist.covariance, an Imu's three 3x3 covariances).  R gathers the blocks' rows
+        and columns, with zero between fields of different blocks (their cross-covariance is not in the
+        message)."""
+        found = [mt.covariance_for(f) for f in fields]
+        infos = [info for info in found if info is not None]
+        if len(infos) != len(found):
+            raise ValueError(f'{mt.name} has no covariance for some of {list(fields)}')
+        cols = [
+            col[pa] + ra * da + rb if pa == pb else -1  # -1: a zero (another block)
+            for pa, ra, da in infos
+            for pb, rb, _ in infos
+        ]
+        blocks = [(col[pa], col[pa] + da * da) for pa, _, da in infos]
+        self._cov_block = (min(lo for lo, _ in blocks), max(hi for _, hi in blocks))
+        self._cov_cols = np.array(cols, np.int64)
+        self._cov_zero = self._cov_cols < 0
+        self._cov_m = len(infos)
 
     def covariance(self, v: np.ndarray) -> np.ndarray:
         """R from the message (checked: finite, symmetric, positive definite) or from the configuration.
@@ -276,8 +308,16 @@ class MeasurementReader:
         if key == self._last_key:
             return self._last_R
         R = v[self._cov_cols].reshape(self._cov_m, self._cov_m)
+        if self._cov_zero.any():
+            R[self._cov_zero.reshape(self._cov_m, self._cov_m)] = 0.0
         if not np.isfinite(R).all():
             raise BadMessage('bad_covariance', f'{self.cfg.topic}: covariance has NaN or Inf')
+        absurd = absurd_variances(R)
+        if absurd is not None:
+            raise BadMessage(
+                'absurd_covariance',
+                f'{self.cfg.topic}: covariance of {list(self.cfg.fields)}: {absurd}',
+            )
         if np.abs(R - R.T).max() > 1e-9 * np.abs(R).max():
             raise BadMessage('bad_covariance', f'{self.cfg.topic}: covariance is not symmetric')
         try:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -26,6 +27,7 @@ from mm_estimator.io.outputs import (
     parameter_vector,
     topic_names,
 )
+from mm_estimator.io.safety import GUARD, Interrupted, check_output_bag, write_text_atomic
 
 
 @dataclass
@@ -49,6 +51,8 @@ class ReplayResult:
     count: int | None = None  # processed measurements (when the per-step arrays were not kept)
     best_counts: np.ndarray | None = None  # (J,) how often each model was the most probable
     final: np.ndarray | None = None  # (J,) the last probabilities
+    final_mean: np.ndarray | None = None  # the last fused mean and covariance
+    final_covariance: np.ndarray | None = None
 
     @property
     def processed(self) -> int:
@@ -90,6 +94,28 @@ class ReplayResult:
             'rejected_by_reason': {k: dict(v) for k, v in self.rejected.items() if v},
             'corrupt_messages': self.corrupt,
             'parameters': parameters,
+            **self.final_estimate(),
+        }
+
+    def final_estimate(self) -> dict[str, Any]:
+        """final_state and final_covariance_diagonal (state name -> value) and final_odometry_pose (the last
+        odometry output's position and orientation quaternion); None when nothing was processed."""
+        mean, cov = self.final_mean, self.final_covariance
+        if mean is None or cov is None:
+            if not len(self.means):
+                return dict.fromkeys(
+                    ('final_state', 'final_covariance_diagonal', 'final_odometry_pose')
+                )
+            mean, cov = self.means[-1], self.covariances[-1]
+        builder = OutputBuilder(typestore_types, self.models, self.state, '', '')
+        o = builder.odometry_values(mean, cov)
+        return {
+            'final_state': dict(zip(self.state, map(float, mean))),
+            'final_covariance_diagonal': dict(zip(self.state, map(float, np.diagonal(cov)))),
+            'final_odometry_pose': {
+                'position': dict(zip('xyz', map(float, o[0:3]))),
+                'orientation': dict(zip('xyzw', map(float, o[3:7]))),
+            },
         }
 
 
@@ -127,6 +153,8 @@ def process_bag(
     """The bag's configured topics in stamp order, streamed; returns (estimator, processed-measurement
     iterator).  The estimator's ``corrupt`` counts the messages that could not be decoded."""
     est = Estimator(cfg)
+    for text in est.warnings:
+        print(f'warning: {text}', file=sys.stderr)
     steps = _messages(bag, est, progress)
     if on_step is None:
         return est, steps
@@ -156,7 +184,13 @@ def replay(
 
     Streaming: the bag is read in chunks, and the outputs are encoded and written every CHUNK
     measurements.  With ``keep`` False the per-measurement arrays of the result are not kept (memory
-    flat in bag length; the summary is accumulated as the replay goes)."""
+    flat in bag length; the summary is accumulated as the replay goes).
+
+    The output is checked before the bag is read (OutputError) and moved into place only when complete;
+    on SIGINT / SIGTERM (:class:`~mm_estimator.io.safety.Interrupted`, under ``interruptible()``) what was
+    written is finalised as ``<output>.partial/<name>`` and the exception says so in its ``note``."""
+    if output is not None:
+        check_output_bag(output, overwrite, [bag], output_topics(cfg))
     est, steps = process_bag(bag, cfg, progress, on_step)
     topics = topic_names(cfg.output.namespace)
     writer = None
@@ -164,7 +198,9 @@ def replay(
     track: list[np.ndarray] = []
     if output is not None:
         types = dict(TOPICS, **({PARAMETERS_TOPIC[0]: PARAMETERS_TOPIC[1]} if labels else {}))
-        writer = BagWriter(output, {topics[k]: t for k, t in types.items()}, overwrite=overwrite)
+        writer = BagWriter(
+            output, {topics[k]: t for k, t in types.items()}, overwrite=overwrite, inputs=[bag]
+        )
         cdr = CdrOutputs(
             OutputBuilder(
                 typestore_types,
@@ -182,16 +218,18 @@ def replay(
     names: list[str] = []
     status: list[str] = []
     nis_sum = np.zeros(J)
-    nis_dof = nis_count = count = 0
+    nis_dof = nis_count = count = written = 0
     best_counts = np.zeros(J, np.int64)
     final = np.full(J, np.nan)
+    last: Processed | None = None
     chunk: list[Processed] = []
     params: list[np.ndarray] = []
 
     def flush() -> None:
-        nonlocal count, final
+        nonlocal count, final, written, last
         if not chunk:
             return
+        last = chunk[-1]
         stamps = np.fromiter((p.stamp_ns for p in chunk), np.int64, len(chunk))
         probs = np.array([p.probabilities for p in chunk]).reshape(-1, J)
         means = np.array([p.mean for p in chunk]).reshape(-1, n)
@@ -211,9 +249,11 @@ def replay(
                     (topics['parameters'], [cdr.array('parameters', v) for v in params])
                 )
             write = writer.write_raw
-            for i, t in enumerate(stamps.tolist()):
-                for topic, rows in columns:
-                    write(topic, t, rows[i])
+            with GUARD:  # a signal waits for the chunk's messages: no half record in the bag
+                for i, t in enumerate(stamps.tolist()):
+                    for topic, rows in columns:
+                        write(topic, t, rows[i])
+                written += len(stamps)
         chunk.clear()
         params.clear()
 
@@ -233,9 +273,22 @@ def replay(
             if len(chunk) >= CHUNK:
                 flush()
         flush()
-    finally:
+    except BaseException as exc:
+        close = getattr(steps, 'close', None)
+        if close is not None:
+            close()  # the reading generator, and with it the progress bar (its line ends first)
         if writer is not None:
-            writer.close()
+            writer.close(complete=False, input=str(bag), processed=written)
+        if isinstance(exc, Interrupted):
+            exc.note = f'after {count} measurements; ' + (
+                f'the output of {written} is in {writer.partial} (a finalised bag); '
+                f'{output} is left as it was'
+                if writer is not None
+                else 'nothing written'
+            )
+        raise
+    if writer is not None:
+        writer.close(complete=True, input=str(bag), processed=written)
     cat = [np.concatenate(c) for c in zip(*kept)] if kept else None
     return ReplayResult(
         cfg.model_names,
@@ -257,7 +310,14 @@ def replay(
         None if keep else count,
         best_counts,
         final,
+        None if last is None else last.mean,
+        None if last is None else last.covariance,
     )
+
+
+def output_topics(cfg: Config) -> list[str]:
+    """The topics replay writes for ``cfg`` (what an output bag of an earlier version may hold)."""
+    return list(topic_names(cfg.output.namespace).values())
 
 
 def format_summary(summary: dict[str, Any]) -> str:
@@ -287,5 +347,17 @@ def format_summary(summary: dict[str, Any]) -> str:
     return '\n'.join(lines)
 
 
+def strict_json(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by None (JSON null: strict parsers refuse NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: strict_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [strict_json(v) for v in value]
+    return value
+
+
 def write_summary(path: str | Path, summary: dict[str, Any]) -> None:
-    Path(path).write_text(json.dumps(summary, indent=2) + '\n')
+    """The summary as strict JSON (NaN as null), written under a temporary name and moved into place."""
+    write_text_atomic(path, json.dumps(strict_json(summary), indent=2, allow_nan=False) + '\n')
