@@ -8,12 +8,13 @@ package_name = 'mm_estimator'
 here = Path(__file__).parent
 # The one place with pinned versions is requirements.txt; the ROS packages come from the ROS install
 # under colcon, so only the pure-Python libraries are declared here (test and development tools excluded,
-# plotting and the progress bar in the extra 'offline': the node needs neither).
+# plotting, the progress bar and the batch runs' Dask and pyarrow in the extra 'offline': the node
+# needs none of them).
 requirements = [
     line.split('#')[0].strip() for line in (here / 'requirements.txt').read_text().splitlines()
 ]
 DEVELOPMENT = ('ros-jazzy', 'pytest', 'colcon', 'ruff', 'mypy', 'import-linter')
-OFFLINE = ('matplotlib', 'tqdm')
+OFFLINE = ('matplotlib', 'tqdm', 'dask', 'distributed', 'pyarrow')
 install_requires = [
     r for r in requirements if r and not r.startswith(DEVELOPMENT) and not r.startswith(OFFLINE)
 ]

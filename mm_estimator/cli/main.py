@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from types import ModuleType
 
-from mm_estimator.cli import echo, fit, play, replay, simulate, validate
+from mm_estimator.cli import batch, echo, fit, play, replay, simulate, validate
 from mm_estimator.config.params import ConfigError
 from mm_estimator.io.bagio import BagError
 
@@ -51,6 +51,14 @@ COMMANDS = (
         'Estimate parameters of one linear model by maximum likelihood of the Kalman filter innovations '
         'over a bag; report standard errors, correlations, AIC/BIC and a likelihood-ratio test; '
         'optionally write the fitted parameters file.',
+    ),
+    Command(
+        'batch',
+        batch,
+        'replay, validate or fit many bags (and parameter sweeps) on Dask',
+        'Run replay, validate or fit over many bags, optionally over a sweep of parameter values, on a '
+        'Dask LocalCluster or an existing scheduler; one results table (Parquet and CSV) with a row '
+        'per bag and sweep point.',
     ),
     Command(
         'play',
