@@ -32,8 +32,10 @@ import os
 import re
 import shlex
 import shutil
+import signal
 import socket
 import sys
+import threading
 import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
@@ -47,7 +49,7 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 import yaml
-from distributed import Client, Future, LocalCluster, as_completed
+from distributed import Client, Future, LocalCluster, Worker, as_completed
 from distributed.client import FutureCancelledError
 from distributed.scheduler import KilledWorker
 from tqdm import tqdm
@@ -104,16 +106,15 @@ def is_bag(path: Path) -> bool:
 
 
 def find_bags(directory: Path) -> list[Path]:
-    """The bags under ``directory``, sorted: rosbag2 directories (not searched further) and bag files."""
+    """The bags under ``directory``, sorted: rosbag2 directories (also through symbolic links; not
+    searched further) and bag files."""
     found: list[Path] = []
     for root, dirs, files in os.walk(directory):
         here = Path(root)
-        if (here / 'metadata.yaml').is_file():
-            found.append(here)
-            dirs.clear()
-            continue
-        dirs.sort()
-        found.extend(here / f for f in sorted(files) if Path(f).suffix in BAG_SUFFIXES)
+        bag_dirs = {d for d in dirs if (here / d / 'metadata.yaml').is_file()}
+        found.extend(here / d for d in bag_dirs)
+        dirs[:] = sorted(d for d in dirs if d not in bag_dirs)
+        found.extend(here / f for f in files if Path(f).suffix in BAG_SUFFIXES)
     return sorted(found)
 
 
@@ -562,7 +563,7 @@ def run_task(task: Task) -> dict[str, Any]:
 # ----------------------------------------------------------------------------- persistence
 
 
-def _write_atomic(path: Path, write: Callable[[Path], None]) -> None:
+def _write_atomic(path: Path, write: Callable[[Path], object]) -> None:
     """Write through ``write(tmp)`` to a temporary name beside ``path``, then move it into place."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f'{TMP_PREFIX}{path.name}-{os.getpid()}-{uuid.uuid4().hex[:8]}')
@@ -647,6 +648,14 @@ ALLOWED_FAILURES = 1
 """Deaths of a worker running a task before the task is reported (KilledWorker): one retry."""
 
 
+def dask_setup(worker: Worker) -> None:
+    """Preload of the local cluster's worker processes (run by Dask at each worker start, restarts
+    included): Ctrl-C is the client's to handle, so a worker ignores SIGINT (the terminal sends it to
+    the whole process group) and is stopped by the client closing the cluster."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 @contextlib.contextmanager
 def open_client(
     scheduler: str | None = None,
@@ -661,13 +670,13 @@ def open_client(
     ``memory_limit`` (per worker; ``'auto'``: the machine's memory / workers) is restarted by its
     nanny, which counts as a death.  An existing scheduler uses its own configuration."""
     if scheduler:
-        with Client(scheduler) as client:
+        with Client(scheduler) as client:  # type: ignore[no-untyped-call]
             yield client
         return
     n = workers or os.cpu_count() or 1
     with dask.config.set({'distributed.scheduler.allowed-failures': ALLOWED_FAILURES}):
         with (
-            LocalCluster(
+            LocalCluster(  # type: ignore[no-untyped-call]
                 n_workers=n,
                 threads_per_worker=1,
                 processes=True,
@@ -676,8 +685,9 @@ def open_client(
                 dashboard_address=None,
                 silence_logs=logging.ERROR,
                 memory_limit=memory_limit,
+                preload=[__name__],
             ) as cluster,
-            Client(cluster) as client,
+            Client(cluster) as client,  # type: ignore[no-untyped-call]
         ):
             yield client
 
@@ -741,11 +751,11 @@ def run_batch(
         disable=not progress,
         dynamic_ncols=True,
     )
-    futures: list[Future] = []
+    futures: list[Future[dict[str, Any]]] = []
     try:
         futures = [client.submit(function, t, pure=False) for t in todo]
         by_future = {f.key: t for f, t in zip(futures, todo)}
-        for fut in as_completed(futures):
+        for fut in as_completed(futures):  # type: ignore[no-untyped-call]
             task = by_future[fut.key]
             try:
                 row = fut.result()
@@ -764,7 +774,7 @@ def run_batch(
                 on_row(row)
     except KeyboardInterrupt:
         out.interrupted = True
-        client.cancel(futures, force=True)
+        client.cancel(futures, force=True)  # type: ignore[no-untyped-call]
     finally:
         bar.close()
         out.rows = [r for r in rows if r is not None]
