@@ -47,6 +47,7 @@ demo-replay: venv
 bench: venv
 	$(PY) bench/bench_replay.py
 	$(PY) bench/bench_node.py
+	$(PY) bench/bench_batch.py
 
 # Re-record the bundled bags from the simulator (seed 1).
 bags: venv

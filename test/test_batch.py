@@ -326,7 +326,17 @@ def test_a_scheduler_and_two_worker_processes(
         PYTHONPATH=os.pathsep.join([str(Path(__file__).parent), os.environ.get('PYTHONPATH', '')]),
     )
     procs = [
-        _dask('scheduler', '--host', '127.0.0.1', '--port', str(port), '--no-dashboard', env=env)
+        _dask(
+            'scheduler',
+            '--host',
+            '127.0.0.1',
+            '--port',
+            str(port),
+            '--no-dashboard',
+            '--dashboard-address',
+            '127.0.0.1:0',
+            env=env,
+        )
     ]
     try:
         for _ in range(2):

@@ -308,24 +308,27 @@ class BankLikelihood:
     prediction-error likelihood L(θ) of the whole bank, per measurement."""
 
     def __init__(self, cfg: Config):
-        self.prior = np.asarray(cfg.priors, dtype=float)
+        self.prior: list[float] = [float(v) for v in cfg.priors]
         self.M = cfg.transition_matrix if cfg.mode == 'imm' else None
         self.total = 0.0
         self.count = 0
-        self.per_model = np.zeros(len(cfg.models))
+        self.per_model = [0.0] * len(cfg.models)
 
     def __call__(self, p: Processed) -> None:
+        # J Python floats: cheaper than numpy's per-call overhead for the J of a robot (as the bank)
         ll = p.step.log_likelihood
         if p.status == 'updated' and ll is not None:
-            c = self.prior if self.M is None else self.M.T @ self.prior
-            ll = np.asarray(ll, dtype=float)
-            terms = np.where(np.isfinite(ll), ll, -np.inf) + np.log(np.maximum(c, 1e-300))
-            top = float(np.max(terms))
-            if math.isfinite(top):
-                self.total += top + math.log(float(np.sum(np.exp(terms - top))))
+            c = self.prior if self.M is None else (self.M.T @ np.asarray(self.prior)).tolist()
+            lls = ll.tolist()
+            terms = [a + math.log(b) for a, b in zip(lls, c) if b > 0.0 and math.isfinite(a)]
+            if terms:
+                top = max(terms)
+                self.total += top + math.log(math.fsum(math.exp(t - top) for t in terms))
                 self.count += 1
-                self.per_model += np.where(np.isfinite(ll), ll, 0.0)
-        self.prior = np.array(p.probabilities, dtype=float)
+                for j, a in enumerate(lls):
+                    if math.isfinite(a):
+                        self.per_model[j] += a
+        self.prior = p.probabilities.tolist()
 
     @property
     def mean(self) -> float | None:
@@ -674,7 +677,12 @@ def open_client(
             yield client
         return
     n = workers or os.cpu_count() or 1
-    with dask.config.set({'distributed.scheduler.allowed-failures': ALLOWED_FAILURES}):
+    settings = {
+        'distributed.scheduler.allowed-failures': ALLOWED_FAILURES,
+        # the statistical profiler samples the task's thread every 10 ms: not wanted per bag
+        'distributed.worker.profile.enabled': False,
+    }
+    with dask.config.set(settings):
         with (
             LocalCluster(  # type: ignore[no-untyped-call]
                 n_workers=n,
@@ -683,6 +691,8 @@ def open_client(
                 host=host,
                 scheduler_port=0,
                 dashboard_address=None,
+                # no dashboard; the scheduler's small HTTP server (health, metrics) on a free port
+                scheduler_kwargs={'dashboard_address': f'{host}:0'},
                 silence_logs=logging.ERROR,
                 memory_limit=memory_limit,
                 preload=[__name__],
