@@ -128,7 +128,7 @@ def main() -> int:
                 for k, c in ((1, c1), (2, c2))
             ]
             print(
-                f'first pass on fresh workers (each process builds its readers and caches once): '
+                f'first pass on the fresh workers: '
                 f'{cold[0]:.2f} s (1 worker), {cold[1]:.2f} s (2 workers); load average {load()}'
             )
             for r in range(args.rounds):

@@ -88,6 +88,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser('replay', help='replay every bag: the replay summary per bag')
     _common(p)
     p.add_argument(
+        '--no-truth',
+        dest='truth',
+        action='store_false',
+        help='do not read /ground_truth/model for the truth share (saves a second open of each bag)',
+    )
+    p.add_argument(
         '--write-bags',
         action='store_true',
         help='write each output bag to <results>/runs/<bag>-<hash>/output',
@@ -123,7 +129,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def options(args: argparse.Namespace) -> dict[str, Any]:
     """The command's own options, as the task carries them (plain data)."""
     if args.batch_command == 'replay':
-        return {'write_bags': args.write_bags}
+        return {'write_bags': args.write_bags, 'truth': args.truth}
     if args.batch_command == 'validate':
         return {
             'models': args.model,

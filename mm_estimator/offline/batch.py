@@ -430,8 +430,9 @@ def _run_replay(task: Task, cfg: Config, run_dir: Path) -> tuple[dict[str, Any],
     row['log_likelihood_steps'] = lik.count
     for m, v in zip(cfg.model_names, lik.per_model):
         row[f'mean_log_likelihood.{m}'] = float(v) / lik.count if lik.count else None
-    share, n = truth_share(task.bag, cfg.model_names, result.stamps_ns, result.probabilities)
-    row['truth_share'], row['truth_steps'] = share, n
+    if task.options.get('truth', True):  # a second open of the bag, for its truth topic only
+        share, n = truth_share(task.bag, cfg.model_names, result.stamps_ns, result.probabilities)
+        row['truth_share'], row['truth_steps'] = share, n
     if output is not None:
         row['output'] = str(output)
     return row, summary
