@@ -188,12 +188,13 @@ def parse_sweep(specs: Sequence[str]) -> list[tuple[str, list[Any]]]:
             raise BatchError(f'--sweep takes NAME=V1,V2,..., got {spec!r}')
         if any(name == n for n, _ in axes):
             raise BatchError(f'--sweep {name} is given twice')
-        parsed = []
+        parsed: list[Any] = []
         for token in values.split(','):
             value = yaml.safe_load(token.strip())
             if not isinstance(value, (int, float, str, bool)):
                 raise BatchError(f'--sweep {name}: {token!r} is not a scalar value')
-            parsed.append(value)
+            if (type(value), value) not in [(type(v), v) for v in parsed]:  # given twice: once
+                parsed.append(value)
         axes.append((name, parsed))
     return axes
 
@@ -717,10 +718,6 @@ class BatchResult:
     interrupted: bool = False
     files: list[Path] = field(default_factory=list)
 
-    @property
-    def done(self) -> int:
-        return sum(1 for r in self.rows if r is not None)
-
 
 def _died_row(task: Task, exc: BaseException) -> dict[str, Any]:
     row = base_row(task)
@@ -746,10 +743,11 @@ def run_batch(
     rows: list[dict[str, Any] | None] = [None] * len(tasks)
     out = BatchResult([])
     todo: list[Task] = []
+    position = {id(task): i for i, task in enumerate(tasks)}
     for task in tasks:
         old = load_row(task) if resume else None
         if old is not None and old.get('status') == STATUS_OK:
-            rows[task.index] = old
+            rows[position[id(task)]] = old
             out.skipped += 1
         else:
             todo.append(task)
@@ -775,7 +773,7 @@ def run_batch(
             fut.release()
             save_row(task, row)
             row.pop('_summary', None)
-            rows[task.index] = row
+            rows[position[id(task)]] = row
             out.computed += 1
             if row['status'] != STATUS_OK:
                 out.failed += 1
