@@ -58,7 +58,13 @@ class Estimator:
     def __init__(self, cfg: Config, backward_jump_reset: float = math.inf):
         self.cfg = cfg
         self.bank = make_bank(
-            cfg.models, cfg.priors, cfg.state, cfg.mode, cfg.min_probability, cfg.transition_matrix
+            cfg.models,
+            cfg.priors,
+            cfg.state,
+            cfg.mode,
+            cfg.min_probability,
+            cfg.transition_matrix,
+            cfg.transition_rates,
         )
         self.backward_jump_reset_ns = backward_jump_reset * 1e9
         self.streams: dict[str, list[Stream]] = {}

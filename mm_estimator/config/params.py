@@ -36,6 +36,7 @@ from mm_estimator.config.schema import (
 )
 from mm_estimator.core.augmented import AugmentedModel, augmented_model, parameter_model
 from mm_estimator.core.models import MotionModel, uses_parameter
+from mm_estimator.core.switching import generator_from_sojourn_times, generator_problem
 from mm_estimator.io.messages import MESSAGE_TYPES, check_field
 
 __all__ = [
@@ -113,6 +114,8 @@ class Config:
     output: OutputConfig
     validation: ValidationConfig = ValidationConfig()
     raw: dict[str, Any] = field(repr=False, default_factory=dict)
+    transition_rates: np.ndarray | None = None
+    """Mode imm in time: the generator Λ (M(dt) = e^{Λ dt}); None with a per-step transition_matrix."""
 
     @property
     def model_names(self) -> tuple[str, ...]:
@@ -302,17 +305,7 @@ def parse_config(flat: Mapping[str, Any]) -> Config:
     problem = floor_problem(mode, J, floor)
     if problem:
         raise ConfigError(f'parameter {problem}')
-    transition = None
-    if mode == 'imm':
-        values = r.get(BANK, 'transition_matrix')
-        transition = square('transition_matrix', values, J, diagonal_ok=False)
-        if (transition < 0).any() or not np.allclose(transition.sum(axis=1), 1.0, atol=1e-9):
-            raise ConfigError(
-                f'parameter transition_matrix: row i holds P(model i -> model j) and must be '
-                f'non-negative and sum to 1; row sums are {transition.sum(axis=1).tolist()}'
-            )
-    elif r.has(BANK, 'transition_matrix'):
-        r.get(BANK, 'transition_matrix')
+    transition, rates = _switching(r, mode, J)
 
     all_states = set(state)
     model_states: set[str] = set()
@@ -363,7 +356,50 @@ def parse_config(flat: Mapping[str, Any]) -> Config:
         output,
         validation,
         dict(flat),
+        rates,
     )
+
+
+def _switching(r: _Values, mode: str, J: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(transition_matrix, transition_rates) of mode imm: exactly one of transition_matrix (per step),
+    transition_rates (a generator Λ) and mean_sojourn_times (Λ from them); (None, None) otherwise."""
+    keys = ('transition_matrix', 'transition_rates', 'mean_sojourn_times')
+    given = [k for k in keys if r.has(BANK, k)]
+    for k in given:
+        r.get(BANK, k)
+    if mode != 'imm':
+        return None, None
+    if len(given) != 1:
+        raise ConfigError(
+            f'parameter transition_matrix is required: mode imm needs exactly one of '
+            f'{", ".join(keys)}; got {given or "none"}'
+        )
+    key = given[0]
+    values = r.get(BANK, key)
+    if key == 'transition_matrix':
+        transition = square('transition_matrix', values, J, diagonal_ok=False)
+        if (transition < 0).any() or not np.allclose(transition.sum(axis=1), 1.0, atol=1e-9):
+            raise ConfigError(
+                f'parameter transition_matrix: row i holds P(model i -> model j) and must be '
+                f'non-negative and sum to 1; row sums are {transition.sum(axis=1).tolist()}'
+            )
+        return transition, None
+    if key == 'transition_rates':
+        rates = square('transition_rates', values, J, diagonal_ok=False)
+        problem = generator_problem(rates)
+        if problem:
+            raise ConfigError(
+                f'parameter transition_rates (the generator Λ, per second) {problem}'
+            )
+        return None, rates
+    if len(values) != J:
+        raise ConfigError(
+            f'parameter mean_sojourn_times has {len(values)} entries; expected one per model ({J})'
+        )
+    try:
+        return None, generator_from_sojourn_times(values)
+    except ValueError as exc:
+        raise ConfigError(f'parameter mean_sojourn_times: {exc}') from exc
 
 
 def floor_problem(mode: str, J: int, floor: float) -> str:

@@ -190,8 +190,27 @@ BANK = Block(
         Parameter(
             'transition_matrix',
             Type.DOUBLE_ARRAY,
-            doc='J×J row-major; row i holds P(model i → model j); rows sum to 1, entries ≥ 0',
-            shown_default='required in imm mode',
+            doc='J×J row-major; row i holds P(model i → model j) per measurement; rows sum to 1, '
+            'entries ≥ 0. Imm mode needs exactly one of `transition_matrix`, `transition_rates` '
+            'and `mean_sojourn_times`',
+            shown_default='—',
+        ),
+        Parameter(
+            'transition_rates',
+            Type.DOUBLE_ARRAY,
+            doc='imm switching in time: the J×J generator Λ row-major, Λ_ij ≥ 0 the rate per '
+            'second of switching from model i to model j, rows summing to 0; each step uses '
+            'M(dt) = e^(Λ dt), so the dwell times do not depend on the measurement rates',
+            shown_default='—',
+        ),
+        Parameter(
+            'mean_sojourn_times',
+            Type.DOUBLE_ARRAY,
+            doc='imm switching in time: J mean times in seconds spent in each model before leaving '
+            'it (Λ_ii = −1/τ_i, a departure going to each other model equally: '
+            'Λ_ij = 1/(τ_i (J − 1))); M(dt) = e^(Λ dt)',
+            shown_default='—',
+            check=lambda v: '' if all(t > 0 for t in v) else f'must be positive, got {list(v)}',
         ),
         Parameter(
             'models',

@@ -531,11 +531,14 @@ def make_bank(
     mode: str = 'static',
     min_probability: float = 0.0,
     transition_matrix: np.ndarray | None = None,
+    transition_rates: np.ndarray | None = None,
 ) -> FilterBank | AugmentedBank:
     """A FilterBank, or an AugmentedBank when some model is an AugmentedModel (same interface)."""
     if any(isinstance(m, AugmentedModel) for m in models):
         return AugmentedBank(models, priors, fused_state, mode, min_probability, transition_matrix)
-    return FilterBank(models, priors, fused_state, mode, min_probability, transition_matrix)
+    return FilterBank(
+        models, priors, fused_state, mode, min_probability, transition_matrix, transition_rates
+    )
 
 
 class _Member:

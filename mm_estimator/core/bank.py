@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from mm_estimator.core.models import MotionModel
+from mm_estimator.core.switching import MarkovSwitching
 
 LOG_2PI = math.log(2.0 * math.pi)
 _INF = math.inf
@@ -222,17 +223,19 @@ class FilterBank:
         mode: str = 'static',
         min_probability: float = 0.0,
         transition_matrix: np.ndarray | None = None,
+        transition_rates: np.ndarray | None = None,
     ):
         if mode not in ('static', 'floored', 'imm'):
             raise ValueError(f'mode must be static, floored or imm, got {mode!r}')
-        if mode == 'imm' and transition_matrix is None:
-            raise ValueError('mode imm needs a transition matrix')
+        if mode == 'imm' and transition_matrix is None and transition_rates is None:
+            raise ValueError('mode imm needs a transition matrix or transition rates')
         self.models = tuple(models)
         self.mode = mode
         self.floor = min_probability if mode != 'static' else 0.0
         self.transition = (
             None if transition_matrix is None else np.asarray(transition_matrix, float)
         )
+        self.switching = None if transition_rates is None else MarkovSwitching(transition_rates)
         self.fused_state = tuple(fused_state)
         self.state_names = union_state(self.fused_state, self.models)
         self.index = {s: i for i, s in enumerate(self.state_names)}
@@ -322,6 +325,14 @@ class FilterBank:
         self._cache[dt_ns] = (F, Q)
         return F, Q
 
+    def markov_matrix(self, dt_ns: int) -> np.ndarray:
+        """The IMM transition matrix of a step of dt_ns: M(dt) = e^{Λ dt} with transition rates, else the
+        per-step transition matrix."""
+        if self.switching is not None:
+            return self.switching.matrix(dt_ns)
+        assert self.transition is not None
+        return self.transition
+
     def measurement_indices(self, states: Sequence[str]) -> np.ndarray | slice:
         """H as indices into the union state: H = I[idx] (a slice when the states are contiguous)."""
         idx = np.array([self.index[s] for s in states])
@@ -365,7 +376,7 @@ class FilterBank:
         dt_ns = 0 if last is None else t_ns - last
         if self.mode == 'imm' and last is not None:
             prior, X, P = imm_mixing(
-                self.probabilities, self.transition, self.x, self._P, self.own
+                self.probabilities, self.markov_matrix(dt_ns), self.x, self._P, self.own
             )
             gain = self._gain(P, dt_ns, idx, R)
         else:
