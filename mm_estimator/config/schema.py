@@ -41,6 +41,7 @@ class Type(Enum):
     BOOL = 'bool'
     STRING_ARRAY = 'string[]'
     DOUBLE_ARRAY = 'double[]'
+    DOUBLE_OR_ARRAY = 'double or double[]'
     ENTRIES = 'double[] or string[]'
 
 
@@ -107,6 +108,8 @@ class Parameter:
             if not all(math.isfinite(v) for v in value):
                 raise ConfigError(f'parameter {full} must hold finite numbers, got {list(value)}')
             value = tuple(float(v) for v in value)
+        elif t is Type.DOUBLE_OR_ARRAY:
+            value = _double_or_array(full, value)
         else:
             if not isinstance(value, (list, tuple)) or not all(
                 isinstance(v, str) or _is_number(v) for v in value
@@ -122,6 +125,21 @@ class Parameter:
             if problem:
                 raise ConfigError(f'parameter {full} {problem}')
         return value
+
+
+def _double_or_array(full: str, value: Any) -> float | tuple[float, ...]:
+    """A finite number, or a non-empty list of finite numbers (a tuple)."""
+    if _is_number(value) and math.isfinite(value):
+        return float(value)
+    if (
+        isinstance(value, (list, tuple))
+        and value
+        and all(_is_number(v) and math.isfinite(v) for v in value)
+    ):
+        return tuple(float(v) for v in value)
+    raise ConfigError(
+        f'parameter {full} must be a finite number or a list of finite numbers, got {value!r}'
+    )
 
 
 def _is_number(value: Any) -> bool:
@@ -343,13 +361,26 @@ def _axes(default: tuple[str, ...]) -> Parameter:
     )
 
 
-def _q(what: str) -> Parameter:
+def _q(what: str, per_axis: bool = True) -> Parameter:
+    if not per_axis:
+        return Parameter(
+            'q',
+            Type.DOUBLE,
+            doc=f'continuous white-noise PSD driving the {what}; discretised exactly',
+            check=non_negative,
+        )
     return Parameter(
         'q',
-        Type.DOUBLE,
-        doc=f'continuous white-noise PSD driving the {what}; discretised exactly',
-        check=non_negative,
+        Type.DOUBLE_OR_ARRAY,
+        doc=f'continuous white-noise PSD driving the {what}, one for all axes or one per axis '
+        '(`q: [qx, qy, qz]`, in the order of `axes`); discretised exactly',
+        check=_non_negative_each,
     )
+
+
+def _non_negative_each(value: Any) -> str:
+    values = value if isinstance(value, tuple) else (value,)
+    return '' if all(v >= 0 for v in values) else f'must be >= 0, got {value!r}'
 
 
 for _kind, _what, _doc in (
@@ -364,7 +395,7 @@ register_model_kind(
     'known turn rate ω: states `[x, y, vx, vy]`, dv = ω J v dt + dw',
     (
         _axes(('x', 'y')),
-        _q('acceleration'),
+        _q('acceleration', per_axis=False),
         Parameter('turn_rate', Type.DOUBLE, doc='known turn rate ω in rad/s (+ left)'),
     ),
 )

@@ -78,15 +78,29 @@ class MotionModel:
         )
 
 
-def kinematic_model(name: str, kind: str, axes: Sequence[str], q: float) -> MotionModel:
+def per_axis_q(q: float | Sequence[float], axes: Sequence[str]) -> np.ndarray:
+    """The PSD of each axis: one q for all axes, or one per axis (in the order of ``axes``)."""
+    qs = np.full(len(axes), float(q)) if np.isscalar(q) else np.asarray(q, float)  # type: ignore[arg-type]
+    if qs.shape != (len(axes),):
+        raise ValueError(
+            f'q has {qs.size} entries; give one for all axes or one per axis {list(axes)}'
+        )
+    if not (qs >= 0).all():
+        raise ValueError(f'q is a noise PSD and must be >= 0, got {qs.tolist()}')
+    return qs
+
+
+def kinematic_model(
+    name: str, kind: str, axes: Sequence[str], q: float | Sequence[float]
+) -> MotionModel:
     """constant_position / constant_velocity / constant_acceleration along ``axes``: the white-noise
-    derivative of order 1 / 2 / 3 with PSD q, F and Q exact (:func:`kinematic_fq`)."""
+    derivative of order 1 / 2 / 3 with PSD q_a on axis a, F and Q exact (:func:`kinematic_fq`;
+    Q = blockdiag_a(q_a Q_1), Q_1 the unit-PSD covariance of one axis)."""
     axes = tuple(axes)
     order = {'constant_position': 1, 'constant_velocity': 2, 'constant_acceleration': 3}[kind]
     if not 1 <= len(axes) <= 3:
         raise ValueError(f'axes must name 1 to 3 position states, got {list(axes)}')
-    if q < 0:
-        raise ValueError(f'q is a noise PSD and must be >= 0, got {q}')
+    qs = per_axis_q(q, axes)
     prefixes = ('', 'v', 'a')[:order]
     states = tuple(f'{pre}{ax}' for pre in prefixes for ax in axes)
     na = len(axes)
@@ -96,13 +110,13 @@ def kinematic_model(name: str, kind: str, axes: Sequence[str], q: float) -> Moti
     # Every entry of F and Q is one monomial c dt^p: kinematic_fq at dt = 1 gives the coefficients c, and the
     # powers are j - i (F) and 2r - i - j + 1 (Q), so F(dt) = c_F * dt^p_F elementwise (the same for Q).
     # (F and Q stacked, so that one evaluation gives both)
-    F1, Q1 = kinematic_fq(order, q, 1.0)
+    F1, Q1 = kinematic_fq(order, 1.0, 1.0)
     i, j = np.indices((order, order))
     n = order * na
     coef = np.zeros((2, n, n))
     power = np.zeros((2, n, n), dtype=np.int64)
     block = np.ix_(perm, perm)
-    coef[0][block], coef[1][block] = np.kron(np.eye(na), F1), np.kron(np.eye(na), Q1)
+    coef[0][block], coef[1][block] = np.kron(np.eye(na), F1), np.kron(np.diag(qs), Q1)
     power[0][block] = np.kron(np.ones((na, na), np.int64), np.maximum(j - i, 0))
     power[1][block] = np.kron(np.ones((na, na), np.int64), 2 * (order - 1) - i - j + 1)
 
@@ -112,7 +126,13 @@ def kinematic_model(name: str, kind: str, axes: Sequence[str], q: float) -> Moti
 
     n = len(states)
     return MotionModel(
-        name, kind, states, discretise, np.zeros(n), 100.0 * np.eye(n), spec={'axes': axes, 'q': q}
+        name,
+        kind,
+        states,
+        discretise,
+        np.zeros(n),
+        100.0 * np.eye(n),
+        spec={'axes': axes, 'q': q if np.isscalar(q) else tuple(qs.tolist())},
     )
 
 
