@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from mm_estimator.config.params import Config, ConfigError, MeasurementConfig
+from mm_estimator.config.params import Config, ConfigError, MeasurementConfig, is_general
 from mm_estimator.core.augmented import make_bank
 from mm_estimator.core.bank import StepResult
 from mm_estimator.core.monitor import WhitenessMonitor
@@ -65,6 +65,7 @@ class Estimator:
             cfg.min_probability,
             cfg.transition_matrix,
             cfg.transition_rates,
+            general=is_general(cfg),
         )
         self.backward_jump_reset_ns = backward_jump_reset * 1e9
         self.streams: dict[str, list[Stream]] = {}

@@ -36,6 +36,7 @@ from mm_estimator.config.schema import (
 )
 from mm_estimator.core.augmented import AugmentedModel, augmented_model, parameter_model
 from mm_estimator.core.models import MotionModel, uses_parameter
+from mm_estimator.core.nonlinear import NonlinearModel, is_plain, parse_combination
 from mm_estimator.core.switching import generator_from_sojourn_times, generator_problem
 from mm_estimator.io.messages import MESSAGE_TYPES, check_field
 
@@ -310,7 +311,7 @@ def parse_config(flat: Mapping[str, Any]) -> Config:
     all_states = set(state)
     model_states: set[str] = set()
     for m in models:
-        model_states.update(m.states)
+        model_states.update(_quantities(m))
     missing = [s for s in state if s not in model_states]
     if missing:
         raise ConfigError(
@@ -513,11 +514,7 @@ def _measurement(
             check_field(type_, f)
         except ValueError as exc:
             raise ConfigError(f'parameter {p}fields: {exc}') from exc
-    unknown = [s for s in states if s not in all_states]
-    if unknown:
-        raise ConfigError(
-            f'parameter {p}states names unknown states {unknown}; known: {sorted(all_states)}'
-        )
+    _check_measured(p, states, all_states)
     noise = r.get(MEASUREMENT, 'noise', name)
     rotate_by = r.get(MEASUREMENT, 'rotate_by', name)
     if rotate_by and rotate_by not in sources:
@@ -573,6 +570,37 @@ def _measurement(
         r.get(MEASUREMENT, 'gate', name),
         r.get(MEASUREMENT, 'frame_id', name),
         rotate_by,
+    )
+
+
+def _quantities(model: MotionModel) -> tuple[str, ...]:
+    """The names a model offers to the fused state and to measurements: its states, and the quantities a
+    nonlinear model derives from them (a unicycle's world-frame vx, vy)."""
+    return model.quantities() if isinstance(model, NonlinearModel) else model.states
+
+
+def _check_measured(p: str, states: tuple[str, ...], known: set[str]) -> None:
+    """Each entry of measurement.<name>.states is a state, a derived quantity, or a linear combination of
+    them ('wz + gyro_bias_z'); ConfigError naming the parameter otherwise."""
+    for entry in states:
+        try:
+            terms = parse_combination(entry)
+        except ValueError as exc:
+            raise ConfigError(f'parameter {p}states: {exc}') from exc
+        unknown = [q for q, _ in terms if q not in known]
+        if unknown:
+            raise ConfigError(
+                f'parameter {p}states names unknown states {unknown}; known: {sorted(known)}'
+            )
+
+
+def is_general(cfg: Config) -> bool:
+    """Whether some measurement row is more than one state (a combination or a derived quantity)."""
+    states = {s for m in cfg.models for s in m.states}
+    return any(
+        not (is_plain(terms) and terms[0][0] in states)
+        for m in cfg.measurements
+        for terms in map(parse_combination, m.states)
     )
 
 

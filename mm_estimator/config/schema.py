@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
 
-from mm_estimator.core import models
+from mm_estimator.core import models, nonlinear  # noqa: F401  (nonlinear registers its builders)
 from mm_estimator.core.augmented import FILTERS, PRESETS
 from mm_estimator.io.messages import MESSAGE_TYPES, ORIENTATION_TYPES
 
@@ -397,6 +397,63 @@ register_model_kind(
         _axes(('x', 'y')),
         _q('acceleration', per_axis=False),
         Parameter('turn_rate', Type.DOUBLE, doc='known turn rate ω in rad/s (+ left)'),
+    ),
+)
+
+register_model_kind(
+    'unicycle',
+    'a planar vehicle run as an EKF: states `[x, y, yaw, v, wz]` (+ `gyro_bias_z`, + `z, vz`), '
+    'v the horizontal forward speed, wz the yaw rate; derives the world-frame velocity `vx`, `vy`',
+    (
+        Parameter(
+            'q',
+            Type.DOUBLE_ARRAY,
+            doc='[q_v, q_wz]: white-noise PSDs of the forward acceleration (m²/s³) and of the yaw '
+            'acceleration (rad²/s³)',
+            check=lambda v: (
+                '' if len(v) == 2 and min(v) >= 0 else f'must be [q_v, q_wz], both >= 0, got {v}'
+            ),
+        ),
+        Parameter(
+            'gyro_bias',
+            Type.BOOL,
+            False,
+            'add the state `gyro_bias_z` (a random walk): measure a gyro with '
+            '`states: ["wz + gyro_bias_z"]`',
+        ),
+        Parameter(
+            'q_bias',
+            Type.DOUBLE,
+            0.0,
+            'PSD of the gyro bias random walk (rad²/s³)',
+            check=non_negative,
+        ),
+        Parameter(
+            'vertical',
+            Type.BOOL,
+            False,
+            'add the states `z, vz` (constant vertical velocity, white-noise acceleration of PSD '
+            '`q_z`): robots on slopes',
+        ),
+        Parameter(
+            'q_z', Type.DOUBLE, 0.0, 'PSD of the vertical acceleration (m²/s³)', check=non_negative
+        ),
+    ),
+)
+
+register_model_kind(
+    'constant_turn',
+    'the coordinated turn with the turn rate as a state, run as an EKF: states '
+    '`[x, y, vx, vy, wz]`; derives the speed `v` and the course `yaw` = atan2(vy, vx)',
+    (
+        _axes(('x', 'y')),
+        _q('acceleration', per_axis=False),
+        Parameter(
+            'q_turn',
+            Type.DOUBLE,
+            doc='white-noise PSD of the turn acceleration dω/dt (rad²/s³)',
+            check=non_negative,
+        ),
     ),
 )
 

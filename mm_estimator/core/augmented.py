@@ -37,8 +37,24 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from mm_estimator.core.bank import LOG_2PI, FilterBank, StepResult, posterior, union_state
+from mm_estimator.core.bank import (
+    LOG_2PI,
+    FilterBank,
+    StepResult,
+    imm_mixing,
+    posterior,
+    union_state,
+)
 from mm_estimator.core.models import MotionModel, compile_entries
+from mm_estimator.core.nonlinear import (
+    EKFMember,
+    MemberRows,
+    NonlinearModel,
+    is_plain,
+    member_rows,
+    parse_combination,
+)
+from mm_estimator.core.switching import MarkovSwitching
 
 KIND = 'augmented_linear'
 PRESETS = ('constant', 'random_walk', 'bounded')
@@ -532,13 +548,33 @@ def make_bank(
     min_probability: float = 0.0,
     transition_matrix: np.ndarray | None = None,
     transition_rates: np.ndarray | None = None,
+    general: bool = False,
 ) -> FilterBank | AugmentedBank:
-    """A FilterBank, or an AugmentedBank when some model is an AugmentedModel (same interface)."""
-    if any(isinstance(m, AugmentedModel) for m in models):
-        return AugmentedBank(models, priors, fused_state, mode, min_probability, transition_matrix)
+    """A FilterBank, or an AugmentedBank (same interface) when some model is an AugmentedModel or a
+    NonlinearModel, or when ``general`` (some measurement is a linear combination of quantities)."""
+    if general or any(isinstance(m, (AugmentedModel, NonlinearModel)) for m in models):
+        return AugmentedBank(
+            models, priors, fused_state, mode, min_probability, transition_matrix, transition_rates
+        )
     return FilterBank(
         models, priors, fused_state, mode, min_probability, transition_matrix, transition_rates
     )
+
+
+ZERO_STATE = ''
+"""A state of the inner linear bank that no model has (0, variance 0): what a linear model predicts for a
+measured quantity it lacks."""
+
+
+@dataclass(frozen=True)
+class Layout:
+    """One measurement's rows (each a linear combination of quantities) as every part of the bank sees it:
+    ``inner`` the inner linear bank's H = I[inner], ``member`` per member its rows (local indices of an
+    augmented member, :class:`MemberRows` of an EKF member)."""
+
+    rows: tuple[tuple[tuple[str, float], ...], ...]
+    inner: np.ndarray
+    member: tuple[Any, ...]
 
 
 class _Member:
@@ -559,6 +595,43 @@ class _Member:
         if self.model.initialize_from_first_measurement:
             self.pending[:] = True
 
+    def rows(self, rows: Sequence[Sequence[tuple[str, float]]]) -> np.ndarray:
+        """Local index per row (−1: a quantity the model lacks); ValueError for a combination of its states."""
+        own = {s: i for i, s in enumerate(self.model.states)}
+        local = []
+        for terms in rows:
+            mine = [(q, c) for q, c in terms if q in own]
+            if not mine:
+                local.append(-1)
+            elif len(mine) == 1 and mine[0][1] == 1.0:
+                local.append(own[mine[0][0]])
+            else:
+                raise ValueError(
+                    f'model {self.model.name} ({KIND}) measures single states; '
+                    f'{" + ".join(f"{c:g}*{q}" for q, c in terms)} combines its states'
+                )
+        return np.array(local, int)
+
+    def predict(self, dt: float) -> None:
+        self.filter.predict(dt)
+
+    def pending_in(self, local: np.ndarray) -> bool:
+        return bool(self.pending[local[local >= 0]].any())
+
+    def initialize(self, local: np.ndarray, z: np.ndarray, R: np.ndarray) -> None:
+        keep = np.where(local >= 0, self.pending[np.maximum(local, 0)], False)
+        self.filter.initialize(np.where(keep, local, -1), z, R)
+        self.pending[local[keep]] = False
+
+    def update(
+        self, local: np.ndarray, z: np.ndarray, R: np.ndarray, angle: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, float]:
+        return self.filter.update(z, R, local, angle)
+
+    def state(self) -> tuple[np.ndarray, np.ndarray]:
+        k = len(self.slots)
+        return self.filter.x[:k], self.filter.P[:k, :k]
+
     def snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self.filter.x.copy(), self.filter.P.copy(), self.pending.copy()
 
@@ -566,13 +639,60 @@ class _Member:
         self.filter.x, self.filter.P, self.pending = snap[0].copy(), snap[1].copy(), snap[2].copy()
 
 
+class _EKF:
+    """An EKFMember placed in the bank's union state space."""
+
+    def __init__(self, model: NonlinearModel, union: dict[str, int]):
+        self.model = model
+        self.filter = EKFMember(model)
+        self.slots = np.array([union[s] for s in model.states])
+
+    def reset(self) -> None:
+        self.filter.reset()
+
+    def rows(self, rows: Sequence[Sequence[tuple[str, float]]]) -> MemberRows:
+        return member_rows(self.model, rows)
+
+    def predict(self, dt: float) -> None:
+        self.filter.predict(dt)
+
+    def pending_in(self, rows: MemberRows) -> bool:
+        return self.filter.pending_in(rows)
+
+    def initialize(self, rows: MemberRows, z: np.ndarray, R: np.ndarray) -> None:
+        self.filter.initialize(rows, z, R)
+
+    def update(
+        self, rows: MemberRows, z: np.ndarray, R: np.ndarray, angle: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, float]:
+        return self.filter.update(rows, z, R, angle)
+
+    def state(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.filter.x, self.filter.P
+
+    def set_state(self, x: np.ndarray, P: np.ndarray) -> None:
+        self.filter.x, self.filter.P = np.array(x, float), 0.5 * (P + P.T)
+
+    def snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.filter.snapshot()
+
+    def restore(self, snap: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+        self.filter.restore(snap)
+
+
 class AugmentedBank:
-    """Fixed linear models (one batched FilterBank) beside augmented models, with the lecture's probabilities.
+    """Fixed linear models (one batched FilterBank) beside augmented models (UKF/EKF on [x; θ]) and
+    nonlinear models (EKF members), with the lecture's probabilities.
 
     p(m^j|Y_k) ∝ p(ỹ_k|m^j) p(m^j|Y_{k−1}) (bayes_update), floored in mode floored (apply_floor); each
-    model's p(ỹ|m^j) from its own filter.  Same interface as FilterBank (step, fused, probabilities,
-    measurement_indices, model_estimate, reset, t_ns); mode imm is not supported.  Fusion as in
-    FilterBank, on the fused states (a state a model lacks is its assertion "0").
+    model's p(ỹ|m^j) from its own filter: N(ỹ; 0, H P Hᵀ + R), H the Jacobian for an EKF member.  Mode
+    imm (not with augmented models): before each update, the IMM interaction over the union state space
+    with unbiased mixing across unequal state spaces (:func:`imm_mixing`; an angle state of the target is
+    mixed with the sources' angles unwrapped about it), c̄ = μ M(dt), posterior ∝ p(ỹ|m^j) c̄_j.
+    Same interface as FilterBank (step, fused, probabilities, measurement_indices, model_estimate, reset,
+    t_ns).  Fusion on the fused states: a state or a derived quantity of each model (the mean of a derived
+    quantity q(x̂), its covariance ∇q P ∇qᵀ), 0 for one it lacks; an angle is averaged unwrapped about the
+    most probable model's value.
     """
 
     def __init__(
@@ -583,33 +703,65 @@ class AugmentedBank:
         mode: str = 'static',
         min_probability: float = 0.0,
         transition_matrix: np.ndarray | None = None,
+        transition_rates: np.ndarray | None = None,
     ):
-        if mode not in ('static', 'floored'):
+        if mode not in ('static', 'floored', 'imm'):
+            raise ValueError(f'mode must be static, floored or imm, got {mode!r}')
+        if mode == 'imm' and any(isinstance(m, AugmentedModel) for m in models):
             raise ValueError(
                 f'mode {mode!r} is not supported with augmented models; use static or floored'
             )
+        if mode == 'imm' and transition_matrix is None and transition_rates is None:
+            raise ValueError('mode imm needs a transition matrix or transition rates')
         self.models = tuple(models)
         self.mode = mode
         self.floor = min_probability if mode != 'static' else 0.0
-        self.transition = None
+        self.transition = (
+            None if transition_matrix is None else np.asarray(transition_matrix, float)
+        )
+        self.switching = None if transition_rates is None else MarkovSwitching(transition_rates)
         self.fused_state = tuple(fused_state)
         self.state_names = union_state(self.fused_state, self.models)
         self.index = {s: i for i, s in enumerate(self.state_names)}
         self.J, self.n, self.nf = len(self.models), len(self.state_names), len(self.fused_state)
         self.priors = np.asarray(priors, float) / np.sum(priors)
-        self.linear = [j for j, m in enumerate(self.models) if not isinstance(m, AugmentedModel)]
-        self.augmented = [j for j, m in enumerate(self.models) if isinstance(m, AugmentedModel)]
+        special = (AugmentedModel, NonlinearModel)
+        self.linear = [j for j, m in enumerate(self.models) if not isinstance(m, special)]
+        self.augmented = [j for j, m in enumerate(self.models) if isinstance(m, special)]
         self.inner = (
             FilterBank(
                 [self.models[j] for j in self.linear],
                 np.ones(len(self.linear)),
-                self.state_names,
+                self.state_names + (ZERO_STATE,),
                 'static',
             )
             if self.linear
             else None
         )
-        self.members = [_Member(self.models[j], self.index, self.n) for j in self.augmented]
+        self.members: list[_Member | _EKF] = [
+            _EKF(m, self.index)
+            if isinstance(m, NonlinearModel)
+            else _Member(m, self.index, self.n)
+            for m in (self.models[j] for j in self.augmented)
+        ]
+        self.own = np.zeros((self.J, self.n), bool)
+        for j, m in enumerate(self.models):
+            self.own[j, [self.index[s] for s in m.states]] = True
+        self.angle_states = sorted(
+            {
+                self.index[s]
+                for m in self.models
+                if isinstance(m, NonlinearModel)
+                for s in m.angles
+                if s in m.states
+            }
+        )
+        self.fused_angles = [
+            r
+            for r, s in enumerate(self.fused_state)
+            if any(isinstance(m, NonlinearModel) and s in m.angles for m in self.models)
+        ]
+        self._layouts: dict[bytes, Layout] = {}
         self.reset()
 
     def reset(self) -> None:
@@ -622,28 +774,88 @@ class AugmentedBank:
         self.t_ns: int | None = None
         self.steps = 0
 
-    def measurement_indices(self, states: Sequence[str]) -> np.ndarray:
-        """H as indices into the union state: H = I[idx]."""
-        return np.array([self.index[s] for s in states])
+    def quantities(self) -> set[str]:
+        """Every name a measurement row may use: the union states and the models' derived quantities."""
+        names = set(self.state_names)
+        for m in self.models:
+            if isinstance(m, NonlinearModel):
+                names.update(m.derived)
+        return names
+
+    def measurement_indices(self, states: Sequence[str]) -> np.ndarray | Layout:
+        """H as indices into the union state (H = I[idx]) when every row is one state, else the rows'
+        :class:`Layout` (rows: a state, a derived quantity or a linear combination such as 'wz + gyro_bias_z')."""
+        rows = tuple(parse_combination(s) for s in states)
+        if all(is_plain(r) and r[0][0] in self.index for r in rows):
+            return np.array([self.index[r[0][0]] for r in rows])
+        return self.layout(rows)
+
+    def layout(self, rows: tuple[tuple[tuple[str, float], ...], ...]) -> Layout:
+        """The rows as the inner bank and every member evaluates them; ValueError naming a quantity no model
+        has, or a combination the linear models cannot measure (their H selects one state per row)."""
+        known = self.quantities()
+        for terms in rows:
+            unknown = [q for q, _ in terms if q not in known]
+            if unknown:
+                raise ValueError(
+                    f'measured quantities {unknown} are neither states nor derived quantities of any '
+                    f'model; known: {sorted(known)}'
+                )
+        inner = []
+        linear_states = {s for j in self.linear for s in self.models[j].states}
+        for terms in rows:
+            mine = [(q, c) for q, c in terms if q in linear_states]
+            if not mine:
+                inner.append(self.n)  # ZERO_STATE
+            elif len(mine) == 1 and mine[0][1] == 1.0:
+                inner.append(self.index[mine[0][0]])
+            else:
+                raise ValueError(
+                    f'the linear models measure one state per row; '
+                    f'{" + ".join(f"{c:g}*{q}" for q, c in terms)} combines their states '
+                    f'{[q for q, _ in mine]}'
+                )
+        return Layout(rows, np.array(inner), tuple(m.rows(rows) for m in self.members))
+
+    def _as_layout(self, idx: np.ndarray | slice | Layout) -> Layout:
+        if isinstance(idx, Layout):
+            return idx
+        idx = np.arange(self.n)[idx]
+        key = idx.tobytes()
+        hit = self._layouts.get(key)
+        if hit is None:
+            hit = self._layouts[key] = self.layout(
+                tuple(((self.state_names[i], 1.0),) for i in idx.tolist())
+            )
+        return hit
+
+    def markov_matrix(self, dt_ns: int) -> np.ndarray:
+        """M(dt) = e^{Λ dt} with transition rates, else the per-step transition matrix."""
+        if self.switching is not None:
+            return self.switching.matrix(dt_ns)
+        assert self.transition is not None
+        return self.transition
 
     # ------------------------------------------------------------------ one measurement
 
     def step(
         self,
         t_ns: int,
-        idx: np.ndarray | slice,
+        idx: np.ndarray | slice | Layout,
         z: np.ndarray,
         R: np.ndarray,
         angle: np.ndarray | None = None,
         gate: float = 0.0,
     ) -> StepResult:
-        """Predict every model to t_ns, update with z = H x + v, update the probabilities (FilterBank.step)."""
+        """Predict every model to t_ns, update with z = h(x) + v, update the probabilities (FilterBank.step)."""
         if self.t_ns is not None and t_ns < self.t_ns:
             raise ValueError(f'stamp {t_ns} ns is before the last processed stamp {self.t_ns} ns')
-        idx = np.arange(self.n)[idx]
+        layout = self._as_layout(idx)
         snap = self._snapshot()
         try:
-            result = self._step(t_ns, idx, np.asarray(z, float), np.asarray(R, float), angle, gate)
+            result = self._step(
+                t_ns, layout, np.asarray(z, float), np.asarray(R, float), angle, gate
+            )
         except (ValueError, np.linalg.LinAlgError):
             self._restore(snap)
             raise
@@ -654,56 +866,88 @@ class AugmentedBank:
     def _step(
         self,
         t_ns: int,
-        idx: np.ndarray,
+        layout: Layout,
         z: np.ndarray,
         R: np.ndarray,
         angle: np.ndarray | None,
         gate: float,
     ) -> StepResult:
         dt = 0.0 if self.t_ns is None else (t_ns - self.t_ns) * 1e-9
-        pending_lin = self.inner is not None and bool(self.inner.pending[:, idx].any())
-        pending_aug = [
-            bool(m.pending[m.local[idx][m.local[idx] >= 0]].any()) for m in self.members
-        ]
+        inner_idx = layout.inner
+        pending_lin = self.inner is not None and bool(self.inner.pending[:, inner_idx].any())
+        pending_aug = [m.pending_in(r) for m, r in zip(self.members, layout.member)]
         if pending_lin or any(pending_aug):
             if self.inner is not None:
                 if pending_lin:
-                    self.inner.step(t_ns, idx, z, R, angle, 0.0)
+                    self.inner.step(t_ns, inner_idx, z, R, angle, 0.0)
                 else:
                     self._inner_predict(t_ns)
-            for m, pend in zip(self.members, pending_aug):
-                m.filter.predict(dt)
+            for m, r, pend in zip(self.members, layout.member, pending_aug):
+                m.predict(dt)
                 if pend:
-                    local = m.local[idx]
-                    keep = np.where(local >= 0, m.pending[np.maximum(local, 0)], False)
-                    m.filter.initialize(np.where(keep, local, -1), z, R)
-                    m.pending[local[keep]] = False
+                    m.initialize(r, z, R)
             self.t_ns = t_ns
             return StepResult('initialized', None, None, None, None)
 
+        prior = self.probabilities
+        if self.mode == 'imm' and self.t_ns is not None:
+            prior = self._mix(t_ns - self.t_ns)
         J, mdim = self.J, len(z)
         y = np.zeros((J, mdim))
         S = np.zeros((J, mdim, mdim))
         loglik = np.zeros(J)
         if self.inner is not None:
-            res = self.inner.step(t_ns, idx, z, R, angle, 0.0)
+            res = self.inner.step(t_ns, inner_idx, z, R, angle, 0.0)
             y[self.linear], S[self.linear], loglik[self.linear] = (
                 res.innovation,
                 res.innovation_covariance,
                 res.log_likelihood,
             )
-        for j, m in zip(self.augmented, self.members):
-            m.filter.predict(dt)
-            y[j], S[j], loglik[j] = m.filter.update(z, R, m.local[idx], angle)
+        for j, m, r in zip(self.augmented, self.members, layout.member):
+            m.predict(dt)
+            y[j], S[j], loglik[j] = m.update(r, z, R, angle)
         nis = np.einsum('ja,ja->j', y, np.linalg.solve(S, y[:, :, None])[:, :, 0])
         if not np.isfinite(nis).all():
             raise ValueError('innovation or its covariance is not finite; measurement not used')
         if gate > 0.0 and nis.min() > gate * gate:
             return StepResult('gated', y, S, nis, None)
-        self.probabilities = posterior(self.probabilities.tolist(), loglik.tolist(), self.floor)
+        self.probabilities = posterior(list(map(float, prior)), loglik.tolist(), self.floor)
         self.t_ns = t_ns
         self.steps += 1
         return StepResult('updated', y, S, nis, loglik)
+
+    def _mix(self, dt_ns: int) -> np.ndarray:
+        """The IMM interaction (:func:`imm_mixing`) on the union states; sets every filter to its mixed
+        estimate and returns c̄ = μ M(dt).  For a target j that has an angle state, the sources' angles are
+        first unwrapped about x̂^j's (so that −π + ε and π − ε mix to ±π, not to 0)."""
+        X, P = self.union_estimates()
+        mu = np.asarray(self.probabilities, float)
+        M = self.markov_matrix(dt_ns)
+        if not self.angle_states:
+            cbar, X0, P0 = imm_mixing(mu, M, X, P, self.own)
+        else:
+            X0, P0 = np.zeros_like(X), np.zeros_like(P)
+            cbar = mu @ M
+            for j in range(self.J):
+                Xa = X.copy()
+                for a in self.angle_states:
+                    if self.own[j, a]:
+                        Xa[:, a] = (
+                            X[j, a] + (X[:, a] - X[j, a] + math.pi) % (2 * math.pi) - math.pi
+                        )
+                _, Xm, Pm = imm_mixing(mu, M, Xa, P, self.own)
+                X0[j], P0[j] = Xm[j], Pm[j]
+        if self.inner is not None:
+            n = self.n
+            Xi = np.zeros((len(self.linear), n + 1))
+            Pi = np.zeros((len(self.linear), n + 1, n + 1))
+            Xi[:, :n], Pi[:, :n, :n] = X0[self.linear], P0[self.linear]
+            self.inner.x = Xi
+            self.inner.P = 0.5 * (Pi + Pi.transpose(0, 2, 1))
+        for j, m in zip(self.augmented, self.members):
+            assert isinstance(m, _EKF)
+            m.set_state(X0[j, m.slots], P0[j][np.ix_(m.slots, m.slots)])
+        return cbar
 
     def _inner_predict(self, t_ns: int) -> None:
         """Predict the linear models to t_ns without an update (another model initialises from this measurement)."""
@@ -756,29 +1000,46 @@ class AugmentedBank:
         X = np.zeros((self.J, self.n))
         P = np.zeros((self.J, self.n, self.n))
         if self.inner is not None:
-            X[self.linear], P[self.linear] = self.inner.x, self.inner.P
+            n = self.n
+            X[self.linear], P[self.linear] = self.inner.x[:, :n], self.inner.P[:, :n, :n]
         for j, m in zip(self.augmented, self.members):
-            k = len(m.slots)
-            X[j, m.slots] = m.filter.x[:k]
-            P[j][np.ix_(m.slots, m.slots)] = m.filter.P[:k, :k]
+            x, Pm = m.state()
+            X[j, m.slots] = x
+            P[j][np.ix_(m.slots, m.slots)] = Pm
         return X, P
 
     def fused(self) -> tuple[np.ndarray, np.ndarray]:
-        """Fused mean Σ p_j x̂_j and covariance Σ p_j (P_j + d_j d_j^T), d_j = x̂_j − x̂, on the fused states."""
-        X, P = self.union_estimates()
+        """Fused mean Σ p_j x̂_j and covariance Σ p_j (P_j + d_j d_j^T), d_j = x̂_j − x̂, on the fused states
+        (derived quantities of the EKF members; angles unwrapped about the most probable model's)."""
         nf, p = self.nf, self.probabilities
-        Xf = X[:, :nf]
+        Xf = np.zeros((self.J, nf))
+        Pf = np.zeros((self.J, nf, nf))
+        if self.inner is not None:
+            Xf[self.linear], Pf[self.linear] = self.inner.x[:, :nf], self.inner.P[:, :nf, :nf]
+        for j, m in zip(self.augmented, self.members):
+            if isinstance(m, _EKF):
+                Xf[j], Pf[j] = m.filter.moments(self.fused_state)
+            else:
+                x, Pm = m.state()
+                sel = m.slots < nf
+                rows = m.slots[sel]
+                Xf[j, rows] = x[sel]
+                Pf[j][np.ix_(rows, rows)] = Pm[np.ix_(sel, sel)]
+        ref = int(np.argmax(p))
+        for r in self.fused_angles:
+            Xf[:, r] = Xf[ref, r] + (Xf[:, r] - Xf[ref, r] + math.pi) % (2 * math.pi) - math.pi
         mean = p @ Xf
         D = Xf - mean
-        cov = np.einsum('j,jab->ab', p, P[:, :nf, :nf]) + (D.T * p) @ D
+        cov = np.einsum('j,jab->ab', p, Pf) + (D.T * p) @ D
+        for r in self.fused_angles:
+            mean[r] = (mean[r] + math.pi) % (2 * math.pi) - math.pi
         return mean, 0.5 * (cov + cov.T)
 
     def model_estimate(self, j: int) -> tuple[np.ndarray, np.ndarray]:
         """Model j's own mean and covariance, in its own state order (without its parameter states)."""
         if j in self.augmented:
-            f = self.members[self.augmented.index(j)].filter
-            k = f.n
-            return f.x[:k].copy(), f.P[:k, :k].copy()
+            x, P = self.members[self.augmented.index(j)].state()
+            return x.copy(), P.copy()
         return self.inner.model_estimate(self.linear.index(j))
 
     def parameter_estimates(self) -> dict[str, dict[str, tuple[float, float]]]:
@@ -789,4 +1050,5 @@ class AugmentedBank:
                 for n, v, s in zip(m.filter.estimate, m.filter.theta, m.filter.theta_std)
             }
             for m in self.members
+            if isinstance(m, _Member)
         }
