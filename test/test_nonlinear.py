@@ -47,7 +47,7 @@ def test_transition_jacobian_equals_finite_differences(model, T):
     for x in STATES[model.name]:
         f, F, _ = model.step(x, T)
 
-        def fn(s):
+        def fn(s, f=f):
             out = model.step(s, T)[0]
             if model.kind == 'unicycle':  # yaw wraps: differences about f's yaw
                 out[2] = f[2] + nl.wrap(out[2] - f[2])

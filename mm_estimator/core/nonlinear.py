@@ -106,7 +106,8 @@ def nilpotent_van_loan(A: np.ndarray, Qc: np.ndarray, T: float) -> np.ndarray:
         for j in range(3):
             p = i + j + 1
             Q += (left @ powers[j].T) * (T**p / (p * fact[i] * fact[j]))
-    return 0.5 * (Q + Q.T)
+    out: np.ndarray = 0.5 * (Q + Q.T)
+    return out
 
 
 # ----------------------------------------------------------------------------- the models
