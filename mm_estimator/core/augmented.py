@@ -923,7 +923,7 @@ class AugmentedBank:
         X, P = self.union_estimates()
         mu = np.asarray(self.probabilities, float)
         M = self.markov_matrix(dt_ns)
-        if not self.angle_states:
+        if not self.angle_states or self._angles_close(X):
             cbar, X0, P0 = imm_mixing(mu, M, X, P, self.own)
         else:
             X0, P0 = np.zeros_like(X), np.zeros_like(P)
@@ -948,6 +948,14 @@ class AugmentedBank:
             assert isinstance(m, _EKF)
             m.set_state(X0[j, m.slots], P0[j][np.ix_(m.slots, m.slots)])
         return cbar
+
+    def _angles_close(self, X: np.ndarray) -> bool:
+        """Whether the models owning each angle state agree on it to within π (unwrapping changes nothing)."""
+        for a in self.angle_states:
+            v = X[self.own[:, a], a]
+            if v.size > 1 and float(v.max() - v.min()) >= math.pi:
+                return False
+        return True
 
     def _inner_predict(self, t_ns: int) -> None:
         """Predict the linear models to t_ns without an update (another model initialises from this measurement)."""

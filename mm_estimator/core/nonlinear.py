@@ -401,9 +401,8 @@ class EKFMember:
 
     def __init__(self, model: NonlinearModel):
         self.model = model
-        self.angle_slots = np.array(
-            [i for i, s in enumerate(model.states) if s in model.angles], int
-        )
+        self.angle_slots = [i for i, s in enumerate(model.states) if s in model.angles]
+        self._plans: dict[tuple[str, ...], Any] = {}
         self.reset()
 
     def reset(self) -> None:
@@ -441,17 +440,25 @@ class EKFMember:
         PHt = P @ H.T
         S = H @ PHt + R
         S = 0.5 * (S + S.T)
-        try:
-            L = np.linalg.cholesky(S)
-        except np.linalg.LinAlgError:
-            raise ValueError('innovation covariance is not positive definite') from None
-        w = np.linalg.solve(L, y)  # L⁻¹ ỹ
-        K = np.linalg.solve(L.T, np.linalg.solve(L, PHt.T)).T  # P Hᵀ S⁻¹
+        if len(y) == 1:  # the common scalar case without LAPACK
+            s = float(S[0, 0])
+            if not s > 0.0:
+                raise ValueError('innovation covariance is not positive definite')
+            K = PHt / s
+            log_det, nis = math.log(s), float(y[0] * y[0]) / s
+        else:
+            try:
+                L = np.linalg.cholesky(S)
+            except np.linalg.LinAlgError:
+                raise ValueError('innovation covariance is not positive definite') from None
+            Linv = np.linalg.inv(L)
+            w = Linv @ y  # L⁻¹ ỹ
+            K = PHt @ (Linv.T @ Linv)  # P Hᵀ S⁻¹
+            log_det, nis = 2.0 * float(np.log(np.diagonal(L)).sum()), float(w @ w)
         IKH = np.eye(len(self.x)) - K @ H
         Pn = IKH @ P @ IKH.T + K @ R @ K.T
         x = self.x + K @ y
-        log_det = 2.0 * float(np.log(np.diagonal(L)).sum())
-        ll = -0.5 * (len(y) * LOG_2PI + log_det + float(w @ w))
+        ll = -0.5 * (len(y) * LOG_2PI + log_det + nis)
         if not (np.isfinite(x).all() and np.isfinite(Pn).all() and math.isfinite(ll)):
             raise ValueError('the EKF update is not finite; measurement not used')
         self.x, self.P = x, 0.5 * (Pn + Pn.T)
@@ -484,15 +491,29 @@ class EKFMember:
     def moments(self, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
         """Mean and covariance of the named quantities: a state, a derived quantity (value, ∇ P ∇ᵀ), or 0 with
         zero variance for one the model lacks (the bank's fusion convention)."""
-        local = {s: i for i, s in enumerate(self.model.states)}
-        G = np.zeros((len(names), len(self.x)))
+        key = tuple(names)
+        plan = self._plans.get(key)
+        if plan is None:
+            local = {s: i for i, s in enumerate(self.model.states)}
+            G0 = np.zeros((len(names), len(self.x)))
+            rows = [(r, local[q]) for r, q in enumerate(names) if q in local]
+            for r, i in rows:
+                G0[r, i] = 1.0
+            derived = [
+                (r, self.model.derived[q])
+                for r, q in enumerate(names)
+                if q not in local and q in self.model.derived
+            ]
+            sel = (np.array([r for r, _ in rows], int), np.array([i for _, i in rows], int))
+            plan = self._plans[key] = (G0, sel, derived)
+        G0, (r_idx, s_idx), derived = plan
         mean = np.zeros(len(names))
-        for r, q in enumerate(names):
-            if q in local:
-                G[r, local[q]] = 1.0
-                mean[r] = self.x[local[q]]
-            elif q in self.model.derived:
-                mean[r], G[r] = self.model.derived[q](self.x)
+        mean[r_idx] = self.x[s_idx]
+        G = G0
+        if derived:
+            G = G0.copy()
+            for r, fn in derived:
+                mean[r], G[r] = fn(self.x)
         return mean, G @ self.P @ G.T
 
 

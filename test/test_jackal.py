@@ -1,0 +1,73 @@
+"""The real recording bags/jackal/test2.bag (robot_localization's own test bag, BSD-3-Clause): replay with
+heading as a state (config/jackal.yaml) lands inside robot_localization's EKF tolerance."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mm_estimator.config.params import load_config
+from mm_estimator.io.bagio import typestore_types
+from mm_estimator.io.messages import quaternion_to_rpy
+from mm_estimator.io.outputs import OutputBuilder
+from mm_estimator.offline.replay import process_bag
+
+ROOT = Path(__file__).resolve().parents[1]
+BAG = ROOT / 'bags' / 'jackal' / 'test2.bag'
+EXPECTED = np.array([1.0206, 3.4292, 0.7419])  # robot_localization test_ekf_localization_node_bag2
+TOLERANCE = 0.1383
+
+
+@pytest.fixture(scope='module')
+def jackal():
+    cfg = load_config(ROOT / 'config' / 'jackal.yaml')
+    est, steps, corrupt = process_bag(BAG, cfg)
+    out = list(steps)
+    return cfg, est, out, corrupt
+
+
+def test_license_notice_is_beside_the_bag():
+    text = (BAG.parent / 'LICENSE-robot_localization').read_text()
+    assert 'Redistribution and use in source and binary forms' in text
+
+
+def test_replay_lands_inside_robot_localization_tolerance(jackal):
+    cfg, est, out, corrupt = jackal
+    assert corrupt == 0
+    counts = est.counts
+    assert all(c.processed > 3000 and not c.rejected for c in counts.values()), counts
+    last = out[-1]
+    names = cfg.state
+    position = last.mean[[names.index(s) for s in ('x', 'y', 'z')]]
+    distance = float(np.linalg.norm(position - EXPECTED))
+    print(
+        f'jackal final position {position.round(4).tolist()}, {distance:.4f} m from robot_localization'
+    )
+    assert distance < TOLERANCE, (position, distance)
+    assert np.isfinite(last.covariance).all()
+
+
+def test_odometry_orientation_from_heading_and_twist_in_child_frame(jackal):
+    cfg, est, out, _ = jackal
+    b = OutputBuilder(
+        typestore_types, cfg.model_names, cfg.state, cfg.output.frame_id, cfg.output.child_frame_id
+    )
+    names = cfg.state
+    for p in out[::997]:
+        odom = b.odometry(p.stamp_ns, p.mean, p.covariance)
+        q = odom.pose.pose.orientation
+        yaw = p.mean[names.index('yaw')]
+        assert math.isclose(quaternion_to_rpy(q.x, q.y, q.z, q.w)[2], yaw, abs_tol=1e-12)
+        # the unicycle's world velocity rotated by −yaw is its forward speed v, with no side slip
+        vx, vy = p.mean[names.index('vx')], p.mean[names.index('vy')]
+        forward = math.cos(yaw) * vx + math.sin(yaw) * vy
+        assert math.isclose(odom.twist.twist.linear.x, forward, abs_tol=1e-12)
+        assert abs(odom.twist.twist.linear.y) < 0.05 * max(1.0, abs(forward))
+        assert odom.child_frame_id == 'base_link' and odom.header.frame_id == 'odom'
+    v = [est.bank.model_estimate(j)[0][3] for j in range(2)]  # each unicycle's own v
+    last = out[-1]
+    odom = b.odometry(last.stamp_ns, last.mean, last.covariance)
+    assert math.isclose(odom.twist.twist.linear.x, float(last.probabilities @ v), abs_tol=1e-9)
