@@ -35,7 +35,7 @@ mm_estimator:
         noise: variances
         variances: [0.0025, 0.0025, 0.0025]   # body x, y, z: all three for the rotation
         gate: 0.0
-        frame_id: odom
+        frame_id: base_link                  # an Odometry's twist is in its child_frame_id (REP 105)
         rotate_by: imu
       gps:
         topic: /gps

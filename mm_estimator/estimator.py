@@ -141,12 +141,14 @@ class Estimator:
                     f'{cfg.topic}: header.stamp is zero or negative; '
                     'the filters are driven by header stamps',
                 )
-            if cfg.frame_id and msg.header.frame_id != cfg.frame_id:
-                raise BadMessage(
-                    'wrong_frame',
-                    f'{cfg.topic}: header.frame_id is {msg.header.frame_id!r}, '
-                    f'measurement.{cfg.name}.frame_id expects {cfg.frame_id!r}',
-                )
+            if cfg.frame_id:
+                where, frame = frame_of(cfg, msg)
+                if frame != cfg.frame_id:
+                    raise BadMessage(
+                        'wrong_frame',
+                        f'{cfg.topic}: {where} is {frame!r}, '
+                        f'measurement.{cfg.name}.frame_id expects {cfg.frame_id!r}',
+                    )
             last = self.bank.t_ns
             if last is not None and t < last:
                 if last - t > self.backward_jump_reset_ns:
@@ -185,6 +187,14 @@ class Estimator:
         counts.last_stamp_ns = t
         mean, cov = self.bank.fused()
         return Processed(t, cfg.name, step.status, self.bank.probabilities, mean, cov, step)
+
+
+def frame_of(cfg: MeasurementConfig, msg: Any) -> tuple[str, str]:
+    """(field, frame) that measurement.<name>.frame_id is checked against: an Odometry's twist is in its
+    ``child_frame_id`` (REP 105), everything else in ``header.frame_id``."""
+    if cfg.type == 'nav_msgs/msg/Odometry' and all(f.startswith('twist.') for f in cfg.fields):
+        return 'child_frame_id', msg.child_frame_id
+    return 'header.frame_id', msg.header.frame_id
 
 
 def whiteness_monitor(cfg: Config) -> WhitenessMonitor:

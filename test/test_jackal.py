@@ -71,3 +71,29 @@ def test_odometry_orientation_from_heading_and_twist_in_child_frame(jackal):
     last = out[-1]
     odom = b.odometry(last.stamp_ns, last.mean, last.covariance)
     assert math.isclose(odom.twist.twist.linear.x, float(last.probabilities @ v), abs_tol=1e-9)
+
+
+def test_odometry_twist_frame_is_checked_against_child_frame_id():
+    """REP 105: an Odometry's twist is in child_frame_id; its pose (and other messages) in header.frame_id."""
+    from types import SimpleNamespace as NS
+
+    from mm_estimator.estimator import Estimator
+
+    cfg = load_config(ROOT / 'config' / 'jackal.yaml')
+    est = Estimator(cfg)
+    stream = est.streams['/jackal_velocity_controller/odom'][1]  # wheel_yaw_rate
+    object.__setattr__(stream.cfg, 'frame_id', 'base_link')
+
+    def odom(child, t):
+        cov = np.eye(6).ravel() * 0.01
+        twist = NS(
+            twist=NS(linear=NS(x=1.0, y=0.0, z=0.0), angular=NS(x=0, y=0, z=0.1)), covariance=cov
+        )
+        header = NS(stamp=NS(sec=t, nanosec=0), frame_id='odom')
+        return NS(header=header, child_frame_id=child, twist=twist)
+
+    est._measure(stream, odom('base_link', 1))
+    assert stream.counts.processed == 1 and not stream.counts.rejected
+    assert est._measure(stream, odom('wheel', 2)) is None
+    assert stream.counts.rejected['wrong_frame'] == 1
+    assert "child_frame_id is 'wheel'" in est.last_error

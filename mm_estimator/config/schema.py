@@ -641,7 +641,8 @@ MEASUREMENT = Block(
             'frame_id',
             Type.STRING,
             '',
-            "expected `header.frame_id` (`''` = any); other frames are rejected as `wrong_frame`",
+            "expected `header.frame_id` (`''` = any), or `child_frame_id` for an Odometry's twist fields (REP "
+            '105); other frames are rejected as `wrong_frame`',
         ),
         Parameter(
             'rotate_by',
