@@ -9,7 +9,6 @@ from test_node_helpers import NodeProcess, Outputs, RosHarness, dds_env, wait_fo
 
 from mm_estimator.config.params import write_params_file as write_rcl_params_file
 
-
 pytestmark = pytest.mark.ros  # DDS participants and ROS 2 subprocesses
 
 
