@@ -369,7 +369,8 @@ def test_player_converter_matches_recorded_bytes():
     from mm_estimator.ros.player import bag_items, bag_topics
 
     checked = set()
-    for bag in sorted((ROOT / 'bags').iterdir()):
+    # the rosbag2 bags (bags/jackal holds a ROS 1 bag, whose messages the player always converts)
+    for bag in sorted(p for p in (ROOT / 'bags').iterdir() if (p / 'metadata.yaml').is_file()):
         types = bag_topics(bag, None)
         raw = bag_items(bag, types, False, 2.0)
         conv = bag_items(bag, types, True, 2.0)
