@@ -17,7 +17,7 @@ from typing import Any, Protocol
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 
-from mm_estimator.config.params import Config, ConfigError, MeasurementConfig
+from mm_estimator.config.params import Config, ConfigError, MeasurementConfig, is_general
 from mm_estimator.core.augmented import make_bank
 from mm_estimator.core.bank import StepResult
 from mm_estimator.core.monitor import WhitenessMonitor
@@ -110,7 +110,14 @@ class Estimator:
         self.warnings = start_up_warnings(cfg)
         """What the configuration makes doubtful, one line each (replay prints them, the node logs them)."""
         self.bank: Bank = bank or make_bank(
-            cfg.models, cfg.priors, cfg.state, cfg.mode, cfg.min_probability, cfg.transition_matrix
+            cfg.models,
+            cfg.priors,
+            cfg.state,
+            cfg.mode,
+            cfg.min_probability,
+            cfg.transition_matrix,
+            cfg.transition_rates,
+            general=is_general(cfg),
         )
         self.backward_jump_reset_ns = backward_jump_reset * 1e9
         self.streams: dict[str, list[Stream]] = {}
@@ -183,13 +190,18 @@ class Estimator:
                 stream.counts.rejected['corrupt'] += 1
             self.last_error = f'{topic}: corrupt message ({REASONS[status]}); not used'
             return []
-        return self.handle_values(topic, int(d.stamps[k]), lambda: d.frame_id(k), d.values[k])
+        return self.handle_values(
+            topic,
+            int(d.stamps[k]),
+            lambda child: d.child_frame_id(k) if child else d.frame_id(k),
+            d.values[k],
+        )
 
     def handle_values(
-        self, topic: str, t: int, frame_id: Callable[[], str], values: np.ndarray
+        self, topic: str, t: int, frame_id: Callable[[bool], str], values: np.ndarray
     ) -> list[Processed]:
-        """Process one message given as its stamp (ns), a callable returning its frame_id, and its doubles
-        (the io.cdr layout of its type)."""
+        """Process one message given as its stamp (ns), a callable returning its frame_id (its
+        child_frame_id when called with True), and its doubles (the io.cdr layout of its type)."""
         return [
             p
             for m in self.decode_values(topic, t, frame_id, values)
@@ -204,7 +216,7 @@ class Estimator:
         return [] if got is None else self.decode_values(topic, *got)
 
     def decode_values(
-        self, topic: str, t: int, frame_id: Callable[[], str], values: np.ndarray
+        self, topic: str, t: int, frame_id: Callable[[bool], str], values: np.ndarray
     ) -> list[Measurement]:
         """:meth:`decode` of a message given as its stamp, frame_id callable and doubles."""
         for name, read in self.orientation_readers.get(topic, ()):
@@ -225,7 +237,7 @@ class Estimator:
 
     def _message_values(
         self, topic: str, msg: Any
-    ) -> tuple[int, Callable[[], str], np.ndarray] | None:
+    ) -> tuple[int, Callable[[bool], str], np.ndarray] | None:
         """(stamp ns, frame_id callable, doubles) of a message object; None (counted) when it lacks the
         fields of its configured type."""
         get = self._values.get(topic)
@@ -236,6 +248,7 @@ class Estimator:
             stamp = msg.header.stamp
             t = stamp.sec * 1_000_000_000 + stamp.nanosec
             frame_id = msg.header.frame_id
+            child_frame_id = getattr(msg, 'child_frame_id', '')
         except (AttributeError, TypeError) as exc:
             for stream in self.streams.get(topic, ()):
                 stream.counts.received += 1
@@ -245,10 +258,10 @@ class Estimator:
                     f'{cfg.topic}: message does not have the fields of {cfg.type}: {exc}'
                 )
             return None
-        return t, lambda: frame_id, values
+        return t, lambda child: child_frame_id if child else frame_id, values
 
     def _read(
-        self, stream: Stream, t: int, frame_id: Callable[[], str], values: np.ndarray
+        self, stream: Stream, t: int, frame_id: Callable[[bool], str], values: np.ndarray
     ) -> Measurement | None:
         """One stream's measurement of a message: stamp and frame checked, z and R read (BadMessage
         counted under its reason)."""
@@ -262,12 +275,15 @@ class Estimator:
                     f'{cfg.topic}: header.stamp is zero or negative; '
                     'the filters are driven by header stamps',
                 )
-            if cfg.frame_id and frame_id() != cfg.frame_id:
-                raise BadMessage(
-                    'wrong_frame',
-                    f'{cfg.topic}: header.frame_id is {frame_id()!r}, '
-                    f'measurement.{cfg.name}.frame_id expects {cfg.frame_id!r}',
-                )
+            if cfg.frame_id:
+                where, child = frame_of(cfg)
+                frame = frame_id(child)
+                if frame != cfg.frame_id:
+                    raise BadMessage(
+                        'wrong_frame',
+                        f'{cfg.topic}: {where} is {frame!r}, '
+                        f'measurement.{cfg.name}.frame_id expects {cfg.frame_id!r}',
+                    )
             z, R = stream.reader.read(
                 values, self.rotation.get(cfg.rotate_by) if cfg.rotate_by else None
             )
@@ -362,6 +378,14 @@ def start_up_warnings(cfg: Config, dt: float = 0.1) -> list[str]:
                 f'{model.name} is the most probable; consider mode imm, or measure {", ".join(lost)}'
             )
     return out
+
+
+def frame_of(cfg: MeasurementConfig) -> tuple[str, bool]:
+    """(field, whether it is the child frame) that measurement.<name>.frame_id is checked against: an
+    Odometry's twist is in its ``child_frame_id`` (REP 105), everything else in ``header.frame_id``."""
+    if cfg.type == 'nav_msgs/msg/Odometry' and all(f.startswith('twist.') for f in cfg.fields):
+        return 'child_frame_id', True
+    return 'header.frame_id', False
 
 
 def whiteness_monitor(cfg: Config) -> WhitenessMonitor:

@@ -91,6 +91,7 @@ def test_decoding_equals_rosbags_bitwise(type_name, little_endian):
         back = TYPESTORE.deserialize_cdr(raw, type_name)
         assert d.stamps[k] == back.header.stamp.sec * 1_000_000_000 + back.header.stamp.nanosec
         assert d.frame_id(k) == back.header.frame_id == m.header.frame_id
+        assert d.child_frame_id(k) == getattr(back, 'child_frame_id', '')
         assert d.values[k].tobytes() == expected_values(type_name, back).tobytes()
     idx = value_index(type_name)
     first = VALUES[type_name][1][0][0]

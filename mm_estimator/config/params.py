@@ -37,6 +37,8 @@ from mm_estimator.config.schema import (
 )
 from mm_estimator.core.augmented import AugmentedModel, augmented_model, parameter_model
 from mm_estimator.core.models import MotionModel, uses_parameter
+from mm_estimator.core.nonlinear import NonlinearModel, is_plain, parse_combination
+from mm_estimator.core.switching import generator_from_sojourn_times, generator_problem
 from mm_estimator.io.messages import MESSAGE_TYPES, check_field
 
 __all__ = [
@@ -114,6 +116,8 @@ class Config:
     output: OutputConfig
     validation: ValidationConfig = ValidationConfig()
     raw: dict[str, Any] = field(repr=False, default_factory=dict)
+    transition_rates: np.ndarray | None = None
+    """Mode imm in time: the generator Λ (M(dt) = e^{Λ dt}); None with a per-step transition_matrix."""
 
     @property
     def model_names(self) -> tuple[str, ...]:
@@ -307,22 +311,12 @@ def parse_config(flat: Mapping[str, Any]) -> Config:
     problem = floor_problem(mode, J, floor)
     if problem:
         raise ConfigError(f'parameter {problem}')
-    transition = None
-    if mode == 'imm':
-        values = r.get(BANK, 'transition_matrix')
-        transition = square('transition_matrix', values, J, diagonal_ok=False)
-        if (transition < 0).any() or not np.allclose(transition.sum(axis=1), 1.0, atol=1e-9):
-            raise ConfigError(
-                f'parameter transition_matrix: row i holds P(model i -> model j) and must be '
-                f'non-negative and sum to 1; row sums are {transition.sum(axis=1).tolist()}'
-            )
-    elif r.has(BANK, 'transition_matrix'):
-        r.get(BANK, 'transition_matrix')
+    transition, rates = _switching(r, mode, J)
 
     all_states = set(state)
     model_states: set[str] = set()
     for m in models:
-        model_states.update(m.states)
+        model_states.update(_quantities(m))
     missing = [s for s in state if s not in model_states]
     if missing:
         raise ConfigError(
@@ -368,7 +362,50 @@ def parse_config(flat: Mapping[str, Any]) -> Config:
         output,
         validation,
         dict(flat),
+        rates,
     )
+
+
+def _switching(r: _Values, mode: str, J: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(transition_matrix, transition_rates) of mode imm: exactly one of transition_matrix (per step),
+    transition_rates (a generator Λ) and mean_sojourn_times (Λ from them); (None, None) otherwise."""
+    keys = ('transition_matrix', 'transition_rates', 'mean_sojourn_times')
+    given = [k for k in keys if r.has(BANK, k)]
+    for k in given:
+        r.get(BANK, k)
+    if mode != 'imm':
+        return None, None
+    if len(given) != 1:
+        raise ConfigError(
+            f'parameter transition_matrix is required: mode imm needs exactly one of '
+            f'{", ".join(keys)}; got {given or "none"}'
+        )
+    key = given[0]
+    values = r.get(BANK, key)
+    if key == 'transition_matrix':
+        transition = square('transition_matrix', values, J, diagonal_ok=False)
+        if (transition < 0).any() or not np.allclose(transition.sum(axis=1), 1.0, atol=1e-9):
+            raise ConfigError(
+                f'parameter transition_matrix: row i holds P(model i -> model j) and must be '
+                f'non-negative and sum to 1; row sums are {transition.sum(axis=1).tolist()}'
+            )
+        return transition, None
+    if key == 'transition_rates':
+        rates = square('transition_rates', values, J, diagonal_ok=False)
+        problem = generator_problem(rates)
+        if problem:
+            raise ConfigError(
+                f'parameter transition_rates (the generator Λ, per second) {problem}'
+            )
+        return None, rates
+    if len(values) != J:
+        raise ConfigError(
+            f'parameter mean_sojourn_times has {len(values)} entries; expected one per model ({J})'
+        )
+    try:
+        return None, generator_from_sojourn_times(values)
+    except ValueError as exc:
+        raise ConfigError(f'parameter mean_sojourn_times: {exc}') from exc
 
 
 def floor_problem(mode: str, J: int, floor: float) -> str:
@@ -482,11 +519,7 @@ def _measurement(
             check_field(type_, f)
         except ValueError as exc:
             raise ConfigError(f'parameter {p}fields: {exc}') from exc
-    unknown = [s for s in states if s not in all_states]
-    if unknown:
-        raise ConfigError(
-            f'parameter {p}states names unknown states {unknown}; known: {sorted(all_states)}'
-        )
+    _check_measured(p, states, all_states)
     noise = r.get(MEASUREMENT, 'noise', name)
     rotate_by = r.get(MEASUREMENT, 'rotate_by', name)
     if rotate_by and rotate_by not in sources:
@@ -542,6 +575,37 @@ def _measurement(
         r.get(MEASUREMENT, 'gate', name),
         r.get(MEASUREMENT, 'frame_id', name),
         rotate_by,
+    )
+
+
+def _quantities(model: MotionModel) -> tuple[str, ...]:
+    """The names a model offers to the fused state and to measurements: its states, and the quantities a
+    nonlinear model derives from them (a unicycle's world-frame vx, vy)."""
+    return model.quantities() if isinstance(model, NonlinearModel) else model.states
+
+
+def _check_measured(p: str, states: tuple[str, ...], known: set[str]) -> None:
+    """Each entry of measurement.<name>.states is a state, a derived quantity, or a linear combination of
+    them ('wz + gyro_bias_z'); ConfigError naming the parameter otherwise."""
+    for entry in states:
+        try:
+            terms = parse_combination(entry)
+        except ValueError as exc:
+            raise ConfigError(f'parameter {p}states: {exc}') from exc
+        unknown = [q for q, _ in terms if q not in known]
+        if unknown:
+            raise ConfigError(
+                f'parameter {p}states names unknown states {unknown}; known: {sorted(known)}'
+            )
+
+
+def is_general(cfg: Config) -> bool:
+    """Whether some measurement row is more than one state (a combination or a derived quantity)."""
+    states = {s for m in cfg.models for s in m.states}
+    return any(
+        not (is_plain(terms) and terms[0][0] in states)
+        for m in cfg.measurements
+        for terms in map(parse_combination, m.states)
     )
 
 

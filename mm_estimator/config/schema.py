@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
 
-from mm_estimator.core import models
+from mm_estimator.core import models, nonlinear  # noqa: F401  (nonlinear registers its builders)
 from mm_estimator.core.augmented import FILTERS, PRESETS
 from mm_estimator.io.messages import MESSAGE_TYPES, ORIENTATION_TYPES
 
@@ -41,6 +41,7 @@ class Type(Enum):
     BOOL = 'bool'
     STRING_ARRAY = 'string[]'
     DOUBLE_ARRAY = 'double[]'
+    DOUBLE_OR_ARRAY = 'double or double[]'
     ENTRIES = 'double[] or string[]'
 
 
@@ -107,6 +108,8 @@ class Parameter:
             if not all(math.isfinite(v) for v in value):
                 raise ConfigError(f'parameter {full} must hold finite numbers, got {list(value)}')
             value = tuple(float(v) for v in value)
+        elif t is Type.DOUBLE_OR_ARRAY:
+            value = _double_or_array(full, value)
         else:
             if not isinstance(value, (list, tuple)) or not all(
                 isinstance(v, str) or _is_number(v) for v in value
@@ -122,6 +125,21 @@ class Parameter:
             if problem:
                 raise ConfigError(f'parameter {full} {problem}')
         return value
+
+
+def _double_or_array(full: str, value: Any) -> float | tuple[float, ...]:
+    """A finite number, or a non-empty list of finite numbers (a tuple)."""
+    if _is_number(value) and math.isfinite(value):
+        return float(value)
+    if (
+        isinstance(value, (list, tuple))
+        and value
+        and all(_is_number(v) and math.isfinite(v) for v in value)
+    ):
+        return tuple(float(v) for v in value)
+    raise ConfigError(
+        f'parameter {full} must be a finite number or a list of finite numbers, got {value!r}'
+    )
 
 
 def _is_number(value: Any) -> bool:
@@ -190,8 +208,27 @@ BANK = Block(
         Parameter(
             'transition_matrix',
             Type.DOUBLE_ARRAY,
-            doc='J×J row-major; row i holds P(model i → model j); rows sum to 1, entries ≥ 0',
-            shown_default='required in imm mode',
+            doc='J×J row-major; row i holds P(model i → model j) per measurement; rows sum to 1, '
+            'entries ≥ 0. Imm mode needs exactly one of `transition_matrix`, `transition_rates` '
+            'and `mean_sojourn_times`',
+            shown_default='—',
+        ),
+        Parameter(
+            'transition_rates',
+            Type.DOUBLE_ARRAY,
+            doc='imm switching in time: the J×J generator Λ row-major, Λ_ij ≥ 0 the rate per '
+            'second of switching from model i to model j, rows summing to 0; each step uses '
+            'M(dt) = e^(Λ dt), so the dwell times do not depend on the measurement rates',
+            shown_default='—',
+        ),
+        Parameter(
+            'mean_sojourn_times',
+            Type.DOUBLE_ARRAY,
+            doc='imm switching in time: J mean times in seconds spent in each model before leaving '
+            'it (Λ_ii = −1/τ_i, a departure going to each other model equally: '
+            'Λ_ij = 1/(τ_i (J − 1))); M(dt) = e^(Λ dt)',
+            shown_default='—',
+            check=lambda v: '' if all(t > 0 for t in v) else f'must be positive, got {list(v)}',
         ),
         Parameter(
             'models',
@@ -326,13 +363,26 @@ def _axes(default: tuple[str, ...]) -> Parameter:
     )
 
 
-def _q(what: str) -> Parameter:
+def _q(what: str, per_axis: bool = True) -> Parameter:
+    if not per_axis:
+        return Parameter(
+            'q',
+            Type.DOUBLE,
+            doc=f'continuous white-noise PSD driving the {what}; discretised exactly',
+            check=non_negative,
+        )
     return Parameter(
         'q',
-        Type.DOUBLE,
-        doc=f'continuous white-noise PSD driving the {what}; discretised exactly',
-        check=non_negative,
+        Type.DOUBLE_OR_ARRAY,
+        doc=f'continuous white-noise PSD driving the {what}, one for all axes or one per axis '
+        '(`q: [qx, qy, qz]`, in the order of `axes`); discretised exactly',
+        check=_non_negative_each,
     )
+
+
+def _non_negative_each(value: Any) -> str:
+    values = value if isinstance(value, tuple) else (value,)
+    return '' if all(v >= 0 for v in values) else f'must be >= 0, got {value!r}'
 
 
 for _kind, _what, _doc in (
@@ -347,8 +397,65 @@ register_model_kind(
     'known turn rate ω: states `[x, y, vx, vy]`, dv = ω J v dt + dw',
     (
         _axes(('x', 'y')),
-        _q('acceleration'),
+        _q('acceleration', per_axis=False),
         Parameter('turn_rate', Type.DOUBLE, doc='known turn rate ω in rad/s (+ left)'),
+    ),
+)
+
+register_model_kind(
+    'unicycle',
+    'a planar vehicle run as an EKF: states `[x, y, yaw, v, wz]` (+ `gyro_bias_z`, + `z, vz`), '
+    'v the horizontal forward speed, wz the yaw rate; derives the world-frame velocity `vx`, `vy`',
+    (
+        Parameter(
+            'q',
+            Type.DOUBLE_ARRAY,
+            doc='[q_v, q_wz]: white-noise PSDs of the forward acceleration (m²/s³) and of the yaw '
+            'acceleration (rad²/s³)',
+            check=lambda v: (
+                '' if len(v) == 2 and min(v) >= 0 else f'must be [q_v, q_wz], both >= 0, got {v}'
+            ),
+        ),
+        Parameter(
+            'gyro_bias',
+            Type.BOOL,
+            False,
+            'add the state `gyro_bias_z` (a random walk): measure a gyro with '
+            '`states: ["wz + gyro_bias_z"]`',
+        ),
+        Parameter(
+            'q_bias',
+            Type.DOUBLE,
+            0.0,
+            'PSD of the gyro bias random walk (rad²/s³)',
+            check=non_negative,
+        ),
+        Parameter(
+            'vertical',
+            Type.BOOL,
+            False,
+            'add the states `z, vz` (constant vertical velocity, white-noise acceleration of PSD '
+            '`q_z`): robots on slopes',
+        ),
+        Parameter(
+            'q_z', Type.DOUBLE, 0.0, 'PSD of the vertical acceleration (m²/s³)', check=non_negative
+        ),
+    ),
+)
+
+register_model_kind(
+    'constant_turn',
+    'the coordinated turn with the turn rate as a state, run as an EKF: states '
+    '`[x, y, vx, vy, wz]`; derives the speed `v` and the course `yaw` = atan2(vy, vx)',
+    (
+        _axes(('x', 'y')),
+        _q('acceleration', per_axis=False),
+        Parameter(
+            'q_turn',
+            Type.DOUBLE,
+            doc='white-noise PSD of the turn acceleration dω/dt (rad²/s³)',
+            check=non_negative,
+        ),
     ),
 )
 
@@ -542,7 +649,8 @@ MEASUREMENT = Block(
             'frame_id',
             Type.STRING,
             '',
-            "expected `header.frame_id` (`''` = any); other frames are rejected as `wrong_frame`",
+            "expected `header.frame_id` (`''` = any), or `child_frame_id` for an Odometry's twist fields (REP "
+            '105); other frames are rejected as `wrong_frame`',
         ),
         Parameter(
             'rotate_by',

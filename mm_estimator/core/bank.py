@@ -25,7 +25,8 @@ from typing import Any
 import numpy as np
 
 from mm_estimator.core import kernel
-from mm_estimator.core.models import MotionModel, kinematic_tables
+from mm_estimator.core.models import MotionModel, kinematic_tables, per_axis_q
+from mm_estimator.core.switching import MarkovSwitching
 
 LOG_2PI = kernel.LOG_2PI
 _MODES = {'static': kernel.STATIC, 'floored': kernel.FLOORED, 'imm': kernel.IMM}
@@ -173,11 +174,12 @@ class FilterBank:
         mode: str = 'static',
         min_probability: float = 0.0,
         transition_matrix: np.ndarray | None = None,
+        transition_rates: np.ndarray | None = None,
     ):
         if mode not in _MODES:
             raise ValueError(f'mode must be static, floored or imm, got {mode!r}')
-        if mode == 'imm' and transition_matrix is None:
-            raise ValueError('mode imm needs a transition matrix')
+        if mode == 'imm' and transition_matrix is None and transition_rates is None:
+            raise ValueError('mode imm needs a transition matrix or transition rates')
         self.models = tuple(models)
         self.mode = mode
         self._mode = _MODES[mode]
@@ -185,6 +187,7 @@ class FilterBank:
         self.transition = (
             None if transition_matrix is None else np.asarray(transition_matrix, float)
         )
+        self.switching = None if transition_rates is None else MarkovSwitching(transition_rates)
         self.fused_state = tuple(fused_state)
         self.state_names = union_state(self.fused_state, self.models)
         self.index = {s: i for i, s in enumerate(self.state_names)}
@@ -230,7 +233,7 @@ class FilterBank:
                 'constant_acceleration',
             ) and ('axes' in spec):
                 self._kind[j] = kernel.KINEMATIC
-                coef, power = kinematic_tables(m.kind, len(spec['axes']), float(spec['q']))
+                coef, power = kinematic_tables(m.kind, per_axis_q(spec['q'], spec['axes']))
                 self._table[j, :, :d, :d] = coef
                 self._power[j, :, :d, :d] = power
             else:
@@ -326,6 +329,14 @@ class FilterBank:
             self._tables[dt_ns] = hit
         return hit
 
+    def markov_matrix(self, dt_ns: int) -> np.ndarray:
+        """The IMM transition matrix of a step of dt_ns: M(dt) = e^{Λ dt} with transition rates, else the
+        per-step transition matrix."""
+        if self.switching is not None:
+            return self.switching.matrix(dt_ns)
+        assert self.transition is not None
+        return self.transition
+
     # ------------------------------------------------------------------ one measurement
 
     def step(
@@ -377,7 +388,7 @@ class FilterBank:
             self._power,
             self._table_for(dt_ns) if self._table_models else self._table,
             self._par,
-            self._M,
+            self._M if self.switching is None else self._switching_matrix(dt_ns),
             self._mode,
             float(self.floor),
             nf,
@@ -404,6 +415,11 @@ class FilterBank:
         raise ValueError(
             'innovation, its covariance or the update is not finite; measurement not used'
         )
+
+    def _switching_matrix(self, dt_ns: int) -> np.ndarray:
+        """M(dt) = e^{Λ dt} for the kernel (C-contiguous)."""
+        assert self.switching is not None
+        return np.ascontiguousarray(self.switching.matrix(max(dt_ns, 0)))
 
     def predict_to(self, t_ns: int) -> None:
         """Predict every model to t_ns without a measurement (x̂ = F x̂, P = F P Fᵀ + Q)."""

@@ -112,7 +112,7 @@ def decode_into(
     status: np.ndarray,
 ) -> None:
     """Decode messages k = buf[starts[k]:ends[k]] into values[k] (doubles), stamps[k] (ns), frame[k] =
-    (start, length) of the frame_id's bytes in buf (without the NUL), status[k] (OK or a reason)."""
+    (start, length) of the frame_id's bytes in buf (without the NUL), then the child_frame_id's, status[k] (OK or a reason)."""
     V = values.shape[1]
     scratch = np.empty(8, np.uint8)
     for k in range(starts.shape[0]):
@@ -145,9 +145,9 @@ def decode_into(
                 bad = True
                 status[k] = BAD_STRING
                 break
-            if i == 0:
-                frame[k, 0] = body + o
-                frame[k, 1] = n - 1
+            if i < 2:  # frame_id, child_frame_id (Odometry)
+                frame[k, 2 * i] = body + o
+                frame[k, 2 * i + 1] = n - 1
             o += n
         if bad:
             continue
@@ -168,8 +168,8 @@ def decode_into(
 
 @dataclass
 class Decoded:
-    """Messages of one type: values (K, V), stamps (K,) ns, frame (K, 2) start and length of each
-    frame_id in ``buffer``, status (K,) (OK or a reason, see :data:`REASONS`)."""
+    """Messages of one type: values (K, V), stamps (K,) ns, frame (K, 4) start and length of each
+    frame_id, then of each child_frame_id (Odometry), in ``buffer``, status (K,) (OK or a reason, see :data:`REASONS`)."""
 
     buffer: np.ndarray
     values: np.ndarray
@@ -178,7 +178,12 @@ class Decoded:
     status: np.ndarray
 
     def frame_id(self, k: int) -> str:
-        s, n = self.frame[k]
+        s, n = self.frame[k, 0], self.frame[k, 1]
+        return bytes(self.buffer[s : s + n]).decode('utf-8', 'replace')
+
+    def child_frame_id(self, k: int) -> str:
+        """An Odometry's child_frame_id ('' for the other types)."""
+        s, n = self.frame[k, 2], self.frame[k, 3]
         return bytes(self.buffer[s : s + n]).decode('utf-8', 'replace')
 
 
@@ -191,7 +196,7 @@ def decode(type_name: str, raws: Sequence[bytes]) -> Decoded:
     buf = np.frombuffer(b''.join(raws), np.uint8)
     values = np.zeros((K, value_count(type_name)))
     stamps = np.zeros(K, np.int64)
-    frame = np.zeros((K, 2), np.int64)
+    frame = np.zeros((K, 4), np.int64)
     status = np.zeros(K, np.int64)
     decode_into(buf, ends - lengths, ends, strings, values, stamps, frame, status)
     return Decoded(buf, values, stamps, frame, status)
