@@ -39,12 +39,13 @@ class Bank(Protocol):
     probabilities: np.ndarray
     floor: float
 
-    def measurement_indices(self, states: Sequence[str]) -> np.ndarray | slice: ...
+    def measurement_indices(self, states: Sequence[str]) -> Any:
+        """The bank's own description of H for these measured states (what ``step`` takes as idx)."""
 
     def step(
         self,
         t_ns: int,
-        idx: np.ndarray | slice,
+        idx: Any,
         z: np.ndarray,
         R: np.ndarray,
         angle: np.ndarray | None = None,
@@ -70,7 +71,7 @@ class StreamCounts:
 class Stream:
     cfg: MeasurementConfig
     reader: MeasurementReader
-    idx: np.ndarray | slice
+    idx: Any  # the bank's measurement_indices of the stream's states
     angle: np.ndarray | None
     counts: StreamCounts
 

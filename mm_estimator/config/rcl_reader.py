@@ -188,8 +188,7 @@ def load_rcl_yaml(text: str) -> Any:
     values, lists of mixed types or of lists)."""
     for event in yaml.parse(text, Loader=_Loader):
         if isinstance(event, yaml.AliasEvent):
-            raise RclYamlError(
-                f'line {event.start_mark.line + 1}: rcl does not support YAML aliases (*{event.anchor})'
-            )
+            line = '?' if event.start_mark is None else event.start_mark.line + 1
+            raise RclYamlError(f'line {line}: rcl does not support YAML aliases (*{event.anchor})')
     node = yaml.compose(text, Loader=_Loader)
     return None if node is None else _value(node)

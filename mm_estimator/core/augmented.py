@@ -30,9 +30,9 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import scipy.linalg
@@ -140,7 +140,9 @@ _NUMPY_MATH = {
 }
 
 
-def compile_stacked(entries: Sequence[Any], n: int, names: tuple[str, ...], what: str):
+def compile_stacked(
+    entries: Sequence[Any], n: int, names: tuple[str, ...], what: str
+) -> Callable[[np.ndarray], np.ndarray]:
     """models.compile_entries (same checks), evaluated for a stack of parameter vectors (K, q) -> (K, n, n)."""
     compile_entries(list(entries), n, names, what)  # validates, raises ValueError naming the entry
     codes = [
@@ -171,14 +173,16 @@ class _Transition:
         self._N = compile_stacked(list(spec[keys[1]]), self.n, names, keys[1])
 
     def M(self, theta: np.ndarray) -> np.ndarray:
-        return self._M(theta)[0]
+        M: np.ndarray = self._M(theta)[0]
+        return M
 
     def N(self, theta: np.ndarray) -> np.ndarray:
-        return self._N(theta)[0]
+        N: np.ndarray = self._N(theta)[0]
+        return N
 
     def F(self, thetas: np.ndarray, dt: float) -> np.ndarray:
         """e^{A(θ) dt} (continuous) or F(θ) (discrete) for a stack of parameter vectors (K, q) -> (K, n, n)."""
-        M = self._M(thetas)
+        M: np.ndarray = self._M(thetas)
         if not self.continuous:
             return M
         if dt == 0.0:
@@ -206,7 +210,7 @@ def _filterpy_classes() -> tuple[type, type, type]:
     class _UKF(UnscentedKalmanFilter):
         """filterpy's UKF with all sigma points propagated in one batched call of ``fx_batch``."""
 
-        fx_batch = None
+        fx_batch: Any = None
 
         def compute_process_sigmas(self, dt: float, fx: Any = None, **fx_args: Any) -> None:
             sigmas = self.points_fn.sigma_points(self.x, self.P)
@@ -215,10 +219,10 @@ def _filterpy_classes() -> tuple[type, type, type]:
     class _EKF(ExtendedKalmanFilter):
         """filterpy's EKF with a nonlinear mean prediction x ← f(x) (P ← F P F^T + Q as filterpy does)."""
 
-        fx = None
+        fx: Any = None
 
         def predict_x(self, u: Any = 0) -> None:
-            self.x = self.fx(self.x)
+            self.x: np.ndarray = self.fx(self.x)
 
     return _UKF, _EKF, MerweScaledSigmaPoints
 
@@ -295,7 +299,8 @@ class AugmentedFilter:
     @property
     def x(self) -> np.ndarray:
         """The augmented mean [x̂; θ̂]."""
-        return self.kf.x
+        x: np.ndarray = self.kf.x
+        return x
 
     @x.setter
     def x(self, value: np.ndarray) -> None:
@@ -303,7 +308,8 @@ class AugmentedFilter:
 
     @property
     def P(self) -> np.ndarray:
-        return self.kf.P
+        P: np.ndarray = self.kf.P
+        return P
 
     @P.setter
     def P(self, value: np.ndarray) -> None:
@@ -312,7 +318,8 @@ class AugmentedFilter:
     @property
     def theta(self) -> np.ndarray:
         """θ̂ of the estimated parameters (order of ``estimate``)."""
-        return self.kf.x[self.n :].copy()
+        theta: np.ndarray = self.kf.x[self.n :].copy()
+        return theta
 
     @property
     def theta_std(self) -> np.ndarray:
@@ -328,7 +335,8 @@ class AugmentedFilter:
 
     def _fx(self, xa: np.ndarray, dt: float) -> np.ndarray:
         """f([x; θ], dt) = [F(θ, dt) x; θ̄ + A_θ(dt) (θ − θ̄)]."""
-        return self._fx_batch(np.asarray(xa, float)[None], dt)[0]
+        fx: np.ndarray = self._fx_batch(np.asarray(xa, float)[None], dt)[0]
+        return fx
 
     def _fx_batch(self, XA: np.ndarray, dt: float) -> np.ndarray:
         """f for a stack of augmented states (K, n + p), one batched e^{A(θ_k) dt}."""
@@ -438,14 +446,14 @@ class AugmentedFilter:
         self.kf.x, self.kf.P = x, P
 
 
-def _residual(angle: np.ndarray | None):
+def _residual(angle: np.ndarray | None) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """z − ẑ, with the marked components wrapped to [−π, π)."""
     if angle is None or not np.any(angle):
         return np.subtract
     mask = np.asarray(angle, bool)
 
     def residual(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        d = np.subtract(a, b)
+        d: np.ndarray = np.subtract(a, b)
         d[..., mask] = (d[..., mask] + math.pi) % (2.0 * math.pi) - math.pi
         return d
 
@@ -738,7 +746,7 @@ class AugmentedBank:
         self.members: list[_Member | _EKF] = [
             _EKF(m, self.index)
             if isinstance(m, NonlinearModel)
-            else _Member(m, self.index, self.n)
+            else _Member(cast(AugmentedModel, m), self.index, self.n)
             for m in (self.models[j] for j in self.augmented)
         ]
         self.own = np.zeros((self.J, self.n), bool)
@@ -986,7 +994,7 @@ class AugmentedBank:
 
     def _restore(self, snap: tuple[Any, ...]) -> None:
         inner, members, self.probabilities, self.t_ns, self.steps = snap
-        if inner is not None:
+        if inner is not None and self.inner is not None:
             (
                 self.inner.x,
                 self.inner.P,
@@ -1045,6 +1053,7 @@ class AugmentedBank:
         if j in self.augmented:
             x, P = self.members[self.augmented.index(j)].state()
             return x.copy(), P.copy()
+        assert self.inner is not None
         return self.inner.model_estimate(self.linear.index(j))
 
     def parameter_estimates(self) -> dict[str, dict[str, tuple[float, float]]]:

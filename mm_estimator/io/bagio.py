@@ -6,7 +6,7 @@ import heapq
 import sys
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
@@ -61,11 +61,11 @@ def open_reader(path: str | Path) -> Any:
         raise BagError(f'bag {path} does not exist')
     try:
         if path.suffix != '.bag':
-            reader = Reader(path)
-            reader.open()
-            if all(c.msgtype in TYPESTORE.fielddefs for c in reader.connections):
-                return _Rosbag2Reader(reader)
-            reader.close()
+            rosbag2 = Reader(path)
+            rosbag2.open()
+            if all(c.msgtype in TYPESTORE.fielddefs for c in rosbag2.connections):
+                return _Rosbag2Reader(rosbag2)
+            rosbag2.close()
         reader = AnyReader([path], default_typestore=TYPESTORE)
         reader.open()
     except Exception as exc:  # rosbags raises several reader-specific errors
@@ -126,7 +126,7 @@ def raw_stamp(raw: bytes) -> int | None:
     is too short or is not CDR."""
     if len(raw) < 12 or raw[0] != 0 or raw[1] > 1:
         return None
-    order = 'little' if raw[1] == 1 else 'big'
+    order: Literal['little', 'big'] = 'little' if raw[1] == 1 else 'big'
     sec = int.from_bytes(raw[4:8], order, signed=True)
     return sec * 1_000_000_000 + int.from_bytes(raw[8:12], order)
 

@@ -86,13 +86,13 @@ def value_count(type_name: str) -> int:
 @njit(cache=True)
 def _u32(buf: np.ndarray, o: int, big: bool) -> int:
     if big:
-        return (
+        return int(
             (np.int64(buf[o]) << 24)
             | (np.int64(buf[o + 1]) << 16)
             | (np.int64(buf[o + 2]) << 8)
             | np.int64(buf[o + 3])
         )
-    return (
+    return int(
         (np.int64(buf[o + 3]) << 24)
         | (np.int64(buf[o + 2]) << 16)
         | (np.int64(buf[o + 1]) << 8)

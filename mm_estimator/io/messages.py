@@ -13,7 +13,7 @@ import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from operator import attrgetter
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -239,10 +239,29 @@ def orientation_reader(
     return read
 
 
+class MeasurementSpec(Protocol):
+    """What a reader needs of a measurement's configuration (config.params.MeasurementConfig is one)."""
+
+    @property
+    def topic(self) -> str: ...
+    @property
+    def type(self) -> str: ...
+    @property
+    def fields(self) -> tuple[str, ...]: ...
+    @property
+    def noise(self) -> str: ...
+    @property
+    def variances(self) -> tuple[float, ...]: ...
+    @property
+    def matrix(self) -> np.ndarray | None: ...
+    @property
+    def rotate_by(self) -> str: ...
+
+
 class MeasurementReader:
     """Converts one configured message stream's values (io.cdr layout) to (z, R), checking every number."""
 
-    def __init__(self, cfg: Any):
+    def __init__(self, cfg: MeasurementSpec):
         self.cfg = cfg
         mt = MESSAGE_TYPES[cfg.type]
         col = value_index(cfg.type)

@@ -13,6 +13,7 @@ and replay (rosbags classes) publish the same thing.  Every field is passed expl
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -210,7 +211,9 @@ class CdrOutputs:
     checked against a second template, so the result is byte-identical to serialising the message.
     """
 
-    def __init__(self, builder: OutputBuilder, serialize: Callable[[Any, str], bytes]):
+    def __init__(
+        self, builder: OutputBuilder, serialize: Callable[[Any, str], bytes | memoryview]
+    ):
         self.builder = builder
         n, J = len(builder.state), len(builder.model_names)
         self._prefix: dict[str, bytes] = {}
@@ -222,7 +225,7 @@ class CdrOutputs:
                 serialize,
                 key,
                 size,
-                lambda d, key=key: builder.array(key, d),
+                functools.partial(builder.array, key),
                 'std_msgs/msg/Float64MultiArray',
             )
         t0 = 1_000_000_007
@@ -239,7 +242,11 @@ class CdrOutputs:
 
     @staticmethod
     def _split(
-        serialize: Callable[[Any, str], bytes], key: str, size: int, build: Callable, type_: str
+        serialize: Callable[[Any, str], bytes | memoryview],
+        key: str,
+        size: int,
+        build: Callable[[np.ndarray], Any],
+        type_: str,
     ) -> bytes:
         a = bytes(serialize(build(np.zeros(size)), type_))
         b = bytes(serialize(build(np.arange(1.0, size + 1)), type_))

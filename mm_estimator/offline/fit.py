@@ -79,7 +79,7 @@ class Step:
 
     t_ns: int
     measurement: int
-    idx: np.ndarray | slice
+    idx: np.ndarray
     z: np.ndarray
     R: np.ndarray
     angle: np.ndarray | None

@@ -259,10 +259,10 @@ def replay(
 
     try:
         for p in steps:
-            nis = p.step.nis
-            if nis is not None:
+            nis, innovation = p.step.nis, p.step.innovation
+            if nis is not None and innovation is not None:
                 nis_sum += nis
-                nis_dof += p.step.innovation.shape[1]
+                nis_dof += innovation.shape[1]
                 nis_count += 1
             if labels:
                 v = parameter_vector(est.bank.parameter_estimates(), labels)

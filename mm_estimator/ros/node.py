@@ -20,17 +20,18 @@ into the node gives what replay gives.
 
 from __future__ import annotations
 
+import functools
 import math
 import signal
 import sys
 import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import replace
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.context import Context
 from rclpy.executors import (
@@ -39,10 +40,15 @@ from rclpy.executors import (
     SingleThreadedExecutor,
 )
 from rclpy.experimental.events_executor import EventsExecutor
-from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.publisher import Publisher
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.service import Service
 from rclpy.signals import SignalHandlerOptions
+from rclpy.subscription import Subscription
+from rclpy.timer import Timer
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
@@ -51,7 +57,7 @@ from mm_estimator.config.params import NODE_NAME, Config, ConfigError, floor_pro
 from mm_estimator.config.rcl_yaml import quote_params_files, rcl_hint
 from mm_estimator.config.schema import declaration, describe, is_dynamic
 from mm_estimator.core import kernel
-from mm_estimator.core.monitor import diagnostic_values
+from mm_estimator.core.monitor import WhitenessMonitor, diagnostic_values
 from mm_estimator.estimator import Estimator, Processed, whiteness_monitor
 from mm_estimator.io import cdr as cdr_decoder
 from mm_estimator.io.bagio import TYPESTORE, typestore_types
@@ -77,7 +83,15 @@ from mm_estimator.ros.echo import message_types
 WARN_THROTTLE_S = 5.0
 
 
-def subscription_qos(opts: NodeOptions) -> Any:
+class Spinner(Protocol):
+    """What the node needs of an executor (rclpy's, or rclpy.experimental's EventsExecutor)."""
+
+    def add_node(self, node: Node) -> Any: ...
+
+    def spin_once(self, timeout_sec: float | None = None) -> None: ...
+
+
+def subscription_qos(opts: NodeOptions) -> QoSProfile:
     """best_effort: SensorDataQoS (depth 5 unless node.qos.depth is set); reliable: reliable, depth (10)."""
     if opts.reliability == 'best_effort':
         qos = QoSProfile(
@@ -107,9 +121,9 @@ class EstimatorRuntime:
 
     def __init__(
         self,
-        node: Any,
+        node: Node,
         lifecycle: bool = False,
-        model_status_extra: Callable[[int], list[Any]] | None = None,
+        model_status_extra: Callable[[int], list[KeyValue]] | None = None,
     ):
         self.node = node
         self.lifecycle = lifecycle
@@ -120,12 +134,12 @@ class EstimatorRuntime:
         self.est: Estimator | None = None
         self.cdr: CdrOutputs | None = None
         self.labels: list[str] = []
-        self.monitor: Any = None
-        self.subscriptions: list[Any] = []
-        self.publishers: dict[str, Any] = {}
-        self.diagnostics_pub: Any = None
-        self.timer: Any = None
-        self.reset_service: Any = None
+        self.monitor: WhitenessMonitor | None = None
+        self.subscriptions: list[Subscription] = []
+        self.publishers: dict[str, Publisher] = {}
+        self.diagnostics_pub: Publisher | None = None
+        self.timer: Timer | None = None
+        self.reset_service: Service | None = None
         self.skipped_outputs = 0
         self.bank_resets = 0
         self.last_receipt_ns: dict[str, int] = {}
@@ -196,7 +210,7 @@ class EstimatorRuntime:
                     self._declaring = False
                 self.declared.append(name)
 
-    def _validate_parameters(self, params: list[Any]) -> Any:
+    def _validate_parameters(self, params: list[Parameter]) -> SetParametersResult:
         """Reject a run-time change with a reason: min_probability 0 < p < 1/J (0 in static), gate >= 0."""
         for p in params:
             reason = self._check(p.name, p.value)
@@ -218,7 +232,7 @@ class EstimatorRuntime:
             return floor_problem(self.cfg.mode, len(self.cfg.models), value)
         return ''
 
-    def _apply_parameters(self, params: list[Any]) -> None:
+    def _apply_parameters(self, params: list[Parameter]) -> None:
         """Apply accepted run-time changes to the bank, the streams and the options."""
         if self.est is None or self.cfg is None or self._declaring:
             return
@@ -295,7 +309,7 @@ class EstimatorRuntime:
                 self.node.create_subscription(
                     types(type_name),
                     topic,
-                    lambda msg, topic=topic: self.on_message(topic, msg),
+                    functools.partial(self.on_message, topic),
                     qos,
                     raw=True,
                 )
@@ -332,7 +346,7 @@ class EstimatorRuntime:
 
     # ------------------------------------------------------------------ data path
 
-    def on_message(self, topic: str, msg: Any) -> None:
+    def on_message(self, topic: str, msg: bytes | Any) -> None:
         """One message (serialised bytes, or a message object): Estimator.handle_raw / handle, then the
         output contract for each processed measurement. Never raises."""
         est = self.est
@@ -362,17 +376,17 @@ class EstimatorRuntime:
 
     def publish(self, p: Processed) -> None:
         """The contract messages of one processed measurement (CDR bytes); a non-finite one is counted, not published."""
+        est, nis, monitor, cdr = self.est, self.nis, self.monitor, self.cdr
+        assert est is not None and nis is not None and monitor is not None and cdr is not None
         step = p.step
-        if step.nis is not None:
-            self.nis.add(step.nis, step.innovation.shape[1])
+        if step.nis is not None and step.innovation is not None:
+            nis.add(step.nis, step.innovation.shape[1])
             if step.whitened is not None:
-                self.monitor.add_whitened(p.measurement, step.whitened)
-            else:
-                self.monitor.add(p.measurement, step.innovation, step.innovation_covariance)
+                monitor.add_whitened(p.measurement, step.whitened)
+            elif step.innovation_covariance is not None:
+                monitor.add(p.measurement, step.innovation, step.innovation_covariance)
         params = (
-            parameter_vector(self.est.bank.parameter_estimates(), self.labels)
-            if self.labels
-            else None
+            parameter_vector(est.bank.parameter_estimates(), self.labels) if self.labels else None
         )
         # one sum is finite exactly when every term is (or when they overflow it: not published either)
         if not math.isfinite(
@@ -390,25 +404,24 @@ class EstimatorRuntime:
         pubs = self.publishers
         if not pubs:
             return
-        for key, data in self.cdr.serialize(
-            p.stamp_ns, p.probabilities, p.mean, p.covariance
-        ).items():
+        for key, data in cdr.serialize(p.stamp_ns, p.probabilities, p.mean, p.covariance).items():
             pubs[key].publish(data)
         if params is not None:
-            pubs['parameters'].publish(self.cdr.array('parameters', params))
+            pubs['parameters'].publish(cdr.array('parameters', params))
 
-    def _on_reset(self, request: Any, response: Any) -> Any:
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         """~/reset: filters and probabilities back to their priors."""
-        if self.est is None:
+        est, cfg, nis, monitor = self.est, self.cfg, self.nis, self.monitor
+        if est is None or cfg is None or nis is None or monitor is None:
             response.success, response.message = False, 'not configured'
             return response
-        self.est.reset()
+        est.reset()
         self.bank_resets += 1
-        self.nis.clear()
-        self.monitor.reset()
+        nis.clear()
+        monitor.reset()
         response.success = True
         response.message = (
-            f'bank reset to its priors {dict(zip(self.cfg.model_names, self.cfg.priors.tolist()))}'
+            f'bank reset to its priors {dict(zip(cfg.model_names, cfg.priors.tolist()))}'
         )
         self._log.info(response.message)
         return response
@@ -438,16 +451,17 @@ class EstimatorRuntime:
                     self._reported_wrong.add(key)
                     self._log.error(text)
 
-    def model_extra(self, j: int, best: int) -> tuple[list[Any], bool]:
+    def model_extra(self, j: int, best: int) -> tuple[list[KeyValue], bool]:
         """Model j's whiteness KeyValues (and the hook's), and whether it warns: the most probable model
         failing the whiteness tests (the wrong models of a bank are expected to fail)."""
+        assert self.monitor is not None
         status = self.monitor.status(j)
         extra = key_values(diagnostic_values(status))
         if self.model_status_extra is not None:
             extra += list(self.model_status_extra(j))
         return extra, j == best and status.get('white') is False
 
-    def diagnostics(self) -> Any:
+    def diagnostics(self) -> DiagnosticArray:
         """The DiagnosticArray of now: models, measurements, orientation sources, bank."""
         est, cfg, opts = self.est, self.cfg, self.opts
         assert est is not None and cfg is not None and opts is not None and self.nis is not None
@@ -558,12 +572,51 @@ def m_gate(est: Estimator, name: str) -> float:
 # ----------------------------------------------------------------------------- node classes
 
 
+class LifecycleEstimatorNode(LifecycleNode):
+    """The estimator as a managed node: configure builds it, activate connects it."""
+
+    def __init__(
+        self,
+        node_name: str,
+        *,
+        context: Context,
+        model_status_extra: Callable[[int], list[KeyValue]] | None = None,
+    ):
+        super().__init__(node_name, context=context)
+        self.runtime = EstimatorRuntime(self, True, model_status_extra)
+        self.runtime.declare()
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            self.runtime.configure()
+        except ConfigError as exc:
+            self.get_logger().error(f'bad parameters: {exc}')
+            return TransitionCallbackReturn.FAILURE
+        return super().on_configure(state)
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.runtime.activate()
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.runtime.deactivate()
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.runtime.cleanup()
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.runtime.cleanup()
+        return super().on_shutdown(state)
+
+
 def make_node(
-    context: Any,
+    context: Context,
     node_name: str,
     lifecycle: bool,
-    model_status_extra: Callable[[int], list[Any]] | None = None,
-) -> tuple[Any, EstimatorRuntime]:
+    model_status_extra: Callable[[int], list[KeyValue]] | None = None,
+) -> tuple[Node, EstimatorRuntime]:
     """A configured, active plain Node (ConfigError before any subscription) or an unconfigured LifecycleNode."""
     if not lifecycle:
         node = Node(node_name, context=context)
@@ -576,57 +629,23 @@ def make_node(
             raise
         runtime.activate()
         return node, runtime
-    node = _lifecycle_class()(node_name, context=context, model_status_extra=model_status_extra)
-    return node, node.runtime
+    managed = LifecycleEstimatorNode(
+        node_name, context=context, model_status_extra=model_status_extra
+    )
+    return managed, managed.runtime
 
 
-def _lifecycle_class() -> type:
-
-    class LifecycleEstimatorNode(LifecycleNode):
-        """The estimator as a managed node: configure builds it, activate connects it."""
-
-        def __init__(self, node_name: str, *, context: Any, model_status_extra: Any = None):
-            super().__init__(node_name, context=context)
-            self.runtime = EstimatorRuntime(self, True, model_status_extra)
-            self.runtime.declare()
-
-        def on_configure(self, state: Any) -> Any:
-            try:
-                self.runtime.configure()
-            except ConfigError as exc:
-                self.get_logger().error(f'bad parameters: {exc}')
-                return TransitionCallbackReturn.FAILURE
-            return super().on_configure(state)
-
-        def on_activate(self, state: Any) -> Any:
-            self.runtime.activate()
-            return super().on_activate(state)
-
-        def on_deactivate(self, state: Any) -> Any:
-            self.runtime.deactivate()
-            return super().on_deactivate(state)
-
-        def on_cleanup(self, state: Any) -> Any:
-            self.runtime.cleanup()
-            return super().on_cleanup(state)
-
-        def on_shutdown(self, state: Any) -> Any:
-            self.runtime.cleanup()
-            return super().on_shutdown(state)
-
-    return LifecycleEstimatorNode
-
-
-def make_executor(kind: str, context: Any) -> Any:
+def make_executor(kind: str, context: Context) -> Spinner:
     """events: rclpy.experimental.EventsExecutor (the README's node section says why); single; multi."""
     if kind == 'events':
-        return EventsExecutor(context=context)
+        events: Spinner = EventsExecutor(context=context)
+        return events
     if kind == 'single':
         return SingleThreadedExecutor(context=context)
     return MultiThreadedExecutor(context=context)
 
 
-def probe_overrides(context: Any, node_name: str) -> dict[str, Any]:
+def probe_overrides(context: Context, node_name: str) -> dict[str, Any]:
     """The parameter overrides (params files, -p) that apply to ``node_name``, read with a short-lived node.
 
     Needed before the node exists: ``node.lifecycle`` chooses its class and ``node.executor`` the executor.
@@ -644,7 +663,7 @@ def probe_overrides(context: Any, node_name: str) -> dict[str, Any]:
         probe.destroy_node()
 
 
-def spin(executor: Any, context: Any, stop: Callable[[], bool]) -> None:
+def spin(executor: Spinner, context: Context, stop: Callable[[], bool]) -> None:
     """Spin until ``stop()`` or shutdown: a spin_once loop, so that Python signal handlers run between events.
 
     (``EventsExecutor.spin()`` did not dispatch here and a signal cannot interrupt it: see the README.)
