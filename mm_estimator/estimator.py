@@ -181,8 +181,12 @@ class Estimator:
         return self.handle_decoded(topic, d, 0)
 
     def handle_decoded(self, topic: str, d: Decoded, k: int) -> list[Processed]:
-        """Process message k of a decoded batch (:func:`mm_estimator.io.cdr.decode`); a message that
-        could not be decoded is counted as corrupt (and rejected as 'corrupt' by each of its streams)."""
+        """Process message k of a decoded batch (:func:`mm_estimator.io.cdr.decode`)."""
+        return [p for m in self.decode_decoded(topic, d, k) if (p := self._step(m)) is not None]
+
+    def decode_decoded(self, topic: str, d: Decoded, k: int) -> list[Measurement]:
+        """:meth:`decode` of message k of a decoded batch; a message that could not be decoded is
+        counted as corrupt (and rejected as 'corrupt' by each of its streams)."""
         status = int(d.status[k])
         if status != OK:
             self.corrupt += 1
@@ -191,7 +195,7 @@ class Estimator:
                 stream.counts.rejected['corrupt'] += 1
             self.last_error = f'{topic}: corrupt message ({REASONS[status]}); not used'
             return []
-        return self.handle_values(
+        return self.decode_values(
             topic,
             int(d.stamps[k]),
             lambda child: d.child_frame_id(k) if child else d.frame_id(k),

@@ -6,7 +6,7 @@ import heapq
 import sys
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
@@ -76,59 +76,16 @@ def open_reader(path: str | Path) -> Any:
     return reader
 
 
-def read_sorted(
-    path: str | Path, topics: Mapping[str, str], warn=None
-) -> tuple[list[tuple[int, int, str, Any]], int]:
-    """Messages of the configured topics (topic -> type), deserialised and sorted by header stamp.
-
-    Returns ([(stamp_ns, order, topic, msg)], corrupt) where corrupt counts messages that could not
-    be deserialised.  A configured topic absent from the bag is a warning; a topic of another type
-    is an error.  Ties in stamp keep the bag's order.
-    """
-    warn = warn or (lambda text: print(f'warning: {text}', file=sys.stderr))
-    reader = open_reader(path)
-    try:
-        present = {c.topic: c.msgtype for c in reader.connections}
-        for topic, type_ in topics.items():
-            if topic not in present:
-                warn(
-                    f'topic {topic} ({type_}) is configured but not in bag {path}; bag topics: {sorted(present)}'
-                )
-            elif present[topic] != type_:
-                raise BagError(
-                    f'topic {topic} in bag {path} has type {present[topic]}, but the parameters '
-                    f'configure {type_}'
-                )
-        conns = [c for c in reader.connections if c.topic in topics]
-        items: list[tuple[int, int, str, Any]] = []
-        corrupt = 0
-        try:
-            for order, (conn, _log_ns, raw) in enumerate(reader.messages(connections=conns)):
-                try:
-                    msg = reader.deserialize(raw, conn.msgtype)
-                    st = msg.header.stamp
-                    items.append((st.sec * 1_000_000_000 + st.nanosec, order, conn.topic, msg))
-                except Exception:  # a corrupt message: counted, never fatal
-                    corrupt += 1
-        except Exception as exc:
-            raise BagError(
-                f'bag {path} is corrupt: reading stopped after {len(items)} messages '
-                f'({type(exc).__name__}: {exc})'
-            ) from exc
-    finally:
-        reader.close()
-    items.sort(key=lambda it: (it[0], it[1]))
-    return items, corrupt
-
-
 def raw_stamp(raw: bytes) -> int | None:
     """header.stamp (ns) of a serialised stamped message (the body's first 8 bytes), None when the buffer
     is too short or is not CDR."""
     if len(raw) < 12 or raw[0] != 0 or raw[1] > 1:
         return None
-    order: Literal['little', 'big'] = 'little' if raw[1] == 1 else 'big'
-    sec = int.from_bytes(raw[4:8], order, signed=True)
-    return sec * 1_000_000_000 + int.from_bytes(raw[8:12], order)
+    if raw[1] == 1:
+        sec = int.from_bytes(raw[4:8], 'little', signed=True)
+        return sec * 1_000_000_000 + int.from_bytes(raw[8:12], 'little')
+    sec = int.from_bytes(raw[4:8], 'big', signed=True)
+    return sec * 1_000_000_000 + int.from_bytes(raw[8:12], 'big')
 
 
 def stream_sorted(
@@ -147,7 +104,8 @@ def stream_sorted(
     one and its stamp is at most each topic's latest stamp (each topic's own stamps are taken to be non-decreasing, as a sensor's are; with them the
     order is exactly that of sorting the whole bag).  At most ``max_buffer`` messages are held (a topic
     that stops holds the others back only that far).  A message whose stamp cannot be read is passed to
-    ``on_corrupt``.  ROS 1 messages are converted to CDR by rosbags.  Errors as :func:`read_sorted`.
+    ``on_corrupt``.  ROS 1 messages are converted to CDR by rosbags.  A configured topic absent from the
+    bag is a warning (``warn``); a topic of another type is a BagError.
     """
     warn = warn or (lambda text: print(f'warning: {text}', file=sys.stderr))
     reader = open_reader(path)

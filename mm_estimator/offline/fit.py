@@ -51,7 +51,7 @@ from mm_estimator.config.params import (
 from mm_estimator.core.bank import FilterBank
 from mm_estimator.core.models import MotionModel, linear_discretiser, uses_parameter
 from mm_estimator.estimator import Estimator
-from mm_estimator.io.bagio import read_sorted
+from mm_estimator.offline.replay import decoded_messages
 
 HESSIAN_STEP = 1e-3
 """Relative step of the central-difference Hessian (natural parameters)."""
@@ -295,8 +295,14 @@ def prepare(
     )
     est = Estimator(single)
     warnings: list[str] = []
-    items, _ = read_sorted(bag, est.topic_types, warn=warnings.append)
-    present = {topic for _, _, topic, _ in items}
+    present: set[str] = set()
+    steps = []
+    for topic, decoded, k in decoded_messages(bag, est, warn=warnings.append):
+        present.add(topic)
+        for d in est.decode_decoded(topic, decoded, k):
+            steps.append(
+                Step(d.t_ns, used.index(d.stream.cfg), d.stream.idx, d.z, d.R, d.stream.angle)
+            )
     absent = sorted({mc.topic for mc in used} - present)
     if absent:
         detail = '; '.join(warnings) if warnings else 'the topic is there but has no messages'
@@ -306,13 +312,6 @@ def prepare(
         )
     for text in warnings:
         warn(text)
-    steps = [
-        Step(
-            d.t_ns, used.index(d.stream.cfg), d.stream.idx, d.z.copy(), d.R.copy(), d.stream.angle
-        )
-        for _, _, topic, msg in items
-        for d in est.decode(topic, msg)
-    ]
     rejected = {k: dict(c.rejected) for k, c in est.counts.items() if c.rejected}
     if not steps:
         raise FitError(

@@ -17,7 +17,7 @@ from tqdm import tqdm
 from mm_estimator.config.params import Config
 from mm_estimator.estimator import Estimator, Processed
 from mm_estimator.io.bagio import TYPESTORE, BagWriter, stream_sorted, typestore_types
-from mm_estimator.io.cdr import decode
+from mm_estimator.io.cdr import Decoded, decode
 from mm_estimator.io.outputs import (
     PARAMETERS_TOPIC,
     TOPICS,
@@ -119,16 +119,22 @@ class ReplayResult:
         }
 
 
-def _messages(bag: str | Path, est: Estimator, progress: bool) -> Iterator[Processed]:
-    """The bag's configured topics through the estimator in header-stamp order, streamed: each chunk's
-    messages decoded per topic in one call (io.cdr), then handled one by one."""
+def decoded_messages(
+    bag: str | Path,
+    est: Estimator,
+    progress: bool = False,
+    warn: Callable[[str], None] | None = None,
+) -> Iterator[tuple[str, Decoded, int]]:
+    """The bag's configured topics in header-stamp order, streamed: (topic, decoded batch, k) for each
+    message, each chunk's messages decoded per topic in one call (io.cdr).  A message whose stamp cannot
+    be read counts in the estimator's ``corrupt``."""
     types = est.topic_types
 
     def corrupt(topic: str) -> None:
         est.corrupt += 1
 
     bar = tqdm(desc=f'replay {Path(bag).name}', unit='msg', file=sys.stderr) if progress else None
-    for chunk in stream_sorted(bag, types, on_corrupt=corrupt):
+    for chunk in stream_sorted(bag, types, warn=warn, on_corrupt=corrupt):
         raws: dict[str, list[bytes]] = {}
         where = []
         for _, _, topic, raw in chunk:
@@ -137,11 +143,17 @@ def _messages(bag: str | Path, est: Estimator, progress: bool) -> Iterator[Proce
             lst.append(raw)
         decoded = {topic: decode(types[topic], lst) for topic, lst in raws.items()}
         for (_, _, topic, _), k in zip(chunk, where):
-            yield from est.handle_decoded(topic, decoded[topic], k)
+            yield topic, decoded[topic], k
         if bar is not None:
             bar.update(len(chunk))
     if bar is not None:
         bar.close()
+
+
+def _messages(bag: str | Path, est: Estimator, progress: bool) -> Iterator[Processed]:
+    """The bag's configured topics through the estimator in header-stamp order, streamed."""
+    for topic, d, k in decoded_messages(bag, est, progress):
+        yield from est.handle_decoded(topic, d, k)
 
 
 def process_bag(
