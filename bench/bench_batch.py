@@ -82,12 +82,13 @@ def serial_tasks(tasks: list[Task]) -> float:
     return time.perf_counter() - start
 
 
-def dask_run(client: Client, tasks: list[Task], results: Path) -> float:
+def dask_run(client: Client, tasks: list[Task], results: Path) -> tuple[float, float]:
+    """(elapsed, the tasks' own wall time summed over the workers)."""
     start = time.perf_counter()
     out = run_batch(client, tasks, results, progress=False)
     elapsed = time.perf_counter() - start
     assert out.failed == 0, [r for r in out.rows if r['status'] != 'ok'][:3]
-    return elapsed
+    return elapsed, sum(r['wall_time_s'] for r in out.rows)
 
 
 def main() -> int:
@@ -129,15 +130,15 @@ def main() -> int:
             ]
             print(
                 f'first pass on the fresh workers: '
-                f'{cold[0]:.2f} s (1 worker), {cold[1]:.2f} s (2 workers); load average {load()}'
+                f'{cold[0][0]:.2f} s (1 worker), {cold[1][0]:.2f} s (2 workers); load average {load()}'
             )
             for r in range(args.rounds):
                 results = directory / f'results_{r}'
                 tasks = make_tasks('replay', inputs, results, {})
                 t_plain = serial_replay(inputs)
                 t_task = serial_tasks(tasks)
-                t1 = dask_run(c1, tasks, results / 'w1')
-                t2 = dask_run(c2, tasks, results / 'w2')
+                t1, busy1 = dask_run(c1, tasks, results / 'w1')
+                t2, busy2 = dask_run(c2, tasks, results / 'w2')
                 print(f'round {r + 1} (warm workers): load average now {load()}')
                 print('| run | time s | per bag ms | bags/s |')
                 print('|---|---|---|---|')
@@ -151,6 +152,12 @@ def main() -> int:
                 print(
                     f'speed-up 2 workers vs 1: {t1 / t2:.2f}x; vs the serial replay loop: '
                     f'{t_plain / t2:.2f}x'
+                )
+                print(
+                    f'task time in the workers (row wall_time_s): {1000 * busy1 / n:.1f} ms per bag '
+                    f'with 1 worker, {1000 * busy2 / n:.1f} ms with 2 (the batch task serially: '
+                    f'{1000 * t_task / n:.1f} ms); Dask between the tasks, 1 worker: '
+                    f'{1000 * (t1 - busy1) / n:.1f} ms per bag'
                 )
                 print(
                     f'overhead per bag, 1 worker vs the serial replay loop: '
