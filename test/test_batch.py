@@ -431,3 +431,32 @@ def test_ctrl_c_keeps_the_finished_rows(tmp_path: Path, bags: list[Path]) -> Non
     kept = pq.read_table(results / 'replay.parquet').to_pylist()
     assert 3 <= len(kept) < 120 and all(r['status'] == 'ok' for r in kept)
     assert len(kept) == len(list((results / 'runs').glob('*/row.json')))
+
+
+def test_command_line_options_reach_the_tasks(tmp_path: Path) -> None:
+    from mm_estimator.cli.batch import options
+    from mm_estimator.cli.main import build_parser
+
+    args = build_parser().parse_args(
+        ['batch', 'fit', 'b1', '--params', 'p.yaml', '--results', str(tmp_path)]
+        + ['--estimate', 'c,k', '--model', 'brand_a', '--compare', 'none', '--bound', 'c=0.1:5']
+    )
+    assert options(args) == {
+        'estimate': ['c', 'k'],
+        'model': 'brand_a',
+        'compare': [],
+        'positive': None,
+        'bounds': {'c': [0.1, 5.0]},
+        'method': 'L-BFGS-B',
+    }
+    args = build_parser().parse_args(
+        ['batch', 'validate', 'b1', '--results', str(tmp_path), '--model', 'cv', '--when', 'cv']
+        + ['--bonferroni', '--report', '--sweep', 'min_probability=0.01,0.02']
+    )
+    got = options(args)
+    assert (
+        got['models'] == ['cv'] and got['when'] == ['cv'] and got['bonferroni'] and got['report']
+    )
+    assert args.sweep == ['min_probability=0.01,0.02'] and args.params is None
+    args = build_parser().parse_args(['batch', 'replay', 'b1', '--results', 'r', '--no-truth'])
+    assert options(args) == {'write_bags': False, 'truth': False}
