@@ -158,7 +158,11 @@ def main(args: argparse.Namespace) -> int:
     try:
         return _main(args)
     except KeyboardInterrupt:
-        print('mm-estimator batch: interrupted before any result', file=sys.stderr)
+        print(
+            f'mm-estimator batch: interrupted; the finished rows are kept in {args.results}/runs '
+            '(--resume goes on from them)',
+            file=sys.stderr,
+        )
         return INTERRUPTED
 
 

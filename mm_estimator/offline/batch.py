@@ -783,6 +783,7 @@ def run_batch(
                 on_row(row)
     except KeyboardInterrupt:
         out.interrupted = True
+        bar.leave = False  # the caller's one line says what happened
         client.cancel(futures, force=True)  # type: ignore[no-untyped-call]
     finally:
         bar.close()
