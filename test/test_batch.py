@@ -460,3 +460,17 @@ def test_command_line_options_reach_the_tasks(tmp_path: Path) -> None:
     assert args.sweep == ['min_probability=0.01,0.02'] and args.params is None
     args = build_parser().parse_args(['batch', 'replay', 'b1', '--results', 'r', '--no-truth'])
     assert options(args) == {'write_bags': False, 'truth': False}
+
+
+def test_the_streamed_truth_share_equals_the_one_of_the_arrays(bags: list[Path]) -> None:
+    from mm_estimator.config.params import load_config
+    from mm_estimator.offline.batch import truth_share
+    from mm_estimator.offline.replay import replay
+
+    cfg = load_config(MANEUVER)
+    (task,) = make_tasks('replay', [BagInput(bags[1], MANEUVER)], bags[1].parent / 'unused', {})
+    row = run_task(task)
+    result = replay(bags[1], cfg)
+    share, steps = truth_share(bags[1], cfg.model_names, result.stamps_ns, result.probabilities)
+    assert (row['truth_share'], row['truth_steps']) == (share, steps)
+    assert steps == 150 and 0.9 < share < 1.0

@@ -178,6 +178,13 @@ def _main(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f'mm-estimator batch: bad parameters: {exc}', file=sys.stderr)
         return 2
+    if args.workers is not None and args.scheduler:
+        print(
+            'mm-estimator batch: --workers sizes the local cluster; with --scheduler the '
+            "cluster's own workers run the tasks",
+            file=sys.stderr,
+        )
+        return 2
     if args.workers is not None and args.workers < 1:
         print('mm-estimator batch: --workers must be at least 1', file=sys.stderr)
         return 2

@@ -23,8 +23,10 @@ Everything else travels back in the row and is written by the client.
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import hashlib
+import inspect
 import json
 import logging
 import math
@@ -410,16 +412,59 @@ def _replay_columns(summary: Mapping[str, Any]) -> dict[str, Any]:
     return row
 
 
+class TruthShare:
+    """Counts, step by step (an ``on_step`` callback), how often the most probable model is the true one
+    (the latest ``/ground_truth/model`` sample at or before the step's stamp, as
+    :func:`~mm_estimator.offline.validate.truth_labels`), over the steps whose true model is one of
+    ``models``: no per-step array is kept."""
+
+    def __init__(self, truth: tuple[np.ndarray, list[str]], models: Sequence[str]):
+        self.t = [int(v) for v in truth[0]]
+        index = {m: j for j, m in enumerate(models)}
+        self.true_j = [index.get(name, -1) for name in truth[1]]
+        self.hits = 0
+        self.steps = 0
+
+    def __call__(self, p: Processed) -> None:
+        k = bisect.bisect_right(self.t, p.stamp_ns) - 1
+        if k >= 0 and self.true_j[k] >= 0:
+            self.steps += 1
+            self.hits += int(np.argmax(p.probabilities)) == self.true_j[k]
+
+    @property
+    def share(self) -> float | None:
+        return self.hits / self.steps if self.steps else None
+
+
+STREAMING = 'keep' in inspect.signature(replay).parameters
+"""replay(keep=False), the streaming replay (compiled hot path issue), keeps no per-step arrays: the
+memory of a task is then independent of the bag's length.  The batch needs none of them."""
+
+
 def _run_replay(task: Task, cfg: Config, run_dir: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     lik = BankLikelihood(cfg)
+    truth: TruthShare | None = None
+    if task.options.get('truth', True):  # a second open of the bag, for its truth topic only
+        try:
+            known = read_truth(task.bag)
+        except ValidationError:  # a truth topic of another type: no truth share
+            known = None
+        truth = None if known is None else TruthShare(known, cfg.model_names)
+
+    def on_step(p: Processed) -> None:
+        lik(p)
+        if truth is not None:
+            truth(p)
+
     output: Path | None = None
     tmp: Path | None = None
     if task.options.get('write_bags'):
         run_dir.mkdir(parents=True, exist_ok=True)
         tmp = run_dir / f'{TMP_PREFIX}output-{uuid.uuid4().hex[:8]}'
         output = run_dir / 'output'
+    streaming: dict[str, Any] = {'keep': False} if STREAMING else {}
     try:
-        result = replay(task.bag, cfg, tmp, on_step=lik)
+        result = replay(task.bag, cfg, tmp, on_step=on_step, **streaming)
         if tmp is not None and output is not None:
             _replace_dir(tmp, output)
     finally:
@@ -431,9 +476,9 @@ def _run_replay(task: Task, cfg: Config, run_dir: Path) -> tuple[dict[str, Any],
     row['log_likelihood_steps'] = lik.count
     for m, v in zip(cfg.model_names, lik.per_model):
         row[f'mean_log_likelihood.{m}'] = float(v) / lik.count if lik.count else None
-    if task.options.get('truth', True):  # a second open of the bag, for its truth topic only
-        share, n = truth_share(task.bag, cfg.model_names, result.stamps_ns, result.probabilities)
-        row['truth_share'], row['truth_steps'] = share, n
+    if task.options.get('truth', True):
+        row['truth_share'] = None if truth is None else truth.share
+        row['truth_steps'] = 0 if truth is None else truth.steps
     if output is not None:
         row['output'] = str(output)
     return row, summary
