@@ -720,7 +720,7 @@ def open_client(
     ``memory_limit`` (per worker; ``'auto'``: the machine's memory / workers) is restarted by its
     nanny, which counts as a death.  An existing scheduler uses its own configuration."""
     if scheduler:
-        with Client(scheduler) as client:  # type: ignore[no-untyped-call]
+        with Client(scheduler) as client:
             yield client
         return
     n = workers or os.cpu_count() or 1
@@ -731,7 +731,7 @@ def open_client(
     }
     with dask.config.set(settings):
         with (
-            LocalCluster(  # type: ignore[no-untyped-call]
+            LocalCluster(
                 n_workers=n,
                 threads_per_worker=1,
                 processes=True,
@@ -744,7 +744,7 @@ def open_client(
                 memory_limit=memory_limit,
                 preload=[__name__],
             ) as cluster,
-            Client(cluster) as client,  # type: ignore[no-untyped-call]
+            Client(cluster) as client,
         ):
             yield client
 
@@ -809,7 +809,7 @@ def run_batch(
     try:
         futures = [client.submit(function, t, pure=False) for t in todo]
         by_future = {f.key: t for f, t in zip(futures, todo)}
-        for fut in as_completed(futures):  # type: ignore[no-untyped-call]
+        for fut in as_completed(futures):
             task = by_future[fut.key]
             try:
                 row = fut.result()
@@ -829,7 +829,7 @@ def run_batch(
     except KeyboardInterrupt:
         out.interrupted = True
         bar.leave = False  # the caller's one line says what happened
-        client.cancel(futures, force=True)  # type: ignore[no-untyped-call]
+        client.cancel(futures, force=True)
     finally:
         bar.close()
         out.rows = [r for r in rows if r is not None]
