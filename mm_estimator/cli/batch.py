@@ -158,7 +158,11 @@ def main(args: argparse.Namespace) -> int:
     try:
         return _main(args)
     except KeyboardInterrupt:
-        print('mm-estimator batch: interrupted before any result', file=sys.stderr)
+        print(
+            f'mm-estimator batch: interrupted; the finished rows are kept in {args.results}/runs '
+            '(--resume goes on from them)',
+            file=sys.stderr,
+        )
         return INTERRUPTED
 
 
@@ -173,6 +177,13 @@ def _main(args: argparse.Namespace) -> int:
         return 2
     except ConfigError as exc:
         print(f'mm-estimator batch: bad parameters: {exc}', file=sys.stderr)
+        return 2
+    if args.workers is not None and args.scheduler:
+        print(
+            'mm-estimator batch: --workers sizes the local cluster; with --scheduler the '
+            "cluster's own workers run the tasks",
+            file=sys.stderr,
+        )
         return 2
     if args.workers is not None and args.workers < 1:
         print('mm-estimator batch: --workers must be at least 1', file=sys.stderr)
