@@ -53,7 +53,7 @@ from mm_estimator.core.nonlinear import (
     member_rows,
     parse_combination,
 )
-from mm_estimator.core.switching import MarkovSwitching
+from mm_estimator.core.switching import MarkovSwitching, transition_at
 from mm_estimator.core.whiteness import whiten
 
 KIND = 'augmented_linear'
@@ -835,11 +835,8 @@ class AugmentedBank:
         return hit
 
     def markov_matrix(self, dt_ns: int) -> np.ndarray:
-        """M(dt) = e^{Λ dt} with transition rates, else the per-step transition matrix."""
-        if self.switching is not None:
-            return self.switching.matrix(dt_ns)
-        assert self.transition is not None
-        return self.transition
+        """The IMM transition matrix of a step of dt_ns (:func:`~mm_estimator.core.switching.transition_at`)."""
+        return transition_at(self.switching, self.transition, dt_ns)
 
     # ------------------------------------------------------------------ one measurement
 

@@ -26,7 +26,7 @@ import numpy as np
 
 from mm_estimator.core import kernel
 from mm_estimator.core.models import MotionModel, kinematic_tables, per_axis_q
-from mm_estimator.core.switching import MarkovSwitching
+from mm_estimator.core.switching import MarkovSwitching, transition_at
 
 LOG_2PI = kernel.LOG_2PI
 _MODES = {'static': kernel.STATIC, 'floored': kernel.FLOORED, 'imm': kernel.IMM}
@@ -330,12 +330,8 @@ class FilterBank:
         return hit
 
     def markov_matrix(self, dt_ns: int) -> np.ndarray:
-        """The IMM transition matrix of a step of dt_ns: M(dt) = e^{Λ dt} with transition rates, else the
-        per-step transition matrix."""
-        if self.switching is not None:
-            return self.switching.matrix(dt_ns)
-        assert self.transition is not None
-        return self.transition
+        """The IMM transition matrix of a step of dt_ns (:func:`~mm_estimator.core.switching.transition_at`)."""
+        return transition_at(self.switching, self.transition, dt_ns)
 
     # ------------------------------------------------------------------ one measurement
 

@@ -70,3 +70,15 @@ class MarkovSwitching:
             M = np.clip(M, 0.0, None)  # e^{Λ dt} ≥ 0 in exact arithmetic; rounding may give −1e-17
             hit = self._cache[dt_ns] = M / M.sum(axis=1, keepdims=True)
         return hit
+
+
+def transition_at(
+    switching: MarkovSwitching | None, transition: np.ndarray | None, dt_ns: int
+) -> np.ndarray:
+    """The IMM transition matrix of a step of dt_ns: M(dt) = e^{Λ dt} with transition rates, else the
+    per-step transition matrix."""
+    if switching is not None:
+        return switching.matrix(dt_ns)
+    if transition is None:
+        raise ValueError('mode imm needs a transition matrix or transition rates')
+    return transition
