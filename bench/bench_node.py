@@ -26,6 +26,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -35,7 +36,8 @@ sys.path.insert(0, str(ROOT))
 TOPIC = '/bench/fix'
 NAMESPACE = '/bench'
 BASE_NS = 1_000_000_000_000  # header stamp of sequence 0 (1000 s)
-RATES = (1000, 2000, 5000, 10000)
+RATES = [1000, 2000, 5000, 10000]  # set by --rates
+JITTER = {'us': 50}  # header stamps 1 ms +- up to this apart (seeded), set by --jitter-us
 
 
 QOS = {'reliability': 'best_effort'}  # set by --qos
@@ -112,6 +114,7 @@ def run_publisher(rates: list[float], seconds: float, out_dir: str) -> None:
     msg = PointStamped()
     msg.header.frame_id = 'odom'
     seq = 0
+    jitter = stamp_jitter(int(sum(r * seconds for r in rates)) + 10_000 * len(rates))
     for rate in rates:
         n = int(rate * seconds)
         sent = np.zeros((2, n), dtype=np.int64)
@@ -125,7 +128,7 @@ def run_publisher(rates: list[float], seconds: float, out_dir: str) -> None:
                     break
                 if target - now > 200_000:
                     time.sleep((target - now - 100_000) * 1e-9)
-            stamp = BASE_NS + seq * 1_000_000
+            stamp = BASE_NS + seq * 1_000_000 + int(jitter[seq])
             msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
             msg.point.x = 0.01 * seq  # 10 m/s along x
             sent[:, k] = seq, time.monotonic_ns()
@@ -137,6 +140,15 @@ def run_publisher(rates: list[float], seconds: float, out_dir: str) -> None:
         seq += 10_000
     node.destroy_node()
     ctx.try_shutdown()
+
+
+def stamp_jitter(n: int) -> np.ndarray:
+    """The header stamps' offsets from BASE + seq ms (ns, seeded, within +-JITTER us: a real sensor's
+    stamps are irregular, so every step has a new dt)."""
+    j = JITTER['us'] * 1000
+    if not j:
+        return np.zeros(n, np.int64)
+    return np.random.default_rng(0).integers(-j, j + 1, size=n)
 
 
 def run_null_node() -> None:
@@ -160,13 +172,14 @@ def run_null_node() -> None:
     def cb(msg) -> None:
         count[0] += 1
 
-    node.create_subscription(
+    node.create_subscription(  # raw, as the node's: the serialised bytes, no message object
         PointStamped,
         TOPIC,
         cb,
         subscription_qos(
             node_options({k: v for k, v in params(3).items() if k.startswith('node.qos.')})
         ),
+        raw=True,
     )
     node.create_timer(0.25, lambda: report.publish(Int64(data=count[0])))
     stop = []
@@ -180,6 +193,14 @@ def run_null_node() -> None:
 
 
 # ----------------------------------------------------------------------------- the bench
+
+
+def rss_mb(pid: int) -> float:
+    """The resident set of a process now (VmRSS, MB)."""
+    for line in Path(f'/proc/{pid}/status').read_text().splitlines():
+        if line.startswith('VmRSS:'):
+            return int(line.split()[1]) / 1024
+    return float('nan')
 
 
 def cpu_seconds(pid: int) -> float:
@@ -310,6 +331,8 @@ def bench_target(
                 __file__,
                 '--qos',
                 QOS['reliability'],
+                '--jitter-us',
+                str(JITTER['us']),
                 '--publisher',
                 ','.join(map(str, RATES)),
                 str(seconds),
@@ -351,6 +374,7 @@ def bench_target(
                     obs.receipts[receipts0:] if kind == 'node' else [],
                 )
             )
+            rows[-1]['rss'] = rss_mb(proc.pid)
             pub.stdin.write('next\n')
             pub.stdin.flush()
     finally:
@@ -412,7 +436,7 @@ def row(
     if receipts:
         stamps = np.array([r[0] for r in receipts])
         got = np.array([r[1] for r in receipts])
-        seq = (stamps - BASE_NS) // 1_000_000
+        seq = (stamps - BASE_NS + 500_000) // 1_000_000  # the jitter is under 0.5 ms
         index = {int(s): i for i, s in enumerate(sends[0])}
         pairs = [(got[i], sends[1, index[int(s)]]) for i, s in enumerate(seq) if int(s) in index]
         latency = np.array([g - s for g, s in pairs]) * 1e-6
@@ -444,11 +468,31 @@ def main(argv: list[str] | None = None) -> int:
         'best_effort SensorDataQoS; reliable: depth 1000 both ends)',
     )
     ap.add_argument(
+        '--rates', default=','.join(map(str, RATES)), help='publishing rates, comma separated'
+    )
+    ap.add_argument('--models', default='3,8', help='the node runs, J comma separated')
+    ap.add_argument(
+        '--jitter-us',
+        type=int,
+        default=JITTER['us'],
+        help='header stamps 1 ms +- up to this apart, seeded (default 50; 0: exactly 1 ms)',
+    )
+    ap.add_argument(
+        '--rss',
+        type=int,
+        default=0,
+        metavar='N',
+        help="also: the node runtime's RSS over N raw messages in-process (J = 8)",
+    )
+    ap.add_argument('--no-live', action='store_true', help='skip the live runs')
+    ap.add_argument(
         '--publisher', nargs=3, metavar=('RATES', 'SECONDS', 'OUT_DIR'), help=argparse.SUPPRESS
     )
     ap.add_argument('--null-node', action='store_true', help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     QOS['reliability'] = args.qos
+    JITTER['us'] = args.jitter_us
+    RATES[:] = [int(r) for r in args.rates.split(',')]
     if args.publisher:
         rates, seconds, out_dir = args.publisher
         run_publisher([float(r) for r in rates.split(',')], float(seconds), out_dir)
@@ -458,72 +502,97 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONPATH=str(ROOT))
     env.setdefault('ROS_DOMAIN_ID', str(60 + os.getpid() % 40))
+    env.setdefault('OPENBLAS_NUM_THREADS', '1')
     print(
         f'bench_node: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at start; '
-        f'{args.seconds:g} s per rate; QoS {args.qos}; ROS_DOMAIN_ID {env["ROS_DOMAIN_ID"]}',
+        f'{args.seconds:g} s per rate; QoS {args.qos}; stamps 1 ms +- {args.jitter_us} us; '
+        f'ROS_DOMAIN_ID {env["ROS_DOMAIN_ID"]}',
         flush=True,
     )
-    obs = Observer(env)
-    rows = []
-    try:
-        with tempfile.TemporaryDirectory(prefix='bench_node_') as tmp:
-            for kind, J in (('null', 0), ('node', 3), ('node', 8)):
-                rows += bench_target(kind, J, args.seconds, env, Path(tmp), obs)
-    finally:
-        obs.close()
-    print_table(rows)
-    print(f'load average {os.getloadavg()[0]:.2f} at the end (other processes share these cores)')
+    if not args.no_live:
+        obs = Observer(env)
+        rows = []
+        try:
+            with tempfile.TemporaryDirectory(prefix='bench_node_') as tmp:
+                targets = [('null', 0)] + [('node', int(J)) for J in args.models.split(',')]
+                for kind, J in targets:
+                    rows += bench_target(kind, J, args.seconds, env, Path(tmp), obs)
+        finally:
+            obs.close()
+        print_table(rows)
+        print(
+            f'load average {os.getloadavg()[0]:.2f} at the end (other processes share these cores)'
+        )
     for J in (3, 8):
         for jitter_us in (0, 50):
             wall, cpu = callback_cost(J, env, jitter_ns=jitter_us * 1000)
             print(
-                f'node callback J={J}, stamps 1 ms apart {"exactly" if not jitter_us else f"+-{jitter_us} us"}: '
-                f'{cpu:.0f} us CPU ({wall:.0f} us wall) per message in-process: at most {1e6 / cpu:.0f} msgs/s '
-                'on a free core'
+                f'node callback (raw bytes) J={J}, stamps 1 ms apart '
+                f'{"exactly" if not jitter_us else f"+-{jitter_us} us"}: '
+                f'{cpu:.1f} us CPU ({wall:.1f} us wall) per message in-process: '
+                f'at most {1e6 / cpu:.0f} msgs/s on a free core'
             )
+    if args.rss:
+        for n, mb in node_rss(8, env, args.rss):
+            print(f'node runtime J=8, raw messages in-process: RSS {mb:.1f} MB after {n}')
     return 0
 
 
-def callback_cost(J: int, env: dict, n: int = 3000, jitter_ns: int = 0) -> tuple[float, float]:
-    """(wall, CPU) microseconds per message of the node's callback (EstimatorRuntime.on_message: Estimator.handle, CDR
-    outputs, four publishes; no subscriber), measured in this process on the same parameters.  With ``jitter_ns``
-    the stamps are 1 ms +- up to jitter_ns apart (seeded), as a real sensor's are: every step has a new dt."""
-    import rclpy
+def raw_messages(n: int, jitter_ns: int, k0: int = 0) -> list[bytes]:
+    """n serialised PointStamped (CDR bytes, as a raw subscription delivers them), stamps 1 ms +-
+    jitter_ns apart (seeded)."""
     from geometry_msgs.msg import PointStamped
+    from rclpy.serialization import serialize_message
+
+    jitter = (
+        np.random.default_rng(k0).integers(-jitter_ns, jitter_ns + 1, size=n)
+        if jitter_ns
+        else np.zeros(n, int)
+    )
+    out = []
+    m = PointStamped()
+    m.header.frame_id = 'odom'
+    for k in range(k0, k0 + n):
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(
+            BASE_NS + k * 1_000_000 + int(jitter[k - k0]), 1_000_000_000
+        )
+        m.point.x = 0.01 * k
+        out.append(serialize_message(m))
+    return out
+
+
+def node_runtime(J: int, env: dict, domain_offset: int) -> tuple[Any, Any, Any]:
+    """(context, node, active EstimatorRuntime) on params(J), in this process."""
+    import rclpy
+    from rclpy.logging import LoggingSeverity
     from rclpy.node import Node
     from rclpy.parameter import Parameter
 
     from mm_estimator.ros.node import EstimatorRuntime
 
     ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=int(env['ROS_DOMAIN_ID']) + 1)
+    rclpy.init(context=ctx, domain_id=int(env['ROS_DOMAIN_ID']) + domain_offset)
     node = Node(
         'mm_estimator_cost',
         context=ctx,
         parameter_overrides=[Parameter(k, value=v) for k, v in params(J).items()],
     )
-    from rclpy.logging import LoggingSeverity
-
     node.get_logger().set_level(LoggingSeverity.ERROR)
+    runtime = EstimatorRuntime(node)
+    runtime.declare()
+    runtime.configure()
+    runtime.activate()
+    return ctx, node, runtime
+
+
+def callback_cost(J: int, env: dict, n: int = 3000, jitter_ns: int = 0) -> tuple[float, float]:
+    """(wall, CPU) microseconds per message of the node's callback (EstimatorRuntime.on_message on the
+    serialised bytes, as the raw subscription delivers them: decode, step, CDR outputs, four publishes;
+    no subscriber), measured in this process on the same parameters.  With ``jitter_ns`` the stamps are
+    1 ms +- up to jitter_ns apart (seeded), as a real sensor's are: every step has a new dt."""
+    ctx, node, runtime = node_runtime(J, env, 1)
     try:
-        runtime = EstimatorRuntime(node)
-        runtime.declare()
-        runtime.configure()
-        runtime.activate()
-        msgs = []
-        jitter = (
-            np.random.default_rng(0).integers(-jitter_ns, jitter_ns + 1, size=n)
-            if jitter_ns
-            else np.zeros(n, int)
-        )
-        for k in range(n):
-            m = PointStamped()
-            m.header.stamp.sec, m.header.stamp.nanosec = divmod(
-                BASE_NS + k * 1_000_000 + int(jitter[k]), 1_000_000_000
-            )
-            m.header.frame_id = 'odom'
-            m.point.x = 0.01 * k
-            msgs.append(m)
+        msgs = raw_messages(n, jitter_ns)
         t0, c0 = time.perf_counter(), time.process_time()
         for m in msgs:
             runtime.on_message(TOPIC, m)
@@ -533,11 +602,35 @@ def callback_cost(J: int, env: dict, n: int = 3000, jitter_ns: int = 0) -> tuple
         ctx.try_shutdown()
 
 
+def node_rss(J: int, env: dict, n: int, chunk: int = 10_000) -> list[tuple[int, float]]:
+    """The RSS of this process (the node runtime, J models, raw messages through on_message, four
+    publishes each, the diagnostics built every 1000 messages) after 0, 10^4 and then every n / 10
+    of n messages (stamps 1 ms +- 50 us)."""
+    ctx, node, runtime = node_runtime(J, env, 2)
+    out = [(0, rss_mb(os.getpid()))]
+    marks = {10_000, *range(n // 10, n + 1, max(n // 10, 1))}
+    try:
+        done = 0
+        while done < n:
+            k = min(chunk, n - done)
+            for i, m in enumerate(raw_messages(k, 50_000, done)):
+                runtime.on_message(TOPIC, m)
+                if (done + i) % 1000 == 0:
+                    runtime.diagnostics()
+            done += k
+            if done in marks:
+                out.append((done, rss_mb(os.getpid())))
+    finally:
+        node.destroy_node()
+        ctx.try_shutdown()
+    return out
+
+
 def print_table(rows: list[dict]) -> None:
     null = {r['rate']: r['throughput'] for r in rows if r['kind'] == 'null'}
     print(
         f'{"target":<10} {"rate/s":>7} {"sent":>7} {"recv":>7} {"proc":>7} {"lost":>6} {"thru/s":>8} '
-        f'{"of null":>8} {"p50 ms":>8} {"p99 ms":>8} {"CPU %":>6}'
+        f'{"of null":>8} {"p50 ms":>8} {"p99 ms":>8} {"CPU %":>6} {"RSS MB":>7}'
     )
     for r in rows:
         name = 'null' if r['kind'] == 'null' else f'node J={r["J"]}'
@@ -549,7 +642,8 @@ def print_table(rows: list[dict]) -> None:
         p50, p99 = (f'{r[k]:.2f}' if r[k] == r[k] else '-' for k in ('p50', 'p99'))
         print(
             f'{name:<10} {r["rate"]:>7} {r["sent"]:>7} {r["received"]:>7} {r["processed"]:>7} {r["lost"]:>6} '
-            f'{r["throughput"]:>8.0f} {share:>8} {p50:>8} {p99:>8} {100 * r["cpu"]:>6.0f}'
+            f'{r["throughput"]:>8.0f} {share:>8} {p50:>8} {p99:>8} {100 * r["cpu"]:>6.0f} '
+            f'{r.get("rss", float("nan")):>7.1f}'
         )
 
 
