@@ -183,7 +183,7 @@ class FilterBank:
         self.models = tuple(models)
         self.mode = mode
         self._mode = _MODES[mode]
-        self.floor = min_probability if mode != 'static' else 0.0
+        self._floor = float(min_probability) if mode != 'static' else 0.0
         self.transition = (
             None if transition_matrix is None else np.asarray(transition_matrix, float)
         )
@@ -197,10 +197,29 @@ class FilterBank:
             np.zeros((J, J)) if self.transition is None else np.ascontiguousarray(self.transition)
         )
         self._build_tables()
+        self._ints = kernel.pack_ints(
+            self.nf, self._mode, self._kind, self._dims, self._slots, self._local, self._power
+        )
+        self._reals = kernel.pack_reals(self._floor, self._table, self._par, self._M)
+        self._table_at = 1  # where the F, Q table starts in _reals
+        self._m_at = kernel.reals_m_offset(J, self._slots.shape[1])
+        # no table to compute per dt: the kernel's reals are constant
+        self._plain = not self._table_models and self.switching is None
         self.priors = np.asarray(priors, float) / np.sum(priors)
         self._per_m: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
         self._tables: dict[int, np.ndarray] = {}
         self.reset()
+
+    @property
+    def floor(self) -> float:
+        """The floor of the model probabilities (0 in mode static); may be changed between steps."""
+        return self._floor
+
+    @floor.setter
+    def floor(self, value: float) -> None:
+        self._floor = float(value)
+        self._reals[0] = self._floor
+        self._tables.clear()
 
     def _build_tables(self) -> None:
         """The kernel's description of the models: kind, dimension, union slots of the own states,
@@ -216,7 +235,7 @@ class FilterBank:
         self._table = np.zeros((J, 2, dmax, dmax))
         self._par = np.zeros((J, 2))
         self.own = np.zeros((J, n))
-        self._table_models = []
+        self._table_models: list[int] = []
         for j, m in enumerate(self.models):
             slots = [self.index[s] for s in m.states]
             d = len(slots)
@@ -310,24 +329,30 @@ class FilterBank:
         """H as indices into the union state: H = I[idx]."""
         return np.array([self.index[s] for s in states], np.int64)
 
-    def _table_for(self, dt_ns: int) -> np.ndarray:
-        """The kernel's F, Q table for a step of dt_ns: the linear models' F, Q computed here (once per
-        new dt, cached), the monomial coefficients of the kinematic ones."""
-        if not self._table_models or dt_ns <= 0:
-            return self._table
-        hit = self._tables.get(dt_ns)
-        if hit is None:
-            hit = self._table.copy()
-            dt = dt_ns * 1e-9
-            for j in self._table_models:
-                d = self.models[j].dim
-                F, Q = self.models[j].discretise(dt)
-                hit[j, 0, :d, :d] = F
-                hit[j, 1, :d, :d] = Q
-            if len(self._tables) >= 512:
-                self._tables.clear()
-            self._tables[dt_ns] = hit
-        return hit
+    def _reals_for(self, dt_ns: int) -> np.ndarray:
+        """The kernel's ``reals`` for a step of dt_ns: the linear models' F, Q computed here (once per
+        new dt, cached) beside the monomial coefficients of the kinematic ones; with transition rates,
+        M(dt) = e^{Λ dt}."""
+        reals = self._reals
+        if self._table_models and dt_ns > 0:
+            hit = self._tables.get(dt_ns)
+            if hit is None:
+                hit = reals.copy()
+                table = hit[1 : self._m_at - 2 * self.J].reshape(self._table.shape)
+                dt = dt_ns * 1e-9
+                for j in self._table_models:
+                    d = self.models[j].dim
+                    F, Q = self.models[j].discretise(dt)
+                    table[j, 0, :d, :d] = F
+                    table[j, 1, :d, :d] = Q
+                if len(self._tables) >= 512:
+                    self._tables.clear()
+                self._tables[dt_ns] = hit
+            reals = hit
+        if self.switching is not None:
+            reals = reals.copy()
+            reals[self._m_at :] = self.switching.matrix(max(dt_ns, 0)).ravel()
+        return reals
 
     def markov_matrix(self, dt_ns: int) -> np.ndarray:
         """The IMM transition matrix of a step of dt_ns: M(dt) = e^{Λ dt} with transition rates, else the
@@ -381,23 +406,14 @@ class FilterBank:
             self._x,
             self._P,
             self._prob,
-            self._kind,
-            self._dims,
-            self._slots,
-            self._local,
-            self._power,
-            self._table_for(dt_ns) if self._table_models else self._table,
-            self._par,
-            self._M if self.switching is None else self._switching_matrix(dt_ns),
-            self._mode,
-            float(self.floor),
-            nf,
-            dt_ns * 1e-9,
-            self._mode == kernel.IMM and last is not None,
+            self._ints,
+            self._reals if self._plain else self._reals_for(dt_ns),
             idx,
             z,
             R,
             per_m[0] if angle is None else angle,
+            dt_ns * 1e-9,
+            self._mode == kernel.IMM and last is not None,
             float(gate),
             block,
             per_m[1],
@@ -416,26 +432,11 @@ class FilterBank:
             'innovation, its covariance or the update is not finite; measurement not used'
         )
 
-    def _switching_matrix(self, dt_ns: int) -> np.ndarray:
-        """M(dt) = e^{Λ dt} for the kernel (C-contiguous)."""
-        assert self.switching is not None
-        return np.ascontiguousarray(self.switching.matrix(max(dt_ns, 0)))
-
     def predict_to(self, t_ns: int) -> None:
         """Predict every model to t_ns without a measurement (x̂ = F x̂, P = F P Fᵀ + Q)."""
         if self.t_ns is not None and t_ns > self.t_ns:
             dt_ns = t_ns - self.t_ns
-            kernel.predict(
-                self._x,
-                self._P,
-                self._kind,
-                self._dims,
-                self._slots,
-                self._power,
-                self._table_for(dt_ns),
-                self._par,
-                dt_ns * 1e-9,
-            )
+            kernel.predict(self._x, self._P, self._ints, self._reals_for(dt_ns), dt_ns * 1e-9)
             self._stale()
         self.t_ns = t_ns
 

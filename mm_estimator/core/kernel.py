@@ -36,6 +36,7 @@ KINEMATIC, TURN, TABLE = 0, 1, 2
 STATIC, FLOORED, IMM = 0, 1, 2
 # step status
 UPDATED, GATED, NOT_POSITIVE_DEFINITE, NOT_FINITE = 0, 1, 2, 3
+BACKWARD = 4  # run(): a stamp earlier than the one before it (the caller decides)
 
 # (x − sin x)/x³ = Σ_k (−1)^k x^{2k}/(2k+3)!, Horner coefficients (highest power first)
 _SERIES = np.array([(-1) ** k / math.factorial(2 * k + 3) for k in range(9)][::-1])
@@ -259,19 +260,81 @@ def imm_mix(
                     P0[j, a, b] += mu * (pab + xij[a] * xij[b])
 
 
-@njit(cache=True)
-def predict(
-    x: np.ndarray,
-    P: np.ndarray,
+# The models' constant description, packed so that a step passes two arrays instead of ten (numba's
+# dispatch costs about 60 ns per argument).  ``ints`` (int64): J, n, dmax, nf, mode, then kind (J),
+# dims (J), slots (J, dmax), local (J, n), power (J, 2, dmax, dmax).  ``reals`` (float64): floor, then
+# table (J, 2, dmax, dmax), par (J, 2), M (J, J).
+HEADER = 5
+
+
+def pack_ints(
+    nf: int,
+    mode: int,
     kind: np.ndarray,
     dims: np.ndarray,
     slots: np.ndarray,
+    local: np.ndarray,
     power: np.ndarray,
-    table: np.ndarray,
-    par: np.ndarray,
-    dt: float,
-) -> None:
+) -> np.ndarray:
+    """The ``ints`` of the packed model description (layout above)."""
+    J, dmax = slots.shape
+    head = np.array([J, local.shape[1], dmax, nf, mode], np.int64)
+    parts = (head, kind, dims, slots, local, power)
+    return np.concatenate([np.ascontiguousarray(a, np.int64).ravel() for a in parts])
+
+
+def pack_reals(floor: float, table: np.ndarray, par: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """The ``reals`` of the packed model description (layout above)."""
+    parts = (np.array([floor]), table, par, M)
+    return np.concatenate([np.ascontiguousarray(a, np.float64).ravel() for a in parts])
+
+
+def reals_m_offset(J: int, dmax: int) -> int:
+    """Where M starts in ``reals``."""
+    return 1 + J * 2 * dmax * dmax + 2 * J
+
+
+@njit(cache=True)
+def unpack(
+    ints: np.ndarray, reals: np.ndarray
+) -> tuple[
+    int,
+    int,
+    float,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+]:
+    """(nf, mode, floor, kind, dims, slots, local, power, table, par, M): views of the packed tables."""
+    J, n, dmax, nf, mode = ints[0], ints[1], ints[2], ints[3], ints[4]
+    o = HEADER
+    kind = ints[o : o + J]
+    o += J
+    dims = ints[o : o + J]
+    o += J
+    slots = ints[o : o + J * dmax].reshape((J, dmax))
+    o += J * dmax
+    local = ints[o : o + J * n].reshape((J, n))
+    o += J * n
+    power = ints[o : o + J * 2 * dmax * dmax].reshape((J, 2, dmax, dmax))
+    r = 1
+    table = reals[r : r + J * 2 * dmax * dmax].reshape((J, 2, dmax, dmax))
+    r += J * 2 * dmax * dmax
+    par = reals[r : r + 2 * J].reshape((J, 2))
+    r += 2 * J
+    M = reals[r : r + J * J].reshape((J, J))
+    return nf, mode, reals[0], kind, dims, slots, local, power, table, par, M
+
+
+@njit(cache=True)
+def predict(x: np.ndarray, P: np.ndarray, ints: np.ndarray, reals: np.ndarray, dt: float) -> None:
     """Every model predicted by dt in place (no measurement): x̂ = F x̂, P = F P Fᵀ + Q (symmetrised)."""
+    _, _, _, kind, dims, slots, _, power, table, par, _ = unpack(ints, reals)
     J = x.shape[0]
     dmax = slots.shape[1]
     F = np.empty((dmax, dmax))
@@ -311,23 +374,14 @@ def step(
     x: np.ndarray,
     P: np.ndarray,
     prob: np.ndarray,
-    kind: np.ndarray,
-    dims: np.ndarray,
-    slots: np.ndarray,
-    local: np.ndarray,
-    power: np.ndarray,
-    table: np.ndarray,
-    par: np.ndarray,
-    M: np.ndarray,
-    mode: int,
-    floor: float,
-    nf: int,
-    dt: float,
-    mix: bool,
+    ints: np.ndarray,
+    reals: np.ndarray,
     idx: np.ndarray,
     z: np.ndarray,
     R: np.ndarray,
     angle: np.ndarray,
+    dt: float,
+    mix: bool,
     gate: float,
     out: np.ndarray,
     work: np.ndarray,
@@ -341,7 +395,9 @@ def step(
     fused covariance (nf²), ỹ (J m), S (J m²), ỹᵀ S⁻¹ ỹ (J), log p(ỹ|m^j) (J), L⁻¹ ỹ (J m); ``work``
     is scratch of at least :func:`work_size` doubles.  ``R`` may be (m, m) or (J, m, m).
     Returns UPDATED, GATED (every model's Mahalanobis distance above ``gate`` > 0), NOT_POSITIVE_DEFINITE
-    or NOT_FINITE (nothing changed for the last three)."""
+    or NOT_FINITE (nothing changed for the last three).  The models: ``ints``, ``reals`` (packed,
+    :func:`unpack`)."""
+    nf, mode, floor, kind, dims, slots, local, power, table, par, M = unpack(ints, reals)
     J, n = x.shape
     m = idx.shape[0]
     dmax = slots.shape[1]
@@ -538,6 +594,47 @@ def step(
 
 
 @njit(cache=True)
+def run(
+    x: np.ndarray,
+    P: np.ndarray,
+    prob: np.ndarray,
+    ints: np.ndarray,
+    reals: np.ndarray,
+    idx: np.ndarray,
+    Z: np.ndarray,
+    R: np.ndarray,
+    angle: np.ndarray,
+    stamps: np.ndarray,
+    last: int,
+    gate: float,
+    outs: np.ndarray,
+    work: np.ndarray,
+) -> tuple[int, int]:
+    """:func:`step` for a run of measurements of one stream, in order: Z[k] (K, m) at stamps[k] (ns) with
+    R[k] (K, m, m), from the state at stamp ``last`` (−1: none yet); step k's output block in outs[k]
+    (its probabilities are the next step's prior).  Stops before a stamp earlier than ``last`` or the one
+    before it (BACKWARD), and at the first step that is not UPDATED (that step changed nothing).
+    Returns (steps UPDATED, UPDATED or the status that stopped the run)."""
+    K = Z.shape[0]
+    J = x.shape[0]
+    imm = ints[4] == IMM
+    p = prob
+    t = last
+    for k in range(K):
+        tk = stamps[k]
+        if t >= 0 and tk < t:
+            return k, BACKWARD
+        dt = 0.0 if t < 0 else (tk - t) * 1e-9
+        status = step(x, P, p, ints, reals, idx, Z[k], R[k], angle, dt, imm and t >= 0, gate,
+                      outs[k], work)  # fmt: skip
+        if status != UPDATED:
+            return k, status
+        p = outs[k, :J]
+        t = tk
+    return K, UPDATED
+
+
+@njit(cache=True)
 def _take(work: np.ndarray, o: int, r: int, c: int) -> tuple[np.ndarray, int]:
     """A (r, c) view of work at offset o, and the offset after it."""
     return work[o : o + r * c].reshape((r, c)), o + r * c
@@ -597,21 +694,24 @@ def warm_up() -> None:
     table = np.zeros((J, 2, d, d))
     table[:, 0] = np.eye(d)
     par = np.array([[0.0, 0.1], [0.3, 0.1]])
+    M = np.full((J, J), 0.5)
+    reals = pack_reals(0.01, table, par, M)
     x = np.zeros((J, n))
     P = np.tile(np.eye(n), (J, 1, 1))
     prob = np.full(J, 0.5)
-    M = np.full((J, J), 0.5)
     out = np.empty(out_size(J, n, m))
     work = np.empty(work_size(J, n, d, m))
     idx = np.array([0, 1], np.int64)
     R = np.eye(m)[None]
     angle = np.zeros(m, np.bool_)
-    for mode, mix in ((FLOORED, False), (IMM, True)):
-        step(x, P, prob, kind, dims, slots, local, power, table, par, M, mode, 0.01, 4, 0.1, mix,
-             idx, np.zeros(m), R, angle, 0.0, out, work)  # fmt: skip
-        step(x, P, prob, kind, dims, slots, local, power, table, par, M, mode, 0.01, 4, 0.1, mix,
-             idx, np.zeros(m), R[0], angle, 0.0, out, work)  # fmt: skip
-    predict(x, P, kind, dims, slots, power, table, par, 0.1)
+    for mode in (FLOORED, IMM):
+        ints = pack_ints(4, mode, kind, dims, slots, local, power)
+        for mix in (False, True):
+            step(x, P, prob, ints, reals, idx, np.zeros(m), R, angle, 0.1, mix, 0.0, out, work)
+            step(x, P, prob, ints, reals, idx, np.zeros(m), R[0], angle, 0.1, mix, 0.0, out, work)
+        run(x, P, prob, ints, reals, idx, np.zeros((3, m)), np.tile(R, (3, 1, 1)), angle,
+            np.arange(1, 4, dtype=np.int64), -1, 0.0, np.empty((3, out.size)), work)  # fmt: skip
+    predict(x, P, ints, reals, 0.1)
     cholesky_inverse(np.eye(m), np.empty((m, m)), np.empty((m, m)))
     bayes_floor(prob, np.zeros(J), 0.01, np.empty(J))
     turn_fq(0.3, 0.1, 0.1, np.empty((4, 4)), np.empty((4, 4)))
