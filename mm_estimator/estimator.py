@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -19,7 +19,7 @@ from scipy.sparse.csgraph import connected_components
 
 from mm_estimator.config.params import Config, ConfigError, MeasurementConfig, is_general
 from mm_estimator.core.augmented import make_bank
-from mm_estimator.core.bank import StepResult
+from mm_estimator.core.bank import FilterBank, StepResult
 from mm_estimator.core.monitor import WhitenessMonitor
 from mm_estimator.io.cdr import OK, REASONS, Decoded, decode
 from mm_estimator.io.messages import (
@@ -96,6 +96,43 @@ class Processed:
     mean: np.ndarray
     covariance: np.ndarray
     step: StepResult
+
+
+@dataclass
+class StepBatch:
+    """Consecutive processed measurements of one stream, stepped by one compiled call
+    (:meth:`~mm_estimator.core.bank.FilterBank.run`): their stamps (K,) and the kernel's output blocks
+    (K, :func:`~mm_estimator.core.kernel.out_size`), each what a :class:`Processed` of status
+    'updated' holds."""
+
+    measurement: str
+    stamps_ns: np.ndarray
+    blocks: np.ndarray
+    J: int
+    nf: int
+    m: int
+
+    def __len__(self) -> int:
+        return len(self.stamps_ns)
+
+    @property
+    def probabilities(self) -> np.ndarray:
+        return self.blocks[:, : self.J]
+
+    @property
+    def means(self) -> np.ndarray:
+        return self.blocks[:, self.J : self.J + self.nf]
+
+    @property
+    def covariances(self) -> np.ndarray:
+        J, nf = self.J, self.nf
+        return self.blocks[:, J + nf : J + nf + nf * nf].reshape(-1, nf, nf)
+
+    @property
+    def nis(self) -> np.ndarray:
+        """(K, J) ỹᵀ (P^y)⁻¹ ỹ per step and model."""
+        o = self.J + self.nf + self.nf * self.nf + self.J * (self.m + self.m * self.m)
+        return self.blocks[:, o : o + self.J]
 
 
 class Estimator:
@@ -196,6 +233,63 @@ class Estimator:
             lambda child: d.child_frame_id(k) if child else d.frame_id(k),
             d.values[k],
         )
+
+    def handle_run(
+        self, topic: str, d: Decoded, k0: int, k1: int
+    ) -> Iterator[Processed | StepBatch]:
+        """Messages k0 .. k1 − 1 of a decoded batch of one topic, in order: what :meth:`handle_decoded`
+        gives for each, except that a run of messages that pass every check (read at once,
+        :meth:`MeasurementReader.read_many`) is stepped by one compiled call and given as one
+        :class:`StepBatch` (when the bank, the topic and its stream allow it; else message by message)."""
+        bank = self.bank
+        streams = self.streams.get(topic, ())
+        if (
+            not isinstance(bank, FilterBank)
+            or len(streams) != 1
+            or topic in self.orientation_readers
+            or not streams[0].reader.batchable
+            or isinstance(streams[0].idx, slice)
+        ):
+            for k in range(k0, k1):
+                yield from self.handle_decoded(topic, d, k)
+            return
+        stream = streams[0]
+        cfg, counts = stream.cfg, stream.counts
+        stamps = d.stamps[k0:k1]
+        Z, R, ok = stream.reader.read_many(d.values[k0:k1])
+        ok &= (d.status[k0:k1] == OK) & (stamps > 0)
+        if cfg.frame_id:
+            _, child = frame_of(cfg)
+            want = np.frombuffer(cfg.frame_id.encode(), np.uint8)
+            start, length = d.frame[k0:k1, 2 * child], d.frame[k0:k1, 2 * child + 1]
+            ok &= length == len(want)
+            if len(want):
+                at = np.minimum(start[:, None] + np.arange(len(want)), len(d.buffer) - 1)
+                ok &= (d.buffer[at] == want).all(axis=1)
+        bad = np.flatnonzero(~ok).tolist() + [k1 - k0]
+        k, J, nf, m = 0, bank.J, bank.nf, Z.shape[1]
+        for b in bad:
+            while k < b:
+                if not bank.can_run:
+                    yield from self.handle_decoded(topic, d, k0 + k)
+                    k += 1
+                    continue
+                count, status, outs = bank.run(
+                    stamps[k:b], stream.idx, Z[k:b], R if len(R) == 1 else R[k:b],
+                    stream.angle, cfg.gate,
+                )  # fmt: skip
+                if count:
+                    counts.received += count
+                    counts.processed += count
+                    counts.last_stamp_ns = int(stamps[k + count - 1])
+                    yield StepBatch(cfg.name, stamps[k : k + count], outs[:count], J, nf, m)
+                    k += count
+                if k < b:  # the step that stopped the run: its rejection or reset as usual
+                    yield from self.handle_decoded(topic, d, k0 + k)
+                    k += 1
+            if b < k1 - k0:
+                yield from self.handle_decoded(topic, d, k0 + b)
+                k = b + 1
 
     def handle_values(
         self, topic: str, t: int, frame_id: Callable[[bool], str], values: np.ndarray

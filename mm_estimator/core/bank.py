@@ -432,6 +432,60 @@ class FilterBank:
             'innovation, its covariance or the update is not finite; measurement not used'
         )
 
+    @property
+    def can_run(self) -> bool:
+        """Whether :meth:`run` may be used now: no F, Q computed per dt in Python, no state pending
+        initialisation."""
+        return self._plain and not self._any_pending
+
+    def run(
+        self,
+        stamps: np.ndarray,
+        idx: np.ndarray,
+        Z: np.ndarray,
+        R: np.ndarray,
+        angle: np.ndarray | None = None,
+        gate: float = 0.0,
+    ) -> tuple[int, int, np.ndarray]:
+        """:meth:`step` for a run of K measurements (stamps (K,) ns, Z (K, m), R (K, m, m) or (1, m, m)
+        for all) in one compiled call (:func:`kernel.run`), while :attr:`can_run`.  Returns (steps
+        updated, the kernel status that stopped the run (UPDATED: none did), the output blocks (K,
+        :func:`kernel.out_size`), row k for step k).  The step that stopped the run changed nothing:
+        give it to :meth:`step` to get its exception or result."""
+        assert self._plain and not self._any_pending
+        J, m, K = self.J, Z.shape[1], Z.shape[0]
+        per_m = self._per_m.get(m)
+        if per_m is None:
+            per_m = self._per_m[m] = (
+                np.zeros(m, np.bool_),
+                np.empty(kernel.work_size(J, self.n, self._slots.shape[1], m)),
+                kernel.out_size(J, self.nf, m),
+            )
+        outs = np.empty((K, per_m[2]))
+        last = -1 if self.t_ns is None else self.t_ns
+        count, status = kernel.run(
+            self._x,
+            self._P,
+            self._prob,
+            self._ints,
+            self._reals,
+            idx,
+            Z,
+            R,
+            per_m[0] if angle is None else angle,
+            stamps,
+            last,
+            float(gate),
+            outs,
+            per_m[1],
+        )
+        if count:
+            self._prob = outs[count - 1, :J]
+            self._fused, self._fused_block = None, outs[count - 1]
+            self.t_ns = int(stamps[count - 1])
+            self.steps += count
+        return count, status, outs
+
     def predict_to(self, t_ns: int) -> None:
         """Predict every model to t_ns without a measurement (x̂ = F x̂, P = F P Fᵀ + Q)."""
         if self.t_ns is not None and t_ns > self.t_ns:

@@ -611,7 +611,7 @@ def run(
     work: np.ndarray,
 ) -> tuple[int, int]:
     """:func:`step` for a run of measurements of one stream, in order: Z[k] (K, m) at stamps[k] (ns) with
-    R[k] (K, m, m), from the state at stamp ``last`` (−1: none yet); step k's output block in outs[k]
+    R[k] (K, m, m) (or R[0] for all when R is (1, m, m)), from the state at stamp ``last`` (−1: none yet); step k's output block in outs[k]
     (its probabilities are the next step's prior).  Stops before a stamp earlier than ``last`` or the one
     before it (BACKWARD), and at the first step that is not UPDATED (that step changed nothing).
     Returns (steps UPDATED, UPDATED or the status that stopped the run)."""
@@ -625,7 +625,8 @@ def run(
         if t >= 0 and tk < t:
             return k, BACKWARD
         dt = 0.0 if t < 0 else (tk - t) * 1e-9
-        status = step(x, P, p, ints, reals, idx, Z[k], R[k], angle, dt, imm and t >= 0, gate,
+        Rk = R[k] if R.shape[0] > 1 else R[0]
+        status = step(x, P, p, ints, reals, idx, Z[k], Rk, angle, dt, imm and t >= 0, gate,
                       outs[k], work)  # fmt: skip
         if status != UPDATED:
             return k, status

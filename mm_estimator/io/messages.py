@@ -358,6 +358,38 @@ class MeasurementReader:
         self._check(z, self.cfg.fields)
         return z, R
 
+    @property
+    def batchable(self) -> bool:
+        """Whether :meth:`read_many` reads this stream (not rotated, no angle from a quaternion)."""
+        return not self.rotated and self._plain
+
+    def read_many(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`read` of K messages' values (K, V) at once, for a :attr:`batchable` stream: Z (K, m),
+        R (1, m, m) when one R serves all of them, else (K, m, m), and ok (K,): the messages that pass
+        :meth:`read`'s checks with these Z and R (give the others to :meth:`read`)."""
+        K = values.shape[0]
+        Z = values[:, self._cols]
+        ok = (np.abs(Z) <= MAX_ABS_VALUE).all(axis=1)
+        if self._cov_cols is None:
+            return Z, np.ascontiguousarray(self._R)[None], ok
+        m = self._cov_m
+        Rs = values[:, self._cov_cols].reshape(K, m, m)
+        if self._cov_zero.any():
+            Rs[:, self._cov_zero.reshape(m, m)] = 0.0
+        if K and (Rs == Rs[0]).all():
+            try:
+                self.covariance(values[0])
+            except BadMessage:
+                return Z, Rs, np.zeros(K, np.bool_)
+            return Z, np.ascontiguousarray(Rs[:1]), ok
+        good = np.ones(K, np.bool_)
+        for k in range(K):
+            try:
+                self.covariance(values[k])
+            except BadMessage:
+                good[k] = False
+        return Z, Rs, ok & good
+
     def _check(self, vals: np.ndarray, fields: Sequence[str]) -> None:
         """Every value finite and at most MAX_ABS_VALUE in magnitude (NaN fails the comparison)."""
         if (np.abs(vals) <= MAX_ABS_VALUE).all():

@@ -15,7 +15,7 @@ from scipy import stats
 from tqdm import tqdm
 
 from mm_estimator.config.params import Config
-from mm_estimator.estimator import Estimator, Processed
+from mm_estimator.estimator import Estimator, Processed, StepBatch
 from mm_estimator.io.bagio import TYPESTORE, BagWriter, stream_sorted, typestore_types
 from mm_estimator.io.cdr import decode
 from mm_estimator.io.outputs import (
@@ -119,9 +119,13 @@ class ReplayResult:
         }
 
 
-def _messages(bag: str | Path, est: Estimator, progress: bool) -> Iterator[Processed]:
+def _messages(
+    bag: str | Path, est: Estimator, progress: bool, batched: bool = False
+) -> Iterator[Any]:
     """The bag's configured topics through the estimator in header-stamp order, streamed: each chunk's
-    messages decoded per topic in one call (io.cdr), then handled one by one."""
+    messages decoded per topic in one call (io.cdr), then handled one by one (Processed), or with
+    ``batched`` each run of consecutive messages of one topic by :meth:`Estimator.handle_run`
+    (Processed and StepBatch)."""
     types = est.topic_types
 
     def corrupt(topic: str) -> None:
@@ -136,8 +140,19 @@ def _messages(bag: str | Path, est: Estimator, progress: bool) -> Iterator[Proce
             where.append(len(lst))
             lst.append(raw)
         decoded = {topic: decode(types[topic], lst) for topic, lst in raws.items()}
-        for (_, _, topic, _), k in zip(chunk, where):
-            yield from est.handle_decoded(topic, decoded[topic], k)
+        if batched:
+            topics = [c[2] for c in chunk]
+            i, n = 0, len(chunk)
+            while i < n:
+                topic, e = topics[i], i + 1
+                while e < n and topics[e] == topic:
+                    e += 1
+                k0 = where[i]
+                yield from est.handle_run(topic, decoded[topic], k0, k0 + e - i)
+                i = e
+        else:
+            for (_, _, topic, _), k in zip(chunk, where):
+                yield from est.handle_decoded(topic, decoded[topic], k)
         if bar is not None:
             bar.update(len(chunk))
     if bar is not None:
@@ -149,13 +164,16 @@ def process_bag(
     cfg: Config,
     progress: bool = False,
     on_step: Callable[[Processed], None] | None = None,
-) -> tuple[Estimator, Iterator[Processed]]:
+    batched: bool = False,
+) -> tuple[Estimator, Iterator[Any]]:
     """The bag's configured topics in stamp order, streamed; returns (estimator, processed-measurement
-    iterator).  The estimator's ``corrupt`` counts the messages that could not be decoded."""
+    iterator: Processed, and with ``batched`` (not with ``on_step``) also StepBatch, runs of one
+    stream stepped by one compiled call).  The estimator's ``corrupt`` counts the messages that could
+    not be decoded."""
     est = Estimator(cfg)
     for text in est.warnings:
         print(f'warning: {text}', file=sys.stderr)
-    steps = _messages(bag, est, progress)
+    steps = _messages(bag, est, progress, batched and on_step is None)
     if on_step is None:
         return est, steps
 
@@ -191,10 +209,10 @@ def replay(
     written is finalised as ``<output>.partial/<name>`` and the exception says so in its ``note``."""
     if output is not None:
         check_output_bag(output, overwrite, [bag], output_topics(cfg))
-    est, steps = process_bag(bag, cfg, progress, on_step)
+    labels = parameter_labels(cfg.models)
+    est, steps = process_bag(bag, cfg, progress, on_step, batched=not labels)
     topics = topic_names(cfg.output.namespace)
     writer = None
-    labels = parameter_labels(cfg.models)
     track: list[np.ndarray] = []
     if output is not None:
         types = dict(TOPICS, **({PARAMETERS_TOPIC[0]: PARAMETERS_TOPIC[1]} if labels else {}))
@@ -221,26 +239,45 @@ def replay(
     nis_dof = nis_count = count = written = 0
     best_counts = np.zeros(J, np.int64)
     final = np.full(J, np.nan)
-    last: Processed | None = None
-    chunk: list[Processed] = []
+    last: tuple[np.ndarray, np.ndarray] | None = None  # the last fused mean and covariance
+    # the outputs not yet written: per piece (stamps, probabilities, means, covariances, names, status)
+    chunk: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[str], list[str]]] = []
+    single: list[Processed] = []  # consecutive Processed, made one piece by pending()
+    held = 0
     params: list[np.ndarray] = []
 
+    def pending() -> None:
+        if single:
+            chunk.append(
+                (
+                    np.fromiter((p.stamp_ns for p in single), np.int64, len(single)),
+                    np.array([p.probabilities for p in single]).reshape(-1, J),
+                    np.array([p.mean for p in single]).reshape(-1, n),
+                    np.array([p.covariance for p in single]).reshape(-1, n, n),
+                    [p.measurement for p in single],
+                    [p.status for p in single],
+                )
+            )
+            single.clear()
+
     def flush() -> None:
-        nonlocal count, final, written, last
+        nonlocal count, final, written, last, held
+        pending()
         if not chunk:
             return
-        last = chunk[-1]
-        stamps = np.fromiter((p.stamp_ns for p in chunk), np.int64, len(chunk))
-        probs = np.array([p.probabilities for p in chunk]).reshape(-1, J)
-        means = np.array([p.mean for p in chunk]).reshape(-1, n)
-        covs = np.array([p.covariance for p in chunk]).reshape(-1, n, n)
-        count += len(chunk)
+        stamps = _cat([c[0] for c in chunk])
+        probs = _cat([c[1] for c in chunk])
+        means = _cat([c[2] for c in chunk])
+        covs = _cat([c[3] for c in chunk])
+        last = means[-1], covs[-1]
+        count += len(stamps)
         best_counts[:] += np.bincount(np.argmax(probs, axis=1), minlength=J)
         final = probs[-1].copy()
         if keep:
-            kept.append((stamps, probs, means, covs))
-            names.extend(p.measurement for p in chunk)
-            status.extend(p.status for p in chunk)
+            kept.append((stamps.copy(), probs.copy(), means.copy(), covs.copy()))
+            for c in chunk:
+                names.extend(c[4])
+                status.extend(c[5])
         if writer is not None:
             data = cdr.serialize_batch(stamps, probs, means, covs)
             columns = [(topic, data[key]) for key, topic in conns]
@@ -256,21 +293,41 @@ def replay(
                 written += len(stamps)
         chunk.clear()
         params.clear()
+        held = 0
 
     try:
         for p in steps:
-            nis = p.step.nis
-            if nis is not None:
-                nis_sum += nis
-                nis_dof += p.step.innovation.shape[1]
-                nis_count += 1
-            if labels:
-                v = parameter_vector(est.bank.parameter_estimates(), labels)
-                params.append(v)
-                if keep:
-                    track.append(v)
-            chunk.append(p)
-            if len(chunk) >= CHUNK:
+            if isinstance(p, StepBatch):
+                pending()
+                K = len(p)
+                nis_sum += p.nis.sum(axis=0)
+                nis_dof += p.m * K
+                nis_count += K
+                chunk.append(
+                    (
+                        p.stamps_ns,
+                        p.probabilities,
+                        p.means,
+                        p.covariances,
+                        [p.measurement] * K,
+                        ['updated'] * K,
+                    )
+                )
+                held += K
+            else:
+                nis = p.step.nis
+                if nis is not None:
+                    nis_sum += nis
+                    nis_dof += p.step.innovation.shape[1]
+                    nis_count += 1
+                if labels:
+                    v = parameter_vector(est.bank.parameter_estimates(), labels)
+                    params.append(v)
+                    if keep:
+                        track.append(v)
+                single.append(p)
+                held += 1
+            if held >= CHUNK:
                 flush()
         flush()
     except BaseException as exc:
@@ -310,9 +367,13 @@ def replay(
         None if keep else count,
         best_counts,
         final,
-        None if last is None else last.mean,
-        None if last is None else last.covariance,
+        None if last is None else last[0],
+        None if last is None else last[1],
     )
+
+
+def _cat(parts: list[np.ndarray]) -> np.ndarray:
+    return np.concatenate(parts) if len(parts) > 1 else parts[0]
 
 
 def output_topics(cfg: Config) -> list[str]:
