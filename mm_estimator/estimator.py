@@ -270,7 +270,7 @@ class Estimator:
         k, J, nf, m = 0, bank.J, bank.nf, Z.shape[1]
         for b in bad:
             while k < b:
-                if not bank.can_run:
+                if not bank.can_run(stream.idx):
                     yield from self.handle_decoded(topic, d, k0 + k)
                     k += 1
                     continue

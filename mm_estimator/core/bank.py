@@ -432,11 +432,10 @@ class FilterBank:
             'innovation, its covariance or the update is not finite; measurement not used'
         )
 
-    @property
-    def can_run(self) -> bool:
-        """Whether :meth:`run` may be used now: no F, Q computed per dt in Python, no state pending
-        initialisation."""
-        return self._plain and not self._any_pending
+    def can_run(self, idx: np.ndarray) -> bool:
+        """Whether :meth:`run` may be used now for measurements of the states ``idx``: no F, Q computed
+        per dt in Python, none of those states pending initialisation."""
+        return self._plain and not (self._any_pending and self._pending_states[idx].any())
 
     def run(
         self,
@@ -448,11 +447,11 @@ class FilterBank:
         gate: float = 0.0,
     ) -> tuple[int, int, np.ndarray]:
         """:meth:`step` for a run of K measurements (stamps (K,) ns, Z (K, m), R (K, m, m) or (1, m, m)
-        for all) in one compiled call (:func:`kernel.run`), while :attr:`can_run`.  Returns (steps
+        for all) in one compiled call (:func:`kernel.run`), while :meth:`can_run`.  Returns (steps
         updated, the kernel status that stopped the run (UPDATED: none did), the output blocks (K,
         :func:`kernel.out_size`), row k for step k).  The step that stopped the run changed nothing:
         give it to :meth:`step` to get its exception or result."""
-        assert self._plain and not self._any_pending
+        assert self.can_run(idx)
         J, m, K = self.J, Z.shape[1], Z.shape[0]
         per_m = self._per_m.get(m)
         if per_m is None:

@@ -368,12 +368,12 @@ class MeasurementReader:
         R (1, m, m) when one R serves all of them, else (K, m, m), and ok (K,): the messages that pass
         :meth:`read`'s checks with these Z and R (give the others to :meth:`read`)."""
         K = values.shape[0]
-        Z = values[:, self._cols]
+        Z = np.ascontiguousarray(values[:, self._cols])  # the kernel's layout (C)
         ok = (np.abs(Z) <= MAX_ABS_VALUE).all(axis=1)
         if self._cov_cols is None:
             return Z, np.ascontiguousarray(self._R)[None], ok
         m = self._cov_m
-        Rs = values[:, self._cov_cols].reshape(K, m, m)
+        Rs = np.ascontiguousarray(values[:, self._cov_cols].reshape(K, m, m))
         if self._cov_zero.any():
             Rs[:, self._cov_zero.reshape(m, m)] = 0.0
         if K and (Rs == Rs[0]).all():
