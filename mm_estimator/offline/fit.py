@@ -51,7 +51,7 @@ from mm_estimator.config.params import (
 from mm_estimator.core.bank import FilterBank
 from mm_estimator.core.models import MotionModel, linear_discretiser, uses_parameter
 from mm_estimator.estimator import Estimator
-from mm_estimator.offline.replay import decoded_messages
+from mm_estimator.offline.replay import decoded_runs
 
 HESSIAN_STEP = 1e-3
 """Relative step of the central-difference Hessian (natural parameters)."""
@@ -297,12 +297,13 @@ def prepare(
     warnings: list[str] = []
     present: set[str] = set()
     steps = []
-    for topic, decoded, k in decoded_messages(bag, est, warn=warnings.append):
+    for topic, decoded, k0, k1 in decoded_runs(bag, est, warn=warnings.append):
         present.add(topic)
-        for d in est.decode_decoded(topic, decoded, k):
-            steps.append(
-                Step(d.t_ns, used.index(d.stream.cfg), d.stream.idx, d.z, d.R, d.stream.angle)
-            )
+        for k in range(k0, k1):
+            for d in est.decode_decoded(topic, decoded, k):
+                steps.append(
+                    Step(d.t_ns, used.index(d.stream.cfg), d.stream.idx, d.z, d.R, d.stream.angle)
+                )
     absent = sorted({mc.topic for mc in used} - present)
     if absent:
         detail = '; '.join(warnings) if warnings else 'the topic is there but has no messages'
