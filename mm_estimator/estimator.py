@@ -21,11 +21,15 @@ from mm_estimator.config.params import Config, ConfigError, MeasurementConfig, i
 from mm_estimator.core.augmented import make_bank
 from mm_estimator.core.bank import StepResult
 from mm_estimator.core.monitor import WhitenessMonitor
+from mm_estimator.core.nonlinear import NonlinearModel
 from mm_estimator.io.cdr import OK, REASONS, Decoded, decode
 from mm_estimator.io.messages import (
+    NAVSAT,
     BadMessage,
     MeasurementReader,
+    NavSatReader,
     absurd_variances,
+    make_reader,
     orientation_reader,
     values_getter,
 )
@@ -69,7 +73,7 @@ class StreamCounts:
 @dataclass
 class Stream:
     cfg: MeasurementConfig
-    reader: MeasurementReader
+    reader: MeasurementReader | NavSatReader
     idx: np.ndarray | slice
     angle: np.ndarray | None
     counts: StreamCounts
@@ -124,7 +128,7 @@ class Estimator:
         self.topic_types: dict[str, str] = {}
         for m in cfg.measurements:
             self._add_topic(m.topic, m.type, f'measurement.{m.name}.topic')
-            reader = MeasurementReader(m)
+            reader = make_reader(m)
             stream = Stream(
                 m,
                 reader,
@@ -355,10 +359,10 @@ def start_up_warnings(cfg: Config, dt: float = 0.1) -> list[str]:
     state stays zero, its gain is zero, and its estimate is its initial state propagated by the model alone
     (a constant-position model beside velocity-only measurements keeps its initial position).  When that
     model is the most probable, the fused state collapses to it; imm mode mixes the estimates instead."""
+    out = lever_arm_warnings(cfg)
     if cfg.mode == 'imm' or len(cfg.models) < 2:
-        return []
+        return out
     measured = {s for m in cfg.measurements for s in m.states}
-    out = []
     for model in cfg.models:
         try:
             F, Q = model.discretise(dt)
@@ -377,6 +381,25 @@ def start_up_warnings(cfg: Config, dt: float = 0.1) -> list[str]:
                 f'and in mode {cfg.mode} the fused {", ".join(lost)} collapse to it whenever '
                 f'{model.name} is the most probable; consider mode imm, or measure {", ".join(lost)}'
             )
+    return out
+
+
+def lever_arm_warnings(cfg: Config) -> list[str]:
+    """A NavSatFix measurement with a horizontal lever arm and models without a heading state: those take
+    the antenna at the body origin."""
+    out = []
+    for m in cfg.measurements:
+        if m.type == NAVSAT and tuple(m.lever_arm[:2]) != (0.0, 0.0):
+            lacking = [
+                model.name
+                for model in cfg.models
+                if not (isinstance(model, NonlinearModel) and 'yaw' in model.states)
+            ]
+            if lacking:
+                out.append(
+                    f'measurement {m.name}: lever_arm {list(m.lever_arm)} needs a heading; models '
+                    f'{", ".join(lacking)} have no yaw state and take the antenna at the body origin'
+                )
     return out
 
 

@@ -61,6 +61,17 @@ def random_message(type_name, rng, frame='odom_frame'):
             linear_acceleration=Vec(x=r(), y=r(), z=r()),
             linear_acceleration_covariance=rng.normal(size=9),
         ),
+        'sensor_msgs/msg/NavSatFix': lambda: T[type_name](
+            header=header,
+            status=T['sensor_msgs/msg/NavSatStatus'](
+                status=int(rng.integers(-128, 128)), service=int(rng.integers(0, 2**16))
+            ),
+            latitude=r(),
+            longitude=r(),
+            altitude=r(),
+            position_covariance=rng.normal(size=9),
+            position_covariance_type=int(rng.integers(0, 256)),
+        ),
     }[type_name]()
     return msg
 
@@ -69,8 +80,10 @@ def expected_values(type_name, msg):
     out = []
     for path, count in VALUES[type_name][1]:
         v = attrgetter(path)(msg)
-        if 'covariance' in path:
+        if 'covariance' in path and count > 1:
             out.extend(np.asarray(v).tolist())
+        elif count == 1:
+            out.append(float(v))
         else:
             out.extend(getattr(v, c) for c in 'xyzw'[:count])
     return np.array(out)

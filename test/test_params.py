@@ -107,8 +107,8 @@ def test_unknown_state_names(flat):
 def test_unknown_message_types_and_fields(flat):
     bad(
         flat,
-        r"measurement\.fix\.type is 'sensor_msgs/msg/NavSatFix'; allowed: .*PoseWithCovarianceStamped",
-        measurement__fix__type='sensor_msgs/msg/NavSatFix',
+        r"measurement\.fix\.type is 'sensor_msgs/msg/MagneticField'; allowed: .*PoseWithCovarianceStamped",
+        measurement__fix__type='sensor_msgs/msg/MagneticField',
     )
     bad(
         flat,

@@ -9,7 +9,9 @@ names (``model.cv.kind``), exactly as ``--ros-args --params-file`` gives them to
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,9 +39,14 @@ from mm_estimator.config.schema import (
 )
 from mm_estimator.core.augmented import AugmentedModel, augmented_model, parameter_model
 from mm_estimator.core.models import MotionModel, uses_parameter
-from mm_estimator.core.nonlinear import NonlinearModel, is_plain, parse_combination
+from mm_estimator.core.nonlinear import (
+    NonlinearModel,
+    is_plain,
+    lever_arm_quantities,
+    parse_combination,
+)
 from mm_estimator.core.switching import generator_from_sojourn_times, generator_problem
-from mm_estimator.io.messages import MESSAGE_TYPES, check_field
+from mm_estimator.io.messages import MESSAGE_TYPES, NAVSAT, check_field
 
 __all__ = [
     'NODE_NAME',
@@ -73,16 +80,22 @@ class MeasurementConfig:
     gate: float
     frame_id: str
     rotate_by: str
+    datum: tuple[float, ...] = ()
+    """NavSatFix: [lat, lon, alt] of the local frame's origin; () = the first good fix."""
+    lever_arm: tuple[float, ...] = (0.0, 0.0, 0.0)
+    yaw_offset: float = 0.0
 
 
 @dataclass(frozen=True)
 class OrientationSourceConfig:
-    """A topic whose latest orientation rotates body-frame vectors into the world frame."""
+    """A topic whose orientations rotate body-frame vectors into the world frame."""
 
     name: str
     topic: str
     type: str
     mounting_rpy: tuple[float, float, float]
+    max_age: float = 0.0
+    """Seconds; 0 = no limit."""
 
 
 @dataclass(frozen=True)
@@ -324,6 +337,8 @@ def parse_config(flat: Mapping[str, Any]) -> Config:
             f'are {sorted(model_states)}'
         )
     all_states |= model_states
+    models, antenna = _antennas(r, r.get(BANK, 'measurements'), models)
+    all_states |= {q for terms in antenna.values() for q in terms.values()}
 
     sources = [
         OrientationSourceConfig(
@@ -331,13 +346,15 @@ def parse_config(flat: Mapping[str, Any]) -> Config:
             r.get(ORIENTATION_SOURCE, 'topic', name),
             r.get(ORIENTATION_SOURCE, 'type', name),
             r.get(ORIENTATION_SOURCE, 'mounting_rpy', name),
+            r.get(ORIENTATION_SOURCE, 'max_age', name),
         )
         for name in r.get(BANK, 'orientation_sources')
     ]
     source_names = {s.name for s in sources}
 
     measurements = [
-        _measurement(r, name, all_states, source_names) for name in r.get(BANK, 'measurements')
+        _measurement(r, name, all_states, source_names, antenna.get(name, {}))
+        for name in r.get(BANK, 'measurements')
     ]
     if not measurements:
         raise ConfigError('parameter measurements must list at least one measurement name')
@@ -501,8 +518,41 @@ def _model(r: _Values, name: str) -> MotionModel:
 # ----------------------------------------------------------------------------- measurements
 
 
+def _antennas(
+    r: _Values, names: tuple[str, ...], models: list[MotionModel]
+) -> tuple[list[MotionModel], dict[str, dict[str, str]]]:
+    """The horizontal lever arms of the NavSatFix measurements: each model with a heading state gets the
+    derived quantities antenna_x_<name> = lx cos ψ − ly sin ψ and antenna_y_<name> = lx sin ψ + ly cos ψ,
+    and the measurement's rows of position.x / position.y add them ({name: {field: term}})."""
+    terms: dict[str, dict[str, str]] = {}
+    for name in names:
+        if r.get(MEASUREMENT, 'type', name, '') != NAVSAT:
+            continue
+        lx, ly, _ = r.get(MEASUREMENT, 'lever_arm', name)
+        heading = [
+            j for j, m in enumerate(models) if isinstance(m, NonlinearModel) and 'yaw' in m.states
+        ]
+        if (lx, ly) == (0.0, 0.0) or not heading:
+            continue
+        key = re.sub(r'\W', '_', name)
+        qx, qy = f'antenna_x_{key}', f'antenna_y_{key}'
+        terms[name] = {'position.x': qx, 'position.y': qy}
+        for j in heading:
+            m = models[j]
+            assert isinstance(m, NonlinearModel)
+            k = m.states.index('yaw')
+            models[j] = dataclasses.replace(
+                m, derived={**m.derived, **lever_arm_quantities(qx, qy, k, lx, ly)}
+            )
+    return models, terms
+
+
 def _measurement(
-    r: _Values, name: str, all_states: set[str], sources: set[str]
+    r: _Values,
+    name: str,
+    all_states: set[str],
+    sources: set[str],
+    antenna: dict[str, str] | None = None,
 ) -> MeasurementConfig:
     p = f'measurement.{name}.'
     topic = r.get(MEASUREMENT, 'topic', name)
@@ -513,6 +563,19 @@ def _measurement(
         raise ConfigError(
             f'parameters {p}fields and {p}states must be non-empty and of equal length; '
             f'got {len(fields)} fields and {len(states)} states'
+        )
+    navsat = {k: r.get(MEASUREMENT, k, name) for k in ('datum', 'lever_arm', 'yaw_offset')}
+    if type_ != NAVSAT:
+        for k in navsat:
+            if r.has(MEASUREMENT, k, name):
+                raise ConfigError(f'parameter {p}{k} applies to type {NAVSAT} only')
+    elif rotate_by_given := r.get(MEASUREMENT, 'rotate_by', name):
+        raise ConfigError(
+            f'parameter {p}rotate_by is {rotate_by_given!r}; a {NAVSAT} is in the world frame already'
+        )
+    if antenna:
+        states = tuple(
+            f'{s} + {antenna[f]}' if f in antenna else s for f, s in zip(fields, states)
         )
     for f in fields:
         try:
@@ -575,6 +638,9 @@ def _measurement(
         r.get(MEASUREMENT, 'gate', name),
         r.get(MEASUREMENT, 'frame_id', name),
         rotate_by,
+        tuple(navsat['datum']),
+        tuple(navsat['lever_arm']),
+        navsat['yaw_offset'],
     )
 
 

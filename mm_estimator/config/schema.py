@@ -661,6 +661,36 @@ MEASUREMENT = Block(
             "frame by that source's latest orientation: z_w = R_wb z_b, R_w = R_wb R R_wbᵀ. "
             'Measurements before the first orientation are rejected as `no_orientation`',
         ),
+        Parameter(
+            'datum',
+            Type.DOUBLE_ARRAY,
+            (),
+            '`sensor_msgs/msg/NavSatFix`: [latitude °, longitude °, altitude m] (WGS-84) of the local '
+            "frame's origin; `[]` = the first good fix",
+            check=lambda v: (
+                ''
+                if len(v) == 0 or (len(v) == 3 and abs(v[0]) <= 90 and abs(v[1]) <= 180)
+                else f'must be [] or [latitude, longitude, altitude] in degrees and metres, got {list(v)}'
+            ),
+            shown_default='`[]`',
+        ),
+        Parameter(
+            'lever_arm',
+            Type.DOUBLE_ARRAY,
+            (0.0, 0.0, 0.0),
+            'NavSatFix: the antenna in the body frame [x, y, z] m. With a heading state (unicycle) '
+            'the fix measures x + lx cos ψ − ly sin ψ, y + lx sin ψ + ly cos ψ; z − lz always (level '
+            'vehicle); models without a heading take the antenna at the body origin',
+            check=lambda v: '' if len(v) == 3 else f'must be [x, y, z], got {list(v)}',
+        ),
+        Parameter(
+            'yaw_offset',
+            Type.DOUBLE,
+            0.0,
+            'NavSatFix: rad, the world frame is ENU rotated by this about up (p = Rz(−yaw_offset) '
+            "p_enu): the heading reference's yaw when facing east is −yaw_offset (an IMU reading 0 "
+            "facing north: π/2), as robot_localization's navsat_transform `yaw_offset`",
+        ),
     ),
 )
 
@@ -682,6 +712,15 @@ ORIENTATION_SOURCE = Block(
             (0.0, 0.0, 0.0),
             "the sensor's static mounting rotation relative to the body (see below)",
             check=lambda v: '' if len(v) == 3 else f'must be [roll, pitch, yaw], got {list(v)}',
+        ),
+        Parameter(
+            'max_age',
+            Type.DOUBLE,
+            0.0,
+            "seconds: the orientation at a measurement's stamp is slerped between the source's "
+            'orientations before and after it, or the nearest one when it is not bracketed; one '
+            'farther than this from the stamp is not used (`stale_orientation`); 0 = no limit',
+            check=non_negative,
         ),
     ),
 )
@@ -791,6 +830,16 @@ NODE = Block(
             1.0,
             'seconds: a stamp older than the last processed one by more than this resets the bank; '
             'by less, it is rejected as `out_of_order`',
+        ),
+        Parameter(
+            'history_length',
+            Type.DOUBLE,
+            0.0,
+            "seconds of the bank's states and applied measurements kept: a measurement stamped "
+            'before the last processed one but inside this window rolls the bank back and re-applies '
+            "the later ones (as robot_localization's smooth_lagged_data); older ones are "
+            '`out_of_order`. 0 = off',
+            check=non_negative,
         ),
         Parameter(
             'nis_window',

@@ -327,6 +327,25 @@ _TERM = re.compile(
 )
 
 
+def lever_arm_quantities(qx: str, qy: str, k: int, lx: float, ly: float) -> dict[str, Derived]:
+    """The world-frame offset of a point at (lx, ly) in the body frame, for a model whose heading ψ is
+    state k: {qx: lx cos ψ − ly sin ψ, qy: lx sin ψ + ly cos ψ} with their gradients (∂/∂ψ only)."""
+
+    def dx(x: np.ndarray) -> tuple[float, np.ndarray]:
+        c, s = math.cos(x[k]), math.sin(x[k])
+        g = np.zeros(len(x))
+        g[k] = -lx * s - ly * c
+        return float(lx * c - ly * s), g
+
+    def dy(x: np.ndarray) -> tuple[float, np.ndarray]:
+        c, s = math.cos(x[k]), math.sin(x[k])
+        g = np.zeros(len(x))
+        g[k] = lx * c - ly * s
+        return float(lx * s + ly * c), g
+
+    return {qx: dx, qy: dy}
+
+
 def parse_combination(text: str) -> tuple[tuple[str, float], ...]:
     """'wz + gyro_bias_z', '-0.5*v + x', 'x' -> ((name, coefficient), ...); ValueError when malformed."""
     terms: list[tuple[str, float]] = []

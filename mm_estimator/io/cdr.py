@@ -1,8 +1,11 @@
-"""Raw CDR decoding of the six measured message types, compiled (numba), many messages per call.
+"""Raw CDR decoding of the seven measured message types, compiled (numba), many messages per call.
 
 Every supported type is a header (``builtin_interfaces/Time stamp``, ``string frame_id``), for
-nav_msgs/msg/Odometry one more string (``child_frame_id``), then only float64 fields: the decoder
+nav_msgs/msg/Odometry one more string (``child_frame_id``), then float64 fields: the decoder
 reads the stamp, where the frame_id is, and the doubles, in the order of :data:`VALUES`.
+sensor_msgs/msg/NavSatFix also has integers before the doubles (``status.status`` int8,
+``status.service`` uint16) and after them (``position_covariance_type`` uint8): :data:`INTEGERS`
+gives them, and the decoder stores them as doubles in their places of the values.
 
 The serialised form (XCDR1 as ROS 2 writes it): a 4-byte encapsulation header (0x00 0x00: big
 endian, 0x00 0x01: little endian; two option bytes), then the body, every primitive aligned to its
@@ -59,8 +62,26 @@ VALUES: dict[str, tuple[int, tuple[tuple[str, int], ...]]] = {
             ('linear_acceleration_covariance', 9),
         ),
     ),
+    'sensor_msgs/msg/NavSatFix': (
+        1,
+        (
+            ('status.status', 1),
+            ('status.service', 1),
+            ('latitude', 1),
+            ('longitude', 1),
+            ('altitude', 1),
+            ('position_covariance', 9),
+            ('position_covariance_type', 1),
+        ),
+    ),
 }
 """type -> (strings after the stamp, ((field path, number of doubles), ...) in serialised order)."""
+
+INTEGERS: dict[str, tuple[tuple[int, ...], tuple[int, ...]]] = {
+    'sensor_msgs/msg/NavSatFix': ((-1, 2), (1,)),
+}
+"""type -> (integers before the doubles, integers after them): each its size in bytes, negative for a
+signed one (int8: -1, uint16: 2).  They are the first and the last columns of the values."""
 
 _COMPONENTS = {3: 'xyz', 4: 'xyzw'}
 
@@ -110,10 +131,15 @@ def decode_into(
     stamps: np.ndarray,
     frame: np.ndarray,
     status: np.ndarray,
+    lead: np.ndarray,
+    trail: np.ndarray,
 ) -> None:
     """Decode messages k = buf[starts[k]:ends[k]] into values[k] (doubles), stamps[k] (ns), frame[k] =
-    (start, length) of the frame_id's bytes in buf (without the NUL), then the child_frame_id's, status[k] (OK or a reason)."""
-    V = values.shape[1]
+    (start, length) of the frame_id's bytes in buf (without the NUL), then the child_frame_id's, status[k] (OK or a reason).
+
+    ``lead`` and ``trail``: the integers before and after the doubles (:data:`INTEGERS`)."""
+    V = values.shape[1] - lead.shape[0] - trail.shape[0]
+    L = lead.shape[0]
     scratch = np.empty(8, np.uint8)
     for k in range(starts.shape[0]):
         s, e = starts[k], ends[k]
@@ -151,6 +177,13 @@ def decode_into(
             o += n
         if bad:
             continue
+        for i in range(L):
+            o = _integer(buf, body, e, o, lead[i], big, values, k, i)
+            if o < 0:
+                break
+        if o < 0:
+            status[k] = TRUNCATED
+            continue
         o = (o + 7) & ~7
         if body + o + 8 * V > e:
             status[k] = TRUNCATED
@@ -163,7 +196,41 @@ def decode_into(
             else:
                 for b in range(8):
                     scratch[b] = buf[p + b]
-            values[k, v] = scratch.view(np.float64)[0]
+            values[k, L + v] = scratch.view(np.float64)[0]
+        o += 8 * V
+        for i in range(trail.shape[0]):
+            o = _integer(buf, body, e, o, trail[i], big, values, k, L + V + i)
+            if o < 0:
+                status[k] = TRUNCATED
+                break
+
+
+@njit(cache=True)
+def _integer(
+    buf: np.ndarray,
+    body: int,
+    e: int,
+    o: int,
+    size: int,
+    big: bool,
+    values: np.ndarray,
+    k: int,
+    col: int,
+) -> int:
+    """Read the integer of ``size`` bytes (negative: signed) at body offset o (aligned first) into
+    values[k, col]; the offset after it, or -1 when it runs past the end."""
+    n = abs(size)
+    o = (o + n - 1) & ~(n - 1)
+    if body + o + n > e:
+        return -1
+    u = np.int64(0)
+    for b in range(n):
+        byte = np.int64(buf[body + o + (n - 1 - b if big else b)])
+        u |= byte << (8 * b)
+    if size < 0 and u >= np.int64(1) << (8 * n - 1):
+        u -= np.int64(1) << (8 * n)
+    values[k, col] = float(u)
+    return o + n
 
 
 @dataclass
@@ -198,13 +265,15 @@ def decode(type_name: str, raws: Sequence[bytes]) -> Decoded:
     stamps = np.zeros(K, np.int64)
     frame = np.zeros((K, 4), np.int64)
     status = np.zeros(K, np.int64)
-    decode_into(buf, ends - lengths, ends, strings, values, stamps, frame, status)
+    lead, trail = (np.array(t, np.int64) for t in INTEGERS.get(type_name, ((), ())))
+    decode_into(buf, ends - lengths, ends, strings, values, stamps, frame, status, lead, trail)
     return Decoded(buf, values, stamps, frame, status)
 
 
 def warm_up() -> None:
     """Compile (or load from the cache) the decoder."""
     decode('geometry_msgs/msg/PointStamped', [bytes(48)])
+    decode('sensor_msgs/msg/NavSatFix', [bytes(48)])
 
 
 if __name__ == '__main__':

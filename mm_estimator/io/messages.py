@@ -16,6 +16,7 @@ from operator import attrgetter
 from typing import Any
 
 import numpy as np
+import pymap3d
 
 from mm_estimator.io.cdr import VALUES, value_count, value_index
 
@@ -104,8 +105,18 @@ MESSAGE_TYPES: dict[str, MessageType] = {
                 'linear_acceleration_covariance': 3,
             },
         ),
+        MessageType(
+            'sensor_msgs/msg/NavSatFix',
+            {'position': ('position_covariance', 0)},
+            {'position_covariance': 3},
+        ),
     )
 }
+NAVSAT = 'sensor_msgs/msg/NavSatFix'
+"""A GNSS fix: latitude, longitude, altitude, measured as ``position.x/y/z`` in the local frame
+(:class:`NavSatReader`)."""
+COVARIANCE_TYPE_UNKNOWN, COVARIANCE_TYPE_APPROXIMATED, COVARIANCE_TYPE_DIAGONAL_KNOWN = 0, 1, 2
+COVARIANCE_TYPE_KNOWN = 3
 
 ORIENTATION_TYPES = ('sensor_msgs/msg/Imu', 'nav_msgs/msg/Odometry')
 ORIENTATION_PATH = {
@@ -195,7 +206,7 @@ def values_getter(type_name: str) -> Callable[[Any], np.ndarray]:
     parts = []
     for path, count in VALUES[type_name][1]:
         get = attrgetter(path)
-        parts.append((get, 'covariance' in path, 'xyzw'[:count]))
+        parts.append((get, 'covariance' in path, 'xyzw'[:count] if count > 1 else ''))
     V = value_count(type_name)
 
     def values(msg: Any) -> np.ndarray:
@@ -207,6 +218,9 @@ def values_getter(type_name: str) -> Callable[[Any], np.ndarray]:
                 a = np.asarray(v, dtype=float)
                 out[col : col + a.size] = a
                 col += a.size
+            elif not comps:  # a number (NavSatFix's latitude, status.status)
+                out[col] = v
+                col += 1
             else:
                 for c in comps:
                     out[col] = getattr(v, c)
@@ -310,24 +324,7 @@ class MeasurementReader:
         R = v[self._cov_cols].reshape(self._cov_m, self._cov_m)
         if self._cov_zero.any():
             R[self._cov_zero.reshape(self._cov_m, self._cov_m)] = 0.0
-        if not np.isfinite(R).all():
-            raise BadMessage('bad_covariance', f'{self.cfg.topic}: covariance has NaN or Inf')
-        absurd = absurd_variances(R)
-        if absurd is not None:
-            raise BadMessage(
-                'absurd_covariance',
-                f'{self.cfg.topic}: covariance of {list(self.cfg.fields)}: {absurd}',
-            )
-        if np.abs(R - R.T).max() > 1e-9 * np.abs(R).max():
-            raise BadMessage('bad_covariance', f'{self.cfg.topic}: covariance is not symmetric')
-        try:
-            np.linalg.cholesky(R)
-        except np.linalg.LinAlgError:
-            raise BadMessage(
-                'bad_covariance',
-                f'{self.cfg.topic}: covariance of {list(self.cfg.fields)} is '
-                f'not positive definite (diagonal {np.diag(R).tolist()})',
-            ) from None
+        check_covariance(R, self.cfg.topic, self.cfg.fields)
         self._last_key, self._last_R = key, R
         return R
 
@@ -379,3 +376,106 @@ def _quat(q: np.ndarray) -> tuple[float, float, float, float]:
             'bad_orientation', f'orientation quaternion {vals} is not a finite unit quaternion'
         )
     return vals
+
+
+def check_covariance(R: np.ndarray, topic: str, fields: Sequence[str]) -> None:
+    """BadMessage unless a message's covariance R is finite, of sane variances, symmetric and positive
+    definite."""
+    if not np.isfinite(R).all():
+        raise BadMessage('bad_covariance', f'{topic}: covariance has NaN or Inf')
+    absurd = absurd_variances(R)
+    if absurd is not None:
+        raise BadMessage('absurd_covariance', f'{topic}: covariance of {list(fields)}: {absurd}')
+    if np.abs(R - R.T).max() > 1e-9 * np.abs(R).max():
+        raise BadMessage('bad_covariance', f'{topic}: covariance is not symmetric')
+    try:
+        np.linalg.cholesky(R)
+    except np.linalg.LinAlgError:
+        raise BadMessage(
+            'bad_covariance',
+            f'{topic}: covariance of {list(fields)} is '
+            f'not positive definite (diagonal {np.diag(R).tolist()})',
+        ) from None
+
+
+class NavSatReader:
+    """A sensor_msgs/msg/NavSatFix stream -> (z, R) of ``position.x/y/z`` in the local world frame.
+
+    The fix (WGS-84 latitude, longitude in degrees, altitude in metres) goes to east-north-up about the
+    datum (``measurement.<name>.datum``, or the first good fix) with pymap3d.geodetic2enu, then into the
+    world frame: p = Rz(−yaw_offset) p_enu, the world frame's x axis being where the IMU's heading is zero
+    (``yaw_offset``: the IMU's yaw when facing east is −yaw_offset; robot_localization's navsat_transform
+    has the same parameter).  The antenna's vertical lever arm is subtracted from z (the vehicle is
+    taken as level); the horizontal one is a term of the measurement rows (params: ``x + antenna_x_<name>``).
+
+    The covariance (noise: message) by ``position_covariance_type``: KNOWN and APPROXIMATED the full 3×3
+    (ENU), DIAGONAL_KNOWN its diagonal, UNKNOWN rejected as ``no_covariance``; rotated like p.
+    A fix with ``status.status`` < 0 (STATUS_NO_FIX) is rejected as ``no_fix``."""
+
+    def __init__(self, cfg: Any):
+        self.cfg = cfg
+        self.angle = np.zeros(len(cfg.fields), bool)
+        self.rotated = False
+        self._select = np.array(['xyz'.index(f.rsplit('.', 1)[1]) for f in cfg.fields])
+        self.datum: tuple[float, float, float] | None = (
+            (float(cfg.datum[0]), float(cfg.datum[1]), float(cfg.datum[2])) if cfg.datum else None
+        )
+        c, s = math.cos(-cfg.yaw_offset), math.sin(-cfg.yaw_offset)
+        self._rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        self._lever_z = float(cfg.lever_arm[2]) if cfg.lever_arm else 0.0
+        self._R: np.ndarray | None = None
+        if cfg.noise == 'variances':
+            self._R = np.diag(np.asarray(cfg.variances, float))
+        elif cfg.noise == 'matrix':
+            self._R = np.asarray(cfg.matrix, float)
+
+    def read(
+        self, v: np.ndarray, rotation: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """values (io.cdr layout of NavSatFix) -> (z, R); raises BadMessage ('no_fix', ...)."""
+        topic = self.cfg.topic
+        if not v[0] >= 0:
+            raise BadMessage('no_fix', f'{topic}: status {int(v[0])} < 0 (no fix)')
+        lat, lon, alt = float(v[2]), float(v[3]), float(v[4])
+        if not (math.isfinite(lat) and math.isfinite(lon) and math.isfinite(alt)):
+            raise BadMessage(
+                'not_finite', f'{topic}: latitude, longitude or altitude is NaN or Inf'
+            )
+        if abs(lat) > 90.0 or abs(lon) > 180.0 or abs(alt) > 1e8:
+            raise BadMessage(
+                'absurd_value',
+                f'{topic}: fix ({lat}, {lon}, {alt}) is not a WGS-84 latitude, longitude, altitude',
+            )
+        C = self._R if self._R is not None else self._message_covariance(v)
+        if self.datum is None:
+            self.datum = (lat, lon, alt)
+        e, n, u = pymap3d.geodetic2enu(lat, lon, alt, *self.datum)
+        p = self._rotation @ np.array([float(e), float(n), float(u) - self._lever_z])
+        sel = self._select
+        if self._R is not None:
+            return p[sel], C  # configured per field, in the world frame
+        C = self._rotation @ C @ self._rotation.T
+        return p[sel], C[np.ix_(sel, sel)]
+
+    def _message_covariance(self, v: np.ndarray) -> np.ndarray:
+        kind = int(v[14])
+        C = np.array(v[5:14], float).reshape(3, 3)
+        if kind == COVARIANCE_TYPE_UNKNOWN:
+            raise BadMessage(
+                'no_covariance',
+                f'{self.cfg.topic}: position_covariance_type is UNKNOWN; set '
+                f'measurement.{self.cfg.name}.noise to variances',
+            )
+        if kind == COVARIANCE_TYPE_DIAGONAL_KNOWN:
+            C = np.diag(np.diag(C))
+        elif kind not in (COVARIANCE_TYPE_APPROXIMATED, COVARIANCE_TYPE_KNOWN):
+            raise BadMessage(
+                'bad_covariance', f'{self.cfg.topic}: position_covariance_type {kind} is unknown'
+            )
+        check_covariance(C, self.cfg.topic, ('position.x', 'position.y', 'position.z'))
+        return C
+
+
+def make_reader(cfg: Any) -> MeasurementReader | NavSatReader:
+    """The reader of one configured measurement stream."""
+    return NavSatReader(cfg) if cfg.type == NAVSAT else MeasurementReader(cfg)
