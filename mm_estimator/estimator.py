@@ -8,6 +8,7 @@ counted and described in :attr:`Estimator.last_error`.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -16,6 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial.transform import Rotation, Slerp
 
 from mm_estimator.config.params import Config, ConfigError, MeasurementConfig, is_general
 from mm_estimator.core.augmented import make_bank
@@ -102,6 +104,62 @@ class Processed:
     step: StepResult
 
 
+class OrientationBuffer:
+    """An orientation source's recent orientations (R_world_body) by stamp.
+
+    :meth:`at` gives the orientation at a measurement's stamp: the one of that stamp, the slerp
+    (scipy.spatial.transform.Slerp) between the two that bracket it, or the nearest when it is outside
+    them; the nearest farther than ``max_age`` seconds (0: no limit) is ``stale_orientation``."""
+
+    KEEP = 256
+    """Orientations kept (2.5 s of a 100 Hz IMU: late measurements find theirs)."""
+
+    def __init__(self, max_age: float = 0.0):
+        self.max_age_ns = max_age * 1e9 if max_age > 0 else math.inf
+        self.clear()
+
+    def clear(self) -> None:
+        self.stamps: list[int] = []
+        self.rotations: list[np.ndarray] = []
+
+    def add(self, t: int, R: np.ndarray) -> None:
+        if not self.stamps or t >= self.stamps[-1]:
+            i = len(self.stamps)
+        else:  # a late orientation message: in its place
+            i = bisect.bisect_right(self.stamps, t)
+        self.stamps.insert(i, t)
+        self.rotations.insert(i, R)
+        if len(self.stamps) > self.KEEP:
+            del self.stamps[0], self.rotations[0]
+
+    def at(self, t: int, cfg: MeasurementConfig) -> np.ndarray | None:
+        """R_world_body at stamp t; None before any orientation; BadMessage 'stale_orientation'."""
+        ts = self.stamps
+        if not ts:
+            return None
+        i = bisect.bisect_right(ts, t)
+        if i > 0 and ts[i - 1] == t:
+            return self.rotations[i - 1]
+        if 0 < i < len(ts):
+            age = min(t - ts[i - 1], ts[i] - t)
+        else:
+            age = abs(t - ts[-1 if i else 0])
+        if age > self.max_age_ns:
+            raise BadMessage(
+                'stale_orientation',
+                f'{cfg.topic}: the nearest orientation of {cfg.rotate_by} is {age * 1e-9:.3f} s '
+                f'from the stamp (max_age {self.max_age_ns * 1e-9:g} s)',
+            )
+        if i == len(ts):
+            return self.rotations[-1]
+        if i == 0:
+            return self.rotations[0]
+        t0, t1 = ts[i - 1], ts[i]
+        slerp = Slerp([0.0, 1.0], Rotation.from_matrix([self.rotations[i - 1], self.rotations[i]]))
+        out: np.ndarray = slerp([(t - t0) / (t1 - t0)]).as_matrix()[0]
+        return out
+
+
 class Estimator:
     """Routes messages by topic to the bank; counts and rejects bad input."""
 
@@ -139,13 +197,15 @@ class Estimator:
             self.streams.setdefault(m.topic, []).append(stream)
         self.orientation_readers: dict[str, list[tuple[str, Any]]] = {}
         self.orientation_counts: dict[str, StreamCounts] = {}
+        self.orientations: dict[str, OrientationBuffer] = {}
+        """Per orientation source: its recent orientations by stamp (slerped to a measurement's stamp)."""
         for s in cfg.orientation_sources:
             self._add_topic(s.topic, s.type, f'orientation_source.{s.name}.topic')
             self.orientation_readers.setdefault(s.topic, []).append(
                 (s.name, orientation_reader(s.type, s.mounting_rpy))
             )
             self.orientation_counts[s.name] = StreamCounts()
-        self.rotation: dict[str, np.ndarray] = {}
+            self.orientations[s.name] = OrientationBuffer(s.max_age)
         self._values = {topic: values_getter(t) for topic, t in self.topic_types.items()}
         self.corrupt = 0  # raw messages that could not be decoded
         self.last_error = ''
@@ -165,7 +225,8 @@ class Estimator:
     def reset(self) -> None:
         """Bank back to its priors (counters kept)."""
         self.bank.reset()
-        self.rotation.clear()
+        for buffer in self.orientations.values():
+            buffer.clear()
         self.resets += 1
 
     # ------------------------------------------------------------------ messages in
@@ -227,7 +288,7 @@ class Estimator:
             counts = self.orientation_counts[name]
             counts.received += 1
             try:
-                self.rotation[name] = read(values)
+                self.orientations[name].add(t, read(values))
                 counts.processed += 1
             except BadMessage as exc:
                 counts.rejected[exc.reason] += 1
@@ -288,9 +349,8 @@ class Estimator:
                         f'{cfg.topic}: {where} is {frame!r}, '
                         f'measurement.{cfg.name}.frame_id expects {cfg.frame_id!r}',
                     )
-            z, R = stream.reader.read(
-                values, self.rotation.get(cfg.rotate_by) if cfg.rotate_by else None
-            )
+            rotation = self.orientations[cfg.rotate_by].at(t, cfg) if cfg.rotate_by else None
+            z, R = stream.reader.read(values, rotation)
         except BadMessage as exc:
             counts.rejected[exc.reason] += 1
             self.last_error = str(exc)
