@@ -9,6 +9,7 @@ counted and described in :attr:`Estimator.last_error`.
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import math
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -20,7 +21,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial.transform import Rotation, Slerp
 
 from mm_estimator.config.params import Config, ConfigError, MeasurementConfig, is_general
-from mm_estimator.core.augmented import make_bank
+from mm_estimator.core.augmented import AugmentedBank, make_bank
 from mm_estimator.core.bank import StepResult
 from mm_estimator.core.monitor import WhitenessMonitor
 from mm_estimator.core.nonlinear import NonlinearModel
@@ -102,6 +103,40 @@ class Processed:
     mean: np.ndarray
     covariance: np.ndarray
     step: StepResult
+    reapplied: bool = False
+    """A measurement applied again after a late one rolled the bank back (:meth:`Estimator.apply`)."""
+
+
+@dataclass(frozen=True)
+class Applied:
+    """One measurement in the history: the bank's state before it (bank_snapshot) and the measurement."""
+
+    t_ns: int
+    before: Any
+    measurement: Measurement
+
+
+def bank_snapshot(bank: Bank) -> Any:
+    """A copy of the bank's state (filters, probabilities, time) that :func:`bank_restore` puts back."""
+    if isinstance(bank, AugmentedBank):
+        return bank.snapshot()
+    b: Any = bank
+    return (b.x.copy(), b.P.copy(), b.pending.copy(), b.probabilities.copy(), b.t_ns, b.steps)
+
+
+def bank_restore(bank: Bank, snap: Any) -> None:
+    if isinstance(bank, AugmentedBank):
+        bank.restore(snap)
+        return
+    b: Any = bank
+    b.x, b.P, b.pending, b.probabilities, b.t_ns, b.steps = (
+        snap[0].copy(),
+        snap[1].copy(),
+        snap[2].copy(),
+        snap[3].copy(),
+        snap[4],
+        snap[5],
+    )
 
 
 class OrientationBuffer:
@@ -164,9 +199,14 @@ class Estimator:
     """Routes messages by topic to the bank; counts and rejects bad input."""
 
     def __init__(
-        self, cfg: Config, bank: Bank | None = None, backward_jump_reset: float = math.inf
+        self,
+        cfg: Config,
+        bank: Bank | None = None,
+        backward_jump_reset: float = math.inf,
+        history_length: float = 0.0,
     ):
-        """Drive ``bank`` (default: the bank of ``cfg``'s models, :func:`make_bank`)."""
+        """Drive ``bank`` (default: the bank of ``cfg``'s models, :func:`make_bank`); keep
+        ``history_length`` seconds of history for late measurements (:meth:`apply`; 0 = none)."""
         check_noise_magnitudes(cfg)
         self.cfg = cfg
         self.warnings = start_up_warnings(cfg)
@@ -182,6 +222,11 @@ class Estimator:
             general=is_general(cfg),
         )
         self.backward_jump_reset_ns = backward_jump_reset * 1e9
+        self.history_ns = history_length * 1e9
+        self.history: list[Applied] = []
+        """The measurements applied in the last history_length seconds, in stamp order."""
+        self.rollbacks = 0
+        self.reapplied = 0
         self.streams: dict[str, list[Stream]] = {}
         self.topic_types: dict[str, str] = {}
         for m in cfg.measurements:
@@ -225,6 +270,7 @@ class Estimator:
     def reset(self) -> None:
         """Bank back to its priors (counters kept)."""
         self.bank.reset()
+        self.history.clear()
         for buffer in self.orientations.values():
             buffer.clear()
         self.resets += 1
@@ -267,11 +313,7 @@ class Estimator:
     ) -> list[Processed]:
         """Process one message given as its stamp (ns), a callable returning its frame_id (its
         child_frame_id when called with True), and its doubles (the io.cdr layout of its type)."""
-        return [
-            p
-            for m in self.decode_values(topic, t, frame_id, values)
-            if (p := self._step(m)) is not None
-        ]
+        return [p for m in self.decode_values(topic, t, frame_id, values) for p in self.apply(m)]
 
     def decode(self, topic: str, msg: Any) -> list[Measurement]:
         """The measurements of one message object of a configured topic, without stepping the bank (an
@@ -359,10 +401,70 @@ class Estimator:
 
     # ------------------------------------------------------------------ the bank
 
-    def _step(self, m: Measurement) -> Processed | None:
-        """One measurement through the bank (time order checked first)."""
+    def apply(self, m: Measurement) -> list[Processed]:
+        """One measurement through the bank; with a history (``history_length`` > 0), a measurement
+        stamped before the last processed one but at most history_length before it rolls the bank back:
+        the state before the first later measurement is restored, this one applied, the later ones
+        applied again (their Processed marked ``reapplied``), as robot_localization's smooth_lagged_data.
+        The result is the bank's state as if the measurements had come in stamp order (ties: arrival).
+        Older ones are out_of_order (or reset the bank, :meth:`_step`)."""
+        if self.history_ns <= 0:
+            p = self._step(m)
+            return [] if p is None else [p]
+        last, t = self.bank.t_ns, m.t_ns
+        if last is not None and t < last:
+            if last - t > self.history_ns or last - t > self.backward_jump_reset_ns:
+                p = self._step(m)  # out_of_order or a reset
+                if p is not None:
+                    self._record(m, None)
+                return [] if p is None else [p]
+            return self._roll_back(m)
+        before = bank_snapshot(self.bank)
+        p = self._step(m)
+        self._record(m, before)
+        return [] if p is None else [p]
+
+    def _record(self, m: Measurement, before: Any) -> None:
+        """Append a stepped measurement to the history (None: the bank was reset, no history before)
+        and drop what is older than history_length."""
+        if before is None:
+            self.history.clear()
+            return
+        self.history.append(Applied(m.t_ns, before, m))
+        horizon = m.t_ns - self.history_ns
+        k = 0
+        while k < len(self.history) and self.history[k].t_ns < horizon:
+            k += 1
+        if k:
+            del self.history[:k]
+
+    def _roll_back(self, m: Measurement) -> list[Processed]:
+        """Restore the state before the first measurement stamped after m, apply m, re-apply the rest."""
+        i = bisect.bisect_right([a.t_ns for a in self.history], m.t_ns)
+        later = self.history[i:]
+        if not later:  # nothing after it in the history (cannot happen while last > t): as before
+            p = self._step(m)
+            return [] if p is None else [p]
+        bank_restore(self.bank, later[0].before)
+        del self.history[i:]
+        self.rollbacks += 1
+        self.reapplied += len(later)
+        out = []
+        for again, mm in [(False, m)] + [(True, a.measurement) for a in later]:
+            before = bank_snapshot(self.bank)
+            p = self._step(mm, count=not again)
+            self.history.append(Applied(mm.t_ns, before, mm))
+            if p is not None:
+                out.append(dataclasses.replace(p, reapplied=True) if again else p)
+        return out
+
+    def _step(self, m: Measurement, count: bool = True) -> Processed | None:
+        """One measurement through the bank (time order checked first); ``count``: False when it is
+        applied again after a roll-back (its counters already have it)."""
         stream, t = m.stream, m.t_ns
         counts, cfg = stream.counts, stream.cfg
+        if not count:
+            counts = StreamCounts()
         last = self.bank.t_ns
         if last is not None and t < last:
             if last - t > self.backward_jump_reset_ns:

@@ -26,6 +26,7 @@ class NodeOptions:
     diagnostics_period: float
     backward_jump_reset: float
     nis_window: int
+    history_length: float = 0.0
 
 
 def node_options(flat: Mapping[str, Any]) -> NodeOptions:
@@ -39,6 +40,12 @@ def node_options(flat: Mapping[str, Any]) -> NodeOptions:
     for p in NODE.parameters:
         full = NODE.full_name(p.name)
         values[p.name] = p.coerce(full, flat[full]) if full in flat else p.default
+    if values['history_length'] > values['backward_jump_reset']:
+        raise ConfigError(
+            f'parameter node.history_length ({values["history_length"]} s) must not exceed '
+            f'node.backward_jump_reset ({values["backward_jump_reset"]} s): a measurement that late '
+            'resets the bank'
+        )
     return NodeOptions(
         sensor_timeout=values['sensor_timeout'],
         reliability=values['qos.reliability'],
@@ -49,4 +56,5 @@ def node_options(flat: Mapping[str, Any]) -> NodeOptions:
         diagnostics_period=values['diagnostics_period'],
         backward_jump_reset=values['backward_jump_reset'],
         nis_window=values['nis_window'],
+        history_length=values['history_length'],
     )

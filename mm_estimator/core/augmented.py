@@ -963,6 +963,13 @@ class AugmentedBank:
         if self.inner is not None:
             self.inner.predict_to(t_ns)
 
+    def snapshot(self) -> tuple[Any, ...]:
+        """A copy of the bank's state (filters, probabilities, time) for :meth:`restore`."""
+        return self._snapshot()
+
+    def restore(self, snap: tuple[Any, ...]) -> None:
+        self._restore(snap)
+
     def _snapshot(self) -> tuple[Any, ...]:
         inner = (
             None

@@ -250,7 +250,11 @@ class EstimatorRuntime:
         flat = self.flat_parameters()
         opts = node_options(flat)
         cfg = parse_config(flat)
-        est = Estimator(cfg, backward_jump_reset=opts.backward_jump_reset)
+        est = Estimator(
+            cfg,
+            backward_jump_reset=opts.backward_jump_reset,
+            history_length=opts.history_length,
+        )
         for text in est.warnings:
             self._log.warning(text)
         monitor = whiteness_monitor(cfg)
@@ -357,6 +361,9 @@ class EstimatorRuntime:
             self._log.warning(est.last_error or f'{topic}: bank reset')
         elif est.last_error:
             self._log.warning(est.last_error, throttle_duration_sec=WARN_THROTTLE_S)
+        if processed and processed[-1].reapplied:
+            # a late measurement rolled the bank back: publish the newest estimate only (in time order)
+            processed = processed[-1:]
         for p in processed:
             self.publish(p)
 
