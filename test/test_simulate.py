@@ -27,6 +27,7 @@ MEASUREMENT_TOPICS = {
     'maneuver': ['/fix'],
     'complexity': ['/fix'],
     'two_sensors': ['/wheel/odom', '/imu', '/gps'],
+    'ugv': ['/wheel/odom', '/imu', '/gnss'],
 }
 
 
@@ -103,6 +104,7 @@ def test_scenario_names() -> None:
         'complexity',
         'two_sensors',
         'damper_drift',
+        'ugv',
     }
 
 

@@ -404,7 +404,8 @@ register_model_kind(
 
 register_model_kind(
     'unicycle',
-    'a planar vehicle run as an EKF: states `[x, y, yaw, v, wz]` (+ `gyro_bias_z`, + `z, vz`), '
+    'a planar vehicle run as an EKF: states `[x, y, yaw, v, wz]` (+ `gyro_bias_z`, + `z, vz`, '
+    '+ `wheel_slip`), '
     'v the horizontal forward speed, wz the yaw rate; derives the world-frame velocity `vx`, `vy`',
     (
         Parameter(
@@ -439,6 +440,21 @@ register_model_kind(
         ),
         Parameter(
             'q_z', Type.DOUBLE, 0.0, 'PSD of the vertical acceleration (m²/s³)', check=non_negative
+        ),
+        Parameter(
+            'wheel_slip',
+            Type.BOOL,
+            False,
+            'add the state `wheel_slip` (a random walk): the wheel speed minus the true speed; '
+            'measure the wheels with `states: ["v + wheel_slip"]`, and a model without it (no slip) '
+            'takes them at their word',
+        ),
+        Parameter(
+            'q_slip',
+            Type.DOUBLE,
+            0.0,
+            'PSD of the wheel slip random walk (m²/s³)',
+            check=non_negative,
         ),
     ),
 )

@@ -3,7 +3,8 @@
 Models
 ------
 ``unicycle``: a planar vehicle with its heading and turn rate as states, x = [x, y, yaw, v, wz]
-(+ ``gyro_bias_z`` with a gyro bias, + ``z, vz`` with a vertical channel).  v is the horizontal
+(+ ``gyro_bias_z`` with a gyro bias, + ``z, vz`` with a vertical channel, + ``wheel_slip``, a random
+walk of PSD q_slip, the wheel speed's excess over v).  v is the horizontal
 forward speed (body frame), wz the yaw rate.  Continuous time: ẋ = v cos ψ, ẏ = v sin ψ, ψ̇ = ω,
 v̇ = w_v, ω̇ = w_ω, ḃ = w_b, ż = v_z, v̇_z = w_z (white noises of PSD q_v, q_ω, q_b, q_z).  Over a step
 of T seconds with v and ω constant, exactly (the constant turn rate and velocity model):
@@ -144,16 +145,23 @@ def _linearised(
     return discretise
 
 
-def unicycle_states(gyro_bias: bool, vertical: bool) -> tuple[str, ...]:
+def unicycle_states(gyro_bias: bool, vertical: bool, wheel_slip: bool = False) -> tuple[str, ...]:
     return (
         ('x', 'y', 'yaw', 'v', 'wz')
         + (('gyro_bias_z',) if gyro_bias else ())
         + (('z', 'vz') if vertical else ())
+        + (('wheel_slip',) if wheel_slip else ())
     )
 
 
 def unicycle_transition(
-    q: Sequence[float], q_bias: float, q_z: float, gyro_bias: bool, vertical: bool
+    q: Sequence[float],
+    q_bias: float,
+    q_z: float,
+    gyro_bias: bool,
+    vertical: bool,
+    wheel_slip: bool = False,
+    q_slip: float = 0.0,
 ) -> Transition:
     """The unicycle's f(x, T), F = ∂f/∂x and Q (see the module docstring).
 
@@ -161,8 +169,10 @@ def unicycle_transition(
       ∂Δx/∂ψ = −Δy, ∂Δy/∂ψ = Δx, ∂Δx/∂v = T cos c s, ∂Δy/∂v = T sin c s,
       ∂Δx/∂ω = v T (T/2) (−sin c s + cos c s'), ∂Δy/∂ω = v T (T/2) (cos c s + sin c s'), ∂ψ'/∂ω = T.
     """
-    n = len(unicycle_states(gyro_bias, vertical))
+    n = len(unicycle_states(gyro_bias, vertical, wheel_slip))
     qc = np.zeros((n, n))
+    if wheel_slip:  # the last state: a random walk
+        qc[n - 1, n - 1] = q_slip
     qc[3, 3], qc[4, 4] = float(q[0]), float(q[1])
     iz = 5 + int(gyro_bias)
     if gyro_bias:
@@ -223,19 +233,35 @@ def unicycle_model(
     q_bias: float = 0.0,
     vertical: bool = False,
     q_z: float = 0.0,
+    wheel_slip: bool = False,
+    q_slip: float = 0.0,
 ) -> NonlinearModel:
-    """The unicycle (states :func:`unicycle_states`), derived world-frame velocity ``vx``, ``vy``."""
+    """The unicycle (states :func:`unicycle_states`), derived world-frame velocity ``vx``, ``vy``.
+
+    ``wheel_slip`` adds the state ``wheel_slip``, a random walk (PSD ``q_slip``): the wheel speed
+    minus the true speed, measured with ``states: ["v + wheel_slip"]`` (a model without it takes the
+    wheels at their word)."""
     q = tuple(float(v) for v in q)
     if len(q) != 2 or min(q) < 0:
         raise ValueError(
             f'q must be [q_v, q_wz] (PSDs of the forward and yaw accelerations, >= 0), got {list(q)}'
         )
-    if q_bias < 0 or q_z < 0:
-        raise ValueError(f'q_bias and q_z are PSDs and must be >= 0, got {q_bias}, {q_z}')
-    states = unicycle_states(gyro_bias, vertical)
+    if q_bias < 0 or q_z < 0 or q_slip < 0:
+        raise ValueError(
+            f'q_bias, q_z and q_slip are PSDs and must be >= 0, got {q_bias}, {q_z}, {q_slip}'
+        )
+    states = unicycle_states(gyro_bias, vertical, wheel_slip)
     n = len(states)
-    tr = unicycle_transition(q, q_bias, q_z, gyro_bias, vertical)
-    spec = {'q': q, 'gyro_bias': gyro_bias, 'q_bias': q_bias, 'vertical': vertical, 'q_z': q_z}
+    tr = unicycle_transition(q, q_bias, q_z, gyro_bias, vertical, wheel_slip, q_slip)
+    spec = {
+        'q': q,
+        'gyro_bias': gyro_bias,
+        'q_bias': q_bias,
+        'vertical': vertical,
+        'q_z': q_z,
+        'wheel_slip': wheel_slip,
+        'q_slip': q_slip,
+    }
     return NonlinearModel(
         name,
         'unicycle',
@@ -546,6 +572,8 @@ def build_nonlinear(name: str, kind: str, spec: Mapping[str, Any]) -> NonlinearM
             float(spec.get('q_bias', 0.0)),
             bool(spec.get('vertical', False)),
             float(spec.get('q_z', 0.0)),
+            bool(spec.get('wheel_slip', False)),
+            float(spec.get('q_slip', 0.0)),
         )
     if kind == 'constant_turn':
         return constant_turn_model(

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import pymap3d
 from numpy.typing import NDArray
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
@@ -729,6 +730,166 @@ def scenario_two_sensors(rng: np.random.Generator, duration: float | None = None
     return rec
 
 
+UGV_DATUM = (55.6572, 12.2696, 40.0)
+"""latitude °, longitude °, altitude m of the ugv scenario's local ENU origin."""
+UGV_GYRO_BIAS = 0.02
+UGV_GYRO_SIGMA = 0.005
+UGV_IMU_YAW_SIGMA = 0.01
+UGV_WHEEL_SIGMA = 0.05
+UGV_WHEEL_RATE_SIGMA = 0.02
+UGV_GNSS_SIGMA = 0.1  # an RTK float solution: slip shows in the fixes within a second
+UGV_LEVER_ARM = (0.3, 0.1, 0.5)
+UGV_SLIP = 0.5
+"""Fraction of the wheel speed lost in a slip episode (the robot moves at (1 - s) of it)."""
+UGV_PERIODS_MS = {'imu': 10, 'wheel': 50, 'gnss': 200}
+UGV_SLIP_MS = ((8_000, 12_000), (22_000, 25_000))
+UGV_NO_FIX_MS = (14_000, 17_000)
+"""The GNSS outage: status NO_FIX in the first interval, no messages in the second."""
+UGV_SILENT_MS = (17_000, 20_000)
+# (model, duration ms, (wheel speed at start, at end, yaw rate))
+UGV_PHASES = (
+    _Phase('no_slip', 3_000, (0.0, 1.5, 0.0)),
+    _Phase('no_slip', 5_000, (1.5, 1.5, 0.25)),
+    _Phase('slip', 4_000, (1.5, 1.5, 0.0)),
+    _Phase('no_slip', 10_000, (1.5, 1.0, -0.2)),
+    _Phase('slip', 3_000, (1.0, 1.0, 0.1)),
+    _Phase('no_slip', 5_000, (1.0, 0.0, 0.0)),
+)
+
+
+def _ugv_geodetic(e: float, n: float, u: float) -> tuple[float, float, float]:
+    """ENU about UGV_DATUM -> WGS-84 (pymap3d, the estimator's own library)."""
+    lat, lon, alt = pymap3d.enu2geodetic(e, n, u, *UGV_DATUM)
+    return float(lat), float(lon), float(alt)
+
+
+def scenario_ugv(rng: np.random.Generator, duration: float | None = None) -> Recording:
+    """A skid-steer robot with wheel-slip episodes, a biased gyro and GNSS with an outage (30 s).
+
+    The wheels turn at speed u(t) (phases of ``UGV_PHASES``, u linear, yaw rate r constant in each);
+    the robot moves at u in phase ``no_slip`` and at (1 − UGV_SLIP) u in phase ``slip`` (the wheels
+    spin: wheel odometry over-reports the speed), heading ψ(0) = 0, x(0) = y(0) = 0.
+
+    * ``/imu`` (Imu, 100 Hz, frame base_link): yaw ψ + N(0, 0.01²), covariance 1e-4; gyro z
+      r + 0.02 (bias) + N(0, 0.005²), covariance 2.5e-5.
+    * ``/wheel/odom`` (Odometry, 20 Hz, odom -> base_link): twist linear.x = u + N(0, 0.05²), angular.z =
+      r + N(0, 0.02²), twist covariance diag(0.0025, 1e6, 1e6, 1e6, 1e6, 4e-4).
+    * ``/gnss`` (NavSatFix, 5 Hz, frame gnss): the antenna at UGV_LEVER_ARM in the body frame, ENU about
+      UGV_DATUM + N(0, 0.1²) horizontally, to WGS-84; covariance DIAGONAL_KNOWN (0.01, 0.01, 0.04). From
+      14 to 17 s the fixes have status NO_FIX, from 17 to 20 s there are none.
+
+    Ground truth (model ``no_slip`` / ``slip``) at every measurement stamp; its twist is the true
+    body velocity and yaw rate.
+    """
+    duration = 30.0 if duration is None else duration
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    m = _Msgs(ts)
+    rec = Recording(ts)
+    n_ms = int(round(duration * 1000))
+    if n_ms < 1000:
+        raise ValueError(f'duration {duration} s too short (need >= 1 s)')
+    sched = _Schedule(UGV_PHASES)
+    t = np.arange(n_ms + 1, dtype=np.int64)
+    tau = t % sched.period
+    idx = np.searchsorted(sched.starts, tau, side='right') - 1
+    durs = np.array([p.duration_ms for p in sched.phases], dtype=float)[idx]
+    par = np.array([p.params for p in sched.phases], dtype=float)[idx]
+    slip = np.array([p.model == 'slip' for p in sched.phases])[idx]
+    frac = (tau - sched.starts[idx] + 0.5) / durs
+    u_wheel = par[:, 0] + (par[:, 1] - par[:, 0]) * frac
+    u = np.where(slip, (1.0 - UGV_SLIP) * u_wheel, u_wheel)
+    r = par[:, 2]
+    dt = 1e-3
+    psi = np.concatenate([[0.0], np.cumsum(r[:-1] * dt)])
+    psi_mid = psi[:-1] + 0.5 * r[:-1] * dt
+    px = np.concatenate([[0.0], np.cumsum(u[:-1] * np.cos(psi_mid) * dt)])
+    py = np.concatenate([[0.0], np.cumsum(u[:-1] * np.sin(psi_mid) * dt)])
+
+    stamps = {name: np.arange(0, n_ms, p, dtype=np.int64) for name, p in UGV_PERIODS_MS.items()}
+    ori_cov = np.diag([UGV_IMU_YAW_SIGMA**2] * 3)
+    gyro_cov = np.diag([UGV_GYRO_SIGMA**2] * 3)
+    imu_noise = rng.standard_normal((len(stamps['imu']), 2))
+    for j, t_ms in enumerate(stamps['imu']):
+        t_ns = T0_NS + int(t_ms) * _NS_PER_MS
+        yaw = psi[t_ms] + UGV_IMU_YAW_SIGMA * imu_noise[j, 0]
+        yaw = math.atan2(math.sin(yaw), math.cos(yaw))
+        wz = r[t_ms] + UGV_GYRO_BIAS + UGV_GYRO_SIGMA * imu_noise[j, 1]
+        rec.add(
+            '/imu',
+            'sensor_msgs/msg/Imu',
+            t_ns,
+            m.imu(t_ns, 'base_link', yaw, (0.0, 0.0, wz), ori_cov, gyro_cov),
+        )
+    twist_cov = np.diag([UGV_WHEEL_SIGMA**2, _BIG, _BIG, _BIG, _BIG, UGV_WHEEL_RATE_SIGMA**2])
+    wheel_noise = rng.standard_normal((len(stamps['wheel']), 2))
+    for j, t_ms in enumerate(stamps['wheel']):
+        t_ns = T0_NS + int(t_ms) * _NS_PER_MS
+        rec.add(
+            '/wheel/odom',
+            'nav_msgs/msg/Odometry',
+            t_ns,
+            m.odometry(
+                t_ns,
+                'odom',
+                'base_link',
+                (0.0, 0.0, 0.0),
+                None,
+                (u_wheel[t_ms] + UGV_WHEEL_SIGMA * wheel_noise[j, 0], 0.0, 0.0),
+                (0.0, 0.0, r[t_ms] + UGV_WHEEL_RATE_SIGMA * wheel_noise[j, 1]),
+                np.diag([_BIG] * 6),
+                twist_cov,
+            ),
+        )
+    gnss_noise = rng.standard_normal((len(stamps['gnss']), 2)) * UGV_GNSS_SIGMA
+    lx, ly, lz = UGV_LEVER_ARM
+    gnss_stamps = []
+    for j, t_ms in enumerate(stamps['gnss']):
+        if UGV_SILENT_MS[0] <= t_ms < UGV_SILENT_MS[1]:
+            continue
+        gnss_stamps.append(t_ms)
+        t_ns = T0_NS + int(t_ms) * _NS_PER_MS
+        c, s_ = math.cos(psi[t_ms]), math.sin(psi[t_ms])
+        e = px[t_ms] + c * lx - s_ * ly + gnss_noise[j, 0]
+        n = py[t_ms] + s_ * lx + c * ly + gnss_noise[j, 1]
+        lat, lon, alt = _ugv_geodetic(e, n, lz)
+        no_fix = UGV_NO_FIX_MS[0] <= t_ms < UGV_NO_FIX_MS[1]
+        cov = np.diag([UGV_GNSS_SIGMA**2, UGV_GNSS_SIGMA**2, 4 * UGV_GNSS_SIGMA**2]).reshape(9)
+        rec.add(
+            '/gnss',
+            'sensor_msgs/msg/NavSatFix',
+            t_ns,
+            ts.types['sensor_msgs/msg/NavSatFix'](
+                header=m.header(t_ns, 'gnss'),
+                status=ts.types['sensor_msgs/msg/NavSatStatus'](
+                    status=-1 if no_fix else 0, service=1
+                ),
+                latitude=lat,
+                longitude=lon,
+                altitude=alt,
+                position_covariance=cov,
+                position_covariance_type=2,
+            ),
+        )
+    meas = np.unique(
+        np.concatenate([stamps['imu'], stamps['wheel'], np.array(gnss_stamps, np.int64)])
+    )
+    for t_ms in meas:
+        t_ns = T0_NS + int(t_ms) * _NS_PER_MS
+        yaw = math.atan2(math.sin(psi[t_ms]), math.cos(psi[t_ms]))
+        _truth_planar(
+            rec,
+            m,
+            t_ns,
+            px[t_ms],
+            py[t_ms],
+            yaw,
+            u[t_ms],
+            r[t_ms],
+            sched.ending_at(int(t_ms)).model,
+        )
+    return rec
+
+
 ScenarioFn = Callable[[np.random.Generator, float | None], Recording]
 """A scenario: ``(rng, duration or None for the default) -> Recording``."""
 
@@ -738,6 +899,7 @@ SCENARIOS: dict[str, ScenarioFn] = {
     'complexity': scenario_complexity,
     'two_sensors': scenario_two_sensors,
     'damper_drift': scenario_damper_drift,
+    'ugv': scenario_ugv,
 }
 
 DEFAULT_DURATIONS: dict[str, float] = {
@@ -746,6 +908,7 @@ DEFAULT_DURATIONS: dict[str, float] = {
     'complexity': 90.0,
     'two_sensors': 60.0,
     'damper_drift': 120.0,
+    'ugv': 30.0,
 }
 
 
