@@ -90,6 +90,8 @@ class Measurement:
     t_ns: int
     z: np.ndarray
     R: np.ndarray
+    G: np.ndarray | None = None
+    """rotate_by: the rows of R_world_body the vector was rotated by (R = G R_body Gᵀ)."""
 
 
 @dataclass
@@ -397,6 +399,8 @@ class Estimator:
             counts.rejected[exc.reason] += 1
             self.last_error = str(exc)
             return None
+        if rotation is not None and isinstance(stream.reader, MeasurementReader):
+            return Measurement(stream, t, z, R, stream.reader.noise_rows(rotation))
         return Measurement(stream, t, z, R)
 
     # ------------------------------------------------------------------ the bank

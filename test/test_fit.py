@@ -310,8 +310,25 @@ def test_other_bad_requests(damper_problem, damper_bag: Path, damper_cfg) -> Non
             'measurement.position.variances': [0.01],
         }
     )
+    # a kinematic kind: its q (issue 14)
+    assert fit.prepare(damper_bag, cv).parameter_names == ('q',)
+    uni = parse_config(
+        {
+            'state': ['x', 'y', 'yaw', 'v', 'wz'],
+            'models': ['car'],
+            'model.car.kind': 'unicycle',
+            'model.car.q': [1.0, 1.0],
+            'measurements': ['position'],
+            'measurement.position.topic': '/damper/position',
+            'measurement.position.type': 'geometry_msgs/msg/PointStamped',
+            'measurement.position.fields': ['point.x'],
+            'measurement.position.states': ['x'],
+            'measurement.position.noise': 'variances',
+            'measurement.position.variances': [0.01],
+        }
+    )
     with pytest.raises(fit.FitError, match='no model of kind linear'):
-        fit.prepare(damper_bag, cv)
+        fit.prepare(damper_bag, uni)
 
 
 def test_cli_reports_a_bad_request_with_exit_code_2(

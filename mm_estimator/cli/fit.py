@@ -44,11 +44,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         '--estimate',
         required=True,
         type=_names,
-        help='comma-separated parameters to estimate: names in model.<M>.parameter_names, '
-        'or r:<measurement> for a measurement variance (noise: variances)',
+        help='comma-separated parameters to estimate: names in model.<M>.parameter_names, q '
+        '(q[<axis>] per axis) of a kinematic kind, or r:<measurement> for a measurement variance '
+        '(noise: variances; r:<measurement>[i], i = 0, 1, 2 for the body axes of a rotate_by one)',
     )
     parser.add_argument(
-        '--model', help='the linear model to fit (default: the first model of kind linear)'
+        '--model',
+        help='the model to fit (default: the first model of kind linear, else the first kinematic '
+        'one)',
     )
     parser.add_argument(
         '--output', type=Path, help='write the parameters file with the fitted values'

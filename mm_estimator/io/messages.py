@@ -355,6 +355,11 @@ class MeasurementReader:
         self._check(z, self.cfg.fields)
         return z, R
 
+    def noise_rows(self, rotation: np.ndarray) -> np.ndarray:
+        """rotate_by: the rows G of the rotation that give the fields, so that R = G R_body Gᵀ."""
+        rows: np.ndarray = rotation[self._select]
+        return rows
+
     def _check(self, vals: np.ndarray, fields: Sequence[str]) -> None:
         """Every value finite and at most MAX_ABS_VALUE in magnitude (NaN fails the comparison)."""
         if (np.abs(vals) <= MAX_ABS_VALUE).all():

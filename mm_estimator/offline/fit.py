@@ -16,8 +16,11 @@ stamp difference, so irregular sampling and missing samples are handled exactly 
 distinct dt).  Measurements that initialise states (initialize_from_first_measurement) do not
 contribute.  Measurement gates are NOT applied: L(θ) must be a smooth function of θ.
 
-Estimable names: the model's ``parameter_names``, and ``r:<measurement>`` (``r:<measurement>[i]``
-when it has several) for the variances of a measurement with ``noise: variances``.
+Estimable names: a linear model's ``parameter_names``, or the ``q`` of a kinematic kind
+(``q[<axis>]`` when q is given per axis), and ``r:<measurement>`` (``r:<measurement>[i]``
+when it has several) for the variances of a measurement with ``noise: variances``; for a ``rotate_by``
+measurement those are the body-frame vector's three variances, rotated at each step as replay rotates
+them (R_k = G_k diag(r) G_kᵀ, G_k the rows of that step's rotation).
 
 Parametrisation: a parameter is optimised as log θ when it is positive (``positive`` list, default:
 every parameter whose start value is > 0; variances always), else as θ; default bounds for a
@@ -49,7 +52,12 @@ from mm_estimator.config.params import (
     write_params_file,
 )
 from mm_estimator.core.bank import FilterBank
-from mm_estimator.core.models import MotionModel, linear_discretiser, uses_parameter
+from mm_estimator.core.models import (
+    MotionModel,
+    build_model,
+    linear_discretiser,
+    uses_parameter,
+)
 from mm_estimator.estimator import Estimator
 from mm_estimator.io.bagio import read_sorted
 
@@ -83,6 +91,8 @@ class Step:
     z: np.ndarray
     R: np.ndarray
     angle: np.ndarray | None
+    G: np.ndarray | None = None
+    """rotate_by: the rows of the rotation that R came through, R = G diag(variances) Gᵀ."""
 
 
 @dataclass
@@ -129,8 +139,10 @@ class FitProblem:
                     f'{list(self.known_names)} (model.{self.model.name}.parameter_names, and '
                     f'r:<measurement> for measurements with noise: variances)'
                 )
-            if name in self.parameter_names and not any(
-                uses_parameter(spec[k], name) for k in keys
+            if (
+                self.model.kind == 'linear'
+                and name in self.parameter_names
+                and not any(uses_parameter(spec[k], name) for k in keys)
             ):
                 raise FitError(
                     f'parameter {name!r} does not enter model {self.model.name}: no entry of '
@@ -171,16 +183,27 @@ class FitProblem:
         return L, int(n)
 
     def _model_at(self, names: Sequence[str], theta: np.ndarray) -> MotionModel:
-        """The model with its parameter_values replaced by θ where named (F(dt), Q(dt) exact for θ)."""
+        """The model with its parameter_values replaced by θ where named (F(dt), Q(dt) exact for θ);
+        a kinematic kind rebuilt with its q (one, or one per axis) from θ."""
         values = self.parameter_values.copy()
         for name, v in zip(names, theta):
             if name in self.parameter_names:
                 values[self.parameter_names.index(name)] = v
-        spec = dict(self.model.spec, parameter_values=tuple(float(v) for v in values))
-        return replace(self.model, discretise=linear_discretiser(spec, values), spec=spec)
+        m = self.model
+        if m.kind in KINEMATIC_KINDS:
+            q: float | tuple[float, ...] = (
+                float(values[0]) if self.parameter_names == ('q',) else tuple(map(float, values))
+            )
+            rebuilt = build_model(m.name, m.kind, dict(m.spec, q=q))
+            return rebuilt.with_initial(
+                m.initial_state, m.initial_covariance, m.initialize_from_first_measurement
+            )
+        spec = dict(m.spec, parameter_values=tuple(float(v) for v in values))
+        return replace(m, discretise=linear_discretiser(spec, values), spec=spec)
 
     def _variances(self, names: Sequence[str], thetas: np.ndarray) -> dict[int, np.ndarray]:
-        """Per measurement with estimated variances: R (K, m, m) = diag(variances of θ_k)."""
+        """Per measurement with estimated variances: R (K, m, m) = diag(variances of θ_k); for a
+        rotate_by measurement the variances (K, 3) of the body-frame vector (each step rotates them)."""
         out: dict[int, np.ndarray] = {}
         for col, name in enumerate(names):
             if name not in self.noise_names:
@@ -188,8 +211,14 @@ class FitProblem:
             mi, comp = self.noise_names[name]
             if mi not in out:
                 base = np.asarray(self.measurements[mi].variances, float)
-                out[mi] = np.repeat(np.diag(base)[None], thetas.shape[0], axis=0)
-            out[mi][:, comp, comp] = thetas[:, col]
+                if self.measurements[mi].rotate_by:
+                    out[mi] = np.repeat(base[None], thetas.shape[0], axis=0)
+                else:
+                    out[mi] = np.repeat(np.diag(base)[None], thetas.shape[0], axis=0)
+            if self.measurements[mi].rotate_by:
+                out[mi][:, comp] = thetas[:, col]
+            else:
+                out[mi][:, comp, comp] = thetas[:, col]
         return out
 
     def _run(
@@ -203,6 +232,8 @@ class FitProblem:
         with np.errstate(over='raise', invalid='raise', divide='ignore'):
             for s in self.steps:
                 R = R_by_meas.get(s.measurement, s.R)
+                if s.G is not None and R is not s.R:  # rotate_by: R_k = G diag(v_k) Gᵀ
+                    R = np.einsum('ia,ka,ja->kij', s.G, R, s.G)
                 if R.ndim == 3 and bank.pending[:, s.idx].any():
                     self._initialize_per_model(bank, s, R)
                     continue
@@ -226,33 +257,59 @@ class FitProblem:
         bank.P = P
 
 
+KINEMATIC_KINDS = (
+    'constant_position',
+    'constant_velocity',
+    'constant_acceleration',
+    'coordinated_turn',
+)
+"""Kinds whose ``q`` the fit estimates (``q``, or ``q[<axis>]`` per axis when q is given per axis)."""
+FITTABLE = ('linear',) + KINEMATIC_KINDS
+
+
 def linear_model(cfg: Config, model: str | None = None) -> MotionModel:
-    """The named model of the config (default: the first of kind linear); FitError if it is not linear."""
+    """The named model of the config (default: the first of kind linear, else the first kinematic one);
+    FitError if it is of another kind."""
     if model is None:
-        linear = [m for m in cfg.models if m.kind == 'linear']
+        linear = [m for m in cfg.models if m.kind == 'linear'] or [
+            m for m in cfg.models if m.kind in KINEMATIC_KINDS
+        ]
         if not linear:
             raise FitError(
-                f'no model of kind linear in the parameters (models: '
-                f'{[(m.name, m.kind) for m in cfg.models]}); the fit estimates parameter_names '
-                'of a linear model'
+                f'no model of kind linear or {", ".join(KINEMATIC_KINDS)} in the parameters '
+                f'(models: {[(m.name, m.kind) for m in cfg.models]}); the fit estimates '
+                'parameter_names of a linear model or the q of a kinematic one'
             )
         return linear[0]
     for m in cfg.models:
         if m.name == model:
-            if m.kind != 'linear':
+            if m.kind not in FITTABLE:
                 raise FitError(
                     f'model {model} is of kind {m.kind}; the fit needs a model of kind linear '
-                    '(with parameter_names)'
+                    f'(with parameter_names) or {", ".join(KINEMATIC_KINDS)} (its q)'
                 )
             return m
     raise FitError(f'unknown model {model!r}; models: {list(cfg.model_names)}')
 
 
+def model_parameters(m: MotionModel) -> tuple[tuple[str, ...], np.ndarray]:
+    """(names, configured values) of a model's estimable parameters: a linear model's
+    parameter_names; a kinematic kind's ``q`` or, per axis, ``q[<axis>]``."""
+    spec = m.spec or {}
+    if m.kind in KINEMATIC_KINDS:
+        q = spec['q']
+        if np.isscalar(q):
+            return ('q',), np.array([q], float)
+        return tuple(f'q[{a}]' for a in spec['axes']), np.asarray(q, float)
+    return tuple(spec['parameter_names']), np.asarray(spec['parameter_values'], float)
+
+
 def _noise_names(measurements: Sequence[MeasurementConfig]) -> dict[str, tuple[int, int]]:
-    """'r:<name>' (one variance) or 'r:<name>[i]' per variance of a noise: variances measurement."""
+    """'r:<name>' (one variance) or 'r:<name>[i]' per variance of a noise: variances measurement
+    (a rotate_by one: its three body-frame variances)."""
     out: dict[str, tuple[int, int]] = {}
     for mi, m in enumerate(measurements):
-        if m.noise != 'variances' or m.rotate_by:
+        if m.noise != 'variances':
             continue
         if len(m.variances) == 1:
             out[f'r:{m.name}'] = (mi, 0)
@@ -308,7 +365,13 @@ def prepare(
         warn(text)
     steps = [
         Step(
-            d.t_ns, used.index(d.stream.cfg), d.stream.idx, d.z.copy(), d.R.copy(), d.stream.angle
+            d.t_ns,
+            used.index(d.stream.cfg),
+            d.stream.idx,
+            d.z.copy(),
+            d.R.copy(),
+            d.stream.angle,
+            d.G,
         )
         for _, _, topic, msg in items
         for d in est.decode(topic, msg)
@@ -319,11 +382,12 @@ def prepare(
             f'bag {bag}: none of the measurements {[mc.name for mc in used]} could be used '
             f'(rejected: {rejected or "none"}; {est.last_error})'
         )
+    names, values = model_parameters(m)
     return FitProblem(
         str(bag),
         m,
-        tuple(m.spec['parameter_names']),
-        np.asarray(m.spec['parameter_values'], float),
+        names,
+        values,
         used,
         steps,
         _noise_names(used),
@@ -866,9 +930,15 @@ def fit_bag(
 def fitted_parameters(cfg: Config, result: FitResult) -> dict[str, Any]:
     """The flat parameters with model.<model>.parameter_values (and fitted variances) replaced; validated."""
     flat = dict(cfg.raw)
-    key = f'model.{result.model}.parameter_values'
-    names = list(flat[f'model.{result.model}.parameter_names'])
-    values = [float(v) for v in flat[key]]
+    model = next(m for m in cfg.models if m.name == result.model)
+    if model.kind in KINEMATIC_KINDS:
+        key = f'model.{result.model}.q'
+        names_, values_ = model_parameters(model)
+        names, values = list(names_), [float(v) for v in values_]
+    else:
+        key = f'model.{result.model}.parameter_values'
+        names = list(flat[f'model.{result.model}.parameter_names'])
+        values = [float(v) for v in flat[key]]
     for name, v in result.estimates.items():
         if name in names:
             values[names.index(name)] = v
@@ -878,7 +948,7 @@ def fitted_parameters(cfg: Config, result: FitResult) -> dict[str, Any]:
             var = [float(x) for x in flat[vkey]]
             var[comp] = v
             flat[vkey] = var
-    flat[key] = values
+    flat[key] = values[0] if names == ['q'] else values
     parse_config(flat)
     return flat
 
