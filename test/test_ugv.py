@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from mm_estimator.config.params import load_config
+from mm_estimator.config.params import load_config, load_params_file, parse_config
 from mm_estimator.estimator import Estimator
 from mm_estimator.io.bagio import read_sorted
 from mm_estimator.offline import simulate as sim
@@ -102,3 +102,22 @@ def test_pose_nees_at_the_fixes_is_inside_its_interval(run):
     assert N == 120
     lo, hi = stats.chi2.ppf([0.025, 0.975], 3 * N) / N
     assert lo < np.mean(nees) < hi, (np.mean(nees), lo, hi)
+
+
+def test_the_readme_worked_configuration_is_the_bundled_one(tmp_path):
+    """README 'Using it on a robot': its wheel odometry + IMU + GNSS block parses, and equals
+    config/ugv.yaml but for the initial states and covariances."""
+    text = (ROOT / 'README.md').read_text()
+    head = text.index('**A worked configuration: wheel odometry + IMU + GNSS**')
+    start = text.index('```yaml\n', head) + len('```yaml\n')
+    block = text[start : text.index('```', start)]
+    path = tmp_path / 'readme.yaml'
+    path.write_text(block)
+    readme = load_params_file(path)
+    bundled = load_params_file(ROOT / 'config' / 'ugv.yaml')
+    parse_config(readme)
+    dropped = ('initial_state', 'initial_covariance', 'frame_id')
+    keep = {
+        k: v for k, v in bundled.items() if not k.endswith(dropped) and not k.startswith('output.')
+    }
+    assert {k: v for k, v in readme.items() if not k.endswith(dropped)} == keep
