@@ -22,6 +22,8 @@
   <exec_depend>python3-filterpy</exec_depend>
   <exec_depend>python3-rosbags</exec_depend>
   <exec_depend>python3-zstandard</exec_depend>
+  <exec_depend>python3-pymap3d</exec_depend>
+  <exec_depend>python3-numba</exec_depend>
   <!-- offline commands only (validate's figures, replay's progress bar): setup.py's extra "offline" -->
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>

@@ -8,6 +8,8 @@ counted and described in :attr:`Estimator.last_error`.
 
 from __future__ import annotations
 
+import bisect
+import dataclasses
 import math
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
@@ -16,16 +18,21 @@ from typing import Any, Protocol
 
 import numpy as np
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial.transform import Rotation, Slerp
 
 from mm_estimator.config.params import Config, ConfigError, MeasurementConfig, is_general
-from mm_estimator.core.augmented import make_bank
+from mm_estimator.core.augmented import AugmentedBank, make_bank
 from mm_estimator.core.bank import FilterBank, StepResult
 from mm_estimator.core.monitor import WhitenessMonitor
+from mm_estimator.core.nonlinear import NonlinearModel
 from mm_estimator.io.cdr import OK, REASONS, Decoded, decode
 from mm_estimator.io.messages import (
+    NAVSAT,
     BadMessage,
     MeasurementReader,
+    NavSatReader,
     absurd_variances,
+    make_reader,
     orientation_reader,
     values_getter,
 )
@@ -70,7 +77,7 @@ class StreamCounts:
 @dataclass
 class Stream:
     cfg: MeasurementConfig
-    reader: MeasurementReader
+    reader: MeasurementReader | NavSatReader
     idx: Any  # the bank's measurement_indices of the stream's states
     angle: np.ndarray | None
     counts: StreamCounts
@@ -84,6 +91,8 @@ class Measurement:
     t_ns: int
     z: np.ndarray
     R: np.ndarray
+    G: np.ndarray | None = None
+    """rotate_by: the rows of R_world_body the vector was rotated by (R = G R_body Gᵀ)."""
 
 
 @dataclass
@@ -97,6 +106,96 @@ class Processed:
     mean: np.ndarray
     covariance: np.ndarray
     step: StepResult
+    reapplied: bool = False
+    """A measurement applied again after a late one rolled the bank back (:meth:`Estimator.apply`)."""
+
+
+@dataclass(frozen=True)
+class Applied:
+    """One measurement in the history: the bank's state before it (bank_snapshot) and the measurement."""
+
+    t_ns: int
+    before: Any
+    measurement: Measurement
+
+
+def bank_snapshot(bank: Bank) -> Any:
+    """A copy of the bank's state (filters, probabilities, time) that :func:`bank_restore` puts back."""
+    if isinstance(bank, AugmentedBank):
+        return bank.snapshot()
+    b: Any = bank
+    return (b.x.copy(), b.P.copy(), b.pending.copy(), b.probabilities.copy(), b.t_ns, b.steps)
+
+
+def bank_restore(bank: Bank, snap: Any) -> None:
+    if isinstance(bank, AugmentedBank):
+        bank.restore(snap)
+        return
+    b: Any = bank
+    b.x, b.P, b.pending, b.probabilities, b.t_ns, b.steps = (
+        snap[0].copy(),
+        snap[1].copy(),
+        snap[2].copy(),
+        snap[3].copy(),
+        snap[4],
+        snap[5],
+    )
+
+
+class OrientationBuffer:
+    """An orientation source's recent orientations (R_world_body) by stamp.
+
+    :meth:`at` gives the orientation at a measurement's stamp: the one of that stamp, the slerp
+    (scipy.spatial.transform.Slerp) between the two that bracket it, or the nearest when it is outside
+    them; the nearest farther than ``max_age`` seconds (0: no limit) is ``stale_orientation``."""
+
+    KEEP = 256
+    """Orientations kept (2.5 s of a 100 Hz IMU: late measurements find theirs)."""
+
+    def __init__(self, max_age: float = 0.0):
+        self.max_age_ns = max_age * 1e9 if max_age > 0 else math.inf
+        self.clear()
+
+    def clear(self) -> None:
+        self.stamps: list[int] = []
+        self.rotations: list[np.ndarray] = []
+
+    def add(self, t: int, R: np.ndarray) -> None:
+        if not self.stamps or t >= self.stamps[-1]:
+            i = len(self.stamps)
+        else:  # a late orientation message: in its place
+            i = bisect.bisect_right(self.stamps, t)
+        self.stamps.insert(i, t)
+        self.rotations.insert(i, R)
+        if len(self.stamps) > self.KEEP:
+            del self.stamps[0], self.rotations[0]
+
+    def at(self, t: int, cfg: MeasurementConfig) -> np.ndarray | None:
+        """R_world_body at stamp t; None before any orientation; BadMessage 'stale_orientation'."""
+        ts = self.stamps
+        if not ts:
+            return None
+        i = bisect.bisect_right(ts, t)
+        if i > 0 and ts[i - 1] == t:
+            return self.rotations[i - 1]
+        if 0 < i < len(ts):
+            age = min(t - ts[i - 1], ts[i] - t)
+        else:
+            age = abs(t - ts[-1 if i else 0])
+        if age > self.max_age_ns:
+            raise BadMessage(
+                'stale_orientation',
+                f'{cfg.topic}: the nearest orientation of {cfg.rotate_by} is {age * 1e-9:.3f} s '
+                f'from the stamp (max_age {self.max_age_ns * 1e-9:g} s)',
+            )
+        if i == len(ts):
+            return self.rotations[-1]
+        if i == 0:
+            return self.rotations[0]
+        t0, t1 = ts[i - 1], ts[i]
+        slerp = Slerp([0.0, 1.0], Rotation.from_matrix([self.rotations[i - 1], self.rotations[i]]))
+        out: np.ndarray = slerp([(t - t0) / (t1 - t0)]).as_matrix()[0]
+        return out
 
 
 @dataclass
@@ -140,9 +239,14 @@ class Estimator:
     """Routes messages by topic to the bank; counts and rejects bad input."""
 
     def __init__(
-        self, cfg: Config, bank: Bank | None = None, backward_jump_reset: float = math.inf
+        self,
+        cfg: Config,
+        bank: Bank | None = None,
+        backward_jump_reset: float = math.inf,
+        history_length: float = 0.0,
     ):
-        """Drive ``bank`` (default: the bank of ``cfg``'s models, :func:`make_bank`)."""
+        """Drive ``bank`` (default: the bank of ``cfg``'s models, :func:`make_bank`); keep
+        ``history_length`` seconds of history for late measurements (:meth:`apply`; 0 = none)."""
         check_noise_magnitudes(cfg)
         self.cfg = cfg
         self.warnings = start_up_warnings(cfg)
@@ -158,11 +262,16 @@ class Estimator:
             general=is_general(cfg),
         )
         self.backward_jump_reset_ns = backward_jump_reset * 1e9
+        self.history_ns = history_length * 1e9
+        self.history: list[Applied] = []
+        """The measurements applied in the last history_length seconds, in stamp order."""
+        self.rollbacks = 0
+        self.reapplied = 0
         self.streams: dict[str, list[Stream]] = {}
         self.topic_types: dict[str, str] = {}
         for m in cfg.measurements:
             self._add_topic(m.topic, m.type, f'measurement.{m.name}.topic')
-            reader = MeasurementReader(m)
+            reader = make_reader(m)
             stream = Stream(
                 m,
                 reader,
@@ -173,13 +282,15 @@ class Estimator:
             self.streams.setdefault(m.topic, []).append(stream)
         self.orientation_readers: dict[str, list[tuple[str, Any]]] = {}
         self.orientation_counts: dict[str, StreamCounts] = {}
+        self.orientations: dict[str, OrientationBuffer] = {}
+        """Per orientation source: its recent orientations by stamp (slerped to a measurement's stamp)."""
         for s in cfg.orientation_sources:
             self._add_topic(s.topic, s.type, f'orientation_source.{s.name}.topic')
             self.orientation_readers.setdefault(s.topic, []).append(
                 (s.name, orientation_reader(s.type, s.mounting_rpy))
             )
             self.orientation_counts[s.name] = StreamCounts()
-        self.rotation: dict[str, np.ndarray] = {}
+            self.orientations[s.name] = OrientationBuffer(s.max_age)
         self._values = {topic: values_getter(t) for topic, t in self.topic_types.items()}
         self.corrupt = 0  # raw messages that could not be decoded
         self.last_error = ''
@@ -199,7 +310,9 @@ class Estimator:
     def reset(self) -> None:
         """Bank back to its priors (counters kept)."""
         self.bank.reset()
-        self.rotation.clear()
+        self.history.clear()
+        for buffer in self.orientations.values():
+            buffer.clear()
         self.resets += 1
 
     # ------------------------------------------------------------------ messages in
@@ -219,7 +332,7 @@ class Estimator:
 
     def handle_decoded(self, topic: str, d: Decoded, k: int) -> list[Processed]:
         """Process message k of a decoded batch (:func:`mm_estimator.io.cdr.decode`)."""
-        return [p for m in self.decode_decoded(topic, d, k) if (p := self._step(m)) is not None]
+        return [p for m in self.decode_decoded(topic, d, k) for p in self.apply(m)]
 
     def decode_decoded(self, topic: str, d: Decoded, k: int) -> list[Measurement]:
         """:meth:`decode` of message k of a decoded batch; a message that could not be decoded is
@@ -247,13 +360,15 @@ class Estimator:
         :meth:`MeasurementReader.read_many`) is stepped by one compiled call and given as one
         :class:`StepBatch` (when the bank, the topic and its stream allow it; else message by message)."""
         bank = self.bank
-        streams = self.streams.get(topic, ())
+        streams = self.streams.get(topic, [])
+        reader = streams[0].reader if len(streams) == 1 else None
         if (
             not isinstance(bank, FilterBank)
-            or len(streams) != 1
+            or not isinstance(reader, MeasurementReader)
+            or not reader.batchable
             or topic in self.orientation_readers
-            or not streams[0].reader.batchable
             or isinstance(streams[0].idx, slice)
+            or self.history_ns > 0  # each measurement goes into the history (apply)
         ):
             for k in range(k0, k1):
                 yield from self.handle_decoded(topic, d, k)
@@ -261,7 +376,7 @@ class Estimator:
         stream = streams[0]
         cfg, counts = stream.cfg, stream.counts
         stamps = d.stamps[k0:k1]
-        Z, R, ok = stream.reader.read_many(d.values[k0:k1])
+        Z, R, ok = reader.read_many(d.values[k0:k1])
         ok &= (d.status[k0:k1] == OK) & (stamps > 0)
         if cfg.frame_id:
             _, child = frame_of(cfg)
@@ -301,11 +416,7 @@ class Estimator:
     ) -> list[Processed]:
         """Process one message given as its stamp (ns), a callable returning its frame_id (its
         child_frame_id when called with True), and its doubles (the io.cdr layout of its type)."""
-        return [
-            p
-            for m in self.decode_values(topic, t, frame_id, values)
-            if (p := self._step(m)) is not None
-        ]
+        return [p for m in self.decode_values(topic, t, frame_id, values) for p in self.apply(m)]
 
     def decode(self, topic: str, msg: Any) -> list[Measurement]:
         """The measurements of one message object of a configured topic, without stepping the bank (an
@@ -322,7 +433,7 @@ class Estimator:
             counts = self.orientation_counts[name]
             counts.received += 1
             try:
-                self.rotation[name] = read(values)
+                self.orientations[name].add(t, read(values))
                 counts.processed += 1
             except BadMessage as exc:
                 counts.rejected[exc.reason] += 1
@@ -383,21 +494,82 @@ class Estimator:
                         f'{cfg.topic}: {where} is {frame!r}, '
                         f'measurement.{cfg.name}.frame_id expects {cfg.frame_id!r}',
                     )
-            z, R = stream.reader.read(
-                values, self.rotation.get(cfg.rotate_by) if cfg.rotate_by else None
-            )
+            rotation = self.orientations[cfg.rotate_by].at(t, cfg) if cfg.rotate_by else None
+            z, R = stream.reader.read(values, rotation)
         except BadMessage as exc:
             counts.rejected[exc.reason] += 1
             self.last_error = str(exc)
             return None
+        if rotation is not None and isinstance(stream.reader, MeasurementReader):
+            return Measurement(stream, t, z, R, stream.reader.noise_rows(rotation))
         return Measurement(stream, t, z, R)
 
     # ------------------------------------------------------------------ the bank
 
-    def _step(self, m: Measurement) -> Processed | None:
-        """One measurement through the bank (time order checked first)."""
+    def apply(self, m: Measurement) -> list[Processed]:
+        """One measurement through the bank; with a history (``history_length`` > 0), a measurement
+        stamped before the last processed one but at most history_length before it rolls the bank back:
+        the state before the first later measurement is restored, this one applied, the later ones
+        applied again (their Processed marked ``reapplied``), as robot_localization's smooth_lagged_data.
+        The result is the bank's state as if the measurements had come in stamp order (ties: arrival).
+        Older ones are out_of_order (or reset the bank, :meth:`_step`)."""
+        if self.history_ns <= 0:
+            p = self._step(m)
+            return [] if p is None else [p]
+        last, t = self.bank.t_ns, m.t_ns
+        if last is not None and t < last:
+            if last - t > self.history_ns or last - t > self.backward_jump_reset_ns:
+                p = self._step(m)  # out_of_order or a reset
+                if p is not None:
+                    self._record(m, None)
+                return [] if p is None else [p]
+            return self._roll_back(m)
+        before = bank_snapshot(self.bank)
+        p = self._step(m)
+        self._record(m, before)
+        return [] if p is None else [p]
+
+    def _record(self, m: Measurement, before: Any) -> None:
+        """Append a stepped measurement to the history (None: the bank was reset, no history before)
+        and drop what is older than history_length."""
+        if before is None:
+            self.history.clear()
+            return
+        self.history.append(Applied(m.t_ns, before, m))
+        horizon = m.t_ns - self.history_ns
+        k = 0
+        while k < len(self.history) and self.history[k].t_ns < horizon:
+            k += 1
+        if k:
+            del self.history[:k]
+
+    def _roll_back(self, m: Measurement) -> list[Processed]:
+        """Restore the state before the first measurement stamped after m, apply m, re-apply the rest."""
+        i = bisect.bisect_right([a.t_ns for a in self.history], m.t_ns)
+        later = self.history[i:]
+        if not later:  # nothing after it in the history (cannot happen while last > t): as before
+            p = self._step(m)
+            return [] if p is None else [p]
+        bank_restore(self.bank, later[0].before)
+        del self.history[i:]
+        self.rollbacks += 1
+        self.reapplied += len(later)
+        out = []
+        for again, mm in [(False, m)] + [(True, a.measurement) for a in later]:
+            before = bank_snapshot(self.bank)
+            p = self._step(mm, count=not again)
+            self.history.append(Applied(mm.t_ns, before, mm))
+            if p is not None:
+                out.append(dataclasses.replace(p, reapplied=True) if again else p)
+        return out
+
+    def _step(self, m: Measurement, count: bool = True) -> Processed | None:
+        """One measurement through the bank (time order checked first); ``count``: False when it is
+        applied again after a roll-back (its counters already have it)."""
         stream, t = m.stream, m.t_ns
         counts, cfg = stream.counts, stream.cfg
+        if not count:
+            counts = StreamCounts()
         last = self.bank.t_ns
         if last is not None and t < last:
             if last - t > self.backward_jump_reset_ns:
@@ -454,10 +626,10 @@ def start_up_warnings(cfg: Config, dt: float = 0.1) -> list[str]:
     state stays zero, its gain is zero, and its estimate is its initial state propagated by the model alone
     (a constant-position model beside velocity-only measurements keeps its initial position).  When that
     model is the most probable, the fused state collapses to it; imm mode mixes the estimates instead."""
+    out = lever_arm_warnings(cfg)
     if cfg.mode == 'imm' or len(cfg.models) < 2:
-        return []
+        return out
     measured = {s for m in cfg.measurements for s in m.states}
-    out = []
     for model in cfg.models:
         try:
             F, Q = model.discretise(dt)
@@ -476,6 +648,25 @@ def start_up_warnings(cfg: Config, dt: float = 0.1) -> list[str]:
                 f'and in mode {cfg.mode} the fused {", ".join(lost)} collapse to it whenever '
                 f'{model.name} is the most probable; consider mode imm, or measure {", ".join(lost)}'
             )
+    return out
+
+
+def lever_arm_warnings(cfg: Config) -> list[str]:
+    """A NavSatFix measurement with a horizontal lever arm and models without a heading state: those take
+    the antenna at the body origin."""
+    out = []
+    for m in cfg.measurements:
+        if m.type == NAVSAT and tuple(m.lever_arm[:2]) != (0.0, 0.0):
+            lacking = [
+                model.name
+                for model in cfg.models
+                if not (isinstance(model, NonlinearModel) and 'yaw' in model.states)
+            ]
+            if lacking:
+                out.append(
+                    f'measurement {m.name}: lever_arm {list(m.lever_arm)} needs a heading; models '
+                    f'{", ".join(lacking)} have no yaw state and take the antenna at the body origin'
+                )
     return out
 
 
