@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
 
-from mm_estimator.core import models, nonlinear  # noqa: F401  (nonlinear registers its builders)
+from mm_estimator.core import models, nonlinear
 from mm_estimator.core.augmented import FILTERS, PRESETS
 from mm_estimator.io.messages import MESSAGE_TYPES, ORIENTATION_TYPES
 
@@ -321,13 +321,13 @@ class ModelKind:
     name: str
     doc: str
     block: Block
-    builder: str
-    """The core builder (a key of :data:`mm_estimator.core.models.BUILDERS`)."""
+    builder: Callable[[str, Mapping[str, Any]], models.MotionModel]
+    """The core builder: ``builder(model name, spec)``."""
     spec: Callable[[Mapping[str, Any]], dict[str, Any]]
     """The builder's spec from the values of the kind's parameters (by declared name)."""
 
     def build(self, name: str, values: Mapping[str, Any]) -> models.MotionModel:
-        return models.build_model(name, self.builder, self.spec(values))
+        return self.builder(name, self.spec(values))
 
 
 MODEL_KINDS: dict[str, ModelKind] = {}
@@ -338,14 +338,17 @@ def register_model_kind(
     name: str,
     doc: str,
     parameters: Sequence[Parameter],
-    builder: str | None = None,
+    builder: Callable[[str, Mapping[str, Any]], models.MotionModel] | None = None,
     spec: Callable[[Mapping[str, Any]], dict[str, Any]] = dict,
 ) -> ModelKind:
-    """Register a model kind built by core builder ``builder`` (default: the kind's name)."""
+    """Register a model kind built by core builder ``builder`` (default: the core builder of the
+    kind's name, models.BUILDERS or nonlinear.BUILDERS)."""
     if name in MODEL_KINDS:
         raise ValueError(f'model kind {name} is registered twice')
     block = Block(f'kind `{name}`', 'model.<name>.', tuple(parameters))
-    kind = ModelKind(name, doc, block, builder or name, spec)
+    if builder is None:
+        builder = {**models.BUILDERS, **nonlinear.BUILDERS}[name]
+    kind = ModelKind(name, doc, block, builder, spec)
     MODEL_KINDS[name] = kind
     return kind
 
@@ -588,7 +591,7 @@ register_model_kind(
     'a `linear` model (all its keys) whose `estimate` parameters are states, filtered by a UKF or '
     'EKF',
     LINEAR_PARAMETERS + AUGMENTED_PARAMETERS,
-    builder='linear',
+    builder=models.BUILDERS['linear'],
     spec=linear_spec,
 )
 

@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from mm_estimator.core.models import BUILDERS, MotionModel, coordinated_turn_fq
+from mm_estimator.core.models import MotionModel, coordinated_turn_fq
 
 LOG_2PI = math.log(2.0 * math.pi)
 Transition = Callable[[np.ndarray, float], tuple[np.ndarray, np.ndarray, np.ndarray]]
@@ -582,9 +582,8 @@ def build_nonlinear(name: str, kind: str, spec: Mapping[str, Any]) -> NonlinearM
     raise ValueError(f'unknown nonlinear kind {kind!r}; allowed: {", ".join(NONLINEAR_KINDS)}')
 
 
-BUILDERS.update(
-    {
-        'unicycle': lambda n, s: build_nonlinear(n, 'unicycle', s),
-        'constant_turn': lambda n, s: build_nonlinear(n, 'constant_turn', s),
-    }
-)
+BUILDERS: dict[str, Callable[[str, Mapping[str, Any]], MotionModel]] = {
+    'unicycle': lambda n, s: build_nonlinear(n, 'unicycle', s),
+    'constant_turn': lambda n, s: build_nonlinear(n, 'constant_turn', s),
+}
+"""The builder of each nonlinear kind: ``builder(name, spec)`` (as models.BUILDERS for the linear)."""
