@@ -7,7 +7,14 @@ from pathlib import Path
 import numpy as np
 
 from mm_estimator.config.params import load_config
-from mm_estimator.io.bagio import TYPESTORE, BagWriter, iter_bag, raw_stamp, stream_sorted
+from mm_estimator.io.bagio import (
+    TYPESTORE,
+    BagWriter,
+    iter_bag,
+    raw_stamp,
+    raw_stamps,
+    stream_sorted,
+)
 from mm_estimator.offline.replay import replay
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -65,3 +72,19 @@ def test_replay_without_keeping_the_arrays_gives_the_same_summary():
     assert streamed.processed == kept.processed > 1000
     assert streamed.summary() == kept.summary()
     assert len(streamed.stamps_ns) == 0
+
+
+def test_raw_stamps_equals_raw_stamp_per_message():
+    """The vectorised stamp read equals the per-message one: both byte orders, negative seconds, a
+    nanosec above 2^31, a short buffer and one that is not CDR."""
+    little = TYPESTORE.serialize_cdr(_point(1_700_000_000_123_456_789), POINT)
+    big = TYPESTORE.serialize_cdr(_point(5_000_000_007), POINT, little_endian=False)
+    odd = bytearray(little)
+    odd[4:8] = (-3).to_bytes(4, 'little', signed=True)
+    odd[8:12] = (3_000_000_000).to_bytes(4, 'little')
+    raws = [little, big, bytes(odd), little[:10], b'\x07' + little[1:]]
+    stamps, ok = raw_stamps(raws)
+    assert (
+        ok.tolist() == [raw_stamp(r) is not None for r in raws] == [True, True, True, False, False]
+    )
+    assert [int(t) for t, good in zip(stamps, ok) if good] == [raw_stamp(r) for r in raws[:3]]

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import heapq
 import sys
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
+import numpy as np
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
@@ -88,24 +88,64 @@ def raw_stamp(raw: bytes) -> int | None:
     return sec * 1_000_000_000 + int.from_bytes(raw[8:12], 'big')
 
 
-def stream_sorted(
+_HEAD = 12  # encapsulation header (4 bytes) + header.stamp (sec int32, nanosec uint32)
+
+
+def raw_stamps(raws: Sequence[bytes]) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`raw_stamp` of many messages at once, vectorised: (stamps int64 ns, ok bool), ``ok`` false
+    where the buffer is too short or is not CDR (its stamp is then meaningless)."""
+    K = len(raws)
+    heads = b''.join([r[:_HEAD] for r in raws])
+    if len(heads) == K * _HEAD:
+        h = np.frombuffer(heads, np.uint8).reshape(K, _HEAD)
+    else:  # some buffer shorter than the header: marked not CDR
+        h = np.zeros((K, _HEAD), np.uint8)
+        for i, r in enumerate(raws):
+            if len(r) >= _HEAD:
+                h[i] = np.frombuffer(r[:_HEAD], np.uint8)
+            else:
+                h[i, 0] = 0xFF
+    little = h[:, 1] == 1
+    ok = (h[:, 0] == 0) & (h[:, 1] <= 1)
+    body = np.ascontiguousarray(h[:, 4:12])
+    le = body.view('<i4').astype(np.int64)
+    be = body.view('>i4').astype(np.int64)
+    sec = np.where(little, le[:, 0], be[:, 0])
+    nsec = np.where(little, le[:, 1], be[:, 1]) & 0xFFFFFFFF  # nanosec is unsigned
+    return sec * 1_000_000_000 + nsec, ok
+
+
+class SortedChunk(NamedTuple):
+    """Messages released by :func:`stream_batches`, in (stamp, bag order) order: ``stamps`` (K,) ns,
+    ``order`` (K,) their places in the bag, ``topic`` (K,) indices into ``topics``, ``raws`` (CDR)."""
+
+    stamps: np.ndarray
+    order: np.ndarray
+    topic: np.ndarray
+    raws: list[bytes]
+    topics: tuple[str, ...]
+
+
+def stream_batches(
     path: str | Path,
     topics: Mapping[str, str],
     warn: Callable[[str], None] | None = None,
     on_corrupt: Callable[[str], None] | None = None,
     chunk: int = 2048,
     max_buffer: int = 1 << 16,
-) -> Iterator[list[tuple[int, int, str, bytes]]]:
-    """The configured topics' serialised (CDR) messages merged by header stamp, in chunks of about
-    ``chunk`` messages: [(stamp_ns, order, topic, raw)], ties in stamp in the bag's order.
+) -> Iterator[SortedChunk]:
+    """The configured topics' serialised (CDR) messages merged by header stamp, streamed as
+    :class:`SortedChunk` arrays; ties in stamp in the bag's order.
 
-    Streaming: messages are read in the bag's (log time) order and held in a heap until no topic can
-    still deliver an earlier stamp: a message is released once every topic with messages has delivered
-    one and its stamp is at most each topic's latest stamp (each topic's own stamps are taken to be non-decreasing, as a sensor's are; with them the
-    order is exactly that of sorting the whole bag).  At most ``max_buffer`` messages are held (a topic
-    that stops holds the others back only that far).  A message whose stamp cannot be read is passed to
-    ``on_corrupt``.  ROS 1 messages are converted to CDR by rosbags.  A configured topic absent from the
-    bag is a warning (``warn``); a topic of another type is a BagError.
+    Messages are read in the bag's (log time) order, ``chunk`` at a time; their stamps are read at once
+    (:func:`raw_stamps`) and merged with those held by one stable sort.  Held messages are released
+    once every topic with messages has delivered one and their stamp is at most each topic's latest
+    stamp (each topic's own stamps are taken to be non-decreasing, as a sensor's are; with them the
+    order is exactly that of sorting the whole bag).  At most ``max_buffer`` messages are held after
+    each read chunk (a topic that stops holds the others back only that far).  A message whose stamp
+    cannot be read is passed to ``on_corrupt``.  ROS 1 messages are converted to CDR by rosbags.  A
+    configured topic absent from the bag is a warning (``warn``); a topic of another type is a
+    BagError.
     """
     warn = warn or (lambda text: print(f'warning: {text}', file=sys.stderr))
     reader = open_reader(path)
@@ -124,53 +164,106 @@ def stream_sorted(
         conns = [c for c in reader.connections if c.topic in topics]
         if not conns:  # rosbags reads every connection when given none
             return
+        names = tuple(sorted({c.topic for c in conns}))
+        index = {name: i for i, name in enumerate(names)}
         ros1 = not getattr(reader, 'is2', True)
         # the topics that will deliver messages: none is released before each has delivered one
         expected = len({c.topic for c in conns if getattr(c, 'msgcount', 1) > 0})
-        heap: list[tuple[int, int, str, bytes]] = []
-        latest: dict[str, int] = {}
-        out: list[tuple[int, int, str, bytes]] = []
+        latest = np.full(len(names), np.iinfo(np.int64).min, np.int64)
+        seen = np.zeros(len(names), np.bool_)
+        held_t = np.empty(0, np.int64)
+        held_o = np.empty(0, np.int64)
+        held_k = np.empty(0, np.int64)
+        held_raw: list[bytes] = []
         order = 0
+        tids: list[int] = []
+        raws: list[bytes] = []
+
+        def merge(last: bool) -> SortedChunk | None:
+            """Merge the read messages (tids, raws) into the held ones; release what may be."""
+            nonlocal held_t, held_o, held_k, held_raw, order, tids, raws
+            new_k = np.array(tids, np.int64)
+            new_raw = raws
+            tids, raws = [], []
+            t, ok = raw_stamps(new_raw)
+            if not ok.all():
+                bad = np.flatnonzero(~ok)
+                if on_corrupt is not None:
+                    for i in bad.tolist():
+                        on_corrupt(names[new_k[i]])
+                keep = np.flatnonzero(ok)
+                t, new_k = t[keep], new_k[keep]
+                new_raw = [new_raw[i] for i in keep.tolist()]
+            o = np.arange(order, order + len(t), dtype=np.int64)
+            order += len(t)
+            if len(t):
+                np.maximum.at(latest, new_k, t)
+                seen[new_k] = True
+            all_t = np.concatenate((held_t, t))
+            # held ones are sorted and precede the new ones in the bag: a stable sort by stamp keeps
+            # (stamp, bag order)
+            perm = np.argsort(all_t, kind='stable')
+            all_t = all_t[perm]
+            all_o = np.concatenate((held_o, o))[perm]
+            all_k = np.concatenate((held_k, new_k))[perm]
+            both = held_raw + new_raw
+            all_raw = [both[i] for i in perm.tolist()]
+            if last:
+                release = len(all_t)
+            else:
+                release = 0
+                if int(seen.sum()) >= expected:
+                    release = int(np.searchsorted(all_t, latest[seen].min(), side='right'))
+                release = max(release, len(all_t) - max_buffer)
+            held_t, held_o, held_k = all_t[release:], all_o[release:], all_k[release:]
+            held_raw = all_raw[release:]
+            if not release:
+                return None
+            return SortedChunk(
+                all_t[:release], all_o[:release], all_k[:release], all_raw[:release], names
+            )
+
         try:
             for conn, _log_ns, raw in reader.messages(connections=conns):
-                topic = conn.topic
                 if ros1:
                     try:
                         raw = TYPESTORE.ros1_to_cdr(raw, conn.msgtype)
                     except Exception:  # a corrupt ROS 1 message: counted, never fatal
                         if on_corrupt is not None:
-                            on_corrupt(topic)
+                            on_corrupt(conn.topic)
                         continue
-                t = raw_stamp(raw)
-                if t is None:
-                    if on_corrupt is not None:
-                        on_corrupt(topic)
-                    continue
-                heapq.heappush(heap, (t, order, topic, bytes(raw)))
-                order += 1
-                if t > latest.get(topic, t - 1):
-                    latest[topic] = t
-                watermark = min(latest.values()) if len(latest) >= expected else None
-                while heap and (
-                    (watermark is not None and heap[0][0] <= watermark) or len(heap) > max_buffer
-                ):
-                    out.append(heapq.heappop(heap))
-                if len(out) >= chunk:
-                    yield out
-                    out = []
+                tids.append(index[conn.topic])
+                raws.append(raw)
+                if len(raws) >= chunk:
+                    out = merge(False)
+                    if out is not None:
+                        yield out
         except BagError:
             raise
         except Exception as exc:
             raise BagError(
-                f'bag {path} is corrupt: reading stopped after {order} messages '
+                f'bag {path} is corrupt: reading stopped after {order + len(raws)} messages '
                 f'({type(exc).__name__}: {exc})'
             ) from exc
-        while heap:
-            out.append(heapq.heappop(heap))
-        if out:
+        out = merge(True)
+        if out is not None:
             yield out
     finally:
         reader.close()
+
+
+def stream_sorted(
+    path: str | Path,
+    topics: Mapping[str, str],
+    warn: Callable[[str], None] | None = None,
+    on_corrupt: Callable[[str], None] | None = None,
+    chunk: int = 2048,
+    max_buffer: int = 1 << 16,
+) -> Iterator[list[tuple[int, int, str, bytes]]]:
+    """:func:`stream_batches` as lists [(stamp_ns, order, topic, raw)]."""
+    for c in stream_batches(path, topics, warn, on_corrupt, chunk, max_buffer):
+        names = [c.topics[k] for k in c.topic.tolist()]
+        yield list(zip(c.stamps.tolist(), c.order.tolist(), names, c.raws))
 
 
 class BagWriter:

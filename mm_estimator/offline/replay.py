@@ -16,7 +16,7 @@ from tqdm import tqdm
 
 from mm_estimator.config.params import Config
 from mm_estimator.estimator import Estimator, Processed, StepBatch
-from mm_estimator.io.bagio import TYPESTORE, BagWriter, stream_sorted, typestore_types
+from mm_estimator.io.bagio import TYPESTORE, BagWriter, stream_batches, typestore_types
 from mm_estimator.io.cdr import Decoded, decode
 from mm_estimator.io.outputs import (
     PARAMETERS_TOPIC,
@@ -135,25 +135,26 @@ def decoded_runs(
         est.corrupt += 1
 
     bar = tqdm(desc=f'replay {Path(bag).name}', unit='msg', file=sys.stderr) if progress else None
-    for chunk in stream_sorted(bag, types, warn=warn, on_corrupt=corrupt):
-        raws: dict[str, list[bytes]] = {}
-        where = []
-        for _, _, topic, raw in chunk:
-            lst = raws.setdefault(topic, [])
-            where.append(len(lst))
-            lst.append(raw)
-        decoded = {topic: decode(types[topic], lst) for topic, lst in raws.items()}
-        topics = [c[2] for c in chunk]
-        i, n = 0, len(chunk)
-        while i < n:
-            topic, e = topics[i], i + 1
-            while e < n and topics[e] == topic:
-                e += 1
-            k0 = where[i]
-            yield topic, decoded[topic], k0, k0 + e - i
-            i = e
+    for chunk in stream_batches(bag, types, warn=warn, on_corrupt=corrupt):
+        tk, raws, n = chunk.topic, chunk.raws, len(chunk.raws)
+        where = np.empty(n, np.int64)  # each message's place in its topic's batch
+        decoded: dict[int, Decoded] = {}
+        present = np.unique(tk).tolist()
+        for k in present:
+            if len(present) == 1:  # one topic: the chunk as it is
+                where[:] = np.arange(n)
+                decoded[k] = decode(types[chunk.topics[k]], raws)
+                break
+            sel = np.flatnonzero(tk == k)
+            where[sel] = np.arange(len(sel))
+            decoded[k] = decode(types[chunk.topics[k]], [raws[i] for i in sel.tolist()])
+        # runs of consecutive messages of one topic
+        bounds = [0, *(np.flatnonzero(tk[1:] != tk[:-1]) + 1).tolist(), n]
+        for i, e in zip(bounds[:-1], bounds[1:]):
+            k, k0 = int(tk[i]), int(where[i])
+            yield chunk.topics[k], decoded[k], k0, k0 + e - i
         if bar is not None:
-            bar.update(len(chunk))
+            bar.update(n)
     if bar is not None:
         bar.close()
 
