@@ -394,7 +394,7 @@ class FilterBank:
         ):  # per measurement size: no wrapped angle, the kernel's scratch, the block size
             per_m = self._per_m[m] = (
                 np.zeros(m, np.bool_),
-                np.empty(kernel.work_size(J, self.n, self._slots.shape[1], m)),
+                np.empty(kernel.work_shape(J, self.n, self._slots.shape[1], m)),
                 kernel.out_size(J, nf, m),
             )
         block = np.empty(per_m[2])
@@ -453,7 +453,7 @@ class FilterBank:
         if per_m is None:
             per_m = self._per_m[m] = (
                 np.zeros(m, np.bool_),
-                np.empty(kernel.work_size(J, self.n, self._slots.shape[1], m)),
+                np.empty(kernel.work_shape(J, self.n, self._slots.shape[1], m)),
                 kernel.out_size(J, self.nf, m),
             )
         outs = np.empty((K, per_m[2]))

@@ -186,22 +186,31 @@ def apply_floor(p: np.ndarray, floor: float) -> None:
     J = p.shape[0]
     if floor <= 0.0 or p.min() >= floor:
         return
-    order = np.argsort(p, kind='mergesort')
     tail = 0.0
     for j in range(J):
         tail += p[j]
+    # the models in sorted order (ties by index, as a stable sort), found one at a time: the next is the
+    # least (p_i, i) after the last one taken, so nothing is allocated
     k = 0
-    for j in order:
-        v = p[j]
-        if v * (1.0 - floor * k) >= floor * tail:
+    lv, li = -math.inf, -1
+    while k < J:
+        nv, ni = math.inf, J
+        for i in range(J):
+            v = p[i]
+            if (v > lv or (v == lv and i > li)) and (v < nv or (v == nv and i < ni)):
+                nv, ni = v, i
+        if nv * (1.0 - floor * k) >= floor * tail:
             break
-        tail -= v
+        tail -= nv
         k += 1
+        lv, li = nv, ni
     scale = (1.0 - floor * k) / tail
-    for j in range(J):
-        p[j] *= scale
-    for i in range(k):
-        p[order[i]] = floor
+    # the first k in that order, those up to (lv, li), sit at the floor; the others are scaled
+    for i in range(J):
+        if k > 0 and (p[i] < lv or (p[i] == lv and i <= li)):
+            p[i] = floor
+        else:
+            p[i] *= scale
 
 
 @njit(cache=True)
@@ -214,6 +223,7 @@ def imm_mix(
     cbar: np.ndarray,
     X0: np.ndarray,
     P0: np.ndarray,
+    xij: np.ndarray,
 ) -> None:
     """IMM interaction into c̄, x̂⁰, P⁰ (``M[i, j]`` = P(model i → model j), rows summing to 1).
 
@@ -221,7 +231,7 @@ def imm_mix(
     P^{0j} = Σ_i μ_{i|j} (P^{i→j} + (x̂^{i→j} − x̂^{0j})(x̂^{i→j} − x̂^{0j})ᵀ).
     x̂^{i→j} is model i's estimate of the states both models have, with the states only model j has
     filled in from model j's own estimate and covariance (cross-covariance zero); states model j lacks
-    are zero.  For equal state spaces this is the standard IMM."""
+    are zero.  For equal state spaces this is the standard IMM.  ``xij``: scratch of at least n."""
     J, n = x.shape
     for j in range(J):
         c = 0.0
@@ -230,7 +240,6 @@ def imm_mix(
         cbar[j] = c
     X0[:, :] = 0.0
     P0[:, :, :] = 0.0
-    xij = np.empty(n)
     for j in range(J):
         div = cbar[j] if cbar[j] > 0.0 else 1.0
         for i in range(J):  # x̂^{0j} = Σ_i μ_{i|j} x̂^{i→j}
@@ -393,11 +402,46 @@ def step(
     ``angle`` (m,) marks wrapped components, ``dt`` the prediction (none when 0), ``mix`` the IMM
     interaction (mode IMM, not at the first step).  ``out`` receives, in order: p (J), fused mean (nf),
     fused covariance (nf²), ỹ (J m), S (J m²), ỹᵀ S⁻¹ ỹ (J), log p(ỹ|m^j) (J), L⁻¹ ỹ (J m); ``work``
-    is scratch of at least :func:`work_size` doubles.  ``R`` may be (m, m) or (J, m, m).
+    is scratch of :func:`work_shape`.  ``R`` may be (m, m) or (J, m, m).
     Returns UPDATED, GATED (every model's Mahalanobis distance above ``gate`` > 0), NOT_POSITIVE_DEFINITE
     or NOT_FINITE (nothing changed for the last three).  The models: ``ints``, ``reals`` (packed,
     :func:`unpack`)."""
     nf, mode, floor, kind, dims, slots, local, power, table, par, M = unpack(ints, reals)
+    m = idx.shape[0]
+    R3 = R.reshape((-1, m, m))
+    return _step(x, P, prob, nf, mode, floor, kind, dims, slots, local, power, table, par, M,
+                 idx, z, R3, angle, dt, mix, gate, out, work)  # fmt: skip
+
+
+@njit(cache=True)
+def _step(
+    x: np.ndarray,
+    P: np.ndarray,
+    prob: np.ndarray,
+    nf: int,
+    mode: int,
+    floor: float,
+    kind: np.ndarray,
+    dims: np.ndarray,
+    slots: np.ndarray,
+    local: np.ndarray,
+    power: np.ndarray,
+    table: np.ndarray,
+    par: np.ndarray,
+    M: np.ndarray,
+    idx: np.ndarray,
+    z: np.ndarray,
+    R3: np.ndarray,
+    angle: np.ndarray,
+    dt: float,
+    mix: bool,
+    gate: float,
+    out: np.ndarray,
+    work: np.ndarray,
+) -> int:
+    """:func:`step` on the unpacked tables, R3 (1 or J, m, m).  No array is allocated and, except under
+    IMM mixing, no view reshaped (numba's reshape costs about 40 ns): the scratch are row blocks of the
+    2-d ``work`` (:func:`work_shape`), the output block is indexed flat."""
     J, n = x.shape
     m = idx.shape[0]
     dmax = slots.shape[1]
@@ -406,48 +450,50 @@ def step(
     o += J
     mean = out[o : o + nf]
     o += nf
-    cov = out[o : o + nf * nf].reshape((nf, nf))
+    oc = o  # fused covariance (nf, nf)
     o += nf * nf
-    innov = out[o : o + J * m].reshape((J, m))
+    oi = o  # ỹ (J, m)
     o += J * m
-    S_out = out[o : o + J * m * m].reshape((J, m, m))
+    oS = o  # S (J, m, m)
     o += J * m * m
     nis = out[o : o + J]
     o += J
     loglik = out[o : o + J]
     o += J
-    white = out[o : o + J * m].reshape((J, m))
+    ow = o  # L⁻¹ ỹ (J, m)
 
-    R3 = R.reshape((-1, m, m))
-    # scratch, carved from work
+    # scratch: row blocks of work (rows, width), width >= dmax, m, n
     w = 0
-    F, w = _take(work, w, dmax, dmax)
-    Q, w = _take(work, w, dmax, dmax)
-    FP, w = _take(work, w, dmax, dmax)
-    Pp, w = _take(work, w, dmax, dmax)
-    T, w = _take(work, w, dmax, dmax)
-    TP, w = _take(work, w, dmax, dmax)
-    Pu, w = _take(work, w, dmax, dmax)
-    PHt, w = _take(work, w, dmax, m)
-    K, w = _take(work, w, dmax, m)
-    Linv, w = _take(work, w, m, m)
-    Lw, w = _take(work, w, m, m)
-    Sinv, w = _take(work, w, m, m)
-    xn, w = _take(work, w, J, dmax)
-    Pn3, w = _take(work, w, J, dmax * dmax)
-    Pn = Pn3.reshape((J, dmax, dmax))
-    xp = work[w : w + dmax]
-    w += dmax
+    F, w = _rows(work, w, dmax)
+    Q, w = _rows(work, w, dmax)
+    FP, w = _rows(work, w, dmax)
+    Pp, w = _rows(work, w, dmax)
+    T, w = _rows(work, w, dmax)
+    TP, w = _rows(work, w, dmax)
+    Pu, w = _rows(work, w, dmax)
+    PHt, w = _rows(work, w, dmax)
+    K, w = _rows(work, w, dmax)
+    Linv, w = _rows(work, w, m)
+    Lw, w = _rows(work, w, m)
+    Sinv, w = _rows(work, w, m)
+    Sw, w = _rows(work, w, m)
+    xn, w = _rows(work, w, J)
+    Pn, w = _rows(work, w, J * dmax)  # model j's P⁺ in rows j dmax ..
+    xp = work[w]
+    xij = work[w + 1]
+    w += 2
 
     # IMM: the mixed initial conditions x̂⁰, P⁰, and the prior c̄ of the Bayes update
     X, PP, prior = x, P, prob
     if mix:
-        prior = work[w : w + J]
-        w += J
-        X, w = _take(work, w, J, n)
-        P0, w = _take(work, w, J, n * n)
-        PP = P0.reshape((J, n, n))
-        imm_mix(prob, M, x, P, local, prior, X, PP)
+        width = work.shape[1]
+        r = (J + width - 1) // width
+        prior = work[w : w + r].reshape(r * width)[:J]
+        w += r
+        X, w = _rows(work, w, J)
+        PP = work[w : w + J * n].reshape((J, n, width))
+        w += J * n
+        imm_mix(prob, M, x, P, local, prior, X, PP, xij)
 
     c = 0.5 * m * LOG_2PI
     finite = True
@@ -455,6 +501,7 @@ def step(
         d = dims[j]
         s = slots[j]
         Rj = R3[j] if R3.shape[0] > 1 else R3[0]
+        oj = oi + j * m
         # predict:  x̂⁻ = F x̂,  P⁻ = F P Fᵀ + Q
         if dt > 0.0:
             model_fq(kind[j], d, power[j], table[j], par[j], dt, F, Q)
@@ -488,7 +535,7 @@ def step(
             y = z[r] - hx
             if angle[r]:
                 y = (y + math.pi) % (2.0 * math.pi) - math.pi
-            innov[j, r] = y
+            out[oj + r] = y
         # P⁻ Hᵀ (d x m) and S = H P⁻ Hᵀ + R
         for a in range(d):
             for r in range(m):
@@ -500,17 +547,18 @@ def step(
                     if local[j, idx[r]] >= 0 and local[j, idx[q]] >= 0
                     else 0.0
                 )
-                S_out[j, r, q] = hph + Rj[r, q]
+                Sw[r, q] = hph + Rj[r, q]
+                out[oS + (j * m + r) * m + q] = Sw[r, q]
         # S = L Lᵀ;  log|S|;  L⁻¹ ỹ (whitened);  ỹᵀ S⁻¹ ỹ = |L⁻¹ ỹ|²
-        log_det = cholesky_inverse(S_out[j], Linv, Lw)
+        log_det = cholesky_inverse(Sw, Linv, Lw)
         if math.isnan(log_det):
             return NOT_POSITIVE_DEFINITE
         v2 = 0.0
         for r in range(m):
             wr = 0.0
             for q in range(r + 1):
-                wr += Linv[r, q] * innov[j, q]
-            white[j, r] = wr
+                wr += Linv[r, q] * out[oj + q]
+            out[ow + j * m + r] = wr
             v2 += wr * wr
         nis[j] = v2
         loglik[j] = -0.5 * log_det - c - 0.5 * v2
@@ -531,7 +579,7 @@ def step(
         for a in range(d):
             v = xp[a]
             for r in range(m):
-                v += K[a, r] * innov[j, r]
+                v += K[a, r] * out[oj + r]
             xn[j, a] = v
         # P⁺ = (I − K H) P⁻ (I − K H)ᵀ + K R Kᵀ, symmetrised
         for a in range(d):
@@ -560,15 +608,15 @@ def step(
                 Pu[a, b] = v
         for a in range(d):
             for b in range(d):
-                Pn[j, a, b] = 0.5 * (Pu[a, b] + Pu[b, a])
+                Pn[j * dmax + a, b] = 0.5 * (Pu[a, b] + Pu[b, a])
         # a NaN or Inf anywhere in x̂⁺, P⁺, L⁻¹ỹ or ỹ makes the sum non-finite
         acc = v2
         for a in range(d):
             acc += xn[j, a]
             for b in range(d):
-                acc += Pn[j, a, b]
+                acc += Pn[j * dmax + a, b]
         for r in range(m):
-            acc += innov[j, r]
+            acc += out[oj + r]
         if not math.isfinite(acc):
             finite = False
     if not finite:
@@ -588,8 +636,8 @@ def step(
         for a in range(d):
             x[j, s[a]] = xn[j, a]
             for b in range(d):
-                P[j, s[a], s[b]] = Pn[j, a, b]
-    fuse(x, P, p_out, nf, mean, cov)
+                P[j, s[a], s[b]] = Pn[j * dmax + a, b]
+    _fuse(x, P, p_out, nf, mean, out[oc : oc + nf * nf])
     return UPDATED
 
 
@@ -617,7 +665,8 @@ def run(
     Returns (steps UPDATED, UPDATED or the status that stopped the run)."""
     K = Z.shape[0]
     J = x.shape[0]
-    imm = ints[4] == IMM
+    nf, mode, floor, kind, dims, slots, local, power, table, par, M = unpack(ints, reals)
+    imm = mode == IMM
     p = prob
     t = last
     for k in range(K):
@@ -625,9 +674,9 @@ def run(
         if t >= 0 and tk < t:
             return k, BACKWARD
         dt = 0.0 if t < 0 else (tk - t) * 1e-9
-        Rk = R[k] if R.shape[0] > 1 else R[0]
-        status = step(x, P, p, ints, reals, idx, Z[k], Rk, angle, dt, imm and t >= 0, gate,
-                      outs[k], work)  # fmt: skip
+        Rk = R[k : k + 1] if R.shape[0] > 1 else R[0:1]
+        status = _step(x, P, p, nf, mode, floor, kind, dims, slots, local, power, table, par, M,
+                       idx, Z[k], Rk, angle, dt, imm and t >= 0, gate, outs[k], work)  # fmt: skip
         if status != UPDATED:
             return k, status
         p = outs[k, :J]
@@ -636,24 +685,15 @@ def run(
 
 
 @njit(cache=True)
-def _take(work: np.ndarray, o: int, r: int, c: int) -> tuple[np.ndarray, int]:
-    """A (r, c) view of work at offset o, and the offset after it."""
-    return work[o : o + r * c].reshape((r, c)), o + r * c
+def _rows(work: np.ndarray, o: int, r: int) -> tuple[np.ndarray, int]:
+    """Rows o .. o + r of the 2-d scratch (a view, no reshape), and the row after them."""
+    return work[o : o + r], o + r
 
 
-def work_size(J: int, n: int, dmax: int, m: int) -> int:
-    """Doubles of scratch :func:`step` needs."""
-    return (
-        7 * dmax * dmax
-        + 2 * dmax * m
-        + 3 * m * m
-        + J * dmax
-        + J * dmax * dmax
-        + dmax
-        + J
-        + J * n
-        + J * n * n
-    )
+def work_shape(J: int, n: int, dmax: int, m: int) -> tuple[int, int]:
+    """(rows, width) of the 2-d scratch :func:`step` needs."""
+    width = max(n, dmax, m, 1)
+    return 9 * dmax + 4 * m + J + J * dmax + 2 + -(-J // width) + J + J * n, width
 
 
 def out_size(J: int, nf: int, m: int) -> int:
@@ -665,8 +705,16 @@ def out_size(J: int, nf: int, m: int) -> int:
 def fuse(
     x: np.ndarray, P: np.ndarray, prob: np.ndarray, nf: int, mean: np.ndarray, cov: np.ndarray
 ) -> None:
+    """:func:`_fuse` into a (nf, nf) ``cov``."""
+    _fuse(x, P, prob, nf, mean, cov.reshape(nf * nf))
+
+
+@njit(cache=True)
+def _fuse(
+    x: np.ndarray, P: np.ndarray, prob: np.ndarray, nf: int, mean: np.ndarray, cov: np.ndarray
+) -> None:
     """Fused mean x̂ = Σ_j p_j x̂^j and covariance Σ_j p_j (P^j + d_j d_jᵀ), d_j = x̂^j − x̂, on the first
-    nf (fused) states: the spread term as Σ_j (√p_j d_j)(√p_j d_j)ᵀ, exactly symmetric."""
+    nf (fused) states: the spread term as Σ_j (√p_j d_j)(√p_j d_j)ᵀ, exactly symmetric.  ``cov`` flat (nf²)."""
     J = x.shape[0]
     for a in range(nf):
         v = 0.0
@@ -675,13 +723,13 @@ def fuse(
         mean[a] = v
     for a in range(nf):
         for b in range(nf):
-            cov[a, b] = 0.0
+            cov[a * nf + b] = 0.0
     for j in range(J):
         p = prob[j]
         for a in range(nf):
             da = x[j, a] - mean[a]
             for b in range(nf):
-                cov[a, b] += p * (P[j, a, b] + da * (x[j, b] - mean[b]))
+                cov[a * nf + b] += p * (P[j, a, b] + da * (x[j, b] - mean[b]))
 
 
 def warm_up() -> None:
@@ -701,7 +749,7 @@ def warm_up() -> None:
     P = np.tile(np.eye(n), (J, 1, 1))
     prob = np.full(J, 0.5)
     out = np.empty(out_size(J, n, m))
-    work = np.empty(work_size(J, n, d, m))
+    work = np.empty(work_shape(J, n, d, m))
     idx = np.array([0, 1], np.int64)
     R = np.eye(m)[None]
     angle = np.zeros(m, np.bool_)
