@@ -30,6 +30,8 @@ from mm_estimator.core.switching import MarkovSwitching, transition_at
 
 LOG_2PI = kernel.LOG_2PI
 _MODES = {'static': kernel.STATIC, 'floored': kernel.FLOORED, 'imm': kernel.IMM}
+# looked up once: module attribute look-ups show in a step of a few microseconds
+_kernel_step, _UPDATED, _GATED = kernel.step, kernel.UPDATED, kernel.GATED
 
 
 def apply_floor(p: Sequence[float], floor: float) -> np.ndarray:
@@ -183,6 +185,7 @@ class FilterBank:
         self.models = tuple(models)
         self.mode = mode
         self._mode = _MODES[mode]
+        self._imm = self._mode == kernel.IMM
         self._floor = float(min_probability) if mode != 'static' else 0.0
         self.transition = (
             None if transition_matrix is None else np.asarray(transition_matrix, float)
@@ -386,7 +389,7 @@ class FilterBank:
             self._initialize(idx, z, R, self._pending[:, idx])
             self.t_ns = t_ns
             return _INITIALIZED
-        J, nf, m = self.J, self.nf, z.shape[0]
+        J, m = self.J, z.shape[0]
         dt_ns = 0 if last is None else t_ns - last
         per_m = self._per_m.get(m)
         if (
@@ -395,10 +398,10 @@ class FilterBank:
             per_m = self._per_m[m] = (
                 np.zeros(m, np.bool_),
                 np.empty(kernel.work_shape(J, self.n, self._slots.shape[1], m)),
-                kernel.out_size(J, nf, m),
+                kernel.out_size(J, self.nf, m),
             )
         block = np.empty(per_m[2])
-        status = kernel.step(
+        status = _kernel_step(
             self._x,
             self._P,
             self._prob,
@@ -409,19 +412,19 @@ class FilterBank:
             R,
             per_m[0] if angle is None else angle,
             dt_ns * 1e-9,
-            self._mode == kernel.IMM and last is not None,
+            self._imm and last is not None,
             float(gate),
             block,
             per_m[1],
         )
-        if status == kernel.UPDATED:
+        if status == _UPDATED:
             self._prob = block[:J]
             self._fused, self._fused_block = None, block
             self.t_ns = t_ns
             self.steps += 1
-            return StepResult.from_block('updated', block, J, m, nf)
-        if status == kernel.GATED:
-            return StepResult.from_block('gated', block, J, m, nf)
+            return StepResult.from_block('updated', block, J, m, self.nf)
+        if status == _GATED:
+            return StepResult.from_block('gated', block, J, m, self.nf)
         if status == kernel.NOT_POSITIVE_DEFINITE:
             raise ValueError('innovation covariance is not positive definite')
         raise ValueError(

@@ -87,6 +87,7 @@ def turn_fq(turn_rate: float, q: float, T: float, F: np.ndarray, Q: np.ndarray) 
 def model_fq(
     kind: int,
     d: int,
+    dmax: int,
     power: np.ndarray,
     table: np.ndarray,
     par: np.ndarray,
@@ -94,20 +95,22 @@ def model_fq(
     F: np.ndarray,
     Q: np.ndarray,
 ) -> None:
-    """Model's own F(dt), Q(dt) (d x d) into F, Q.  KINEMATIC: F_ab = c_ab dt^p_ab (c in ``table``);
+    """Model's own F(dt), Q(dt) (d x d) into F, Q; ``power`` and ``table`` its flat (2, dmax, dmax)
+    tables, ``par`` its two parameters.  KINEMATIC: F_ab = c_ab dt^p_ab (c in ``table``);
     TURN: :func:`turn_fq` with ω, q = par; TABLE: F, Q = table (the caller's, for this dt)."""
+    dd = dmax * dmax
     if kind == TURN:
         turn_fq(par[0], par[1], dt, F, Q)
     elif kind == KINEMATIC:
         for a in range(d):
             for b in range(d):
-                F[a, b] = table[0, a, b] * dt ** power[0, a, b]
-                Q[a, b] = table[1, a, b] * dt ** power[1, a, b]
+                F[a, b] = table[a * dmax + b] * dt ** power[a * dmax + b]
+                Q[a, b] = table[dd + a * dmax + b] * dt ** power[dd + a * dmax + b]
     else:
         for a in range(d):
             for b in range(d):
-                F[a, b] = table[0, a, b]
-                Q[a, b] = table[1, a, b]
+                F[a, b] = table[a * dmax + b]
+                Q[a, b] = table[dd + a * dmax + b]
 
 
 @njit(cache=True)
@@ -225,7 +228,7 @@ def imm_mix(
     P0: np.ndarray,
     xij: np.ndarray,
 ) -> None:
-    """IMM interaction into c̄, x̂⁰, P⁰ (``M[i, j]`` = P(model i → model j), rows summing to 1).
+    """IMM interaction into c̄, x̂⁰, P⁰ (``M[i J + j]`` = P(model i → model j), rows summing to 1; ``local`` (J n) flat).
 
     c̄_j = Σ_i M_ij μ_i,  μ_{i|j} = M_ij μ_i / c̄_j,  x̂^{0j} = Σ_i μ_{i|j} x̂^{i→j},
     P^{0j} = Σ_i μ_{i|j} (P^{i→j} + (x̂^{i→j} − x̂^{0j})(x̂^{i→j} − x̂^{0j})ᵀ).
@@ -236,30 +239,30 @@ def imm_mix(
     for j in range(J):
         c = 0.0
         for i in range(J):
-            c += M[i, j] * prob[i]
+            c += M[i * J + j] * prob[i]
         cbar[j] = c
     X0[:, :] = 0.0
     P0[:, :, :] = 0.0
     for j in range(J):
         div = cbar[j] if cbar[j] > 0.0 else 1.0
         for i in range(J):  # x̂^{0j} = Σ_i μ_{i|j} x̂^{i→j}
-            mu = M[i, j] * prob[i] / div
+            mu = M[i * J + j] * prob[i] / div
             for a in range(n):
-                if local[j, a] >= 0:
-                    X0[j, a] += mu * (x[i, a] if local[i, a] >= 0 else x[j, a])
+                if local[j * n + a] >= 0:
+                    X0[j, a] += mu * (x[i, a] if local[i * n + a] >= 0 else x[j, a])
         for i in range(J):
-            mu = M[i, j] * prob[i] / div
+            mu = M[i * J + j] * prob[i] / div
             for a in range(n):
-                if local[j, a] >= 0:
-                    xij[a] = (x[i, a] if local[i, a] >= 0 else x[j, a]) - X0[j, a]
+                if local[j * n + a] >= 0:
+                    xij[a] = (x[i, a] if local[i * n + a] >= 0 else x[j, a]) - X0[j, a]
             for a in range(n):
-                if local[j, a] < 0:
+                if local[j * n + a] < 0:
                     continue
-                ia = local[i, a] >= 0
+                ia = local[i * n + a] >= 0
                 for b in range(n):
-                    if local[j, b] < 0:
+                    if local[j * n + b] < 0:
                         continue
-                    ib = local[i, b] >= 0
+                    ib = local[i * n + b] >= 0
                     if ia and ib:
                         pab = P[i, a, b]
                     elif not ia and not ib:
@@ -319,24 +322,27 @@ def unpack(
     np.ndarray,
     np.ndarray,
 ]:
-    """(nf, mode, floor, kind, dims, slots, local, power, table, par, M): views of the packed tables."""
+    """(nf, mode, floor, kind, dims, slots, local, power, table, par, M): flat views of the packed tables
+    (slices: numba's reshape would cost about 40 ns each, every step); row j of slots is
+    slots[j dmax : (j + 1) dmax], of local local[j n : (j + 1) n], model j's power and table
+    [j 2 dmax² : (j + 1) 2 dmax²], its par [2 j : 2 j + 2], M[i, j] is M[i J + j]."""
     J, n, dmax, nf, mode = ints[0], ints[1], ints[2], ints[3], ints[4]
     o = HEADER
     kind = ints[o : o + J]
     o += J
     dims = ints[o : o + J]
     o += J
-    slots = ints[o : o + J * dmax].reshape((J, dmax))
+    slots = ints[o : o + J * dmax]
     o += J * dmax
-    local = ints[o : o + J * n].reshape((J, n))
+    local = ints[o : o + J * n]
     o += J * n
-    power = ints[o : o + J * 2 * dmax * dmax].reshape((J, 2, dmax, dmax))
+    power = ints[o : o + J * 2 * dmax * dmax]
     r = 1
-    table = reals[r : r + J * 2 * dmax * dmax].reshape((J, 2, dmax, dmax))
+    table = reals[r : r + J * 2 * dmax * dmax]
     r += J * 2 * dmax * dmax
-    par = reals[r : r + 2 * J].reshape((J, 2))
+    par = reals[r : r + 2 * J]
     r += 2 * J
-    M = reals[r : r + J * J].reshape((J, J))
+    M = reals[r : r + J * J]
     return nf, mode, reals[0], kind, dims, slots, local, power, table, par, M
 
 
@@ -345,7 +351,8 @@ def predict(x: np.ndarray, P: np.ndarray, ints: np.ndarray, reals: np.ndarray, d
     """Every model predicted by dt in place (no measurement): x̂ = F x̂, P = F P Fᵀ + Q (symmetrised)."""
     _, _, _, kind, dims, slots, _, power, table, par, _ = unpack(ints, reals)
     J = x.shape[0]
-    dmax = slots.shape[1]
+    dmax = slots.shape[0] // x.shape[0]
+    dd = dmax * dmax
     F = np.empty((dmax, dmax))
     Q = np.empty((dmax, dmax))
     xo = np.empty(dmax)
@@ -353,8 +360,18 @@ def predict(x: np.ndarray, P: np.ndarray, ints: np.ndarray, reals: np.ndarray, d
     FP = np.empty((dmax, dmax))
     for j in range(J):
         d = dims[j]
-        s = slots[j]
-        model_fq(kind[j], d, power[j], table[j], par[j], dt, F, Q)
+        s = slots[j * dmax : (j + 1) * dmax]
+        model_fq(
+            kind[j],
+            d,
+            dmax,
+            power[j * 2 * dd : (j + 1) * 2 * dd],
+            table[j * 2 * dd : (j + 1) * 2 * dd],
+            par[2 * j : 2 * j + 2],
+            dt,
+            F,
+            Q,
+        )
         for a in range(d):
             v = 0.0
             for b in range(d):
@@ -444,7 +461,8 @@ def _step(
     2-d ``work`` (:func:`work_shape`), the output block is indexed flat."""
     J, n = x.shape
     m = idx.shape[0]
-    dmax = slots.shape[1]
+    dmax = slots.shape[0] // x.shape[0]
+    dd = dmax * dmax
     o = 0
     p_out = out[o : o + J]
     o += J
@@ -499,12 +517,23 @@ def _step(
     finite = True
     for j in range(J):
         d = dims[j]
-        s = slots[j]
+        s = slots[j * dmax : (j + 1) * dmax]
         Rj = R3[j] if R3.shape[0] > 1 else R3[0]
+        lj = local[j * n : (j + 1) * n]
         oj = oi + j * m
         # predict:  x̂⁻ = F x̂,  P⁻ = F P Fᵀ + Q
         if dt > 0.0:
-            model_fq(kind[j], d, power[j], table[j], par[j], dt, F, Q)
+            model_fq(
+                kind[j],
+                d,
+                dmax,
+                power[j * 2 * dd : (j + 1) * 2 * dd],
+                table[j * 2 * dd : (j + 1) * 2 * dd],
+                par[2 * j : 2 * j + 2],
+                dt,
+                F,
+                Q,
+            )
             for a in range(d):
                 v = 0.0
                 for b in range(d):
@@ -527,11 +556,11 @@ def _step(
                 xp[a] = X[j, s[a]]
                 for b in range(d):
                     Pp[a, b] = PP[j, s[a], s[b]]
-        # H = I[idx] in model j's own states: row r measures own state local[j, idx[r]] (−1: a state it lacks, whose
+        # H = I[idx] in model j's own states: row r measures own state local[j, idx[r]] (lj, −1: a state it lacks, whose
         # estimate is its assertion 0 with no uncertainty)
         # ỹ = y − H x̂⁻ (an angle wrapped to [−π, π): the measured heading nearest the prediction)
         for r in range(m):
-            hx = xp[local[j, idx[r]]] if local[j, idx[r]] >= 0 else 0.0
+            hx = xp[lj[idx[r]]] if lj[idx[r]] >= 0 else 0.0
             y = z[r] - hx
             if angle[r]:
                 y = (y + math.pi) % (2.0 * math.pi) - math.pi
@@ -539,14 +568,10 @@ def _step(
         # P⁻ Hᵀ (d x m) and S = H P⁻ Hᵀ + R
         for a in range(d):
             for r in range(m):
-                PHt[a, r] = Pp[a, local[j, idx[r]]] if local[j, idx[r]] >= 0 else 0.0
+                PHt[a, r] = Pp[a, lj[idx[r]]] if lj[idx[r]] >= 0 else 0.0
         for r in range(m):
             for q in range(m):
-                hph = (
-                    Pp[local[j, idx[r]], local[j, idx[q]]]
-                    if local[j, idx[r]] >= 0 and local[j, idx[q]] >= 0
-                    else 0.0
-                )
+                hph = Pp[lj[idx[r]], lj[idx[q]]] if lj[idx[r]] >= 0 and lj[idx[q]] >= 0 else 0.0
                 Sw[r, q] = hph + Rj[r, q]
                 out[oS + (j * m + r) * m + q] = Sw[r, q]
         # S = L Lᵀ;  log|S|;  L⁻¹ ỹ (whitened);  ỹᵀ S⁻¹ ỹ = |L⁻¹ ỹ|²
@@ -586,9 +611,9 @@ def _step(
             for b in range(d):
                 T[a, b] = 1.0 if a == b else 0.0
         for r in range(m):
-            if local[j, idx[r]] >= 0:
+            if lj[idx[r]] >= 0:
                 for a in range(d):
-                    T[a, local[j, idx[r]]] -= K[a, r]
+                    T[a, lj[idx[r]]] -= K[a, r]
         for a in range(d):
             for b in range(d):
                 v = 0.0
@@ -628,7 +653,7 @@ def _step(
     bayes_floor(prior, loglik, floor if mode != STATIC else 0.0, p_out)
     for j in range(J):
         d = dims[j]
-        s = slots[j]
+        s = slots[j * dmax : (j + 1) * dmax]
         for a in range(n):
             x[j, a] = 0.0
             for b in range(n):
