@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from mm_estimator.config.params import load_config
+from mm_estimator.core import kernel
 from mm_estimator.offline.replay import replay
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,3 +47,37 @@ def test_plain_python_kernel_equals_the_compiled_one(tmp_path):
         ('P', compiled.covariances),
     ):
         np.testing.assert_allclose(ours, plain[key], rtol=1e-12, atol=1e-12)
+
+
+def _floor_by_argsort(p: np.ndarray, floor: float) -> None:
+    """The floor as it was written before: the sorted order from a stable argsort."""
+    if floor <= 0.0 or p.min() >= floor:
+        return
+    order = np.argsort(p, kind='mergesort')
+    tail = 0.0
+    for v in p:
+        tail += v
+    k = 0
+    for j in order:
+        if p[j] * (1.0 - floor * k) >= floor * tail:
+            break
+        tail -= p[j]
+        k += 1
+    p *= (1.0 - floor * k) / tail
+    p[order[:k]] = floor
+
+
+def test_apply_floor_equals_the_argsort_version_bitwise():
+    """apply_floor finds the sorted order without allocating; ties (rounded probabilities) included."""
+    rng = np.random.default_rng(5)
+    for _ in range(3000):
+        J = int(rng.integers(1, 12))
+        p = rng.dirichlet(np.full(J, rng.choice([0.05, 0.3, 1.0])))
+        if rng.random() < 0.3:
+            p = np.round(p, 2)
+            p = p / p.sum() if p.sum() > 0 else np.full(J, 1.0 / J)
+        floor = float(rng.choice([0.001, 0.01, 0.05, 0.9 / J]))
+        want, got = p.copy(), p.copy()
+        _floor_by_argsort(want, floor)
+        kernel.apply_floor(got, floor)
+        assert np.array_equal(want, got), (p, floor)
