@@ -25,7 +25,7 @@ from numbers import Integral
 from typing import Any
 
 import numpy as np
-from scipy import linalg, stats
+from scipy import linalg, special, stats
 
 __all__ = [
     'RunTestResult',
@@ -218,7 +218,7 @@ def run_test(e: Any) -> RunTestResult:
         sign_changes=k,
         expected=expected,
         p_value_exact=float(min(1.0, 2.0 * stats.binom.cdf(min(k, trials - k), trials, 0.5))),
-        p_value_normal=float(2.0 * stats.norm.sf(abs(z))),
+        p_value_normal=float(2.0 * special.ndtr(-abs(z))),
         z=float(z),
     )
 
@@ -243,7 +243,7 @@ def acf(e: Any, nlags: int, level: float = 0.95) -> AcfResult:
         raise ValueError(f'nlags must be < N (N={e.size}), got {nlags}')
     _check_variance(e, 'e')
     rho = _rho(e, nlags)
-    limit = float(stats.norm.ppf((1.0 + level) / 2.0) / np.sqrt(e.size))
+    limit = float(special.ndtri((1.0 + level) / 2.0) / np.sqrt(e.size))
     lags = np.arange(nlags + 1)
     outside = lags[1:][np.abs(rho[1:]) > limit]
     return AcfResult(lags=lags, rho=rho, limit=limit, outside=outside, level=level)
@@ -277,7 +277,7 @@ def _portmanteau(e: Any, m: int | None, n_params: int, method: str) -> Portmante
     else:
         q = n * (n + 2) * np.sum(r**2 / (n - np.arange(1, m + 1)))
     return PortmanteauResult(
-        statistic=float(q), m=m, dof=dof, p_value=float(stats.chi2.sf(q, dof)), method=method
+        statistic=float(q), m=m, dof=dof, p_value=float(special.chdtrc(dof, q)), method=method
     )
 
 
@@ -406,7 +406,7 @@ def nis_test(nis_values: Any, m: int, level: float = 0.95) -> NisTestResult:
     total = float(eps.sum())
     lower = float(stats.chi2.ppf((1 - level) / 2, dof) / n)
     upper = float(stats.chi2.ppf((1 + level) / 2, dof) / n)
-    p = min(1.0, 2.0 * min(stats.chi2.cdf(total, dof), stats.chi2.sf(total, dof)))
+    p = min(1.0, 2.0 * min(special.chdtr(dof, total), special.chdtrc(dof, total)))
     mean = total / n
     return NisTestResult(
         n=n,

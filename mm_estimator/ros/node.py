@@ -395,12 +395,14 @@ class EstimatorRuntime:
         params = (
             parameter_vector(est.bank.parameter_estimates(), self.labels) if self.labels else None
         )
-        # one sum is finite exactly when every term is (or when they overflow it: not published either)
+        # one sum is finite exactly when every term is (or when they overflow it: not published either);
+        # np.add.reduce on the arrays skips ndarray.sum's Python wrapper (a few us a message)
+        add = np.add.reduce
         if not math.isfinite(
-            p.probabilities.sum()
-            + p.mean.sum()
-            + p.covariance.sum()
-            + (0.0 if params is None else params.sum())
+            add(p.probabilities)
+            + add(p.mean)
+            + add(p.covariance, axis=None)
+            + (0.0 if params is None else add(params, axis=None))
         ):
             self.skipped_outputs += 1
             self._log.error(
