@@ -254,19 +254,40 @@ class Decoded:
         return bytes(self.buffer[s : s + n]).decode('utf-8', 'replace')
 
 
+_TABLES: dict[str, tuple[int, int, np.ndarray, np.ndarray]] = {}
+
+
+def _tables(type_name: str) -> tuple[int, int, np.ndarray, np.ndarray]:
+    """(strings, value count, leading and trailing integer offsets) of a type, built once."""
+    got = _TABLES.get(type_name)
+    if got is None:
+        strings, _ = VALUES[type_name]
+        lead, trail = (np.array(t, np.int64) for t in INTEGERS.get(type_name, ((), ())))
+        got = _TABLES[type_name] = (strings, value_count(type_name), lead, trail)
+    return got
+
+
+_ZERO = np.zeros(1, np.int64)
+
+
 def decode(type_name: str, raws: Sequence[bytes]) -> Decoded:
     """Decode serialised messages of ``type_name`` (one of :data:`VALUES`)."""
-    strings, _ = VALUES[type_name]
+    strings, count, lead, trail = _tables(type_name)
     K = len(raws)
-    lengths = np.fromiter((len(r) for r in raws), np.int64, K)
-    ends = np.cumsum(lengths)
-    buf = np.frombuffer(b''.join(raws), np.uint8)
-    values = np.zeros((K, value_count(type_name)))
+    if K == 1:  # the live node's case: one message a callback, no join and no cumsum
+        raw = raws[0]
+        buf = np.frombuffer(raw if isinstance(raw, bytes) else bytes(raw), np.uint8)
+        starts, ends = _ZERO, np.array([len(buf)], np.int64)
+    else:
+        lengths = np.fromiter((len(r) for r in raws), np.int64, K)
+        ends = np.cumsum(lengths)
+        starts = ends - lengths
+        buf = np.frombuffer(b''.join(raws), np.uint8)
+    values = np.zeros((K, count))
     stamps = np.zeros(K, np.int64)
     frame = np.zeros((K, 4), np.int64)
     status = np.zeros(K, np.int64)
-    lead, trail = (np.array(t, np.int64) for t in INTEGERS.get(type_name, ((), ())))
-    decode_into(buf, ends - lengths, ends, strings, values, stamps, frame, status, lead, trail)
+    decode_into(buf, starts, ends, strings, values, stamps, frame, status, lead, trail)
     return Decoded(buf, values, stamps, frame, status)
 
 
