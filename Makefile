@@ -6,8 +6,7 @@ PY     := $(VENV)/bin/python
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 export ROS_DOMAIN_ID ?= 42
 export PYTHONDONTWRITEBYTECODE := 1
-# The estimator's matrices are tiny: threaded BLAS only adds overhead (measured: 3x3 inverse 130 us
-# threaded vs 10 us single-threaded on a loaded 2-core machine).
+# The estimator's matrices are tiny: threaded BLAS only adds overhead on them.
 export OPENBLAS_NUM_THREADS ?= 1
 
 .PHONY: venv test test-fast lint typecheck demo demo-replay bench bags clean
@@ -50,6 +49,9 @@ bench: venv
 	$(PY) bench/bench_replay.py
 	$(PY) bench/bench_node.py
 	$(PY) bench/bench_batch.py
+	$(PY) bench/bench_memory.py
+	$(PY) bench/bench_members.py
+	$(PY) bench/bench_rollback.py
 
 # Re-record the bundled bags from the simulator (seed 1).
 bags: venv
