@@ -11,6 +11,9 @@ geometry_msgs/msg/PointStamped for a few seconds at each rate.  Reported per run
   encodes the sequence number, and this process matches the outputs' stamps to it;
 * CPU of the node process over the publishing window (utime + stime from /proc/<pid>/stat).
 
+The publisher paces its sends by sleeping until each message is due (no busy-wait, so it does not
+hold a core); when it falls behind, the messages already due go out in a burst.
+
 Subscriptions use the node's defaults (best effort, SensorDataQoS depth 5), as on a robot.  Prints a
 table, asserts nothing; about 2 minutes.  Run: ``python bench/bench_node.py [--seconds 3]``.
 """
@@ -121,13 +124,12 @@ def run_publisher(rates: list[float], seconds: float, out_dir: str) -> None:
         t0 = time.monotonic_ns()
         period = 1e9 / rate
         for k in range(n):
+            # Sleep until this message is due, never spin (a sensor does not hold a core of the
+            # robot's CPU); when behind, the messages already due go out in a burst.
             target = t0 + int(k * period)
-            while True:
-                now = time.monotonic_ns()
-                if now >= target:
-                    break
-                if target - now > 200_000:
-                    time.sleep((target - now - 100_000) * 1e-9)
+            now = time.monotonic_ns()
+            if now < target:
+                time.sleep((target - now) * 1e-9)
             stamp = BASE_NS + seq * 1_000_000 + int(jitter[seq])
             msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
             msg.point.x = 0.01 * seq  # 10 m/s along x
