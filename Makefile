@@ -20,6 +20,7 @@ $(VENV)/.installed: requirements.txt setup.py package.xml
 	$(PY) -m pip install --quiet --no-deps -e .
 	$(PY) -m mm_estimator.core.kernel  # compile the numba kernels once (cache=True keeps them)
 	$(PY) -m mm_estimator.io.cdr
+	$(PY) -m mm_estimator.io.raw_step
 	touch $@
 
 test: venv

@@ -36,6 +36,8 @@ from mm_estimator.io.messages import (
     orientation_reader,
     values_getter,
 )
+from mm_estimator.io.outputs import CdrOutputs
+from mm_estimator.io.raw_step import RawPath
 
 
 class Bank(Protocol):
@@ -410,6 +412,40 @@ class Estimator:
             if b < k1 - k0:
                 yield from self.handle_decoded(topic, d, k0 + b)
                 k = b + 1
+
+    def raw_path(
+        self, topic: str, outputs: CdrOutputs, sink: Callable[[str, np.ndarray, np.ndarray], None]
+    ) -> RawPath | None:
+        """The compiled per-message path of a topic (:mod:`mm_estimator.io.raw_step`: decode, checks,
+        step, fusion and the four outputs' CDR bytes in one call), or None where the topic needs the
+        general path (:meth:`handle_raw`): a bank with Python members, several streams or an orientation
+        source on the topic, a reader that is not :attr:`~MeasurementReader.batchable`, a general
+        measurement, a history (late measurements), an Odometry output with orientation states."""
+        bank = self.bank
+        streams = self.streams.get(topic, [])
+        if (
+            not isinstance(bank, FilterBank)
+            or len(streams) != 1
+            or topic in self.orientation_readers
+            or self.history_ns > 0
+            or not outputs.gathered
+            or not bank.plain
+        ):
+            return None
+        stream = streams[0]
+        reader = stream.reader
+        if not isinstance(reader, MeasurementReader) or not reader.batchable:
+            return None
+        if isinstance(stream.idx, slice):
+            return None
+        cfg = stream.cfg
+        cols, R, from_message, block = reader.raw_layout()
+        templates, gather, consts = outputs.templates()
+        angle = np.zeros(len(cols), np.bool_) if stream.angle is None else stream.angle
+        return RawPath(
+            cfg.type, bank, stream, cols, R, from_message, block, cfg.frame_id,
+            frame_of(cfg)[1], stream.idx, angle, templates, gather, consts, sink,
+        )  # fmt: skip
 
     def handle_values(
         self, topic: str, t: int, frame_id: Callable[[bool], str], values: np.ndarray

@@ -418,10 +418,7 @@ class FilterBank:
             per_m[1],
         )
         if status == _UPDATED:
-            self._prob = block[:J]
-            self._fused, self._fused_block = None, block
-            self.t_ns = t_ns
-            self.steps += 1
+            self.accept(t_ns, block[:J], block)
             return StepResult.from_block('updated', block, J, m, self.nf)
         if status == _GATED:
             return StepResult.from_block('gated', block, J, m, self.nf)
@@ -478,11 +475,45 @@ class FilterBank:
             per_m[1],
         )
         if count:
-            self._prob = outs[count - 1, :J]
-            self._fused, self._fused_block = None, outs[count - 1]
-            self.t_ns = int(stamps[count - 1])
-            self.steps += count
+            self.accept(int(stamps[count - 1]), outs[count - 1, :J], outs[count - 1], count)
         return count, status, outs
+
+    @property
+    def tables(self) -> tuple[np.ndarray, np.ndarray]:
+        """The kernel's packed model description (ints, reals) while :meth:`can_run` (no F, Q per dt)."""
+        return self._ints, self._reals
+
+    @property
+    def plain(self) -> bool:
+        """No F, Q computed per dt in Python and no transition rates: the kernel's tables are constant."""
+        return self._plain
+
+    @property
+    def pending_states(self) -> np.ndarray:
+        """(n,) bool: union states some model still takes from the first measurement of them."""
+        return self._pending_states
+
+    @property
+    def imm(self) -> bool:
+        """Mode imm: the kernel mixes the filters before each step after the first."""
+        return self._imm
+
+    @property
+    def dmax(self) -> int:
+        """The largest model dimension (the kernel's scratch is sized by it)."""
+        return int(self._slots.shape[1])
+
+    def accept(
+        self, t_ns: int, probabilities: np.ndarray, block: np.ndarray, steps: int = 1
+    ) -> None:
+        """Take a compiled step's result as the bank's: stamp t_ns, the posterior probabilities (kept
+        as given, not copied) and the step's output block (the fused estimate is read from it).  For
+        callers that run :func:`kernel.step` themselves on this bank's arrays (the node's compiled
+        per-message path, :mod:`mm_estimator.io.raw_step`)."""
+        self._prob = probabilities
+        self._fused, self._fused_block = None, block
+        self.t_ns = t_ns
+        self.steps += steps
 
     def predict_to(self, t_ns: int) -> None:
         """Predict every model to t_ns without a measurement (x̂ = F x̂, P = F P Fᵀ + Q)."""

@@ -40,6 +40,16 @@ class _Ring:
         self.buf[self.count % self.window] = w
         self.count += 1
 
+    def push_many(self, W: np.ndarray) -> None:
+        """:meth:`push` of each W[k] (K, J, m), in order."""
+        K = W.shape[0]
+        if K > self.window:
+            self.count += K - self.window
+            W = W[K - self.window :]
+            K = self.window
+        self.buf[(self.count + np.arange(K)) % self.window] = W
+        self.count += K
+
     @property
     def size(self) -> int:
         return min(self.count, self.window)
@@ -122,6 +132,22 @@ class WhitenessMonitor:
             ring = self.rings[measurement] = _Ring(self.J, w.shape[1], self.window)
         ring.push(w)
         return True
+
+    def add_whitened_many(self, measurement: str, whitened: np.ndarray) -> None:
+        """:meth:`add_whitened` of each whitened[k] (K, J, m), in order (one array operation)."""
+        W = whitened
+        finite = np.isfinite(W).all(axis=(1, 2))
+        if not finite.all():
+            self.rejected += int(W.shape[0] - finite.sum())
+            W = W[finite]
+        if W.shape[0] == 0:
+            return
+        ring = self.rings.get(measurement)
+        if ring is None or ring.buf.shape[2] != W.shape[2]:
+            if W.shape[1] != self.J:
+                raise ValueError(f'whitened innovations must be (K, J={self.J}, m); got {W.shape}')
+            ring = self.rings[measurement] = _Ring(self.J, W.shape[2], self.window)
+        ring.push_many(W)
 
     def channel_name(self, measurement: str, c: int) -> str:
         """``<measurement>.<state>`` when the states are known, else ``<measurement>.<component index>``."""

@@ -374,6 +374,21 @@ class MeasurementReader:
         self._check(z, self.cfg.fields)
         return z, R
 
+    def raw_layout(self) -> tuple[np.ndarray, np.ndarray, bool, tuple[int, int]]:
+        """For a :attr:`batchable` stream read by compiled code: (the fields' columns in the values,
+        the configured R (zeros with noise: message), whether R comes from the message, the values'
+        columns lo .. hi of its covariance block(s))."""
+        if self._cov_cols is None:
+            return self._cols, np.ascontiguousarray(self._R, float), False, (0, 0)
+        m = self._cov_m
+        return self._cols, np.zeros((m, m)), True, self._cov_block
+
+    def last_covariance(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The message covariance last read and checked: (its block of the values, R), or None."""
+        if self._last_key is None:
+            return None
+        return np.frombuffer(self._last_key, np.float64), self._last_R
+
     @property
     def batchable(self) -> bool:
         """Whether :meth:`read_many` reads this stream (not rotated, no angle from a quaternion)."""

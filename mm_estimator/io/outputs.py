@@ -276,6 +276,25 @@ class CdrOutputs:
             + self.builder.odometry_values(mean, cov).astype('<f8', copy=False).tobytes(),
         }
 
+    @property
+    def gathered(self) -> bool:
+        """Whether an Odometry's 85 doubles are a plain gather of [x̂, P, 0, −1, 1] (no roll, pitch or
+        yaw state to turn into a quaternion and a body-frame twist)."""
+        b = self.builder
+        return not b._has_rpy and b._yaw is None
+
+    def templates(self) -> tuple[dict[str, tuple[bytes, int]], np.ndarray, np.ndarray]:
+        """What a compiled encoder needs (:mod:`mm_estimator.io.raw_step`): per contract topic key its
+        CDR prefix and the number of doubles after it (the Odometry's prefix is its header, stamp at
+        bytes 4 .. 12), and for a :attr:`gathered` Odometry the gather indices into [x̂, P, 0, −1, 1]
+        and those three constants."""
+        b = self.builder
+        n, J = len(b.state), len(b.model_names)
+        sizes = {'model_probabilities': J, 'state': n, 'covariance': n * n}
+        out = {key: (self._prefix[key], size) for key, size in sizes.items()}
+        out['odometry'] = (bytes(self._odom_head), 85)
+        return out, b._gather, b._consts
+
     def odometry_values_batch(self, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
         """:meth:`odometry_values` of K estimates at once (K, 85)."""
         b = self.builder

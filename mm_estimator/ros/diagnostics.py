@@ -28,6 +28,19 @@ class NisWindow:
         self.dof[k] = dof
         self.count += 1
 
+    def add_many(self, nis: np.ndarray, dof: int) -> None:
+        """:meth:`add` of each row of nis (K, J), in order."""
+        size = len(self.dof)
+        K = nis.shape[0]
+        if K > size:
+            self.count += K - size
+            nis = nis[K - size :]
+            K = size
+        at = (self.count + np.arange(K)) % size
+        self.values[at] = nis
+        self.dof[at] = dof
+        self.count += K
+
     def mean(self) -> tuple[np.ndarray, float, int]:
         """(mean NIS per model, mean measurement dimension m (the expected NIS), steps in the window)."""
         n = min(self.count, len(self.dof))

@@ -25,6 +25,7 @@ import math
 import signal
 import sys
 import tempfile
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from typing import Any, Protocol
@@ -60,6 +61,7 @@ from mm_estimator.core import kernel
 from mm_estimator.core.monitor import WhitenessMonitor, diagnostic_values
 from mm_estimator.estimator import Estimator, Processed, whiteness_monitor
 from mm_estimator.io import cdr as cdr_decoder
+from mm_estimator.io import raw_step
 from mm_estimator.io.bagio import TYPESTORE, typestore_types
 from mm_estimator.io.outputs import (
     PARAMETERS_TOPIC,
@@ -70,6 +72,7 @@ from mm_estimator.io.outputs import (
     parameter_vector,
     topic_names,
 )
+from mm_estimator.io.raw_step import KEYS, NOT_FINITE, PUBLISH, RawPath
 from mm_estimator.ros.diagnostics import (
     NisWindow,
     StreamWindow,
@@ -143,6 +146,11 @@ class EstimatorRuntime:
         self.skipped_outputs = 0
         self.bank_resets = 0
         self.last_receipt_ns: dict[str, int] = {}
+        """Per topic: time.monotonic_ns() of the last message received."""
+        self.raw_paths: dict[str, RawPath] = {}
+        """Per topic where it applies: the compiled per-message path (Estimator.raw_path)."""
+        self.contract_publishers: list[Publisher] = []
+        """The four contract publishers in raw_step.KEYS order."""
         self.windows: dict[tuple[str, str], StreamWindow] = {}
         self.nis: NisWindow | None = None
         self.wrong_types: dict[str, list[str]] = {}
@@ -261,6 +269,7 @@ class EstimatorRuntime:
         # subscription exists: no message waits for a compilation
         kernel.warm_up()
         cdr_decoder.warm_up()
+        raw_step.warm_up()
         flat = self.flat_parameters()
         opts = node_options(flat)
         cfg = parse_config(flat)
@@ -297,6 +306,7 @@ class EstimatorRuntime:
         """Publishers (outputs reliable, depth node.qos.output_depth; /diagnostics), one subscription per
         configured topic, the diagnostics timer."""
         assert self.cfg is not None and self.est is not None and self.opts is not None
+        assert self.cdr is not None
         types = message_types(())
         out_qos = QoSProfile(depth=self.opts.output_depth, reliability=ReliabilityPolicy.RELIABLE)
         names = topic_names(self.cfg.output.namespace)
@@ -318,6 +328,13 @@ class EstimatorRuntime:
                     raw=True,
                 )
             )
+        # the compiled per-message path where it applies (decode, checks, step, outputs in one call)
+        self.contract_publishers = [self.publishers[key] for key in KEYS]
+        self.raw_paths = {}
+        for topic in self.est.topic_types:
+            path = None if self.labels else self.est.raw_path(topic, self.cdr, self._feed)
+            if path is not None:
+                self.raw_paths[topic] = path
         self.active_since_ns = self.node.get_clock().now().nanoseconds
         self.timer = self.node.create_timer(self.opts.diagnostics_period, self.publish_diagnostics)
         self._log.info(
@@ -327,6 +344,9 @@ class EstimatorRuntime:
 
     def deactivate(self) -> None:
         """Subscriptions, publishers and the timer removed (the estimator keeps its state)."""
+        self.flush()
+        self.raw_paths = {}
+        self.contract_publishers = []
         for sub in self.subscriptions:
             self.node.destroy_subscription(sub)
         self.subscriptions = []
@@ -356,7 +376,25 @@ class EstimatorRuntime:
         est = self.est
         if est is None:
             return
-        self.last_receipt_ns[topic] = self.node.get_clock().now().nanoseconds
+        self.last_receipt_ns[topic] = time.monotonic_ns()
+        fast = self.raw_paths.get(topic)
+        if fast is not None and type(msg) is bytes:
+            try:
+                code = fast.step(msg)
+            except Exception as exc:  # a bug must not stop the node
+                self._log.error(
+                    f'{topic}: unexpected {type(exc).__name__}: {exc}',
+                    throttle_duration_sec=WARN_THROTTLE_S,
+                )
+                return
+            if code == PUBLISH:
+                for k, pub in enumerate(self.contract_publishers):
+                    pub.publish(fast.message(k))
+                return
+            if code == NOT_FINITE:
+                self._not_finite(topic, int(est.bank.t_ns or 0))
+                return
+            fast.flush()  # the general path next: the NIS and whiteness windows in order
         est.last_error = ''
         resets = est.resets
         try:
@@ -380,6 +418,27 @@ class EstimatorRuntime:
             processed = processed[-1:]
         for p in processed:
             self.publish(p)
+        if fast is not None:
+            fast.remember()
+
+    def _feed(self, measurement: str, nis: np.ndarray, whitened: np.ndarray) -> None:
+        """A raw path's sink: the NIS (k, J) and whitened innovations (k, J, m) of its last k steps into
+        the NIS window and the whiteness monitor."""
+        if self.nis is not None and self.monitor is not None:
+            self.nis.add_many(nis, whitened.shape[2])
+            self.monitor.add_whitened_many(measurement, whitened)
+
+    def flush(self) -> None:
+        """The raw paths' pending NIS and whitened innovations into their windows."""
+        for path in self.raw_paths.values():
+            path.flush()
+
+    def _not_finite(self, what: str, stamp_ns: int) -> None:
+        self.skipped_outputs += 1
+        self._log.error(
+            f'non-finite estimate after {what} at {stamp_ns * 1e-9:.9f}; not published',
+            throttle_duration_sec=WARN_THROTTLE_S,
+        )
 
     def publish(self, p: Processed) -> None:
         """The contract messages of one processed measurement (CDR bytes); a non-finite one is counted, not published."""
@@ -404,11 +463,7 @@ class EstimatorRuntime:
             + add(p.covariance, axis=None)
             + (0.0 if params is None else add(params, axis=None))
         ):
-            self.skipped_outputs += 1
-            self._log.error(
-                f'non-finite estimate after {p.measurement} at {p.stamp_ns * 1e-9:.9f}; not published',
-                throttle_duration_sec=WARN_THROTTLE_S,
-            )
+            self._not_finite(p.measurement, p.stamp_ns)
             return
         pubs = self.publishers
         if not pubs:
@@ -424,6 +479,7 @@ class EstimatorRuntime:
         if est is None or cfg is None or nis is None or monitor is None:
             response.success, response.message = False, 'not configured'
             return response
+        self.flush()
         est.reset()
         self.bank_resets += 1
         nis.clear()
@@ -474,7 +530,9 @@ class EstimatorRuntime:
         """The DiagnosticArray of now: models, measurements, orientation sources, bank."""
         est, cfg, opts = self.est, self.cfg, self.opts
         assert est is not None and cfg is not None and opts is not None and self.nis is not None
+        self.flush()
         now = self.node.get_clock().now()
+        receipt_now = time.monotonic_ns()
         hw = self.node.get_fully_qualified_name()
         probabilities = est.bank.probabilities
         best = int(np.argmax(probabilities))
@@ -513,7 +571,7 @@ class EstimatorRuntime:
         since_active = (now.nanoseconds - self.active_since_ns) * 1e-9
         for kind, name, topic, type_name, counts, extra in streams:
             seen = self.last_receipt_ns.get(topic)
-            age = None if seen is None else (now.nanoseconds - seen) * 1e-9
+            age = None if seen is None else (receipt_now - seen) * 1e-9
             window = self.windows.setdefault((kind, name), StreamWindow())
             statuses.append(
                 stream_status(
