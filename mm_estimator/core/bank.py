@@ -327,6 +327,7 @@ class FilterBank:
         self._pending = value
         self._pending_states: np.ndarray = np.asarray(value.any(axis=0))  # per union state
         self._any_pending = bool(self._pending_states.any())
+        self._pending_for: dict[int, tuple[np.ndarray, bool]] = {}
 
     def measurement_indices(self, states: Sequence[str]) -> np.ndarray:
         """H as indices into the union state: H = I[idx]."""
@@ -383,23 +384,15 @@ class FilterBank:
         last = self.t_ns
         if last is not None and t_ns < last:
             raise ValueError(f'stamp {t_ns} ns is before the last processed stamp {last} ns')
-        if self._any_pending and self._pending_states[idx].any():
+        if self._any_pending and self._pending_in(idx):
             if last is not None and t_ns > last:
                 self.predict_to(t_ns)
             self._initialize(idx, z, R, self._pending[:, idx])
             self.t_ns = t_ns
             return _INITIALIZED
-        J, m = self.J, z.shape[0]
+        m = z.shape[0]
         dt_ns = 0 if last is None else t_ns - last
-        per_m = self._per_m.get(m)
-        if (
-            per_m is None
-        ):  # per measurement size: no wrapped angle, the kernel's scratch, the block size
-            per_m = self._per_m[m] = (
-                np.zeros(m, np.bool_),
-                np.empty(kernel.work_shape(J, self.n, self._slots.shape[1], m)),
-                kernel.out_size(J, self.nf, m),
-            )
+        per_m = self._per_m.get(m) or self._scratch(m)
         block = np.empty(per_m[2])
         status = _kernel_step(
             self._x,
@@ -417,21 +410,44 @@ class FilterBank:
             block,
             per_m[1],
         )
-        if status == _UPDATED:
-            self.accept(t_ns, block[:J], block)
-            return StepResult.from_block('updated', block, J, m, self.nf)
+        if status == _UPDATED:  # accept(), inline: this is the hot path
+            self._prob = block[: self.J]
+            self._fused, self._fused_block = None, block
+            self.t_ns = t_ns
+            self.steps += 1
+            return StepResult.from_block('updated', block, self.J, m, self.nf)
         if status == _GATED:
-            return StepResult.from_block('gated', block, J, m, self.nf)
+            return StepResult.from_block('gated', block, self.J, m, self.nf)
         if status == kernel.NOT_POSITIVE_DEFINITE:
             raise ValueError('innovation covariance is not positive definite')
         raise ValueError(
             'innovation, its covariance or the update is not finite; measurement not used'
         )
 
+    def _scratch(self, m: int) -> tuple[np.ndarray, np.ndarray, int]:
+        """Per measurement size m: no wrapped angle, the kernel's scratch, the output block's size."""
+        per_m = self._per_m[m] = (
+            np.zeros(m, np.bool_),
+            np.empty(kernel.work_shape(self.J, self.n, self.dmax, m)),
+            kernel.out_size(self.J, self.nf, m),
+        )
+        return per_m
+
     def can_run(self, idx: np.ndarray) -> bool:
         """Whether :meth:`run` may be used now for measurements of the states ``idx``: no F, Q computed
         per dt in Python, none of those states pending initialisation."""
-        return self._plain and not (self._any_pending and self._pending_states[idx].any())
+        return self._plain and not (self._any_pending and self._pending_in(idx))
+
+    def _pending_in(self, idx: np.ndarray) -> bool:
+        """Whether some of the states idx are still pending (cached per idx array until pending changes:
+        a stream's idx is the same array at every step, and the states past the first measurements of
+        them stay pending for good when nothing measures them)."""
+        hit = self._pending_for.get(id(idx))
+        if hit is not None and hit[0] is idx:
+            return hit[1]
+        got = bool(self._pending_states[idx].any())
+        self._pending_for[id(idx)] = (idx, got)
+        return got
 
     def run(
         self,
@@ -449,13 +465,7 @@ class FilterBank:
         give it to :meth:`step` to get its exception or result."""
         assert self.can_run(idx)
         J, m, K = self.J, Z.shape[1], Z.shape[0]
-        per_m = self._per_m.get(m)
-        if per_m is None:
-            per_m = self._per_m[m] = (
-                np.zeros(m, np.bool_),
-                np.empty(kernel.work_shape(J, self.n, self._slots.shape[1], m)),
-                kernel.out_size(J, self.nf, m),
-            )
+        per_m = self._per_m.get(m) or self._scratch(m)
         outs = np.empty((K, per_m[2]))
         last = -1 if self.t_ns is None else self.t_ns
         count, status = kernel.run(
