@@ -525,14 +525,24 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f'load average {os.getloadavg()[0]:.2f} at the end (other processes share these cores)'
         )
+    print(
+        'node callback in-process (raw bytes through on_message, four publishes, no subscriber), '
+        'CPU us per message, best of 3 alternating runs; compiled = io.raw_step, general = '
+        'Estimator.handle_raw + publish:'
+    )
     for J in (3, 8):
         for jitter_us in (0, 50):
-            wall, cpu = callback_cost(J, env, jitter_ns=jitter_us * 1000)
+            got: dict[bool, list[float]] = {True: [], False: []}
+            for _ in range(3):
+                for compiled in (True, False):
+                    got[compiled].append(
+                        callback_cost(J, env, jitter_ns=jitter_us * 1000, compiled=compiled)[1]
+                    )
+            fast, slow = min(got[True]), min(got[False])
             print(
-                f'node callback (raw bytes) J={J}, stamps 1 ms apart '
-                f'{"exactly" if not jitter_us else f"+-{jitter_us} us"}: '
-                f'{cpu:.1f} us CPU ({wall:.1f} us wall) per message in-process: '
-                f'at most {1e6 / cpu:.0f} msgs/s on a free core'
+                f'  J={J}, stamps 1 ms apart {"exactly" if not jitter_us else f"+-{jitter_us} us"}: '
+                f'compiled {fast:.1f}, general {slow:.1f} ({slow / fast:.1f}x); compiled: at most '
+                f'{1e6 / fast:.0f} msgs/s on a free core'
             )
     if args.rss:
         for n, mb in node_rss(8, env, args.rss):
@@ -587,12 +597,17 @@ def node_runtime(J: int, env: dict, domain_offset: int) -> tuple[Any, Any, Any]:
     return ctx, node, runtime
 
 
-def callback_cost(J: int, env: dict, n: int = 3000, jitter_ns: int = 0) -> tuple[float, float]:
+def callback_cost(
+    J: int, env: dict, n: int = 3000, jitter_ns: int = 0, compiled: bool = True
+) -> tuple[float, float]:
     """(wall, CPU) microseconds per message of the node's callback (EstimatorRuntime.on_message on the
     serialised bytes, as the raw subscription delivers them: decode, step, CDR outputs, four publishes;
     no subscriber), measured in this process on the same parameters.  With ``jitter_ns`` the stamps are
-    1 ms +- up to jitter_ns apart (seeded), as a real sensor's are: every step has a new dt."""
+    1 ms +- up to jitter_ns apart (seeded), as a real sensor's are: every step has a new dt.  With
+    ``compiled`` False the compiled per-message path is switched off (the general path only)."""
     ctx, node, runtime = node_runtime(J, env, 1)
+    if not compiled:
+        runtime.raw_paths = {}
     try:
         msgs = raw_messages(n, jitter_ns)
         t0, c0 = time.perf_counter(), time.process_time()

@@ -204,6 +204,7 @@ class FilterBank:
             self.nf, self._mode, self._kind, self._dims, self._slots, self._local, self._power
         )
         self._reals = kernel.pack_reals(self._floor, self._table, self._par, self._M)
+        self._switched = self._reals.copy()  # with transition rates: the reals of the step's M(dt)
         self._table_at = 1  # where the F, Q table starts in _reals
         self._m_at = kernel.reals_m_offset(J, self._slots.shape[1])
         # no table to compute per dt: the kernel's reals are constant
@@ -353,9 +354,11 @@ class FilterBank:
                     self._tables.clear()
                 self._tables[dt_ns] = hit
             reals = hit
-        if self.switching is not None:
-            reals = reals.copy()
-            reals[self._m_at :] = self.switching.matrix(max(dt_ns, 0)).ravel()
+        if self.switching is not None:  # M(dt) into a buffer of the bank's own (no allocation)
+            buf = self._switched
+            buf[:] = reals
+            buf[self._m_at :] = self.switching.matrix(max(dt_ns, 0)).ravel()
+            reals = buf
         return reals
 
     def markov_matrix(self, dt_ns: int) -> np.ndarray:
