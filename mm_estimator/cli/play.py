@@ -8,7 +8,24 @@ import sys
 from pathlib import Path
 
 from mm_estimator.io.bagio import BagError
-from mm_estimator.ros.player import DEFAULT_DEPTH, play
+from mm_estimator.ros.player import DEFAULT_DEPTH, DelayError, parse_delay, play
+
+
+def _delay(text: str) -> tuple[str, float]:
+    try:
+        return parse_delay(text)
+    except DelayError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a number of seconds') from None
+    if not value >= 0 or value == float('inf'):
+        raise argparse.ArgumentTypeError(f'must be finite and >= 0 s, got {text}')
+    return value
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -67,11 +84,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help='deserialise and convert each message to rclpy '
         'instead of publishing the recorded CDR bytes (always done for ROS 1 bags)',
     )
+    parser.add_argument(
+        '--delay',
+        type=_delay,
+        action='append',
+        default=[],
+        metavar='TOPIC=SECONDS',
+        help="send TOPIC's messages SECONDS (bag time) after their log time, header stamps unchanged, "
+        'so that they arrive after later-stamped messages of other topics (repeatable)',
+    )
+    parser.add_argument(
+        '--random-delay',
+        type=_seconds,
+        default=0.0,
+        metavar='MAX',
+        help='delay every played topic without --delay by a random constant in [0, MAX) s '
+        '(drawn with --delay-seed; the delays are printed on stderr)',
+    )
+    parser.add_argument(
+        '--delay-seed', type=int, default=0, help='seed of --random-delay (default 0)'
+    )
     parser.add_argument('--quiet', action='store_true', help='no summary line')
 
 
 def main(args: argparse.Namespace) -> int:
-    """Play once (or with --loop until SIGINT); 0 when done, 3 for an unreadable bag or missing topics."""
+    """Play once (or with --loop until SIGINT); 0 when done, 2 for a --delay on a topic not played,
+    3 for an unreadable bag or missing topics."""
     stop: list[int] = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, frame: stop.append(signum))
@@ -90,7 +128,13 @@ def main(args: argparse.Namespace) -> int:
             convert=args.convert,
             should_stop=lambda: bool(stop),
             start_paused=args.start_paused,
+            delays=dict(args.delay),
+            random_delay=args.random_delay,
+            delay_seed=args.delay_seed,
         )
+    except DelayError as exc:
+        print(f'play: {exc}', file=sys.stderr)
+        return 2
     except (BagError, ValueError) as exc:
         print(f'play: {exc}', file=sys.stderr)
         return 3

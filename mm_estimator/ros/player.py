@@ -9,16 +9,24 @@ subscriber on the topics given by ``--wait-for`` (default: every played topic, a
 ``--wait-timeout`` seconds), then ``--start-delay`` seconds more for the subscriber side of
 discovery.  ``--clock`` also publishes rosgraph_msgs/msg/Clock on /clock with each message's log time
 (for nodes with ``use_sim_time: true``).
+
+Latency: ``--delay TOPIC=SECONDS`` (repeatable) and ``--random-delay MAX`` (each other played topic a
+uniform delay in [0, MAX) s from ``--delay-seed``, :func:`topic_delays`) send a message at its log time
+plus its topic's delay (bag seconds; header stamps unchanged), so that messages arrive out of stamp
+order as on a robot where streams have different latencies (:func:`delayed`).  With delays, /clock
+carries the send time.
 """
 
 from __future__ import annotations
 
 import array
+import heapq
+import math
 import os
 import sys
 import time
 from collections import Counter
-from collections.abc import Callable, Generator, Sequence
+from collections.abc import Callable, Generator, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -97,6 +105,71 @@ def _convert(value: Any, type_str: str, current: Any) -> Any:
     if base.startswith(('string', 'wstring')):
         return [str(v) for v in value]
     return list(np.asarray(value).tolist())
+
+
+# ----------------------------------------------------------------------------- latency
+
+
+class DelayError(ValueError):
+    """A bad --delay / --random-delay value (the command exits 2)."""
+
+
+def parse_delay(text: str) -> tuple[str, float]:
+    """``TOPIC=SECONDS`` -> (topic, seconds); DelayError naming the bad value (seconds finite, >= 0)."""
+    topic, sep, value = text.rpartition('=')
+    if not sep or not topic:
+        raise DelayError(f'{text!r}: expected TOPIC=SECONDS, e.g. /gnss=0.2')
+    try:
+        seconds = float(value)
+    except ValueError:
+        raise DelayError(f'{text!r}: {value!r} is not a number of seconds') from None
+    if not math.isfinite(seconds) or seconds < 0:
+        raise DelayError(f'{text!r}: the delay must be finite and >= 0 s, got {value}')
+    return topic, seconds
+
+
+def topic_delays(
+    topics: Iterable[str],
+    fixed: Mapping[str, float] | None = None,
+    random_max: float = 0.0,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Seconds of delay per played topic: ``fixed`` ones as given, every other one uniform in
+    [0, random_max) from numpy's default_rng(seed), drawn in sorted topic order (0 when random_max is 0).
+    DelayError for a fixed delay on a topic that is not played, or a bad random_max."""
+    played = sorted(set(topics))
+    fixed = dict(fixed or {})
+    unknown = sorted(set(fixed) - set(played))
+    if unknown:
+        raise DelayError(f'--delay on {unknown}: not played; the played topics are {played}')
+    for topic, seconds in fixed.items():
+        if not math.isfinite(seconds) or seconds < 0:
+            raise DelayError(f'--delay {topic}={seconds}: must be finite and >= 0 s')
+    if not math.isfinite(random_max) or random_max < 0:
+        raise DelayError(f'--random-delay {random_max}: must be finite and >= 0 s')
+    rng = np.random.default_rng(seed)
+    out = {}
+    for topic in played:
+        draw = float(rng.uniform(0.0, random_max)) if random_max > 0 else 0.0
+        out[topic] = fixed.get(topic, draw)
+    return out
+
+
+def delayed(
+    items: Iterable[tuple[int, str, Any]], delays_ns: Mapping[str, int]
+) -> Iterator[tuple[int, int, str, Any]]:
+    """(send_ns, log_ns, topic, payload) in send order, send = log + the topic's delay (>= 0; ties in
+    log order).  Buffers only the messages whose send time is still ahead of the latest log time."""
+    heap: list[tuple[int, int, int, str, Any]] = []
+    for seq, (log_ns, topic, payload) in enumerate(items):
+        heapq.heappush(heap, (log_ns + delays_ns.get(topic, 0), seq, log_ns, topic, payload))
+        # every later message is sent at or after its log time, which is >= this one's
+        while heap and heap[0][0] <= log_ns:
+            send, _, log, t, p = heapq.heappop(heap)
+            yield send, log, t, p
+    while heap:
+        send, _, log, t, p = heapq.heappop(heap)
+        yield send, log, t, p
 
 
 # ----------------------------------------------------------------------------- playback
@@ -193,14 +266,23 @@ def play(
     log: Callable[[str], None] | None = None,
     should_stop: Callable[[], bool] = lambda: False,
     start_paused: bool = False,
+    delays: Mapping[str, float] | None = None,
+    random_delay: float = 0.0,
+    delay_seed: int = 0,
 ) -> PlayStats:
     """Publish the bag with log-time spacing / rate; returns what was sent.  Uses its own rclpy context
     unless one is given; waits (at most 5 s) for reliable subscribers to acknowledge everything at the end.
-    ``start_paused``: after the wait for subscribers, start only when a line arrives on stdin."""
+    ``start_paused``: after the wait for subscribers, start only when a line arrives on stdin.
+    ``delays`` (topic -> s), ``random_delay``, ``delay_seed``: see :func:`topic_delays`; DelayError."""
 
     if rate <= 0:
         raise ValueError(f'--rate must be positive, got {rate}')
     log = log or (lambda text: print(text, file=sys.stderr, flush=True))
+    delays_ns: dict[str, int] = {}
+    if delays or random_delay:
+        chosen = topic_delays(bag_topics(bag, topics), delays, random_delay, delay_seed)
+        delays_ns = {t: round(d * 1e9) for t, d in chosen.items()}
+        log('play: delays ' + ', '.join(f'{t} {d:.6f} s' for t, d in chosen.items()))
     own = context is None
     if own:
         context = Context()
@@ -239,6 +321,7 @@ def play(
                 offset_ns,
                 stats,
                 should_stop,
+                delays_ns,
             )
             if not loop or should_stop() or last_ns is None:
                 break
@@ -265,18 +348,27 @@ def _play_once(
     offset_ns: int,
     stats: PlayStats,
     should_stop: Callable[[], bool],
+    delays_ns: Mapping[str, int] | None = None,
 ) -> int | None:
-    """One pass over the bag: message k at wall t0 + (offset + log_k − log_0) / rate.  Returns the last offset time."""
+    """One pass over the bag: message k at wall t0 + (offset + send_k − log_0) / rate, send_k = log_k plus
+    its topic's delay (:func:`delayed`).  Returns the last offset time."""
 
     items = bag_items(bag, types, convert, duration)
-    first = None
+    firsts: list[int] = []  # log_0: the bag's first log time (the first message sent may be a later one)
+
+    def noting_first() -> Iterator[tuple[int, str, Any]]:
+        for item in items:
+            if not firsts:
+                firsts.append(item[0])
+            yield item
+
     at = None
     clock_msg = Clock()
-    for log_ns, topic, payload in items:
+    for send_ns, _log_ns, topic, payload in delayed(noting_first(), delays_ns or {}):
         if should_stop():
             break
-        first = log_ns if first is None else first
-        at = offset_ns + log_ns - first
+        first = firsts[0]
+        at = offset_ns + send_ns - first
         target = t0 + at * 1e-9 / rate
         delay = target - time.perf_counter()
         if delay > 0:
@@ -284,10 +376,10 @@ def _play_once(
         else:
             stats.max_late_s = max(stats.max_late_s, -delay)
         if clock_pub is not None:
-            clock_msg.clock.sec, clock_msg.clock.nanosec = divmod(log_ns, 1_000_000_000)
+            clock_msg.clock.sec, clock_msg.clock.nanosec = divmod(send_ns, 1_000_000_000)
             clock_pub.publish(clock_msg)
         pubs[topic].publish(payload)
         stats.sent[topic] += 1
-        stats.bag_s = max(stats.bag_s, (log_ns - first) * 1e-9)
+        stats.bag_s = max(stats.bag_s, (send_ns - first) * 1e-9)
     items.close()
     return at
