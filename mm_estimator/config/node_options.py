@@ -27,6 +27,7 @@ class NodeOptions:
     backward_jump_reset: float
     nis_window: int
     history_length: float = 0.0
+    publish_reapplied: bool = False
 
 
 def node_options(flat: Mapping[str, Any]) -> NodeOptions:
@@ -57,4 +58,5 @@ def node_options(flat: Mapping[str, Any]) -> NodeOptions:
         backward_jump_reset=values['backward_jump_reset'],
         nis_window=values['nis_window'],
         history_length=values['history_length'],
+        publish_reapplied=values['publish_reapplied'],
     )

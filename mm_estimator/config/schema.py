@@ -861,6 +861,14 @@ NODE = Block(
             check=non_negative,
         ),
         Parameter(
+            'publish_reapplied',
+            Type.BOOL,
+            False,
+            'after a roll-back, publish every re-applied estimate in stamp order (each stamp again, '
+            'now with the late measurement: the last output of each stamp is what replay gives); '
+            'false: only the newest, so the outputs stay in time order',
+        ),
+        Parameter(
             'nis_window',
             Type.INTEGER,
             100,

@@ -375,8 +375,10 @@ class EstimatorRuntime:
             self._log.warning(est.last_error or f'{topic}: bank reset')
         elif est.last_error:
             self._log.warning(est.last_error, throttle_duration_sec=WARN_THROTTLE_S)
-        if processed and processed[-1].reapplied:
-            # a late measurement rolled the bank back: publish the newest estimate only (in time order)
+        every = self.opts is not None and self.opts.publish_reapplied
+        if processed and processed[-1].reapplied and not every:
+            # a late measurement rolled the bank back: publish the newest estimate only (in time order);
+            # node.publish_reapplied: every re-applied one, in stamp order (each stamp's last is replay's)
             processed = processed[-1:]
         for p in processed:
             self.publish(p)

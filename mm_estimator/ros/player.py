@@ -354,7 +354,9 @@ def _play_once(
     its topic's delay (:func:`delayed`).  Returns the last offset time."""
 
     items = bag_items(bag, types, convert, duration)
-    firsts: list[int] = []  # log_0: the bag's first log time (the first message sent may be a later one)
+    firsts: list[
+        int
+    ] = []  # log_0: the bag's first log time (the first message sent may be a later one)
 
     def noting_first() -> Iterator[tuple[int, str, Any]]:
         for item in items:
