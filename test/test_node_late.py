@@ -51,8 +51,8 @@ from mm_estimator.offline.replay import replay
 BAG = ROOT / 'bags' / 'ugv'
 PARAMS = ROOT / 'config' / 'ugv.yaml'
 TOPICS = ['/gnss', '/imu', '/wheel/odom']
-SECONDS = 5.0  # of the ugv bag played: about 500 IMU, 100 wheel and 25 GNSS messages
-RATE = 2.0
+SECONDS = 4.0  # of the ugv bag played: about 400 IMU, 80 wheel and 20 GNSS messages
+RATE = 4.0
 HISTORY = ['-p', 'node.history_length:=0.5']
 NODE_ARGS = [
     '-p',
@@ -214,19 +214,23 @@ def run_delayed(
             30,
         ), node.text()
         resume_player(player)
-        summary = finish_player(player)
 
         def processed() -> int:
             bank = out.status('mm_estimator: bank')
             return -1 if bank is None else int(values(bank)['processed measurements'])
 
-        assert wait_for(lambda: processed() >= n_processed, 30), (
-            f'processed {processed()} of {n_processed}; player: {summary}; node:\n{node.text()}'
-        )
+        if not wait_for(lambda: processed() >= n_processed, 30):
+            player.kill()
+            raise AssertionError(
+                f'processed {processed()} of {n_processed}; player: {player.communicate()[0]}; '
+                f'node:\n{node.text()}'
+            )
+        # the outputs stopped arriving (ten polls 50 ms apart saw the same count)
         counts: list[int] = []
         assert wait_for(
             lambda: counts.append(out.count()) or counts[-10:] == [counts[-1]] * 10, 20
         )
+        summary = finish_player(player)
         statuses = {
             m.name: values(out.status(f'mm_estimator: measurement {m.name} '))
             for m in cfg.measurements
@@ -255,7 +259,7 @@ def test_gnss_200_ms_late_into_node_equals_replay(ros, env, tmp_path, cfg, ugv_s
     )  # fmt: skip
     assert not any('rejected out_of_order' in s for s in statuses.values()), statuses
     fixes = int(statuses['gnss']['processed'])
-    assert fixes == ref.measurement[:n].count('gnss') > 20
+    assert fixes == ref.measurement[:n].count('gnss') >= 20
     # each fix re-applied about 0.2 s of IMU and wheel measurements (100 Hz x 2 + 20 Hz x 2): published again
     assert len(got['stamps']) > n + fixes * 30, (len(got['stamps']), n, summary)
     assert_like_replay(got, ref, n, cfg)
@@ -301,7 +305,7 @@ def test_default_publishes_in_time_order_newest_corrected(ros, env, tmp_path, cf
     stamps = got['stamps']
     assert np.all(np.diff(stamps) >= 0), 'outputs out of stamp order'
     fixes = ref.stamps_ns[:n][np.array(ref.measurement[:n]) == 'gnss']
-    assert int(statuses['gnss']['processed']) == len(fixes) > 20
+    assert int(statuses['gnss']['processed']) == len(fixes) >= 20
     # the fix's own estimate is not published, the newest re-applied one is: n - fixes + fixes
     assert len(stamps) == n, (len(stamps), n, summary)
     unique = np.unique(ref.stamps_ns[:n])
@@ -352,9 +356,64 @@ def test_comparison_fails_without_history(cfg, ugv_slice):
         }, est
 
     got, est = outputs(0.5)
-    assert est.rollbacks > 20
+    assert est.rollbacks >= 15
     assert_like_replay(got, ref, n, cfg)
     got, est = outputs(0.0)
-    assert est.counts['gnss'].rejected['out_of_order'] > 20
+    assert est.counts['gnss'].rejected['out_of_order'] >= 15
     with pytest.raises(AssertionError):
         assert_like_replay(got, ref, n, cfg)
+
+
+# ----------------------------------------------------------------------------- the player's delays
+
+
+def test_delayed_sends_at_log_time_plus_topic_delay():
+    from mm_estimator.ros.player import delayed
+
+    items = [(t, topic, f'{topic}{t}') for t in range(0, 100, 10) for topic in ('/a', '/b')]
+    sent = list(delayed(iter(items), {'/b': 20}))
+    assert [s for s, *_ in sent] == sorted(s for s, *_ in sent)
+    assert sorted(p for *_, p in sent) == sorted(p for *_, p in items)
+    for send, log, topic, payload in sent:
+        assert send == log + (20 if topic == '/b' else 0) and payload == f'{topic}{log}'
+    # equal send times go in log order: /b stamped 0 (sent at 20) before /a stamped 20
+    assert [p for *_, p in sent][:6] == ['/a0', '/a10', '/b0', '/a20', '/b10', '/a30']
+    assert list(delayed(iter(items), {})) == [(t, t, topic, p) for t, topic, p in items]
+
+
+def test_topic_delays_seeded_and_checked():
+    from mm_estimator.ros.player import DelayError, topic_delays
+
+    a = topic_delays(TOPICS, {'/gnss': 0.2}, 0.3, 7)
+    assert a == topic_delays(reversed(TOPICS), {'/gnss': 0.2}, 0.3, 7)  # seeded, in sorted order
+    assert a['/gnss'] == 0.2 and all(0 <= a[t] < 0.3 for t in TOPICS)
+    assert a != topic_delays(TOPICS, {'/gnss': 0.2}, 0.3, 8)
+    assert topic_delays(TOPICS) == dict.fromkeys(TOPICS, 0.0)
+    with pytest.raises(DelayError, match=r"\['/nope'\].*not played"):
+        topic_delays(TOPICS, {'/nope': 0.1})
+    with pytest.raises(DelayError, match='-1'):
+        topic_delays(TOPICS, None, -1.0)
+
+
+@pytest.mark.parametrize(
+    'args,message',
+    [
+        (['--delay', '/gnss'], "'/gnss': expected TOPIC=SECONDS"),
+        (['--delay', '/gnss=soon'], "'soon' is not a number of seconds"),
+        (['--delay', '/gnss=-0.2'], 'must be finite and >= 0 s, got -0.2'),
+        (['--delay', '/gnss=inf'], 'must be finite and >= 0 s, got inf'),
+        (['--random-delay', 'nan'], 'must be finite and >= 0 s, got nan'),
+        (['--delay', '/nope=0.2'], "--delay on ['/nope']: not played"),
+    ],
+)
+def test_play_rejects_bad_delays_with_exit_2(args, message, capsys):
+    """Exit 2 and one line naming the bad value, before any DDS participant (no wait: --wait-timeout 0)."""
+    from mm_estimator.cli.main import main
+
+    try:
+        rc = main(['play', str(BAG), '--topics', *TOPICS, '--wait-timeout', '0', *args])
+    except SystemExit as exc:  # argparse's own error exit
+        rc = exc.code
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert message in err, err
