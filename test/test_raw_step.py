@@ -189,3 +189,26 @@ def test_compiled_node_path_equals_the_general_path(config: str) -> None:
         np.testing.assert_array_equal(fast[key], slow[key])
     for a, b in zip(fast['nis'] + fast['ring'], slow['nis'] + slow['ring']):
         np.testing.assert_array_equal(a, b)
+
+
+def test_a_late_measurement_enters_the_windows_once() -> None:
+    """With a history, a late message rolls the bank back and re-applies the later ones: the NIS window
+    and the whiteness monitor get each measurement once (re-applied steps are not new data)."""
+    params = load_params_file(ROOT / 'config' / 'maneuver.yaml')
+    params['node.history_length'] = 1.0
+    raws = _messages(ROOT / 'bags' / 'maneuver', '/fix')[:60]
+    order = raws[:50] + [raws[52], raws[53], raws[50], raws[51]] + raws[54:]
+    ctx, node, rt = _runtime(params, 150 + os.getpid() % 50)
+    try:
+        assert rt.raw_paths == {}  # a history: the general path
+        for raw in order:
+            rt.on_message('/fix', raw)
+        est = rt.est
+        assert est.rollbacks == 2 and est.reapplied == 4
+        assert est.counts['fix'].processed == 60
+        # the first message initialises the filters (no innovation); each of the others once
+        assert rt.nis.count == 59
+        assert rt.monitor.rings['fix'].count == 59
+    finally:
+        node.destroy_node()
+        ctx.try_shutdown()

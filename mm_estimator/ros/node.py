@@ -413,6 +413,11 @@ class EstimatorRuntime:
             self._log.warning(est.last_error or f'{topic}: bank reset')
         elif est.last_error:
             self._log.warning(est.last_error, throttle_duration_sec=WARN_THROTTLE_S)
+        for (
+            p
+        ) in processed:  # each measurement's innovations once: re-applied steps are not new data
+            if not p.reapplied:
+                self.record(p)
         every = self.opts is not None and self.opts.publish_reapplied
         if processed and processed[-1].reapplied and not every:
             # a late measurement rolled the bank back: publish the newest estimate only (in time order);
@@ -442,10 +447,10 @@ class EstimatorRuntime:
             throttle_duration_sec=WARN_THROTTLE_S,
         )
 
-    def publish(self, p: Processed) -> None:
-        """The contract messages of one processed measurement (CDR bytes); a non-finite one is counted, not published."""
-        est, nis, monitor, cdr = self.est, self.nis, self.monitor, self.cdr
-        assert est is not None and nis is not None and monitor is not None and cdr is not None
+    def record(self, p: Processed) -> None:
+        """A processed measurement's NIS and whitened innovations into the node's windows."""
+        nis, monitor = self.nis, self.monitor
+        assert nis is not None and monitor is not None
         step = p.step
         if step.nis is not None and step.innovation is not None:
             nis.add(step.nis, step.innovation.shape[1])
@@ -453,6 +458,11 @@ class EstimatorRuntime:
                 monitor.add_whitened(p.measurement, step.whitened)
             elif step.innovation_covariance is not None:
                 monitor.add(p.measurement, step.innovation, step.innovation_covariance)
+
+    def publish(self, p: Processed) -> None:
+        """The contract messages of one processed measurement (CDR bytes); a non-finite one is counted, not published."""
+        est, cdr = self.est, self.cdr
+        assert est is not None and cdr is not None
         params = (
             parameter_vector(est.bank.parameter_estimates(), self.labels) if self.labels else None
         )
