@@ -789,6 +789,9 @@ def warm_up() -> None:
     cholesky_inverse(np.eye(m), np.empty((m, m)), np.empty((m, m)))
     bayes_floor(prob, np.zeros(J), 0.01, np.empty(J))
     turn_fq(0.3, 0.1, 0.1, np.empty((4, 4)), np.empty((4, 4)))
+    from mm_estimator.core import ekf_kernel  # noqa: PLC0415  it imports this module
+
+    ekf_kernel.warm_up()
 
 
 if __name__ == '__main__':

@@ -45,70 +45,42 @@ from typing import Any
 
 import numpy as np
 
-from mm_estimator.core.models import MotionModel, coordinated_turn_fq
+from mm_estimator.core import ekf_kernel as ek
+from mm_estimator.core.kernel import NOT_POSITIVE_DEFINITE, UPDATED
+from mm_estimator.core.models import MotionModel
 
 LOG_2PI = math.log(2.0 * math.pi)
 Transition = Callable[[np.ndarray, float], tuple[np.ndarray, np.ndarray, np.ndarray]]
 """x, T -> (f(x, T), F = ∂f/∂x, Q)."""
-Derived = Callable[[np.ndarray], tuple[float, np.ndarray]]
-"""x -> (q(x), ∇q(x)) of a quantity derived from the states."""
 NONLINEAR_KINDS = ('unicycle', 'constant_turn')
 
 
-def wrap(a: float) -> float:
-    """a wrapped to [−π, π)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
+# ----------------------------------------------------------------------------- series, derived quantities
+
+wrap = ek.wrap
+"""a wrapped to [−π, π) (compiled)."""
+g_series = ek.g_series
+"""g(x) = (sin x − x cos x)/x³ (compiled, series for |x| < 1); d(sinc x)/dx = −x g(x)."""
+k_series = ek.k_series
+"""k(x) = (x sin x − 1 + cos x)/x² (compiled, series for |x| < 1); d((1 − cos x)/x)/dx = k(x)."""
 
 
-# ----------------------------------------------------------------------------- series without cancellation
+@dataclass(frozen=True)
+class Derived:
+    """A quantity derived from the states, x -> (q(x), ∇q(x)): ``code`` one of ekf_kernel's VX, VY, SPEED,
+    COURSE, LEVER_X, LEVER_Y, ``k`` the slot of its first state, (a, b) a lever arm
+    (:func:`mm_estimator.core.ekf_kernel.derived_value` states the formulas and evaluates them)."""
 
-_G_SERIES = [
-    (-1) ** m * (1 / math.factorial(2 * m + 2) - 1 / math.factorial(2 * m + 3)) for m in range(9)
-][::-1]
-_K_SERIES = [
-    (-1) ** m * (1 / math.factorial(2 * m + 1) - 1 / math.factorial(2 * m + 2)) for m in range(9)
-][::-1]
+    code: int
+    k: int
+    a: float = 0.0
+    b: float = 0.0
 
-
-def _horner(coefs: Sequence[float], x2: float) -> float:
-    acc = 0.0
-    for c in coefs:
-        acc = acc * x2 + c
-    return acc
-
-
-def sinc(x: float) -> float:
-    """sin x / x (1 at 0)."""
-    return math.sin(x) / x if x != 0.0 else 1.0
-
-
-def g_series(x: float) -> float:
-    """g(x) = (sin x − x cos x)/x³ = Σ_m (−1)^m x^{2m} (1/(2m+2)! − 1/(2m+3)!); d(sinc x)/dx = −x g(x)."""
-    if abs(x) >= 1.0:
-        return (math.sin(x) - x * math.cos(x)) / x**3
-    return _horner(_G_SERIES, x * x)
-
-
-def k_series(x: float) -> float:
-    """k(x) = (x sin x − 1 + cos x)/x² = Σ_m (−1)^m x^{2m} (1/(2m+1)! − 1/(2m+2)!); d((1 − cos x)/x)/dx = k(x)."""
-    if abs(x) >= 1.0:
-        return (x * math.sin(x) - 1.0 + math.cos(x)) / (x * x)
-    return _horner(_K_SERIES, x * x)
-
-
-def nilpotent_van_loan(A: np.ndarray, Qc: np.ndarray, T: float) -> np.ndarray:
-    """Q = ∫_0^T e^{As} Q_c e^{Aᵀs} ds for A³ = 0: e^{As} = Σ_{i≤2} Aⁱ sⁱ/i!, so
-    Q = Σ_{i,j≤2} Aⁱ Q_c (Aʲ)ᵀ T^{i+j+1} / ((i+j+1) i! j!)."""
-    powers = [np.eye(A.shape[0]), A, A @ A]
-    Q = np.zeros_like(Qc)
-    fact = (1.0, 1.0, 2.0)
-    for i in range(3):
-        left = powers[i] @ Qc
-        for j in range(3):
-            p = i + j + 1
-            Q += (left @ powers[j].T) * (T**p / (p * fact[i] * fact[j]))
-    out: np.ndarray = 0.5 * (Q + Q.T)
-    return out
+    def __call__(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        x = np.ascontiguousarray(x, np.float64)
+        g = np.zeros(len(x))
+        value = ek.derived_value(self.code, self.k, self.a, self.b, x, g)
+        return float(value), g
 
 
 # ----------------------------------------------------------------------------- the models
@@ -123,6 +95,12 @@ class NonlinearModel(MotionModel):
     transition: Transition | None = None
     derived: Mapping[str, Derived] = field(default_factory=dict)
     angles: tuple[str, ...] = ()
+    ekf_kind: int = ek.UNICYCLE
+    """The compiled kernel's kind (ekf_kernel.UNICYCLE or CONSTANT_TURN)."""
+    ekf_iz: int = -1
+    """The unicycle's slot of z (vertical channel), or −1."""
+    ekf_par: tuple[float, ...] = ()
+    """The kernel's parameters: the unicycle's diagonal of Q_c, the constant turn's (q, q_ω)."""
 
     def quantities(self) -> tuple[str, ...]:
         """States, then derived quantities."""
@@ -154,7 +132,22 @@ def unicycle_states(gyro_bias: bool, vertical: bool, wheel_slip: bool = False) -
     )
 
 
-def unicycle_transition(
+def compiled_transition(kind: int, iz: int, par: Sequence[float]) -> Transition:
+    """x, T -> (f(x, T), F, Q) of the compiled kernel (:func:`mm_estimator.core.ekf_kernel.transition_fq`)."""
+    p = np.asarray(par, np.float64)
+
+    def transition(x: np.ndarray, T: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        x = np.ascontiguousarray(x, np.float64)
+        n = len(x)
+        f, F, Q = np.empty(n), np.empty((n, n)), np.empty((n, n))
+        s = max(n, 4)
+        ek.transition_fq(kind, iz, p, x, float(T), f, F, Q, np.empty((s, s)), np.empty((s, s)))
+        return f, F, Q
+
+    return transition
+
+
+def unicycle_noise(
     q: Sequence[float],
     q_bias: float,
     q_z: float,
@@ -162,68 +155,21 @@ def unicycle_transition(
     vertical: bool,
     wheel_slip: bool = False,
     q_slip: float = 0.0,
-) -> Transition:
-    """The unicycle's f(x, T), F = ∂f/∂x and Q (see the module docstring).
-
-    With h = ωT/2, c = ψ + h, s = sinc h, s' = ds/dh = −h g(h):
-      ∂Δx/∂ψ = −Δy, ∂Δy/∂ψ = Δx, ∂Δx/∂v = T cos c s, ∂Δy/∂v = T sin c s,
-      ∂Δx/∂ω = v T (T/2) (−sin c s + cos c s'), ∂Δy/∂ω = v T (T/2) (cos c s + sin c s'), ∂ψ'/∂ω = T.
-    """
+) -> tuple[tuple[float, ...], int]:
+    """(diagonal of Q_c, slot of z or −1) of the unicycle: q_v, q_ω on v, ω; q_b on the gyro bias, q_z on
+    v_z, q_slip on the wheel slip (see the module docstring; :func:`mm_estimator.core.ekf_kernel.unicycle_fq`
+    gives f, F and Q)."""
     n = len(unicycle_states(gyro_bias, vertical, wheel_slip))
-    qc = np.zeros((n, n))
+    qc = np.zeros(n)
     if wheel_slip:  # the last state: a random walk
-        qc[n - 1, n - 1] = q_slip
-    qc[3, 3], qc[4, 4] = float(q[0]), float(q[1])
+        qc[n - 1] = q_slip
+    qc[3], qc[4] = float(q[0]), float(q[1])
     iz = 5 + int(gyro_bias)
     if gyro_bias:
-        qc[5, 5] = q_bias
+        qc[5] = q_bias
     if vertical:
-        qc[iz + 1, iz + 1] = q_z
-
-    def transition(x: np.ndarray, T: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        psi, v, w = float(x[2]), float(x[3]), float(x[4])
-        h = 0.5 * w * T
-        s = sinc(h)
-        ds = -h * g_series(h)
-        c = psi + h
-        cc, sc = math.cos(c), math.sin(c)
-        dx, dy = v * T * cc * s, v * T * sc * s
-        f = np.array(x, float)
-        f[0] += dx
-        f[1] += dy
-        f[2] = wrap(psi + w * T)
-        F = np.eye(n)
-        F[0, 2], F[1, 2] = -dy, dx
-        F[0, 3], F[1, 3] = T * cc * s, T * sc * s
-        F[0, 4] = v * T * 0.5 * T * (-sc * s + cc * ds)
-        F[1, 4] = v * T * 0.5 * T * (cc * s + sc * ds)
-        F[2, 4] = T
-        A = np.zeros((n, n))  # ∂f_c/∂x at x̂ (A³ = 0)
-        cp, sp = math.cos(psi), math.sin(psi)
-        A[0, 2], A[0, 3], A[1, 2], A[1, 3], A[2, 4] = -v * sp, cp, v * cp, sp, 1.0
-        if vertical:
-            f[iz] += T * float(x[iz + 1])
-            F[iz, iz + 1] = T
-            A[iz, iz + 1] = 1.0
-        return f, F, nilpotent_van_loan(A, qc, T)
-
-    return transition
-
-
-def _unicycle_vx(x: np.ndarray) -> tuple[float, np.ndarray]:
-    """vx = v cos ψ (world frame); ∇ = (∂/∂ψ, ∂/∂v) = (−v sin ψ, cos ψ)."""
-    g = np.zeros(len(x))
-    c, s = math.cos(x[2]), math.sin(x[2])
-    g[2], g[3] = -x[3] * s, c
-    return float(x[3] * c), g
-
-
-def _unicycle_vy(x: np.ndarray) -> tuple[float, np.ndarray]:
-    """vy = v sin ψ (world frame); ∇ = (v cos ψ, sin ψ)."""
-    g = np.zeros(len(x))
-    c, s = math.cos(x[2]), math.sin(x[2])
-    g[2], g[3] = x[3] * c, s
-    return float(x[3] * s), g
+        qc[iz + 1] = q_z
+    return tuple(float(v) for v in qc), iz if vertical else -1
 
 
 def unicycle_model(
@@ -252,7 +198,8 @@ def unicycle_model(
         )
     states = unicycle_states(gyro_bias, vertical, wheel_slip)
     n = len(states)
-    tr = unicycle_transition(q, q_bias, q_z, gyro_bias, vertical, wheel_slip, q_slip)
+    qc, iz = unicycle_noise(q, q_bias, q_z, gyro_bias, vertical, wheel_slip, q_slip)
+    tr = compiled_transition(ek.UNICYCLE, iz, qc)
     spec = {
         'q': q,
         'gyro_bias': gyro_bias,
@@ -271,56 +218,12 @@ def unicycle_model(
         100.0 * np.eye(n),
         spec=spec,
         transition=tr,
-        derived={'vx': _unicycle_vx, 'vy': _unicycle_vy},
+        derived={'vx': Derived(ek.VX, 2), 'vy': Derived(ek.VY, 2)},
         angles=('yaw',),
+        ekf_kind=ek.UNICYCLE,
+        ekf_iz=iz,
+        ekf_par=qc,
     )
-
-
-def constant_turn_transition(q: float, q_turn: float) -> Transition:
-    """The constant turn's f(x, T), F = ∂f/∂x and Q (module docstring).  With x = ωT, a = T sinc x,
-    b = (1 − cos x)/ω:  ∂a/∂ω = −T² x g(x),  ∂b/∂ω = T² k(x),  ∂R/∂ω = T [[−sin x, −cos x], [cos x, −sin x]]."""
-
-    def transition(s: np.ndarray, T: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        vx, vy, w = float(s[2]), float(s[3]), float(s[4])
-        F4, Q4 = coordinated_turn_fq(w, q, T)
-        f = np.empty(5)
-        f[:4] = F4 @ s[:4]
-        f[4] = w
-        x = w * T
-        da = -T * T * x * g_series(x)
-        db = T * T * k_series(x)
-        c, sn = math.cos(x), math.sin(x)
-        F = np.zeros((5, 5))
-        F[:4, :4] = F4
-        F[0, 4] = da * vx - db * vy
-        F[1, 4] = db * vx + da * vy
-        F[2, 4] = T * (-sn * vx - c * vy)
-        F[3, 4] = T * (c * vx - sn * vy)
-        F[4, 4] = 1.0
-        Q = np.zeros((5, 5))
-        Q[:4, :4] = Q4
-        Q[4, 4] = q_turn * T
-        return f, F, Q
-
-    return transition
-
-
-def _speed(s: np.ndarray) -> tuple[float, np.ndarray]:
-    """v = √(vx² + vy²) (the forward speed, body frame); ∇ = (vx, vy)/v."""
-    vx, vy = float(s[2]), float(s[3])
-    v = max(math.hypot(vx, vy), 1e-9)
-    g = np.zeros(len(s))
-    g[2], g[3] = vx / v, vy / v
-    return math.hypot(vx, vy), g
-
-
-def _course(s: np.ndarray) -> tuple[float, np.ndarray]:
-    """yaw = atan2(vy, vx) (the heading of the velocity); ∇ = (−vy, vx)/v²."""
-    vx, vy = float(s[2]), float(s[3])
-    v2 = max(vx * vx + vy * vy, 1e-18)
-    g = np.zeros(len(s))
-    g[2], g[3] = -vy / v2, vx / v2
-    return math.atan2(vy, vx), g
 
 
 def constant_turn_model(name: str, axes: Sequence[str], q: float, q_turn: float) -> NonlinearModel:
@@ -331,7 +234,7 @@ def constant_turn_model(name: str, axes: Sequence[str], q: float, q_turn: float)
     if q < 0 or q_turn < 0:
         raise ValueError(f'q and q_turn are PSDs and must be >= 0, got {q}, {q_turn}')
     states = (axes[0], axes[1], 'v' + axes[0], 'v' + axes[1], 'wz')
-    tr = constant_turn_transition(q, q_turn)
+    tr = compiled_transition(ek.CONSTANT_TURN, -1, (q, q_turn))
     return NonlinearModel(
         name,
         'constant_turn',
@@ -341,8 +244,10 @@ def constant_turn_model(name: str, axes: Sequence[str], q: float, q_turn: float)
         100.0 * np.eye(5),
         spec={'axes': axes, 'q': q, 'q_turn': q_turn},
         transition=tr,
-        derived={'v': _speed, 'yaw': _course},
+        derived={'v': Derived(ek.SPEED, 2), 'yaw': Derived(ek.COURSE, 2)},
         angles=('yaw',),
+        ekf_kind=ek.CONSTANT_TURN,
+        ekf_par=(float(q), float(q_turn)),
     )
 
 
@@ -356,20 +261,10 @@ _TERM = re.compile(
 def lever_arm_quantities(qx: str, qy: str, k: int, lx: float, ly: float) -> dict[str, Derived]:
     """The world-frame offset of a point at (lx, ly) in the body frame, for a model whose heading ψ is
     state k: {qx: lx cos ψ − ly sin ψ, qy: lx sin ψ + ly cos ψ} with their gradients (∂/∂ψ only)."""
-
-    def dx(x: np.ndarray) -> tuple[float, np.ndarray]:
-        c, s = math.cos(x[k]), math.sin(x[k])
-        g = np.zeros(len(x))
-        g[k] = -lx * s - ly * c
-        return float(lx * c - ly * s), g
-
-    def dy(x: np.ndarray) -> tuple[float, np.ndarray]:
-        c, s = math.cos(x[k]), math.sin(x[k])
-        g = np.zeros(len(x))
-        g[k] = lx * c - ly * s
-        return float(lx * s + ly * c), g
-
-    return {qx: dx, qy: dy}
+    return {
+        qx: Derived(ek.LEVER_X, k, float(lx), float(ly)),
+        qy: Derived(ek.LEVER_Y, k, float(lx), float(ly)),
+    }
 
 
 def parse_combination(text: str) -> tuple[tuple[str, float], ...]:
@@ -406,20 +301,17 @@ class MemberRows:
     derived: tuple[tuple[tuple[Derived, float], ...], ...]
     plain: tuple[int, ...]
     """Per row: the local state it measures alone (coefficient 1), or −1."""
+    terms: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
+    """The kernel's terms (row, code, k) (:func:`mm_estimator.core.ekf_kernel.rows_evaluate`)."""
+    coefs: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    """The kernel's (c, a, b) per term."""
 
     def evaluate(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """h(x) = Σ c_q q(x) per row and H = Σ c_q ∇q(x)."""
+        x = np.ascontiguousarray(x, np.float64)
         m = len(self.states)
-        h = np.zeros(m)
-        H = np.zeros((m, len(x)))
-        for r in range(m):
-            for i, c in self.states[r]:
-                h[r] += c * x[i]
-                H[r, i] += c
-            for fn, c in self.derived[r]:
-                value, grad = fn(x)
-                h[r] += c * value
-                H[r] += c * grad
+        h, H = np.empty(m), np.empty((m, len(x)))
+        ek.rows_evaluate(x, self.terms, self.coefs, h, H)
         return h, H
 
 
@@ -429,24 +321,42 @@ def member_rows(model: NonlinearModel, rows: Sequence[Sequence[tuple[str, float]
     st: list[tuple[tuple[int, float], ...]] = []
     dv: list[tuple[tuple[Derived, float], ...]] = []
     plain: list[int] = []
-    for terms in rows:
-        st.append(tuple((local[q], c) for q, c in terms if q in local))
+    terms: list[tuple[int, int, int]] = []
+    coefs: list[tuple[float, float, float]] = []
+    for r, row in enumerate(rows):
+        st.append(tuple((local[q], c) for q, c in row if q in local))
         dv.append(
-            tuple((model.derived[q], c) for q, c in terms if q not in local and q in model.derived)
+            tuple((model.derived[q], c) for q, c in row if q not in local and q in model.derived)
         )
-        plain.append(local[terms[0][0]] if is_plain(terms) and terms[0][0] in local else -1)
-    return MemberRows(tuple(st), tuple(dv), tuple(plain))
+        plain.append(local[row[0][0]] if is_plain(row) and row[0][0] in local else -1)
+        for i, c in st[-1]:
+            terms.append((r, ek.STATE, i))
+            coefs.append((c, 0.0, 0.0))
+        for d, c in dv[-1]:
+            terms.append((r, d.code, d.k))
+            coefs.append((c, d.a, d.b))
+    return MemberRows(
+        tuple(st),
+        tuple(dv),
+        tuple(plain),
+        np.array(terms, np.int64).reshape(-1, 3),
+        np.array(coefs, np.float64).reshape(-1, 3),
+    )
 
 
 # ----------------------------------------------------------------------------- the EKF
 
 
 class EKFMember:
-    """One NonlinearModel as an extended Kalman filter in its own state space (module docstring)."""
+    """One NonlinearModel as an extended Kalman filter in its own state space (module docstring), stepped
+    by the compiled kernel (:func:`~mm_estimator.core.ekf_kernel.ekf_predict`, :func:`~mm_estimator.core.ekf_kernel.ekf_update`)."""
 
     def __init__(self, model: NonlinearModel):
         self.model = model
-        self.angle_slots = [i for i, s in enumerate(model.states) if s in model.angles]
+        self.angle_slots = np.array(
+            [i for i, s in enumerate(model.states) if s in model.angles], np.int64
+        )
+        self._par = np.array(model.ekf_par, np.float64)
         self._plans: dict[tuple[str, ...], Any] = {}
         self.reset()
 
@@ -467,48 +377,39 @@ class EKFMember:
             raise ValueError(f'dt must be >= 0, got {T}')
         if T == 0.0:
             return
-        f, F, Q = self.model.step(self.x, T)
-        P = F @ self.P @ F.T + Q
-        self.x, self.P = f, 0.5 * (P + P.T)
-        self._wrap()
+        m = self.model
+        x, P = self.x.copy(), self.P.copy()
+        ek.ekf_predict(m.ekf_kind, m.ekf_iz, self._par, self.angle_slots, x, P, float(T))
+        self.x, self.P = x, P
 
     def update(
         self, rows: MemberRows, z: np.ndarray, R: np.ndarray, angle: np.ndarray | None
     ) -> tuple[np.ndarray, np.ndarray, float]:
         """The EKF update (module docstring); returns (ỹ, S, log N(ỹ; 0, S)).  ValueError when S is not
-        positive definite or the result not finite (the caller restores the filter)."""
-        h, H = rows.evaluate(self.x)
-        y = np.asarray(z, float) - h
-        if angle is not None:
-            y[angle] = (y[angle] + math.pi) % (2.0 * math.pi) - math.pi
-        P = self.P
-        PHt = P @ H.T
-        S = H @ PHt + R
-        S = 0.5 * (S + S.T)
-        if len(y) == 1:  # the common scalar case without LAPACK
-            s = float(S[0, 0])
-            if not s > 0.0:
-                raise ValueError('innovation covariance is not positive definite')
-            K = PHt / s
-            log_det, nis = math.log(s), float(y[0] * y[0]) / s
-        else:
-            try:
-                L = np.linalg.cholesky(S)
-            except np.linalg.LinAlgError:
-                raise ValueError('innovation covariance is not positive definite') from None
-            Linv = np.linalg.inv(L)
-            w = Linv @ y  # L⁻¹ ỹ
-            K = PHt @ (Linv.T @ Linv)  # P Hᵀ S⁻¹
-            log_det, nis = 2.0 * float(np.log(np.diagonal(L)).sum()), float(w @ w)
-        IKH = np.eye(len(self.x)) - K @ H
-        Pn = IKH @ P @ IKH.T + K @ R @ K.T
-        x = self.x + K @ y
-        ll = -0.5 * (len(y) * LOG_2PI + log_det + nis)
-        if not (np.isfinite(x).all() and np.isfinite(Pn).all() and math.isfinite(ll)):
+        positive definite or the result not finite (the filter is left unchanged)."""
+        z = np.ascontiguousarray(z, np.float64)
+        mdim = len(z)
+        mask = np.zeros(mdim, np.bool_) if angle is None else np.ascontiguousarray(angle, np.bool_)
+        y, S = np.empty(mdim), np.empty((mdim, mdim))
+        x, P = self.x.copy(), self.P.copy()
+        status, ll = ek.ekf_update(
+            x,
+            P,
+            self.angle_slots,
+            rows.terms,
+            rows.coefs,
+            z,
+            np.ascontiguousarray(R, np.float64),
+            mask,
+            y,
+            S,
+        )
+        if status == NOT_POSITIVE_DEFINITE:
+            raise ValueError('innovation covariance is not positive definite')
+        if status != UPDATED:
             raise ValueError('the EKF update is not finite; measurement not used')
-        self.x, self.P = x, 0.5 * (Pn + Pn.T)
-        self._wrap()
-        return y, S, ll
+        self.x, self.P = x, P
+        return y, S, float(ll)
 
     def pending_in(self, rows: MemberRows) -> bool:
         """Whether a row measures alone a state still to be taken from the first measurement of it."""
