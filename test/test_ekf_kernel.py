@@ -1,0 +1,70 @@
+"""The compiled EKF kernel (core/ekf_kernel.py) against the same code run as plain Python (NUMBA_DISABLE_JIT=1)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+BANK = """
+import math
+import numpy as np
+from mm_estimator.core import nonlinear as nl
+from mm_estimator.core.augmented import make_bank
+from mm_estimator.core.models import build_model
+
+
+def bank_run(mode, steps=120, seed=7):
+    '''A unicycle (gyro bias, vertical), a constant turn and a constant velocity model, stepped with plain,
+    derived, combined and angle rows; per step the probabilities, the fused mean and covariance.'''
+    models = [
+        nl.unicycle_model('u', [0.3, 0.05], gyro_bias=True, q_bias=1e-4, vertical=True, q_z=0.01),
+        nl.constant_turn_model('t', ('x', 'y'), 0.2, 0.01),
+        build_model('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.2}),
+    ]
+    x0 = ([0, 0, 0.1, 3, 0.2, 0, 0, 0], [0, 0, 3, 0.3, 0.2], [0, 0, 3, 0.3])
+    models = [m.with_initial(np.array(x, float), np.eye(m.dim), False) for m, x in zip(models, x0)]
+    M = np.array([[0.9, 0.05, 0.05], [0.05, 0.9, 0.05], [0.1, 0.1, 0.8]])
+    fused = ('x', 'y', 'vx', 'vy', 'yaw')
+    bank = make_bank(models, np.array([0.3, 0.3, 0.4]), fused, mode, 0.02, M if mode == 'imm' else None)
+    rng = np.random.default_rng(seed)
+    rows = [('x', 'y'), ('v', 'wz'), ('wz + gyro_bias_z',), ('yaw',), ('vx', 'vy')]
+    t = 1_000_000_000
+    out = []
+    for k in range(steps):
+        t += int(rng.integers(10, 60)) * 1_000_000
+        r = rows[k % len(rows)]
+        z = rng.normal(0, 0.3, len(r)) + np.array([3.0 * k * 0.035 if q in ('x', 'v') else 0.0 for q in r])
+        if r == ('yaw',):
+            z[0] = math.pi - 0.02
+        angle = np.array([q == 'yaw' for q in r])
+        res = bank.step(t, bank.measurement_indices(r), z, 0.05 * np.eye(len(r)), angle, 0.0)
+        mean, cov = bank.fused()
+        out.append(np.concatenate([[res.status == 'updated'], bank.probabilities, mean, cov.ravel()]))
+    return np.array(out)
+"""
+
+PLAIN = (
+    BANK
+    + """
+import sys
+np.savez(sys.argv[1], floored=bank_run('floored'), imm=bank_run('imm'))
+"""
+)
+
+
+def test_plain_python_ekf_kernel_equals_the_compiled_one(tmp_path):
+    """A bank of EKF members (unicycle, constant_turn) and a linear model, floored and imm, 120 steps:
+    the EKF kernel interpreted by Python gives what the compiled one gives."""
+    out = tmp_path / 'plain.npz'
+    env = dict(os.environ, NUMBA_DISABLE_JIT='1')
+    subprocess.run([sys.executable, '-c', PLAIN, str(out)], check=True, env=env, timeout=600)
+    plain = np.load(out)
+    scope: dict = {}
+    exec(BANK, scope)  # noqa: S102  the same code, compiled kernels
+    for mode in ('floored', 'imm'):
+        compiled = scope['bank_run'](mode)
+        assert compiled[:, 0].all()  # every step updated
+        np.testing.assert_allclose(compiled, plain[mode], rtol=1e-12, atol=1e-12, err_msg=mode)
