@@ -37,6 +37,7 @@ from typing import Any, cast
 import numpy as np
 import scipy.linalg
 
+from mm_estimator.core import kernel
 from mm_estimator.core.bank import LOG_2PI, FilterBank, StepResult, posterior, union_state
 from mm_estimator.core.models import (
     MotionModel,
@@ -519,26 +520,29 @@ def imm_mixing(
     mu: np.ndarray, M: np.ndarray, X: np.ndarray, P: np.ndarray, own: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """IMM interaction: c̄_j = Σ_i M_ij μ_i, μ_{i|j} = M_ij μ_i / c̄_j, x̂^{0j} = Σ_i μ_{i|j} x̂^{i→j},
-    P^{0j} = Σ_i μ_{i|j} (P^{i→j} + (x̂^{i→j} − x̂^{0j})(x̂^{i→j} − x̂^{0j})^T).
+    P^{0j} = Σ_i μ_{i|j} (P^{i→j} + (x̂^{i→j} − x̂^{0j})(x̂^{i→j} − x̂^{0j})^T), by the compiled
+    :func:`kernel.imm_mix` (the linear bank's).
 
     ``M[i, j]`` is P(model i → model j), rows summing to 1.  With unequal state spaces the
     source estimate x̂^{i→j} is model i's estimate of the states both models have, with the states
     only model j has filled in from model j's own estimate and covariance (cross-covariance zero);
     states model j lacks are zero.  For equal state spaces this is the standard IMM.
-    Returns (c̄, x̂^0, P^0).  (The linear bank mixes inside its compiled step; this is the combiner's,
-    for members filtered in Python.)
+    Returns (c̄, x̂^0, P^0).
     """
-    cbar = mu @ M
-    mix = M * mu[:, None] / np.where(cbar > 0, cbar, 1.0)[None, :]  # mix[i, j] = μ_{i|j}
-    both = own[:, None, :] * own[None, :, :]  # (i, j, n)
-    fill = (1.0 - own[:, None, :]) * own[None, :, :]
-    Xij = both * X[:, None, :] + fill * X[None, :, :]
-    Pij = (both[..., :, None] * both[..., None, :]) * P[:, None] + (
-        fill[..., :, None] * fill[..., None, :]
-    ) * P[None, :]
-    X0 = np.einsum('ij,ijn->jn', mix, Xij)
-    D = Xij - X0[None]
-    P0 = np.einsum('ij,ijab->jab', mix, Pij + D[..., :, None] * D[..., None, :])
+    J, n = X.shape
+    cbar, X0, P0 = np.empty(J), np.empty((J, n)), np.empty((J, n, n))
+    local = np.where(np.asarray(own, bool), 0, -1).astype(np.int64).ravel()
+    kernel.imm_mix(
+        np.ascontiguousarray(mu, np.float64),
+        np.ascontiguousarray(M, np.float64).ravel(),
+        np.ascontiguousarray(X, np.float64),
+        np.ascontiguousarray(P, np.float64),
+        local,
+        cbar,
+        X0,
+        P0,
+        np.empty(n),
+    )
     return cbar, X0, P0
 
 
@@ -592,6 +596,7 @@ class _Member:
         for i, s in enumerate(model.states):
             self.local[union[s]] = i
         self.slots = np.array([union[s] for s in model.states])
+        self.block = np.ix_(self.slots, self.slots)
         self.reset()
 
     def reset(self) -> None:
@@ -651,6 +656,7 @@ class _EKF:
         self.model = model
         self.filter = EKFMember(model)
         self.slots = np.array([union[s] for s in model.states])
+        self.block = np.ix_(self.slots, self.slots)
 
     def reset(self) -> None:
         self.filter.reset()
@@ -952,7 +958,7 @@ class AugmentedBank:
             self.inner.P = 0.5 * (Pi + Pi.transpose(0, 2, 1))
         for j, m in zip(self.augmented, self.members):
             assert isinstance(m, _EKF)
-            m.set_state(X0[j, m.slots], P0[j][np.ix_(m.slots, m.slots)])
+            m.set_state(X0[j, m.slots], P0[j][m.block])
         return cbar
 
     def _angles_close(self, X: np.ndarray) -> bool:
@@ -1022,7 +1028,7 @@ class AugmentedBank:
         for j, m in zip(self.augmented, self.members):
             x, Pm = m.state()
             X[j, m.slots] = x
-            P[j][np.ix_(m.slots, m.slots)] = Pm
+            P[j][m.block] = Pm
         return X, P
 
     def fused(self) -> tuple[np.ndarray, np.ndarray]:
