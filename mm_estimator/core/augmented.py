@@ -39,6 +39,7 @@ import scipy.linalg
 
 from mm_estimator.core import kernel
 from mm_estimator.core.bank import LOG_2PI, FilterBank, StepResult, posterior, union_state
+from mm_estimator.core.ekf_kernel import whiten_stack
 from mm_estimator.core.models import (
     MotionModel,
     compile_entries,
@@ -55,7 +56,6 @@ from mm_estimator.core.nonlinear import (
     parse_combination,
 )
 from mm_estimator.core.switching import MarkovSwitching, transition_at
-from mm_estimator.core.whiteness import whiten
 
 KIND = 'augmented_linear'
 PRESETS = ('constant', 'random_walk', 'bounded')
@@ -914,13 +914,9 @@ class AugmentedBank:
         for j, m, r in zip(self.augmented, self.members, layout.member):
             m.predict(dt)
             y[j], S[j], loglik[j] = m.update(r, z, R, angle)
-        try:
-            w = whiten(y, S)  # w^j = L_j^{-1} ỹ^j, P^{yj} = L_j L_j^T
-        except ValueError:
-            raise ValueError(
-                'innovation or its covariance is not finite; measurement not used'
-            ) from None
-        nis = np.einsum('ja,ja->j', w, w)
+        w, nis = np.empty((J, mdim)), np.empty(J)
+        if not whiten_stack(y, S, w, nis):  # w^j = L_j^{-1} ỹ^j, P^{yj} = L_j L_j^T, nis = |w^j|²
+            raise ValueError('innovation or its covariance is not finite; measurement not used')
         if gate > 0.0 and nis.min() > gate * gate:
             return StepResult('gated', y, S, nis, None, w)
         self.probabilities = posterior(list(map(float, prior)), loglik.tolist(), self.floor)
@@ -1051,9 +1047,8 @@ class AugmentedBank:
         ref = int(np.argmax(p))
         for r in self.fused_angles:
             Xf[:, r] = Xf[ref, r] + (Xf[:, r] - Xf[ref, r] + math.pi) % (2 * math.pi) - math.pi
-        mean = p @ Xf
-        D = Xf - mean
-        cov = np.einsum('j,jab->ab', p, Pf) + (D.T * p) @ D
+        mean, cov = np.empty(nf), np.empty((nf, nf))
+        kernel.fuse(Xf, Pf, np.ascontiguousarray(p, np.float64), nf, mean, cov)
         for r in self.fused_angles:
             mean[r] = (mean[r] + math.pi) % (2 * math.pi) - math.pi
         return mean, 0.5 * (cov + cov.T)

@@ -455,6 +455,30 @@ def ekf_update(
     return UPDATED, ll
 
 
+@njit(cache=True)
+def whiten_stack(y: np.ndarray, S: np.ndarray, w: np.ndarray, nis: np.ndarray) -> bool:
+    """w_j = L_j⁻¹ ỹ_j with S_j = L_j L_jᵀ (lower Cholesky) and nis_j = |w_j|² = ỹ_jᵀ S_j⁻¹ ỹ_j, for y (J, m),
+    S (J, m, m) into w (J, m), nis (J); False when some S_j is not positive definite or a value not finite."""
+    J, m = y.shape
+    L = np.empty((m, m))
+    Linv = np.empty((m, m))
+    for j in range(J):
+        if math.isnan(cholesky_inverse(S[j], Linv, L)):
+            return False
+        v2 = 0.0
+        for r in range(m):
+            acc = 0.0
+            for q in range(r + 1):
+                acc += Linv[r, q] * y[j, q]
+            w[j, r] = acc
+            v2 += acc * acc
+        nis[j] = v2
+    for j in range(J):
+        if not math.isfinite(nis[j]):
+            return False
+    return True
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every function here with the types the members call it with."""
     angles = np.array([2], np.int64)
@@ -474,5 +498,8 @@ def warm_up() -> None:
                        np.empty(m), np.empty((m, m)))  # fmt: skip
             rows_evaluate(x, terms, coefs, np.empty(m), np.empty((m, n)))
         derived_value(VX, 2, 0.0, 0.0, x, np.empty(n))
+        whiten_stack(
+            np.zeros((3, m)), np.tile(np.eye(m), (3, 1, 1)), np.empty((3, m)), np.empty(3)
+        )
     for fn in (wrap, g_series, k_series):
         fn(0.5)
