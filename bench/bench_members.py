@@ -14,7 +14,13 @@ import numpy as np
 
 from mm_estimator.core.augmented import make_bank
 from mm_estimator.core.models import build_model
-from mm_estimator.core.nonlinear import constant_turn_model, unicycle_model
+from mm_estimator.core.nonlinear import (
+    EKFMember,
+    constant_turn_model,
+    member_rows,
+    parse_combination,
+    unicycle_model,
+)
 
 
 def run(models, fused, mode, steps=1000):
@@ -34,6 +40,25 @@ def run(models, fused, mode, steps=1000):
         bank.step(t, idx, rng.normal(size=2), R)
         bank.fused()
     return (time.perf_counter() - t0) / steps * 1e6
+
+
+def member(model, steps=20000):
+    """Mean µs of one EKF member's predict (T = 10 ms) and its update with x, y, through EKFMember."""
+    f = EKFMember(model)
+    rows = member_rows(model, [parse_combination(r) for r in ('x', 'y')])
+    R = 0.25 * np.eye(2)
+    Z = np.random.default_rng(0).normal(size=(steps + 100, 2))
+    for k in range(100):
+        f.predict(0.01)
+        f.update(rows, Z[k], R, None)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        f.predict(0.01)
+    t1 = time.perf_counter()
+    for k in range(steps):
+        f.update(rows, Z[100 + k], R, None)
+    t2 = time.perf_counter()
+    return (t1 - t0) / steps * 1e6, (t2 - t1) / steps * 1e6
 
 
 def kinds(J):
@@ -71,6 +96,9 @@ def main(sizes=(3, 8)):
     mixed = k3['constant_velocity (linear)'][:2] + k3['unicycle (EKF)'][:1]
     cost = [run(mixed, fused, mode) for mode in ('floored', 'imm')]
     print(f'{"2 constant_velocity + 1 unicycle":34s} {3:2d} {cost[0]:9.1f} {cost[1]:9.1f}')
+    for name in ('unicycle (EKF)', 'constant_turn (EKF)'):
+        p, u = member(k3[name][0])
+        print(f'one member alone, {name:20s} predict {p:5.1f} µs, update {u:5.1f} µs')
 
 
 if __name__ == '__main__':
