@@ -327,6 +327,35 @@ def rows_evaluate(
 
 
 @njit(cache=True)
+def moments(
+    x: np.ndarray,
+    P: np.ndarray,
+    terms: np.ndarray,
+    coefs: np.ndarray,
+    mean: np.ndarray,
+    cov: np.ndarray,
+) -> None:
+    """Mean h(x) and covariance H P Hᵀ of the rows (:func:`rows_evaluate`) into mean (k) and cov (k x k): the
+    linearised moments of the quantities a fusion asks of a member (a row without terms: 0, variance 0)."""
+    n, k = x.shape[0], mean.shape[0]
+    H = np.empty((k, n))
+    rows_evaluate(x, terms, coefs, mean, H)
+    HP = np.empty((k, n))
+    for r in range(k):
+        for b in range(n):
+            acc = 0.0
+            for a in range(n):
+                acc += H[r, a] * P[a, b]
+            HP[r, b] = acc
+    for r in range(k):
+        for q in range(k):
+            acc = 0.0
+            for b in range(n):
+                acc += HP[r, b] * H[q, b]
+            cov[r, q] = acc
+
+
+@njit(cache=True)
 def ekf_update(
     x: np.ndarray,
     P: np.ndarray,
@@ -497,6 +526,7 @@ def warm_up() -> None:
             ekf_update(x, P, angles, terms, coefs, np.zeros(m), np.eye(m), np.zeros(m, np.bool_),
                        np.empty(m), np.empty((m, m)))  # fmt: skip
             rows_evaluate(x, terms, coefs, np.empty(m), np.empty((m, n)))
+            moments(x, P, terms, coefs, np.empty(m), np.empty((m, m)))
         derived_value(VX, 2, 0.0, 0.0, x, np.empty(n))
         whiten_stack(
             np.zeros((3, m)), np.tile(np.eye(m), (3, 1, 1)), np.empty((3, m)), np.empty(3)

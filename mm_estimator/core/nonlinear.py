@@ -357,7 +357,7 @@ class EKFMember:
             [i for i, s in enumerate(model.states) if s in model.angles], np.int64
         )
         self._par = np.array(model.ekf_par, np.float64)
-        self._plans: dict[tuple[str, ...], Any] = {}
+        self._plans: dict[tuple[str, ...], MemberRows] = {}
         self.reset()
 
     def reset(self) -> None:
@@ -436,31 +436,16 @@ class EKFMember:
 
     def moments(self, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
         """Mean and covariance of the named quantities: a state, a derived quantity (value, ∇ P ∇ᵀ), or 0 with
-        zero variance for one the model lacks (the bank's fusion convention)."""
+        zero variance for one the model lacks (the bank's fusion convention): the rows q = name, h(x̂) and
+        H P Hᵀ (:func:`~mm_estimator.core.ekf_kernel.moments`)."""
         key = tuple(names)
-        plan = self._plans.get(key)
-        if plan is None:
-            local = {s: i for i, s in enumerate(self.model.states)}
-            G0 = np.zeros((len(names), len(self.x)))
-            rows = [(r, local[q]) for r, q in enumerate(names) if q in local]
-            for r, i in rows:
-                G0[r, i] = 1.0
-            derived = [
-                (r, self.model.derived[q])
-                for r, q in enumerate(names)
-                if q not in local and q in self.model.derived
-            ]
-            sel = (np.array([r for r, _ in rows], int), np.array([i for _, i in rows], int))
-            plan = self._plans[key] = (G0, sel, derived)
-        G0, (r_idx, s_idx), derived = plan
-        mean = np.zeros(len(names))
-        mean[r_idx] = self.x[s_idx]
-        G = G0
-        if derived:
-            G = G0.copy()
-            for r, fn in derived:
-                mean[r], G[r] = fn(self.x)
-        return mean, G @ self.P @ G.T
+        rows = self._plans.get(key)
+        if rows is None:
+            rows = self._plans[key] = member_rows(self.model, [((q, 1.0),) for q in key])
+        k = len(key)
+        mean, cov = np.empty(k), np.empty((k, k))
+        ek.moments(self.x, self.P, rows.terms, rows.coefs, mean, cov)
+        return mean, cov
 
 
 def build_nonlinear(name: str, kind: str, spec: Mapping[str, Any]) -> NonlinearModel:
