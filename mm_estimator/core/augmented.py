@@ -31,13 +31,13 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, cast
 
 import numpy as np
 import scipy.linalg
 
-from mm_estimator.core import kernel
+from mm_estimator.core import ekf_kernel, kernel
 from mm_estimator.core.bank import LOG_2PI, FilterBank, StepResult, posterior, union_state
 from mm_estimator.core.ekf_kernel import whiten_stack
 from mm_estimator.core.models import (
@@ -584,6 +584,8 @@ class Layout:
     rows: tuple[tuple[tuple[str, float], ...], ...]
     inner: np.ndarray
     member: tuple[Any, ...]
+    packed: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+    """The rows packed for :func:`~mm_estimator.core.ekf_kernel.bank_step` (made on first use)."""
 
 
 class _Member:
@@ -773,10 +775,117 @@ class AugmentedBank:
             if any(isinstance(m, NonlinearModel) and s in m.angles for m in self.models)
         ]
         self._layouts: dict[bytes, Layout] = {}
+        self._fused_cache: tuple[np.ndarray, np.ndarray] | None = None
+        # linear models and EKF members only: a step is one compiled call (ekf_kernel.bank_step)
+        self._compiled = bool(self.members) and all(isinstance(m, _EKF) for m in self.members)
+        if self._compiled:
+            self._describe()
         self.reset()
+
+    def _describe(self) -> None:
+        """The compiled step's description of the bank: the EKF members' means and covariances in
+        EX (K, dmax) and EP (K, dmax²) (each member's x and P are views of its rows), their kinds and
+        parameters, every model's union slots, union -> own index, the fused rows of each member."""
+        J, n, nf = self.J, self.n, self.nf
+        ekf = [cast(_EKF, m) for m in self.members]
+        K = len(ekf)
+        edmax = max(m.model.dim for m in ekf)
+        self._EX = np.zeros((K, edmax))
+        self._EP = np.zeros((K, edmax * edmax))
+        self._views = [
+            (self._EX[k, : m.model.dim], self._EP[k, : m.model.dim**2].reshape(m.model.dim, -1))
+            for k, m in enumerate(ekf)
+        ]
+        self._ekind = np.array([m.filter.model.ekf_kind for m in ekf], np.int64)
+        self._eiz = np.array([m.filter.model.ekf_iz for m in ekf], np.int64)
+        pmax = max(len(m.filter.model.ekf_par) for m in ekf)
+        self._epar = np.zeros((K, pmax))
+        amax = max(1, max(len(m.filter.angle_slots) for m in ekf))
+        self._eang = np.full((K, amax), -1, np.int64)
+        for k, m in enumerate(ekf):
+            par = m.filter.model.ekf_par
+            self._epar[k, : len(par)] = par
+            self._eang[k, : len(m.filter.angle_slots)] = m.filter.angle_slots
+        self._which = np.array([int(j in self.augmented) for j in range(J)], np.int64)
+        dims = [m.dim for m in self.models]
+        self._dims = np.array(dims, np.int64)
+        self._uslots = np.zeros((J, max(dims)), np.int64)
+        self._local = np.full((J, n), -1, np.int64)
+        for j, model in enumerate(self.models):
+            slots = [self.index[s] for s in model.states]
+            self._uslots[j, : len(slots)] = slots
+            self._local[j, slots] = np.arange(len(slots))
+        self._local_flat = self._local.ravel()
+        fused = [m.rows([((q, 1.0),) for q in self.fused_state]) for m in ekf]
+        self._fterms = np.zeros((K, nf, 3), np.int64)
+        self._fcoefs = np.zeros((K, nf, 3))
+        self._fcount = np.array([len(r.terms) for r in fused], np.int64)
+        for k, r in enumerate(fused):
+            self._fterms[k, : len(r.terms)] = r.terms
+            self._fcoefs[k, : len(r.terms)] = r.coefs
+        self._unwrap = np.array(self.angle_states, np.int64)
+        self._fangles = np.array(self.fused_angles, np.int64)
+        if self.inner is None:
+            empty = np.zeros((0, n + 1), np.int64)
+            self._no_linear = (
+                np.zeros((0, n + 1)),
+                np.zeros((0, n + 1, n + 1)),
+                kernel.pack_ints(nf, 0, empty[:, 0], empty[:, 0], empty[:, :1], empty, empty),
+                kernel.pack_reals(0.0, np.zeros(0), np.zeros(0), np.zeros(0)),
+            )
+        self._no_mixing = np.zeros(J * J)
+
+    def _packed(self, layout: Layout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The rows of every model for the compiled step: terms (J, t, 3), coefs (J, t, 3), count (J,); a
+        linear model's row measures its own state inner[r] (coefficient 1), or nothing."""
+        hit = layout.packed.get('rows')
+        if hit is None:
+            J, n = self.J, self.n
+            per: list[tuple[np.ndarray, np.ndarray]] = []
+            members = iter(layout.member)
+            for j in range(J):
+                if self._which[j]:
+                    r = next(members)
+                    per.append((r.terms, r.coefs))
+                else:
+                    own = [
+                        (r, ekf_kernel.STATE, int(self._local[j, u]))
+                        for r, u in enumerate(layout.inner.tolist())
+                        if u < n and self._local[j, u] >= 0
+                    ]
+                    per.append(
+                        (
+                            np.array(own, np.int64).reshape(-1, 3),
+                            np.tile([1.0, 0.0, 0.0], (len(own), 1)).reshape(-1, 3),
+                        )
+                    )
+            tmax = max(1, max(len(t) for t, _ in per))
+            terms = np.zeros((J, tmax, 3), np.int64)
+            coefs = np.zeros((J, tmax, 3))
+            for j, (t, c) in enumerate(per):
+                terms[j, : len(t)] = t
+                coefs[j, : len(t)] = c
+            hit = layout.packed['rows'] = (
+                terms,
+                coefs,
+                np.array([len(t) for t, _ in per], np.int64),
+            )
+        return cast(tuple[np.ndarray, np.ndarray, np.ndarray], hit)
+
+    def _sync_members(self) -> None:
+        """Each EKF member's x and P as views of its rows of EX, EP (copied in when it was given new arrays)."""
+        for m, (xv, Pv) in zip(self.members, self._views):
+            f = m.filter
+            if f.x is not xv:
+                xv[:] = f.x
+                f.x = xv
+            if f.P is not Pv:
+                Pv[:] = f.P
+                f.P = Pv
 
     def reset(self) -> None:
         """Filters and probabilities back to their priors; time forgotten."""
+        self._fused_cache = None
         if self.inner is not None:
             self.inner.reset()
         for m in self.members:
@@ -859,6 +968,9 @@ class AugmentedBank:
         if self.t_ns is not None and t_ns < self.t_ns:
             raise ValueError(f'stamp {t_ns} ns is before the last processed stamp {self.t_ns} ns')
         layout = self._as_layout(idx)
+        self._fused_cache = None
+        if self._compiled and np.ndim(R) == 2 and not self._pending(layout):
+            return self._compiled_step(t_ns, layout, z, R, angle, gate)
         snap = self._snapshot()
         try:
             result = self._step(
@@ -870,6 +982,69 @@ class AugmentedBank:
         if result.status == 'gated':
             self._restore(snap)
         return result
+
+    def _pending(self, layout: Layout) -> bool:
+        """Whether some state this measurement measures is still to be initialised from it."""
+        inner = self.inner
+        if inner is not None and bool(inner.pending[:, layout.inner].any()):
+            return True
+        return any(m.pending_in(r) for m, r in zip(self.members, layout.member))
+
+    def _compiled_step(
+        self,
+        t_ns: int,
+        layout: Layout,
+        z: np.ndarray,
+        R: np.ndarray,
+        angle: np.ndarray | None,
+        gate: float,
+    ) -> StepResult:
+        """The step of a bank of linear models and EKF members in one call of
+        :func:`~mm_estimator.core.ekf_kernel.bank_step` (nothing changed unless it is UPDATED)."""
+        last = self.t_ns
+        dt_ns = 0 if last is None else t_ns - last
+        self._sync_members()
+        inner = self.inner
+        if inner is not None:
+            LX, LP, lints = inner._x, inner._P, inner._ints
+            lreals = inner._reals if inner._plain else inner._reals_for(dt_ns)
+        else:
+            LX, LP, lints, lreals = self._no_linear
+        mix = self.mode == 'imm' and last is not None
+        M = (
+            np.ascontiguousarray(self.markov_matrix(dt_ns), np.float64).ravel()
+            if mix
+            else self._no_mixing
+        )
+        terms, coefs, count = self._packed(layout)
+        z = np.ascontiguousarray(z, np.float64)
+        J, m, nf = self.J, len(z), self.nf
+        mask = np.zeros(m, np.bool_) if angle is None else np.ascontiguousarray(angle, np.bool_)
+        out = np.empty(kernel.out_size(J, nf, m))
+        status = ekf_kernel.bank_step(
+            LX, LP, lints, lreals, self._EX, self._EP, self._ekind, self._eiz, self._epar,
+            self._eang, self._which, self._dims, self._uslots, self._local_flat, terms, coefs,
+            count, self._fterms, self._fcoefs, self._fcount, self._unwrap, self._fangles,
+            np.ascontiguousarray(self.probabilities, np.float64), M, float(self.floor), mix, z,
+            np.ascontiguousarray(R, np.float64), mask, dt_ns * 1e-9, float(gate), out,
+        )  # fmt: skip
+        if status == kernel.UPDATED:
+            self.probabilities = out[:J]
+            self.t_ns = t_ns
+            self.steps += 1
+            if inner is not None:
+                inner.t_ns = t_ns
+                inner.steps += 1
+                inner._stale()
+            self._fused_cache = (out[J : J + nf], out[J + nf : J + nf + nf * nf].reshape(nf, nf))
+            return StepResult.from_block('updated', out, J, m, nf)
+        if status == kernel.GATED:
+            return StepResult.from_block('gated', out, J, m, nf)
+        if status == kernel.NOT_POSITIVE_DEFINITE:
+            raise ValueError('innovation covariance is not positive definite')
+        raise ValueError(
+            'innovation, its covariance or the update is not finite; measurement not used'
+        )
 
     def _step(
         self,
@@ -999,6 +1174,7 @@ class AugmentedBank:
         )
 
     def _restore(self, snap: tuple[Any, ...]) -> None:
+        self._fused_cache = None
         inner, members, self.probabilities, self.t_ns, self.steps = snap
         if inner is not None and self.inner is not None:
             (
@@ -1030,6 +1206,8 @@ class AugmentedBank:
     def fused(self) -> tuple[np.ndarray, np.ndarray]:
         """Fused mean Σ p_j x̂_j and covariance Σ p_j (P_j + d_j d_j^T), d_j = x̂_j − x̂, on the fused states
         (derived quantities of the EKF members; angles unwrapped about the most probable model's)."""
+        if self._fused_cache is not None:  # the compiled step's
+            return self._fused_cache[0].copy(), self._fused_cache[1].copy()
         nf, p = self.nf, self.probabilities
         Xf = np.zeros((self.J, nf))
         Pf = np.zeros((self.J, nf, nf))

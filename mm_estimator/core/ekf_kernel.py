@@ -24,13 +24,18 @@ import numpy as np
 from numba import njit
 
 from mm_estimator.core.kernel import (
+    GATED,
     LOG_2PI,
     NOT_FINITE,
     NOT_POSITIVE_DEFINITE,
     UPDATED,
+    bayes_floor,
     cholesky_inverse,
     turn_fq,
 )
+from mm_estimator.core.kernel import _fuse as kernel_fuse
+from mm_estimator.core.kernel import model_fq as kernel_model_fq
+from mm_estimator.core.kernel import unpack as kernel_unpack
 
 # the EKF kinds (beside the linear kernel's KINEMATIC, TURN, TABLE)
 UNICYCLE, CONSTANT_TURN = 3, 4
@@ -508,6 +513,282 @@ def whiten_stack(y: np.ndarray, S: np.ndarray, w: np.ndarray, nis: np.ndarray) -
     return True
 
 
+# ----------------------------------------------------------------------------- a bank step in one call
+
+
+@njit(cache=True)
+def _mix_target(
+    j: int,
+    prob: np.ndarray,
+    M: np.ndarray,
+    X: np.ndarray,
+    P: np.ndarray,
+    local: np.ndarray,
+    unwrap: np.ndarray,
+    x0: np.ndarray,
+    P0: np.ndarray,
+    xs: np.ndarray,
+) -> float:
+    """The IMM interaction for target j into x0 (n), P0 (n x n) (union space, zero outside j's states);
+    returns c̄_j = Σ_i M_ij μ_i.  As :func:`mm_estimator.core.kernel.imm_mix` (x̂^{i→j}: source i's
+    estimate of the states both have, target j's own on the states only j has, cross-covariance zero),
+    with the ``unwrap`` states (angles) of the sources taken as x̂^j + wrap(x̂^i − x̂^j)."""
+    J, n = X.shape
+    c = 0.0
+    for i in range(J):
+        c += M[i * J + j] * prob[i]
+    div = c if c > 0.0 else 1.0
+    for a in range(n):
+        x0[a] = 0.0
+        for b in range(n):
+            P0[a, b] = 0.0
+    for sweep in range(2):  # 0: x̂^{0j} = Σ_i μ_{i|j} x̂^{i→j};  1: P^{0j}
+        for i in range(J):
+            mu = M[i * J + j] * prob[i] / div
+            for a in range(n):
+                if local[j * n + a] < 0:
+                    continue
+                if local[i * n + a] >= 0:
+                    v = X[i, a]
+                    for u in unwrap:
+                        if u == a:
+                            v = X[j, a] + wrap(X[i, a] - X[j, a])
+                else:
+                    v = X[j, a]
+                xs[a] = v
+            if sweep == 0:
+                for a in range(n):
+                    if local[j * n + a] >= 0:
+                        x0[a] += mu * xs[a]
+                continue
+            for a in range(n):
+                if local[j * n + a] < 0:
+                    continue
+                ia = local[i * n + a] >= 0
+                da = xs[a] - x0[a]
+                for b in range(n):
+                    if local[j * n + b] < 0:
+                        continue
+                    ib = local[i * n + b] >= 0
+                    if ia and ib:
+                        pab = P[i, a, b]
+                    elif not ia and not ib:
+                        pab = P[j, a, b]
+                    else:
+                        pab = 0.0
+                    P0[a, b] += mu * (pab + da * (xs[b] - x0[b]))
+    return c
+
+
+@njit(cache=True)
+def bank_step(
+    LX: np.ndarray,
+    LP: np.ndarray,
+    lints: np.ndarray,
+    lreals: np.ndarray,
+    EX: np.ndarray,
+    EP: np.ndarray,
+    ekind: np.ndarray,
+    eiz: np.ndarray,
+    epar: np.ndarray,
+    eang: np.ndarray,
+    which: np.ndarray,
+    dims: np.ndarray,
+    uslots: np.ndarray,
+    local: np.ndarray,
+    terms: np.ndarray,
+    coefs: np.ndarray,
+    count: np.ndarray,
+    fterms: np.ndarray,
+    fcoefs: np.ndarray,
+    fcount: np.ndarray,
+    unwrap: np.ndarray,
+    fangles: np.ndarray,
+    prob: np.ndarray,
+    M: np.ndarray,
+    floor: float,
+    mix: bool,
+    z: np.ndarray,
+    R: np.ndarray,
+    angle: np.ndarray,
+    dt: float,
+    gate: float,
+    out: np.ndarray,
+) -> int:
+    """One measurement for a bank of linear models (the inner FilterBank's LX (J_l, n + 1), LP, its packed
+    tables ``lints``, ``lreals`` of this dt) and EKF members (EX (K, dmax) their own means, EP (K, dmax²)
+    their covariances flat; ``ekind``, ``eiz``, ``epar``, ``eang`` (−1 padded angle slots) as
+    :func:`ekf_predict` takes them), in one call: IMM mixing (``mix``, :func:`_mix_target`), every model's
+    predict and EKF update (:func:`ekf_update`, the linear models' rows are their measured states),
+    whitening, the gate, Bayes and the floor, the fusion.  Model j (bank order) is linear (``which[j]`` =
+    0) or an EKF member (1), the ``pos``-th of its group by its rank in ``which``; ``dims``, ``uslots``
+    (J, dmax) its union slots, ``local`` (J n) flat union state -> own index or −1.  Its rows:
+    terms[j, :count[j]], coefs (as :func:`rows_evaluate`); its fused rows fterms, fcoefs, fcount (EKF
+    members; a linear model's fused states are the first nf union states).  ``unwrap``: the union angle
+    states (mixing), ``fangles``: the fused angles (averaged about the most probable model's).
+    ``out`` as kernel.step's: p (J), fused mean (nf), covariance (nf²), ỹ (J m), S (J m²), NIS (J),
+    log-likelihood (J), L⁻¹ ỹ (J m).  Returns UPDATED, GATED, NOT_POSITIVE_DEFINITE or NOT_FINITE;
+    nothing is changed unless UPDATED."""
+    J = which.shape[0]
+    n = LX.shape[1] - 1
+    m = z.shape[0]
+    nf = fterms.shape[1]
+    dmax = uslots.shape[1]
+    _, _, _, lkind, ldims, lslots, _, lpower, ltable, lpar, _ = kernel_unpack(lints, lreals)
+    ldmax = lslots.shape[0] // LX.shape[0] if LX.shape[0] > 0 else 1
+    ldd = ldmax * ldmax
+    # own-space estimates of every model (bank order), their group positions
+    pos = np.empty(J, np.int64)
+    nl, ne = 0, 0
+    xo = np.zeros((J, dmax))
+    Po = np.zeros((J, dmax, dmax))
+    for j in range(J):
+        d = dims[j]
+        if which[j] == 0:
+            pos[j] = nl
+            nl += 1
+            for a in range(d):
+                xo[j, a] = LX[pos[j], uslots[j, a]]
+                for b in range(d):
+                    Po[j, a, b] = LP[pos[j], uslots[j, a], uslots[j, b]]
+        else:
+            pos[j] = ne
+            ne += 1
+            for a in range(d):
+                xo[j, a] = EX[pos[j], a]
+                for b in range(d):
+                    Po[j, a, b] = EP[pos[j], a * d + b]
+    prior = prob
+    if mix:  # the IMM interaction on the union states
+        X = np.zeros((J, n))
+        P = np.zeros((J, n, n))
+        for j in range(J):
+            d = dims[j]
+            for a in range(d):
+                X[j, uslots[j, a]] = xo[j, a]
+                for b in range(d):
+                    P[j, uslots[j, a], uslots[j, b]] = Po[j, a, b]
+        prior = np.empty(J)
+        x0 = np.empty(n)
+        P0 = np.empty((n, n))
+        xs = np.empty(n)
+        for j in range(J):
+            prior[j] = _mix_target(j, prob, M, X, P, local, unwrap, x0, P0, xs)
+            d = dims[j]
+            for a in range(d):
+                xo[j, a] = x0[uslots[j, a]]
+                for b in range(d):
+                    Po[j, a, b] = 0.5 * (
+                        P0[uslots[j, a], uslots[j, b]] + P0[uslots[j, b], uslots[j, a]]
+                    )
+    o = J + nf + nf * nf
+    Y = out[o : o + J * m].reshape((J, m))
+    o += J * m
+    S3 = out[o : o + J * m * m].reshape((J, m, m))
+    o += J * m * m
+    nis = out[o : o + J]
+    o += J
+    loglik = out[o : o + J]
+    o += J
+    W = out[o : o + J * m].reshape((J, m))
+    F = np.empty((ldmax, ldmax))
+    Q = np.empty((ldmax, ldmax))
+    noangle = np.zeros(0, np.int64)
+    for j in range(J):
+        d = dims[j]
+        k = pos[j]
+        x = xo[j, :d].copy()
+        Pj = Po[j, :d, :d].copy()
+        ang = noangle
+        if which[j] == 1:
+            c = 0
+            while c < eang.shape[1] and eang[k, c] >= 0:
+                c += 1
+            ang = eang[k, :c]
+            if dt > 0.0:
+                ekf_predict(ekind[k], eiz[k], epar[k], ang, x, Pj, dt)
+        elif dt > 0.0:  # x̂⁻ = F x̂, P⁻ = F P Fᵀ + Q
+            kernel_model_fq(lkind[k], d, ldmax, lpower[k * 2 * ldd : (k + 1) * 2 * ldd],
+                            ltable[k * 2 * ldd : (k + 1) * 2 * ldd], lpar[2 * k : 2 * k + 2], dt, F, Q)  # fmt: skip
+            xp = np.empty(d)
+            for a in range(d):
+                acc = 0.0
+                for b in range(d):
+                    acc += F[a, b] * x[b]
+                xp[a] = acc
+            FP = np.empty((d, d))
+            for a in range(d):
+                for b in range(d):
+                    acc = 0.0
+                    for e in range(d):
+                        acc += F[a, e] * Pj[e, b]
+                    FP[a, b] = acc
+            for a in range(d):
+                x[a] = xp[a]
+                for b in range(d):
+                    acc = Q[a, b]
+                    for e in range(d):
+                        acc += FP[a, e] * F[b, e]
+                    Pj[a, b] = acc
+        status, ll = ekf_update(x, Pj, ang, terms[j, : count[j]], coefs[j, : count[j]], z, R,
+                                angle, Y[j], S3[j])  # fmt: skip
+        if status != UPDATED:
+            return status
+        loglik[j] = ll
+        xo[j, :d] = x
+        Po[j, :d, :d] = Pj
+    if not whiten_stack(Y, S3, W, nis):
+        return NOT_FINITE
+    if gate > 0.0 and nis.min() > gate * gate:
+        return GATED
+    p_out = out[:J]
+    bayes_floor(prior, loglik, floor, p_out)
+    # commit, then the fusion
+    Xf = np.zeros((J, nf))
+    Pf = np.zeros((J, nf, nf))
+    for j in range(J):
+        d = dims[j]
+        k = pos[j]
+        if which[j] == 0:
+            for a in range(n + 1):
+                LX[k, a] = 0.0
+                for b in range(n + 1):
+                    LP[k, a, b] = 0.0
+            for a in range(d):
+                LX[k, uslots[j, a]] = xo[j, a]
+                for b in range(d):
+                    LP[k, uslots[j, a], uslots[j, b]] = Po[j, a, b]
+            for a in range(nf):
+                Xf[j, a] = LX[k, a]
+                for b in range(nf):
+                    Pf[j, a, b] = LP[k, a, b]
+        else:
+            for a in range(d):
+                EX[k, a] = xo[j, a]
+                for b in range(d):
+                    EP[k, a * d + b] = Po[j, a, b]
+            moments(xo[j, :d], Po[j, :d, :d].copy(), fterms[k, : fcount[k]],
+                    fcoefs[k, : fcount[k]], Xf[j], Pf[j])  # fmt: skip
+    ref = 0
+    for j in range(J):
+        if p_out[j] > p_out[ref]:
+            ref = j
+    for r in fangles:
+        for j in range(J):
+            Xf[j, r] = Xf[ref, r] + wrap(Xf[j, r] - Xf[ref, r])
+    mean = out[J : J + nf]
+    cov = out[J + nf : J + nf + nf * nf]
+    kernel_fuse(Xf, Pf, p_out, nf, mean, cov)
+    for r in fangles:
+        mean[r] = wrap(mean[r])
+    for a in range(nf):
+        for b in range(a):
+            v = 0.5 * (cov[a * nf + b] + cov[b * nf + a])
+            cov[a * nf + b] = v
+            cov[b * nf + a] = v
+    return UPDATED
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every function here with the types the members call it with."""
     angles = np.array([2], np.int64)
@@ -533,3 +814,27 @@ def warm_up() -> None:
         )
     for fn in (wrap, g_series, k_series):
         fn(0.5)
+    _warm_up_bank()
+
+
+def _warm_up_bank() -> None:
+    """:func:`bank_step` as AugmentedBank calls it: with and without linear models, floored and imm."""
+    from mm_estimator.core.augmented import AugmentedBank  # noqa: PLC0415  it imports this module
+    from mm_estimator.core.models import build_model  # noqa: PLC0415
+    from mm_estimator.core.nonlinear import constant_turn_model, unicycle_model  # noqa: PLC0415
+
+    cv = build_model('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.1})
+    uni = unicycle_model('u', [0.1, 0.1]).with_initial(np.zeros(5), np.eye(5), False)
+    turn = constant_turn_model('t', ('x', 'y'), 0.1, 0.01).with_initial(
+        np.zeros(5), np.eye(5), False
+    )
+    cv = cv.with_initial(np.zeros(4), np.eye(4), False)
+    M = np.array([[0.9, 0.1], [0.1, 0.9]])
+    for models in ((cv, uni), (uni, turn)):
+        for mode in ('floored', 'imm'):
+            bank = AugmentedBank(models, np.full(2, 0.5), ('x', 'y', 'yaw'), mode, 0.01, M)
+            for k, rows in enumerate((['x', 'y'], ['yaw'], ['x', 'y'])):
+                z = np.full(len(rows), 0.1)
+                bank.step((k + 1) * 10_000_000, bank.measurement_indices(rows), z,
+                          np.eye(len(rows)), np.array([r == 'yaw' for r in rows]))  # fmt: skip
+                bank.fused()
