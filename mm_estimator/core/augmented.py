@@ -706,6 +706,11 @@ class AugmentedBank:
     t_ns).  Fusion on the fused states: a state or a derived quantity of each model (the mean of a derived
     quantity q(x̂), its covariance ∇q P ∇qᵀ), 0 for one it lacks; an angle is averaged unwrapped about the
     most probable model's value.
+
+    Without augmented models a step (but one that initialises a state from the measurement) is one
+    compiled call, :func:`~mm_estimator.core.ekf_kernel.bank_step`, on the inner bank's arrays and the
+    EKF members' (whose x, P are views of the bank's EX, EP rows); the Python step below is the one of
+    banks with augmented models and of initialising steps.
     """
 
     def __init__(

@@ -1,9 +1,14 @@
 """The EKF members' step compiled with numba (unicycle, constant_turn): the one implementation of it.
 
-Plain loops beside the formulas of :mod:`mm_estimator.core.nonlinear` (its docstring derives them);
-:class:`~mm_estimator.core.nonlinear.EKFMember` calls :func:`ekf_predict` and :func:`ekf_update`, once
-each per member and step, and the models' ``step`` (f, F, Q) and derived quantities call
-:func:`transition_fq` and :func:`derived_value`.
+Plain loops beside the formulas of :mod:`mm_estimator.core.nonlinear` (its docstring derives them).
+A bank of linear models and EKF members (no augmented model) steps in one call of :func:`bank_step`
+(:meth:`~mm_estimator.core.augmented.AugmentedBank.step`): IMM mixing across the unequal state spaces
+(angles unwrapped about the target's), every model's predict (the linear ones by
+:func:`~mm_estimator.core.kernel.model_fq`) and update (:func:`ekf_update`), whitening, the gate, Bayes
+and the floor, the fusion — the formulas of :mod:`mm_estimator.core.kernel`.  The other steps (a state
+initialised from the measurement, a bank with augmented models) call
+:class:`~mm_estimator.core.nonlinear.EKFMember`'s :func:`ekf_predict` and :func:`ekf_update`; the
+models' ``step`` (f, F, Q) and derived quantities call :func:`transition_fq` and :func:`derived_value`.
 
 * predict:      x̂⁻ = f(x̂, T),  P⁻ = F P Fᵀ + Q  (F = ∂f/∂x at x̂, symmetrised; angle states wrapped)
 * rows:         h(x) = Σ c_q q(x),  H = Σ c_q ∇q(x)  (q a state or a derived quantity)
