@@ -669,6 +669,11 @@ class _EKF:
     def predict(self, dt: float) -> None:
         self.filter.predict(dt)
 
+    @property
+    def pending(self) -> np.ndarray:
+        """Own states still to be taken from the first measurement of them."""
+        return self.filter.pending
+
     def pending_in(self, rows: MemberRows) -> bool:
         return self.filter.pending_in(rows)
 
@@ -891,6 +896,7 @@ class AugmentedBank:
     def reset(self) -> None:
         """Filters and probabilities back to their priors; time forgotten."""
         self._fused_cache = None
+        self._settled = False  # some state may be pending initialisation
         if self.inner is not None:
             self.inner.reset()
         for m in self.members:
@@ -989,8 +995,17 @@ class AugmentedBank:
         return result
 
     def _pending(self, layout: Layout) -> bool:
-        """Whether some state this measurement measures is still to be initialised from it."""
+        """Whether some state this measurement measures is still to be initialised from it (once no state of
+        any model is, until reset or restore: no)."""
+        if self._settled:
+            return False
         inner = self.inner
+        if not (
+            (inner is not None and bool(inner.pending.any()))
+            or any(bool(m.pending.any()) for m in self.members)
+        ):
+            self._settled = True
+            return False
         if inner is not None and bool(inner.pending[:, layout.inner].any()):
             return True
         return any(m.pending_in(r) for m, r in zip(self.members, layout.member))
@@ -1180,6 +1195,7 @@ class AugmentedBank:
 
     def _restore(self, snap: tuple[Any, ...]) -> None:
         self._fused_cache = None
+        self._settled = False
         inner, members, self.probabilities, self.t_ns, self.steps = snap
         if inner is not None and self.inner is not None:
             (
