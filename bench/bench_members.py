@@ -1,9 +1,10 @@
 """Cost per step (predict + update + fusion) of the EKF members beside the linear kinds, m = 2.
 
 J = 3 and J = 8 members of one kind (different q), modes floored and imm, one bank step plus
-``bank.fused()`` per measurement; and a mixed bank (2 constant_velocity + 1 unicycle).  The EKF
-members run in the compiled EKF kernel (core/ekf_kernel.py) inside the Python combiner
-(AugmentedBank); the linear kinds in the compiled linear kernel (FilterBank)."""
+``bank.fused()`` per measurement; a mixed bank (2 constant_velocity + 1 unicycle); one EKF member's
+predict and update alone.  A bank with EKF members (an AugmentedBank) steps in one call of the compiled
+ekf_kernel.bank_step; the linear kinds alone in the compiled linear kernel (FilterBank, kernel.step).
+README.md ("What an EKF member costs") has the figures before and after the EKF kernel."""
 
 from __future__ import annotations
 
