@@ -16,19 +16,22 @@ from mm_estimator.core.augmented import make_bank
 from mm_estimator.core.models import build_model
 
 
-def bank_run(mode, steps=120, seed=7):
+def bank_run(mode, steps=120, seed=7, compiled=True, first=False, gate=0.0):
     '''A unicycle (gyro bias, vertical), a constant turn and a constant velocity model, stepped with plain,
-    derived, combined and angle rows; per step the probabilities, the fused mean and covariance.'''
+    derived, combined and angle rows; per step the status, probabilities, the fused mean and covariance.
+    ``compiled=False``: every step by the Python combiner; ``first``: states initialised from the first
+    measurement of them; ``gate``: the gate, with an outlier every 17 steps.'''
     models = [
         nl.unicycle_model('u', [0.3, 0.05], gyro_bias=True, q_bias=1e-4, vertical=True, q_z=0.01),
         nl.constant_turn_model('t', ('x', 'y'), 0.2, 0.01),
         build_model('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.2}),
     ]
     x0 = ([0, 0, 0.1, 3, 0.2, 0, 0, 0], [0, 0, 3, 0.3, 0.2], [0, 0, 3, 0.3])
-    models = [m.with_initial(np.array(x, float), np.eye(m.dim), False) for m, x in zip(models, x0)]
+    models = [m.with_initial(np.array(x, float), np.eye(m.dim), first) for m, x in zip(models, x0)]
     M = np.array([[0.9, 0.05, 0.05], [0.05, 0.9, 0.05], [0.1, 0.1, 0.8]])
     fused = ('x', 'y', 'vx', 'vy', 'yaw')
     bank = make_bank(models, np.array([0.3, 0.3, 0.4]), fused, mode, 0.02, M if mode == 'imm' else None)
+    bank._compiled = bank._compiled and compiled
     rng = np.random.default_rng(seed)
     rows = [('x', 'y'), ('v', 'wz'), ('wz + gyro_bias_z',), ('yaw',), ('vx', 'vy')]
     t = 1_000_000_000
@@ -39,10 +42,13 @@ def bank_run(mode, steps=120, seed=7):
         z = rng.normal(0, 0.3, len(r)) + np.array([3.0 * k * 0.035 if q in ('x', 'v') else 0.0 for q in r])
         if r == ('yaw',):
             z[0] = math.pi - 0.02
+        if gate > 0.0 and k % 17 == 16:
+            z = z + 100.0
         angle = np.array([q == 'yaw' for q in r])
-        res = bank.step(t, bank.measurement_indices(r), z, 0.05 * np.eye(len(r)), angle, 0.0)
+        res = bank.step(t, bank.measurement_indices(r), z, 0.05 * np.eye(len(r)), angle, gate)
         mean, cov = bank.fused()
-        out.append(np.concatenate([[res.status == 'updated'], bank.probabilities, mean, cov.ravel()]))
+        status = ('updated', 'gated', 'initialized').index(res.status)
+        out.append(np.concatenate([[status], bank.probabilities, mean, cov.ravel()]))
     return np.array(out)
 """
 
@@ -66,5 +72,25 @@ def test_plain_python_ekf_kernel_equals_the_compiled_one(tmp_path):
     exec(BANK, scope)  # noqa: S102  the same code, compiled kernels
     for mode in ('floored', 'imm'):
         compiled = scope['bank_run'](mode)
-        assert compiled[:, 0].all()  # every step updated
+        assert (compiled[:, 0] == 0).all()  # every step updated
         np.testing.assert_allclose(compiled, plain[mode], rtol=1e-12, atol=1e-12, err_msg=mode)
+
+
+def test_one_call_bank_step_equals_the_python_combiner():
+    """ekf_kernel.bank_step (one call per step) against AugmentedBank's Python step (the members'
+    compiled predict and update, mixing, Bayes and fusion in Python), with states initialised from the
+    first measurement (those steps take the Python step in both) and gated outliers."""
+    scope: dict = {}
+    exec(BANK, scope)  # noqa: S102
+    run = scope['bank_run']
+    for mode in ('static', 'floored', 'imm'):
+        for first, gate in ((False, 0.0), (True, 6.0)):
+            one = run(mode, compiled=True, first=first, gate=gate)
+            python = run(mode, compiled=False, first=first, gate=gate)
+            np.testing.assert_array_equal(one[:, 0], python[:, 0])
+            if gate:
+                assert (one[:, 0] == 1).sum() >= 5  # the outliers were gated
+            if first:
+                assert (one[:, 0] == 2).sum() >= 3  # and states initialised
+            scale = np.maximum(1.0, np.abs(python).max(axis=0))
+            assert (np.abs(one - python) <= 1e-9 * scale).all(), (mode, first, gate)
