@@ -212,3 +212,32 @@ def test_a_late_measurement_enters_the_windows_once() -> None:
     finally:
         node.destroy_node()
         ctx.try_shutdown()
+
+
+@pytest.mark.parametrize('K', [1, 5, 7, 23])
+def test_batched_window_feeds_equal_one_at_a_time(K: int) -> None:
+    """NisWindow.add_many and WhitenessMonitor.add_whitened_many (the compiled path's batches) leave
+    the windows as K single adds would, also when a batch is longer than the window and holds NaN."""
+    from mm_estimator.core.monitor import WhitenessMonitor
+    from mm_estimator.ros.diagnostics import NisWindow
+
+    rng = np.random.default_rng(K)
+    J, m, size = 3, 2, 6
+    one, many = NisWindow(J, size), NisWindow(J, size)
+    w_one, w_many = (WhitenessMonitor(['a', 'b', 'c'], window=20) for _ in range(2))
+    for _ in range(4):
+        nis = rng.normal(size=(K, J))
+        W = rng.normal(size=(K * 5, J, m))
+        W[rng.integers(0, K * 5)] = np.nan
+        for row in nis:
+            one.add(row, m)
+        many.add_many(nis, m)
+        for w in W:
+            w_one.add_whitened('fix', w)
+        w_many.add_whitened_many('fix', W)
+        np.testing.assert_array_equal(one.values, many.values)
+        np.testing.assert_array_equal(one.dof, many.dof)
+        assert one.count == many.count
+        ring_one, ring_many = w_one.rings['fix'], w_many.rings['fix']
+        np.testing.assert_array_equal(ring_one.buf, ring_many.buf)
+        assert ring_one.count == ring_many.count and w_one.rejected == w_many.rejected
