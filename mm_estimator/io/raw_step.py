@@ -167,8 +167,8 @@ class RawPath:
     """The compiled per-message path of one topic, for a :class:`FilterBank` (see the module).
 
     Built by :meth:`mm_estimator.estimator.Estimator.raw_path` for one stream (its ``counts`` are
-    kept, its ``cfg.gate`` read at every step: it may change at run time); ``step(raw)`` returns PUBLISH (then
-    :meth:`message` gives the four outputs' bytes), NOT_FINITE or SLOW.  The whitened innovations and
+    kept, its ``cfg.gate`` read at every step: it may change at run time); ``step(raw)`` returns
+    PUBLISH (then :meth:`message` gives the four outputs' bytes), NOT_FINITE or SLOW.  The whitened innovations and
     NIS of the steps are kept for :data:`PENDING` steps and handed to ``sink`` (:meth:`flush`) when
     full and whenever the caller needs them."""
 
@@ -243,10 +243,11 @@ class RawPath:
         x, P = bank.x, bank.P
         ints, reals = bank.tables
         code, t = raw_step(
-            np.frombuffer(raw, np.uint8), self.dec, self.lead, self.trail, self.values,
-            self.iscr, self.cols, self.R, self.cov_block, self.want,
-            bank.pending_states, -1 if last is None else last, x, P, self.prob, ints, reals, self.idx, self.angle,
-            float(self.stream.cfg.gate), bank.imm, out, self.work, self.enc, self.at, self.gather, self.full,
+            np.frombuffer(raw, np.uint8), self.dec, self.lead, self.trail, self.values, self.iscr,
+            self.cols, self.R, self.cov_block, self.want, bank.pending_states,
+            -1 if last is None else last, x, P, self.prob, ints, reals, self.idx, self.angle,
+            float(self.stream.cfg.gate), bank.imm, out, self.work, self.enc, self.at, self.gather,
+            self.full,
         )  # fmt: skip
         if code == SLOW:
             return SLOW
