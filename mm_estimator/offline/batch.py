@@ -773,6 +773,16 @@ def _died_row(task: Task, exc: BaseException) -> dict[str, Any]:
     return row
 
 
+def _completed(futures: Sequence[Future[Any]], stop: threading.Event) -> Iterator[Future[Any]]:
+    """The futures as they finish, until all have or ``stop`` is set (looked at every 50 ms)."""
+    pending = as_completed(futures)
+    while not stop.is_set() and not pending.is_empty():
+        batch = pending.next_batch(block=False)
+        if not batch:
+            stop.wait(0.05)
+        yield from batch  # finished already: their rows are kept
+
+
 def run_batch(
     client: Client,
     tasks: Sequence[Task],
@@ -806,10 +816,16 @@ def run_batch(
         dynamic_ncols=True,
     )
     futures: list[Future[dict[str, Any]]] = []
+    stop = threading.Event()
+    handler = None
+    if threading.current_thread() is threading.main_thread():
+        # Ctrl-C sets a flag that the loop below reads between rows: a KeyboardInterrupt raised
+        # wherever the main thread is (inside Dask's client, which may catch it) could be lost
+        handler = signal.signal(signal.SIGINT, lambda signum, frame: stop.set())
     try:
         futures = [client.submit(function, t, pure=False) for t in todo]
         by_future = {f.key: t for f, t in zip(futures, todo)}
-        for fut in as_completed(futures):
+        for fut in _completed(futures, stop):
             task = by_future[fut.key]
             try:
                 row = fut.result()
@@ -826,11 +842,15 @@ def run_batch(
             bar.set_postfix(failed=out.failed, refresh=False)
             if on_row is not None:
                 on_row(row)
+        if stop.is_set():
+            raise KeyboardInterrupt
     except KeyboardInterrupt:
         out.interrupted = True
         bar.leave = False  # the caller's one line says what happened
         client.cancel(futures, force=True)
     finally:
+        if handler is not None:
+            signal.signal(signal.SIGINT, handler)
         bar.close()
         out.rows = [r for r in rows if r is not None]
         out.failed = sum(1 for r in out.rows if r.get('status') != STATUS_OK)
