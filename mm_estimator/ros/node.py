@@ -413,9 +413,8 @@ class EstimatorRuntime:
             self._log.warning(est.last_error or f'{topic}: bank reset')
         elif est.last_error:
             self._log.warning(est.last_error, throttle_duration_sec=WARN_THROTTLE_S)
-        for (
-            p
-        ) in processed:  # each measurement's innovations once: re-applied steps are not new data
+        # each measurement's innovations once: re-applied steps are not new data
+        for p in processed:
             if not p.reapplied:
                 self.record(p)
         every = self.opts is not None and self.opts.publish_reapplied
