@@ -362,20 +362,13 @@ class Estimator:
         :meth:`MeasurementReader.read_many`) is stepped by one compiled call and given as one
         :class:`StepBatch` (when the bank, the topic and its stream allow it; else message by message)."""
         bank = self.bank
-        streams = self.streams.get(topic, [])
-        reader = streams[0].reader if len(streams) == 1 else None
-        if (
-            not isinstance(bank, FilterBank)
-            or not isinstance(reader, MeasurementReader)
-            or not reader.batchable
-            or topic in self.orientation_readers
-            or isinstance(streams[0].idx, slice)
-            or self.history_ns > 0  # each measurement goes into the history (apply)
-        ):
+        stream = self._compiled_stream(topic)
+        if stream is None or not isinstance(bank, FilterBank):
             for k in range(k0, k1):
                 yield from self.handle_decoded(topic, d, k)
             return
-        stream = streams[0]
+        reader = stream.reader
+        assert isinstance(reader, MeasurementReader)
         cfg, counts = stream.cfg, stream.counts
         stamps = d.stamps[k0:k1]
         Z, R, ok = reader.read_many(d.values[k0:k1])
@@ -413,6 +406,23 @@ class Estimator:
                 yield from self.handle_decoded(topic, d, k0 + b)
                 k = b + 1
 
+    def _compiled_stream(self, topic: str) -> Stream | None:
+        """The topic's one stream when compiled code may step its messages: a linear bank, a
+        :attr:`~MeasurementReader.batchable` reader, no orientation source on the topic, measurement
+        rows H = I[idx], no history (each measurement then goes into it, :meth:`apply`)."""
+        streams = self.streams.get(topic, [])
+        if (
+            len(streams) != 1
+            or not isinstance(self.bank, FilterBank)
+            or not isinstance(streams[0].reader, MeasurementReader)
+            or not streams[0].reader.batchable
+            or topic in self.orientation_readers
+            or isinstance(streams[0].idx, slice)
+            or self.history_ns > 0
+        ):
+            return None
+        return streams[0]
+
     def raw_path(
         self, topic: str, outputs: CdrOutputs, sink: Callable[[str, np.ndarray, np.ndarray], None]
     ) -> RawPath | None:
@@ -422,22 +432,16 @@ class Estimator:
         source on the topic, a reader that is not :attr:`~MeasurementReader.batchable`, a general
         measurement, a history (late measurements), an Odometry output with orientation states."""
         bank = self.bank
-        streams = self.streams.get(topic, [])
+        stream = self._compiled_stream(topic)
         if (
-            not isinstance(bank, FilterBank)
-            or len(streams) != 1
-            or topic in self.orientation_readers
-            or self.history_ns > 0
+            stream is None
+            or not isinstance(bank, FilterBank)
+            or not isinstance(stream.reader, MeasurementReader)
             or not outputs.gathered
             or not bank.plain
         ):
             return None
-        stream = streams[0]
         reader = stream.reader
-        if not isinstance(reader, MeasurementReader) or not reader.batchable:
-            return None
-        if isinstance(stream.idx, slice):
-            return None
         cfg = stream.cfg
         cols, R, from_message, block = reader.raw_layout()
         templates, gather, consts = outputs.templates()
