@@ -1058,13 +1058,7 @@ class AugmentedBank:
                 inner._stale()
             self._fused_cache = (out[J : J + nf], out[J + nf : J + nf + nf * nf].reshape(nf, nf))
             return StepResult.from_block('updated', out, J, m, nf)
-        if status == kernel.GATED:
-            return StepResult.from_block('gated', out, J, m, nf)
-        if status == kernel.NOT_POSITIVE_DEFINITE:
-            raise ValueError('innovation covariance is not positive definite')
-        raise ValueError(
-            'innovation, its covariance or the update is not finite; measurement not used'
-        )
+        return StepResult.not_updated(status, out, J, m, nf)
 
     def _step(
         self,

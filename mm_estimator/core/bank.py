@@ -31,7 +31,7 @@ from mm_estimator.core.switching import MarkovSwitching, transition_at
 LOG_2PI = kernel.LOG_2PI
 _MODES = {'static': kernel.STATIC, 'floored': kernel.FLOORED, 'imm': kernel.IMM}
 # looked up once: module attribute look-ups show in a step of a few microseconds
-_kernel_step, _UPDATED, _GATED = kernel.step, kernel.UPDATED, kernel.GATED
+_kernel_step, _UPDATED = kernel.step, kernel.UPDATED
 
 
 def apply_floor(p: Sequence[float], floor: float) -> np.ndarray:
@@ -119,6 +119,18 @@ class StepResult:
         r = cls.__new__(cls)
         r.status, r._values, r._block, r._shape = status, None, block, (J, m, nf)
         return r
+
+    @classmethod
+    def not_updated(cls, status: int, block: np.ndarray, J: int, m: int, nf: int) -> StepResult:
+        """A kernel step that changed nothing: the 'gated' result, or ValueError for a step that was
+        not positive definite or not finite (:data:`kernel.GATED` and the other statuses)."""
+        if status == kernel.GATED:
+            return cls.from_block('gated', block, J, m, nf)
+        if status == kernel.NOT_POSITIVE_DEFINITE:
+            raise ValueError('innovation covariance is not positive definite')
+        raise ValueError(
+            'innovation, its covariance or the update is not finite; measurement not used'
+        )
 
     def _get(self, k: int) -> Any:
         if self._values is None:
@@ -419,13 +431,7 @@ class FilterBank:
             self.t_ns = t_ns
             self.steps += 1
             return StepResult.from_block('updated', block, self.J, m, self.nf)
-        if status == _GATED:
-            return StepResult.from_block('gated', block, self.J, m, self.nf)
-        if status == kernel.NOT_POSITIVE_DEFINITE:
-            raise ValueError('innovation covariance is not positive definite')
-        raise ValueError(
-            'innovation, its covariance or the update is not finite; measurement not used'
-        )
+        return StepResult.not_updated(status, block, self.J, m, self.nf)
 
     def _scratch(self, m: int) -> tuple[np.ndarray, np.ndarray, int]:
         """Per measurement size m: no wrapped angle, the kernel's scratch, the output block's size."""
