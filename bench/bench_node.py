@@ -9,7 +9,12 @@ geometry_msgs/msg/PointStamped for a few seconds at each rate.  Reported per run
 * latency publish -> receipt of the node's odometry output here (p50, p99): the publisher records the
   send time (CLOCK_MONOTONIC, shared by the processes) of every sequence number, the header stamp
   encodes the sequence number, and this process matches the outputs' stamps to it;
-* CPU of the node process over the publishing window (utime + stime from /proc/<pid>/stat).
+* CPU of the node process over the publishing window (utime + stime from /proc/<pid>/stat), and of
+  the publisher and of this (observing) process: the three share the machine's cores.
+
+A relay node (same executor, QoS and four output publishers, no estimation: each message is answered
+with four fixed serialised outputs, the odometry carrying its stamp) gives the latency floor of this
+set-up: what DDS, the executor and the three processes cost without the estimator.
 
 The publisher paces its sends by sleeping until each message is due (no busy-wait, so it does not
 hold a core); when it falls behind, the messages already due go out in a burst.
@@ -44,6 +49,7 @@ JITTER = {'us': 50}  # header stamps 1 ms +- up to this apart (seeded), set by -
 
 
 QOS = {'reliability': 'best_effort'}  # set by --qos
+SAVE = {'dir': ''}  # set by --save-latency
 
 
 def params(J: int) -> dict:
@@ -194,6 +200,64 @@ def run_null_node() -> None:
     ctx.try_shutdown()
 
 
+def run_relay_node() -> None:
+    """The latency floor: the node's executor, QoS and four output publishers, no estimation.  Each raw
+    message is answered with four fixed serialised outputs of the node's sizes (J = 8), the odometry
+    carrying the message's header stamp (bytes 4-12 of both CDR buffers)."""
+    import rclpy
+    from geometry_msgs.msg import PointStamped
+    from nav_msgs.msg import Odometry
+    from rclpy.experimental import EventsExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rclpy.serialization import serialize_message
+    from rclpy.signals import SignalHandlerOptions
+    from std_msgs.msg import Float64MultiArray
+
+    from mm_estimator.config.node_options import node_options
+    from mm_estimator.io.outputs import TOPICS, topic_names
+    from mm_estimator.ros.node import subscription_qos
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node('mm_estimator', context=ctx)
+    names = topic_names(NAMESPACE)
+    out_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    sizes = {'model_probabilities': 8, 'state': 4, 'covariance': 16}
+    pubs, templates = [], []
+    for key, type_name in TOPICS.items():
+        cls = Odometry if type_name.endswith('Odometry') else Float64MultiArray
+        pubs.append(node.create_publisher(cls, names[key], out_qos))
+        msg = cls() if cls is Odometry else Float64MultiArray(data=[0.5] * sizes[key])
+        templates.append(serialize_message(msg))
+    odom = bytearray(templates[-1])
+    fixed = list(zip(pubs[:-1], templates[:-1]))
+    odom_pub = pubs[-1]
+
+    def cb(raw: bytes) -> None:
+        for pub, data in fixed:
+            pub.publish(data)
+        odom[4:12] = raw[4:12]
+        odom_pub.publish(bytes(odom))
+
+    node.create_subscription(
+        PointStamped,
+        TOPIC,
+        cb,
+        subscription_qos(
+            node_options({k: v for k, v in params(3).items() if k.startswith('node.qos.')})
+        ),
+        raw=True,
+    )
+    stop = []
+    signal.signal(signal.SIGINT, lambda *a: stop.append(1))
+    ex = EventsExecutor(context=ctx)
+    ex.add_node(node)
+    while not stop:
+        ex.spin_once(timeout_sec=0.1)
+    node.destroy_node()
+    ctx.try_shutdown()
+
+
 # ----------------------------------------------------------------------------- the bench
 
 
@@ -233,8 +297,8 @@ class Observer:
         self.diag = None
         self.null_count = 0
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-        self.odom = self.node.create_subscription(
-            Odometry, f'{NAMESPACE}/odometry', self._odom, qos
+        self.odom = self.node.create_subscription(  # raw: the stamp is read off the bytes
+            Odometry, f'{NAMESPACE}/odometry', self._odom, qos, raw=True
         )
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._diag, 10)
         self.node.create_subscription(Int64, '/bench/null_count', self._null, 10)
@@ -248,9 +312,11 @@ class Observer:
         while not self.stop.is_set():
             self.ex.spin_once(timeout_sec=0.05)
 
-    def _odom(self, msg) -> None:
+    def _odom(self, raw: bytes) -> None:
+        order = 'little' if raw[1] & 1 else 'big'  # CDR encapsulation: 0x0001 little-endian
+        sec = int.from_bytes(raw[4:8], order, signed=True)
         self.receipts.append(
-            (msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, time.monotonic_ns())
+            (sec * 1_000_000_000 + int.from_bytes(raw[8:12], order), time.monotonic_ns())
         )
 
     def _diag(self, msg) -> None:
@@ -311,7 +377,9 @@ def bench_target(
             env,
         )
     else:
-        proc = start([sys.executable, __file__, '--qos', QOS['reliability'], '--null-node'], env)
+        proc = start(
+            [sys.executable, __file__, '--qos', QOS['reliability'], f'--{kind}-node'], env
+        )
     obs.diag, obs.null_count = None, 0
     rows = []
     sampler = CpuSampler(proc.pid)
@@ -320,11 +388,11 @@ def bench_target(
     pub = None
     try:
         deadline = time.monotonic() + 60
-        ready = (
-            (lambda: obs.diag is not None and obs.odom.get_publisher_count() > 0)
-            if kind == 'node'
-            else (lambda: obs.node.count_subscribers(TOPIC) > 0)
-        )
+        ready = {
+            'node': lambda: obs.diag is not None and obs.odom.get_publisher_count() > 0,
+            'relay': lambda: obs.odom.get_publisher_count() > 0,
+            'null': lambda: obs.node.count_subscribers(TOPIC) > 0,
+        }[kind]
         while time.monotonic() < deadline and not ready():
             time.sleep(0.1)
         pub = subprocess.Popen(
@@ -345,6 +413,7 @@ def bench_target(
             stdout=subprocess.PIPE,
             text=True,
         )
+        pub_cpu, obs_cpu = CpuSampler(pub.pid), CpuSampler(os.getpid())
         for rate in RATES:
             received0, processed0 = obs.counts() if kind == 'node' else (obs.null_count, 0)
             receipts0 = len(obs.receipts)
@@ -355,11 +424,16 @@ def bench_target(
             n = sends.shape[1]
             window_s = (sends[1, -1] - sends[1, 0]) * 1e-9
             time.sleep(0.1)
-            cpu = sampler.share(int(sends[1, 0]), int(sends[1, -1]))  # over the publishing window
+            # the CPU shares over the publishing window
+            window = int(sends[1, 0]), int(sends[1, -1])
+            cpu = sampler.share(*window)
+            others = pub_cpu.share(*window), obs_cpu.share(*window)
             if kind == 'node':  # until the backlog is worked off: no new output and no new count
                 settle(lambda: (len(obs.receipts), obs.counts()), quiet_s=1.5, limit_s=30.0)
                 received, processed = obs.counts()
                 received, processed = received - received0, processed - processed0
+            elif kind == 'relay':
+                received = processed = settle(lambda: len(obs.receipts)) - receipts0
             else:
                 received = processed = settle(lambda: obs.null_count) - received0
             rows.append(
@@ -373,9 +447,10 @@ def bench_target(
                     window_s,
                     cpu,
                     sends,
-                    obs.receipts[receipts0:] if kind == 'node' else [],
+                    obs.receipts[receipts0:] if kind != 'null' else [],
                 )
             )
+            rows[-1]['cpu_publisher'], rows[-1]['cpu_observer'] = others
             rows[-1]['rss'] = rss_mb(proc.pid)
             pub.stdin.write('next\n')
             pub.stdin.flush()
@@ -383,6 +458,8 @@ def bench_target(
         if pub is not None:
             pub.stdin.close()
             pub.wait(30)
+            pub_cpu.stop()
+            obs_cpu.stop()
         sampler.stop()
         proc.send_signal(signal.SIGINT)
         try:
@@ -442,6 +519,8 @@ def row(
         index = {int(s): i for i, s in enumerate(sends[0])}
         pairs = [(got[i], sends[1, index[int(s)]]) for i, s in enumerate(seq) if int(s) in index]
         latency = np.array([g - s for g, s in pairs]) * 1e-6
+        if SAVE['dir']:
+            np.save(Path(SAVE['dir']) / f'latency_{kind}{J}_{rate}.npy', np.array(pairs))
     return {
         'kind': kind,
         'J': J,
@@ -491,6 +570,13 @@ def main(argv: list[str] | None = None) -> int:
         '--publisher', nargs=3, metavar=('RATES', 'SECONDS', 'OUT_DIR'), help=argparse.SUPPRESS
     )
     ap.add_argument('--null-node', action='store_true', help=argparse.SUPPRESS)
+    ap.add_argument('--relay-node', action='store_true', help=argparse.SUPPRESS)
+    ap.add_argument(
+        '--save-latency',
+        metavar='DIR',
+        default='',
+        help="also save each row's (receipt, send) ns pairs as DIR/latency_<target>_<rate>.npy",
+    )
     args = ap.parse_args(argv)
     QOS['reliability'] = args.qos
     JITTER['us'] = args.jitter_us
@@ -502,6 +588,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.null_node:
         run_null_node()
         return 0
+    if args.relay_node:
+        run_relay_node()
+        return 0
+    SAVE['dir'] = args.save_latency
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONPATH=str(ROOT))
     env.setdefault('ROS_DOMAIN_ID', str(60 + os.getpid() % 40))
     env.setdefault('OPENBLAS_NUM_THREADS', '1')
@@ -516,7 +606,8 @@ def main(argv: list[str] | None = None) -> int:
         rows = []
         try:
             with tempfile.TemporaryDirectory(prefix='bench_node_') as tmp:
-                targets = [('null', 0)] + [('node', int(J)) for J in args.models.split(',')]
+                targets = [('null', 0), ('relay', 0)]
+                targets += [('node', int(J)) for J in args.models.split(',')]
                 for kind, J in targets:
                     rows += bench_target(kind, J, args.seconds, env, Path(tmp), obs)
         finally:
@@ -647,10 +738,10 @@ def print_table(rows: list[dict]) -> None:
     null = {r['rate']: r['throughput'] for r in rows if r['kind'] == 'null'}
     print(
         f'{"target":<10} {"rate/s":>7} {"sent":>7} {"recv":>7} {"proc":>7} {"lost":>6} {"thru/s":>8} '
-        f'{"of null":>8} {"p50 ms":>8} {"p99 ms":>8} {"CPU %":>6} {"RSS MB":>7}'
+        f'{"of null":>8} {"p50 ms":>8} {"p99 ms":>8} {"CPU %":>6} {"RSS MB":>7} {"pub %":>6} {"obs %":>6}'
     )
     for r in rows:
-        name = 'null' if r['kind'] == 'null' else f'node J={r["J"]}'
+        name = f'node J={r["J"]}' if r['kind'] == 'node' else r['kind']
         share = (
             f'{100 * r["throughput"] / null[r["rate"]]:.0f}%'
             if r['kind'] == 'node' and null.get(r['rate'])
@@ -660,7 +751,8 @@ def print_table(rows: list[dict]) -> None:
         print(
             f'{name:<10} {r["rate"]:>7} {r["sent"]:>7} {r["received"]:>7} {r["processed"]:>7} {r["lost"]:>6} '
             f'{r["throughput"]:>8.0f} {share:>8} {p50:>8} {p99:>8} {100 * r["cpu"]:>6.0f} '
-            f'{r.get("rss", float("nan")):>7.1f}'
+            f'{r.get("rss", float("nan")):>7.1f} {100 * r["cpu_publisher"]:>6.0f} '
+            f'{100 * r["cpu_observer"]:>6.0f}'
         )
 
 

@@ -786,6 +786,7 @@ def warm_up() -> None:
         run(x, P, prob, ints, reals, idx, np.zeros((3, m)), np.tile(R, (3, 1, 1)), angle,
             np.arange(1, 4, dtype=np.int64), -1, 0.0, np.empty((3, out.size)), work)  # fmt: skip
     predict(x, P, ints, reals, 0.1)
+    fuse(x, P, prob, n, np.empty(n), np.empty((n, n)))
     cholesky_inverse(np.eye(m), np.empty((m, m)), np.empty((m, m)))
     bayes_floor(prob, np.zeros(J), 0.01, np.empty(J))
     turn_fq(0.3, 0.1, 0.1, np.empty((4, 4)), np.empty((4, 4)))

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from mm_estimator.core.whiteness import default_lags, ljung_box, portmanteau, run_test, whiten
+from mm_estimator.core.whiteness import default_lags, portmanteau_tests, run_test, whiten
 
 MIN_SAMPLES = 20
 """No verdict (white None) before a channel holds this many samples."""
@@ -200,7 +200,8 @@ class WhitenessMonitor:
             count += e.size
             m = self.lags if self.lags is not None else default_lags(e.size)
             try:
-                p = (run_test(e).p_value_exact, portmanteau(e, m).p_value, ljung_box(e, m).p_value)
+                bp, lb = portmanteau_tests(e, m)
+                p = (run_test(e).p_value_exact, bp.p_value, lb.p_value)
             except ValueError:  # constant window: no sign changes, undefined ACF
                 continue
             ns.append(e.size)

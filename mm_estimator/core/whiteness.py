@@ -196,9 +196,11 @@ def run_test(e: Any) -> RunTestResult:
 
     The exact two-sided p-value is scipy's binomtest's (the probability of
     every count no more likely than s); Binomial(N-1, 1/2) is symmetric, so
-    it is min(1, 2 P(S <= min(s, N-1-s))), computed so (binomtest's generic
-    search costs ten times more, and the node runs this at its diagnostics
-    rate for every model and channel).
+    it is min(1, 2 P(S <= min(s, N-1-s))), computed so, with the binomial
+    CDF's ufunc scipy.special.bdtr (binomtest's generic search costs ten
+    times more and scipy.stats.binom.cdf's argument handling about 70 us a
+    call; the node runs this at its diagnostics rate for every model and
+    channel).
     """
     e = _as_1d(e, 'e')
     if e.size and np.ptp(e) == 0.0:
@@ -217,16 +219,17 @@ def run_test(e: Any) -> RunTestResult:
         n=n,
         sign_changes=k,
         expected=expected,
-        p_value_exact=float(min(1.0, 2.0 * stats.binom.cdf(min(k, trials - k), trials, 0.5))),
+        p_value_exact=float(min(1.0, 2.0 * special.bdtr(min(k, trials - k), trials, 0.5))),
         p_value_normal=float(2.0 * special.ndtr(-abs(z))),
         z=float(z),
     )
 
 
 def _rho(e: np.ndarray, nlags: int) -> np.ndarray:
+    """rho_hat(0..nlags) (:func:`acf`'s formula): the lagged sums of products are numpy's correlate."""
     d = e - e.mean()
-    denom = d @ d
-    return np.array([d[: d.size - k] @ d[k:] / denom for k in range(nlags + 1)])
+    n = d.size
+    return np.correlate(d, d, 'full')[n - 1 : n + nlags] / (d @ d)
 
 
 def acf(e: Any, nlags: int, level: float = 0.95) -> AcfResult:
@@ -261,6 +264,14 @@ def default_lags(n: int) -> int:
 
 
 def _portmanteau(e: Any, m: int | None, n_params: int, method: str) -> PortmanteauResult:
+    bp, lb = portmanteau_tests(e, m, n_params)
+    return bp if method == 'box-pierce' else lb
+
+
+def portmanteau_tests(
+    e: Any, m: int | None = None, n_params: int = 0
+) -> tuple[PortmanteauResult, PortmanteauResult]:
+    """(Box-Pierce, Ljung-Box) of :func:`portmanteau` and :func:`ljung_box`, from one ACF."""
     e = _as_1d(e, 'e')
     n = e.size
     m = default_lags(n) if m is None else _check_int(m, 'm', 1)
@@ -271,13 +282,13 @@ def _portmanteau(e: Any, m: int | None, n_params: int, method: str) -> Portmante
     if dof < 1:
         raise ValueError(f'n_params must be < m (m={m}), got {n_params}')
     _check_variance(e, 'e')
-    r = _rho(e, m)[1:]
-    if method == 'box-pierce':
-        q = n * np.sum(r**2)
-    else:
-        q = n * (n + 2) * np.sum(r**2 / (n - np.arange(1, m + 1)))
-    return PortmanteauResult(
-        statistic=float(q), m=m, dof=dof, p_value=float(special.chdtrc(dof, q)), method=method
+    r2 = _rho(e, m)[1:] ** 2
+    q_bp = float(n * np.sum(r2))
+    q_lb = float(n * (n + 2) * np.sum(r2 / (n - np.arange(1, m + 1))))
+    p_bp, p_lb = special.chdtrc(dof, (q_bp, q_lb))
+    return (
+        PortmanteauResult(statistic=q_bp, m=m, dof=dof, p_value=float(p_bp), method='box-pierce'),
+        PortmanteauResult(statistic=q_lb, m=m, dof=dof, p_value=float(p_lb), method='ljung-box'),
     )
 
 
@@ -435,7 +446,7 @@ def whiteness_report(e: Any, m: int | None = None, level: float = 0.05) -> White
     level = _check_level(level)
     m = default_lags(e.size) if m is None else _check_int(m, 'm', 1)
     run = run_test(e)
-    bp, lb = portmanteau(e, m), ljung_box(e, m)
+    bp, lb = portmanteau_tests(e, m)
     white = bool(run.p_value_exact >= level and bp.p_value >= level and lb.p_value >= level)
     return WhitenessReport(
         n=e.size,
