@@ -95,8 +95,9 @@ def our_bank(cfg, zs, dt_ns, R):
         bank.fused()
 
 
-def bank_cost(J, steps=3000):
-    """us per measurement (step + fusion), coordinated-turn models, stamps 1 ms ± 5 % (every dt new)."""
+def bank_cost(J, steps=3000, in_place=False):
+    """us per measurement (step + fusion), coordinated-turn models, stamps 1 ms ± 5 % (every dt new);
+    ``in_place``: FilterBank.update (the outputs in the bank's own buffers) instead of step."""
     rates = np.linspace(-0.5, 0.5, J)
     models = [
         build_model(
@@ -113,9 +114,10 @@ def bank_cost(J, steps=3000):
         bank = FilterBank(models, np.full(J, 1.0 / J), ('x', 'y', 'vx', 'vy'), 'floored', 0.1 / J)
         t = 1_000_000_000
         idx = bank.measurement_indices(('x', 'y'))
+        step = bank.update if in_place else bank.step
         for k in range(steps):
             t += dts[k]
-            bank.step(t, idx, Z[k], R)
+            step(t, idx, Z[k], R)
             bank.fused()
 
     return best_of(go, 5) / steps
@@ -229,9 +231,15 @@ def main() -> int:
         f'with output {t_ro * 1e3:6.1f} ms'
     )
     print()
-    print('bank step + fusion per measurement, coordinated-turn models, stamps 1 ms ± 5 %:')
+    print(
+        'bank step + fused() per measurement from Python, coordinated-turn models, stamps 1 ms ± 5 % '
+        '(targets: J = 3 <= 5 us, J = 8 <= 10 us):'
+    )
     for J in (1, 3, 8, 32):
-        print(f'  J = {J:2d}: {bank_cost(J) * 1e6:6.1f} us')
+        print(
+            f'  J = {J:2d}: update (in place) {bank_cost(J, in_place=True) * 1e6:6.1f} us, '
+            f'step (arrays of its own) {bank_cost(J) * 1e6:6.1f} us'
+        )
     return 0
 
 

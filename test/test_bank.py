@@ -426,3 +426,55 @@ def test_many_turn_models_on_jittered_stamps_equal_the_oracle():
         mean, cov = bank.fused()
         m2, c2 = oracle.fused_on(('x', 'y', 'vx', 'vy'))
         assert close(mean, m2) and close(cov, c2)
+
+
+@pytest.mark.parametrize('mode', ['static', 'floored', 'imm'])
+def test_update_in_place_equals_step(mode):
+    """update() is step() without per-step arrays: the same numbers bitwise (gated steps and a
+    transition-rate bank included); its probabilities and fused() are the bank's own (the next update
+    overwrites them), while a step's result never changes afterwards."""
+    models = make_models()
+    J = len(models)
+    priors = np.array([0.1, 0.4, 0.3, 0.2])
+    floor = 0.02 if mode != 'static' else 0.0
+    M = np.full((J, J), 0.03) + np.eye(J) * (1 - 0.03 * J)
+    kw = {'transition_matrix': M} if mode == 'imm' else {}
+    a = FilterBank(models, priors, FUSED, mode, floor, **kw)
+    b = FilterBank(models, priors, FUSED, mode, floor, **kw)
+    kept = []
+    for k, (t, states, z, R) in enumerate(data(60)):
+        idx = a.measurement_indices(states)
+        if k % 7 == 6:
+            z = z + 1e4  # an outlier: gated in both
+        r = a.step(t, idx, z, R, gate=30.0)
+        status = b.update(t, idx, z, R, gate=30.0)
+        assert status == r.status
+        assert np.array_equal(a.x, b.x) and np.array_equal(a.P, b.P)
+        assert np.array_equal(a.probabilities, b.probabilities)
+        for u, v in zip(a.fused(), b.fused()):
+            assert np.array_equal(u, v)
+        cov = a.fused()[1]
+        kept.append((r, a.probabilities, cov, r.nis.copy(), a.probabilities.copy(), cov.copy()))
+    assert sum(r.status == 'gated' for r, *_ in kept) >= 5
+    for r, p, cov, nis, p_then, cov_then in kept:  # step()'s arrays: untouched by later steps
+        assert np.array_equal(r.nis, nis) and np.array_equal(p, p_then)
+        assert np.array_equal(cov, cov_then)
+    p_view, cov_view = b.probabilities, b.fused()[1]
+    p_then, cov_then = p_view.copy(), cov_view.copy()
+    t, states, z, R = data(61)[-1]
+    b.update(t, b.measurement_indices(states), z, R)
+    assert not np.array_equal(p_view, p_then) and not np.array_equal(cov_view, cov_then)
+
+
+def test_assigning_a_wrong_shape_names_the_array():
+    bank = FilterBank(make_models(), np.full(4, 0.25), FUSED, 'floored', 0.01)
+    with pytest.raises(ValueError, match=r'x must have shape \(4, 6\)'):
+        bank.x = np.zeros((3, 6))
+    with pytest.raises(ValueError, match='probabilities must have shape'):
+        bank.probabilities = np.full(3, 1 / 3)
+    before = bank.P.copy()
+    P = before.copy()
+    P[0, 0, 0] += 1.0
+    bank.P = P  # copied into the bank's own array
+    P[0, 0, 0] += 1.0
+    assert bank.P[0, 0, 0] == before[0, 0, 0] + 1.0

@@ -172,12 +172,36 @@ class StepResult:
 _INITIALIZED = StepResult('initialized')
 
 
+class _StepBuffers:
+    """A bank's buffers for steps with a measurement of size m: no wrapped angle, the kernel's scratch,
+    and the output block of :meth:`FilterBank.update` (layout of :func:`kernel.step`) with its fused
+    views."""
+
+    __slots__ = ('angle', 'work', 'size', 'block', 'fused')
+
+    def __init__(self, J: int, n: int, nf: int, dmax: int, m: int):
+        self.angle = np.zeros(m, np.bool_)
+        self.work = np.empty(kernel.work_shape(J, n, dmax, m))
+        self.size = kernel.out_size(J, nf, m)
+        self.block = b = np.empty(self.size)
+        self.fused = (b[J : J + nf], b[J + nf : J + nf + nf * nf].reshape(nf, nf))
+
+
+def _shaped(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
+    """value as a float array of the given shape (ValueError naming it otherwise)."""
+    a = np.asarray(value, dtype=float)
+    if a.shape != shape:
+        raise ValueError(f'{name} must have shape {shape}, got {a.shape}')
+    return a
+
+
 class FilterBank:
     """J Kalman filters on a union state space, with static, floored or IMM model probabilities.
 
     One measurement is one call of the compiled :func:`kernel.step`.  ``x`` (J, n) and ``P`` (J, n, n)
-    are the bank's own arrays, updated in place (copy to keep them; assigning replaces them);
-    ``probabilities`` and the arrays of :meth:`fused` and of a :class:`StepResult` are new at every step.
+    are views of the bank's own state buffer, updated in place (copy to keep them; assigning copies
+    into them); after :meth:`step`, ``probabilities`` and the arrays of :meth:`fused` and of a
+    :class:`StepResult` are new at every step; :meth:`update` is the same step in place.
     """
 
     def __init__(
@@ -215,14 +239,23 @@ class FilterBank:
         self._ints = kernel.pack_ints(
             self.nf, self._mode, self._kind, self._dims, self._slots, self._local, self._power
         )
-        self._reals = kernel.pack_reals(self._floor, self._table, self._par, self._M)
-        self._switched = self._reals.copy()  # with transition rates: the reals of the step's M(dt)
+        reals = kernel.pack_reals(self._floor, self._table, self._par, self._M)
+        # the kernel's state: x, P, p and the reals in one buffer (kernel.step); the attributes are views
+        self._state = np.zeros(kernel.state_size(J, n, reals.size))
+        o = J * n + J * n * n
+        self._x = self._state[: J * n].reshape(J, n)
+        self._P = self._state[J * n : o].reshape(J, n, n)
+        # the prior of the next step (kernel.step writes the posterior into it)
+        self._p = self._state[o : o + J]
+        self._reals = self._state[o + J :]
+        self._reals[:] = reals
+        self._switched = reals.copy()  # with transition rates: the reals of the step's M(dt)
         self._table_at = 1  # where the F, Q table starts in _reals
         self._m_at = kernel.reals_m_offset(J, self._slots.shape[1])
         # no table to compute per dt: the kernel's reals are constant
         self._plain = not self._table_models and self.switching is None
         self.priors = np.asarray(priors, float) / np.sum(priors)
-        self._per_m: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
+        self._per_m: dict[int, _StepBuffers] = {}
         self._tables: dict[int, np.ndarray] = {}
         self.reset()
 
@@ -297,32 +330,34 @@ class FilterBank:
 
     @property
     def x(self) -> np.ndarray:
-        """(J, n) the models' means (union space, 0 outside a model's states); updated in place."""
+        """(J, n) the models' means (union space, 0 outside a model's states); updated in place, and
+        assigning copies into it."""
         return self._x
 
     @x.setter
     def x(self, value: np.ndarray) -> None:
-        self._x = np.array(value, dtype=float, order='C')
+        self._x[...] = _shaped(value, self._x.shape, 'x')
         self._stale()
 
     @property
     def P(self) -> np.ndarray:
-        """(J, n, n) the models' covariances; updated in place."""
+        """(J, n, n) the models' covariances; updated in place, and assigning copies into it."""
         return self._P
 
     @P.setter
     def P(self, value: np.ndarray) -> None:
-        self._P = np.array(value, dtype=float, order='C')
+        self._P[...] = _shaped(value, self._P.shape, 'P')
         self._stale()
 
     @property
     def probabilities(self) -> np.ndarray:
-        """(J,) p(m^j|Y_k); a new array at every update."""
+        """(J,) p(m^j|Y_k): a new array at every :meth:`step`; after :meth:`update` the bank's own."""
         return self._prob
 
     @probabilities.setter
     def probabilities(self, value: np.ndarray) -> None:
-        self._prob = np.array(value, dtype=float)
+        self._prob = np.array(_shaped(value, self._p.shape, 'probabilities'), dtype=float)
+        self._p[:] = self._prob
         self._stale()
 
     def _stale(self) -> None:
@@ -395,6 +430,35 @@ class FilterBank:
         measurement is rejected, changing nothing, when its Mahalanobis distance exceeds ``gate`` for
         every model.  Raises ValueError for t_ns earlier than the last processed stamp, and (changing
         nothing) for an innovation covariance that is not positive definite or a non-finite update.
+
+        The result, ``probabilities`` and :meth:`fused` are arrays of this step's own, which a later
+        step never changes (:meth:`update` is the same step without them).
+        """
+        m = z.shape[0]
+        block = np.empty((self._per_m.get(m) or self._scratch(m)).size)
+        status = self.update(t_ns, idx, z, R, angle, gate, block)
+        if status == 'initialized':
+            return _INITIALIZED
+        if status == 'updated':
+            self._prob = block[: self.J]
+        return StepResult.from_block(status, block, self.J, m, self.nf)
+
+    def update(
+        self,
+        t_ns: int,
+        idx: np.ndarray,
+        z: np.ndarray,
+        R: np.ndarray,
+        angle: np.ndarray | None = None,
+        gate: float = 0.0,
+        out: np.ndarray | None = None,
+    ) -> str:
+        """:meth:`step` in place, for a loop that reads the estimate and keeps nothing: one compiled call
+        (:func:`kernel.step`), nothing allocated.  Returns the status ('updated', 'initialized',
+        'gated'; the same errors as :meth:`step`).  The outputs go into ``out`` (size
+        :func:`kernel.out_size`) or the bank's own buffer; after it ``probabilities`` and
+        :meth:`fused` are views of the bank's own arrays, overwritten by the next update (copy them to
+        keep them).
         """
         last = self.t_ns
         if last is not None and t_ns < last:
@@ -404,43 +468,42 @@ class FilterBank:
                 self.predict_to(t_ns)
             self._initialize(idx, z, R, self._pending[:, idx])
             self.t_ns = t_ns
-            return _INITIALIZED
+            return 'initialized'
         m = z.shape[0]
-        dt_ns = 0 if last is None else t_ns - last
-        per_m = self._per_m.get(m) or self._scratch(m)
-        block = np.empty(per_m[2])
+        buffers = self._per_m.get(m) or self._scratch(m)
+        block = buffers.block if out is None else out
+        if last is None:
+            dt = -1.0  # the first step: no prediction, no IMM interaction
+        else:
+            dt = (t_ns - last) * 1e-9
+            if not self._plain:
+                reals = self._reals_for(t_ns - last)
+                if reals is not self._reals:
+                    self._reals[:] = reals
         status = _kernel_step(
-            self._x,
-            self._P,
-            self._prob,
+            self._state,
             self._ints,
-            self._reals if self._plain else self._reals_for(dt_ns),
             idx,
             z,
             R,
-            per_m[0] if angle is None else angle,
-            dt_ns * 1e-9,
-            self._imm and last is not None,
+            buffers.angle if angle is None else angle,
+            dt,
             float(gate),
             block,
-            per_m[1],
+            buffers.work,
         )
-        if status == _UPDATED:  # accept(), inline: this is the hot path
-            self._prob = block[: self.J]
-            self._fused, self._fused_block = None, block
+        if status == _UPDATED:
+            self._prob = self._p
+            self._fused, self._fused_block = buffers.fused if out is None else None, block
             self.t_ns = t_ns
             self.steps += 1
-            return StepResult.from_block('updated', block, self.J, m, self.nf)
-        return StepResult.not_updated(status, block, self.J, m, self.nf)
+            return 'updated'
+        return StepResult.not_updated(status, block, self.J, m, self.nf).status
 
-    def _scratch(self, m: int) -> tuple[np.ndarray, np.ndarray, int]:
-        """Per measurement size m: no wrapped angle, the kernel's scratch, the output block's size."""
-        per_m = self._per_m[m] = (
-            np.zeros(m, np.bool_),
-            np.empty(kernel.work_shape(self.J, self.n, self.dmax, m)),
-            kernel.out_size(self.J, self.nf, m),
-        )
-        return per_m
+    def _scratch(self, m: int) -> _StepBuffers:
+        """The buffers of steps with a measurement of size m."""
+        out = self._per_m[m] = _StepBuffers(self.J, self.n, self.nf, self.dmax, m)
+        return out
 
     def can_run(self, idx: np.ndarray) -> bool:
         """Whether :meth:`run` may be used now for measurements of the states ``idx``: no F, Q computed
@@ -474,24 +537,24 @@ class FilterBank:
         give it to :meth:`step` to get its exception or result."""
         assert self.can_run(idx)
         J, m, K = self.J, Z.shape[1], Z.shape[0]
-        per_m = self._per_m.get(m) or self._scratch(m)
-        outs = np.empty((K, per_m[2]))
+        buffers = self._per_m.get(m) or self._scratch(m)
+        outs = np.empty((K, buffers.size))
         last = -1 if self.t_ns is None else self.t_ns
         count, status = kernel.run(
             self._x,
             self._P,
-            self._prob,
+            self._p,
             self._ints,
             self._reals,
             idx,
             Z,
             R,
-            per_m[0] if angle is None else angle,
+            buffers.angle if angle is None else angle,
             stamps,
             last,
             float(gate),
             outs,
-            per_m[1],
+            buffers.work,
         )
         if count:
             self.accept(int(stamps[count - 1]), outs[count - 1, :J], outs[count - 1], count)
@@ -530,6 +593,7 @@ class FilterBank:
         callers that run :func:`kernel.step` themselves on this bank's arrays (the node's compiled
         per-message path, :mod:`mm_estimator.io.raw_step`)."""
         self._prob = probabilities
+        self._p[:] = probabilities
         self._fused, self._fused_block = None, block
         self.t_ns = t_ns
         self.steps += steps

@@ -306,7 +306,7 @@ def reals_m_offset(J: int, dmax: int) -> int:
     return 1 + J * 2 * dmax * dmax + 2 * J
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def unpack(
     ints: np.ndarray, reals: np.ndarray
 ) -> tuple[
@@ -395,39 +395,52 @@ def predict(x: np.ndarray, P: np.ndarray, ints: np.ndarray, reals: np.ndarray, d
                 P[j, s[a], s[b]] = 0.5 * (Po[a, b] + Po[b, a])
 
 
+def state_size(J: int, n: int, reals_size: int) -> int:
+    """Doubles of a bank's state buffer for :func:`step`: x (J n), P (J n n), p (J), then the reals."""
+    return J * n + J * n * n + J + reals_size
+
+
 @njit(cache=True)
 def step(
-    x: np.ndarray,
-    P: np.ndarray,
-    prob: np.ndarray,
+    state: np.ndarray,
     ints: np.ndarray,
-    reals: np.ndarray,
     idx: np.ndarray,
     z: np.ndarray,
     R: np.ndarray,
     angle: np.ndarray,
     dt: float,
-    mix: bool,
     gate: float,
     out: np.ndarray,
     work: np.ndarray,
 ) -> int:
     """One measurement y = H x + v, v ~ N(0, R), for all J models (see the module's formulas).
 
-    State (union space): ``x`` (J, n) and ``P`` (J, n, n), changed in place only when the step is
-    UPDATED; ``prob`` (J,) the prior probabilities (read only: the posterior goes to ``out``).  ``idx`` (m,) are the measured union states (H = I[idx]), ``R`` (1 or J, m, m),
-    ``angle`` (m,) marks wrapped components, ``dt`` the prediction (none when 0), ``mix`` the IMM
-    interaction (mode IMM, not at the first step).  ``out`` receives, in order: p (J), fused mean (nf),
-    fused covariance (nf²), ỹ (J m), S (J m²), ỹᵀ S⁻¹ ỹ (J), log p(ỹ|m^j) (J), L⁻¹ ỹ (J m); ``work``
-    is scratch of :func:`work_shape`.  ``R`` may be (m, m) or (J, m, m).
-    Returns UPDATED, GATED (every model's Mahalanobis distance above ``gate`` > 0), NOT_POSITIVE_DEFINITE
-    or NOT_FINITE (nothing changed for the last three).  The models: ``ints``, ``reals`` (packed,
-    :func:`unpack`)."""
-    nf, mode, floor, kind, dims, slots, local, power, table, par, M = unpack(ints, reals)
+    ``state`` is the bank's own flat buffer (:func:`state_size`): the union-space means x (J, n), the
+    covariances P (J, n, n), the probabilities p (J) and the packed model reals (:func:`unpack`), so
+    that a call from Python passes ten arguments (numba's dispatch costs about 65 ns per argument).
+    x, P and p change in place only when the step is UPDATED (p becomes the posterior).  ``idx`` (m,)
+    are the measured union states (H = I[idx]), ``R`` (m, m) or (J, m, m), ``angle`` (m,) marks wrapped
+    components, ``dt`` the prediction (none when 0; −1: the first step, no prediction and no IMM
+    interaction).  ``out`` receives, in order: p (J), fused mean (nf), fused covariance (nf²), ỹ (J m),
+    S (J m²), ỹᵀ S⁻¹ ỹ (J), log p(ỹ|m^j) (J), L⁻¹ ỹ (J m); ``work`` is scratch of :func:`work_shape`.
+    Returns UPDATED, GATED (every model's Mahalanobis distance above ``gate`` > 0),
+    NOT_POSITIVE_DEFINITE or NOT_FINITE (nothing changed for the last three)."""
+    J, n = ints[0], ints[1]
+    o = J * n
+    x = state[:o].reshape((J, n))
+    P = state[o : o + J * n * n].reshape((J, n, n))
+    o += J * n * n
+    prob = state[o : o + J]
+    nf, mode, floor, kind, dims, slots, local, power, table, par, M = unpack(ints, state[o + J :])
     m = idx.shape[0]
     R3 = R.reshape((-1, m, m))
-    return _step(x, P, prob, nf, mode, floor, kind, dims, slots, local, power, table, par, M,
-                 idx, z, R3, angle, dt, mix, gate, out, work)  # fmt: skip
+    mix = mode == IMM and dt >= 0.0
+    status = _step(x, P, prob, nf, mode, floor, kind, dims, slots, local, power, table, par, M,
+                   idx, z, R3, angle, max(dt, 0.0), mix, gate, out, work)  # fmt: skip
+    if status == UPDATED:
+        for j in range(J):
+            prob[j] = out[j]
+    return status
 
 
 @njit(cache=True)
@@ -778,11 +791,16 @@ def warm_up() -> None:
     idx = np.array([0, 1], np.int64)
     R = np.eye(m)[None]
     angle = np.zeros(m, np.bool_)
+    state = np.empty(state_size(J, n, reals.size))
+    o = J * n + J * n * n
+    state[:o] = np.concatenate((x.ravel(), P.ravel()))
+    state[o : o + J] = prob
+    state[o + J :] = reals
     for mode in (FLOORED, IMM):
         ints = pack_ints(4, mode, kind, dims, slots, local, power)
-        for mix in (False, True):
-            step(x, P, prob, ints, reals, idx, np.zeros(m), R, angle, 0.1, mix, 0.0, out, work)
-            step(x, P, prob, ints, reals, idx, np.zeros(m), R[0], angle, 0.1, mix, 0.0, out, work)
+        for dt in (-1.0, 0.1):
+            step(state, ints, idx, np.zeros(m), R, angle, dt, 0.0, out, work)
+            step(state, ints, idx, np.zeros(m), R[0], angle, dt, 0.0, out, work)
         run(x, P, prob, ints, reals, idx, np.zeros((3, m)), np.tile(R, (3, 1, 1)), angle,
             np.arange(1, 4, dtype=np.int64), -1, 0.0, np.empty((3, out.size)), work)  # fmt: skip
     predict(x, P, ints, reals, 0.1)
