@@ -229,7 +229,8 @@ def _rho(e: np.ndarray, nlags: int) -> np.ndarray:
     """rho_hat(0..nlags) (:func:`acf`'s formula): the lagged sums of products are numpy's correlate."""
     d = e - e.mean()
     n = d.size
-    return np.correlate(d, d, 'full')[n - 1 : n + nlags] / (d @ d)
+    rho: np.ndarray = np.correlate(d, d, 'full')[n - 1 : n + nlags] / (d @ d)
+    return rho
 
 
 def acf(e: Any, nlags: int, level: float = 0.95) -> AcfResult:
