@@ -469,9 +469,8 @@ class FilterBank:
             self._initialize(idx, z, R, self._pending[:, idx])
             self.t_ns = t_ns
             return 'initialized'
-        m = z.shape[0]
+        m = len(z)
         buffers = self._per_m.get(m) or self._scratch(m)
-        block = buffers.block if out is None else out
         if last is None:
             dt = -1.0  # the first step: no prediction, no IMM interaction
         else:
@@ -489,15 +488,19 @@ class FilterBank:
             buffers.angle if angle is None else angle,
             dt,
             float(gate),
-            block,
+            buffers.block if out is None else out,
             buffers.work,
         )
         if status == _UPDATED:
             self._prob = self._p
-            self._fused, self._fused_block = buffers.fused if out is None else None, block
+            if out is None:
+                self._fused = buffers.fused
+            else:
+                self._fused, self._fused_block = None, out
             self.t_ns = t_ns
             self.steps += 1
             return 'updated'
+        block = buffers.block if out is None else out
         return StepResult.not_updated(status, block, self.J, m, self.nf).status
 
     def _scratch(self, m: int) -> _StepBuffers:

@@ -641,7 +641,6 @@ def bank_step(
     dmax = uslots.shape[1]
     _, _, _, lkind, ldims, lslots, _, lpower, ltable, lpar, _ = kernel_unpack(lints, lreals)
     ldmax = lslots.shape[0] // LX.shape[0] if LX.shape[0] > 0 else 1
-    ldd = ldmax * ldmax
     # own-space estimates of every model (bank order), their group positions
     pos = np.empty(J, np.int64)
     nl, ne = 0, 0
@@ -713,8 +712,7 @@ def bank_step(
             if dt > 0.0:
                 ekf_predict(ekind[k], eiz[k], epar[k], ang, x, Pj, dt)
         elif dt > 0.0:  # x̂⁻ = F x̂, P⁻ = F P Fᵀ + Q
-            kernel_model_fq(lkind[k], d, ldmax, lpower[k * 2 * ldd : (k + 1) * 2 * ldd],
-                            ltable[k * 2 * ldd : (k + 1) * 2 * ldd], lpar[2 * k : 2 * k + 2], dt, F, Q)  # fmt: skip
+            kernel_model_fq(lkind[k], k, d, ldmax, lpower, ltable, lpar, dt, F, Q)
             xp = np.empty(d)
             for a in range(d):
                 acc = 0.0

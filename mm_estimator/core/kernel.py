@@ -86,6 +86,7 @@ def turn_fq(turn_rate: float, q: float, T: float, F: np.ndarray, Q: np.ndarray) 
 @njit(cache=True)
 def model_fq(
     kind: int,
+    j: int,
     d: int,
     dmax: int,
     power: np.ndarray,
@@ -95,22 +96,24 @@ def model_fq(
     F: np.ndarray,
     Q: np.ndarray,
 ) -> None:
-    """Model's own F(dt), Q(dt) (d x d) into F, Q; ``power`` and ``table`` its flat (2, dmax, dmax)
-    tables, ``par`` its two parameters.  KINEMATIC: F_ab = c_ab dt^p_ab (c in ``table``);
-    TURN: :func:`turn_fq` with ω, q = par; TABLE: F, Q = table (the caller's, for this dt)."""
+    """Model j's own F(dt), Q(dt) (d x d) into F, Q; ``power`` and ``table`` the flat (J, 2, dmax, dmax)
+    tables, ``par`` the (J, 2) parameters (indexed in place: a view per model costs a reference count).
+    KINEMATIC: F_ab = c_ab dt^p_ab (c in ``table``); TURN: :func:`turn_fq` with ω, q = par[j];
+    TABLE: F, Q = table (the caller's, for this dt)."""
     dd = dmax * dmax
+    o = j * 2 * dd
     if kind == TURN:
-        turn_fq(par[0], par[1], dt, F, Q)
+        turn_fq(par[2 * j], par[2 * j + 1], dt, F, Q)
     elif kind == KINEMATIC:
         for a in range(d):
             for b in range(d):
-                F[a, b] = table[a * dmax + b] * dt ** power[a * dmax + b]
-                Q[a, b] = table[dd + a * dmax + b] * dt ** power[dd + a * dmax + b]
+                F[a, b] = table[o + a * dmax + b] * dt ** power[o + a * dmax + b]
+                Q[a, b] = table[o + dd + a * dmax + b] * dt ** power[o + dd + a * dmax + b]
     else:
         for a in range(d):
             for b in range(d):
-                F[a, b] = table[a * dmax + b]
-                Q[a, b] = table[dd + a * dmax + b]
+                F[a, b] = table[o + a * dmax + b]
+                Q[a, b] = table[o + dd + a * dmax + b]
 
 
 @njit(cache=True)
@@ -352,7 +355,6 @@ def predict(x: np.ndarray, P: np.ndarray, ints: np.ndarray, reals: np.ndarray, d
     _, _, _, kind, dims, slots, _, power, table, par, _ = unpack(ints, reals)
     J = x.shape[0]
     dmax = slots.shape[0] // x.shape[0]
-    dd = dmax * dmax
     F = np.empty((dmax, dmax))
     Q = np.empty((dmax, dmax))
     xo = np.empty(dmax)
@@ -363,11 +365,12 @@ def predict(x: np.ndarray, P: np.ndarray, ints: np.ndarray, reals: np.ndarray, d
         s = slots[j * dmax : (j + 1) * dmax]
         model_fq(
             kind[j],
+            j,
             d,
             dmax,
-            power[j * 2 * dd : (j + 1) * 2 * dd],
-            table[j * 2 * dd : (j + 1) * 2 * dd],
-            par[2 * j : 2 * j + 2],
+            power,
+            table,
+            par,
             dt,
             F,
             Q,
@@ -475,7 +478,6 @@ def _step(
     J, n = x.shape
     m = idx.shape[0]
     dmax = slots.shape[0] // x.shape[0]
-    dd = dmax * dmax
     o = 0
     p_out = out[o : o + J]
     o += J
@@ -530,19 +532,19 @@ def _step(
     finite = True
     for j in range(J):
         d = dims[j]
-        s = slots[j * dmax : (j + 1) * dmax]
-        Rj = R3[j] if R3.shape[0] > 1 else R3[0]
-        lj = local[j * n : (j + 1) * n]
+        so, lo = j * dmax, j * n  # model j's slots[so + a], local[lo + i]
+        rj = j if R3.shape[0] > 1 else 0
         oj = oi + j * m
         # predict:  x̂⁻ = F x̂,  P⁻ = F P Fᵀ + Q
         if dt > 0.0:
             model_fq(
                 kind[j],
+                j,
                 d,
                 dmax,
-                power[j * 2 * dd : (j + 1) * 2 * dd],
-                table[j * 2 * dd : (j + 1) * 2 * dd],
-                par[2 * j : 2 * j + 2],
+                power,
+                table,
+                par,
                 dt,
                 F,
                 Q,
@@ -550,13 +552,13 @@ def _step(
             for a in range(d):
                 v = 0.0
                 for b in range(d):
-                    v += F[a, b] * X[j, s[b]]
+                    v += F[a, b] * X[j, slots[so + b]]
                 xp[a] = v
             for a in range(d):
                 for b in range(d):
                     v = 0.0
                     for e in range(d):
-                        v += F[a, e] * PP[j, s[e], s[b]]
+                        v += F[a, e] * PP[j, slots[so + e], slots[so + b]]
                     FP[a, b] = v
             for a in range(d):
                 for b in range(d):
@@ -566,14 +568,14 @@ def _step(
                     Pp[a, b] = v
         else:
             for a in range(d):
-                xp[a] = X[j, s[a]]
+                xp[a] = X[j, slots[so + a]]
                 for b in range(d):
-                    Pp[a, b] = PP[j, s[a], s[b]]
+                    Pp[a, b] = PP[j, slots[so + a], slots[so + b]]
         # H = I[idx] in model j's own states: row r measures own state local[j, idx[r]] (lj, −1: a state it lacks, whose
         # estimate is its assertion 0 with no uncertainty)
         # ỹ = y − H x̂⁻ (an angle wrapped to [−π, π): the measured heading nearest the prediction)
         for r in range(m):
-            hx = xp[lj[idx[r]]] if lj[idx[r]] >= 0 else 0.0
+            hx = xp[local[lo + idx[r]]] if local[lo + idx[r]] >= 0 else 0.0
             y = z[r] - hx
             if angle[r]:
                 y = (y + math.pi) % (2.0 * math.pi) - math.pi
@@ -581,11 +583,11 @@ def _step(
         # P⁻ Hᵀ (d x m) and S = H P⁻ Hᵀ + R
         for a in range(d):
             for r in range(m):
-                PHt[a, r] = Pp[a, lj[idx[r]]] if lj[idx[r]] >= 0 else 0.0
+                PHt[a, r] = Pp[a, local[lo + idx[r]]] if local[lo + idx[r]] >= 0 else 0.0
         for r in range(m):
             for q in range(m):
-                hph = Pp[lj[idx[r]], lj[idx[q]]] if lj[idx[r]] >= 0 and lj[idx[q]] >= 0 else 0.0
-                Sw[r, q] = hph + Rj[r, q]
+                hph = Pp[local[lo + idx[r]], local[lo + idx[q]]] if local[lo + idx[r]] >= 0 and local[lo + idx[q]] >= 0 else 0.0
+                Sw[r, q] = hph + R3[rj, r, q]
                 out[oS + (j * m + r) * m + q] = Sw[r, q]
         # S = L Lᵀ;  log|S|;  L⁻¹ ỹ (whitened);  ỹᵀ S⁻¹ ỹ = |L⁻¹ ỹ|²
         log_det = cholesky_inverse(Sw, Linv, Lw)
@@ -624,9 +626,9 @@ def _step(
             for b in range(d):
                 T[a, b] = 1.0 if a == b else 0.0
         for r in range(m):
-            if lj[idx[r]] >= 0:
+            if local[lo + idx[r]] >= 0:
                 for a in range(d):
-                    T[a, lj[idx[r]]] -= K[a, r]
+                    T[a, local[lo + idx[r]]] -= K[a, r]
         for a in range(d):
             for b in range(d):
                 v = 0.0
@@ -641,7 +643,7 @@ def _step(
                 for r in range(m):
                     kr = 0.0
                     for q in range(m):
-                        kr += Rj[r, q] * K[b, q]
+                        kr += R3[rj, r, q] * K[b, q]
                     v += K[a, r] * kr
                 Pu[a, b] = v
         for a in range(d):
@@ -666,15 +668,15 @@ def _step(
     bayes_floor(prior, loglik, floor if mode != STATIC else 0.0, p_out)
     for j in range(J):
         d = dims[j]
-        s = slots[j * dmax : (j + 1) * dmax]
+        so = j * dmax
         for a in range(n):
             x[j, a] = 0.0
             for b in range(n):
                 P[j, a, b] = 0.0
         for a in range(d):
-            x[j, s[a]] = xn[j, a]
+            x[j, slots[so + a]] = xn[j, a]
             for b in range(d):
-                P[j, s[a], s[b]] = Pn[j * dmax + a, b]
+                P[j, slots[so + a], slots[so + b]] = Pn[j * dmax + a, b]
     _fuse(x, P, p_out, nf, mean, out[oc : oc + nf * nf])
     return UPDATED
 
