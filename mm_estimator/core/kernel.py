@@ -586,7 +586,11 @@ def _step(
                 PHt[a, r] = Pp[a, local[lo + idx[r]]] if local[lo + idx[r]] >= 0 else 0.0
         for r in range(m):
             for q in range(m):
-                hph = Pp[local[lo + idx[r]], local[lo + idx[q]]] if local[lo + idx[r]] >= 0 and local[lo + idx[q]] >= 0 else 0.0
+                hph = (
+                    Pp[local[lo + idx[r]], local[lo + idx[q]]]
+                    if local[lo + idx[r]] >= 0 and local[lo + idx[q]] >= 0
+                    else 0.0
+                )
                 Sw[r, q] = hph + R3[rj, r, q]
                 out[oS + (j * m + r) * m + q] = Sw[r, q]
         # S = L Lᵀ;  log|S|;  L⁻¹ ỹ (whitened);  ỹᵀ S⁻¹ ỹ = |L⁻¹ ỹ|²
