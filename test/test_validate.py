@@ -6,6 +6,7 @@ No DDS here: validation replays bags offline and the monitor is plain numpy.
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,7 @@ from mm_estimator.config.params import (
     parse_config,
     write_params_file,
 )
+from mm_estimator.core import whiteness as v
 from mm_estimator.core.monitor import MIN_SAMPLES, WhitenessMonitor, diagnostic_values
 from mm_estimator.estimator import whiteness_monitor
 from mm_estimator.offline import validate
@@ -386,6 +388,78 @@ def test_monitor_white_and_ar1_and_window():
     )
     mon.reset()
     assert mon.status(0)['white'] is None
+
+
+def _status_by_channel(mon: WhitenessMonitor, j: int) -> dict:
+    """The oracle of WhitenessMonitor.status: every channel through the single-channel tests."""
+    ps, ns, total, count, worst = [], [], 0.0, 0, (math.inf, None)
+    for name, e in mon.channel_series(j).items():
+        if e.size < MIN_SAMPLES:
+            continue
+        total, count = total + float(e @ e), count + e.size
+        m = mon.lags if mon.lags is not None else v.default_lags(e.size)
+        try:
+            p = (
+                v.run_test(e).p_value_exact,
+                v.portmanteau(e, m).p_value,
+                v.ljung_box(e, m).p_value,
+            )
+        except ValueError:
+            continue
+        ps.append(p)
+        ns.append(e.size)
+        if min(p) < worst[0]:
+            worst = (min(p), name)
+    if not ps:
+        return {'white': None, 'n': 0}
+    P = np.array(ps)
+    level = mon.level / (3 * len(ps))
+    return {
+        'run_p': P[:, 0].min(),
+        'portmanteau_p': P[:, 1].min(),
+        'ljung_box_p': P[:, 2].min(),
+        'worst': worst[1],
+        'n': min(ns),
+        'channels': len(ps),
+        'nis_per_dof': total / count,
+        'white': bool(P.min() >= level),
+    }
+
+
+@pytest.mark.parametrize('lags', [None, 12])
+def test_monitor_statuses_equal_the_single_channel_tests(lags):
+    """statuses() tests all models' channels of a measurement at once (whiteness.column_tests); each
+    model's figures equal the single-channel functions', through a window that fills, wraps, holds an
+    exact zero and a constant channel, for two measurements of different sizes."""
+    rng = np.random.default_rng(5)
+    mon = WhitenessMonitor(['a', 'b', 'c'], window=60, lags=lags, states={'fix': ('x', 'y')})
+    seen = set()
+    for k in range(150):
+        w = rng.standard_normal((3, 2))
+        w[1, 0] = 0.7 * w[1, 0] + (0.9 if k % 2 else -0.9)  # model b: alternating x
+        if k == 100:
+            w[0, 1] = 0.0  # an exact zero in a.y (the run test drops it)
+        w[2, 1] = 1.5  # model c: y constant
+        mon.add_whitened('fix', w)
+        if k % 3 == 0:
+            mon.add_whitened('speed', rng.standard_normal((3, 1)))
+        if k in (5, 13, 19, 20, 30, 59, 60, 61, 100, 101, 149):
+            got = mon.statuses()
+            for j in range(3):
+                want = _status_by_channel(mon, j)
+                assert got[j]['white'] == want['white'] and got[j]['n'] == want['n'], (k, j)
+                for key in set(want) - {'white', 'n', 'worst', 'channels'}:
+                    assert got[j][key] == pytest.approx(want[key], rel=1e-9, abs=1e-300), (
+                        k,
+                        j,
+                        key,
+                    )
+                if want['white'] is not None:
+                    assert (
+                        got[j]['worst'] == want['worst'] and got[j]['channels'] == want['channels']
+                    )
+                    seen.add(got[j]['white'])
+    assert seen == {True, False}  # both verdicts were compared
 
 
 def test_monitor_whitens_by_cholesky_and_rejects_bad_covariance():

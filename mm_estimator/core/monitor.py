@@ -22,7 +22,13 @@ from typing import Any
 
 import numpy as np
 
-from mm_estimator.core.whiteness import default_lags, portmanteau_tests, run_test, whiten
+from mm_estimator.core.whiteness import (
+    column_tests,
+    default_lags,
+    portmanteau_tests,
+    run_test,
+    whiten,
+)
 
 MIN_SAMPLES = 20
 """No verdict (white None) before a channel holds this many samples."""
@@ -53,6 +59,14 @@ class _Ring:
     @property
     def size(self) -> int:
         return min(self.count, self.window)
+
+    def ordered(self) -> np.ndarray:
+        """The window of all models in time order, shape (size, J, m)."""
+        n = self.size
+        if self.count <= self.window:
+            return self.buf[:n]
+        k = self.count % self.window
+        return np.concatenate([self.buf[k:], self.buf[:k]])
 
     def series(self, j: int) -> np.ndarray:
         """Model j's window in time order, shape (size, m)."""
@@ -164,7 +178,7 @@ class WhitenessMonitor:
         return out
 
     def status(self, j: int) -> dict[str, Any]:
-        """Whiteness of model j over the window.
+        """Whiteness of model j over the window (:meth:`statuses`, which computes every model at once).
 
         Returns n (smallest window among the tested channels), channels (tested C), run_p,
         portmanteau_p (Box-Pierce) and ljung_box_p (each the minimum over the channels), lags, worst
@@ -176,51 +190,83 @@ class WhitenessMonitor:
         """
         if not 0 <= j < self.J:
             raise IndexError(f'model index {j} out of range for {self.J} models')
-        out: dict[str, Any] = {
-            'model': self.model_names[j],
-            'window': self.window,
-            'level': self.level,
-            'n': 0,
-            'channels': 0,
-            'run_p': None,
-            'portmanteau_p': None,
-            'ljung_box_p': None,
-            'lags': None,
-            'worst': None,
-            'nis_per_dof': None,
-            'test_level': None,
-            'white': None,
-        }
-        worst_p = math.inf
-        total, count, ns, lags_used = 0.0, 0, [], []
-        for name, e in self.channel_series(j).items():
-            if e.size < MIN_SAMPLES:
+        return self.statuses()[j]
+
+    def statuses(self) -> list[dict[str, Any]]:
+        """:meth:`status` of every model: the tests of all models' channels of a measurement in one
+        pass (:func:`~mm_estimator.core.whiteness.column_tests`); a channel with an exact zero goes
+        through the single-channel tests, one with a constant window is not tested."""
+        J = self.J
+        out: list[dict[str, Any]] = [
+            {
+                'model': self.model_names[j],
+                'window': self.window,
+                'level': self.level,
+                'n': 0,
+                'channels': 0,
+                'run_p': None,
+                'portmanteau_p': None,
+                'ljung_box_p': None,
+                'lags': None,
+                'worst': None,
+                'nis_per_dof': None,
+                'test_level': None,
+                'white': None,
+            }
+            for j in range(J)
+        ]
+        worst_p = [math.inf] * J
+        total, count = [0.0] * J, [0] * J
+        ns: list[list[int]] = [[] for _ in range(J)]
+        lags_used: list[list[int]] = [[] for _ in range(J)]
+        for name, ring in self.rings.items():
+            N = ring.size
+            if N < MIN_SAMPLES:
                 continue
-            total += float(e @ e)
-            count += e.size
-            m = self.lags if self.lags is not None else default_lags(e.size)
+            W = ring.ordered()  # (N, J, m)
+            C = W.shape[2]
+            E = W.reshape(N, J * C)
+            m = self.lags if self.lags is not None else default_lags(N)
+            energy = np.einsum('tc,tc->c', E, E)
             try:
-                bp, lb = portmanteau_tests(e, m)
-                p = (run_test(e).p_value_exact, bp.p_value, lb.p_value)
-            except ValueError:  # constant window: no sign changes, undefined ACF
+                p_all = np.stack(column_tests(E, m), axis=1)  # (J C, 3)
+            except ValueError:  # m >= N: no channel of this measurement can be tested yet
+                p_all = None
+            for j in range(J):
+                for c in range(C):
+                    col = j * C + c
+                    total[j] += float(energy[col])
+                    count[j] += N
+                    if p_all is None:
+                        continue
+                    p = tuple(float(v) for v in p_all[col])
+                    if p[0] != p[0]:  # NaN: an exact zero or a constant window
+                        e = E[:, col]
+                        try:
+                            bp, lb = portmanteau_tests(e, m)
+                            p = (run_test(e).p_value_exact, bp.p_value, lb.p_value)
+                        except ValueError:  # constant window: no sign changes, undefined ACF
+                            continue
+                    ns[j].append(N)
+                    lags_used[j].append(m)
+                    o = out[j]
+                    for key, v in zip(('run_p', 'portmanteau_p', 'ljung_box_p'), p):
+                        o[key] = v if o[key] is None else min(o[key], v)
+                    if min(p) < worst_p[j]:
+                        worst_p[j], o['worst'] = min(p), self.channel_name(name, c)
+        for j in range(J):
+            if not ns[j]:
                 continue
-            ns.append(e.size)
-            lags_used.append(m)
-            for key, v in zip(('run_p', 'portmanteau_p', 'ljung_box_p'), p):
-                out[key] = v if out[key] is None else min(out[key], v)
-            if min(p) < worst_p:
-                worst_p, out['worst'] = min(p), name
-        if not ns:
-            return out
-        test_level = self.level / (3 * len(ns))
-        out.update(
-            n=min(ns),
-            channels=len(ns),
-            lags=max(lags_used),
-            nis_per_dof=total / count,
-            test_level=test_level,
-            white=bool(min(out['run_p'], out['portmanteau_p'], out['ljung_box_p']) >= test_level),
-        )
+            o = out[j]
+            test_level = self.level / (3 * len(ns[j]))
+            o.update(
+                n=min(ns[j]),
+                channels=len(ns[j]),
+                lags=max(lags_used[j]),
+                nis_per_dof=total[j] / count[j],
+                test_level=test_level,
+                white=bool(min(o['run_p'], o['portmanteau_p'], o['ljung_box_p']) >= test_level),
+            )
         return out
 
 

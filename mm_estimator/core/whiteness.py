@@ -311,6 +311,40 @@ def ljung_box(e: Any, m: int | None = None, n_params: int = 0) -> PortmanteauRes
     return _portmanteau(e, m, n_params, 'ljung-box')
 
 
+def column_tests(E: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The run test's exact p-value and the Box-Pierce and Ljung-Box p-values (m lags) of every column
+    of E (N, C) at once, the formulas of :func:`run_test`, :func:`acf`, :func:`portmanteau` and
+    :func:`ljung_box` (no parameters fitted) with numpy along the columns and one scipy ufunc call per
+    distribution: what the node's diagnostics need for every model and channel at their rate.
+
+    Columns with an exact zero (whose run test drops samples) or with zero variance are NaN in all
+    three: take them through the single-channel functions."""
+    N = E.shape[0]
+    if not 1 <= m < N:
+        raise ValueError(f'm must be in [1, N) (N={N}), got {m}')
+    # run test: s = sign changes ~ Binomial(N − 1, 1/2), p = min(1, 2 P(S ≤ min(s, N − 1 − s)))
+    sign = np.signbit(E)
+    k = np.count_nonzero(sign[1:] != sign[:-1], axis=0)
+    trials = N - 1
+    run_p = np.minimum(1.0, 2.0 * special.bdtr(np.minimum(k, trials - k), trials, 0.5))
+    # ACF ρ̂(i) = Σ_t d_t d_{t+i} / Σ_t d_t², d = e − mean;  Q_BP = N Σ ρ̂²,  Q_LB = N (N+2) Σ ρ̂²/(N − i)
+    d = E - E.mean(axis=0)
+    denom = np.einsum('tc,tc->c', d, d)
+    bp = np.zeros(E.shape[1])
+    lb = np.zeros(E.shape[1])
+    with np.errstate(divide='ignore', invalid='ignore'):  # a constant column: NaN, set below
+        for i in range(1, m + 1):
+            r2 = (np.einsum('tc,tc->c', d[:-i], d[i:]) / denom) ** 2
+            bp += r2
+            lb += r2 / (N - i)
+    q = np.stack((N * bp, N * (N + 2) * lb))
+    bp_p, lb_p = special.chdtrc(m, q)
+    bad = (E == 0.0).any(axis=0) | (np.ptp(E, axis=0) == 0.0)
+    for a in (run_p, bp_p, lb_p):
+        a[bad] = np.nan
+    return run_p, bp_p, lb_p
+
+
 def normality(e: Any, z_outlier: float = 3.0) -> NormalityResult:
     """Normal probability plot data, normality test and outlier count.
 

@@ -527,11 +527,12 @@ class EstimatorRuntime:
                     self._reported_wrong.add(key)
                     self._log.error(text)
 
-    def model_extra(self, j: int, best: int) -> tuple[list[KeyValue], bool]:
-        """Model j's whiteness KeyValues (and the hook's), and whether it warns: the most probable model
-        failing the whiteness tests (the wrong models of a bank are expected to fail)."""
-        assert self.monitor is not None
-        status = self.monitor.status(j)
+    def model_extra(
+        self, j: int, best: int, status: dict[str, Any]
+    ) -> tuple[list[KeyValue], bool]:
+        """Model j's whiteness KeyValues (of its WhitenessMonitor status, and the hook's), and whether it
+        warns: the most probable model failing the whiteness tests (the wrong models of a bank are
+        expected to fail)."""
         extra = key_values(diagnostic_values(status))
         if self.model_status_extra is not None:
             extra += list(self.model_status_extra(j))
@@ -549,8 +550,10 @@ class EstimatorRuntime:
         best = int(np.argmax(probabilities))
         mean_nis, dof, steps = self.nis.mean()
         statuses = []
+        assert self.monitor is not None
+        whiteness = self.monitor.statuses()  # every model's tests at once
         for j, name in enumerate(cfg.model_names):
-            extra, warn = self.model_extra(j, best)
+            extra, warn = self.model_extra(j, best, whiteness[j])
             statuses.append(
                 model_status(
                     name,
