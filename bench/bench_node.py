@@ -33,6 +33,7 @@ import sys
 import tempfile
 import threading
 import time
+from array import array
 from pathlib import Path
 from typing import Any
 
@@ -293,7 +294,10 @@ class Observer:
             signal_handler_options=SignalHandlerOptions.NO,
         )
         self.node = rclpy.create_node(f'bench_observer_{os.getpid()}', context=self.ctx)
-        self.receipts: list[tuple[int, int]] = []
+        # (stamp, receipt) ns pairs, flat in an array: no Python object per message, so that this
+        # process's garbage collector has nothing to walk (a full collection over 10^5 tuples held
+        # this process for tens of ms, and the latency with it)
+        self.receipts = array('q')
         self.diag = None
         self.null_count = 0
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
@@ -315,15 +319,18 @@ class Observer:
     def _odom(self, raw: bytes) -> None:
         order = 'little' if raw[1] & 1 else 'big'  # CDR encapsulation: 0x0001 little-endian
         sec = int.from_bytes(raw[4:8], order, signed=True)
-        self.receipts.append(
-            (sec * 1_000_000_000 + int.from_bytes(raw[8:12], order), time.monotonic_ns())
-        )
+        stamp = sec * 1_000_000_000 + int.from_bytes(raw[8:12], order)
+        self.receipts.extend((stamp, time.monotonic_ns()))  # one call: the pair stays together
 
     def _diag(self, msg) -> None:
         self.diag = msg
 
     def _null(self, msg) -> None:
         self.null_count = msg.data
+
+    def count(self) -> int:
+        """Odometry messages received."""
+        return len(self.receipts) // 2
 
     def counts(self) -> tuple[int, int]:
         for s in self.diag.status if self.diag is not None else ():
@@ -416,7 +423,7 @@ def bench_target(
         pub_cpu, obs_cpu = CpuSampler(pub.pid), CpuSampler(os.getpid())
         for rate in RATES:
             received0, processed0 = obs.counts() if kind == 'node' else (obs.null_count, 0)
-            receipts0 = len(obs.receipts)
+            receipts0 = obs.count()
             line = pub.stdout.readline()
             if not line.startswith('done'):
                 break
@@ -429,11 +436,11 @@ def bench_target(
             cpu = sampler.share(*window)
             others = pub_cpu.share(*window), obs_cpu.share(*window)
             if kind == 'node':  # until the backlog is worked off: no new output and no new count
-                settle(lambda: (len(obs.receipts), obs.counts()), quiet_s=1.5, limit_s=30.0)
+                settle(lambda: (obs.count(), obs.counts()), quiet_s=1.5, limit_s=30.0)
                 received, processed = obs.counts()
                 received, processed = received - received0, processed - processed0
             elif kind == 'relay':
-                received = processed = settle(lambda: len(obs.receipts)) - receipts0
+                received = processed = settle(obs.count) - receipts0
             else:
                 received = processed = settle(lambda: obs.null_count) - received0
             rows.append(
@@ -447,7 +454,7 @@ def bench_target(
                     window_s,
                     cpu,
                     sends,
-                    obs.receipts[receipts0:] if kind != 'null' else [],
+                    obs.receipts[2 * receipts0 :] if kind != 'null' else array('q'),
                 )
             )
             rows[-1]['cpu_publisher'], rows[-1]['cpu_observer'] = others
@@ -509,12 +516,12 @@ def row(
     window_s: float,
     cpu: float,
     sends: np.ndarray,
-    receipts: list[tuple[int, int]],
+    receipts: array,
 ) -> dict:
     latency = np.array([])
     if receipts:
-        stamps = np.array([r[0] for r in receipts])
-        got = np.array([r[1] for r in receipts])
+        pairs_ns = np.frombuffer(receipts, np.int64).reshape(-1, 2)
+        stamps, got = pairs_ns[:, 0], pairs_ns[:, 1]
         seq = (stamps - BASE_NS + 500_000) // 1_000_000  # the jitter is under 0.5 ms
         index = {int(s): i for i, s in enumerate(sends[0])}
         pairs = [(got[i], sends[1, index[int(s)]]) for i, s in enumerate(seq) if int(s) in index]

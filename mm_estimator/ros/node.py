@@ -21,6 +21,7 @@ into the node gives what replay gives.
 from __future__ import annotations
 
 import functools
+import gc
 import math
 import signal
 import sys
@@ -337,6 +338,9 @@ class EstimatorRuntime:
                 self.raw_paths[topic] = path
         self.active_since_ns = self.node.get_clock().now().nanoseconds
         self.timer = self.node.create_timer(self.opts.diagnostics_period, self.publish_diagnostics)
+        # everything built so far lives as long as the node: out of the garbage collector's walks, so
+        # that a full collection does not hold a message up for tens of milliseconds
+        gc.freeze()
         self._log.info(
             f'active: subscribed to {sorted(self.est.topic_types)} ({self.opts.reliability}), '
             f'publishing under {self.cfg.output.namespace}'
