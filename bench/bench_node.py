@@ -599,6 +599,8 @@ def main(argv: list[str] | None = None) -> int:
         run_relay_node()
         return 0
     SAVE['dir'] = args.save_latency
+    if SAVE['dir']:
+        Path(SAVE['dir']).mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONPATH=str(ROOT))
     env.setdefault('ROS_DOMAIN_ID', str(60 + os.getpid() % 40))
     env.setdefault('OPENBLAS_NUM_THREADS', '1')
