@@ -163,12 +163,7 @@ def stamp_jitter(n: int) -> np.ndarray:
 def run_null_node() -> None:
     """Subscribe with the node's executor and QoS; count; print the count on SIGINT."""
     import rclpy
-    from geometry_msgs.msg import PointStamped
-    from rclpy.experimental import EventsExecutor
     from rclpy.signals import SignalHandlerOptions
-
-    from mm_estimator.config.node_options import node_options
-    from mm_estimator.ros.node import subscription_qos
 
     ctx = rclpy.Context()
     rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
@@ -181,16 +176,21 @@ def run_null_node() -> None:
     def cb(msg) -> None:
         count[0] += 1
 
-    node.create_subscription(  # raw, as the node's: the serialised bytes, no message object
-        PointStamped,
-        TOPIC,
-        cb,
-        subscription_qos(
-            node_options({k: v for k, v in params(3).items() if k.startswith('node.qos.')})
-        ),
-        raw=True,
-    )
     node.create_timer(0.25, lambda: report.publish(Int64(data=count[0])))
+    serve(ctx, node, cb)
+
+
+def serve(ctx: Any, node: Any, cb: Any) -> None:
+    """Subscribe ``cb`` raw (as the node does: the serialised bytes, no message object) with the node's
+    QoS, spin the node's executor until SIGINT, shut down."""
+    from geometry_msgs.msg import PointStamped
+    from rclpy.experimental import EventsExecutor
+
+    from mm_estimator.config.node_options import node_options
+    from mm_estimator.ros.node import subscription_qos
+
+    qos = node_options({k: v for k, v in params(3).items() if k.startswith('node.qos.')})
+    node.create_subscription(PointStamped, TOPIC, cb, subscription_qos(qos), raw=True)
     stop = []
     signal.signal(signal.SIGINT, lambda *a: stop.append(1))
     ex = EventsExecutor(context=ctx)
@@ -206,17 +206,13 @@ def run_relay_node() -> None:
     message is answered with four fixed serialised outputs of the node's sizes (J = 8), the odometry
     carrying the message's header stamp (bytes 4-12 of both CDR buffers)."""
     import rclpy
-    from geometry_msgs.msg import PointStamped
     from nav_msgs.msg import Odometry
-    from rclpy.experimental import EventsExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rclpy.serialization import serialize_message
     from rclpy.signals import SignalHandlerOptions
     from std_msgs.msg import Float64MultiArray
 
-    from mm_estimator.config.node_options import node_options
     from mm_estimator.io.outputs import TOPICS, topic_names
-    from mm_estimator.ros.node import subscription_qos
 
     ctx = rclpy.Context()
     rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
@@ -240,23 +236,7 @@ def run_relay_node() -> None:
         odom[4:12] = raw[4:12]
         odom_pub.publish(bytes(odom))
 
-    node.create_subscription(
-        PointStamped,
-        TOPIC,
-        cb,
-        subscription_qos(
-            node_options({k: v for k, v in params(3).items() if k.startswith('node.qos.')})
-        ),
-        raw=True,
-    )
-    stop = []
-    signal.signal(signal.SIGINT, lambda *a: stop.append(1))
-    ex = EventsExecutor(context=ctx)
-    ex.add_node(node)
-    while not stop:
-        ex.spin_once(timeout_sec=0.1)
-    node.destroy_node()
-    ctx.try_shutdown()
+    serve(ctx, node, cb)
 
 
 # ----------------------------------------------------------------------------- the bench
