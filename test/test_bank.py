@@ -472,6 +472,9 @@ def test_assigning_a_wrong_shape_names_the_array():
         bank.x = np.zeros((3, 6))
     with pytest.raises(ValueError, match='probabilities must have shape'):
         bank.probabilities = np.full(3, 1 / 3)
+    t, states, z, R = data(1)[0]
+    with pytest.raises(ValueError, match='out must have shape'):
+        bank.update(t, bank.measurement_indices(states), z, R, out=np.empty(3))
     before = bank.P.copy()
     P = before.copy()
     P[0, 0, 0] += 1.0

@@ -471,6 +471,8 @@ class FilterBank:
             return 'initialized'
         m = len(z)
         buffers = self._per_m.get(m) or self._scratch(m)
+        if out is not None and out.shape != (buffers.size,):  # the kernel writes buffers.size doubles
+            raise ValueError(f'out must have shape ({buffers.size},), got {out.shape}')
         if last is None:
             dt = -1.0  # the first step: no prediction, no IMM interaction
         else:
