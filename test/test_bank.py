@@ -9,6 +9,7 @@ import pytest
 from filterpy.kalman import KalmanFilter
 from scipy.stats import multivariate_normal
 
+from mm_estimator.core import kernel
 from mm_estimator.core.bank import FilterBank, apply_floor, bayes_update, inverse_cholesky
 from mm_estimator.core.models import build_model, kinematic_fq, van_loan
 
@@ -473,8 +474,16 @@ def test_assigning_a_wrong_shape_names_the_array():
     with pytest.raises(ValueError, match='probabilities must have shape'):
         bank.probabilities = np.full(3, 1 / 3)
     t, states, z, R = data(1)[0]
-    with pytest.raises(ValueError, match='out must have shape'):
-        bank.update(t, bank.measurement_indices(states), z, R, out=np.empty(3))
+    idx = bank.measurement_indices(states)
+    x0, p0 = bank.x.copy(), bank.probabilities.copy()
+    with pytest.raises(ValueError, match='kernel.out_size'):  # the kernel writes a whole block
+        bank.update(t, idx, z, R, out=np.empty(3))
+    with pytest.raises(ValueError, match='z has 1 values'):  # z shorter than idx: nothing read
+        bank.step(t, idx, z[:1], R[:1, :1])
+    count, status, _ = bank.run(np.array([t]), idx[:1], z[None], R[None])
+    assert (count, status) == (0, kernel.SIZE_MISMATCH)
+    assert np.array_equal(bank.x, x0) and np.array_equal(bank.probabilities, p0)
+    assert bank.t_ns is None
     before = bank.P.copy()
     P = before.copy()
     P[0, 0, 0] += 1.0

@@ -128,6 +128,11 @@ class StepResult:
             return cls.from_block('gated', block, J, m, nf)
         if status == kernel.NOT_POSITIVE_DEFINITE:
             raise ValueError('innovation covariance is not positive definite')
+        if status == kernel.SIZE_MISMATCH:
+            raise ValueError(
+                f'z has {m} values: it must have one per measured state (idx), and out at least '
+                'kernel.out_size(J, nf, len(idx)) doubles; measurement not used'
+            )
         raise ValueError(
             'innovation, its covariance or the update is not finite; measurement not used'
         )
@@ -471,8 +476,6 @@ class FilterBank:
             return 'initialized'
         m = len(z)
         buffers = self._per_m.get(m) or self._scratch(m)
-        if out is not None and out.shape != (buffers.size,):  # the kernel writes buffers.size doubles
-            raise ValueError(f'out must have shape ({buffers.size},), got {out.shape}')
         if last is None:
             dt = -1.0  # the first step: no prediction, no IMM interaction
         else:

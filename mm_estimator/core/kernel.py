@@ -37,6 +37,9 @@ STATIC, FLOORED, IMM = 0, 1, 2
 # step status
 UPDATED, GATED, NOT_POSITIVE_DEFINITE, NOT_FINITE = 0, 1, 2, 3
 BACKWARD = 4  # run(): a stamp earlier than the one before it (the caller decides)
+SIZE_MISMATCH = (
+    5  # z does not have one value per measured state of idx (nothing is read or written)
+)
 
 # (x − sin x)/x³ = Σ_k (−1)^k x^{2k}/(2k+3)!, Horner coefficients (highest power first)
 _SERIES = np.array([(-1) ** k / math.factorial(2 * k + 3) for k in range(9)][::-1])
@@ -427,7 +430,8 @@ def step(
     interaction).  ``out`` receives, in order: p (J), fused mean (nf), fused covariance (nf²), ỹ (J m),
     S (J m²), ỹᵀ S⁻¹ ỹ (J), log p(ỹ|m^j) (J), L⁻¹ ỹ (J m); ``work`` is scratch of :func:`work_shape`.
     Returns UPDATED, GATED (every model's Mahalanobis distance above ``gate`` > 0),
-    NOT_POSITIVE_DEFINITE or NOT_FINITE (nothing changed for the last three)."""
+    NOT_POSITIVE_DEFINITE, NOT_FINITE or SIZE_MISMATCH (z's length is not idx's, or ``out`` is too
+    small; nothing changed for the last four)."""
     J, n = ints[0], ints[1]
     o = J * n
     x = state[:o].reshape((J, n))
@@ -436,6 +440,8 @@ def step(
     prob = state[o : o + J]
     nf, mode, floor, kind, dims, slots, local, power, table, par, M = unpack(ints, state[o + J :])
     m = idx.shape[0]
+    if z.shape[0] != m or out.shape[0] < out_size_jit(J, nf, m):
+        return SIZE_MISMATCH
     R3 = R.reshape((-1, m, m))
     mix = mode == IMM and dt >= 0.0
     status = _step(x, P, prob, nf, mode, floor, kind, dims, slots, local, power, table, par, M,
@@ -710,6 +716,9 @@ def run(
     K = Z.shape[0]
     J = x.shape[0]
     nf, mode, floor, kind, dims, slots, local, power, table, par, M = unpack(ints, reals)
+    m = idx.shape[0]
+    if K and (Z.shape[1] != m or outs.shape[1] < out_size_jit(J, nf, m)):
+        return 0, SIZE_MISMATCH
     imm = mode == IMM
     p = prob
     t = last
@@ -743,6 +752,9 @@ def work_shape(J: int, n: int, dmax: int, m: int) -> tuple[int, int]:
 def out_size(J: int, nf: int, m: int) -> int:
     """Doubles of a step's output block (layout in :func:`step`)."""
     return J * (3 + 2 * m + m * m) + nf + nf * nf
+
+
+out_size_jit = njit(cache=True, inline='always')(out_size)
 
 
 @njit(cache=True)
