@@ -584,6 +584,12 @@ class FilterBank:
         return self._pending_states
 
     @property
+    def prior(self) -> np.ndarray:
+        """(J,) the prior of the next step: the bank's own buffer, which every step and every assignment
+        of ``probabilities`` keep equal to them (the kernel reads it and writes the posterior into it)."""
+        return self._p
+
+    @property
     def imm(self) -> bool:
         """Mode imm: the kernel mixes the filters before each step after the first."""
         return self._imm
@@ -597,11 +603,13 @@ class FilterBank:
         self, t_ns: int, probabilities: np.ndarray, block: np.ndarray, steps: int = 1
     ) -> None:
         """Take a compiled step's result as the bank's: stamp t_ns, the posterior probabilities (kept
-        as given, not copied) and the step's output block (the fused estimate is read from it).  For
-        callers that run :func:`kernel.step` themselves on this bank's arrays (the node's compiled
-        per-message path, :mod:`mm_estimator.io.raw_step`)."""
+        as given, not copied; the :attr:`prior` takes their values unless they are in it already) and
+        the step's output block (the fused estimate is read from it).  For callers that run the
+        kernel themselves on this bank's arrays (the node's compiled per-message path,
+        :mod:`mm_estimator.io.raw_step`, which writes the posterior into :attr:`prior`)."""
         self._prob = probabilities
-        self._p[:] = probabilities
+        if probabilities is not self._p:
+            self._p[:] = probabilities
         self._fused, self._fused_block = None, block
         self.t_ns = t_ns
         self.steps += steps

@@ -86,7 +86,8 @@ def raw_step(
     message covariance R as last seen, valid while values[lo:hi] equals
     ``cov_block``.  The step: :func:`~mm_estimator.core.kernel.step` from the state at stamp ``last``
     (−1: none yet), dt = (t − last) 10⁻⁹ s, IMM mixing when ``imm`` and there was a step before;
-    ``out`` gets the step's output block, and on PUBLISH the posterior p overwrites ``prob``.
+    ``out`` gets the step's output block, and when the bank stepped (PUBLISH, NOT_FINITE) the posterior p
+    overwrites ``prob`` (the bank's :attr:`~mm_estimator.core.bank.FilterBank.prior`).
     Encoding: ``enc`` holds the four messages (prefixes already written), message k's data from
     ``at[2k + 1]`` to ``at[2k + 2]``: p (J), x̂ (nf), P (nf²) and the odometry's 85 doubles gathered
     from ``full`` = [x̂, P, 0, −1, 1] by ``gather``; its stamp (sec, nanosec) at at[6] + 4."""
@@ -211,7 +212,6 @@ class RawPath:
         self.pending = 0
         rows, width = kernel.work_shape(J, bank.n, bank.dmax, m)
         self.work = np.empty((rows + 1, max(width, m)))  # + 1 row: z
-        self.prob = np.empty(J)
         # the four messages in one buffer: [prefix, data] each, 8-byte aligned starts
         at, parts, o = [], [], 0
         for key in KEYS:
@@ -235,9 +235,7 @@ class RawPath:
         bank = self.bank
         if self.pending == PENDING:
             self.flush()
-        prob = bank.probabilities
-        if prob is not self.prob:
-            self.prob[:] = prob
+        prob = bank.prior  # the kernel writes the posterior into it
         last = bank.t_ns
         out = self.blocks[self.pending]
         x, P = bank.x, bank.P
@@ -245,14 +243,14 @@ class RawPath:
         code, t = raw_step(
             np.frombuffer(raw, np.uint8), self.dec, self.lead, self.trail, self.values, self.iscr,
             self.cols, self.R, self.cov_block, self.want, bank.pending_states,
-            -1 if last is None else last, x, P, self.prob, ints, reals, self.idx, self.angle,
+            -1 if last is None else last, x, P, prob, ints, reals, self.idx, self.angle,
             float(self.stream.cfg.gate), bank.imm, out, self.work, self.enc, self.at, self.gather,
             self.full,
         )  # fmt: skip
         if code == SLOW:
             return SLOW
         self.pending += 1
-        bank.accept(t, self.prob, out)
+        bank.accept(t, prob, out)
         counts = self.stream.counts
         counts.received += 1
         counts.processed += 1
