@@ -225,11 +225,17 @@ def run_delayed(
                 f'processed {processed()} of {n_processed}; player: {player.communicate()[0]}; '
                 f'node:\n{node.text()}'
             )
-        # the outputs stopped arriving (ten polls 50 ms apart saw the same count)
-        counts: list[int] = []
+        # the outputs stopped arriving: ten polls 50 ms apart saw the same counts, the same on every
+        # topic (a reliable topic that lost a sample under load gets it again only at the writer's
+        # next heartbeat, so one topic may lag the others for a while)
+        counts: list[tuple[int, ...]] = []
         assert wait_for(
-            lambda: counts.append(out.count()) or counts[-10:] == [counts[-1]] * 10, 20
-        )
+            lambda: (
+                counts.append(tuple(out.counts().values()))
+                or (counts[-10:] == [counts[-1]] * 10 and len(set(counts[-1])) == 1)
+            ),
+            20,
+        ), counts[-1]
         summary = finish_player(player)
         statuses = {
             m.name: values(out.status(f'mm_estimator: measurement {m.name} '))
