@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from mm_estimator.config.params import load_params_file, parse_config
-from mm_estimator.estimator import Estimator
+from mm_estimator.estimator.routing import Estimator
 from mm_estimator.io.bagio import stream_sorted
 from mm_estimator.io.cdr import decode
 
@@ -73,11 +73,11 @@ def main() -> None:
                     best[topic] = min(best.get(topic, m), m)
             per = ', '.join(f'{t} {us:.1f} us' for t, us in best.items())
             extra = ''
-            if est.rollbacks:
+            if est.history.rollbacks:
                 extra = (
-                    f'; {est.rollbacks} roll-backs, {est.reapplied / est.rollbacks:.1f} re-applied '
+                    f'; {est.history.rollbacks} roll-backs, {est.history.reapplied / est.history.rollbacks:.1f} re-applied '
                     f'each, a late fix {best["/gps"]:.1f} us = '
-                    f'{best["/gps"] / (1 + est.reapplied / est.rollbacks):.1f} us per step'
+                    f'{best["/gps"] / (1 + est.history.reapplied / est.history.rollbacks):.1f} us per step'
                 )
             print(f'J = {J}: {label}: mean per message: {per}{extra}')
 

@@ -6,6 +6,7 @@ from operator import attrgetter
 
 import numpy as np
 import pytest
+from rosbags.interfaces import Nodetype
 
 from mm_estimator.io.bagio import TYPESTORE
 from mm_estimator.io.cdr import (
@@ -13,83 +14,70 @@ from mm_estimator.io.cdr import (
     BAD_STRING,
     OK,
     TRUNCATED,
-    VALUES,
     decode,
-    value_index,
 )
+from mm_estimator.io.message_types import COVARIANCE, MESSAGE_TYPES, QUATERNION, VECTOR
+from mm_estimator.io.messages import values_getter
+
+INTEGER_RANGES = {
+    f'{u}int{b}': ((0, 2**b) if u else (-(2 ** (b - 1)), 2 ** (b - 1)))
+    for b in (8, 16, 32, 64)
+    for u in ('', 'u')
+}
 
 
 def random_message(type_name, rng, frame='odom_frame'):
-    """A message of the type with random doubles (rosbags' defaults for the rest)."""
+    """A message of any type rosbags knows, from its definition: random doubles and integers over their
+    whole range, random stamps, ``frame`` as the header's frame_id and strings of random length
+    elsewhere (an Odometry's child_frame_id)."""
     T = TYPESTORE.types
-    Time = T['builtin_interfaces/msg/Time']
-    Header = T['std_msgs/msg/Header']
-    sec = int(rng.integers(-(2**31), 2**31 - 1))
-    header = Header(stamp=Time(sec=sec, nanosec=int(rng.integers(0, 10**9))), frame_id=frame)
-    Vec = T['geometry_msgs/msg/Vector3']
-    Point = T['geometry_msgs/msg/Point']
-    Quat = T['geometry_msgs/msg/Quaternion']
-    r = rng.normal
-    pose = T['geometry_msgs/msg/Pose'](
-        position=Point(x=r(), y=r(), z=r()), orientation=Quat(x=r(), y=r(), z=r(), w=r())
-    )
-    twist = T['geometry_msgs/msg/Twist'](
-        linear=Vec(x=r(), y=r(), z=r()), angular=Vec(x=r(), y=r(), z=r())
-    )
-    pwc = T['geometry_msgs/msg/PoseWithCovariance'](pose=pose, covariance=rng.normal(size=36))
-    twc = T['geometry_msgs/msg/TwistWithCovariance'](twist=twist, covariance=rng.normal(size=36))
-    msg = {
-        'geometry_msgs/msg/PointStamped': lambda: T[type_name](
-            header=header, point=Point(x=r(), y=r(), z=r())
-        ),
-        'geometry_msgs/msg/PoseStamped': lambda: T[type_name](header=header, pose=pose),
-        'geometry_msgs/msg/PoseWithCovarianceStamped': lambda: T[type_name](
-            header=header, pose=pwc
-        ),
-        'geometry_msgs/msg/TwistWithCovarianceStamped': lambda: T[type_name](
-            header=header, twist=twc
-        ),
-        'nav_msgs/msg/Odometry': lambda: T[type_name](
-            header=header, child_frame_id='base' * int(rng.integers(0, 4)), pose=pwc, twist=twc
-        ),
-        'sensor_msgs/msg/Imu': lambda: T[type_name](
-            header=header,
-            orientation=Quat(x=r(), y=r(), z=r(), w=r()),
-            orientation_covariance=rng.normal(size=9),
-            angular_velocity=Vec(x=r(), y=r(), z=r()),
-            angular_velocity_covariance=rng.normal(size=9),
-            linear_acceleration=Vec(x=r(), y=r(), z=r()),
-            linear_acceleration_covariance=rng.normal(size=9),
-        ),
-        'sensor_msgs/msg/NavSatFix': lambda: T[type_name](
-            header=header,
-            status=T['sensor_msgs/msg/NavSatStatus'](
-                status=int(rng.integers(-128, 128)), service=int(rng.integers(0, 2**16))
-            ),
-            latitude=r(),
-            longitude=r(),
-            altitude=r(),
-            position_covariance=rng.normal(size=9),
-            position_covariance_type=int(rng.integers(0, 256)),
-        ),
-    }[type_name]()
-    return msg
+    if type_name == 'builtin_interfaces/msg/Time':
+        sec = int(rng.integers(-(2**31), 2**31 - 1))
+        return T[type_name](sec=sec, nanosec=int(rng.integers(0, 10**9)))
+    fields = TYPESTORE.fielddefs[type_name][1]
+    values = {name: _random_value(node, rng, frame) for name, node in fields}
+    if type_name == 'std_msgs/msg/Header':
+        values['frame_id'] = frame
+    return T[type_name](**values)
+
+
+def _random_value(node, rng, frame):
+    kind, detail = node
+    if kind == Nodetype.NAME:
+        return random_message(detail, rng, frame)
+    if kind == Nodetype.BASE:
+        t = detail[0]
+        if t in ('float64', 'float32'):
+            return float(rng.normal())
+        if t == 'string':
+            return 'base' * int(rng.integers(0, 4))
+        if t == 'bool':
+            return bool(rng.integers(0, 2))
+        lo, hi = INTEGER_RANGES[t]
+        return int(rng.integers(lo, hi))
+    if kind == Nodetype.ARRAY:
+        (inner, count) = detail
+        if inner == (Nodetype.BASE, ('float64', 0)):
+            return rng.normal(size=count)
+        return [_random_value(inner, rng, frame) for _ in range(count)]
+    raise AssertionError(f'no random value for {node}')
 
 
 def expected_values(type_name, msg):
+    """The doubles the declaration says the decoder gives, read off a message object."""
     out = []
-    for path, count in VALUES[type_name][1]:
-        v = attrgetter(path)(msg)
-        if 'covariance' in path and count > 1:
+    for f in MESSAGE_TYPES[type_name].fields:
+        v = attrgetter(f.path)(msg)
+        if f.kind == COVARIANCE:
             out.extend(np.asarray(v).tolist())
-        elif count == 1:
-            out.append(float(v))
+        elif f.kind in (VECTOR, QUATERNION):
+            out.extend(getattr(v, c) for c in 'xyzw'[: f.doubles])
         else:
-            out.extend(getattr(v, c) for c in 'xyzw'[:count])
+            out.append(float(v))
     return np.array(out)
 
 
-@pytest.mark.parametrize('type_name', sorted(VALUES))
+@pytest.mark.parametrize('type_name', sorted(MESSAGE_TYPES))
 @pytest.mark.parametrize('little_endian', [True, False])
 def test_decoding_equals_rosbags_bitwise(type_name, little_endian):
     rng = np.random.default_rng(len(type_name))
@@ -106,12 +94,13 @@ def test_decoding_equals_rosbags_bitwise(type_name, little_endian):
         assert d.frame_id(k) == back.header.frame_id == m.header.frame_id
         assert d.child_frame_id(k) == getattr(back, 'child_frame_id', '')
         assert d.values[k].tobytes() == expected_values(type_name, back).tobytes()
-    idx = value_index(type_name)
-    first = VALUES[type_name][1][0][0]
-    assert idx[first] == 0
+        assert d.values[k].tobytes() == values_getter(type_name)(back).tobytes()
+    mt = MESSAGE_TYPES[type_name]
+    assert mt.value_index()[mt.fields[0].path] == 0
+    assert d.values.shape[1] == mt.value_count()
 
 
-@pytest.mark.parametrize('type_name', sorted(VALUES))
+@pytest.mark.parametrize('type_name', sorted(MESSAGE_TYPES))
 def test_malformed_buffers_are_rejected(type_name):
     rng = np.random.default_rng(1)
     raw = bytes(TYPESTORE.serialize_cdr(random_message(type_name, rng, 'map'), type_name))
@@ -131,3 +120,10 @@ def test_malformed_buffers_are_rejected(type_name):
     for k, (name, (_, reason)) in enumerate(cases.items()):
         assert d.status[k] == reason, name
     assert d.status[-1] == OK
+
+
+def test_an_unknown_type_is_an_error() -> None:
+    with pytest.raises(
+        ValueError, match=r"message type 'geometry_msgs/msg/Nope' is not supported"
+    ):
+        decode('geometry_msgs/msg/Nope', [bytes(48)])

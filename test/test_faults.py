@@ -28,9 +28,9 @@ from mm_estimator.config.params import (
     write_params_file,
 )
 from mm_estimator.config.rcl_yaml import quote_params_files
-from mm_estimator.estimator import Estimator
+from mm_estimator.estimator.routing import Estimator
 from mm_estimator.io.bagio import TYPESTORE, BagWriter, iter_bag
-from mm_estimator.io.cdr import value_count, value_index
+from mm_estimator.io.message_types import message_type
 from mm_estimator.io.messages import MeasurementReader
 from mm_estimator.io.safety import MARKER
 from mm_estimator.offline import fit as fit_module
@@ -238,8 +238,8 @@ def reader_for(type_: str, fields: list[str], states: list[str]) -> MeasurementR
 
 def values_of(type_: str, arrays: dict[str, np.ndarray]) -> np.ndarray:
     """A message's doubles in the layout the readers take (io.cdr), with these covariance arrays."""
-    col = value_index(type_)
-    v = np.zeros(value_count(type_))
+    col = message_type(type_).value_index()
+    v = np.zeros(message_type(type_).value_count())
     for path, a in arrays.items():
         v[col[path] : col[path] + a.size] = a.ravel()
     return v
@@ -350,6 +350,62 @@ def test_a_model_that_cannot_observe_a_fused_state_is_warned_about() -> None:
     )
     for path in sorted(CONFIG.glob('*.yaml')):
         assert Estimator(load_config(path)).warnings == [], path
+
+
+def test_observability_is_judged_on_the_rows_the_bank_uses() -> None:
+    """ugv in floored and static mode: x and y are measured through ``x + antenna_x_gnss`` (the lever
+    arm's derived quantity, whose gradient brings in yaw), v through ``v + wheel_slip``: no warning,
+    although no row is the bare name of x, y or v."""
+    for mode, floor in (('floored', 0.05), ('static', None)):
+        cfg = parse_config(changed('ugv.yaml', mode=mode, min_probability=floor))
+        assert any(' + antenna_x_' in s for m in cfg.measurements for s in m.states)
+        assert Estimator(cfg).warnings == [], mode
+
+
+def _velocity_only(second: dict[str, Any]) -> dict[str, Any]:
+    """A unicycle 'a' beside model 'b', measured only in the unicycle's derived vx = v cos yaw."""
+    return {
+        'state': ['x', 'y', 'vx'],
+        'mode': 'floored',
+        'models': ['a', 'b'],
+        'model.a.kind': 'unicycle',
+        'model.a.q': [0.5, 0.05],
+        **{f'model.b.{k}': v for k, v in second.items()},
+        'measurements': ['vel'],
+        'measurement.vel.topic': '/vel',
+        'measurement.vel.type': 'geometry_msgs/msg/PointStamped',
+        'measurement.vel.fields': ['point.x'],
+        'measurement.vel.states': ['vx'],
+        'measurement.vel.noise': 'variances',
+        'measurement.vel.variances': [0.01],
+    }
+
+
+def test_a_derived_row_reaches_the_member_and_not_a_model_without_it() -> None:
+    """vx reaches the unicycle's v and yaw and, through its motion, x and y: no warning for it; a
+    constant-position model has no vx (it predicts 0), so nothing reaches its x and y: warned."""
+    flat = _velocity_only({'kind': 'constant_position', 'axes': ['x', 'y'], 'q': 0.1})
+    (text,) = Estimator(parse_config(flat)).warnings
+    assert text.startswith('model b cannot observe x, y from any configured measurement'), text
+    # b a second unicycle with its own initial state: reached as well
+    flat = _velocity_only({'kind': 'unicycle', 'q': [0.5, 0.05],
+                           'initial_state': [0.0, 0.0, 1.0, 2.0, 0.0]})  # fmt: skip
+    assert Estimator(parse_config(flat)).warnings == []
+
+
+def test_observability_uses_the_initial_state() -> None:
+    """H of a derived row (vx = v cos yaw, ∇ = (0, 0, −v sin yaw, cos yaw, 0)) is taken at each model's
+    initial_state: model a starts at 0, model b at yaw 1, v 2."""
+    from mm_estimator.estimator.checks import measurement_matrix
+
+    flat = _velocity_only({'kind': 'unicycle', 'q': [0.5, 0.05],
+                           'initial_state': [0.0, 0.0, 1.0, 2.0, 0.0]})  # fmt: skip
+    cfg = parse_config(flat)
+    a, b = cfg.models
+    np.testing.assert_allclose(measurement_matrix(cfg, a), [[0, 0, 0, 1, 0]], atol=1e-15)
+    np.testing.assert_allclose(
+        measurement_matrix(cfg, b), [[0, 0, -2 * np.sin(1.0), np.cos(1.0), 0]], atol=1e-15
+    )
 
 
 # ----------------------------------------------------------------------------- outputs never destroy anything

@@ -76,18 +76,18 @@ def test_odometry_orientation_from_heading_and_twist_in_child_frame(jackal):
 def test_odometry_twist_frame_is_checked_against_child_frame_id():
     """REP 105: an Odometry's twist is in child_frame_id; its pose (and other messages) in header.frame_id."""
 
-    from mm_estimator.estimator import Estimator
+    from mm_estimator.estimator.routing import Estimator
 
     cfg = load_config(ROOT / 'config' / 'jackal.yaml')
     est = Estimator(cfg)
     stream = est.streams['/jackal_velocity_controller/odom'][1]  # wheel_yaw_rate
     object.__setattr__(stream.cfg, 'frame_id', 'base_link')
 
-    from mm_estimator.io.cdr import value_count, value_index
+    from mm_estimator.io.message_types import message_type
 
     odometry = 'nav_msgs/msg/Odometry'
-    col = value_index(odometry)
-    values = np.zeros(value_count(odometry))
+    col = message_type(odometry).value_index()
+    values = np.zeros(message_type(odometry).value_count())
     values[col['pose.pose.orientation.w']] = 1.0
     values[col['twist.twist.linear.x']], values[col['twist.twist.angular.z']] = 1.0, 0.1
     values[col['pose.covariance'] : col['pose.covariance'] + 36] = np.eye(6).ravel() * 0.01

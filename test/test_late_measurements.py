@@ -10,7 +10,7 @@ import pytest
 
 from mm_estimator.config.node_options import node_options
 from mm_estimator.config.params import ConfigError, load_params_file, parse_config
-from mm_estimator.estimator import Estimator
+from mm_estimator.estimator.routing import Estimator
 from mm_estimator.io.bagio import stream_sorted
 from mm_estimator.io.cdr import decode
 
@@ -66,7 +66,7 @@ def test_gnss_delayed_by_200_ms_gives_the_replay_estimates():
     est = Estimator(cfg, history_length=0.5)
     got = run(est, late)
     assert_same(got, want)
-    assert est.rollbacks == est.counts['gps'].processed > 50
+    assert est.history.rollbacks == est.counts['gps'].processed > 50
     assert sum(sum(c.rejected.values()) for c in est.counts.values()) == sum(
         sum(c.rejected.values()) for c in Estimator(cfg).counts.values()
     )
@@ -92,7 +92,7 @@ def test_random_per_topic_delays_give_the_replay_estimates():
     est = Estimator(cfg, history_length=0.5)
     got = run(est, late)
     assert_same(got, want)
-    assert est.rollbacks > 50
+    assert est.history.rollbacks > 50
 
 
 def test_older_than_the_history_stays_out_of_order():
@@ -103,7 +103,7 @@ def test_older_than_the_history_stays_out_of_order():
     run(est, late)
     fixes = len([m for m in msgs if m[2] == '/gps'])
     assert est.counts['gps'].rejected['out_of_order'] == fixes  # 300 ms late > 200 ms of history
-    assert est.rollbacks == 0
+    assert est.history.rollbacks == 0
     assert len(est.history) > 0
     horizon = est.bank.t_ns - 0.2e9
     assert all(a.t_ns >= horizon for a in est.history)
@@ -128,4 +128,4 @@ def test_ekf_members_roll_back_too():
     late = delayed(msgs, lambda topic, _: 100_000_000 if topic == '/imu/data' else 0)
     est = Estimator(cfg, history_length=0.3)
     assert_same(run(est, late), want)
-    assert est.rollbacks > 50
+    assert est.history.rollbacks > 50

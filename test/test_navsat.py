@@ -11,10 +11,11 @@ import pytest
 
 from mm_estimator.config.params import ConfigError, parse_config
 from mm_estimator.core.nonlinear import lever_arm_quantities
-from mm_estimator.estimator import Estimator
+from mm_estimator.estimator.routing import Estimator
 from mm_estimator.io.bagio import TYPESTORE
 from mm_estimator.io.cdr import decode
-from mm_estimator.io.messages import NAVSAT, values_getter
+from mm_estimator.io.message_types import NAVSAT
+from mm_estimator.io.messages import values_getter
 
 T = TYPESTORE.types
 DATUM = (55.6572, 12.2696, 40.0)  # somewhere in Denmark

@@ -120,15 +120,18 @@ def run_and_compare(
     before_play=None,
     after_play=None,
     sim_time_from: int | None = None,
+    bag: Path | None = None,
+    params: Path | None = None,
 ) -> Outputs:
     """Start the node, play the bag, and compare every output with replay to 1e-9; returns the outputs.
 
     ``before_play(out)`` runs once the node is up, ``after_play(out)`` once every output arrived.  With
     ``sim_time_from`` (ns) the test first drives /clock from there to 1.1 s later, so that the node's
-    diagnostics timer (on sim time) reports before the bag's own /clock starts.
+    diagnostics timer (on sim time) reports before the bag's own /clock starts.  ``bag`` and
+    ``params`` default to the bundled bag ``bag_name`` and its config/<bag_name>.yaml.
     """
-    bag = _bag(bag_name)
-    params = ROOT / 'config' / f'{bag_name}.yaml'
+    bag = bag or _bag(bag_name)
+    params = params or ROOT / 'config' / f'{bag_name}.yaml'
     cfg = load_config(params)
     ref, expected = _expected(bag, cfg, duration)
     out = Outputs(ros, cfg.output.namespace)

@@ -335,7 +335,7 @@ def test_comparison_fails_without_history(cfg, ugv_slice):
     """The same comparison on the estimates an estimator computes from the messages in the order the
     delayed player sends them: equal with a 0.5 s history (every estimate kept, as publish_reapplied),
     failing without one (each fix out_of_order)."""
-    from mm_estimator.estimator import Estimator
+    from mm_estimator.estimator.routing import Estimator
     from mm_estimator.io.bagio import stream_sorted
     from mm_estimator.ros.player import delayed
 
@@ -362,7 +362,7 @@ def test_comparison_fails_without_history(cfg, ugv_slice):
         }, est
 
     got, est = outputs(0.5)
-    assert est.rollbacks >= 15
+    assert est.history.rollbacks >= 15
     assert_like_replay(got, ref, n, cfg)
     got, est = outputs(0.0)
     assert est.counts['gnss'].rejected['out_of_order'] >= 15

@@ -9,7 +9,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from mm_estimator.config.params import parse_config
-from mm_estimator.estimator import Estimator, OrientationBuffer
+from mm_estimator.estimator.orientation import OrientationBuffer
+from mm_estimator.estimator.routing import Estimator
 from mm_estimator.io.bagio import TYPESTORE
 from mm_estimator.io.messages import BadMessage, quaternion_to_rpy, rpy_to_matrix
 

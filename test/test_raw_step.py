@@ -204,7 +204,7 @@ def test_a_late_measurement_enters_the_windows_once() -> None:
         for raw in order:
             rt.on_message('/fix', raw)
         est = rt.est
-        assert est.rollbacks == 2 and est.reapplied == 4
+        assert est.history.rollbacks == 2 and est.history.reapplied == 4
         assert est.counts['fix'].processed == 60
         # the first message initialises the filters (no innovation); each of the others once
         assert rt.nis.count == 59

@@ -22,7 +22,7 @@ from mm_estimator.config.params import (
 )
 from mm_estimator.core import whiteness as v
 from mm_estimator.core.monitor import MIN_SAMPLES, WhitenessMonitor, diagnostic_values
-from mm_estimator.estimator import whiteness_monitor
+from mm_estimator.estimator.routing import whiteness_monitor
 from mm_estimator.offline import validate
 from mm_estimator.offline.validate import Selection, validate_bag
 

@@ -22,6 +22,7 @@ from mm_estimator.config.schema import (
     Block,
     Parameter,
 )
+from mm_estimator.io.message_types import CHILD, MESSAGE_TYPES
 
 BEGIN = '<!-- parameter tables: generated from mm_estimator/config/schema.py by `python -m mm_estimator.config.docs README.md` -->'
 END = '<!-- end of the generated parameter tables -->'
@@ -59,6 +60,26 @@ def block_table(block: Block, prefix: str = '') -> str:
     return '\n'.join(lines)
 
 
+def message_type_table() -> str:
+    """One markdown table of the registered message types (:mod:`mm_estimator.io.message_types`):
+    the measurable vectors with their components, covariance block and frame; the orientation."""
+    lines = [
+        '| type | fields (`noise: message` covariance; frame) | orientation source | what it is |',
+        '|---|---|---|---|',
+    ]
+    for mt in MESSAGE_TYPES.values():
+        fields = []
+        for path, f in mt.vectors.items():
+            text = f'`{path}.{{{",".join(f.components)}}}`'
+            notes = [f'`{f.covariance}`' if f.covariance else 'no covariance']
+            if f.frame == CHILD:
+                notes.append('`child_frame_id`')
+            fields.append(f'{text} ({"; ".join(notes)})')
+        orientation = f'`{mt.orientation}`' if mt.orientation else ''
+        lines.append(f'| `{mt.name}` | {"<br>".join(fields)} | {orientation} | {mt.doc} |')
+    return '\n'.join(lines)
+
+
 def parameter_tables() -> str:
     """Every block's table, with headings, in the README's order."""
     parts = [BEGIN, '']
@@ -84,6 +105,8 @@ def parameter_tables() -> str:
         ('Node: `node.*` (read by the node only)', NODE, 'node.'),
     ):
         parts += [f'### {title}', '', block_table(block, prefix), '']
+        if block is MEASUREMENT:
+            parts += ['#### Message types', '', message_type_table(), '']
     parts.append(END)
     return '\n'.join(parts)
 

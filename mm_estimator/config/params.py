@@ -46,7 +46,7 @@ from mm_estimator.core.nonlinear import (
     parse_combination,
 )
 from mm_estimator.core.switching import generator_from_sojourn_times, generator_problem
-from mm_estimator.io.messages import MESSAGE_TYPES, NAVSAT, check_field
+from mm_estimator.io.message_types import NAVSAT, message_type
 
 __all__ = [
     'NODE_NAME',
@@ -579,7 +579,7 @@ def _measurement(
         )
     for f in fields:
         try:
-            check_field(type_, f)
+            message_type(type_).check_field(f)
         except ValueError as exc:
             raise ConfigError(f'parameter {p}fields: {exc}') from exc
     _check_measured(p, states, all_states)
@@ -601,7 +601,7 @@ def _measurement(
     variances: tuple[float, ...] = ()
     matrix = None
     if noise == 'message':
-        if MESSAGE_TYPES[type_].covariance_for(fields[0]) is None:
+        if message_type(type_).covariance_for(fields[0]) is None:
             raise ConfigError(
                 f'parameter {p}noise is message, but {type_} has no covariance for '
                 f'{fields[0]}; use noise: variances or noise: matrix'

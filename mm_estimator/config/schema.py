@@ -14,14 +14,14 @@ table and builder (:func:`register_model_kind`); adding a kind is one builder pl
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
 
 from mm_estimator.core import models, nonlinear
 from mm_estimator.core.augmented import FILTERS, PRESETS
-from mm_estimator.io.messages import MESSAGE_TYPES, ORIENTATION_TYPES
+from mm_estimator.io.message_types import ORIENTATION_TYPES, TypeNames
 
 NODE_NAME = 'mm_estimator'
 MODES = ('static', 'floored', 'imm')
@@ -73,7 +73,8 @@ class Parameter:
     type: Type
     default: Any = REQUIRED
     doc: str = ''
-    choices: tuple[str, ...] = ()
+    choices: Collection[str] = ()
+    """The allowed values (empty: any); may be a live view of a registry (the message types)."""
     check: Check | None = None
     dynamic: bool = False
     shown_default: str | None = None
@@ -611,7 +612,12 @@ MEASUREMENT = Block(
                 else f'must be an absolute topic name (start with "/"), got {v!r}'
             ),
         ),
-        Parameter('type', Type.STRING, doc='the message type', choices=tuple(MESSAGE_TYPES)),
+        Parameter(
+            'type',
+            Type.STRING,
+            doc='the message type (the fields of each: Message types, below)',
+            choices=TypeNames(),
+        ),
         Parameter(
             'fields',
             Type.STRING_ARRAY,
@@ -721,8 +727,8 @@ ORIENTATION_SOURCE = Block(
         Parameter(
             'type',
             Type.STRING,
-            doc='`sensor_msgs/msg/Imu` (`orientation`) or `nav_msgs/msg/Odometry` '
-            '(`pose.pose.orientation`)',
+            doc='a message type with an orientation (the quaternion each gives: Message types, '
+            'below)',
             choices=ORIENTATION_TYPES,
         ),
         Parameter(

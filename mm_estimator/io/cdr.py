@@ -1,11 +1,11 @@
-"""Raw CDR decoding of the seven measured message types, compiled (numba), many messages per call.
+"""Raw CDR decoding of the measured message types, compiled (numba), many messages per call.
 
 Every supported type is a header (``builtin_interfaces/Time stamp``, ``string frame_id``), for
 nav_msgs/msg/Odometry one more string (``child_frame_id``), then float64 fields: the decoder
-reads the stamp, where the frame_id is, and the doubles, in the order of :data:`VALUES`.
-sensor_msgs/msg/NavSatFix also has integers before the doubles (``status.status`` int8,
-``status.service`` uint16) and after them (``position_covariance_type`` uint8): :data:`INTEGERS`
-gives them, and the decoder stores them as doubles in their places of the values.
+reads the stamp, where the frame_id is, and the doubles, in the order of the type's declaration
+(:attr:`mm_estimator.io.message_types.MessageType.layout`).  A type may also have integers before the
+doubles (sensor_msgs/msg/NavSatFix: ``status.status`` int8, ``status.service`` uint16) and after them
+(``position_covariance_type`` uint8); the decoder stores them as doubles in their places of the values.
 
 The serialised form (XCDR1 as ROS 2 writes it): a 4-byte encapsulation header (0x00 0x00: big
 endian, 0x00 0x01: little endian; two option bytes), then the body, every primitive aligned to its
@@ -22,86 +22,14 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from mm_estimator.io.message_types import MessageType, message_type
+
 OK, TRUNCATED, BAD_ENCAPSULATION, BAD_STRING = 0, 1, 2, 3
 REASONS = {
     TRUNCATED: 'buffer too short for the message',
     BAD_ENCAPSULATION: 'not a CDR buffer (encapsulation header is neither 00 00 nor 00 01)',
     BAD_STRING: 'a string length runs past the end of the buffer or is not NUL-terminated',
 }
-
-VALUES: dict[str, tuple[int, tuple[tuple[str, int], ...]]] = {
-    'geometry_msgs/msg/PointStamped': (1, (('point', 3),)),
-    'geometry_msgs/msg/PoseStamped': (1, (('pose.position', 3), ('pose.orientation', 4))),
-    'geometry_msgs/msg/PoseWithCovarianceStamped': (
-        1,
-        (('pose.pose.position', 3), ('pose.pose.orientation', 4), ('pose.covariance', 36)),
-    ),
-    'geometry_msgs/msg/TwistWithCovarianceStamped': (
-        1,
-        (('twist.twist.linear', 3), ('twist.twist.angular', 3), ('twist.covariance', 36)),
-    ),
-    'nav_msgs/msg/Odometry': (
-        2,
-        (
-            ('pose.pose.position', 3),
-            ('pose.pose.orientation', 4),
-            ('pose.covariance', 36),
-            ('twist.twist.linear', 3),
-            ('twist.twist.angular', 3),
-            ('twist.covariance', 36),
-        ),
-    ),
-    'sensor_msgs/msg/Imu': (
-        1,
-        (
-            ('orientation', 4),
-            ('orientation_covariance', 9),
-            ('angular_velocity', 3),
-            ('angular_velocity_covariance', 9),
-            ('linear_acceleration', 3),
-            ('linear_acceleration_covariance', 9),
-        ),
-    ),
-    'sensor_msgs/msg/NavSatFix': (
-        1,
-        (
-            ('status.status', 1),
-            ('status.service', 1),
-            ('latitude', 1),
-            ('longitude', 1),
-            ('altitude', 1),
-            ('position_covariance', 9),
-            ('position_covariance_type', 1),
-        ),
-    ),
-}
-"""type -> (strings after the stamp, ((field path, number of doubles), ...) in serialised order)."""
-
-INTEGERS: dict[str, tuple[tuple[int, ...], tuple[int, ...]]] = {
-    'sensor_msgs/msg/NavSatFix': ((-1, 2), (1,)),
-}
-"""type -> (integers before the doubles, integers after them): each its size in bytes, negative for a
-signed one (int8: -1, uint16: 2).  They are the first and the last columns of the values."""
-
-_COMPONENTS = {3: 'xyz', 4: 'xyzw'}
-
-
-def value_index(type_name: str) -> dict[str, int]:
-    """Attribute path -> column of the decoded values: vectors by component (``point.x``,
-    ``pose.pose.orientation.w``), covariances and quaternions also by their first column."""
-    out: dict[str, int] = {}
-    col = 0
-    for path, count in VALUES[type_name][1]:
-        out[path] = col
-        if count in _COMPONENTS and 'covariance' not in path:
-            for k, c in enumerate(_COMPONENTS[count]):
-                out[f'{path}.{c}'] = col + k
-        col += count
-    return out
-
-
-def value_count(type_name: str) -> int:
-    return sum(c for _, c in VALUES[type_name][1])
 
 
 @njit(cache=True)
@@ -137,7 +65,8 @@ def decode_into(
     """Decode messages k = buf[starts[k]:ends[k]] into values[k] (doubles), stamps[k] (ns), frame[k] =
     (start, length) of the frame_id's bytes in buf (without the NUL), then the child_frame_id's, status[k] (OK or a reason).
 
-    ``lead`` and ``trail``: the integers before and after the doubles (:data:`INTEGERS`)."""
+    ``lead`` and ``trail``: the sizes of the integers before and after the doubles (bytes, negative for
+    a signed one; :attr:`~mm_estimator.io.message_types.Layout.lead`)."""
     V = values.shape[1] - lead.shape[0] - trail.shape[0]
     L = lead.shape[0]
     scratch = np.empty(8, np.uint8)
@@ -254,16 +183,18 @@ class Decoded:
         return bytes(self.buffer[s : s + n]).decode('utf-8', 'replace')
 
 
-_TABLES: dict[str, tuple[int, int, np.ndarray, np.ndarray]] = {}
+_TABLES: dict[MessageType, tuple[int, int, np.ndarray, np.ndarray]] = {}
 
 
-def _tables(type_name: str) -> tuple[int, int, np.ndarray, np.ndarray]:
-    """(strings, value count, leading and trailing integer offsets) of a type, built once."""
-    got = _TABLES.get(type_name)
+def tables(type_name: str) -> tuple[int, int, np.ndarray, np.ndarray]:
+    """(strings, value count, leading and trailing integer sizes) of a registered type, built once per
+    declaration; ValueError for a type that is not registered."""
+    mt = message_type(type_name)
+    got = _TABLES.get(mt)
     if got is None:
-        strings, _ = VALUES[type_name]
-        lead, trail = (np.array(t, np.int64) for t in INTEGERS.get(type_name, ((), ())))
-        got = _TABLES[type_name] = (strings, value_count(type_name), lead, trail)
+        layout = mt.layout
+        lead, trail = (np.array(t, np.int64) for t in (layout.lead, layout.trail))
+        got = _TABLES[mt] = (layout.strings, mt.value_count(), lead, trail)
     return got
 
 
@@ -271,8 +202,9 @@ _ZERO = np.zeros(1, np.int64)
 
 
 def decode(type_name: str, raws: Sequence[bytes]) -> Decoded:
-    """Decode serialised messages of ``type_name`` (one of :data:`VALUES`)."""
-    strings, count, lead, trail = _tables(type_name)
+    """Decode serialised messages of ``type_name`` (a registered type,
+    :data:`~mm_estimator.io.message_types.MESSAGE_TYPES`)."""
+    strings, count, lead, trail = tables(type_name)
     K = len(raws)
     if K == 1:  # the live node's case: one message a callback, no join and no cumsum
         raw = raws[0]

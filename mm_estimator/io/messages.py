@@ -1,4 +1,5 @@
-"""Message types the bank measures with, and their conversion to measurement vectors.
+"""Messages to measurement vectors: the readers of the declared message types
+(:mod:`mm_estimator.io.message_types`).
 
 The same code reads rclpy messages (the node) and rosbags messages (offline replay): both have
 the ROS field names as attributes.  A field is an attribute path such as
@@ -11,16 +12,20 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
 from operator import attrgetter
 from typing import Any, Protocol
 
 import numpy as np
 import pymap3d
 
-from mm_estimator.io.cdr import VALUES, value_count, value_index
-
-ANGLES = ('roll', 'pitch', 'yaw')
+from mm_estimator.io.message_types import (
+    ANGLES,
+    COVARIANCE,
+    QUATERNION,
+    VECTOR,
+    MessageType,
+    message_type,
+)
 
 MAX_ABS_VALUE = 1e9
 """Measured values beyond this magnitude are rejected as absurd ('absurd_value')."""
@@ -42,102 +47,9 @@ def absurd_variances(R: np.ndarray) -> str | None:
     return f'variances {bad} are outside [{lo:g}, {hi:g}] (standard deviations 1e-10 to 1e9)'
 
 
-@dataclass(frozen=True)
-class MessageType:
-    """The fields of one message type that can be measured, and where their covariance is."""
-
-    name: str
-    vectors: dict[str, tuple[str | None, int]]
-    """vector attribute path -> (covariance attribute path or None, first row in that covariance)."""
-    cov_dim: dict[str, int]
-
-    def covariance_for(self, field: str) -> tuple[str, int, int] | None:
-        """(covariance path, row index, covariance dimension) for a field, or None."""
-        vector, comp = field.rsplit('.', 1)
-        cov, base = self.vectors[vector]
-        if cov is None:
-            return None
-        offset = ANGLES.index(comp) if comp in ANGLES else 'xyz'.index(comp)
-        return cov, base + offset, self.cov_dim[cov]
-
-
-def _pose(prefix: str, cov: str | None) -> dict[str, tuple[str | None, int]]:
-    return {f'{prefix}position': (cov, 0), f'{prefix}orientation': (cov, 3)}
-
-
-def _twist(prefix: str, cov: str | None) -> dict[str, tuple[str | None, int]]:
-    return {f'{prefix}linear': (cov, 0), f'{prefix}angular': (cov, 3)}
-
-
-MESSAGE_TYPES: dict[str, MessageType] = {
-    t.name: t
-    for t in (
-        MessageType(
-            'geometry_msgs/msg/PoseWithCovarianceStamped',
-            _pose('pose.pose.', 'pose.covariance'),
-            {'pose.covariance': 6},
-        ),
-        MessageType('geometry_msgs/msg/PoseStamped', _pose('pose.', None), {}),
-        MessageType('geometry_msgs/msg/PointStamped', {'point': (None, 0)}, {}),
-        MessageType(
-            'geometry_msgs/msg/TwistWithCovarianceStamped',
-            _twist('twist.twist.', 'twist.covariance'),
-            {'twist.covariance': 6},
-        ),
-        MessageType(
-            'nav_msgs/msg/Odometry',
-            {
-                **_pose('pose.pose.', 'pose.covariance'),
-                **_twist('twist.twist.', 'twist.covariance'),
-            },
-            {'pose.covariance': 6, 'twist.covariance': 6},
-        ),
-        MessageType(
-            'sensor_msgs/msg/Imu',
-            {
-                'orientation': ('orientation_covariance', 0),
-                'angular_velocity': ('angular_velocity_covariance', 0),
-                'linear_acceleration': ('linear_acceleration_covariance', 0),
-            },
-            {
-                'orientation_covariance': 3,
-                'angular_velocity_covariance': 3,
-                'linear_acceleration_covariance': 3,
-            },
-        ),
-        MessageType(
-            'sensor_msgs/msg/NavSatFix',
-            {'position': ('position_covariance', 0)},
-            {'position_covariance': 3},
-        ),
-    )
-}
-NAVSAT = 'sensor_msgs/msg/NavSatFix'
-"""A GNSS fix: latitude, longitude, altitude, measured as ``position.x/y/z`` in the local frame
-(:class:`NavSatReader`)."""
 COVARIANCE_TYPE_UNKNOWN, COVARIANCE_TYPE_APPROXIMATED, COVARIANCE_TYPE_DIAGONAL_KNOWN = 0, 1, 2
 COVARIANCE_TYPE_KNOWN = 3
-
-ORIENTATION_TYPES = ('sensor_msgs/msg/Imu', 'nav_msgs/msg/Odometry')
-ORIENTATION_PATH = {
-    'sensor_msgs/msg/Imu': 'orientation',
-    'nav_msgs/msg/Odometry': 'pose.pose.orientation',
-}
-
-
-def check_field(type_name: str, field: str) -> None:
-    """Raise ValueError unless ``field`` is a measurable field of ``type_name``."""
-    mt = MESSAGE_TYPES[type_name]
-    vector, _, comp = field.rpartition('.')
-    if vector not in mt.vectors:
-        allowed = [f'{v}.{c}' for v in mt.vectors for c in ('x', 'y', 'z')]
-        raise ValueError(
-            f'{field!r} is not a field of {type_name}; allowed: {allowed} '
-            f'(orientations: .roll/.pitch/.yaw)'
-        )
-    comps = ANGLES if vector.endswith('orientation') else ('x', 'y', 'z')
-    if comp not in comps:
-        raise ValueError(f'{field!r}: {vector} of {type_name} has components {list(comps)}')
+"""NavSatFix's position_covariance_type."""
 
 
 def quaternion_to_rpy(x: float, y: float, z: float, w: float) -> tuple[float, float, float]:
@@ -202,29 +114,28 @@ class BadMessage(ValueError):
 
 
 def values_getter(type_name: str) -> Callable[[Any], np.ndarray]:
-    """msg (rclpy or rosbags object) -> its doubles in the layout of the raw decoder (io.cdr.VALUES)."""
-    parts = []
-    for path, count in VALUES[type_name][1]:
-        get = attrgetter(path)
-        parts.append((get, 'covariance' in path, 'xyzw'[:count] if count > 1 else ''))
-    V = value_count(type_name)
+    """msg (rclpy or rosbags object) -> its doubles in the layout of the raw decoder (the type's
+    :attr:`~mm_estimator.io.message_types.MessageType.layout`)."""
+    mt = message_type(type_name)
+    parts = [(attrgetter(f.path), f.kind, 'xyzw'[: f.doubles]) for f in mt.fields]
+    V = mt.value_count()
 
     def values(msg: Any) -> np.ndarray:
         out = np.empty(V)
         col = 0
-        for get, is_array, comps in parts:
+        for get, kind, comps in parts:
             v = get(msg)
-            if is_array:
+            if kind == COVARIANCE:
                 a = np.asarray(v, dtype=float)
                 out[col : col + a.size] = a
                 col += a.size
-            elif not comps:  # a number (NavSatFix's latitude, status.status)
-                out[col] = v
-                col += 1
-            else:
+            elif kind in (VECTOR, QUATERNION):
                 for c in comps:
                     out[col] = getattr(v, c)
                     col += 1
+            else:  # a number (NavSatFix's latitude, status.status)
+                out[col] = v
+                col += 1
         return out
 
     return values
@@ -239,7 +150,10 @@ def orientation_reader(
     static transform body -> sensor (tf2's static_transform_publisher --frame-id base_link
     --child-frame-id imu_link --roll r --pitch p --yaw y), i.e. R_body_sensor.
     """
-    q0 = value_index(type_name)[ORIENTATION_PATH[type_name]]
+    mt = message_type(type_name)
+    if mt.orientation is None:
+        raise ValueError(f'message type {type_name} has no orientation to read')
+    q0 = mt.value_index()[mt.orientation]
     R_body_sensor_T = rpy_to_matrix(*mounting_rpy).T
 
     def read(v: np.ndarray) -> np.ndarray:
@@ -277,8 +191,8 @@ class MeasurementReader:
 
     def __init__(self, cfg: MeasurementSpec):
         self.cfg = cfg
-        mt = MESSAGE_TYPES[cfg.type]
-        col = value_index(cfg.type)
+        mt = message_type(cfg.type)
+        col = mt.value_index()
         self.angle = np.array([f.rsplit('.', 1)[1] in ANGLES for f in cfg.fields])
         self.rotated = bool(cfg.rotate_by)
         if self.rotated:
@@ -547,6 +461,13 @@ class NavSatReader:
         return C
 
 
+READER_CLASSES: dict[str, Callable[[Any], MeasurementReader | NavSatReader]] = {
+    'fields': MeasurementReader,
+    'navsat': NavSatReader,
+}
+"""A declared type's ``reader`` -> its class (:data:`mm_estimator.io.message_types.READERS`)."""
+
+
 def make_reader(cfg: Any) -> MeasurementReader | NavSatReader:
-    """The reader of one configured measurement stream."""
-    return NavSatReader(cfg) if cfg.type == NAVSAT else MeasurementReader(cfg)
+    """The reader of one configured measurement stream (by its type's declared ``reader``)."""
+    return READER_CLASSES[message_type(cfg.type).reader](cfg)

@@ -11,7 +11,7 @@ It handles the usual case only; whenever anything is unusual — a message that 
 zero stamp, a wrong frame, a value out of range, a message covariance other than the last one seen,
 a stamp before the last processed one, a step that is not UPDATED (gated, not positive definite, not
 finite) — it returns :data:`SLOW` having changed nothing, and the caller gives the message to the
-general path (:meth:`mm_estimator.estimator.Estimator.handle_raw`), which counts and reports it as
+general path (:meth:`mm_estimator.estimator.routing.Estimator.handle_raw`), which counts and reports it as
 it always does.  So both paths give the same numbers, and the rules live in one place.
 """
 
@@ -25,7 +25,7 @@ from numba import njit
 
 from mm_estimator.core import kernel
 from mm_estimator.core.bank import FilterBank
-from mm_estimator.io.cdr import OK, _tables, decode_into
+from mm_estimator.io.cdr import OK, decode_into, tables
 from mm_estimator.io.messages import MAX_ABS_VALUE
 
 PUBLISH, NOT_FINITE, SLOW = 0, 1, 2
@@ -167,7 +167,7 @@ def raw_step(
 class RawPath:
     """The compiled per-message path of one topic, for a :class:`FilterBank` (see the module).
 
-    Built by :meth:`mm_estimator.estimator.Estimator.raw_path` for one stream (its ``counts`` are
+    Built by :meth:`mm_estimator.estimator.routing.Estimator.raw_path` for one stream (its ``counts`` are
     kept, its ``cfg.gate`` read at every step: it may change at run time); ``step(raw)`` returns
     PUBLISH (then :meth:`message` gives the four outputs' bytes), NOT_FINITE or SLOW.  The whitened innovations and
     NIS of the steps are kept for :data:`PENDING` steps and handed to ``sink`` (:meth:`flush`) when
@@ -191,7 +191,7 @@ class RawPath:
         consts: np.ndarray,
         sink: Callable[[str, np.ndarray, np.ndarray], None],
     ):
-        strings, count, lead, trail = _tables(type_name)
+        strings, count, lead, trail = tables(type_name)
         self.bank, self.stream, self.sink = bank, stream, sink
         lo, hi = cov_block
         self.dec = np.array([strings, bool(frame_id), child, lo, hi, from_message], np.int64)

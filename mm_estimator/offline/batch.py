@@ -63,7 +63,7 @@ from mm_estimator.config.params import (
     parse_config,
     write_params_file,
 )
-from mm_estimator.estimator import Processed
+from mm_estimator.estimator.streams import Processed
 from mm_estimator.io.bagio import BagError
 from mm_estimator.offline.fit import FitError, fit_bag, fitted_parameters
 from mm_estimator.offline.replay import replay

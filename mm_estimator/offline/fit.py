@@ -7,7 +7,7 @@ output prediction errors (innovations) ỹ_k and their covariances P^y_k = H P_{
 
     θ̂_ML = argmax_θ L(θ).
 
-The bag's measurements are read ONCE, through the same :class:`~mm_estimator.estimator.Estimator`
+The bag's measurements are read ONCE, through the same :class:`~mm_estimator.estimator.routing.Estimator`
 as replay and the node (same readers, rotations and rejections), and replayed for every θ through a
 :class:`~mm_estimator.core.bank.FilterBank` whose J "models" are the one model at J different parameter
 vectors: one pass over the data gives L at the centre and at all finite-difference points of a
@@ -58,7 +58,7 @@ from mm_estimator.core.models import (
     linear_discretiser,
     uses_parameter,
 )
-from mm_estimator.estimator import Estimator
+from mm_estimator.estimator.routing import Estimator
 from mm_estimator.offline.replay import decoded_runs
 
 HESSIAN_STEP = 1e-3

@@ -15,7 +15,8 @@ from scipy import stats
 from tqdm import tqdm
 
 from mm_estimator.config.params import Config
-from mm_estimator.estimator import Estimator, Processed, StepBatch
+from mm_estimator.estimator.routing import Estimator
+from mm_estimator.estimator.streams import Processed, StepBatch
 from mm_estimator.io.bagio import TYPESTORE, BagWriter, stream_batches, typestore_types
 from mm_estimator.io.cdr import Decoded, decode
 from mm_estimator.io.outputs import (

@@ -11,7 +11,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 
 from mm_estimator.config.params import Config
-from mm_estimator.estimator import StreamCounts
+from mm_estimator.estimator.streams import StreamCounts
 
 
 class NisWindow:

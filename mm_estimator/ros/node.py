@@ -2,7 +2,7 @@
 
 Run it as ``ros2 run mm_estimator mm_estimator_node --ros-args --params-file FILE`` (or the console
 script ``mm_estimator_node``, or ``python -m mm_estimator.ros.node``).  It reads the same parameters file as
-``mm-estimator replay`` and runs the same :class:`~mm_estimator.estimator.Estimator`, so a bag played
+``mm-estimator replay`` and runs the same :class:`~mm_estimator.estimator.routing.Estimator`, so a bag played
 into the node gives what replay gives.
 
 * One subscription per configured topic (measurements and orientation sources), QoS from
@@ -60,7 +60,8 @@ from mm_estimator.config.rcl_yaml import quote_params_files, rcl_hint
 from mm_estimator.config.schema import declaration, describe, is_dynamic
 from mm_estimator.core import kernel
 from mm_estimator.core.monitor import WhitenessMonitor, diagnostic_values
-from mm_estimator.estimator import Estimator, Processed, whiteness_monitor
+from mm_estimator.estimator.routing import Estimator, whiteness_monitor
+from mm_estimator.estimator.streams import Processed
 from mm_estimator.io import cdr as cdr_decoder
 from mm_estimator.io import raw_step
 from mm_estimator.io.bagio import TYPESTORE, typestore_types

@@ -1,240 +1,46 @@
-"""The estimator: configured message streams in, bank steps out.  Shared by the node and offline replay.
+"""Routing: configured message streams in, bank steps out (the :class:`Estimator`).
 
 It owns the filter bank, one :class:`~mm_estimator.io.messages.MeasurementReader` per measurement,
-the latest orientation of each orientation source, and the counters of what was received,
-processed and rejected (by reason).  It never raises on a message: a bad one is rejected,
+the latest orientations of each orientation source (:mod:`~mm_estimator.estimator.orientation`), the
+history for late measurements (:mod:`~mm_estimator.estimator.history`), and the counters of what was
+received, processed and rejected (by reason).  It never raises on a message: a bad one is rejected,
 counted and described in :attr:`Estimator.last_error`.
 """
 
 from __future__ import annotations
 
-import bisect
-import dataclasses
 import math
-from collections import Counter
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
-from typing import Any, Protocol
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import numpy as np
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial.transform import Rotation, Slerp
 
-from mm_estimator.config.params import Config, ConfigError, MeasurementConfig, is_general
-from mm_estimator.core.augmented import AugmentedBank, make_bank
-from mm_estimator.core.bank import FilterBank, StepResult
+from mm_estimator.config.params import Config, ConfigError, is_general
+from mm_estimator.core.augmented import make_bank
+from mm_estimator.core.bank import FilterBank
 from mm_estimator.core.monitor import WhitenessMonitor
-from mm_estimator.core.nonlinear import NonlinearModel
+from mm_estimator.estimator.checks import check_noise_magnitudes, start_up_warnings
+from mm_estimator.estimator.history import History
+from mm_estimator.estimator.orientation import OrientationBuffer
+from mm_estimator.estimator.streams import (
+    Bank,
+    Measurement,
+    Processed,
+    StepBatch,
+    Stream,
+    StreamCounts,
+    frame_of,
+)
 from mm_estimator.io.cdr import OK, REASONS, Decoded, decode
 from mm_estimator.io.messages import (
-    NAVSAT,
     BadMessage,
     MeasurementReader,
-    NavSatReader,
-    absurd_variances,
     make_reader,
     orientation_reader,
     values_getter,
 )
 from mm_estimator.io.outputs import CdrOutputs
 from mm_estimator.io.raw_step import RawPath
-
-
-class Bank(Protocol):
-    """What the Estimator drives: :class:`~mm_estimator.core.bank.FilterBank` and
-    :class:`~mm_estimator.core.augmented.AugmentedBank` both are one."""
-
-    t_ns: int | None
-    probabilities: np.ndarray
-    floor: float
-
-    def measurement_indices(self, states: Sequence[str]) -> Any:
-        """The bank's own description of H for these measured states (what ``step`` takes as idx)."""
-
-    def step(
-        self,
-        t_ns: int,
-        idx: Any,
-        z: np.ndarray,
-        R: np.ndarray,
-        angle: np.ndarray | None = None,
-        gate: float = 0.0,
-    ) -> StepResult: ...
-
-    def reset(self) -> None: ...
-
-    def fused(self) -> tuple[np.ndarray, np.ndarray]: ...
-
-    def parameter_estimates(self) -> dict[str, dict[str, tuple[float, float]]]: ...
-
-
-@dataclass
-class StreamCounts:
-    received: int = 0
-    processed: int = 0
-    rejected: Counter[str] = field(default_factory=Counter)
-    last_stamp_ns: int | None = None
-
-
-@dataclass
-class Stream:
-    cfg: MeasurementConfig
-    reader: MeasurementReader | NavSatReader
-    idx: Any  # the bank's measurement_indices of the stream's states
-    angle: np.ndarray | None
-    counts: StreamCounts
-
-
-@dataclass(frozen=True)
-class Measurement:
-    """One measurement read from a message: z = H x + v, v ~ N(0, R), H = I[stream.idx], at t_ns."""
-
-    stream: Stream
-    t_ns: int
-    z: np.ndarray
-    R: np.ndarray
-    G: np.ndarray | None = None
-    """rotate_by: the rows of R_world_body the vector was rotated by (R = G R_body Gᵀ)."""
-
-
-@dataclass
-class Processed:
-    """One processed measurement: what the output contract publishes for it."""
-
-    stamp_ns: int
-    measurement: str
-    status: str
-    probabilities: np.ndarray
-    mean: np.ndarray
-    covariance: np.ndarray
-    step: StepResult
-    reapplied: bool = False
-    """A measurement applied again after a late one rolled the bank back (:meth:`Estimator.apply`)."""
-
-
-@dataclass(frozen=True)
-class Applied:
-    """One measurement in the history: the bank's state before it (bank_snapshot) and the measurement."""
-
-    t_ns: int
-    before: Any
-    measurement: Measurement
-
-
-def bank_snapshot(bank: Bank) -> Any:
-    """A copy of the bank's state (filters, probabilities, time) that :func:`bank_restore` puts back."""
-    if isinstance(bank, AugmentedBank):
-        return bank.snapshot()
-    b: Any = bank
-    return (b.x.copy(), b.P.copy(), b.pending.copy(), b.probabilities.copy(), b.t_ns, b.steps)
-
-
-def bank_restore(bank: Bank, snap: Any) -> None:
-    if isinstance(bank, AugmentedBank):
-        bank.restore(snap)
-        return
-    b: Any = bank
-    b.x, b.P, b.pending, b.probabilities, b.t_ns, b.steps = (
-        snap[0].copy(),
-        snap[1].copy(),
-        snap[2].copy(),
-        snap[3].copy(),
-        snap[4],
-        snap[5],
-    )
-
-
-class OrientationBuffer:
-    """An orientation source's recent orientations (R_world_body) by stamp.
-
-    :meth:`at` gives the orientation at a measurement's stamp: the one of that stamp, the slerp
-    (scipy.spatial.transform.Slerp) between the two that bracket it, or the nearest when it is outside
-    them; the nearest farther than ``max_age`` seconds (0: no limit) is ``stale_orientation``."""
-
-    KEEP = 256
-    """Orientations kept (2.5 s of a 100 Hz IMU: late measurements find theirs)."""
-
-    def __init__(self, max_age: float = 0.0):
-        self.max_age_ns = max_age * 1e9 if max_age > 0 else math.inf
-        self.clear()
-
-    def clear(self) -> None:
-        self.stamps: list[int] = []
-        self.rotations: list[np.ndarray] = []
-
-    def add(self, t: int, R: np.ndarray) -> None:
-        if not self.stamps or t >= self.stamps[-1]:
-            i = len(self.stamps)
-        else:  # a late orientation message: in its place
-            i = bisect.bisect_right(self.stamps, t)
-        self.stamps.insert(i, t)
-        self.rotations.insert(i, R)
-        if len(self.stamps) > self.KEEP:
-            del self.stamps[0], self.rotations[0]
-
-    def at(self, t: int, cfg: MeasurementConfig) -> np.ndarray | None:
-        """R_world_body at stamp t; None before any orientation; BadMessage 'stale_orientation'."""
-        ts = self.stamps
-        if not ts:
-            return None
-        i = bisect.bisect_right(ts, t)
-        if i > 0 and ts[i - 1] == t:
-            return self.rotations[i - 1]
-        if 0 < i < len(ts):
-            age = min(t - ts[i - 1], ts[i] - t)
-        else:
-            age = abs(t - ts[-1 if i else 0])
-        if age > self.max_age_ns:
-            raise BadMessage(
-                'stale_orientation',
-                f'{cfg.topic}: the nearest orientation of {cfg.rotate_by} is {age * 1e-9:.3f} s '
-                f'from the stamp (max_age {self.max_age_ns * 1e-9:g} s)',
-            )
-        if i == len(ts):
-            return self.rotations[-1]
-        if i == 0:
-            return self.rotations[0]
-        t0, t1 = ts[i - 1], ts[i]
-        slerp = Slerp([0.0, 1.0], Rotation.from_matrix([self.rotations[i - 1], self.rotations[i]]))
-        out: np.ndarray = slerp([(t - t0) / (t1 - t0)]).as_matrix()[0]
-        return out
-
-
-@dataclass
-class StepBatch:
-    """Consecutive processed measurements of one stream, stepped by one compiled call
-    (:meth:`~mm_estimator.core.bank.FilterBank.run`): their stamps (K,) and the kernel's output blocks
-    (K, :func:`~mm_estimator.core.kernel.out_size`), each what a :class:`Processed` of status
-    'updated' holds."""
-
-    measurement: str
-    stamps_ns: np.ndarray
-    blocks: np.ndarray
-    J: int
-    nf: int
-    m: int
-
-    def __len__(self) -> int:
-        return len(self.stamps_ns)
-
-    @property
-    def probabilities(self) -> np.ndarray:
-        return self.blocks[:, : self.J]
-
-    @property
-    def means(self) -> np.ndarray:
-        return self.blocks[:, self.J : self.J + self.nf]
-
-    @property
-    def covariances(self) -> np.ndarray:
-        J, nf = self.J, self.nf
-        return self.blocks[:, J + nf : J + nf + nf * nf].reshape(-1, nf, nf)
-
-    @property
-    def nis(self) -> np.ndarray:
-        """(K, J) ỹᵀ (P^y)⁻¹ ỹ per step and model."""
-        o = self.J + self.nf + self.nf * self.nf + self.J * (self.m + self.m * self.m)
-        return self.blocks[:, o : o + self.J]
 
 
 class Estimator:
@@ -264,11 +70,8 @@ class Estimator:
             general=is_general(cfg),
         )
         self.backward_jump_reset_ns = backward_jump_reset * 1e9
-        self.history_ns = history_length * 1e9
-        self.history: list[Applied] = []
-        """The measurements applied in the last history_length seconds, in stamp order."""
-        self.rollbacks = 0
-        self.reapplied = 0
+        self.history = History(history_length, backward_jump_reset)
+        """The measurements applied in the last history_length seconds (late ones roll back)."""
         self.streams: dict[str, list[Stream]] = {}
         self.topic_types: dict[str, str] = {}
         for m in cfg.measurements:
@@ -418,7 +221,7 @@ class Estimator:
             or not streams[0].reader.batchable
             or topic in self.orientation_readers
             or isinstance(streams[0].idx, slice)
-            or self.history_ns > 0
+            or self.history.length_ns > 0
         ):
             return None
         return streams[0]
@@ -548,60 +351,13 @@ class Estimator:
 
     def apply(self, m: Measurement) -> list[Processed]:
         """One measurement through the bank; with a history (``history_length`` > 0), a measurement
-        stamped before the last processed one but at most history_length before it rolls the bank back:
-        the state before the first later measurement is restored, this one applied, the later ones
-        applied again (their Processed marked ``reapplied``), as robot_localization's smooth_lagged_data.
-        The result is the bank's state as if the measurements had come in stamp order (ties: arrival).
-        Older ones are out_of_order (or reset the bank, :meth:`_step`)."""
-        if self.history_ns <= 0:
+        stamped before the last processed one but at most history_length before it rolls the bank back
+        (:meth:`History.apply <mm_estimator.estimator.history.History.apply>`).  Older ones are
+        out_of_order (or reset the bank, :meth:`_step`)."""
+        if self.history.length_ns <= 0:
             p = self._step(m)
             return [] if p is None else [p]
-        last, t = self.bank.t_ns, m.t_ns
-        if last is not None and t < last:
-            if last - t > self.history_ns or last - t > self.backward_jump_reset_ns:
-                p = self._step(m)  # out_of_order or a reset
-                if p is not None:
-                    self._record(m, None)
-                return [] if p is None else [p]
-            return self._roll_back(m)
-        before = bank_snapshot(self.bank)
-        p = self._step(m)
-        self._record(m, before)
-        return [] if p is None else [p]
-
-    def _record(self, m: Measurement, before: Any) -> None:
-        """Append a stepped measurement to the history (None: the bank was reset, no history before)
-        and drop what is older than history_length."""
-        if before is None:
-            self.history.clear()
-            return
-        self.history.append(Applied(m.t_ns, before, m))
-        horizon = m.t_ns - self.history_ns
-        k = 0
-        while k < len(self.history) and self.history[k].t_ns < horizon:
-            k += 1
-        if k:
-            del self.history[:k]
-
-    def _roll_back(self, m: Measurement) -> list[Processed]:
-        """Restore the state before the first measurement stamped after m, apply m, re-apply the rest."""
-        i = bisect.bisect_right([a.t_ns for a in self.history], m.t_ns)
-        later = self.history[i:]
-        if not later:  # nothing after it in the history (cannot happen while last > t): as before
-            p = self._step(m)
-            return [] if p is None else [p]
-        bank_restore(self.bank, later[0].before)
-        del self.history[i:]
-        self.rollbacks += 1
-        self.reapplied += len(later)
-        out = []
-        for again, mm in [(False, m)] + [(True, a.measurement) for a in later]:
-            before = bank_snapshot(self.bank)
-            p = self._step(mm, count=not again)
-            self.history.append(Applied(mm.t_ns, before, mm))
-            if p is not None:
-                out.append(dataclasses.replace(p, reapplied=True) if again else p)
-        return out
+        return self.history.apply(self.bank, m, self._step)
 
     def _step(self, m: Measurement, count: bool = True) -> Processed | None:
         """One measurement through the bank (time order checked first); ``count``: False when it is
@@ -642,80 +398,6 @@ class Estimator:
         counts.last_stamp_ns = t
         mean, cov = self.bank.fused()
         return Processed(t, cfg.name, step.status, self.bank.probabilities, mean, cov, step)
-
-
-def check_noise_magnitudes(cfg: Config) -> None:
-    """ConfigError for a configured noise covariance or an initial covariance with an absurd variance
-    (outside io.messages.VARIANCE_RANGE, where the filter's products over- or underflow)."""
-    for m in cfg.measurements:
-        R = np.diag(m.variances) if m.noise == 'variances' else m.matrix
-        why = None if R is None else absurd_variances(np.asarray(R, float))
-        if why is not None:
-            raise ConfigError(f'parameter measurement.{m.name}.{m.noise}: {why}')
-    for model in cfg.models:
-        why = absurd_variances(np.asarray(model.initial_covariance, float))
-        if why is not None:
-            raise ConfigError(f'parameter model.{model.name}.initial_covariance: {why}')
-
-
-def start_up_warnings(cfg: Config, dt: float = 0.1) -> list[str]:
-    """In static or floored mode, each model's fused states that no configured measurement ever reaches.
-
-    State s of a model is reached when it is coupled, through the model's F(dt), Q(dt) or initial
-    covariance, to some state that a measurement measures: otherwise its covariance with every measured
-    state stays zero, its gain is zero, and its estimate is its initial state propagated by the model alone
-    (a constant-position model beside velocity-only measurements keeps its initial position).  When that
-    model is the most probable, the fused state collapses to it; imm mode mixes the estimates instead."""
-    out = lever_arm_warnings(cfg)
-    if cfg.mode == 'imm' or len(cfg.models) < 2:
-        return out
-    measured = {s for m in cfg.measurements for s in m.states}
-    for model in cfg.models:
-        try:
-            F, Q = model.discretise(dt)
-        except (ValueError, ArithmeticError, np.linalg.LinAlgError):
-            continue
-        coupled = (np.abs(F) + np.abs(F.T) + np.abs(Q) + np.abs(model.initial_covariance)) > 0
-        _, label = connected_components(coupled, directed=False)
-        reached = {label[i] for i, s in enumerate(model.states) if s in measured}
-        lost = [
-            s for i, s in enumerate(model.states) if s in cfg.state and label[i] not in reached
-        ]
-        if lost:
-            out.append(
-                f'model {model.name} cannot observe {", ".join(lost)} from any configured measurement '
-                f'(measured: {", ".join(sorted(measured))}): its estimate stays at its initial_state, '
-                f'and in mode {cfg.mode} the fused {", ".join(lost)} collapse to it whenever '
-                f'{model.name} is the most probable; consider mode imm, or measure {", ".join(lost)}'
-            )
-    return out
-
-
-def lever_arm_warnings(cfg: Config) -> list[str]:
-    """A NavSatFix measurement with a horizontal lever arm and models without a heading state: those take
-    the antenna at the body origin."""
-    out = []
-    for m in cfg.measurements:
-        if m.type == NAVSAT and tuple(m.lever_arm[:2]) != (0.0, 0.0):
-            lacking = [
-                model.name
-                for model in cfg.models
-                if not (isinstance(model, NonlinearModel) and 'yaw' in model.states)
-            ]
-            if lacking:
-                out.append(
-                    f'measurement {m.name}: lever_arm {list(m.lever_arm)} needs a heading; models '
-                    f'{", ".join(lacking)} have no yaw state and take the antenna at the body origin'
-                )
-    return out
-
-
-def frame_of(cfg: MeasurementConfig) -> tuple[str, bool]:
-    """(field, whether it is the child frame) that measurement.<name>.frame_id is checked against: an
-    Odometry's twist is in its ``child_frame_id`` (REP 105), everything else in ``header.frame_id``."""
-    if cfg.type == 'nav_msgs/msg/Odometry' and all(f.startswith('twist.') for f in cfg.fields):
-        return 'child_frame_id', True
-    return 'header.frame_id', False
 
 
 def whiteness_monitor(cfg: Config) -> WhitenessMonitor:

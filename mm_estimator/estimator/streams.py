@@ -1,0 +1,136 @@
+"""What flows through the estimator: the bank it drives, its streams and their counters, the
+measurements read from messages, and what a processed measurement gives."""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from mm_estimator.config.params import MeasurementConfig
+from mm_estimator.core.bank import StepResult
+from mm_estimator.io.message_types import CHILD, message_type
+from mm_estimator.io.messages import MeasurementReader, NavSatReader
+
+
+class Bank(Protocol):
+    """What the Estimator drives: :class:`~mm_estimator.core.bank.FilterBank` and
+    :class:`~mm_estimator.core.augmented.AugmentedBank` both are one."""
+
+    t_ns: int | None
+    probabilities: np.ndarray
+    floor: float
+
+    def measurement_indices(self, states: Sequence[str]) -> Any:
+        """The bank's own description of H for these measured states (what ``step`` takes as idx)."""
+
+    def step(
+        self,
+        t_ns: int,
+        idx: Any,
+        z: np.ndarray,
+        R: np.ndarray,
+        angle: np.ndarray | None = None,
+        gate: float = 0.0,
+    ) -> StepResult: ...
+
+    def reset(self) -> None: ...
+
+    def fused(self) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def parameter_estimates(self) -> dict[str, dict[str, tuple[float, float]]]: ...
+
+
+@dataclass
+class StreamCounts:
+    received: int = 0
+    processed: int = 0
+    rejected: Counter[str] = field(default_factory=Counter)
+    last_stamp_ns: int | None = None
+
+
+@dataclass
+class Stream:
+    """One configured measurement: its reader, H (the bank's indices of its states) and counters."""
+
+    cfg: MeasurementConfig
+    reader: MeasurementReader | NavSatReader
+    idx: Any  # the bank's measurement_indices of the stream's states
+    angle: np.ndarray | None
+    counts: StreamCounts
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One measurement read from a message: z = H x + v, v ~ N(0, R), H = I[stream.idx], at t_ns."""
+
+    stream: Stream
+    t_ns: int
+    z: np.ndarray
+    R: np.ndarray
+    G: np.ndarray | None = None
+    """rotate_by: the rows of R_world_body the vector was rotated by (R = G R_body Gᵀ)."""
+
+
+@dataclass
+class Processed:
+    """One processed measurement: what the output contract publishes for it."""
+
+    stamp_ns: int
+    measurement: str
+    status: str
+    probabilities: np.ndarray
+    mean: np.ndarray
+    covariance: np.ndarray
+    step: StepResult
+    reapplied: bool = False
+    """A measurement applied again after a late one rolled the bank back
+    (:meth:`mm_estimator.estimator.history.History.apply`)."""
+
+
+@dataclass
+class StepBatch:
+    """Consecutive processed measurements of one stream, stepped by one compiled call
+    (:meth:`~mm_estimator.core.bank.FilterBank.run`): their stamps (K,) and the kernel's output blocks
+    (K, :func:`~mm_estimator.core.kernel.out_size`), each what a :class:`Processed` of status
+    'updated' holds."""
+
+    measurement: str
+    stamps_ns: np.ndarray
+    blocks: np.ndarray
+    J: int
+    nf: int
+    m: int
+
+    def __len__(self) -> int:
+        return len(self.stamps_ns)
+
+    @property
+    def probabilities(self) -> np.ndarray:
+        return self.blocks[:, : self.J]
+
+    @property
+    def means(self) -> np.ndarray:
+        return self.blocks[:, self.J : self.J + self.nf]
+
+    @property
+    def covariances(self) -> np.ndarray:
+        J, nf = self.J, self.nf
+        return self.blocks[:, J + nf : J + nf + nf * nf].reshape(-1, nf, nf)
+
+    @property
+    def nis(self) -> np.ndarray:
+        """(K, J) ỹᵀ (P^y)⁻¹ ỹ per step and model."""
+        o = self.J + self.nf + self.nf * self.nf + self.J * (self.m + self.m * self.m)
+        return self.blocks[:, o : o + self.J]
+
+
+def frame_of(cfg: MeasurementConfig) -> tuple[str, bool]:
+    """(field, whether it is the child frame) that measurement.<name>.frame_id is checked against: the
+    frame its type declares for its fields (an Odometry's twist is in its ``child_frame_id``, REP 105;
+    everything else in ``header.frame_id``, :meth:`~mm_estimator.io.message_types.MessageType.frame_of`)."""
+    where = message_type(cfg.type).frame_of(cfg.fields)
+    return where, where == CHILD
