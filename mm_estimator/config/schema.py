@@ -674,8 +674,9 @@ MEASUREMENT = Block(
             'frame_id',
             Type.STRING,
             '',
-            "expected `header.frame_id` (`''` = any), or `child_frame_id` for an Odometry's twist fields (REP "
-            '105); other frames are rejected as `wrong_frame`',
+            "the expected frame (`''` = any): `header.frame_id`, or `child_frame_id` where the type "
+            "declares the fields in it (an Odometry's twist, REP 105; Message types, below); other "
+            'frames are rejected as `wrong_frame`',
         ),
         Parameter(
             'rotate_by',

@@ -258,7 +258,8 @@ class Estimator:
         self, topic: str, t: int, frame_id: Callable[[bool], str], values: np.ndarray
     ) -> list[Processed]:
         """Process one message given as its stamp (ns), a callable returning its frame_id (its
-        child_frame_id when called with True), and its doubles (the io.cdr layout of its type)."""
+        child_frame_id when called with True), and its doubles (the decoder's layout of its type,
+        :attr:`~mm_estimator.io.message_types.MessageType.layout`)."""
         return [p for m in self.decode_values(topic, t, frame_id, values) for p in self.apply(m)]
 
     def decode(self, topic: str, msg: Any) -> list[Measurement]:

@@ -402,6 +402,10 @@ class NavSatReader:
         self.angle = np.zeros(len(cfg.fields), bool)
         self.rotated = False
         self._select = np.array(['xyz'.index(f.rsplit('.', 1)[1]) for f in cfg.fields])
+        col = message_type(cfg.type).value_index()  # the columns its declaration gives
+        self._status, self._cov_type = col['status.status'], col['position_covariance_type']
+        self._fix = np.array([col['latitude'], col['longitude'], col['altitude']])
+        self._cov = col['position_covariance']
         self.datum: tuple[float, float, float] | None = (
             (float(cfg.datum[0]), float(cfg.datum[1]), float(cfg.datum[2])) if cfg.datum else None
         )
@@ -419,9 +423,10 @@ class NavSatReader:
     ) -> tuple[np.ndarray, np.ndarray]:
         """values (io.cdr layout of NavSatFix) -> (z, R); raises BadMessage ('no_fix', ...)."""
         topic = self.cfg.topic
-        if not v[0] >= 0:
-            raise BadMessage('no_fix', f'{topic}: status {int(v[0])} < 0 (no fix)')
-        lat, lon, alt = float(v[2]), float(v[3]), float(v[4])
+        status = v[self._status]
+        if not status >= 0:
+            raise BadMessage('no_fix', f'{topic}: status {int(status)} < 0 (no fix)')
+        lat, lon, alt = (float(c) for c in v[self._fix])
         if not (math.isfinite(lat) and math.isfinite(lon) and math.isfinite(alt)):
             raise BadMessage(
                 'not_finite', f'{topic}: latitude, longitude or altitude is NaN or Inf'
@@ -443,8 +448,8 @@ class NavSatReader:
         return p[sel], C[np.ix_(sel, sel)]
 
     def _message_covariance(self, v: np.ndarray) -> np.ndarray:
-        kind = int(v[14])
-        C = np.array(v[5:14], float).reshape(3, 3)
+        kind = int(v[self._cov_type])
+        C = np.array(v[self._cov : self._cov + 9], float).reshape(3, 3)
         if kind == COVARIANCE_TYPE_UNKNOWN:
             raise BadMessage(
                 'no_covariance',

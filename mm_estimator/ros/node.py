@@ -5,10 +5,12 @@ script ``mm_estimator_node``, or ``python -m mm_estimator.ros.node``).  It reads
 ``mm-estimator replay`` and runs the same :class:`~mm_estimator.estimator.routing.Estimator`, so a bag played
 into the node gives what replay gives.
 
-* One subscription per configured topic (measurements and orientation sources), QoS from
-  ``node.qos.reliability`` / ``node.qos.depth``; each message goes to ``Estimator.handle`` and every
-  processed measurement publishes ``<output.namespace>/model_probabilities|state|covariance|odometry``
-  (reliable, depth ``node.qos.output_depth``, 10).  A non-finite output is counted and never published.
+* One raw subscription per configured topic (measurements and orientation sources), QoS from
+  ``node.qos.reliability`` / ``node.qos.depth``; each message's CDR bytes go to the topic's compiled
+  per-message path where it applies (``Estimator.raw_path``, :mod:`mm_estimator.io.raw_step`), else
+  to ``Estimator.handle_raw``, and every processed measurement publishes
+  ``<output.namespace>/model_probabilities|state|covariance|odometry`` (reliable, depth
+  ``node.qos.output_depth``).  A non-finite output is counted and never published.
 * ``/diagnostics`` every ``node.diagnostics_period`` seconds: one status per model, per measurement,
   per orientation source and one for the bank (see :func:`model_status`, :func:`stream_status`).
 * ``~/reset`` (std_srvs/srv/Trigger): filters and probabilities back to their priors.
