@@ -121,9 +121,11 @@ class MessageType:
 
     name: str
     fields: tuple[Field, ...]
-    """Every field the decoder reads, in serialised order, after the header (and child_frame_id). The
-    decoder reads a header (stamp, frame_id), optionally one more string, then integers, doubles,
-    integers: a layout of another shape is refused at registration."""
+    """Every field after the header (and child_frame_id), in serialised order: the decoder reads them
+    one after the other (aligned), so none may be left out.  It reads a header (stamp, frame_id),
+    optionally one more string, then integers, doubles, integers: a layout of another shape is refused
+    at registration.  ``test/test_cdr.py`` checks every registered type against rosbags' own
+    deserialisation."""
     child_frame_id: bool = False
     """A string ``child_frame_id`` right after the header (nav_msgs/msg/Odometry)."""
     orientation: str | None = None
@@ -292,7 +294,10 @@ NAVSAT = 'sensor_msgs/msg/NavSatFix'
 
 
 def _pose(prefix: str, cov: str | None, frame: str = HEADER) -> tuple[Field, Field]:
-    return vector(f'{prefix}position', cov, 0, frame), quaternion(f'{prefix}orientation', cov, 3)
+    return (
+        vector(f'{prefix}position', cov, 0, frame),
+        quaternion(f'{prefix}orientation', cov, 3, frame),
+    )
 
 
 def _twist(prefix: str, cov: str | None, frame: str = HEADER) -> tuple[Field, Field]:
