@@ -219,9 +219,19 @@ def test_node_callback_compiled_and_general_paths_equal_replay(registered, tmp_p
             assert set(rt.raw_paths) == {TOPIC}
             if not compiled:
                 rt.raw_paths = {}
+            general = [0]
+            handle_raw = rt.est.handle_raw
+
+            def counted(topic: str, raw: bytes, handle_raw=handle_raw, general=general):
+                general[0] += 1
+                return handle_raw(topic, raw)
+
+            rt.est.handle_raw = counted
             for raw in raws:
                 rt.on_message(TOPIC, raw)
             assert rt.est.corrupt == 1 and rt.est.counts['v'].processed == N
+            # compiled: all but the first (it initialises the states) and the corrupt one
+            assert general[0] == (2 if compiled else N + 1), general
             published[compiled] = {k: list(r.data) for k, r in rt.publishers.items()}
         finally:
             node.destroy_node()
