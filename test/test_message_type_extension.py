@@ -145,6 +145,10 @@ def test_inconsistent_declarations_are_refused(registered) -> None:
         with pytest.raises(ValueError, match=why):
             register_message_type(mt)
         assert mt.name not in MESSAGE_TYPES
+    from mm_estimator.io.message_types import READERS
+    from mm_estimator.io.messages import READER_CLASSES
+
+    assert tuple(READER_CLASSES) == READERS  # every declarable reader has its class
 
 
 # ----------------------------------------------------------------------------- registered
