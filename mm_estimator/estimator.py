@@ -294,7 +294,9 @@ class Estimator:
             self.orientation_counts[s.name] = StreamCounts()
             self.orientations[s.name] = OrientationBuffer(s.max_age)
         self._values = {topic: values_getter(t) for topic, t in self.topic_types.items()}
-        self.corrupt = 0  # raw messages that could not be decoded
+        self.corrupt = (
+            0  # raw messages that could not be decoded (also each stream's rejected 'corrupt')
+        )
         self.last_error = ''
         self.resets = 0
 
@@ -341,11 +343,7 @@ class Estimator:
         counted as corrupt (and rejected as 'corrupt' by each of its streams)."""
         status = int(d.status[k])
         if status != OK:
-            self.corrupt += 1
-            for stream in self.streams.get(topic, ()):
-                stream.counts.received += 1
-                stream.counts.rejected['corrupt'] += 1
-            self.last_error = f'{topic}: corrupt message ({REASONS[status]}); not used'
+            self.reject_corrupt(topic, REASONS[status])
             return []
         return self.decode_values(
             topic,
@@ -353,6 +351,20 @@ class Estimator:
             lambda child: d.child_frame_id(k) if child else d.frame_id(k),
             d.values[k],
         )
+
+    def reject_corrupt(self, topic: str, why: str) -> None:
+        """A message of ``topic`` that cannot be decoded (its buffer is not CDR of the configured type):
+        counted once in :attr:`corrupt` and, like every other bad message, received and rejected under
+        the reason ``corrupt`` by each stream and orientation source of the topic."""
+        self.corrupt += 1
+        for stream in self.streams.get(topic, ()):
+            stream.counts.received += 1
+            stream.counts.rejected['corrupt'] += 1
+        for name, _ in self.orientation_readers.get(topic, ()):
+            counts = self.orientation_counts[name]
+            counts.received += 1
+            counts.rejected['corrupt'] += 1
+        self.last_error = f'{topic}: corrupt message ({why}); not used'
 
     def handle_run(
         self, topic: str, d: Decoded, k0: int, k1: int

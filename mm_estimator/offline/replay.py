@@ -74,7 +74,7 @@ class ReplayResult:
         N, M = self.nis_count, self.nis_dof
         mean_nis = self.nis_sum / N if N else np.full(J, np.nan)
         lo, hi = (stats.chi2.ppf([0.025, 0.975], M) / N) if N else (np.nan, np.nan)
-        rejected_total = sum(sum(c.values()) for c in self.rejected.values()) + self.corrupt
+        rejected_total = sum(sum(c.values()) for c in self.rejected.values())  # corrupt among them
         labels = self.extra.get('parameter_labels', [])
         last = self.extra['parameters'][-1] if labels and len(self.extra['parameters']) else []
         parameters = {
@@ -128,11 +128,12 @@ def decoded_runs(
     """The bag's configured topics in header-stamp order, streamed: (topic, decoded batch, k0, k1) for
     each run of consecutive messages of one topic (messages k0..k1-1 of the batch), each chunk's
     messages decoded per topic in one call (io.cdr).  A message whose stamp cannot be read counts in
-    the estimator's ``corrupt``."""
+    the estimator's ``corrupt`` and is rejected as ``corrupt`` by its streams, as one that cannot be
+    decoded is."""
     types = est.topic_types
 
     def corrupt(topic: str) -> None:
-        est.corrupt += 1
+        est.reject_corrupt(topic, 'header.stamp unreadable: not CDR or too short')
 
     bar = tqdm(desc=f'replay {Path(bag).name}', unit='msg', file=sys.stderr) if progress else None
     for chunk in stream_batches(bag, types, warn=warn, on_corrupt=corrupt):
