@@ -51,7 +51,8 @@ def bags(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
 
 @pytest.fixture(scope='module')
 def corrupt(tmp_path_factory: pytest.TempPathFactory, bags: list[Path]) -> list[Path]:
-    """A bag directory with garbage metadata, and a bag whose MCAP file is cut in half."""
+    """A bag directory with garbage metadata, and a bag whose MCAP file is cut inside its first chunk's
+    first block (a bag cut further on is read as far as it goes: test_damaged.py)."""
     root = tmp_path_factory.mktemp('corrupt')
     garbage = root / 'garbage'
     garbage.mkdir()
@@ -59,7 +60,7 @@ def corrupt(tmp_path_factory: pytest.TempPathFactory, bags: list[Path]) -> list[
     cut = root / 'cut'
     shutil.copytree(bags[0], cut)
     mcap = next(cut.glob('*.mcap'))
-    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
+    mcap.write_bytes(mcap.read_bytes()[:2000])
     return [garbage, cut]
 
 

@@ -10,9 +10,17 @@ from typing import Any, NamedTuple
 import numpy as np
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
-from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 
 from mm_estimator.io.safety import GUARD, check_output_bag, commit_partial, mark, prepare_partial
+from mm_estimator.io.salvage import (
+    SalvagedMcap,
+    SalvageError,
+    merged_copy,
+    storage_files,
+    temporary_directory,
+    wal_of,
+)
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -51,14 +59,25 @@ class _Rosbag2Reader:
         self.close()
 
 
-def open_reader(path: str | Path) -> Any:
+def _warn(text: str) -> None:
+    print(f'warning: {text}', file=sys.stderr)
+
+
+def open_reader(path: str | Path, warn: Callable[[str], None] | None = _warn) -> Any:
     """An open reader (``connections``, ``messages(connections=...)``, ``deserialize(raw, type)``, ``close``).
 
     rosbag2 bags whose types are all in the Jazzy typestore use :class:`_Rosbag2Reader`; ROS 1 bags and
-    bags with other types use rosbags' AnyReader (types from the bag's own definitions)."""
+    bags with other types use rosbags' AnyReader (types from the bag's own definitions).  A damaged
+    rosbag2 bag (no metadata.yaml, an MCAP file without summary, a sqlite3 file with an unmerged
+    write-ahead log) is read as far as it goes (:func:`_recover`), with one line to ``warn`` saying
+    what was lost; one with nothing readable is a BagError."""
     path = Path(path)
     if not path.exists():
         raise BagError(f'bag {path} does not exist')
+    if path.suffix != '.bag':
+        damage = _damage(path)
+        if damage is not None:
+            return _recover(path, damage, warn, damage=True)
     try:
         if path.suffix != '.bag':
             rosbag2 = Reader(path)
@@ -69,11 +88,141 @@ def open_reader(path: str | Path) -> Any:
         reader = AnyReader([path], default_typestore=TYPESTORE)
         reader.open()
     except Exception as exc:  # rosbags raises several reader-specific errors
+        if path.suffix in ('.mcap', '') and (path.suffix or path.is_dir()):
+            return _recover(path, f'{type(exc).__name__}: {exc}', warn)
         raise BagError(
             f'bag {path} cannot be read ({type(exc).__name__}: {exc}); is it a rosbag2 '
             f'directory, an .mcap/.db3 file or a ROS 1 .bag?'
         ) from exc
     return reader
+
+
+def _damage(path: Path) -> str | None:
+    """Why rosbags cannot read ``path`` as it is without losing messages (None: it can try)."""
+    if path.is_dir():
+        if not (path / 'metadata.yaml').exists() and storage_files(path):
+            return 'it has no metadata.yaml (its recorder did not finish)'
+        files = storage_files(path)
+    else:
+        files = [path]
+    for f in files:
+        wal = wal_of(f) if f.suffix == '.db3' else None
+        if wal is not None:
+            return f'{f.name} has a write-ahead log its writer never merged ({wal.name})'
+    return None
+
+
+class _Chain:
+    """Several storage files read one after the other (a split bag without its metadata), as one reader."""
+
+    is2 = True
+
+    def __init__(self, readers: list[Any], tmp: Any):
+        self.readers, self.tmp = readers, tmp
+        self.connections = [c for r in readers for c in r.connections]
+        types = {c.msgtype: c.msgdef for c in self.connections}
+        self.deserialize = TYPESTORE.deserialize_cdr
+        unknown = {t: d for t, d in types.items() if t not in TYPESTORE.fielddefs}
+        if unknown:
+            store = get_typestore(Stores.ROS2_JAZZY)
+            for msgtype, msgdef in unknown.items():
+                try:
+                    if msgdef.format.name == 'MSG':
+                        store.register(get_types_from_msg(msgdef.data, msgtype))
+                    else:
+                        store.register(get_types_from_idl(msgdef.data))
+                except Exception as exc:
+                    raise BagError(
+                        f'type {msgtype} is not a ROS 2 Jazzy type and its definition in the bag '
+                        f'cannot be read ({type(exc).__name__}: {exc})'
+                    ) from exc
+            self.deserialize = store.deserialize_cdr
+
+    def messages(self, connections: Any = ()) -> Iterator[tuple[Any, int, bytes]]:
+        wanted = {id(c) for c in connections}
+        for r in self.readers:
+            mine = [c for c in r.connections if not wanted or id(c) in wanted]
+            if mine:
+                yield from r.messages(connections=mine)
+
+    def close(self) -> None:
+        for r in self.readers:
+            r.close()
+        if self.tmp is not None:
+            self.tmp.cleanup()
+
+    def __enter__(self) -> _Chain:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def _recover(
+    path: Path, why: str, warn: Callable[[str], None] | None, damage: bool = False
+) -> _Chain:
+    """Read a damaged bag from its storage files (what ``ros2 bag reindex`` would recover): each MCAP
+    file through rosbags, or without its summary (:class:`~mm_estimator.io.salvage.SalvagedMcap`); each
+    sqlite3 file through rosbags, from a merged copy when it has a write-ahead log.  One warning line;
+    BagError when not one message can be read."""
+    files = storage_files(path) if path.is_dir() else [path]
+    if not files:
+        raise BagError(
+            f'bag {path} cannot be read ({why}) and holds no .mcap or .db3 storage file'
+        )
+    tmp = None
+    readers: list[Any] = []
+    notes: list[str] = []
+    try:
+        for f in files:
+            try:
+                wal = wal_of(f) if f.suffix == '.db3' else None
+                if wal is not None:
+                    tmp = tmp or temporary_directory()
+                    r = Reader(merged_copy(f, tmp.name))
+                    r.open()
+                    notes.append(
+                        f'{f.name}: its write-ahead log {wal.name} ({wal.stat().st_size} bytes, '
+                        'never merged by its writer) was merged in a temporary copy'
+                    )
+                else:
+                    r = Reader(f)
+                    r.open()
+                readers.append(r)
+            except Exception as exc:
+                if f.suffix != '.mcap':
+                    notes.append(f'{f.name} unreadable ({type(exc).__name__}: {exc})')
+                    continue
+                try:
+                    s = SalvagedMcap(f)
+                except (SalvageError, OSError) as err:
+                    notes.append(f'{f.name} unreadable ({err})')
+                    continue
+                readers.append(s)
+                notes.append(s.note)
+        count = sum(c.msgcount for r in readers for c in r.connections)
+        if not count:
+            raise BagError(
+                f'bag {path} cannot be read: it is damaged and not one message of it is readable '
+                f'({why}; {"; ".join(notes)})'
+            )
+        chain = _Chain(readers, tmp)
+    except BaseException:
+        for r in readers:
+            r.close()
+        if tmp is not None:
+            tmp.cleanup()
+        raise
+    if warn is not None:
+        parts = [why] if damage else []
+        if path.is_dir() and not (path / 'metadata.yaml').exists():
+            parts.append(
+                f'read from its storage files {", ".join(f.name for f in files)} as ros2 bag reindex '
+                'would'
+            )
+        total = f'; {count} messages in all' if len(files) > 1 or not notes else ''
+        warn(f'bag {path} is damaged: ' + '; '.join(parts + notes) + total)
+    return chain
 
 
 def raw_stamp(raw: bytes) -> int | None:
@@ -145,10 +294,11 @@ def stream_batches(
     each read chunk (a topic that stops holds the others back only that far).  A message whose stamp
     cannot be read is passed to ``on_corrupt``.  ROS 1 messages are converted to CDR by rosbags.  A
     configured topic absent from the bag is a warning (``warn``); a topic of another type is a
-    BagError.
+    BagError.  The bag is opened, and its topics checked, when this is called (before the first chunk
+    is asked for); a damaged bag's warning goes to ``warn`` then.
     """
-    warn = warn or (lambda text: print(f'warning: {text}', file=sys.stderr))
-    reader = open_reader(path)
+    warn = warn or _warn
+    reader = open_reader(path, warn)
     try:
         present = {c.topic: c.msgtype for c in reader.connections}
         for topic, type_ in topics.items():
@@ -161,6 +311,22 @@ def stream_batches(
                     f'topic {topic} in bag {path} has type {present[topic]}, but the parameters '
                     f'configure {type_}'
                 )
+    except BaseException:
+        reader.close()
+        raise
+    return _stream(reader, path, topics, on_corrupt, chunk, max_buffer)
+
+
+def _stream(
+    reader: Any,
+    path: str | Path,
+    topics: Mapping[str, str],
+    on_corrupt: Callable[[str], None] | None,
+    chunk: int,
+    max_buffer: int,
+) -> Iterator[SortedChunk]:
+    """:func:`stream_batches` once the bag is open and its topics checked."""
+    try:
         conns = [c for c in reader.connections if c.topic in topics]
         if not conns:  # rosbags reads every connection when given none
             return

@@ -16,7 +16,13 @@ from tqdm import tqdm
 
 from mm_estimator.config.params import Config
 from mm_estimator.estimator import Estimator, Processed, StepBatch
-from mm_estimator.io.bagio import TYPESTORE, BagWriter, stream_batches, typestore_types
+from mm_estimator.io.bagio import (
+    TYPESTORE,
+    BagWriter,
+    SortedChunk,
+    stream_batches,
+    typestore_types,
+)
 from mm_estimator.io.cdr import Decoded, decode
 from mm_estimator.io.outputs import (
     PARAMETERS_TOPIC,
@@ -135,8 +141,24 @@ def decoded_runs(
     def corrupt(topic: str) -> None:
         est.reject_corrupt(topic, 'header.stamp unreadable: not CDR or too short')
 
+    chunks = stream_batches(
+        bag, types, warn=warn, on_corrupt=corrupt
+    )  # opens the bag: errors first
     bar = tqdm(desc=f'replay {Path(bag).name}', unit='msg', file=sys.stderr) if progress else None
-    for chunk in stream_batches(bag, types, warn=warn, on_corrupt=corrupt):
+    try:
+        yield from _runs(chunks, types, bar)
+    finally:
+        if bar is not None:
+            bar.close()  # its line ends before any error or warning is printed
+        close = getattr(chunks, 'close', None)
+        if close is not None:
+            close()  # the reader
+
+
+def _runs(
+    chunks: Iterator[SortedChunk], types: dict[str, str], bar: Any
+) -> Iterator[tuple[str, Decoded, int, int]]:
+    for chunk in chunks:
         tk, raws, n = chunk.topic, chunk.raws, len(chunk.raws)
         where = np.empty(n, np.int64)  # each message's place in its topic's batch
         decoded: dict[int, Decoded] = {}
@@ -156,8 +178,6 @@ def decoded_runs(
             yield chunk.topics[k], decoded[k], k0, k0 + e - i
         if bar is not None:
             bar.update(n)
-    if bar is not None:
-        bar.close()
 
 
 def _messages(

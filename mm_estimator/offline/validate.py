@@ -254,7 +254,7 @@ class _Stream:
 
 def read_truth(bag: str | Path, topic: str = TRUTH_TOPIC) -> tuple[np.ndarray, list[str]] | None:
     """The true model's name against log time (ns) from a std_msgs/msg/String topic; None if absent."""
-    reader = open_reader(bag)
+    reader = open_reader(bag, warn=None)  # a damaged bag: replay's reading of it warns
     try:
         conns = [c for c in reader.connections if c.topic == topic]
         if not conns:

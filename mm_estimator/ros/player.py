@@ -197,7 +197,7 @@ class PlayStats:
 def bag_topics(bag: str | Path, topics: Sequence[str] | None) -> dict[str, str]:
     """topic -> type of the bag's topics to play (all, or ``topics``; BagError names missing ones)."""
 
-    reader = open_reader(bag)
+    reader = open_reader(bag, warn=None)  # a damaged bag: bag_items' reading of it warns
     try:
         present = {c.topic: c.msgtype for c in reader.connections}
     finally:
