@@ -4,12 +4,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
 from mm_estimator.config.params import load_config
-from mm_estimator.io.safety import GUARD, check_output_file, write_text_atomic
+from mm_estimator.io.safety import (
+    GUARD,
+    check_output_file,
+    exits_4_when_full,
+    replace_durably,
+    write_text_atomic,
+)
 from mm_estimator.offline.fit import DEFAULT_RANGE, METHODS, FitError, fit_bag, write_fitted
 from mm_estimator.offline.replay import strict_json
 
@@ -92,6 +97,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--quiet', action='store_true', help='no progress lines on stderr')
 
 
+@exits_4_when_full('fit')
 def main(args: argparse.Namespace) -> int:
     """Run the fit; print the table; exit 0, or 2 with a message for a request that cannot be fitted."""
     cfg = load_config(args.params)
@@ -122,12 +128,17 @@ def main(args: argparse.Namespace) -> int:
     if args.output:
         with GUARD:  # under a temporary name beside it, then moved into place
             tmp = args.output.with_name(f'.{args.output.name}.tmp')
-            write_fitted(tmp, cfg, result)
-            os.replace(tmp, args.output)
+            try:
+                write_fitted(tmp, cfg, result)
+                replace_durably(tmp, args.output)
+            except BaseException:
+                tmp.unlink(missing_ok=True)
+                raise
         print(f'fitted parameters: {args.output}')
     if args.summary:
         write_text_atomic(
             args.summary,
             json.dumps(strict_json(result.to_dict()), indent=2, allow_nan=False) + '\n',
+            '--summary',
         )
     return 0

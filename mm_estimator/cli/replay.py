@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from mm_estimator.config.params import load_config
-from mm_estimator.io.safety import check_output_bag, check_output_file
+from mm_estimator.io.safety import check_output_bag, check_output_file, exits_4_when_full
 from mm_estimator.offline.replay import format_summary, output_topics, replay, write_summary
 
 
@@ -29,8 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
 
 
+@exits_4_when_full('replay')
 def main(args: argparse.Namespace) -> int:
-    """Replay the bag; print the summary; 0 on success."""
+    """Replay the bag; print the summary; 0 on success, 4 when an output does not fit."""
     cfg = load_config(args.params)
     inputs = [args.bag, args.params]
     if args.output:

@@ -8,7 +8,12 @@ import sys
 from pathlib import Path
 
 from mm_estimator.config.params import load_config
-from mm_estimator.io.safety import check_output_dir, check_output_file, write_text_atomic
+from mm_estimator.io.safety import (
+    check_output_dir,
+    check_output_file,
+    exits_4_when_full,
+    write_text_atomic,
+)
 from mm_estimator.offline.replay import strict_json
 from mm_estimator.offline.report import write_report
 from mm_estimator.offline.validate import TRUTH_TOPIC, Selection, ValidationError, validate_bag
@@ -85,6 +90,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+@exits_4_when_full('validate')
 def main(args: argparse.Namespace) -> int:
     """Run the validation; 0, or 1 when a --fail-on-reject model is rejected, 2 for a bad request."""
     cfg = load_config(args.params)
@@ -117,7 +123,7 @@ def main(args: argparse.Namespace) -> int:
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         write_text_atomic(
-            args.json, json.dumps(strict_json(result.to_dict()), allow_nan=False) + '\n'
+            args.json, json.dumps(strict_json(result.to_dict()), allow_nan=False) + '\n', '--json'
         )
         print(f'json: {args.json}')
     if args.report:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import shutil
 import sys
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
@@ -12,7 +14,16 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 
-from mm_estimator.io.safety import GUARD, check_output_bag, commit_partial, mark, prepare_partial
+from mm_estimator.io.safety import (
+    GUARD,
+    WriteFailed,
+    cause,
+    check_output_bag,
+    commit_partial,
+    mark,
+    no_room,
+    prepare_partial,
+)
 from mm_estimator.io.salvage import (
     SalvagedMcap,
     SalvageError,
@@ -460,25 +471,48 @@ class BagWriter:
         self.closed = False
 
     def write(self, topic: str, t_ns: int, msg: Any) -> None:
-        self.writer.write(
-            self.conns[topic], t_ns, TYPESTORE.serialize_cdr(msg, self._types[topic])
-        )
+        self.write_raw(topic, t_ns, TYPESTORE.serialize_cdr(msg, self._types[topic]))
 
-    def write_raw(self, topic: str, t_ns: int, data: bytes) -> None:
+    def write_raw(self, topic: str, t_ns: int, data: bytes | memoryview) -> None:
         """Write an already serialised (CDR) message."""
-        self.writer.write(self.conns[topic], t_ns, data)
+        try:
+            self.writer.write(self.conns[topic], t_ns, data)
+        except OSError as exc:
+            if no_room(exc):
+                self.fail(exc)
+            raise
+
+    def fail(self, exc: OSError) -> None:
+        """A write did not fit (disk full, file-size limit): the partial bag cannot be finalised (its
+        summary would not fit either), so it is removed, which frees its room; ``path`` is left as it
+        was.  Raises :class:`~mm_estimator.io.safety.WriteFailed`."""
+        with GUARD:
+            self.closed = True
+            with contextlib.suppress(Exception):
+                self.writer.abort()
+            shutil.rmtree(self.partial.parent, ignore_errors=True)
+        raise WriteFailed(
+            f'--output {self.path}: {cause(exc)} while writing the output bag; the partial output '
+            f'was removed and {self.path} is left as it was'
+        ) from exc
 
     def close(self, complete: bool = True, **info: Any) -> None:
         """Finalise the bag (metadata, MCAP summary and footer) and write the marker; when ``complete``,
-        move it into place.  SIGINT / SIGTERM wait until this is done."""
+        move it into place.  SIGINT / SIGTERM wait until this is done.  A write that does not fit
+        removes the partial bag (:meth:`fail`)."""
         with GUARD:
             if self.closed:
                 return
             self.closed = True
-            self.writer.close()
-            mark(self.partial, complete, **info)
-            if complete:
-                commit_partial(self.path, self._types)
+            try:
+                self.writer.close()
+                mark(self.partial, complete, **info)
+                if complete:
+                    commit_partial(self.path, self._types)
+            except OSError as exc:
+                if no_room(exc):
+                    self.fail(exc)
+                raise
 
     def __enter__(self) -> BagWriter:
         return self

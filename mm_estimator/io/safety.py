@@ -16,12 +16,16 @@
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import errno
+import functools
 import json
 import os
 import shutil
 import signal
+import sys
 import tempfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -35,6 +39,54 @@ WRITTEN_BY = 'mm-estimator'
 
 class OutputError(ValueError):
     """An output path that is refused, with the reason (exit status 2)."""
+
+
+class WriteFailed(RuntimeError):
+    """Writing an output failed for lack of room (disk full, quota, file-size limit), with what was
+    done about it: the partial output removed, the previous one left as it was (exit status 4)."""
+
+    status = 4
+
+
+NO_ROOM = frozenset({errno.ENOSPC, errno.EFBIG, errno.EDQUOT})
+"""The errors of a write that did not fit: no space left, file too large (RLIMIT_FSIZE), quota."""
+
+
+def no_room(exc: BaseException) -> bool:
+    """Whether ``exc`` is an OSError of a write that did not fit (:data:`NO_ROOM`)."""
+    return isinstance(exc, OSError) and exc.errno in NO_ROOM
+
+
+def cause(exc: OSError) -> str:
+    """``No space left on device (ENOSPC)``."""
+    code = errno.errorcode.get(exc.errno or 0, str(exc.errno))
+    return f'{exc.strerror or os.strerror(exc.errno or 0)} ({code})'
+
+
+def exits_4_when_full(command: str) -> Callable[[Callable[[Any], int]], Callable[[Any], int]]:
+    """A command's ``main(args)`` that answers a write that did not fit (:class:`WriteFailed`, or an
+    OSError of :data:`NO_ROOM` from a writer that does not know) with one line and exit status 4."""
+
+    def wrap(main: Callable[[Any], int]) -> Callable[[Any], int]:
+        @functools.wraps(main)
+        def run(args: Any) -> int:
+            try:
+                return main(args)
+            except WriteFailed as exc:
+                print(f'mm-estimator {command}: {exc}', file=sys.stderr)
+                return WriteFailed.status
+            except OSError as exc:
+                if not no_room(exc):
+                    raise
+                where = exc.filename or 'an output'
+                print(
+                    f'mm-estimator {command}: cannot write {where}: {cause(exc)}', file=sys.stderr
+                )
+                return WriteFailed.status
+
+        return run
+
+    return wrap
 
 
 class Interrupted(BaseException):
@@ -227,19 +279,62 @@ def _unfinished(bag: Path) -> bool:
 # ----------------------------------------------------------------------------- writing
 
 
-def write_text_atomic(path: str | Path, text: str) -> None:
-    """Write ``text`` to a temporary file beside ``path`` and move it into place (os.replace)."""
+def fsync_dir(path: str | Path) -> None:
+    """Make a directory's entries (a file created, renamed or removed in it) durable."""
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def fsync_tree(path: Path) -> None:
+    """fsync every file under ``path`` and every directory, deepest first (a bag before its rename)."""
+    for root, _dirs, files in os.walk(path, topdown=False):
+        for name in files:
+            fd = os.open(Path(root) / name, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        fsync_dir(root)
+
+
+def write_text_atomic(path: str | Path, text: str, what: str = 'output') -> None:
+    """Write ``text`` to a temporary file beside ``path``, fsync it, move it into place (os.replace) and
+    fsync the directory: after a power cut ``path`` holds the old text or the new, never a part.  A
+    write that does not fit (disk full, file-size limit) removes the temporary file and raises
+    :class:`WriteFailed`; ``path`` is left as it was."""
     p = Path(path)
     with GUARD:
         fd, tmp = tempfile.mkstemp(dir=p.absolute().parent, prefix=f'.{p.name}.', suffix='.tmp')
         try:
             with os.fdopen(fd, 'w') as f:
                 f.write(text)
+                f.flush()
+                os.fsync(f.fileno())
             os.replace(tmp, p)
-        except BaseException:
+        except BaseException as exc:
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
+            if no_room(exc):
+                assert isinstance(exc, OSError)
+                raise WriteFailed(
+                    f'{what} {path}: {cause(exc)}; nothing was written, {path} is left as it was'
+                ) from exc
             raise
+        fsync_dir(p.absolute().parent)
+
+
+def replace_durably(tmp: str | Path, path: str | Path) -> None:
+    """Move the finished file ``tmp`` to ``path`` (beside it): fsync it, os.replace, fsync the directory."""
+    fd = os.open(tmp, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+    fsync_dir(Path(path).absolute().parent)
 
 
 def prepare_partial(path: str | Path) -> Path:
@@ -258,25 +353,57 @@ def mark(bag: Path, complete: bool, **info: Any) -> None:
     )
 
 
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap the paths a and b in one atomic step (Linux renameat2 RENAME_EXCHANGE); False where the
+    system or the file system cannot."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    AT_FDCWD, RENAME_EXCHANGE = -100, 2
+    if renameat2(AT_FDCWD, os.fsencode(a), AT_FDCWD, os.fsencode(b), RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.EPERM, errno.ENOTSUP):
+        return False
+    raise OSError(err, os.strerror(err), str(a), None, str(b))
+
+
 def commit_partial(path: str | Path, output_topics: Iterable[str] = ()) -> None:
     """Move the complete bag ``<name>.partial/<name>`` to ``path``; an existing ``path`` (checked: this
-    tool's) is moved aside first and removed only once the new bag is in place."""
+    tool's) is replaced and removed only once the new bag is in place.
+
+    Every file of the new bag and its directory are fsynced before the rename, the directories after
+    it.  An existing ``path`` is swapped with the new bag in one atomic step (renameat2
+    RENAME_EXCHANGE), so that a power cut leaves the old bag or the new one at ``path``; where the file
+    system cannot swap, the old bag is first moved to ``<name>.partial/<name>.old`` (a power cut in
+    between leaves it there, and the next run refuses to remove it)."""
     target = Path(path).absolute()
     bag = partial_path(target)
+    fsync_tree(bag)
+    fsync_dir(bag.parent)
     old = None
     if target.exists():
         if not written_by_us(target, output_topics):
             raise OutputError(
                 f'--output {path} changed during the run and is not replaced; the new bag is in {bag}'
             )
-        old = bag.parent / f'{target.name}.old'
-        os.rename(target, old)
-    try:
-        os.rename(bag, target)
-    except OSError:
-        if old is not None:
-            os.rename(old, target)
-        raise
+        if _exchange(bag, target):
+            old = bag  # the old bag is now where the new one was
+        else:
+            old = bag.parent / f'{target.name}.old'
+            os.rename(target, old)
+            fsync_dir(bag.parent)
+    if old is not bag:
+        try:
+            os.rename(bag, target)
+        except OSError:
+            if old is not None:
+                os.rename(old, target)
+            raise
+    fsync_dir(target.parent)
     if old is not None:
         shutil.rmtree(old)
     os.rmdir(bag.parent)
+    fsync_dir(target.parent)

@@ -456,4 +456,6 @@ def strict_json(value: Any) -> Any:
 
 def write_summary(path: str | Path, summary: dict[str, Any]) -> None:
     """The summary as strict JSON (NaN as null), written under a temporary name and moved into place."""
-    write_text_atomic(path, json.dumps(strict_json(summary), indent=2, allow_nan=False) + '\n')
+    write_text_atomic(
+        path, json.dumps(strict_json(summary), indent=2, allow_nan=False) + '\n', '--summary'
+    )
