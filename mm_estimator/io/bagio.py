@@ -462,13 +462,18 @@ class BagWriter:
         self.path = Path(path)
         self.partial = prepare_partial(path)
         self.writer = Writer(self.partial, version=9, storage_plugin=StoragePlugin.MCAP)
-        self.writer.open()
-        self.conns = {
-            topic: self.writer.add_connection(topic, type_, typestore=TYPESTORE)
-            for topic, type_ in topics.items()
-        }
         self._types = dict(topics)
         self.closed = False
+        try:
+            self.writer.open()
+            self.conns = {
+                topic: self.writer.add_connection(topic, type_, typestore=TYPESTORE)
+                for topic, type_ in topics.items()
+            }
+        except OSError as exc:
+            if no_room(exc):
+                self.fail(exc)
+            raise
 
     def write(self, topic: str, t_ns: int, msg: Any) -> None:
         self.write_raw(topic, t_ns, TYPESTORE.serialize_cdr(msg, self._types[topic]))
