@@ -105,7 +105,7 @@ def test_node_diagnostics_count_every_message_once() -> None:
 
     raws, reasons = every_kind_of_bad(fix_raws(80))
     ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=int(os.environ.get('ROS_DOMAIN_ID', '0')))
+    rclpy.init(context=ctx, domain_id=220 + os.getpid() % 10)  # no DDS test's range
     node = Node(
         'mm_estimator_counting_test',
         context=ctx,
