@@ -17,7 +17,13 @@ from tqdm import tqdm
 from mm_estimator.config.params import Config
 from mm_estimator.estimator.routing import Estimator
 from mm_estimator.estimator.streams import Processed, StepBatch
-from mm_estimator.io.bagio import TYPESTORE, BagWriter, stream_batches, typestore_types
+from mm_estimator.io.bagio import (
+    TYPESTORE,
+    BagWriter,
+    SortedChunk,
+    stream_batches,
+    typestore_types,
+)
 from mm_estimator.io.cdr import Decoded, decode
 from mm_estimator.io.outputs import (
     PARAMETERS_TOPIC,
@@ -75,7 +81,7 @@ class ReplayResult:
         N, M = self.nis_count, self.nis_dof
         mean_nis = self.nis_sum / N if N else np.full(J, np.nan)
         lo, hi = (stats.chi2.ppf([0.025, 0.975], M) / N) if N else (np.nan, np.nan)
-        rejected_total = sum(sum(c.values()) for c in self.rejected.values()) + self.corrupt
+        rejected_total = sum(sum(c.values()) for c in self.rejected.values())  # corrupt among them
         labels = self.extra.get('parameter_labels', [])
         last = self.extra['parameters'][-1] if labels and len(self.extra['parameters']) else []
         parameters = {
@@ -129,14 +135,31 @@ def decoded_runs(
     """The bag's configured topics in header-stamp order, streamed: (topic, decoded batch, k0, k1) for
     each run of consecutive messages of one topic (messages k0..k1-1 of the batch), each chunk's
     messages decoded per topic in one call (io.cdr).  A message whose stamp cannot be read counts in
-    the estimator's ``corrupt``."""
+    the estimator's ``corrupt`` and is rejected as ``corrupt`` by its streams, as one that cannot be
+    decoded is."""
     types = est.topic_types
 
     def corrupt(topic: str) -> None:
-        est.corrupt += 1
+        est.reject_corrupt(topic, 'header.stamp unreadable: not CDR or too short')
 
+    chunks = stream_batches(
+        bag, types, warn=warn, on_corrupt=corrupt
+    )  # opens the bag: errors first
     bar = tqdm(desc=f'replay {Path(bag).name}', unit='msg', file=sys.stderr) if progress else None
-    for chunk in stream_batches(bag, types, warn=warn, on_corrupt=corrupt):
+    try:
+        yield from _runs(chunks, types, bar)
+    finally:
+        if bar is not None:
+            bar.close()  # its line ends before any error or warning is printed
+        close = getattr(chunks, 'close', None)
+        if close is not None:
+            close()  # the reader
+
+
+def _runs(
+    chunks: Iterator[SortedChunk], types: dict[str, str], bar: Any
+) -> Iterator[tuple[str, Decoded, int, int]]:
+    for chunk in chunks:
         tk, raws, n = chunk.topic, chunk.raws, len(chunk.raws)
         where = np.empty(n, np.int64)  # each message's place in its topic's batch
         decoded: dict[int, Decoded] = {}
@@ -156,8 +179,6 @@ def decoded_runs(
             yield chunk.topics[k], decoded[k], k0, k0 + e - i
         if bar is not None:
             bar.update(n)
-    if bar is not None:
-        bar.close()
 
 
 def _messages(
@@ -436,4 +457,6 @@ def strict_json(value: Any) -> Any:
 
 def write_summary(path: str | Path, summary: dict[str, Any]) -> None:
     """The summary as strict JSON (NaN as null), written under a temporary name and moved into place."""
-    write_text_atomic(path, json.dumps(strict_json(summary), indent=2, allow_nan=False) + '\n')
+    write_text_atomic(
+        path, json.dumps(strict_json(summary), indent=2, allow_nan=False) + '\n', '--summary'
+    )
