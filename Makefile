@@ -56,7 +56,7 @@ bench: venv
 
 # Re-record the bundled bags from the simulator (seed 1).
 bags: venv
-	for s in damper damper_drift maneuver complexity two_sensors ugv; do \
+	for s in damper damper_drift maneuver complexity two_sensors ugv ugv_multipath; do \
 	  rm -rf bags/$$s; $(VENV)/bin/mm-estimator simulate $$s --seed 1 --output bags/$$s || exit 1; done
 
 clean:

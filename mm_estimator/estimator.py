@@ -24,6 +24,7 @@ from mm_estimator.config.params import Config, ConfigError, MeasurementConfig, i
 from mm_estimator.core.augmented import AugmentedBank, make_bank
 from mm_estimator.core.bank import FilterBank, StepResult
 from mm_estimator.core.monitor import WhitenessMonitor
+from mm_estimator.core.noise import AdaptiveNoise
 from mm_estimator.core.nonlinear import NonlinearModel
 from mm_estimator.io.cdr import OK, REASONS, Decoded, decode
 from mm_estimator.io.messages import (
@@ -59,6 +60,7 @@ class Bank(Protocol):
         R: np.ndarray,
         angle: np.ndarray | None = None,
         gate: float = 0.0,
+        scale: np.ndarray | None = None,
     ) -> StepResult: ...
 
     def reset(self) -> None: ...
@@ -83,6 +85,10 @@ class Stream:
     idx: Any  # the bank's measurement_indices of the stream's states
     angle: np.ndarray | None
     counts: StreamCounts
+    scale: np.ndarray | None = None
+    """(J,) the models' noise scales s_j of this measurement (model j takes s_j R); None: all 1."""
+    adaptive: AdaptiveNoise | None = None
+    """``noise: adaptive``: the covariance-matching window (:mod:`mm_estimator.core.noise`)."""
 
 
 @dataclass(frozen=True)
@@ -280,6 +286,10 @@ class Estimator:
                 self.bank.measurement_indices(m.states),
                 reader.angle if reader.angle.any() else None,
                 StreamCounts(),
+                np.array(m.noise_scale) if m.noise_scale else None,
+                AdaptiveNoise(len(cfg.models), len(m.states), m.adaptive_window, m.adaptive_bound)
+                if m.adaptive
+                else None,
             )
             self.streams.setdefault(m.topic, []).append(stream)
         self.orientation_readers: dict[str, list[tuple[str, Any]]] = {}
@@ -294,6 +304,7 @@ class Estimator:
             self.orientation_counts[s.name] = StreamCounts()
             self.orientations[s.name] = OrientationBuffer(s.max_age)
         self._values = {topic: values_getter(t) for topic, t in self.topic_types.items()}
+        self._adaptive = [s for ss in self.streams.values() for s in ss if s.adaptive is not None]
         self.corrupt = 0  # raw messages that could not be decoded
         self.last_error = ''
         self.resets = 0
@@ -312,6 +323,9 @@ class Estimator:
     def reset(self) -> None:
         """Bank back to its priors (counters kept)."""
         self.bank.reset()
+        for stream in self._adaptive:
+            assert stream.adaptive is not None
+            stream.adaptive.reset()
         self.history.clear()
         for buffer in self.orientations.values():
             buffer.clear()
@@ -391,7 +405,7 @@ class Estimator:
                     continue
                 count, status, outs = bank.run(
                     stamps[k:b], stream.idx, Z[k:b], R if len(R) == 1 else R[k:b],
-                    stream.angle, cfg.gate,
+                    stream.angle, cfg.gate, stream.scale,
                 )  # fmt: skip
                 if count:
                     counts.received += count
@@ -419,6 +433,7 @@ class Estimator:
             or topic in self.orientation_readers
             or isinstance(streams[0].idx, slice)
             or self.history_ns > 0
+            or streams[0].adaptive is not None
         ):
             return None
         return streams[0]
@@ -564,7 +579,7 @@ class Estimator:
                     self._record(m, None)
                 return [] if p is None else [p]
             return self._roll_back(m)
-        before = bank_snapshot(self.bank)
+        before = self._snapshot()
         p = self._step(m)
         self._record(m, before)
         return [] if p is None else [p]
@@ -590,18 +605,30 @@ class Estimator:
         if not later:  # nothing after it in the history (cannot happen while last > t): as before
             p = self._step(m)
             return [] if p is None else [p]
-        bank_restore(self.bank, later[0].before)
+        self._restore(later[0].before)
         del self.history[i:]
         self.rollbacks += 1
         self.reapplied += len(later)
         out = []
         for again, mm in [(False, m)] + [(True, a.measurement) for a in later]:
-            before = bank_snapshot(self.bank)
+            before = self._snapshot()
             p = self._step(mm, count=not again)
             self.history.append(Applied(mm.t_ns, before, mm))
             if p is not None:
                 out.append(dataclasses.replace(p, reapplied=True) if again else p)
         return out
+
+    def _snapshot(self) -> Any:
+        """The bank's state and the adaptive noise windows (what a roll-back restores)."""
+        return bank_snapshot(self.bank), [
+            s.adaptive.snapshot() for s in self._adaptive if s.adaptive
+        ]
+
+    def _restore(self, snap: Any) -> None:
+        bank_restore(self.bank, snap[0])
+        for s, a in zip(self._adaptive, snap[1]):
+            assert s.adaptive is not None
+            s.adaptive.restore(a)
 
     def _step(self, m: Measurement, count: bool = True) -> Processed | None:
         """One measurement through the bank (time order checked first); ``count``: False when it is
@@ -625,8 +652,9 @@ class Estimator:
                     f'processed stamp {last * 1e-9:.9f}'
                 )
                 return None
+        R = m.R if stream.adaptive is None else stream.adaptive.noise(m.R)
         try:
-            step = self.bank.step(t, stream.idx, m.z, m.R, stream.angle, cfg.gate)
+            step = self.bank.step(t, stream.idx, m.z, R, stream.angle, cfg.gate, stream.scale)
         except (ValueError, np.linalg.LinAlgError) as exc:
             counts.rejected['numerical'] += 1
             self.last_error = f'{cfg.topic}: {exc}'
@@ -638,6 +666,9 @@ class Estimator:
                 f'{cfg.topic}: gated out (Mahalanobis distance {distance:.2f} > {cfg.gate})'
             )
             return None
+        if stream.adaptive is not None and step.status == 'updated':
+            used = R if stream.scale is None else stream.scale[:, None, None] * R
+            stream.adaptive.record(step.innovation, step.innovation_covariance, used)
         counts.processed += 1
         counts.last_stamp_ns = t
         mean, cov = self.bank.fused()

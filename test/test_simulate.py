@@ -28,6 +28,7 @@ MEASUREMENT_TOPICS = {
     'complexity': ['/fix'],
     'two_sensors': ['/wheel/odom', '/imu', '/gps'],
     'ugv': ['/wheel/odom', '/imu', '/gnss'],
+    'ugv_multipath': ['/wheel/odom', '/imu', '/gnss'],
 }
 
 
@@ -105,6 +106,7 @@ def test_scenario_names() -> None:
         'two_sensors',
         'damper_drift',
         'ugv',
+        'ugv_multipath',
     }
 
 

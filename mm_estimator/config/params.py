@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -84,6 +84,13 @@ class MeasurementConfig:
     """NavSatFix: [lat, lon, alt] of the local frame's origin; () = the first good fix."""
     lever_arm: tuple[float, ...] = (0.0, 0.0, 0.0)
     yaw_offset: float = 0.0
+    noise_scale: tuple[float, ...] = ()
+    """Per model (configured order): s_j, model j takes s_j R (``model.<m>.measurement_noise_scale.<name>``);
+    () = every model 1."""
+    adaptive: bool = False
+    """``noise: adaptive``: R by covariance matching about the reported R (``noise`` is then its source)."""
+    adaptive_window: int = 20
+    adaptive_bound: float = 100.0
 
 
 @dataclass(frozen=True)
@@ -358,6 +365,7 @@ def parse_config(flat: Mapping[str, Any]) -> Config:
     ]
     if not measurements:
         raise ConfigError('parameter measurements must list at least one measurement name')
+    measurements = _noise_scales(r, names, measurements)
 
     output = OutputConfig(*(r.get(OUTPUT, p.name) for p in OUTPUT.parameters))
     validation = _validation(r)
@@ -584,6 +592,18 @@ def _measurement(
             raise ConfigError(f'parameter {p}fields: {exc}') from exc
     _check_measured(p, states, all_states)
     noise = r.get(MEASUREMENT, 'noise', name)
+    adaptive = noise == 'adaptive'
+    window, bound = (r.get(MEASUREMENT, k, name) for k in ('adaptive_window', 'adaptive_bound'))
+    if adaptive:  # about the configured R when given, else the message's
+        given = [k for k in ('variances', 'matrix') if r.get(MEASUREMENT, k, name)]
+        noise = given[0] if given else 'message'
+    else:
+        for k in ('adaptive_window', 'adaptive_bound'):
+            if r.has(MEASUREMENT, k, name):
+                raise ConfigError(
+                    f'parameter {p}{k} applies to noise: adaptive only; set {p}noise: adaptive '
+                    'or remove it'
+                )
     rotate_by = r.get(MEASUREMENT, 'rotate_by', name)
     if rotate_by and rotate_by not in sources:
         raise ConfigError(
@@ -603,8 +623,9 @@ def _measurement(
     if noise == 'message':
         if MESSAGE_TYPES[type_].covariance_for(fields[0]) is None:
             raise ConfigError(
-                f'parameter {p}noise is message, but {type_} has no covariance for '
-                f'{fields[0]}; use noise: variances or noise: matrix'
+                f'parameter {p}noise is {"adaptive" if adaptive else "message"}, but {type_} has '
+                f'no covariance for {fields[0]}; use noise: variances or noise: matrix'
+                + (' or give variances / matrix' if adaptive else '')
             )
         for other in ('variances', 'matrix'):
             if r.get(MEASUREMENT, other, name):
@@ -641,7 +662,36 @@ def _measurement(
         tuple(navsat['datum']),
         tuple(navsat['lever_arm']),
         navsat['yaw_offset'],
+        adaptive=adaptive,
+        adaptive_window=window,
+        adaptive_bound=bound,
     )
+
+
+def _noise_scales(
+    r: _Values, models: Sequence[str], measurements: list[MeasurementConfig]
+) -> list[MeasurementConfig]:
+    """The measurements with their per-model noise scales (``model.<m>.measurement_noise_scale.<name>``,
+    checked here: a number >= 1e-6 of a configured measurement)."""
+    wild = 'measurement_noise_scale.<measurement>'
+    decl = MODEL[wild]
+    names = [m.name for m in measurements]
+    scales = {n: [1.0] * len(models) for n in names}
+    for j, model in enumerate(models):
+        for meas, value in r.instances(MODEL, wild, model).items():
+            full = f'model.{model}.measurement_noise_scale.{meas}'
+            if meas not in scales:
+                raise ConfigError(
+                    f'parameter {full}: {meas!r} is not a configured measurement; '
+                    f'measurements are {names}'
+                )
+            scales[meas][j] = decl.coerce(full, value)
+    return [
+        dataclasses.replace(m, noise_scale=tuple(scales[m.name]))
+        if any(s != 1.0 for s in scales[m.name])
+        else m
+        for m in measurements
+    ]
 
 
 def _quantities(model: MotionModel) -> tuple[str, ...]:

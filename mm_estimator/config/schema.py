@@ -25,7 +25,9 @@ from mm_estimator.io.messages import MESSAGE_TYPES, ORIENTATION_TYPES
 
 NODE_NAME = 'mm_estimator'
 MODES = ('static', 'floored', 'imm')
-NOISE_SOURCES = ('message', 'variances', 'matrix')
+NOISE_SOURCES = ('message', 'variances', 'matrix', 'adaptive')
+MIN_NOISE_SCALE = 1e-6
+"""The smallest ``model.<name>.measurement_noise_scale.<measurement>``."""
 
 
 class ConfigError(ValueError):
@@ -309,6 +311,19 @@ MODEL = Block(
             False,
             'take the measured states from the first measurement that measures them (x̂ = z, '
             'P = R), instead of `initial_state`',
+        ),
+        Parameter(
+            'measurement_noise_scale.<measurement>',
+            Type.DOUBLE,
+            1.0,
+            "s ≥ 1e-6: this model takes measurement `<measurement>`'s noise covariance as s R "
+            '(its measurement-fault hypothesis: e.g. 25 for a degraded GNSS, 1e6 for a failed one, '
+            'whose fixes then carry no information). A model is a motion kind with its per-sensor '
+            'scales: list one model per combination, e.g. `calm` and `calm_gnss_degraded` of the '
+            'same kind; `/diagnostics` sums the probabilities of the models with each scale',
+            check=lambda v: (
+                '' if v >= MIN_NOISE_SCALE else f'must be >= {MIN_NOISE_SCALE:g}, got {v!r}'
+            ),
         ),
     ),
 )
@@ -634,8 +649,26 @@ MEASUREMENT = Block(
             "`pose.covariance`, `twist.covariance` or the Imu's 3×3 covariances, each field's "
             "from its own block; between fields of different blocks, e.g. Odometry's "
             '`pose.pose.position.x` and `twist.twist.linear.x`, the covariance is zero, as the '
-            'message has none), `variances` or `matrix`',
+            'message has none), `variances`, `matrix`, or `adaptive`: R estimated from the '
+            'recent innovations by covariance matching (see Adaptive measurement noise), about '
+            "`variances` or `matrix` when given, else about the message's covariance",
             choices=NOISE_SOURCES,
+        ),
+        Parameter(
+            'adaptive_window',
+            Type.INTEGER,
+            20,
+            '`noise: adaptive`: N, the number of recent pre-fit innovations R is estimated from '
+            '(R is the reported one until N are in)',
+            check=lambda v: '' if v >= 2 else f'must be an integer >= 2, got {v!r}',
+        ),
+        Parameter(
+            'adaptive_bound',
+            Type.DOUBLE,
+            100.0,
+            '`noise: adaptive`: b > 1; the eigenvalues of R_msg^-1/2 R̂ R_msg^-1/2 are clipped to '
+            '[1/b, b]',
+            check=lambda v: '' if v > 1 else f'must be > 1, got {v!r}',
         ),
         Parameter(
             'variances',

@@ -844,6 +844,7 @@ class AugmentedBank:
                 kernel.pack_reals(0.0, np.zeros(0), np.zeros(0), np.zeros(0)),
             )
         self._no_mixing = np.zeros(J * J)
+        self._ones = np.ones(J)  # the noise scales of a step without measurement-fault hypotheses
 
     def _packed(self, layout: Layout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The rows of every model for the compiled step: terms (J, t, 3), coefs (J, t, 3), count (J,); a
@@ -974,19 +975,23 @@ class AugmentedBank:
         R: np.ndarray,
         angle: np.ndarray | None = None,
         gate: float = 0.0,
+        scale: np.ndarray | None = None,
     ) -> StepResult:
-        """Predict every model to t_ns, update with z = h(x) + v, update the probabilities (FilterBank.step)."""
+        """Predict every model to t_ns, update with z = h(x) + v, update the probabilities (FilterBank.step;
+        ``R`` (m, m) or (J, m, m), model j's times ``scale[j]``)."""
         if self.t_ns is not None and t_ns < self.t_ns:
             raise ValueError(f'stamp {t_ns} ns is before the last processed stamp {self.t_ns} ns')
         layout = self._as_layout(idx)
         self._fused_cache = None
         if self._compiled and np.ndim(R) == 2 and not self._pending(layout):
-            return self._compiled_step(t_ns, layout, z, R, angle, gate)
+            return self._compiled_step(t_ns, layout, z, R, angle, gate, scale)
+        R = np.asarray(R, float)
+        if scale is not None or R.ndim == 3:  # one R per model: R_j = s_j R
+            s = np.ones(self.J) if scale is None else np.asarray(scale, float)
+            R = s[:, None, None] * (R if R.ndim == 3 else R[None])
         snap = self._snapshot()
         try:
-            result = self._step(
-                t_ns, layout, np.asarray(z, float), np.asarray(R, float), angle, gate
-            )
+            result = self._step(t_ns, layout, np.asarray(z, float), R, angle, gate)
         except (ValueError, np.linalg.LinAlgError):
             self._restore(snap)
             raise
@@ -1018,6 +1023,7 @@ class AugmentedBank:
         R: np.ndarray,
         angle: np.ndarray | None,
         gate: float,
+        scale: np.ndarray | None = None,
     ) -> StepResult:
         """The step of a bank of linear models and EKF members in one call of
         :func:`~mm_estimator.core.ekf_kernel.bank_step` (nothing changed unless it is UPDATED)."""
@@ -1047,6 +1053,7 @@ class AugmentedBank:
             count, self._fterms, self._fcoefs, self._fcount, self._unwrap, self._fangles,
             np.ascontiguousarray(self.probabilities, np.float64), M, float(self.floor), mix, z,
             np.ascontiguousarray(R, np.float64), mask, dt_ns * 1e-9, float(gate), out,
+            self._ones if scale is None else np.ascontiguousarray(scale, np.float64),
         )  # fmt: skip
         if status == kernel.UPDATED:
             self.probabilities = out[:J]
@@ -1076,13 +1083,15 @@ class AugmentedBank:
         if pending_lin or any(pending_aug):
             if self.inner is not None:
                 if pending_lin:
-                    self.inner.step(t_ns, inner_idx, z, R, angle, 0.0)
+                    self.inner.step(
+                        t_ns, inner_idx, z, R[self.linear] if R.ndim == 3 else R, angle
+                    )
                 else:
                     self._inner_predict(t_ns)
-            for m, r, pend in zip(self.members, layout.member, pending_aug):
+            for j, m, r, pend in zip(self.augmented, self.members, layout.member, pending_aug):
                 m.predict(dt)
                 if pend:
-                    m.initialize(r, z, R)
+                    m.initialize(r, z, R[j] if R.ndim == 3 else R)
             self.t_ns = t_ns
             return StepResult('initialized', None, None, None, None)
 
@@ -1094,7 +1103,7 @@ class AugmentedBank:
         S = np.zeros((J, mdim, mdim))
         loglik = np.zeros(J)
         if self.inner is not None:
-            res = self.inner.step(t_ns, inner_idx, z, R, angle, 0.0)
+            res = self.inner.step(t_ns, inner_idx, z, R[self.linear] if R.ndim == 3 else R, angle)
             y[self.linear], S[self.linear], loglik[self.linear] = (
                 res.innovation,
                 res.innovation_covariance,
@@ -1102,7 +1111,7 @@ class AugmentedBank:
             )
         for j, m, r in zip(self.augmented, self.members, layout.member):
             m.predict(dt)
-            y[j], S[j], loglik[j] = m.update(r, z, R, angle)
+            y[j], S[j], loglik[j] = m.update(r, z, R[j] if R.ndim == 3 else R, angle)
         w, nis = np.empty((J, mdim)), np.empty(J)
         if not whiten_stack(y, S, w, nis):  # w^j = L_j^{-1} ỹ^j, P^{yj} = L_j L_j^T, nis = |w^j|²
             raise ValueError('innovation or its covariance is not finite; measurement not used')

@@ -237,6 +237,7 @@ class FilterBank:
         self.index = {s: i for i, s in enumerate(self.state_names)}
         J, n = len(self.models), len(self.state_names)
         self.J, self.n, self.nf = J, n, len(self.fused_state)
+        self._ones = np.ones(J)  # the noise scales of a step without measurement-fault hypotheses
         self._M = (
             np.zeros((J, J)) if self.transition is None else np.ascontiguousarray(self.transition)
         )
@@ -427,11 +428,13 @@ class FilterBank:
         R: np.ndarray,
         angle: np.ndarray | None = None,
         gate: float = 0.0,
+        scale: np.ndarray | None = None,
     ) -> StepResult:
         """Predict every model to t_ns, update with z = H x + v, v ~ N(0, R), update the probabilities.
 
         ``idx`` selects the measured states (H = I[idx]); ``angle`` marks components whose innovation is
-        wrapped to [−π, π).  ``R`` is (m, m), or (J, m, m) for one per model.  With ``gate`` > 0 the
+        wrapped to [−π, π).  ``R`` is (m, m), or (J, m, m) for one per model; ``scale`` (J,) multiplies
+        model j's R by s_j (its measurement-fault hypothesis; None: all 1).  With ``gate`` > 0 the
         measurement is rejected, changing nothing, when its Mahalanobis distance exceeds ``gate`` for
         every model.  Raises ValueError for t_ns earlier than the last processed stamp, and (changing
         nothing) for an innovation covariance that is not positive definite or a non-finite update.
@@ -441,7 +444,7 @@ class FilterBank:
         """
         m = z.shape[0]
         block = np.empty((self._per_m.get(m) or self._scratch(m)).size)
-        status = self.update(t_ns, idx, z, R, angle, gate, block)
+        status = self.update(t_ns, idx, z, R, angle, gate, block, scale)
         if status == 'initialized':
             return _INITIALIZED
         if status == 'updated':
@@ -457,6 +460,7 @@ class FilterBank:
         angle: np.ndarray | None = None,
         gate: float = 0.0,
         out: np.ndarray | None = None,
+        scale: np.ndarray | None = None,
     ) -> str:
         """:meth:`step` in place, for a loop that reads the estimate and keeps nothing: one compiled call
         (:func:`kernel.step`), nothing allocated.  Returns the status ('updated', 'initialized',
@@ -471,7 +475,7 @@ class FilterBank:
         if self._any_pending and self._pending_in(idx):
             if last is not None and t_ns > last:
                 self.predict_to(t_ns)
-            self._initialize(idx, z, R, self._pending[:, idx])
+            self._initialize(idx, z, R if R.ndim == 2 else R[0], self._pending[:, idx])
             self.t_ns = t_ns
             return 'initialized'
         m = len(z)
@@ -495,6 +499,7 @@ class FilterBank:
             float(gate),
             buffers.block if out is None else out,
             buffers.work,
+            self._ones if scale is None else scale,
         )
         if status == _UPDATED:
             self._prob = self._p
@@ -537,6 +542,7 @@ class FilterBank:
         R: np.ndarray,
         angle: np.ndarray | None = None,
         gate: float = 0.0,
+        scale: np.ndarray | None = None,
     ) -> tuple[int, int, np.ndarray]:
         """:meth:`step` for a run of K measurements (stamps (K,) ns, Z (K, m), R (K, m, m) or (1, m, m)
         for all) in one compiled call (:func:`kernel.run`), while :meth:`can_run`.  Returns (steps
@@ -563,6 +569,7 @@ class FilterBank:
             float(gate),
             outs,
             buffers.work,
+            self._ones if scale is None else scale,
         )
         if count:
             self.accept(int(stamps[count - 1]), outs[count - 1, :J], outs[count - 1], count)

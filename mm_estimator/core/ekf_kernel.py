@@ -619,6 +619,7 @@ def bank_step(
     dt: float,
     gate: float,
     out: np.ndarray,
+    scale: np.ndarray,
 ) -> int:
     """One measurement for a bank of linear models (the inner FilterBank's LX (J_l, n + 1), LP, its packed
     tables ``lints``, ``lreals`` of this dt) and EKF members (EX (K, dmax) their own means, EP (K, dmax²)
@@ -632,7 +633,8 @@ def bank_step(
     members; a linear model's fused states are the first nf union states).  ``unwrap``: the union angle
     states (mixing), ``fangles``: the fused angles (averaged about the most probable model's).
     ``out`` as kernel.step's: p (J), fused mean (nf), covariance (nf²), ỹ (J m), S (J m²), NIS (J),
-    log-likelihood (J), L⁻¹ ỹ (J m).  Returns UPDATED, GATED, NOT_POSITIVE_DEFINITE or NOT_FINITE;
+    log-likelihood (J), L⁻¹ ỹ (J m).  Model j takes the noise scale[j] R (its measurement-fault
+    hypothesis).  Returns UPDATED, GATED, NOT_POSITIVE_DEFINITE or NOT_FINITE;
     nothing is changed unless UPDATED."""
     J = which.shape[0]
     n = LX.shape[1] - 1
@@ -733,7 +735,8 @@ def bank_step(
                     for e in range(d):
                         acc += FP[a, e] * F[b, e]
                     Pj[a, b] = acc
-        status, ll = ekf_update(x, Pj, ang, terms[j, : count[j]], coefs[j, : count[j]], z, R,
+        Rj = R if scale[j] == 1.0 else R * scale[j]  # model j's noise: s_j R
+        status, ll = ekf_update(x, Pj, ang, terms[j, : count[j]], coefs[j, : count[j]], z, Rj,
                                 angle, Y[j], S3[j])  # fmt: skip
         if status != UPDATED:
             return status

@@ -6,7 +6,8 @@ For model j (its own states, union-space storage, see bank.py):
 
 * predict:      x̂⁻ = F x̂,   P⁻ = F P Fᵀ + Q            (F, Q of the step's dt)
 * innovation:   ỹ = y − H x̂⁻  (angles wrapped to [−π, π))
-* its covariance (the output prediction error's):    P^y = S = H P⁻ Hᵀ + R = L Lᵀ
+* its covariance (the output prediction error's):    P^y = S = H P⁻ Hᵀ + R = L Lᵀ, R = s_j R_msg with
+                model j's noise scale s_j (its measurement-fault hypothesis, 1 by default)
 * gain:         K = P⁻ Hᵀ S⁻¹ = P⁻ Hᵀ L⁻ᵀ L⁻¹
 * update:       x̂⁺ = x̂⁻ + K ỹ,   P⁺ = (I − K H) P⁻ (I − K H)ᵀ + K R Kᵀ   (Joseph form, symmetrised)
 * likelihood:   log p(ỹ|m^j) = −½ (m log 2π + log|S|) − ½ ỹᵀ S⁻¹ ỹ,   ỹᵀ S⁻¹ ỹ = |L⁻¹ ỹ|²
@@ -418,14 +419,16 @@ def step(
     gate: float,
     out: np.ndarray,
     work: np.ndarray,
+    scale: np.ndarray,
 ) -> int:
-    """One measurement y = H x + v, v ~ N(0, R), for all J models (see the module's formulas).
+    """One measurement y = H x + v, v ~ N(0, s_j R), for all J models (see the module's formulas).
 
     ``state`` is the bank's own flat buffer (:func:`state_size`): the union-space means x (J, n), the
     covariances P (J, n, n), the probabilities p (J) and the packed model reals (:func:`unpack`), so
     that a call from Python passes ten arguments (numba's dispatch costs about 65 ns per argument).
     x, P and p change in place only when the step is UPDATED (p becomes the posterior).  ``idx`` (m,)
-    are the measured union states (H = I[idx]), ``R`` (m, m) or (J, m, m), ``angle`` (m,) marks wrapped
+    are the measured union states (H = I[idx]), ``R`` (m, m) or (J, m, m), ``scale`` (J,) the models'
+    noise scales s_j (model j takes s_j R: its measurement-fault hypothesis), ``angle`` (m,) marks wrapped
     components, ``dt`` the prediction (none when 0; −1: the first step, no prediction and no IMM
     interaction).  ``out`` receives, in order: p (J), fused mean (nf), fused covariance (nf²), ỹ (J m),
     S (J m²), ỹᵀ S⁻¹ ỹ (J), log p(ỹ|m^j) (J), L⁻¹ ỹ (J m); ``work`` is scratch of :func:`work_shape`.
@@ -445,7 +448,7 @@ def step(
     R3 = R.reshape((-1, m, m))
     mix = mode == IMM and dt >= 0.0
     status = _step(x, P, prob, nf, mode, floor, kind, dims, slots, local, power, table, par, M,
-                   idx, z, R3, angle, max(dt, 0.0), mix, gate, out, work)  # fmt: skip
+                   idx, z, R3, scale, angle, max(dt, 0.0), mix, gate, out, work)  # fmt: skip
     if status == UPDATED:
         for j in range(J):
             prob[j] = out[j]
@@ -471,6 +474,7 @@ def _step(
     idx: np.ndarray,
     z: np.ndarray,
     R3: np.ndarray,
+    scale: np.ndarray,
     angle: np.ndarray,
     dt: float,
     mix: bool,
@@ -478,7 +482,7 @@ def _step(
     out: np.ndarray,
     work: np.ndarray,
 ) -> int:
-    """:func:`step` on the unpacked tables, R3 (1 or J, m, m).  No array is allocated and, except under
+    """:func:`step` on the unpacked tables, R3 (1 or J, m, m), model j's noise scale[j] R3.  No array is allocated and, except under
     IMM mixing, no view reshaped (numba's reshape costs about 40 ns): the scratch are row blocks of the
     2-d ``work`` (:func:`work_shape`), the output block is indexed flat."""
     J, n = x.shape
@@ -540,6 +544,7 @@ def _step(
         d = dims[j]
         so, lo = j * dmax, j * n  # model j's slots[so + a], local[lo + i]
         rj = j if R3.shape[0] > 1 else 0
+        sj = scale[j]  # model j's R is s_j R (its measurement-fault hypothesis)
         oj = oi + j * m
         # predict:  x̂⁻ = F x̂,  P⁻ = F P Fᵀ + Q
         if dt > 0.0:
@@ -597,7 +602,7 @@ def _step(
                     if local[lo + idx[r]] >= 0 and local[lo + idx[q]] >= 0
                     else 0.0
                 )
-                Sw[r, q] = hph + R3[rj, r, q]
+                Sw[r, q] = hph + sj * R3[rj, r, q]
                 out[oS + (j * m + r) * m + q] = Sw[r, q]
         # S = L Lᵀ;  log|S|;  L⁻¹ ỹ (whitened);  ỹᵀ S⁻¹ ỹ = |L⁻¹ ỹ|²
         log_det = cholesky_inverse(Sw, Linv, Lw)
@@ -653,7 +658,7 @@ def _step(
                 for r in range(m):
                     kr = 0.0
                     for q in range(m):
-                        kr += R3[rj, r, q] * K[b, q]
+                        kr += sj * R3[rj, r, q] * K[b, q]
                     v += K[a, r] * kr
                 Pu[a, b] = v
         for a in range(d):
@@ -707,9 +712,10 @@ def run(
     gate: float,
     outs: np.ndarray,
     work: np.ndarray,
+    scale: np.ndarray,
 ) -> tuple[int, int]:
     """:func:`step` for a run of measurements of one stream, in order: Z[k] (K, m) at stamps[k] (ns) with
-    R[k] (K, m, m) (or R[0] for all when R is (1, m, m)), from the state at stamp ``last`` (−1: none yet); step k's output block in outs[k]
+    R[k] (K, m, m) (or R[0] for all when R is (1, m, m)), model j's scaled by scale[j], from the state at stamp ``last`` (−1: none yet); step k's output block in outs[k]
     (its probabilities are the next step's prior).  Stops before a stamp earlier than ``last`` or the one
     before it (BACKWARD), and at the first step that is not UPDATED (that step changed nothing).
     Returns (steps UPDATED, UPDATED or the status that stopped the run)."""
@@ -729,7 +735,7 @@ def run(
         dt = 0.0 if t < 0 else (tk - t) * 1e-9
         Rk = R[k : k + 1] if R.shape[0] > 1 else R[0:1]
         status = _step(x, P, p, nf, mode, floor, kind, dims, slots, local, power, table, par, M,
-                       idx, Z[k], Rk, angle, dt, imm and t >= 0, gate, outs[k], work)  # fmt: skip
+                       idx, Z[k], Rk, scale, angle, dt, imm and t >= 0, gate, outs[k], work)  # fmt: skip
         if status != UPDATED:
             return k, status
         p = outs[k, :J]
@@ -817,10 +823,11 @@ def warm_up() -> None:
     for mode in (FLOORED, IMM):
         ints = pack_ints(4, mode, kind, dims, slots, local, power)
         for dt in (-1.0, 0.1):
-            step(state, ints, idx, np.zeros(m), R, angle, dt, 0.0, out, work)
-            step(state, ints, idx, np.zeros(m), R[0], angle, dt, 0.0, out, work)
+            step(state, ints, idx, np.zeros(m), R, angle, dt, 0.0, out, work, np.ones(J))
+            step(state, ints, idx, np.zeros(m), R[0], angle, dt, 0.0, out, work, np.ones(J))
         run(x, P, prob, ints, reals, idx, np.zeros((3, m)), np.tile(R, (3, 1, 1)), angle,
-            np.arange(1, 4, dtype=np.int64), -1, 0.0, np.empty((3, out.size)), work)  # fmt: skip
+            np.arange(1, 4, dtype=np.int64), -1, 0.0, np.empty((3, out.size)), work,
+            np.ones(J))  # fmt: skip
     predict(x, P, ints, reals, 0.1)
     fuse(x, P, prob, n, np.empty(n), np.empty((n, n)))
     cholesky_inverse(np.eye(m), np.empty((m, m)), np.empty((m, m)))

@@ -74,6 +74,7 @@ def raw_step(
     at: np.ndarray,
     gather: np.ndarray,
     full: np.ndarray,
+    scale: np.ndarray,
 ) -> tuple[int, int]:
     """One message buf (its CDR bytes) -> (PUBLISH, NOT_FINITE or SLOW, header stamp ns).
 
@@ -84,7 +85,7 @@ def raw_step(
     A measured state still ``pending`` (per union state: to be initialised from a measurement) goes SLOW.
     Reading: z = values[cols], every |z_i| <= MAX_ABS_VALUE; R the configured noise, or with a
     message covariance R as last seen, valid while values[lo:hi] equals
-    ``cov_block``.  The step: :func:`~mm_estimator.core.kernel.step` from the state at stamp ``last``
+    ``cov_block``; model j takes scale[j] R.  The step: :func:`~mm_estimator.core.kernel.step` from the state at stamp ``last``
     (−1: none yet), dt = (t − last) 10⁻⁹ s, IMM mixing when ``imm`` and there was a step before;
     ``out`` gets the step's output block, and when the bank stepped (PUBLISH, NOT_FINITE) the posterior p
     overwrites ``prob`` (the bank's :attr:`~mm_estimator.core.bank.FilterBank.prior`).
@@ -128,7 +129,7 @@ def raw_step(
     nf, mode, floor, kind, dims, slots, local, power, table, par, M = kernel.unpack(ints, reals)
     dt = 0.0 if last < 0 else (t - last) * 1e-9
     st = kernel._step(x, P, prob, nf, mode, floor, kind, dims, slots, local, power, table, par,
-                      M, idx, z, R, angle, dt, imm and last >= 0, gate, out, work)  # fmt: skip
+                      M, idx, z, R, scale, angle, dt, imm and last >= 0, gate, out, work)  # fmt: skip
     if st != kernel.UPDATED:
         return SLOW, t
     J = x.shape[0]
@@ -228,6 +229,8 @@ class RawPath:
         self.ends = [int(a + 8 * templates[k][1]) for a, k in zip(self.at[1::2], KEYS)]
         self.gather = np.ascontiguousarray(gather, np.int64)
         self.full = np.concatenate((np.zeros(nf + nf * nf), consts))
+        scale = getattr(stream, 'scale', None)  # the models' noise scales of this measurement
+        self.scale = np.ones(J) if scale is None else np.ascontiguousarray(scale, float)
 
     def step(self, raw: bytes) -> int:
         """One message's CDR bytes: PUBLISH, NOT_FINITE (the bank stepped, nothing to publish) or SLOW
@@ -245,7 +248,7 @@ class RawPath:
             self.cols, self.R, self.cov_block, self.want, bank.pending_states,
             -1 if last is None else last, x, P, prob, ints, reals, self.idx, self.angle,
             float(self.stream.cfg.gate), bank.imm, out, self.work, self.enc, self.at, self.gather,
-            self.full,
+            self.full, self.scale,
         )  # fmt: skip
         if code == SLOW:
             return SLOW
@@ -300,7 +303,7 @@ def warm_up() -> None:
         np.tile(np.eye(n), (J, 1, 1)), np.full(J, 0.5), ints, reals, np.arange(m),
         np.zeros(m, np.bool_), 0.0, False, np.empty(kernel.out_size(J, n, m)),
         np.empty((rows + 1, width)), np.zeros(64, np.uint8), np.zeros(9, np.int64),
-        np.zeros(85, np.int64), np.zeros(n + n * n + 3),
+        np.zeros(85, np.int64), np.zeros(n + n * n + 3), np.ones(J),
     )  # fmt: skip
 
 

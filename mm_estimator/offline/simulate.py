@@ -781,14 +781,81 @@ def scenario_ugv(rng: np.random.Generator, duration: float | None = None) -> Rec
     Ground truth (model ``no_slip`` / ``slip``) at every measurement stamp; its twist is the true
     body velocity and yaw rate.
     """
-    duration = 30.0 if duration is None else duration
+    return _ugv(rng, 30.0 if duration is None else duration)
+
+
+UGV_MULTIPATH_SIGMA = 1.0
+"""ugv_multipath: a standalone receiver's horizontal sigma (m), the one it reports, and its true one outside
+the episodes."""
+UGV_MULTIPATH_STARTS_MS = (27_000, 40_000, 53_000)
+"""ugv_multipath: the starts of the multipath episodes (after the slip episode and the outage)."""
+UGV_MULTIPATH_PHASES = (
+    _Phase('no_slip', 3_000, (0.0, 1.5, 0.0)),
+    _Phase('no_slip', 5_000, (1.5, 1.5, 0.25)),
+    _Phase('slip', 4_000, (1.5, 1.5, 0.0)),
+    _Phase('no_slip', 10_000, (1.5, 1.0, -0.2)),
+    _Phase('no_slip', 8_000, (1.0, 1.5, 0.1)),
+    _Phase('no_slip', 14_000, (1.5, 1.5, 0.15)),
+    _Phase('no_slip', 22_000, (1.5, 1.0, -0.1)),
+)
+"""ugv_multipath: the ugv phases with one slip episode (8-12 s), 66 s."""
+
+
+def multipath_episodes(rng: np.random.Generator) -> list[tuple[int, int, int, float, float]]:
+    """The ugv_multipath episodes, drawn from rng: (start ms, ramp ms, hold ms, east m, north m) each,
+    an offset of 5-15 m in a uniform direction, built up linearly over 1-2 s and held 5-10 s."""
+    out = []
+    for start in UGV_MULTIPATH_STARTS_MS:
+        size, angle = rng.uniform(5.0, 15.0), rng.uniform(-math.pi, math.pi)
+        ramp, hold = int(rng.uniform(1_000, 2_000)), int(rng.uniform(5_000, 10_000))
+        out.append((start, ramp, hold, size * math.cos(angle), size * math.sin(angle)))
+    return out
+
+
+def multipath_offset(
+    episodes: Sequence[tuple[int, int, int, float, float]], t_ms: int
+) -> tuple[float, float]:
+    """The (east, north) multipath error of a fix at t_ms: 0 outside the episodes, rising linearly over
+    the ramp, then held, then gone."""
+    for start, ramp, hold, e, n in episodes:
+        if start <= t_ms < start + ramp + hold:
+            f = min(1.0, (t_ms - start) / ramp)
+            return f * e, f * n
+    return 0.0, 0.0
+
+
+def scenario_ugv_multipath(rng: np.random.Generator, duration: float | None = None) -> Recording:
+    """``ugv`` (its gyro bias, wheel slip 8-12 s and GNSS outage 14-20 s; UGV_MULTIPATH_PHASES, 66 s) with a standalone GNSS receiver (sigma 1 m, reported as such)
+    and multipath episodes: from each of
+    UGV_MULTIPATH_STARTS_MS the fixes are off by an offset of 5-15 m that builds up over 1-2 s and is held
+    5-10 s (:func:`multipath_episodes`, drawn first from rng), while the reported covariance stays
+    unchanged.  Ground truth as ``ugv``."""
+    episodes = multipath_episodes(rng)
+    return _ugv(
+        rng,
+        66.0 if duration is None else duration,
+        UGV_MULTIPATH_SIGMA,
+        lambda t_ms: multipath_offset(episodes, t_ms),
+        UGV_MULTIPATH_PHASES,
+    )
+
+
+def _ugv(
+    rng: np.random.Generator,
+    duration: float,
+    gnss_sigma: float = UGV_GNSS_SIGMA,
+    offset: Callable[[int], tuple[float, float]] | None = None,
+    phases: Sequence[_Phase] = UGV_PHASES,
+) -> Recording:
+    """The ugv robot (:func:`scenario_ugv`) with a GNSS horizontal sigma and an error offset(t_ms) added
+    to the fixes (east, north)."""
     ts = get_typestore(Stores.ROS2_JAZZY)
     m = _Msgs(ts)
     rec = Recording(ts)
     n_ms = int(round(duration * 1000))
     if n_ms < 1000:
         raise ValueError(f'duration {duration} s too short (need >= 1 s)')
-    sched = _Schedule(UGV_PHASES)
+    sched = _Schedule(phases)
     t = np.arange(n_ms + 1, dtype=np.int64)
     tau = t % sched.period
     idx = np.searchsorted(sched.starts, tau, side='right') - 1
@@ -840,7 +907,7 @@ def scenario_ugv(rng: np.random.Generator, duration: float | None = None) -> Rec
                 twist_cov,
             ),
         )
-    gnss_noise = rng.standard_normal((len(stamps['gnss']), 2)) * UGV_GNSS_SIGMA
+    gnss_noise = rng.standard_normal((len(stamps['gnss']), 2)) * gnss_sigma
     lx, ly, lz = UGV_LEVER_ARM
     gnss_stamps = []
     for j, t_ms in enumerate(stamps['gnss']):
@@ -849,11 +916,12 @@ def scenario_ugv(rng: np.random.Generator, duration: float | None = None) -> Rec
         gnss_stamps.append(t_ms)
         t_ns = T0_NS + int(t_ms) * _NS_PER_MS
         c, s_ = math.cos(psi[t_ms]), math.sin(psi[t_ms])
-        e = px[t_ms] + c * lx - s_ * ly + gnss_noise[j, 0]
-        n = py[t_ms] + s_ * lx + c * ly + gnss_noise[j, 1]
+        de, dn = (0.0, 0.0) if offset is None else offset(int(t_ms))
+        e = px[t_ms] + c * lx - s_ * ly + gnss_noise[j, 0] + de
+        n = py[t_ms] + s_ * lx + c * ly + gnss_noise[j, 1] + dn
         lat, lon, alt = _ugv_geodetic(e, n, lz)
         no_fix = UGV_NO_FIX_MS[0] <= t_ms < UGV_NO_FIX_MS[1]
-        cov = np.diag([UGV_GNSS_SIGMA**2, UGV_GNSS_SIGMA**2, 4 * UGV_GNSS_SIGMA**2]).reshape(9)
+        cov = np.diag([gnss_sigma**2, gnss_sigma**2, 4 * gnss_sigma**2]).reshape(9)
         rec.add(
             '/gnss',
             'sensor_msgs/msg/NavSatFix',
@@ -900,6 +968,7 @@ SCENARIOS: dict[str, ScenarioFn] = {
     'two_sensors': scenario_two_sensors,
     'damper_drift': scenario_damper_drift,
     'ugv': scenario_ugv,
+    'ugv_multipath': scenario_ugv_multipath,
 }
 
 DEFAULT_DURATIONS: dict[str, float] = {
@@ -909,6 +978,7 @@ DEFAULT_DURATIONS: dict[str, float] = {
     'two_sensors': 60.0,
     'damper_drift': 120.0,
     'ugv': 30.0,
+    'ugv_multipath': 66.0,
 }
 
 

@@ -60,6 +60,7 @@ from mm_estimator.config.rcl_yaml import quote_params_files, rcl_hint
 from mm_estimator.config.schema import declaration, describe, is_dynamic
 from mm_estimator.core import kernel
 from mm_estimator.core.monitor import WhitenessMonitor, diagnostic_values
+from mm_estimator.core.noise import scale_probabilities
 from mm_estimator.estimator import Estimator, Processed, whiteness_monitor
 from mm_estimator.io import cdr as cdr_decoder
 from mm_estimator.io import raw_step
@@ -578,7 +579,8 @@ class EstimatorRuntime:
                 m.topic,
                 m.type,
                 est.counts[m.name],
-                [('gate', m_gate(est, m.name))],
+                [('gate', m_gate(est, m.name))]
+                + scale_probabilities(m.name, m.noise_scale, probabilities),
             )
             for m in cfg.measurements
         ]
