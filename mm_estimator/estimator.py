@@ -668,7 +668,9 @@ class Estimator:
             return None
         if stream.adaptive is not None and step.status == 'updated':
             used = R if stream.scale is None else stream.scale[:, None, None] * R
-            stream.adaptive.record(step.innovation, step.innovation_covariance, used)
+            y, S = step.innovation, step.innovation_covariance
+            assert y is not None and S is not None
+            stream.adaptive.record(y, S, used)
         counts.processed += 1
         counts.last_stamp_ns = t
         mean, cov = self.bank.fused()

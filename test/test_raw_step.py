@@ -161,10 +161,14 @@ def _run(params: dict[str, Any], raws: list[bytes], compiled: bool) -> dict[str,
         ctx.try_shutdown()
 
 
+@pytest.mark.parametrize('scaled', [False, True], ids=['', 'noise-scales'])
 @pytest.mark.parametrize('config', ['maneuver', 'maneuver_imm'])
-def test_compiled_node_path_equals_the_general_path(config: str) -> None:
+def test_compiled_node_path_equals_the_general_path(config: str, scaled: bool) -> None:
     params = load_params_file(ROOT / 'config' / f'{config}.yaml')
     params['measurement.fix.gate'] = 5.0
+    if scaled:  # measurement-fault hypotheses: model j takes s_j R (issue 22)
+        params['model.ct_left.measurement_noise_scale.fix'] = 25.0
+        params['model.ct_right.measurement_noise_scale.fix'] = 0.5
     raws = _with_faults(
         _messages(ROOT / 'bags' / 'maneuver', '/fix'), params['measurement.fix.type']
     )

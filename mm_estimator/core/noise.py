@@ -31,7 +31,8 @@ def matched_noise(R_msg: np.ndarray, R_hat: np.ndarray, bound: float) -> np.ndar
     lam, V = np.linalg.eigh(0.5 * (A + A.T))
     C = (V * np.clip(lam, 1.0 / bound, bound)) @ V.T
     R: np.ndarray = L @ C @ L.T
-    return 0.5 * (R + R.T)
+    out: np.ndarray = 0.5 * (R + R.T)
+    return out
 
 
 class AdaptiveNoise:
