@@ -52,13 +52,15 @@ RELIABLE = [
 ]
 
 # (bag, rate, seconds of the bag to play (0 = all)): every bundled bag whole at 10x or 20x, and a
-# 1x prefix of the three-topic bag (orientation source + two measurements, cross-topic ordering).
+# 1x prefix of the three-topic bag (orientation source + two measurements, cross-topic ordering),
+# and ugv_multipath (EKF members with measurement-fault hypotheses).
 # (damper runs on sim time: node use_sim_time:=true, player --clock.)
 CASES = [
     ('two_sensors', 10.0, 0.0),
     ('damper_drift', 20.0, 0.0),
     ('complexity', 20.0, 0.0),
     ('two_sensors', 1.0, 6.0),
+    ('ugv_multipath', 1.0, 6.0),  # EKF members with measurement-fault hypotheses (issue 22)
 ]
 
 
