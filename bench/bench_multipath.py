@@ -99,6 +99,9 @@ def evaluate(bag: Path, flat: dict[str, Any], seed: int = 1) -> dict[str, Any]:
             float(pf[(tau >= a) & (tau < a + 2_000)].max()) for a, *_ in episodes
         ]
         out['p_fault_outside'] = float(pf[outside].mean())
+        out['p_fault_delay'] = [  # seconds from each start to the first p(fault) > 0.8
+            float(tau[(tau >= a) & (pf > 0.8)][0] - a) * 1e-3 for a, *_ in episodes
+        ]
     return out
 
 
@@ -110,13 +113,22 @@ def main() -> None:
     flat = load_params_file(args.config)
     rows = {name: evaluate(Path(args.bag), copy.deepcopy(f)) for name, f in variants(flat).items()}
     print(
-        '| configuration | RMSE inside episodes m | RMSE outside m | p(fault) max in 2 s after each start | p(fault) mean outside |'
+        '| configuration | RMSE inside episodes m | RMSE outside m '
+        '| p(fault) max in 2 s after each start | s to p(fault) > 0.8 | p(fault) mean outside |'
     )
-    print('|---|---:|---:|---|---:|')
+    print('|---|---:|---:|---|---|---:|')
     for name, r in rows.items():
         ps = ', '.join(f'{p:.3f}' for p in r.get('p_fault_start', [])) or '—'
+        pd = ', '.join(f'{p:.1f}' for p in r.get('p_fault_delay', [])) or '—'
         po = f'{r["p_fault_outside"]:.4f}' if 'p_fault_outside' in r else '—'
-        print(f'| {name} | {r["rmse_inside"]:.3f} | {r["rmse_outside"]:.3f} | {ps} | {po} |')
+        print(
+            f'| {name} | {r["rmse_inside"]:.3f} | {r["rmse_outside"]:.3f} | {ps} | {pd} | {po} |'
+        )
+    bank, gated = rows['bank with fault hypotheses'], rows['single, 3-sigma gate']
+    print(
+        f'inside: bank / gated = {bank["rmse_inside"] / gated["rmse_inside"]:.2f} (target <= 0.5); '
+        f'outside: {bank["rmse_outside"] / gated["rmse_outside"]:.2f} (target <= 1)'
+    )
 
 
 if __name__ == '__main__':

@@ -292,3 +292,28 @@ def test_each_episode_is_flagged_and_the_rest_is_not(multipath):
     assert len(bank['p_fault_start']) == 3
     assert min(bank['p_fault_start']) > 0.8, bank
     assert bank['p_fault_outside'] < 0.1, bank
+
+
+def test_adaptive_noise_rolls_back_with_late_measurements():
+    """The adaptive windows are part of the history's snapshots: the GPS of two_sensors 200 ms late (noise:
+    adaptive, and fault hypotheses on it) through an Estimator with a history gives replay's estimates."""
+    from test_late_measurements import assert_same, delayed, messages, run  # noqa: PLC0415
+
+    flat = load_params_file(ROOT / 'config' / 'two_sensors.yaml')
+    flat['measurement.gps.noise'] = 'adaptive'
+    flat['measurement.gps.adaptive_window'] = 5
+    flat['model.' + flat['models'][0] + '.measurement_noise_scale.gps'] = 25.0
+    cfg = parse_config(flat)
+    msgs = messages(cfg)
+    want = run(Estimator(cfg), msgs)
+    late = delayed(msgs, lambda topic, _: 200_000_000 if topic == '/gps' else 0)
+    est = Estimator(cfg, history_length=0.5)
+    got = run(est, late)
+    assert est.rollbacks > 20
+    assert_same(got, want)
+    # and the adaptation changed the estimates (else the comparison proves nothing)
+    plain = run(
+        Estimator(parse_config(load_params_file(ROOT / 'config' / 'two_sensors.yaml'))), msgs
+    )
+    key = max(want)
+    assert np.abs(plain[key].mean - want[key].mean).max() > 1e-3
