@@ -317,3 +317,23 @@ def test_adaptive_noise_rolls_back_with_late_measurements():
     )
     key = max(want)
     assert np.abs(plain[key].mean - want[key].mean).max() > 1e-3
+
+
+def test_fit_takes_the_fitted_models_noise_scale():
+    """mm-estimator fit of a model with measurement_noise_scale s: its likelihood is that of the model
+    whose measurement variance is s times the configured one."""
+    from mm_estimator.offline import fit  # noqa: PLC0415
+
+    flat = load_params_file(ROOT / 'config' / 'damper.yaml')
+    model, meas = flat['models'][0], flat['measurements'][0]
+    flat[f'model.{model}.initialize_from_first_measurement'] = False  # P₀ = R would differ
+    bag = ROOT / 'bags' / 'damper'
+    base = fit.log_likelihood(fit.prepare(bag, parse_config(flat), model))
+    scaled = dict(flat, **{f'model.{model}.measurement_noise_scale.{meas}': 4.0})
+    got = fit.log_likelihood(fit.prepare(bag, parse_config(scaled), model))
+    wider = dict(flat)
+    wider[f'measurement.{meas}.variances'] = [
+        4.0 * v for v in flat[f'measurement.{meas}.variances']
+    ]
+    want = fit.log_likelihood(fit.prepare(bag, parse_config(wider), model))
+    assert got == pytest.approx(want, rel=1e-9) and abs(got - base) > 1.0

@@ -229,6 +229,9 @@ class FitProblem:
         bank = FilterBank(models, np.ones(J), self.model.states, 'static')
         total = np.zeros(J)
         n = 0
+        scales = [
+            np.full(J, mc.noise_scale[0]) if mc.noise_scale else None for mc in self.measurements
+        ]
         with np.errstate(over='raise', invalid='raise', divide='ignore'):
             for s in self.steps:
                 R = R_by_meas.get(s.measurement, s.R)
@@ -237,7 +240,7 @@ class FitProblem:
                 if R.ndim == 3 and bank.pending[:, s.idx].any():
                     self._initialize_per_model(bank, s, R)
                     continue
-                res = bank.step(s.t_ns, s.idx, s.z, R, s.angle, 0.0)
+                res = bank.step(s.t_ns, s.idx, s.z, R, s.angle, 0.0, scales[s.measurement])
                 if res.status == 'updated' and res.log_likelihood is not None:
                     total += res.log_likelihood
                     n += 1
@@ -340,6 +343,11 @@ def prepare(
             f'no measurement measures states of model {m.name} {list(m.states)}; '
             f'measurements: {[(mc.name, list(mc.states)) for mc in cfg.measurements]}'
         )
+    # the fitted model's own noise scales (model.<m>.measurement_noise_scale.<name>), one per measurement
+    j = cfg.model_names.index(m.name)
+    used = tuple(
+        replace(mc, noise_scale=(mc.noise_scale[j],)) if mc.noise_scale else mc for mc in used
+    )
     single = replace(
         cfg,
         state=m.states,
