@@ -11,12 +11,12 @@ rosbag2_bagfile_information:
   - duration:
       nanoseconds: 65990000000
     message_count: 21435
-    path: mp_1.0.mcap
+    path: ugv_multipath.mcap
     starting_time:
       nanoseconds_since_epoch: 1700000000000000000
   message_count: 21435
   relative_file_paths:
-  - mp_1.0.mcap
+  - ugv_multipath.mcap
   ros_distro: rosbags
   starting_time:
     nanoseconds_since_epoch: 1700000000000000000
