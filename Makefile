@@ -53,10 +53,11 @@ bench: venv
 	$(PY) bench/bench_memory.py
 	$(PY) bench/bench_members.py
 	$(PY) bench/bench_rollback.py
+	$(PY) bench/bench_multipath.py
 
 # Re-record the bundled bags from the simulator (seed 1).
 bags: venv
-	for s in damper damper_drift maneuver complexity two_sensors ugv; do \
+	for s in damper damper_drift maneuver complexity two_sensors ugv ugv_multipath; do \
 	  rm -rf bags/$$s; $(VENV)/bin/mm-estimator simulate $$s --seed 1 --output bags/$$s || exit 1; done
 
 clean:

@@ -76,11 +76,22 @@ class History:
     def clear(self) -> None:
         self.applied.clear()
 
-    def apply(self, bank: Bank, m: Measurement, step: Step) -> list[Processed]:
+    def apply(
+        self,
+        bank: Bank,
+        m: Measurement,
+        step: Step,
+        snapshot: Callable[[], Any] | None = None,
+        restore: Callable[[Any], None] | None = None,
+    ) -> list[Processed]:
         """m through ``step``; one stamped before the bank's time but at most the history's length (and
         less than backward_jump_reset) before it rolls the bank back: the state before the first later
         measurement is restored, m applied, the later ones applied again (their Processed marked
-        ``reapplied``).  Older ones go to ``step`` as they are (out_of_order, or a reset)."""
+        ``reapplied``).  Older ones go to ``step`` as they are (out_of_order, or a reset).
+        ``snapshot`` / ``restore``: what a roll-back saves and puts back (default: the bank's state,
+        :func:`bank_snapshot`; the estimator adds its adaptive noise windows)."""
+        self._snapshot = snapshot or (lambda: bank_snapshot(bank))
+        self._restore = restore or (lambda snap: bank_restore(bank, snap))
         last, t = bank.t_ns, m.t_ns
         if last is not None and t < last:
             if last - t > self.length_ns or last - t > self.backward_jump_reset_ns:
@@ -89,7 +100,7 @@ class History:
                     self._record(m, None)
                 return [] if p is None else [p]
             return self._roll_back(bank, m, step)
-        before = bank_snapshot(bank)
+        before = self._snapshot()
         p = step(m, True)
         self._record(m, before)
         return [] if p is None else [p]
@@ -115,13 +126,13 @@ class History:
         if not later:  # nothing after it in the history (cannot happen while last > t): as before
             p = step(m, True)
             return [] if p is None else [p]
-        bank_restore(bank, later[0].before)
+        self._restore(later[0].before)
         del self.applied[i:]
         self.rollbacks += 1
         self.reapplied += len(later)
         out = []
         for again, mm in [(False, m)] + [(True, a.measurement) for a in later]:
-            before = bank_snapshot(bank)
+            before = self._snapshot()
             p = step(mm, not again)
             self.applied.append(Applied(mm.t_ns, before, mm))
             if p is not None:

@@ -19,8 +19,9 @@ from mm_estimator.config.params import Config, ConfigError, is_general
 from mm_estimator.core.augmented import make_bank
 from mm_estimator.core.bank import FilterBank
 from mm_estimator.core.monitor import WhitenessMonitor
+from mm_estimator.core.noise import AdaptiveNoise
 from mm_estimator.estimator.checks import check_noise_magnitudes, start_up_warnings
-from mm_estimator.estimator.history import History
+from mm_estimator.estimator.history import History, bank_restore, bank_snapshot
 from mm_estimator.estimator.orientation import OrientationBuffer
 from mm_estimator.estimator.streams import (
     Bank,
@@ -83,6 +84,10 @@ class Estimator:
                 self.bank.measurement_indices(m.states),
                 reader.angle if reader.angle.any() else None,
                 StreamCounts(),
+                np.array(m.noise_scale) if m.noise_scale else None,
+                AdaptiveNoise(len(cfg.models), len(m.states), m.adaptive_window, m.adaptive_bound)
+                if m.adaptive
+                else None,
             )
             self.streams.setdefault(m.topic, []).append(stream)
         self.orientation_readers: dict[str, list[tuple[str, Any]]] = {}
@@ -97,6 +102,7 @@ class Estimator:
             self.orientation_counts[s.name] = StreamCounts()
             self.orientations[s.name] = OrientationBuffer(s.max_age)
         self._values = {topic: values_getter(t) for topic, t in self.topic_types.items()}
+        self._adaptive = [s for ss in self.streams.values() for s in ss if s.adaptive is not None]
         self.corrupt = (
             0  # raw messages that could not be decoded (also each stream's rejected 'corrupt')
         )
@@ -117,6 +123,9 @@ class Estimator:
     def reset(self) -> None:
         """Bank back to its priors (counters kept)."""
         self.bank.reset()
+        for stream in self._adaptive:
+            assert stream.adaptive is not None
+            stream.adaptive.reset()
         self.history.clear()
         for buffer in self.orientations.values():
             buffer.clear()
@@ -206,7 +215,7 @@ class Estimator:
                     continue
                 count, status, outs = bank.run(
                     stamps[k:b], stream.idx, Z[k:b], R if len(R) == 1 else R[k:b],
-                    stream.angle, cfg.gate,
+                    stream.angle, cfg.gate, stream.scale,
                 )  # fmt: skip
                 if count:
                     counts.received += count
@@ -234,6 +243,7 @@ class Estimator:
             or topic in self.orientation_readers
             or isinstance(streams[0].idx, slice)
             or self.history.length_ns > 0
+            or streams[0].adaptive is not None
         ):
             return None
         return streams[0]
@@ -370,7 +380,19 @@ class Estimator:
         if self.history.length_ns <= 0:
             p = self._step(m)
             return [] if p is None else [p]
-        return self.history.apply(self.bank, m, self._step)
+        return self.history.apply(self.bank, m, self._step, self._snapshot, self._restore)
+
+    def _snapshot(self) -> Any:
+        """The bank's state and the adaptive noise windows (what a roll-back restores)."""
+        return bank_snapshot(self.bank), [
+            s.adaptive.snapshot() for s in self._adaptive if s.adaptive
+        ]
+
+    def _restore(self, snap: Any) -> None:
+        bank_restore(self.bank, snap[0])
+        for s, a in zip(self._adaptive, snap[1]):
+            assert s.adaptive is not None
+            s.adaptive.restore(a)
 
     def _step(self, m: Measurement, count: bool = True) -> Processed | None:
         """One measurement through the bank (time order checked first); ``count``: False when it is
@@ -394,8 +416,9 @@ class Estimator:
                     f'processed stamp {last * 1e-9:.9f}'
                 )
                 return None
+        R = m.R if stream.adaptive is None else stream.adaptive.noise(m.R)
         try:
-            step = self.bank.step(t, stream.idx, m.z, m.R, stream.angle, cfg.gate)
+            step = self.bank.step(t, stream.idx, m.z, R, stream.angle, cfg.gate, stream.scale)
         except (ValueError, np.linalg.LinAlgError) as exc:
             counts.rejected['numerical'] += 1
             self.last_error = f'{cfg.topic}: {exc}'
@@ -407,6 +430,11 @@ class Estimator:
                 f'{cfg.topic}: gated out (Mahalanobis distance {distance:.2f} > {cfg.gate})'
             )
             return None
+        if stream.adaptive is not None and step.status == 'updated':
+            used = R if stream.scale is None else stream.scale[:, None, None] * R
+            y, S = step.innovation, step.innovation_covariance
+            assert y is not None and S is not None
+            stream.adaptive.record(y, S, used)
         counts.processed += 1
         counts.last_stamp_ns = t
         mean, cov = self.bank.fused()

@@ -12,6 +12,7 @@ import numpy as np
 
 from mm_estimator.config.params import MeasurementConfig
 from mm_estimator.core.bank import StepResult
+from mm_estimator.core.noise import AdaptiveNoise
 from mm_estimator.io.message_types import CHILD, message_type
 from mm_estimator.io.messages import MeasurementReader, NavSatReader
 
@@ -35,6 +36,7 @@ class Bank(Protocol):
         R: np.ndarray,
         angle: np.ndarray | None = None,
         gate: float = 0.0,
+        scale: np.ndarray | None = None,
     ) -> StepResult: ...
 
     def reset(self) -> None: ...
@@ -61,6 +63,10 @@ class Stream:
     idx: Any  # the bank's measurement_indices of the stream's states
     angle: np.ndarray | None
     counts: StreamCounts
+    scale: np.ndarray | None = None
+    """(J,) the models' noise scales s_j of this measurement (model j takes s_j R); None: all 1."""
+    adaptive: AdaptiveNoise | None = None
+    """``noise: adaptive``: the covariance-matching window (:mod:`mm_estimator.core.noise`)."""
 
 
 @dataclass(frozen=True)
