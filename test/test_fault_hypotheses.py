@@ -28,7 +28,7 @@ from mm_estimator.config.params import ConfigError, load_params_file, parse_conf
 from mm_estimator.core import augmented
 from mm_estimator.core.bank import FilterBank
 from mm_estimator.core.noise import matched_noise, scale_probabilities
-from mm_estimator.estimator import Estimator
+from mm_estimator.estimator.routing import Estimator
 from mm_estimator.io.bagio import iter_bag
 from mm_estimator.offline.replay import process_bag
 
@@ -309,7 +309,7 @@ def test_adaptive_noise_rolls_back_with_late_measurements():
     late = delayed(msgs, lambda topic, _: 200_000_000 if topic == '/gps' else 0)
     est = Estimator(cfg, history_length=0.5)
     got = run(est, late)
-    assert est.rollbacks > 20
+    assert est.history.rollbacks > 20
     assert_same(got, want)
     # and the adaptation changed the estimates (else the comparison proves nothing)
     plain = run(
