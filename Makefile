@@ -18,9 +18,7 @@ $(VENV)/.installed: requirements.txt setup.py package.xml
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -r requirements.txt
 	$(PY) -m pip install --quiet --no-deps -e .
-	$(PY) -m mm_estimator.core.kernel  # compile the numba kernels once (cache=True keeps them)
-	$(PY) -m mm_estimator.io.cdr
-	$(PY) -m mm_estimator.io.raw_step
+	$(PY) -m mm_estimator.warmup  # compile the numba kernels once (cache=True keeps them); says so first
 	touch $@
 
 test: venv

@@ -8,13 +8,14 @@ package_name = 'mm_estimator'
 here = Path(__file__).parent
 # The one place with pinned versions is requirements.txt; the ROS packages come from the ROS install
 # under colcon, so only the pure-Python libraries are declared here (test and development tools excluded,
-# plotting, the progress bar and the batch runs' Dask and pyarrow in the extra 'offline': the node
-# needs none of them).
+# plotting and the batch runs' Dask and pyarrow in the extra 'offline': the node and replay need none
+# of them; a command that does says which extra to install).  tqdm (replay's progress bar) is small and
+# a hard dependency.
 requirements = [
     line.split('#')[0].strip() for line in (here / 'requirements.txt').read_text().splitlines()
 ]
 DEVELOPMENT = ('ros-jazzy', 'pytest', 'colcon', 'ruff', 'mypy', 'types-', 'import-linter')
-OFFLINE = ('matplotlib', 'tqdm', 'dask', 'distributed', 'pyarrow')
+OFFLINE = ('matplotlib', 'dask', 'distributed', 'pyarrow')
 install_requires = [
     r for r in requirements if r and not r.startswith(DEVELOPMENT) and not r.startswith(OFFLINE)
 ]
@@ -44,7 +45,8 @@ setup(
     entry_points={
         'console_scripts': [
             'mm-estimator = mm_estimator.cli.main:main',
-            'mm_estimator_node = mm_estimator.ros.node:main',
+            'mm_estimator_node = mm_estimator.cli.node:main',
+            'mm_estimator_warmup = mm_estimator.warmup:main',
         ],
     },
 )

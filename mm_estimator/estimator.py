@@ -17,8 +17,6 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial.transform import Rotation, Slerp
 
 from mm_estimator.config.params import Config, ConfigError, MeasurementConfig, is_general
 from mm_estimator.core.augmented import AugmentedBank, make_bank
@@ -155,6 +153,11 @@ class OrientationBuffer:
     """Orientations kept (2.5 s of a 100 Hz IMU: late measurements find theirs)."""
 
     def __init__(self, max_age: float = 0.0):
+        from scipy.spatial import (  # noqa: PLC0415  0.3-1 s of start-up: only orientation sources need it
+            transform,
+        )
+
+        self._transform = transform
         self.max_age_ns = max_age * 1e9 if max_age > 0 else math.inf
         self.clear()
 
@@ -195,7 +198,8 @@ class OrientationBuffer:
         if i == 0:
             return self.rotations[0]
         t0, t1 = ts[i - 1], ts[i]
-        slerp = Slerp([0.0, 1.0], Rotation.from_matrix([self.rotations[i - 1], self.rotations[i]]))
+        pair = self._transform.Rotation.from_matrix([self.rotations[i - 1], self.rotations[i]])
+        slerp = self._transform.Slerp([0.0, 1.0], pair)
         out: np.ndarray = slerp([(t - t0) / (t1 - t0)]).as_matrix()[0]
         return out
 
@@ -658,6 +662,25 @@ def check_noise_magnitudes(cfg: Config) -> None:
             raise ConfigError(f'parameter model.{model.name}.initial_covariance: {why}')
 
 
+def components(adjacency: np.ndarray) -> list[int]:
+    """Connected components of an undirected graph (adjacency[i, j] true: an edge i - j): label[i] is the
+    smallest vertex of i's component (scipy.sparse.csgraph.connected_components' partition, without its
+    import at start-up)."""
+    n = len(adjacency)
+    label = [-1] * n
+    for root in range(n):
+        if label[root] >= 0:
+            continue
+        label[root], todo = root, [root]
+        while todo:
+            i = todo.pop()
+            for j in np.flatnonzero(adjacency[i] | adjacency[:, i]):
+                if label[j] < 0:
+                    label[j] = root
+                    todo.append(int(j))
+    return label
+
+
 def start_up_warnings(cfg: Config, dt: float = 0.1) -> list[str]:
     """In static or floored mode, each model's fused states that no configured measurement ever reaches.
 
@@ -676,7 +699,7 @@ def start_up_warnings(cfg: Config, dt: float = 0.1) -> list[str]:
         except (ValueError, ArithmeticError, np.linalg.LinAlgError):
             continue
         coupled = (np.abs(F) + np.abs(F.T) + np.abs(Q) + np.abs(model.initial_covariance)) > 0
-        _, label = connected_components(coupled, directed=False)
+        label = components(coupled)
         reached = {label[i] for i, s in enumerate(model.states) if s in measured}
         lost = [
             s for i, s in enumerate(model.states) if s in cfg.state and label[i] not in reached

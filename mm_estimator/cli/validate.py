@@ -10,7 +10,6 @@ from pathlib import Path
 from mm_estimator.config.params import load_config
 from mm_estimator.io.safety import check_output_dir, check_output_file, write_text_atomic
 from mm_estimator.offline.replay import strict_json
-from mm_estimator.offline.report import write_report
 from mm_estimator.offline.validate import TRUTH_TOPIC, Selection, ValidationError, validate_bag
 
 
@@ -92,6 +91,11 @@ def main(args: argparse.Namespace) -> int:
     if args.json:
         check_output_file(args.json, '--json', inputs, create_dirs=True)
     if args.report:
+        # matplotlib is in the extra 'offline': without it, this says so before any work is done
+        from mm_estimator.offline.report import (  # noqa: PLC0415  matplotlib: only --report needs it
+            write_report,
+        )
+
         check_output_dir(args.report, '--report', [*inputs, *([args.json] if args.json else [])])
     try:
         missing = [m for m in args.fail_on_reject if m not in (args.model or cfg.model_names)]

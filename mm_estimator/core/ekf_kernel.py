@@ -17,7 +17,7 @@ models' ``step`` (f, F, Q) and derived quantities call :func:`transition_fq` and
 * likelihood:   log N(ỹ; 0, S) = −½ (m log 2π + log|S| + ỹᵀ S⁻¹ ỹ)
 
 ``cache=True`` keeps the machine code beside the module; ``make venv`` compiles it once
-(:func:`warm_up`, called by :func:`mm_estimator.core.kernel.warm_up`).  With ``NUMBA_DISABLE_JIT=1``
+(:mod:`mm_estimator.warmup`).  With ``NUMBA_DISABLE_JIT=1``
 the same functions run as plain Python.
 """
 
@@ -790,54 +790,3 @@ def bank_step(
             cov[a * nf + b] = v
             cov[b * nf + a] = v
     return UPDATED
-
-
-def warm_up() -> None:
-    """Compile (or load from the cache) every function here with the types the members call it with."""
-    angles = np.array([2], np.int64)
-    for kind, n, iz, par in (
-        (UNICYCLE, 8, 6, np.array([0, 0, 0, 0.3, 0.05, 1e-4, 0, 0.01])),
-        (CONSTANT_TURN, 5, -1, np.array([0.2, 0.01])),
-    ):
-        x = np.full(n, 0.5)
-        P = np.eye(n)
-        ekf_predict(kind, iz, par, angles, x, P, 0.1)
-        s = np.empty((n, n))
-        transition_fq(kind, iz, par, x, 0.1, np.empty(n), s.copy(), s.copy(), s.copy(), s.copy())
-        for m in (1, 2):
-            terms = np.array([[r, STATE if r == 0 else VX, 0 if r == 0 else 2] for r in range(m)])
-            coefs = np.ones((m, 3))
-            ekf_update(x, P, angles, terms, coefs, np.zeros(m), np.eye(m), np.zeros(m, np.bool_),
-                       np.empty(m), np.empty((m, m)))  # fmt: skip
-            rows_evaluate(x, terms, coefs, np.empty(m), np.empty((m, n)))
-            moments(x, P, terms, coefs, np.empty(m), np.empty((m, m)))
-        derived_value(VX, 2, 0.0, 0.0, x, np.empty(n))
-        whiten_stack(
-            np.zeros((3, m)), np.tile(np.eye(m), (3, 1, 1)), np.empty((3, m)), np.empty(3)
-        )
-    for fn in (wrap, g_series, k_series):
-        fn(0.5)
-    _warm_up_bank()
-
-
-def _warm_up_bank() -> None:
-    """:func:`bank_step` as AugmentedBank calls it: with and without linear models, floored and imm."""
-    from mm_estimator.core.augmented import AugmentedBank  # noqa: PLC0415  it imports this module
-    from mm_estimator.core.models import build_model  # noqa: PLC0415
-    from mm_estimator.core.nonlinear import constant_turn_model, unicycle_model  # noqa: PLC0415
-
-    cv = build_model('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.1})
-    uni = unicycle_model('u', [0.1, 0.1]).with_initial(np.zeros(5), np.eye(5), False)
-    turn = constant_turn_model('t', ('x', 'y'), 0.1, 0.01).with_initial(
-        np.zeros(5), np.eye(5), False
-    )
-    cv = cv.with_initial(np.zeros(4), np.eye(4), False)
-    M = np.array([[0.9, 0.1], [0.1, 0.9]])
-    for models in ((cv, uni), (uni, turn)):
-        for mode in ('floored', 'imm'):
-            bank = AugmentedBank(models, np.full(2, 0.5), ('x', 'y', 'yaw'), mode, 0.01, M)
-            for k, rows in enumerate((['x', 'y'], ['yaw'], ['x', 'y'])):
-                z = np.full(len(rows), 0.1)
-                bank.step((k + 1) * 10_000_000, bank.measurement_indices(rows), z,
-                          np.eye(len(rows)), np.array([r == 'yaw' for r in rows]))  # fmt: skip
-                bank.fused()

@@ -17,7 +17,7 @@ For model j (its own states, union-space storage, see bank.py):
 * fusion:       x̂ = Σ_j p_j x̂^j,   P = Σ_j p_j (P^j + (x̂^j − x̂)(x̂^j − x̂)ᵀ)
 
 ``cache=True`` keeps the machine code beside the module (``__pycache__``); ``make venv`` compiles it
-once (:func:`warm_up`).  With ``NUMBA_DISABLE_JIT=1`` the same functions run as plain Python.
+once (:mod:`mm_estimator.warmup`).  With ``NUMBA_DISABLE_JIT=1`` the same functions run as plain Python.
 """
 
 from __future__ import annotations
@@ -786,50 +786,3 @@ def _fuse(
             da = x[j, a] - mean[a]
             for b in range(nf):
                 cov[a * nf + b] += p * (P[j, a, b] + da * (x[j, b] - mean[b]))
-
-
-def warm_up() -> None:
-    """Compile (or load from the cache) every kernel function with the types the bank calls it with."""
-    J, n, m, d = 2, 4, 2, 4
-    kind = np.array([KINEMATIC, TURN], np.int64)
-    dims = np.array([4, 4], np.int64)
-    slots = np.tile(np.arange(4, dtype=np.int64), (J, 1))
-    local = np.tile(np.arange(4, dtype=np.int64), (J, 1))
-    power = np.zeros((J, 2, d, d), np.int64)
-    table = np.zeros((J, 2, d, d))
-    table[:, 0] = np.eye(d)
-    par = np.array([[0.0, 0.1], [0.3, 0.1]])
-    M = np.full((J, J), 0.5)
-    reals = pack_reals(0.01, table, par, M)
-    x = np.zeros((J, n))
-    P = np.tile(np.eye(n), (J, 1, 1))
-    prob = np.full(J, 0.5)
-    out = np.empty(out_size(J, n, m))
-    work = np.empty(work_shape(J, n, d, m))
-    idx = np.array([0, 1], np.int64)
-    R = np.eye(m)[None]
-    angle = np.zeros(m, np.bool_)
-    state = np.empty(state_size(J, n, reals.size))
-    o = J * n + J * n * n
-    state[:o] = np.concatenate((x.ravel(), P.ravel()))
-    state[o : o + J] = prob
-    state[o + J :] = reals
-    for mode in (FLOORED, IMM):
-        ints = pack_ints(4, mode, kind, dims, slots, local, power)
-        for dt in (-1.0, 0.1):
-            step(state, ints, idx, np.zeros(m), R, angle, dt, 0.0, out, work)
-            step(state, ints, idx, np.zeros(m), R[0], angle, dt, 0.0, out, work)
-        run(x, P, prob, ints, reals, idx, np.zeros((3, m)), np.tile(R, (3, 1, 1)), angle,
-            np.arange(1, 4, dtype=np.int64), -1, 0.0, np.empty((3, out.size)), work)  # fmt: skip
-    predict(x, P, ints, reals, 0.1)
-    fuse(x, P, prob, n, np.empty(n), np.empty((n, n)))
-    cholesky_inverse(np.eye(m), np.empty((m, m)), np.empty((m, m)))
-    bayes_floor(prob, np.zeros(J), 0.01, np.empty(J))
-    turn_fq(0.3, 0.1, 0.1, np.empty((4, 4)), np.empty((4, 4)))
-    from mm_estimator.core import ekf_kernel  # noqa: PLC0415  it imports this module
-
-    ekf_kernel.warm_up()
-
-
-if __name__ == '__main__':
-    warm_up()

@@ -25,7 +25,7 @@ from numbers import Integral
 from typing import Any
 
 import numpy as np
-from scipy import linalg, special, stats
+from scipy import special
 
 __all__ = [
     'RunTestResult',
@@ -87,6 +87,12 @@ def _check_int(v: Any, name: str, minimum: int) -> int:
 def _check_variance(e: np.ndarray, name: str) -> None:
     if np.ptp(e) == 0.0:
         raise ValueError(f'{name} is constant (zero variance); its autocorrelation is undefined')
+
+
+def _chi2_ppf(q: float, dof: float) -> float:
+    """The chi2(dof) quantile: x with P(chi2 <= x) = q, x = 2 P^-1(dof / 2, q) (P the regularised lower
+    incomplete gamma function); scipy.stats.chi2.ppf computes exactly this, without importing scipy.stats."""
+    return float(2.0 * special.gammaincinv(dof / 2.0, q))
 
 
 def _tolist(v: Any) -> Any:
@@ -361,6 +367,8 @@ def normality(e: Any, z_outlier: float = 3.0) -> NormalityResult:
         raise ValueError(f'e needs at least 3 samples, got {e.size}')
     if np.ptp(e) == 0.0:
         raise ValueError('e is constant (zero variance); normality is undefined')
+    from scipy import stats  # noqa: PLC0415  scipy.stats costs 1-2 s of start-up; only this test needs it
+
     (osm, osr), (slope, intercept, r) = stats.probplot(e, dist='norm')
     if e.size >= 20:
         name, res = 'normaltest', stats.normaltest(e)
@@ -450,8 +458,8 @@ def nis_test(nis_values: Any, m: int, level: float = 0.95) -> NisTestResult:
         raise ValueError(f'nis_values must be >= 0; negative at index {int(np.argmax(eps < 0))}')
     dof = n * m
     total = float(eps.sum())
-    lower = float(stats.chi2.ppf((1 - level) / 2, dof) / n)
-    upper = float(stats.chi2.ppf((1 + level) / 2, dof) / n)
+    lower = _chi2_ppf((1 - level) / 2, dof) / n
+    upper = _chi2_ppf((1 + level) / 2, dof) / n
     p = min(1.0, 2.0 * min(special.chdtr(dof, total), special.chdtrc(dof, total)))
     mean = total / n
     return NisTestResult(
@@ -526,6 +534,8 @@ def mismatched_innovation_acf(
     )
     nlags = _check_int(nlags, 'nlags', 0)
     n, p = F.shape[0], H.shape[0]
+    from scipy import linalg  # noqa: PLC0415  scipy.linalg's start-up: only this analysis needs it
+
     P = linalg.solve_discrete_are(Fm.T, H.T, Qm, R)
     S = H @ P @ H.T + R
     K = P @ H.T @ np.linalg.inv(S)
@@ -570,4 +580,6 @@ def portmanteau_power(rho: Any, n: int, level: float = 0.05) -> float:
     if m < 1:
         raise ValueError('rho needs at least lags 0 and 1')
     lam = n * float(np.sum(rho[1:] ** 2))
-    return float(stats.ncx2.sf(stats.chi2.ppf(1.0 - level, m), m, lam))
+    from scipy import stats  # noqa: PLC0415  scipy.stats costs 1-2 s of start-up; only this needs it
+
+    return float(stats.ncx2.sf(_chi2_ppf(1.0 - level, m), m, lam))

@@ -289,13 +289,3 @@ def decode(type_name: str, raws: Sequence[bytes]) -> Decoded:
     status = np.zeros(K, np.int64)
     decode_into(buf, starts, ends, strings, values, stamps, frame, status, lead, trail)
     return Decoded(buf, values, stamps, frame, status)
-
-
-def warm_up() -> None:
-    """Compile (or load from the cache) the decoder."""
-    decode('geometry_msgs/msg/PointStamped', [bytes(48)])
-    decode('sensor_msgs/msg/NavSatFix', [bytes(48)])
-
-
-if __name__ == '__main__':
-    warm_up()

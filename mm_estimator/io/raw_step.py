@@ -279,30 +279,3 @@ class RawPath:
             w = b[:, o : o + J * m].reshape(-1, J, m)
             self.sink(self.stream.cfg.name, b[:, self.o_nis : self.o_nis + J], w)
             self.pending = 0
-
-
-def warm_up() -> None:
-    """Compile (or load from the cache) :func:`raw_step` with the types :class:`RawPath` calls it with
-    (the message bytes are a read-only buffer, as np.frombuffer of bytes gives)."""
-    J, n, m = 2, 4, 2
-    kind = np.array([kernel.KINEMATIC, kernel.TURN], np.int64)
-    slots = local = np.tile(np.arange(n, dtype=np.int64), (J, 1))
-    ints = kernel.pack_ints(n, kernel.FLOORED, kind, np.full(J, n), slots, local,
-                            np.zeros((J, 2, n, n), np.int64))  # fmt: skip
-    table = np.zeros((J, 2, n, n))
-    table[:, 0] = np.eye(n)
-    reals = kernel.pack_reals(0.01, table, np.array([[0.0, 0.1], [0.3, 0.1]]), np.zeros((J, J)))
-    rows, width = kernel.work_shape(J, n, n, m)
-    raw_step(
-        np.frombuffer(bytes(48), np.uint8), np.zeros(6, np.int64), np.zeros(0, np.int64),
-        np.zeros(0, np.int64), np.zeros((1, 3)), np.zeros(8, np.int64), np.arange(m),
-        np.eye(m)[None], np.zeros(0), np.zeros(0, np.uint8), np.zeros(n, np.bool_), -1, np.zeros((J, n)),
-        np.tile(np.eye(n), (J, 1, 1)), np.full(J, 0.5), ints, reals, np.arange(m),
-        np.zeros(m, np.bool_), 0.0, False, np.empty(kernel.out_size(J, n, m)),
-        np.empty((rows + 1, width)), np.zeros(64, np.uint8), np.zeros(9, np.int64),
-        np.zeros(85, np.int64), np.zeros(n + n * n + 3),
-    )  # fmt: skip
-
-
-if __name__ == '__main__':
-    warm_up()

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy import stats
+from scipy import special
 from tqdm import tqdm
 
 from mm_estimator.config.params import Config
@@ -73,7 +73,10 @@ class ReplayResult:
             final = np.full(J, np.nan)
         N, M = self.nis_count, self.nis_dof
         mean_nis = self.nis_sum / N if N else np.full(J, np.nan)
-        lo, hi = (stats.chi2.ppf([0.025, 0.975], M) / N) if N else (np.nan, np.nan)
+        # chi2(M) quantiles (scipy.stats.chi2.ppf's formula, without importing scipy.stats)
+        lo, hi = (
+            (2.0 * special.gammaincinv(M / 2.0, [0.025, 0.975]) / N) if N else (np.nan, np.nan)
+        )
         rejected_total = sum(sum(c.values()) for c in self.rejected.values()) + self.corrupt
         labels = self.extra.get('parameter_labels', [])
         last = self.extra['parameters'][-1] if labels and len(self.extra['parameters']) else []

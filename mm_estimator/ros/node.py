@@ -54,15 +54,13 @@ from rclpy.timer import Timer
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
+from mm_estimator import warmup
 from mm_estimator.config.node_options import NODE_DEFAULTS, NodeOptions, node_options
 from mm_estimator.config.params import NODE_NAME, Config, ConfigError, floor_problem, parse_config
 from mm_estimator.config.rcl_yaml import quote_params_files, rcl_hint
 from mm_estimator.config.schema import declaration, describe, is_dynamic
-from mm_estimator.core import kernel
 from mm_estimator.core.monitor import WhitenessMonitor, diagnostic_values
 from mm_estimator.estimator import Estimator, Processed, whiteness_monitor
-from mm_estimator.io import cdr as cdr_decoder
-from mm_estimator.io import raw_step
 from mm_estimator.io.bagio import TYPESTORE, typestore_types
 from mm_estimator.io.outputs import (
     PARAMETERS_TOPIC,
@@ -266,11 +264,6 @@ class EstimatorRuntime:
         """Parse the parameters (ConfigError) and build the estimator, the CDR output path, the whiteness
         monitor and ~/reset."""
 
-        # the compiled kernels are loaded from numba's cache (compiled there when missing) before any
-        # subscription exists: no message waits for a compilation
-        kernel.warm_up()
-        cdr_decoder.warm_up()
-        raw_step.warm_up()
         flat = self.flat_parameters()
         opts = node_options(flat)
         cfg = parse_config(flat)
@@ -279,6 +272,9 @@ class EstimatorRuntime:
             backward_jump_reset=opts.backward_jump_reset,
             history_length=opts.history_length,
         )
+        # the kernels this bank uses are loaded from numba's cache (compiled there when missing, saying so
+        # first) before any subscription exists: no message waits for a compilation
+        warmup.warm_up(warmup.groups_for(est.bank), say=self._log.info)
         for text in est.warnings:
             self._log.warning(text)
         monitor = whiteness_monitor(cfg)
