@@ -74,6 +74,11 @@ def ros(env: dict[str, str]):
     harness.close()
 
 
+NODE_UP_S = 300.0
+"""How long a node may take to come up: a few seconds here with warm caches; the limit holds on a machine
+four times slower, under load, and is reached only by a node that hangs (the wait ends as soon as it is up)."""
+
+
 def _bag(name: str) -> Path:
     bag = BAGS / name
     if not (bag / 'metadata.yaml').is_file():
@@ -142,7 +147,9 @@ def run_and_compare(
     # started now (its imports overlap the node's start-up), playing once this process says so
     player = start_player(bag, env, rate, _topics(cfg), [*extra, *player_args], paused=True)
     try:
-        assert wait_for(lambda: out.matched() or not node.alive(), 60), 'the node did not come up'
+        assert wait_for(lambda: out.matched() or not node.alive(), NODE_UP_S), (
+            'the node did not come up'
+        )
         assert node.alive(), node.text()
         if sim_time_from is not None:
             tick_clock(ros, [sim_time_from, sim_time_from + 1_100_000_000])
@@ -299,17 +306,19 @@ def colcon_install(tmp_path_factory: pytest.TempPathFactory) -> Path:
         f'{done.stdout}\n{done.stderr}'
     )
     # numba's cache is keyed by the source files' paths: compile the installed copy's kernels once, as
-    # the README tells a colcon user to (otherwise the node's first start compiles them)
-    site = next((ws / 'install' / 'mm_estimator').glob('lib/python3*/site-packages'))
-    for module in ('mm_estimator.core.kernel', 'mm_estimator.io.cdr'):
-        warm = subprocess.run(
-            [PY, '-m', module],
-            env=dict(os.environ, PYTHONPATH=str(site)),
-            capture_output=True,
-            text=True,
-            timeout=600,
-        )
-        assert warm.returncode == 0, warm.stdout + warm.stderr
+    # the README tells a colcon user to (ros2 run mm_estimator mm_estimator_warmup; otherwise the node's
+    # first start compiles them).  Minutes on a slow machine: the limit is a hang's, not a speed's.
+    prefix = ws / 'install' / 'mm_estimator'
+    site = next(prefix.glob('lib/python3*/site-packages'))
+    warm = subprocess.run(
+        [str(prefix / 'lib' / 'mm_estimator' / 'mm_estimator_warmup')],
+        env=dict(os.environ, PYTHONPATH=str(site), AMENT_PREFIX_PATH=str(prefix)),
+        capture_output=True,
+        text=True,
+        timeout=3600,
+    )
+    assert warm.returncode == 0, warm.stdout + warm.stderr
+    assert warm.stdout.startswith("compiling the estimator's kernels once, about "), warm.stdout
     return ws / 'install'
 
 
@@ -404,3 +413,7 @@ def test_ros2_run_node_in_graph_and_maneuver_equals_replay(colcon_install, ros, 
         before_play=in_graph,
     )
     assert seen['status'] is not None
+    # the warm-up step after colcon build compiled every kernel this node uses: its start compiled nothing
+    log = (tmp_path / 'node_maneuver.log').read_text()
+    assert 'active: subscribed to' in log, log
+    assert "compiling the estimator's kernels" not in log, log

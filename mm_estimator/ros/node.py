@@ -36,6 +36,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.context import Context
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import (
     ExternalShutdownException,
     MultiThreadedExecutor,
@@ -46,7 +47,13 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
-from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import (
+    QoSCompatibility,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_check_compatible,
+    qos_profile_sensor_data,
+)
 from rclpy.service import Service
 from rclpy.signals import SignalHandlerOptions
 from rclpy.subscription import Subscription
@@ -91,6 +98,11 @@ class Spinner(Protocol):
     def add_node(self, node: Node) -> Any: ...
 
     def spin_once(self, timeout_sec: float | None = None) -> None: ...
+
+
+def qos_text(qos: QoSProfile) -> str:
+    """The policies a QoS match depends on here: reliability and durability (e.g. 'best_effort, volatile')."""
+    return f'{qos.reliability.name.lower()}, {qos.durability.name.lower()}'
 
 
 def subscription_qos(opts: NodeOptions) -> QoSProfile:
@@ -154,6 +166,9 @@ class EstimatorRuntime:
         self.nis: NisWindow | None = None
         self.wrong_types: dict[str, list[str]] = {}
         self._reported_wrong: set[tuple[str, str, str]] = set()
+        self.subscription_qos: QoSProfile | None = None
+        self.incompatible_qos: dict[str, str] = {}
+        """Per topic: the last policy an incompatible publisher disagreed on (rclpy's incompatible-QoS event)."""
         self.active_since_ns = 0
         self._declaring = False
         self._log = node.get_logger()
@@ -313,9 +328,13 @@ class EstimatorRuntime:
             for key, t in keys.items()
         }
         self.diagnostics_pub = self.node.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        qos = subscription_qos(self.opts)
+        qos = self.subscription_qos = subscription_qos(self.opts)
         for topic, type_name in self.est.topic_types.items():
-            # raw: the serialised bytes, decoded by io.cdr (no message object is built)
+            # raw: the serialised bytes, decoded by io.cdr (no message object is built); a publisher whose
+            # QoS cannot match (best effort against reliable) is an ERROR in /diagnostics (check_qos)
+            events = SubscriptionEventCallbacks(
+                incompatible_qos=functools.partial(self._on_incompatible_qos, topic)
+            )
             self.subscriptions.append(
                 self.node.create_subscription(
                     types(type_name),
@@ -323,6 +342,7 @@ class EstimatorRuntime:
                     functools.partial(self.on_message, topic),
                     qos,
                     raw=True,
+                    event_callbacks=events,
                 )
             )
         # the compiled per-message path where it applies (decode, checks, step, outputs in one call)
@@ -523,6 +543,46 @@ class EstimatorRuntime:
                 )
                 self.wrong_types.setdefault(topic, []).append(text)
                 key = (topic, info.topic_type, who)
+                if key not in self._reported_wrong:
+                    self._reported_wrong.add(key)
+                    self._log.error(text)
+        self.check_qos()
+
+    def _on_incompatible_qos(self, topic: str, info: Any) -> None:
+        """rclpy's incompatible-QoS event of a subscription: a publisher on ``topic`` was discovered whose
+        QoS cannot match; /diagnostics says which (check_qos), from now on."""
+        policy = getattr(info.last_policy_kind, 'name', str(info.last_policy_kind))
+        self.incompatible_qos[topic] = policy.removeprefix('RMW_QOS_POLICY_').lower()
+        self.check_qos()
+
+    def check_qos(self) -> None:
+        """For each topic with an incompatible-QoS event: every publisher whose QoS is incompatible with the
+        subscription (rclpy.qos.qos_check_compatible), one ERROR text per publisher naming the topic and both
+        QoS, logged once; a publisher that left is no longer reported."""
+        sub_qos = self.subscription_qos
+        if sub_qos is None:
+            return
+        for topic, policy in self.incompatible_qos.items():
+            try:
+                infos = self.node.get_publishers_info_by_topic(topic)
+            except Exception:  # graph queries can fail while shutting down
+                continue
+            for info in infos:
+                compatible, _ = qos_check_compatible(info.qos_profile, sub_qos)
+                if compatible != QoSCompatibility.ERROR:
+                    continue
+                who = f'{info.node_namespace.rstrip("/")}/{info.node_name}'
+                if info.node_name == '_NODE_NAME_UNKNOWN_':  # discovered before its node's name
+                    who = '(node not yet known)'
+                text = (
+                    f'topic {topic}: publisher {who} offers QoS {qos_text(info.qos_profile)}, '
+                    f"incompatible with the subscription's {qos_text(sub_qos)} ({policy}); none of its "
+                    "messages are received (node.qos.reliability sets the subscription's)"
+                )
+                texts = self.wrong_types.setdefault(topic, [])
+                if text not in texts:
+                    texts.append(text)
+                key = (topic, 'qos', qos_text(info.qos_profile))  # logged once per topic and QoS
                 if key not in self._reported_wrong:
                     self._reported_wrong.add(key)
                     self._log.error(text)
