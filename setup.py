@@ -33,6 +33,9 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test']),
+    # the packages live at the project root: an editable install (pip install -e .) is then a plain .pth
+    # entry, and setuptools shows no "Editable installation" warning box about shadowing folders
+    package_dir={'': '.'},
     data_files=data_files,
     install_requires=install_requires,
     extras_require=extras_require,

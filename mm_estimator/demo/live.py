@@ -15,6 +15,7 @@ import os
 import signal
 import subprocess
 import sys
+import textwrap
 import threading
 import time
 from pathlib import Path
@@ -30,8 +31,9 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Float64MultiArray, String
 
+from mm_estimator import warmup
 from mm_estimator.config.params import ConfigError, load_config
-from mm_estimator.demo.replay_demo import bars
+from mm_estimator.demo.replay_demo import LiveLine, columns, live_line
 from mm_estimator.io.outputs import topic_names
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -152,11 +154,15 @@ def run_live_demo(
     topics = sorted(
         {m.topic for m in cfg.measurements} | {s.topic for s in cfg.orientation_sources}
     )
-    print(
-        f'live demo: mm_estimator_node on {params} (models {", ".join(names)}, mode {cfg.mode}); '
-        f'playing {bag} at {rate:g}x into {", ".join(topics)} (ROS_DOMAIN_ID {os.environ["ROS_DOMAIN_ID"]})',
-        flush=True,
+    intro = (
+        f'live demo: mm_estimator_node on {params.name} (models {", ".join(names)}, mode {cfg.mode}); '
+        f'playing {bag.name} at {rate:g}x into {", ".join(topics)} '
+        f'(ROS_DOMAIN_ID {os.environ["ROS_DOMAIN_ID"]})'
     )
+    print(textwrap.fill(intro, columns() - 1, subsequent_indent='  '), flush=True)
+    # compiled here, saying so first, when the cache is cold (make venv compiled them already): the node
+    # then loads them from the cache
+    warmup.warm_up(warmup.cold(), say=lambda line: print(line, flush=True))
     node_proc = _start_node(params)
     context = Context()
     rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
@@ -220,7 +226,8 @@ def _live_view(
     listener: Listener, names: tuple[str, ...], player: subprocess.Popen, every: float
 ) -> int:
     """Print one line per ``every`` s of bag time while the player runs; returns the steps shown so far."""
-    width = max(map(len, names))
+    width = columns()
+    view = LiveLine()
     t0 = next_t = None
     k = 0
     while True:
@@ -232,14 +239,10 @@ def _live_view(
                 t0 = next_t = t
             if t >= next_t:
                 next_t += every * max(1, int((t - next_t) // every) + 1)
-                best = names[int(np.argmax(p))]
-                print(
-                    f'  t={t - t0:6.1f} s  {bars(names, p)}  most probable: {best:<{width}}  '
-                    f'true: {listener.truth}',
-                    flush=True,
-                )
+                view.show(live_line(t - t0, names, p, listener.truth, width))
         k = len(steps)
         if not running:
+            view.done()
             return k
         time.sleep(0.05)
 
