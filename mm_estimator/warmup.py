@@ -35,9 +35,10 @@ from mm_estimator.core.models import build_model
 from mm_estimator.core.nonlinear import constant_turn_model, unicycle_model
 from mm_estimator.io import cdr, raw_step
 
-COMPILE_SECONDS = {'linear': 45, 'ekf': 60, 'cdr': 5, 'raw': 30}
-"""About how long each group takes to compile from an empty cache on a 2-core 2 GHz machine (measured: see
-README, "Compilation"); the line below adds those of the cold groups."""
+COMPILE_SECONDS = {'linear': 17, 'ekf': 10, 'cdr': 3, 'raw': 8}
+"""About how long each group takes to compile from an empty cache on a quiet 2-core machine: 38 s for the
+four (README, "Compilation"), split as measured here under load (104, 64, 16 and 51 s at a load of 6.5);
+the line adds those of the cold groups."""
 
 COMPILING = "compiling the estimator's kernels once, about {seconds} s ({groups})"
 """The one line said before compiling (make venv, the demo, the node when its cache is cold)."""
