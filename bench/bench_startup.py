@@ -2,7 +2,9 @@
 extracted with ``git archive COMMIT | tar -x -C DIR``), same interpreter, alternating runs, warm caches.
 
 * node: exec of ``python -m mm_estimator.ros.node --ros-args --params-file config/maneuver.yaml`` until it
-  logs "active" (subscriptions and publishers created), then SIGINT;
+  logs "active" (subscriptions and publishers created), then SIGINT; and the node's CPU time (user +
+  system, all threads) by then: on a loaded machine the wall time is mostly waiting for a core, the CPU
+  time is about what a quiet machine's wall time would be;
 * ``mm-estimator --help``: exec to exit;
 * replay: exec of ``mm-estimator replay`` on a bag holding only the first message of bags/maneuver, to exit
   (start-up to the first message, its step and the summary).
@@ -53,8 +55,14 @@ def warm(tree: Path) -> None:
     )
 
 
-def node_start(tree: Path, timeout: float = 300.0) -> float:
-    """Seconds from exec to the node's "active" line."""
+def cpu_seconds(pid: int) -> float:
+    """user + system CPU seconds of a process so far (all its threads), from /proc/<pid>/stat."""
+    fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def node_start(tree: Path, timeout: float = 300.0) -> tuple[float, float]:
+    """Seconds from exec to the node's "active" line, and the node's CPU seconds by then."""
     cmd = [
         sys.executable,
         '-m',
@@ -72,7 +80,7 @@ def node_start(tree: Path, timeout: float = 300.0) -> float:
         assert proc.stdout is not None
         for line in proc.stdout:
             if '] active:' in line or ': active:' in line:
-                return time.monotonic() - t0
+                return time.monotonic() - t0, cpu_seconds(proc.pid)
             if time.monotonic() - t0 > timeout:
                 break
         raise RuntimeError(f'{tree}: the node did not log "active" (exit {proc.poll()})')
@@ -125,7 +133,9 @@ def main() -> int:
         for _ in range(args.runs):
             for name, tree in trees.items():  # alternating: the machine's load falls on both alike
                 t = times[name]
-                t.setdefault('node exec -> active', []).append(node_start(tree))
+                wall, cpu = node_start(tree)
+                t.setdefault('node exec -> active', []).append(wall)
+                t.setdefault('  its CPU time', []).append(cpu)
                 t.setdefault('mm-estimator --help', []).append(command_time(tree, '--help'))
                 t.setdefault('replay, one message', []).append(
                     command_time(tree, 'replay', str(bag), '--params', str(PARAMS), '--quiet')
