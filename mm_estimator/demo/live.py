@@ -207,7 +207,8 @@ def run_live_demo(
         shown = _live_view(listener, names, player, every)
         played = player.communicate()[0].strip()
         _drain(listener)
-        print(f'\n{played}')
+        width = columns() - 1
+        print('\n' + '\n'.join(textwrap.fill(line, width) for line in played.splitlines()))
         return _summary(listener, names, shown)
     except KeyboardInterrupt:
         return 130
