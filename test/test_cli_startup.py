@@ -119,3 +119,15 @@ def test_every_deferred_import_says_why() -> None:
     # the ones this issue is about: the command modules (cli/main.py) and filterpy's
     assert any(w.startswith('mm_estimator/cli/main.py') for w in found)
     assert any(w.startswith('mm_estimator/core/augmented.py') for w in found)
+
+
+@pytest.mark.ros  # imports rclpy
+def test_the_node_module_imports_only_what_the_node_uses() -> None:
+    probe = 'import json, sys, mm_estimator.ros.node; print(json.dumps(sorted(sys.modules)))'
+    proc = subprocess.run(
+        [sys.executable, '-c', probe], capture_output=True, text=True, timeout=600, cwd=ROOT
+    )
+    modules = set(json.loads(proc.stdout))
+    # scipy.stats (1-2 s) only where a whiteness test runs; no batch, plotting or offline code
+    assert [m for m in heavy(modules) if not m.startswith('rclpy')] == []
+    assert not {m for m in modules if m.startswith(('mm_estimator.offline', 'mm_estimator.cli'))}
