@@ -129,8 +129,8 @@ def run_and_compare(
     """Start the node, play the bag, and compare every output with replay to 1e-9; returns the outputs.
 
     ``before_play(out)`` runs once the node is up, ``after_play(out)`` once every output arrived.  With
-    ``sim_time_from`` (ns) the test first drives /clock from there to 1.1 s later, so that the node's
-    diagnostics timer (on sim time) reports before the bag's own /clock starts.
+    ``sim_time_from`` (ns) the test first drives /clock from there, 0.3 s at each poll (ClockTicks), until
+    the node's diagnostics timer (on sim time) has reported, before the bag's own /clock starts.
     """
     bag = _bag(bag_name)
     params = ROOT / 'config' / f'{bag_name}.yaml'
@@ -151,16 +151,21 @@ def run_and_compare(
             'the node did not come up'
         )
         assert node.alive(), node.text()
-        if sim_time_from is not None:
-            tick_clock(ros, [sim_time_from, sim_time_from + 1_100_000_000])
+        clock = None if sim_time_from is None else ClockTicks(ros, sim_time_from)
+
+        def node_sees_us() -> bool:
+            s = out.status('mm_estimator: bank')
+            seen = s is not None and int(values(s)['output subscribers']) >= 1
+            if not seen and clock is not None:
+                clock.tick()  # on sim time the diagnostics timer fires only when /clock advances
+            return seen
+
         # the node's side of the match: its output publishers see this process's subscriptions
-        assert wait_for(
-            lambda: (
-                (s := out.status('mm_estimator: bank')) is not None
-                and int(values(s)['output subscribers']) >= 1
-            ),
-            30,
-        ), node.text()
+        try:
+            assert wait_for(node_sees_us, NODE_UP_S, step=0.3), node.text()
+        finally:
+            if clock is not None:
+                clock.close()
         if before_play is not None:
             before_play(out)
         resume_player(player)
@@ -219,6 +224,37 @@ def test_bag_into_node_equals_replay(ros, env, tmp_path, bag_name, rate, duratio
     run_and_compare(ros, env, tmp_path, bag_name, rate, duration)
 
 
+class ClockTicks:
+    """/clock from ``start_ns`` on: ``tick()`` advances it by 0.3 s (more than the node's diagnostics period),
+    so that the node's timer on sim time fires again, until the wait for its report ends; at most 28 s of
+    sim time (the caller starts 30 s before the bag's own /clock).  Reliable, kept until ``close()``: no
+    tick is lost to a publisher destroyed before delivering it."""
+
+    STEP_NS = 300_000_000
+    SPAN_NS = 28_000_000_000
+
+    def __init__(self, ros: RosHarness, start_ns: int):
+        from rosgraph_msgs.msg import Clock
+
+        self.ros, self.Clock, self.start, self.t = ros, Clock, start_ns, start_ns
+        self.pub = ros.publisher(Clock, '/clock', 10)
+        assert wait_for(lambda: self.pub.get_subscription_count() > 0, NODE_UP_S)
+        self.publish()
+
+    def publish(self) -> None:
+        msg = self.Clock()
+        msg.clock.sec, msg.clock.nanosec = divmod(self.t, 10**9)
+        self.pub.publish(msg)
+
+    def tick(self) -> None:
+        if self.t + self.STEP_NS <= self.start + self.SPAN_NS:
+            self.t += self.STEP_NS
+            self.publish()
+
+    def close(self) -> None:
+        self.ros.node.destroy_publisher(self.pub)
+
+
 def tick_clock(ros: RosHarness, times_ns: list[int]) -> None:
     """Publish /clock at these times (once the node subscribes to /clock)."""
     from rosgraph_msgs.msg import Clock
@@ -240,7 +276,7 @@ def test_damper_on_sim_time_equals_replay(ros, env, tmp_path):
     """use_sim_time:=true with the player's /clock at 10x: the filters are unchanged (header stamps drive
     them) and the diagnostics are stamped with bag time (the timer runs on /clock)."""
     bag_start = next(iter_bag(_bag('damper')))[1]
-    before, bag_end = bag_start - 2 * 10**9, bag_start + 60 * 10**9
+    before, bag_end = bag_start - 30 * 10**9, bag_start + 60 * 10**9
 
     def final_report(out: Outputs) -> None:
         # the bag's /clock stops with the bag: advance it once more so the node reports its final counts
