@@ -76,6 +76,11 @@ def ros(env: dict[str, str]):
     harness.close()
 
 
+NODE_UP_S = 300.0
+"""How long a node may take to come up: a few seconds here with warm caches; the limit holds on a machine
+four times slower, under load, and is reached only by a node that hangs (the wait ends as soon as it is up)."""
+
+
 def _bag(name: str) -> Path:
     bag = BAGS / name
     if not (bag / 'metadata.yaml').is_file():
@@ -128,8 +133,8 @@ def run_and_compare(
     """Start the node, play the bag, and compare every output with replay to 1e-9; returns the outputs.
 
     ``before_play(out)`` runs once the node is up, ``after_play(out)`` once every output arrived.  With
-    ``sim_time_from`` (ns) the test first drives /clock from there to 1.1 s later, so that the node's
-    diagnostics timer (on sim time) reports before the bag's own /clock starts.  ``bag`` and
+    ``sim_time_from`` (ns) the test first drives /clock from there, 0.3 s at each poll (ClockTicks), until
+    the node's diagnostics timer (on sim time) has reported, before the bag's own /clock starts.  ``bag`` and
     ``params`` default to the bundled bag ``bag_name`` and its config/<bag_name>.yaml.
     """
     bag = bag or _bag(bag_name)
@@ -147,18 +152,25 @@ def run_and_compare(
     # started now (its imports overlap the node's start-up), playing once this process says so
     player = start_player(bag, env, rate, _topics(cfg), [*extra, *player_args], paused=True)
     try:
-        assert wait_for(lambda: out.matched() or not node.alive(), 60), 'the node did not come up'
+        assert wait_for(lambda: out.matched() or not node.alive(), NODE_UP_S), (
+            'the node did not come up'
+        )
         assert node.alive(), node.text()
-        if sim_time_from is not None:
-            tick_clock(ros, [sim_time_from, sim_time_from + 1_100_000_000])
+        clock = None if sim_time_from is None else ClockTicks(ros, sim_time_from)
+
+        def node_sees_us() -> bool:
+            s = out.status('mm_estimator: bank')
+            seen = s is not None and int(values(s)['output subscribers']) >= 1
+            if not seen and clock is not None:
+                clock.tick()  # on sim time the diagnostics timer fires only when /clock advances
+            return seen
+
         # the node's side of the match: its output publishers see this process's subscriptions
-        assert wait_for(
-            lambda: (
-                (s := out.status('mm_estimator: bank')) is not None
-                and int(values(s)['output subscribers']) >= 1
-            ),
-            30,
-        ), node.text()
+        try:
+            assert wait_for(node_sees_us, NODE_UP_S, step=0.3), node.text()
+        finally:
+            if clock is not None:
+                clock.close()
         if before_play is not None:
             before_play(out)
         resume_player(player)
@@ -217,6 +229,37 @@ def test_bag_into_node_equals_replay(ros, env, tmp_path, bag_name, rate, duratio
     run_and_compare(ros, env, tmp_path, bag_name, rate, duration)
 
 
+class ClockTicks:
+    """/clock from ``start_ns`` on: ``tick()`` advances it by 0.3 s (more than the node's diagnostics period),
+    so that the node's timer on sim time fires again, until the wait for its report ends; at most 28 s of
+    sim time (the caller starts 30 s before the bag's own /clock).  Reliable, kept until ``close()``: no
+    tick is lost to a publisher destroyed before delivering it."""
+
+    STEP_NS = 300_000_000
+    SPAN_NS = 28_000_000_000
+
+    def __init__(self, ros: RosHarness, start_ns: int):
+        from rosgraph_msgs.msg import Clock
+
+        self.ros, self.Clock, self.start, self.t = ros, Clock, start_ns, start_ns
+        self.pub = ros.publisher(Clock, '/clock', 10)
+        assert wait_for(lambda: self.pub.get_subscription_count() > 0, NODE_UP_S)
+        self.publish()
+
+    def publish(self) -> None:
+        msg = self.Clock()
+        msg.clock.sec, msg.clock.nanosec = divmod(self.t, 10**9)
+        self.pub.publish(msg)
+
+    def tick(self) -> None:
+        if self.t + self.STEP_NS <= self.start + self.SPAN_NS:
+            self.t += self.STEP_NS
+            self.publish()
+
+    def close(self) -> None:
+        self.ros.node.destroy_publisher(self.pub)
+
+
 def tick_clock(ros: RosHarness, times_ns: list[int]) -> None:
     """Publish /clock at these times (once the node subscribes to /clock)."""
     from rosgraph_msgs.msg import Clock
@@ -238,7 +281,7 @@ def test_damper_on_sim_time_equals_replay(ros, env, tmp_path):
     """use_sim_time:=true with the player's /clock at 10x: the filters are unchanged (header stamps drive
     them) and the diagnostics are stamped with bag time (the timer runs on /clock)."""
     bag_start = next(iter_bag(_bag('damper')))[1]
-    before, bag_end = bag_start - 2 * 10**9, bag_start + 60 * 10**9
+    before, bag_end = bag_start - 30 * 10**9, bag_start + 60 * 10**9
 
     def final_report(out: Outputs) -> None:
         # the bag's /clock stops with the bag: advance it once more so the node reports its final counts
@@ -304,17 +347,19 @@ def colcon_install(tmp_path_factory: pytest.TempPathFactory) -> Path:
         f'{done.stdout}\n{done.stderr}'
     )
     # numba's cache is keyed by the source files' paths: compile the installed copy's kernels once, as
-    # the README tells a colcon user to (otherwise the node's first start compiles them)
-    site = next((ws / 'install' / 'mm_estimator').glob('lib/python3*/site-packages'))
-    for module in ('mm_estimator.core.kernel', 'mm_estimator.io.cdr'):
-        warm = subprocess.run(
-            [PY, '-m', module],
-            env=dict(os.environ, PYTHONPATH=str(site)),
-            capture_output=True,
-            text=True,
-            timeout=600,
-        )
-        assert warm.returncode == 0, warm.stdout + warm.stderr
+    # the README tells a colcon user to (ros2 run mm_estimator mm_estimator_warmup; otherwise the node's
+    # first start compiles them).  Minutes on a slow machine: the limit is a hang's, not a speed's.
+    prefix = ws / 'install' / 'mm_estimator'
+    site = next(prefix.glob('lib/python3*/site-packages'))
+    warm = subprocess.run(
+        [str(prefix / 'lib' / 'mm_estimator' / 'mm_estimator_warmup')],
+        env=dict(os.environ, PYTHONPATH=str(site), AMENT_PREFIX_PATH=str(prefix)),
+        capture_output=True,
+        text=True,
+        timeout=3600,
+    )
+    assert warm.returncode == 0, warm.stdout + warm.stderr
+    assert warm.stdout.startswith("compiling the estimator's kernels once, about "), warm.stdout
     return ws / 'install'
 
 
@@ -409,3 +454,7 @@ def test_ros2_run_node_in_graph_and_maneuver_equals_replay(colcon_install, ros, 
         before_play=in_graph,
     )
     assert seen['status'] is not None
+    # the warm-up step after colcon build compiled every kernel this node uses: its start compiled nothing
+    log = (tmp_path / 'node_maneuver.log').read_text()
+    assert 'active: subscribed to' in log, log
+    assert "compiling the estimator's kernels" not in log, log

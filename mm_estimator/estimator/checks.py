@@ -4,7 +4,6 @@ replay prints them, the node logs them)."""
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse.csgraph import connected_components
 
 from mm_estimator.config.params import Config, ConfigError
 from mm_estimator.core.models import MotionModel
@@ -91,7 +90,7 @@ def unreached_states(cfg: Config, model: MotionModel, dt: float = 0.1) -> list[s
             coupled = coupled + np.abs(F) + np.abs(F.T) + np.abs(Q)
     except (ValueError, ArithmeticError, np.linalg.LinAlgError):
         return []
-    _, label = connected_components(coupled > 0, directed=False)
+    label = components(coupled > 0)
     H = measurement_matrix(cfg, model)
     reached = {label[i] for i in np.flatnonzero(np.abs(H).sum(axis=0) > 0)}
     return [s for i, s in enumerate(model.states) if label[i] not in reached]
@@ -124,3 +123,22 @@ def lever_arm_warnings(cfg: Config) -> list[str]:
                     f'{", ".join(lacking)} have no yaw state and take the antenna at the body origin'
                 )
     return out
+
+
+def components(adjacency: np.ndarray) -> list[int]:
+    """Connected components of an undirected graph (adjacency[i, j] true: an edge i - j): label[i] is the
+    smallest vertex of i's component (scipy.sparse.csgraph.connected_components' partition, without its
+    import at start-up)."""
+    n = len(adjacency)
+    label = [-1] * n
+    for root in range(n):
+        if label[root] >= 0:
+            continue
+        label[root], todo = root, [root]
+        while todo:
+            i = todo.pop()
+            for j in np.flatnonzero(adjacency[i] | adjacency[:, i]):
+                if label[j] < 0:
+                    label[j] = root
+                    todo.append(int(j))
+    return label

@@ -6,7 +6,6 @@ import bisect
 import math
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 from mm_estimator.config.params import MeasurementConfig
 from mm_estimator.io.messages import BadMessage
@@ -23,6 +22,11 @@ class OrientationBuffer:
     """Orientations kept (2.5 s of a 100 Hz IMU: late measurements find theirs)."""
 
     def __init__(self, max_age: float = 0.0):
+        from scipy.spatial import (  # noqa: PLC0415  0.3-1 s of start-up: only orientation sources need it
+            transform,
+        )
+
+        self._transform = transform
         self.max_age_ns = max_age * 1e9 if max_age > 0 else math.inf
         self.clear()
 
@@ -63,6 +67,7 @@ class OrientationBuffer:
         if i == 0:
             return self.rotations[0]
         t0, t1 = ts[i - 1], ts[i]
-        slerp = Slerp([0.0, 1.0], Rotation.from_matrix([self.rotations[i - 1], self.rotations[i]]))
+        pair = self._transform.Rotation.from_matrix([self.rotations[i - 1], self.rotations[i]])
+        slerp = self._transform.Slerp([0.0, 1.0], pair)
         out: np.ndarray = slerp([(t - t0) / (t1 - t0)]).as_matrix()[0]
         return out
