@@ -9,7 +9,7 @@ export PYTHONDONTWRITEBYTECODE := 1
 # The estimator's matrices are tiny: threaded BLAS only adds overhead on them.
 export OPENBLAS_NUM_THREADS ?= 1
 
-.PHONY: venv test test-fast lint typecheck demo demo-replay bench bags clean
+.PHONY: venv tf2-msgs test test-fast lint typecheck demo demo-replay bench bags clean
 
 venv: $(VENV)/.installed
 
@@ -23,7 +23,24 @@ $(VENV)/.installed: requirements.txt setup.py package.xml
 	$(PY) -m mm_estimator.io.raw_step
 	touch $@
 
-test: venv
+# tf2_msgs (TFMessage, for /tf) built from interfaces/tf2_msgs into the venv: PyPI has no wheel of it.
+# On a robot it comes with ROS 2; the node without it warns once and publishes no TF (make demo needs none).
+TF2_STAMP := $(VENV)/.tf2_msgs
+tf2-msgs: $(TF2_STAMP)
+
+$(TF2_STAMP): $(VENV)/.installed requirements-tf2.txt interfaces/tf2_msgs/CMakeLists.txt interfaces/tf2_msgs/package.xml interfaces/tf2_msgs/msg/TFMessage.msg
+	$(PY) -m pip install --quiet -r requirements-tf2.txt
+	rm -rf build/tf2_msgs && mkdir -p build
+	V=$$(cd $(VENV) && pwd); PATH="$$V/bin:$$PATH" AMENT_PREFIX_PATH="$$V" CMAKE_PREFIX_PATH="$$V" \
+	  cmake -S interfaces/tf2_msgs -B build/tf2_msgs -DCMAKE_INSTALL_PREFIX="$$V" -DBUILD_TESTING=OFF \
+	    -DPython3_EXECUTABLE="$$V/bin/python" -DPython3_FIND_VIRTUALENV=ONLY > build/tf2_msgs.log 2>&1 \
+	  && PATH="$$V/bin:$$PATH" cmake --build build/tf2_msgs -j2 >> build/tf2_msgs.log 2>&1 \
+	  && cmake --install build/tf2_msgs >> build/tf2_msgs.log 2>&1 \
+	  || { tail -30 build/tf2_msgs.log; exit 1; }
+	$(PY) -c "from tf2_msgs.msg import TFMessage; TFMessage()"
+	touch $@
+
+test: venv tf2-msgs
 	$(PY) -m pytest -q test
 
 # The tests that start no DDS participant and no ROS 2 subprocess.

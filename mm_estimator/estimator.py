@@ -63,6 +63,14 @@ class Bank(Protocol):
 
     def reset(self) -> None: ...
 
+    def predict_to(self, t_ns: int) -> None: ...
+
+    def set_pose(
+        self, t_ns: int, names: Sequence[str], z: np.ndarray, Z: np.ndarray
+    ) -> None: ...
+
+    def markov_matrix(self, dt_ns: int) -> np.ndarray: ...
+
     def fused(self) -> tuple[np.ndarray, np.ndarray]: ...
 
     def parameter_estimates(self) -> dict[str, dict[str, tuple[float, float]]]: ...
@@ -297,6 +305,10 @@ class Estimator:
         self.corrupt = 0  # raw messages that could not be decoded
         self.last_error = ''
         self.resets = 0
+        self.set_pose_counts: Counter[str] = Counter()
+        """set_pose messages: 'applied', or the reason they were rejected."""
+        self.set_pose_ns: int | None = None
+        """The stamp of the last applied set_pose: measurements stamped before it are dropped."""
 
     def _add_topic(self, topic: str, type_: str, param: str) -> None:
         if self.topic_types.setdefault(topic, type_) != type_:
@@ -544,6 +556,97 @@ class Estimator:
             return Measurement(stream, t, z, R, stream.reader.noise_rows(rotation))
         return Measurement(stream, t, z, R)
 
+    # ------------------------------------------------------------------ set_pose
+
+    def set_pose(
+        self,
+        t_ns: int,
+        position: Sequence[float],
+        orientation: Sequence[float],
+        covariance: Sequence[float],
+    ) -> str:
+        """robot_localization's set_pose: every model's pose states (x, y, z, roll, pitch, yaw of the
+        union state) from the pose (orientation a quaternion x, y, z, w) and their covariance from the
+        row-major 6 x 6 ``covariance`` (geometry_msgs/PoseWithCovariance order), every other state 0 with
+        variance 1e-6 (RL's); measurements stamped before t_ns are then dropped ('before_set_pose'),
+        the history is cleared and the probabilities are back to their priors (a pose says nothing about
+        which model is right).  Returns '' when applied, else why it was rejected (nothing changed);
+        counted in :attr:`set_pose_counts` ('applied' or the reason)."""
+        names = [s for s in POSE_NAMES if s in self.bank_state]
+        reason = ''
+        values = np.array([*position, *orientation], float)
+        C = np.asarray(covariance, float).reshape(6, 6) if len(covariance) == 36 else None
+        if C is None:
+            reason = 'bad_covariance'
+        elif not (np.isfinite(values).all() and np.isfinite(C).all()):
+            reason = 'not_finite'
+        q = values[3:7]
+        qn = float(np.linalg.norm(q)) if not reason else 0.0
+        if not reason and qn < 1e-9:
+            reason = 'bad_orientation'
+        if not reason:
+            assert C is not None
+            rpy = Rotation.from_quat(q / qn).as_euler('ZYX')[::-1]  # roll, pitch, yaw
+            full = np.concatenate((values[:3], rpy))
+            rows = [POSE_NAMES.index(s) for s in names]
+            z, Z = full[rows], C[np.ix_(rows, rows)]
+            if rows and (
+                not np.allclose(Z, Z.T, rtol=1e-9, atol=0.0) or not _positive_definite(Z)
+            ):
+                reason = 'bad_covariance'
+        if reason:
+            self.set_pose_counts[reason] += 1
+            self.last_error = (
+                f'set_pose rejected ({reason}): the pose must be finite, the orientation a nonzero '
+                f'quaternion and the covariance of {", ".join(names)} symmetric positive definite'
+            )
+            return reason
+        try:
+            self.bank.set_pose(t_ns, names, z, 0.5 * (Z + Z.T))
+        except ValueError as exc:
+            self.set_pose_counts['unsupported'] += 1
+            self.last_error = f'set_pose rejected: {exc}'
+            return 'unsupported'
+        self.history.clear()
+        self.set_pose_ns = t_ns
+        self.set_pose_counts['applied'] += 1
+        return ''
+
+    @property
+    def bank_state(self) -> tuple[str, ...]:
+        """The bank's union state names."""
+        return tuple(getattr(self.bank, 'state_names', self.cfg.state))
+
+    # ------------------------------------------------------------------ prediction to a time
+
+    def predicted(self, t_ns: int) -> Processed | None:
+        """The outputs predicted to t_ns from the latest estimate, the filters unchanged: every model
+        predicted by its own motion (x̂ʲ = fʲ(x̂ʲ), Pʲ = Fʲ Pʲ Fʲᵀ + Qʲ over dt = t_ns − t_k), in mode imm
+        the probabilities by the Markov chain, c̄ = μ M(dt) (static and floored: unchanged), then fused
+        (x̂ = Σ c̄_j x̂ʲ, P = Σ c̄_j (Pʲ + dʲ dʲᵀ)).  None before the first processed measurement; at or
+        before the latest estimate's stamp: the latest estimate itself (stamped t_ns).  Status
+        'predicted'; ``measurement`` is ''."""
+        bank = self.bank
+        last = bank.t_ns
+        if last is None:
+            return None
+        snap = bank_snapshot(bank)
+        try:
+            if t_ns > last:
+                bank.predict_to(t_ns)
+                if self.cfg.mode == 'imm':
+                    M = bank.markov_matrix(t_ns - last)
+                    p = np.asarray(bank.probabilities, float) @ M
+                    bank.probabilities = p / p.sum()
+            probabilities = np.array(bank.probabilities, float)
+            mean, cov = bank.fused()
+            mean, cov = np.array(mean), np.array(cov)
+        finally:
+            bank_restore(bank, snap)
+        return Processed(
+            t_ns, '', 'predicted', probabilities, mean, cov, StepResult('predicted')
+        )
+
     # ------------------------------------------------------------------ the bank
 
     def apply(self, m: Measurement) -> list[Processed]:
@@ -552,7 +655,15 @@ class Estimator:
         the state before the first later measurement is restored, this one applied, the later ones
         applied again (their Processed marked ``reapplied``), as robot_localization's smooth_lagged_data.
         The result is the bank's state as if the measurements had come in stamp order (ties: arrival).
-        Older ones are out_of_order (or reset the bank, :meth:`_step`)."""
+        Older ones are out_of_order (or reset the bank, :meth:`_step`).  Measurements stamped before
+        the last :meth:`set_pose` are dropped ('before_set_pose')."""
+        if self.set_pose_ns is not None and m.t_ns < self.set_pose_ns:
+            m.stream.counts.rejected['before_set_pose'] += 1
+            self.last_error = (
+                f'{m.stream.cfg.topic}: stamp {m.t_ns * 1e-9:.9f} is before the last set_pose '
+                f'({self.set_pose_ns * 1e-9:.9f}); dropped'
+            )
+            return []
         if self.history_ns <= 0:
             p = self._step(m)
             return [] if p is None else [p]
@@ -642,6 +753,18 @@ class Estimator:
         counts.last_stamp_ns = t
         mean, cov = self.bank.fused()
         return Processed(t, cfg.name, step.status, self.bank.probabilities, mean, cov, step)
+
+
+POSE_NAMES = ('x', 'y', 'z', 'roll', 'pitch', 'yaw')
+"""The pose states set_pose sets, in geometry_msgs/PoseWithCovariance's covariance order."""
+
+
+def _positive_definite(A: np.ndarray) -> bool:
+    try:
+        np.linalg.cholesky(A)
+    except np.linalg.LinAlgError:
+        return False
+    return True
 
 
 def check_noise_magnitudes(cfg: Config) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mm_estimator.config.params import load_config
+from mm_estimator.config.params import ConfigError, load_config
 from mm_estimator.io.safety import check_output_bag, check_output_file
 from mm_estimator.offline.replay import format_summary, output_topics, replay, write_summary
 
@@ -25,6 +25,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action='store_true',
         help='replace an existing output bag that replay wrote (never anything else)',
     )
+    parser.add_argument(
+        '--output-rate',
+        type=float,
+        default=0.0,
+        metavar='HZ',
+        help='outputs at HZ on the bag time (ticks t0 + k/HZ, each predicted from the latest estimate), '
+        'as the node with output.rate; output.publish_on both: and on each measurement',
+    )
     parser.add_argument('--summary', type=Path, help='write the summary as JSON')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
 
@@ -39,7 +47,16 @@ def main(args: argparse.Namespace) -> int:
         check_output_file(
             args.summary, '--summary', [*inputs, *([args.output] if args.output else [])]
         )
-    result = replay(args.bag, cfg, args.output, overwrite=args.overwrite, progress=not args.quiet)
+    if args.output_rate < 0 or args.output_rate != args.output_rate:
+        raise ConfigError(f'--output-rate must be a positive number of Hz, got {args.output_rate}')
+    result = replay(
+        args.bag,
+        cfg,
+        args.output,
+        overwrite=args.overwrite,
+        progress=not args.quiet,
+        output_rate=args.output_rate,
+    )
     summary = result.summary()
     print(format_summary(summary))
     if args.output:

@@ -103,6 +103,35 @@ class OutputConfig:
     namespace: str = '/mm_estimator'
     frame_id: str = 'odom'
     child_frame_id: str = 'base_link'
+    odometry_topic: str = ''
+    publish_tf: bool = True
+    world_frame: str = ''
+    odom_frame: str = 'odom'
+    transform_time_offset: float = 0.0
+    transform_max_age: float = 0.5
+    rate: float = 30.0
+    publish_on: str = 'measurement'
+    set_pose_topic: str = 'set_pose'
+
+    @property
+    def tf_world(self) -> str:
+        """The TF parent: world_frame, or frame_id when it is ''."""
+        return self.world_frame or self.frame_id
+
+    @property
+    def tf_frames(self) -> tuple[str, str]:
+        """(parent, child) of the published TF: world -> child_frame_id when the world frame is the
+        odom frame, world -> odom_frame otherwise (map -> odom)."""
+        world = self.tf_world
+        return (world, self.child_frame_id if world == self.odom_frame else self.odom_frame)
+
+    @property
+    def on_measurement(self) -> bool:
+        return self.publish_on in ('measurement', 'both')
+
+    @property
+    def on_rate(self) -> bool:
+        return self.publish_on in ('rate', 'both')
 
 
 @dataclass(frozen=True)

@@ -272,6 +272,73 @@ OUTPUT = Block(
             'base_link',
             '`child_frame_id` of the odometry output (the frame its twist is expressed in)',
         ),
+        Parameter(
+            'odometry_topic',
+            Type.STRING,
+            '',
+            'the odometry output\'s topic (e.g. `/odometry/filtered`, as nav2\'s examples expect); '
+            "'': `<namespace>/odometry`",
+        ),
+        Parameter(
+            'publish_tf',
+            Type.BOOL,
+            True,
+            'publish the fused pose on /tf (tf2_msgs/msg/TFMessage, tf2_ros broadcaster QoS): '
+            '`world_frame` -> `child_frame_id`, or `world_frame` -> `odom_frame` when they differ',
+        ),
+        Parameter(
+            'world_frame',
+            Type.STRING,
+            '',
+            "the TF parent (robot_localization's `world_frame`); '': `frame_id`. Equal to "
+            '`odom_frame`: TF `odom_frame` -> `child_frame_id`; else (e.g. `map`) TF `world_frame` -> '
+            '`odom_frame` = T(world, base) T(odom, base)⁻¹ with T(odom, base) from /tf',
+            shown_default='frame_id',
+        ),
+        Parameter(
+            'odom_frame',
+            Type.STRING,
+            'odom',
+            "REP 105's odom frame (robot_localization's `odom_frame`)",
+        ),
+        Parameter(
+            'transform_time_offset',
+            Type.DOUBLE,
+            0.0,
+            'seconds added to the stamp of the published TF (future-dating, as robot_localization)',
+            check=non_negative,
+        ),
+        Parameter(
+            'transform_max_age',
+            Type.DOUBLE,
+            0.5,
+            'seconds: the odom -> base transforms interpolated at an estimate\'s stamp must be at most '
+            'this far from it, and an estimate waits at most this long (node clock) for them; '
+            'otherwise map -> odom is not published (counted); never blocks',
+            check=positive,
+        ),
+        Parameter(
+            'rate',
+            Type.DOUBLE,
+            30.0,
+            "Hz (robot_localization's `frequency`): with `publish_on` rate or both, every output "
+            'predicted to the tick\'s time (node clock; sim time honoured) from the latest estimate',
+            check=positive,
+        ),
+        Parameter(
+            'publish_on',
+            Type.STRING,
+            'measurement',
+            'when the outputs (and TF) are published: on each processed measurement, at `rate`, or both',
+            choices=('measurement', 'rate', 'both'),
+        ),
+        Parameter(
+            'set_pose_topic',
+            Type.STRING,
+            'set_pose',
+            'geometry_msgs/msg/PoseWithCovarianceStamped that sets the pose (relative: in the node\'s '
+            "namespace, as robot_localization's `set_pose`); '': none",
+        ),
     ),
 )
 

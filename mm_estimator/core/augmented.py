@@ -38,7 +38,14 @@ import numpy as np
 import scipy.linalg
 
 from mm_estimator.core import ekf_kernel, kernel
-from mm_estimator.core.bank import LOG_2PI, FilterBank, StepResult, posterior, union_state
+from mm_estimator.core.bank import (
+    LOG_2PI,
+    SET_POSE_VARIANCE,
+    FilterBank,
+    StepResult,
+    posterior,
+    union_state,
+)
 from mm_estimator.core.ekf_kernel import whiten_stack
 from mm_estimator.core.models import (
     MotionModel,
@@ -1158,6 +1165,46 @@ class AugmentedBank:
         """Predict the linear models to t_ns without an update (another model initialises from this measurement)."""
         if self.inner is not None:
             self.inner.predict_to(t_ns)
+
+    def set_pose(
+        self,
+        t_ns: int,
+        names: Sequence[str],
+        z: np.ndarray,
+        Z: np.ndarray,
+        small: float = SET_POSE_VARIANCE,
+    ) -> None:
+        """:meth:`FilterBank.set_pose` for every model (EKF members: their own states; ValueError with
+        augmented models, whose parameter states set_pose does not define)."""
+        if any(isinstance(m, _Member) for m in self.members):
+            raise ValueError('set_pose is not supported with augmented_linear models')
+        if self.inner is not None:
+            self.inner.set_pose(t_ns, names, z, Z, small)
+        for m in self.members:
+            assert isinstance(m, _EKF)
+            d = len(m.slots)
+            x, P = np.zeros(d), np.eye(d) * small
+            own = [(a, list(m.model.states).index(s)) for a, s in enumerate(names) if s in m.model.states]
+            if own:
+                rows, cols = [a for a, _ in own], [i for _, i in own]
+                x[cols] = z[rows]
+                P[np.ix_(cols, cols)] = Z[np.ix_(rows, rows)]
+            m.restore((x, 0.5 * (P + P.T), np.zeros(d, bool)))
+        self._fused_cache = None
+        self._settled = False
+        self.probabilities = self.priors.copy()
+        self.t_ns = t_ns
+
+    def predict_to(self, t_ns: int) -> None:
+        """Predict every model to t_ns without a measurement (each by its own motion: x̂ = f(x̂),
+        P = F P Fᵀ + Q); probabilities unchanged."""
+        if self.t_ns is not None and t_ns > self.t_ns:
+            dt = (t_ns - self.t_ns) * 1e-9
+            self._inner_predict(t_ns)
+            for m in self.members:
+                m.predict(dt)
+            self._fused_cache = None
+        self.t_ns = t_ns
 
     def snapshot(self) -> tuple[Any, ...]:
         """A copy of the bank's state (filters, probabilities, time) for :meth:`restore`."""

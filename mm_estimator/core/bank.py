@@ -34,6 +34,11 @@ _MODES = {'static': kernel.STATIC, 'floored': kernel.FLOORED, 'imm': kernel.IMM}
 _kernel_step, _UPDATED = kernel.step, kernel.UPDATED
 
 
+SET_POSE_VARIANCE = 1e-6
+"""The variance set_pose gives the states the message does not set (robot_localization's: its
+setPoseCallback starts from 1e-6 I)."""
+
+
 def apply_floor(p: Sequence[float], floor: float) -> np.ndarray:
     """The lecture's adaptive method: no probability below ``floor`` (:func:`kernel.apply_floor`)."""
     out = np.array(p, dtype=float)
@@ -620,6 +625,34 @@ class FilterBank:
             dt_ns = t_ns - self.t_ns
             kernel.predict(self._x, self._P, self._ints, self._reals_for(dt_ns), dt_ns * 1e-9)
             self._stale()
+        self.t_ns = t_ns
+
+    def set_pose(
+        self,
+        t_ns: int,
+        names: Sequence[str],
+        z: np.ndarray,
+        Z: np.ndarray,
+        small: float = SET_POSE_VARIANCE,
+    ) -> None:
+        """Every model's state set as robot_localization's set_pose does: x̂ʲ = 0 and Pʲ = small I on
+        the model's own states, then x̂ʲ[names] = z and Pʲ[names, names] = Z on the states of ``names``
+        it has; nothing pending; probabilities back to the priors; the bank's time t_ns."""
+        J, n = self.J, self.n
+        x, P = np.zeros((J, n)), np.zeros((J, n, n))
+        at = [self.index[s] for s in names]
+        for j, m in enumerate(self.models):
+            s = self._slots[j, : m.dim]
+            P[j][s, s] = small
+            own = [(a, i) for a, i in enumerate(at) if self.own[j, i]]
+            if own:
+                rows, cols = [a for a, _ in own], [i for _, i in own]
+                x[j, cols] = z[rows]
+                P[j][np.ix_(cols, cols)] = Z[np.ix_(rows, rows)]
+        self.x = x
+        self.P = 0.5 * (P + P.transpose(0, 2, 1))
+        self.pending = np.zeros((J, n), bool)
+        self.probabilities = self.priors.copy()
         self.t_ns = t_ns
 
     def _initialize(

@@ -41,9 +41,13 @@ PARAMETERS_TOPIC = ('parameters', 'std_msgs/msg/Float64MultiArray')
 followed by their standard deviations; dims ``estimate_std`` (2) x ``<model>.<parameter>,...`` (p)."""
 
 
-def topic_names(namespace: str) -> dict[str, str]:
+def topic_names(namespace: str, odometry_topic: str = '') -> dict[str, str]:
+    """Topic key -> name: ``<namespace>/<key>``; ``odometry_topic`` (when not '') for the odometry."""
     ns = namespace.rstrip('/')
-    return {key: f'{ns}/{key}' for key in (*TOPICS, PARAMETERS_TOPIC[0])}
+    names = {key: f'{ns}/{key}' for key in (*TOPICS, PARAMETERS_TOPIC[0])}
+    if odometry_topic:
+        names['odometry'] = odometry_topic
+    return names
 
 
 def parameter_labels(models: Sequence[Any]) -> list[str]:

@@ -28,6 +28,7 @@ from mm_estimator.io.outputs import (
     topic_names,
 )
 from mm_estimator.io.safety import GUARD, Interrupted, check_output_bag, write_text_atomic
+from mm_estimator.offline.rate import at_rate
 
 
 @dataclass
@@ -211,6 +212,7 @@ def replay(
     progress: bool = False,
     on_step: Callable[[Processed], None] | None = None,
     keep: bool = True,
+    output_rate: float = 0.0,
 ) -> ReplayResult:
     """Replay a bag; write the output contract to ``output`` (MCAP rosbag2) when given.
 
@@ -220,12 +222,20 @@ def replay(
 
     The output is checked before the bag is read (OutputError) and moved into place only when complete;
     on SIGINT / SIGTERM (:class:`~mm_estimator.io.safety.Interrupted`, under ``interruptible()``) what was
-    written is finalised as ``<output>.partial/<name>`` and the exception says so in its ``note``."""
+    written is finalised as ``<output>.partial/<name>`` and the exception says so in its ``note``.
+
+    ``output_rate`` > 0: the outputs at that rate on the bag's time (:func:`~mm_estimator.offline.rate.at_rate`;
+    ``output.publish_on`` both: the processed measurements' too, in time order), as the node's
+    ``output.rate`` timer publishes them."""
     if output is not None:
         check_output_bag(output, overwrite, [bag], output_topics(cfg))
     labels = parameter_labels(cfg.models)
-    est, steps = process_bag(bag, cfg, progress, on_step, batched=not labels)
-    topics = topic_names(cfg.output.namespace)
+    est, steps = process_bag(bag, cfg, progress, on_step, batched=not labels and not output_rate)
+    if output_rate > 0:
+        steps = at_rate(
+            decoded_runs(bag, est, progress), est, output_rate, cfg.output.publish_on == 'both'
+        )
+    topics = topic_names(cfg.output.namespace, cfg.output.odometry_topic)
     writer = None
     track: list[np.ndarray] = []
     if output is not None:
@@ -392,7 +402,7 @@ def _cat(parts: list[np.ndarray]) -> np.ndarray:
 
 def output_topics(cfg: Config) -> list[str]:
     """The topics replay writes for ``cfg`` (what an output bag of an earlier version may hold)."""
-    return list(topic_names(cfg.output.namespace).values())
+    return list(topic_names(cfg.output.namespace, cfg.output.odometry_topic).values())
 
 
 def format_summary(summary: dict[str, Any]) -> str:

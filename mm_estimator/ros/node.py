@@ -34,6 +34,7 @@ from typing import Any, Protocol
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, KeyValue
+from geometry_msgs.msg import PoseWithCovarianceStamped
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.context import Context
 from rclpy.executors import (
@@ -83,6 +84,7 @@ from mm_estimator.ros.diagnostics import (
     stream_status,
 )
 from mm_estimator.ros.echo import message_types
+from mm_estimator.ros.tf import TfOutput, tf_message_type
 
 WARN_THROTTLE_S = 5.0
 
@@ -157,6 +159,14 @@ class EstimatorRuntime:
         self.wrong_types: dict[str, list[str]] = {}
         self._reported_wrong: set[tuple[str, str, str]] = set()
         self.active_since_ns = 0
+        self.tf: TfOutput | None = None
+        """/tf output (output.publish_tf, tf2_msgs installed), built on activate."""
+        self.rate_timer: Timer | None = None
+        self.rate_outputs = 0
+        self.rate_skipped = 0
+        """Ticks of output.rate whose time was not after the latest estimate's (nothing published)."""
+        self._last_tick_ns = 0
+        self.set_pose_sub: Subscription | None = None
         self._declaring = False
         self._log = node.get_logger()
 
@@ -310,7 +320,7 @@ class EstimatorRuntime:
         assert self.cdr is not None
         types = message_types(())
         out_qos = QoSProfile(depth=self.opts.output_depth, reliability=ReliabilityPolicy.RELIABLE)
-        names = topic_names(self.cfg.output.namespace)
+        names = topic_names(self.cfg.output.namespace, self.cfg.output.odometry_topic)
         keys = dict(TOPICS, **({PARAMETERS_TOPIC[0]: PARAMETERS_TOPIC[1]} if self.labels else {}))
         self.publishers = {
             key: self.node.create_publisher(types(t), names[key], out_qos)
@@ -338,6 +348,7 @@ class EstimatorRuntime:
                 self.raw_paths[topic] = path
         self.active_since_ns = self.node.get_clock().now().nanoseconds
         self.timer = self.node.create_timer(self.opts.diagnostics_period, self.publish_diagnostics)
+        self._activate_outputs()
         # everything built so far lives as long as the node: out of the garbage collector's walks, so
         # that a full collection does not hold a message up for tens of milliseconds
         gc.freeze()
@@ -346,9 +357,118 @@ class EstimatorRuntime:
             f'publishing under {self.cfg.output.namespace}'
         )
 
+    def _activate_outputs(self) -> None:
+        """TF (output.publish_tf) and the output timer (output.publish_on rate / both); one log line
+        saying which TF is published from what."""
+        cfg = self.cfg
+        assert cfg is not None
+        out = cfg.output
+        if out.publish_tf:
+            tf_type = tf_message_type()
+            if tf_type is None:
+                self._log.warning(
+                    'TF: not published: tf2_msgs is not installed (a ROS 2 install has it; in a venv: '
+                    'make tf2-msgs); everything else works'
+                )
+            else:
+                self.tf = TfOutput(
+                    self.node,
+                    out,
+                    cfg.state,
+                    tf_type,
+                    lambda: self.node.get_clock().now().nanoseconds,
+                )
+                self._log.info(self.tf.describe())
+        else:
+            self._log.info('TF: not published (output.publish_tf false)')
+        if out.set_pose_topic:
+            self.set_pose_sub = self.node.create_subscription(
+                PoseWithCovarianceStamped,
+                out.set_pose_topic,
+                self.on_set_pose,
+                QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
+            )
+        if out.on_rate:
+            self.rate_timer = self.node.create_timer(1.0 / out.rate, self.on_tick)
+            self._log.info(
+                f'outputs at {out.rate:g} Hz (node clock), predicted from the latest estimate'
+                + (' and on each processed measurement' if out.on_measurement else '')
+            )
+
+    def on_set_pose(self, msg: PoseWithCovarianceStamped) -> None:
+        """set_pose (robot_localization's): :meth:`Estimator.set_pose` at the message's stamp (its zero
+        stamp: the node clock's now); the NIS and whiteness windows restart.  Never raises."""
+        est, nis, monitor = self.est, self.nis, self.monitor
+        if est is None:
+            return
+        try:
+            st = msg.header.stamp
+            t = st.sec * 1_000_000_000 + st.nanosec
+            if t <= 0:
+                t = self.node.get_clock().now().nanoseconds
+            pose = msg.pose.pose
+            p, q = pose.position, pose.orientation
+            self.flush()
+            reason = est.set_pose(
+                t, (p.x, p.y, p.z), (q.x, q.y, q.z, q.w), list(msg.pose.covariance)
+            )
+        except Exception as exc:  # a bug must not stop the node
+            self._log.error(f'set_pose: unexpected {type(exc).__name__}: {exc}')
+            return
+        if reason:
+            self._log.warning(est.last_error, throttle_duration_sec=WARN_THROTTLE_S)
+            return
+        if nis is not None:
+            nis.clear()
+        if monitor is not None:
+            monitor.reset()
+        self._last_tick_ns = 0
+        if self.tf is not None:
+            self.tf.reset()
+        self._log.info(
+            f'set_pose at {t * 1e-9:.9f}: pose ({p.x:g}, {p.y:g}, {p.z:g}), probabilities back to '
+            f'the priors; earlier measurements are dropped'
+        )
+
+    def on_tick(self) -> None:
+        """output.rate: every output predicted to the node clock's now from the latest estimate (the
+        filters unchanged); nothing before the first estimate, nothing for a time not after the last
+        tick's and the latest estimate's.  Never raises."""
+        est = self.est
+        if est is None or est.bank.t_ns is None:
+            return
+        now = self.node.get_clock().now().nanoseconds
+        if now <= self._last_tick_ns:
+            return
+        self._last_tick_ns = now
+        if now < est.bank.t_ns:
+            self.rate_skipped += 1
+            return
+        try:
+            p = est.predicted(now)
+        except Exception as exc:  # a bug must not stop the node
+            self._log.error(
+                f'output at rate: unexpected {type(exc).__name__}: {exc}',
+                throttle_duration_sec=WARN_THROTTLE_S,
+            )
+            return
+        if p is not None and self.publish(p, rate=True):
+            self.rate_outputs += 1
+        if self.tf is not None:
+            self.tf.process()
+
     def deactivate(self) -> None:
         """Subscriptions, publishers and the timer removed (the estimator keeps its state)."""
         self.flush()
+        if self.tf is not None:
+            self.tf.destroy()
+            self.tf = None
+        if self.rate_timer is not None:
+            self.node.destroy_timer(self.rate_timer)
+            self.rate_timer = None
+        if self.set_pose_sub is not None:
+            self.node.destroy_subscription(self.set_pose_sub)
+            self.set_pose_sub = None
         self.raw_paths = {}
         self.contract_publishers = []
         for sub in self.subscriptions:
@@ -392,8 +512,11 @@ class EstimatorRuntime:
                 )
                 return
             if code == PUBLISH:
-                for k, pub in enumerate(self.contract_publishers):
-                    pub.publish(fast.message(k))
+                if self.on_measurement:
+                    for k, pub in enumerate(self.contract_publishers):
+                        pub.publish(fast.message(k))
+                    if self.tf is not None:
+                        self.tf.on_estimate(int(est.bank.t_ns or 0), est.bank.fused()[0])
                 return
             if code == NOT_FINITE:
                 self._not_finite(topic, int(est.bank.t_ns or 0))
@@ -426,8 +549,14 @@ class EstimatorRuntime:
             # a late measurement rolled the bank back: publish the newest estimate only (in time order);
             # node.publish_reapplied: every re-applied one, in stamp order (each stamp's last is replay's)
             processed = processed[-1:]
-        for p in processed:
-            self.publish(p)
+        if self.on_measurement:
+            for p in processed:
+                self.publish(p)
+            if processed and self.tf is not None:
+                # one TF per message (its streams share the stamp): the estimate after its last step
+                last = processed[-1]
+                if math.isfinite(float(np.add.reduce(last.mean))):
+                    self.tf.on_estimate(last.stamp_ns, last.mean)
         if fast is not None:
             fast.remember()
 
@@ -462,8 +591,14 @@ class EstimatorRuntime:
             elif step.innovation_covariance is not None:
                 monitor.add(p.measurement, step.innovation, step.innovation_covariance)
 
-    def publish(self, p: Processed) -> None:
-        """The contract messages of one processed measurement (CDR bytes); a non-finite one is counted, not published."""
+    @property
+    def on_measurement(self) -> bool:
+        """output.publish_on measurement or both: outputs on each processed measurement."""
+        return self.cfg is None or self.cfg.output.on_measurement
+
+    def publish(self, p: Processed, rate: bool = False) -> bool:
+        """The contract messages of one processed measurement (CDR bytes), or with ``rate`` of a tick's
+        prediction (and its TF); a non-finite one is counted, not published (False)."""
         est, cdr = self.est, self.cdr
         assert est is not None and cdr is not None
         params = (
@@ -478,15 +613,18 @@ class EstimatorRuntime:
             + add(p.covariance, axis=None)
             + (0.0 if params is None else add(params, axis=None))
         ):
-            self._not_finite(p.measurement, p.stamp_ns)
-            return
+            self._not_finite(p.measurement or 'a prediction to the output rate', p.stamp_ns)
+            return False
         pubs = self.publishers
         if not pubs:
-            return
+            return False
         for key, data in cdr.serialize(p.stamp_ns, p.probabilities, p.mean, p.covariance).items():
             pubs[key].publish(data)
         if params is not None:
             pubs['parameters'].publish(cdr.array('parameters', params))
+        if rate and self.tf is not None:
+            self.tf.on_estimate(p.stamp_ns, p.mean)
+        return True
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         """~/reset: filters and probabilities back to their priors."""
@@ -620,10 +758,31 @@ class EstimatorRuntime:
                     ('executor', opts.executor),
                     ('subscription reliability', opts.reliability),
                     ('output subscribers', self.output_subscribers()),
+                    *self.output_diagnostics(),
                 ],
             )
         )
         return DiagnosticArray(header=Header(stamp=now.to_msg()), status=statuses)
+
+    def output_diagnostics(self) -> list[tuple[str, Any]]:
+        """TF and output-rate KeyValues of the bank's status."""
+        cfg = self.cfg
+        assert cfg is not None
+        out: list[tuple[str, Any]] = []
+        if self.tf is not None:
+            self.tf.process()  # pending map -> odom past their deadline are counted now
+            out += self.tf.diagnostics()
+        else:
+            out.append(('tf', 'off' if not cfg.output.publish_tf else 'off: tf2_msgs not installed'))
+        if cfg.output.on_rate:
+            out += [('rate outputs', self.rate_outputs), ('rate ticks skipped', self.rate_skipped)]
+        est = self.est
+        if est is not None and cfg.output.set_pose_topic:
+            out += [
+                (f'set_pose {k}', est.set_pose_counts.get(k, 0))
+                for k in ('applied', 'not_finite', 'bad_covariance', 'bad_orientation', 'unsupported')
+            ]
+        return out
 
     def output_subscribers(self) -> int:
         """The fewest matched subscriptions over the contract publishers (0 when not active)."""
