@@ -65,9 +65,7 @@ class Bank(Protocol):
 
     def predict_to(self, t_ns: int) -> None: ...
 
-    def set_pose(
-        self, t_ns: int, names: Sequence[str], z: np.ndarray, Z: np.ndarray
-    ) -> None: ...
+    def set_pose(self, t_ns: int, names: Sequence[str], z: np.ndarray, Z: np.ndarray) -> None: ...
 
     def markov_matrix(self, dt_ns: int) -> np.ndarray: ...
 
@@ -643,9 +641,7 @@ class Estimator:
             mean, cov = np.array(mean), np.array(cov)
         finally:
             bank_restore(bank, snap)
-        return Processed(
-            t_ns, '', 'predicted', probabilities, mean, cov, StepResult('predicted')
-        )
+        return Processed(t_ns, '', 'predicted', probabilities, mean, cov, StepResult('predicted'))
 
     # ------------------------------------------------------------------ the bank
 

@@ -219,9 +219,7 @@ def test_prediction_leaves_the_bank_unchanged_and_is_each_models_motion():
 
 
 def test_prediction_in_imm_moves_the_probabilities_by_the_chain():
-    est = cv_estimator(
-        mode='imm', mean_sojourn_times=[2.0, 1.0], min_probability=0.0
-    )
+    est = cv_estimator(mode='imm', mean_sojourn_times=[2.0, 1.0], min_probability=0.0)
     bank = est.bank
     last = bank.t_ns
     assert last is not None
@@ -241,7 +239,9 @@ def ugv_rate():
     cfg = parse_config(load_params_file(ROOT / 'config' / 'ugv.yaml'))
     plain = replay(UGV, cfg)
     rated = replay(UGV, cfg, output_rate=50.0)
-    both_cfg = parse_config({**load_params_file(ROOT / 'config' / 'ugv.yaml'), 'output.publish_on': 'both'})
+    both_cfg = parse_config(
+        {**load_params_file(ROOT / 'config' / 'ugv.yaml'), 'output.publish_on': 'both'}
+    )
     both = replay(UGV, both_cfg, output_rate=50.0)
     return cfg, plain, rated, both
 
@@ -282,7 +282,9 @@ def test_each_tick_is_the_prediction_from_the_last_measurement_before_it(ugv_rat
 def test_replay_output_rate_bad_value_is_an_error(tmp_path):
     from mm_estimator.cli.main import main
 
-    rc = main(['replay', str(UGV), '--params', str(ROOT / 'config' / 'ugv.yaml'), '--output-rate', '-1'])
+    rc = main(
+        ['replay', str(UGV), '--params', str(ROOT / 'config' / 'ugv.yaml'), '--output-rate', '-1']
+    )
     assert rc == 2
 
 

@@ -276,7 +276,7 @@ OUTPUT = Block(
             'odometry_topic',
             Type.STRING,
             '',
-            'the odometry output\'s topic (e.g. `/odometry/filtered`, as nav2\'s examples expect); '
+            "the odometry output's topic (e.g. `/odometry/filtered`, as nav2's examples expect); "
             "'': `<namespace>/odometry`",
         ),
         Parameter(
@@ -312,7 +312,7 @@ OUTPUT = Block(
             'transform_max_age',
             Type.DOUBLE,
             0.5,
-            'seconds: the odom -> base transforms interpolated at an estimate\'s stamp must be at most '
+            "seconds: the odom -> base transforms interpolated at an estimate's stamp must be at most "
             'this far from it, and an estimate waits at most this long (node clock) for them; '
             'otherwise map -> odom is not published (counted); never blocks',
             check=positive,
@@ -322,7 +322,7 @@ OUTPUT = Block(
             Type.DOUBLE,
             30.0,
             "Hz (robot_localization's `frequency`): with `publish_on` rate or both, every output "
-            'predicted to the tick\'s time (node clock; sim time honoured) from the latest estimate',
+            "predicted to the tick's time (node clock; sim time honoured) from the latest estimate",
             check=positive,
         ),
         Parameter(
@@ -336,7 +336,7 @@ OUTPUT = Block(
             'set_pose_topic',
             Type.STRING,
             'set_pose',
-            'geometry_msgs/msg/PoseWithCovarianceStamped that sets the pose (relative: in the node\'s '
+            "geometry_msgs/msg/PoseWithCovarianceStamped that sets the pose (relative: in the node's "
             "namespace, as robot_localization's `set_pose`); '': none",
         ),
     ),

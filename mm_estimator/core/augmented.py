@@ -1184,7 +1184,11 @@ class AugmentedBank:
             assert isinstance(m, _EKF)
             d = len(m.slots)
             x, P = np.zeros(d), np.eye(d) * small
-            own = [(a, list(m.model.states).index(s)) for a, s in enumerate(names) if s in m.model.states]
+            own = [
+                (a, list(m.model.states).index(s))
+                for a, s in enumerate(names)
+                if s in m.model.states
+            ]
             if own:
                 rows, cols = [a for a, _ in own], [i for _, i in own]
                 x[cols] = z[rows]

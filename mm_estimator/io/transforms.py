@@ -204,7 +204,7 @@ class TfEncoder:
         self.T, self.frame_id, self.child_frame_id = types, frame_id, child_frame_id
         a = bytes(serialize(self.message(Transform(1, (0.0,) * 3, (0.0,) * 4)), TF_TYPE))
         vals = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0)
-        b = bytes(serialize(self.message(Transform(1, vals[:3], vals[3:])), TF_TYPE))  # type: ignore[arg-type]
+        b = bytes(serialize(self.message(Transform(1, vals[:3], vals[3:])), TF_TYPE))
         head = len(a) - 56
         if (
             a[:head] != b[:head]

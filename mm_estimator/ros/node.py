@@ -553,7 +553,7 @@ class EstimatorRuntime:
             for p in processed:
                 self.publish(p)
             if processed and self.tf is not None:
-                # one TF per message (its streams share the stamp): the estimate after its last step
+                # the estimate after the message's last step (its streams share the stamp)
                 last = processed[-1]
                 if math.isfinite(float(np.add.reduce(last.mean))):
                     self.tf.on_estimate(last.stamp_ns, last.mean)
@@ -623,7 +623,7 @@ class EstimatorRuntime:
         if params is not None:
             pubs['parameters'].publish(cdr.array('parameters', params))
         if rate and self.tf is not None:
-            self.tf.on_estimate(p.stamp_ns, p.mean)
+            self.tf.on_estimate(p.stamp_ns, p.mean, final=True)
         return True
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
@@ -770,17 +770,25 @@ class EstimatorRuntime:
         assert cfg is not None
         out: list[tuple[str, Any]] = []
         if self.tf is not None:
-            self.tf.process()  # pending map -> odom past their deadline are counted now
+            self.tf.idle()  # a held estimate goes out; pending map -> odom past their deadline counted
             out += self.tf.diagnostics()
         else:
-            out.append(('tf', 'off' if not cfg.output.publish_tf else 'off: tf2_msgs not installed'))
+            out.append(
+                ('tf', 'off' if not cfg.output.publish_tf else 'off: tf2_msgs not installed')
+            )
         if cfg.output.on_rate:
             out += [('rate outputs', self.rate_outputs), ('rate ticks skipped', self.rate_skipped)]
         est = self.est
         if est is not None and cfg.output.set_pose_topic:
             out += [
                 (f'set_pose {k}', est.set_pose_counts.get(k, 0))
-                for k in ('applied', 'not_finite', 'bad_covariance', 'bad_orientation', 'unsupported')
+                for k in (
+                    'applied',
+                    'not_finite',
+                    'bad_covariance',
+                    'bad_orientation',
+                    'unsupported',
+                )
             ]
         return out
 

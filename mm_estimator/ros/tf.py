@@ -7,7 +7,9 @@ tf2_msgs/msg/TFMessage must be installed (every ROS 2 install has it; here ``mak
 it :func:`tf_message_type` is None and the node warns once and publishes no TF.
 
 * world frame == odom frame (a local instance): T(odom, base) = the fused pose, published at each
-  estimate (stamp + ``output.transform_time_offset``), once per stamp, in stamp order.
+  estimate (stamp + ``output.transform_time_offset``), once per stamp, in stamp order: the last
+  estimate at a stamp (a measurement's estimate goes out when one of a later stamp comes, or at the
+  next diagnostics period when none does; a rate tick's at once).
 * world frame != odom frame (a global instance, ``world_frame: map``):
   T(map, odom) = T(map, base) T(odom, base)⁻¹, with T(odom, base) from /tf at the estimate's stamp,
   interpolated between the two transforms around it (each within ``output.transform_max_age``).  An
@@ -98,6 +100,9 @@ class TfOutput:
         self.buffer = TransformBuffer(keep_ns=max(10 * self.max_age_ns, 2_000_000_000))
         self.pending: deque[tuple[int, Transform, int]] = deque()
         self.last_stamp_ns: int | None = None
+        """The stamp of the last estimate given out (published or queued)."""
+        self.held: tuple[int, np.ndarray] | None = None
+        self._idle_seen: tuple[int, np.ndarray] | None = None
         self.published = 0
         self.no_transform = 0
         self.received = 0
@@ -127,18 +132,44 @@ class TfOutput:
 
     # ------------------------------------------------------------------ estimates in
 
-    def on_estimate(self, stamp_ns: int, mean: np.ndarray) -> None:
-        """An estimate of the fused state at stamp_ns (one per stamp: a later one of the same stamp
-        replaces a pending one; one before the last published is ignored)."""
+    def on_estimate(self, stamp_ns: int, mean: np.ndarray, final: bool = False) -> None:
+        """An estimate of the fused state at stamp_ns.  One TF per stamp, the last estimate at it: a
+        measurement's estimate (``final`` False) is held until one of a later stamp comes (several
+        messages may share a stamp), a tick's (``final``) goes out at once.  One stamped before the last
+        given is ignored."""
+        held = self.held
+        if held is not None:
+            if stamp_ns == held[0]:
+                self.held = (stamp_ns, mean.copy())
+                if final:
+                    self.flush()
+                return
+            if stamp_ns < held[0]:
+                return
+            self.flush()
         if self.last_stamp_ns is not None and stamp_ns <= self.last_stamp_ns:
             return
+        self.held = (stamp_ns, mean.copy())
+        if final:
+            self.flush()
+
+    def idle(self) -> None:
+        """The timer's call: an estimate held since the previous call goes out (nothing came after it)."""
+        if self.held is not None and self.held is self._idle_seen:
+            self.flush()
+        self._idle_seen = self.held
+        self.process()
+
+    def flush(self) -> None:
+        """The held estimate out: published (odom -> base), or queued for its odom transform (map -> odom)."""
+        held, self.held = self.held, None
+        if held is None:
+            return
+        stamp_ns, mean = held
+        self.last_stamp_ns = stamp_ns
         T = self.pose(stamp_ns, mean)
         if not self.relay:
             self._publish(T)
-            return
-        if self.pending and self.pending[-1][0] >= stamp_ns:
-            if self.pending[-1][0] == stamp_ns:
-                self.pending[-1] = (stamp_ns, T, self.pending[-1][2])
             return
         self.pending.append((stamp_ns, T, self.clock_ns() + self.max_age_ns))
         if len(self.pending) > MAX_PENDING:
@@ -149,6 +180,7 @@ class TfOutput:
     def reset(self) -> None:
         """After a set_pose: TF may go back in time once (a stamp before the last published is taken)."""
         self.pending.clear()
+        self.held = self._idle_seen = None
         self.last_stamp_ns = None
 
     def on_tf(self, msg: Any) -> None:
@@ -192,7 +224,6 @@ class TfOutput:
         pub = self.publisher
         if pub is None:
             return
-        self.last_stamp_ns = T.stamp_ns
         stamped = Transform(T.stamp_ns + self.offset_ns, T.t, T.q)
         pub.publish(self.encoder.encode(stamped))
         self.published += 1
