@@ -165,7 +165,9 @@ class EstimatorRuntime:
         self.rate_outputs = 0
         self.rate_skipped = 0
         """Ticks of output.rate whose time was not after the latest estimate's (nothing published)."""
-        self._last_tick_ns = 0
+        self._next_tick_ns: int | None = None
+        """The next tick of output.rate (node clock, ns)."""
+        self._period_ns = 0
         self.set_pose_sub: Subscription | None = None
         self._declaring = False
         self._log = node.get_logger()
@@ -389,6 +391,8 @@ class EstimatorRuntime:
                 QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
             )
         if out.on_rate:
+            self._period_ns = max(1, round(1e9 / out.rate))
+            self._next_tick_ns = None
             self.rate_timer = self.node.create_timer(1.0 / out.rate, self.on_tick)
             self._log.info(
                 f'outputs at {out.rate:g} Hz (node clock), predicted from the latest estimate'
@@ -422,7 +426,7 @@ class EstimatorRuntime:
             nis.clear()
         if monitor is not None:
             monitor.reset()
-        self._last_tick_ns = 0
+        self._next_tick_ns = None
         if self.tf is not None:
             self.tf.reset()
         self._log.info(
@@ -431,29 +435,37 @@ class EstimatorRuntime:
         )
 
     def on_tick(self) -> None:
-        """output.rate: every output predicted to the node clock's now from the latest estimate (the
-        filters unchanged); nothing before the first estimate, nothing for a time not after the last
-        tick's and the latest estimate's.  Never raises."""
+        """output.rate: the outputs at the ticks of the node clock's grid (multiples of 1 / rate) up to
+        now that were not given yet, each predicted to its tick from the latest estimate (the filters
+        unchanged).  Called by the timer and before each message (so that a tick goes out before a
+        message stamped after it is applied, even when the timer is late under load).  Nothing before the
+        first estimate; a tick the estimate already passed is skipped (counted).  Never raises."""
         est = self.est
         if est is None or est.bank.t_ns is None:
             return
         now = self.node.get_clock().now().nanoseconds
-        if now <= self._last_tick_ns:
-            return
-        self._last_tick_ns = now
-        if now < est.bank.t_ns:
-            self.rate_skipped += 1
+        nxt = self._next_tick_ns
+        if nxt is None:
+            # the first grid point after the first estimate
+            nxt = self._next_tick_ns = (est.bank.t_ns // self._period_ns + 1) * self._period_ns
+        if now < nxt:
             return
         try:
-            p = est.predicted(now)
+            while nxt <= now:
+                last = est.bank.t_ns
+                if last is not None and nxt < last:
+                    self.rate_skipped += 1
+                else:
+                    p = est.predicted(nxt)
+                    if p is not None and self.publish(p, rate=True):
+                        self.rate_outputs += 1
+                nxt += self._period_ns
         except Exception as exc:  # a bug must not stop the node
             self._log.error(
                 f'output at rate: unexpected {type(exc).__name__}: {exc}',
                 throttle_duration_sec=WARN_THROTTLE_S,
             )
-            return
-        if p is not None and self.publish(p, rate=True):
-            self.rate_outputs += 1
+        self._next_tick_ns = nxt
         if self.tf is not None:
             self.tf.process()
 
@@ -501,6 +513,8 @@ class EstimatorRuntime:
         if est is None:
             return
         self.last_receipt_ns[topic] = time.monotonic_ns()
+        if self.rate_timer is not None:
+            self.on_tick()
         fast = self.raw_paths.get(topic)
         if fast is not None and type(msg) is bytes:
             try:

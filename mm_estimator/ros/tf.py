@@ -54,6 +54,15 @@ TF_QOS = QoSProfile(
 )
 """tf2_ros's DynamicBroadcasterQoS and DynamicListenerQoS (depth 100, reliable, volatile)."""
 
+TF_LISTENER_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1000,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+"""The /tf subscription of map -> odom: DynamicListenerQoS but depth 1000 (the reader's own queue: with
+tf2_ros's 100 a busy node lost odom -> base transforms here while its own map -> odom came back on /tf)."""
+
 TF_STATIC_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=100,
@@ -107,7 +116,9 @@ class TfOutput:
         self.no_transform = 0
         self.received = 0
         if self.relay:
-            self.subscription = node.create_subscription(tf_type, TF_TOPIC, self.on_tf, TF_QOS)
+            self.subscription = node.create_subscription(
+                tf_type, TF_TOPIC, self.on_tf, TF_LISTENER_QOS
+            )
 
     def describe(self) -> str:
         """The start-up log line: which TF, from what."""
