@@ -357,3 +357,17 @@ def test_zero_quaternion_is_rejected():
     assert est.set_pose(5_000_000_000, (0, 0, 0), (0, 0, 0, 0), list(np.eye(6).ravel())) == (
         'bad_orientation'
     )
+
+
+def test_dual_launch_file_compiles_and_names_the_two_configs():
+    import py_compile
+
+    launch = ROOT / 'launch' / 'dual.launch.py'
+    py_compile.compile(str(launch), doraise=True)
+    text = launch.read_text()
+    for name in ('ugv_local.yaml', 'ugv_global.yaml'):
+        assert name in text and (ROOT / 'config' / name).is_file()
+    local = parse_config(load_params_file(ROOT / 'config' / 'ugv_local.yaml', '/**')).output
+    glob = parse_config(load_params_file(ROOT / 'config' / 'ugv_global.yaml', '/**')).output
+    assert local.tf_frames == ('odom', 'base_link') and glob.tf_frames == ('map', 'odom')
+    assert local.on_rate and glob.on_measurement

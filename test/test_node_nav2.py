@@ -264,7 +264,8 @@ def test_rate_outputs_are_replays_prediction_from_the_last_applied_measurement(d
     n = min(len(dual['local_state']), len(dual['local_odom']), len(dual['local_covariance']))
     assert n > 0.9 * SECONDS * 50
     unmatched = []
-    latest = []
+    lag = []  # measurements between the tick's base and the last one stamped at or before the tick
+    j = 0  # the node's base estimate only moves forward: search from the previous tick's base
     for k in range(n):
         T = dual['local_odom'][k][0]
         want_mean = dual['local_state'][k]
@@ -272,10 +273,8 @@ def test_rate_outputs_are_replays_prediction_from_the_last_applied_measurement(d
         want_p = dual['local_probabilities'][k]
         i = int(np.searchsorted(snap_stamps, T, side='right')) - 1
         found = None
-        for back in range(0, 400):  # a loaded node lags the clock: its latest estimate is older
-            if i - back < 0:
-                break
-            bank_restore(est.bank, snaps[i - back][1])
+        for m in range(j, i + 1):
+            bank_restore(est.bank, snaps[m][1])
             p = est.predicted(T)
             assert p is not None
             if (
@@ -283,15 +282,17 @@ def test_rate_outputs_are_replays_prediction_from_the_last_applied_measurement(d
                 and np.abs(p.covariance.ravel() - want_cov).max() < 1e-9
                 and np.abs(p.probabilities - want_p).max() < 1e-9
             ):
-                found = back
+                found = m
                 break
         if found is None:
             unmatched.append(T)
         else:
-            latest.append(found)
-    assert not unmatched, f'{len(unmatched)} of {n} outputs match no prediction: {unmatched[:5]}'
-    # how far behind the clock the node's latest estimate was (messages), for the failure message
-    assert len(latest) == n, np.bincount(latest)
+            j = found
+            lag.append(i - found)
+    assert not unmatched, (
+        f'{len(unmatched)} of {n} outputs match no prediction: {unmatched[:5]}; lag of the matched '
+        f'{np.bincount(lag) if lag else None}'
+    )
 
 
 # ----------------------------------------------------------------------------- one node: set_pose etc.

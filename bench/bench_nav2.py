@@ -1,0 +1,348 @@
+"""The node at a robot's rates: IMU 1 kHz, wheel odometry 100 Hz, GNSS 10 Hz into J = 3, TF on; and a relay node.
+
+One publisher process sends the three streams for a few seconds (sensor_msgs/Imu every 1 ms, nav_msgs/Odometry
+every 10 ms, sensor_msgs/NavSatFix every 100 ms; every header stamp unique, so an output's stamp names the
+message it answers); the node runs three unicycle EKF members (no_slip, slip, agile) in imm mode with
+``output.publish_tf: true`` and ``output.publish_on: measurement``.  Reported: sent, received and processed
+by the node, lost, the latency from a message's publication to the receipt of its odometry output here
+(p50, p99), and the same for a relay node (bench_node's latency floor: the node's QoS and executor, four
+fixed outputs per message, no estimation) in the same run.  Asserts nothing.
+
+Run: ``python bench/bench_nav2.py [--seconds 5]`` (about a minute).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / 'bench'))
+
+import bench_node  # noqa: E402  (the Observer, serve() and the CPU helpers)
+
+NAMESPACE = bench_node.NAMESPACE
+BASE_NS = 1_000_000_000_000
+TOPICS = {
+    '/bench/imu': 'sensor_msgs/msg/Imu',
+    '/bench/wheel': 'nav_msgs/msg/Odometry',
+    '/bench/gnss': 'sensor_msgs/msg/NavSatFix',
+}
+DATUM = (55.6572, 12.2696, 40.0)
+
+
+OPTIONS = {'tf': True}  # set by --no-tf
+
+
+def params() -> dict:
+    """Three unicycles with a gyro bias (calm, slipping, agile) in imm; IMU yaw and gyro, wheel speed and yaw
+    rate, GNSS x, y; TF on, outputs per measurement; the node's default (best effort) subscriptions."""
+    flat: dict = {
+        'state': ['x', 'y', 'yaw', 'v', 'wz', 'gyro_bias_z', 'wheel_slip', 'vx', 'vy'],
+        'mode': 'imm',
+        'min_probability': 0.01,
+        'mean_sojourn_times': [5.0, 3.0, 3.0],
+        'models': ['no_slip', 'slip', 'agile'],
+        'measurements': ['wheel_speed', 'wheel_yaw_rate', 'imu_yaw', 'gyro', 'gnss'],
+        'output.namespace': NAMESPACE,
+        'output.publish_tf': OPTIONS['tf'],
+        'output.publish_on': 'measurement',
+        'node.diagnostics_period': 0.5,
+    }
+    for name, q, slip in (('no_slip', 0.5, False), ('slip', 0.5, True), ('agile', 5.0, False)):
+        flat.update(
+            {
+                f'model.{name}.kind': 'unicycle',
+                f'model.{name}.q': [q, 0.05],
+                f'model.{name}.gyro_bias': True,
+                f'model.{name}.q_bias': 1e-6,
+                f'model.{name}.prior': 1.0 / 3,
+            }
+        )
+        if slip:
+            flat[f'model.{name}.wheel_slip'] = True
+            flat[f'model.{name}.q_slip'] = 5.0
+    meas = {
+        'wheel_speed': (
+            '/bench/wheel',
+            'nav_msgs/msg/Odometry',
+            'twist.twist.linear.x',
+            'v + wheel_slip',
+        ),
+        'wheel_yaw_rate': ('/bench/wheel', 'nav_msgs/msg/Odometry', 'twist.twist.angular.z', 'wz'),
+        'imu_yaw': ('/bench/imu', 'sensor_msgs/msg/Imu', 'orientation.yaw', 'yaw'),
+        'gyro': ('/bench/imu', 'sensor_msgs/msg/Imu', 'angular_velocity.z', 'wz + gyro_bias_z'),
+    }
+    for name, (topic, type_, field, state) in meas.items():
+        flat.update(
+            {
+                f'measurement.{name}.topic': topic,
+                f'measurement.{name}.type': type_,
+                f'measurement.{name}.fields': [field],
+                f'measurement.{name}.states': [state],
+                f'measurement.{name}.noise': 'message',
+            }
+        )
+    flat.update(
+        {
+            'measurement.gnss.topic': '/bench/gnss',
+            'measurement.gnss.type': 'sensor_msgs/msg/NavSatFix',
+            'measurement.gnss.fields': ['position.x', 'position.y'],
+            'measurement.gnss.states': ['x', 'y'],
+            'measurement.gnss.noise': 'message',
+            'measurement.gnss.datum': list(DATUM),
+        }
+    )
+    return flat
+
+
+def run_publisher(seconds: float, out: str) -> None:
+    """The three streams on a 1 ms grid (IMU every tick, wheel every 10th with stamp + 100 us, GNSS every
+    100th with stamp + 200 us); the (stamp, send time) of every message into <out>/sent.npy."""
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Imu, NavSatFix
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node(f'bench_nav2_publisher_{os.getpid()}', context=ctx)
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT)
+    imu_pub = node.create_publisher(Imu, '/bench/imu', qos)
+    wheel_pub = node.create_publisher(Odometry, '/bench/wheel', qos)
+    gnss_pub = node.create_publisher(NavSatFix, '/bench/gnss', qos)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not all(
+        p.get_subscription_count() for p in (imu_pub, wheel_pub, gnss_pub)
+    ):
+        time.sleep(0.02)
+    time.sleep(1.0)
+    imu, wheel, fix = Imu(), Odometry(), NavSatFix()
+    imu.header.frame_id = wheel.header.frame_id = 'base_link'
+    wheel.child_frame_id, fix.header.frame_id = 'base_link', 'gnss'
+    imu.orientation_covariance[0::4] = [1e-4] * 3
+    imu.angular_velocity_covariance[0::4] = [1e-4] * 3
+    imu.linear_acceleration_covariance[0::4] = [1e-2] * 3
+    wheel.twist.covariance[0::7] = [1e-2] * 6
+    fix.status.status = 0
+    fix.position_covariance[0::4] = [0.25, 0.25, 1.0]
+    fix.position_covariance_type = 2
+    n = int(seconds * 1000)
+    sent = np.zeros((2, n + n // 10 + n // 100 + 3), np.int64)
+    i = 0
+    start = time.monotonic_ns()
+    v, w = 1.0, 0.2
+    for k in range(n):
+        due = start + k * 1_000_000
+        now = time.monotonic_ns()
+        if due > now:
+            time.sleep((due - now) * 1e-9)
+        t = k * 1e-3
+        yaw = w * t
+        stamp = BASE_NS + k * 1_000_000
+        imu.header.stamp.sec, imu.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+        imu.orientation.z, imu.orientation.w = math.sin(yaw / 2), math.cos(yaw / 2)
+        imu.angular_velocity.z = w
+        sent[:, i] = stamp, time.monotonic_ns()
+        imu_pub.publish(imu)
+        i += 1
+        if k % 10 == 0:
+            s = stamp + 100_000
+            wheel.header.stamp.sec, wheel.header.stamp.nanosec = divmod(s, 1_000_000_000)
+            wheel.twist.twist.linear.x, wheel.twist.twist.angular.z = v, w
+            sent[:, i] = s, time.monotonic_ns()
+            wheel_pub.publish(wheel)
+            i += 1
+        if k % 100 == 0:
+            s = stamp + 200_000
+            x, y = v / w * math.sin(yaw), v / w * (1 - math.cos(yaw))
+            fix.header.stamp.sec, fix.header.stamp.nanosec = divmod(s, 1_000_000_000)
+            fix.latitude = DATUM[0] + y / 6_371_000 * 180 / math.pi
+            fix.longitude = (
+                DATUM[1] + x / (6_371_000 * math.cos(math.radians(DATUM[0]))) * 180 / math.pi
+            )
+            fix.altitude = DATUM[2]
+            sent[:, i] = s, time.monotonic_ns()
+            gnss_pub.publish(fix)
+            i += 1
+    np.save(Path(out) / 'sent.npy', sent[:, :i])
+    time.sleep(0.5)
+    node.destroy_node()
+    ctx.try_shutdown()
+
+
+def run_relay() -> None:
+    """The latency floor on the three topics: bench_node's relay (four fixed outputs per message, the
+    odometry with the message's stamp), subscribed raw with the node's QoS."""
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.experimental import EventsExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rclpy.serialization import serialize_message
+    from rclpy.signals import SignalHandlerOptions
+    from sensor_msgs.msg import Imu, NavSatFix
+    from std_msgs.msg import Float64MultiArray
+
+    from mm_estimator.config.node_options import node_options
+    from mm_estimator.io.outputs import TOPICS as OUT, topic_names
+    from mm_estimator.ros.node import subscription_qos
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node('mm_estimator', context=ctx)
+    names = topic_names(NAMESPACE)
+    out_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    sizes = {'model_probabilities': 3, 'state': 9, 'covariance': 81}
+    fixed = []
+    odom_pub = None
+    odom = bytearray()
+    for key, type_name in OUT.items():
+        cls = Odometry if type_name.endswith('Odometry') else Float64MultiArray
+        pub = node.create_publisher(cls, names[key], out_qos)
+        msg = cls() if cls is Odometry else Float64MultiArray(data=[0.5] * sizes[key])
+        if cls is Odometry:
+            odom_pub, odom = pub, bytearray(serialize_message(msg))
+        else:
+            fixed.append((pub, serialize_message(msg)))
+
+    def cb(raw: bytes) -> None:
+        for pub, data in fixed:
+            pub.publish(data)
+        odom[4:12] = raw[4:12]
+        odom_pub.publish(bytes(odom))
+
+    qos = subscription_qos(node_options({}))
+    for topic, cls in (
+        ('/bench/imu', Imu),
+        ('/bench/wheel', Odometry),
+        ('/bench/gnss', NavSatFix),
+    ):
+        node.create_subscription(cls, topic, cb, qos, raw=True)
+    import signal
+
+    stop: list[int] = []
+    signal.signal(signal.SIGINT, lambda *a: stop.append(1))
+    ex = EventsExecutor(context=ctx)
+    ex.add_node(node)
+    while not stop:
+        ex.spin_once(timeout_sec=0.1)
+    node.destroy_node()
+    ctx.try_shutdown()
+
+
+def measure(kind: str, seconds: float, env: dict, obs: bench_node.Observer, tmp: Path) -> dict:
+    """One run: the target (node or relay) up, the publisher, the latencies from the observer's receipts."""
+    from mm_estimator.config.params import write_params_file
+
+    if kind == 'node':
+        path = tmp / 'nav2_bench.yaml'
+        write_params_file(path, params())
+        cmd = [
+            sys.executable,
+            '-m',
+            'mm_estimator.ros.node',
+            '--ros-args',
+            '--params-file',
+            str(path),
+        ]
+    else:
+        cmd = [sys.executable, __file__, '--relay']
+    target = bench_node.start(cmd, env)
+    try:
+        deadline = time.monotonic() + 60
+        while obs.odom.get_publisher_count() == 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.0)
+        del obs.receipts[:]
+        cpu0 = bench_node.cpu_seconds(target.pid)
+        out = tmp / kind
+        out.mkdir(parents=True)
+        pub = bench_node.start(
+            [sys.executable, __file__, '--publisher', str(seconds), str(out)], env
+        )
+        pub.wait(seconds + 60)
+        cpu = bench_node.cpu_seconds(target.pid) - cpu0
+        bench_node.settle(obs.count)
+        processed = -1
+        for s in obs.diag.status if obs.diag is not None else ():
+            if s.name.startswith('mm_estimator: bank'):
+                processed = int({kv.key: kv.value for kv in s.values}['processed measurements'])
+    finally:
+        target.send_signal(2)
+        target.wait(15)
+    sent = np.load(out / 'sent.npy')
+    when = dict(zip(sent[0].tolist(), sent[1].tolist()))
+    rec = np.frombuffer(obs.receipts, np.int64).reshape(-1, 2)
+    lat = np.array([r - when[s] for s, r in rec.tolist() if s in when]) * 1e-6
+    answered = len({s for s, _ in rec.tolist()} & set(when))
+    return {
+        'kind': kind,
+        'sent': sent.shape[1],
+        'answered': answered,
+        'outputs': len(rec),
+        'processed': processed,
+        'p50': float(np.percentile(lat, 50)) if lat.size else math.nan,
+        'p99': float(np.percentile(lat, 99)) if lat.size else math.nan,
+        'cpu': cpu / seconds,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--seconds', type=float, default=5.0, help='publishing time (default 5)')
+    ap.add_argument(
+        '--no-tf', action='store_true', help='the node with output.publish_tf false too'
+    )
+    ap.add_argument('--publisher', nargs=2, help=argparse.SUPPRESS)
+    ap.add_argument('--relay', action='store_true', help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.publisher:
+        run_publisher(float(args.publisher[0]), args.publisher[1])
+        return 0
+    if args.relay:
+        run_relay()
+        return 0
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONPATH=str(ROOT))
+    env.setdefault('ROS_DOMAIN_ID', str(60 + os.getpid() % 40))
+    env.setdefault('OPENBLAS_NUM_THREADS', '1')
+    os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
+    print(
+        f'bench_nav2: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}; IMU 1 kHz, wheel '
+        f'100 Hz, GNSS 10 Hz for {args.seconds:g} s; J = 3, TF on; ROS_DOMAIN_ID {env["ROS_DOMAIN_ID"]}',
+        flush=True,
+    )
+    obs = bench_node.Observer(env)
+    rows = []
+    try:
+        with tempfile.TemporaryDirectory(prefix='bench_nav2_') as tmp:
+            for kind in ('relay', 'node'):
+                rows.append(measure(kind, args.seconds, env, obs, Path(tmp)))
+            if args.no_tf:
+                OPTIONS['tf'] = False
+                rows.append(measure('node', args.seconds, env, obs, Path(tmp) / 'no_tf'))
+                rows[-1]['kind'] = 'node, no TF'
+    finally:
+        obs.close()
+    print('| target | sent | answered | outputs | processed | lost | p50 ms | p99 ms | CPU |')
+    print('|---|---|---|---|---|---|---|---|---|')
+    for r in rows:
+        print(
+            f'| {r["kind"]} | {r["sent"]} | {r["answered"]} | {r["outputs"]} | {r["processed"]} | '
+            f'{r["sent"] - r["answered"]} | {r["p50"]:.2f} | {r["p99"]:.2f} | {r["cpu"]:.0%} |'
+        )
+    relay, node = rows[:2]
+    print(f'node p99 / relay p99: {node["p99"] / relay["p99"]:.2f}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
