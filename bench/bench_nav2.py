@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -193,7 +192,8 @@ def run_relay() -> None:
     from std_msgs.msg import Float64MultiArray
 
     from mm_estimator.config.node_options import node_options
-    from mm_estimator.io.outputs import TOPICS as OUT, topic_names
+    from mm_estimator.io.outputs import TOPICS as OUT
+    from mm_estimator.io.outputs import topic_names
     from mm_estimator.ros.node import subscription_qos
 
     ctx = rclpy.Context()
