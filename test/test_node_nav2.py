@@ -142,7 +142,8 @@ def dual(ros, env, ugv_slice, tmp_path_factory):
         ), local.text() + glob.text()
         assert local.alive() and glob.alive(), local.text() + glob.text()
         assert tf_msgs == [] and local_odom == []  # nothing before the first measurement
-        player = start_player(ugv_slice, env, RATE, TOPICS, ['--clock'])
+        # the player waits for one subscriber per topic: time for the other node's to match too
+        player = start_player(ugv_slice, env, RATE, TOPICS, ['--clock', '--start-delay', '3'])
         finish_player(player)
         counts: list[tuple[int, int, int]] = []
         assert wait_for(
@@ -198,9 +199,8 @@ def test_local_tf_is_its_odometry_in_order_at_the_rate(dual, ugv_slice):
     assert len(ob) > 0.9 * SECONDS * 50
     stamps = np.array([T.stamp_ns for T in ob])
     assert np.all(np.diff(stamps) > 0), 'TF stamps in order, one per stamp'
-    first_measurement = min(
-        t for chunk in stream_sorted(ugv_slice, {'/imu': ''}) for t, *_ in chunk
-    )
+    topics = Estimator(load_config(LOCAL)).topic_types
+    first_measurement = min(t for chunk in stream_sorted(ugv_slice, topics) for t, *_ in chunk)
     assert stamps[0] >= first_measurement  # no TF before initialisation
     # 50 +- 1 per simulated second (the whole seconds between the first and the last)
     sec = (stamps - stamps[0]) // 1_000_000_000
