@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import bisect
 import math
+import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -18,6 +19,8 @@ import numpy as np
 from mm_estimator.io.messages import rpy_to_quaternion
 
 TF_TYPE = 'tf2_msgs/msg/TFMessage'
+_STAMP = struct.Struct('<iI')
+_SEVEN = struct.Struct('<7d')
 
 PLANAR_EXCLUDED = ('z', 'roll', 'pitch')
 """What a planar bank publishes as 0 in its odometry and TF (REP 105's 2D navigation)."""
@@ -174,9 +177,15 @@ class PoseTransform:
 
     def __init__(self, state: Sequence[str], planar: bool = False):
         self.pos, self.rpy = pose_indices(state, planar)
+        self._pos = [(k, i) for k, i in enumerate(self.pos) if i >= 0]
+        self._angles = any(i >= 0 for i in self.rpy)
 
     def __call__(self, stamp_ns: int, mean: np.ndarray) -> Transform:
-        p = [0.0 if i < 0 else float(mean[i]) for i in self.pos]
+        p = [0.0, 0.0, 0.0]
+        for k, i in self._pos:
+            p[k] = float(mean[i])
+        if not self._angles:
+            return Transform(stamp_ns, (p[0], p[1], p[2]), (0.0, 0.0, 0.0, 1.0))
         a = [0.0 if i < 0 else float(mean[i]) for i in self.rpy]
         return Transform(stamp_ns, (p[0], p[1], p[2]), _unit(rpy_to_quaternion(*a)))
 
@@ -212,7 +221,8 @@ class TfEncoder:
             or a[8:16] != np.array([0, 1], '<i4').tobytes()
         ):
             raise RuntimeError(f'unexpected CDR layout of {TF_TYPE}')
-        self._head = bytearray(a[:head])
+        self._buf = bytearray(a)
+        self._at = head
 
     def message(self, tr: Transform) -> Any:
         """The TFMessage object (of ``types``)."""
@@ -232,10 +242,11 @@ class TfEncoder:
         return T(TF_TYPE)(transforms=[ts])
 
     def encode(self, tr: Transform) -> bytes:
-        head = self._head
-        head[8:12] = (tr.stamp_ns // 1_000_000_000).to_bytes(4, 'little', signed=True)
-        head[12:16] = (tr.stamp_ns % 1_000_000_000).to_bytes(4, 'little')
-        return bytes(head) + np.array((*tr.t, *tr.q), '<f8').tobytes()
+        buf = self._buf
+        sec, nsec = divmod(tr.stamp_ns, 1_000_000_000)
+        _STAMP.pack_into(buf, 8, sec, nsec)
+        _SEVEN.pack_into(buf, self._at, *tr.t, *tr.q)
+        return bytes(buf)
 
 
 def decode_transforms(msg: Any) -> list[tuple[str, str, Transform]]:
