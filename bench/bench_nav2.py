@@ -244,6 +244,7 @@ def measure(kind: str, seconds: float, env: dict, obs: bench_node.Observer, tmp:
     from mm_estimator.config.params import write_params_file
 
     if kind == 'node':
+        tmp.mkdir(parents=True, exist_ok=True)
         path = tmp / 'nav2_bench.yaml'
         write_params_file(path, params())
         cmd = [
