@@ -63,13 +63,14 @@ demo: venv
 demo-replay: venv
 	$(PY) -m mm_estimator.demo.replay_demo
 
-bench: venv
+bench: venv tf2-msgs
 	$(PY) bench/bench_replay.py
 	$(PY) bench/bench_node.py
 	$(PY) bench/bench_batch.py
 	$(PY) bench/bench_memory.py
 	$(PY) bench/bench_members.py
 	$(PY) bench/bench_rollback.py
+	$(PY) bench/bench_nav2.py
 
 # Re-record the bundled bags from the simulator (seed 1).
 bags: venv
