@@ -321,7 +321,7 @@ def test_set_pose_sets_pose_zeroes_the_rest_and_drops_earlier_measurements():
     assert cov[s.index('yaw'), s.index('yaw')] == pytest.approx(0.01)
     assert cov[s.index('v'), s.index('v')] == pytest.approx(1e-6)
     assert np.allclose(est.bank.probabilities, cfg.priors)
-    assert est.history == [] and est.set_pose_counts['applied'] == 1
+    assert len(est.history) == 0 and est.set_pose_counts['applied'] == 1
     # the bag's later measurements: the ones stamped before the set_pose are dropped and counted
     expected = 0
     for topic, d, k0, k1 in runs:
