@@ -211,6 +211,7 @@ def replay(
     progress: bool = False,
     on_step: Callable[[Processed], None] | None = None,
     keep: bool = True,
+    on_start: Callable[[Estimator], None] | None = None,
 ) -> ReplayResult:
     """Replay a bag; write the output contract to ``output`` (MCAP rosbag2) when given.
 
@@ -220,11 +221,16 @@ def replay(
 
     The output is checked before the bag is read (OutputError) and moved into place only when complete;
     on SIGINT / SIGTERM (:class:`~mm_estimator.io.safety.Interrupted`, under ``interruptible()``) what was
-    written is finalised as ``<output>.partial/<name>`` and the exception says so in its ``note``."""
+    written is finalised as ``<output>.partial/<name>`` and the exception says so in its ``note``.
+
+    ``on_start`` is called with the estimator before the first measurement (the smoother's recorder
+    reads its bank after each ``on_step``)."""
     if output is not None:
         check_output_bag(output, overwrite, [bag], output_topics(cfg))
     labels = parameter_labels(cfg.models)
     est, steps = process_bag(bag, cfg, progress, on_step, batched=not labels)
+    if on_start is not None:
+        on_start(est)
     topics = topic_names(cfg.output.namespace)
     writer = None
     track: list[np.ndarray] = []

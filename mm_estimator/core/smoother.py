@@ -1,0 +1,407 @@
+"""Fixed-interval smoothing of a bank: RTS, extended RTS and the IMM smoother (one backward step).
+
+The forward pass (the bank) leaves, per step k, each model's filtered mean x̂ᵢ_k and covariance Pᵢ_k
+(union state space, zero outside model i's states) and the model probabilities μᵢ_k = p(m_k = i | Z_1:k).
+The backward pass goes from k = N − 1 down to 1, one :func:`backward_step` per step.
+
+**RTS (Rauch, Tung & Striebel 1965), one model** (filterpy's ``rts_smoother``)::
+
+    x̂⁻_{k+1} = F x̂_k,   P⁻_{k+1} = F P_k Fᵀ + Q
+    G_k = P_k Fᵀ (P⁻_{k+1})⁻¹
+    x̂_k|N = x̂_k + G_k (x̂_{k+1|N} − x̂⁻_{k+1}),   P_k|N = P_k + G_k (P_{k+1|N} − P⁻_{k+1}) G_kᵀ
+
+**Extended RTS** (an EKF member): the same with x̂⁻_{k+1} = f(x̂_k, T) and F = ∂f/∂x, Q the forward
+pass's, all at the forward pass's linearisation point (:func:`transitions`); angle states of the
+difference x̂_{k+1|N} − x̂⁻_{k+1} wrapped to [−π, π).  The prediction of a state y other than the
+linearisation point x̄ is the forward pass's linearisation f(x̄) + F (y − x̄) = F y + b, b = f(x̄) − F x̄.
+
+**The IMM fixed-interval smoother** (C.-J. Kim, "Dynamic linear models with Markov-switching", Journal of
+Econometrics 60 (1994) 1-22, with the IMM as forward filter; the form of R. Lopez & P. Danès, "Low-
+complexity IMM smoothing for jump Markov nonlinear systems", IEEE Trans. AES 53 (2017) 1261-1272, who
+call it the IMM forward filter / Kim backward smoother).  With M_ij = P(m_{k+1} = j | m_k = i) the
+forward pass's transition of the step k → k+1:
+
+* predicted mode probabilities  c̄ⱼ = Σᵢ M_ij μᵢ_k;
+* backward mode probabilities (Kim's eq. 2.19)
+  p(m_k = i | Z_1:N) = μᵢ_k Σⱼ M_ij p(m_{k+1} = j | Z_1:N) / c̄ⱼ;
+* backward transition  λ_{j|i} = p(m_{k+1} = j | m_k = i, Z_1:N) = μᵢ_k M_ij p(m_{k+1}=j | Z_1:N) / c̄ⱼ
+  / p(m_k = i | Z_1:N);
+* per pair (i, j) the (extended) RTS step from model i's filtered estimate at k with model j's
+  dynamics to model j's smoothed estimate at k+1: x̂^{ij}_k|N, P^{ij}_k|N (as above, F, Q, b of model
+  j).  Models of unequal state spaces: the states only j has are filled from model j's own filtered
+  estimate at k, with zero cross-covariance (the forward pass's unbiased mixing); the result is kept on
+  model i's states;
+* merge: x̂ᵢ_k|N = Σⱼ λ_{j|i} x̂^{ij}_k|N,
+  Pᵢ_k|N = Σⱼ λ_{j|i} (P^{ij}_k|N + (x̂^{ij}_k|N − x̂ᵢ_k|N)(x̂^{ij}_k|N − x̂ᵢ_k|N)ᵀ);
+* fused (:func:`~mm_estimator.core.kernel.fuse`): x̂_k|N = Σᵢ p(m_k = i | Z_1:N) x̂ᵢ_k|N.
+
+The approximation is Kim's: p(m_k = i | m_{k+1} = j, Z_1:N) ≈ p(m_k = i | m_{k+1} = j, Z_1:k) (exact when
+x_{k+1} given the modes summarises what Z_{k+1:N} says of m_k), and each model-conditioned density is one
+Gaussian.  With M = I (no switching) the pairs are only (i, i): each model's own RTS, and the mode
+probabilities are the final posterior at every step.
+
+Static and floored banks (members that never interact): ``interact`` False, λ_{j|i} = δ_ij, each
+member its own RTS; the mode probabilities of a floored bank take the recursion above with the
+transition its floor implies (:func:`floor_transition`).
+
+Plain loops compiled with numba (``cache=True``); ``NUMBA_DISABLE_JIT=1`` runs them as Python.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from mm_estimator.core import ekf_kernel as ek
+from mm_estimator.core import kernel
+
+
+@njit(cache=True)
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def floor_transition(J: int, floor: float) -> np.ndarray:
+    """The transition a floor f implies: M = (1 − J f) I + f 1 1ᵀ (c̄ = M ᵀμ ≥ f for every μ: the
+    smallest uniform leak after which no model's predicted probability is under the floor)."""
+    return (1.0 - J * floor) * np.eye(J) + floor * np.ones((J, J))
+
+
+@njit(cache=True)
+def backward_probabilities(
+    mu: np.ndarray, M: np.ndarray, ps1: np.ndarray, ps: np.ndarray, lam: np.ndarray
+) -> None:
+    """Kim's backward mode probabilities into ps (J,) and the backward transition into lam (J, J):
+    ps_i = μ_i Σ_j M_ij ps1_j / c̄_j, c̄_j = Σ_i M_ij μ_i; lam[i, j] = μ_i M_ij ps1_j / c̄_j / ps_i
+    (a model of ps_i = 0 keeps lam[i, i] = 1)."""
+    J = mu.shape[0]
+    r = np.zeros(J)
+    for j in range(J):
+        c = 0.0
+        for i in range(J):
+            c += M[i, j] * mu[i]
+        r[j] = ps1[j] / c if c > 0.0 else 0.0
+    total = 0.0
+    for i in range(J):
+        s = 0.0
+        for j in range(J):
+            lam[i, j] = mu[i] * M[i, j] * r[j]
+            s += lam[i, j]
+        ps[i] = s
+        total += s
+        if s > 0.0:
+            for j in range(J):
+                lam[i, j] /= s
+        else:
+            for j in range(J):
+                lam[i, j] = 1.0 if i == j else 0.0
+    if total > 0.0:
+        for i in range(J):
+            ps[i] /= total
+    else:
+        for i in range(J):
+            ps[i] = ps1[i]
+
+
+@njit(cache=True)
+def pair_rts(
+    i: int,
+    j: int,
+    X: np.ndarray,
+    P: np.ndarray,
+    F: np.ndarray,
+    Q: np.ndarray,
+    b: np.ndarray,
+    own: np.ndarray,
+    angle: np.ndarray,
+    xs1: np.ndarray,
+    Ps1: np.ndarray,
+    xo: np.ndarray,
+    Po: np.ndarray,
+) -> None:
+    """One (extended) RTS step from model i's filtered (X[i], P[i]) at k, through model j's F, Q, b, to
+    model j's smoothed (xs1, Ps1) at k+1, into xo, Po on model i's states (union space, zero elsewhere).
+
+    y = x̂ᵢ on i's states, x̂ʲ on the states only j has (zero cross-covariance), angles of i unwrapped about
+    j's; P⁻ = F P_y Fᵀ + Q, G = P_y Fᵀ (P⁻)⁻¹ on j's states; y|N = y + G wrap(xs1 − F y − b),
+    P_y|N = P_y + G (Ps1 − P⁻) Gᵀ."""
+    n = X.shape[1]
+    sj = np.flatnonzero(own[j])
+    d = sj.shape[0]
+    y = np.zeros(n)
+    Py = np.zeros((n, n))
+    for a in range(n):
+        if own[i, a]:
+            v = X[i, a]
+            if angle[a] and own[j, a]:
+                v = X[j, a] + _wrap(X[i, a] - X[j, a])
+            y[a] = v
+        elif own[j, a]:
+            y[a] = X[j, a]
+    for a in range(n):
+        for c in range(n):
+            if own[i, a] and own[i, c]:
+                Py[a, c] = P[i, a, c]
+            elif (not own[i, a]) and (not own[i, c]) and own[j, a] and own[j, c]:
+                Py[a, c] = P[j, a, c]
+    # C = P_y Fᵀ restricted to j's columns (n, d); P⁻ = F C + Q (d, d)
+    C = np.zeros((n, d))
+    for a in range(n):
+        for q in range(d):
+            s = 0.0
+            for e in range(n):
+                s += Py[a, e] * F[j, sj[q], e]
+            C[a, q] = s
+    Pm = np.zeros((d, d))
+    for p in range(d):
+        for q in range(d):
+            s = Q[j, sj[p], sj[q]]
+            for e in range(n):
+                s += F[j, sj[p], e] * C[e, q]
+            Pm[p, q] = s
+    for p in range(d):
+        for q in range(p):
+            v = 0.5 * (Pm[p, q] + Pm[q, p])
+            Pm[p, q] = v
+            Pm[q, p] = v
+    dx = np.zeros(d)
+    for p in range(d):
+        s = b[j, sj[p]]
+        for e in range(n):
+            s += F[j, sj[p], e] * y[e]
+        v = xs1[sj[p]] - s
+        dx[p] = _wrap(v) if angle[sj[p]] else v
+    dP = np.zeros((d, d))
+    for p in range(d):
+        for q in range(d):
+            dP[p, q] = Ps1[sj[p], sj[q]] - Pm[p, q]
+    # G = C (P⁻)⁻¹: solve P⁻ Gᵀ = Cᵀ
+    G = np.linalg.solve(Pm, C.T).T
+    GdP = G @ dP
+    for a in range(n):
+        xo[a] = 0.0
+        for c in range(n):
+            Po[a, c] = 0.0
+    for a in range(n):
+        if not own[i, a]:
+            continue
+        s = y[a]
+        for q in range(d):
+            s += G[a, q] * dx[q]
+        xo[a] = s
+        for c in range(n):
+            if not own[i, c]:
+                continue
+            v = Py[a, c]
+            for q in range(d):
+                v += GdP[a, q] * G[c, q]
+            Po[a, c] = v
+
+
+@njit(cache=True)
+def backward_step(
+    mu: np.ndarray,
+    X: np.ndarray,
+    P: np.ndarray,
+    F: np.ndarray,
+    Q: np.ndarray,
+    b: np.ndarray,
+    own: np.ndarray,
+    angle: np.ndarray,
+    M: np.ndarray,
+    interact: bool,
+    ps1: np.ndarray,
+    Xs1: np.ndarray,
+    Ps1: np.ndarray,
+    ps: np.ndarray,
+    Xs: np.ndarray,
+    Ps: np.ndarray,
+) -> None:
+    """One step of the IMM fixed-interval smoother (the module docstring): from the filtered (μ, X, P)
+    at k, the forward pass's F, Q, b (J, n, n / n) of k → k+1 and M (J, J), and the smoothed (ps1, Xs1,
+    Ps1) at k+1, the smoothed (ps, Xs, Ps) at k.  ``interact`` False: every model its own (extended)
+    RTS (λ = I), the mode probabilities still by Kim's recursion with M."""
+    J, n = X.shape
+    lam = np.zeros((J, J))
+    backward_probabilities(mu, M, ps1, ps, lam)
+    xo = np.zeros(n)
+    Po = np.zeros((n, n))
+    XP = np.zeros((J, n))
+    PP = np.zeros((J, n, n))
+    for i in range(J):
+        for a in range(n):
+            Xs[i, a] = 0.0
+            for c in range(n):
+                Ps[i, a, c] = 0.0
+        js = np.arange(J) if interact else np.array([i])
+        w = 0.0
+        for j in js:
+            lij = lam[i, j] if interact else 1.0
+            if lij <= 0.0 and j != i:
+                continue
+            pair_rts(i, j, X, P, F, Q, b, own, angle, Xs1[j], Ps1[j], xo, Po)
+            for a in range(n):
+                if angle[a] and own[i, a]:
+                    xo[a] = X[i, a] + _wrap(xo[a] - X[i, a])
+            XP[j] = xo
+            PP[j] = Po
+            w += max(lij, 0.0)
+        if w <= 0.0:
+            continue
+        for j in js:
+            lij = (lam[i, j] if interact else 1.0) / w
+            if lij <= 0.0:
+                continue
+            for a in range(n):
+                Xs[i, a] += lij * XP[j, a]
+        for j in js:
+            lij = (lam[i, j] if interact else 1.0) / w
+            if lij <= 0.0:
+                continue
+            for a in range(n):
+                da = XP[j, a] - Xs[i, a]
+                for c in range(n):
+                    Ps[i, a, c] += lij * (PP[j, a, c] + da * (XP[j, c] - Xs[i, c]))
+        for a in range(n):
+            for c in range(a):
+                v = 0.5 * (Ps[i, a, c] + Ps[i, c, a])
+                Ps[i, a, c] = v
+                Ps[i, c, a] = v
+            if angle[a] and own[i, a]:
+                Xs[i, a] = _wrap(Xs[i, a])
+
+
+@njit(cache=True)
+def linear_fq(
+    ints: np.ndarray, reals: np.ndarray, dt: float, rows: np.ndarray, F: np.ndarray, Q: np.ndarray
+) -> None:
+    """Every linear model's F(dt), Q(dt) as the kernel computes them (:func:`kernel.model_fq`), embedded
+    into the union space: model r of the packed tables into F[rows[r]], Q[rows[r]] (its slots; slots of
+    at least F's size are dropped: the inner bank's ZERO_STATE)."""
+    _, _, _, kind, dims, slots, _, power, table, par, _ = kernel.unpack(ints, reals)
+    Jl = dims.shape[0]
+    dmax = slots.shape[0] // Jl if Jl else 1
+    n = F.shape[1]
+    Fo = np.empty((dmax, dmax))
+    Qo = np.empty((dmax, dmax))
+    for r in range(Jl):
+        d = dims[r]
+        kernel.model_fq(kind[r], r, d, dmax, power, table, par, dt, Fo, Qo)
+        j = rows[r]
+        for a in range(d):
+            sa = slots[r * dmax + a]
+            if sa >= n:
+                continue
+            for c in range(d):
+                sc = slots[r * dmax + c]
+                if sc >= n:
+                    continue
+                F[j, sa, sc] = Fo[a, c]
+                Q[j, sa, sc] = Qo[a, c]
+
+
+def rts(
+    xs: np.ndarray, Ps: np.ndarray, Fs: np.ndarray, Qs: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The RTS smoother of one linear model (the module docstring), as filterpy's ``rts_smoother``:
+    filtered xs (N, n), Ps (N, n, n), Fs[k], Qs[k] the transition of k → k+1 (N, n, n; the last unused)."""
+    N = len(xs)
+    x, P = np.array(xs, float), np.array(Ps, float)
+    for k in range(N - 2, -1, -1):
+        Pp = Fs[k] @ P[k] @ Fs[k].T + Qs[k]
+        G = P[k] @ Fs[k].T @ np.linalg.inv(Pp)
+        x[k] = x[k] + G @ (x[k + 1] - Fs[k] @ x[k])
+        P[k] = P[k] + G @ (P[k + 1] - Pp) @ G.T
+    return x, P
+
+
+class Transitions:
+    """What the forward pass used for the step k → k+1 of every model: F, Q, b (union space) and the IMM
+    transition M(dt), computed from the filtered estimate at k with the bank's own compiled functions
+    (linear models: :func:`kernel.model_fq`; EKF members: :func:`ekf_kernel.transition_fq` at the
+    forward linearisation point, in imm mode the mixed estimate of :func:`ekf_kernel._mix_target`).
+
+    ``bank``: a :class:`~mm_estimator.core.bank.FilterBank` or an
+    :class:`~mm_estimator.core.augmented.AugmentedBank` without augmented_linear models."""
+
+    def __init__(self, bank: object):
+        from mm_estimator.core.augmented import AugmentedBank
+        from mm_estimator.core.bank import FilterBank
+
+        self.bank = bank
+        self.J = int(getattr(bank, 'J'))
+        self.n = int(getattr(bank, 'n'))
+        self.imm = getattr(bank, 'mode') == 'imm'
+        J, n = self.J, self.n
+        self.own = np.zeros((J, n), np.bool_)
+        self.angle = np.zeros(n, np.bool_)
+        self.ekf: list[tuple[int, np.ndarray, int, int, np.ndarray]] = []
+        if isinstance(bank, FilterBank):
+            self.own[:] = bank.own > 0
+            self.inner: FilterBank | None = bank
+            self.rows = np.arange(J, dtype=np.int64)
+        elif isinstance(bank, AugmentedBank):
+            if not getattr(bank, '_compiled', False) and bank.members:
+                raise ValueError('augmented_linear models cannot be smoothed')
+            self.own[:] = bank.own
+            self.angle[bank.angle_states] = True
+            self.inner = bank.inner
+            self.rows = np.array(bank.linear, np.int64)
+            for k, j in enumerate(bank.augmented):
+                member = bank.members[k]
+                slots = np.asarray(getattr(member, 'slots'), np.int64)
+                self.ekf.append(
+                    (j, slots, int(bank._ekind[k]), int(bank._eiz[k]), bank._epar[k].copy())
+                )
+            self._local = bank._local_flat
+            self._unwrap = bank._unwrap
+        else:
+            raise TypeError(f'cannot smooth a {type(bank).__name__}')
+        self.F = np.zeros((J, n, n))
+        self.Q = np.zeros((J, n, n))
+        self.b = np.zeros((J, n))
+
+    def markov(self, dt_ns: int) -> np.ndarray:
+        """M(dt) of the step (imm), I otherwise."""
+        if not self.imm:
+            return np.eye(self.J)
+        return np.asarray(getattr(self.bank, 'markov_matrix')(dt_ns), float)
+
+    def at(
+        self, mu: np.ndarray, X: np.ndarray, P: np.ndarray, dt_ns: int, M: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """F, Q, b (J, n, n / n) of the step of dt_ns from the filtered (μ, X, P)."""
+        F, Q, b = self.F, self.Q, self.b
+        F[:] = 0.0
+        Q[:] = 0.0
+        b[:] = 0.0
+        dt = dt_ns * 1e-9
+        inner = self.inner
+        if inner is not None and len(self.rows):
+            reals = inner._reals_for(dt_ns) if not inner.plain else inner._reals
+            linear_fq(inner._ints, reals, dt, self.rows, F, Q)
+        if self.ekf:
+            n = self.n
+            Mf = np.ascontiguousarray(M, float).ravel()
+            x0 = np.zeros(n)
+            P0 = np.zeros((n, n))
+            xs = np.zeros(n)
+            for j, slots, kind, iz, par in self.ekf:
+                if self.imm:
+                    ek._mix_target(j, mu, Mf, X, P, self._local, self._unwrap, x0, P0, xs)
+                    xl = x0[slots].copy()
+                else:
+                    xl = X[j, slots].copy()
+                d = len(slots)
+                f = np.empty(d)
+                Fl = np.empty((d, d))
+                Ql = np.empty((d, d))
+                s1 = np.empty((max(d, 4), max(d, 4)))
+                s2 = np.empty((max(d, 4), max(d, 4)))
+                ek.transition_fq(kind, iz, par, xl, dt, f, Fl, Ql, s1, s2)
+                F[j][np.ix_(slots, slots)] = Fl
+                Q[j][np.ix_(slots, slots)] = 0.5 * (Ql + Ql.T)
+                b[j, slots] = f - Fl @ xl
+        return F, Q, b
