@@ -8,6 +8,8 @@ from pathlib import Path
 from mm_estimator.config.params import load_config
 from mm_estimator.io.safety import check_output_bag, check_output_file
 from mm_estimator.offline.replay import format_summary, output_topics, replay, write_summary
+from mm_estimator.offline.smooth import check_smoothable, format_smoothed, smooth_replay
+from mm_estimator.offline.smooth import output_topics as smoothed_output_topics
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,21 +29,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument('--summary', type=Path, help='write the summary as JSON')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
+    parser.add_argument(
+        '--smooth',
+        action='store_true',
+        help='also the fixed-interval smoothed estimates (<ns>/smoothed/...; see README "Offline smoothing")',
+    )
 
 
 def main(args: argparse.Namespace) -> int:
     """Replay the bag; print the summary; 0 on success."""
     cfg = load_config(args.params)
     inputs = [args.bag, args.params]
+    smooth = getattr(args, 'smooth', False)
+    if smooth:
+        check_smoothable(cfg)
     if args.output:
-        check_output_bag(args.output, args.overwrite, inputs, output_topics(cfg))
+        topics = smoothed_output_topics(cfg) if smooth else output_topics(cfg)
+        check_output_bag(args.output, args.overwrite, inputs, topics)
     if args.summary:
         check_output_file(
             args.summary, '--summary', [*inputs, *([args.output] if args.output else [])]
         )
-    result = replay(args.bag, cfg, args.output, overwrite=args.overwrite, progress=not args.quiet)
-    summary = result.summary()
-    print(format_summary(summary))
+    if smooth:
+        smoothed = smooth_replay(
+            args.bag, cfg, args.output, overwrite=args.overwrite, progress=not args.quiet
+        )
+        summary = smoothed.summary()
+        print(format_summary(summary))
+        print(format_smoothed(summary))
+    else:
+        result = replay(
+            args.bag, cfg, args.output, overwrite=args.overwrite, progress=not args.quiet
+        )
+        summary = result.summary()
+        print(format_summary(summary))
     if args.output:
         print(f'output bag: {args.output}')
     if args.summary:

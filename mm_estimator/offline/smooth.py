@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from mm_estimator.config.params import Config
+from mm_estimator.config.params import Config, ConfigError
 from mm_estimator.core import kernel
 from mm_estimator.core.augmented import AugmentedBank
 from mm_estimator.core.bank import FilterBank
@@ -52,8 +52,8 @@ WINDOW = 4096
 TRUTH_TOPIC = '/ground_truth'
 
 
-class SmoothError(ValueError):
-    """A bank that cannot be smoothed (augmented_linear models)."""
+class SmoothError(ConfigError):
+    """A bank that cannot be smoothed (augmented_linear models): exit 2, one line."""
 
 
 def smoothed_topics(namespace: str) -> dict[str, str]:
