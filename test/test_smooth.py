@@ -1,0 +1,371 @@
+"""Fixed-interval smoothing (replay --smooth): RTS against filterpy, extended RTS against one written here,
+the IMM smoother against per-model RTS (M = I) and against the exact smoother of all 2^10 mode sequences,
+and the gain on the maneuver and ugv bags (truth in the bag)."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import tempfile
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+from filterpy.kalman import rts_smoother
+
+from mm_estimator.cli.main import main
+from mm_estimator.config.params import load_config
+from mm_estimator.core.smoother import Transitions, backward_step, rts
+from mm_estimator.estimator import Estimator
+from mm_estimator.io.bagio import iter_bag, open_reader
+from mm_estimator.offline.smooth import smooth_replay
+
+ROOT = Path(__file__).resolve().parents[1]
+BAGS, CONFIG = ROOT / 'bags', ROOT / 'config'
+
+
+def _config_text(text: str):  # type: ignore[no-untyped-def]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / 'params.yaml'
+        path.write_text(text)
+        return load_config(path)
+
+
+@cache
+def _smoothed(bag: str, params: str, text: str | None = None):  # type: ignore[no-untyped-def]
+    cfg = load_config(CONFIG / params) if text is None else _config_text(text)
+    return cfg, smooth_replay(BAGS / bag, cfg, keep=True)
+
+
+def _own(cfg, j: int) -> np.ndarray:  # type: ignore[no-untyped-def]
+    bank = Estimator(cfg).bank
+    return np.array([bank.index[s] for s in cfg.models[j].states])
+
+
+@pytest.mark.parametrize(
+    ('bag', 'params'), [('maneuver', 'maneuver.yaml'), ('damper', 'damper.yaml')]
+)
+def test_linear_members_equal_filterpy_rts(bag: str, params: str) -> None:
+    """Static and floored: each member's smoothed mean and covariance are filterpy's rts_smoother on the
+    member's own filtered sequence (F, Q from the model's own discretise), to 1e-9."""
+    cfg, res = _smoothed(bag, params)
+    a = res.arrays
+    t = (a['stamps'] - a['stamps'][0]) * 1e-9
+    assert len(t) > 100
+    for j, model in enumerate(cfg.models):
+        s = _own(cfg, j)
+        xs = a['X'][:, j][:, s]
+        Ps = a['P'][:, j][:, s][:, :, s]
+        Fs = np.empty((len(t), len(s), len(s)))
+        Qs = np.zeros_like(Fs)
+        Fs[-1] = np.eye(len(s))
+        for k in range(len(t) - 1):  # filterpy's rts_smoother: Fs[k], Qs[k] take k to k+1
+            Fs[k], Qs[k] = model.discretise(t[k + 1] - t[k])
+        want, Pwant, _, _ = rts_smoother(xs, Ps, Fs, Qs)
+        got = a['smoothed_X'][:, j][:, s]
+        Pgot = a['smoothed_P'][:, j][:, s][:, :, s]
+        scale = max(1.0, float(np.abs(want).max()))
+        assert np.abs(got - want).max() <= 1e-9 * scale, model.name
+        assert np.abs(Pgot - Pwant).max() <= 1e-9 * max(1.0, float(np.abs(Pwant).max()))
+        # our own numpy RTS of core.smoother agrees too
+        mine, _ = rts(xs, Ps, Fs, Qs)
+        assert np.abs(mine - want).max() <= 1e-9 * scale
+    if cfg.mode == 'static':  # the models never switch: the final posterior at every step
+        assert np.all(a['smoothed_probabilities'] == a['probabilities'][-1])
+    assert np.abs(a['smoothed_probabilities'].sum(axis=1) - 1).max() < 1e-12
+
+
+UGV_STATIC = (
+    (CONFIG / 'ugv.yaml')
+    .read_text()
+    .replace('mode: imm', 'mode: static')
+    .replace('    min_probability: 0.05 ', '    # ')
+    .replace('    mean_sojourn_times:', '    # ')
+)
+
+
+def test_ekf_member_equals_extended_rts_written_here() -> None:
+    """An EKF member (unicycle) in static mode: the extended RTS with the forward pass's f, F, Q (the
+    model's own transition at the filtered estimate), angles wrapped, to 1e-9."""
+    cfg, res = _smoothed('ugv', 'ugv.yaml', UGV_STATIC)
+    a = res.arrays
+    t = a['stamps']
+    j = 0
+    model = cfg.models[j]
+    s = _own(cfg, j)
+    yaw = list(model.states).index('yaw')
+    x = a['X'][:, j][:, s].copy()
+    P = a['P'][:, j][:, s][:, :, s].copy()
+    for k in range(len(t) - 2, -1, -1):
+        f, F, Q = model.transition(x[k], (t[k + 1] - t[k]) * 1e-9)
+        Pp = F @ P[k] @ F.T + Q
+        Pp = 0.5 * (Pp + Pp.T)
+        G = P[k] @ F.T @ np.linalg.inv(Pp)
+        d = x[k + 1] - f
+        d[yaw] = (d[yaw] + math.pi) % (2 * math.pi) - math.pi
+        x[k] = x[k] + G @ d
+        x[k, yaw] = (x[k, yaw] + math.pi) % (2 * math.pi) - math.pi
+        P[k] = P[k] + G @ (P[k + 1] - Pp) @ G.T
+    got = a['smoothed_X'][:, j][:, s]
+    diff = got - x
+    diff[:, yaw] = (diff[:, yaw] + math.pi) % (2 * math.pi) - math.pi
+    assert np.abs(diff).max() <= 1e-9 * max(1.0, float(np.abs(x).max()))
+    assert np.abs(a['smoothed_P'][:, j][:, s][:, :, s] - P).max() <= 1e-9
+
+
+MANEUVER_IDENTITY = (
+    (CONFIG / 'maneuver_imm.yaml')
+    .read_text()
+    .replace('[0.98, 0.01, 0.01,', '[1.0, 0.0, 0.0,')
+    .replace('0.01, 0.98, 0.01,', '0.0, 1.0, 0.0,')
+    .replace('0.01, 0.01, 0.98]', '0.0, 0.0, 1.0]')
+)
+
+
+def test_imm_smoother_with_identity_is_per_model_rts() -> None:
+    """imm with M = I: each model's smoothed estimate is its own RTS (the models never interact) and the
+    smoothed probabilities are the final posterior at every step."""
+    assert '[1.0, 0.0, 0.0,' in MANEUVER_IDENTITY
+    cfg, res = _smoothed('maneuver', 'maneuver_imm.yaml', MANEUVER_IDENTITY)
+    a = res.arrays
+    t = (a['stamps'] - a['stamps'][0]) * 1e-9
+    for j, model in enumerate(cfg.models):
+        s = _own(cfg, j)
+        xs, Ps = a['X'][:, j][:, s], a['P'][:, j][:, s][:, :, s]
+        FQ = [model.discretise(t[k + 1] - t[k]) for k in range(len(t) - 1)]
+        FQ.append(FQ[-1])
+        want, _ = rts(xs, Ps, np.array([f for f, _ in FQ]), np.array([q for _, q in FQ]))
+        assert np.abs(a['smoothed_X'][:, j][:, s] - want).max() <= 1e-9 * np.abs(want).max()
+    final = a['probabilities'][-1]
+    assert np.abs(a['smoothed_probabilities'] - final).max() <= 1e-12
+
+
+TWO_MODELS = """
+mm_estimator:
+  ros__parameters:
+    state: [x, vx]
+    mode: imm
+    min_probability: 0.0
+    transition_matrix: [0.85, 0.15, 0.15, 0.85]
+    models: [calm, agile]
+    model:
+      calm: {kind: constant_velocity, axes: [x], q: 0.05, initial_state: [0.0, 1.0],
+             initial_covariance: [1.0, 1.0]}
+      agile: {kind: constant_velocity, axes: [x], q: 20.0, initial_state: [0.0, 1.0],
+              initial_covariance: [1.0, 1.0]}
+    measurements: [fix]
+    measurement:
+      fix: {topic: /fix, type: geometry_msgs/msg/PointStamped, fields: [point.x], states: [x],
+            noise: variances, variances: [0.25]}
+"""
+
+
+def _exact(cfg, t: np.ndarray, z: np.ndarray, R: float):  # type: ignore[no-untyped-def]
+    """The exact filter and smoother by all 2^N mode sequences: per sequence a Kalman filter and RTS,
+    mixed by the sequences' posterior weights.  Returns (filtered p, smoothed p, smoothed mean)."""
+    N = len(t)
+    models = cfg.models
+    M = np.array(cfg.transition_matrix, float).reshape(2, 2)
+    prior = np.asarray(cfg.priors, float)
+    H = np.array([[1.0, 0.0]])
+    x0, P0 = models[0].initial_state, models[0].initial_covariance
+    logw, xsm, xf = [], [], []
+    for seq in itertools.product((0, 1), repeat=N):
+        x, P = x0.copy(), P0.copy()
+        xs, Ps, Fs, Qs = [], [], [], []
+        lw = math.log(prior[seq[0]])
+        for k in range(N):
+            if k:
+                F, Q = models[seq[k]].discretise(t[k] - t[k - 1])
+                x, P = F @ x, F @ P @ F.T + Q
+                lw += math.log(M[seq[k - 1], seq[k]])
+                Fs.append(F)
+                Qs.append(Q)
+            S = (H @ P @ H.T).item() + R
+            y = z[k] - (H @ x).item()
+            lw += -0.5 * (math.log(2 * math.pi * S) + y * y / S)
+            K = (P @ H.T / S).ravel()
+            x = x + K * y
+            P = P - np.outer(K, H @ P)
+            xs.append(x)
+            Ps.append(P)
+        Fs.append(np.eye(2))
+        Qs.append(np.zeros((2, 2)))
+        sm, _ = rts(np.array(xs), np.array(Ps), np.array(Fs), np.array(Qs))
+        logw.append(lw)
+        xsm.append(sm)
+        xf.append(seq)
+    lw = np.array(logw)
+    seqs = np.array(xf)
+    smooth_p = np.zeros((N, 2))
+    filt_p = np.zeros((N, 2))
+    w = np.exp(lw - lw.max())
+    w /= w.sum()
+    for k in range(N):
+        smooth_p[k, 1] = w[seqs[:, k] == 1].sum()
+    smooth_p[:, 0] = 1 - smooth_p[:, 1]
+    mean = np.einsum('s,skn->kn', w, np.array(xsm))
+    # the exact filter at k: the sequences' weights with the likelihoods up to k only
+    for k in range(N):
+        # weights of the prefixes: sum over sequences equal on 0..k of p(Z_1:k, prefix)
+        prefixes: dict[tuple[int, ...], float] = {}
+        for seq in itertools.product((0, 1), repeat=k + 1):
+            x, P = x0.copy(), P0.copy()
+            lp = math.log(prior[seq[0]])
+            for i in range(k + 1):
+                if i:
+                    F, Q = models[seq[i]].discretise(t[i] - t[i - 1])
+                    x, P = F @ x, F @ P @ F.T + Q
+                    lp += math.log(M[seq[i - 1], seq[i]])
+                S = (H @ P @ H.T).item() + R
+                y = z[i] - (H @ x).item()
+                lp += -0.5 * (math.log(2 * math.pi * S) + y * y / S)
+                K = (P @ H.T / S).ravel()
+                x, P = x + K * y, P - np.outer(K, H @ P)
+            prefixes[seq] = lp
+        keys = list(prefixes)
+        lp = np.array([prefixes[q] for q in keys])
+        wp = np.exp(lp - lp.max())
+        wp /= wp.sum()
+        filt_p[k, 1] = sum(wv for q, wv in zip(keys, wp) if q[-1] == 1)
+        filt_p[k, 0] = 1 - filt_p[k, 1]
+    return filt_p, smooth_p, mean
+
+
+def test_imm_smoother_against_exact_enumeration() -> None:
+    """J = 2, 10 steps: the IMM forward filter + Kim's backward pass against the exact smoother of all
+    1024 mode sequences.  The forward IMM is within 0.01 of the exact filter here.  Kim's backward pass
+    is not exact: it takes p(m_k | m_{k+1}, Z_1:N) as p(m_k | m_{k+1}, Z_1:k), dropping what the later
+    data say about m_k other than through m_{k+1}.  With two models that both explain these data (exact
+    p(agile) 0.35-0.45) that costs up to 0.14 (measured): tolerance 0.15 on the probabilities; the
+    smoothed probabilities must still be closer on average to the exact smoothed ones than the filtered
+    ones are, and the smoothed fused mean within 0.1 of the exact one (R = 0.25: 0.2 σ)."""
+    cfg = _config_text(TWO_MODELS)
+    rng = np.random.default_rng(4)
+    N = 10
+    t = np.arange(N) * 0.1
+    # a target that moves calmly, jerks at step 5, and goes on calmly
+    truth = np.cumsum(np.r_[0.0, np.full(4, 0.1), 0.6, -0.4, np.full(3, 0.1)])
+    z = truth + rng.normal(0, 0.5, N)
+    R = 0.25
+    bank = Estimator(cfg).bank
+    idx = bank.measurement_indices(['x'])
+    mus, Xs, Ps = [], [], []
+    for k in range(N):
+        bank.step(int(round(t[k] * 1e9)), idx, np.array([z[k]]), np.array([[R]]))
+        mus.append(np.array(bank.probabilities))
+        Xs.append(bank.x.copy())
+        Ps.append(bank.P.copy())
+    tr = Transitions(bank)
+    ps1, Xs1, Ps1 = mus[-1].copy(), Xs[-1].copy(), Ps[-1].copy()
+    sp = np.zeros((N, 2))
+    sm = np.zeros((N, 2))
+    sp[-1] = ps1
+    sm[-1] = ps1 @ Xs1
+    for k in range(N - 2, -1, -1):
+        dt = int(round((t[k + 1] - t[k]) * 1e9))
+        M = tr.markov(dt)
+        F, Q, b = tr.at(mus[k], Xs[k], Ps[k], dt, M)
+        ps, Xo, Po = np.zeros(2), np.zeros_like(Xs1), np.zeros_like(Ps1)
+        backward_step(
+            mus[k], Xs[k], Ps[k], F, Q, b, tr.own, tr.angle, M, True, ps1, Xs1, Ps1, ps, Xo, Po
+        )
+        sp[k], sm[k] = ps, ps @ Xo
+        ps1, Xs1, Ps1 = ps, Xo, Po
+    exact_f, exact_p, exact_mean = _exact(cfg, t, z, R)
+    filt_err = np.abs(np.array(mus) - exact_f).max()
+    smooth_err = np.abs(sp - exact_p).max()
+    print(f'filter {filt_err:.4f}, smoother {smooth_err:.4f}, mean {np.abs(sm - exact_mean).max():.4f}')
+    assert filt_err <= 0.01  # the IMM filter is near exact here
+    assert smooth_err <= 0.15, (smooth_err, filt_err)
+    # the smoothed probabilities are closer to the exact smoothed ones than the filtered ones are
+    assert np.abs(sp - exact_p).mean() < np.abs(np.array(mus) - exact_p).mean()
+    # the smoothed mean: within 0.1 of the exact (position and velocity, R = 0.25)
+    assert np.abs(sm - exact_mean).max() <= 0.1, np.abs(sm - exact_mean).max()
+
+
+def _true_models(bag: str, stamps: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
+    ts, ms = [], []
+    for _, t, msg in iter_bag(BAGS / bag, {'/ground_truth/model': 1}):
+        ts.append(t)
+        ms.append(names.index(msg.data) if msg.data in names else -1)
+    ts_a, ms_a = np.array(ts), np.array(ms)
+    at = np.searchsorted(ts_a, stamps, side='right') - 1
+    return np.where(at >= 0, ms_a[np.clip(at, 0, None)], -1)
+
+
+def _switch_delays(p: np.ndarray, true: np.ndarray, t: np.ndarray) -> list[float]:
+    """Per true switch: seconds until the true model's probability first crosses 0.5."""
+    out = []
+    for k in np.flatnonzero(true[1:] != true[:-1]) + 1:
+        m = true[k]
+        later = np.flatnonzero(p[k:, m] > 0.5)
+        out.append(float(t[k + later[0]] - t[k]) if len(later) else math.inf)
+    return out
+
+
+def _brier(p: np.ndarray, true: np.ndarray) -> float:
+    ok = true >= 0
+    onehot = np.eye(p.shape[1])[true[ok]]
+    return float(np.mean(np.sum((p[ok] - onehot) ** 2, axis=1)))
+
+
+@pytest.mark.parametrize('params', ['maneuver_imm.yaml', 'maneuver.yaml'])
+def test_maneuver_smoothing_gains(params: str) -> None:
+    """maneuver (imm and floored): smoothed position RMSE <= 70% of the filtered one, Brier score of the
+    smoothed probabilities lower, and every switch found no later (most earlier)."""
+    cfg, res = _smoothed('maneuver', params)
+    s = res.summary()
+    assert s['smoothed_position_rmse'] <= 0.7 * s['filtered_position_rmse']
+    a = res.arrays
+    true = _true_models('maneuver', a['stamps'], cfg.model_names)
+    assert _brier(a['smoothed_probabilities'], true) < _brier(a['probabilities'], true)
+    t = a['stamps'] * 1e-9
+    df = _switch_delays(a['probabilities'], true, t)
+    ds = _switch_delays(a['smoothed_probabilities'], true, t)
+    assert len(df) == 10
+    assert all(s_ <= f_ for s_, f_ in zip(ds, df))
+    assert np.mean(ds) < np.mean(df)
+
+
+def test_ugv_smoothed_probabilities() -> None:
+    """ugv (imm, EKF members): the smoothed slip probabilities are closer to the truth (Brier score), and
+    the slip episodes are found earlier on average."""
+    cfg, res = _smoothed('ugv', 'ugv.yaml')
+    a = res.arrays
+    true = _true_models('ugv', a['stamps'], cfg.model_names)
+    assert _brier(a['smoothed_probabilities'], true) < _brier(a['probabilities'], true)
+    t = a['stamps'] * 1e-9
+    df = _switch_delays(a['probabilities'], true, t)[::2]  # the slip starts
+    ds = _switch_delays(a['smoothed_probabilities'], true, t)[::2]
+    assert len(df) == 2
+    assert np.mean(ds) < np.mean(df)
+
+
+def test_cli_smooth_writes_both_contracts(tmp_path: Path) -> None:
+    """replay --smooth --output: the filtered and smoothed topics, equally many, stamped alike; the
+    summary gains the smoothed fields; augmented_linear is refused with one line (exit 2)."""
+    out, summary = tmp_path / 'out', tmp_path / 's.json'
+    argv = ['replay', str(BAGS / 'maneuver'), '--params', str(CONFIG / 'maneuver_imm.yaml')]
+    assert main([*argv, '--smooth', '--output', str(out), '--summary', str(summary), '--quiet']) == 0
+    reader = open_reader(out)
+    try:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+        stamps: dict[str, list[int]] = {}
+        for conn, t, _ in reader.messages():
+            stamps.setdefault(conn.topic, []).append(t)
+    finally:
+        reader.close()
+    for key in ('state', 'covariance', 'model_probabilities', 'odometry'):
+        assert counts[f'/mm_estimator/smoothed/{key}'] == counts[f'/mm_estimator/{key}'] == 1200
+        assert stamps[f'/mm_estimator/smoothed/{key}'] == stamps[f'/mm_estimator/{key}']
+    s = json.loads(summary.read_text())
+    assert set(s['smoothed_initial_state']) == {'x', 'y', 'vx', 'vy'}
+    assert abs(sum(s['smoothed_most_probable_share']) - 1) < 1e-12
+    assert s['smoothed_position_rmse'] < s['filtered_position_rmse']
+    # again onto the same output: --overwrite replaces it
+    assert main([*argv, '--smooth', '--output', str(out), '--overwrite', '--quiet']) == 0
+    bad = ['replay', str(BAGS / 'damper_drift'), '--params', str(CONFIG / 'damper_augmented.yaml')]
+    assert main([*bad, '--smooth', '--quiet']) == 2
