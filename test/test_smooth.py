@@ -277,7 +277,9 @@ def test_imm_smoother_against_exact_enumeration() -> None:
     exact_f, exact_p, exact_mean = _exact(cfg, t, z, R)
     filt_err = np.abs(np.array(mus) - exact_f).max()
     smooth_err = np.abs(sp - exact_p).max()
-    print(f'filter {filt_err:.4f}, smoother {smooth_err:.4f}, mean {np.abs(sm - exact_mean).max():.4f}')
+    print(
+        f'filter {filt_err:.4f}, smoother {smooth_err:.4f}, mean {np.abs(sm - exact_mean).max():.4f}'
+    )
     assert filt_err <= 0.01  # the IMM filter is near exact here
     assert smooth_err <= 0.15, (smooth_err, filt_err)
     # the smoothed probabilities are closer to the exact smoothed ones than the filtered ones are
@@ -349,7 +351,9 @@ def test_cli_smooth_writes_both_contracts(tmp_path: Path) -> None:
     summary gains the smoothed fields; augmented_linear is refused with one line (exit 2)."""
     out, summary = tmp_path / 'out', tmp_path / 's.json'
     argv = ['replay', str(BAGS / 'maneuver'), '--params', str(CONFIG / 'maneuver_imm.yaml')]
-    assert main([*argv, '--smooth', '--output', str(out), '--summary', str(summary), '--quiet']) == 0
+    assert (
+        main([*argv, '--smooth', '--output', str(out), '--summary', str(summary), '--quiet']) == 0
+    )
     reader = open_reader(out)
     try:
         counts = {c.topic: c.msgcount for c in reader.connections}

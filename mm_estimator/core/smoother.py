@@ -56,6 +56,8 @@ from numba import njit
 
 from mm_estimator.core import ekf_kernel as ek
 from mm_estimator.core import kernel
+from mm_estimator.core.augmented import AugmentedBank
+from mm_estimator.core.bank import FilterBank
 
 
 @njit(cache=True)
@@ -326,14 +328,11 @@ class Transitions:
     ``bank``: a :class:`~mm_estimator.core.bank.FilterBank` or an
     :class:`~mm_estimator.core.augmented.AugmentedBank` without augmented_linear models."""
 
-    def __init__(self, bank: object):
-        from mm_estimator.core.augmented import AugmentedBank
-        from mm_estimator.core.bank import FilterBank
-
+    def __init__(self, bank: FilterBank | AugmentedBank):
         self.bank = bank
-        self.J = int(getattr(bank, 'J'))
-        self.n = int(getattr(bank, 'n'))
-        self.imm = getattr(bank, 'mode') == 'imm'
+        self.J = int(bank.J)
+        self.n = int(bank.n)
+        self.imm = bank.mode == 'imm'
         J, n = self.J, self.n
         self.own = np.zeros((J, n), np.bool_)
         self.angle = np.zeros(n, np.bool_)
@@ -351,7 +350,7 @@ class Transitions:
             self.rows = np.array(bank.linear, np.int64)
             for k, j in enumerate(bank.augmented):
                 member = bank.members[k]
-                slots = np.asarray(getattr(member, 'slots'), np.int64)
+                slots = np.asarray(member.slots, np.int64)
                 self.ekf.append(
                     (j, slots, int(bank._ekind[k]), int(bank._eiz[k]), bank._epar[k].copy())
                 )
@@ -367,7 +366,7 @@ class Transitions:
         """M(dt) of the step (imm), I otherwise."""
         if not self.imm:
             return np.eye(self.J)
-        return np.asarray(getattr(self.bank, 'markov_matrix')(dt_ns), float)
+        return np.asarray(self.bank.markov_matrix(dt_ns), float)
 
     def at(
         self, mu: np.ndarray, X: np.ndarray, P: np.ndarray, dt_ns: int, M: np.ndarray

@@ -31,13 +31,13 @@ import math
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
 from mm_estimator.config.params import Config, ConfigError
 from mm_estimator.core import kernel
-from mm_estimator.core.augmented import AugmentedBank
+from mm_estimator.core.augmented import AugmentedBank, _EKF
 from mm_estimator.core.bank import FilterBank
 from mm_estimator.core.smoother import Transitions, backward_step, floor_transition
 from mm_estimator.estimator import Processed
@@ -138,10 +138,14 @@ class Store:
         with open(self.path, 'wb') as f:
             f.truncate(self.count * self.dtype.itemsize)
 
-    def window(self, a: int, b: int, mode: str = 'r') -> np.memmap:
+    def window(self, a: int, b: int, mode: Literal['r', 'r+'] = 'r') -> np.memmap:
         """Records a..b−1 memory mapped (delete it to unmap)."""
         return np.memmap(
-            self.path, self.dtype, mode, offset=a * self.dtype.itemsize, shape=(b - a,)
+            self.path,
+            self.dtype,
+            mode,
+            offset=a * self.dtype.itemsize,
+            shape=(b - a,),
         )
 
 
@@ -169,7 +173,8 @@ class Fuser:
             Xi[:, :n], Pi[:, :n, :n] = X[bank.linear], P[bank.linear]
             bank.inner.x, bank.inner.P = Xi, Pi
         for j, m in zip(bank.augmented, bank.members):
-            m.set_state(X[j, m.slots].copy(), P[j][m.block].copy())  # type: ignore[union-attr]
+            assert isinstance(m, _EKF)
+            m.set_state(X[j, m.slots].copy(), P[j][m.block].copy())
         bank.probabilities = np.array(p, float)
         bank._fused_cache = None
         mean[:], cov[:] = bank.fused()
@@ -179,7 +184,7 @@ def union_estimates(bank: Any) -> tuple[np.ndarray, np.ndarray]:
     """Every model's filtered mean (J, n) and covariance (J, n, n) in the union space."""
     if isinstance(bank, FilterBank):
         return bank.x, bank.P
-    return bank.union_estimates()  # type: ignore[no-any-return]
+    return bank.union_estimates()
 
 
 @dataclass
@@ -202,7 +207,7 @@ def read_truth(bag: str | Path) -> tuple[np.ndarray, np.ndarray] | None:
         if not conns or conns[0].msgtype != 'nav_msgs/msg/Odometry':
             return None
         ts, ps = [], []
-        for conn, t, raw in reader.messages(connections=conns):
+        for conn, _, raw in reader.messages(connections=conns):
             msg = reader.deserialize(raw, conn.msgtype)
             p = msg.pose.pose.position
             s = msg.header.stamp
@@ -368,7 +373,9 @@ def backward(bank: Any, cfg: Config, fwd: Store, bwd: Store) -> None:
                     mu, X, P, F, Q, bb, tr.own, tr.angle, Mp, tr.imm, ps1, Xs1, Ps1, ps, Xs, Ps
                 )
             if mode == 'static':
-                ps[:] = final  # static: the models never switch, p(m | Z_1:N) is the final posterior
+                ps[:] = (
+                    final  # static: the models never switch, p(m | Z_1:N) is the final posterior
+                )
             fuse(Xs, Ps, ps, mean, cov)
             out = bw[r]
             out['p'], out['mean'], out['cov'], out['X'], out['P'] = ps, mean, cov, Xs, Ps
