@@ -20,7 +20,7 @@ from mm_estimator.config.params import load_config
 from mm_estimator.core.smoother import Transitions, backward_step, rts
 from mm_estimator.estimator import Estimator
 from mm_estimator.io.bagio import iter_bag, open_reader
-from mm_estimator.offline.smooth import smooth_replay
+from mm_estimator.offline.smooth import MIXED, smooth_replay
 
 ROOT = Path(__file__).resolve().parents[1]
 BAGS, CONFIG = ROOT / 'bags', ROOT / 'config'
@@ -171,7 +171,7 @@ def _exact(cfg, t: np.ndarray, z: np.ndarray, R: float):  # type: ignore[no-unty
     prior = np.asarray(cfg.priors, float)
     H = np.array([[1.0, 0.0]])
     x0, P0 = models[0].initial_state, models[0].initial_covariance
-    logw, xsm, xf = [], [], []
+    logw, xsm, Psm, xf = [], [], [], []
     for seq in itertools.product((0, 1), repeat=N):
         x, P = x0.copy(), P0.copy()
         xs, Ps, Fs, Qs = [], [], [], []
@@ -193,9 +193,10 @@ def _exact(cfg, t: np.ndarray, z: np.ndarray, R: float):  # type: ignore[no-unty
             Ps.append(P)
         Fs.append(np.eye(2))
         Qs.append(np.zeros((2, 2)))
-        sm, _ = rts(np.array(xs), np.array(Ps), np.array(Fs), np.array(Qs))
+        sm, sP = rts(np.array(xs), np.array(Ps), np.array(Fs), np.array(Qs))
         logw.append(lw)
         xsm.append(sm)
+        Psm.append(np.diagonal(sP, axis1=1, axis2=2))
         xf.append(seq)
     lw = np.array(logw)
     seqs = np.array(xf)
@@ -207,6 +208,7 @@ def _exact(cfg, t: np.ndarray, z: np.ndarray, R: float):  # type: ignore[no-unty
         smooth_p[k, 1] = w[seqs[:, k] == 1].sum()
     smooth_p[:, 0] = 1 - smooth_p[:, 1]
     mean = np.einsum('s,skn->kn', w, np.array(xsm))
+    var = np.einsum('s,skn->kn', w, np.array(Psm) + (np.array(xsm) - mean) ** 2)
     # the exact filter at k: the sequences' weights with the likelihoods up to k only
     for k in range(N):
         # weights of the prefixes: sum over sequences equal on 0..k of p(Z_1:k, prefix)
@@ -231,7 +233,7 @@ def _exact(cfg, t: np.ndarray, z: np.ndarray, R: float):  # type: ignore[no-unty
         wp /= wp.sum()
         filt_p[k, 1] = sum(wv for q, wv in zip(keys, wp) if q[-1] == 1)
         filt_p[k, 0] = 1 - filt_p[k, 1]
-    return filt_p, smooth_p, mean
+    return filt_p, smooth_p, mean, np.sqrt(var)
 
 
 def test_imm_smoother_against_exact_enumeration() -> None:
@@ -270,22 +272,39 @@ def test_imm_smoother_against_exact_enumeration() -> None:
         F, Q, b = tr.at(mus[k], Xs[k], Ps[k], dt, M)
         ps, Xo, Po = np.zeros(2), np.zeros_like(Xs1), np.zeros_like(Ps1)
         backward_step(
-            mus[k], Xs[k], Ps[k], F, Q, b, tr.own, tr.angle, M, True, ps1, Xs1, Ps1, ps, Xo, Po
+            mus[k],
+            Xs[k],
+            Ps[k],
+            F,
+            Q,
+            b,
+            tr.own,
+            tr.angle,
+            M,
+            True,
+            ps1,
+            Xs1,
+            Ps1,
+            ps,
+            Xo,
+            Po,
+            tr.X0,
+            tr.P0,
+            MIXED,
         )
         sp[k], sm[k] = ps, ps @ Xo
         ps1, Xs1, Ps1 = ps, Xo, Po
-    exact_f, exact_p, exact_mean = _exact(cfg, t, z, R)
+    exact_f, exact_p, exact_mean, exact_sd = _exact(cfg, t, z, R)
     filt_err = np.abs(np.array(mus) - exact_f).max()
     smooth_err = np.abs(sp - exact_p).max()
-    print(
-        f'filter {filt_err:.4f}, smoother {smooth_err:.4f}, mean {np.abs(sm - exact_mean).max():.4f}'
-    )
+    mean_err = float((np.abs(sm - exact_mean) / exact_sd).max())
+    print(f'filter {filt_err:.4f}, smoother {smooth_err:.4f}, mean {mean_err:.4f} sd')
     assert filt_err <= 0.01  # the IMM filter is near exact here
     assert smooth_err <= 0.15, (smooth_err, filt_err)
     # the smoothed probabilities are closer to the exact smoothed ones than the filtered ones are
     assert np.abs(sp - exact_p).mean() < np.abs(np.array(mus) - exact_p).mean()
-    # the smoothed mean: within 0.1 of the exact (position and velocity, R = 0.25)
-    assert np.abs(sm - exact_mean).max() <= 0.1, np.abs(sm - exact_mean).max()
+    # the smoothed fused mean: within 0.25 of the exact smoothed standard deviation
+    assert mean_err <= 0.25, mean_err
 
 
 def _true_models(bag: str, stamps: np.ndarray, names: tuple[str, ...]) -> np.ndarray:

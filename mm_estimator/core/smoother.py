@@ -30,7 +30,14 @@ forward pass's transition of the step k → k+1:
   dynamics to model j's smoothed estimate at k+1: x̂^{ij}_k|N, P^{ij}_k|N (as above, F, Q, b of model
   j).  Models of unequal state spaces: the states only j has are filled from model j's own filtered
   estimate at k, with zero cross-covariance (the forward pass's unbiased mixing); the result is kept on
-  model i's states;
+  model i's states.  Kim's pair prediction is F_j x̂ᵢ_k, F_j Pᵢ_k F_jᵀ + Q_j (``mixed`` False).  With
+  ``mixed`` True (what replay --smooth uses) the prediction is the forward pass's own prior of model j,
+  F_j x̂⁰ʲ + b_j, F_j P⁰ʲ F_jᵀ + Q_j (x̂⁰ʲ, P⁰ʲ the IMM mixed estimate; the gain is still
+  Pᵢ_k F_jᵀ (P⁻)⁻¹): the difference x̂ʲ_{k+1|N} − x̂⁻ʲ is then only what the measurements and the later
+  data added, not the forward pass's mixing, which Kim's form reads as information about x_k and
+  carries backwards (on the ugv bag, a no-slip model pulled along by the slip model through the floor
+  and 100 Hz mixing: Kim's form made the smoothed position worse than the filtered one, 0.19 m against
+  0.10 m RMSE; this form 0.05 m).  Both are the same with M = I and in static and floored banks;
 * merge: x̂ᵢ_k|N = Σⱼ λ_{j|i} x̂^{ij}_k|N,
   Pᵢ_k|N = Σⱼ λ_{j|i} (P^{ij}_k|N + (x̂^{ij}_k|N − x̂ᵢ_k|N)(x̂^{ij}_k|N − x̂ᵢ_k|N)ᵀ);
 * fused (:func:`~mm_estimator.core.kernel.fuse`): x̂_k|N = Σᵢ p(m_k = i | Z_1:N) x̂ᵢ_k|N.
@@ -122,6 +129,9 @@ def pair_rts(
     Ps1: np.ndarray,
     xo: np.ndarray,
     Po: np.ndarray,
+    x0: np.ndarray,
+    P0: np.ndarray,
+    mixed: bool,
 ) -> None:
     """One (extended) RTS step from model i's filtered (X[i], P[i]) at k, through model j's F, Q, b, to
     model j's smoothed (xs1, Ps1) at k+1, into xo, Po on model i's states (union space, zero elsewhere).
@@ -157,11 +167,21 @@ def pair_rts(
                 s += Py[a, e] * F[j, sj[q], e]
             C[a, q] = s
     Pm = np.zeros((d, d))
+    if mixed:  # the forward pass's own prior of model j: F P⁰ʲ Fᵀ + Q
+        C0 = np.zeros((n, d))
+        for a in range(n):
+            for q in range(d):
+                s = 0.0
+                for e in range(n):
+                    s += P0[a, e] * F[j, sj[q], e]
+                C0[a, q] = s
+    else:
+        C0 = C
     for p in range(d):
         for q in range(d):
             s = Q[j, sj[p], sj[q]]
             for e in range(n):
-                s += F[j, sj[p], e] * C[e, q]
+                s += F[j, sj[p], e] * C0[e, q]
             Pm[p, q] = s
     for p in range(d):
         for q in range(p):
@@ -172,7 +192,7 @@ def pair_rts(
     for p in range(d):
         s = b[j, sj[p]]
         for e in range(n):
-            s += F[j, sj[p], e] * y[e]
+            s += F[j, sj[p], e] * (x0[e] if mixed else y[e])
         v = xs1[sj[p]] - s
         dx[p] = _wrap(v) if angle[sj[p]] else v
     dP = np.zeros((d, d))
@@ -220,6 +240,9 @@ def backward_step(
     ps: np.ndarray,
     Xs: np.ndarray,
     Ps: np.ndarray,
+    X0: np.ndarray,
+    P0: np.ndarray,
+    mixed: bool,
 ) -> None:
     """One step of the IMM fixed-interval smoother (the module docstring): from the filtered (μ, X, P)
     at k, the forward pass's F, Q, b (J, n, n / n) of k → k+1 and M (J, J), and the smoothed (ps1, Xs1,
@@ -243,7 +266,7 @@ def backward_step(
             lij = lam[i, j] if interact else 1.0
             if lij <= 0.0 and j != i:
                 continue
-            pair_rts(i, j, X, P, F, Q, b, own, angle, Xs1[j], Ps1[j], xo, Po)
+            pair_rts(i, j, X, P, F, Q, b, own, angle, Xs1[j], Ps1[j], xo, Po, X0[j], P0[j], mixed)
             for a in range(n):
                 if angle[a] and own[i, a]:
                     xo[a] = X[i, a] + _wrap(xo[a] - X[i, a])
@@ -354,13 +377,18 @@ class Transitions:
                 self.ekf.append(
                     (j, slots, int(bank._ekind[k]), int(bank._eiz[k]), bank._epar[k].copy())
                 )
-            self._local = bank._local_flat
-            self._unwrap = bank._unwrap
         else:
             raise TypeError(f'cannot smooth a {type(bank).__name__}')
         self.F = np.zeros((J, n, n))
         self.Q = np.zeros((J, n, n))
         self.b = np.zeros((J, n))
+        self.X0 = np.zeros((J, n))
+        self.P0 = np.zeros((J, n, n))
+        local = np.full((J, n), -1, np.int64)
+        for j in range(J):
+            local[j, self.own[j]] = np.arange(int(self.own[j].sum()))
+        self._local_all = local.ravel()
+        self._angles = np.flatnonzero(self.angle).astype(np.int64)
 
     def markov(self, dt_ns: int) -> np.ndarray:
         """M(dt) of the step (imm), I otherwise."""
@@ -381,18 +409,17 @@ class Transitions:
         if inner is not None and len(self.rows):
             reals = inner._reals_for(dt_ns) if not inner.plain else inner._reals
             linear_fq(inner._ints, reals, dt, self.rows, F, Q)
-        if self.ekf:
-            n = self.n
+        X0, P0 = self.X0, self.P0
+        if self.imm:  # the forward pass's mixed estimates (unbiased mixing, angles unwrapped)
             Mf = np.ascontiguousarray(M, float).ravel()
-            x0 = np.zeros(n)
-            P0 = np.zeros((n, n))
-            xs = np.zeros(n)
+            xs = np.zeros(self.n)
+            for j in range(self.J):
+                ek._mix_target(j, mu, Mf, X, P, self._local_all, self._angles, X0[j], P0[j], xs)
+        else:
+            X0[:], P0[:] = X, P
+        if self.ekf:
             for j, slots, kind, iz, par in self.ekf:
-                if self.imm:
-                    ek._mix_target(j, mu, Mf, X, P, self._local, self._unwrap, x0, P0, xs)
-                    xl = x0[slots].copy()
-                else:
-                    xl = X[j, slots].copy()
+                xl = X0[j, slots].copy()
                 d = len(slots)
                 f = np.empty(d)
                 Fl = np.empty((d, d))

@@ -37,7 +37,7 @@ import numpy as np
 
 from mm_estimator.config.params import Config, ConfigError
 from mm_estimator.core import kernel
-from mm_estimator.core.augmented import AugmentedBank, _EKF
+from mm_estimator.core.augmented import _EKF, AugmentedBank
 from mm_estimator.core.bank import FilterBank
 from mm_estimator.core.smoother import Transitions, backward_step, floor_transition
 from mm_estimator.estimator import Processed
@@ -50,6 +50,10 @@ WINDOW = 4096
 """Records per window of the temporary files (written, mapped and encoded a window at a time)."""
 
 TRUTH_TOPIC = '/ground_truth'
+
+MIXED = True
+"""The pairs' prediction is the forward pass's own prior of the target model (see
+:mod:`mm_estimator.core.smoother`); False: Kim's original F_j x̂ᵢ."""
 
 
 class SmoothError(ConfigError):
@@ -370,7 +374,25 @@ def backward(bank: Any, cfg: Config, fwd: Store, bwd: Store) -> None:
                 F, Q, bb = tr.at(mu, X, P, dt_ns, M)
                 Mp = M if mode == 'imm' else Mfloor
                 backward_step(
-                    mu, X, P, F, Q, bb, tr.own, tr.angle, Mp, tr.imm, ps1, Xs1, Ps1, ps, Xs, Ps
+                    mu,
+                    X,
+                    P,
+                    F,
+                    Q,
+                    bb,
+                    tr.own,
+                    tr.angle,
+                    Mp,
+                    tr.imm,
+                    ps1,
+                    Xs1,
+                    Ps1,
+                    ps,
+                    Xs,
+                    Ps,
+                    tr.X0,
+                    tr.P0,
+                    MIXED,
                 )
             if mode == 'static':
                 ps[:] = (
