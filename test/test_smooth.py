@@ -392,3 +392,24 @@ def test_cli_smooth_writes_both_contracts(tmp_path: Path) -> None:
     assert main([*argv, '--smooth', '--output', str(out), '--overwrite', '--quiet']) == 0
     bad = ['replay', str(BAGS / 'damper_drift'), '--params', str(CONFIG / 'damper_augmented.yaml')]
     assert main([*bad, '--smooth', '--quiet']) == 2
+
+
+def test_validate_report_draws_filtered_and_smoothed(tmp_path: Path) -> None:
+    """validate --report --smooth: the probability figure has a filtered and a smoothed line per model;
+    --smooth without --report is refused."""
+    from mm_estimator.offline.report import probability_figure
+    from mm_estimator.offline.validate import validate_bag
+
+    cfg = load_config(CONFIG / 'maneuver_imm.yaml')
+    result = validate_bag(BAGS / 'maneuver', cfg)
+    _, res = _smoothed('maneuver', 'maneuver_imm.yaml')
+    a = res.arrays
+    t = (a['stamps'] - a['stamps'][0]) * 1e-9
+    fig = probability_figure(result, (t, a['smoothed_probabilities']))
+    lines = fig.axes[0].get_lines()
+    assert len(lines) == 2 * len(cfg.models)
+    assert np.array_equal(lines[1].get_ydata(), a['smoothed_probabilities'][:, 0])
+    argv = ['validate', str(BAGS / 'maneuver'), '--params', str(CONFIG / 'maneuver_imm.yaml')]
+    assert main([*argv, '--smooth']) == 2
+    assert main([*argv, '--smooth', '--report', str(tmp_path / 'r')]) == 0
+    assert (tmp_path / 'r' / 'probabilities.png').stat().st_size > 0

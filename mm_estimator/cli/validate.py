@@ -11,6 +11,7 @@ from mm_estimator.config.params import load_config
 from mm_estimator.io.safety import check_output_dir, check_output_file, write_text_atomic
 from mm_estimator.offline.replay import strict_json
 from mm_estimator.offline.report import write_report
+from mm_estimator.offline.smooth import check_smoothable, smooth_replay
 from mm_estimator.offline.validate import TRUTH_TOPIC, Selection, ValidationError, validate_bag
 
 
@@ -30,6 +31,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         metavar='DIR',
         help='write PNG figures per model and index.html into DIR',
+    )
+    parser.add_argument(
+        '--smooth',
+        action='store_true',
+        help='with --report: the smoothed model probabilities beside the filtered ones (replay --smooth)',
     )
     parser.add_argument(
         '--json', type=Path, metavar='FILE', help='write every result field as JSON'
@@ -93,6 +99,12 @@ def main(args: argparse.Namespace) -> int:
         check_output_file(args.json, '--json', inputs, create_dirs=True)
     if args.report:
         check_output_dir(args.report, '--report', [*inputs, *([args.json] if args.json else [])])
+    smooth = getattr(args, 'smooth', False)
+    if smooth:
+        if not args.report:
+            print('mm-estimator validate: --smooth needs --report DIR', file=sys.stderr)
+            return 2
+        check_smoothable(cfg)
     try:
         missing = [m for m in args.fail_on_reject if m not in (args.model or cfg.model_names)]
         if missing:
@@ -121,7 +133,13 @@ def main(args: argparse.Namespace) -> int:
         )
         print(f'json: {args.json}')
     if args.report:
-        index = write_report(result, args.report)
+        smoothed = None
+        if smooth:
+            arrays = smooth_replay(args.bag, cfg, keep=True).arrays
+            if len(arrays.get('stamps', ())):
+                t = (arrays['stamps'] - arrays['stamps'][0]) * 1e-9
+                smoothed = (t, arrays['smoothed_probabilities'])
+        index = write_report(result, args.report, smoothed)
         print(f'report: {index}')
     status = 0
     for model in args.fail_on_reject:

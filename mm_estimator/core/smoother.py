@@ -387,8 +387,8 @@ class Transitions:
         local = np.full((J, n), -1, np.int64)
         for j in range(J):
             local[j, self.own[j]] = np.arange(int(self.own[j].sum()))
-        self._local_all = local.ravel()
-        self._angles = np.flatnonzero(self.angle).astype(np.int64)
+        self.local = local.ravel()
+        self.angles = np.flatnonzero(self.angle).astype(np.int64)
 
     def markov(self, dt_ns: int) -> np.ndarray:
         """M(dt) of the step (imm), I otherwise."""
@@ -414,7 +414,7 @@ class Transitions:
             Mf = np.ascontiguousarray(M, float).ravel()
             xs = np.zeros(self.n)
             for j in range(self.J):
-                ek._mix_target(j, mu, Mf, X, P, self._local_all, self._angles, X0[j], P0[j], xs)
+                ek._mix_target(j, mu, Mf, X, P, self.local, self.angles, X0[j], P0[j], xs)
         else:
             X0[:], P0[:] = X, P
         if self.ekf:
@@ -431,3 +431,108 @@ class Transitions:
                 Q[j][np.ix_(slots, slots)] = 0.5 * (Ql + Ql.T)
                 b[j, slots] = f - Fl @ xl
         return F, Q, b
+
+
+@njit(cache=True)
+def backward_linear(
+    t: np.ndarray,
+    restart: np.ndarray,
+    mu: np.ndarray,
+    X: np.ndarray,
+    P: np.ndarray,
+    ints: np.ndarray,
+    reals: np.ndarray,
+    rows: np.ndarray,
+    M: np.ndarray,
+    Mp: np.ndarray,
+    own: np.ndarray,
+    angle: np.ndarray,
+    local: np.ndarray,
+    angles: np.ndarray,
+    interact: bool,
+    mixed: bool,
+    final: np.ndarray,
+    use_final: bool,
+    nf: int,
+    carry: np.ndarray,
+    ps1: np.ndarray,
+    Xs1: np.ndarray,
+    Ps1: np.ndarray,
+    out_p: np.ndarray,
+    out_X: np.ndarray,
+    out_P: np.ndarray,
+    out_mean: np.ndarray,
+    out_cov: np.ndarray,
+) -> None:
+    """:func:`backward_step` over a window of records K−1 .. 0 of a bank of linear models with constant
+    tables (kinematic and coordinated-turn kinds; a constant transition matrix M, the IMM's, and Mp for
+    the probabilities), in one compiled call: F, Q by :func:`linear_fq`, the mixed estimates by
+    :func:`ekf_kernel._mix_target`, the fusion by :func:`kernel.fuse`.  ``carry`` = [t_{k+1}, restart_{k+1}]
+    and (ps1, Xs1, Ps1) the smoothed record after the window, updated in place for the next window."""
+    K = t.shape[0]
+    J, n = X.shape[1], X.shape[2]
+    F = np.zeros((J, n, n))
+    Q = np.zeros((J, n, n))
+    b = np.zeros((J, n))
+    X0 = np.zeros((J, n))
+    P0 = np.zeros((J, n, n))
+    xs = np.zeros(n)
+    Mf = M.copy().ravel()
+    ps = np.zeros(J)
+    Xs = np.zeros((J, n))
+    Ps = np.zeros((J, n, n))
+    mean = np.zeros(nf)
+    cov = np.zeros((nf, nf))
+    for r in range(K - 1, -1, -1):
+        mur = np.ascontiguousarray(mu[r])
+        Xr = np.ascontiguousarray(X[r])
+        Pr = np.ascontiguousarray(P[r])
+        if carry[1] != 0:
+            ps[:] = mur
+            Xs[:] = Xr
+            Ps[:] = Pr
+        else:
+            dt = (carry[0] - t[r]) * 1e-9
+            F[:] = 0.0
+            Q[:] = 0.0
+            linear_fq(ints, reals, dt, rows, F, Q)
+            if interact:
+                for j in range(J):
+                    ek._mix_target(j, mur, Mf, Xr, Pr, local, angles, X0[j], P0[j], xs)
+            else:
+                X0[:] = Xr
+                P0[:] = Pr
+            backward_step(
+                mur,
+                Xr,
+                Pr,
+                F,
+                Q,
+                b,
+                own,
+                angle,
+                Mp,
+                interact,
+                ps1,
+                Xs1,
+                Ps1,
+                ps,
+                Xs,
+                Ps,
+                X0,
+                P0,
+                mixed,
+            )
+        if use_final:
+            ps[:] = final
+        kernel.fuse(Xs, Ps, ps, nf, mean, cov)
+        out_p[r] = ps
+        out_X[r] = Xs
+        out_P[r] = Ps
+        out_mean[r] = mean
+        out_cov[r] = cov
+        ps1[:] = ps
+        Xs1[:] = Xs
+        Ps1[:] = Ps
+        carry[0] = t[r]
+        carry[1] = restart[r]

@@ -140,14 +140,26 @@ def truth_legs(t: np.ndarray, names: list[str]) -> list[tuple[str, float, float]
     return legs
 
 
-def probability_figure(result: ValidationResult) -> Figure:
-    """p(m^j | Y_k) of every model against time; the true model as a coloured strip when known."""
+def probability_figure(
+    result: ValidationResult, smoothed: tuple[np.ndarray, np.ndarray] | None = None
+) -> Figure:
+    """p(m^j | Y_k) of every model against time; the true model as a coloured strip when known; with
+    ``smoothed`` (times, (N, J)) also the smoothed p(m^j | Y_N), dashed in the same colours."""
     fig = Figure(figsize=(9.0, 3.6), dpi=DPI, layout='constrained')
     FigureCanvasAgg(fig)
     ax = fig.subplots()
     colours = {m: f'C{i}' for i, m in enumerate(result.all_models)}
     for j, m in enumerate(result.all_models):
         ax.plot(result.prob_t, result.probabilities[:, j], lw=1.2, color=colours[m], label=m)
+        if smoothed is not None:
+            ax.plot(
+                smoothed[0],
+                smoothed[1][:, j],
+                lw=1.2,
+                ls='--',
+                color=colours[m],
+                label=f'{m} smoothed',
+            )
     if result.truth is not None and result.truth[0].size:
         for name, t0, t1 in truth_legs(*result.truth):
             ax.axvspan(
@@ -160,7 +172,12 @@ def probability_figure(result: ValidationResult) -> Figure:
     ax.set_xlabel('time since first measurement [s]')
     ax.set_ylabel('model probability')
     ax.legend(fontsize=8, loc='center right')
-    ax.set_title(f'model probabilities ({result.mode})', fontsize=10, pad=18)
+    ax.set_title(
+        f'model probabilities ({result.mode}'
+        + ('; solid filtered, dashed smoothed)' if smoothed is not None else ')'),
+        fontsize=10,
+        pad=18,
+    )
     return fig
 
 
@@ -236,11 +253,16 @@ def _model_html(result: ValidationResult, model: str, images: list[str]) -> str:
     )
 
 
-def write_report(result: ValidationResult, directory: str | Path) -> Path:
-    """Write the figures and ``index.html`` into ``directory``; returns the index path."""
+def write_report(
+    result: ValidationResult,
+    directory: str | Path,
+    smoothed: tuple[np.ndarray, np.ndarray] | None = None,
+) -> Path:
+    """Write the figures and ``index.html`` into ``directory``; returns the index path.  ``smoothed``
+    (times, (N, J)): the smoothed probabilities, drawn in the probability figure too."""
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
-    _save(probability_figure(result), out / 'probabilities.png')
+    _save(probability_figure(result, smoothed), out / 'probabilities.png')
     sections = []
     for model in result.models:
         base = safe_name(model)

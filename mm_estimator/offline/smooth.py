@@ -39,7 +39,12 @@ from mm_estimator.config.params import Config, ConfigError
 from mm_estimator.core import kernel
 from mm_estimator.core.augmented import _EKF, AugmentedBank
 from mm_estimator.core.bank import FilterBank
-from mm_estimator.core.smoother import Transitions, backward_step, floor_transition
+from mm_estimator.core.smoother import (
+    Transitions,
+    backward_linear,
+    backward_step,
+    floor_transition,
+)
 from mm_estimator.estimator import Processed
 from mm_estimator.io.bagio import TYPESTORE, BagWriter, open_reader, typestore_types
 from mm_estimator.io.outputs import TOPICS, CdrOutputs, OutputBuilder, topic_names
@@ -339,7 +344,8 @@ def _empty_summary() -> dict[str, Any]:
 
 
 def backward(bank: Any, cfg: Config, fwd: Store, bwd: Store) -> None:
-    """The backward pass over the forward store into the backward store (module docstring)."""
+    """The backward pass over the forward store into the backward store (module docstring).  A bank of
+    linear models with constant tables takes one compiled call per window (:func:`backward_linear`)."""
     N = fwd.count
     J = bank.J
     mode = bank.mode
@@ -350,6 +356,47 @@ def backward(bank: Any, cfg: Config, fwd: Store, bwd: Store) -> None:
     bwd.create()
     last = fwd.window(N - 1, N)[0]
     final = np.array(last['mu'])
+    if isinstance(bank, FilterBank) and bank.plain:
+        M = tr.markov(0)
+        ints, reals = bank.tables
+        carry = np.array([0, 1], np.int64)  # the last record: smoothed = filtered
+        ps1, Xs1, Ps1 = np.zeros(J), np.zeros((J, bank.n)), np.zeros((J, bank.n, bank.n))
+        for a in range(((N - 1) // WINDOW) * WINDOW, -1, -WINDOW):
+            b = min(N, a + WINDOW)
+            fw, bw = fwd.window(a, b), bwd.window(a, b, 'r+')
+            backward_linear(
+                fw['t'],
+                fw['restart'],
+                fw['mu'],
+                fw['X'],
+                fw['P'],
+                ints,
+                reals,
+                tr.rows,
+                M,
+                M if mode == 'imm' else Mfloor,
+                tr.own,
+                tr.angle,
+                tr.local,
+                tr.angles,
+                tr.imm,
+                MIXED,
+                final,
+                mode == 'static',
+                bank.nf,
+                carry,
+                ps1,
+                Xs1,
+                Ps1,
+                bw['p'],
+                bw['X'],
+                bw['P'],
+                bw['mean'],
+                bw['cov'],
+            )
+            bw.flush()
+            del fw, bw
+        return
     ps1, Xs1, Ps1 = final.copy(), np.array(last['X']), np.array(last['P'])
     t1, restart1 = int(last['t']), bool(last['restart'])
     del last
