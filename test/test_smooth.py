@@ -164,17 +164,20 @@ mm_estimator:
 
 def _exact(cfg, t: np.ndarray, z: np.ndarray, R: float):  # type: ignore[no-untyped-def]
     """The exact filter and smoother by all 2^N mode sequences: per sequence a Kalman filter and RTS,
-    mixed by the sequences' posterior weights.  Returns (filtered p, smoothed p, smoothed mean)."""
+    mixed by the sequences' posterior weights.  Returns (filtered p, smoothed p, smoothed mean, its
+    standard deviation).  The exact filter at k weighs each sequence by p(m_1:k, Z_1:k) (the prefix's
+    prior and likelihood: every prefix counts once per suffix, the same number of times for all)."""
     N = len(t)
     models = cfg.models
     M = np.array(cfg.transition_matrix, float).reshape(2, 2)
     prior = np.asarray(cfg.priors, float)
     H = np.array([[1.0, 0.0]])
     x0, P0 = models[0].initial_state, models[0].initial_covariance
-    logw, xsm, Psm, xf = [], [], [], []
-    for seq in itertools.product((0, 1), repeat=N):
+    cum, xsm, Psm = [], [], []
+    seqs = np.array(list(itertools.product((0, 1), repeat=N)))
+    for seq in seqs:
         x, P = x0.copy(), P0.copy()
-        xs, Ps, Fs, Qs = [], [], [], []
+        xs, Ps, Fs, Qs, lws = [], [], [], [], []
         lw = math.log(prior[seq[0]])
         for k in range(N):
             if k:
@@ -191,48 +194,21 @@ def _exact(cfg, t: np.ndarray, z: np.ndarray, R: float):  # type: ignore[no-unty
             P = P - np.outer(K, H @ P)
             xs.append(x)
             Ps.append(P)
+            lws.append(lw)
         Fs.append(np.eye(2))
         Qs.append(np.zeros((2, 2)))
         sm, sP = rts(np.array(xs), np.array(Ps), np.array(Fs), np.array(Qs))
-        logw.append(lw)
+        cum.append(lws)
         xsm.append(sm)
         Psm.append(np.diagonal(sP, axis1=1, axis2=2))
-        xf.append(seq)
-    lw = np.array(logw)
-    seqs = np.array(xf)
-    smooth_p = np.zeros((N, 2))
-    filt_p = np.zeros((N, 2))
-    w = np.exp(lw - lw.max())
-    w /= w.sum()
-    for k in range(N):
-        smooth_p[k, 1] = w[seqs[:, k] == 1].sum()
-    smooth_p[:, 0] = 1 - smooth_p[:, 1]
-    mean = np.einsum('s,skn->kn', w, np.array(xsm))
-    var = np.einsum('s,skn->kn', w, np.array(Psm) + (np.array(xsm) - mean) ** 2)
-    # the exact filter at k: the sequences' weights with the likelihoods up to k only
-    for k in range(N):
-        # weights of the prefixes: sum over sequences equal on 0..k of p(Z_1:k, prefix)
-        prefixes: dict[tuple[int, ...], float] = {}
-        for seq in itertools.product((0, 1), repeat=k + 1):
-            x, P = x0.copy(), P0.copy()
-            lp = math.log(prior[seq[0]])
-            for i in range(k + 1):
-                if i:
-                    F, Q = models[seq[i]].discretise(t[i] - t[i - 1])
-                    x, P = F @ x, F @ P @ F.T + Q
-                    lp += math.log(M[seq[i - 1], seq[i]])
-                S = (H @ P @ H.T).item() + R
-                y = z[i] - (H @ x).item()
-                lp += -0.5 * (math.log(2 * math.pi * S) + y * y / S)
-                K = (P @ H.T / S).ravel()
-                x, P = x + K * y, P - np.outer(K, H @ P)
-            prefixes[seq] = lp
-        keys = list(prefixes)
-        lp = np.array([prefixes[q] for q in keys])
-        wp = np.exp(lp - lp.max())
-        wp /= wp.sum()
-        filt_p[k, 1] = sum(wv for q, wv in zip(keys, wp) if q[-1] == 1)
-        filt_p[k, 0] = 1 - filt_p[k, 1]
+    lw = np.array(cum)  # (sequences, N): log p(m_1:k, Z_1:k)
+    w = np.exp(lw - lw.max(axis=0))
+    w /= w.sum(axis=0)
+    filt_p = np.stack([(w * (seqs == j)).sum(axis=0) for j in (0, 1)], axis=1)
+    wN = w[:, -1]
+    smooth_p = np.stack([(wN[:, None] * (seqs == j)).sum(axis=0) for j in (0, 1)], axis=1)
+    mean = np.einsum('s,skn->kn', wN, np.array(xsm))
+    var = np.einsum('s,skn->kn', wN, np.array(Psm) + (np.array(xsm) - mean) ** 2)
     return filt_p, smooth_p, mean, np.sqrt(var)
 
 
