@@ -53,6 +53,7 @@ bench: venv
 	$(PY) bench/bench_memory.py
 	$(PY) bench/bench_members.py
 	$(PY) bench/bench_rollback.py
+	$(PY) bench/bench_smooth.py
 
 # Re-record the bundled bags from the simulator (seed 1).
 bags: venv
