@@ -393,3 +393,18 @@ def test_validate_report_draws_filtered_and_smoothed(tmp_path: Path) -> None:
     assert main([*argv, '--smooth']) == 2
     assert main([*argv, '--smooth', '--report', str(tmp_path / 'r')]) == 0
     assert (tmp_path / 'r' / 'probabilities.png').stat().st_size > 0
+
+
+def test_smooth_empty_bag(tmp_path: Path) -> None:
+    """A bag without a configured topic: an empty output bag with both contracts, null smoothed fields."""
+    out = tmp_path / 'out'
+    cfg = load_config(CONFIG / 'damper.yaml')
+    res = smooth_replay(BAGS / 'maneuver', cfg, out)
+    s = res.summary()
+    assert s['processed'] == 0 and s['smoothed_initial_state'] is None
+    reader = open_reader(out)
+    try:
+        topics = {c.topic for c in reader.connections}
+    finally:
+        reader.close()
+    assert '/mm_estimator/smoothed/state' in topics and '/mm_estimator/state' in topics

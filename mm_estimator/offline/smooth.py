@@ -323,6 +323,9 @@ def _smooth(
         bag, cfg, None, progress=progress, on_step=on_step, keep=False, on_start=on_start
     )
     if fwd is None or fwd.count == 0:
+        if output is not None:  # an empty bag, as plain replay writes
+            writer = BagWriter(output, _types(cfg), overwrite=overwrite, inputs=[bag])
+            writer.close(complete=True, input=str(bag), processed=0)
         return SmoothResult(result, _empty_summary())
     fwd.close()
     bank = holder['bank']
@@ -331,6 +334,15 @@ def _smooth(
     truth = read_truth(bag)
     smoothed, arrays = _write(bag, cfg, fwd, bwd, output, overwrite, truth, keep)
     return SmoothResult(result, smoothed, arrays)
+
+
+def _types(cfg: Config) -> dict[str, str]:
+    """Topic -> type of the output bag: the filtered contract and the smoothed one."""
+    plain = topic_names(cfg.output.namespace)
+    smooth = smoothed_topics(cfg.output.namespace)
+    types = {plain[k]: t for k, t in TOPICS.items()}
+    types.update({smooth[k]: t for k, t in TOPICS.items()})
+    return types
 
 
 def _empty_summary() -> dict[str, Any]:
@@ -473,9 +485,7 @@ def _write(
     smooth = smoothed_topics(cfg.output.namespace)
     writer = cdr = None
     if output is not None:
-        types = {plain[k]: t for k, t in TOPICS.items()}
-        types.update({smooth[k]: t for k, t in TOPICS.items()})
-        writer = BagWriter(output, types, overwrite=overwrite, inputs=[bag])
+        writer = BagWriter(output, _types(cfg), overwrite=overwrite, inputs=[bag])
         cdr = CdrOutputs(
             OutputBuilder(
                 typestore_types,
