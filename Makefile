@@ -70,6 +70,7 @@ bench: venv tf2-msgs
 	$(PY) bench/bench_rollback.py
 	$(PY) bench/bench_multipath.py
 	$(PY) bench/bench_nav2.py
+	$(PY) bench/bench_smooth.py
 
 # Re-record the bundled bags from the simulator (seed 1).
 bags: venv

@@ -238,6 +238,7 @@ def replay(
     on_step: Callable[[Processed], None] | None = None,
     keep: bool = True,
     output_rate: float = 0.0,
+    on_start: Callable[[Estimator], None] | None = None,
 ) -> ReplayResult:
     """Replay a bag; write the output contract to ``output`` (MCAP rosbag2) when given.
 
@@ -251,11 +252,16 @@ def replay(
 
     ``output_rate`` > 0: the outputs at that rate on the bag's time (:func:`~mm_estimator.offline.rate.at_rate`;
     ``output.publish_on`` both: the processed measurements' too, in time order), as the node's
-    ``output.rate`` timer publishes them."""
+    ``output.rate`` timer publishes them.
+
+    ``on_start`` is called with the estimator before the first measurement (the smoother's recorder
+    reads its bank after each ``on_step``)."""
     if output is not None:
         check_output_bag(output, overwrite, [bag], output_topics(cfg))
     labels = parameter_labels(cfg.models)
     est, steps = process_bag(bag, cfg, progress, on_step, batched=not labels and not output_rate)
+    if on_start is not None:
+        on_start(est)
     if output_rate > 0:
         steps = at_rate(
             decoded_runs(bag, est, progress), est, output_rate, cfg.output.publish_on == 'both'
