@@ -14,14 +14,9 @@ import time
 import numpy as np
 
 from mm_estimator.core.augmented import make_bank
-from mm_estimator.core.models import build_model
-from mm_estimator.core.nonlinear import (
-    EKFMember,
-    constant_turn_model,
-    member_rows,
-    parse_combination,
-    unicycle_model,
-)
+from mm_estimator.core.kinds import build_model
+from mm_estimator.core.model_kinds import constant_turn_model, unicycle_model
+from mm_estimator.core.nonlinear import EKFMember, member_rows, parse_combination
 
 
 def run(models, fused, mode, steps=1000):

@@ -30,7 +30,7 @@ from rosbags.rosbag2 import Reader  # noqa: E402
 
 from mm_estimator.config.params import load_config  # noqa: E402
 from mm_estimator.core.bank import FilterBank  # noqa: E402
-from mm_estimator.core.models import build_model  # noqa: E402
+from mm_estimator.core.kinds import build_model  # noqa: E402
 from mm_estimator.io.bagio import TYPESTORE, iter_bag  # noqa: E402
 from mm_estimator.offline.replay import replay  # noqa: E402
 

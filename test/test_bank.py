@@ -11,7 +11,8 @@ from scipy.stats import multivariate_normal
 
 from mm_estimator.core import kernel
 from mm_estimator.core.bank import FilterBank, apply_floor, bayes_update, inverse_cholesky
-from mm_estimator.core.models import build_model, kinematic_fq, van_loan
+from mm_estimator.core.kinds import build_model
+from mm_estimator.core.models import kinematic_fq, van_loan
 
 FUSED = ('x', 'y', 'vx', 'vy', 'ax', 'ay')
 

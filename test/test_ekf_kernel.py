@@ -13,7 +13,8 @@ import math
 import numpy as np
 from mm_estimator.core import nonlinear as nl
 from mm_estimator.core.augmented import make_bank
-from mm_estimator.core.models import build_model
+from mm_estimator.core import model_kinds as mk
+from mm_estimator.core.kinds import build_model
 
 
 def bank_run(mode, steps=120, seed=7, compiled=True, first=False, gate=0.0):
@@ -22,8 +23,8 @@ def bank_run(mode, steps=120, seed=7, compiled=True, first=False, gate=0.0):
     ``compiled=False``: every step by the Python combiner; ``first``: states initialised from the first
     measurement of them; ``gate``: the gate, with an outlier every 17 steps.'''
     models = [
-        nl.unicycle_model('u', [0.3, 0.05], gyro_bias=True, q_bias=1e-4, vertical=True, q_z=0.01),
-        nl.constant_turn_model('t', ('x', 'y'), 0.2, 0.01),
+        mk.unicycle_model('u', [0.3, 0.05], gyro_bias=True, q_bias=1e-4, vertical=True, q_z=0.01),
+        mk.constant_turn_model('t', ('x', 'y'), 0.2, 0.01),
         build_model('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.2}),
     ]
     x0 = ([0, 0, 0.1, 3, 0.2, 0, 0, 0], [0, 0, 3, 0.3, 0.2], [0, 0, 3, 0.3])

@@ -12,7 +12,10 @@ from scipy.stats import multivariate_normal
 
 from mm_estimator.core import nonlinear as nl
 from mm_estimator.core.augmented import AugmentedBank, make_bank
-from mm_estimator.core.models import build_model, van_loan
+from mm_estimator.core import model_kinds as mk
+from mm_estimator.core import vehicle_dynamics as vd
+from mm_estimator.core.kinds import build_model
+from mm_estimator.core.models import van_loan
 
 
 def _numeric_jacobian(fn, x, eps=1e-6):
@@ -28,10 +31,10 @@ def _numeric_jacobian(fn, x, eps=1e-6):
     return np.array(cols).T
 
 
-UNICYCLE = nl.unicycle_model(
+UNICYCLE = mk.unicycle_model(
     'u', [0.3, 0.05], gyro_bias=True, q_bias=1e-4, vertical=True, q_z=0.01
 )
-TURN = nl.constant_turn_model('t', ('x', 'y'), 0.2, 0.01)
+TURN = mk.constant_turn_model('t', ('x', 'y'), 0.2, 0.01)
 STATES = {
     'u': [
         np.array([1.0, -2.0, 0.3, 2.0, w, 0.01, 0.5, 0.1])
@@ -68,11 +71,11 @@ def test_derived_quantity_gradients_equal_finite_differences(model):
 
 def test_series_equal_direct_forms_and_small_turn_limits():
     for x in (0.3, 0.9, 0.999999, -0.5):
-        assert nl.g_series(x) == pytest.approx((math.sin(x) - x * math.cos(x)) / x**3, rel=1e-9)
-        assert nl.k_series(x) == pytest.approx(
+        assert vd.g_series(x) == pytest.approx((math.sin(x) - x * math.cos(x)) / x**3, rel=1e-9)
+        assert vd.k_series(x) == pytest.approx(
             (x * math.sin(x) - 1 + math.cos(x)) / x**2, rel=1e-9
         )
-    assert nl.g_series(0.0) == pytest.approx(1 / 3) and nl.k_series(0.0) == pytest.approx(0.5)
+    assert vd.g_series(0.0) == pytest.approx(1 / 3) and vd.k_series(0.0) == pytest.approx(0.5)
     # ω → 0: the unicycle and the turn become straight-line motion, continuously
     for model, x in ((UNICYCLE, STATES['u'][0]), (TURN, STATES['t'][0])):
         f0, F0, _ = model.step(x, 0.5)
@@ -214,8 +217,8 @@ def _bank_models():
     rng = np.random.default_rng(4)
     out = []
     for m, x0 in (
-        (nl.unicycle_model('uni', [0.3, 0.05]), [0.0, 0.0, 0.1, 3.0, 0.2]),
-        (nl.constant_turn_model('turn', ('x', 'y'), 0.2, 0.01), [0.0, 0.0, 3.0, 0.3, 0.2]),
+        (mk.unicycle_model('uni', [0.3, 0.05]), [0.0, 0.0, 0.1, 3.0, 0.2]),
+        (mk.constant_turn_model('turn', ('x', 'y'), 0.2, 0.01), [0.0, 0.0, 3.0, 0.3, 0.2]),
         (build_model('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.2}), [0, 0, 3, 0.3]),
     ):
         A = rng.normal(size=(m.dim, m.dim)) * 0.2

@@ -7,7 +7,8 @@ import pytest
 from test_switching import _config_with
 
 from mm_estimator.config.params import ConfigError
-from mm_estimator.core.models import build_model, van_loan
+from mm_estimator.core.kinds import build_model
+from mm_estimator.core.models import van_loan
 
 
 @pytest.mark.parametrize(

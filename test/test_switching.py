@@ -11,7 +11,7 @@ from test_bank import FUSED, Oracle, close, data, make_models
 
 from mm_estimator.config.params import ConfigError, parse_config
 from mm_estimator.core.bank import FilterBank
-from mm_estimator.core.models import build_model
+from mm_estimator.core.kinds import build_model
 from mm_estimator.core.switching import (
     MarkovSwitching,
     generator_from_sojourn_times,

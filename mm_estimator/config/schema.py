@@ -7,143 +7,32 @@ checks, and the README's parameter tables (:mod:`mm_estimator.config.docs`; a te
 README and the schema disagree).
 
 Blocks have a prefix: ``''`` (the bank), ``'output.'``, ``'model.<name>.'``, ``'measurement.<name>.'``,
-``'orientation_source.<name>.'``, ``'validation.'``, ``'node.'``. Each model kind registers its own
-table and builder (:func:`register_model_kind`); adding a kind is one builder plus one table.
+``'orientation_source.<name>.'``, ``'validation.'``, ``'node.'``. Each model kind's table comes from its
+one declaration in the core (:mod:`mm_estimator.core.kinds`; :data:`MODEL_KINDS` is a view of them).
 """
 
 from __future__ import annotations
 
-import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
-from enum import Enum
 from typing import Any
 
-from mm_estimator.core import models, nonlinear
-from mm_estimator.core.augmented import FILTERS, PRESETS
+from mm_estimator.core import kinds, models
+from mm_estimator.core.parameters import (  # noqa: F401  the schema's names
+    REQUIRED,
+    Check,
+    ConfigError,
+    Parameter,
+    Type,
+    _is_number,
+    non_negative,
+    positive,
+)
 from mm_estimator.io.messages import MESSAGE_TYPES, ORIENTATION_TYPES
 
 NODE_NAME = 'mm_estimator'
 MODES = ('static', 'floored', 'imm')
 NOISE_SOURCES = ('message', 'variances', 'matrix')
-
-
-class ConfigError(ValueError):
-    """A bad parameter: the message names it and says how to fix it."""
-
-
-class Type(Enum):
-    """The ROS 2 parameter type of a declaration (``entries``: numbers or expression strings)."""
-
-    STRING = 'string'
-    DOUBLE = 'double'
-    INTEGER = 'integer'
-    BOOL = 'bool'
-    STRING_ARRAY = 'string[]'
-    DOUBLE_ARRAY = 'double[]'
-    DOUBLE_OR_ARRAY = 'double or double[]'
-    ENTRIES = 'double[] or string[]'
-
-
-class _Required:
-    def __repr__(self) -> str:
-        return 'required'
-
-
-REQUIRED: Any = _Required()
-"""The default of a parameter that must be given."""
-
-Check = Callable[[Any], str]
-"""A value check: '' when the value is fine, else what is wrong (e.g. 'must be positive, got -1')."""
-
-
-def positive(value: Any) -> str:
-    return '' if value > 0 else f'must be positive, got {value!r}'
-
-
-def non_negative(value: Any) -> str:
-    return '' if value >= 0 else f'must be >= 0, got {value!r}'
-
-
-@dataclass(frozen=True)
-class Parameter:
-    """One declared parameter of a block."""
-
-    name: str
-    type: Type
-    default: Any = REQUIRED
-    doc: str = ''
-    choices: tuple[str, ...] = ()
-    check: Check | None = None
-    dynamic: bool = False
-    shown_default: str | None = None
-    """How the README shows a default that depends on other parameters (e.g. '1/J')."""
-
-    def coerce(self, full: str, value: Any) -> Any:
-        """The value as its declared type; ConfigError naming ``full`` when it is not one."""
-        t = self.type
-        if t is Type.STRING:
-            if not isinstance(value, str):
-                raise ConfigError(f'parameter {full} must be a string, got {value!r}')
-        elif t is Type.DOUBLE:
-            if not _is_number(value) or not math.isfinite(value):
-                raise ConfigError(f'parameter {full} must be a finite number, got {value!r}')
-            value = float(value)
-        elif t is Type.INTEGER:
-            if not _is_number(value) or not math.isfinite(value) or not float(value).is_integer():
-                raise ConfigError(f'parameter {full} must be an integer, got {value!r}')
-            value = int(value)
-        elif t is Type.BOOL:
-            if not isinstance(value, bool):
-                raise ConfigError(f'parameter {full} must be true or false, got {value!r}')
-        elif t is Type.STRING_ARRAY:
-            if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
-                raise ConfigError(f'parameter {full} must be a list of strings, got {value!r}')
-            if len(set(value)) != len(value):
-                raise ConfigError(f'parameter {full} has duplicate entries: {list(value)}')
-            value = tuple(value)
-        elif t is Type.DOUBLE_ARRAY:
-            if not isinstance(value, (list, tuple)) or not all(_is_number(v) for v in value):
-                raise ConfigError(f'parameter {full} must be a list of numbers, got {value!r}')
-            if not all(math.isfinite(v) for v in value):
-                raise ConfigError(f'parameter {full} must hold finite numbers, got {list(value)}')
-            value = tuple(float(v) for v in value)
-        elif t is Type.DOUBLE_OR_ARRAY:
-            value = _double_or_array(full, value)
-        else:
-            if not isinstance(value, (list, tuple)) or not all(
-                isinstance(v, str) or _is_number(v) for v in value
-            ):
-                raise ConfigError(
-                    f'parameter {full} must be a list of numbers or expressions, got {value!r}'
-                )
-            value = list(value)
-        if self.choices and value not in self.choices:
-            raise ConfigError(f'parameter {full} is {value!r}; allowed: {", ".join(self.choices)}')
-        if self.check is not None:
-            problem = self.check(value)
-            if problem:
-                raise ConfigError(f'parameter {full} {problem}')
-        return value
-
-
-def _double_or_array(full: str, value: Any) -> float | tuple[float, ...]:
-    """A finite number, or a non-empty list of finite numbers (a tuple)."""
-    if _is_number(value) and math.isfinite(value):
-        return float(value)
-    if (
-        isinstance(value, (list, tuple))
-        and value
-        and all(_is_number(v) and math.isfinite(v) for v in value)
-    ):
-        return tuple(float(v) for v in value)
-    raise ConfigError(
-        f'parameter {full} must be a finite number or a list of finite numbers, got {value!r}'
-    )
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 @dataclass(frozen=True)
@@ -316,284 +205,43 @@ MODEL = Block(
 
 @dataclass(frozen=True)
 class ModelKind:
-    """A model kind: its own parameters (under ``model.<name>.``) and how they make its spec."""
+    """A registered model kind as the schema sees it: its table of parameters (under ``model.<name>.``)
+    and how their values build it (:class:`mm_estimator.core.kinds.ModelKind`, declared in the core)."""
 
     name: str
     doc: str
     block: Block
-    builder: Callable[[str, Mapping[str, Any]], models.MotionModel]
-    """The core builder: ``builder(model name, spec)``."""
-    spec: Callable[[Mapping[str, Any]], dict[str, Any]]
-    """The builder's spec from the values of the kind's parameters (by declared name)."""
+    declaration: kinds.ModelKind
 
     def build(self, name: str, values: Mapping[str, Any]) -> models.MotionModel:
-        return self.builder(name, self.spec(values))
+        return self.declaration.build(name, self.declaration.spec(values))
 
 
-MODEL_KINDS: dict[str, ModelKind] = {}
-"""Every registered model kind, in registration order."""
+class _ModelKinds(Mapping[str, ModelKind]):
+    """The registered model kinds (:data:`mm_estimator.core.kinds.KINDS`, in registration order), each
+    with its table: a view, so that a kind registered later (a test's) is in the schema and the README."""
+
+    def __init__(self) -> None:
+        self._cache: dict[str, ModelKind] = {}
+
+    def __getitem__(self, name: str) -> ModelKind:
+        decl = kinds.KINDS[name]
+        hit = self._cache.get(name)
+        if hit is None or hit.declaration is not decl:
+            block = Block(f'kind `{name}`', 'model.<name>.', tuple(decl.parameters))
+            hit = self._cache[name] = ModelKind(name, decl.doc, block, decl)
+        return hit
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(kinds.KINDS)
+
+    def __len__(self) -> int:
+        return len(kinds.KINDS)
 
 
-def register_model_kind(
-    name: str,
-    doc: str,
-    parameters: Sequence[Parameter],
-    builder: Callable[[str, Mapping[str, Any]], models.MotionModel] | None = None,
-    spec: Callable[[Mapping[str, Any]], dict[str, Any]] = dict,
-) -> ModelKind:
-    """Register a model kind built by core builder ``builder`` (default: the core builder of the
-    kind's name, models.BUILDERS or nonlinear.BUILDERS)."""
-    if name in MODEL_KINDS:
-        raise ValueError(f'model kind {name} is registered twice')
-    block = Block(f'kind `{name}`', 'model.<name>.', tuple(parameters))
-    if builder is None:
-        builder = {**models.BUILDERS, **nonlinear.BUILDERS}[name]
-    kind = ModelKind(name, doc, block, builder, spec)
-    MODEL_KINDS[name] = kind
-    return kind
+MODEL_KINDS: Mapping[str, ModelKind] = _ModelKinds()
+"""Every registered model kind, in registration order (declared in the core: :mod:`mm_estimator.core.kinds`)."""
 
-
-def _axes(default: tuple[str, ...]) -> Parameter:
-    return Parameter(
-        'axes',
-        Type.STRING_ARRAY,
-        default,
-        '1 to 3 position names. Velocities are named `v<axis>` and accelerations `a<axis>`; the '
-        'state order is positions, then velocities, then accelerations, e.g. '
-        '`[x, y, vx, vy, ax, ay]`'
-        if len(default) == 1
-        else 'the two position names; the states are `[x, y, vx, vy]` for axes `[x, y]`',
-    )
-
-
-def _q(what: str, per_axis: bool = True) -> Parameter:
-    if not per_axis:
-        return Parameter(
-            'q',
-            Type.DOUBLE,
-            doc=f'continuous white-noise PSD driving the {what}; discretised exactly',
-            check=non_negative,
-        )
-    return Parameter(
-        'q',
-        Type.DOUBLE_OR_ARRAY,
-        doc=f'continuous white-noise PSD driving the {what}, one for all axes or one per axis '
-        '(`q: [qx, qy, qz]`, in the order of `axes`); discretised exactly',
-        check=_non_negative_each,
-    )
-
-
-def _non_negative_each(value: Any) -> str:
-    values = value if isinstance(value, tuple) else (value,)
-    return '' if all(v >= 0 for v in values) else f'must be >= 0, got {value!r}'
-
-
-for _kind, _what, _doc in (
-    ('constant_position', 'velocity', 'random walk of the positions'),
-    ('constant_velocity', 'acceleration', 'white-noise acceleration'),
-    ('constant_acceleration', 'jerk', 'white-noise jerk'),
-):
-    register_model_kind(_kind, _doc, (_axes(('x',)), _q(_what)))
-
-register_model_kind(
-    'coordinated_turn',
-    'known turn rate ω: states `[x, y, vx, vy]`, dv = ω J v dt + dw',
-    (
-        _axes(('x', 'y')),
-        _q('acceleration', per_axis=False),
-        Parameter('turn_rate', Type.DOUBLE, doc='known turn rate ω in rad/s (+ left)'),
-    ),
-)
-
-register_model_kind(
-    'unicycle',
-    'a planar vehicle run as an EKF: states `[x, y, yaw, v, wz]` (+ `gyro_bias_z`, + `z, vz`, '
-    '+ `wheel_slip`), '
-    'v the horizontal forward speed, wz the yaw rate; derives the world-frame velocity `vx`, `vy`',
-    (
-        Parameter(
-            'q',
-            Type.DOUBLE_ARRAY,
-            doc='[q_v, q_wz]: white-noise PSDs of the forward acceleration (m²/s³) and of the yaw '
-            'acceleration (rad²/s³)',
-            check=lambda v: (
-                '' if len(v) == 2 and min(v) >= 0 else f'must be [q_v, q_wz], both >= 0, got {v}'
-            ),
-        ),
-        Parameter(
-            'gyro_bias',
-            Type.BOOL,
-            False,
-            'add the state `gyro_bias_z` (a random walk): measure a gyro with '
-            '`states: ["wz + gyro_bias_z"]`',
-        ),
-        Parameter(
-            'q_bias',
-            Type.DOUBLE,
-            0.0,
-            'PSD of the gyro bias random walk (rad²/s³)',
-            check=non_negative,
-        ),
-        Parameter(
-            'vertical',
-            Type.BOOL,
-            False,
-            'add the states `z, vz` (constant vertical velocity, white-noise acceleration of PSD '
-            '`q_z`): robots on slopes',
-        ),
-        Parameter(
-            'q_z', Type.DOUBLE, 0.0, 'PSD of the vertical acceleration (m²/s³)', check=non_negative
-        ),
-        Parameter(
-            'wheel_slip',
-            Type.BOOL,
-            False,
-            'add the state `wheel_slip` (a random walk): the wheel speed minus the true speed; '
-            'measure the wheels with `states: ["v + wheel_slip"]`, and a model without it (no slip) '
-            'takes them at their word',
-        ),
-        Parameter(
-            'q_slip',
-            Type.DOUBLE,
-            0.0,
-            'PSD of the wheel slip random walk (m²/s³)',
-            check=non_negative,
-        ),
-    ),
-)
-
-register_model_kind(
-    'constant_turn',
-    'the coordinated turn with the turn rate as a state, run as an EKF: states '
-    '`[x, y, vx, vy, wz]`; derives the speed `v` and the course `yaw` = atan2(vy, vx)',
-    (
-        _axes(('x', 'y')),
-        _q('acceleration', per_axis=False),
-        Parameter(
-            'q_turn',
-            Type.DOUBLE,
-            doc='white-noise PSD of the turn acceleration dω/dt (rad²/s³)',
-            check=non_negative,
-        ),
-    ),
-)
-
-LINEAR_PARAMETERS = (
-    Parameter('states', Type.STRING_ARRAY, doc='ordered state names of the linear model'),
-    Parameter(
-        'time',
-        Type.STRING,
-        'continuous',
-        '`continuous` (A, Q_c: dx = A x dt + dw with E[dw dwᵀ] = Q_c dt, discretised exactly for '
-        "each step's dt by matrix exponential and Van Loan) or `discrete` (F, Q applied once per "
-        'measurement, whatever dt is)',
-        choices=('continuous', 'discrete'),
-    ),
-    Parameter(
-        'parameter_names',
-        Type.STRING_ARRAY,
-        (),
-        "named parameters of the model's expressions (what `mm-estimator fit` estimates)",
-    ),
-    Parameter('parameter_values', Type.DOUBLE_ARRAY, (), 'the values of `parameter_names`'),
-    Parameter(
-        'A',
-        Type.ENTRIES,
-        doc='continuous-time system matrix, n×n row-major. Entries are numbers, or strings with '
-        'arithmetic expressions of `parameter_names` (and `sqrt exp log sin cos tan pi e`), e.g. '
-        '`["0", "1", "-k/m", "-c/m"]`. An expression has at most 500 characters and numbers up to '
-        '1e300, and is evaluated in floating point (so `9**9**9` overflows at once). Every entry '
-        'must evaluate to a finite real number: a division by zero, an overflow, a math domain '
-        'error or a non-finite entry (`.inf`, `"1e400"`) exits 2 naming the entry '
-        "(`model.<m>.A[2] = '-k/m'`) and the parameter values",
-        shown_default='required (`time: continuous`)',
-    ),
-    Parameter(
-        'Q_c',
-        Type.ENTRIES,
-        doc='continuous-time process noise PSD, n×n row-major (numbers or expressions)',
-        shown_default='required (`time: continuous`)',
-    ),
-    Parameter(
-        'F',
-        Type.ENTRIES,
-        doc='discrete transition matrix, n×n row-major (numbers or expressions)',
-        shown_default='required (`time: discrete`)',
-    ),
-    Parameter(
-        'Q',
-        Type.ENTRIES,
-        doc='discrete process noise covariance, n×n row-major (numbers or expressions)',
-        shown_default='required (`time: discrete`)',
-    ),
-)
-
-
-def linear_spec(values: Mapping[str, Any]) -> dict[str, Any]:
-    """The spec of :func:`mm_estimator.core.models.linear_model` from a linear block's values."""
-    keys = ('A', 'Q_c') if values['time'] == 'continuous' else ('F', 'Q')
-    spec = {k: values[k] for k in ('states', 'time', 'parameter_names', 'parameter_values')}
-    spec.update({k: values[k] for k in keys})
-    return spec
-
-
-register_model_kind(
-    'linear',
-    'a linear model given by its matrices',
-    LINEAR_PARAMETERS,
-    spec=linear_spec,
-)
-
-AUGMENTED_PARAMETERS = (
-    Parameter(
-        'estimate',
-        Type.STRING_ARRAY,
-        doc='names from `parameter_names` to estimate; each must enter A/Q_c (or F/Q)',
-    ),
-    Parameter(
-        'filter',
-        Type.STRING,
-        'ukf',
-        '`ukf` (unscented, α = 1, β = 2, κ = 0) or `ekf`',
-        choices=FILTERS,
-    ),
-    Parameter(
-        'parameter_model.<θ>',
-        Type.STRING,
-        'constant',
-        "the lecture's presets: `constant` (A = I, Σ = 0: unknown but constant), `random_walk` "
-        '(A = I, Var ν = σ² dt: varying freely), `bounded` (A = e^(−dt/τ) < I towards the '
-        'configured value: varying within a range)',
-        choices=PRESETS,
-    ),
-    Parameter(
-        'parameter_variance.<θ>',
-        Type.DOUBLE,
-        doc='Π, the initial variance',
-        shown_default='θ₀² (1 if θ₀ = 0)',
-    ),
-    Parameter(
-        'parameter_noise.<θ>',
-        Type.DOUBLE,
-        0.0,
-        'σ², noise density in θ²/s; > 0 for `random_walk` and `bounded`',
-    ),
-    Parameter(
-        'parameter_time_constant.<θ>',
-        Type.DOUBLE,
-        doc='τ in s (`bounded` only); the stationary std is σ√(τ/2)',
-        shown_default='—',
-    ),
-)
-
-register_model_kind(
-    'augmented_linear',
-    'a `linear` model (all its keys) whose `estimate` parameters are states, filtered by a UKF or '
-    'EKF',
-    LINEAR_PARAMETERS + AUGMENTED_PARAMETERS,
-    builder=models.BUILDERS['linear'],
-    spec=linear_spec,
-)
 
 # ----------------------------------------------------------------------------- measurements
 

@@ -698,6 +698,15 @@ class _EKF:
         self.filter.restore(snap)
 
 
+def _rows_of(parts: Sequence[np.ndarray], dtype: type) -> np.ndarray:
+    """The 1-d arrays ``parts`` as the rows of one 2-d array (at least one column), each row's length
+    given beside it by the caller; the rest of a row is never read."""
+    out = np.zeros((len(parts), max(1, max((len(p) for p in parts), default=0))), dtype)
+    for k, p in enumerate(parts):
+        out[k, : len(p)] = p
+    return out
+
+
 class AugmentedBank:
     """Fixed linear models (one batched FilterBank) beside augmented models (UKF/EKF on [x; θ]) and
     nonlinear models (EKF members), with the lecture's probabilities.
@@ -806,16 +815,21 @@ class AugmentedBank:
             (self._EX[k, : m.model.dim], self._EP[k, : m.model.dim**2].reshape(m.model.dim, -1))
             for k, m in enumerate(ekf)
         ]
-        self._ekind = np.array([m.filter.model.ekf_kind for m in ekf], np.int64)
-        self._eiz = np.array([m.filter.model.ekf_iz for m in ekf], np.int64)
-        pmax = max(len(m.filter.model.ekf_par) for m in ekf)
-        self._epar = np.zeros((K, pmax))
-        amax = max(1, max(len(m.filter.angle_slots) for m in ekf))
-        self._eang = np.full((K, amax), -1, np.int64)
-        for k, m in enumerate(ekf):
-            par = m.filter.model.ekf_par
-            self._epar[k, : len(par)] = par
-            self._eang[k, : len(m.filter.angle_slots)] = m.filter.angle_slots
+        # member k: (code, address, ni, nr, na) and its packed ints, reals, angle slots, each of its
+        # own length (ekind[k, 2:5]): the rows are as wide as the longest, nothing is read past a length
+        ints = [np.array(m.filter.model.ekf_ints, np.int64) for m in ekf]
+        reals = [np.array(m.filter.model.ekf_reals, np.float64) for m in ekf]
+        angles = [m.filter.angle_slots for m in ekf]
+        self._ekind = np.array(
+            [
+                (*m.filter.kind, len(i), len(r), len(a))
+                for m, i, r, a in zip(ekf, ints, reals, angles)
+            ],
+            np.int64,
+        )
+        self._eints = _rows_of(ints, np.int64)
+        self._epar = _rows_of(reals, np.float64)
+        self._eang = _rows_of(angles, np.int64)
         self._which = np.array([int(j in self.augmented) for j in range(J)], np.int64)
         dims = [m.dim for m in self.models]
         self._dims = np.array(dims, np.int64)
@@ -827,7 +841,7 @@ class AugmentedBank:
             self._local[j, slots] = np.arange(len(slots))
         self._local_flat = self._local.ravel()
         fused = [m.rows([((q, 1.0),) for q in self.fused_state]) for m in ekf]
-        self._fterms = np.zeros((K, nf, 3), np.int64)
+        self._fterms = np.zeros((K, nf, ekf_kernel.TERM_WIDTH), np.int64)
         self._fcoefs = np.zeros((K, nf, 3))
         self._fcount = np.array([len(r.terms) for r in fused], np.int64)
         for k, r in enumerate(fused):
@@ -859,18 +873,18 @@ class AugmentedBank:
                     per.append((r.terms, r.coefs))
                 else:
                     own = [
-                        (r, ekf_kernel.STATE, int(self._local[j, u]))
+                        (r, ekf_kernel.STATE, int(self._local[j, u]), 0)
                         for r, u in enumerate(layout.inner.tolist())
                         if u < n and self._local[j, u] >= 0
                     ]
                     per.append(
                         (
-                            np.array(own, np.int64).reshape(-1, 3),
+                            np.array(own, np.int64).reshape(-1, ekf_kernel.TERM_WIDTH),
                             np.tile([1.0, 0.0, 0.0], (len(own), 1)).reshape(-1, 3),
                         )
                     )
             tmax = max(1, max(len(t) for t, _ in per))
-            terms = np.zeros((J, tmax, 3), np.int64)
+            terms = np.zeros((J, tmax, ekf_kernel.TERM_WIDTH), np.int64)
             coefs = np.zeros((J, tmax, 3))
             for j, (t, c) in enumerate(per):
                 terms[j, : len(t)] = t
@@ -1042,7 +1056,7 @@ class AugmentedBank:
         mask = np.zeros(m, np.bool_) if angle is None else np.ascontiguousarray(angle, np.bool_)
         out = np.empty(kernel.out_size(J, nf, m))
         status = ekf_kernel.bank_step(
-            LX, LP, lints, lreals, self._EX, self._EP, self._ekind, self._eiz, self._epar,
+            LX, LP, lints, lreals, self._EX, self._EP, self._ekind, self._eints, self._epar,
             self._eang, self._which, self._dims, self._uslots, self._local_flat, terms, coefs,
             count, self._fterms, self._fcoefs, self._fcount, self._unwrap, self._fangles,
             np.ascontiguousarray(self.probabilities, np.float64), M, float(self.floor), mix, z,

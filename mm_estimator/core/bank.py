@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from mm_estimator.core import kernel
-from mm_estimator.core.models import MotionModel, kinematic_tables, per_axis_q
+from mm_estimator.core.models import MonomialForm, MotionModel, TurnForm
 from mm_estimator.core.switching import MarkovSwitching, transition_at
 
 LOG_2PI = kernel.LOG_2PI
@@ -128,6 +128,10 @@ class StepResult:
             return cls.from_block('gated', block, J, m, nf)
         if status == kernel.NOT_POSITIVE_DEFINITE:
             raise ValueError('innovation covariance is not positive definite')
+        if status == kernel.UNKNOWN_KIND:
+            raise ValueError(
+                "a model's kind is not registered (unknown kind code); measurement not used"
+            )
         if status == kernel.SIZE_MISMATCH:
             raise ValueError(
                 f'z has {m} values: it must have one per measured state (idx), and out at least '
@@ -296,19 +300,14 @@ class FilterBank:
             self._slots[j, :d] = slots
             self._local[j, slots] = np.arange(d)
             self.own[j, slots] = 1.0
-            spec = m.spec or {}
-            if m.kind == 'coordinated_turn' and 'turn_rate' in spec:
+            form = m.form
+            if isinstance(form, TurnForm):
                 self._kind[j] = kernel.TURN
-                self._par[j] = (float(spec['turn_rate']), float(spec['q']))
-            elif m.kind in (
-                'constant_position',
-                'constant_velocity',
-                'constant_acceleration',
-            ) and ('axes' in spec):
+                self._par[j] = (form.turn_rate, form.q)
+            elif isinstance(form, MonomialForm):
                 self._kind[j] = kernel.KINEMATIC
-                coef, power = kinematic_tables(m.kind, per_axis_q(spec['q'], spec['axes']))
-                self._table[j, :, :d, :d] = coef
-                self._power[j, :, :d, :d] = power
+                self._table[j, :, :d, :d] = form.coef
+                self._power[j, :, :d, :d] = form.power
             else:
                 self._table_models.append(j)
 
@@ -618,7 +617,11 @@ class FilterBank:
         """Predict every model to t_ns without a measurement (x̂ = F x̂, P = F P Fᵀ + Q)."""
         if self.t_ns is not None and t_ns > self.t_ns:
             dt_ns = t_ns - self.t_ns
-            kernel.predict(self._x, self._P, self._ints, self._reals_for(dt_ns), dt_ns * 1e-9)
+            status = kernel.predict(
+                self._x, self._P, self._ints, self._reals_for(dt_ns), dt_ns * 1e-9
+            )
+            if status != kernel.UPDATED:
+                raise ValueError("a model's linear form is unknown; nothing predicted")
             self._stale()
         self.t_ns = t_ns
 

@@ -28,39 +28,26 @@ import math
 import numpy as np
 from numba import njit
 
+from mm_estimator.core import dispatch
 from mm_estimator.core.kernel import (
     GATED,
     LOG_2PI,
     NOT_FINITE,
     NOT_POSITIVE_DEFINITE,
+    UNKNOWN_KIND,
     UPDATED,
     bayes_floor,
     cholesky_inverse,
-    turn_fq,
+    predict_covariance,
 )
 from mm_estimator.core.kernel import _fuse as kernel_fuse
 from mm_estimator.core.kernel import model_fq as kernel_model_fq
 from mm_estimator.core.kernel import unpack as kernel_unpack
 
-# the EKF kinds (beside the linear kernel's KINEMATIC, TURN, TABLE)
-UNICYCLE, CONSTANT_TURN = 3, 4
-# what a term of a measurement row is: a state, or a derived quantity (its code)
+# what a term of a measurement row is: a state, or a derived quantity (its code, :mod:`dispatch`)
 STATE = -1
-VX, VY, SPEED, COURSE, LEVER_X, LEVER_Y = 0, 1, 2, 3, 4, 5
-
-# g(x) = (sin x − x cos x)/x³ and k(x) = (x sin x − 1 + cos x)/x², Horner coefficients (highest first)
-_G_SERIES = np.array(
-    [
-        (-1) ** m * (1 / math.factorial(2 * m + 2) - 1 / math.factorial(2 * m + 3))
-        for m in range(9)
-    ][::-1]
-)
-_K_SERIES = np.array(
-    [
-        (-1) ** m * (1 / math.factorial(2 * m + 1) - 1 / math.factorial(2 * m + 2))
-        for m in range(9)
-    ][::-1]
-)
+TERM_WIDTH = 4
+"""A term of a measurement row: (row, STATE or a derived quantity's code, k, its C entry's address)."""
 
 
 @njit(cache=True)
@@ -70,244 +57,32 @@ def wrap(a: float) -> float:
 
 
 @njit(cache=True)
-def _horner(coefs: np.ndarray, x2: float) -> float:
-    acc = 0.0
-    for c in coefs:
-        acc = acc * x2 + c
-    return acc
-
-
-@njit(cache=True)
-def g_series(x: float) -> float:
-    """g(x) = (sin x − x cos x)/x³ = Σ_m (−1)^m x^{2m} (1/(2m+2)! − 1/(2m+3)!); d(sinc x)/dx = −x g(x)."""
-    if abs(x) >= 1.0:
-        return (math.sin(x) - x * math.cos(x)) / x**3
-    return _horner(_G_SERIES, x * x)
-
-
-@njit(cache=True)
-def k_series(x: float) -> float:
-    """k(x) = (x sin x − 1 + cos x)/x² = Σ_m (−1)^m x^{2m} (1/(2m+1)! − 1/(2m+2)!); d((1 − cos x)/x)/dx = k(x)."""
-    if abs(x) >= 1.0:
-        return (x * math.sin(x) - 1.0 + math.cos(x)) / (x * x)
-    return _horner(_K_SERIES, x * x)
-
-
-@njit(cache=True)
-def unicycle_fq(
-    x: np.ndarray,
-    T: float,
-    qc: np.ndarray,
-    iz: int,
-    f: np.ndarray,
-    F: np.ndarray,
-    Q: np.ndarray,
-    A: np.ndarray,
-    A2: np.ndarray,
-) -> None:
-    """The unicycle's f(x, T), F = ∂f/∂x, Q into f, F, Q (``qc`` the diagonal of Q_c, ``iz`` the slot of z
-    or −1; A, A2 scratch n x n).  With h = ωT/2, c = ψ + h, s = sinc h, s' = −h g(h):
-
-      Δx = v T cos c s,  Δy = v T sin c s,  ψ' = wrap(ψ + ωT),  z' = z + T v_z;
-      ∂Δx/∂ψ = −Δy, ∂Δy/∂ψ = Δx, ∂Δx/∂v = T cos c s, ∂Δy/∂v = T sin c s,
-      ∂Δx/∂ω = v T (T/2) (−sin c s + cos c s'), ∂Δy/∂ω = v T (T/2) (cos c s + sin c s'), ∂ψ'/∂ω = T;
-      Q = Σ_{i,j≤2} Aⁱ Q_c (Aʲ)ᵀ T^{i+j+1} / ((i+j+1) i! j!)  (Van Loan with A³ = 0, A = ∂f_c/∂x at x)."""
-    n = x.shape[0]
-    psi, v, w = x[2], x[3], x[4]
-    h = 0.5 * w * T
-    s = math.sin(h) / h if h != 0.0 else 1.0
-    ds = -h * g_series(h)
-    c = psi + h
-    cc, sc = math.cos(c), math.sin(c)
-    dx, dy = v * T * cc * s, v * T * sc * s
-    for a in range(n):
-        f[a] = x[a]
-        for b in range(n):
-            F[a, b] = 1.0 if a == b else 0.0
-            A[a, b] = 0.0
-    f[0] += dx
-    f[1] += dy
-    f[2] = wrap(psi + w * T)
-    F[0, 2], F[1, 2] = -dy, dx
-    F[0, 3], F[1, 3] = T * cc * s, T * sc * s
-    F[0, 4] = v * T * 0.5 * T * (-sc * s + cc * ds)
-    F[1, 4] = v * T * 0.5 * T * (cc * s + sc * ds)
-    F[2, 4] = T
-    cp, sp = math.cos(psi), math.sin(psi)
-    A[0, 2], A[0, 3], A[1, 2], A[1, 3], A[2, 4] = -v * sp, cp, v * cp, sp, 1.0
-    if iz >= 0:
-        f[iz] += T * x[iz + 1]
-        F[iz, iz + 1] = T
-        A[iz, iz + 1] = 1.0
-    for a in range(n):
-        for b in range(n):
-            acc = 0.0
-            for e in range(n):
-                acc += A[a, e] * A[e, b]
-            A2[a, b] = acc
-    # Q_ab = Σ_e qc_e Σ_{i,j} w_ij (Aⁱ)_ae (Aʲ)_be, w_ij = T^{i+j+1}/((i+j+1) i! j!)
-    for a in range(n):
-        for b in range(n):
-            Q[a, b] = 0.0
-    for e in range(n):
-        q = qc[e]
-        if q == 0.0:
-            continue
-        for a in range(n):
-            u0 = 1.0 if a == e else 0.0
-            u1, u2 = A[a, e], A2[a, e]
-            for b in range(n):
-                t0 = 1.0 if b == e else 0.0
-                t1, t2 = A[b, e], A2[b, e]
-                acc = T * u0 * t0
-                acc += T**2 / 2.0 * (u0 * t1 + u1 * t0)
-                acc += T**3 / 3.0 * u1 * t1 + T**3 / 6.0 * (u0 * t2 + u2 * t0)
-                acc += T**4 / 8.0 * (u1 * t2 + u2 * t1)
-                acc += T**5 / 20.0 * u2 * t2
-                Q[a, b] += q * acc
-    for a in range(n):
-        for b in range(a):
-            m = 0.5 * (Q[a, b] + Q[b, a])
-            Q[a, b] = m
-            Q[b, a] = m
-
-
-@njit(cache=True)
-def constant_turn_fq(
-    x: np.ndarray,
-    T: float,
-    q: float,
-    q_turn: float,
-    f: np.ndarray,
-    F: np.ndarray,
-    Q: np.ndarray,
-    F4: np.ndarray,
-    Q4: np.ndarray,
-) -> None:
-    """The constant turn's f(x, T), F = ∂f/∂x, Q into f, F, Q (F4, Q4 scratch 4 x 4): [x, y, vx, vy]' = F_ct(ω) s,
-    ω' = ω, F_ct, Q_ct of :func:`~mm_estimator.core.kernel.turn_fq` at ω̂, Q_ωω = q_ω T.  With x = ωT:
-    ∂a/∂ω = −T² x g(x), ∂b/∂ω = T² k(x), ∂R/∂ω = T [[−sin x, −cos x], [cos x, −sin x]]."""
-    vx, vy, w = x[2], x[3], x[4]
-    turn_fq(w, q, T, F4, Q4)
-    for a in range(4):
-        acc = 0.0
-        for b in range(4):
-            acc += F4[a, b] * x[b]
-        f[a] = acc
-    f[4] = w
-    wt = w * T
-    da = -T * T * wt * g_series(wt)
-    db = T * T * k_series(wt)
-    c, sn = math.cos(wt), math.sin(wt)
-    for a in range(5):
-        for b in range(5):
-            F[a, b] = 0.0
-            Q[a, b] = 0.0
-    for a in range(4):
-        for b in range(4):
-            F[a, b] = F4[a, b]
-            Q[a, b] = Q4[a, b]
-    F[0, 4] = da * vx - db * vy
-    F[1, 4] = db * vx + da * vy
-    F[2, 4] = T * (-sn * vx - c * vy)
-    F[3, 4] = T * (c * vx - sn * vy)
-    F[4, 4] = 1.0
-    Q[4, 4] = q_turn * T
-
-
-@njit(cache=True)
-def transition_fq(
-    kind: int,
-    iz: int,
-    par: np.ndarray,
-    x: np.ndarray,
-    T: float,
-    f: np.ndarray,
-    F: np.ndarray,
-    Q: np.ndarray,
-    s1: np.ndarray,
-    s2: np.ndarray,
-) -> None:
-    """f(x, T), F, Q of an EKF kind into f, F, Q: UNICYCLE (``par`` the diagonal of Q_c, ``iz`` the slot of z
-    or −1) or CONSTANT_TURN (``par`` = [q, q_ω]); s1, s2 scratch (n x n)."""
-    if kind == UNICYCLE:
-        unicycle_fq(x, T, par, iz, f, F, Q, s1, s2)
-    else:
-        constant_turn_fq(x, T, par[0], par[1], f, F, Q, s1[:4, :4], s2[:4, :4])
-
-
-@njit(cache=True)
 def ekf_predict(
-    kind: int,
-    iz: int,
-    par: np.ndarray,
+    kind: np.ndarray,
+    ints: np.ndarray,
+    reals: np.ndarray,
     angles: np.ndarray,
     x: np.ndarray,
     P: np.ndarray,
     T: float,
-) -> None:
-    """x̂⁻ = f(x̂, T), P⁻ = F P Fᵀ + Q (symmetrised), in place; the ``angles`` slots wrapped to [−π, π)."""
+) -> int:
+    """x̂⁻ = f(x̂, T), P⁻ = F P Fᵀ + Q (symmetrised), in place; the ``angles`` slots wrapped to [−π, π).
+    ``kind`` = (code, address) of the kind's transition (:func:`mm_estimator.core.dispatch.transition`),
+    ``ints``, ``reals`` its packed parameters.  Returns UPDATED, or UNKNOWN_KIND (nothing changed)."""
     n = x.shape[0]
     f = np.empty(n)
     F = np.empty((n, n))
     Q = np.empty((n, n))
-    s1 = np.empty((max(n, 4), max(n, 4)))
-    s2 = np.empty((max(n, 4), max(n, 4)))
-    transition_fq(kind, iz, par, x, T, f, F, Q, s1, s2)
-    FP = s1  # F P, then F P Fᵀ + Q in s2
-    for a in range(n):
-        for b in range(n):
-            acc = 0.0
-            for e in range(n):
-                acc += F[a, e] * P[e, b]
-            FP[a, b] = acc
-    for a in range(n):
-        for b in range(n):
-            acc = Q[a, b]
-            for e in range(n):
-                acc += FP[a, e] * F[b, e]
-            s2[a, b] = acc
+    s1 = np.empty((n, n))
+    s2 = np.empty((n, n))
+    if dispatch.transition(kind[0], kind[1], x, T, ints, reals, f, F, Q, s1, s2) != 0:
+        return UNKNOWN_KIND
+    predict_covariance(F, Q, P, s1, s2, True)
     for a in range(n):
         x[a] = f[a]
-        for b in range(n):
-            P[a, b] = 0.5 * (s2[a, b] + s2[b, a])
     for i in angles:
         x[i] = wrap(x[i])
-
-
-@njit(cache=True)
-def derived_value(code: int, k: int, a: float, b: float, x: np.ndarray, g: np.ndarray) -> float:
-    """q(x) of a derived quantity, its gradient ∇q(x) into g (zero elsewhere).
-
-    VX = v cos ψ, VY = v sin ψ (ψ = x_k, v = x_{k+1}): ∇ = (−v sin ψ, cos ψ), (v cos ψ, sin ψ);
-    SPEED = √(vx² + vy²) (vx = x_k, vy = x_{k+1}): ∇ = (vx, vy)/v;
-    COURSE = atan2(vy, vx): ∇ = (−vy, vx)/v²;
-    LEVER_X = a cos ψ − b sin ψ, LEVER_Y = a sin ψ + b cos ψ (ψ = x_k, the body-frame point (a, b)):
-    ∂/∂ψ = −a sin ψ − b cos ψ, a cos ψ − b sin ψ."""
-    for i in range(g.shape[0]):
-        g[i] = 0.0
-    if code == SPEED or code == COURSE:
-        vx, vy = x[k], x[k + 1]
-        if code == SPEED:
-            v = max(math.hypot(vx, vy), 1e-9)
-            g[k], g[k + 1] = vx / v, vy / v
-            return math.hypot(vx, vy)
-        v2 = max(vx * vx + vy * vy, 1e-18)
-        g[k], g[k + 1] = -vy / v2, vx / v2
-        return math.atan2(vy, vx)
-    c, s = math.cos(x[k]), math.sin(x[k])
-    v = float(x[k + 1]) if code == VX or code == VY else 0.0
-    if code == VX:
-        g[k], g[k + 1] = -v * s, c
-        return v * c
-    if code == VY:
-        g[k], g[k + 1] = v * c, s
-        return v * s
-    if code == LEVER_X:
-        g[k] = -a * s - b * c
-        return a * c - b * s
-    g[k] = a * c - b * s
-    return a * s + b * c
+    return UPDATED
 
 
 @njit(cache=True)
@@ -315,8 +90,8 @@ def rows_evaluate(
     x: np.ndarray, terms: np.ndarray, coefs: np.ndarray, h: np.ndarray, H: np.ndarray
 ) -> None:
     """h(x) = Σ c_q q(x) per row and H = Σ c_q ∇q(x) into h (m) and H (m x n).  Term t: ``terms[t]`` =
-    (row, code, k) with code STATE (q = x_k) or a derived quantity's (:func:`derived_value`),
-    ``coefs[t]`` = (c, a, b)."""
+    (row, code, k, address) with code STATE (q = x_k) or a derived quantity's
+    (:func:`mm_estimator.core.dispatch.derived`: NaN for an unknown one), ``coefs[t]`` = (c, a, b)."""
     n = x.shape[0]
     g = np.empty(n)
     for r in range(h.shape[0]):
@@ -330,7 +105,9 @@ def rows_evaluate(
             h[r] += c * x[k]
             H[r, k] += c
         else:
-            value = derived_value(code, k, coefs[t, 1], coefs[t, 2], x, g)
+            for i in range(n):
+                g[i] = 0.0
+            value = dispatch.derived(code, terms[t, 3], x, k, coefs[t, 1], coefs[t, 2], g)
             h[r] += c * value
             for i in range(n):
                 H[r, i] += c * g[i]
@@ -594,7 +371,7 @@ def bank_step(
     EX: np.ndarray,
     EP: np.ndarray,
     ekind: np.ndarray,
-    eiz: np.ndarray,
+    eints: np.ndarray,
     epar: np.ndarray,
     eang: np.ndarray,
     which: np.ndarray,
@@ -622,8 +399,9 @@ def bank_step(
 ) -> int:
     """One measurement for a bank of linear models (the inner FilterBank's LX (J_l, n + 1), LP, its packed
     tables ``lints``, ``lreals`` of this dt) and EKF members (EX (K, dmax) their own means, EP (K, dmax²)
-    their covariances flat; ``ekind``, ``eiz``, ``epar``, ``eang`` (−1 padded angle slots) as
-    :func:`ekf_predict` takes them), in one call: IMM mixing (``mix``, :func:`_mix_target`), every model's
+    their covariances flat; member k's row ``ekind[k]`` = (code, address, ni, nr, na) gives its kind (as
+    :func:`ekf_predict` takes it) and the lengths of its packed parameters eints[k, :ni], epar[k, :nr]
+    and of its angle slots eang[k, :na]: nothing is read past them), in one call: IMM mixing (``mix``, :func:`_mix_target`), every model's
     predict and EKF update (:func:`ekf_update`, the linear models' rows are their measured states),
     whitening, the gate, Bayes and the floor, the fusion.  Model j (bank order) is linear (``which[j]`` =
     0) or an EKF member (1), the ``pos``-th of its group by its rank in ``which``; ``dims``, ``uslots``
@@ -632,8 +410,8 @@ def bank_step(
     members; a linear model's fused states are the first nf union states).  ``unwrap``: the union angle
     states (mixing), ``fangles``: the fused angles (averaged about the most probable model's).
     ``out`` as kernel.step's: p (J), fused mean (nf), covariance (nf²), ỹ (J m), S (J m²), NIS (J),
-    log-likelihood (J), L⁻¹ ỹ (J m).  Returns UPDATED, GATED, NOT_POSITIVE_DEFINITE or NOT_FINITE;
-    nothing is changed unless UPDATED."""
+    log-likelihood (J), L⁻¹ ỹ (J m).  Returns UPDATED, GATED, NOT_POSITIVE_DEFINITE, NOT_FINITE or
+    UNKNOWN_KIND (a member's kind or a linear model's form unknown); nothing is changed unless UPDATED."""
     J = which.shape[0]
     n = LX.shape[1] - 1
     m = z.shape[0]
@@ -697,6 +475,8 @@ def bank_step(
     W = out[o : o + J * m].reshape((J, m))
     F = np.empty((ldmax, ldmax))
     Q = np.empty((ldmax, ldmax))
+    FP = np.empty((ldmax, ldmax))
+    Pn = np.empty((ldmax, ldmax))
     noangle = np.zeros(0, np.int64)
     for j in range(J):
         d = dims[j]
@@ -705,34 +485,23 @@ def bank_step(
         Pj = Po[j, :d, :d].copy()
         ang = noangle
         if which[j] == 1:
-            c = 0
-            while c < eang.shape[1] and eang[k, c] >= 0:
-                c += 1
-            ang = eang[k, :c]
+            row = ekind[k]
+            ang = eang[k, : row[4]]
             if dt > 0.0:
-                ekf_predict(ekind[k], eiz[k], epar[k], ang, x, Pj, dt)
+                status = ekf_predict(row, eints[k, : row[2]], epar[k, : row[3]], ang, x, Pj, dt)
+                if status != UPDATED:
+                    return status
         elif dt > 0.0:  # x̂⁻ = F x̂, P⁻ = F P Fᵀ + Q
-            kernel_model_fq(lkind[k], k, d, ldmax, lpower, ltable, lpar, dt, F, Q)
+            if not kernel_model_fq(lkind[k], k, d, ldmax, lpower, ltable, lpar, dt, F, Q):
+                return UNKNOWN_KIND
             xp = np.empty(d)
             for a in range(d):
                 acc = 0.0
                 for b in range(d):
                     acc += F[a, b] * x[b]
                 xp[a] = acc
-            FP = np.empty((d, d))
-            for a in range(d):
-                for b in range(d):
-                    acc = 0.0
-                    for e in range(d):
-                        acc += F[a, e] * Pj[e, b]
-                    FP[a, b] = acc
-            for a in range(d):
-                x[a] = xp[a]
-                for b in range(d):
-                    acc = Q[a, b]
-                    for e in range(d):
-                        acc += FP[a, e] * F[b, e]
-                    Pj[a, b] = acc
+            x[:] = xp
+            predict_covariance(F[:d, :d], Q[:d, :d], Pj, FP[:d, :d], Pn[:d, :d], False)
         status, ll = ekf_update(x, Pj, ang, terms[j, : count[j]], coefs[j, : count[j]], z, R,
                                 angle, Y[j], S3[j])  # fmt: skip
         if status != UPDATED:
@@ -793,38 +562,35 @@ def bank_step(
 
 
 def warm_up() -> None:
-    """Compile (or load from the cache) every function here with the types the members call it with."""
-    angles = np.array([2], np.int64)
-    for kind, n, iz, par in (
-        (UNICYCLE, 8, 6, np.array([0, 0, 0, 0.3, 0.05, 1e-4, 0, 0.01])),
-        (CONSTANT_TURN, 5, -1, np.array([0.2, 0.01])),
-    ):
-        x = np.full(n, 0.5)
-        P = np.eye(n)
-        ekf_predict(kind, iz, par, angles, x, P, 0.1)
-        s = np.empty((n, n))
-        transition_fq(kind, iz, par, x, 0.1, np.empty(n), s.copy(), s.copy(), s.copy(), s.copy())
-        for m in (1, 2):
-            terms = np.array([[r, STATE if r == 0 else VX, 0 if r == 0 else 2] for r in range(m)])
-            coefs = np.ones((m, 3))
-            ekf_update(x, P, angles, terms, coefs, np.zeros(m), np.eye(m), np.zeros(m, np.bool_),
-                       np.empty(m), np.empty((m, m)))  # fmt: skip
-            rows_evaluate(x, terms, coefs, np.empty(m), np.empty((m, n)))
-            moments(x, P, terms, coefs, np.empty(m), np.empty((m, m)))
-        derived_value(VX, 2, 0.0, 0.0, x, np.empty(n))
+    """Compile (or load from the cache) every function here with the types the members call it with:
+    every registered EKF kind (:data:`mm_estimator.core.kinds.KINDS`, its ``example`` spec) as an
+    EKFMember (its transition's C entry, predict, update with a state and a derived row, moments)."""
+    from mm_estimator.core.kinds import KINDS  # noqa: PLC0415  it imports this module
+    from mm_estimator.core.nonlinear import EKFMember, member_rows  # noqa: PLC0415
+
+    for kind in KINDS.ekf_kinds():
+        model = kind.build('w', kind.example)
+        f = EKFMember(model)
+        f.x[:] = 0.5
+        quantities = (model.states[0], *tuple(model.derived)[:1])
+        for m in (1, len(quantities)):
+            rows = member_rows(model, [((q, 1.0),) for q in quantities[:m]])
+            f.predict(0.1)
+            f.update(rows, np.zeros(m), np.eye(m), np.zeros(m, np.bool_))
+            f.moments(quantities[:m])
+    for m in (1, 2):
         whiten_stack(
             np.zeros((3, m)), np.tile(np.eye(m), (3, 1, 1)), np.empty((3, m)), np.empty(3)
         )
-    for fn in (wrap, g_series, k_series):
-        fn(0.5)
+    wrap(0.5)
     _warm_up_bank()
 
 
 def _warm_up_bank() -> None:
     """:func:`bank_step` as AugmentedBank calls it: with and without linear models, floored and imm."""
     from mm_estimator.core.augmented import AugmentedBank  # noqa: PLC0415  it imports this module
-    from mm_estimator.core.models import build_model  # noqa: PLC0415
-    from mm_estimator.core.nonlinear import constant_turn_model, unicycle_model  # noqa: PLC0415
+    from mm_estimator.core.kinds import build_model  # noqa: PLC0415
+    from mm_estimator.core.model_kinds import constant_turn_model, unicycle_model  # noqa: PLC0415
 
     cv = build_model('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.1})
     uni = unicycle_model('u', [0.1, 0.1]).with_initial(np.zeros(5), np.eye(5), False)

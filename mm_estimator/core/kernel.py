@@ -40,6 +40,7 @@ BACKWARD = 4  # run(): a stamp earlier than the one before it (the caller decide
 SIZE_MISMATCH = (
     5  # z does not have one value per measured state of idx (nothing is read or written)
 )
+UNKNOWN_KIND = 6  # a model's kind (EKF) or linear form code is not registered (nothing changed)
 
 # (x − sin x)/x³ = Σ_k (−1)^k x^{2k}/(2k+3)!, Horner coefficients (highest power first)
 _SERIES = np.array([(-1) ** k / math.factorial(2 * k + 3) for k in range(9)][::-1])
@@ -98,11 +99,11 @@ def model_fq(
     dt: float,
     F: np.ndarray,
     Q: np.ndarray,
-) -> None:
+) -> bool:
     """Model j's own F(dt), Q(dt) (d x d) into F, Q; ``power`` and ``table`` the flat (J, 2, dmax, dmax)
     tables, ``par`` the (J, 2) parameters (indexed in place: a view per model costs a reference count).
     KINEMATIC: F_ab = c_ab dt^p_ab (c in ``table``); TURN: :func:`turn_fq` with ω, q = par[j];
-    TABLE: F, Q = table (the caller's, for this dt)."""
+    TABLE: F, Q = table (the caller's, for this dt).  Returns False for another code (F, Q unset)."""
     dd = dmax * dmax
     o = j * 2 * dd
     if kind == TURN:
@@ -112,11 +113,38 @@ def model_fq(
             for b in range(d):
                 F[a, b] = table[o + a * dmax + b] * dt ** power[o + a * dmax + b]
                 Q[a, b] = table[o + dd + a * dmax + b] * dt ** power[o + dd + a * dmax + b]
-    else:
+    elif kind == TABLE:
         for a in range(d):
             for b in range(d):
                 F[a, b] = table[o + a * dmax + b]
                 Q[a, b] = table[o + dd + a * dmax + b]
+    else:
+        return False
+    return True
+
+
+@njit(cache=True)
+def predict_covariance(
+    F: np.ndarray, Q: np.ndarray, P: np.ndarray, FP: np.ndarray, out: np.ndarray, sym: bool
+) -> None:
+    """P⁻ = F P Fᵀ + Q into P (d x d, in place; symmetrised, ½ (P⁻ + P⁻ᵀ), when ``sym``); FP and ``out``
+    scratch (d x d)."""
+    d = P.shape[0]
+    for a in range(d):
+        for b in range(d):
+            acc = 0.0
+            for e in range(d):
+                acc += F[a, e] * P[e, b]
+            FP[a, b] = acc
+    for a in range(d):
+        for b in range(d):
+            acc = Q[a, b]
+            for e in range(d):
+                acc += FP[a, e] * F[b, e]
+            out[a, b] = acc
+    for a in range(d):
+        for b in range(d):
+            P[a, b] = 0.5 * (out[a, b] + out[b, a]) if sym else out[a, b]
 
 
 @njit(cache=True)
@@ -353,10 +381,14 @@ def unpack(
 
 
 @njit(cache=True)
-def predict(x: np.ndarray, P: np.ndarray, ints: np.ndarray, reals: np.ndarray, dt: float) -> None:
-    """Every model predicted by dt in place (no measurement): x̂ = F x̂, P = F P Fᵀ + Q (symmetrised)."""
+def predict(x: np.ndarray, P: np.ndarray, ints: np.ndarray, reals: np.ndarray, dt: float) -> int:
+    """Every model predicted by dt in place (no measurement): x̂ = F x̂, P = F P Fᵀ + Q (symmetrised).
+    Returns UPDATED, or UNKNOWN_KIND (a model's form unknown: nothing changed)."""
     _, _, _, kind, dims, slots, _, power, table, par, _ = unpack(ints, reals)
     J = x.shape[0]
+    for j in range(J):
+        if kind[j] != KINEMATIC and kind[j] != TURN and kind[j] != TABLE:
+            return UNKNOWN_KIND
     dmax = slots.shape[0] // x.shape[0]
     F = np.empty((dmax, dmax))
     Q = np.empty((dmax, dmax))
@@ -366,18 +398,8 @@ def predict(x: np.ndarray, P: np.ndarray, ints: np.ndarray, reals: np.ndarray, d
     for j in range(J):
         d = dims[j]
         s = slots[j * dmax : (j + 1) * dmax]
-        model_fq(
-            kind[j],
-            j,
-            d,
-            dmax,
-            power,
-            table,
-            par,
-            dt,
-            F,
-            Q,
-        )
+        if not model_fq(kind[j], j, d, dmax, power, table, par, dt, F, Q):
+            return UNKNOWN_KIND
         for a in range(d):
             v = 0.0
             for b in range(d):
@@ -399,6 +421,7 @@ def predict(x: np.ndarray, P: np.ndarray, ints: np.ndarray, reals: np.ndarray, d
             x[j, s[a]] = xo[a]
             for b in range(d):
                 P[j, s[a], s[b]] = 0.5 * (Po[a, b] + Po[b, a])
+    return UPDATED
 
 
 def state_size(J: int, n: int, reals_size: int) -> int:
@@ -543,18 +566,8 @@ def _step(
         oj = oi + j * m
         # predict:  x̂⁻ = F x̂,  P⁻ = F P Fᵀ + Q
         if dt > 0.0:
-            model_fq(
-                kind[j],
-                j,
-                d,
-                dmax,
-                power,
-                table,
-                par,
-                dt,
-                F,
-                Q,
-            )
+            if not model_fq(kind[j], j, d, dmax, power, table, par, dt, F, Q):
+                return UNKNOWN_KIND
             for a in range(d):
                 v = 0.0
                 for b in range(d):

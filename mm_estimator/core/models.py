@@ -86,8 +86,26 @@ def kinematic_fq(order: int, q: float, dt: float) -> tuple[np.ndarray, np.ndarra
 
 
 @dataclass(frozen=True)
+class MonomialForm:
+    """The linear kernel's form of F(dt), Q(dt) = c dt^p elementwise (``coef``, ``power`` (2, n, n): F then
+    Q), :func:`kinematic_tables`."""
+
+    coef: np.ndarray
+    power: np.ndarray
+
+
+@dataclass(frozen=True)
+class TurnForm:
+    """The linear kernel's closed form of the coordinated turn (:func:`coordinated_turn_fq`)."""
+
+    turn_rate: float
+    q: float
+
+
+@dataclass(frozen=True)
 class MotionModel:
-    """A linear Gaussian model with named states and a discretisation F(dt), Q(dt)."""
+    """A linear Gaussian model with named states and a discretisation F(dt), Q(dt); ``form`` the linear
+    kernel's closed form of it when the kind has one (None: F, Q from ``discretise`` per new dt)."""
 
     name: str
     kind: str
@@ -97,6 +115,7 @@ class MotionModel:
     initial_covariance: np.ndarray
     initialize_from_first_measurement: bool = False
     spec: Mapping[str, Any] = field(default_factory=dict)
+    form: MonomialForm | TurnForm | None = None
 
     @property
     def dim(self) -> int:
@@ -173,6 +192,7 @@ def kinematic_model(
         np.zeros(n),
         100.0 * np.eye(n),
         spec={'axes': axes, 'q': q if np.isscalar(q) else tuple(qs.tolist())},
+        form=MonomialForm(coef, power),
     )
 
 
@@ -220,6 +240,7 @@ def coordinated_turn_model(
         np.zeros(4),
         100.0 * np.eye(4),
         spec={'axes': axes, 'q': q, 'turn_rate': turn_rate},
+        form=TurnForm(float(turn_rate), float(q)),
     )
 
 
@@ -431,22 +452,3 @@ def linear_model(name: str, spec: Mapping[str, Any]) -> MotionModel:
         100.0 * np.eye(n),
         spec=dict(spec),
     )
-
-
-BUILDERS: dict[str, Callable[[str, Mapping[str, Any]], MotionModel]] = {
-    'constant_position': lambda n, s: kinematic_model(n, 'constant_position', s['axes'], s['q']),
-    'constant_velocity': lambda n, s: kinematic_model(n, 'constant_velocity', s['axes'], s['q']),
-    'constant_acceleration': lambda n, s: kinematic_model(
-        n, 'constant_acceleration', s['axes'], s['q']
-    ),
-    'coordinated_turn': lambda n, s: coordinated_turn_model(n, s['axes'], s['turn_rate'], s['q']),
-    'linear': linear_model,
-}
-"""The builder of each model kind: ``builder(name, spec)``; the schema declares each kind's spec."""
-
-
-def build_model(name: str, kind: str, spec: Mapping[str, Any]) -> MotionModel:
-    """A model of the given kind from its spec (see the README's parameter tables)."""
-    if kind not in BUILDERS:
-        raise ValueError(f'unknown kind {kind!r}; allowed: {", ".join(BUILDERS)}')
-    return BUILDERS[kind](name, spec)

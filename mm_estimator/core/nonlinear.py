@@ -41,37 +41,30 @@ import math
 import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
+from mm_estimator.core import dispatch
 from mm_estimator.core import ekf_kernel as ek
-from mm_estimator.core.kernel import NOT_POSITIVE_DEFINITE, UPDATED
+from mm_estimator.core.kernel import NOT_POSITIVE_DEFINITE, UNKNOWN_KIND, UPDATED
 from mm_estimator.core.models import MotionModel
+from mm_estimator.core.vehicle_dynamics import LEVER_X, LEVER_Y
 
 LOG_2PI = math.log(2.0 * math.pi)
 Transition = Callable[[np.ndarray, float], tuple[np.ndarray, np.ndarray, np.ndarray]]
 """x, T -> (f(x, T), F = ∂f/∂x, Q)."""
-NONLINEAR_KINDS = ('unicycle', 'constant_turn')
-
-
-# ----------------------------------------------------------------------------- series, derived quantities
 
 wrap = ek.wrap
 """a wrapped to [−π, π) (compiled)."""
-g_series = ek.g_series
-"""g(x) = (sin x − x cos x)/x³ (compiled, series for |x| < 1); d(sinc x)/dx = −x g(x)."""
-k_series = ek.k_series
-"""k(x) = (x sin x − 1 + cos x)/x² (compiled, series for |x| < 1); d((1 − cos x)/x)/dx = k(x)."""
 
 
 @dataclass(frozen=True)
 class Derived:
-    """A quantity derived from the states, x -> (q(x), ∇q(x)): ``code`` one of ekf_kernel's VX, VY, SPEED,
-    COURSE, LEVER_X, LEVER_Y, ``k`` the slot of its first state, (a, b) a lever arm
-    (:func:`mm_estimator.core.ekf_kernel.derived_value` states the formulas and evaluates them)."""
+    """A quantity derived from the states, x -> (q(x), ∇q(x)): ``quantity`` a registered compiled derived
+    quantity (:func:`mm_estimator.core.kinds.derived_quantity`), ``k`` the slot of its first state,
+    (a, b) a lever arm."""
 
-    code: int
+    quantity: dispatch.Compiled
     k: int
     a: float = 0.0
     b: float = 0.0
@@ -79,7 +72,7 @@ class Derived:
     def __call__(self, x: np.ndarray) -> tuple[float, np.ndarray]:
         x = np.ascontiguousarray(x, np.float64)
         g = np.zeros(len(x))
-        value = ek.derived_value(self.code, self.k, self.a, self.b, x, g)
+        value = dispatch.derived(self.quantity.code, 0, x, self.k, self.a, self.b, g)
         return float(value), g
 
 
@@ -95,12 +88,12 @@ class NonlinearModel(MotionModel):
     transition: Transition | None = None
     derived: Mapping[str, Derived] = field(default_factory=dict)
     angles: tuple[str, ...] = ()
-    ekf_kind: int = ek.UNICYCLE
-    """The compiled kernel's kind (ekf_kernel.UNICYCLE or CONSTANT_TURN)."""
-    ekf_iz: int = -1
-    """The unicycle's slot of z (vertical channel), or −1."""
-    ekf_par: tuple[float, ...] = ()
-    """The kernel's parameters: the unicycle's diagonal of Q_c, the constant turn's (q, q_ω)."""
+    ekf_kind: dispatch.Compiled | None = None
+    """The kind's registered compiled transition (:mod:`mm_estimator.core.kinds`)."""
+    ekf_ints: tuple[int, ...] = ()
+    """The transition's packed int parameters (their length explicit: the tuple's)."""
+    ekf_reals: tuple[float, ...] = ()
+    """The transition's packed real parameters."""
 
     def quantities(self) -> tuple[str, ...]:
         """States, then derived quantities."""
@@ -111,7 +104,7 @@ class NonlinearModel(MotionModel):
         return self.transition(x, T)
 
 
-def _linearised(
+def linearised(
     transition: Transition, x0: np.ndarray
 ) -> Callable[[float], tuple[np.ndarray, np.ndarray]]:
     """F(T), Q(T) of the model linearised at x0 (what the MotionModel interface offers)."""
@@ -123,132 +116,24 @@ def _linearised(
     return discretise
 
 
-def unicycle_states(gyro_bias: bool, vertical: bool, wheel_slip: bool = False) -> tuple[str, ...]:
-    return (
-        ('x', 'y', 'yaw', 'v', 'wz')
-        + (('gyro_bias_z',) if gyro_bias else ())
-        + (('z', 'vz') if vertical else ())
-        + (('wheel_slip',) if wheel_slip else ())
-    )
-
-
-def compiled_transition(kind: int, iz: int, par: Sequence[float]) -> Transition:
-    """x, T -> (f(x, T), F, Q) of the compiled kernel (:func:`mm_estimator.core.ekf_kernel.transition_fq`)."""
-    p = np.asarray(par, np.float64)
+def compiled_transition(
+    kind: dispatch.Compiled, ints: Sequence[int], reals: Sequence[float]
+) -> Transition:
+    """x, T -> (f(x, T), F, Q) of a registered compiled transition (:func:`mm_estimator.core.dispatch.transition`)."""
+    ip = np.asarray(ints, np.int64).reshape(-1)
+    rp = np.asarray(reals, np.float64).reshape(-1)
 
     def transition(x: np.ndarray, T: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         x = np.ascontiguousarray(x, np.float64)
         n = len(x)
         f, F, Q = np.empty(n), np.empty((n, n)), np.empty((n, n))
-        s = max(n, 4)
-        ek.transition_fq(kind, iz, p, x, float(T), f, F, Q, np.empty((s, s)), np.empty((s, s)))
+        status = dispatch.transition(kind.code, 0, x, float(T), ip, rp, f, F, Q,
+                                     np.empty((n, n)), np.empty((n, n)))  # fmt: skip
+        if status == UNKNOWN_KIND:
+            raise ValueError(f'kind {kind.name!r} (code {kind.code}) is not registered')
         return f, F, Q
 
     return transition
-
-
-def unicycle_noise(
-    q: Sequence[float],
-    q_bias: float,
-    q_z: float,
-    gyro_bias: bool,
-    vertical: bool,
-    wheel_slip: bool = False,
-    q_slip: float = 0.0,
-) -> tuple[tuple[float, ...], int]:
-    """(diagonal of Q_c, slot of z or −1) of the unicycle: q_v, q_ω on v, ω; q_b on the gyro bias, q_z on
-    v_z, q_slip on the wheel slip (see the module docstring; :func:`mm_estimator.core.ekf_kernel.unicycle_fq`
-    gives f, F and Q)."""
-    n = len(unicycle_states(gyro_bias, vertical, wheel_slip))
-    qc = np.zeros(n)
-    if wheel_slip:  # the last state: a random walk
-        qc[n - 1] = q_slip
-    qc[3], qc[4] = float(q[0]), float(q[1])
-    iz = 5 + int(gyro_bias)
-    if gyro_bias:
-        qc[5] = q_bias
-    if vertical:
-        qc[iz + 1] = q_z
-    return tuple(float(v) for v in qc), iz if vertical else -1
-
-
-def unicycle_model(
-    name: str,
-    q: Sequence[float],
-    gyro_bias: bool = False,
-    q_bias: float = 0.0,
-    vertical: bool = False,
-    q_z: float = 0.0,
-    wheel_slip: bool = False,
-    q_slip: float = 0.0,
-) -> NonlinearModel:
-    """The unicycle (states :func:`unicycle_states`), derived world-frame velocity ``vx``, ``vy``.
-
-    ``wheel_slip`` adds the state ``wheel_slip``, a random walk (PSD ``q_slip``): the wheel speed
-    minus the true speed, measured with ``states: ["v + wheel_slip"]`` (a model without it takes the
-    wheels at their word)."""
-    q = tuple(float(v) for v in q)
-    if len(q) != 2 or min(q) < 0:
-        raise ValueError(
-            f'q must be [q_v, q_wz] (PSDs of the forward and yaw accelerations, >= 0), got {list(q)}'
-        )
-    if q_bias < 0 or q_z < 0 or q_slip < 0:
-        raise ValueError(
-            f'q_bias, q_z and q_slip are PSDs and must be >= 0, got {q_bias}, {q_z}, {q_slip}'
-        )
-    states = unicycle_states(gyro_bias, vertical, wheel_slip)
-    n = len(states)
-    qc, iz = unicycle_noise(q, q_bias, q_z, gyro_bias, vertical, wheel_slip, q_slip)
-    tr = compiled_transition(ek.UNICYCLE, iz, qc)
-    spec = {
-        'q': q,
-        'gyro_bias': gyro_bias,
-        'q_bias': q_bias,
-        'vertical': vertical,
-        'q_z': q_z,
-        'wheel_slip': wheel_slip,
-        'q_slip': q_slip,
-    }
-    return NonlinearModel(
-        name,
-        'unicycle',
-        states,
-        _linearised(tr, np.zeros(n)),
-        np.zeros(n),
-        100.0 * np.eye(n),
-        spec=spec,
-        transition=tr,
-        derived={'vx': Derived(ek.VX, 2), 'vy': Derived(ek.VY, 2)},
-        angles=('yaw',),
-        ekf_kind=ek.UNICYCLE,
-        ekf_iz=iz,
-        ekf_par=qc,
-    )
-
-
-def constant_turn_model(name: str, axes: Sequence[str], q: float, q_turn: float) -> NonlinearModel:
-    """The coordinated turn with ω as a state: [x, y, vx, vy, wz]; derived speed ``v`` and course ``yaw``."""
-    axes = tuple(axes)
-    if len(axes) != 2:
-        raise ValueError(f'a constant turn is 2-D: axes must name two positions, got {list(axes)}')
-    if q < 0 or q_turn < 0:
-        raise ValueError(f'q and q_turn are PSDs and must be >= 0, got {q}, {q_turn}')
-    states = (axes[0], axes[1], 'v' + axes[0], 'v' + axes[1], 'wz')
-    tr = compiled_transition(ek.CONSTANT_TURN, -1, (q, q_turn))
-    return NonlinearModel(
-        name,
-        'constant_turn',
-        states,
-        _linearised(tr, np.zeros(5)),
-        np.zeros(5),
-        100.0 * np.eye(5),
-        spec={'axes': axes, 'q': q, 'q_turn': q_turn},
-        transition=tr,
-        derived={'v': Derived(ek.SPEED, 2), 'yaw': Derived(ek.COURSE, 2)},
-        angles=('yaw',),
-        ekf_kind=ek.CONSTANT_TURN,
-        ekf_par=(float(q), float(q_turn)),
-    )
 
 
 # ----------------------------------------------------------------------------- measurement rows
@@ -262,8 +147,8 @@ def lever_arm_quantities(qx: str, qy: str, k: int, lx: float, ly: float) -> dict
     """The world-frame offset of a point at (lx, ly) in the body frame, for a model whose heading ψ is
     state k: {qx: lx cos ψ − ly sin ψ, qy: lx sin ψ + ly cos ψ} with their gradients (∂/∂ψ only)."""
     return {
-        qx: Derived(ek.LEVER_X, k, float(lx), float(ly)),
-        qy: Derived(ek.LEVER_Y, k, float(lx), float(ly)),
+        qx: Derived(LEVER_X, k, float(lx), float(ly)),
+        qy: Derived(LEVER_Y, k, float(lx), float(ly)),
     }
 
 
@@ -301,8 +186,8 @@ class MemberRows:
     derived: tuple[tuple[tuple[Derived, float], ...], ...]
     plain: tuple[int, ...]
     """Per row: the local state it measures alone (coefficient 1), or −1."""
-    terms: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
-    """The kernel's terms (row, code, k) (:func:`mm_estimator.core.ekf_kernel.rows_evaluate`)."""
+    terms: np.ndarray = field(default_factory=lambda: np.zeros((0, ek.TERM_WIDTH), np.int64))
+    """The kernel's terms (row, code, k, address) (:func:`mm_estimator.core.ekf_kernel.rows_evaluate`)."""
     coefs: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     """The kernel's (c, a, b) per term."""
 
@@ -321,7 +206,7 @@ def member_rows(model: NonlinearModel, rows: Sequence[Sequence[tuple[str, float]
     st: list[tuple[tuple[int, float], ...]] = []
     dv: list[tuple[tuple[Derived, float], ...]] = []
     plain: list[int] = []
-    terms: list[tuple[int, int, int]] = []
+    terms: list[tuple[int, int, int, int]] = []
     coefs: list[tuple[float, float, float]] = []
     for r, row in enumerate(rows):
         st.append(tuple((local[q], c) for q, c in row if q in local))
@@ -330,16 +215,16 @@ def member_rows(model: NonlinearModel, rows: Sequence[Sequence[tuple[str, float]
         )
         plain.append(local[row[0][0]] if is_plain(row) and row[0][0] in local else -1)
         for i, c in st[-1]:
-            terms.append((r, ek.STATE, i))
+            terms.append((r, ek.STATE, i, 0))
             coefs.append((c, 0.0, 0.0))
         for d, c in dv[-1]:
-            terms.append((r, d.code, d.k))
+            terms.append((r, d.quantity.code, d.k, d.quantity.address))
             coefs.append((c, d.a, d.b))
     return MemberRows(
         tuple(st),
         tuple(dv),
         tuple(plain),
-        np.array(terms, np.int64).reshape(-1, 3),
+        np.array(terms, np.int64).reshape(-1, ek.TERM_WIDTH),
         np.array(coefs, np.float64).reshape(-1, 3),
     )
 
@@ -356,7 +241,11 @@ class EKFMember:
         self.angle_slots = np.array(
             [i for i, s in enumerate(model.states) if s in model.angles], np.int64
         )
-        self._par = np.array(model.ekf_par, np.float64)
+        c = model.ekf_kind
+        assert c is not None, f'{model.name} has no compiled transition'
+        self.kind = np.array([c.code, c.address], np.int64)
+        self._ints = np.array(model.ekf_ints, np.int64)
+        self._reals = np.array(model.ekf_reals, np.float64)
         self._plans: dict[tuple[str, ...], MemberRows] = {}
         self.reset()
 
@@ -377,9 +266,10 @@ class EKFMember:
             raise ValueError(f'dt must be >= 0, got {T}')
         if T == 0.0:
             return
-        m = self.model
         x, P = self.x.copy(), self.P.copy()
-        ek.ekf_predict(m.ekf_kind, m.ekf_iz, self._par, self.angle_slots, x, P, float(T))
+        status = ek.ekf_predict(self.kind, self._ints, self._reals, self.angle_slots, x, P, float(T))
+        if status != UPDATED:
+            raise ValueError(f'the kind of {self.model.name} is not registered (unknown code)')
         self.x, self.P = x, P
 
     def update(
@@ -446,30 +336,3 @@ class EKFMember:
         mean, cov = np.empty(k), np.empty((k, k))
         ek.moments(self.x, self.P, rows.terms, rows.coefs, mean, cov)
         return mean, cov
-
-
-def build_nonlinear(name: str, kind: str, spec: Mapping[str, Any]) -> NonlinearModel:
-    """A nonlinear model of kind ``unicycle`` or ``constant_turn`` from its spec."""
-    if kind == 'unicycle':
-        return unicycle_model(
-            name,
-            spec['q'],
-            bool(spec.get('gyro_bias', False)),
-            float(spec.get('q_bias', 0.0)),
-            bool(spec.get('vertical', False)),
-            float(spec.get('q_z', 0.0)),
-            bool(spec.get('wheel_slip', False)),
-            float(spec.get('q_slip', 0.0)),
-        )
-    if kind == 'constant_turn':
-        return constant_turn_model(
-            name, spec.get('axes', ('x', 'y')), float(spec['q']), float(spec['q_turn'])
-        )
-    raise ValueError(f'unknown nonlinear kind {kind!r}; allowed: {", ".join(NONLINEAR_KINDS)}')
-
-
-BUILDERS: dict[str, Callable[[str, Mapping[str, Any]], MotionModel]] = {
-    'unicycle': lambda n, s: build_nonlinear(n, 'unicycle', s),
-    'constant_turn': lambda n, s: build_nonlinear(n, 'constant_turn', s),
-}
-"""The builder of each nonlinear kind: ``builder(name, spec)`` (as models.BUILDERS for the linear)."""

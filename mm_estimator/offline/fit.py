@@ -52,9 +52,9 @@ from mm_estimator.config.params import (
     write_params_file,
 )
 from mm_estimator.core.bank import FilterBank
+from mm_estimator.core.kinds import build_model
 from mm_estimator.core.models import (
     MotionModel,
-    build_model,
     linear_discretiser,
     uses_parameter,
 )
