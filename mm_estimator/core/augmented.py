@@ -507,9 +507,9 @@ def augmented_model(
         model.initial_covariance,
         model.initialize_from_first_measurement,
         dict(model.spec),
-        tuple(estimate),
-        tuple(parameter_models),
-        method,
+        estimate=tuple(estimate),
+        parameter_models=tuple(parameter_models),
+        filter=method,
     )
 
 
