@@ -701,7 +701,9 @@ class _EKF:
 def _rows_of(parts: Sequence[np.ndarray], dtype: type) -> np.ndarray:
     """The 1-d arrays ``parts`` as the rows of one 2-d array (at least one column), each row's length
     given beside it by the caller; the rest of a row is never read."""
-    out = np.zeros((len(parts), max(1, max((len(p) for p in parts), default=0))), dtype)
+    out: np.ndarray = np.zeros(
+        (len(parts), max(1, max((len(p) for p in parts), default=0))), dtype
+    )
     for k, p in enumerate(parts):
         out[k, : len(p)] = p
     return out

@@ -37,8 +37,8 @@ from numba.extending import intrinsic, overload
 
 from mm_estimator.core.kernel import UNKNOWN_KIND
 
-_F64P = types.CPointer(types.float64)
-_I64P = types.CPointer(types.int64)
+_F64P = types.CPointer(types.float64)  # type: ignore[no-untyped-call]
+_I64P = types.CPointer(types.int64)  # type: ignore[no-untyped-call]
 _TRANSITION_SIG = types.int64(
     types.int64, types.float64, _I64P, types.int64, _F64P, types.int64,
     _F64P, _F64P, _F64P, _F64P, _F64P, _F64P,
@@ -47,13 +47,13 @@ _DERIVED_SIG = types.float64(types.int64, _F64P, types.int64, types.float64, typ
 
 
 def _transition_entry(n, T, ip, ni, rp, nr, x, f, F, Q, s1, s2):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
-    fn(carray(x, n), T, carray(ip, ni), carray(rp, nr), carray(f, n), carray(F, (n, n)),  # noqa: F821
+    fn(carray(x, n), T, carray(ip, ni), carray(rp, nr), carray(f, n), carray(F, (n, n)),  # type: ignore[name-defined]  # noqa: F821
        carray(Q, (n, n)), carray(s1, (n, n)), carray(s2, (n, n)))  # fmt: skip
     return 0
 
 
 def _derived_entry(n, x, k, a, b, g):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
-    return fn(carray(x, n), k, a, b, carray(g, n))  # noqa: F821
+    return fn(carray(x, n), k, a, b, carray(g, n))  # type: ignore[name-defined]  # noqa: F821
 
 
 @dataclass
@@ -183,21 +183,21 @@ def _call_derived(typingctx, address, x, k, a, b, g):  # type: ignore[no-untyped
     return sig, codegen
 
 
-@overload(transition, jit_options={'cache': True})
+@overload(transition, jit_options={'cache': True})  # type: ignore[typeddict-unknown-key]
 def _transition_jit(code, address, x, T, ints, reals, f, F, Q, s1, s2):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
     def impl(code, address, x, T, ints, reals, f, F, Q, s1, s2):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
         if address == 0:
             return UNKNOWN_KIND
-        return _call_transition(address, x, T, ints, reals, f, F, Q, s1, s2)
+        return _call_transition(address, x, T, ints, reals, f, F, Q, s1, s2)  # type: ignore[call-arg]
 
     return impl
 
 
-@overload(derived, jit_options={'cache': True})
+@overload(derived, jit_options={'cache': True})  # type: ignore[typeddict-unknown-key]
 def _derived_jit(code, address, x, k, a, b, g):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
     def impl(code, address, x, k, a, b, g):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
         if address == 0:
             return math.nan
-        return _call_derived(address, x, k, a, b, g)
+        return _call_derived(address, x, k, a, b, g)  # type: ignore[call-arg]
 
     return impl

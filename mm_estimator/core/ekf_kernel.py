@@ -566,10 +566,11 @@ def warm_up() -> None:
     every registered EKF kind (:data:`mm_estimator.core.kinds.KINDS`, its ``example`` spec) as an
     EKFMember (its transition's C entry, predict, update with a state and a derived row, moments)."""
     from mm_estimator.core.kinds import KINDS  # noqa: PLC0415  it imports this module
-    from mm_estimator.core.nonlinear import EKFMember, member_rows  # noqa: PLC0415
+    from mm_estimator.core.nonlinear import EKFMember, NonlinearModel, member_rows  # noqa: PLC0415
 
     for kind in KINDS.ekf_kinds():
         model = kind.build('w', kind.example)
+        assert isinstance(model, NonlinearModel)
         f = EKFMember(model)
         f.x[:] = 0.5
         quantities = (model.states[0], *tuple(model.derived)[:1])

@@ -164,96 +164,109 @@ register(
 
 UNICYCLE = register(
     ModelKind(
-    'unicycle',
-    'a planar vehicle run as an EKF: states `[x, y, yaw, v, wz]` (+ `gyro_bias_z`, + `z, vz`, '
-    '+ `wheel_slip`), '
-    'v the horizontal forward speed, wz the yaw rate; derives the world-frame velocity `vx`, `vy`',
-    (
-        Parameter(
-            'q',
-            Type.DOUBLE_ARRAY,
-            doc='[q_v, q_wz]: white-noise PSDs of the forward acceleration (m²/s³) and of the yaw '
-            'acceleration (rad²/s³)',
-            check=lambda v: (
-                '' if len(v) == 2 and min(v) >= 0 else f'must be [q_v, q_wz], both >= 0, got {v}'
+        'unicycle',
+        'a planar vehicle run as an EKF: states `[x, y, yaw, v, wz]` (+ `gyro_bias_z`, + `z, vz`, '
+        '+ `wheel_slip`), '
+        'v the horizontal forward speed, wz the yaw rate; derives the world-frame velocity `vx`, `vy`',
+        (
+            Parameter(
+                'q',
+                Type.DOUBLE_ARRAY,
+                doc='[q_v, q_wz]: white-noise PSDs of the forward acceleration (m²/s³) and of the yaw '
+                'acceleration (rad²/s³)',
+                check=lambda v: (
+                    ''
+                    if len(v) == 2 and min(v) >= 0
+                    else f'must be [q_v, q_wz], both >= 0, got {v}'
+                ),
+            ),
+            Parameter(
+                'gyro_bias',
+                Type.BOOL,
+                False,
+                'add the state `gyro_bias_z` (a random walk): measure a gyro with '
+                '`states: ["wz + gyro_bias_z"]`',
+            ),
+            Parameter(
+                'q_bias',
+                Type.DOUBLE,
+                0.0,
+                'PSD of the gyro bias random walk (rad²/s³)',
+                check=non_negative,
+            ),
+            Parameter(
+                'vertical',
+                Type.BOOL,
+                False,
+                'add the states `z, vz` (constant vertical velocity, white-noise acceleration of PSD '
+                '`q_z`): robots on slopes',
+            ),
+            Parameter(
+                'q_z',
+                Type.DOUBLE,
+                0.0,
+                'PSD of the vertical acceleration (m²/s³)',
+                check=non_negative,
+            ),
+            Parameter(
+                'wheel_slip',
+                Type.BOOL,
+                False,
+                'add the state `wheel_slip` (a random walk): the wheel speed minus the true speed; '
+                'measure the wheels with `states: ["v + wheel_slip"]`, and a model without it (no slip) '
+                'takes them at their word',
+            ),
+            Parameter(
+                'q_slip',
+                Type.DOUBLE,
+                0.0,
+                'PSD of the wheel slip random walk (m²/s³)',
+                check=non_negative,
             ),
         ),
-        Parameter(
-            'gyro_bias',
-            Type.BOOL,
-            False,
-            'add the state `gyro_bias_z` (a random walk): measure a gyro with '
-            '`states: ["wz + gyro_bias_z"]`',
+        ekf=EKF(
+            unicycle_fq,
+            lambda s: unicycle_states(
+                s.get('gyro_bias', False), s.get('vertical', False), s.get('wheel_slip', False)
+            ),  # fmt: skip
+            unicycle_packed,
+            {'vx': (VX, 2), 'vy': (VY, 2)},
+            angles=('yaw',),
         ),
-        Parameter(
-            'q_bias',
-            Type.DOUBLE,
-            0.0,
-            'PSD of the gyro bias random walk (rad²/s³)',
-            check=non_negative,
-        ),
-        Parameter(
-            'vertical',
-            Type.BOOL,
-            False,
-            'add the states `z, vz` (constant vertical velocity, white-noise acceleration of PSD '
-            '`q_z`): robots on slopes',
-        ),
-        Parameter(
-            'q_z', Type.DOUBLE, 0.0, 'PSD of the vertical acceleration (m²/s³)', check=non_negative
-        ),
-        Parameter(
-            'wheel_slip',
-            Type.BOOL,
-            False,
-            'add the state `wheel_slip` (a random walk): the wheel speed minus the true speed; '
-            'measure the wheels with `states: ["v + wheel_slip"]`, and a model without it (no slip) '
-            'takes them at their word',
-        ),
-        Parameter(
-            'q_slip',
-            Type.DOUBLE,
-            0.0,
-            'PSD of the wheel slip random walk (m²/s³)',
-            check=non_negative,
-        ),
-    ),
-    ekf=EKF(
-        unicycle_fq,
-        lambda s: unicycle_states(s.get('gyro_bias', False), s.get('vertical', False),
-                                  s.get('wheel_slip', False)),  # fmt: skip
-        unicycle_packed,
-        {'vx': (VX, 2), 'vy': (VY, 2)},
-        angles=('yaw',),
-    ),
-    example={'q': (0.3, 0.05), 'gyro_bias': True, 'q_bias': 1e-4, 'vertical': True, 'q_z': 0.01},
+        example={
+            'q': (0.3, 0.05),
+            'gyro_bias': True,
+            'q_bias': 1e-4,
+            'vertical': True,
+            'q_z': 0.01,
+        },
     )
 )
 
 
 CONSTANT_TURN = register(
     ModelKind(
-    'constant_turn',
-    'the coordinated turn with the turn rate as a state, run as an EKF: states '
-    '`[x, y, vx, vy, wz]`; derives the speed `v` and the course `yaw` = atan2(vy, vx)',
-    (
-        _axes(('x', 'y')),
-        _q('acceleration', per_axis=False),
-        Parameter(
-            'q_turn',
-            Type.DOUBLE,
-            doc='white-noise PSD of the turn acceleration dω/dt (rad²/s³)',
-            check=non_negative,
+        'constant_turn',
+        'the coordinated turn with the turn rate as a state, run as an EKF: states '
+        '`[x, y, vx, vy, wz]`; derives the speed `v` and the course `yaw` = atan2(vy, vx)',
+        (
+            _axes(('x', 'y')),
+            _q('acceleration', per_axis=False),
+            Parameter(
+                'q_turn',
+                Type.DOUBLE,
+                doc='white-noise PSD of the turn acceleration dω/dt (rad²/s³)',
+                check=non_negative,
+            ),
         ),
-    ),
-    ekf=EKF(
-        constant_turn_fq,
-        lambda s: _turn_states(s.get('axes', ('x', 'y'))),
-        constant_turn_packed,
-        {'v': (SPEED, 2), 'yaw': (COURSE, 2)},
-        angles=('yaw',),
-    ),
-    example={'axes': ('x', 'y'), 'q': 0.2, 'q_turn': 0.01},
+        ekf=EKF(
+            constant_turn_fq,
+            lambda s: _turn_states(s.get('axes', ('x', 'y'))),
+            constant_turn_packed,
+            {'v': (SPEED, 2), 'yaw': (COURSE, 2)},
+            angles=('yaw',),
+        ),
+        example={'axes': ('x', 'y'), 'q': 0.2, 'q_turn': 0.01},
     )
 )
 

@@ -267,7 +267,9 @@ class EKFMember:
         if T == 0.0:
             return
         x, P = self.x.copy(), self.P.copy()
-        status = ek.ekf_predict(self.kind, self._ints, self._reals, self.angle_slots, x, P, float(T))
+        status = ek.ekf_predict(
+            self.kind, self._ints, self._reals, self.angle_slots, x, P, float(T)
+        )
         if status != UPDATED:
             raise ValueError(f'the kind of {self.model.name} is not registered (unknown code)')
         self.x, self.P = x, P

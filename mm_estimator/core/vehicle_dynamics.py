@@ -188,7 +188,7 @@ def constant_turn_fq(
 @njit(cache=True)
 def heading_vx(x: np.ndarray, k: int, a: float, b: float, g: np.ndarray) -> float:
     """VX = v cos ψ (ψ = x_k, v = x_{k+1}): ∇ = (−v sin ψ, cos ψ)."""
-    c, s, v = math.cos(x[k]), math.sin(x[k]), x[k + 1]
+    c, s, v = math.cos(x[k]), math.sin(x[k]), float(x[k + 1])
     g[k], g[k + 1] = -v * s, c
     return v * c
 
@@ -196,7 +196,7 @@ def heading_vx(x: np.ndarray, k: int, a: float, b: float, g: np.ndarray) -> floa
 @njit(cache=True)
 def heading_vy(x: np.ndarray, k: int, a: float, b: float, g: np.ndarray) -> float:
     """VY = v sin ψ (ψ = x_k, v = x_{k+1}): ∇ = (v cos ψ, sin ψ)."""
-    c, s, v = math.cos(x[k]), math.sin(x[k]), x[k + 1]
+    c, s, v = math.cos(x[k]), math.sin(x[k]), float(x[k + 1])
     g[k], g[k + 1] = v * c, s
     return v * s
 

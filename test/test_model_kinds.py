@@ -1,0 +1,346 @@
+"""The model-kind extension point: a toy EKF kind declared once, here, runs everywhere a kind runs.
+
+The toy (``heading_hold``: a vehicle that keeps its heading, states x, y, yaw, v) is declared in one
+place below (:data:`TOY`: its parameters, packed parameters, derived quantity with its gradient, angle
+state and compiled transition).  Registering it is all it takes: it is built from a spec, found in the
+schema and the README tables, stepped by the compiled bank in static, floored and imm beside the
+built-in kinds (the one-call kernel against the Python combiner, and against an EKF written here with
+numpy), and replayed from a params file.  The other tests run over the registry (every registered
+EKF kind's example), never over kind names.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from numba import njit
+from scipy.stats import multivariate_normal
+
+from mm_estimator.config import docs, schema
+from mm_estimator.config.params import load_params_file, parse_config
+from mm_estimator.core import dispatch, ekf_kernel, kernel
+from mm_estimator.core.augmented import make_bank
+from mm_estimator.core.kinds import EKF, KINDS, ModelKind, build_model, derived_quantity
+from mm_estimator.core.nonlinear import EKFMember
+from mm_estimator.core.parameters import Parameter, Type, non_negative
+from mm_estimator.offline.replay import replay
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# ----------------------------------------------------------------------------- the toy kind, declared once
+
+
+@njit(cache=True)
+def heading_hold_fq(x, T, ints, reals, f, F, Q, s1, s2):  # noqa: ANN001, ANN201
+    """f = [x + v T cos ψ, y + v T sin ψ, ψ, v]; Q = diag(q_v T³/3, q_v T³/3, q_ψ T, q_v T) with
+    (q_ψ, q_v) = reals and the speed's slot ints[0]."""
+    iv = ints[0]
+    psi, v = x[2], x[iv]
+    c, s = math.cos(psi), math.sin(psi)
+    for a in range(4):
+        f[a] = x[a]
+        for b in range(4):
+            F[a, b] = 1.0 if a == b else 0.0
+            Q[a, b] = 0.0
+    f[0] += v * T * c
+    f[1] += v * T * s
+    F[0, 2], F[0, iv] = -v * T * s, T * c
+    F[1, 2], F[1, iv] = v * T * c, T * s
+    Q[0, 0] = Q[1, 1] = reals[1] * T**3 / 3.0
+    Q[2, 2] = reals[0] * T
+    Q[iv, iv] = reals[1] * T
+
+
+@njit(cache=True)
+def along_track(x, k, a, b, g):  # noqa: ANN001, ANN201
+    """v cos ψ (ψ = x_k, v = x_{k+1}): ∇ = (−v sin ψ, cos ψ)."""
+    g[k], g[k + 1] = -x[k + 1] * math.sin(x[k]), math.cos(x[k])
+    return x[k + 1] * math.cos(x[k])
+
+
+@njit(cache=True)
+def cross_track(x, k, a, b, g):  # noqa: ANN001, ANN201
+    """v sin ψ: ∇ = (v cos ψ, sin ψ)."""
+    g[k], g[k + 1] = x[k + 1] * math.cos(x[k]), math.sin(x[k])
+    return x[k + 1] * math.sin(x[k])
+
+
+def _toy_packed(spec):  # noqa: ANN001, ANN202
+    q = (float(spec['q_yaw']), float(spec['q_v']))
+    if min(q) < 0:
+        raise ValueError(f'q_yaw and q_v must be >= 0, got {q}')
+    return (3,), q
+
+
+def toy_declaration():  # noqa: ANN201
+    """The toy kind (registered by the fixture; its derived quantities are registered here)."""
+    vx, vy = derived_quantity('toy_vx', along_track), derived_quantity('toy_vy', cross_track)
+    return ModelKind(
+        'heading_hold',
+        'a toy EKF kind of the tests: a vehicle that keeps its heading, states `[x, y, yaw, v]`',
+        (
+            Parameter(
+                'q_yaw', Type.DOUBLE, 0.01, 'PSD of the heading random walk', check=non_negative
+            ),
+            Parameter('q_v', Type.DOUBLE, doc='PSD of the speed random walk', check=non_negative),
+        ),
+        ekf=EKF(
+            heading_hold_fq,
+            lambda s: ('x', 'y', 'yaw', 'v'),
+            _toy_packed,
+            {'vx': (vx, 2), 'vy': (vy, 2)},
+            angles=('yaw',),
+        ),
+        example={'q_yaw': 0.02, 'q_v': 0.5},
+    ), (vx, vy)
+
+
+@pytest.fixture(scope='module')
+def toy():  # noqa: ANN201
+    decl, derived = toy_declaration()
+    kind = KINDS.register(decl)
+    yield kind
+    KINDS.unregister(kind.name)
+    for d in derived:
+        dispatch.remove(d)
+
+
+# ----------------------------------------------------------------------------- the registry
+
+
+def ekf_kinds():  # noqa: ANN201
+    return [k.name for k in KINDS.ekf_kinds()]
+
+
+@pytest.mark.parametrize('name', ekf_kinds())
+def test_every_registered_ekf_kind_has_an_analytic_jacobian(name):
+    """F of every registered EKF kind's compiled transition (its example) is ∂f/∂x by central differences."""
+    _check_jacobian(build_model('m', name, KINDS[name].example))
+
+
+def test_the_toy_kind_has_an_analytic_jacobian(toy):
+    _check_jacobian(build_model('toy', toy.name, toy.example))
+
+
+def _check_jacobian(model):  # noqa: ANN001, ANN202
+    rng = np.random.default_rng(3)
+    x = rng.normal(0.0, 1.0, model.dim)
+    T = 0.07
+    f, F, Q = model.step(x, T)
+    h = 1e-6
+    for i in range(model.dim):
+        e = np.zeros(model.dim)
+        e[i] = h
+        d = (model.step(x + e, T)[0] - model.step(x - e, T)[0]) / (2 * h)
+        for a in model.angles:
+            if a in model.states:
+                r = model.states.index(a)
+                d[r] = (d[r] * 2 * h + math.pi) % (2 * math.pi) / (2 * h) - math.pi / (2 * h)
+        np.testing.assert_allclose(F[:, i], d, atol=1e-6, err_msg=f'{model.kind} column {i}')
+    assert np.allclose(Q, Q.T) and np.linalg.eigvalsh(Q).min() >= -1e-12
+
+
+def test_registering_gives_the_code_builder_schema_and_readme_tables(toy):
+    """The toy's code is its transition's in the dispatch, its builder makes a NonlinearModel with its packed
+    parameters, the schema holds its table (parse_config builds it) and the README tables list it."""
+    assert (
+        toy.code >= len(KINDS.ekf_kinds()) - 1
+        and dispatch._TRANSITIONS[toy.code].fn is heading_hold_fq
+    )
+    model = build_model('t', toy.name, {'q_yaw': 0.02, 'q_v': 0.5})
+    assert model.states == ('x', 'y', 'yaw', 'v') and model.ekf_ints == (3,)
+    assert model.ekf_reals == (0.02, 0.5) and set(model.derived) == {'vx', 'vy'}
+    assert 'heading_hold' in schema.MODEL_KINDS
+    assert schema.declaration('model.t.q_v') is not None
+    tables = docs.parameter_tables()
+    assert '#### `kind: heading_hold`: a toy EKF kind of the tests' in tables
+    assert '| `q_yaw` | double | `0.01` |' in tables
+    flat = {
+        'state': ['x', 'y', 'vx'],
+        'models': ['t', 'cv'],
+        'model.t.kind': 'heading_hold',
+        'model.t.q_v': 0.5,
+        'model.cv.kind': 'constant_velocity',
+        'model.cv.axes': ['x', 'y'],
+        'model.cv.q': 0.1,
+        'measurements': ['p'],
+        'measurement.p.topic': '/p',
+        'measurement.p.type': 'geometry_msgs/msg/PointStamped',
+        'measurement.p.fields': ['point.x', 'point.y'],
+        'measurement.p.states': ['x', 'y'],
+        'measurement.p.noise': 'variances',
+        'measurement.p.variances': [0.1, 0.1],
+    }
+    cfg = parse_config(flat)
+    assert cfg.models[0].kind == 'heading_hold' and cfg.models[0].ekf_reals == (0.01, 0.5)
+    with pytest.raises(schema.ConfigError, match='model.t.q_v'):
+        parse_config(dict(flat, **{'model.t.q_v': -1.0}))
+
+
+def test_an_unknown_kind_code_is_an_error_status_never_another_kinds_motion(toy):
+    """A member whose kind is not registered: the compiled predict returns UNKNOWN_KIND and changes nothing,
+    the bank step says so (and the member's Python predict raises), never runs another kind."""
+    model = build_model('t', toy.name, toy.example)
+    x, P = np.full(4, 0.5), np.eye(4)
+    ints, reals = np.array([3], np.int64), np.array([0.02, 0.5])
+    status = ekf_kernel.ekf_predict(np.array([toy.code, 0], np.int64), ints, reals,
+                                    np.zeros(0, np.int64), x, P, 0.1)  # fmt: skip
+    assert status == kernel.UNKNOWN_KIND and (x == 0.5).all() and (P == np.eye(4)).all()
+    assert dispatch.transition(10_000, 0, x, 0.1, ints, reals, x.copy(), P.copy(), P.copy(), P.copy(),
+                               P.copy()) == kernel.UNKNOWN_KIND  # fmt: skip
+    bank = make_bank([model, build_model('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.1})],
+                     np.array([0.5, 0.5]), ('x', 'y'), 'floored', 0.01)  # fmt: skip
+    bank._ekind[0, 1] = 0  # the address of the toy's transition: unknown
+    idx = bank.measurement_indices(['x', 'y'])
+    bank.step(1_000_000_000, idx, np.zeros(2), np.eye(2))
+    with pytest.raises(ValueError, match='not registered'):
+        bank.step(1_100_000_000, idx, np.zeros(2), np.eye(2))
+    with pytest.raises(ValueError, match='not registered'):
+        _predict_unregistered(model)
+
+
+def _predict_unregistered(model):  # noqa: ANN001, ANN202
+    f = EKFMember(model)
+    f.kind = np.array([10_000, 0], np.int64)
+    f.predict(0.1)
+
+
+# ----------------------------------------------------------------------------- the bank
+
+
+def _bank(toy, mode):  # noqa: ANN001, ANN202
+    """The toy beside a unicycle (8 reals: a longer packed table than the toy's 2) and a linear model."""
+    models = [
+        build_model('toy', toy.name, toy.example),
+        build_model('u', 'unicycle', KINDS['unicycle'].example),
+        build_model('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.2}),
+    ]
+    x0 = ([0, 0, 0.1, 3], [0, 0, 0.1, 3, 0.0, 0, 0, 0], [0, 0, 3, 0.3])
+    models = [m.with_initial(np.array(x, float), np.eye(m.dim), False) for m, x in zip(models, x0)]
+    M = np.array([[0.9, 0.05, 0.05], [0.05, 0.9, 0.05], [0.1, 0.1, 0.8]])
+    return make_bank(models, np.array([0.3, 0.3, 0.4]), ('x', 'y', 'vx', 'vy', 'yaw'), mode, 0.02,
+                     M if mode == 'imm' else None)  # fmt: skip
+
+
+ROWS = [('x', 'y'), ('v',), ('yaw',), ('vx', 'vy')]
+
+
+def _run(bank, steps=80, seed=5):  # noqa: ANN001, ANN202
+    rng = np.random.default_rng(seed)
+    t = 1_000_000_000
+    out, inputs = [], []
+    for k in range(steps):
+        t += int(rng.integers(10, 60)) * 1_000_000
+        r = ROWS[k % len(ROWS)]
+        z = rng.normal(0, 0.3, len(r)) + np.array([0.1 * k if q == 'x' else 0.0 for q in r])
+        if r == ('yaw',):
+            z[0] = math.pi - 0.02 if k % 8 == 2 else 0.1
+        angle = np.array([q == 'yaw' for q in r])
+        res = bank.step(t, bank.measurement_indices(r), z, 0.05 * np.eye(len(r)), angle)
+        mean, cov = bank.fused()
+        assert res.status == 'updated'
+        inputs.append((t, r, z))
+        out.append(
+            np.concatenate([bank.probabilities, mean, cov.ravel(), bank.model_estimate(0)[0]])
+        )
+    return np.array(out), inputs
+
+
+@pytest.mark.parametrize('mode', ['static', 'floored', 'imm'])
+def test_the_toy_in_the_compiled_bank_equals_the_python_combiner(toy, mode):
+    """The bank of the toy, a unicycle and a constant velocity model: the one-call compiled step
+    (ekf_kernel.bank_step) gives what the Python combiner (each member's predict and update) gives."""
+    one = _bank(toy, mode)
+    assert one._compiled
+    python = _bank(toy, mode)
+    python._compiled = False
+    a, _ = _run(one)
+    b, _ = _run(python)
+    scale = np.maximum(1.0, np.abs(b).max(axis=0))
+    assert (np.abs(a - b) <= 1e-9 * scale).all()
+    assert np.isfinite(a).all()
+    if mode != 'static':
+        assert (a[:, :3] >= 0.02 - 1e-12).all()  # the floor
+
+
+def test_the_toy_in_a_static_bank_is_the_ekf_written_here(toy):
+    """Static mode: the toy's own estimate and probability follow an EKF written here with numpy (its
+    transition's Python body, h and H by hand) and the lecture's Bayes recursion."""
+    bank = _bank(toy, 'static')
+    got, inputs = _run(bank)
+    others = _bank(toy, 'static')
+    others._compiled = False
+    ref, _ = _run(others)  # the other models' likelihoods, from the combiner
+    x = np.array([0, 0, 0.1, 3.0])
+    P = np.eye(4)
+    last = None
+    reals, ints = np.array([toy.example['q_yaw'], toy.example['q_v']]), np.array([3])
+    for k, (t, r, z) in enumerate(inputs):
+        if last is not None:
+            T = (t - last) * 1e-9
+            f, F, Q = np.empty(4), np.empty((4, 4)), np.empty((4, 4))
+            heading_hold_fq.py_func(x, T, ints, reals, f, F, Q, None, None)
+            x, P = f, F @ P @ F.T + Q
+            x[2] = (x[2] + math.pi) % (2 * math.pi) - math.pi
+        last = t
+        h, H = [], []
+        for q in r:
+            c, s = math.cos(x[2]), math.sin(x[2])
+            h.append(
+                {'x': x[0], 'y': x[1], 'v': x[3], 'yaw': x[2], 'vx': x[3] * c, 'vy': x[3] * s}[q]
+            )
+            H.append({'x': [1, 0, 0, 0], 'y': [0, 1, 0, 0], 'v': [0, 0, 0, 1], 'yaw': [0, 0, 1, 0],
+                      'vx': [0, 0, -x[3] * s, c], 'vy': [0, 0, x[3] * c, s]}[q])  # fmt: skip
+        H = np.array(H, float)
+        y = z - np.array(h)
+        if r == ('yaw',):
+            y = (y + math.pi) % (2 * math.pi) - math.pi
+        R = 0.05 * np.eye(len(r))
+        S = H @ P @ H.T + R
+        K = P @ H.T @ np.linalg.inv(S)
+        x = x + K @ y
+        x[2] = (x[2] + math.pi) % (2 * math.pi) - math.pi
+        IKH = np.eye(4) - K @ H
+        P = IKH @ P @ IKH.T + K @ R @ K.T
+        np.testing.assert_allclose(got[k, -4:], x, rtol=1e-9, atol=1e-9)
+        loglik = multivariate_normal(np.zeros(len(r)), S).logpdf(y)
+        assert np.isfinite(loglik)
+    assert np.allclose(got[:, :3].sum(axis=1), 1.0)
+    np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- replay
+
+
+def test_the_toy_replays_from_a_params_file(toy, tmp_path):
+    """bags/ugv (a skid-steer robot that turns) with the ugv params, its slip model replaced by the toy,
+    replayed: every measurement processed, none `numerical`, and the unicycle (which has a yaw rate)
+    is the most probable model most of the time, the heading-holding toy in the turns' absence only."""
+    flat = load_params_file(ROOT / 'config' / 'ugv.yaml')
+    for key in [k for k in flat if k.startswith('model.slip.')]:
+        del flat[key]
+    flat.update(
+        {
+            'models': ['no_slip', 'toy'],
+            'model.toy.kind': 'heading_hold',
+            'model.toy.q_v': 0.5,
+            'model.toy.prior': 0.2,
+            'model.toy.initial_covariance': [1.0, 1.0, 0.1, 0.1],
+            'state': ['x', 'y', 'yaw', 'v', 'wz', 'gyro_bias_z', 'vx', 'vy'],
+            'measurement.wheel_speed.states': ['v'],
+        }
+    )
+    cfg = parse_config(flat)
+    assert [m.kind for m in cfg.models] == ['unicycle', 'heading_hold']
+    assert {'antenna_x_gnss', 'antenna_y_gnss'} <= set(cfg.models[1].derived)  # it has a heading
+    result = replay(ROOT / 'bags' / 'ugv', cfg, output=tmp_path / 'out')
+    summary = result.summary()
+    assert summary['processed'] > 1000
+    assert summary['rejected_by_reason'].get('numerical', 0) == 0
+    assert summary['models'] == ['no_slip', 'toy']
+    assert summary['most_probable_share'][0] > 0.9  # the toy cannot turn: its yaw rate is 0 ...
+    assert summary['mean_nis'][1] > 10 * summary['mean_nis'][0]  # ... with no uncertainty
+    assert all(math.isfinite(v) for v in summary['final_state'].values())
