@@ -31,14 +31,19 @@ from numba import njit
 from mm_estimator.core import dispatch
 from mm_estimator.core.kernel import (
     GATED,
-    LOG_2PI,
     NOT_FINITE,
     NOT_POSITIVE_DEFINITE,
     UNKNOWN_KIND,
     UPDATED,
     bayes_floor,
     cholesky_inverse,
+    gain,
+    joseph,
+    log_likelihood,
     predict_covariance,
+    residual,
+    update_mean,
+    whiten,
 )
 from mm_estimator.core.kernel import _fuse as kernel_fuse
 from mm_estimator.core.kernel import model_fq as kernel_model_fq
@@ -154,20 +159,18 @@ def ekf_update(
     angle: np.ndarray,
     y: np.ndarray,
     S: np.ndarray,
-) -> tuple[int, float]:
+    w: np.ndarray,
+) -> tuple[int, float, float]:
     """The EKF update (module docstring) of x (n), P (n x n) in place with z (m), R (m x m), the rows
     (:func:`rows_evaluate`); ``angle`` (m) marks wrapped components, ``angles`` the angle states (wrapped
-    after).  ỹ into y, S (symmetrised) into S.  Returns (UPDATED, log N(ỹ; 0, S)), or
-    (NOT_POSITIVE_DEFINITE or NOT_FINITE, NaN) with x and P unchanged."""
+    after).  ỹ into y, S (symmetrised) into S, L⁻¹ ỹ into w.  Returns (UPDATED, log N(ỹ; 0, S),
+    ỹᵀ S⁻¹ ỹ), or (NOT_POSITIVE_DEFINITE or NOT_FINITE, NaN, NaN) with x and P unchanged."""
     n, m = x.shape[0], z.shape[0]
     h = np.empty(m)
     H = np.empty((m, n))
     rows_evaluate(x, terms, coefs, h, H)
     for r in range(m):
-        v = z[r] - h[r]
-        if angle[r]:
-            v = (v + math.pi) % (2.0 * math.pi) - math.pi
-        y[r] = v
+        y[r] = residual(z[r], h[r], angle[r])
     PHt = np.empty((n, m))  # P⁻ Hᵀ
     for a in range(n):
         for r in range(m):
@@ -186,39 +189,17 @@ def ekf_update(
             v = 0.5 * (S[r, q] + S[q, r])
             S[r, q] = v
             S[q, r] = v
-    K = np.empty((n, m))  # P⁻ Hᵀ S⁻¹
-    if m == 1:
-        s = S[0, 0]
-        if not s > 0.0:
-            return NOT_POSITIVE_DEFINITE, math.nan
-        for a in range(n):
-            K[a, 0] = PHt[a, 0] / s
-        log_det, nis = math.log(s), y[0] * y[0] / s
-    else:
-        L = np.empty((m, m))
-        Linv = np.empty((m, m))
-        log_det = cholesky_inverse(S, Linv, L)
-        if math.isnan(log_det):
-            return NOT_POSITIVE_DEFINITE, math.nan
-        nis = 0.0  # |L⁻¹ ỹ|²
-        for r in range(m):
-            acc = 0.0
-            for q in range(r + 1):
-                acc += Linv[r, q] * y[q]
-            nis += acc * acc
-        Sinv = L  # S⁻¹ = L⁻ᵀ L⁻¹ (L no longer needed)
-        for r in range(m):
-            for q in range(m):
-                acc = 0.0
-                for e in range(max(r, q), m):
-                    acc += Linv[e, r] * Linv[e, q]
-                Sinv[r, q] = acc
-        for a in range(n):
-            for r in range(m):
-                acc = 0.0
-                for q in range(m):
-                    acc += PHt[a, q] * Sinv[q, r]
-                K[a, r] = acc
+    # S = L Lᵀ, ỹᵀ S⁻¹ ỹ = |L⁻¹ ỹ|², K = P⁻ Hᵀ S⁻¹, x̂ = x̂⁻ + K ỹ, the Joseph form (kernel's, shared)
+    L = np.empty((m, m))
+    Linv = np.empty((m, m))
+    log_det = cholesky_inverse(S, Linv, L)
+    if math.isnan(log_det):
+        return NOT_POSITIVE_DEFINITE, math.nan, math.nan
+    nis = whiten(Linv, y, 0, w, 0, m)
+    K = np.empty((n, m))
+    gain(PHt, Linv, L, K, n, m)  # S⁻¹ into L (no longer needed)
+    xn = np.empty(n)
+    update_mean(x, K, y, 0, xn, n, m)
     IKH = np.empty((n, n))  # I − K H
     for a in range(n):
         for b in range(n):
@@ -226,49 +207,24 @@ def ekf_update(
             for r in range(m):
                 acc -= K[a, r] * H[r, b]
             IKH[a, b] = acc
-    TP = np.empty((n, n))  # (I − K H) P⁻
-    for a in range(n):
-        for b in range(n):
-            acc = 0.0
-            for e in range(n):
-                acc += IKH[a, e] * P[e, b]
-            TP[a, b] = acc
-    KR = np.empty((n, m))  # K R
-    for a in range(n):
-        for r in range(m):
-            acc = 0.0
-            for q in range(m):
-                acc += K[a, q] * R[q, r]
-            KR[a, r] = acc
+    TP = np.empty((n, n))
     Pn = np.empty((n, n))
-    for a in range(n):
-        for b in range(n):
-            acc = 0.0
-            for e in range(n):
-                acc += TP[a, e] * IKH[b, e]
-            for r in range(m):
-                acc += KR[a, r] * K[b, r]
-            Pn[a, b] = acc
-    xn = np.empty(n)
+    joseph(IKH, P, K, R, TP, Pn, n, m)
     total = 0.0  # a NaN or Inf anywhere makes the sum non-finite
     for a in range(n):
-        acc = x[a]
-        for r in range(m):
-            acc += K[a, r] * y[r]
-        xn[a] = acc
-        total += acc
+        total += xn[a]
         for b in range(n):
             total += Pn[a, b]
-    ll = -0.5 * (m * LOG_2PI + log_det + nis)
+    ll = log_likelihood(log_det, nis, m)
     if not (math.isfinite(total) and math.isfinite(ll)):
-        return NOT_FINITE, math.nan
+        return NOT_FINITE, math.nan, math.nan
     for a in range(n):
         x[a] = xn[a]
         for b in range(n):
             P[a, b] = 0.5 * (Pn[a, b] + Pn[b, a])
     for i in angles:
         x[i] = wrap(x[i])
-    return UPDATED, ll
+    return UPDATED, ll, nis
 
 
 @njit(cache=True)
@@ -281,14 +237,7 @@ def whiten_stack(y: np.ndarray, S: np.ndarray, w: np.ndarray, nis: np.ndarray) -
     for j in range(J):
         if math.isnan(cholesky_inverse(S[j], Linv, L)):
             return False
-        v2 = 0.0
-        for r in range(m):
-            acc = 0.0
-            for q in range(r + 1):
-                acc += Linv[r, q] * y[j, q]
-            w[j, r] = acc
-            v2 += acc * acc
-        nis[j] = v2
+        nis[j] = whiten(Linv, y[j], 0, w[j], 0, m)
     for j in range(J):
         if not math.isfinite(nis[j]):
             return False
@@ -502,15 +451,14 @@ def bank_step(
                 xp[a] = acc
             x[:] = xp
             predict_covariance(F[:d, :d], Q[:d, :d], Pj, FP[:d, :d], Pn[:d, :d], False)
-        status, ll = ekf_update(x, Pj, ang, terms[j, : count[j]], coefs[j, : count[j]], z, R,
-                                angle, Y[j], S3[j])  # fmt: skip
+        status, ll, v2 = ekf_update(x, Pj, ang, terms[j, : count[j]], coefs[j, : count[j]], z, R,
+                                    angle, Y[j], S3[j], W[j])  # fmt: skip
         if status != UPDATED:
             return status
         loglik[j] = ll
+        nis[j] = v2
         xo[j, :d] = x
         Po[j, :d, :d] = Pj
-    if not whiten_stack(Y, S3, W, nis):
-        return NOT_FINITE
     if gate > 0.0 and nis.min() > gate * gate:
         return GATED
     p_out = out[:J]

@@ -180,6 +180,102 @@ def cholesky_inverse(S: np.ndarray, Linv: np.ndarray, L: np.ndarray) -> float:
     return log_det
 
 
+# ----------------------------------------------------------------------------- the update, written once
+# (the linear step below and the EKF's, core/ekf_kernel.py, call these; d, m the sizes used of the
+# possibly wider scratch; ``yo``, ``wo``: offsets into flat arrays)
+
+
+@njit(cache=True)
+def residual(z: float, h: float, angle: bool) -> float:
+    """ỹ_r = z_r − h_r, wrapped to [−π, π) for an angle."""
+    v = z - h
+    if angle:
+        v = (v + math.pi) % (2.0 * math.pi) - math.pi
+    return v
+
+
+@njit(cache=True)
+def whiten(Linv: np.ndarray, y: np.ndarray, yo: int, w: np.ndarray, wo: int, m: int) -> float:
+    """w[wo : wo + m] = L⁻¹ ỹ with ỹ = y[yo : yo + m], S = L Lᵀ; returns ỹᵀ S⁻¹ ỹ = |L⁻¹ ỹ|²."""
+    v2 = 0.0
+    for r in range(m):
+        acc = 0.0
+        for q in range(r + 1):
+            acc += Linv[r, q] * y[yo + q]
+        w[wo + r] = acc
+        v2 += acc * acc
+    return v2
+
+
+@njit(cache=True)
+def log_likelihood(log_det: float, nis: float, m: int) -> float:
+    """log N(ỹ; 0, S) = −½ (m log 2π + log|S| + ỹᵀ S⁻¹ ỹ)."""
+    return -0.5 * (m * LOG_2PI + log_det + nis)
+
+
+@njit(cache=True)
+def gain(
+    PHt: np.ndarray, Linv: np.ndarray, Sinv: np.ndarray, K: np.ndarray, d: int, m: int
+) -> None:
+    """K = P⁻ Hᵀ S⁻¹ (d x m) into K, with S⁻¹ = L⁻ᵀ L⁻¹ into Sinv (m x m)."""
+    for r in range(m):
+        for q in range(m):
+            v = 0.0
+            for e in range(max(r, q), m):
+                v += Linv[e, r] * Linv[e, q]
+            Sinv[r, q] = v
+    for a in range(d):
+        for r in range(m):
+            v = 0.0
+            for q in range(m):
+                v += PHt[a, q] * Sinv[q, r]
+            K[a, r] = v
+
+
+@njit(cache=True)
+def update_mean(
+    xp: np.ndarray, K: np.ndarray, y: np.ndarray, yo: int, xn: np.ndarray, d: int, m: int
+) -> None:
+    """x̂⁺ = x̂⁻ + K ỹ into xn (d), ỹ = y[yo : yo + m]."""
+    for a in range(d):
+        v = xp[a]
+        for r in range(m):
+            v += K[a, r] * y[yo + r]
+        xn[a] = v
+
+
+@njit(cache=True)
+def joseph(
+    T: np.ndarray,
+    P: np.ndarray,
+    K: np.ndarray,
+    R: np.ndarray,
+    TP: np.ndarray,
+    out: np.ndarray,
+    d: int,
+    m: int,
+) -> None:
+    """The Joseph form P⁺ = T P⁻ Tᵀ + K R Kᵀ, T = I − K H (d x d, the caller's), into ``out`` (d x d, not
+    symmetrised); TP scratch (d x d)."""
+    for a in range(d):
+        for b in range(d):
+            v = 0.0
+            for e in range(d):
+                v += T[a, e] * P[e, b]
+            TP[a, b] = v
+    for a in range(d):
+        for b in range(d):
+            v = 0.0
+            for e in range(d):
+                v += TP[a, e] * T[b, e]
+            for r in range(m):
+                kr = 0.0
+                for q in range(m):
+                    kr += R[r, q] * K[b, q]
+                v += K[a, r] * kr
+            out[a, b] = v
+
+
 @njit(cache=True)
 def bayes_floor(
     prior: np.ndarray, log_likelihood: np.ndarray, floor: float, out: np.ndarray
@@ -557,7 +653,6 @@ def _step(
         w += J * n
         imm_mix(prob, M, x, P, local, prior, X, PP, xij)
 
-    c = 0.5 * m * LOG_2PI
     finite = True
     for j in range(J):
         d = dims[j]
@@ -590,15 +685,12 @@ def _step(
                 xp[a] = X[j, slots[so + a]]
                 for b in range(d):
                     Pp[a, b] = PP[j, slots[so + a], slots[so + b]]
-        # H = I[idx] in model j's own states: row r measures own state local[j, idx[r]] (lj, −1: a state it lacks, whose
-        # estimate is its assertion 0 with no uncertainty)
+        # H = I[idx] in model j's own states: row r measures own state local[j, idx[r]] (−1: a state it
+        # lacks, whose estimate is its assertion 0 with no uncertainty)
         # ỹ = y − H x̂⁻ (an angle wrapped to [−π, π): the measured heading nearest the prediction)
         for r in range(m):
             hx = xp[local[lo + idx[r]]] if local[lo + idx[r]] >= 0 else 0.0
-            y = z[r] - hx
-            if angle[r]:
-                y = (y + math.pi) % (2.0 * math.pi) - math.pi
-            out[oj + r] = y
+            out[oj + r] = residual(z[r], hx, angle[r])
         # P⁻ Hᵀ (d x m) and S = H P⁻ Hᵀ + R
         for a in range(d):
             for r in range(m):
@@ -612,38 +704,16 @@ def _step(
                 )
                 Sw[r, q] = hph + R3[rj, r, q]
                 out[oS + (j * m + r) * m + q] = Sw[r, q]
-        # S = L Lᵀ;  log|S|;  L⁻¹ ỹ (whitened);  ỹᵀ S⁻¹ ỹ = |L⁻¹ ỹ|²
+        # S = L Lᵀ;  log|S|;  L⁻¹ ỹ (whitened);  ỹᵀ S⁻¹ ỹ = |L⁻¹ ỹ|²;  the likelihood
         log_det = cholesky_inverse(Sw, Linv, Lw)
         if math.isnan(log_det):
             return NOT_POSITIVE_DEFINITE
-        v2 = 0.0
-        for r in range(m):
-            wr = 0.0
-            for q in range(r + 1):
-                wr += Linv[r, q] * out[oj + q]
-            out[ow + j * m + r] = wr
-            v2 += wr * wr
+        v2 = whiten(Linv, out, oj, out, ow + j * m, m)
         nis[j] = v2
-        loglik[j] = -0.5 * log_det - c - 0.5 * v2
-        # K = P⁻ Hᵀ S⁻¹,  S⁻¹ = L⁻ᵀ L⁻¹
-        for r in range(m):
-            for q in range(m):
-                v = 0.0
-                for e in range(max(r, q), m):
-                    v += Linv[e, r] * Linv[e, q]
-                Sinv[r, q] = v
-        for a in range(d):
-            for r in range(m):
-                v = 0.0
-                for q in range(m):
-                    v += PHt[a, q] * Sinv[q, r]
-                K[a, r] = v
-        # x̂⁺ = x̂⁻ + K ỹ
-        for a in range(d):
-            v = xp[a]
-            for r in range(m):
-                v += K[a, r] * out[oj + r]
-            xn[j, a] = v
+        loglik[j] = log_likelihood(log_det, v2, m)
+        # K = P⁻ Hᵀ S⁻¹;  x̂⁺ = x̂⁻ + K ỹ
+        gain(PHt, Linv, Sinv, K, d, m)
+        update_mean(xp, K, out, oj, xn[j], d, m)
         # P⁺ = (I − K H) P⁻ (I − K H)ᵀ + K R Kᵀ, symmetrised
         for a in range(d):
             for b in range(d):
@@ -652,23 +722,7 @@ def _step(
             if local[lo + idx[r]] >= 0:
                 for a in range(d):
                     T[a, local[lo + idx[r]]] -= K[a, r]
-        for a in range(d):
-            for b in range(d):
-                v = 0.0
-                for e in range(d):
-                    v += T[a, e] * Pp[e, b]
-                TP[a, b] = v
-        for a in range(d):
-            for b in range(d):
-                v = 0.0
-                for e in range(d):
-                    v += TP[a, e] * T[b, e]
-                for r in range(m):
-                    kr = 0.0
-                    for q in range(m):
-                        kr += R3[rj, r, q] * K[b, q]
-                    v += K[a, r] * kr
-                Pu[a, b] = v
+        joseph(T, Pp, K, R3[rj], TP, Pu, d, m)
         for a in range(d):
             for b in range(d):
                 Pn[j * dmax + a, b] = 0.5 * (Pu[a, b] + Pu[b, a])

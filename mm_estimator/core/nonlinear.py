@@ -284,7 +284,7 @@ class EKFMember:
         mask = np.zeros(mdim, np.bool_) if angle is None else np.ascontiguousarray(angle, np.bool_)
         y, S = np.empty(mdim), np.empty((mdim, mdim))
         x, P = self.x.copy(), self.P.copy()
-        status, ll = ek.ekf_update(
+        status, ll, _ = ek.ekf_update(
             x,
             P,
             self.angle_slots,
@@ -295,6 +295,7 @@ class EKFMember:
             mask,
             y,
             S,
+            np.empty(mdim),
         )
         if status == NOT_POSITIVE_DEFINITE:
             raise ValueError('innovation covariance is not positive definite')

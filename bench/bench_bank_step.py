@@ -1,0 +1,122 @@
+"""A bank step (step + fused) at J = 1, 3, 8, 32 of this tree against another checkout, side by side.
+
+    python bench/bench_bank_step.py [OTHER_TREE] [--runs 5]
+
+OTHER_TREE (e.g. a checkout of an earlier commit: ``git archive 46c8cb2 | tar -x -C /tmp/before``) is
+run alternately with this tree, each run a fresh process (its numba cache warmed first); per bank the
+median over the runs of the mean µs per step, and the ratio this / other.  Banks: J constant velocity
+models (the linear kernel, FilterBank), J unicycles (the EKF kernel's bank_step) in floored mode, and J
+alternating constant velocity models and unicycles in imm mode.  Without OTHER_TREE: this tree only.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parents[1]
+SIZES = (1, 3, 8, 32)
+
+CHILD = r"""
+import json, sys, time
+import numpy as np
+from mm_estimator.core.augmented import make_bank
+try:
+    from mm_estimator.core.kinds import build_model
+    from mm_estimator.core.model_kinds import unicycle_model
+except ImportError:  # an earlier tree
+    from mm_estimator.core.models import build_model
+    from mm_estimator.core.nonlinear import unicycle_model
+
+
+def cv(k):
+    return build_model(f'cv{k}', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.1 * (k + 1)})
+
+
+def uni(k):
+    return unicycle_model(f'u{k}', [0.1 * (k + 1), 0.1])
+
+
+def timed(models, mode, steps):
+    J = len(models)
+    M = np.full((J, J), 0.02 / max(J - 1, 1)) + np.eye(J) * (1 - 0.02 - 0.02 / max(J - 1, 1))
+    if J == 1:
+        M = np.eye(1)
+    bank = make_bank(models, np.full(J, 1 / J), ('x', 'y'), mode, 0.001 / J, M if mode == 'imm' else None)
+    idx = bank.measurement_indices(['x', 'y'])
+    rng = np.random.default_rng(0)
+    R = 0.25 * np.eye(2)
+    Z = rng.normal(size=(steps + 50, 2))
+    dts = 10_000_000 + rng.integers(-500_000, 500_000, steps + 50)
+    t = 1_000_000_000
+    t0 = 0.0
+    for k in range(steps + 50):
+        if k == 50:
+            t0 = time.perf_counter()
+        t += int(dts[k])
+        bank.step(t, idx, Z[k], R)
+        bank.fused()
+    return (time.perf_counter() - t0) / steps * 1e6
+
+
+out = {}
+for J in SIZES:
+    steps = 2000 if J < 8 else (800 if J == 8 else 250)
+    out[f'linear floored J={J}'] = timed([cv(k) for k in range(J)], 'floored', steps)
+    out[f'unicycle floored J={J}'] = timed([uni(k) for k in range(J)], 'floored', steps)
+    out[f'cv+unicycle imm J={J}'] = timed([cv(k) if k % 2 else uni(k) for k in range(J)], 'imm', steps)
+print(json.dumps(out))
+"""
+
+
+def run(tree: Path) -> dict[str, float]:
+    env = dict(os.environ, PYTHONPATH=str(tree), OPENBLAS_NUM_THREADS='1')
+    code = f'SIZES = {SIZES!r}\n' + CHILD
+    res = subprocess.run(
+        [sys.executable, '-c', code],
+        env=env,
+        cwd=str(tree),
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=3600,
+    )
+    out: dict[str, float] = json.loads(res.stdout.strip().splitlines()[-1])
+    return out
+
+
+def main(argv: list[str]) -> int:
+    runs = 5
+    if '--runs' in argv:
+        i = argv.index('--runs')
+        runs = int(argv[i + 1])
+        del argv[i : i + 2]
+    other = Path(argv[0]).resolve() if argv else None
+    trees = [HERE] + ([other] if other is not None else [])
+    for tree in trees:  # warm the numba caches (compile once)
+        run(tree)
+    results: dict[Path, list[dict[str, float]]] = {t: [] for t in trees}
+    for _ in range(runs):
+        for tree in trees:
+            results[tree].append(run(tree))
+    keys = list(results[HERE][0])
+    med = {t: {k: statistics.median(r[k] for r in results[t]) for k in keys} for t in trees}
+    head = f'{"bank":26s} {"this µs":>9s}'
+    if other is not None:
+        head += f' {"other µs":>9s} {"this/other":>10s}'
+    print(f'median of {runs} alternating runs (µs per step + fused, m = 2)')
+    print(head)
+    for k in keys:
+        line = f'{k:26s} {med[HERE][k]:9.2f}'
+        if other is not None:
+            line += f' {med[other][k]:9.2f} {med[HERE][k] / med[other][k]:10.3f}'
+        print(line)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main(sys.argv[1:]))
