@@ -4,7 +4,8 @@
 
 OTHER_TREE (e.g. a checkout of an earlier commit: ``git archive 46c8cb2 | tar -x -C /tmp/before``) is
 run alternately with this tree, each run a fresh process (its numba cache warmed first); per bank the
-median over the runs of the mean µs per step, and the ratio this / other.  Banks: J constant velocity
+median over the runs of each run's figure (the least of 5 repeats of the mean CPU µs per step: CPU
+time, as the machine may be shared), and the ratio this / other.  Banks: J constant velocity
 models (the linear kernel, FilterBank), J unicycles (the EKF kernel's bank_step) in floored mode, and J
 alternating constant velocity models and unicycles in imm mode.  Without OTHER_TREE: this tree only.
 """
@@ -41,7 +42,12 @@ def uni(k):
     return unicycle_model(f'u{k}', [0.1 * (k + 1), 0.1])
 
 
-def timed(models, mode, steps):
+def timed(models, mode, steps, repeats=5):
+    """The least over ``repeats`` of the mean CPU µs (this process's) per step + fused over ``steps``."""
+    return min(_timed(models, mode, steps) for _ in range(repeats))
+
+
+def _timed(models, mode, steps):
     J = len(models)
     M = np.full((J, J), 0.02 / max(J - 1, 1)) + np.eye(J) * (1 - 0.02 - 0.02 / max(J - 1, 1))
     if J == 1:
@@ -56,11 +62,11 @@ def timed(models, mode, steps):
     t0 = 0.0
     for k in range(steps + 50):
         if k == 50:
-            t0 = time.perf_counter()
+            t0 = time.process_time()
         t += int(dts[k])
         bank.step(t, idx, Z[k], R)
         bank.fused()
-    return (time.perf_counter() - t0) / steps * 1e6
+    return (time.process_time() - t0) / steps * 1e6
 
 
 out = {}

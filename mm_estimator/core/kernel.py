@@ -123,7 +123,7 @@ def model_fq(
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def predict_covariance(
     F: np.ndarray, Q: np.ndarray, P: np.ndarray, FP: np.ndarray, out: np.ndarray, sym: bool
 ) -> None:
@@ -185,7 +185,7 @@ def cholesky_inverse(S: np.ndarray, Linv: np.ndarray, L: np.ndarray) -> float:
 # possibly wider scratch; ``yo``, ``wo``: offsets into flat arrays)
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def residual(z: float, h: float, angle: bool) -> float:
     """ỹ_r = z_r − h_r, wrapped to [−π, π) for an angle."""
     v = z - h
@@ -194,7 +194,7 @@ def residual(z: float, h: float, angle: bool) -> float:
     return v
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def whiten(Linv: np.ndarray, y: np.ndarray, yo: int, w: np.ndarray, wo: int, m: int) -> float:
     """w[wo : wo + m] = L⁻¹ ỹ with ỹ = y[yo : yo + m], S = L Lᵀ; returns ỹᵀ S⁻¹ ỹ = |L⁻¹ ỹ|²."""
     v2 = 0.0
@@ -207,13 +207,13 @@ def whiten(Linv: np.ndarray, y: np.ndarray, yo: int, w: np.ndarray, wo: int, m: 
     return v2
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def log_likelihood(log_det: float, nis: float, m: int) -> float:
     """log N(ỹ; 0, S) = −½ (m log 2π + log|S| + ỹᵀ S⁻¹ ỹ)."""
     return -0.5 * (m * LOG_2PI + log_det + nis)
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def gain(
     PHt: np.ndarray, Linv: np.ndarray, Sinv: np.ndarray, K: np.ndarray, d: int, m: int
 ) -> None:
@@ -232,7 +232,7 @@ def gain(
             K[a, r] = v
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def update_mean(
     xp: np.ndarray, K: np.ndarray, y: np.ndarray, yo: int, xn: np.ndarray, d: int, m: int
 ) -> None:
@@ -244,7 +244,7 @@ def update_mean(
         xn[a] = v
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def joseph(
     T: np.ndarray,
     P: np.ndarray,
