@@ -43,7 +43,7 @@ def uni(k):
 
 
 def timed(models, mode, steps, repeats=5):
-    """The least over ``repeats`` of the mean CPU µs (this process's) per step + fused over ``steps``."""
+    # the least over the repeats of the mean CPU µs (this process's) per step + fused
     return min(_timed(models, mode, steps) for _ in range(repeats))
 
 
