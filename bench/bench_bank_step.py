@@ -25,11 +25,12 @@ SIZES = (1, 3, 8, 32)
 CHILD = r"""
 import json, sys, time
 import numpy as np
-from mm_estimator.core.augmented import make_bank
 try:
+    from mm_estimator.core.member_bank import make_bank
     from mm_estimator.core.kinds import build_model
     from mm_estimator.core.model_kinds import unicycle_model
 except ImportError:  # an earlier tree
+    from mm_estimator.core.augmented import make_bank
     from mm_estimator.core.models import build_model
     from mm_estimator.core.nonlinear import unicycle_model
 

@@ -13,8 +13,8 @@ import time
 
 import numpy as np
 
-from mm_estimator.core.augmented import make_bank
 from mm_estimator.core.kinds import build_model
+from mm_estimator.core.member_bank import make_bank
 from mm_estimator.core.model_kinds import constant_turn_model, unicycle_model
 from mm_estimator.core.nonlinear import EKFMember, member_rows, parse_combination
 

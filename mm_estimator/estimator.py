@@ -21,8 +21,8 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial.transform import Rotation, Slerp
 
 from mm_estimator.config.params import Config, ConfigError, MeasurementConfig, is_general
-from mm_estimator.core.augmented import AugmentedBank, make_bank
 from mm_estimator.core.bank import FilterBank, StepResult
+from mm_estimator.core.member_bank import AugmentedBank, make_bank
 from mm_estimator.core.monitor import WhitenessMonitor
 from mm_estimator.core.nonlinear import NonlinearModel
 from mm_estimator.io.cdr import OK, REASONS, Decoded, decode
@@ -42,7 +42,7 @@ from mm_estimator.io.raw_step import RawPath
 
 class Bank(Protocol):
     """What the Estimator drives: :class:`~mm_estimator.core.bank.FilterBank` and
-    :class:`~mm_estimator.core.augmented.AugmentedBank` both are one."""
+    :class:`~mm_estimator.core.member_bank.AugmentedBank` both are one."""
 
     t_ns: int | None
     probabilities: np.ndarray

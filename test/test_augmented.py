@@ -1,4 +1,4 @@
-"""Parameters as states (mm_estimator.core.augmented): augmented UKF/EKF, the bank beside fixed models, the schema.
+"""Parameters as states (mm_estimator.core.augmented_linear, core.member_bank): augmented UKF/EKF, the bank beside fixed models, the schema.
 
 Damper truth: m = 1, k = 4, c = 1.2 (brand_b); damper_drift: c(t) = 1.4 - 0.6 cos(pi t / 120) on
 /ground_truth/damping.  The augmented model starts at the wrong brand_a value c = 0.4 with Π = 1.
@@ -16,7 +16,8 @@ import pytest
 import scipy.linalg
 
 from mm_estimator.config.params import ConfigError, load_config, load_params_file, parse_config
-from mm_estimator.core import augmented as aug
+from mm_estimator.core import augmented_linear as aug
+from mm_estimator.core import member_bank as mb
 from mm_estimator.core.bank import FilterBank
 from mm_estimator.core.models import expm_small
 from mm_estimator.io.bagio import iter_bag
@@ -253,8 +254,8 @@ def test_augmented_bank_with_a_known_parameter_reproduces_the_filter_bank(
     )
     priors = np.full(3, 1 / 3)
     ref = FilterBank([a, b, c], priors, cfg.state, 'floored', 0.001)
-    bank = aug.make_bank([a, adaptive, c], priors, cfg.state, 'floored', 0.001)
-    assert isinstance(bank, aug.AugmentedBank) and bank.state_names == ref.state_names
+    bank = mb.make_bank([a, adaptive, c], priors, cfg.state, 'floored', 0.001)
+    assert isinstance(bank, mb.AugmentedBank) and bank.state_names == ref.state_names
     idx = bank.measurement_indices(['p'])
     R = np.array([[0.0025]])
     msgs = [
@@ -280,7 +281,7 @@ def test_a_gated_measurement_changes_nothing() -> None:
     adaptive = aug.augmented_model(
         a, ['c'], [aug.parameter_model('c', 'random_walk', 0.4, 1.0, 0.01)]
     )
-    bank = aug.AugmentedBank([b, adaptive], np.full(2, 0.5), cfg.state, 'floored', 0.01)
+    bank = mb.AugmentedBank([b, adaptive], np.full(2, 0.5), cfg.state, 'floored', 0.01)
     idx, R = bank.measurement_indices(['p']), np.array([[0.0025]])
     for k in range(1, 40):
         bank.step(k * 50_000_000, idx, np.array([math.cos(0.1 * k)]), R, gate=5.0)
@@ -300,7 +301,7 @@ def test_a_gated_measurement_changes_nothing() -> None:
         bank.step(40 * 50_000_000, idx, np.array([math.cos(4.0)]), R, gate=5.0).status == 'updated'
     )
     with pytest.raises(ValueError, match='mode'):
-        aug.AugmentedBank([b, adaptive], np.full(2, 0.5), cfg.state, 'imm', 0.01, np.eye(2))
+        mb.AugmentedBank([b, adaptive], np.full(2, 0.5), cfg.state, 'imm', 0.01, np.eye(2))
 
 
 # ----------------------------------------------------------------------------- the schema

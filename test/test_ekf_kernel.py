@@ -12,7 +12,7 @@ BANK = """
 import math
 import numpy as np
 from mm_estimator.core import nonlinear as nl
-from mm_estimator.core.augmented import make_bank
+from mm_estimator.core.member_bank import make_bank
 from mm_estimator.core import model_kinds as mk
 from mm_estimator.core.kinds import build_model
 

@@ -22,8 +22,8 @@ from scipy.stats import multivariate_normal
 from mm_estimator.config import docs, schema
 from mm_estimator.config.params import load_params_file, parse_config
 from mm_estimator.core import dispatch, ekf_kernel, kernel
-from mm_estimator.core.augmented import make_bank
 from mm_estimator.core.kinds import EKF, KINDS, ModelKind, build_model, derived_quantity
+from mm_estimator.core.member_bank import make_bank
 from mm_estimator.core.nonlinear import EKFMember
 from mm_estimator.core.parameters import Parameter, Type, non_negative
 from mm_estimator.offline.replay import replay
@@ -193,7 +193,7 @@ def test_an_unknown_kind_code_is_an_error_status_never_another_kinds_motion(toy)
                                P.copy()) == kernel.UNKNOWN_KIND  # fmt: skip
     bank = make_bank([model, build_model('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.1})],
                      np.array([0.5, 0.5]), ('x', 'y'), 'floored', 0.01)  # fmt: skip
-    bank._ekind[0, 1] = 0  # the address of the toy's transition: unknown
+    bank.packing._ekind[0, 1] = 0  # the address of the toy's transition: unknown
     idx = bank.measurement_indices(['x', 'y'])
     bank.step(1_000_000_000, idx, np.zeros(2), np.eye(2))
     with pytest.raises(ValueError, match='not registered'):

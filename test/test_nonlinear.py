@@ -13,8 +13,8 @@ from scipy.stats import multivariate_normal
 from mm_estimator.core import model_kinds as mk
 from mm_estimator.core import nonlinear as nl
 from mm_estimator.core import vehicle_dynamics as vd
-from mm_estimator.core.augmented import AugmentedBank, make_bank
 from mm_estimator.core.kinds import build_model
+from mm_estimator.core.member_bank import AugmentedBank, make_bank
 from mm_estimator.core.models import van_loan
 
 

@@ -37,7 +37,7 @@ from mm_estimator.config.schema import (
     ConfigError,
     wildcard,
 )
-from mm_estimator.core.augmented import AugmentedModel, augmented_model, parameter_model
+from mm_estimator.core.augmented_linear import AugmentedModel, augmented_model, parameter_model
 from mm_estimator.core.models import MotionModel, uses_parameter
 from mm_estimator.core.nonlinear import (
     NonlinearModel,

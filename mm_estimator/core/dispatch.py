@@ -9,7 +9,9 @@ an arbitrary Python function, so a registered function gets a ``cfunc`` entry ta
 it through its address (an indirect call, :func:`_call_transition`).  The addresses travel in the
 int tables the bank packs (they change from process to process, so no compiled code holds one).
 An unknown code (address 0) returns :data:`~mm_estimator.core.kernel.UNKNOWN_KIND` (a transition)
-or NaN (a derived quantity; the update is then NOT_FINITE): never another kind's function.
+or NaN (a derived quantity; the update is then NOT_FINITE): never another kind's function.  An
+exception in a kind's function (an index out of bounds under ``NUMBA_BOUNDSCHECK=1``) cannot leave
+its C entry: the transition returns NOT_FINITE, the derived quantity NaN.
 
 With ``NUMBA_DISABLE_JIT=1`` the same calls run the registered Python functions by code.
 
@@ -35,7 +37,7 @@ from llvmlite import ir
 from numba import carray, cfunc, config, types
 from numba.extending import intrinsic, overload
 
-from mm_estimator.core.kernel import UNKNOWN_KIND
+from mm_estimator.core.kernel import NOT_FINITE, UNKNOWN_KIND
 
 _F64P = types.CPointer(types.float64)  # type: ignore[no-untyped-call]
 _I64P = types.CPointer(types.int64)  # type: ignore[no-untyped-call]
@@ -47,13 +49,19 @@ _DERIVED_SIG = types.float64(types.int64, _F64P, types.int64, types.float64, typ
 
 
 def _transition_entry(n, T, ip, ni, rp, nr, x, f, F, Q, s1, s2):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
-    fn(carray(x, n), T, carray(ip, ni), carray(rp, nr), carray(f, n), carray(F, (n, n)),  # type: ignore[name-defined]  # noqa: F821
-       carray(Q, (n, n)), carray(s1, (n, n)), carray(s2, (n, n)))  # fmt: skip
+    try:  # an exception (an index out of bounds under NUMBA_BOUNDSCHECK) cannot leave a cfunc: a status
+        fn(carray(x, n), T, carray(ip, ni), carray(rp, nr), carray(f, n), carray(F, (n, n)),  # type: ignore[name-defined]  # noqa: F821
+           carray(Q, (n, n)), carray(s1, (n, n)), carray(s2, (n, n)))  # fmt: skip
+    except Exception:  # noqa: BLE001
+        return 1
     return 0
 
 
 def _derived_entry(n, x, k, a, b, g):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
-    return fn(carray(x, n), k, a, b, carray(g, n))  # type: ignore[name-defined]  # noqa: F821
+    try:
+        return fn(carray(x, n), k, a, b, carray(g, n))  # type: ignore[name-defined]  # noqa: F821
+    except Exception:  # noqa: BLE001
+        return math.nan
 
 
 @dataclass
@@ -70,7 +78,7 @@ class Compiled:
     @property
     def address(self) -> int:
         """The C entry's address (0 with NUMBA_DISABLE_JIT: the calls go by code)."""
-        if self._address == 0 and not config.DISABLE_JIT:
+        if self._address == 0 and not config.DISABLE_JIT:  # type: ignore[attr-defined]
             self._address = int(_entry(self).address)
         return self._address
 
@@ -81,7 +89,7 @@ def _entry(c: Compiled) -> Any:
     code = c.fn.py_func.__code__
     digest = hashlib.sha256(code.co_code + repr(code.co_consts).encode()).hexdigest()[:12]
     name = f'entry_{c.name}_{digest}'
-    fn = pytypes.FunctionType(c.template.__code__, {'fn': c.fn, 'carray': carray}, name)
+    fn = pytypes.FunctionType(c.template.__code__, {'fn': c.fn, 'carray': carray, 'math': math}, name)
     fn.__qualname__ = name
     fn.__module__ = __name__
     return cfunc(c.signature, cache=True)(fn)
@@ -188,7 +196,9 @@ def _transition_jit(code, address, x, T, ints, reals, f, F, Q, s1, s2):  # type:
     def impl(code, address, x, T, ints, reals, f, F, Q, s1, s2):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
         if address == 0:
             return UNKNOWN_KIND
-        return _call_transition(address, x, T, ints, reals, f, F, Q, s1, s2)  # type: ignore[call-arg]
+        if _call_transition(address, x, T, ints, reals, f, F, Q, s1, s2) != 0:  # type: ignore[call-arg]
+            return NOT_FINITE
+        return 0
 
     return impl
 

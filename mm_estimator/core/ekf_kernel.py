@@ -2,7 +2,7 @@
 
 Plain loops beside the formulas of :mod:`mm_estimator.core.nonlinear` (its docstring derives them).
 A bank of linear models and EKF members (no augmented model) steps in one call of :func:`bank_step`
-(:meth:`~mm_estimator.core.augmented.AugmentedBank.step`): IMM mixing across the unequal state spaces
+(:meth:`~mm_estimator.core.member_bank.AugmentedBank.step`): IMM mixing across the unequal state spaces
 (angles unwrapped about the target's), every model's predict (the linear ones by
 :func:`~mm_estimator.core.kernel.model_fq`) and update (:func:`ekf_update`), whitening, the gate, Bayes
 and the floor, the fusion — the formulas of :mod:`mm_estimator.core.kernel`.  The other steps (a state
@@ -73,15 +73,17 @@ def ekf_predict(
 ) -> int:
     """x̂⁻ = f(x̂, T), P⁻ = F P Fᵀ + Q (symmetrised), in place; the ``angles`` slots wrapped to [−π, π).
     ``kind`` = (code, address) of the kind's transition (:func:`mm_estimator.core.dispatch.transition`),
-    ``ints``, ``reals`` its packed parameters.  Returns UPDATED, or UNKNOWN_KIND (nothing changed)."""
+    ``ints``, ``reals`` its packed parameters.  Returns UPDATED, or UNKNOWN_KIND (the kind is not
+    registered) or NOT_FINITE (its transition failed), nothing changed."""
     n = x.shape[0]
     f = np.empty(n)
     F = np.empty((n, n))
     Q = np.empty((n, n))
     s1 = np.empty((n, n))
     s2 = np.empty((n, n))
-    if dispatch.transition(kind[0], kind[1], x, T, ints, reals, f, F, Q, s1, s2) != 0:
-        return UNKNOWN_KIND
+    status = dispatch.transition(kind[0], kind[1], x, T, ints, reals, f, F, Q, s1, s2)
+    if status != 0:
+        return status
     predict_covariance(F, Q, P, s1, s2, True)
     for a in range(n):
         x[a] = f[a]
@@ -198,8 +200,9 @@ def ekf_update(
     nis = whiten(Linv, y, 0, w, 0, m)
     K = np.empty((n, m))
     gain(PHt, Linv, L, K, n, m)  # S⁻¹ into L (no longer needed)
-    xn = np.empty(n)
-    update_mean(x, K, y, 0, xn, n, m)
+    X = np.empty((1, n))
+    update_mean(x, K, y, 0, X, 0, n, m)
+    xn = X[0]
     IKH = np.empty((n, n))  # I − K H
     for a in range(n):
         for b in range(n):
@@ -209,7 +212,7 @@ def ekf_update(
             IKH[a, b] = acc
     TP = np.empty((n, n))
     Pn = np.empty((n, n))
-    joseph(IKH, P, K, R, TP, Pn, n, m)
+    joseph(IKH, P, K, R.reshape((1, m, m)), 0, TP, Pn, n, m)
     total = 0.0  # a NaN or Inf anywhere makes the sum non-finite
     for a in range(n):
         total += xn[a]
@@ -537,8 +540,8 @@ def warm_up() -> None:
 
 def _warm_up_bank() -> None:
     """:func:`bank_step` as AugmentedBank calls it: with and without linear models, floored and imm."""
-    from mm_estimator.core.augmented import AugmentedBank  # noqa: PLC0415  it imports this module
     from mm_estimator.core.kinds import build_model  # noqa: PLC0415
+    from mm_estimator.core.member_bank import AugmentedBank  # noqa: PLC0415  it imports this module
     from mm_estimator.core.model_kinds import constant_turn_model, unicycle_model  # noqa: PLC0415
 
     cv = build_model('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.1})

@@ -234,14 +234,15 @@ def gain(
 
 @njit(cache=True, inline='always')
 def update_mean(
-    xp: np.ndarray, K: np.ndarray, y: np.ndarray, yo: int, xn: np.ndarray, d: int, m: int
+    xp: np.ndarray, K: np.ndarray, y: np.ndarray, yo: int, xn: np.ndarray, j: int, d: int, m: int
 ) -> None:
-    """x̂⁺ = x̂⁻ + K ỹ into xn (d), ỹ = y[yo : yo + m]."""
+    """x̂⁺ = x̂⁻ + K ỹ into row j of xn (d), ỹ = y[yo : yo + m] (indices, not views: a view costs a
+    reference count)."""
     for a in range(d):
         v = xp[a]
         for r in range(m):
             v += K[a, r] * y[yo + r]
-        xn[a] = v
+        xn[j, a] = v
 
 
 @njit(cache=True, inline='always')
@@ -249,14 +250,15 @@ def joseph(
     T: np.ndarray,
     P: np.ndarray,
     K: np.ndarray,
-    R: np.ndarray,
+    R3: np.ndarray,
+    rj: int,
     TP: np.ndarray,
     out: np.ndarray,
     d: int,
     m: int,
 ) -> None:
-    """The Joseph form P⁺ = T P⁻ Tᵀ + K R Kᵀ, T = I − K H (d x d, the caller's), into ``out`` (d x d, not
-    symmetrised); TP scratch (d x d)."""
+    """The Joseph form P⁺ = T P⁻ Tᵀ + K R Kᵀ, T = I − K H (d x d, the caller's), R = R3[rj], into ``out``
+    (d x d, not symmetrised); TP scratch (d x d)."""
     for a in range(d):
         for b in range(d):
             v = 0.0
@@ -271,7 +273,7 @@ def joseph(
             for r in range(m):
                 kr = 0.0
                 for q in range(m):
-                    kr += R[r, q] * K[b, q]
+                    kr += R3[rj, r, q] * K[b, q]
                 v += K[a, r] * kr
             out[a, b] = v
 
@@ -713,7 +715,7 @@ def _step(
         loglik[j] = log_likelihood(log_det, v2, m)
         # K = P⁻ Hᵀ S⁻¹;  x̂⁺ = x̂⁻ + K ỹ
         gain(PHt, Linv, Sinv, K, d, m)
-        update_mean(xp, K, out, oj, xn[j], d, m)
+        update_mean(xp, K, out, oj, xn, j, d, m)
         # P⁺ = (I − K H) P⁻ (I − K H)ᵀ + K R Kᵀ, symmetrised
         for a in range(d):
             for b in range(d):
@@ -722,7 +724,7 @@ def _step(
             if local[lo + idx[r]] >= 0:
                 for a in range(d):
                     T[a, local[lo + idx[r]]] -= K[a, r]
-        joseph(T, Pp, K, R3[rj], TP, Pu, d, m)
+        joseph(T, Pp, K, R3, rj, TP, Pu, d, m)
         for a in range(d):
             for b in range(d):
                 Pn[j * dmax + a, b] = 0.5 * (Pu[a, b] + Pu[b, a])

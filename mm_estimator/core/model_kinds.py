@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
-from mm_estimator.core.augmented import FILTERS, PRESETS
+from mm_estimator.core.augmented_linear import FILTERS, PRESETS
 from mm_estimator.core.kinds import EKF, ModelKind, register
 from mm_estimator.core.models import (
     MotionModel,

@@ -270,8 +270,10 @@ class EKFMember:
         status = ek.ekf_predict(
             self.kind, self._ints, self._reals, self.angle_slots, x, P, float(T)
         )
-        if status != UPDATED:
+        if status == UNKNOWN_KIND:
             raise ValueError(f'the kind of {self.model.name} is not registered (unknown code)')
+        if status != UPDATED:
+            raise ValueError(f'the transition of {self.model.name} failed; measurement not used')
         self.x, self.P = x, P
 
     def update(
