@@ -89,7 +89,9 @@ def _entry(c: Compiled) -> Any:
     code = c.fn.py_func.__code__
     digest = hashlib.sha256(code.co_code + repr(code.co_consts).encode()).hexdigest()[:12]
     name = f'entry_{c.name}_{digest}'
-    fn = pytypes.FunctionType(c.template.__code__, {'fn': c.fn, 'carray': carray, 'math': math}, name)
+    fn = pytypes.FunctionType(
+        c.template.__code__, {'fn': c.fn, 'carray': carray, 'math': math}, name
+    )
     fn.__qualname__ = name
     fn.__module__ = __name__
     return cfunc(c.signature, cache=True)(fn)
