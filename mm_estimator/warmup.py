@@ -29,10 +29,11 @@ import numpy as np
 
 from mm_estimator.core import ekf_kernel as ek
 from mm_estimator.core import kernel as k
-from mm_estimator.core.augmented import AugmentedBank
 from mm_estimator.core.bank import FilterBank
-from mm_estimator.core.models import build_model
-from mm_estimator.core.nonlinear import constant_turn_model, unicycle_model
+from mm_estimator.core.kinds import KINDS, build_model
+from mm_estimator.core.member_bank import AugmentedBank
+from mm_estimator.core.model_kinds import constant_turn_model, unicycle_model
+from mm_estimator.core.nonlinear import EKFMember, NonlinearModel, member_rows
 from mm_estimator.io import cdr, raw_step
 
 COMPILE_SECONDS = {'linear': 17, 'ekf': 10, 'cdr': 3, 'raw': 8}
@@ -85,36 +86,27 @@ def warm_linear() -> None:
 
 
 def warm_ekf() -> None:
-    """Every function of :mod:`~mm_estimator.core.ekf_kernel` with the types the members call it with, and
+    """Every function of :mod:`~mm_estimator.core.ekf_kernel` with the types the members call it with:
+    every registered EKF kind (:data:`mm_estimator.core.kinds.KINDS`, its ``example`` spec) as an
+    EKFMember (its transition's C entry, predict, update with a state and a derived row, moments), and
     :func:`~mm_estimator.core.ekf_kernel.bank_step` as AugmentedBank calls it (with and without linear
     models, floored and imm)."""
-    angles = np.array([2], np.int64)
-    for kind, n, iz, par in (
-        (ek.UNICYCLE, 8, 6, np.array([0, 0, 0, 0.3, 0.05, 1e-4, 0, 0.01])),
-        (ek.CONSTANT_TURN, 5, -1, np.array([0.2, 0.01])),
-    ):
-        x = np.full(n, 0.5)
-        P = np.eye(n)
-        ek.ekf_predict(kind, iz, par, angles, x, P, 0.1)
-        s = np.empty((n, n))
-        ek.transition_fq(
-            kind, iz, par, x, 0.1, np.empty(n), s.copy(), s.copy(), s.copy(), s.copy()
-        )
-        for m in (1, 2):
-            terms = np.array(
-                [[r, ek.STATE if r == 0 else ek.VX, 0 if r == 0 else 2] for r in range(m)]
-            )
-            coefs = np.ones((m, 3))
-            ek.ekf_update(x, P, angles, terms, coefs, np.zeros(m), np.eye(m), np.zeros(m, np.bool_),
-                          np.empty(m), np.empty((m, m)))  # fmt: skip
-            ek.rows_evaluate(x, terms, coefs, np.empty(m), np.empty((m, n)))
-            ek.moments(x, P, terms, coefs, np.empty(m), np.empty((m, m)))
-        ek.derived_value(ek.VX, 2, 0.0, 0.0, x, np.empty(n))
+    for kind in KINDS.ekf_kinds():
+        model = kind.build('w', kind.example)
+        assert isinstance(model, NonlinearModel)
+        f = EKFMember(model)
+        f.x[:] = 0.5
+        quantities = (model.states[0], *tuple(model.derived)[:1])
+        for m in (1, len(quantities)):
+            plan = member_rows(model, [((q, 1.0),) for q in quantities[:m]])
+            f.predict(0.1)
+            f.update(plan, np.zeros(m), np.eye(m), np.zeros(m, np.bool_))
+            f.moments(quantities[:m])
+    for m in (1, 2):
         ek.whiten_stack(
             np.zeros((3, m)), np.tile(np.eye(m), (3, 1, 1)), np.empty((3, m)), np.empty(3)
         )
-    for fn in (ek.wrap, ek.g_series, ek.k_series):
-        fn(0.5)
+    ek.wrap(0.5)
     cv = build_model('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.1})
     uni = unicycle_model('u', [0.1, 0.1]).with_initial(np.zeros(5), np.eye(5), False)
     turn = constant_turn_model('t', ('x', 'y'), 0.1, 0.01).with_initial(

@@ -118,7 +118,7 @@ def test_every_deferred_import_says_why() -> None:
                         found.append(where)
     # the ones this issue is about: the command modules (cli/main.py) and filterpy's
     assert any(w.startswith('mm_estimator/cli/main.py') for w in found)
-    assert any(w.startswith('mm_estimator/core/augmented.py') for w in found)
+    assert any(w.startswith('mm_estimator/core/augmented_linear.py') for w in found)
 
 
 @pytest.mark.ros  # imports rclpy

@@ -25,7 +25,7 @@ from scipy.stats import multivariate_normal
 from test_bank import FUSED, Oracle, close, data, floor_by_loop, make_models
 
 from mm_estimator.config.params import ConfigError, load_params_file, parse_config
-from mm_estimator.core import augmented
+from mm_estimator.core import member_bank
 from mm_estimator.core.bank import FilterBank
 from mm_estimator.core.noise import matched_noise, scale_probabilities
 from mm_estimator.estimator.routing import Estimator
@@ -167,13 +167,13 @@ def test_ekf_bank_compiled_step_with_scales_equals_python_step(mode, monkeypatch
         flat.pop('mean_sojourn_times')
         flat['mode'], flat['min_probability'] = 'floored', 0.01
     _, fast = _final(copy.deepcopy(flat), 'ugv_multipath', 8.0)
-    original = augmented.AugmentedBank._describe
+    original = member_bank.AugmentedBank.__init__
 
-    def python_only(self: Any) -> None:
-        original(self)
+    def python_only(self: Any, *args: Any, **kwargs: Any) -> None:
+        original(self, *args, **kwargs)
         self._compiled = False
 
-    monkeypatch.setattr(augmented.AugmentedBank, '_describe', python_only)
+    monkeypatch.setattr(member_bank.AugmentedBank, '__init__', python_only)
     est, slow = _final(copy.deepcopy(flat), 'ugv_multipath', 8.0)
     assert not est.bank._compiled
     np.testing.assert_allclose(fast.probabilities, slow.probabilities, rtol=0, atol=1e-9)

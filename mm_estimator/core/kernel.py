@@ -41,6 +41,7 @@ BACKWARD = 4  # run(): a stamp earlier than the one before it (the caller decide
 SIZE_MISMATCH = (
     5  # z does not have one value per measured state of idx (nothing is read or written)
 )
+UNKNOWN_KIND = 6  # a model's kind (EKF) or linear form code is not registered (nothing changed)
 
 # (x − sin x)/x³ = Σ_k (−1)^k x^{2k}/(2k+3)!, Horner coefficients (highest power first)
 _SERIES = np.array([(-1) ** k / math.factorial(2 * k + 3) for k in range(9)][::-1])
@@ -99,11 +100,11 @@ def model_fq(
     dt: float,
     F: np.ndarray,
     Q: np.ndarray,
-) -> None:
+) -> bool:
     """Model j's own F(dt), Q(dt) (d x d) into F, Q; ``power`` and ``table`` the flat (J, 2, dmax, dmax)
     tables, ``par`` the (J, 2) parameters (indexed in place: a view per model costs a reference count).
     KINEMATIC: F_ab = c_ab dt^p_ab (c in ``table``); TURN: :func:`turn_fq` with ω, q = par[j];
-    TABLE: F, Q = table (the caller's, for this dt)."""
+    TABLE: F, Q = table (the caller's, for this dt).  Returns False for another code (F, Q unset)."""
     dd = dmax * dmax
     o = j * 2 * dd
     if kind == TURN:
@@ -113,11 +114,38 @@ def model_fq(
             for b in range(d):
                 F[a, b] = table[o + a * dmax + b] * dt ** power[o + a * dmax + b]
                 Q[a, b] = table[o + dd + a * dmax + b] * dt ** power[o + dd + a * dmax + b]
-    else:
+    elif kind == TABLE:
         for a in range(d):
             for b in range(d):
                 F[a, b] = table[o + a * dmax + b]
                 Q[a, b] = table[o + dd + a * dmax + b]
+    else:
+        return False
+    return True
+
+
+@njit(cache=True, inline='always')
+def predict_covariance(
+    F: np.ndarray, Q: np.ndarray, P: np.ndarray, FP: np.ndarray, out: np.ndarray, sym: bool
+) -> None:
+    """P⁻ = F P Fᵀ + Q into P (d x d, in place; symmetrised, ½ (P⁻ + P⁻ᵀ), when ``sym``); FP and ``out``
+    scratch (d x d)."""
+    d = P.shape[0]
+    for a in range(d):
+        for b in range(d):
+            acc = 0.0
+            for e in range(d):
+                acc += F[a, e] * P[e, b]
+            FP[a, b] = acc
+    for a in range(d):
+        for b in range(d):
+            acc = Q[a, b]
+            for e in range(d):
+                acc += FP[a, e] * F[b, e]
+            out[a, b] = acc
+    for a in range(d):
+        for b in range(d):
+            P[a, b] = 0.5 * (out[a, b] + out[b, a]) if sym else out[a, b]
 
 
 @njit(cache=True)
@@ -151,6 +179,105 @@ def cholesky_inverse(S: np.ndarray, Linv: np.ndarray, L: np.ndarray) -> float:
                 v -= L[a, c] * Linv[c, b]
             Linv[a, b] = v / L[a, a]
     return log_det
+
+
+# ----------------------------------------------------------------------------- the update, written once
+# (the linear step below and the EKF's, core/ekf_kernel.py, call these; d, m the sizes used of the
+# possibly wider scratch; ``yo``, ``wo``: offsets into flat arrays)
+
+
+@njit(cache=True, inline='always')
+def residual(z: float, h: float, angle: bool) -> float:
+    """ỹ_r = z_r − h_r, wrapped to [−π, π) for an angle."""
+    v = z - h
+    if angle:
+        v = (v + math.pi) % (2.0 * math.pi) - math.pi
+    return v
+
+
+@njit(cache=True, inline='always')
+def whiten(Linv: np.ndarray, y: np.ndarray, yo: int, w: np.ndarray, wo: int, m: int) -> float:
+    """w[wo : wo + m] = L⁻¹ ỹ with ỹ = y[yo : yo + m], S = L Lᵀ; returns ỹᵀ S⁻¹ ỹ = |L⁻¹ ỹ|²."""
+    v2 = 0.0
+    for r in range(m):
+        acc = 0.0
+        for q in range(r + 1):
+            acc += Linv[r, q] * y[yo + q]
+        w[wo + r] = acc
+        v2 += acc * acc
+    return v2
+
+
+@njit(cache=True, inline='always')
+def log_likelihood(log_det: float, nis: float, m: int) -> float:
+    """log N(ỹ; 0, S) = −½ (m log 2π + log|S| + ỹᵀ S⁻¹ ỹ)."""
+    return -0.5 * (m * LOG_2PI + log_det + nis)
+
+
+@njit(cache=True, inline='always')
+def gain(
+    PHt: np.ndarray, Linv: np.ndarray, Sinv: np.ndarray, K: np.ndarray, d: int, m: int
+) -> None:
+    """K = P⁻ Hᵀ S⁻¹ (d x m) into K, with S⁻¹ = L⁻ᵀ L⁻¹ into Sinv (m x m)."""
+    for r in range(m):
+        for q in range(m):
+            v = 0.0
+            for e in range(max(r, q), m):
+                v += Linv[e, r] * Linv[e, q]
+            Sinv[r, q] = v
+    for a in range(d):
+        for r in range(m):
+            v = 0.0
+            for q in range(m):
+                v += PHt[a, q] * Sinv[q, r]
+            K[a, r] = v
+
+
+@njit(cache=True, inline='always')
+def update_mean(
+    xp: np.ndarray, K: np.ndarray, y: np.ndarray, yo: int, xn: np.ndarray, j: int, d: int, m: int
+) -> None:
+    """x̂⁺ = x̂⁻ + K ỹ into row j of xn (d), ỹ = y[yo : yo + m] (indices, not views: a view costs a
+    reference count)."""
+    for a in range(d):
+        v = xp[a]
+        for r in range(m):
+            v += K[a, r] * y[yo + r]
+        xn[j, a] = v
+
+
+@njit(cache=True, inline='always')
+def joseph(
+    T: np.ndarray,
+    P: np.ndarray,
+    K: np.ndarray,
+    R3: np.ndarray,
+    rj: int,
+    TP: np.ndarray,
+    out: np.ndarray,
+    d: int,
+    m: int,
+    s: float,
+) -> None:
+    """The Joseph form P⁺ = T P⁻ Tᵀ + K R Kᵀ, T = I − K H (d x d, the caller's), R = s R3[rj] (s: the
+    model's noise scale), into ``out`` (d x d, not symmetrised); TP scratch (d x d)."""
+    for a in range(d):
+        for b in range(d):
+            v = 0.0
+            for e in range(d):
+                v += T[a, e] * P[e, b]
+            TP[a, b] = v
+    for a in range(d):
+        for b in range(d):
+            v = 0.0
+            for e in range(d):
+                v += TP[a, e] * T[b, e]
+            for r in range(m):
+                kr = 0.0
+                for q in range(m):
+                    kr += s * R3[rj, r, q] * K[b, q]
+                v += K[a, r] * kr
+            out[a, b] = v
 
 
 @njit(cache=True)
@@ -354,10 +481,14 @@ def unpack(
 
 
 @njit(cache=True)
-def predict(x: np.ndarray, P: np.ndarray, ints: np.ndarray, reals: np.ndarray, dt: float) -> None:
-    """Every model predicted by dt in place (no measurement): x̂ = F x̂, P = F P Fᵀ + Q (symmetrised)."""
+def predict(x: np.ndarray, P: np.ndarray, ints: np.ndarray, reals: np.ndarray, dt: float) -> int:
+    """Every model predicted by dt in place (no measurement): x̂ = F x̂, P = F P Fᵀ + Q (symmetrised).
+    Returns UPDATED, or UNKNOWN_KIND (a model's form unknown: nothing changed)."""
     _, _, _, kind, dims, slots, _, power, table, par, _ = unpack(ints, reals)
     J = x.shape[0]
+    for j in range(J):
+        if kind[j] != KINEMATIC and kind[j] != TURN and kind[j] != TABLE:
+            return UNKNOWN_KIND
     dmax = slots.shape[0] // x.shape[0]
     F = np.empty((dmax, dmax))
     Q = np.empty((dmax, dmax))
@@ -367,18 +498,8 @@ def predict(x: np.ndarray, P: np.ndarray, ints: np.ndarray, reals: np.ndarray, d
     for j in range(J):
         d = dims[j]
         s = slots[j * dmax : (j + 1) * dmax]
-        model_fq(
-            kind[j],
-            j,
-            d,
-            dmax,
-            power,
-            table,
-            par,
-            dt,
-            F,
-            Q,
-        )
+        if not model_fq(kind[j], j, d, dmax, power, table, par, dt, F, Q):
+            return UNKNOWN_KIND
         for a in range(d):
             v = 0.0
             for b in range(d):
@@ -400,6 +521,7 @@ def predict(x: np.ndarray, P: np.ndarray, ints: np.ndarray, reals: np.ndarray, d
             x[j, s[a]] = xo[a]
             for b in range(d):
                 P[j, s[a], s[b]] = 0.5 * (Po[a, b] + Po[b, a])
+    return UPDATED
 
 
 def state_size(J: int, n: int, reals_size: int) -> int:
@@ -538,7 +660,6 @@ def _step(
         w += J * n
         imm_mix(prob, M, x, P, local, prior, X, PP, xij)
 
-    c = 0.5 * m * LOG_2PI
     finite = True
     for j in range(J):
         d = dims[j]
@@ -548,18 +669,8 @@ def _step(
         oj = oi + j * m
         # predict:  x̂⁻ = F x̂,  P⁻ = F P Fᵀ + Q
         if dt > 0.0:
-            model_fq(
-                kind[j],
-                j,
-                d,
-                dmax,
-                power,
-                table,
-                par,
-                dt,
-                F,
-                Q,
-            )
+            if not model_fq(kind[j], j, d, dmax, power, table, par, dt, F, Q):
+                return UNKNOWN_KIND
             for a in range(d):
                 v = 0.0
                 for b in range(d):
@@ -582,15 +693,12 @@ def _step(
                 xp[a] = X[j, slots[so + a]]
                 for b in range(d):
                     Pp[a, b] = PP[j, slots[so + a], slots[so + b]]
-        # H = I[idx] in model j's own states: row r measures own state local[j, idx[r]] (lj, −1: a state it lacks, whose
-        # estimate is its assertion 0 with no uncertainty)
+        # H = I[idx] in model j's own states: row r measures own state local[j, idx[r]] (−1: a state it
+        # lacks, whose estimate is its assertion 0 with no uncertainty)
         # ỹ = y − H x̂⁻ (an angle wrapped to [−π, π): the measured heading nearest the prediction)
         for r in range(m):
             hx = xp[local[lo + idx[r]]] if local[lo + idx[r]] >= 0 else 0.0
-            y = z[r] - hx
-            if angle[r]:
-                y = (y + math.pi) % (2.0 * math.pi) - math.pi
-            out[oj + r] = y
+            out[oj + r] = residual(z[r], hx, angle[r])
         # P⁻ Hᵀ (d x m) and S = H P⁻ Hᵀ + R
         for a in range(d):
             for r in range(m):
@@ -604,38 +712,16 @@ def _step(
                 )
                 Sw[r, q] = hph + sj * R3[rj, r, q]
                 out[oS + (j * m + r) * m + q] = Sw[r, q]
-        # S = L Lᵀ;  log|S|;  L⁻¹ ỹ (whitened);  ỹᵀ S⁻¹ ỹ = |L⁻¹ ỹ|²
+        # S = L Lᵀ;  log|S|;  L⁻¹ ỹ (whitened);  ỹᵀ S⁻¹ ỹ = |L⁻¹ ỹ|²;  the likelihood
         log_det = cholesky_inverse(Sw, Linv, Lw)
         if math.isnan(log_det):
             return NOT_POSITIVE_DEFINITE
-        v2 = 0.0
-        for r in range(m):
-            wr = 0.0
-            for q in range(r + 1):
-                wr += Linv[r, q] * out[oj + q]
-            out[ow + j * m + r] = wr
-            v2 += wr * wr
+        v2 = whiten(Linv, out, oj, out, ow + j * m, m)
         nis[j] = v2
-        loglik[j] = -0.5 * log_det - c - 0.5 * v2
-        # K = P⁻ Hᵀ S⁻¹,  S⁻¹ = L⁻ᵀ L⁻¹
-        for r in range(m):
-            for q in range(m):
-                v = 0.0
-                for e in range(max(r, q), m):
-                    v += Linv[e, r] * Linv[e, q]
-                Sinv[r, q] = v
-        for a in range(d):
-            for r in range(m):
-                v = 0.0
-                for q in range(m):
-                    v += PHt[a, q] * Sinv[q, r]
-                K[a, r] = v
-        # x̂⁺ = x̂⁻ + K ỹ
-        for a in range(d):
-            v = xp[a]
-            for r in range(m):
-                v += K[a, r] * out[oj + r]
-            xn[j, a] = v
+        loglik[j] = log_likelihood(log_det, v2, m)
+        # K = P⁻ Hᵀ S⁻¹;  x̂⁺ = x̂⁻ + K ỹ
+        gain(PHt, Linv, Sinv, K, d, m)
+        update_mean(xp, K, out, oj, xn, j, d, m)
         # P⁺ = (I − K H) P⁻ (I − K H)ᵀ + K R Kᵀ, symmetrised
         for a in range(d):
             for b in range(d):
@@ -644,23 +730,7 @@ def _step(
             if local[lo + idx[r]] >= 0:
                 for a in range(d):
                     T[a, local[lo + idx[r]]] -= K[a, r]
-        for a in range(d):
-            for b in range(d):
-                v = 0.0
-                for e in range(d):
-                    v += T[a, e] * Pp[e, b]
-                TP[a, b] = v
-        for a in range(d):
-            for b in range(d):
-                v = 0.0
-                for e in range(d):
-                    v += TP[a, e] * T[b, e]
-                for r in range(m):
-                    kr = 0.0
-                    for q in range(m):
-                        kr += sj * R3[rj, r, q] * K[b, q]
-                    v += K[a, r] * kr
-                Pu[a, b] = v
+        joseph(T, Pp, K, R3, rj, TP, Pu, d, m, sj)
         for a in range(d):
             for b in range(d):
                 Pn[j * dmax + a, b] = 0.5 * (Pu[a, b] + Pu[b, a])

@@ -61,10 +61,11 @@ import math
 import numpy as np
 from numba import njit
 
+from mm_estimator.core import dispatch, kernel
 from mm_estimator.core import ekf_kernel as ek
-from mm_estimator.core import kernel
-from mm_estimator.core.augmented import AugmentedBank
 from mm_estimator.core.bank import FilterBank
+from mm_estimator.core.member_bank import AugmentedBank
+from mm_estimator.core.nonlinear import EKFMember
 
 
 @njit(cache=True)
@@ -345,11 +346,11 @@ def rts(
 class Transitions:
     """What the forward pass used for the step k → k+1 of every model: F, Q, b (union space) and the IMM
     transition M(dt), computed from the filtered estimate at k with the bank's own compiled functions
-    (linear models: :func:`kernel.model_fq`; EKF members: :func:`ekf_kernel.transition_fq` at the
+    (linear models: :func:`kernel.model_fq`; EKF members: their kind's transition (:func:`dispatch.transition`) at the
     forward linearisation point, in imm mode the mixed estimate of :func:`ekf_kernel._mix_target`).
 
     ``bank``: a :class:`~mm_estimator.core.bank.FilterBank` or an
-    :class:`~mm_estimator.core.augmented.AugmentedBank` without augmented_linear models."""
+    (:class:`~mm_estimator.core.member_bank.AugmentedBank`) without augmented_linear models."""
 
     def __init__(self, bank: FilterBank | AugmentedBank):
         self.bank = bank
@@ -359,7 +360,7 @@ class Transitions:
         J, n = self.J, self.n
         self.own = np.zeros((J, n), np.bool_)
         self.angle = np.zeros(n, np.bool_)
-        self.ekf: list[tuple[int, np.ndarray, int, int, np.ndarray]] = []
+        self.ekf: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         if isinstance(bank, FilterBank):
             self.own[:] = bank.own > 0
             self.inner: FilterBank | None = bank
@@ -374,9 +375,9 @@ class Transitions:
             for k, j in enumerate(bank.augmented):
                 member = bank.members[k]
                 slots = np.asarray(member.slots, np.int64)
-                self.ekf.append(
-                    (j, slots, int(bank._ekind[k]), int(bank._eiz[k]), bank._epar[k].copy())
-                )
+                f = member.filter  # the member's kind (code, address) and packed parameters
+                assert isinstance(f, EKFMember)
+                self.ekf.append((j, slots, f.kind.copy(), f._ints.copy(), f._reals.copy()))
         else:
             raise TypeError(f'cannot smooth a {type(bank).__name__}')
         self.F = np.zeros((J, n, n))
@@ -418,15 +419,19 @@ class Transitions:
         else:
             X0[:], P0[:] = X, P
         if self.ekf:
-            for j, slots, kind, iz, par in self.ekf:
+            for j, slots, kind, ints, reals in self.ekf:
                 xl = X0[j, slots].copy()
                 d = len(slots)
                 f = np.empty(d)
                 Fl = np.empty((d, d))
                 Ql = np.empty((d, d))
-                s1 = np.empty((max(d, 4), max(d, 4)))
-                s2 = np.empty((max(d, 4), max(d, 4)))
-                ek.transition_fq(kind, iz, par, xl, dt, f, Fl, Ql, s1, s2)
+                s1 = np.empty((d, d))
+                s2 = np.empty((d, d))
+                status = dispatch.transition(
+                    int(kind[0]), int(kind[1]), xl, dt, ints, reals, f, Fl, Ql, s1, s2
+                )
+                if status != 0:
+                    raise ValueError(f'model {j}: its kind is not registered (unknown code)')
                 F[j][np.ix_(slots, slots)] = Fl
                 Q[j][np.ix_(slots, slots)] = 0.5 * (Ql + Ql.T)
                 b[j, slots] = f - Fl @ xl

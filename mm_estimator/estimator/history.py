@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
-from mm_estimator.core.augmented import AugmentedBank
+from mm_estimator.core.member_bank import AugmentedBank
 from mm_estimator.estimator.streams import Bank, Measurement, Processed
 
 Step = Callable[[Measurement, bool], 'Processed | None']

@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 
 from mm_estimator.config.params import Config, ConfigError, is_general
-from mm_estimator.core.augmented import make_bank
 from mm_estimator.core.bank import FilterBank, StepResult
+from mm_estimator.core.member_bank import make_bank
 from mm_estimator.core.monitor import WhitenessMonitor
 from mm_estimator.core.noise import AdaptiveNoise
 from mm_estimator.estimator.checks import check_noise_magnitudes, start_up_warnings

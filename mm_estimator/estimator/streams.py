@@ -19,7 +19,7 @@ from mm_estimator.io.messages import MeasurementReader, NavSatReader
 
 class Bank(Protocol):
     """What the Estimator drives: :class:`~mm_estimator.core.bank.FilterBank` and
-    :class:`~mm_estimator.core.augmented.AugmentedBank` both are one."""
+    :class:`~mm_estimator.core.member_bank.AugmentedBank` both are one."""
 
     t_ns: int | None
     probabilities: np.ndarray

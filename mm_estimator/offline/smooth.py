@@ -37,8 +37,8 @@ import numpy as np
 
 from mm_estimator.config.params import Config, ConfigError
 from mm_estimator.core import kernel
-from mm_estimator.core.augmented import _EKF, AugmentedBank
 from mm_estimator.core.bank import FilterBank
+from mm_estimator.core.member_bank import _EKF, AugmentedBank
 from mm_estimator.core.smoother import (
     Transitions,
     backward_linear,
