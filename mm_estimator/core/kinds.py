@@ -172,3 +172,4 @@ def build_model(name: str, kind: str, spec: Mapping[str, Any]) -> MotionModel:
 
 
 from mm_estimator.core import model_kinds as _builtin  # noqa: E402, F401  the built-in kinds register
+from mm_estimator.core import omnidirectional as _omnidirectional  # noqa: E402, F401  robot_localization's kind
