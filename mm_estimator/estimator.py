@@ -38,6 +38,7 @@ from mm_estimator.io.messages import (
 )
 from mm_estimator.io.outputs import CdrOutputs
 from mm_estimator.io.raw_step import RawPath
+from mm_estimator.io.robot_localization import GravityFreeReader, TwoDReader
 
 
 class Bank(Protocol):
@@ -273,11 +274,13 @@ class Estimator:
         self.topic_types: dict[str, str] = {}
         for m in cfg.measurements:
             self._add_topic(m.topic, m.type, f'measurement.{m.name}.topic')
-            reader = make_reader(m)
+            reader: Any = GravityFreeReader(m) if m.remove_gravity else make_reader(m)
+            if cfg.two_d_mode:  # robot_localization's forceTwoD
+                reader = TwoDReader(reader, m.states)
             stream = Stream(
                 m,
                 reader,
-                self.bank.measurement_indices(m.states),
+                self.bank.measurement_indices(getattr(reader, 'states', m.states)),
                 reader.angle if reader.angle.any() else None,
                 StreamCounts(),
             )

@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from types import ModuleType
 
-from mm_estimator.cli import batch, echo, fit, play, replay, simulate, validate
+from mm_estimator.cli import batch, echo, fit, import_rl, play, replay, simulate, validate
 from mm_estimator.config.params import ConfigError
 from mm_estimator.io.bagio import BagError
 from mm_estimator.io.safety import Interrupted, OutputError, interruptible
@@ -68,6 +68,12 @@ COMMANDS = (
         "publish a bag's messages with their recorded timing (ros2 bag play)",
         'Publish the messages of a bag on their recorded topics with their recorded timing, optionally '
         '/clock; for users and tests without ros2 bag play.',
+    ),
+    Command(
+        'import-rl',
+        import_rl,
+        "convert a robot_localization ekf/ukf node's parameters file",
+        "Convert a robot_localization ekf/ukf node's ros__parameters into this project's parameters file: one omnidirectional model (RL's filter) and RL's sensors as measurements; unmapped keys on stderr.",
     ),
     Command(
         'echo',

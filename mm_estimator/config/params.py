@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,6 +45,7 @@ from mm_estimator.core.nonlinear import (
     lever_arm_quantities,
     parse_combination,
 )
+from mm_estimator.core.omnidirectional import TWO_D_STATES
 from mm_estimator.core.switching import generator_from_sojourn_times, generator_problem
 from mm_estimator.io.messages import MESSAGE_TYPES, NAVSAT, check_field
 
@@ -84,6 +85,8 @@ class MeasurementConfig:
     """NavSatFix: [lat, lon, alt] of the local frame's origin; () = the first good fix."""
     lever_arm: tuple[float, ...] = (0.0, 0.0, 0.0)
     yaw_offset: float = 0.0
+    remove_gravity: bool = False
+    """Imu linear_acceleration: gravity subtracted with the message's orientation (robot_localization's way)."""
 
 
 @dataclass(frozen=True)
@@ -131,6 +134,8 @@ class Config:
     raw: dict[str, Any] = field(repr=False, default_factory=dict)
     transition_rates: np.ndarray | None = None
     """Mode imm in time: the generator Λ (M(dt) = e^{Λ dt}); None with a per-step transition_matrix."""
+    two_d_mode: bool = False
+    """robot_localization's two_d_mode (:func:`mm_estimator.core.omnidirectional.force_two_d`)."""
 
     @property
     def model_names(self) -> tuple[str, ...]:
@@ -209,6 +214,11 @@ def write_params_file(
 ) -> None:
     """Write a flat parameter dict as a ROS 2 parameters file (nested blocks) that rcl and this module
     read back unchanged: every string value double-quoted."""
+    Path(path).write_text(params_text(flat, node_name))
+
+
+def params_text(flat: Mapping[str, Any], node_name: str = NODE_NAME) -> str:
+    """The text :func:`write_params_file` writes."""
     tree: dict[str, Any] = {}
     for name, value in flat.items():
         node = tree
@@ -216,14 +226,12 @@ def write_params_file(
         for part in parents:
             node = node.setdefault(part, {})
         node[leaf] = value
-    Path(path).write_text(
-        yaml.dump(
-            quoted({node_name: {'ros__parameters': tree}}),
-            Dumper=QuotingDumper,
-            sort_keys=False,
-            default_flow_style=None,
-            width=10**6,
-        )
+    return yaml.dump(
+        quoted({node_name: {'ros__parameters': tree}}),
+        Dumper=QuotingDumper,
+        sort_keys=False,
+        default_flow_style=None,
+        width=10**6,
     )
 
 
@@ -359,6 +367,14 @@ def parse_config(flat: Mapping[str, Any]) -> Config:
     if not measurements:
         raise ConfigError('parameter measurements must list at least one measurement name')
 
+    two_d = r.get(BANK, 'two_d_mode')
+    if two_d:
+        lacking = [m.name for m in models if not set(TWO_D_STATES) <= set(_quantities(m))]
+        if lacking:
+            raise ConfigError(
+                f'parameter two_d_mode is true, but models {lacking} lack some of the states '
+                f'{list(TWO_D_STATES)} it measures as 0 (use kind omnidirectional)'
+            )
     output = OutputConfig(*(r.get(OUTPUT, p.name) for p in OUTPUT.parameters))
     validation = _validation(r)
     unknown = sorted(k for k in flat if k not in r.used and not _left_to_others(k))
@@ -380,6 +396,7 @@ def parse_config(flat: Mapping[str, Any]) -> Config:
         validation,
         dict(flat),
         rates,
+        two_d,
     )
 
 
@@ -641,7 +658,22 @@ def _measurement(
         tuple(navsat['datum']),
         tuple(navsat['lever_arm']),
         navsat['yaw_offset'],
+        _remove_gravity(r, name, type_, fields),
     )
+
+
+def _remove_gravity(r: _Values, name: str, type_: str, fields: Sequence[str]) -> bool:
+    p = f'measurement.{name}.remove_gravitational_acceleration'
+    if not r.get(MEASUREMENT, 'remove_gravitational_acceleration', name):
+        return False
+    if type_ != 'sensor_msgs/msg/Imu' or not all(
+        f.startswith('linear_acceleration.') for f in fields
+    ):
+        raise ConfigError(
+            f'parameter {p} applies to sensor_msgs/msg/Imu linear_acceleration fields only, '
+            f'got {type_} {list(fields)}'
+        )
+    return True
 
 
 def _quantities(model: MotionModel) -> tuple[str, ...]:

@@ -135,6 +135,15 @@ BANK = Block(
             (),
             'names of orientation topics used to rotate body-frame vectors (see `rotate_by`)',
         ),
+        Parameter(
+            'two_d_mode',
+            Type.BOOL,
+            False,
+            "robot_localization's `two_d_mode` (its forceTwoD): with every measurement, the states "
+            '`z, roll, pitch, vz, vroll, vpitch, az` are measured as 0 with variance 1e-6 (the '
+            "measurement's own rows on them dropped); every model must have those states "
+            '(`omnidirectional`)',
+        ),
     ),
 )
 
@@ -327,6 +336,15 @@ MEASUREMENT = Block(
             'body-frame vector (e.g. wheel-odometry `twist.twist.linear`), rotated into the world '
             "frame by that source's latest orientation: z_w = R_wb z_b, R_w = R_wb R R_wbᵀ. "
             'Measurements before the first orientation are rejected as `no_orientation`',
+        ),
+        Parameter(
+            'remove_gravitational_acceleration',
+            Type.BOOL,
+            False,
+            '`sensor_msgs/msg/Imu` `linear_acceleration` fields: subtract gravity as '
+            "robot_localization's `imuN_remove_gravitational_acceleration` does: a − R_wsᵀ (0, 0, "
+            "9.80665) with R_ws the message's own orientation (a message without one, "
+            '`orientation_covariance[0] = −1`, is rejected as `no_orientation`)',
         ),
         Parameter(
             'datum',
