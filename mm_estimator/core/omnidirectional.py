@@ -245,9 +245,7 @@ def force_two_d(
 OMNIDIRECTIONAL = register(
     ModelKind(
         'omnidirectional',
-        "robot_localization's 15-state model run as an EKF: states `[x, y, z, roll, pitch, yaw, vx, "
-        'vy, vz, vroll, vpitch, vyaw, ax, ay, az]`, velocities, rates and accelerations in the body '
-        "frame, RL's transition with its exact Jacobian (section Coming from robot_localization)",
+        "robot_localization's 15-state model as an EKF (section Coming from robot_localization)",
         (
             Parameter(
                 'process_noise',

@@ -211,22 +211,29 @@ def convert(params: Mapping[str, Any], imm: bool = False) -> Conversion:
     flat: dict[str, Any] = {'state': list(STATES)}
     noise = take('process_noise_covariance')
     q = (
-        _numbers('process_noise_covariance', noise)
+        _numbers('process_noise_covariance', noise, (15, 225))
         if noise is not None
         else list(RL_DEFAULT_NOISE)
     )
     init = take('initial_estimate_covariance')
-    P0 = _numbers('initial_estimate_covariance', init) if init is not None else [1e-9] * 15
+    P0 = (
+        _numbers('initial_estimate_covariance', init, (15, 225))
+        if init is not None
+        else [1e-9] * 15
+    )
     x0 = take('initial_state')
     x0 = _numbers('initial_state', x0, (15,)) if x0 is not None else [0.0] * 15
-    rl = {'kind': 'omnidirectional', 'process_noise': q, 'noise_form': 'rl',
+    rl: dict[str, Any] = {'kind': 'omnidirectional', 'process_noise': q, 'noise_form': 'rl',
           'initial_state': x0, 'initial_covariance': P0,
           'initialize_from_first_measurement': True}  # fmt: skip
     if imm:
         flat.update({'mode': 'imm', 'min_probability': 1e-3, 'models': ['rl', 'stationary'],
                      'mean_sojourn_times': list(MEAN_SOJOURN_TIMES)})  # fmt: skip
         still = dict(rl, process_noise=[v / STATIONARY_NOISE_DIVISOR for v in q])
-        models = {'rl': dict(rl, prior=0.5), 'stationary': dict(still, prior=0.5)}
+        models: dict[str, dict[str, Any]] = {
+            'rl': dict(rl, prior=0.5),
+            'stationary': dict(still, prior=0.5),
+        }
     else:
         flat.update({'mode': 'static', 'min_probability': 0.0, 'models': ['rl']})
         models = {'rl': rl}
@@ -238,9 +245,9 @@ def convert(params: Mapping[str, Any], imm: bool = False) -> Conversion:
     depth = 0
     sensors = sorted(
         {
-            (m.group(1), int(m.group(2)))
+            (g.group(1), int(g.group(2)))
             for k in p
-            if (m := _SENSOR_KEY.match(k)) and not m.group(3)
+            if (g := _SENSOR_KEY.match(k)) and not g.group(3)
         },
         key=lambda s: (SENSORS.index(s[0]), s[1]),
     )
@@ -289,7 +296,11 @@ def convert(params: Mapping[str, Any], imm: bool = False) -> Conversion:
         for key in p:
             if key.startswith(base + '_') and key not in used:
                 used.add(key)
-                unmapped[key] = 'no counterpart here'
+                unmapped[key] = (
+                    f"{base}'s pose part is left out (differential/relative mode)"
+                    if skip_pose and 'pose' in key
+                    else 'no counterpart here'
+                )
     if not names:
         raise RLFormatError('odom0/pose0/twist0/imu0: the file configures no sensor')
     flat['measurements'] = names

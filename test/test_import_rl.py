@@ -1,0 +1,322 @@
+"""``mm-estimator import-rl``: every mapped key, the unmapped ones on stderr (--strict), malformed files,
+RL's own files, --imm; the converted Jackal test files replayed on test2.bag land inside RL's tolerance;
+gravity removed as RL does at several orientations; two_d_mode through the estimator."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mm_estimator.cli.main import main
+from mm_estimator.config.params import load_config, parse_config
+from mm_estimator.core import omnidirectional as om
+from mm_estimator.estimator import Estimator
+from mm_estimator.io.cdr import value_count, value_index
+from mm_estimator.io.messages import BadMessage, rpy_to_quaternion
+from mm_estimator.io.robot_localization import GRAVITY, GravityFreeReader, TwoDReader
+from mm_estimator.offline.import_rl import RLFormatError, convert, read_rl_file
+from mm_estimator.offline.replay import process_bag
+
+ROOT = Path(__file__).resolve().parents[1]
+RL_DIR = ROOT / 'config' / 'robot_localization'
+BAG = ROOT / 'bags' / 'jackal' / 'test2.bag'
+EXPECTED = {  # robot_localization's test_{ekf,ukf}_localization_node_bag2: final position, tolerance
+    'ekf': (np.array([1.0206, 3.4292, 0.7419]), 0.1383),
+    'ukf': (np.array([1.0438, 3.4940, 0.7260]), 0.2351),
+}
+FALSE15 = [False] * 15
+
+
+def _config(*true):
+    c = list(FALSE15)
+    for i in true:
+        c[i] = True
+    return c
+
+
+def test_license_notice_beside_the_copied_files():
+    assert 'Redistribution and use' in (RL_DIR / 'LICENSE-robot_localization').read_text()
+    for f in ('rl_test_ekf_bag2.yaml', 'rl_test_ukf_bag2.yaml', 'ekf.yaml',
+              'dual_ekf_navsat_example.yaml'):  # fmt: skip
+        assert (RL_DIR / f).is_file()
+
+
+@pytest.mark.parametrize('which', ['ekf', 'ukf'])
+def test_converted_jackal_file_lands_inside_rl_tolerance(which, tmp_path, capsys):
+    out = tmp_path / 'params.yaml'
+    assert (
+        main(['import-rl', str(RL_DIR / f'rl_test_{which}_bag2.yaml'), '--output', str(out)]) == 0
+    )
+    err = capsys.readouterr().err
+    assert 'filter_type not mapped' in err
+    cfg = load_config(out)
+    assert [m.kind for m in cfg.models] == [
+        'omnidirectional'
+    ]  # an EKF member answers the UKF file too
+    est, steps = process_bag(BAG, cfg)
+    last = list(steps)[-1]
+    assert all(c.processed > 3000 and not c.rejected for c in est.counts.values()), est.counts
+    want, tol = EXPECTED[which]
+    distance = float(np.linalg.norm(last.mean[:3] - want))
+    print(f'{which} file: final position {last.mean[:3].round(4).tolist()}, {distance:.4f} m')
+    assert distance < tol
+
+
+FULL = {
+    'frequency': 30.0,
+    'sensor_timeout': 0.25,
+    'two_d_mode': True,
+    'map_frame': 'map',
+    'odom_frame': 'odom',
+    'base_link_frame': 'base_footprint',
+    'world_frame': 'map',
+    'smooth_lagged_data': True,
+    'history_length': 0.5,
+    'odom0': 'wheel/odom',
+    'odom0_config': _config(0, 1, 6, 7, 11),
+    'odom0_queue_size': 7,
+    'odom0_pose_rejection_threshold': 5.0,
+    'odom0_twist_rejection_threshold': 1.5,
+    'pose0': '/gps/pose',
+    'pose0_config': _config(0, 1, 2),
+    'pose0_rejection_threshold': 3.0,
+    'twist0': '/vo/twist',
+    'twist0_config': _config(6, 11),
+    'twist0_rejection_threshold': 2.5,
+    'twist0_queue_size': 3,
+    'imu0': '/imu',
+    'imu0_config': _config(3, 4, 5, 9, 10, 11, 12, 13, 14),
+    'imu0_pose_rejection_threshold': 0.8,
+    'imu0_twist_rejection_threshold': 0.9,
+    'imu0_linear_acceleration_rejection_threshold': 0.7,
+    'imu0_remove_gravitational_acceleration': True,
+    'process_noise_covariance': list(np.diag(np.arange(1, 16) * 0.01).reshape(-1)),
+    'initial_estimate_covariance': [0.5] * 15,
+    'initial_state': [float(i) for i in range(15)],
+}
+
+
+def test_every_mapped_key():
+    conv = convert(FULL)
+    f = conv.flat
+    assert f['state'] == list(om.STATES) and f['models'] == ['rl']
+    assert f['model.rl.kind'] == 'omnidirectional' and f['model.rl.noise_form'] == 'rl'
+    assert f['model.rl.process_noise'] == FULL['process_noise_covariance']
+    assert f['model.rl.initial_covariance'] == [0.5] * 15
+    assert f['model.rl.initial_state'] == FULL['initial_state']
+    assert f['two_d_mode'] is True
+    assert f['measurements'] == ['odom0_pose', 'odom0_twist', 'pose0_pose', 'twist0_twist',
+                                 'imu0_orientation', 'imu0_angular_velocity',
+                                 'imu0_acceleration']  # fmt: skip
+    m = 'measurement.'
+    assert f[m + 'odom0_pose.topic'] == '/wheel/odom'  # relative name: root namespace
+    assert f[m + 'odom0_pose.fields'] == ['pose.pose.position.x', 'pose.pose.position.y']
+    assert f[m + 'odom0_pose.states'] == ['x', 'y'] and f[m + 'odom0_pose.gate'] == 5.0
+    assert f[m + 'odom0_twist.fields'] == ['twist.twist.linear.x', 'twist.twist.linear.y',
+                                           'twist.twist.angular.z']  # fmt: skip
+    assert f[m + 'odom0_twist.states'] == ['vx', 'vy', 'vyaw'] and f[m + 'odom0_twist.gate'] == 1.5
+    assert f[m + 'pose0_pose.type'] == 'geometry_msgs/msg/PoseWithCovarianceStamped'
+    assert f[m + 'pose0_pose.states'] == ['x', 'y', 'z'] and f[m + 'pose0_pose.gate'] == 3.0
+    assert f[m + 'twist0_twist.type'] == 'geometry_msgs/msg/TwistWithCovarianceStamped'
+    assert f[m + 'twist0_twist.states'] == ['vx', 'vyaw'] and f[m + 'twist0_twist.gate'] == 2.5
+    assert f[m + 'imu0_orientation.fields'] == ['orientation.roll', 'orientation.pitch',
+                                                'orientation.yaw']  # fmt: skip
+    assert f[m + 'imu0_orientation.gate'] == 0.8
+    assert f[m + 'imu0_angular_velocity.states'] == ['vroll', 'vpitch', 'vyaw']
+    assert f[m + 'imu0_angular_velocity.gate'] == 0.9
+    assert f[m + 'imu0_acceleration.states'] == ['ax', 'ay', 'az']
+    assert f[m + 'imu0_acceleration.gate'] == 0.7
+    assert f[m + 'imu0_acceleration.remove_gravitational_acceleration'] is True
+    assert all(f[f'{m}{n}.noise'] == 'message' for n in f['measurements'])
+    assert f['node.qos.depth'] == 7  # the largest queue_size
+    assert f['node.sensor_timeout'] == 0.25
+    assert f['node.history_length'] == 0.5
+    assert f['output.frame_id'] == 'map' and f['output.child_frame_id'] == 'base_footprint'
+    assert set(conv.unmapped) == {'frequency'}
+    cfg = parse_config(f)
+    assert cfg.two_d_mode and cfg.models[0].states == om.STATES
+    assert cfg.measurements[-1].remove_gravity
+
+
+def test_world_frame_defaults_to_odom_frame_and_rl_default_noise():
+    f = convert({'odom0': '/o', 'odom0_config': _config(6), 'odom_frame': 'odom2'}).flat
+    assert f['output.frame_id'] == 'odom2' and f['output.child_frame_id'] == 'base_link'
+    assert f['model.rl.process_noise'] == list(om.RL_DEFAULT_NOISE)
+    assert f['model.rl.initial_covariance'] == [1e-9] * 15
+
+
+def test_differential_and_relative_pose_parts_are_listed_unmapped():
+    conv = convert({'pose0': '/p', 'pose0_config': _config(0, 1), 'pose0_differential': True,
+                    'odom0': '/o', 'odom0_config': _config(0, 6), 'odom0_relative': True,
+                    'odom0_pose_rejection_threshold': 1.0})  # fmt: skip
+    assert conv.flat['measurements'] == ['odom0_twist']
+    assert 'differential' in conv.unmapped['pose0_differential']
+    assert 'relative' in conv.unmapped['odom0_relative']
+    assert 'pose part' in conv.unmapped['odom0_pose_rejection_threshold']
+
+
+@pytest.mark.parametrize(
+    ('params', 'key'),
+    [
+        ({'odom0': '/o', 'odom0_config': [True] * 14}, 'odom0_config'),
+        ({'odom0': '/o', 'odom0_config': ['yes'] * 15}, 'odom0_config'),
+        ({'odom0': '/o'}, 'odom0_config'),
+        ({'odom0': 5, 'odom0_config': _config(6)}, 'odom0'),
+        ({'odom0': '/o', 'odom0_config': _config(6), 'process_noise_covariance': [1.0] * 16},
+         'process_noise_covariance'),
+        ({'odom0': '/o', 'odom0_config': _config(6), 'two_d_mode': 'yes'}, 'two_d_mode'),
+        ({'odom0': '/o', 'odom0_config': _config(6), 'odom0_twist_rejection_threshold': 'x'},
+         'odom0_twist_rejection_threshold'),
+        ({'frequency': 30.0}, 'odom0'),
+    ],
+)  # fmt: skip
+def test_malformed_values_name_the_key(params, key):
+    with pytest.raises(RLFormatError, match=key):
+        convert(params)
+
+
+def _write(tmp_path, text):
+    p = tmp_path / 'rl.yaml'
+    p.write_text(text)
+    return p
+
+
+RL_FILE = """ekf_node:
+  ros__parameters:
+    frequency: 30.0
+    odom0: /odom
+    odom0_config: [false, false, false, false, false, false, true, false, false,
+                   false, false, true, false, false, false]
+    print_diagnostics: true
+"""
+
+
+def test_cli_lists_unmapped_on_stderr_and_strict_exits_2(tmp_path, capsys):
+    src, out = _write(tmp_path, RL_FILE), tmp_path / 'out.yaml'
+    assert main(['import-rl', str(src), '--output', str(out)]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        'import-rl: ekf_node: frequency not mapped: the node publishes per measurement on this '
+        "branch (output.rate with publish_on: rate is the nav2 issue's)",
+        'import-rl: ekf_node: print_diagnostics not mapped: the node always publishes /diagnostics',
+    ]
+    assert load_config(out).measurements[0].states == ('vx', 'vyaw')
+    out.unlink()
+    assert main(['import-rl', str(src), '--output', str(out), '--strict']) == 2
+    assert not out.exists() and 'nothing written' in capsys.readouterr().err
+
+
+def test_cli_malformed_file_is_one_line_exit_2_nothing_written(tmp_path, capsys):
+    out = tmp_path / 'out.yaml'
+    out.write_text('keep me')
+    src = _write(tmp_path, RL_FILE.replace('true, false, false, false]', 'true]'))
+    assert main(['import-rl', str(src), '--output', str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and 'odom0_config' in err[0]
+    assert out.read_text() == 'keep me'
+    src = _write(tmp_path, 'ekf_node: [unclosed')
+    assert main(['import-rl', str(src), '--output', str(out)]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['out.yaml', 'rl.yaml']
+
+
+def test_rl_documented_files_convert(tmp_path, capsys):
+    readme = (ROOT / 'README.md').read_text()
+    section = readme[readme.index('## Coming from robot_localization') :]
+    for f, node in (('ekf.yaml', None), ('dual_ekf_navsat_example.yaml', 'ekf_filter_node_odom'),
+                    ('dual_ekf_navsat_example.yaml', 'ekf_filter_node_map')):  # fmt: skip
+        name, params = read_rl_file(RL_DIR / f, node)
+        conv = convert(params)
+        parse_config(conv.flat)
+        for key in conv.unmapped:  # the README lists every key left unmapped, with the reason
+            assert f'`{key}`' in section, key
+    with pytest.raises(RLFormatError, match='--node'):
+        read_rl_file(RL_DIR / 'dual_ekf_navsat_example.yaml')
+
+
+def test_imm_adds_a_stationary_hypothesis():
+    conv = convert(FULL, imm=True)
+    f = conv.flat
+    assert f['mode'] == 'imm' and f['models'] == ['rl', 'stationary']
+    assert f['mean_sojourn_times'] == [10.0, 5.0]
+    assert np.allclose(np.array(f['model.stationary.process_noise']) * 1e4,
+                       f['model.rl.process_noise'])  # fmt: skip
+    cfg = parse_config(f)
+    assert cfg.transition_rates is not None and len(cfg.models) == 2
+
+
+# ----------------------------------------------------------------------------- measurements
+
+
+def _imu_cfg(extra=None):
+    flat = convert({'imu0': '/imu', 'imu0_config': _config(12, 13, 14),
+                    'imu0_remove_gravitational_acceleration': True})  # fmt: skip
+    return parse_config(flat.flat)
+
+
+@pytest.mark.parametrize(
+    'rpy',
+    [
+        (0, 0, 0),
+        (0.3, -0.2, 1.0),
+        (-1.2, 0.7, -2.5),
+        (math.pi / 2 - 1e-3, 0.1, 0.4),
+        (3.0, 0.0, 0.0),
+    ],
+)
+def test_gravity_removed_with_the_message_orientation(rpy):
+    cfg = _imu_cfg()
+    reader = GravityFreeReader(cfg.measurements[0])
+    col = value_index('sensor_msgs/msg/Imu')
+    v = np.zeros(value_count('sensor_msgs/msg/Imu'))
+    q = rpy_to_quaternion(*rpy)
+    v[col['orientation'] : col['orientation'] + 4] = q
+    v[col['linear_acceleration_covariance'] : col['linear_acceleration_covariance'] + 9] = (
+        0.01 * np.eye(3).reshape(-1)
+    )
+    true = np.array([0.4, -0.3, 0.2])
+    Rws = om.rpy_rotation(*rpy)
+    v[col['linear_acceleration'] : col['linear_acceleration'] + 3] = true + Rws.T @ [0, 0, GRAVITY]
+    z, R = reader.read(v)
+    assert np.abs(z - true).max() < 1e-12
+    assert np.allclose(R, 0.01 * np.eye(3))
+    v[col['orientation_covariance']] = -1.0
+    with pytest.raises(BadMessage) as exc:
+        reader.read(v)
+    assert exc.value.reason == 'no_orientation'
+
+
+def test_gravity_removal_only_for_imu_acceleration():
+    flat = convert({'odom0': '/o', 'odom0_config': _config(6)}).flat
+    flat['measurement.odom0_twist.remove_gravitational_acceleration'] = True
+    with pytest.raises(Exception, match='remove_gravitational_acceleration'):
+        parse_config(flat)
+
+
+def test_two_d_mode_through_the_estimator():
+    flat = convert({'pose0': '/p', 'pose0_config': _config(0, 1, 2, 5), 'two_d_mode': True,
+                    'initial_estimate_covariance': [1.0] * 15}).flat  # fmt: skip
+    flat['model.rl.initialize_from_first_measurement'] = False
+    est = Estimator(parse_config(flat))
+    stream = est.streams['/p'][0]
+    assert isinstance(stream.reader, TwoDReader)
+    assert stream.reader.states == ('x', 'y', 'yaw') + om.TWO_D_STATES
+    t = 1_000_000_000
+    ty = 'geometry_msgs/msg/PoseWithCovarianceStamped'
+    col = value_index(ty)
+    for k in range(50):
+        v = np.zeros(value_count(ty))
+        v[col['pose.pose.position'] : col['pose.pose.position'] + 3] = [1.0 + 0.1 * k, 2.0, 5.0]
+        v[col['pose.pose.orientation'] : col['pose.pose.orientation'] + 4] = rpy_to_quaternion(
+            0.5, 0.2, 1.0
+        )
+        v[col['pose.covariance'] : col['pose.covariance'] + 36] = 0.01 * np.eye(6).reshape(-1)
+        out = est.handle_values('/p', t + k * 50_000_000, lambda child: 'odom', v)
+        assert out, est.last_error
+    mean = out[-1].mean
+    for s in om.TWO_D_STATES:  # z = 5 and roll are never taken: RL's forceTwoD
+        assert abs(mean[om.STATES.index(s)]) < 1e-3, s
+    assert abs(mean[om.STATES.index('yaw')] - 1.0) < 0.05
