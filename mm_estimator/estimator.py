@@ -38,7 +38,7 @@ from mm_estimator.io.messages import (
 )
 from mm_estimator.io.outputs import CdrOutputs
 from mm_estimator.io.raw_step import RawPath
-from mm_estimator.io.robot_localization import GravityFreeReader, TwoDReader
+from mm_estimator.io.robot_localization import GravityFreeReader, PoseModeReader, TwoDReader
 
 
 class Bank(Protocol):
@@ -274,7 +274,13 @@ class Estimator:
         self.topic_types: dict[str, str] = {}
         for m in cfg.measurements:
             self._add_topic(m.topic, m.type, f'measurement.{m.name}.topic')
-            reader: Any = GravityFreeReader(m) if m.remove_gravity else make_reader(m)
+            reader: Any = (
+                GravityFreeReader(m)
+                if m.remove_gravity
+                else PoseModeReader(m)
+                if m.differential or m.relative
+                else make_reader(m)
+            )
             if cfg.two_d_mode:  # robot_localization's forceTwoD
                 reader = TwoDReader(reader, m.states)
             stream = Stream(
@@ -538,6 +544,8 @@ class Estimator:
                         f'measurement.{cfg.name}.frame_id expects {cfg.frame_id!r}',
                     )
             rotation = self.orientations[cfg.rotate_by].at(t, cfg) if cfg.rotate_by else None
+            if hasattr(stream.reader, 'set_stamp'):  # robot_localization's differential mode
+                stream.reader.set_stamp(t)
             z, R = stream.reader.read(values, rotation)
         except BadMessage as exc:
             counts.rejected[exc.reason] += 1

@@ -148,14 +148,93 @@ def test_world_frame_defaults_to_odom_frame_and_rl_default_noise():
     assert f['model.rl.initial_covariance'] == [1e-9] * 15
 
 
-def test_differential_and_relative_pose_parts_are_listed_unmapped():
-    conv = convert({'pose0': '/p', 'pose0_config': _config(0, 1), 'pose0_differential': True,
+def test_differential_and_relative_modes_map():
+    conv = convert({'pose0': '/p', 'pose0_config': _config(0, 1, 5), 'pose0_differential': True,
+                    'pose0_relative': True, 'pose0_rejection_threshold': 2.0,
                     'odom0': '/o', 'odom0_config': _config(0, 6), 'odom0_relative': True,
-                    'odom0_pose_rejection_threshold': 1.0})  # fmt: skip
-    assert conv.flat['measurements'] == ['odom0_twist']
-    assert 'differential' in conv.unmapped['pose0_differential']
-    assert 'relative' in conv.unmapped['odom0_relative']
-    assert 'pose part' in conv.unmapped['odom0_pose_rejection_threshold']
+                    'imu0': '/i', 'imu0_config': _config(5, 11), 'imu0_differential': True,
+                    'imu1': '/j', 'imu1_config': _config(3), 'imu1_relative': True})  # fmt: skip
+    f = conv.flat
+    m = 'measurement.'
+    assert f[m + 'pose0_pose.states'] == ['vx', 'vy', 'vyaw']  # differential wins, as in RL
+    assert f[m + 'pose0_pose.differential'] is True and f[m + 'pose0_pose.gate'] == 2.0
+    assert 'pose0_pose.relative' not in str(f)
+    assert f[m + 'odom0_pose.states'] == ['x'] and f[m + 'odom0_pose.relative'] is True
+    assert 'relative' not in str({k: v for k, v in f.items() if 'odom0_twist' in k})
+    assert (
+        'imu0_orientation.topic' not in str(f)
+        and 'differential' in conv.unmapped['imu0_differential']
+    )
+    assert f[m + 'imu1_orientation.relative'] is True
+    cfg = parse_config(f)
+    assert [x.differential for x in cfg.measurements if x.name == 'pose0_pose'] == [True]
+
+
+def _pose_values(p, rpy, cov):
+    ty = 'geometry_msgs/msg/PoseWithCovarianceStamped'
+    col = value_index(ty)
+    v = np.zeros(value_count(ty))
+    v[col['pose.pose.position'] : col['pose.pose.position'] + 3] = p
+    v[col['pose.pose.orientation'] : col['pose.pose.orientation'] + 4] = rpy_to_quaternion(*rpy)
+    v[col['pose.covariance'] : col['pose.covariance'] + 36] = np.asarray(cov).reshape(-1)
+    return v
+
+
+def _pose_estimator(mode):
+    flat = convert(
+        {'pose0': '/p', 'pose0_config': _config(0, 1, 2, 3, 4, 5), f'pose0_{mode}': True}
+    ).flat
+    return Estimator(parse_config(flat))
+
+
+def test_relative_mode_subtracts_the_first_pose():
+    est = _pose_estimator('relative')
+    C = np.diag([0.1, 0.2, 0.3, 0.01, 0.02, 0.03])
+    p0, r0 = np.array([1.0, 2.0, 0.5]), (0.1, -0.2, 1.2)
+    p1, r1 = np.array([3.0, -1.0, 0.7]), (0.3, 0.1, -2.0)
+    (m0,) = est.decode_values('/p', 10**9, lambda c: 'odom', _pose_values(p0, r0, C))
+    assert np.abs(m0.z).max() < 1e-12
+    (m1,) = est.decode_values('/p', 2 * 10**9, lambda c: 'odom', _pose_values(p1, r1, C))
+    R0, R1 = om.rpy_rotation(*r0), om.rpy_rotation(*r1)
+    assert np.abs(m1.z[:3] - R0.T @ (p1 - p0)).max() < 1e-12
+    assert np.abs(om.rpy_rotation(*m1.z[3:]) - R0.T @ R1).max() < 1e-12
+    assert np.allclose(m1.R, C)
+
+
+def test_differential_mode_gives_the_body_velocity_with_rls_covariance():
+    est = _pose_estimator('differential')
+    stream = est.streams['/p'][0]
+    assert stream.cfg.states == ('vx', 'vy', 'vz', 'vroll', 'vpitch', 'vyaw')
+    C0 = np.diag([0.1, 0.2, 0.3, 0.01, 0.02, 0.03])
+    C1 = 2 * C0
+    p0, r0 = np.array([1.0, 2.0, 0.5]), (0.1, -0.2, 1.2)
+    body_v, rates, dt = np.array([0.8, 0.1, -0.05]), np.array([0.02, -0.01, 0.3]), 0.25
+    R0 = om.rpy_rotation(*r0)
+    p1 = p0 + R0 @ body_v * dt
+    from scipy.spatial.transform import Rotation
+
+    R1 = R0 @ Rotation.from_euler('ZYX', (rates * dt)[::-1]).as_matrix()
+    r1 = Rotation.from_matrix(R1).as_euler('ZYX')[::-1]
+    assert est.decode_values('/p', 10**9, lambda c: 'odom', _pose_values(p0, r0, C0)) == []
+    assert stream.counts.rejected['differential_first'] == 1
+    (m,) = est.decode_values(
+        '/p', 10**9 + int(dt * 1e9), lambda c: 'odom', _pose_values(p1, r1, C1)
+    )
+    assert np.abs(m.z[:3] - body_v).max() < 1e-12
+    assert np.abs(m.z[3:] - rates).max() < 1e-12  # rpy of the delta rotation / dt
+    assert np.allclose(m.R, (C0 + C1) * dt)
+    assert (
+        est.decode_values('/p', 10**9 + int(dt * 1e9), lambda c: 'odom', _pose_values(p1, r1, C1))
+        == []
+    )
+    assert stream.counts.rejected['differential_dt'] == 1
+
+
+def test_pose_modes_are_checked():
+    flat = convert({'twist0': '/t', 'twist0_config': _config(6)}).flat
+    flat['measurement.twist0_twist.differential'] = True
+    with pytest.raises(Exception, match='differential'):
+        parse_config(flat)
 
 
 @pytest.mark.parametrize(

@@ -86,6 +86,10 @@ class MeasurementConfig:
     lever_arm: tuple[float, ...] = (0.0, 0.0, 0.0)
     yaw_offset: float = 0.0
     remove_gravity: bool = False
+    differential: bool = False
+    """robot_localization's differential mode: consecutive poses -> a body-velocity measurement."""
+    relative: bool = False
+    """robot_localization's relative mode: the first pose subtracted."""
     """Imu linear_acceleration: gravity subtracted with the message's orientation (robot_localization's way)."""
 
 
@@ -659,7 +663,42 @@ def _measurement(
         tuple(navsat['lever_arm']),
         navsat['yaw_offset'],
         _remove_gravity(r, name, type_, fields),
+        *_pose_mode(r, name, type_, fields, noise),
     )
+
+
+def _pose_mode(
+    r: _Values, name: str, type_: str, fields: Sequence[str], noise: str
+) -> tuple[bool, bool]:
+    p = f'measurement.{name}.'
+    differential = r.get(MEASUREMENT, 'differential', name)
+    relative = r.get(MEASUREMENT, 'relative', name)
+    if not (differential or relative):
+        return False, False
+    if differential and relative:
+        raise ConfigError(f'parameters {p}differential and {p}relative: choose one')
+    key = p + ('differential' if differential else 'relative')
+    pose = {'pose.pose.', ''} if type_ != 'sensor_msgs/msg/Imu' else {''}
+    ok = type_ in (
+        'nav_msgs/msg/Odometry',
+        'geometry_msgs/msg/PoseWithCovarianceStamped',
+        'sensor_msgs/msg/Imu',
+    ) and all(
+        any(f == pre + q for pre in pose for q in ('position.x', 'position.y', 'position.z',
+            'orientation.roll', 'orientation.pitch', 'orientation.yaw'))
+        for f in fields
+    )  # fmt: skip
+    if not ok or (differential and type_ == 'sensor_msgs/msg/Imu'):
+        raise ConfigError(
+            f'parameter {key} applies to the pose fields of an Odometry or a '
+            f'PoseWithCovarianceStamped (relative also to an Imu orientation), got {type_} '
+            f'{list(fields)}'
+        )
+    if differential and noise != 'message':
+        raise ConfigError(
+            f"parameter {key}: the velocity covariance is the messages' (noise: message)"
+        )
+    return bool(differential), bool(relative)
 
 
 def _remove_gravity(r: _Values, name: str, type_: str, fields: Sequence[str]) -> bool:

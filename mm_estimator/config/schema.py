@@ -347,6 +347,23 @@ MEASUREMENT = Block(
             '`orientation_covariance[0] = −1`, is rejected as `no_orientation`)',
         ),
         Parameter(
+            'differential',
+            Type.BOOL,
+            False,
+            "robot_localization's `_differential`: pose fields (of an Odometry or a "
+            'PoseWithCovarianceStamped) turned into a body-velocity measurement of consecutive '
+            'poses, v = R_{k−1}ᵀ (p_k − p_{k−1})/dt, ω = rpy(R_{k−1}ᵀ R_k)/dt, covariance '
+            '(C_k + C_{k−1}) dt as RL gives it; `states` name the velocity states (`vx` .. `vyaw`); '
+            'the first pose gives none (`differential_first`)',
+        ),
+        Parameter(
+            'relative',
+            Type.BOOL,
+            False,
+            "robot_localization's `_relative`: the first pose subtracted, p' = R₀ᵀ (p − p₀), "
+            "R' = R₀ᵀ R (pose fields, or an Imu's orientation)",
+        ),
+        Parameter(
             'datum',
             Type.DOUBLE_ARRAY,
             (),

@@ -81,9 +81,107 @@ class TwoDReader:
         self.states, _, _ = force_two_d(states, np.zeros(len(states)), np.eye(len(states)))
         self.angle = np.array([s in ('roll', 'pitch', 'yaw') for s in self.states])
 
+    def set_stamp(self, t_ns: int) -> None:
+        if hasattr(self.inner, 'set_stamp'):
+            self.inner.set_stamp(t_ns)
+
     def read(
         self, v: np.ndarray, rotation: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         z, R = self.inner.read(v, rotation)
         _, z2, R2 = force_two_d(self._states, z, R)
         return z2, R2
+
+
+def matrix_to_rpy(R: np.ndarray) -> tuple[float, float, float]:
+    """Roll, pitch, yaw (Z-Y-X, as tf2's getRPY) of a rotation matrix."""
+    pitch = -math.asin(max(-1.0, min(1.0, float(R[2, 0]))))
+    return (
+        math.atan2(float(R[2, 1]), float(R[2, 2])),
+        pitch,
+        math.atan2(float(R[1, 0]), float(R[0, 0])),
+    )
+
+
+_POSE_INDEX = {'position.x': 0, 'position.y': 1, 'position.z': 2, 'orientation.roll': 3,
+               'orientation.pitch': 4, 'orientation.yaw': 5}  # fmt: skip
+
+
+class PoseModeReader(MeasurementReader):
+    """A pose source in RL's ``differential`` or ``relative`` mode (``measurement.<m>.differential`` /
+    ``.relative``); the pose is T = (p, R_wb) of the message.
+
+    * relative: T' = T₀⁻¹ T, T₀ the first message's pose: p' = R₀ᵀ (p − p₀), R' = R₀ᵀ R; the covariance
+      the message's (RL rotates it by the target frame's rotation only: the identity here).
+    * differential: consecutive poses T_{k−1}, T_k turned into the body velocity of the delta
+      Δ = T_{k−1}⁻¹ T_k over dt = t_k − t_{k−1}: v = R_{k−1}ᵀ (p_k − p_{k−1}) / dt, ω = rpy(R_{k−1}ᵀ R_k) / dt,
+      measuring ``vx .. vyaw`` where the pose fields are ``x .. yaw``, with RL's covariance
+      (C_k + C_{k−1}) dt.  The first message gives none (rejected as ``differential_first``), a
+      non-increasing stamp neither (``differential_dt``).
+    """
+
+    def __init__(self, cfg: Any):
+        super().__init__(cfg)
+        col = value_index(cfg.type)
+        vector = cfg.fields[0].rsplit('.', 1)[0]
+        prefix = (
+            vector[: -len('orientation')]
+            if vector.endswith('orientation')
+            else vector[: -len('position')]
+        )
+        self._p0 = col.get(prefix + 'position', -1)
+        self._q0 = col[prefix + 'orientation']
+        self._sel = np.array([_POSE_INDEX[f[len(prefix) :]] for f in cfg.fields], np.int64)
+        self.differential = bool(cfg.differential)
+        if self.differential:
+            self.angle = np.zeros(len(cfg.fields), bool)
+        self._first: tuple[np.ndarray, np.ndarray] | None = None
+        self._prev: tuple[np.ndarray, np.ndarray, np.ndarray, int] | None = None
+        self.t_ns = 0
+
+    @property
+    def batchable(self) -> bool:
+        return False
+
+    def set_stamp(self, t_ns: int) -> None:
+        """The stamp of the message read next (differential mode's dt)."""
+        self.t_ns = int(t_ns)
+
+    def _pose(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        q = v[self._q0 : self._q0 + 4]
+        if not np.isfinite(q).all() or abs(float(q @ q) - 1.0) > 1e-3:
+            raise BadMessage(
+                'bad_orientation',
+                f'{self.cfg.topic}: orientation {q.tolist()} is not a unit quaternion',
+            )
+        p = np.array(v[self._p0 : self._p0 + 3], float) if self._p0 >= 0 else np.zeros(3)
+        self._check(p, ('position.x', 'position.y', 'position.z'))
+        return p, quaternion_to_matrix(*(float(c) for c in q))
+
+    def read(
+        self, v: np.ndarray, rotation: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        C = self.covariance(v).copy()
+        p, Rm = self._pose(v)
+        if not self.differential:  # relative
+            if self._first is None:
+                self._first = (p, Rm)
+            p0, R0 = self._first
+            full = np.concatenate((R0.T @ (p - p0), matrix_to_rpy(R0.T @ Rm)))
+            return full[self._sel], C
+        prev, t = self._prev, self.t_ns
+        self._prev = (p, Rm, C, t)
+        if prev is None:
+            raise BadMessage(
+                'differential_first',
+                f'{self.cfg.topic}: the first pose of a differential source gives no velocity',
+            )
+        pp, Rp, Cp, tp = prev
+        dt = (t - tp) * 1e-9
+        if not dt > 0:
+            raise BadMessage(
+                'differential_dt',
+                f'{self.cfg.topic}: stamp not after the previous pose (dt = {dt} s)',
+            )
+        full = np.concatenate((Rp.T @ (p - pp), matrix_to_rpy(Rp.T @ Rm))) / dt
+        return full[self._sel], (C + Cp) * dt

@@ -259,15 +259,19 @@ def convert(params: Mapping[str, Any], imm: bool = False) -> Conversion:
         if cfg_key not in p:
             raise RLFormatError(f'{cfg_key}: missing (the 15 booleans of what {base} measures)')
         config = _bools(cfg_key, take(cfg_key))
-        for suffix in ('differential', 'relative'):
+        mode = ''
+        for suffix in ('differential', 'relative'):  # RL: differential wins over relative
             key = f'{base}_{suffix}'
-            if key in p and _flag(key, take(key)):
-                unmapped[key] = (
-                    f"RL's {suffix} mode is not implemented here: {base}'s pose parts are left out"
-                )
+            if key in p and _flag(key, take(key)) and not mode:
+                mode = suffix
+        if mode == 'differential' and kind == 'imu':
+            unmapped[f'{base}_differential'] = (
+                "RL's differential mode of an Imu's orientation is not implemented here: its "
+                'orientation is left out'
+            )
         if (qs := take(f'{base}_queue_size')) is not None:
             depth = max(depth, int(_number(f'{base}_queue_size', qs)))
-        skip_pose = any(p.get(f'{base}_{s}') is True for s in ('differential', 'relative'))
+        skip_pose = mode == 'differential' and kind == 'imu'
         for part, prefix, first, fields, gate_key in PARTS[kind]:
             sel = [j for j in range(len(fields)) if config[first + j]]
             if not sel:
@@ -275,13 +279,16 @@ def convert(params: Mapping[str, Any], imm: bool = False) -> Conversion:
             if skip_pose and first < 6:
                 continue
             name = f'{base}_{part}'
+            velocity = mode == 'differential' and first < 6  # the pose's body velocity
             m: dict[str, Any] = {
                 'topic': topic,
                 'type': TYPES[kind],
                 'fields': [prefix + fields[j] for j in sel],
-                'states': [STATES[first + j] for j in sel],
+                'states': [STATES[first + j + (6 if velocity else 0)] for j in sel],
                 'noise': 'message',
             }
+            if mode and first < 6:
+                m[mode] = True
             gk = f'{base}_{gate_key}'
             if (g := take(gk)) is not None:
                 gate = _number(gk, g)
@@ -297,7 +304,7 @@ def convert(params: Mapping[str, Any], imm: bool = False) -> Conversion:
             if key.startswith(base + '_') and key not in used:
                 used.add(key)
                 unmapped[key] = (
-                    f"{base}'s pose part is left out (differential/relative mode)"
+                    f"{base}'s orientation is left out (differential mode)"
                     if skip_pose and 'pose' in key
                     else 'no counterpart here'
                 )
