@@ -38,7 +38,7 @@ from mm_estimator.io.messages import (
 )
 from mm_estimator.io.outputs import CdrOutputs
 from mm_estimator.io.raw_step import RawPath
-from mm_estimator.io.robot_localization import GravityFreeReader, PoseModeReader, TwoDReader
+from mm_estimator.io.robot_localization import ImuReader, PoseModeReader, TwoDReader
 
 
 class Bank(Protocol):
@@ -275,8 +275,8 @@ class Estimator:
         for m in cfg.measurements:
             self._add_topic(m.topic, m.type, f'measurement.{m.name}.topic')
             reader: Any = (
-                GravityFreeReader(m)
-                if m.remove_gravity
+                ImuReader(m)
+                if m.remove_gravity or any(m.mounting_rpy)
                 else PoseModeReader(m)
                 if m.differential or m.relative
                 else make_reader(m)

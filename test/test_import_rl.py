@@ -399,3 +399,38 @@ def test_two_d_mode_through_the_estimator():
     for s in om.TWO_D_STATES:  # z = 5 and roll are never taken: RL's forceTwoD
         assert abs(mean[om.STATES.index(s)]) < 1e-3, s
     assert abs(mean[om.STATES.index('yaw')] - 1.0) < 0.05
+
+
+@pytest.mark.parametrize('mount', [(0.0, 0.0, math.pi / 2), (math.pi, 0.0, 0.0), (0.2, -0.4, 1.1)])
+def test_imu_mounting_rotation_gives_body_frame_values(mount):
+    flat = convert({'imu0': '/imu', 'imu0_config': _config(3, 4, 5, 9, 10, 11, 12, 13, 14),
+                    'imu0_remove_gravitational_acceleration': True}).flat  # fmt: skip
+    for part in ('orientation', 'angular_velocity', 'acceleration'):
+        flat[f'measurement.imu0_{part}.mounting_rpy'] = list(mount)
+    est = Estimator(parse_config(flat))
+    R_bs = om.rpy_rotation(*mount)
+    rpy_b, w_b, a_b = (0.1, -0.2, 2.5), np.array([0.05, -0.1, 0.4]), np.array([0.3, 0.2, -0.1])
+    R_ws = om.rpy_rotation(*rpy_b) @ R_bs
+    from scipy.spatial.transform import Rotation
+
+    ty = 'sensor_msgs/msg/Imu'
+    col = value_index(ty)
+    v = np.zeros(value_count(ty))
+    v[0:4] = Rotation.from_matrix(R_ws).as_quat()  # (x, y, z, w)
+    C = np.diag([0.01, 0.02, 0.03])
+    for vec, value in (('angular_velocity', R_bs.T @ w_b),
+                       ('linear_acceleration', R_bs.T @ a_b + R_ws.T @ [0, 0, GRAVITY])):  # fmt: skip
+        v[col[vec] : col[vec] + 3] = value
+        v[col[vec + '_covariance'] : col[vec + '_covariance'] + 9] = C.reshape(-1)
+    v[col['orientation_covariance'] : col['orientation_covariance'] + 9] = C.reshape(-1)
+    ms = est.decode_values('/imu', 10**9, lambda c: 'imu_link', v)
+    assert [m.stream.cfg.name for m in ms] == ['imu0_orientation', 'imu0_angular_velocity',
+                                               'imu0_acceleration']  # fmt: skip
+    assert np.abs(_wrap_all(ms[0].z - rpy_b)).max() < 1e-9
+    assert np.abs(ms[1].z - w_b).max() < 1e-12 and np.abs(ms[2].z - a_b).max() < 1e-12
+    for m in ms:
+        assert np.allclose(m.R, R_bs @ C @ R_bs.T)
+
+
+def _wrap_all(a):
+    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi

@@ -90,6 +90,8 @@ class MeasurementConfig:
     """robot_localization's differential mode: consecutive poses -> a body-velocity measurement."""
     relative: bool = False
     """robot_localization's relative mode: the first pose subtracted."""
+    mounting_rpy: tuple[float, ...] = (0.0, 0.0, 0.0)
+    """Imu: the sensor's static mounting rotation (body -> sensor)."""
     """Imu linear_acceleration: gravity subtracted with the message's orientation (robot_localization's way)."""
 
 
@@ -664,7 +666,21 @@ def _measurement(
         navsat['yaw_offset'],
         _remove_gravity(r, name, type_, fields),
         *_pose_mode(r, name, type_, fields, noise),
+        _mounting(r, name, type_, fields),
     )
+
+
+def _mounting(r: _Values, name: str, type_: str, fields: Sequence[str]) -> tuple[float, ...]:
+    key = f'measurement.{name}.mounting_rpy'
+    rpy = tuple(float(a) for a in r.get(MEASUREMENT, 'mounting_rpy', name))
+    if not any(rpy):
+        return rpy
+    if type_ != 'sensor_msgs/msg/Imu' or len({f.rsplit('.', 1)[0] for f in fields}) != 1:
+        raise ConfigError(
+            f'parameter {key} applies to a sensor_msgs/msg/Imu measurement of one of its vectors '
+            f'(orientation, angular_velocity or linear_acceleration), got {type_} {list(fields)}'
+        )
+    return rpy
 
 
 def _pose_mode(

@@ -347,6 +347,16 @@ MEASUREMENT = Block(
             '`orientation_covariance[0] = −1`, is rejected as `no_orientation`)',
         ),
         Parameter(
+            'mounting_rpy',
+            Type.DOUBLE_ARRAY,
+            (0.0, 0.0, 0.0),
+            "`sensor_msgs/msg/Imu`, fields of one vector: the sensor's static mounting rotation "
+            '[roll, pitch, yaw] body -> sensor (R_bs): orientation R_wb = R_ws R_bsᵀ, '
+            '`angular_velocity`/`linear_acceleration` u_b = R_bs u_s (gravity removed in the sensor '
+            'frame first), a message covariance R_bs C R_bsᵀ',
+            check=lambda v: '' if len(v) == 3 else f'must be [roll, pitch, yaw], got {list(v)}',
+        ),
+        Parameter(
             'differential',
             Type.BOOL,
             False,

@@ -1,7 +1,8 @@
 """robot_localization's ways with measurements: gravity removed from an Imu's acceleration, and its
 ``two_d_mode`` (every measurement carries z, roll, pitch, vz, vroll, vpitch, az = 0).
 
-* :class:`GravityFreeReader` (``measurement.<m>.remove_gravitational_acceleration``, RL's
+* :class:`ImuReader`: an Imu's vectors with the sensor's mounting rotation; gravity
+  (``measurement.<m>.remove_gravitational_acceleration``, RL's
   ``imuN_remove_gravitational_acceleration``): z = a − R_wsᵀ (0, 0, g), g = 9.80665 m/s², R_ws the
   message's own orientation (as RL, which normalises the quaternion); the covariance is the message's
   (RL adds nothing for the orientation's uncertainty).  RL uses its filter's orientation when the
@@ -20,7 +21,13 @@ import numpy as np
 
 from mm_estimator.core.omnidirectional import force_two_d
 from mm_estimator.io.cdr import value_index
-from mm_estimator.io.messages import BadMessage, MeasurementReader, quaternion_to_matrix
+from mm_estimator.io.messages import (
+    ANGLES,
+    BadMessage,
+    MeasurementReader,
+    quaternion_to_matrix,
+    rpy_to_matrix,
+)
 
 GRAVITY = 9.80665
 """RL's default ``gravitational_acceleration`` (m/s²)."""
@@ -32,31 +39,39 @@ def gravity_in_sensor(q: np.ndarray) -> np.ndarray:
     return GRAVITY * quaternion_to_matrix(*(float(c) for c in q))[2]
 
 
-class GravityFreeReader(MeasurementReader):
-    """An Imu's ``linear_acceleration`` fields with gravity removed (module docstring)."""
+class ImuReader(MeasurementReader):
+    """An Imu measurement of one of its vectors (``orientation.roll/pitch/yaw``, ``angular_velocity``,
+    ``linear_acceleration``) in the body frame: with the sensor's mounting R_bs
+    (``measurement.<m>.mounting_rpy``, the static rotation body -> sensor) the orientation is
+    R_wb = R_ws R_bsᵀ, a vector u_b = R_bs u_s, a message covariance R_bs C R_bsᵀ; for
+    ``linear_acceleration`` with ``remove_gravitational_acceleration``, gravity is removed in the sensor
+    frame first (module docstring)."""
 
     def __init__(self, cfg: Any):
         super().__init__(cfg)
         col = value_index(cfg.type)
+        self._vector = cfg.fields[0].rsplit('.', 1)[0]
+        self._comp = np.array(
+            [
+                (ANGLES if self._vector == 'orientation' else 'xyz').index(f.rsplit('.', 1)[1])
+                for f in cfg.fields
+            ],
+            np.int64,
+        )
         self._q0 = col['orientation']
         self._ocov = col['orientation_covariance']
-        self._acc = np.array([col[f] for f in cfg.fields], np.int64)
-        self._axis = np.array(['xyz'.index(f.rsplit('.', 1)[1]) for f in cfg.fields], np.int64)
+        self._v0 = col[self._vector]
+        self._c0 = col[self._vector + '_covariance']
+        self._R_bs = rpy_to_matrix(*cfg.mounting_rpy)
+        self._mounted = bool(np.any(np.asarray(cfg.mounting_rpy) != 0.0))
+        self._gravity = bool(cfg.remove_gravity)
+        self._message_cov = cfg.noise == 'message'
 
     @property
     def batchable(self) -> bool:
         return False
 
-    def read(
-        self, v: np.ndarray, rotation: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        z, R = super().read(v, rotation)
-        if abs(float(v[self._ocov]) + 1.0) < 1e-9:
-            raise BadMessage(
-                'no_orientation',
-                f'{self.cfg.topic}: orientation_covariance[0] is -1 (no orientation) to remove '
-                'gravity with',
-            )
+    def _orientation(self, v: np.ndarray) -> np.ndarray:
         q = v[self._q0 : self._q0 + 4]
         n = float(np.sqrt(q @ q))
         if not math.isfinite(n) or n < 1e-6:
@@ -64,7 +79,32 @@ class GravityFreeReader(MeasurementReader):
                 'bad_orientation',
                 f'{self.cfg.topic}: orientation {q.tolist()} is not a quaternion',
             )
-        return z - gravity_in_sensor(q)[self._axis], R
+        return quaternion_to_matrix(*(float(c) for c in q))  # normalised, as RL
+
+    def read(
+        self, v: np.ndarray, rotation: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        z, R = super().read(v, rotation)  # the checks of every reader
+        if self._vector == 'orientation':
+            full = np.array(matrix_to_rpy(self._orientation(v) @ self._R_bs.T))
+        else:
+            full = np.array(v[self._v0 : self._v0 + 3], float)
+            if self._gravity:
+                if abs(float(v[self._ocov]) + 1.0) < 1e-9:
+                    raise BadMessage(
+                        'no_orientation',
+                        f'{self.cfg.topic}: orientation_covariance[0] is -1 (no orientation) to '
+                        'remove gravity with',
+                    )
+                full -= GRAVITY * self._orientation(v)[2]
+            full = self._R_bs @ full
+        if self._mounted and self._message_cov:
+            C = np.array(v[self._c0 : self._c0 + 9], float).reshape(3, 3)
+            R = (self._R_bs @ C @ self._R_bs.T)[np.ix_(self._comp, self._comp)]
+        return full[self._comp], R
+
+
+GravityFreeReader = ImuReader
 
 
 class TwoDReader:
