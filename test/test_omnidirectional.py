@@ -272,3 +272,20 @@ def test_force_two_d_replaces_the_3d_rows_by_zeros():
     assert z.tolist() == [1.0, 4.0] + [0.0] * 7
     assert R2[:2, :2].tolist() == [[1.0, 0.0], [0.0, 4.0]]
     assert (R2[2:, 2:] == om.TWO_D_VARIANCE * np.eye(7)).all() and not R2[:2, 2:].any()
+
+
+def test_imm_of_identical_members_equals_the_single_member():
+    """The IMM interaction across two identical omnidirectional members leaves the estimate that of one."""
+    x0, P0 = RNG_STATE.copy(), 0.1 * np.eye(15)
+    one = _model().with_initial(x0, P0, False)
+    twin = build_model('twin', 'omnidirectional', {}).with_initial(x0, P0, False)
+    single = make_bank([one], np.array([1.0]), om.STATES)
+    rates = np.array([[-0.1, 0.1], [0.2, -0.2]])
+    imm = make_bank([one, twin], np.array([0.5, 0.5]), om.STATES, 'imm', 1e-3,
+                    transition_rates=rates)  # fmt: skip
+    for t, states, z, R in _data(200, 9):
+        angle = np.array([s in ('roll', 'pitch', 'yaw') for s in states])
+        for bank in (single, imm):
+            assert bank.step(t, bank.measurement_indices(states), z, R, angle).status == 'updated'
+        (m1, P1), (m2, P2) = single.fused(), imm.fused()
+        assert np.abs(_wrap(m1 - m2)).max() < 1e-9 and np.abs(P1 - P2).max() < 1e-9
