@@ -25,6 +25,7 @@ RL_DIR = ROOT / 'config' / 'robot_localization'
 BAG = ROOT / 'bags' / 'jackal' / 'test2.bag'
 EXPECTED = {  # robot_localization's test_{ekf,ukf}_localization_node_bag2: final position, tolerance
     'ekf': (np.array([1.0206, 3.4292, 0.7419]), 0.1383),
+    'imm': (np.array([1.0206, 3.4292, 0.7419]), 0.1383),  # the EKF file with --imm
     'ukf': (np.array([1.0438, 3.4940, 0.7260]), 0.2351),
 }
 FALSE15 = [False] * 15
@@ -44,18 +45,17 @@ def test_license_notice_beside_the_copied_files():
         assert (RL_DIR / f).is_file()
 
 
-@pytest.mark.parametrize('which', ['ekf', 'ukf'])
+@pytest.mark.parametrize('which', ['ekf', 'ukf', 'imm'])
 def test_converted_jackal_file_lands_inside_rl_tolerance(which, tmp_path, capsys):
     out = tmp_path / 'params.yaml'
-    assert (
-        main(['import-rl', str(RL_DIR / f'rl_test_{which}_bag2.yaml'), '--output', str(out)]) == 0
-    )
+    src = RL_DIR / f'rl_test_{"ekf" if which == "imm" else which}_bag2.yaml'
+    extra = ['--imm'] if which == 'imm' else []
+    assert main(['import-rl', str(src), '--output', str(out), *extra]) == 0
     err = capsys.readouterr().err
     assert 'filter_type not mapped' in err
     cfg = load_config(out)
-    assert [m.kind for m in cfg.models] == [
-        'omnidirectional'
-    ]  # an EKF member answers the UKF file too
+    # an EKF member answers the UKF file too; --imm adds the stationary hypothesis
+    assert [m.kind for m in cfg.models] == ['omnidirectional'] * (2 if which == 'imm' else 1)
     est, steps = process_bag(BAG, cfg)
     last = list(steps)[-1]
     assert all(c.processed > 3000 and not c.rejected for c in est.counts.values()), est.counts
@@ -321,8 +321,10 @@ def test_imm_adds_a_stationary_hypothesis():
     f = conv.flat
     assert f['mode'] == 'imm' and f['models'] == ['rl', 'stationary']
     assert f['mean_sojourn_times'] == [10.0, 5.0]
-    assert np.allclose(np.array(f['model.stationary.process_noise']) * 1e4,
-                       f['model.rl.process_noise'])  # fmt: skip
+    Qs = np.array(f['model.stationary.process_noise']).reshape(15, 15)
+    Q = np.array(f['model.rl.process_noise']).reshape(15, 15)
+    D = np.diag([1.0] * 6 + [1e-2] * 6 + [1.0] * 3)
+    assert np.allclose(Qs, D @ Q @ D) and np.allclose(np.diag(Qs)[6:12] * 1e4, np.diag(Q)[6:12])
     cfg = parse_config(f)
     assert cfg.transition_rates is not None and len(cfg.models) == 2
 

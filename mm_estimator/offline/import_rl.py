@@ -7,8 +7,8 @@ too), each with the fields its ``_config`` vector selects and the message's cova
 is the table of RL keys and their names here (the README's "Coming from robot_localization").  A key
 that cannot be mapped is returned with why (:attr:`Conversion.unmapped`); a malformed value raises
 :class:`RLFormatError` naming the key.  ``imm=True`` adds the hypothesis ``stationary`` (RL's model with
-its process noise divided by :data:`STATIONARY_NOISE_DIVISOR`: a robot standing still, the answer to
-RL's #260) beside RL's, in mode imm with :data:`MEAN_SOJOURN_TIMES`.
+the process noise of its velocities and rates divided by :data:`STATIONARY_NOISE_DIVISOR`,
+:func:`stationary_noise`: a robot standing still, the answer to RL's #260) beside RL's, in mode imm with :data:`MEAN_SOJOURN_TIMES`.
 """
 
 from __future__ import annotations
@@ -109,6 +109,19 @@ UNMAPPED = {
     'gravitational_acceleration': "fixed at 9.80665 m/s² (RL's default)",
 }
 _SENSOR_KEY = re.compile(r'^(odom|pose|twist|imu)(\d+)(?:_(.*))?$')
+
+
+def stationary_noise(q: list[float]) -> list[float]:
+    """The ``stationary`` hypothesis' process noise: RL's Q_cfg as D Q_cfg D, D = 1 but
+    1/√STATIONARY_NOISE_DIVISOR on vx .. vyaw (their noise ÷ the divisor, still PSD); the accelerations keep
+    RL's noise (with theirs divided too, the IMM drifts on test2.bag: an overconfident constant
+    acceleration integrated into the position)."""
+    d = [1.0] * 15
+    for i in range(6, 12):
+        d[i] = STATIONARY_NOISE_DIVISOR**-0.5
+    if len(q) == 15:
+        return [v * d[i] * d[i] for i, v in enumerate(q)]
+    return [q[15 * a + b] * d[a] * d[b] for a in range(15) for b in range(15)]
 
 
 class RLFormatError(ValueError):
@@ -229,7 +242,7 @@ def convert(params: Mapping[str, Any], imm: bool = False) -> Conversion:
     if imm:
         flat.update({'mode': 'imm', 'min_probability': 1e-3, 'models': ['rl', 'stationary'],
                      'mean_sojourn_times': list(MEAN_SOJOURN_TIMES)})  # fmt: skip
-        still = dict(rl, process_noise=[v / STATIONARY_NOISE_DIVISOR for v in q])
+        still = dict(rl, process_noise=stationary_noise(q))
         models: dict[str, dict[str, Any]] = {
             'rl': dict(rl, prior=0.5),
             'stationary': dict(still, prior=0.5),
