@@ -72,6 +72,14 @@ COMMANDS = (
         '/clock; for users and tests without ros2 bag play.',
     ),
     Command(
+        'import-rl',
+        'mm_estimator.cli.import_rl',
+        "convert a robot_localization ekf/ukf node's parameters file",
+        "Convert a robot_localization ekf/ukf node's ros__parameters into this project's parameters "
+        "file: one omnidirectional model (RL's filter) and RL's sensors as measurements; unmapped "
+        'keys on stderr.',
+    ),
+    Command(
         'echo',
         'mm_estimator.cli.echo',
         'print the messages of a topic (ros2 topic echo)',

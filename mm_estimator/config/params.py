@@ -45,6 +45,7 @@ from mm_estimator.core.nonlinear import (
     lever_arm_quantities,
     parse_combination,
 )
+from mm_estimator.core.omnidirectional import TWO_D_STATES
 from mm_estimator.core.switching import generator_from_sojourn_times, generator_problem
 from mm_estimator.io.message_types import NAVSAT, message_type
 
@@ -91,6 +92,14 @@ class MeasurementConfig:
     """``noise: adaptive``: R by covariance matching about the reported R (``noise`` is then its source)."""
     adaptive_window: int = 20
     adaptive_bound: float = 100.0
+    remove_gravity: bool = False
+    """Imu linear_acceleration: gravity subtracted with the message's orientation (robot_localization's way)."""
+    differential: bool = False
+    """robot_localization's differential mode: consecutive poses -> a body-velocity measurement."""
+    relative: bool = False
+    """robot_localization's relative mode: the first pose subtracted."""
+    mounting_rpy: tuple[float, ...] = (0.0, 0.0, 0.0)
+    """Imu: the sensor's static mounting rotation (body -> sensor)."""
 
 
 @dataclass(frozen=True)
@@ -167,6 +176,8 @@ class Config:
     raw: dict[str, Any] = field(repr=False, default_factory=dict)
     transition_rates: np.ndarray | None = None
     """Mode imm in time: the generator Λ (M(dt) = e^{Λ dt}); None with a per-step transition_matrix."""
+    two_d_mode: bool = False
+    """robot_localization's two_d_mode (:func:`mm_estimator.core.omnidirectional.force_two_d`)."""
 
     @property
     def model_names(self) -> tuple[str, ...]:
@@ -245,6 +256,11 @@ def write_params_file(
 ) -> None:
     """Write a flat parameter dict as a ROS 2 parameters file (nested blocks) that rcl and this module
     read back unchanged: every string value double-quoted."""
+    Path(path).write_text(params_text(flat, node_name))
+
+
+def params_text(flat: Mapping[str, Any], node_name: str = NODE_NAME) -> str:
+    """The text :func:`write_params_file` writes."""
     tree: dict[str, Any] = {}
     for name, value in flat.items():
         node = tree
@@ -252,14 +268,12 @@ def write_params_file(
         for part in parents:
             node = node.setdefault(part, {})
         node[leaf] = value
-    Path(path).write_text(
-        yaml.dump(
-            quoted({node_name: {'ros__parameters': tree}}),
-            Dumper=QuotingDumper,
-            sort_keys=False,
-            default_flow_style=None,
-            width=10**6,
-        )
+    return yaml.dump(
+        quoted({node_name: {'ros__parameters': tree}}),
+        Dumper=QuotingDumper,
+        sort_keys=False,
+        default_flow_style=None,
+        width=10**6,
     )
 
 
@@ -396,6 +410,14 @@ def parse_config(flat: Mapping[str, Any]) -> Config:
         raise ConfigError('parameter measurements must list at least one measurement name')
     measurements = _noise_scales(r, names, measurements)
 
+    two_d = r.get(BANK, 'two_d_mode')
+    if two_d:
+        lacking = [m.name for m in models if not set(TWO_D_STATES) <= set(_quantities(m))]
+        if lacking:
+            raise ConfigError(
+                f'parameter two_d_mode is true, but models {lacking} lack some of the states '
+                f'{list(TWO_D_STATES)} it measures as 0 (use kind omnidirectional)'
+            )
     output = OutputConfig(*(r.get(OUTPUT, p.name) for p in OUTPUT.parameters))
     validation = _validation(r)
     unknown = sorted(k for k in flat if k not in r.used and not _left_to_others(k))
@@ -417,6 +439,7 @@ def parse_config(flat: Mapping[str, Any]) -> Config:
         validation,
         dict(flat),
         rates,
+        two_d,
     )
 
 
@@ -676,6 +699,7 @@ def _measurement(
         matrix = symmetric_psd(
             p + 'matrix', square(p + 'matrix', values, m_noise, diagonal_ok=False), definite=True
         )
+    differential, relative = _pose_mode(r, name, type_, fields, noise)
     return MeasurementConfig(
         name,
         topic,
@@ -694,6 +718,10 @@ def _measurement(
         adaptive=adaptive,
         adaptive_window=window,
         adaptive_bound=bound,
+        remove_gravity=_remove_gravity(r, name, type_, fields),
+        differential=differential,
+        relative=relative,
+        mounting_rpy=_mounting(r, name, type_, fields),
     )
 
 
@@ -721,6 +749,67 @@ def _noise_scales(
         else m
         for m in measurements
     ]
+
+
+def _mounting(r: _Values, name: str, type_: str, fields: Sequence[str]) -> tuple[float, ...]:
+    key = f'measurement.{name}.mounting_rpy'
+    rpy = tuple(float(a) for a in r.get(MEASUREMENT, 'mounting_rpy', name))
+    if not any(rpy):
+        return rpy
+    if type_ != 'sensor_msgs/msg/Imu' or len({f.rsplit('.', 1)[0] for f in fields}) != 1:
+        raise ConfigError(
+            f'parameter {key} applies to a sensor_msgs/msg/Imu measurement of one of its vectors '
+            f'(orientation, angular_velocity or linear_acceleration), got {type_} {list(fields)}'
+        )
+    return rpy
+
+
+def _pose_mode(
+    r: _Values, name: str, type_: str, fields: Sequence[str], noise: str
+) -> tuple[bool, bool]:
+    p = f'measurement.{name}.'
+    differential = r.get(MEASUREMENT, 'differential', name)
+    relative = r.get(MEASUREMENT, 'relative', name)
+    if not (differential or relative):
+        return False, False
+    if differential and relative:
+        raise ConfigError(f'parameters {p}differential and {p}relative: choose one')
+    key = p + ('differential' if differential else 'relative')
+    pose = {'pose.pose.', ''} if type_ != 'sensor_msgs/msg/Imu' else {''}
+    ok = type_ in (
+        'nav_msgs/msg/Odometry',
+        'geometry_msgs/msg/PoseWithCovarianceStamped',
+        'sensor_msgs/msg/Imu',
+    ) and all(
+        any(f == pre + q for pre in pose for q in ('position.x', 'position.y', 'position.z',
+            'orientation.roll', 'orientation.pitch', 'orientation.yaw'))
+        for f in fields
+    )  # fmt: skip
+    if not ok or (differential and type_ == 'sensor_msgs/msg/Imu'):
+        raise ConfigError(
+            f'parameter {key} applies to the pose fields of an Odometry or a '
+            f'PoseWithCovarianceStamped (relative also to an Imu orientation), got {type_} '
+            f'{list(fields)}'
+        )
+    if differential and noise != 'message':
+        raise ConfigError(
+            f"parameter {key}: the velocity covariance is the messages' (noise: message)"
+        )
+    return bool(differential), bool(relative)
+
+
+def _remove_gravity(r: _Values, name: str, type_: str, fields: Sequence[str]) -> bool:
+    p = f'measurement.{name}.remove_gravitational_acceleration'
+    if not r.get(MEASUREMENT, 'remove_gravitational_acceleration', name):
+        return False
+    if type_ != 'sensor_msgs/msg/Imu' or not all(
+        f.startswith('linear_acceleration.') for f in fields
+    ):
+        raise ConfigError(
+            f'parameter {p} applies to sensor_msgs/msg/Imu linear_acceleration fields only, '
+            f'got {type_} {list(fields)}'
+        )
+    return True
 
 
 def _quantities(model: MotionModel) -> tuple[str, ...]:

@@ -137,6 +137,15 @@ BANK = Block(
             (),
             'names of orientation topics used to rotate body-frame vectors (see `rotate_by`)',
         ),
+        Parameter(
+            'two_d_mode',
+            Type.BOOL,
+            False,
+            "robot_localization's `two_d_mode` (its forceTwoD): with every measurement, the states "
+            '`z, roll, pitch, vz, vroll, vpitch, az` are measured as 0 with variance 1e-6 (the '
+            "measurement's own rows on them dropped); every model must have those states "
+            '(`omnidirectional`)',
+        ),
     ),
 )
 
@@ -433,6 +442,42 @@ MEASUREMENT = Block(
             'body-frame vector (e.g. wheel-odometry `twist.twist.linear`), rotated into the world '
             "frame by that source's latest orientation: z_w = R_wb z_b, R_w = R_wb R R_wbᵀ. "
             'Measurements before the first orientation are rejected as `no_orientation`',
+        ),
+        Parameter(
+            'remove_gravitational_acceleration',
+            Type.BOOL,
+            False,
+            '`sensor_msgs/msg/Imu` `linear_acceleration` fields: subtract gravity as '
+            "robot_localization's `imuN_remove_gravitational_acceleration` does: a − R_wsᵀ (0, 0, "
+            "9.80665) with R_ws the message's own orientation (a message without one, "
+            '`orientation_covariance[0] = −1`, is rejected as `no_orientation`)',
+        ),
+        Parameter(
+            'mounting_rpy',
+            Type.DOUBLE_ARRAY,
+            (0.0, 0.0, 0.0),
+            "`sensor_msgs/msg/Imu`, fields of one vector: the sensor's static mounting rotation "
+            '[roll, pitch, yaw] body -> sensor (R_bs): orientation R_wb = R_ws R_bsᵀ, '
+            '`angular_velocity`/`linear_acceleration` u_b = R_bs u_s (gravity removed in the sensor '
+            'frame first), a message covariance R_bs C R_bsᵀ',
+            check=lambda v: '' if len(v) == 3 else f'must be [roll, pitch, yaw], got {list(v)}',
+        ),
+        Parameter(
+            'differential',
+            Type.BOOL,
+            False,
+            "robot_localization's `_differential`: pose fields (of an Odometry or a "
+            'PoseWithCovarianceStamped) turned into a body-velocity measurement of consecutive '
+            'poses, v = R_{k−1}ᵀ (p_k − p_{k−1})/dt, ω = rpy(R_{k−1}ᵀ R_k)/dt, covariance '
+            '(C_k + C_{k−1}) dt as RL gives it; `states` name the velocity states (`vx` .. `vyaw`); '
+            'the first pose gives none (`differential_first`)',
+        ),
+        Parameter(
+            'relative',
+            Type.BOOL,
+            False,
+            "robot_localization's `_relative`: the first pose subtracted, p' = R₀ᵀ (p − p₀), "
+            "R' = R₀ᵀ R (pose fields, or an Imu's orientation)",
         ),
         Parameter(
             'datum',

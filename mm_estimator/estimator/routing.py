@@ -43,6 +43,7 @@ from mm_estimator.io.messages import (
 )
 from mm_estimator.io.outputs import CdrOutputs
 from mm_estimator.io.raw_step import RawPath
+from mm_estimator.io.robot_localization import ImuReader, PoseModeReader, TwoDReader
 
 
 class Estimator:
@@ -78,11 +79,19 @@ class Estimator:
         self.topic_types: dict[str, str] = {}
         for m in cfg.measurements:
             self._add_topic(m.topic, m.type, f'measurement.{m.name}.topic')
-            reader = make_reader(m)
+            reader: Any = (
+                ImuReader(m)
+                if m.remove_gravity or any(m.mounting_rpy)
+                else PoseModeReader(m)
+                if m.differential or m.relative
+                else make_reader(m)
+            )
+            if cfg.two_d_mode:  # robot_localization's forceTwoD
+                reader = TwoDReader(reader, m.states)
             stream = Stream(
                 m,
                 reader,
-                self.bank.measurement_indices(m.states),
+                self.bank.measurement_indices(getattr(reader, 'states', m.states)),
                 reader.angle if reader.angle.any() else None,
                 StreamCounts(),
                 np.array(m.noise_scale) if m.noise_scale else None,
@@ -366,6 +375,8 @@ class Estimator:
                         f'measurement.{cfg.name}.frame_id expects {cfg.frame_id!r}',
                     )
             rotation = self.orientations[cfg.rotate_by].at(t, cfg) if cfg.rotate_by else None
+            if hasattr(stream.reader, 'set_stamp'):  # robot_localization's differential mode
+                stream.reader.set_stamp(t)
             z, R = stream.reader.read(values, rotation)
         except BadMessage as exc:
             counts.rejected[exc.reason] += 1
