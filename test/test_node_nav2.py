@@ -517,9 +517,12 @@ def test_without_tf2_msgs_one_warning_no_tf_everything_else_works(ros, env, tmp_
             60,
         ), node.text()
         time.sleep(0.3)
-        for k in range(1, 11):
+        # until ten outputs are back (a fix published before the node's side of the match is lost:
+        # the later ones are not)
+        for k in range(1, 401):
             pub.publish(pose_msg(T0 + k * 100_000_000, 0.1 * k, 0.0))
-            time.sleep(0.005)
+            if wait_for(lambda: len(odom) >= 10, 0.05):
+                break
         assert wait_for(lambda: len(odom) >= 10, 20), node.text()
         tf_publishers = [
             i.node_namespace
