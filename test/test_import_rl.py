@@ -67,6 +67,8 @@ def test_converted_jackal_file_lands_inside_rl_tolerance(which, tmp_path, capsys
 
 FULL = {
     'frequency': 30.0,
+    'publish_tf': False,
+    'transform_time_offset': 0.05,
     'sensor_timeout': 0.25,
     'two_d_mode': True,
     'map_frame': 'map',
@@ -135,7 +137,11 @@ def test_every_mapped_key():
     assert f['node.sensor_timeout'] == 0.25
     assert f['node.history_length'] == 0.5
     assert f['output.frame_id'] == 'map' and f['output.child_frame_id'] == 'base_footprint'
-    assert set(conv.unmapped) == {'frequency'}
+    # world_frame map: the global instance, publishing map -> odom (the nav2 table); frequency: the rate
+    assert f['output.world_frame'] == 'map' and f['output.odom_frame'] == 'odom'
+    assert f['output.rate'] == 30.0 and f['output.publish_on'] == 'rate'
+    assert f['output.publish_tf'] is False and f['output.transform_time_offset'] == 0.05
+    assert set(conv.unmapped) == set()
     cfg = parse_config(f)
     assert cfg.two_d_mode and cfg.models[0].states == om.STATES
     assert cfg.measurements[-1].remove_gravity
@@ -250,6 +256,8 @@ def test_pose_modes_are_checked():
         ({'odom0': '/o', 'odom0_config': _config(6), 'odom0_twist_rejection_threshold': 'x'},
          'odom0_twist_rejection_threshold'),
         ({'frequency': 30.0}, 'odom0'),
+        ({'odom0': '/o', 'odom0_config': _config(6), 'frequency': 0.0}, 'frequency'),
+        ({'odom0': '/o', 'odom0_config': _config(6), 'publish_tf': 'yes'}, 'publish_tf'),
     ],
 )  # fmt: skip
 def test_malformed_values_name_the_key(params, key):
@@ -278,10 +286,9 @@ def test_cli_lists_unmapped_on_stderr_and_strict_exits_2(tmp_path, capsys):
     assert main(['import-rl', str(src), '--output', str(out)]) == 0
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [
-        'import-rl: ekf_node: frequency not mapped: the node publishes per measurement on this '
-        "branch (output.rate with publish_on: rate is the nav2 issue's)",
         'import-rl: ekf_node: print_diagnostics not mapped: the node always publishes /diagnostics',
     ]
+    assert load_config(out).output.rate == 30.0 and load_config(out).output.publish_on == 'rate'
     assert load_config(out).measurements[0].states == ('vx', 'vyaw')
     out.unlink()
     assert main(['import-rl', str(src), '--output', str(out), '--strict']) == 2

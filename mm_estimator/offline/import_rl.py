@@ -71,6 +71,12 @@ TABLE: tuple[tuple[str, str, str], ...] = (
      'differs: RL predicts ahead after it; here it is when a topic\'s diagnostic WARNs'),
     ('`world_frame` (default `odom_frame`), `base_link_frame`',
      '`output.frame_id`, `output.child_frame_id`', '`map_frame`/`odom_frame` name the world'),
+    ('`world_frame`, `odom_frame`', '`output.world_frame`, `output.odom_frame`',
+     'world_frame map: the node publishes map -> odom (the global instance)'),
+    ('`frequency`', '`output.rate` with `output.publish_on: rate`',
+     "the outputs (and TF) at that rate, predicted to each tick, as RL's timer"),
+    ('`publish_tf`', '`output.publish_tf`', ''),
+    ('`transform_time_offset`', '`output.transform_time_offset`', ''),
     ('`smooth_lagged_data` + `history_length`', '`node.history_length`', ''),
 )  # fmt: skip
 
@@ -82,11 +88,8 @@ IGNORED = {
     'debug_out_file': 'no debug file here',
 }
 UNMAPPED = {
-    'frequency': 'the node publishes per measurement on this branch (output.rate with '
-    "publish_on: rate is the nav2 issue's)",
-    'publish_tf': 'the node publishes no TF on this branch (the nav2 issue)',
-    'transform_time_offset': 'no TF is published on this branch',
-    'transform_timeout': 'no TF lookups: mounting rotations are static parameters',
+    'transform_timeout': "RL's is how long a TF lookup blocks; here nothing blocks "
+    '(output.transform_max_age, default 0.5 s, bounds how far the bracketing transforms may be)',
     'filter_type': 'an EKF member answers (a UKF file gets the EKF of the same model)',
     'alpha': 'a UKF parameter; the member is an EKF',
     'kappa': 'a UKF parameter; the member is an EKF',
@@ -337,6 +340,17 @@ def convert(params: Mapping[str, Any], imm: bool = False) -> Conversion:
             _string(k, v)
     flat['output.frame_id'] = frames['world_frame'] or frames['odom_frame'] or 'odom'
     flat['output.child_frame_id'] = frames['base_link_frame'] or 'base_link'
+    flat['output.world_frame'] = flat['output.frame_id']
+    flat['output.odom_frame'] = frames['odom_frame'] or 'odom'
+    if (hz := take('frequency')) is not None:
+        rate = _number('frequency', hz)
+        if not rate > 0:
+            raise RLFormatError(f'frequency must be a positive number of Hz, got {hz!r}')
+        flat['output.rate'], flat['output.publish_on'] = rate, 'rate'
+    if (tf := take('publish_tf')) is not None:
+        flat['output.publish_tf'] = _flag('publish_tf', tf)
+    if (off := take('transform_time_offset')) is not None:
+        flat['output.transform_time_offset'] = _number('transform_time_offset', off)
     if (t := take('sensor_timeout')) is not None:
         flat['node.sensor_timeout'] = _number('sensor_timeout', t)
     if depth:
