@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import math
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -274,17 +274,7 @@ def replay(
         writer = BagWriter(
             output, {topics[k]: t for k, t in types.items()}, overwrite=overwrite, inputs=[bag]
         )
-        cdr = CdrOutputs(
-            OutputBuilder(
-                typestore_types,
-                cfg.model_names,
-                cfg.state,
-                cfg.output.frame_id,
-                cfg.output.child_frame_id,
-                labels,
-            ),
-            TYPESTORE.serialize_cdr,
-        )
+        cdr = contract_encoder(cfg, labels)
         conns = [(key, topics[key]) for key in TOPICS]
     J, n = len(cfg.models), len(cfg.state)
     kept: list[tuple[np.ndarray, ...]] = []
@@ -429,6 +419,20 @@ def replay(
 
 def _cat(parts: list[np.ndarray]) -> np.ndarray:
     return np.concatenate(parts) if len(parts) > 1 else parts[0]
+
+
+def contract_encoder(cfg: Config, labels: Sequence[str] = ()) -> CdrOutputs:
+    """The output contract's CDR encoder for this configuration (its models, state and frames;
+    ``labels``: the parameters estimated online), as replay and the smoothing replay write it."""
+    builder = OutputBuilder(
+        typestore_types,
+        cfg.model_names,
+        cfg.state,
+        cfg.output.frame_id,
+        cfg.output.child_frame_id,
+        labels,
+    )
+    return CdrOutputs(builder, TYPESTORE.serialize_cdr)
 
 
 def output_topics(cfg: Config) -> list[str]:

@@ -46,10 +46,10 @@ from mm_estimator.core.smoother import (
     floor_transition,
 )
 from mm_estimator.estimator.streams import Processed
-from mm_estimator.io.bagio import TYPESTORE, BagWriter, open_reader, typestore_types
-from mm_estimator.io.outputs import TOPICS, CdrOutputs, OutputBuilder, topic_names
+from mm_estimator.io.bagio import BagWriter, open_reader
+from mm_estimator.io.outputs import TOPICS, topic_names
 from mm_estimator.io.safety import GUARD, Interrupted, check_output_bag
-from mm_estimator.offline.replay import ReplayResult, replay
+from mm_estimator.offline.replay import ReplayResult, contract_encoder, replay
 
 WINDOW = 4096
 """Records per window of the temporary files (written, mapped and encoded a window at a time)."""
@@ -486,16 +486,7 @@ def _write(
     writer = cdr = None
     if output is not None:
         writer = BagWriter(output, _types(cfg), overwrite=overwrite, inputs=[bag])
-        cdr = CdrOutputs(
-            OutputBuilder(
-                typestore_types,
-                cfg.model_names,
-                cfg.state,
-                cfg.output.frame_id,
-                cfg.output.child_frame_id,
-            ),
-            TYPESTORE.serialize_cdr,
-        )
+        cdr = contract_encoder(cfg)
     best = np.zeros(J, np.int64)
     errors = _Errors(cfg, truth)
     kept: dict[str, list[np.ndarray]] = {}
