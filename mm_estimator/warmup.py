@@ -78,6 +78,9 @@ def warm_linear() -> None:
             k.step(state, ints, idx, np.zeros(m), R[0], angle, dt, 0.0, out, work, np.ones(J))
         k.run(x, P, prob, ints, reals, idx, np.zeros((3, m)), np.tile(R, (3, 1, 1)), angle,
               np.arange(1, 4, dtype=np.int64), -1, 0.0, np.empty((3, out.size)), work, np.ones(J))  # fmt: skip
+        k.run_recorded(x, P, prob, ints, reals, idx, np.zeros((3, m)), np.tile(R, (3, 1, 1)),
+                       angle, np.arange(1, 4, dtype=np.int64), -1, 0.0, np.empty((3, out.size)),
+                       work, np.ones(J), np.empty((3, J, n)), np.empty((3, J, n, n)))  # fmt: skip
     k.predict(x, P, ints, reals, 0.1)
     k.fuse(x, P, prob, n, np.empty(n), np.empty((n, n)))
     k.cholesky_inverse(np.eye(m), np.empty((m, m)), np.empty((m, m)))

@@ -77,6 +77,34 @@ def test_linear_members_equal_filterpy_rts(bag: str, params: str) -> None:
     assert np.abs(a['smoothed_probabilities'].sum(axis=1) - 1).max() < 1e-12
 
 
+@pytest.mark.parametrize('params', ['maneuver.yaml', 'maneuver_imm.yaml'])
+def test_compiled_forward_records_equal_one_at_a_time(
+    params: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The forward pass stepped by runs (kernel.run_recorded, as plain replay steps them) records what
+    the one-measurement-at-a-time forward pass records, to 1e-12, and the smoothed results agree."""
+    from mm_estimator.core import kernel
+
+    calls = []
+    inner = kernel.run_recorded
+
+    def counted(*args):  # type: ignore[no-untyped-def]
+        calls.append(len(args[6]))
+        return inner(*args)
+
+    monkeypatch.setattr(kernel, 'run_recorded', counted)
+    cfg = load_config(CONFIG / params)
+    fast = smooth_replay(BAGS / 'maneuver', cfg, keep=True).arrays
+    assert sum(calls) > 1000  # the runs really went through the compiled recorder
+    calls.clear()
+    slow = smooth_replay(BAGS / 'maneuver', cfg, keep=True, compiled_forward=False).arrays
+    assert not calls
+    assert np.array_equal(fast['stamps'], slow['stamps'])
+    for key in ('probabilities', 'mean', 'cov', 'X', 'P', 'smoothed_probabilities', 'smoothed_X'):
+        err = np.abs(fast[key] - slow[key]).max()
+        assert err <= 1e-12 * max(1.0, float(np.abs(slow[key]).max())), (key, err)
+
+
 UGV_STATIC = (
     (CONFIG / 'ugv.yaml')
     .read_text()

@@ -19,7 +19,7 @@ zero acceleration).  The measurement matrix H selects states by name and is shar
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -272,6 +272,10 @@ class FilterBank:
         self.priors = np.asarray(priors, float) / np.sum(priors)
         self._per_m: dict[int, _StepBuffers] = {}
         self._tables: dict[int, np.ndarray] = {}
+        self.record: Callable[[int], tuple[np.ndarray, np.ndarray]] | None = None
+        """None, or a function of K giving two arrays of at least K rows, (K, J, n) and (K, J, n, n),
+        into which :meth:`run` writes each step's filtered means and covariances (the smoothing
+        replay's forward records, :func:`kernel.run_recorded`)."""
         self.reset()
 
     @property
@@ -558,7 +562,7 @@ class FilterBank:
         buffers = self._per_m.get(m) or self._scratch(m)
         outs = np.empty((K, buffers.size))
         last = -1 if self.t_ns is None else self.t_ns
-        count, status = kernel.run(
+        args = (
             self._x,
             self._P,
             self._p,
@@ -575,6 +579,10 @@ class FilterBank:
             buffers.work,
             self._ones if scale is None else scale,
         )
+        if self.record is None:
+            count, status = kernel.run(*args)
+        else:
+            count, status = kernel.run_recorded(*args, *self.record(K))
         if count:
             self.accept(int(stamps[count - 1]), outs[count - 1, :J], outs[count - 1], count)
         return count, status, outs

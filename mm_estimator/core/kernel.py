@@ -814,6 +814,52 @@ def run(
 
 
 @njit(cache=True)
+def run_recorded(
+    x: np.ndarray,
+    P: np.ndarray,
+    prob: np.ndarray,
+    ints: np.ndarray,
+    reals: np.ndarray,
+    idx: np.ndarray,
+    Z: np.ndarray,
+    R: np.ndarray,
+    angle: np.ndarray,
+    stamps: np.ndarray,
+    last: int,
+    gate: float,
+    outs: np.ndarray,
+    work: np.ndarray,
+    scale: np.ndarray,
+    X_rec: np.ndarray,
+    P_rec: np.ndarray,
+) -> tuple[int, int]:
+    """:func:`run`, and after each UPDATED step k every model's filtered mean and covariance (union
+    space) copied into X_rec[k] (J, n) and P_rec[k] (J, n, n) (the smoothing replay's forward records;
+    rows of the steps not UPDATED are left as they were).  One :func:`run` of one measurement per step:
+    the same arithmetic as :func:`run` of the whole run."""
+    K = Z.shape[0]
+    J, n = x.shape
+    if X_rec.shape[0] < K or P_rec.shape[0] < K:
+        return 0, SIZE_MISMATCH
+    p = prob
+    t = last
+    for k in range(K):
+        Rk = R[k : k + 1] if R.shape[0] > 1 else R[0:1]
+        count, status = run(x, P, p, ints, reals, idx, Z[k : k + 1], Rk, angle,
+                            stamps[k : k + 1], t, gate, outs[k : k + 1], work, scale)  # fmt: skip
+        if count == 0:
+            return k, status
+        for j in range(J):
+            for a in range(n):
+                X_rec[k, j, a] = x[j, a]
+                for b in range(n):
+                    P_rec[k, j, a, b] = P[j, a, b]
+        p = outs[k, :J]
+        t = stamps[k]
+    return K, UPDATED
+
+
+@njit(cache=True)
 def _rows(work: np.ndarray, o: int, r: int) -> tuple[np.ndarray, int]:
     """Rows o .. o + r of the 2-d scratch (a view, no reshape), and the row after them."""
     return work[o : o + r], o + r

@@ -15,6 +15,7 @@ from scipy import special
 from tqdm import tqdm
 
 from mm_estimator.config.params import Config
+from mm_estimator.core.bank import FilterBank
 from mm_estimator.estimator.routing import Estimator
 from mm_estimator.estimator.streams import Processed, StepBatch
 from mm_estimator.io.bagio import (
@@ -203,22 +204,25 @@ def process_bag(
     bag: str | Path,
     cfg: Config,
     progress: bool = False,
-    on_step: Callable[[Processed], None] | None = None,
+    on_step: Callable[[Any], None] | None = None,
     batched: bool = False,
+    step_batches: bool = False,
 ) -> tuple[Estimator, Iterator[Any]]:
     """The bag's configured topics in stamp order, streamed; returns (estimator, processed-measurement
-    iterator: Processed, and with ``batched`` (not with ``on_step``) also StepBatch, runs of one
-    stream stepped by one compiled call).  The estimator's ``corrupt`` counts the messages that could
-    not be decoded."""
+    iterator: Processed, and with ``batched`` also StepBatch, runs of one stream stepped by one
+    compiled call).  ``on_step`` is called with each before it is given: with ``on_step`` the
+    iterator is batched only with ``step_batches`` and a linear bank (:class:`FilterBank`; the
+    smoothing replay's recorder reads the bank's :attr:`FilterBank.record` rows of a StepBatch).
+    The estimator's ``corrupt`` counts the messages that could not be decoded."""
     est = Estimator(cfg)
     for text in est.warnings:
         print(f'warning: {text}', file=sys.stderr)
     if on_step is None:
         return est, _messages(bag, est, progress, batched)
+    batches = batched and step_batches and isinstance(est.bank, FilterBank)
 
-    def run() -> Iterator[Processed]:
-        for p in _messages(bag, est, progress):
-            assert isinstance(p, Processed)  # not batched: one Processed per measurement
+    def run() -> Iterator[Processed | StepBatch]:
+        for p in _messages(bag, est, progress, batches):
             on_step(p)
             yield p
 
@@ -235,10 +239,11 @@ def replay(
     output: str | Path | None = None,
     overwrite: bool = False,
     progress: bool = False,
-    on_step: Callable[[Processed], None] | None = None,
+    on_step: Callable[[Any], None] | None = None,
     keep: bool = True,
     output_rate: float = 0.0,
     on_start: Callable[[Estimator], None] | None = None,
+    step_batches: bool = False,
 ) -> ReplayResult:
     """Replay a bag; write the output contract to ``output`` (MCAP rosbag2) when given.
 
@@ -255,11 +260,14 @@ def replay(
     ``output.rate`` timer publishes them.
 
     ``on_start`` is called with the estimator before the first measurement (the smoother's recorder
-    reads its bank after each ``on_step``)."""
+    reads its bank after each ``on_step``); with ``step_batches`` a linear bank's runs of one stream
+    are stepped by one compiled call and ``on_step`` also gets their StepBatch (:func:`process_bag`)."""
     if output is not None:
         check_output_bag(output, overwrite, [bag], output_topics(cfg))
     labels = parameter_labels(cfg.models)
-    est, steps = process_bag(bag, cfg, progress, on_step, batched=not labels and not output_rate)
+    est, steps = process_bag(
+        bag, cfg, progress, on_step, not labels and not output_rate, step_batches
+    )
     if on_start is not None:
         on_start(est)
     if output_rate > 0:

@@ -45,7 +45,7 @@ from mm_estimator.core.smoother import (
     backward_step,
     floor_transition,
 )
-from mm_estimator.estimator.streams import Processed
+from mm_estimator.estimator.streams import Processed, StepBatch
 from mm_estimator.io.bagio import BagWriter, open_reader
 from mm_estimator.io.outputs import TOPICS, topic_names
 from mm_estimator.io.safety import GUARD, Interrupted, check_output_bag
@@ -120,6 +120,20 @@ class Store:
         self._used = 0
         self._file: Any = None
 
+    def extend(self, K: int, values: dict[str, Any]) -> None:
+        """K records at once, field name -> (K, ...) values (windows written out as they fill)."""
+        done = 0
+        while done < K:
+            if self._used == WINDOW:
+                self.flush()
+            take = min(K - done, WINDOW - self._used)
+            rows = self._buf[self._used : self._used + take]
+            for key, v in values.items():
+                rows[key] = v if np.ndim(v) == 0 else v[done : done + take]
+            self._used += take
+            self.count += take
+            done += take
+
     def append(self) -> np.void:
         """The next record (filled by the caller), written out when the window is full."""
         if self._used == WINDOW:
@@ -187,6 +201,24 @@ class Fuser:
         bank.probabilities = np.array(p, float)
         bank._fused_cache = None
         mean[:], cov[:] = bank.fused()
+
+
+class Recorder:
+    """The arrays a linear bank's :meth:`~FilterBank.run` records each step's filtered means and
+    covariances into (:attr:`FilterBank.record`), grown to the longest run."""
+
+    def __init__(self) -> None:
+        self.X = np.zeros((0, 0, 0))
+        self.P = np.zeros((0, 0, 0, 0))
+
+    def rows(self, J: int, n: int) -> Any:
+        def rows(K: int) -> tuple[np.ndarray, np.ndarray]:
+            if len(self.X) < K:
+                size = max(K, 2 * len(self.X))
+                self.X, self.P = np.zeros((size, J, n)), np.zeros((size, J, n, n))
+            return self.X, self.P
+
+        return rows
 
 
 def union_estimates(bank: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -268,17 +300,21 @@ def smooth_replay(
     progress: bool = False,
     keep: bool = False,
     tmpdir: str | Path | None = None,
+    compiled_forward: bool = True,
 ) -> SmoothResult:
     """Replay ``bag``, smooth it, and write the filtered and smoothed contracts to ``output``.
 
     ``keep``: also return the per-step arrays (stamps, filtered and smoothed probabilities, fused means
     and covariances, per-model means and covariances): for tests and small bags; otherwise nothing per
-    step stays in RAM.  The temporary files go to ``tmpdir`` (default: the system's) and are removed."""
+    step stays in RAM.  The temporary files go to ``tmpdir`` (default: the system's) and are removed.
+    ``compiled_forward`` (a linear bank): the forward pass steps runs of one stream in one compiled
+    call that records every step (:func:`kernel.run_recorded`), as plain replay steps them; False: one
+    measurement at a time (the records are the same)."""
     check_smoothable(cfg)
     if output is not None:
         check_output_bag(output, overwrite, [bag], output_topics(cfg))
     with tempfile.TemporaryDirectory(prefix='mm_smooth_', dir=tmpdir) as tmp:
-        return _smooth(bag, cfg, Path(tmp), output, overwrite, progress, keep)
+        return _smooth(bag, cfg, Path(tmp), output, overwrite, progress, keep, compiled_forward)
 
 
 def _smooth(
@@ -289,30 +325,48 @@ def _smooth(
     overwrite: bool,
     progress: bool,
     keep: bool,
+    compiled_forward: bool,
 ) -> SmoothResult:
     holder: dict[str, Any] = {}
     fwd: Store | None = None
+    recorder = Recorder()
 
-    def on_step(p: Processed) -> None:
+    def on_step(p: Processed | StepBatch) -> None:
         nonlocal fwd
         if fwd is None:  # the estimator's bank is known at the first step
             bank = holder['bank'] = _current_bank()
             fdt, bdt = _dtypes(bank.J, bank.n, bank.nf)
             holder['bdt'] = bdt
             fwd = Store(tmp / 'forward.bin', fdt)
-        bank = holder['bank']
+        if isinstance(p, StepBatch):  # a run stepped by kernel.run_recorded: its rows of the recorder
+            K = len(p)
+            fwd.extend(
+                K,
+                {
+                    't': p.stamps_ns,
+                    'restart': 0,
+                    'mu': p.probabilities,
+                    'mean': p.means,
+                    'cov': p.covariances,
+                    'X': recorder.X[:K],
+                    'P': recorder.P[:K],
+                },
+            )
+            return
         rec = fwd.append()
         rec['t'] = p.stamp_ns
         rec['restart'] = p.status != 'updated'
         rec['mu'] = p.probabilities
         rec['mean'] = p.mean
         rec['cov'] = p.covariance
-        X, P = union_estimates(bank)
+        X, P = union_estimates(holder['bank'])
         rec['X'] = X
         rec['P'] = P
 
     def on_start(est: Any) -> None:
         made.append(est)
+        if compiled_forward and isinstance(est.bank, FilterBank):
+            est.bank.record = recorder.rows(est.bank.J, est.bank.n)
 
     made: list[Any] = []
 
@@ -320,7 +374,14 @@ def _smooth(
         return made[-1].bank
 
     result = replay(
-        bag, cfg, None, progress=progress, on_step=on_step, keep=False, on_start=on_start
+        bag,
+        cfg,
+        None,
+        progress=progress,
+        on_step=on_step,
+        keep=False,
+        on_start=on_start,
+        step_batches=compiled_forward,
     )
     if fwd is None or fwd.count == 0:
         if output is not None:  # an empty bag, as plain replay writes
