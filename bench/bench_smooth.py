@@ -1,7 +1,8 @@
 """Smoothing replay (``replay --smooth``) against plain replay, side by side (prints; asserts nothing).
 
 1. Time on the 20k jittered bag of ``bench_replay.py`` (PoseWithCovarianceStamped fixes, dt 10 ms ± 5 %, J = 3
-   maneuver models, floored and imm): plain replay, the smoothing replay, and of it the backward pass alone.
+   maneuver models, floored and imm): plain replay, the smoothing replay, and of it the backward pass alone;
+   the smoothing replay with its forward pass in compiled runs (the default) and one measurement at a time.
 2. Peak RSS (ru_maxrss, each run in a fresh process) of plain replay and of the smoothing replay on the bags
    of ``bench_memory.py`` (PointStamped fixes, J = 3) of 10^4, 10^5, 10^6 measurements; no output bag.
 Run: ``python bench/bench_smooth.py [--sizes 10000 100000 1000000]``.
@@ -41,7 +42,7 @@ t0 = time.perf_counter()
 if what == 'plain':
     n = replay(bag, cfg, keep=False).processed
 else:
-    n = S.smooth_replay(bag, cfg).replay.processed
+    n = S.smooth_replay(bag, cfg, compiled_forward=what == 'smooth').replay.processed
 dt = time.perf_counter() - t0
 print(n, dt, spent[0], resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 """
@@ -64,23 +65,32 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         bag = Path(tmp) / 'jittered'
         jittered_bag(bag)
-        print('20k jittered bag, J = 3 (times in s)')
-        print(f'{"params":>18s} {"replay":>8s} {"smooth":>8s} {"backward":>9s} {"forward":>8s}')
+        print('20k jittered bag, J = 3 (times in s); forward: compiled runs | one at a time')
+        print(
+            f'{"params":>18s} {"replay":>8s} {"smooth":>8s} {"backward":>9s} {"forward":>8s}'
+            f' | {"smooth":>8s} {"backward":>9s} {"forward":>8s}'
+        )
         for params in ('maneuver.yaml', 'maneuver_imm.yaml'):
             p = str(ROOT / 'config' / params)
             _, plain, _, _ = run(bag, p, 'plain')
             _, smooth, back, _ = run(bag, p, 'smooth')
-            print(f'{params:>18s} {plain:8.3f} {smooth:8.3f} {back:9.3f} {smooth - back:8.3f}')
+            _, smooth1, back1, _ = run(bag, p, 'smooth-one-at-a-time')
+            print(
+                f'{params:>18s} {plain:8.3f} {smooth:8.3f} {back:9.3f} {smooth - back:8.3f}'
+                f' | {smooth1:8.3f} {back1:9.3f} {smooth1 - back1:8.3f}'
+            )
         print(
-            f'\n{"messages":>10s} {"replay MB":>10s} {"smooth MB":>10s} {"ratio":>6s} {"smooth s":>9s}'
+            f'\n{"messages":>10s} {"replay MB":>10s} {"smooth MB":>10s} {"ratio":>6s}'
+            f' {"replay s":>9s} {"smooth s":>9s}'
         )
         for n in args.sizes:
             bag = Path(tmp) / f'b{n}'
             write_bag(bag, n)
-            _, _, _, plain_mb = run(bag, json.dumps(PARAMS), 'plain')
+            _, tp, _, plain_mb = run(bag, json.dumps(PARAMS), 'plain')
             _, t, _, smooth_mb = run(bag, json.dumps(PARAMS), 'smooth')
             print(
-                f'{n:10d} {plain_mb:10.1f} {smooth_mb:10.1f} {smooth_mb / plain_mb:6.2f} {t:9.1f}'
+                f'{n:10d} {plain_mb:10.1f} {smooth_mb:10.1f} {smooth_mb / plain_mb:6.2f}'
+                f' {tp:9.1f} {t:9.1f}'
             )
             subprocess.run(['rm', '-rf', str(bag)], check=True)
     return 0

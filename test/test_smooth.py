@@ -114,13 +114,22 @@ UGV_STATIC = (
 )
 
 
-def test_ekf_member_equals_extended_rts_written_here() -> None:
-    """An EKF member (unicycle) in static mode: the extended RTS with the forward pass's f, F, Q (the
-    model's own transition at the filtered estimate), angles wrapped, to 1e-9."""
-    cfg, res = _smoothed('ugv', 'ugv.yaml', UGV_STATIC)
+UGV_FLOORED = (
+    (CONFIG / 'ugv.yaml')
+    .read_text()
+    .replace('mode: imm', 'mode: floored')
+    .replace('    mean_sojourn_times:', '    # ')
+)
+
+
+@pytest.mark.parametrize(('text', 'j'), [(UGV_STATIC, 0), (UGV_FLOORED, 1)])
+def test_ekf_member_equals_extended_rts_written_here(text: str, j: int) -> None:
+    """An EKF member (unicycle; static: no_slip, floored: slip) : the extended RTS with the forward
+    pass's f, F, Q (the model's own transition at the filtered estimate), angles wrapped, to 1e-9."""
+    assert 'mode: imm' not in text and 'mean_sojourn_times' not in text
+    cfg, res = _smoothed('ugv', 'ugv.yaml', text)
     a = res.arrays
     t = a['stamps']
-    j = 0
     model = cfg.models[j]
     s = _own(cfg, j)
     yaw = list(model.states).index('yaw')
@@ -247,7 +256,8 @@ def test_imm_smoother_against_exact_enumeration() -> None:
     data say about m_k other than through m_{k+1}.  With two models that both explain these data (exact
     p(agile) 0.35-0.45) that costs up to 0.14 (measured): tolerance 0.15 on the probabilities; the
     smoothed probabilities must still be closer on average to the exact smoothed ones than the filtered
-    ones are, and the smoothed fused mean within 0.1 of the exact one (R = 0.25: 0.2 σ)."""
+    ones are, and the smoothed fused mean within 0.25 of the exact smoothed standard deviation
+    (measured 0.17)."""
     cfg = _config_text(TWO_MODELS)
     rng = np.random.default_rng(4)
     N = 10
@@ -321,13 +331,23 @@ def _true_models(bag: str, stamps: np.ndarray, names: tuple[str, ...]) -> np.nda
     return np.where(at >= 0, ms_a[np.clip(at, 0, None)], -1)
 
 
-def _switch_delays(p: np.ndarray, true: np.ndarray, t: np.ndarray) -> list[float]:
-    """Per true switch: seconds until the true model's probability first crosses 0.5."""
+def _switch_delays(
+    p: np.ndarray, true: np.ndarray, t: np.ndarray, hold: float = 0.0
+) -> list[float]:
+    """Per true switch: seconds until the true model's probability first crosses 0.5 (the issue's
+    rule), or with ``hold`` > 0 first crosses 0.5 and stays above it for ``hold`` seconds (a spike of
+    one update that falls back is not a detection)."""
     out = []
     for k in np.flatnonzero(true[1:] != true[:-1]) + 1:
         m = true[k]
-        later = np.flatnonzero(p[k:, m] > 0.5)
-        out.append(float(t[k + later[0]] - t[k]) if len(later) else math.inf)
+        above = p[k:, m] > 0.5
+        tk = t[k:]
+        found = math.inf
+        for i in np.flatnonzero(above):
+            if hold <= 0.0 or above[i : np.searchsorted(tk, tk[i] + hold, side='right')].all():
+                found = float(tk[i] - t[k])
+                break
+        out.append(found)
     return out
 
 
@@ -353,24 +373,39 @@ def test_maneuver_smoothing_gains(params: str) -> None:
     assert len(df) == 10
     assert all(s_ <= f_ for s_, f_ in zip(ds, df))
     assert np.mean(ds) < np.mean(df)
+    # the same with the held crossing (0.1 s above 0.5)
+    dfh, dsh = _switch_delays(a['probabilities'], true, t, 0.1), _switch_delays(
+        a['smoothed_probabilities'], true, t, 0.1
+    )
+    assert all(s_ <= f_ for s_, f_ in zip(dsh, dfh))
+    assert np.mean(dsh) < np.mean(dfh)
 
 
 def test_ugv_smoothed_probabilities() -> None:
     """ugv (imm, EKF members): smoothed position RMSE <= 70% of the filtered one, the smoothed slip
-    probabilities closer to the truth (Brier score), and both slip episodes found by the smoothed
-    probabilities within 1.1 s (the first 0.24 s earlier than filtered, the second 0.26 s later: README)."""
+    probabilities closer to the truth (Brier score), and every switch found no later by the smoothed
+    probabilities with the held crossing (0.1 s above 0.5), the slip starts earlier.  By the first
+    crossing alone, the second slip start is found later after smoothing: the filtered crossing there
+    is one GNSS fix's spike (p(slip) 0.61 from the fix at 22.80 s; the wheel odometry at 22.85 and
+    22.90 s takes it back to 0.36 and 0.16; above 0.5 again from the fix at 23.20 s), which the
+    smoothed probability, rising steadily, does not have (README)."""
     cfg, res = _smoothed('ugv', 'ugv.yaml')
     s = res.summary()
     assert s['smoothed_position_rmse'] <= 0.7 * s['filtered_position_rmse']
     a = res.arrays
+    pf, ps = a['probabilities'], a['smoothed_probabilities']
     true = _true_models('ugv', a['stamps'], cfg.model_names)
-    assert _brier(a['smoothed_probabilities'], true) < _brier(a['probabilities'], true)
+    assert _brier(ps, true) < _brier(pf, true)
     t = a['stamps'] * 1e-9
-    df = _switch_delays(a['probabilities'], true, t)[::2]  # the slip starts
-    ds = _switch_delays(a['smoothed_probabilities'], true, t)[::2]
-    assert len(df) == 2
-    assert max(ds) <= 1.1
+    df, ds = _switch_delays(pf, true, t), _switch_delays(ps, true, t)
+    dfh, dsh = _switch_delays(pf, true, t, 0.1), _switch_delays(ps, true, t, 0.1)
+    assert len(df) == 4  # slip start, end, start, end
+    assert all(s_ <= f_ for s_, f_ in zip(dsh, dfh))
+    assert dsh[0] < dfh[0] and dsh[2] < dfh[2]  # the slip starts: earlier
     assert ds[0] < df[0]
+    # the second start's first filtered crossing is a spike: it does not hold for 0.1 s
+    assert df[2] < dfh[2] - 0.2
+    assert ds[2] == dsh[2]  # the smoothed crossing holds
 
 
 def test_cli_smooth_writes_both_contracts(tmp_path: Path) -> None:

@@ -116,6 +116,38 @@ def backward_probabilities(
 
 
 @njit(cache=True)
+def _solve_spd(A: np.ndarray, C: np.ndarray, G: np.ndarray) -> bool:
+    """G = C A⁻¹ (C, G (n, d); A (d, d) symmetric positive definite) by A's Cholesky factor A = L Lᵀ:
+    per row, L y = c, Lᵀ g = y.  False (G unset) when A is not positive definite."""
+    d = A.shape[0]
+    L = np.zeros((d, d))
+    for a in range(d):
+        for b in range(a + 1):
+            v = A[a, b]
+            for c in range(b):
+                v -= L[a, c] * L[b, c]
+            if a == b:
+                if not v > 0.0:
+                    return False
+                L[a, a] = math.sqrt(v)
+            else:
+                L[a, b] = v / L[b, b]
+    y = np.zeros(d)
+    for r in range(C.shape[0]):
+        for a in range(d):
+            v = C[r, a]
+            for c in range(a):
+                v -= L[a, c] * y[c]
+            y[a] = v / L[a, a]
+        for a in range(d - 1, -1, -1):
+            v = y[a]
+            for c in range(a + 1, d):
+                v -= L[c, a] * G[r, c]
+            G[r, a] = v / L[a, a]
+    return True
+
+
+@njit(cache=True)
 def pair_rts(
     i: int,
     j: int,
@@ -200,9 +232,17 @@ def pair_rts(
     for p in range(d):
         for q in range(d):
             dP[p, q] = Ps1[sj[p], sj[q]] - Pm[p, q]
-    # G = C (P⁻)⁻¹: solve P⁻ Gᵀ = Cᵀ
-    G = np.linalg.solve(Pm, C.T).T
-    GdP = G @ dP
+    # G = C (P⁻)⁻¹: each row g of G solves P⁻ g = c (P⁻ = L Lᵀ: L y = c, Lᵀ g = y)
+    G = np.zeros((n, d))
+    if not _solve_spd(Pm, C, G):
+        G = np.linalg.solve(Pm, C.T).T  # P⁻ not positive definite: LU
+    GdP = np.zeros((n, d))
+    for a in range(n):
+        for q in range(d):
+            v = 0.0
+            for e in range(d):
+                v += G[a, e] * dP[e, q]
+            GdP[a, q] = v
     for a in range(n):
         xo[a] = 0.0
         for c in range(n):
