@@ -374,8 +374,9 @@ def test_maneuver_smoothing_gains(params: str) -> None:
     assert all(s_ <= f_ for s_, f_ in zip(ds, df))
     assert np.mean(ds) < np.mean(df)
     # the same with the held crossing (0.1 s above 0.5)
-    dfh, dsh = _switch_delays(a['probabilities'], true, t, 0.1), _switch_delays(
-        a['smoothed_probabilities'], true, t, 0.1
+    dfh, dsh = (
+        _switch_delays(a['probabilities'], true, t, 0.1),
+        _switch_delays(a['smoothed_probabilities'], true, t, 0.1),
     )
     assert all(s_ <= f_ for s_, f_ in zip(dsh, dfh))
     assert np.mean(dsh) < np.mean(dfh)

@@ -235,7 +235,7 @@ def pair_rts(
     # G = C (P⁻)⁻¹: each row g of G solves P⁻ g = c (P⁻ = L Lᵀ: L y = c, Lᵀ g = y)
     G = np.zeros((n, d))
     if not _solve_spd(Pm, C, G):
-        G = np.linalg.solve(Pm, C.T).T  # P⁻ not positive definite: LU
+        G[:] = np.linalg.solve(Pm, C.T).T  # P⁻ not positive definite: LU
     GdP = np.zeros((n, d))
     for a in range(n):
         for q in range(d):

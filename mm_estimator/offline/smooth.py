@@ -338,7 +338,9 @@ def _smooth(
             fdt, bdt = _dtypes(bank.J, bank.n, bank.nf)
             holder['bdt'] = bdt
             fwd = Store(tmp / 'forward.bin', fdt)
-        if isinstance(p, StepBatch):  # a run stepped by kernel.run_recorded: its rows of the recorder
+        if isinstance(
+            p, StepBatch
+        ):  # a run stepped by kernel.run_recorded: its rows of the recorder
             K = len(p)
             fwd.extend(
                 K,
