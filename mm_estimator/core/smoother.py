@@ -116,38 +116,6 @@ def backward_probabilities(
 
 
 @njit(cache=True)
-def _solve_spd(A: np.ndarray, C: np.ndarray, G: np.ndarray) -> bool:
-    """G = C A⁻¹ (C, G (n, d); A (d, d) symmetric positive definite) by A's Cholesky factor A = L Lᵀ:
-    per row, L y = c, Lᵀ g = y.  False (G unset) when A is not positive definite."""
-    d = A.shape[0]
-    L = np.zeros((d, d))
-    for a in range(d):
-        for b in range(a + 1):
-            v = A[a, b]
-            for c in range(b):
-                v -= L[a, c] * L[b, c]
-            if a == b:
-                if not v > 0.0:
-                    return False
-                L[a, a] = math.sqrt(v)
-            else:
-                L[a, b] = v / L[b, b]
-    y = np.zeros(d)
-    for r in range(C.shape[0]):
-        for a in range(d):
-            v = C[r, a]
-            for c in range(a):
-                v -= L[a, c] * y[c]
-            y[a] = v / L[a, a]
-        for a in range(d - 1, -1, -1):
-            v = y[a]
-            for c in range(a + 1, d):
-                v -= L[c, a] * G[r, c]
-            G[r, a] = v / L[a, a]
-    return True
-
-
-@njit(cache=True)
 def pair_rts(
     i: int,
     j: int,
@@ -165,18 +133,37 @@ def pair_rts(
     x0: np.ndarray,
     P0: np.ndarray,
     mixed: bool,
+    W: np.ndarray,
 ) -> None:
     """One (extended) RTS step from model i's filtered (X[i], P[i]) at k, through model j's F, Q, b, to
     model j's smoothed (xs1, Ps1) at k+1, into xo, Po on model i's states (union space, zero elsewhere).
 
     y = x̂ᵢ on i's states, x̂ʲ on the states only j has (zero cross-covariance), angles of i unwrapped about
-    j's; P⁻ = F P_y Fᵀ + Q, G = P_y Fᵀ (P⁻)⁻¹ on j's states; y|N = y + G wrap(xs1 − F y − b),
-    P_y|N = P_y + G (Ps1 − P⁻) Gᵀ."""
+    j's; P⁻ = F P_y Fᵀ + Q, G = P_y Fᵀ (P⁻)⁻¹ on j's states (P⁻ = L Lᵀ, G = P_y Fᵀ L⁻ᵀ L⁻¹:
+    :func:`kernel.cholesky_inverse`, :func:`kernel.gain`); y|N = y + G wrap(xs1 − F y − b),
+    P_y|N = P_y + G (Ps1 − P⁻) Gᵀ.  ``W``: scratch, (2 + 10 n, n) at least."""
     n = X.shape[1]
     sj = np.flatnonzero(own[j])
     d = sj.shape[0]
-    y = np.zeros(n)
-    Py = np.zeros((n, n))
+    y = W[0]
+    dx = W[1, :d]
+    o = 2
+    Py = W[o : o + n]
+    C = W[o + n : o + 2 * n, :d]
+    C0 = W[o + 2 * n : o + 3 * n, :d]
+    G = W[o + 3 * n : o + 4 * n, :d]
+    GdP = W[o + 4 * n : o + 5 * n, :d]
+    o += 5 * n
+    Pm = W[o : o + d, :d]
+    dP = W[o + d : o + 2 * d, :d]
+    o += 2 * d
+    L = W[o : o + d, :d]
+    Linv = W[o + d : o + 2 * d, :d]
+    Sinv = W[o + 2 * d : o + 3 * d, :d]
+    for a in range(n):
+        y[a] = 0.0
+        for c in range(n):
+            Py[a, c] = 0.0
     for a in range(n):
         if own[i, a]:
             v = X[i, a]
@@ -192,16 +179,13 @@ def pair_rts(
             elif (not own[i, a]) and (not own[i, c]) and own[j, a] and own[j, c]:
                 Py[a, c] = P[j, a, c]
     # C = P_y Fᵀ restricted to j's columns (n, d); P⁻ = F C + Q (d, d)
-    C = np.zeros((n, d))
     for a in range(n):
         for q in range(d):
             s = 0.0
             for e in range(n):
                 s += Py[a, e] * F[j, sj[q], e]
             C[a, q] = s
-    Pm = np.zeros((d, d))
     if mixed:  # the forward pass's own prior of model j: F P⁰ʲ Fᵀ + Q
-        C0 = np.zeros((n, d))
         for a in range(n):
             for q in range(d):
                 s = 0.0
@@ -221,22 +205,20 @@ def pair_rts(
             v = 0.5 * (Pm[p, q] + Pm[q, p])
             Pm[p, q] = v
             Pm[q, p] = v
-    dx = np.zeros(d)
     for p in range(d):
         s = b[j, sj[p]]
         for e in range(n):
             s += F[j, sj[p], e] * (x0[e] if mixed else y[e])
         v = xs1[sj[p]] - s
         dx[p] = _wrap(v) if angle[sj[p]] else v
-    dP = np.zeros((d, d))
     for p in range(d):
         for q in range(d):
             dP[p, q] = Ps1[sj[p], sj[q]] - Pm[p, q]
-    # G = C (P⁻)⁻¹: each row g of G solves P⁻ g = c (P⁻ = L Lᵀ: L y = c, Lᵀ g = y)
-    G = np.zeros((n, d))
-    if not _solve_spd(Pm, C, G):
-        G[:] = np.linalg.solve(Pm, C.T).T  # P⁻ not positive definite: LU
-    GdP = np.zeros((n, d))
+    # G = C (P⁻)⁻¹ = C L⁻ᵀ L⁻¹
+    if math.isnan(kernel.cholesky_inverse(Pm, Linv, L)):
+        G[:, :] = np.linalg.solve(np.ascontiguousarray(Pm), np.ascontiguousarray(C.T)).T
+    else:
+        kernel.gain(C, Linv, Sinv, G, n, d)
     for a in range(n):
         for q in range(d):
             v = 0.0
@@ -296,18 +278,22 @@ def backward_step(
     Po = np.zeros((n, n))
     XP = np.zeros((J, n))
     PP = np.zeros((J, n, n))
+    W = np.empty((2 + 10 * n, max(n, 1)))
     for i in range(J):
         for a in range(n):
             Xs[i, a] = 0.0
             for c in range(n):
                 Ps[i, a, c] = 0.0
-        js = np.arange(J) if interact else np.array([i])
         w = 0.0
-        for j in js:
+        for j in range(J):
+            if not interact and j != i:
+                continue
             lij = lam[i, j] if interact else 1.0
             if lij <= 0.0 and j != i:
                 continue
-            pair_rts(i, j, X, P, F, Q, b, own, angle, Xs1[j], Ps1[j], xo, Po, X0[j], P0[j], mixed)
+            pair_rts(
+                i, j, X, P, F, Q, b, own, angle, Xs1[j], Ps1[j], xo, Po, X0[j], P0[j], mixed, W
+            )
             for a in range(n):
                 if angle[a] and own[i, a]:
                     xo[a] = X[i, a] + _wrap(xo[a] - X[i, a])
@@ -316,13 +302,17 @@ def backward_step(
             w += max(lij, 0.0)
         if w <= 0.0:
             continue
-        for j in js:
+        for j in range(J):
+            if not interact and j != i:
+                continue
             lij = (lam[i, j] if interact else 1.0) / w
             if lij <= 0.0:
                 continue
             for a in range(n):
                 Xs[i, a] += lij * XP[j, a]
-        for j in js:
+        for j in range(J):
+            if not interact and j != i:
+                continue
             lij = (lam[i, j] if interact else 1.0) / w
             if lij <= 0.0:
                 continue
