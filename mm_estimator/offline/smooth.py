@@ -1,9 +1,11 @@
 """Offline fixed-interval smoothing of a replay (``mm-estimator replay BAG --params FILE --smooth``).
 
-1. The forward pass is replay's (:func:`~mm_estimator.offline.replay.replay`, one step per measurement);
-   after each processed measurement its stamp, the filtered probabilities, the fused estimate and every
-   model's filtered mean and covariance (union space) are appended to a temporary file, written a chunk
-   at a time (RAM stays flat in bag length).
+1. The forward pass is replay's (:func:`~mm_estimator.offline.replay.replay`; a bank of linear models
+   with constant tables steps runs of one stream in one compiled call that records every step,
+   :func:`~mm_estimator.core.kernel.run_recorded`, other banks one measurement at a time); each
+   processed measurement's stamp, filtered probabilities, fused estimate and every model's filtered
+   mean and covariance (union space) are appended to a temporary file, written a chunk at a time (RAM
+   stays flat in bag length).
 2. The backward pass (:mod:`mm_estimator.core.smoother`) reads that file memory mapped, a window at a
    time from the end (each window unmapped after use), and writes the smoothed quantities to a second
    temporary file:
@@ -338,9 +340,8 @@ def _smooth(
             fdt, bdt = _dtypes(bank.J, bank.n, bank.nf)
             holder['bdt'] = bdt
             fwd = Store(tmp / 'forward.bin', fdt)
-        if isinstance(
-            p, StepBatch
-        ):  # a run stepped by kernel.run_recorded: its rows of the recorder
+        if isinstance(p, StepBatch):
+            # a run stepped by kernel.run_recorded: the recorder holds its rows of X, P
             K = len(p)
             fwd.extend(
                 K,
