@@ -112,6 +112,8 @@ class OrientationSourceConfig:
     mounting_rpy: tuple[float, float, float]
     max_age: float = 0.0
     """Seconds; 0 = no limit."""
+    frame_id: str = ''
+    """The sensor frame (its mounting from /tf_static when mounting_rpy is not set); '' = none."""
 
 
 @dataclass(frozen=True)
@@ -397,6 +399,7 @@ def parse_config(flat: Mapping[str, Any]) -> Config:
             r.get(ORIENTATION_SOURCE, 'type', name),
             r.get(ORIENTATION_SOURCE, 'mounting_rpy', name),
             r.get(ORIENTATION_SOURCE, 'max_age', name),
+            r.get(ORIENTATION_SOURCE, 'frame_id', name),
         )
         for name in r.get(BANK, 'orientation_sources')
     ]

@@ -214,7 +214,8 @@ OUTPUT = Block(
             0.5,
             "seconds: the odom -> base transforms interpolated at an estimate's stamp must be at most "
             'this far from it, and an estimate waits at most this long (node clock) for them; '
-            'otherwise map -> odom is not published (counted); never blocks',
+            'otherwise map -> odom is not published (counted); never blocks. Also how long after '
+            'start-up a sensor frame awaited on /tf_static may take before it is warned about',
             check=positive,
         ),
         Parameter(
@@ -459,7 +460,9 @@ MEASUREMENT = Block(
             "`sensor_msgs/msg/Imu`, fields of one vector: the sensor's static mounting rotation "
             '[roll, pitch, yaw] body -> sensor (R_bs): orientation R_wb = R_ws R_bsᵀ, '
             '`angular_velocity`/`linear_acceleration` u_b = R_bs u_s (gravity removed in the sensor '
-            'frame first), a message covariance R_bs C R_bsᵀ',
+            'frame first), a message covariance R_bs C R_bsᵀ. Not set and `frame_id` a sensor frame '
+            "(not `''`, `output.child_frame_id` or a world frame): the rotation of "
+            '`child_frame_id` -> `frame_id` from /tf_static',
             check=lambda v: '' if len(v) == 3 else f'must be [roll, pitch, yaw], got {list(v)}',
         ),
         Parameter(
@@ -528,8 +531,17 @@ ORIENTATION_SOURCE = Block(
             'mounting_rpy',
             Type.DOUBLE_ARRAY,
             (0.0, 0.0, 0.0),
-            "the sensor's static mounting rotation relative to the body (see below)",
+            "the sensor's static mounting rotation relative to the body (see below); not set and "
+            '`frame_id` a sensor frame: from /tf_static',
             check=lambda v: '' if len(v) == 3 else f'must be [roll, pitch, yaw], got {list(v)}',
+        ),
+        Parameter(
+            'frame_id',
+            Type.STRING,
+            '',
+            "the sensor frame of the source's messages (`''`: none named): with `mounting_rpy` not "
+            'set, the mounting is the rotation of `output.child_frame_id` -> this frame from '
+            "/tf_static (the messages' `header.frame_id` is not checked)",
         ),
         Parameter(
             'max_age',

@@ -12,11 +12,14 @@ import math
 import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from mm_estimator.io.bagio import open_reader
 from mm_estimator.io.messages import rpy_to_quaternion
+from mm_estimator.io.robot_localization import matrix_to_rpy
 
 TF_TYPE = 'tf2_msgs/msg/TFMessage'
 _STAMP = struct.Struct('<iI')
@@ -267,4 +270,66 @@ def decode_transforms(msg: Any) -> list[tuple[str, str, Transform]]:
                 ),
             )
         )
+    return out
+
+
+class StaticTransforms:
+    """The static transforms (/tf_static) as tf2 keeps them: a tree, each child frame with one parent.
+
+    :meth:`lookup` composes T(target, source) along the tree (through their common root): with T(r, f)
+    the chain from the root r down to f, T(target, source) = T(r, target)⁻¹ T(r, source)."""
+
+    MAX_DEPTH = 64
+    """Chains longer than this are taken as a loop (a frame its own ancestor): no transform."""
+
+    def __init__(self) -> None:
+        self.parent: dict[str, tuple[str, Transform]] = {}
+        """child frame -> (parent frame, T(parent, child))."""
+
+    def add(self, parent: str, child: str, T: Transform) -> None:
+        """One static transform parent -> child (a later one of the same child replaces it, as tf2)."""
+        self.parent[child] = (parent, T)
+
+    def update(self, transforms: Sequence[tuple[str, str, Transform]]) -> None:
+        for parent, child, T in transforms:
+            self.add(parent, child, T)
+
+    def _from_root(self, frame: str) -> tuple[str, Transform] | None:
+        """(root, T(root, frame)), or None for a loop."""
+        T = Transform(0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+        for _ in range(self.MAX_DEPTH):
+            up = self.parent.get(frame)
+            if up is None:
+                return frame, T
+            frame, T = up[0], compose(up[1], T)
+        return None
+
+    def lookup(self, target: str, source: str) -> Transform | None:
+        """T(target, source) (tf2's lookupTransform(target, source)); None when the two frames are not
+        connected by the static transforms."""
+        if target == source:
+            return Transform(0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+        a, b = self._from_root(target), self._from_root(source)
+        if a is None or b is None or a[0] != b[0]:
+            return None
+        return compose(inverse(a[1]), b[1], 0)
+
+
+def transform_rpy(T: Transform) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) of T's rotation, R = Rz(yaw) Ry(pitch) Rx(roll) (the mounting_rpy convention)."""
+    return matrix_to_rpy(rotation_matrix(T.q))
+
+
+def bag_transforms(bag: str | Path, topic: str) -> list[tuple[str, str, Transform]]:
+    """Every transform of a bag's TFMessage topic (``/tf`` or ``/tf_static``), in log order: (frame_id,
+    child_frame_id, Transform) as :func:`decode_transforms`; [] when the bag has no such topic."""
+    out: list[tuple[str, str, Transform]] = []
+    reader = open_reader(bag)
+    try:
+        conns = [c for c in reader.connections if c.topic == topic and c.msgtype == TF_TYPE]
+        if conns:  # (rosbags reads every connection when given none)
+            for conn, _, raw in reader.messages(connections=conns):
+                out += decode_transforms(reader.deserialize(raw, conn.msgtype))
+    finally:
+        reader.close()
     return out

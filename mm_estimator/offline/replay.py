@@ -36,6 +36,7 @@ from mm_estimator.io.outputs import (
 )
 from mm_estimator.io.safety import GUARD, Interrupted, check_output_bag, write_text_atomic
 from mm_estimator.offline.rate import at_rate
+from mm_estimator.offline.tf_bag import TF_TOPIC, TfRecorder, bag_extrinsics, tf_topics
 
 
 @dataclass
@@ -213,6 +214,9 @@ def process_bag(
     est = Estimator(cfg)
     for text in est.warnings:
         print(f'warning: {text}', file=sys.stderr)
+    bag_extrinsics(
+        bag, est
+    )  # sensor mountings from the bag's /tf_static, before the first message
     if on_step is None:
         return est, _messages(bag, est, progress, batched)
 
@@ -268,12 +272,17 @@ def replay(
         )
     topics = topic_names(cfg.output.namespace, cfg.output.odometry_topic)
     writer = None
+    tf: TfRecorder | None = None
     track: list[np.ndarray] = []
     if output is not None:
         types = dict(TOPICS, **({PARAMETERS_TOPIC[0]: PARAMETERS_TOPIC[1]} if labels else {}))
         writer = BagWriter(
-            output, {topics[k]: t for k, t in types.items()}, overwrite=overwrite, inputs=[bag]
+            output,
+            {**{topics[k]: t for k, t in types.items()}, **tf_topics(cfg)},
+            overwrite=overwrite,
+            inputs=[bag],
         )
+        tf = TfRecorder(cfg, bag) if cfg.output.publish_tf else None
         cdr = contract_encoder(cfg, labels)
         conns = [(key, topics[key]) for key in TOPICS]
     J, n = len(cfg.models), len(cfg.state)
@@ -335,6 +344,9 @@ def replay(
                 for i, t in enumerate(stamps.tolist()):
                     for topic, rows in columns:
                         write(topic, t, rows[i])
+                if tf is not None:
+                    for t, raw in tf.add(stamps, means):
+                        write(TF_TOPIC, t, raw)
                 written += len(stamps)
         chunk.clear()
         params.clear()
@@ -390,6 +402,10 @@ def replay(
             )
         raise
     if writer is not None:
+        if tf is not None:
+            with GUARD:
+                for t, raw in tf.finish():
+                    writer.write_raw(TF_TOPIC, t, raw)
         writer.close(complete=True, input=str(bag), processed=written)
     cat = [np.concatenate(c) for c in zip(*kept)] if kept else None
     return ReplayResult(
@@ -437,7 +453,10 @@ def contract_encoder(cfg: Config, labels: Sequence[str] = ()) -> CdrOutputs:
 
 def output_topics(cfg: Config) -> list[str]:
     """The topics replay writes for ``cfg`` (what an output bag of an earlier version may hold)."""
-    return list(topic_names(cfg.output.namespace, cfg.output.odometry_topic).values())
+    return [
+        *topic_names(cfg.output.namespace, cfg.output.odometry_topic).values(),
+        *tf_topics(cfg),
+    ]
 
 
 def format_summary(summary: dict[str, Any]) -> str:

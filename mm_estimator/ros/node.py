@@ -71,6 +71,7 @@ from mm_estimator.config.rcl_yaml import quote_params_files, rcl_hint
 from mm_estimator.config.schema import declaration, describe, is_dynamic
 from mm_estimator.core.monitor import WhitenessMonitor, diagnostic_values
 from mm_estimator.core.noise import scale_probabilities
+from mm_estimator.estimator.extrinsics import Extrinsics
 from mm_estimator.estimator.routing import Estimator, whiteness_monitor
 from mm_estimator.estimator.streams import Processed
 from mm_estimator.io.bagio import TYPESTORE, typestore_types
@@ -93,7 +94,7 @@ from mm_estimator.ros.diagnostics import (
     stream_status,
 )
 from mm_estimator.ros.echo import message_types
-from mm_estimator.ros.tf import TfOutput, tf_message_type
+from mm_estimator.ros.tf import StaticTfInput, TfOutput, tf_message_type
 
 WARN_THROTTLE_S = 5.0
 
@@ -178,6 +179,9 @@ class EstimatorRuntime:
         self.active_since_ns = 0
         self.tf: TfOutput | None = None
         """/tf output (output.publish_tf, tf2_msgs installed), built on activate."""
+        self.extrinsics: Extrinsics | None = None
+        """The streams taking their mounting from /tf_static (built with the estimator)."""
+        self.static_tf: StaticTfInput | None = None
         self.rate_timer: Timer | None = None
         self.rate_outputs = 0
         self.rate_skipped = 0
@@ -308,6 +312,9 @@ class EstimatorRuntime:
         warmup.warm_up(warmup.groups_for(est.bank), say=self._log.info)
         for text in est.warnings:
             self._log.warning(text)
+        self.extrinsics = Extrinsics(est, cfg.output.child_frame_id)  # mountings from /tf_static
+        for text in self.extrinsics.describe():
+            self._log.info(text)
         monitor = whiteness_monitor(cfg)
         self.cfg, self.opts, self.est, self.monitor = cfg, opts, est, monitor
         self._declare_runtime(cfg)
@@ -361,6 +368,7 @@ class EstimatorRuntime:
                     event_callbacks=events,
                 )
             )
+        self._activate_extrinsics()
         # the compiled per-message path where it applies (decode, checks, step, outputs in one call)
         self.contract_publishers = [self.publishers[key] for key in KEYS]
         self.raw_paths = {}
@@ -377,6 +385,29 @@ class EstimatorRuntime:
         self._log.info(
             f'active: subscribed to {sorted(self.est.topic_types)} ({self.opts.reliability}), '
             f'publishing under {self.cfg.output.namespace}'
+        )
+
+    def _activate_extrinsics(self) -> None:
+        """/tf_static subscribed when a stream takes its mounting from it (:mod:`~mm_estimator.
+        estimator.extrinsics`); without tf2_msgs one warning per awaited frame at once."""
+        ext, cfg = self.extrinsics, self.cfg
+        if ext is None or cfg is None or not ext.pending:
+            return
+        tf_type = tf_message_type()
+        if tf_type is None:
+            self._log.warning(
+                'extrinsics: /tf_static not subscribed: tf2_msgs is not installed (make tf2-msgs)'
+            )
+            for text in ext.expire():
+                self._log.warning(text)
+            return
+        self.static_tf = StaticTfInput(
+            self.node,
+            ext,
+            tf_type,
+            cfg.output.transform_max_age,
+            self._log.info,
+            self._log.warning,
         )
 
     def _activate_outputs(self) -> None:
@@ -495,6 +526,9 @@ class EstimatorRuntime:
         if self.tf is not None:
             self.tf.destroy()
             self.tf = None
+        if self.static_tf is not None:
+            self.static_tf.destroy()
+            self.static_tf = None
         if self.rate_timer is not None:
             self.node.destroy_timer(self.rate_timer)
             self.rate_timer = None
@@ -523,6 +557,7 @@ class EstimatorRuntime:
             self.node.destroy_service(self.reset_service)
             self.reset_service = None
         self.est = self.cfg = self.cdr = self.nis = self.monitor = None
+        self.extrinsics = None
 
     # ------------------------------------------------------------------ data path
 

@@ -26,12 +26,15 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.subscription import Subscription
+from rclpy.timer import Timer
 
 from mm_estimator.config.params import OutputConfig
+from mm_estimator.estimator.extrinsics import Extrinsics
 from mm_estimator.io.bagio import TYPESTORE, typestore_types
 from mm_estimator.io.transforms import (
     PoseTransform,
@@ -251,3 +254,53 @@ class TfOutput:
                 (f'tf {self.odom} -> {self.base} received', self.received),
             ]
         return out
+
+
+class StaticTfInput:
+    """/tf_static into :class:`~mm_estimator.estimator.extrinsics.Extrinsics` (tf2_ros's
+    StaticListenerQoS: transient local, so the static transforms published before the node started come
+    too); ``max_age`` s after start-up (steady clock: sim time may not run yet) one warning per sensor
+    frame still missing.  ``info`` and ``warn`` log a line."""
+
+    def __init__(
+        self,
+        node: Node,
+        ext: Extrinsics,
+        tf_type: Any,
+        max_age: float,
+        info: Callable[[str], None],
+        warn: Callable[[str], None],
+    ):
+        self.node, self.ext, self.info, self.warn = node, ext, info, warn
+        self.received = 0
+        self.subscription: Subscription | None = node.create_subscription(
+            tf_type, TF_STATIC_TOPIC, self.on_static, TF_STATIC_QOS
+        )
+        self.timer: Timer | None = node.create_timer(
+            max_age, self.on_timeout, clock=Clock(clock_type=ClockType.STEADY_TIME)
+        )
+
+    def on_static(self, msg: Any) -> None:
+        """A /tf_static message: its transforms to the extrinsics (never raises)."""
+        try:
+            transforms = decode_transforms(msg)
+            self.received += len(transforms)
+            for line in self.ext.update(transforms):
+                self.info(line)
+        except Exception as exc:  # a bad message must not stop the node
+            self.warn(f'/tf_static: message not used ({type(exc).__name__}: {exc})')
+
+    def on_timeout(self) -> None:
+        if self.timer is not None:
+            self.node.destroy_timer(self.timer)
+            self.timer = None
+        for line in self.ext.expire():
+            self.warn(line)
+
+    def destroy(self) -> None:
+        if self.timer is not None:
+            self.node.destroy_timer(self.timer)
+            self.timer = None
+        if self.subscription is not None:
+            self.node.destroy_subscription(self.subscription)
+            self.subscription = None
