@@ -94,7 +94,7 @@ def rejected(out, reason: str) -> int:
 def test_node_takes_the_mounting_from_tf_static_as_replay_does(ros, env, tmp_path):
     pytest.importorskip('tf2_msgs.msg', reason='make tf2-msgs (make test does) builds tf2_msgs')
     path = tmp_path / 'p.yaml'
-    write_rcl_params_file(path, NODE_PARAMS)
+    write_rcl_params_file(path, NODE_PARAMS, node_name='/**')
     out = Outputs(ros)
     msgs = imu_messages(40, seed=5)
     pub = ros.publisher(type(rclpy_imu(msgs[0][1])), TOPIC)
@@ -121,13 +121,15 @@ def test_node_takes_the_mounting_from_tf_static_as_replay_does(ros, env, tmp_pat
             node.text(),
         )
         # a node started after the broadcaster: the transform at start-up, no warning
+        # (3 s for discovery: on a loaded machine the transient-local sample took more than 1 s)
         late = NodeProcess(
-            ['--params-file', str(path), '-r', '__ns:=/late', '-r', f'{TOPIC}:=/late/imu'],
+            ['--params-file', str(path), '-r', '__ns:=/late', '-r', f'{TOPIC}:=/late/imu']
+            + ['-p', 'output.transform_max_age:=3.0'],
             env,
             tmp_path / 'late.log',
         )
         assert wait_for(lambda: TAKEN in late.text() or not late.alive(), 60), late.text()
-        time.sleep(1.5)  # past its transform_max_age
+        time.sleep(3.5)  # past its transform_max_age
     finally:
         rc = node.stop()
         rc_late = late.stop() if late is not None else 0
@@ -135,7 +137,7 @@ def test_node_takes_the_mounting_from_tf_static_as_replay_does(ros, env, tmp_pat
         ros.node.destroy_publisher(pub)
         if static is not None:
             ros.node.destroy_publisher(static)
-    assert rc == 0 and rc_late == 0, node.text()
+    assert rc == 0 and rc_late == 0, node.text() + (late.text() if late is not None else '')
     text = node.text()
     assert text.count(WARNING) == 1 and text.count(TAKEN) == 1, text
     assert TAKEN + ' (after the warning)' in text
