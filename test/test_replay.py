@@ -161,6 +161,7 @@ def test_output_bag_read_back_with_rosbags_and_mcap(tmp_path):
         '/mm_estimator/state',
         '/mm_estimator/covariance',
         '/mm_estimator/odometry',
+        '/tf',  # output.publish_tf (default true): the node's TF, one per stamp
     }
     assert all(len(v) == r.processed == 1200 for v in got.values())
     probs = np.array([m.data for _, m in got['/mm_estimator/model_probabilities']])

@@ -347,3 +347,36 @@ def test_replay_writes_the_tf_the_node_would_publish(tmp_path):
     off = parse_config({**local.raw, 'output.publish_tf': False})
     replay(src, off, tmp_path / 'off')
     assert not any(t == '/tf' for t, _, _ in iter_bag(tmp_path / 'off'))
+
+
+def test_tf_recorder_batches_equal_one_by_one_and_the_node_rule():
+    """The recorder's vectorised path (stamps in order) gives the bytes of its one-by-one path, with
+    equal stamps (the last estimate of a stamp), chunk boundaries inside a stamp, and a stamp going back
+    (ignored, as the node's TfOutput ignores it)."""
+    from mm_estimator.offline.tf_bag import TfRecorder
+
+    cfg = load_config(ROOT / 'config' / 'ugv_local.yaml')
+    n = len(cfg.state)
+    rng = np.random.default_rng(2)
+    stamps = np.sort(rng.integers(1, 40, 200)) * 10_000_000 + T0
+    means = rng.standard_normal((200, n))
+    bag = ROOT / 'bags' / 'ugv'
+    whole = TfRecorder(cfg, bag)
+    one = [r for i in range(200) for r in whole.add(stamps[i : i + 1], means[i : i + 1])]
+    one += whole.finish()
+    parts = TfRecorder(cfg, bag)
+    got = []
+    for a, b in ((0, 7), (7, 8), (8, 120), (120, 200)):
+        got += parts.add(stamps[a:b], means[a:b])
+    got += parts.finish()
+    assert got == one
+    assert [t for t, _ in got] == sorted(set(stamps.tolist()))
+    # the last estimate of each stamp
+    last = {int(t): i for i, t in enumerate(stamps)}
+    enc = whole.encoder
+    for t, raw in got:
+        T = whole.pose(t, means[last[t]])
+        assert raw == enc.encode(Transform(t + whole.offset_ns, T.t, T.q))
+    back = TfRecorder(cfg, bag)
+    out = back.add(np.array([T0 + 5, T0 + 9, T0 + 3, T0 + 9, T0 + 12]), means[:5]) + back.finish()
+    assert [t for t, _ in out] == [T0 + 5, T0 + 9, T0 + 12]

@@ -192,6 +192,25 @@ class PoseTransform:
         a = [0.0 if i < 0 else float(mean[i]) for i in self.rpy]
         return Transform(stamp_ns, (p[0], p[1], p[2]), _unit(rpy_to_quaternion(*a)))
 
+    def batch(self, means: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(translations (K, 3), quaternions (K, 4)) of K fused means at once (as :meth:`__call__`)."""
+        K = means.shape[0]
+        t = np.zeros((K, 3))
+        for k, i in self._pos:
+            t[:, k] = means[:, i]
+        q = np.zeros((K, 4))
+        q[:, 3] = 1.0
+        if self._angles:
+            half = [np.zeros(K) if i < 0 else 0.5 * means[:, i] for i in self.rpy]
+            (cr, cp, cy), (sr, sp, sy) = map(np.cos, half), map(np.sin, half)
+            q[:, 0] = sr * cp * cy - cr * sp * sy
+            q[:, 1] = cr * sp * cy + sr * cp * sy
+            q[:, 2] = cr * cp * sy - sr * sp * cy
+            q[:, 3] = cr * cp * cy + sr * sp * sy
+            n = np.sqrt((q * q).sum(axis=1))
+            q /= np.where(q[:, 3] < 0, -n, n)[:, None]  # one hemisphere (w >= 0), as _unit
+        return t, q
+
 
 def yaw_of(q: Sequence[float]) -> float:
     """The yaw (about z) of R(q) = Rz(yaw) Ry(pitch) Rx(roll)."""
@@ -243,6 +262,18 @@ class TfEncoder:
             ),
         )
         return T(TF_TYPE)(transforms=[ts])
+
+    def encode_batch(self, stamps_ns: np.ndarray, t: np.ndarray, q: np.ndarray) -> list[bytes]:
+        """:meth:`encode` of K transforms (stamps (K,), translations (K, 3), quaternions (K, 4))."""
+        K = len(stamps_ns)
+        block = np.empty((K, len(self._buf)), np.uint8)
+        block[:] = np.frombuffer(bytes(self._buf), np.uint8)
+        sec, nsec = np.divmod(np.asarray(stamps_ns, np.int64), 1_000_000_000)
+        block[:, 8:12] = sec.astype('<i4').view(np.uint8).reshape(K, 4)
+        block[:, 12:16] = nsec.astype('<u4').view(np.uint8).reshape(K, 4)
+        seven = np.ascontiguousarray(np.concatenate((t, q), axis=1), '<f8')
+        block[:, self._at : self._at + 56] = seven.view(np.uint8).reshape(K, 56)
+        return [row.tobytes() for row in block]
 
     def encode(self, tr: Transform) -> bytes:
         buf = self._buf

@@ -83,20 +83,51 @@ class TfRecorder:
     def add(self, stamps: np.ndarray, means: np.ndarray) -> list[tuple[int, bytes]]:
         """Estimates in (stamp order, as given to the outputs): the /tf messages due (the last estimate
         of a stamp goes out when a later stamp comes; one stamped before the last given is ignored)."""
+        if not self.relay and len(stamps) > 1 and self._in_order(stamps):
+            return self._add_ordered(stamps, means)
         out: list[tuple[int, bytes]] = []
         for t, mean in zip(stamps.tolist(), means):
             held = self.held
             if held is not None:
                 if t == held[0]:
-                    self.held = (t, mean)
+                    self.held = (t, np.array(mean))
                     continue
                 if t < held[0]:
                     continue
                 out += self._emit()
             if self.last_ns is not None and t <= self.last_ns:
                 continue
-            self.held = (t, mean)
+            self.held = (t, np.array(mean))
         return out
+
+    def _in_order(self, stamps: np.ndarray) -> bool:
+        """Stamps non-decreasing and after what was given (the held one may repeat): no estimate of
+        these is ignored, so :meth:`_add_ordered` gives what the loop of :meth:`add` gives."""
+        first = int(stamps[0])
+        if self.held is not None:
+            after = first >= self.held[0]
+        else:
+            after = self.last_ns is None or first > self.last_ns
+        return after and bool(np.all(stamps[1:] >= stamps[:-1]))
+
+    def _add_ordered(self, stamps: np.ndarray, means: np.ndarray) -> list[tuple[int, bytes]]:
+        """:meth:`add` of stamps in order, odom -> base: the last estimate of each stamp but the final
+        one (held), posed and encoded at once."""
+        keep = np.flatnonzero(
+            stamps[1:] != stamps[:-1]
+        )  # the last of each stamp, but the final one
+        out: list[tuple[int, bytes]] = []
+        if self.held is not None and int(stamps[0]) != self.held[0]:
+            out += self._emit()
+        self.held = (int(stamps[-1]), np.array(means[-1]))  # (a copy: the rows may be reused)
+        if not len(keep):
+            return out
+        ts = stamps[keep]
+        t, q = self.pose.batch(np.asarray(means)[keep])
+        self.last_ns = int(ts[-1])
+        self.written += len(ts)
+        raws = self.encoder.encode_batch(ts + self.offset_ns, t, q)
+        return out + list(zip(ts.tolist(), raws))
 
     def finish(self) -> list[tuple[int, bytes]]:
         """The last held estimate's /tf."""
