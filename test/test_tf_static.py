@@ -380,3 +380,65 @@ def test_tf_recorder_batches_equal_one_by_one_and_the_node_rule():
     back = TfRecorder(cfg, bag)
     out = back.add(np.array([T0 + 5, T0 + 9, T0 + 3, T0 + 9, T0 + 12]), means[:5]) + back.finish()
     assert [t for t, _ in out] == [T0 + 5, T0 + 9, T0 + 12]
+
+
+def test_two_d_mode_publishes_z_roll_pitch_zero_in_odometry_and_tf(tmp_path):
+    """robot_localization's two_d_mode (REP 105 2D): the fused z, roll and pitch are near 0 but not 0
+    (each measurement measures them as 0); the odometry output and /tf carry them as 0, their variances
+    as the state's.  The node builds its outputs with the same OutputBuilder and PoseTransform."""
+    from mm_estimator.offline.import_rl import convert
+
+    cfg_rl = [False] * 15
+    for i in (0, 1, 2, 5):  # x, y, z, yaw
+        cfg_rl[i] = True
+    flat = convert(
+        {
+            'pose0': '/p',
+            'pose0_config': cfg_rl,
+            'two_d_mode': True,
+            'initial_estimate_covariance': [1.0] * 15,
+        }  # fmt: skip
+    ).flat
+    flat['model.rl.initialize_from_first_measurement'] = False
+    # RL's initial_state with z, roll, pitch (they decay towards 0, never reaching it)
+    flat['model.rl.initial_state'] = [0.0, 0.0, 0.4, 0.1, -0.2, 0.0] + [0.0] * 9
+    cfg = parse_config(flat)
+    assert cfg.two_d_mode
+    T = typestore_types
+    ty = 'geometry_msgs/msg/PoseWithCovarianceStamped'
+    with BagWriter(tmp_path / 'in', {'/p': ty}) as w:
+        for k in range(50):
+            t = T0 + k * 50_000_000
+            pose = T('geometry_msgs/msg/Pose')(
+                position=T('geometry_msgs/msg/Point')(x=1.0 + 0.1 * k, y=2.0, z=5.0),
+                orientation=T('geometry_msgs/msg/Quaternion')(*rpy_to_quaternion(0.5, 0.2, 1.0)),
+            )
+            msg = T(ty)(
+                header=T('std_msgs/msg/Header')(
+                    stamp=T('builtin_interfaces/msg/Time')(sec=t // 10**9, nanosec=t % 10**9),
+                    frame_id='odom',
+                ),
+                pose=T('geometry_msgs/msg/PoseWithCovariance')(
+                    pose=pose, covariance=0.01 * np.eye(6).ravel()
+                ),
+            )
+            w.write('/p', t, msg)
+    r = replay(tmp_path / 'in', cfg, tmp_path / 'out')
+    assert r.processed == 50
+    iz, iroll = cfg.state.index('z'), cfg.state.index('roll')
+    assert np.abs(r.means[:, iz]).max() > 0 and np.abs(r.means[:, iroll]).max() > 0
+    odom, tf = [], []
+    for topic, _, msg in iter_bag(tmp_path / 'out', {'/mm_estimator/odometry': '', '/tf': ''}):
+        if topic == '/tf':
+            tf += [T for _, _, T in decode_transforms(msg)]
+        else:
+            odom.append(msg)
+    assert len(odom) == 50 and len(tf) == 50
+    for k, m in enumerate(odom):
+        p, q = m.pose.pose.position, m.pose.pose.orientation
+        assert p.z == 0.0 and q.x == 0.0 and q.y == 0.0
+        assert abs(math.remainder(yaw_of((q.x, q.y, q.z, q.w)) - r.means[k, cfg.state.index('yaw')], 2 * math.pi)) < 1e-12  # fmt: skip
+        cov = np.asarray(m.pose.covariance).reshape(6, 6)
+        assert cov[2, 2] == r.covariances[k, iz, iz] > 0  # the variance stays the state's
+        assert tf[k].t[2] == 0.0 and tf[k].q[:2] == (0.0, 0.0)
+        assert tf[k].t[:2] == (p.x, p.y)

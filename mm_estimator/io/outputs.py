@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from mm_estimator.io.messages import rpy_to_quaternion
+from mm_estimator.io.transforms import PLANAR_EXCLUDED
 
 TOPICS = {
     'model_probabilities': 'std_msgs/msg/Float64MultiArray',
@@ -74,7 +75,10 @@ class OutputBuilder:
         frame_id: str,
         child_frame_id: str,
         parameters: Sequence[str] = (),
+        planar: bool = False,
     ):
+        """``planar`` (robot_localization's two_d_mode): the pose's z, roll and pitch are published as 0
+        whatever the state holds (their variances stay the state's)."""
         self.T = types
         self.state = tuple(state)
         n = len(self.state)
@@ -96,7 +100,10 @@ class OutputBuilder:
         index = {s: i for i, s in enumerate(self.state)}
         pose_idx = [index.get(s, -1) for s in POSE_STATES]
         twist_idx = [index.get(s, -1) for s in TWIST_STATES]
-        self._rpy = [i for i in pose_idx[3:]]
+        value_idx = [
+            -1 if planar and s in PLANAR_EXCLUDED else i for s, i in zip(POSE_STATES, pose_idx)
+        ]
+        self._rpy = value_idx[3:]
         self._has_rpy = any(i >= 0 for i in self._rpy)
         self._yaw = index.get('yaw')
         # The 85 values are gathered in one indexing from [mean, cov (row-major), 0, -1, 1]; with yaw the
@@ -117,7 +124,7 @@ class OutputBuilder:
         quaternion = [ZERO, ZERO, ZERO, ONE]
         twist_unknown = ZERO if self._yaw is not None else UNKNOWN
         self._gather = np.array(
-            vec(pose_idx[:3])
+            vec(value_idx[:3])
             + quaternion
             + block(pose_idx, UNKNOWN)
             + vec(twist_idx)

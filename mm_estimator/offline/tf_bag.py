@@ -68,7 +68,7 @@ class TfRecorder:
         self.relay = self.child == self.odom  # map -> odom from odom -> base on the bag's /tf
         self.offset_ns = round(out.transform_time_offset * 1e9)
         self.max_age_ns = round(out.transform_max_age * 1e9)
-        self.pose = PoseTransform(cfg.state)
+        self.pose = PoseTransform(cfg.state, planar=cfg.two_d_mode)
         self.encoder = TfEncoder(typestore_types, TYPESTORE.serialize_cdr, self.parent, self.child)
         self.buffer = TransformBuffer(keep_ns=2**62)
         if self.relay:
