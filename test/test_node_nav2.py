@@ -208,6 +208,11 @@ def test_local_tf_is_its_odometry_in_order_at_the_rate(dual, ugv_slice):
     per_second = np.bincount(sec)[:-1]
     assert len(per_second) >= SECONDS - 2
     assert np.all(np.abs(per_second - 50) <= 1), per_second
+    # and the outputs themselves (publish_on: rate), per simulated second
+    out_stamps = np.array(sorted({r[0] for r in odom}))
+    out_per_second = np.bincount((out_stamps - out_stamps[0]) // 1_000_000_000)[:-1]
+    assert len(out_per_second) >= SECONDS - 2
+    assert np.all(np.abs(out_per_second - 50) <= 1), out_per_second
     # each odom -> base_link is the local's odometry output at its stamp
     by_stamp = last_at_stamp(odom)
     for T in ob:
