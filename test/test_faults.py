@@ -438,7 +438,8 @@ def test_overwrite_replaces_only_a_bag_replay_wrote(
     assert replay_cli(bag, '--output', out) == 2
     assert 'pass --overwrite' in one_line_error(capsys)
     assert replay_cli(bag, '--output', out, '--overwrite') == 0
-    assert sum(1 for _ in iter_bag(out)) == 4 * 100
+    topics = [t for t, _, _ in iter_bag(out)]
+    assert len(topics) - topics.count('/tf') == 4 * 100 and topics.count('/tf') == 100
     assert sorted(p.name for p in tmp_path.iterdir()) == ['in', 'mydata', 'out']
     (out / 'notes.txt').write_text('mine\n')
     assert replay_cli(bag, '--output', out, '--overwrite') == 2
@@ -581,9 +582,12 @@ def test_a_signal_finalises_the_partial_bag_and_keeps_the_previous_one(
     assert (out / 'out.mcap').read_bytes() == previous and not (tmp_path / 's.json').exists()
     partial = tmp_path / 'out.partial' / 'out'
     assert str(partial) in err
-    assert sum(1 for _ in iter_bag(partial)) == 4 * 200  # the chunk being written is written whole
+    # the chunk being written is written whole (and its /tf, but the last stamp's, held until a later
+    # stamp or the end of the bag)
+    topics = [t for t, _, _ in iter_bag(partial)]
+    assert len(topics) - topics.count('/tf') == 4 * 200 and topics.count('/tf') == 199
     with (partial / 'out.mcap').open('rb') as f:
-        assert sum(1 for _ in make_reader(f).iter_messages()) == 4 * 200
+        assert sum(1 for _ in make_reader(f).iter_messages()) == 4 * 200 + 199
     assert json.loads((partial / MARKER).read_text())['complete'] is False
     # the next run replaces the leftover partial and the previous bag
     monkeypatch.undo()

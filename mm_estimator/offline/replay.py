@@ -214,9 +214,8 @@ def process_bag(
     est = Estimator(cfg)
     for text in est.warnings:
         print(f'warning: {text}', file=sys.stderr)
-    bag_extrinsics(
-        bag, est
-    )  # sensor mountings from the bag's /tf_static, before the first message
+    # sensor mountings from the bag's /tf_static, before the first message
+    bag_extrinsics(bag, est)
     if on_step is None:
         return est, _messages(bag, est, progress, batched)
 
