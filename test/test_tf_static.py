@@ -235,6 +235,12 @@ def test_navsat_lever_arm_is_not_taken_from_tf_static_and_says_so():
     ext = Extrinsics(Estimator(parse_config(raw)), 'base_link')
     assert any('gnss' in s and 'lever arm is not taken' in s for s in ext.describe())
     assert ext.targets == []  # the fixes are used as before (antenna at the body origin)
+    odom = {**PARAMS, 'measurement.gyro.type': 'nav_msgs/msg/Odometry'}
+    odom['measurement.gyro.fields'] = ['twist.twist.linear.x', 'twist.twist.linear.y']
+    ext = Extrinsics(Estimator(parse_config(odom)), 'base_link')
+    assert ext.targets == [] and any(
+        'no mounting from /tf_static for' in s for s in ext.describe()
+    )
 
 
 # ----------------------------------------------------------------------------- replay

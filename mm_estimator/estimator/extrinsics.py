@@ -112,6 +112,12 @@ class Extrinsics:
                     f'measurement {m.name}: frame {m.frame_id}: its lever arm is not taken from '
                     f'/tf_static (set measurement.{m.name}.lever_arm)'
                 )
+            elif m.type not in (IMU, 'sensor_msgs/msg/NavSatFix'):
+                self.notes.append(
+                    f'measurement {m.name}: frame {m.frame_id}: no mounting from /tf_static for '
+                    f'{m.type} (Imu measurements and orientation sources only); its values are used '
+                    'as they come'
+                )
         for s in cfg.orientation_sources:
             if sensor(s.frame_id) and f'orientation_source.{s.name}.mounting_rpy' not in cfg.raw:
                 self.targets.append(_Target('orientation_source', s.name, s.frame_id))
