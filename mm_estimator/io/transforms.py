@@ -12,11 +12,14 @@ import math
 import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from mm_estimator.io.bagio import open_reader
 from mm_estimator.io.messages import rpy_to_quaternion
+from mm_estimator.io.robot_localization import matrix_to_rpy
 
 TF_TYPE = 'tf2_msgs/msg/TFMessage'
 _STAMP = struct.Struct('<iI')
@@ -189,6 +192,25 @@ class PoseTransform:
         a = [0.0 if i < 0 else float(mean[i]) for i in self.rpy]
         return Transform(stamp_ns, (p[0], p[1], p[2]), _unit(rpy_to_quaternion(*a)))
 
+    def batch(self, means: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(translations (K, 3), quaternions (K, 4)) of K fused means at once (as :meth:`__call__`)."""
+        K = means.shape[0]
+        t = np.zeros((K, 3))
+        for k, i in self._pos:
+            t[:, k] = means[:, i]
+        q = np.zeros((K, 4))
+        q[:, 3] = 1.0
+        if self._angles:
+            half = [np.zeros(K) if i < 0 else 0.5 * means[:, i] for i in self.rpy]
+            (cr, cp, cy), (sr, sp, sy) = map(np.cos, half), map(np.sin, half)
+            q[:, 0] = sr * cp * cy - cr * sp * sy
+            q[:, 1] = cr * sp * cy + sr * cp * sy
+            q[:, 2] = cr * cp * sy - sr * sp * cy
+            q[:, 3] = cr * cp * cy + sr * sp * sy
+            n = np.sqrt((q * q).sum(axis=1))
+            q /= np.where(q[:, 3] < 0, -n, n)[:, None]  # one hemisphere (w >= 0), as _unit
+        return t, q
+
 
 def yaw_of(q: Sequence[float]) -> float:
     """The yaw (about z) of R(q) = Rz(yaw) Ry(pitch) Rx(roll)."""
@@ -241,6 +263,18 @@ class TfEncoder:
         )
         return T(TF_TYPE)(transforms=[ts])
 
+    def encode_batch(self, stamps_ns: np.ndarray, t: np.ndarray, q: np.ndarray) -> list[bytes]:
+        """:meth:`encode` of K transforms (stamps (K,), translations (K, 3), quaternions (K, 4))."""
+        K = len(stamps_ns)
+        block = np.empty((K, len(self._buf)), np.uint8)
+        block[:] = np.frombuffer(bytes(self._buf), np.uint8)
+        sec, nsec = np.divmod(np.asarray(stamps_ns, np.int64), 1_000_000_000)
+        block[:, 8:12] = sec.astype('<i4').view(np.uint8).reshape(K, 4)
+        block[:, 12:16] = nsec.astype('<u4').view(np.uint8).reshape(K, 4)
+        seven = np.ascontiguousarray(np.concatenate((t, q), axis=1), '<f8')
+        block[:, self._at : self._at + 56] = seven.view(np.uint8).reshape(K, 56)
+        return [row.tobytes() for row in block]
+
     def encode(self, tr: Transform) -> bytes:
         buf = self._buf
         sec, nsec = divmod(tr.stamp_ns, 1_000_000_000)
@@ -267,4 +301,66 @@ def decode_transforms(msg: Any) -> list[tuple[str, str, Transform]]:
                 ),
             )
         )
+    return out
+
+
+class StaticTransforms:
+    """The static transforms (/tf_static) as tf2 keeps them: a tree, each child frame with one parent.
+
+    :meth:`lookup` composes T(target, source) along the tree (through their common root): with T(r, f)
+    the chain from the root r down to f, T(target, source) = T(r, target)⁻¹ T(r, source)."""
+
+    MAX_DEPTH = 64
+    """Chains longer than this are taken as a loop (a frame its own ancestor): no transform."""
+
+    def __init__(self) -> None:
+        self.parent: dict[str, tuple[str, Transform]] = {}
+        """child frame -> (parent frame, T(parent, child))."""
+
+    def add(self, parent: str, child: str, T: Transform) -> None:
+        """One static transform parent -> child (a later one of the same child replaces it, as tf2)."""
+        self.parent[child] = (parent, T)
+
+    def update(self, transforms: Sequence[tuple[str, str, Transform]]) -> None:
+        for parent, child, T in transforms:
+            self.add(parent, child, T)
+
+    def _from_root(self, frame: str) -> tuple[str, Transform] | None:
+        """(root, T(root, frame)), or None for a loop."""
+        T = Transform(0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+        for _ in range(self.MAX_DEPTH):
+            up = self.parent.get(frame)
+            if up is None:
+                return frame, T
+            frame, T = up[0], compose(up[1], T)
+        return None
+
+    def lookup(self, target: str, source: str) -> Transform | None:
+        """T(target, source) (tf2's lookupTransform(target, source)); None when the two frames are not
+        connected by the static transforms."""
+        if target == source:
+            return Transform(0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+        a, b = self._from_root(target), self._from_root(source)
+        if a is None or b is None or a[0] != b[0]:
+            return None
+        return compose(inverse(a[1]), b[1], 0)
+
+
+def transform_rpy(T: Transform) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) of T's rotation, R = Rz(yaw) Ry(pitch) Rx(roll) (the mounting_rpy convention)."""
+    return matrix_to_rpy(rotation_matrix(T.q))
+
+
+def bag_transforms(bag: str | Path, topic: str) -> list[tuple[str, str, Transform]]:
+    """Every transform of a bag's TFMessage topic (``/tf`` or ``/tf_static``), in log order: (frame_id,
+    child_frame_id, Transform) as :func:`decode_transforms`; [] when the bag has no such topic."""
+    out: list[tuple[str, str, Transform]] = []
+    reader = open_reader(bag)
+    try:
+        conns = [c for c in reader.connections if c.topic == topic and c.msgtype == TF_TYPE]
+        if conns:  # (rosbags reads every connection when given none)
+            for conn, _, raw in reader.messages(connections=conns):
+                out += decode_transforms(reader.deserialize(raw, conn.msgtype))
+    finally:
+        reader.close()
     return out
