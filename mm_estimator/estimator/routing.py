@@ -23,6 +23,7 @@ from mm_estimator.core.monitor import WhitenessMonitor
 from mm_estimator.core.noise import AdaptiveNoise
 from mm_estimator.estimator.checks import check_noise_magnitudes, start_up_warnings
 from mm_estimator.estimator.history import History, bank_restore, bank_snapshot
+from mm_estimator.estimator.merged import MergedPath, merged_path
 from mm_estimator.estimator.orientation import OrientationBuffer
 from mm_estimator.estimator.streams import (
     Bank,
@@ -243,6 +244,11 @@ class Estimator:
             if b < k1 - k0:
                 yield from self.handle_decoded(topic, d, k0 + b)
                 k = b + 1
+
+    def merged_path(self) -> MergedPath | None:
+        """The batched path of a bank of EKF members over several interleaved topics
+        (:mod:`mm_estimator.estimator.merged`), or None when it does not apply."""
+        return merged_path(self)
 
     def _compiled_stream(self, topic: str) -> Stream | None:
         """The topic's one stream when compiled code may step its messages: a linear bank, a

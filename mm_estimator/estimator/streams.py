@@ -139,6 +139,40 @@ class StepBatch:
         o = self.J + self.nf + self.nf * self.nf + self.J * (self.m + self.m * self.m)
         return self.blocks[:, o : o + self.J]
 
+    @property
+    def names(self) -> list[str]:
+        """The measurement of each step."""
+        return [self.measurement] * len(self)
+
+    @property
+    def dof(self) -> int:
+        """Σ_k m_k: the NIS degrees of freedom of the steps."""
+        return self.m * len(self)
+
+
+@dataclass
+class MixedBatch(StepBatch):
+    """Consecutive processed measurements of several streams, stepped by one compiled call
+    (:mod:`mm_estimator.estimator.merged`): step k's block in blocks[k] (its first
+    :func:`~mm_estimator.core.kernel.out_size` (J, nf, m_k) doubles), its measurement ``row_names[k]``,
+    its NIS at ``o_nis[k]``; ``total_dof`` = Σ_k m_k."""
+
+    row_names: list[str] = field(default_factory=list)
+    o_nis: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    total_dof: int = 0
+
+    @property
+    def nis(self) -> np.ndarray:
+        return self.blocks[np.arange(len(self))[:, None], self.o_nis[:, None] + np.arange(self.J)]
+
+    @property
+    def names(self) -> list[str]:
+        return self.row_names
+
+    @property
+    def dof(self) -> int:
+        return self.total_dof
+
 
 def frame_of(cfg: MeasurementConfig) -> tuple[str, bool]:
     """(field, whether it is the child frame) that measurement.<name>.frame_id is checked against: the

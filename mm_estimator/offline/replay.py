@@ -191,12 +191,35 @@ def _messages(
     """The bag's configured topics through the estimator in header-stamp order, streamed: each message
     handled one by one (Processed), or with ``batched`` each run of consecutive messages of one topic by
     :meth:`Estimator.handle_run` (Processed and StepBatch)."""
+    merged = est.merged_path() if batched else None
+    if merged is not None:  # robot configurations: the chunk's topics merged, compiled runs
+        yield from merged_runs(decoded_runs(bag, est, progress), merged.handle)
+        return
     for topic, d, k0, k1 in decoded_runs(bag, est, progress):
         if batched:
             yield from est.handle_run(topic, d, k0, k1)
         else:
             for k in range(k0, k1):
                 yield from est.handle_decoded(topic, d, k)
+
+
+def merged_runs(
+    runs: Iterator[tuple[str, Decoded, int, int]],
+    handle: Callable[[list[tuple[str, Decoded, int, int]]], Iterator[Processed | StepBatch]],
+) -> Iterator[Processed | StepBatch]:
+    """The runs given to ``handle`` a chunk at a time (a chunk ends where a topic's decoded batch is
+    another than the one before)."""
+    group: list[tuple[str, Decoded, int, int]] = []
+    seen: dict[str, Decoded] = {}
+    for run in runs:
+        d = seen.get(run[0])
+        if d is not None and d is not run[1]:
+            yield from handle(group)
+            group, seen = [], {}
+        seen[run[0]] = run[1]
+        group.append(run)
+    if group:
+        yield from handle(group)
 
 
 def process_bag(
@@ -346,7 +369,7 @@ def replay(
                 pending()
                 K = len(p)
                 nis_sum += p.nis.sum(axis=0)
-                nis_dof += p.m * K
+                nis_dof += p.dof
                 nis_count += K
                 chunk.append(
                     (
@@ -354,7 +377,7 @@ def replay(
                         p.probabilities,
                         p.means,
                         p.covariances,
-                        [p.measurement] * K,
+                        p.names,
                         ['updated'] * K,
                     )
                 )

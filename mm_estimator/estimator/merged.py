@@ -1,0 +1,238 @@
+"""The batched replay of a robot configuration: the runs of a bag's chunk (several topics interleaved in
+stamp order) through a bank of EKF members (and linear models) in compiled calls
+(:class:`MergedPath`).
+
+Each message of a batchable stream is one row: every stream of the chunk's topics is read for all of
+its messages at once (:func:`~mm_estimator.io.batch_readers.batch_reader`), the rows merged in the
+bag's order (a message feeding several streams gives one row per stream, in the order of the
+configuration, as :meth:`~mm_estimator.estimator.routing.Estimator.decode_values` reads them), then
+one call of :func:`~mm_estimator.core.member_run.run_rows` steps them until the first row that the
+checks marked bad or that is not UPDATED.  That row goes through the general path (the stream's reader
+and :meth:`~mm_estimator.estimator.routing.Estimator.apply`), which counts and reports it as it always
+does; so both paths give the same numbers, and the rules live in one place.  Messages of a topic that
+is not batchable (an orientation source on it, a reader with state between messages, ...) go through
+:meth:`~mm_estimator.estimator.routing.Estimator.handle_decoded` at their place.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from mm_estimator.core.kernel import UPDATED
+from mm_estimator.core.member_bank import AugmentedBank
+from mm_estimator.core.member_run import MemberRun
+from mm_estimator.estimator.streams import MixedBatch, Processed, StepBatch, Stream, frame_of
+from mm_estimator.io.batch_readers import BatchRead, batch_reader
+from mm_estimator.io.cdr import OK, REASONS, Decoded
+
+if TYPE_CHECKING:
+    from mm_estimator.estimator.routing import Estimator
+
+Run = tuple[str, Decoded, int, int]
+
+
+def frame_ok(d: Decoded, frame_id: str, child: bool) -> np.ndarray:
+    """(K,) whether each message's frame_id (child_frame_id with ``child``) is ``frame_id``."""
+    want = np.frombuffer(frame_id.encode(), np.uint8)
+    start, length = d.frame[:, 2 * child], d.frame[:, 2 * child + 1]
+    ok = length == len(want)
+    if len(want) and len(d.buffer):
+        at = np.minimum(start[:, None] + np.arange(len(want)), len(d.buffer) - 1)
+        ok &= (d.buffer[at] == want).all(axis=1)
+    return np.asarray(ok, np.bool_)
+
+
+class MergedPath:
+    """The batched path of an :class:`~mm_estimator.estimator.routing.Estimator` (module docstring);
+    :func:`merged_path` says whether it applies."""
+
+    def __init__(self, est: Estimator, streams: Sequence[Stream], readers: Sequence[BatchRead]):
+        self.est = est
+        self.streams = list(streams)
+        self.readers = list(readers)
+        bank = est.bank
+        assert isinstance(bank, AugmentedBank)
+        self.bank = bank
+        self.run = MemberRun(
+            bank,
+            [bank._as_layout(s.idx) for s in streams],
+            [s.angle for s in streams],
+            [s.cfg.gate for s in streams],
+            [s.scale for s in streams],
+        )
+        gid = {id(s): g for g, s in enumerate(streams)}
+        self.topic_streams: dict[str, np.ndarray] = {}
+        for topic, ss in est.streams.items():
+            if topic not in est.orientation_readers and all(id(s) in gid for s in ss):
+                self.topic_streams[topic] = np.array([gid[id(s)] for s in ss], np.int64)
+        self.names = [s.cfg.name for s in streams]
+        self.layouts = [bank._as_layout(s.idx) for s in streams]
+
+    def _read(self, topic: str, d: Decoded) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Every stream of the topic read for all messages of d: (Z, R, ok) each."""
+        base = (d.status == OK) & (d.stamps > 0)
+        got = []
+        for g in self.topic_streams[topic].tolist():
+            Z, R, ok = self.readers[g](d.values)
+            ok = ok & base
+            cfg = self.streams[g].cfg
+            if cfg.frame_id:
+                ok &= frame_ok(d, cfg.frame_id, frame_of(cfg)[1])
+            got.append((Z, R, ok))
+        return got
+
+    def handle(self, runs: Sequence[Run]) -> Iterator[Processed | StepBatch]:
+        """The runs of one chunk, in order (module docstring)."""
+        run = self.run
+        mmax = run.mmax
+        read: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+        parts: list[
+            tuple[np.ndarray, np.ndarray, np.ndarray, int]
+        ] = []  # gid, k, position, source
+        sources: list[tuple[str, Decoded]] = []
+        where: dict[int, int] = {}
+        for topic, d, k0, k1 in runs:
+            src = where.get(id(d))
+            if src is None:
+                src = where[id(d)] = len(sources)
+                sources.append((topic, d))
+            ks = np.arange(k0, k1, dtype=np.int64)
+            gs = self.topic_streams.get(topic)
+            if gs is None:  # the whole message through the general path
+                parts.append(
+                    (np.full(len(ks), -1, np.int64), ks, np.zeros(len(ks), np.int64), src)
+                )
+                continue
+            if id(d) not in read:
+                read[id(d)] = self._read(topic, d)
+            S = len(gs)
+            parts.append(
+                (np.tile(gs, len(ks)), np.repeat(ks, S), np.tile(np.arange(S), len(ks)), src)
+            )
+        if not parts:
+            return
+        gid = np.concatenate([p[0] for p in parts])
+        kk = np.concatenate([p[1] for p in parts])
+        pos = np.concatenate([p[2] for p in parts])
+        src = np.concatenate([np.full(len(p[0]), p[3], np.int64) for p in parts])
+        N = len(gid)
+        Z = np.zeros((N, mmax))
+        R = np.zeros((N, mmax * mmax))
+        ok = np.zeros(N, np.bool_)
+        stamps = np.zeros(N, np.int64)
+        for s, (topic, d) in enumerate(sources):
+            here = src == s
+            stamps[here] = d.stamps[kk[here]]
+            got = read.get(id(d))
+            if got is None:
+                continue
+            for i in range(len(self.topic_streams[topic])):
+                sel = np.flatnonzero(here & (pos == i))
+                if not len(sel):
+                    continue
+                Zs, Rs, oks = got[i]
+                m = Zs.shape[1]
+                k = kk[sel]
+                Z[sel, :m] = Zs[k]
+                R[sel, : m * m] = Rs[0].ravel() if Rs.shape[0] == 1 else Rs[k].reshape(-1, m * m)
+                ok[sel] = oks[k]
+        for g, s in enumerate(self.streams):
+            run.set_gate(g, s.cfg.gate)
+        pend = self._pending()
+        good = ok & ~pend[np.maximum(gid, 0)] if pend.any() else ok
+        outs = np.empty((N, run.width))
+        J, nf = self.bank.J, self.bank.nf
+        r = 0
+        while r < N:
+            if not good[r]:
+                yield from self._general(sources[src[r]], int(kk[r]), int(gid[r]), int(pos[r]))
+                r += 1
+                pend = self._pending()  # a reset may make states pending again
+                good = ok & ~pend[np.maximum(gid, 0)]
+                continue
+            bad = np.flatnonzero(~good[r:])
+            e = r + (int(bad[0]) if len(bad) else N - r)
+            count, status = run.run(gid[r:e], stamps[r:e], Z[r:e], R[r:e], outs[r:e])
+            if count:
+                g = gid[r : r + count]
+                per = np.bincount(g, minlength=len(self.streams))
+                for i in np.flatnonzero(per).tolist():
+                    c = self.streams[i].counts
+                    c.received += int(per[i])
+                    c.processed += int(per[i])
+                    c.last_stamp_ns = int(stamps[r + int(np.flatnonzero(g == i)[-1])])
+                yield MixedBatch(
+                    '',
+                    stamps[r : r + count],
+                    outs[r : r + count],
+                    J,
+                    nf,
+                    mmax,
+                    [self.names[i] for i in g.tolist()],
+                    run.o_nis[g],
+                    int(run.ms[g].sum()),
+                )
+                r += count
+            if r < e:  # the row that stopped the run: the general path, as usual
+                assert status != UPDATED
+                yield from self._general(sources[src[r]], int(kk[r]), int(gid[r]), int(pos[r]))
+                r += 1
+                pend = self._pending()
+                good = ok & ~pend[np.maximum(gid, 0)]
+
+    def _pending(self) -> np.ndarray:
+        """(S,) whether some state a stream measures is still to be initialised from it."""
+        return np.array([self.bank._pending(layout) for layout in self.layouts], np.bool_)
+
+    def _general(
+        self, source: tuple[str, Decoded], k: int, g: int, pos: int
+    ) -> Iterator[Processed]:
+        """Row (message k of the source, stream g, the pos-th of its topic) through the general path."""
+        est = self.est
+        topic, d = source
+        if g < 0:
+            yield from est.handle_decoded(topic, d, k)
+            return
+        status = int(d.status[k])
+        if status != OK:
+            if pos == 0:  # the message, counted once as corrupt (each of its streams rejects it)
+                est.reject_corrupt(topic, REASONS[status])
+            return
+        m = est._read(
+            self.streams[g],
+            int(d.stamps[k]),
+            lambda child: d.child_frame_id(k) if child else d.frame_id(k),
+            d.values[k],
+        )
+        if m is not None:
+            yield from est.apply(m)
+
+
+def merged_path(est: Estimator) -> MergedPath | None:
+    """The batched path of the estimator, or None: it needs a compiled bank of EKF members (no
+    augmented models, linear models with F, Q in closed form), no history, no adaptive noise, no
+    set_pose applied, and some stream with a vectorised reader (:func:`batch_reader`)."""
+    bank = est.bank
+    if (
+        not isinstance(bank, AugmentedBank)
+        or not bank._compiled
+        or bank.packing is None
+        or (bank.inner is not None and not bank.inner._plain)
+        or est.history.length_ns > 0
+        or est.set_pose_ns is not None
+        or est._adaptive
+    ):
+        return None
+    streams, readers = [], []
+    for ss in est.streams.values():
+        for s in ss:
+            reader = batch_reader(s.reader)
+            if reader is not None:
+                streams.append(s)
+                readers.append(reader)
+    if not streams:
+        return None
+    return MergedPath(est, streams, readers)
