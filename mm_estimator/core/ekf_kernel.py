@@ -38,7 +38,6 @@ from mm_estimator.core.kernel import (
     bayes_floor,
     cholesky_inverse,
     gain,
-    joseph,
     log_likelihood,
     predict_covariance,
     residual,
@@ -59,6 +58,43 @@ TERM_WIDTH = 4
 def wrap(a: float) -> float:
     """a wrapped to [−π, π)."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@njit(cache=True, inline='always')
+def nonzeros(A: np.ndarray, nz: np.ndarray, cnt: np.ndarray) -> None:
+    """Per row a of A: the columns of its nonzero entries into nz[a, :cnt[a]], in increasing order.  A
+    product that skips A's zeros adds exactly the terms the dense product adds other than ±0 (the
+    operands finite), in the same order: the same numbers, at the cost of the nonzeros only."""
+    for a in range(A.shape[0]):
+        c = 0
+        for e in range(A.shape[1]):
+            if A[a, e] != 0.0:
+                nz[a, c] = e
+                c += 1
+        cnt[a] = c
+
+
+@njit(cache=True, inline='always')
+def sandwich(
+    F: np.ndarray, P: np.ndarray, nz: np.ndarray, cnt: np.ndarray, FP: np.ndarray, out: np.ndarray
+) -> None:
+    """out = F P Fᵀ (+ out's values: the caller puts Q, or 0, in it) over F's nonzeros (:func:`nonzeros`,
+    ``nz``, ``cnt``); FP scratch: FP = F P, then out[a, b] += Σ_e FP[a, e] F[b, e]."""
+    d = P.shape[0]
+    for a in range(d):
+        for b in range(d):
+            acc = 0.0
+            for i in range(cnt[a]):
+                e = nz[a, i]
+                acc += F[a, e] * P[e, b]
+            FP[a, b] = acc
+    for a in range(d):
+        for b in range(d):
+            acc = out[a, b]
+            for i in range(cnt[b]):
+                e = nz[b, i]
+                acc += FP[a, e] * F[b, e]
+            out[a, b] = acc
 
 
 @njit(cache=True)
@@ -84,7 +120,17 @@ def ekf_predict(
     status = dispatch.transition(kind[0], kind[1], x, T, ints, reals, f, F, Q, s1, s2)
     if status != 0:
         return status
-    predict_covariance(F, Q, P, s1, s2, True)
+    # P⁻ = F P Fᵀ + Q over F's nonzeros (a transition's Jacobian is mostly zeros), symmetrised
+    nz = np.empty((n, n), np.int64)
+    cnt = np.empty(n, np.int64)
+    nonzeros(F, nz, cnt)
+    for a in range(n):
+        for b in range(n):
+            s2[a, b] = Q[a, b]
+    sandwich(F, P, nz, cnt, s1, s2)
+    for a in range(n):
+        for b in range(n):
+            P[a, b] = 0.5 * (s2[a, b] + s2[b, a])
     for a in range(n):
         x[a] = f[a]
     for i in angles:
@@ -134,17 +180,22 @@ def moments(
     n, k = x.shape[0], mean.shape[0]
     H = np.empty((k, n))
     rows_evaluate(x, terms, coefs, mean, H)
+    nz = np.empty((k, n), np.int64)  # H's nonzeros (a row measuring a state has one)
+    cnt = np.empty(k, np.int64)
+    nonzeros(H, nz, cnt)
     HP = np.empty((k, n))
     for r in range(k):
         for b in range(n):
             acc = 0.0
-            for a in range(n):
+            for i in range(cnt[r]):
+                a = nz[r, i]
                 acc += H[r, a] * P[a, b]
             HP[r, b] = acc
     for r in range(k):
         for q in range(k):
             acc = 0.0
-            for b in range(n):
+            for i in range(cnt[q]):
+                b = nz[q, i]
                 acc += HP[r, b] * H[q, b]
             cov[r, q] = acc
 
@@ -210,9 +261,35 @@ def ekf_update(
             for r in range(m):
                 acc -= K[a, r] * H[r, b]
             IKH[a, b] = acc
+    # P = T P⁻ Tᵀ + K R Kᵀ, T = I − K H (over T's nonzeros: its columns of unmeasured states are I's)
     TP = np.empty((n, n))
     Pn = np.empty((n, n))
-    joseph(IKH, P, K, R.reshape((1, m, m)), 0, TP, Pn, n, m, 1.0)
+    nz = np.empty((n, n), np.int64)
+    cnt = np.empty(n, np.int64)
+    nonzeros(IKH, nz, cnt)
+    RK = np.empty((n, m))  # RK[b, r] = Σ_q R[r, q] K[b, q]
+    for b in range(n):
+        for r in range(m):
+            kr = 0.0
+            for q in range(m):
+                kr += R[r, q] * K[b, q]
+            RK[b, r] = kr
+    for a in range(n):
+        for b in range(n):
+            v = 0.0
+            for i in range(cnt[a]):
+                e = nz[a, i]
+                v += IKH[a, e] * P[e, b]
+            TP[a, b] = v
+    for a in range(n):
+        for b in range(n):
+            v = 0.0
+            for i in range(cnt[b]):
+                e = nz[b, i]
+                v += TP[a, e] * IKH[b, e]
+            for r in range(m):
+                v += K[a, r] * RK[b, r]
+            Pn[a, b] = v
     total = 0.0  # a NaN or Inf anywhere makes the sum non-finite
     for a in range(n):
         total += xn[a]

@@ -214,7 +214,8 @@ class MergedPath:
 def merged_path(est: Estimator) -> MergedPath | None:
     """The batched path of the estimator, or None: it needs a compiled bank of EKF members (no
     augmented models, linear models with F, Q in closed form), no history, no adaptive noise, no
-    set_pose applied, and some stream with a vectorised reader (:func:`batch_reader`)."""
+    set_pose applied, and some topic whose streams all have a vectorised reader
+    (:func:`batch_reader`) and that is no orientation source."""
     bank = est.bank
     if (
         not isinstance(bank, AugmentedBank)
@@ -235,4 +236,5 @@ def merged_path(est: Estimator) -> MergedPath | None:
                 readers.append(reader)
     if not streams:
         return None
-    return MergedPath(est, streams, readers)
+    path = MergedPath(est, streams, readers)
+    return path if path.topic_streams else None
