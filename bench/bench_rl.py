@@ -1,7 +1,13 @@
 """robot_localization's Jackal configuration, converted by import-rl, replayed on bags/jackal/test2.bag:
-measurements/s through ``replay()`` after start-up (best of 3), side by side with the bundled Jackal
-configuration (config/jackal.yaml: two unicycle EKF members, an orientation source), in one run (prints
-the figures; asserts nothing)."""
+measurements/s through ``replay()`` after start-up (best of 3), the batched path of robot
+configurations (:mod:`mm_estimator.estimator.merged`: the chunk's topics merged in stamp order, one
+compiled call per run of rows) side by side with the general path (every measurement through Python,
+``Estimator.merged_path`` switched off) in one run, for the converted file, config/ugv.yaml and the
+bundled Jackal configuration (config/jackal.yaml: its odometry is rotated by an orientation source, so
+it keeps the general path).  Also where the time goes: CPU seconds of reading the bag (decoded, no
+estimation) and of the compiled runs.  Prints the figures; asserts nothing.
+
+Run: ``python bench/bench_rl.py`` (about a minute on a quiet machine)."""
 
 from __future__ import annotations
 
@@ -17,19 +23,46 @@ sys.path.insert(0, str(ROOT))
 
 from mm_estimator.cli.main import main  # noqa: E402
 from mm_estimator.config.params import load_config  # noqa: E402
-from mm_estimator.offline.replay import replay  # noqa: E402
+from mm_estimator.core import member_run  # noqa: E402
+from mm_estimator.estimator.routing import Estimator  # noqa: E402
+from mm_estimator.offline.replay import decoded_runs, replay  # noqa: E402
 
 BAG = ROOT / 'bags' / 'jackal' / 'test2.bag'
+UGV = ROOT / 'bags' / 'ugv' / 'ugv.mcap'
 
 
-def rate(cfg) -> tuple[float, int, float]:
-    replay(BAG, cfg)  # start-up: compiled code loaded, the bag's reader warm
+def rate(cfg, bag) -> tuple[float, int, float]:
+    replay(bag, cfg)  # start-up: compiled code loaded, the bag's reader warm
     best, n = float('inf'), 0
     for _ in range(3):
         t0 = time.perf_counter()
-        n = replay(BAG, cfg).processed
+        n = replay(bag, cfg).processed
         best = min(best, time.perf_counter() - t0)
     return n / best, n, best
+
+
+def parts(cfg, bag) -> tuple[float, float, float]:
+    """CPU s of: the whole batched replay, reading the bag (decoded runs only), the compiled runs."""
+    spent = [0.0]
+    real = member_run.run_rows
+
+    def timed(*args):
+        t0 = time.process_time()
+        got = real(*args)
+        spent[0] += time.process_time() - t0
+        return got
+
+    member_run.run_rows = timed
+    try:
+        t0 = time.process_time()
+        replay(bag, cfg)
+        total = time.process_time() - t0
+    finally:
+        member_run.run_rows = real
+    t0 = time.process_time()
+    for _ in decoded_runs(bag, Estimator(cfg)):
+        pass
+    return total, time.process_time() - t0, spent[0]
 
 
 def run() -> None:
@@ -38,11 +71,30 @@ def run() -> None:
         src = ROOT / 'config' / 'robot_localization' / 'rl_test_ekf_bag2.yaml'
         assert main(['import-rl', str(src), '--output', str(params)]) == 0
         rl = load_config(params)
-    today = load_config(ROOT / 'config' / 'jackal.yaml')
-    for name, cfg in (('config/jackal.yaml (2 unicycle members)', today),
-                      ('import-rl rl_test_ekf_bag2.yaml (1 omnidirectional member)', rl)):  # fmt: skip
-        r, n, t = rate(cfg)
-        print(f'{name}: {n} measurements in {t:.2f} s = {r / 1000:.1f}k/s')
+    cases = (
+        ('import-rl rl_test_ekf_bag2.yaml (1 omnidirectional member, 4 measurements)', rl, BAG),
+        ('config/ugv.yaml (2 unicycle members, imm, GNSS on the general path)', load_config(ROOT / 'config' / 'ugv.yaml'), UGV),
+        ('config/jackal.yaml (2 unicycle members, orientation source: general path)', load_config(ROOT / 'config' / 'jackal.yaml'), BAG),
+    )  # fmt: skip
+    real = Estimator.merged_path
+    for name, cfg, bag in cases:
+        figures = []
+        for label, path in (('batched', real), ('general', lambda self: None)):
+            Estimator.merged_path = path  # type: ignore[method-assign]
+            try:
+                r, n, t = rate(cfg, bag)
+            finally:
+                Estimator.merged_path = real  # type: ignore[method-assign]
+            figures.append(r)
+            print(f'{name}: {label} {n} measurements in {t:.3f} s = {r / 1000:.1f}k/s')
+        print(f'  batched / general = {figures[0] / figures[1]:.1f}x')
+        if real(Estimator(cfg)) is not None:
+            total, reading, runs = parts(cfg, bag)
+            print(
+                f'  CPU of the batched replay {total:.3f} s: reading the bag {reading:.3f} s, '
+                f'compiled runs {runs:.3f} s ({1e6 * runs / n:.1f} us per measurement), '
+                f'the rest {total - reading - runs:.3f} s'
+            )
 
 
 if __name__ == '__main__':

@@ -322,6 +322,7 @@ class AugmentedBank:
         """Filters and probabilities back to their priors; time forgotten."""
         self._fused_cache = None
         self._settled = False  # some state may be pending initialisation
+        self._pending_layouts: dict[int, tuple[Layout, bool]] = {}
         if self.inner is not None:
             self.inner.reset()
         for m in self.members:
@@ -433,6 +434,11 @@ class AugmentedBank:
         any model is, until reset or restore: no)."""
         if self._settled:
             return False
+        hit = self._pending_layouts.get(
+            id(layout)
+        )  # until a state is initialised, reset or restored
+        if hit is not None and hit[0] is layout:
+            return hit[1]
         inner = self.inner
         if not (
             (inner is not None and bool(inner.pending.any()))
@@ -440,9 +446,11 @@ class AugmentedBank:
         ):
             self._settled = True
             return False
-        if inner is not None and bool(inner.pending[:, layout.inner].any()):
-            return True
-        return any(m.pending_in(r) for m, r in zip(self.members, layout.member))
+        got = (inner is not None and bool(inner.pending[:, layout.inner].any())) or any(
+            m.pending_in(r) for m, r in zip(self.members, layout.member)
+        )
+        self._pending_layouts[id(layout)] = (layout, got)
+        return got
 
     def _step(
         self,
@@ -458,6 +466,7 @@ class AugmentedBank:
         pending_lin = self.inner is not None and bool(self.inner.pending[:, inner_idx].any())
         pending_aug = [m.pending_in(r) for m, r in zip(self.members, layout.member)]
         if pending_lin or any(pending_aug):
+            self._pending_layouts = {}  # states initialised here
             if self.inner is not None:
                 if pending_lin:
                     self.inner.step(
@@ -575,6 +584,7 @@ class AugmentedBank:
             m.restore((x, 0.5 * (P + P.T), np.zeros(d, bool)))
         self._fused_cache = None
         self._settled = False
+        self._pending_layouts = {}
         self.probabilities = self.priors.copy()
         self.t_ns = t_ns
 
@@ -620,6 +630,7 @@ class AugmentedBank:
     def _restore(self, snap: tuple[Any, ...]) -> None:
         self._fused_cache = None
         self._settled = False
+        self._pending_layouts = {}
         inner, members, self.probabilities, self.t_ns, self.steps = snap
         if inner is not None and self.inner is not None:
             (
