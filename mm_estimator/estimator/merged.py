@@ -95,36 +95,34 @@ class MergedPath:
         sources: list[tuple[str, Decoded]] = []
         where: dict[int, int] = {}
         for topic, d, k0, k1 in runs:
-            src = where.get(id(d))
-            if src is None:
-                src = where[id(d)] = len(sources)
+            at = where.get(id(d))
+            if at is None:
+                at = where[id(d)] = len(sources)
                 sources.append((topic, d))
             ks = np.arange(k0, k1, dtype=np.int64)
             gs = self.topic_streams.get(topic)
             if gs is None:  # the whole message through the general path
-                parts.append(
-                    (np.full(len(ks), -1, np.int64), ks, np.zeros(len(ks), np.int64), src)
-                )
+                parts.append((np.full(len(ks), -1, np.int64), ks, np.zeros(len(ks), np.int64), at))
                 continue
             if id(d) not in read:
                 read[id(d)] = self._read(topic, d)
             S = len(gs)
             parts.append(
-                (np.tile(gs, len(ks)), np.repeat(ks, S), np.tile(np.arange(S), len(ks)), src)
+                (np.tile(gs, len(ks)), np.repeat(ks, S), np.tile(np.arange(S), len(ks)), at)
             )
         if not parts:
             return
         gid = np.concatenate([p[0] for p in parts])
         kk = np.concatenate([p[1] for p in parts])
         pos = np.concatenate([p[2] for p in parts])
-        src = np.concatenate([np.full(len(p[0]), p[3], np.int64) for p in parts])
+        srcs = np.concatenate([np.full(len(p[0]), p[3], np.int64) for p in parts])
         N = len(gid)
         Z = np.zeros((N, mmax))
         R = np.zeros((N, mmax * mmax))
         ok = np.zeros(N, np.bool_)
         stamps = np.zeros(N, np.int64)
-        for s, (topic, d) in enumerate(sources):
-            here = src == s
+        for si, (topic, d) in enumerate(sources):
+            here = srcs == si
             stamps[here] = d.stamps[kk[here]]
             got = read.get(id(d))
             if got is None:
@@ -139,8 +137,8 @@ class MergedPath:
                 Z[sel, :m] = Zs[k]
                 R[sel, : m * m] = Rs[0].ravel() if Rs.shape[0] == 1 else Rs[k].reshape(-1, m * m)
                 ok[sel] = oks[k]
-        for g, s in enumerate(self.streams):
-            run.set_gate(g, s.cfg.gate)
+        for gi, stream in enumerate(self.streams):
+            run.set_gate(gi, stream.cfg.gate)
         pend = self._pending()
         good = ok & ~pend[np.maximum(gid, 0)] if pend.any() else ok
         outs = np.empty((N, run.width))
@@ -148,7 +146,7 @@ class MergedPath:
         r = 0
         while r < N:
             if not good[r]:
-                yield from self._general(sources[src[r]], int(kk[r]), int(gid[r]), int(pos[r]))
+                yield from self._general(sources[srcs[r]], int(kk[r]), int(gid[r]), int(pos[r]))
                 r += 1
                 pend = self._pending()  # a reset may make states pending again
                 good = ok & ~pend[np.maximum(gid, 0)]
@@ -157,13 +155,13 @@ class MergedPath:
             e = r + (int(bad[0]) if len(bad) else N - r)
             count, status = run.run(gid[r:e], stamps[r:e], Z[r:e], R[r:e], outs[r:e])
             if count:
-                g = gid[r : r + count]
-                per = np.bincount(g, minlength=len(self.streams))
+                done = gid[r : r + count]
+                per = np.bincount(done, minlength=len(self.streams))
                 for i in np.flatnonzero(per).tolist():
                     c = self.streams[i].counts
                     c.received += int(per[i])
                     c.processed += int(per[i])
-                    c.last_stamp_ns = int(stamps[r + int(np.flatnonzero(g == i)[-1])])
+                    c.last_stamp_ns = int(stamps[r + int(np.flatnonzero(done == i)[-1])])
                 yield MixedBatch(
                     '',
                     stamps[r : r + count],
@@ -171,14 +169,14 @@ class MergedPath:
                     J,
                     nf,
                     mmax,
-                    [self.names[i] for i in g.tolist()],
-                    run.o_nis[g],
-                    int(run.ms[g].sum()),
+                    [self.names[i] for i in done.tolist()],
+                    run.o_nis[done],
+                    int(run.ms[done].sum()),
                 )
                 r += count
             if r < e:  # the row that stopped the run: the general path, as usual
                 assert status != UPDATED
-                yield from self._general(sources[src[r]], int(kk[r]), int(gid[r]), int(pos[r]))
+                yield from self._general(sources[srcs[r]], int(kk[r]), int(gid[r]), int(pos[r]))
                 r += 1
                 pend = self._pending()
                 good = ok & ~pend[np.maximum(gid, 0)]
