@@ -4,7 +4,9 @@ configurations (:mod:`mm_estimator.estimator.merged`: the chunk's topics merged 
 compiled call per run of rows) side by side with the general path (every measurement through Python,
 ``Estimator.merged_path`` switched off) in one run, for the converted file, config/ugv.yaml and the
 bundled Jackal configuration (config/jackal.yaml: its odometry is rotated by an orientation source, so
-it keeps the general path).  Also where the time goes: CPU seconds of reading the bag (decoded, no
+it keeps the general path), and the converted file on the same messages copied to MCAP (test2.bag is
+ROS 1 with bz2 chunks: rosbags' decompression and conversion to CDR are a large part of its
+replay).  Also where the time goes: CPU seconds of reading the bag (decoded, no
 estimation) and of the compiled runs.  Prints the figures; asserts nothing.
 
 Run: ``python bench/bench_rl.py`` (about a minute on a quiet machine)."""
@@ -25,6 +27,7 @@ from mm_estimator.cli.main import main  # noqa: E402
 from mm_estimator.config.params import load_config  # noqa: E402
 from mm_estimator.core import member_run  # noqa: E402
 from mm_estimator.estimator.routing import Estimator  # noqa: E402
+from mm_estimator.io.bagio import BagWriter, stream_batches  # noqa: E402
 from mm_estimator.offline.replay import decoded_runs, replay  # noqa: E402
 
 BAG = ROOT / 'bags' / 'jackal' / 'test2.bag'
@@ -59,20 +62,37 @@ def parts(cfg, bag) -> tuple[float, float, float]:
         total = time.process_time() - t0
     finally:
         member_run.run_rows = real
-    t0 = time.process_time()
-    for _ in decoded_runs(bag, Estimator(cfg)):
-        pass
-    return total, time.process_time() - t0, spent[0]
+    reading = float('inf')
+    for _ in range(2):
+        t0 = time.process_time()
+        for _ in decoded_runs(bag, Estimator(cfg)):
+            pass
+        reading = min(reading, time.process_time() - t0)
+    return total, reading, spent[0]
+
+
+def as_mcap(cfg, out: Path) -> Path:
+    """The configured topics of test2.bag (ROS 1, bz2 chunks: rosbags decompresses and converts each
+    message to CDR) copied once into an MCAP bag of the same CDR messages, stamped as they are."""
+    types = Estimator(cfg).topic_types
+    writer = BagWriter(out, types, inputs=[BAG])
+    for chunk in stream_batches(BAG, types):
+        for k, t, raw in zip(chunk.topic.tolist(), chunk.stamps.tolist(), chunk.raws):
+            writer.write_raw(chunk.topics[k], t, raw)
+    writer.close(complete=True, input=str(BAG))
+    return out
 
 
 def run() -> None:
-    with tempfile.TemporaryDirectory() as tmp:
-        params = Path(tmp) / 'jackal_rl.yaml'
-        src = ROOT / 'config' / 'robot_localization' / 'rl_test_ekf_bag2.yaml'
-        assert main(['import-rl', str(src), '--output', str(params)]) == 0
-        rl = load_config(params)
+    tmp = tempfile.TemporaryDirectory()
+    params = Path(tmp.name) / 'jackal_rl.yaml'
+    src = ROOT / 'config' / 'robot_localization' / 'rl_test_ekf_bag2.yaml'
+    assert main(['import-rl', str(src), '--output', str(params)]) == 0
+    rl = load_config(params)
+    mcap = as_mcap(rl, Path(tmp.name) / 'test2_mcap')
     cases = (
         ('import-rl rl_test_ekf_bag2.yaml (1 omnidirectional member, 4 measurements)', rl, BAG),
+        ('the same on test2.bag copied to MCAP (no ROS 1 conversion)', rl, mcap),
         ('config/ugv.yaml (2 unicycle members, imm, GNSS on the general path)', load_config(ROOT / 'config' / 'ugv.yaml'), UGV),
         ('config/jackal.yaml (2 unicycle members, orientation source: general path)', load_config(ROOT / 'config' / 'jackal.yaml'), BAG),
     )  # fmt: skip
@@ -95,6 +115,7 @@ def run() -> None:
                 f'compiled runs {runs:.3f} s ({1e6 * runs / n:.1f} us per measurement), '
                 f'the rest {total - reading - runs:.3f} s'
             )
+    tmp.cleanup()
 
 
 if __name__ == '__main__':
