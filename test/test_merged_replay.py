@@ -71,14 +71,17 @@ def _spy(monkeypatch: pytest.MonkeyPatch) -> list[int]:
     return rows
 
 
-@pytest.mark.parametrize('case', ['rl', 'ugv'])
+@pytest.mark.parametrize('case', ['rl', 'rl_two_d', 'ugv'])
 def test_batched_replay_equals_general(
     case: str, rl_params: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     cfg, bag = (
-        (load_config(rl_params), JACKAL)
-        if case == 'rl'
-        else (load_config(ROOT / 'config' / 'ugv.yaml'), UGV)
+        (load_config(ROOT / 'config' / 'ugv.yaml'), UGV)
+        if case == 'ugv'
+        else (
+            parse_config({**load_params_file(rl_params), 'two_d_mode': case == 'rl_two_d'}),
+            JACKAL,
+        )
     )
     assert Estimator(cfg).merged_path() is not None
     rows = _spy(monkeypatch)
@@ -180,9 +183,14 @@ def test_damaged_messages_counted_alike(rl_params: Path, monkeypatch: pytest.Mon
     assert a.corrupt == b.corrupt == 2
 
 
-@pytest.mark.parametrize('mounting', [(0.0, 0.0, 0.0), (0.1, -0.2, 1.3)])
-def test_vectorised_readers_equal_readers(rl_params: Path, mounting: tuple[float, ...]) -> None:
-    flat = load_params_file(rl_params)
+@pytest.mark.parametrize(
+    ('mounting', 'two_d'),
+    [((0.0, 0.0, 0.0), False), ((0.1, -0.2, 1.3), False), ((0.1, -0.2, 1.3), True)],
+)
+def test_vectorised_readers_equal_readers(
+    rl_params: Path, mounting: tuple[float, ...], two_d: bool
+) -> None:
+    flat = {**load_params_file(rl_params), 'two_d_mode': two_d}
     flat.update(
         {
             f'measurement.{m}.mounting_rpy': list(mounting)

@@ -26,13 +26,14 @@ from typing import Any
 
 import numpy as np
 
+from mm_estimator.core.omnidirectional import TWO_D_STATES, TWO_D_VARIANCE
 from mm_estimator.io.messages import (
     MAX_ABS_VALUE,
     BadMessage,
     MeasurementReader,
     check_covariance,
 )
-from mm_estimator.io.robot_localization import GRAVITY, ImuReader
+from mm_estimator.io.robot_localization import GRAVITY, ImuReader, TwoDReader
 
 BatchRead = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
@@ -166,10 +167,32 @@ def _imu_reader(reader: ImuReader) -> BatchRead:
     return read
 
 
+def _two_d_reader(reader: TwoDReader, inner: BatchRead) -> BatchRead:
+    """RL's two_d_mode (:func:`~mm_estimator.core.omnidirectional.force_two_d`): the inner rows on the
+    3D states dropped, those states measured as 0 with variance TWO_D_VARIANCE, uncorrelated."""
+    keep = np.array([i for i, s in enumerate(reader._states) if s not in TWO_D_STATES], np.int64)
+    k, m = len(keep), len(keep) + len(TWO_D_STATES)
+
+    def read(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        Z, R, ok = inner(values)
+        Z2 = np.zeros((len(Z), m))
+        Z2[:, :k] = Z[:, keep]
+        R2 = np.zeros((len(R), m, m))
+        R2[:, :k, :k] = R[:, keep][:, :, keep]
+        for i in range(k, m):
+            R2[:, i, i] = TWO_D_VARIANCE
+        return Z2, R2, ok
+
+    return read
+
+
 def batch_reader(reader: Any) -> BatchRead | None:
     """The vectorised read of ``reader`` (module docstring), or None for a reader it does not know (a
-    rotated measurement, a pose in differential or relative mode, two_d_mode, NavSatFix, a reader
-    with state between messages: those keep the general path)."""
+    rotated measurement, a pose in differential or relative mode, NavSatFix, a reader with state
+    between messages: those keep the general path); two_d_mode wraps the inner reader's."""
+    if type(reader) is TwoDReader:
+        inner = batch_reader(reader.inner)
+        return None if inner is None else _two_d_reader(reader, inner)
     if hasattr(reader, 'set_stamp') or getattr(reader, 'differential', False):
         return None
     if type(reader) is ImuReader:
