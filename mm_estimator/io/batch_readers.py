@@ -195,8 +195,11 @@ def batch_reader(reader: Any) -> BatchRead | None:
         return None if inner is None else _two_d_reader(reader, inner)
     if hasattr(reader, 'set_stamp') or getattr(reader, 'differential', False):
         return None
-    if type(reader) is ImuReader:
-        return _imu_reader(reader)
-    if type(reader) is MeasurementReader and not reader.rotated:
-        return _fields_reader(reader)
+    try:  # a reader whose attributes are not the ones read here (a newer reader): the general path
+        if type(reader) is ImuReader:
+            return _imu_reader(reader)
+        if type(reader) is MeasurementReader and not reader.rotated:
+            return _fields_reader(reader)
+    except AttributeError:
+        return None
     return None
