@@ -194,15 +194,18 @@ def run_delayed(
     n_processed: int,
     node_args: list[str],
     player_args: list[str],
+    params: Path = PARAMS,
+    rate: float = RATE,
+    topics: list[str] = TOPICS,
 ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, str]], str]:
-    """Start the node, play the bag with ``player_args`` (the delays) at RATE; once
-    the node has processed ``n_processed`` measurements and its outputs stopped arriving: (the outputs,
-    the measurement statuses by name, the player's summary)."""
+    """Start the node on ``params``, play the bag's ``topics`` with ``player_args`` (the delays) at
+    ``rate``; once the node has processed ``n_processed`` measurements and its outputs stopped arriving:
+    (the outputs, the measurement statuses by name, the player's summary)."""
     out = Outputs(ros, cfg.output.namespace)
     node = NodeProcess(
-        ['--params-file', str(PARAMS), *NODE_ARGS, *node_args], env, tmp_path / 'node.log'
+        ['--params-file', str(params), *NODE_ARGS, *node_args], env, tmp_path / 'node.log'
     )
-    player = start_player(bag, env, RATE, TOPICS, player_args, paused=True)
+    player = start_player(bag, env, rate, topics, player_args, paused=True)
     try:
         assert wait_for(lambda: out.matched() or not node.alive(), 60), 'the node did not come up'
         assert node.alive(), node.text()
@@ -219,7 +222,7 @@ def run_delayed(
             bank = out.status('mm_estimator: bank')
             return -1 if bank is None else int(values(bank)['processed measurements'])
 
-        if not wait_for(lambda: processed() >= n_processed, 30):
+        if not wait_for(lambda: processed() >= n_processed, 120):
             player.kill()
             raise AssertionError(
                 f'processed {processed()} of {n_processed}; player: {player.communicate()[0]}; '

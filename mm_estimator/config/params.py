@@ -785,11 +785,10 @@ def _pose_mode(
             'orientation.roll', 'orientation.pitch', 'orientation.yaw'))
         for f in fields
     )  # fmt: skip
-    if not ok or (differential and type_ == 'sensor_msgs/msg/Imu'):
+    if not ok:
         raise ConfigError(
             f'parameter {key} applies to the pose fields of an Odometry or a '
-            f'PoseWithCovarianceStamped (relative also to an Imu orientation), got {type_} '
-            f'{list(fields)}'
+            f'PoseWithCovarianceStamped, or to an Imu orientation, got {type_} {list(fields)}'
         )
     if differential and noise != 'message':
         raise ConfigError(

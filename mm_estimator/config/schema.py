@@ -467,10 +467,10 @@ MEASUREMENT = Block(
             Type.BOOL,
             False,
             "robot_localization's `_differential`: pose fields (of an Odometry or a "
-            'PoseWithCovarianceStamped) turned into a body-velocity measurement of consecutive '
-            'poses, v = R_{k−1}ᵀ (p_k − p_{k−1})/dt, ω = rpy(R_{k−1}ᵀ R_k)/dt, covariance '
-            '(C_k + C_{k−1}) dt as RL gives it; `states` name the velocity states (`vx` .. `vyaw`); '
-            'the first pose gives none (`differential_first`)',
+            'PoseWithCovarianceStamped, or an Imu orientation with its `mounting_rpy`) turned into a '
+            'body-velocity measurement of consecutive poses, v = R_{k−1}ᵀ (p_k − p_{k−1})/dt, '
+            'ω = rpy(R_{k−1}ᵀ R_k)/dt, covariance (C_k + C_{k−1}) dt as RL gives it; `states` name the '
+            'velocity states (`vx` .. `vyaw`); the first pose gives none (`differential_first`)',
         ),
         Parameter(
             'relative',

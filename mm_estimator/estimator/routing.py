@@ -43,7 +43,12 @@ from mm_estimator.io.messages import (
 )
 from mm_estimator.io.outputs import CdrOutputs
 from mm_estimator.io.raw_step import RawPath
-from mm_estimator.io.robot_localization import ImuReader, PoseModeReader, TwoDReader
+from mm_estimator.io.robot_localization import (
+    TwoDReader,
+    filter_gravity_rows,
+    remove_filter_gravity,
+    rl_reader,
+)
 
 
 class Estimator:
@@ -79,13 +84,7 @@ class Estimator:
         self.topic_types: dict[str, str] = {}
         for m in cfg.measurements:
             self._add_topic(m.topic, m.type, f'measurement.{m.name}.topic')
-            reader: Any = (
-                ImuReader(m)
-                if m.remove_gravity or any(m.mounting_rpy)
-                else PoseModeReader(m)
-                if m.differential or m.relative
-                else make_reader(m)
-            )
+            reader: Any = rl_reader(m) or make_reader(m)
             if cfg.two_d_mode:  # robot_localization's forceTwoD
                 reader = TwoDReader(reader, m.states)
             stream = Stream(
@@ -384,7 +383,9 @@ class Estimator:
             return None
         if rotation is not None and isinstance(stream.reader, MeasurementReader):
             return Measurement(stream, t, z, R, stream.reader.noise_rows(rotation))
-        return Measurement(stream, t, z, R)
+        return Measurement(
+            stream, t, z, R, gravity_axes=filter_gravity_rows(stream.reader, values)
+        )
 
     # ------------------------------------------------------------------ set_pose
 
@@ -511,6 +512,17 @@ class Estimator:
             assert s.adaptive is not None
             s.adaptive.restore(a)
 
+    def _without_gravity(self, z: np.ndarray, axes: np.ndarray) -> np.ndarray:
+        """robot_localization's gravity removal with the filter's orientation (an Imu without one):
+        z − g_b[axes], g_b from the fused roll and pitch before this step (a state the bank lacks: 0;
+        :func:`~mm_estimator.io.robot_localization.remove_filter_gravity`)."""
+        mean, _ = self.bank.fused()
+        names = self.bank_state
+        roll, pitch = (
+            float(mean[names.index(s)]) if s in names else 0.0 for s in ('roll', 'pitch')
+        )
+        return remove_filter_gravity(z, axes, roll, pitch)
+
     def _step(self, m: Measurement, count: bool = True) -> Processed | None:
         """One measurement through the bank (time order checked first); ``count``: False when it is
         applied again after a roll-back (its counters already have it)."""
@@ -534,8 +546,9 @@ class Estimator:
                 )
                 return None
         R = m.R if stream.adaptive is None else stream.adaptive.noise(m.R)
+        z = m.z if m.gravity_axes is None else self._without_gravity(m.z, m.gravity_axes)
         try:
-            step = self.bank.step(t, stream.idx, m.z, R, stream.angle, cfg.gate, stream.scale)
+            step = self.bank.step(t, stream.idx, z, R, stream.angle, cfg.gate, stream.scale)
         except (ValueError, np.linalg.LinAlgError) as exc:
             counts.rejected['numerical'] += 1
             self.last_error = f'{cfg.topic}: {exc}'

@@ -85,6 +85,10 @@ class Measurement:
     R: np.ndarray
     G: np.ndarray | None = None
     """rotate_by: the rows of R_world_body the vector was rotated by (R = G R_body Gᵀ)."""
+    gravity_axes: np.ndarray | None = None
+    """An Imu acceleration without orientation (robot_localization's way): per row of z, the body axis
+    whose gravity is removed with the filter's roll and pitch when it is applied (−1: none;
+    :func:`~mm_estimator.io.robot_localization.filter_gravity_rows`)."""
 
 
 @dataclass

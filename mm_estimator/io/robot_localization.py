@@ -5,9 +5,11 @@
   (``measurement.<m>.remove_gravitational_acceleration``, RL's
   ``imuN_remove_gravitational_acceleration``): z = a − R_wsᵀ (0, 0, g), g = 9.80665 m/s², R_ws the
   message's own orientation (as RL, which normalises the quaternion); the covariance is the message's
-  (RL adds nothing for the orientation's uncertainty).  RL uses its filter's orientation when the
-  message has none (``orientation_covariance[0] = −1``); here such a message is rejected as
-  ``no_orientation``.
+  (RL adds nothing for the orientation's uncertainty).  A message without orientation
+  (``orientation_covariance[0] = −1``) takes the filter's, as RL: :func:`filter_gravity_rows` marks its
+  rows and the estimator subtracts, when it applies the measurement, g_b = R_wbᵀ (0, 0, g) =
+  g (−sin p, sin r cos p, cos r cos p) in the body frame, r and p the fused roll and pitch just before
+  the step (:func:`gravity_in_body`; R_ws = R_wb R_bs, so that R_bs (a_s − R_wsᵀ g e_z) = R_bs a_s − g_b).
 * :class:`TwoDReader` wraps any reader: its (z, R) through
   :func:`~mm_estimator.core.omnidirectional.force_two_d`.
 """
@@ -89,13 +91,7 @@ class ImuReader(MeasurementReader):
             full = np.array(matrix_to_rpy(self._orientation(v) @ self._R_bs.T))
         else:
             full = np.array(v[self._v0 : self._v0 + 3], float)
-            if self._gravity:
-                if abs(float(v[self._ocov]) + 1.0) < 1e-9:
-                    raise BadMessage(
-                        'no_orientation',
-                        f'{self.cfg.topic}: orientation_covariance[0] is -1 (no orientation) to '
-                        'remove gravity with',
-                    )
+            if self._gravity and not self.without_orientation(v):  # else: the filter's, later
                 full -= GRAVITY * self._orientation(v)[2]
             full = self._R_bs @ full
         if self._mounted and self._message_cov:
@@ -103,8 +99,63 @@ class ImuReader(MeasurementReader):
             R = (self._R_bs @ C @ self._R_bs.T)[np.ix_(self._comp, self._comp)]
         return full[self._comp], R
 
+    def without_orientation(self, v: np.ndarray) -> bool:
+        """The message has no orientation (``orientation_covariance[0] = −1``, sensor_msgs/Imu)."""
+        return abs(float(v[self._ocov]) + 1.0) < 1e-9
+
+    def filter_gravity_axes(self, v: np.ndarray) -> np.ndarray | None:
+        """Per row of z, the body axis (0, 1, 2) whose gravity the estimator removes with the
+        filter's orientation (:func:`gravity_in_body`), for an acceleration with
+        ``remove_gravitational_acceleration`` in a message without orientation; else None."""
+        if self._vector != 'linear_acceleration' or not self._gravity:
+            return None
+        return self._comp if self.without_orientation(v) else None
+
 
 GravityFreeReader = ImuReader
+
+
+def gravity_in_body(roll: float, pitch: float) -> np.ndarray:
+    """g_b = R_wbᵀ (0, 0, g) = g (−sin p, sin r cos p, cos r cos p): gravity's reaction in the body
+    frame of roll r, pitch p (R_wb = Rz(yaw) Ry(p) Rx(r); yaw does not enter)."""
+    cp = math.cos(pitch)
+    return GRAVITY * np.array([-math.sin(pitch), math.sin(roll) * cp, math.cos(roll) * cp])
+
+
+def filter_gravity_rows(reader: Any, v: np.ndarray) -> np.ndarray | None:
+    """For a message that needs the filter's orientation to remove gravity (RL: an Imu without
+    orientation, ``remove_gravitational_acceleration``): per row of the reader's z, the body axis of
+    :func:`gravity_in_body` to subtract (−1: none, as a row of :class:`TwoDReader` forced to 0); else
+    None."""
+    inner = reader.inner if isinstance(reader, TwoDReader) else reader
+    if not isinstance(inner, ImuReader):
+        return None
+    axes = inner.filter_gravity_axes(v)
+    if axes is None or not isinstance(reader, TwoDReader):
+        return axes
+    return reader.rows(axes)
+
+
+def remove_filter_gravity(
+    z: np.ndarray, axes: np.ndarray, roll: float, pitch: float
+) -> np.ndarray:
+    """z − g_b[axes] on the rows with an axis (:func:`filter_gravity_rows`, :func:`gravity_in_body`)."""
+    g = gravity_in_body(roll, pitch)
+    out = np.array(z, float)
+    rows = axes >= 0
+    out[rows] -= g[axes[rows]]
+    return out
+
+
+def rl_reader(cfg: Any) -> Any:
+    """The reader of a measurement with one of robot_localization's ways (a pose mode, an Imu's
+    mounting or gravity removal), or None for the ordinary readers: a pose mode first (an Imu's
+    orientation in differential or relative mode, with its mounting, is a :class:`PoseModeReader`)."""
+    if cfg.differential or cfg.relative:
+        return PoseModeReader(cfg)
+    if cfg.remove_gravity or any(cfg.mounting_rpy):
+        return ImuReader(cfg)
+    return None
 
 
 class TwoDReader:
@@ -132,6 +183,14 @@ class TwoDReader:
         _, z2, R2 = force_two_d(self._states, z, R)
         return z2, R2
 
+    def rows(self, per_row: np.ndarray) -> np.ndarray:
+        """A per-row integer tag of the inner reader's z carried to this reader's rows (−1 on the
+        rows forced to 0)."""
+        _, tagged, _ = force_two_d(
+            self._states, np.asarray(per_row, float) + 1.0, np.eye(len(per_row))
+        )
+        return np.rint(tagged).astype(np.int64) - 1
+
 
 def matrix_to_rpy(R: np.ndarray) -> tuple[float, float, float]:
     """Roll, pitch, yaw (Z-Y-X, as tf2's getRPY) of a rotation matrix."""
@@ -158,6 +217,11 @@ class PoseModeReader(MeasurementReader):
       measuring ``vx .. vyaw`` where the pose fields are ``x .. yaw``, with RL's covariance
       (C_k + C_{k−1}) dt.  The first message gives none (rejected as ``differential_first``), a
       non-increasing stamp neither (``differential_dt``).
+    * an Imu's orientation (RL's ``imuN_differential`` / ``imuN_relative``): the pose is (0, R_wb),
+      R_wb = R_ws R_bsᵀ with the mounting (``mounting_rpy``), its covariance R_bs C R_bsᵀ; differential
+      gives the body rates ω = rpy(R_{k−1}ᵀ R_k)/dt (``vroll .. vyaw``) with (C_k + C_{k−1}) dt.  A
+      message without orientation (``orientation_covariance[0] = −1``) is ``no_orientation`` (RL ignores
+      its orientation) and leaves the previous pose as it was.
     """
 
     def __init__(self, cfg: Any):
@@ -175,6 +239,11 @@ class PoseModeReader(MeasurementReader):
         self.differential = bool(cfg.differential)
         if self.differential:
             self.angle = np.zeros(len(cfg.fields), bool)
+        self._imu = cfg.type == 'sensor_msgs/msg/Imu'
+        if self._imu:
+            self._ocov = col['orientation_covariance']
+            self._R_bs = rpy_to_matrix(*cfg.mounting_rpy)
+            self._mounted = bool(np.any(np.asarray(cfg.mounting_rpy) != 0.0))
         self._first: tuple[np.ndarray, np.ndarray] | None = None
         self._prev: tuple[np.ndarray, np.ndarray, np.ndarray, int] | None = None
         self.t_ns = 0
@@ -196,12 +265,27 @@ class PoseModeReader(MeasurementReader):
             )
         p = np.array(v[self._p0 : self._p0 + 3], float) if self._p0 >= 0 else np.zeros(3)
         self._check(p, ('position.x', 'position.y', 'position.z'))
-        return p, quaternion_to_matrix(*(float(c) for c in q))
+        Rm = quaternion_to_matrix(*(float(c) for c in q))
+        return p, Rm @ self._R_bs.T if self._imu and self._mounted else Rm
+
+    def _imu_covariance(self, v: np.ndarray) -> np.ndarray:
+        """An Imu orientation's covariance: the message's (checked), with the mounting R_bs C R_bsᵀ."""
+        if abs(float(v[self._ocov]) + 1.0) < 1e-9:
+            raise BadMessage(
+                'no_orientation',
+                f'{self.cfg.topic}: orientation_covariance[0] is -1 (the message has no orientation)',
+            )
+        C = self.covariance(v).copy()
+        if self._mounted and self.cfg.noise == 'message':
+            full = np.array(v[self._ocov : self._ocov + 9], float).reshape(3, 3)
+            rows = self._sel - 3
+            C = (self._R_bs @ full @ self._R_bs.T)[np.ix_(rows, rows)]
+        return C
 
     def read(
         self, v: np.ndarray, rotation: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
-        C = self.covariance(v).copy()
+        C = self._imu_covariance(v) if self._imu else self.covariance(v).copy()
         p, Rm = self._pose(v)
         if not self.differential:  # relative
             if self._first is None:

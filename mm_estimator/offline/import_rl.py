@@ -77,7 +77,9 @@ TABLE: tuple[tuple[str, str, str], ...] = (
      "the outputs (and TF) at that rate, predicted to each tick, as RL's timer"),
     ('`publish_tf`', '`output.publish_tf`', ''),
     ('`transform_time_offset`', '`output.transform_time_offset`', ''),
-    ('`smooth_lagged_data` + `history_length`', '`node.history_length`', ''),
+    ('`smooth_lagged_data` + `history_length`', '`node.history_length`',
+     "the larger of history_length and 1 / frequency; without smooth_lagged_data 1 / frequency, "
+     "RL's queue applying what arrives within one timer period in stamp order"),
 )  # fmt: skip
 
 IGNORED = {
@@ -112,6 +114,36 @@ UNMAPPED = {
     'gravitational_acceleration': "fixed at 9.80665 m/s² (RL's default)",
 }
 _SENSOR_KEY = re.compile(r'^(odom|pose|twist|imu)(\d+)(?:_(.*))?$')
+
+
+RL_FREQUENCY = 30.0
+"""RL's default ``frequency`` (Hz)."""
+
+
+def lag_window(smooth: Any, history: Any, frequency: float, unmapped: dict[str, str]) -> float:
+    """``node.history_length`` of a converted file: how late (in stamp) a measurement may come and still
+    be applied in stamp order, as RL applies it.
+
+    RL queues the measurements it receives and, at each tick of its ``frequency`` timer, applies the
+    queued ones sorted by stamp: a measurement that arrives after others stamped later, but within the
+    same timer period, is applied in its place.  With ``smooth_lagged_data: true`` RL also rolls its
+    filter back ``history_length`` seconds for one that comes later still.  The node's roll-back
+    (``node.history_length``) applies every measurement in stamp order up to its length, so that it gives
+    what replay gives (stamp order): ``history_length`` with ``smooth_lagged_data``, else one timer
+    period, 1 / ``frequency`` (RL's 30 Hz when not given).  Later ones: out_of_order here; RL (without
+    smoothing) corrects with them at its current time."""
+    if smooth is not None and _flag('smooth_lagged_data', smooth):
+        hist = 0.0 if history is None else _number('history_length', history)
+        if hist < 0:
+            raise RLFormatError(f'history_length must be 0 or more seconds, got {history!r}')
+        return max(hist, 1.0 / frequency)
+    if history is not None:
+        _number('history_length', history)
+        unmapped['history_length'] = (
+            'used only with smooth_lagged_data: true (node.history_length is one timer period, '
+            '1 / frequency)'
+        )
+    return 1.0 / frequency
 
 
 def stationary_noise(q: list[float]) -> list[float]:
@@ -280,19 +312,11 @@ def convert(params: Mapping[str, Any], imm: bool = False) -> Conversion:
             key = f'{base}_{suffix}'
             if key in p and _flag(key, take(key)) and not mode:
                 mode = suffix
-        if mode == 'differential' and kind == 'imu':
-            unmapped[f'{base}_differential'] = (
-                "RL's differential mode of an Imu's orientation is not implemented here: its "
-                'orientation is left out'
-            )
         if (qs := take(f'{base}_queue_size')) is not None:
             depth = max(depth, int(_number(f'{base}_queue_size', qs)))
-        skip_pose = mode == 'differential' and kind == 'imu'
         for part, prefix, first, fields, gate_key in PARTS[kind]:
             sel = [j for j in range(len(fields)) if config[first + j]]
             if not sel:
-                continue
-            if skip_pose and first < 6:
                 continue
             name = f'{base}_{part}'
             velocity = mode == 'differential' and first < 6  # the pose's body velocity
@@ -319,11 +343,7 @@ def convert(params: Mapping[str, Any], imm: bool = False) -> Conversion:
         for key in p:
             if key.startswith(base + '_') and key not in used:
                 used.add(key)
-                unmapped[key] = (
-                    f"{base}'s orientation is left out (differential mode)"
-                    if skip_pose and 'pose' in key
-                    else 'no counterpart here'
-                )
+                unmapped[key] = 'no counterpart here'
     if not names:
         raise RLFormatError('odom0/pose0/twist0/imu0: the file configures no sensor')
     flat['measurements'] = names
@@ -342,6 +362,7 @@ def convert(params: Mapping[str, Any], imm: bool = False) -> Conversion:
     flat['output.child_frame_id'] = frames['base_link_frame'] or 'base_link'
     flat['output.world_frame'] = flat['output.frame_id']
     flat['output.odom_frame'] = frames['odom_frame'] or 'odom'
+    rate = RL_FREQUENCY
     if (hz := take('frequency')) is not None:
         rate = _number('frequency', hz)
         if not rate > 0:
@@ -355,11 +376,9 @@ def convert(params: Mapping[str, Any], imm: bool = False) -> Conversion:
         flat['node.sensor_timeout'] = _number('sensor_timeout', t)
     if depth:
         flat['node.qos.depth'] = depth
-    smooth, hist = take('smooth_lagged_data'), take('history_length')
-    if smooth is not None and _flag('smooth_lagged_data', smooth) and hist is not None:
-        flat['node.history_length'] = _number('history_length', hist)
-    elif hist is not None:
-        unmapped['history_length'] = 'used only with smooth_lagged_data: true'
+    flat['node.history_length'] = lag_window(
+        take('smooth_lagged_data'), take('history_length'), rate, unmapped
+    )
     for key in p:
         if key in used:
             continue

@@ -1,0 +1,130 @@
+"""robot_localization's Jackal test file, converted by import-rl, in the live node: test2.bag played into the
+node gives replay's numbers to 1e-9.
+
+test2.bag's odometry is logged up to 16 ms after IMU messages stamped later (776 of its 6121 messages
+arrive after one stamped later), so the node, which sees arrival order, must apply them in stamp order as
+replay does: import-rl sets ``node.history_length`` to one period of RL's timer, 1 / ``frequency`` = 20 ms
+(:func:`~mm_estimator.offline.import_rl.lag_window`), and the node rolls the bank back for each late one.
+
+* in process: the bag's messages in log order through an Estimator with the converted file's history give,
+  for every stamp, replay's estimate (bit for bit here);
+* over DDS: the bag played into the node process (at 4x, reliable QoS as test_node_bags.py plays it);
+  every stamp's last output (``node.publish_reapplied``) equals replay's to 1e-9.  The node publishes per
+  measurement here (``output.publish_on:=measurement``; the converted file says ``rate``, whose ticks are
+  on the node's clock), and its history is 0.5 s: at 4x the transport and the executor reorder the two
+  topics by more than the bag's own 16 ms (the in-process test shows 20 ms is enough for the bag's order).
+
+Domain: ROS_DOMAIN_ID 62 + pid % 40 (dds_env).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_node_helpers import ROOT, RosHarness, dds_env
+from test_node_late import assert_like_replay, run_delayed
+
+from mm_estimator.config.node_options import node_options
+from mm_estimator.config.params import load_config, load_params_file
+from mm_estimator.estimator.routing import Estimator
+from mm_estimator.io.bagio import open_reader
+from mm_estimator.offline.import_rl import convert, read_rl_file
+from mm_estimator.offline.replay import replay
+
+BAG = ROOT / 'bags' / 'jackal' / 'test2.bag'
+RL_FILE = ROOT / 'config' / 'robot_localization' / 'rl_test_ekf_bag2.yaml'
+
+
+@pytest.fixture(scope='module')
+def converted(tmp_path_factory: pytest.TempPathFactory):
+    """(params file written as import-rl writes it, its flat parameters, the config, replay of test2.bag)."""
+    flat = convert(read_rl_file(RL_FILE)[1]).flat
+    path = tmp_path_factory.mktemp('rl') / 'jackal_rl.yaml'
+    assert main_import(path) == 0
+    cfg = load_config(path)
+    return path, load_params_file(path), cfg, replay(BAG, cfg)
+
+
+def main_import(path: Path) -> int:
+    from mm_estimator.cli.main import main
+
+    return main(['import-rl', str(RL_FILE), '--output', str(path)])
+
+
+def last_per_stamp(stamps, means, covs):
+    return {int(s): (m, c) for s, m, c in zip(stamps, means, covs)}
+
+
+def test_converted_file_sets_one_timer_period_of_history(converted):
+    path, flat, cfg, _ = converted  # flat: the file as written
+    assert cfg.output.rate == 50.0  # RL's frequency
+    assert node_options(flat).history_length == pytest.approx(1 / 50.0)
+
+
+def test_log_order_with_the_converted_history_equals_replay(converted):
+    path, flat, cfg, ref = converted
+    opts = node_options(flat)
+    est = Estimator(cfg, backward_jump_reset=opts.backward_jump_reset,
+                    history_length=opts.history_length)  # fmt: skip
+    reader = open_reader(BAG)
+    got = {}
+    late = 0
+    newest = 0
+    try:
+        conns = [c for c in reader.connections if c.topic in est.topic_types]
+        for conn, _, raw in reader.messages(connections=conns):  # log (arrival) order
+            msg = reader.deserialize(raw, conn.msgtype)
+            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            late += stamp < newest
+            newest = max(newest, stamp)
+            for p in est.handle(conn.topic, msg):
+                got[p.stamp_ns] = (p.mean, p.covariance)
+    finally:
+        reader.close()
+    assert late == 776 and est.history.rollbacks == late  # each late one rolled back, none refused
+    assert not any(c.rejected for c in est.counts.values()), est.counts
+    want = last_per_stamp(ref.stamps_ns, ref.means, ref.covariances)
+    assert sorted(got) == sorted(want)
+    for s, (m, c) in want.items():
+        np.testing.assert_allclose(got[s][0], m, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(got[s][1], c, rtol=0, atol=1e-9)
+    # without the history the same order refuses the late ones
+    plain = Estimator(cfg)
+    reader = open_reader(BAG)
+    try:
+        conns = [c for c in reader.connections if c.topic in plain.topic_types]
+        for conn, _, raw in reader.messages(connections=conns):
+            plain.handle(conn.topic, reader.deserialize(raw, conn.msgtype))
+    finally:
+        reader.close()
+    assert plain.counts['odom0_twist'].rejected['out_of_order'] > 0
+
+
+@pytest.fixture(scope='module')
+def env() -> dict[str, str]:
+    return dds_env(62)
+
+
+@pytest.fixture(scope='module')
+def ros(env: dict[str, str]):
+    harness = RosHarness(env, 'mm_estimator_test_rl')
+    yield harness
+    harness.close()
+
+
+@pytest.mark.ros
+def test_jackal_bag_into_node_with_converted_file_equals_replay(ros, env, tmp_path, converted):
+    path, _, cfg, ref = converted
+    n = len(ref.stamps_ns)
+    topics = sorted({m.topic for m in cfg.measurements})
+    got, statuses, summary = run_delayed(
+        ros, env, tmp_path, BAG, cfg, n,
+        ['-p', 'node.publish_reapplied:=true', '-p', 'output.publish_on:=measurement',
+         '-p', 'node.history_length:=0.5'],
+        [], params=path, rate=4.0, topics=topics,
+    )  # fmt: skip
+    assert not any('rejected out_of_order' in s for s in map(str, statuses.values())), statuses
+    assert len(got['stamps']) >= n, (len(got['stamps']), n, summary)
+    assert_like_replay(got, ref, n, cfg)
