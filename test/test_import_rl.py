@@ -167,10 +167,12 @@ def test_differential_and_relative_modes_map():
     assert 'pose0_pose.relative' not in str(f)
     assert f[m + 'odom0_pose.states'] == ['x'] and f[m + 'odom0_pose.relative'] is True
     assert 'relative' not in str({k: v for k, v in f.items() if 'odom0_twist' in k})
-    assert (
-        'imu0_orientation.topic' not in str(f)
-        and 'differential' in conv.unmapped['imu0_differential']
-    )
+    # an Imu's orientation in differential mode: its body rates (RL's imuN_differential)
+    assert f[m + 'imu0_orientation.fields'] == ['orientation.yaw']
+    assert f[m + 'imu0_orientation.states'] == ['vyaw']
+    assert f[m + 'imu0_orientation.differential'] is True
+    assert f[m + 'imu0_angular_velocity.states'] == ['vyaw']
+    assert 'imu0_differential' not in conv.unmapped
     assert f[m + 'imu1_orientation.relative'] is True
     cfg = parse_config(f)
     assert [x.differential for x in cfg.measurements if x.name == 'pose0_pose'] == [True]
@@ -371,10 +373,128 @@ def test_gravity_removed_with_the_message_orientation(rpy):
     z, R = reader.read(v)
     assert np.abs(z - true).max() < 1e-12
     assert np.allclose(R, 0.01 * np.eye(3))
-    v[col['orientation_covariance']] = -1.0
-    with pytest.raises(BadMessage) as exc:
-        reader.read(v)
-    assert exc.value.reason == 'no_orientation'
+    assert reader.filter_gravity_axes(v) is None
+    v[col['orientation_covariance']] = -1.0  # no orientation: the filter's, when it is applied
+    z, _ = reader.read(v)
+    assert np.abs(z - v[col['linear_acceleration'] : col['linear_acceleration'] + 3]).max() == 0
+    assert reader.filter_gravity_axes(v).tolist() == [0, 1, 2]
+
+
+def _imu_values(q=None, acc=(0.0, 0.0, 0.0), cov=0.01, ocov=0.001):
+    ty = 'sensor_msgs/msg/Imu'
+    col = message_type(ty).value_index()
+    v = np.zeros(message_type(ty).value_count())
+    v[col['orientation'] : col['orientation'] + 4] = (0, 0, 0, 1) if q is None else q
+    v[col['orientation_covariance'] : col['orientation_covariance'] + 9] = (
+        ocov * np.eye(3).reshape(-1) if q is not None else [-1.0] + [0.0] * 8
+    )
+    v[col['linear_acceleration'] : col['linear_acceleration'] + 3] = acc
+    v[col['linear_acceleration_covariance'] : col['linear_acceleration_covariance'] + 9] = (
+        cov * np.eye(3).reshape(-1)
+    )
+    return v
+
+
+def _rotation(r, p, y):
+    """R_wb = Rz(y) Ry(p) Rx(r), written out."""
+    cr, sr, cp, sp, cy, sy = (math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y),
+                              math.sin(y))  # fmt: skip
+    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    return Rz @ Ry @ Rx
+
+
+@pytest.mark.parametrize('mount', [(0.0, 0.0, 0.0), (0.3, -0.5, 2.0)])
+@pytest.mark.parametrize(
+    'rpy', [(0, 0, 0), (0.3, -0.2, 1.0), (-1.2, 0.7, -2.5), (0.1, 1.3, 0.4), (3.0, 0.0, 0.0)]
+)
+def test_gravity_removed_with_the_filters_orientation_when_the_message_has_none(rpy, mount):
+    """An Imu without orientation (orientation_covariance[0] = -1): gravity removed with the filter's
+    roll and pitch as RL does, z = R_bs a_s - R_wbᵀ (0, 0, g), R_wb of the fused state before the step."""
+    flat = convert({'imu0': '/imu', 'imu0_config': _config(12, 13, 14),
+                    'imu0_remove_gravitational_acceleration': True}).flat  # fmt: skip
+    flat['measurement.imu0_acceleration.mounting_rpy'] = list(mount)
+    flat['model.rl.initialize_from_first_measurement'] = False
+    flat['model.rl.initial_state'] = [0.0] * 3 + list(rpy) + [0.0] * 9
+    flat['model.rl.initial_covariance'] = [1.0] * 15
+    est = Estimator(parse_config(flat))
+    R_wb, R_bs = _rotation(*rpy), om.rpy_rotation(*mount)
+    a_b = np.array([0.4, -0.3, 0.2])
+    a_s = R_bs.T @ (a_b + R_wb.T @ [0.0, 0.0, GRAVITY])  # what the accelerometer reads
+    (p,) = est.handle_values('/imu', 10**9, lambda c: 'imu', _imu_values(None, a_s))
+    # the first step (no prediction): the innovation is z - x0[ax, ay, az] = z
+    assert np.abs(p.step.innovation[0] - a_b).max() < 1e-12, est.last_error
+    assert est.counts['imu0_acceleration'].rejected == {}
+
+
+def test_filter_gravity_rows_follow_two_d_mode():
+    flat = convert({'imu0': '/imu', 'imu0_config': _config(12, 13, 14), 'two_d_mode': True,
+                    'imu0_remove_gravitational_acceleration': True}).flat  # fmt: skip
+    est = Estimator(parse_config(flat))
+    stream = est.streams['/imu'][0]
+    (m,) = est.decode_values('/imu', 10**9, lambda c: 'imu', _imu_values(None, (1.0, 2.0, 3.0)))
+    # ax, ay kept (body axes 0, 1), then RL's forced zeros (z, roll, pitch, vz, vroll, vpitch, az)
+    assert stream.reader.states[:2] == ('ax', 'ay')
+    assert m.gravity_axes.tolist() == [0, 1] + [-1] * len(om.TWO_D_STATES)
+    (m,) = est.decode_values(
+        '/imu', 2 * 10**9, lambda c: 'imu', _imu_values((0, 0, 0, 1), (1, 2, 3))
+    )
+    assert m.gravity_axes is None
+
+
+def _imu_orientation_estimator(mount=(0.0, 0.0, 0.0)):
+    flat = convert(
+        {'imu0': '/imu', 'imu0_config': _config(3, 4, 5), 'imu0_differential': True}
+    ).flat
+    flat['measurement.imu0_orientation.mounting_rpy'] = list(mount)
+    return Estimator(parse_config(flat))
+
+
+@pytest.mark.parametrize('mount', [(0.0, 0.0, 0.0), (0.2, -0.4, 1.1)])
+def test_imu_differential_orientation_gives_the_body_rates_with_rls_covariance(mount):
+    from scipy.spatial.transform import Rotation
+
+    est = _imu_orientation_estimator(mount)
+    stream = est.streams['/imu'][0]
+    assert stream.cfg.states == ('vroll', 'vpitch', 'vyaw') and stream.cfg.differential
+    R_bs = om.rpy_rotation(*mount)
+    R0 = _rotation(0.1, -0.2, 1.2)  # the body's orientation
+    rates, dt = np.array([0.02, -0.01, 0.3]), 0.25
+    R1 = R0 @ Rotation.from_euler('ZYX', (rates * dt)[::-1]).as_matrix()
+    C0, C1 = np.diag([0.01, 0.02, 0.03]), np.diag([0.02, 0.01, 0.04])
+
+    def values(R_wb, C):
+        v = _imu_values(Rotation.from_matrix(R_wb @ R_bs).as_quat())  # the sensor's R_ws
+        col = message_type('sensor_msgs/msg/Imu').value_index()['orientation_covariance']
+        v[col : col + 9] = (R_bs.T @ C @ R_bs).reshape(-1)  # the sensor's covariance
+        return v
+
+    assert est.decode_values('/imu', 10**9, lambda c: 'imu', values(R0, C0)) == []
+    assert stream.counts.rejected['differential_first'] == 1
+    (m,) = est.decode_values('/imu', 10**9 + int(dt * 1e9), lambda c: 'imu', values(R1, C1))
+    assert np.abs(m.z - rates).max() < 1e-12  # rpy(R0ᵀ R1) / dt
+    assert np.allclose(m.R, (C0 + C1) * dt, rtol=0, atol=1e-15)
+    # a message without orientation: RL ignores its orientation; the previous pose stays
+    assert est.decode_values('/imu', 2 * 10**9, lambda c: 'imu', _imu_values(None)) == []
+    assert stream.counts.rejected['no_orientation'] == 1
+    R2 = R1 @ Rotation.from_euler('ZYX', (rates * 2 * dt)[::-1]).as_matrix()
+    t2 = 10**9 + int(3 * dt * 1e9)
+    (m,) = est.decode_values('/imu', t2, lambda c: 'imu', values(R2, C1))
+    assert np.abs(m.z - rates).max() < 1e-12
+
+
+def test_imu_differential_through_the_bank_estimates_the_yaw_rate():
+    from scipy.spatial.transform import Rotation
+
+    est = _imu_orientation_estimator()
+    out = []
+    for k in range(40):
+        R = _rotation(0.0, 0.0, 0.5 * k * 0.05)
+        v = _imu_values(Rotation.from_matrix(R).as_quat())
+        out += est.handle_values('/imu', 10**9 + k * 50_000_000, lambda c: 'imu', v)
+    assert len(out) == 39
+    assert abs(out[-1].mean[om.STATES.index('vyaw')] - 0.5) < 1e-3
 
 
 def test_gravity_removal_only_for_imu_acceleration():

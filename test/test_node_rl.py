@@ -30,7 +30,6 @@ from mm_estimator.config.node_options import node_options
 from mm_estimator.config.params import load_config, load_params_file
 from mm_estimator.estimator.routing import Estimator
 from mm_estimator.io.bagio import open_reader
-from mm_estimator.offline.import_rl import convert, read_rl_file
 from mm_estimator.offline.replay import replay
 
 BAG = ROOT / 'bags' / 'jackal' / 'test2.bag'
@@ -40,7 +39,6 @@ RL_FILE = ROOT / 'config' / 'robot_localization' / 'rl_test_ekf_bag2.yaml'
 @pytest.fixture(scope='module')
 def converted(tmp_path_factory: pytest.TempPathFactory):
     """(params file written as import-rl writes it, its flat parameters, the config, replay of test2.bag)."""
-    flat = convert(read_rl_file(RL_FILE)[1]).flat
     path = tmp_path_factory.mktemp('rl') / 'jackal_rl.yaml'
     assert main_import(path) == 0
     cfg = load_config(path)
