@@ -15,7 +15,7 @@ from mm_estimator.config.params import load_config, parse_config
 from mm_estimator.core import omnidirectional as om
 from mm_estimator.estimator.routing import Estimator
 from mm_estimator.io.message_types import message_type
-from mm_estimator.io.messages import BadMessage, rpy_to_quaternion
+from mm_estimator.io.messages import rpy_to_quaternion
 from mm_estimator.io.robot_localization import GRAVITY, GravityFreeReader, TwoDReader
 from mm_estimator.offline.import_rl import RLFormatError, convert, read_rl_file
 from mm_estimator.offline.replay import process_bag
