@@ -563,3 +563,44 @@ def test_imu_mounting_rotation_gives_body_frame_values(mount):
 
 def _wrap_all(a):
     return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
+
+
+# ----------------------------------------------------------------------------- planar outputs
+
+
+def _two_d_jackal():
+    flat = convert(read_rl_file(RL_DIR / 'rl_test_ekf_bag2.yaml')[1]).flat
+    flat['two_d_mode'] = True
+    # started off the plane (z, roll, pitch not 0, loosely known): forceTwoD pulls them to ~0, not to 0
+    flat['model.rl.initialize_from_first_measurement'] = False
+    flat['model.rl.initial_state'] = [0.0, 0.0, 0.3, 0.05, -0.04] + [0.0] * 10
+    flat['model.rl.initial_covariance'] = [1e-9] * 2 + [1.0] * 3 + [1e-9] * 10
+    return parse_config(flat)
+
+
+def test_two_d_mode_outputs_are_exactly_planar_through_replay(tmp_path):
+    """two_d_mode: the Odometry (and TF) carry z, roll, pitch = 0 exactly (the nav2 issue's planar rule),
+    while the fused state holds them ~0 (RL's forceTwoD measures them as 0 with variance 1e-6)."""
+    from mm_estimator.io.bagio import iter_bag
+    from mm_estimator.io.transforms import PoseTransform
+    from mm_estimator.offline.replay import replay
+
+    cfg = _two_d_jackal()
+    out = tmp_path / 'out'
+    ref = replay(BAG, cfg, output=out)
+    z, roll, pitch = (ref.means[:, om.STATES.index(s)] for s in ('z', 'roll', 'pitch'))
+    off = np.flatnonzero((z != 0) | (roll != 0) | (pitch != 0))
+    assert len(off) > 100 and np.abs(z[off[-1]]) < 1e-3  # ~0 in the state, not exactly
+    odom = [m for _, _, m in iter_bag(out, {'/mm_estimator/odometry': ''})]
+    assert len(odom) == len(ref.stamps_ns)
+    yaw = ref.means[:, om.STATES.index('yaw')]
+    for k in (0, off[len(off) // 2], off[-1], len(odom) - 1):
+        p, q = odom[k].pose.pose.position, odom[k].pose.pose.orientation
+        assert p.z == 0.0 and q.x == 0.0 and q.y == 0.0
+        assert p.x == ref.means[k, 0] and abs(2 * math.atan2(q.z, q.w) - yaw[k]) < 1e-12
+        # the twist: RL's body-frame velocities as they are
+        assert odom[k].twist.twist.linear.x == ref.means[k, om.STATES.index('vx')]
+        assert odom[k].twist.twist.angular.z == ref.means[k, om.STATES.index('vyaw')]
+    assert all(m.pose.pose.position.z == 0.0 and m.pose.pose.orientation.x == 0.0 for m in odom)
+    tr = PoseTransform(cfg.state, planar=cfg.two_d_mode)(1, ref.means[-1])
+    assert tr.t[2] == 0.0 and tr.q[0] == 0.0 and tr.q[1] == 0.0

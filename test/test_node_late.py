@@ -159,8 +159,9 @@ def assert_like_replay(got: dict[str, np.ndarray], ref, n: int, cfg, stamps=None
     i = [mine[s] for s in keys]
     j = [theirs[s] for s in keys]
     builder = OutputBuilder(
-        typestore_types, cfg.model_names, cfg.state, cfg.output.frame_id, cfg.output.child_frame_id
-    )
+        typestore_types, cfg.model_names, cfg.state, cfg.output.frame_id, cfg.output.child_frame_id,
+        planar=cfg.two_d_mode,
+    )  # fmt: skip
     odom = np.array([builder.odometry_values(ref.means[k], ref.covariances[k]) for k in j])
     for name, a, b in (
         ('probabilities', got['probabilities'][i], ref.probabilities[j]),
@@ -350,8 +351,9 @@ def test_comparison_fails_without_history(cfg, ugv_slice):
     sent = [(t, raw) for _, _, t, raw in delayed(items, {'/gnss': 200_000_000})]
     assert [t for t, _ in sent] != [t for _, t, _ in items]
     builder = OutputBuilder(
-        typestore_types, cfg.model_names, cfg.state, cfg.output.frame_id, cfg.output.child_frame_id
-    )
+        typestore_types, cfg.model_names, cfg.state, cfg.output.frame_id, cfg.output.child_frame_id,
+        planar=cfg.two_d_mode,
+    )  # fmt: skip
 
     def outputs(history: float) -> tuple[dict[str, np.ndarray], Estimator]:
         est = Estimator(cfg, history_length=history)

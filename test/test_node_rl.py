@@ -27,7 +27,7 @@ from test_node_helpers import ROOT, RosHarness, dds_env
 from test_node_late import assert_like_replay, run_delayed
 
 from mm_estimator.config.node_options import node_options
-from mm_estimator.config.params import load_config, load_params_file
+from mm_estimator.config.params import load_config, load_params_file, params_text
 from mm_estimator.estimator.routing import Estimator
 from mm_estimator.io.bagio import open_reader
 from mm_estimator.offline.replay import replay
@@ -112,9 +112,28 @@ def ros(env: dict[str, str]):
     harness.close()
 
 
+def two_d_file(path: Path, tmp_path: Path) -> Path:
+    """The converted file with ``two_d_mode: true`` (RL's forceTwoD; planar outputs)."""
+    flat = load_params_file(path)
+    flat['two_d_mode'] = True
+    out = tmp_path / 'jackal_rl_2d.yaml'
+    out.write_text(params_text(flat))
+    return out
+
+
 @pytest.mark.ros
-def test_jackal_bag_into_node_with_converted_file_equals_replay(ros, env, tmp_path, converted):
+@pytest.mark.parametrize('two_d', [False, True], ids=['3d', 'two_d_mode'])
+def test_jackal_bag_into_node_with_converted_file_equals_replay(
+    ros, env, tmp_path, converted, two_d
+):
+    """Every stamp's last output equals replay's (state, covariance, probabilities, odometry's 85 doubles)
+    to 1e-9; with two_d_mode the odometry's z, roll, pitch are exactly 0."""
     path, _, cfg, ref = converted
+    if two_d:
+        path = two_d_file(path, tmp_path)
+        cfg = load_config(path)
+        assert cfg.two_d_mode
+        ref = replay(BAG, cfg)
     n = len(ref.stamps_ns)
     topics = sorted({m.topic for m in cfg.measurements})
     got, statuses, summary = run_delayed(
@@ -126,3 +145,5 @@ def test_jackal_bag_into_node_with_converted_file_equals_replay(ros, env, tmp_pa
     assert not any('rejected out_of_order' in s for s in map(str, statuses.values())), statuses
     assert len(got['stamps']) >= n, (len(got['stamps']), n, summary)
     assert_like_replay(got, ref, n, cfg)
+    if two_d:  # position z and the quaternion's x, y
+        assert not np.abs(got['odometry'][:, [2, 3, 4]]).any()

@@ -31,6 +31,11 @@ TOPICS = {
 
 POSE_STATES = ('x', 'y', 'z', 'roll', 'pitch', 'yaw')
 TWIST_STATES = ('vx', 'vy', 'vz', 'wx', 'wy', 'wz')
+BODY_TWIST_STATES = ('vx', 'vy', 'vz', 'vroll', 'vpitch', 'vyaw')
+"""robot_localization's twist (kind ``omnidirectional``, a state with ``vroll``): already in the body
+frame, published as it is."""
+PLANAR_ZERO = ('z', 'roll', 'pitch')
+"""``planar`` (``two_d_mode``): the Odometry's z, roll and pitch published as exactly 0."""
 UNKNOWN_VARIANCE = -1.0
 """Odometry covariance diagonal of a component the fused state does not have (the sensor_msgs
 convention for 'not provided'); its row and column are otherwise zero."""
@@ -74,7 +79,10 @@ class OutputBuilder:
         frame_id: str,
         child_frame_id: str,
         parameters: Sequence[str] = (),
+        planar: bool = False,
     ):
+        """``planar`` (``two_d_mode``): the Odometry's position z and orientation roll, pitch are 0
+        (:data:`PLANAR_ZERO`; their covariance is the state's)."""
         self.T = types
         self.state = tuple(state)
         n = len(self.state)
@@ -95,10 +103,16 @@ class OutputBuilder:
         self.frame_id, self.child_frame_id = frame_id, child_frame_id
         index = {s: i for i, s in enumerate(self.state)}
         pose_idx = [index.get(s, -1) for s in POSE_STATES]
-        twist_idx = [index.get(s, -1) for s in TWIST_STATES]
-        self._rpy = [i for i in pose_idx[3:]]
+        body = 'vroll' in index
+        twist_idx = [index.get(s, -1) for s in (BODY_TWIST_STATES if body else TWIST_STATES)]
+        value_idx = [
+            -1 if planar and s in PLANAR_ZERO else i for s, i in zip(POSE_STATES, pose_idx)
+        ]
+        self._rpy = value_idx[3:]
         self._has_rpy = any(i >= 0 for i in self._rpy)
-        self._yaw = index.get('yaw')
+        self._yaw = (
+            None if body else index.get('yaw')
+        )  # world-frame velocities: rotated to the body
         # The 85 values are gathered in one indexing from [mean, cov (row-major), 0, -1, 1]; with yaw the
         # twist block is gathered with 0 on the unknown diagonal, rotated, and then marked unknown.
         ZERO, UNKNOWN, ONE = n + n * n, n + n * n + 1, n + n * n + 2
@@ -117,7 +131,7 @@ class OutputBuilder:
         quaternion = [ZERO, ZERO, ZERO, ONE]
         twist_unknown = ZERO if self._yaw is not None else UNKNOWN
         self._gather = np.array(
-            vec(pose_idx[:3])
+            vec(value_idx[:3])
             + quaternion
             + block(pose_idx, UNKNOWN)
             + vec(twist_idx)
@@ -152,7 +166,8 @@ class OutputBuilder:
         Components the fused state lacks are 0 with variance −1 (rows and columns otherwise 0).
         Orientation comes from roll/pitch/yaw states (identity otherwise).  The twist is in the child
         (body) frame: the world-frame velocity is rotated by −yaw when the state has yaw; without yaw the
-        orientation is the identity, so body axes are world axes.
+        orientation is the identity, so body axes are world axes.  An ``omnidirectional`` state (RL's,
+        with ``vroll``) is in the body frame already: vx, vy, vz, vroll, vpitch, vyaw as they are.
         """
         out = np.concatenate((mean, cov.ravel(), self._consts))[self._gather]
         if self._has_rpy:

@@ -431,6 +431,7 @@ def contract_encoder(cfg: Config, labels: Sequence[str] = ()) -> CdrOutputs:
         cfg.output.frame_id,
         cfg.output.child_frame_id,
         labels,
+        planar=cfg.two_d_mode,
     )
     return CdrOutputs(builder, TYPESTORE.serialize_cdr)
 

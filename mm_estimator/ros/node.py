@@ -320,6 +320,7 @@ class EstimatorRuntime:
             cfg.output.frame_id,
             cfg.output.child_frame_id,
             self.labels,
+            planar=cfg.two_d_mode,
         )
         self.cdr = CdrOutputs(builder, TYPESTORE.serialize_cdr)
         self.nis = NisWindow(len(cfg.models), opts.nis_window)
@@ -399,6 +400,7 @@ class EstimatorRuntime:
                     cfg.state,
                     tf_type,
                     lambda: self.node.get_clock().now().nanoseconds,
+                    planar=cfg.two_d_mode,
                 )
                 self._log.info(self.tf.describe())
         else:
