@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from mm_estimator.cli.main import main
+from mm_estimator.config.node_options import node_options
 from mm_estimator.config.params import load_config, parse_config
 from mm_estimator.core import omnidirectional as om
 from mm_estimator.estimator.routing import Estimator
@@ -604,3 +605,35 @@ def test_two_d_mode_outputs_are_exactly_planar_through_replay(tmp_path):
     assert all(m.pose.pose.position.z == 0.0 and m.pose.pose.orientation.x == 0.0 for m in odom)
     tr = PoseTransform(cfg.state, planar=cfg.two_d_mode)(1, ref.means[-1])
     assert tr.t[2] == 0.0 and tr.q[0] == 0.0 and tr.q[1] == 0.0
+
+
+@pytest.mark.parametrize(
+    ('extra', 'history', 'unmapped'),
+    [
+        ({}, 1 / 30.0, False),  # RL's default frequency: one timer period
+        ({'frequency': 50.0}, 0.02, False),
+        ({'frequency': 50.0, 'smooth_lagged_data': True, 'history_length': 1.5}, 1.5, False),
+        ({'frequency': 50.0, 'smooth_lagged_data': True, 'history_length': 0.0}, 0.02, False),
+        ({'frequency': 50.0, 'smooth_lagged_data': True}, 0.02, False),
+        ({'frequency': 10.0, 'smooth_lagged_data': False, 'history_length': 2.0}, 0.1, True),
+    ],
+)
+def test_lagged_data_window(extra, history, unmapped):
+    """node.history_length: RL's smoothing window, and at least one period of RL's timer (what its
+    stamp-sorted queue absorbs); history_length without smooth_lagged_data is listed unmapped."""
+    conv = convert({'odom0': '/o', 'odom0_config': _config(6), **extra})
+    assert conv.flat['node.history_length'] == pytest.approx(history)
+    assert ('history_length' in conv.unmapped) == unmapped
+    assert parse_config(conv.flat) is not None
+    opts = node_options(conv.flat)  # the node accepts it (backward_jump_reset >= the history)
+    assert opts.history_length == pytest.approx(history) and opts.backward_jump_reset >= history
+
+
+def test_lagged_data_keys_are_checked():
+    base = {'odom0': '/o', 'odom0_config': _config(6)}
+    with pytest.raises(RLFormatError, match='smooth_lagged_data'):
+        convert({**base, 'smooth_lagged_data': 'yes'})
+    with pytest.raises(RLFormatError, match='history_length'):
+        convert({**base, 'smooth_lagged_data': True, 'history_length': -1.0})
+    with pytest.raises(RLFormatError, match='history_length'):
+        convert({**base, 'smooth_lagged_data': True, 'history_length': 'long'})

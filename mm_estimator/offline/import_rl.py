@@ -21,6 +21,7 @@ from typing import Any
 
 import yaml
 
+from mm_estimator.config.node_options import NODE_DEFAULTS
 from mm_estimator.config.rcl_yaml import RclYamlError, load_rcl_yaml
 from mm_estimator.core.omnidirectional import RL_DEFAULT_NOISE, STATES
 
@@ -376,9 +377,10 @@ def convert(params: Mapping[str, Any], imm: bool = False) -> Conversion:
         flat['node.sensor_timeout'] = _number('sensor_timeout', t)
     if depth:
         flat['node.qos.depth'] = depth
-    flat['node.history_length'] = lag_window(
-        take('smooth_lagged_data'), take('history_length'), rate, unmapped
-    )
+    lag = lag_window(take('smooth_lagged_data'), take('history_length'), rate, unmapped)
+    flat['node.history_length'] = lag
+    if lag > NODE_DEFAULTS['node.backward_jump_reset']:  # a longer history must not reset the bank
+        flat['node.backward_jump_reset'] = lag
     for key in p:
         if key in used:
             continue
