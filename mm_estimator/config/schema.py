@@ -449,8 +449,9 @@ MEASUREMENT = Block(
             False,
             '`sensor_msgs/msg/Imu` `linear_acceleration` fields: subtract gravity as '
             "robot_localization's `imuN_remove_gravitational_acceleration` does: a − R_wsᵀ (0, 0, "
-            "9.80665) with R_ws the message's own orientation (a message without one, "
-            '`orientation_covariance[0] = −1`, is rejected as `no_orientation`)',
+            "9.80665) with R_ws the message's own orientation; a message without one "
+            "(`orientation_covariance[0] = −1`) takes the filter's, as RL: R_bs a − R_wbᵀ (0, 0, g), "
+            'R_wb of the fused roll and pitch before the step',
         ),
         Parameter(
             'mounting_rpy',
