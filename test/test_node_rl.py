@@ -136,14 +136,42 @@ def test_jackal_bag_into_node_with_converted_file_equals_replay(
         ref = replay(BAG, cfg)
     n = len(ref.stamps_ns)
     topics = sorted({m.topic for m in cfg.measurements})
-    got, statuses, summary = run_delayed(
-        ros, env, tmp_path, BAG, cfg, n,
-        ['-p', 'node.publish_reapplied:=true', '-p', 'output.publish_on:=measurement',
-         '-p', 'node.history_length:=0.5'],
-        [], params=path, rate=4.0, topics=topics,
-    )  # fmt: skip
+    tf: list = []
+    sub = None
+    if two_d:  # and the TF it publishes (odom -> base_link)
+        from test_node_nav2 import tf_type
+
+        tf, sub = ros.collect(tf_type(), '/tf', 50000, convert=transforms)
+    try:
+        got, statuses, summary = run_delayed(
+            ros, env, tmp_path, BAG, cfg, n,
+            ['-p', 'node.publish_reapplied:=true', '-p', 'output.publish_on:=measurement',
+             '-p', 'node.history_length:=0.5', '-p', f'output.publish_tf:={str(two_d).lower()}'],
+            [], params=path, rate=4.0, topics=topics,
+        )  # fmt: skip
+    finally:
+        if sub is not None:
+            ros.node.destroy_subscription(sub)
     assert not any('rejected out_of_order' in s for s in map(str, statuses.values())), statuses
     assert len(got['stamps']) >= n, (len(got['stamps']), n, summary)
     assert_like_replay(got, ref, n, cfg)
     if two_d:  # position z and the quaternion's x, y
         assert not np.abs(got['odometry'][:, [2, 3, 4]]).any()
+        rows = [r for batch in tf for r in batch]
+        assert len(rows) > 100, len(rows)
+        odom: dict[int, list[np.ndarray]] = {}
+        for t, o in zip(got['stamps'].tolist(), got['odometry']):  # every output published at t
+            odom.setdefault(int(t), []).append(o[:2])
+        for stamp, x, y, z, qx, qy in rows:  # TF is one of the node's odometry poses, in the plane
+            assert z == 0.0 and qx == 0.0 and qy == 0.0
+            assert min(np.abs(np.subtract((x, y), o)).max() for o in odom[stamp]) < 1e-9
+
+
+def transforms(msg) -> list[tuple[int, float, float, float, float, float]]:
+    """(stamp, x, y, z, qx, qy) of each odom -> base_link transform of a TFMessage."""
+    out = []
+    for ts in msg.transforms:
+        t, q = ts.transform.translation, ts.transform.rotation
+        stamp = ts.header.stamp.sec * 1_000_000_000 + ts.header.stamp.nanosec
+        out.append((stamp, t.x, t.y, t.z, q.x, q.y))
+    return out
