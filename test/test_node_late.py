@@ -223,7 +223,7 @@ def run_delayed(
             bank = out.status('mm_estimator: bank')
             return -1 if bank is None else int(values(bank)['processed measurements'])
 
-        if not wait_for(lambda: processed() >= n_processed, 120):
+        if not wait_while_progressing(processed, n_processed):
             player.kill()
             raise AssertionError(
                 f'processed {processed()} of {n_processed}; player: {player.communicate()[0]}; '
@@ -256,6 +256,18 @@ def run_delayed(
         out.close()
     assert rc == 0, node.text()
     return got, statuses, summary
+
+
+def wait_while_progressing(count, target: int, quiet: float = 30.0) -> bool:
+    """Wait until ``count()`` reaches ``target``, as long as it keeps growing: False once it stood still
+    for ``quiet`` seconds (a loaded machine slows the node; a node that stopped does not move)."""
+    last = -2
+    while not wait_for(lambda: count() >= target, quiet):
+        now = count()
+        if now <= last:
+            return False
+        last = now
+    return True
 
 
 @pytest.mark.ros
