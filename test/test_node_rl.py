@@ -11,8 +11,9 @@ replay does: import-rl sets ``node.history_length`` to one period of RL's timer,
 * over DDS: the bag played into the node process (at 4x, reliable QoS as test_node_bags.py plays it);
   every stamp's last output (``node.publish_reapplied``) equals replay's to 1e-9.  The node publishes per
   measurement here (``output.publish_on:=measurement``; the converted file says ``rate``, whose ticks are
-  on the node's clock), and its history is 0.5 s: at 4x the transport and the executor reorder the two
-  topics by more than the bag's own 16 ms (the in-process test shows 20 ms is enough for the bag's order).
+  on the node's clock), and its history is 0.5 s: a margin for what the transport and the executor may
+  reorder at 4x on a loaded machine beyond the bag's own 16 ms (the in-process test shows that the
+  converted 20 ms is enough for the bag's order).
 
 Domain: ROS_DOMAIN_ID 62 + pid % 40 (dds_env).
 """
