@@ -11,11 +11,12 @@ import numpy as np
 import pytest
 
 from mm_estimator.cli.main import main
+from mm_estimator.config.node_options import node_options
 from mm_estimator.config.params import load_config, parse_config
 from mm_estimator.core import omnidirectional as om
 from mm_estimator.estimator.routing import Estimator
 from mm_estimator.io.message_types import message_type
-from mm_estimator.io.messages import BadMessage, rpy_to_quaternion
+from mm_estimator.io.messages import rpy_to_quaternion
 from mm_estimator.io.robot_localization import GRAVITY, GravityFreeReader, TwoDReader
 from mm_estimator.offline.import_rl import RLFormatError, convert, read_rl_file
 from mm_estimator.offline.replay import process_bag
@@ -167,10 +168,12 @@ def test_differential_and_relative_modes_map():
     assert 'pose0_pose.relative' not in str(f)
     assert f[m + 'odom0_pose.states'] == ['x'] and f[m + 'odom0_pose.relative'] is True
     assert 'relative' not in str({k: v for k, v in f.items() if 'odom0_twist' in k})
-    assert (
-        'imu0_orientation.topic' not in str(f)
-        and 'differential' in conv.unmapped['imu0_differential']
-    )
+    # an Imu's orientation in differential mode: its body rates (RL's imuN_differential)
+    assert f[m + 'imu0_orientation.fields'] == ['orientation.yaw']
+    assert f[m + 'imu0_orientation.states'] == ['vyaw']
+    assert f[m + 'imu0_orientation.differential'] is True
+    assert f[m + 'imu0_angular_velocity.states'] == ['vyaw']
+    assert 'imu0_differential' not in conv.unmapped
     assert f[m + 'imu1_orientation.relative'] is True
     cfg = parse_config(f)
     assert [x.differential for x in cfg.measurements if x.name == 'pose0_pose'] == [True]
@@ -371,10 +374,128 @@ def test_gravity_removed_with_the_message_orientation(rpy):
     z, R = reader.read(v)
     assert np.abs(z - true).max() < 1e-12
     assert np.allclose(R, 0.01 * np.eye(3))
-    v[col['orientation_covariance']] = -1.0
-    with pytest.raises(BadMessage) as exc:
-        reader.read(v)
-    assert exc.value.reason == 'no_orientation'
+    assert reader.filter_gravity_axes(v) is None
+    v[col['orientation_covariance']] = -1.0  # no orientation: the filter's, when it is applied
+    z, _ = reader.read(v)
+    assert np.abs(z - v[col['linear_acceleration'] : col['linear_acceleration'] + 3]).max() == 0
+    assert reader.filter_gravity_axes(v).tolist() == [0, 1, 2]
+
+
+def _imu_values(q=None, acc=(0.0, 0.0, 0.0), cov=0.01, ocov=0.001):
+    ty = 'sensor_msgs/msg/Imu'
+    col = message_type(ty).value_index()
+    v = np.zeros(message_type(ty).value_count())
+    v[col['orientation'] : col['orientation'] + 4] = (0, 0, 0, 1) if q is None else q
+    v[col['orientation_covariance'] : col['orientation_covariance'] + 9] = (
+        ocov * np.eye(3).reshape(-1) if q is not None else [-1.0] + [0.0] * 8
+    )
+    v[col['linear_acceleration'] : col['linear_acceleration'] + 3] = acc
+    v[col['linear_acceleration_covariance'] : col['linear_acceleration_covariance'] + 9] = (
+        cov * np.eye(3).reshape(-1)
+    )
+    return v
+
+
+def _rotation(r, p, y):
+    """R_wb = Rz(y) Ry(p) Rx(r), written out."""
+    cr, sr, cp, sp, cy, sy = (math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y),
+                              math.sin(y))  # fmt: skip
+    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    return Rz @ Ry @ Rx
+
+
+@pytest.mark.parametrize('mount', [(0.0, 0.0, 0.0), (0.3, -0.5, 2.0)])
+@pytest.mark.parametrize(
+    'rpy', [(0, 0, 0), (0.3, -0.2, 1.0), (-1.2, 0.7, -2.5), (0.1, 1.3, 0.4), (3.0, 0.0, 0.0)]
+)
+def test_gravity_removed_with_the_filters_orientation_when_the_message_has_none(rpy, mount):
+    """An Imu without orientation (orientation_covariance[0] = -1): gravity removed with the filter's
+    roll and pitch as RL does, z = R_bs a_s - R_wbᵀ (0, 0, g), R_wb of the fused state before the step."""
+    flat = convert({'imu0': '/imu', 'imu0_config': _config(12, 13, 14),
+                    'imu0_remove_gravitational_acceleration': True}).flat  # fmt: skip
+    flat['measurement.imu0_acceleration.mounting_rpy'] = list(mount)
+    flat['model.rl.initialize_from_first_measurement'] = False
+    flat['model.rl.initial_state'] = [0.0] * 3 + list(rpy) + [0.0] * 9
+    flat['model.rl.initial_covariance'] = [1.0] * 15
+    est = Estimator(parse_config(flat))
+    R_wb, R_bs = _rotation(*rpy), om.rpy_rotation(*mount)
+    a_b = np.array([0.4, -0.3, 0.2])
+    a_s = R_bs.T @ (a_b + R_wb.T @ [0.0, 0.0, GRAVITY])  # what the accelerometer reads
+    (p,) = est.handle_values('/imu', 10**9, lambda c: 'imu', _imu_values(None, a_s))
+    # the first step (no prediction): the innovation is z - x0[ax, ay, az] = z
+    assert np.abs(p.step.innovation[0] - a_b).max() < 1e-12, est.last_error
+    assert est.counts['imu0_acceleration'].rejected == {}
+
+
+def test_filter_gravity_rows_follow_two_d_mode():
+    flat = convert({'imu0': '/imu', 'imu0_config': _config(12, 13, 14), 'two_d_mode': True,
+                    'imu0_remove_gravitational_acceleration': True}).flat  # fmt: skip
+    est = Estimator(parse_config(flat))
+    stream = est.streams['/imu'][0]
+    (m,) = est.decode_values('/imu', 10**9, lambda c: 'imu', _imu_values(None, (1.0, 2.0, 3.0)))
+    # ax, ay kept (body axes 0, 1), then RL's forced zeros (z, roll, pitch, vz, vroll, vpitch, az)
+    assert stream.reader.states[:2] == ('ax', 'ay')
+    assert m.gravity_axes.tolist() == [0, 1] + [-1] * len(om.TWO_D_STATES)
+    (m,) = est.decode_values(
+        '/imu', 2 * 10**9, lambda c: 'imu', _imu_values((0, 0, 0, 1), (1, 2, 3))
+    )
+    assert m.gravity_axes is None
+
+
+def _imu_orientation_estimator(mount=(0.0, 0.0, 0.0)):
+    flat = convert(
+        {'imu0': '/imu', 'imu0_config': _config(3, 4, 5), 'imu0_differential': True}
+    ).flat
+    flat['measurement.imu0_orientation.mounting_rpy'] = list(mount)
+    return Estimator(parse_config(flat))
+
+
+@pytest.mark.parametrize('mount', [(0.0, 0.0, 0.0), (0.2, -0.4, 1.1)])
+def test_imu_differential_orientation_gives_the_body_rates_with_rls_covariance(mount):
+    from scipy.spatial.transform import Rotation
+
+    est = _imu_orientation_estimator(mount)
+    stream = est.streams['/imu'][0]
+    assert stream.cfg.states == ('vroll', 'vpitch', 'vyaw') and stream.cfg.differential
+    R_bs = om.rpy_rotation(*mount)
+    R0 = _rotation(0.1, -0.2, 1.2)  # the body's orientation
+    rates, dt = np.array([0.02, -0.01, 0.3]), 0.25
+    R1 = R0 @ Rotation.from_euler('ZYX', (rates * dt)[::-1]).as_matrix()
+    C0, C1 = np.diag([0.01, 0.02, 0.03]), np.diag([0.02, 0.01, 0.04])
+
+    def values(R_wb, C):
+        v = _imu_values(Rotation.from_matrix(R_wb @ R_bs).as_quat())  # the sensor's R_ws
+        col = message_type('sensor_msgs/msg/Imu').value_index()['orientation_covariance']
+        v[col : col + 9] = (R_bs.T @ C @ R_bs).reshape(-1)  # the sensor's covariance
+        return v
+
+    assert est.decode_values('/imu', 10**9, lambda c: 'imu', values(R0, C0)) == []
+    assert stream.counts.rejected['differential_first'] == 1
+    (m,) = est.decode_values('/imu', 10**9 + int(dt * 1e9), lambda c: 'imu', values(R1, C1))
+    assert np.abs(m.z - rates).max() < 1e-12  # rpy(R0ᵀ R1) / dt
+    assert np.allclose(m.R, (C0 + C1) * dt, rtol=0, atol=1e-15)
+    # a message without orientation: RL ignores its orientation; the previous pose stays
+    assert est.decode_values('/imu', 2 * 10**9, lambda c: 'imu', _imu_values(None)) == []
+    assert stream.counts.rejected['no_orientation'] == 1
+    R2 = R1 @ Rotation.from_euler('ZYX', (rates * 2 * dt)[::-1]).as_matrix()
+    t2 = 10**9 + int(3 * dt * 1e9)
+    (m,) = est.decode_values('/imu', t2, lambda c: 'imu', values(R2, C1))
+    assert np.abs(m.z - rates).max() < 1e-12
+
+
+def test_imu_differential_through_the_bank_estimates_the_yaw_rate():
+    from scipy.spatial.transform import Rotation
+
+    est = _imu_orientation_estimator()
+    out = []
+    for k in range(40):
+        R = _rotation(0.0, 0.0, 0.5 * k * 0.05)
+        v = _imu_values(Rotation.from_matrix(R).as_quat())
+        out += est.handle_values('/imu', 10**9 + k * 50_000_000, lambda c: 'imu', v)
+    assert len(out) == 39
+    assert abs(out[-1].mean[om.STATES.index('vyaw')] - 0.5) < 1e-3
 
 
 def test_gravity_removal_only_for_imu_acceleration():
@@ -443,3 +564,76 @@ def test_imu_mounting_rotation_gives_body_frame_values(mount):
 
 def _wrap_all(a):
     return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
+
+
+# ----------------------------------------------------------------------------- planar outputs
+
+
+def _two_d_jackal():
+    flat = convert(read_rl_file(RL_DIR / 'rl_test_ekf_bag2.yaml')[1]).flat
+    flat['two_d_mode'] = True
+    # started off the plane (z, roll, pitch not 0, loosely known): forceTwoD pulls them to ~0, not to 0
+    flat['model.rl.initialize_from_first_measurement'] = False
+    flat['model.rl.initial_state'] = [0.0, 0.0, 0.3, 0.05, -0.04] + [0.0] * 10
+    flat['model.rl.initial_covariance'] = [1e-9] * 2 + [1.0] * 3 + [1e-9] * 10
+    return parse_config(flat)
+
+
+def test_two_d_mode_outputs_are_exactly_planar_through_replay(tmp_path):
+    """two_d_mode: the Odometry (and TF) carry z, roll, pitch = 0 exactly (the nav2 issue's planar rule),
+    while the fused state holds them ~0 (RL's forceTwoD measures them as 0 with variance 1e-6)."""
+    from mm_estimator.io.bagio import iter_bag
+    from mm_estimator.io.transforms import PoseTransform
+    from mm_estimator.offline.replay import replay
+
+    cfg = _two_d_jackal()
+    out = tmp_path / 'out'
+    ref = replay(BAG, cfg, output=out)
+    z, roll, pitch = (ref.means[:, om.STATES.index(s)] for s in ('z', 'roll', 'pitch'))
+    off = np.flatnonzero((z != 0) | (roll != 0) | (pitch != 0))
+    assert len(off) > 100 and np.abs(z[off[-1]]) < 1e-3  # ~0 in the state, not exactly
+    odom = [m for _, _, m in iter_bag(out, {'/mm_estimator/odometry': ''})]
+    assert len(odom) == len(ref.stamps_ns)
+    yaw = ref.means[:, om.STATES.index('yaw')]
+    for k in (0, off[len(off) // 2], off[-1], len(odom) - 1):
+        p, q = odom[k].pose.pose.position, odom[k].pose.pose.orientation
+        assert p.z == 0.0 and q.x == 0.0 and q.y == 0.0
+        assert p.x == ref.means[k, 0] and abs(2 * math.atan2(q.z, q.w) - yaw[k]) < 1e-12
+        # the twist: RL's body-frame velocities as they are
+        assert odom[k].twist.twist.linear.x == ref.means[k, om.STATES.index('vx')]
+        assert odom[k].twist.twist.angular.z == ref.means[k, om.STATES.index('vyaw')]
+    assert all(m.pose.pose.position.z == 0.0 and m.pose.pose.orientation.x == 0.0 for m in odom)
+    tr = PoseTransform(cfg.state, planar=cfg.two_d_mode)(1, ref.means[-1])
+    assert tr.t[2] == 0.0 and tr.q[0] == 0.0 and tr.q[1] == 0.0
+
+
+@pytest.mark.parametrize(
+    ('extra', 'history', 'unmapped'),
+    [
+        ({}, 1 / 30.0, False),  # RL's default frequency: one timer period
+        ({'frequency': 50.0}, 0.02, False),
+        ({'frequency': 50.0, 'smooth_lagged_data': True, 'history_length': 1.5}, 1.5, False),
+        ({'frequency': 50.0, 'smooth_lagged_data': True, 'history_length': 0.0}, 0.02, False),
+        ({'frequency': 50.0, 'smooth_lagged_data': True}, 0.02, False),
+        ({'frequency': 10.0, 'smooth_lagged_data': False, 'history_length': 2.0}, 0.1, True),
+    ],
+)
+def test_lagged_data_window(extra, history, unmapped):
+    """node.history_length: RL's smoothing window, and at least one period of RL's timer (what its
+    stamp-sorted queue absorbs); history_length without smooth_lagged_data is listed unmapped."""
+    conv = convert({'odom0': '/o', 'odom0_config': _config(6), **extra})
+    assert conv.flat['node.history_length'] == pytest.approx(history)
+    assert ('history_length' in conv.unmapped) == unmapped
+    assert parse_config(conv.flat) is not None
+    opts = node_options(conv.flat)  # the node accepts it (backward_jump_reset >= the history)
+    assert opts.history_length == pytest.approx(history) and opts.backward_jump_reset >= history
+
+
+def test_lagged_data_keys_are_checked():
+    base = {'odom0': '/o', 'odom0_config': _config(6)}
+    with pytest.raises(RLFormatError, match='smooth_lagged_data'):
+        convert({**base, 'smooth_lagged_data': 'yes'})
+    with pytest.raises(RLFormatError, match='history_length'):
+        convert({**base, 'smooth_lagged_data': True, 'history_length': -1.0})
+    with pytest.raises(RLFormatError, match='history_length'):
+        convert({**base, 'smooth_lagged_data': True, 'history_length': 'long'})

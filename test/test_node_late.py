@@ -159,8 +159,9 @@ def assert_like_replay(got: dict[str, np.ndarray], ref, n: int, cfg, stamps=None
     i = [mine[s] for s in keys]
     j = [theirs[s] for s in keys]
     builder = OutputBuilder(
-        typestore_types, cfg.model_names, cfg.state, cfg.output.frame_id, cfg.output.child_frame_id
-    )
+        typestore_types, cfg.model_names, cfg.state, cfg.output.frame_id, cfg.output.child_frame_id,
+        planar=cfg.two_d_mode,
+    )  # fmt: skip
     odom = np.array([builder.odometry_values(ref.means[k], ref.covariances[k]) for k in j])
     for name, a, b in (
         ('probabilities', got['probabilities'][i], ref.probabilities[j]),
@@ -194,15 +195,18 @@ def run_delayed(
     n_processed: int,
     node_args: list[str],
     player_args: list[str],
+    params: Path = PARAMS,
+    rate: float = RATE,
+    topics: list[str] = TOPICS,
 ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, str]], str]:
-    """Start the node, play the bag with ``player_args`` (the delays) at RATE; once
-    the node has processed ``n_processed`` measurements and its outputs stopped arriving: (the outputs,
-    the measurement statuses by name, the player's summary)."""
+    """Start the node on ``params``, play the bag's ``topics`` with ``player_args`` (the delays) at
+    ``rate``; once the node has processed ``n_processed`` measurements and its outputs stopped arriving:
+    (the outputs, the measurement statuses by name, the player's summary)."""
     out = Outputs(ros, cfg.output.namespace)
     node = NodeProcess(
-        ['--params-file', str(PARAMS), *NODE_ARGS, *node_args], env, tmp_path / 'node.log'
+        ['--params-file', str(params), *NODE_ARGS, *node_args], env, tmp_path / 'node.log'
     )
-    player = start_player(bag, env, RATE, TOPICS, player_args, paused=True)
+    player = start_player(bag, env, rate, topics, player_args, paused=True)
     try:
         assert wait_for(lambda: out.matched() or not node.alive(), 60), 'the node did not come up'
         assert node.alive(), node.text()
@@ -219,7 +223,7 @@ def run_delayed(
             bank = out.status('mm_estimator: bank')
             return -1 if bank is None else int(values(bank)['processed measurements'])
 
-        if not wait_for(lambda: processed() >= n_processed, 30):
+        if not wait_while_progressing(processed, n_processed):
             player.kill()
             raise AssertionError(
                 f'processed {processed()} of {n_processed}; player: {player.communicate()[0]}; '
@@ -252,6 +256,18 @@ def run_delayed(
         out.close()
     assert rc == 0, node.text()
     return got, statuses, summary
+
+
+def wait_while_progressing(count, target: int, quiet: float = 30.0) -> bool:
+    """Wait until ``count()`` reaches ``target``, as long as it keeps growing: False once it stood still
+    for ``quiet`` seconds (a loaded machine slows the node; a node that stopped does not move)."""
+    last = -2
+    while not wait_for(lambda: count() >= target, quiet):
+        now = count()
+        if now <= last:
+            return False
+        last = now
+    return True
 
 
 @pytest.mark.ros
@@ -347,8 +363,9 @@ def test_comparison_fails_without_history(cfg, ugv_slice):
     sent = [(t, raw) for _, _, t, raw in delayed(items, {'/gnss': 200_000_000})]
     assert [t for t, _ in sent] != [t for _, t, _ in items]
     builder = OutputBuilder(
-        typestore_types, cfg.model_names, cfg.state, cfg.output.frame_id, cfg.output.child_frame_id
-    )
+        typestore_types, cfg.model_names, cfg.state, cfg.output.frame_id, cfg.output.child_frame_id,
+        planar=cfg.two_d_mode,
+    )  # fmt: skip
 
     def outputs(history: float) -> tuple[dict[str, np.ndarray], Estimator]:
         est = Estimator(cfg, history_length=history)

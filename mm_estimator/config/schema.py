@@ -450,8 +450,9 @@ MEASUREMENT = Block(
             False,
             '`sensor_msgs/msg/Imu` `linear_acceleration` fields: subtract gravity as '
             "robot_localization's `imuN_remove_gravitational_acceleration` does: a − R_wsᵀ (0, 0, "
-            "9.80665) with R_ws the message's own orientation (a message without one, "
-            '`orientation_covariance[0] = −1`, is rejected as `no_orientation`)',
+            "9.80665) with R_ws the message's own orientation; a message without one "
+            "(`orientation_covariance[0] = −1`) takes the filter's, as RL: R_bs a − R_wbᵀ (0, 0, g), "
+            'R_wb of the fused roll and pitch before the step',
         ),
         Parameter(
             'mounting_rpy',
@@ -470,10 +471,10 @@ MEASUREMENT = Block(
             Type.BOOL,
             False,
             "robot_localization's `_differential`: pose fields (of an Odometry or a "
-            'PoseWithCovarianceStamped) turned into a body-velocity measurement of consecutive '
-            'poses, v = R_{k−1}ᵀ (p_k − p_{k−1})/dt, ω = rpy(R_{k−1}ᵀ R_k)/dt, covariance '
-            '(C_k + C_{k−1}) dt as RL gives it; `states` name the velocity states (`vx` .. `vyaw`); '
-            'the first pose gives none (`differential_first`)',
+            'PoseWithCovarianceStamped, or an Imu orientation with its `mounting_rpy`) turned into a '
+            'body-velocity measurement of consecutive poses, v = R_{k−1}ᵀ (p_k − p_{k−1})/dt, '
+            'ω = rpy(R_{k−1}ᵀ R_k)/dt, covariance (C_k + C_{k−1}) dt as RL gives it; `states` name the '
+            'velocity states (`vx` .. `vyaw`); the first pose gives none (`differential_first`)',
         ),
         Parameter(
             'relative',

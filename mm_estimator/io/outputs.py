@@ -32,6 +32,9 @@ TOPICS = {
 
 POSE_STATES = ('x', 'y', 'z', 'roll', 'pitch', 'yaw')
 TWIST_STATES = ('vx', 'vy', 'vz', 'wx', 'wy', 'wz')
+BODY_TWIST_STATES = ('vx', 'vy', 'vz', 'vroll', 'vpitch', 'vyaw')
+"""robot_localization's twist (kind ``omnidirectional``, a state with ``vroll``): already in the body
+frame, published as it is."""
 UNKNOWN_VARIANCE = -1.0
 """Odometry covariance diagonal of a component the fused state does not have (the sensor_msgs
 convention for 'not provided'); its row and column are otherwise zero."""
@@ -78,7 +81,8 @@ class OutputBuilder:
         planar: bool = False,
     ):
         """``planar`` (robot_localization's two_d_mode): the pose's z, roll and pitch are published as 0
-        whatever the state holds (their variances stay the state's)."""
+        whatever the state holds (:data:`~mm_estimator.io.transforms.PLANAR_EXCLUDED`; their variances
+        stay the state's)."""
         self.T = types
         self.state = tuple(state)
         n = len(self.state)
@@ -99,13 +103,16 @@ class OutputBuilder:
         self.frame_id, self.child_frame_id = frame_id, child_frame_id
         index = {s: i for i, s in enumerate(self.state)}
         pose_idx = [index.get(s, -1) for s in POSE_STATES]
-        twist_idx = [index.get(s, -1) for s in TWIST_STATES]
+        body = 'vroll' in index
+        twist_idx = [index.get(s, -1) for s in (BODY_TWIST_STATES if body else TWIST_STATES)]
         value_idx = [
             -1 if planar and s in PLANAR_EXCLUDED else i for s, i in zip(POSE_STATES, pose_idx)
         ]
         self._rpy = value_idx[3:]
         self._has_rpy = any(i >= 0 for i in self._rpy)
-        self._yaw = index.get('yaw')
+        self._yaw = (
+            None if body else index.get('yaw')
+        )  # world-frame velocities: rotated to the body
         # The 85 values are gathered in one indexing from [mean, cov (row-major), 0, -1, 1]; with yaw the
         # twist block is gathered with 0 on the unknown diagonal, rotated, and then marked unknown.
         ZERO, UNKNOWN, ONE = n + n * n, n + n * n + 1, n + n * n + 2
@@ -159,7 +166,8 @@ class OutputBuilder:
         Components the fused state lacks are 0 with variance −1 (rows and columns otherwise 0).
         Orientation comes from roll/pitch/yaw states (identity otherwise).  The twist is in the child
         (body) frame: the world-frame velocity is rotated by −yaw when the state has yaw; without yaw the
-        orientation is the identity, so body axes are world axes.
+        orientation is the identity, so body axes are world axes.  An ``omnidirectional`` state (RL's,
+        with ``vroll``) is in the body frame already: vx, vy, vz, vroll, vpitch, vyaw as they are.
         """
         out = np.concatenate((mean, cov.ravel(), self._consts))[self._gather]
         if self._has_rpy:
