@@ -1,11 +1,16 @@
 """A bank step (step + fused) at J = 1, 3, 8, 32 of this tree against another checkout, side by side.
 
-    python bench/bench_bank_step.py [OTHER_TREE] [--runs 5]
+    python bench/bench_bank_step.py [OTHER_TREE] [--runs 7] [--repeats 7] [--scale 2]
 
-OTHER_TREE (e.g. a checkout of an earlier commit: ``git archive 46c8cb2 | tar -x -C /tmp/before``) is
-run alternately with this tree, each run a fresh process (its numba cache warmed first); per bank the
-median over the runs of each run's figure (the least of 5 repeats of the mean CPU µs per step: CPU
-time, as the machine may be shared), and the ratio this / other.  Banks: J constant velocity
+OTHER_TREE (e.g. a checkout of an earlier commit: ``git archive 0798dc7 | tar -x -C /tmp/before``) is
+run alternately with this tree, each run a fresh process (its numba cache warmed first).  In a run every
+bank is timed ``repeats`` times, each the mean CPU µs per step over ``scale`` × (4000 / 1600 / 500)
+steps at J < 8 / 8 / 32 (CPU time, as the machine may be shared); the run's figure is the least of its
+repeats (contention only ever adds time).  Per bank it prints the median over the runs of each tree's
+figure and their ratio this / other (the issue's "median of 5 alternating runs"), the ratio of the
+least figures over all runs, and the spread of the per-run ratios (run k of this tree against run k of
+the other, the two adjacent in time: min .. max): a ratio is only a difference when its spread
+excludes 1.  Two checkouts of the same commit show the machine's noise.  Banks: J constant velocity
 models (the linear kernel, FilterBank), J unicycles (the EKF kernel's bank_step) in floored mode, and J
 alternating constant velocity models and unicycles in imm mode.  Without OTHER_TREE: this tree only.
 """
@@ -43,9 +48,9 @@ def uni(k):
     return unicycle_model(f'u{k}', [0.1 * (k + 1), 0.1])
 
 
-def timed(models, mode, steps, repeats=5):
+def timed(models, mode, steps):
     # the least over the repeats of the mean CPU µs (this process's) per step + fused
-    return min(_timed(models, mode, steps) for _ in range(repeats))
+    return min(_timed(models, mode, steps) for _ in range(REPEATS))
 
 
 def _timed(models, mode, steps):
@@ -72,7 +77,7 @@ def _timed(models, mode, steps):
 
 out = {}
 for J in SIZES:
-    steps = 2000 if J < 8 else (800 if J == 8 else 250)
+    steps = int(SCALE * (4000 if J < 8 else (1600 if J == 8 else 500)))
     out[f'linear floored J={J}'] = timed([cv(k) for k in range(J)], 'floored', steps)
     out[f'unicycle floored J={J}'] = timed([uni(k) for k in range(J)], 'floored', steps)
     out[f'cv+unicycle imm J={J}'] = timed([cv(k) if k % 2 else uni(k) for k in range(J)], 'imm', steps)
@@ -80,9 +85,9 @@ print(json.dumps(out))
 """
 
 
-def run(tree: Path) -> dict[str, float]:
+def run(tree: Path, repeats: int = 1, scale: float = 0.05) -> dict[str, float]:
     env = dict(os.environ, PYTHONPATH=str(tree), OPENBLAS_NUM_THREADS='1')
-    code = f'SIZES = {SIZES!r}\n' + CHILD
+    code = f'SIZES = {SIZES!r}\nREPEATS = {repeats}\nSCALE = {scale}\n' + CHILD
     res = subprocess.run(
         [sys.executable, '-c', code],
         env=env,
@@ -96,32 +101,50 @@ def run(tree: Path) -> dict[str, float]:
     return out
 
 
+def _option(argv: list[str], name: str, default: float) -> float:
+    if name not in argv:
+        return default
+    i = argv.index(name)
+    value = float(argv[i + 1])
+    del argv[i : i + 2]
+    return value
+
+
 def main(argv: list[str]) -> int:
-    runs = 5
-    if '--runs' in argv:
-        i = argv.index('--runs')
-        runs = int(argv[i + 1])
-        del argv[i : i + 2]
+    runs = int(_option(argv, '--runs', 7))
+    repeats = int(_option(argv, '--repeats', 7))
+    scale = _option(argv, '--scale', 2.0)
     other = Path(argv[0]).resolve() if argv else None
     trees = [HERE] + ([other] if other is not None else [])
     for tree in trees:  # warm the numba caches (compile once)
         run(tree)
     results: dict[Path, list[dict[str, float]]] = {t: [] for t in trees}
-    for _ in range(runs):
-        for tree in trees:
-            results[tree].append(run(tree))
+    for k in range(runs):
+        for tree in trees if k % 2 == 0 else trees[::-1]:  # ABBA: neither goes first every time
+            results[tree].append(run(tree, repeats, scale))
     keys = list(results[HERE][0])
     med = {t: {k: statistics.median(r[k] for r in results[t]) for k in keys} for t in trees}
+    low = {t: {k: min(r[k] for r in results[t]) for k in keys} for t in trees}
+    print(
+        f'{runs} alternating runs, each bank the least of {repeats} repeats of the mean over '
+        f'{scale:g} x (4000/1600/500) steps (µs per step + fused, m = 2)'
+    )
     head = f'{"bank":26s} {"this µs":>9s}'
     if other is not None:
-        head += f' {"other µs":>9s} {"this/other":>10s}'
-    print(f'median of {runs} alternating runs (µs per step + fused, m = 2)')
+        head += f' {"other µs":>9s} {"median":>7s} {"least":>7s} {"per-run ratios":>15s}'
     print(head)
     for k in keys:
         line = f'{k:26s} {med[HERE][k]:9.2f}'
         if other is not None:
-            line += f' {med[other][k]:9.2f} {med[HERE][k] / med[other][k]:10.3f}'
+            pairs = [a[k] / b[k] for a, b in zip(results[HERE], results[other])]
+            line += (
+                f' {med[other][k]:9.2f} {med[HERE][k] / med[other][k]:7.3f}'
+                f' {low[HERE][k] / low[other][k]:7.3f} {min(pairs):7.3f}..{max(pairs):.3f}'
+            )
         print(line)
+    if other is not None:
+        ratios = [med[HERE][k] / med[other][k] for k in keys]
+        print(f'median ratio over the banks {statistics.median(ratios):.3f}')
     return 0
 
 

@@ -148,7 +148,7 @@ def test_inconsistent_declarations_are_refused(registered) -> None:
     from mm_estimator.io.message_types import READERS
     from mm_estimator.io.messages import READER_CLASSES
 
-    assert tuple(READER_CLASSES) == READERS  # every declarable reader has its class
+    assert tuple(READER_CLASSES) == tuple(READERS)  # every declarable reader has its class
 
 
 # ----------------------------------------------------------------------------- registered

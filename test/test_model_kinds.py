@@ -1,111 +1,47 @@
 """The model-kind extension point: a toy EKF kind declared once, here, runs everywhere a kind runs.
 
 The toy (``heading_hold``: a vehicle that keeps its heading, states x, y, yaw, v) is declared in one
-place below (:data:`TOY`: its parameters, packed parameters, derived quantity with its gradient, angle
+place, test/toy_kind.py (its parameters, packed parameters, derived quantity with its gradient, angle
 state and compiled transition).  Registering it is all it takes: it is built from a spec, found in the
 schema and the README tables, stepped by the compiled bank in static, floored and imm beside the
 built-in kinds (the one-call kernel against the Python combiner, and against an EKF written here with
-numpy), and replayed from a params file.  The other tests run over the registry (every registered
+numpy), replayed from a params file, and run by the node's own executable over DDS, which loads it
+as an extension (the parameter ``extensions``), equal to replay.  The other tests run over the registry (every registered
 EKF kind's example), never over kind names.
 """
 
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
-from numba import njit
+import toy_kind
+from toy_kind import heading_hold_fq
 from scipy.stats import multivariate_normal
 
 from mm_estimator.config import docs, schema
 from mm_estimator.config.params import load_params_file, parse_config
 from mm_estimator.core import dispatch, ekf_kernel, kernel
-from mm_estimator.core.kinds import EKF, KINDS, ModelKind, build_model, derived_quantity
+from mm_estimator.core.kinds import KINDS, build_model
 from mm_estimator.core.member_bank import make_bank
+from mm_estimator.core.models import van_loan
 from mm_estimator.core.nonlinear import EKFMember
-from mm_estimator.core.parameters import Parameter, Type, non_negative
 from mm_estimator.offline.replay import replay
 
 ROOT = Path(__file__).resolve().parents[1]
 
 # ----------------------------------------------------------------------------- the toy kind, declared once
-
-
-@njit(cache=True)
-def heading_hold_fq(x, T, ints, reals, f, F, Q, s1, s2):  # noqa: ANN001, ANN201
-    """f = [x + v T cos ψ, y + v T sin ψ, ψ, v]; Q = diag(q_v T³/3, q_v T³/3, q_ψ T, q_v T) with
-    (q_ψ, q_v) = reals and the speed's slot ints[0]."""
-    iv = ints[0]
-    psi, v = x[2], x[iv]
-    c, s = math.cos(psi), math.sin(psi)
-    for a in range(4):
-        f[a] = x[a]
-        for b in range(4):
-            F[a, b] = 1.0 if a == b else 0.0
-            Q[a, b] = 0.0
-    f[0] += v * T * c
-    f[1] += v * T * s
-    F[0, 2], F[0, iv] = -v * T * s, T * c
-    F[1, 2], F[1, iv] = v * T * c, T * s
-    Q[0, 0] = Q[1, 1] = reals[1] * T**3 / 3.0
-    Q[2, 2] = reals[0] * T
-    Q[iv, iv] = reals[1] * T
-
-
-@njit(cache=True)
-def along_track(x, k, a, b, g):  # noqa: ANN001, ANN201
-    """v cos ψ (ψ = x_k, v = x_{k+1}): ∇ = (−v sin ψ, cos ψ)."""
-    g[k], g[k + 1] = -x[k + 1] * math.sin(x[k]), math.cos(x[k])
-    return x[k + 1] * math.cos(x[k])
-
-
-@njit(cache=True)
-def cross_track(x, k, a, b, g):  # noqa: ANN001, ANN201
-    """v sin ψ: ∇ = (v cos ψ, sin ψ)."""
-    g[k], g[k + 1] = x[k + 1] * math.cos(x[k]), math.sin(x[k])
-    return x[k + 1] * math.sin(x[k])
-
-
-def _toy_packed(spec):  # noqa: ANN001, ANN202
-    q = (float(spec['q_yaw']), float(spec['q_v']))
-    if min(q) < 0:
-        raise ValueError(f'q_yaw and q_v must be >= 0, got {q}')
-    return (3,), q
-
-
-def toy_declaration():  # noqa: ANN201
-    """The toy kind (registered by the fixture; its derived quantities are registered here)."""
-    vx, vy = derived_quantity('toy_vx', along_track), derived_quantity('toy_vy', cross_track)
-    return ModelKind(
-        'heading_hold',
-        'a toy EKF kind of the tests: a vehicle that keeps its heading, states `[x, y, yaw, v]`',
-        (
-            Parameter(
-                'q_yaw', Type.DOUBLE, 0.01, 'PSD of the heading random walk', check=non_negative
-            ),
-            Parameter('q_v', Type.DOUBLE, doc='PSD of the speed random walk', check=non_negative),
-        ),
-        ekf=EKF(
-            heading_hold_fq,
-            lambda s: ('x', 'y', 'yaw', 'v'),
-            _toy_packed,
-            {'vx': (vx, 2), 'vy': (vy, 2)},
-            angles=('yaw',),
-        ),
-        example={'q_yaw': 0.02, 'q_v': 0.5},
-    ), (vx, vy)
+# in test/toy_kind.py (the node's subprocess loads it from there as an extension)
 
 
 @pytest.fixture(scope='module')
 def toy():  # noqa: ANN201
-    decl, derived = toy_declaration()
-    kind = KINDS.register(decl)
+    kind = toy_kind.register()
     yield kind
-    KINDS.unregister(kind.name)
-    for d in derived:
-        dispatch.remove(d)
+    toy_kind.unregister()
 
 
 # ----------------------------------------------------------------------------- the registry
@@ -312,6 +248,90 @@ def test_the_toy_in_a_static_bank_is_the_ekf_written_here(toy):
     np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9)
 
 
+# ----------------------------------------------------------------------------- a linear kind, compiled
+
+
+def test_the_linear_toy_is_van_loans_discretisation(toy):
+    """damped_velocity's compiled F(T), Q(T) (called from Python) equal Van Loan's of its A, Q_c."""
+    for tau, q in ((2.0, 0.3), (0.5, 4.0)):
+        m = build_model('d', toy_kind.LINEAR, {'axes': ('x', 'y'), 'tau': tau, 'q': q})
+        assert m.states == ('x', 'y', 'vx', 'vy') and m.form.ints == (2,)
+        for T in (1e-3, 0.03, 0.5, 3.0):
+            F, Q = m.discretise(T)
+            F2, Q2 = van_loan(*_damped_matrices(tau, q), T)
+            # scipy's expm of Van Loan's 8 x 8 block is good to about 1e-11 at T/τ = 6
+            np.testing.assert_allclose(F, F2, rtol=0, atol=1e-10)
+            np.testing.assert_allclose(Q, Q2, rtol=0, atol=1e-10 * np.abs(Q2).max())
+
+
+def _damped_matrices(tau, q):  # noqa: ANN001, ANN202
+    A = np.zeros((4, 4))
+    A[0, 2] = A[1, 3] = 1.0
+    A[2, 2] = A[3, 3] = -1.0 / tau
+    return A, np.diag([0.0, 0.0, q, q])
+
+
+@pytest.mark.parametrize('mode', ['static', 'floored', 'imm'])
+def test_the_linear_toy_in_the_linear_bank_equals_filterpy(toy, mode):
+    """Two damped_velocity models beside a constant velocity one in the linear bank (the kernel calls
+    the toy's compiled F, Q by address): each model's estimate, the probabilities and the fusion equal
+    filterpy KalmanFilters fed Van Loan's F, Q (test_nonlinear's oracle: the lecture's Bayes, floor
+    and IMM mixing) to 1e-9."""
+    import dataclasses
+
+    from test_nonlinear import BankOracle, _bank_data
+
+    from mm_estimator.core.bank import FilterBank
+    from mm_estimator.core.models import van_loan as vl
+
+    rng = np.random.default_rng(8)
+    specs = [(2.0, 0.3), (0.4, 1.5)]
+    models = [build_model(f'd{k}', toy_kind.LINEAR, {'axes': ('x', 'y'), 'tau': t, 'q': q})
+              for k, (t, q) in enumerate(specs)]  # fmt: skip
+    models.append(build_model('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.2}))
+    x0 = np.array([0.0, 0.0, 3.0, 0.3])
+    models = [m.with_initial(x0 + rng.normal(0, 0.3, 4), _spd(rng, 4), False) for m in models]
+    exact = [dataclasses.replace(m, discretise=lambda dt, A=_damped_matrices(t, q): vl(*A, dt))
+             for m, (t, q) in zip(models, specs)] + [models[2]]  # fmt: skip
+    priors = np.array([0.3, 0.3, 0.4])
+    floor = 0.0 if mode == 'static' else 0.02
+    M = np.array([[0.9, 0.05, 0.05], [0.05, 0.9, 0.05], [0.1, 0.1, 0.8]])
+    fused = ('x', 'y', 'vx', 'vy')
+    bank = make_bank(models, priors, fused, mode, floor, M if mode == 'imm' else None)
+    assert isinstance(bank, FilterBank) and list(bank._kind[:2]) == [kernel.COMPILED] * 2
+    oracle = BankOracle(exact, priors, mode, floor, M)
+    for t, rows, z, R in _bank_data():
+        assert bank.step(t, bank.measurement_indices(rows), z, R).status == 'updated'
+        oracle.step(t, rows, z, R)
+        assert np.abs(bank.probabilities - oracle.p).max() <= 1e-9
+        for j, f in enumerate(oracle.f):
+            x, P = bank.model_estimate(j)
+            assert np.abs(x - f.x).max() <= 1e-9 * max(1.0, np.abs(f.x).max())
+            assert np.abs(P - f.P).max() <= 1e-9 * max(1.0, np.abs(f.P).max())
+        mean, cov = bank.fused()
+        m2, c2 = oracle.fused(fused)
+        assert np.abs(mean - m2).max() <= 1e-9 * max(1.0, np.abs(m2).max())
+        assert np.abs(cov - c2).max() <= 1e-9 * max(1.0, np.abs(c2).max())
+
+
+def _spd(rng, n):  # noqa: ANN001, ANN202
+    A = rng.normal(size=(n, n)) * 0.2
+    return A @ A.T + np.eye(n)
+
+
+def test_an_unknown_linear_kind_code_is_an_error_status(toy):
+    """A compiled linear form whose address is unknown: the step says so and changes nothing."""
+    m = build_model('d', toy_kind.LINEAR, toy_kind.KINDS[toy_kind.LINEAR].example)
+    bank = make_bank([m], np.ones(1), ('x', 'y'), 'static')
+    idx = bank.measurement_indices(['x', 'y'])
+    bank.step(1_000_000_000, idx, np.zeros(2), np.eye(2))
+    bank._ints[bank._ints.size - bank._power.size + 1] = 0  # its address
+    x = bank.x.copy()
+    with pytest.raises(ValueError, match='not registered'):
+        bank.step(1_100_000_000, idx, np.zeros(2), np.eye(2))
+    assert (bank.x == x).all()
+
+
 # ----------------------------------------------------------------------------- replay
 
 
@@ -344,3 +364,94 @@ def test_the_toy_replays_from_a_params_file(toy, tmp_path):
     assert summary['most_probable_share'][0] > 0.9  # the toy cannot turn: its yaw rate is 0 ...
     assert summary['mean_nis'][1] > 10 * summary['mean_nis'][0]  # ... with no uncertainty
     assert all(math.isfinite(v) for v in summary['final_state'].values())
+
+
+# ----------------------------------------------------------------------------- the node, as an extension
+
+
+def extension_params(tmp_path: Path) -> Path:
+    """The toy beside a constant velocity model, loaded by the parameter ``extensions``; the
+    turning target of test_message_type_extension as PointStamped."""
+    from test_message_type_extension import TOPIC
+
+    from mm_estimator.config.params import write_params_file
+
+    flat = {
+        'extensions': ['toy_kind:register'],
+        'state': ['x', 'y', 'vx', 'vy'],
+        'mode': 'floored',
+        'min_probability': 0.01,
+        'models': ['toy', 'cv'],
+        'model.toy.kind': toy_kind.NAME,
+        'model.toy.q_v': 0.5,
+        'model.toy.initial_state': [0.0, 0.0, 0.0, 1.0],
+        'model.toy.initialize_from_first_measurement': True,
+        'model.cv.kind': 'constant_velocity',
+        'model.cv.axes': ['x', 'y'],
+        'model.cv.q': 0.1,
+        'model.cv.initialize_from_first_measurement': True,
+        'measurements': ['p'],
+        'measurement.p.topic': TOPIC,
+        'measurement.p.type': 'geometry_msgs/msg/PointStamped',
+        'measurement.p.fields': ['point.x', 'point.y'],
+        'measurement.p.states': ['x', 'y'],
+        'measurement.p.noise': 'variances',
+        'measurement.p.variances': [0.04, 0.04],
+        'measurement.p.frame_id': 'odom',
+        'node.qos.reliability': 'reliable',
+        'node.qos.depth': 1000,
+        'node.qos.output_depth': 1000,
+        'node.diagnostics_period': 0.25,
+    }
+    path = tmp_path / 'toy.yaml'
+    write_params_file(path, flat)
+    return path
+
+
+def test_an_extension_that_cannot_be_loaded_is_a_start_up_error(tmp_path):
+    flat = load_params_file(extension_params(tmp_path))
+    for ref, why in (
+        ('no_such_module_here', 'ModuleNotFoundError'),
+        ('toy_kind:nope', 'AttributeError'),
+        ('not a module', 'not a module name'),
+    ):
+        with pytest.raises(schema.ConfigError, match=rf"parameter extensions: '{ref}'.*{why}"):
+            parse_config(dict(flat, extensions=[ref]))
+
+
+def test_the_extension_parameter_registers_the_toy_for_replay(tmp_path):
+    """parse_config imports the extension (the toy unregistered before), replay runs its bank."""
+    from test_message_type_extension import N, write_bag
+
+    toy_kind.unregister()
+    try:
+        assert toy_kind.NAME not in KINDS
+        cfg = parse_config(load_params_file(extension_params(tmp_path)))
+        assert cfg.models[0].kind == toy_kind.NAME
+        result = replay(write_bag(tmp_path / 'p', 'geometry_msgs/msg/PointStamped'), cfg)
+        assert result.processed == N and np.isfinite(result.means).all()
+    finally:
+        toy_kind.unregister()
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_the_toy_through_the_node_over_dds_equals_replay(tmp_path) -> None:
+    """The node's own executable in a subprocess, which knows the toy only from the parameter
+    ``extensions`` (test/ on its PYTHONPATH): every output equals replay's to 1e-9."""
+    from test_message_type_extension import write_bag
+    from test_node_bags import run_and_compare
+    from test_node_helpers import RosHarness, dds_env
+
+    env = dds_env(60)
+    here = str(Path(__file__).resolve().parent)
+    env['PYTHONPATH'] = os.pathsep.join([here, *filter(None, [env.get('PYTHONPATH')])])
+    bag = write_bag(tmp_path / 'p', 'geometry_msgs/msg/PointStamped')
+    ros = RosHarness(env, 'mm_estimator_test_toy_kind')
+    try:
+        run_and_compare(
+            ros, env, tmp_path, 'toy', 10.0, 0.0, bag=bag, params=extension_params(tmp_path)
+        )
+    finally:
+        ros.close()
+        toy_kind.unregister()

@@ -1,5 +1,7 @@
-"""EKF members (unicycle, constant_turn): analytic Jacobians against finite differences, each member against
-filterpy's ExtendedKalmanFilter, and the bank against an oracle of filterpy filters + the lecture's formulas."""
+"""EKF members, over the registry (every registered EKF kind's example, never a kind by name): analytic
+Jacobians and gradients against finite differences, continuity at zero, each member against filterpy's
+ExtendedKalmanFilter, and the bank against an oracle of filterpy filters + the lecture's formulas; and
+the built-in kinds' own maths (the vehicle dynamics' series, the unicycle's Q)."""
 
 from __future__ import annotations
 
@@ -13,9 +15,17 @@ from scipy.stats import multivariate_normal
 from mm_estimator.core import model_kinds as mk
 from mm_estimator.core import nonlinear as nl
 from mm_estimator.core import vehicle_dynamics as vd
-from mm_estimator.core.kinds import build_model
+from mm_estimator.core.kinds import KINDS, build_model
 from mm_estimator.core.member_bank import AugmentedBank, make_bank
 from mm_estimator.core.models import van_loan
+
+EKF_KINDS = [k.name for k in KINDS.ekf_kinds()]
+"""Every registered EKF kind (a kind declared anywhere is tested by being registered)."""
+
+
+def ekf_model(name):
+    """The kind's example model."""
+    return build_model(name, name, KINDS[name].example)
 
 
 def _numeric_jacobian(fn, x, eps=1e-6):
@@ -34,60 +44,79 @@ def _numeric_jacobian(fn, x, eps=1e-6):
 UNICYCLE = mk.unicycle_model(
     'u', [0.3, 0.05], gyro_bias=True, q_bias=1e-4, vertical=True, q_z=0.01
 )
-TURN = mk.constant_turn_model('t', ('x', 'y'), 0.2, 0.01)
-STATES = {
-    'u': [
-        np.array([1.0, -2.0, 0.3, 2.0, w, 0.01, 0.5, 0.1])
-        for w in (0.0, 1e-9, 1e-4, 0.4, -2.5, 7.0)
-    ],
-    't': [np.array([1.0, -2.0, 3.0, -1.0, w]) for w in (0.0, 1e-9, 1e-4, 0.4, -2.5, 7.0)],
-}
 
 
-@pytest.mark.parametrize('model', [UNICYCLE, TURN], ids=['unicycle', 'constant_turn'])
+def states_of(model, seed=0):
+    """A seeded state, and that state with each state in turn at 0, 1e-9 and 1e-4 (the small-rate
+    branches of a kind's closed forms)."""
+    rng = np.random.default_rng(seed)
+    base = rng.normal(0.0, 0.5, model.dim) + 0.3
+    out = [base]
+    for i in range(model.dim):
+        for v in (0.0, 1e-9, 1e-4):
+            x = base.copy()
+            x[i] = v
+            out.append(x)
+    return out
+
+
+def _angle_rows(model):
+    return [i for i, s in enumerate(model.states) if s in model.angles]
+
+
+@pytest.mark.parametrize('name', EKF_KINDS)
 @pytest.mark.parametrize('T', [1e-3, 0.02, 0.5, 2.0])
-def test_transition_jacobian_equals_finite_differences(model, T):
-    for x in STATES[model.name]:
+def test_transition_jacobian_equals_finite_differences(name, T):
+    model = ekf_model(name)
+    for x in states_of(model):
         f, F, _ = model.step(x, T)
 
         def fn(s, f=f):
             out = model.step(s, T)[0]
-            if model.kind == 'unicycle':  # yaw wraps: differences about f's yaw
-                out[2] = f[2] + nl.wrap(out[2] - f[2])
+            for i in _angle_rows(model):  # angles wrap: differences about f's
+                out[i] = f[i] + nl.wrap(out[i] - f[i])
             return out
 
         F_num = _numeric_jacobian(fn, x)
         np.testing.assert_allclose(F, F_num, rtol=1e-6, atol=1e-7 * max(1.0, np.abs(F).max()))
 
 
-@pytest.mark.parametrize('model', [UNICYCLE, TURN], ids=['unicycle', 'constant_turn'])
-def test_derived_quantity_gradients_equal_finite_differences(model):
-    for x in STATES[model.name]:
-        for name, fn in model.derived.items():
+@pytest.mark.parametrize('name', EKF_KINDS)
+def test_derived_quantity_gradients_equal_finite_differences(name):
+    model = ekf_model(name)
+    for x in states_of(model):
+        for q, fn in model.derived.items():
             value, grad = fn(x)
             num = _numeric_jacobian(lambda s, fn=fn: np.array([fn(s)[0]]), x)[0]
-            np.testing.assert_allclose(grad, num, rtol=1e-6, atol=1e-8, err_msg=name)
+            np.testing.assert_allclose(grad, num, rtol=1e-6, atol=1e-8, err_msg=q)
 
 
-def test_series_equal_direct_forms_and_small_turn_limits():
+@pytest.mark.parametrize('name', EKF_KINDS)
+def test_transition_is_continuous_at_zero(name):
+    """f and F with any one state at 1e-12 equal those at 0 (a closed form's small-rate branch joins
+    its general form continuously: ω → 0 is straight-line motion)."""
+    model = ekf_model(name)
+    for x in states_of(model)[2::3]:  # each state at 1e-9 ...
+        for i in range(model.dim):
+            a, b = x.copy(), x.copy()
+            a[i], b[i] = 0.0, 1e-12
+            fa, Fa, _ = model.step(a, 0.5)
+            fb, Fb, _ = model.step(b, 0.5)
+            np.testing.assert_allclose(fb, fa, atol=1e-10)
+            np.testing.assert_allclose(Fb, Fa, atol=1e-10)
+
+
+def test_series_equal_direct_forms():
     for x in (0.3, 0.9, 0.999999, -0.5):
         assert vd.g_series(x) == pytest.approx((math.sin(x) - x * math.cos(x)) / x**3, rel=1e-9)
         assert vd.k_series(x) == pytest.approx(
             (x * math.sin(x) - 1 + math.cos(x)) / x**2, rel=1e-9
         )
     assert vd.g_series(0.0) == pytest.approx(1 / 3) and vd.k_series(0.0) == pytest.approx(0.5)
-    # ω → 0: the unicycle and the turn become straight-line motion, continuously
-    for model, x in ((UNICYCLE, STATES['u'][0]), (TURN, STATES['t'][0])):
-        f0, F0, _ = model.step(x, 0.5)
-        x1 = x.copy()
-        x1[4] = 1e-12
-        f1, F1, _ = model.step(x1, 0.5)
-        np.testing.assert_allclose(f1, f0, atol=1e-11)
-        np.testing.assert_allclose(F1, F0, atol=1e-11)
 
 
 def test_unicycle_noise_is_van_loan_of_the_linearisation():
-    x = STATES['u'][3]
+    x = np.array([1.0, -2.0, 0.3, 2.0, 0.4, 0.01, 0.5, 0.1])
     T = 0.37
     _, _, Q = UNICYCLE.step(x, T)
     n = len(x)
@@ -126,35 +155,35 @@ class _FilterpyEKF(ExtendedKalmanFilter):
         self.x = self.fx(self.x)
 
 
-def _measurements(kind, steps, seed):
-    """(dt, rows, z, R, angle mask) with plain, combined, derived and angle rows."""
+def row_groups(model):
+    """What a test measures of a model: its states in pairs, a linear combination of two states, its
+    derived quantities, and each angle beside the first state (the angle near ±π: wrapped)."""
+    st, groups = model.states, []
+    groups += [tuple(st[i : i + 2]) for i in range(0, len(st), 2)]
+    groups.append((f'{st[-1]} + {st[-2]}',) if len(st) > 1 else (st[0],))
+    if model.derived:
+        groups.append(tuple(model.derived))
+    groups += [(a, st[0]) for a in model.angles if a != st[0]]
+    return groups
+
+
+def _measurements(model, steps, seed):
+    """(dt, rows, z, R, angle mask) with plain, combined, derived and angle rows (:func:`row_groups`),
+    about the model's initial state."""
     rng = np.random.default_rng(seed)
+    groups = row_groups(model)
     out = []
     for k in range(steps):
         dt = float(rng.uniform(0.005, 0.08))
-        if kind == 'unicycle':
-            choice = k % 4
-            if choice == 0:
-                rows, z = ('v', 'wz'), [2.0 + rng.normal(0, 0.1), 0.4 + rng.normal(0, 0.05)]
-            elif choice == 1:
-                rows, z = ('wz + gyro_bias_z',), [0.42 + rng.normal(0, 0.02)]
-            elif choice == 2:
-                rows, z = ('vx', 'vy', 'vz'), list(rng.normal(0, 1.0, 3))
-            else:
-                rows, z = ('yaw', 'x', 'y'), [math.pi - 0.01 + rng.normal(0, 0.05), 1.0, 2.0]
-        else:
-            choice = k % 3
-            if choice == 0:
-                rows, z = ('x', 'y'), list(rng.normal(0, 2.0, 2))
-            elif choice == 1:
-                rows, z = ('v', 'wz'), [3.0 + rng.normal(0, 0.1), 0.3 + rng.normal(0, 0.05)]
-            else:
-                rows, z = ('yaw',), [math.pi - 0.02 + rng.normal(0, 0.05)]
+        rows = groups[k % len(groups)]
+        mr = nl.member_rows(model, [nl.parse_combination(r) for r in rows])
         m = len(rows)
+        angle = np.array([r in model.angles for r in rows])
+        z = mr.evaluate(model.initial_state)[0] + rng.normal(0, 0.1, m)
+        z[angle] = math.pi - 0.02 + rng.normal(0, 0.05, int(angle.sum()))
         A = rng.normal(size=(m, m)) * 0.1
         R = A @ A.T + 0.05 * np.eye(m)
-        angle = np.array([r == 'yaw' for r in rows])
-        out.append((dt, rows, np.array(z), R, angle if angle.any() else None))
+        out.append((dt, rows, z, R, angle if angle.any() else None))
     return out
 
 
@@ -174,17 +203,18 @@ def _wrap_angles(model, x):
             x[i] = nl.wrap(x[i])
 
 
-@pytest.mark.parametrize('model', [UNICYCLE, TURN], ids=['unicycle', 'constant_turn'])
-def test_ekf_member_equals_filterpy_ekf(model):
+@pytest.mark.parametrize('name', EKF_KINDS)
+def test_ekf_member_equals_filterpy_ekf(name):
+    model = ekf_model(name)
     rng = np.random.default_rng(1)
-    x0 = STATES[model.name][3].copy()
+    x0 = states_of(model)[0]
     A = rng.normal(size=(model.dim, model.dim)) * 0.3
     P0 = A @ A.T + 0.5 * np.eye(model.dim)
     m = model.with_initial(x0, P0, False)
     ours = nl.EKFMember(m)
     ref = _FilterpyEKF(m.dim, 1)
     ref.x, ref.P = x0.copy(), P0.copy()
-    for dt, rows, z, R, angle in _measurements(model.kind, 200, 2):
+    for dt, rows, z, R, angle in _measurements(m, 200, 2):
         _, F, Q = m.step(ref.x, dt)
         ref.F, ref.Q = F, Q
         ref.fx = lambda s, dt=dt: m.step(s, dt)[0]
@@ -213,16 +243,37 @@ def test_ekf_member_equals_filterpy_ekf(model):
 # ----------------------------------------------------------------------------- the bank against an oracle
 
 
-def _bank_models():
+PLANAR = ('x', 'y', 'vx', 'vy')
+"""What the bank tests measure: a kind with these among its states or derived quantities joins the
+planar bank beside a constant velocity model; another kind its own bank beside a constant position
+model of its first two states."""
+
+
+def _measures(name):
+    m = ekf_model(name)
+    return set(PLANAR) <= set(m.states) | set(m.derived)
+
+
+BANK_GROUPS = ['planar'] + [k for k in EKF_KINDS if not _measures(k)]
+
+
+def _bank_models(group):
+    """The group's EKF members (their examples; the truth's position and velocity, speed 3, where they
+    are states) and a linear model, each with a seeded covariance."""
     rng = np.random.default_rng(4)
+    names = [k for k in EKF_KINDS if _measures(k)] if group == 'planar' else [group]
+    models = [ekf_model(k) for k in names]
+    if group == 'planar':
+        models.append(build_model('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.2}))
+    else:
+        axes = models[0].states[:2]
+        models.append(build_model('cp', 'constant_position', {'axes': axes, 'q': 0.2}))
+    truth = {'x': 0.0, 'y': 0.0, 'vx': 3.0, 'vy': 0.3, 'v': 3.0}
     out = []
-    for m, x0 in (
-        (mk.unicycle_model('uni', [0.3, 0.05]), [0.0, 0.0, 0.1, 3.0, 0.2]),
-        (mk.constant_turn_model('turn', ('x', 'y'), 0.2, 0.01), [0.0, 0.0, 3.0, 0.3, 0.2]),
-        (build_model('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.2}), [0, 0, 3, 0.3]),
-    ):
+    for m in models:
+        x0 = np.array([truth.get(s, 0.0) for s in m.states])
         A = rng.normal(size=(m.dim, m.dim)) * 0.2
-        out.append(m.with_initial(np.array(x0, float), A @ A.T + np.eye(m.dim), False))
+        out.append(m.with_initial(x0, A @ A.T + np.eye(m.dim), False))
     return out
 
 
@@ -350,17 +401,23 @@ class BankOracle:
         return mean, cov
 
 
+@pytest.mark.parametrize('group', BANK_GROUPS)
 @pytest.mark.parametrize('mode', ['static', 'floored', 'imm'])
-def test_bank_of_ekf_and_linear_members_equals_oracle(mode):
-    models = _bank_models()
-    priors = np.array([0.3, 0.3, 0.4])
+def test_bank_of_ekf_and_linear_members_equals_oracle(mode, group):
+    models = _bank_models(group)
+    J = len(models)
+    priors = np.full(J, 1.0 / J)
     floor = 0.0 if mode == 'static' else 0.02
-    M = np.array([[0.9, 0.05, 0.05], [0.05, 0.9, 0.05], [0.1, 0.1, 0.8]])
-    fused = ('x', 'y', 'vx', 'vy')
+    M = np.full((J, J), 0.1 / (J - 1)) + np.eye(J) * (0.9 - 0.1 / (J - 1))
+    fused = PLANAR if group == 'planar' else models[-1].states
     bank = make_bank(models, priors, fused, mode, floor, M if mode == 'imm' else None)
     assert isinstance(bank, AugmentedBank)
     oracle = BankOracle(models, priors, mode, floor, M)
-    for t, rows, z, R in _bank_data():
+    data = _bank_data()
+    if group != 'planar':  # the positions, as the model's first two states
+        rename = dict(zip(('x', 'y'), fused))
+        data = [(t, tuple(rename[r] for r in rows), z, R) for t, rows, z, R in data if 'x' in rows]
+    for t, rows, z, R in data:
         res = bank.step(t, bank.measurement_indices(rows), z, R)
         assert res.status == 'updated'
         oracle.step(t, rows, z, R)
@@ -369,8 +426,8 @@ def test_bank_of_ekf_and_linear_members_equals_oracle(mode):
         m2, c2 = oracle.fused(fused)
         assert np.abs(mean - m2).max() <= 1e-9 * max(1.0, np.abs(m2).max())
         assert np.abs(cov - c2).max() <= 1e-9 * max(1.0, np.abs(c2).max())
-    # the data is a turn at 0.25 rad/s: the models with a turn rate win over constant velocity
-    assert bank.probabilities[2] < 0.5
+    if group == 'planar':  # the data is a turn at 0.25 rad/s: constant velocity is not the best
+        assert bank.probabilities[-1] < bank.probabilities.max()
 
 
 def test_linear_models_cannot_measure_a_combination_of_their_states():

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from mm_estimator.config import extensions
 from mm_estimator.config.rcl_reader import RclYamlError, load_rcl_yaml
 from mm_estimator.config.schema import (
     BANK,
@@ -47,7 +48,7 @@ from mm_estimator.core.nonlinear import (
 )
 from mm_estimator.core.omnidirectional import TWO_D_STATES
 from mm_estimator.core.switching import generator_from_sojourn_times, generator_problem
-from mm_estimator.io.message_types import NAVSAT, message_type
+from mm_estimator.io.message_types import READERS, message_type, reader_of, types_reading
 
 __all__ = [
     'NODE_NAME',
@@ -341,8 +342,12 @@ def square(name: str, values: tuple[float, ...], n: int, diagonal_ok: bool = Tru
 
 
 def parse_config(flat: Mapping[str, Any]) -> Config:
-    """Validate a flat parameter mapping into a :class:`Config`; raise ConfigError naming the parameter."""
+    """Validate a flat parameter mapping into a :class:`Config`; raise ConfigError naming the parameter.
+
+    The extensions (parameter ``extensions`` and the installed entry points) are loaded first
+    (:mod:`mm_estimator.config.extensions`): the kinds and types they declare are the schema's."""
     r = _Values(flat)
+    extensions.load(r.get(BANK, 'extensions'))
     state = r.get(BANK, 'state')
     if not state:
         raise ConfigError('parameter state must list at least one state name, e.g. [x, y, vx, vy]')
@@ -586,7 +591,7 @@ def _antennas(
     and the measurement's rows of position.x / position.y add them ({name: {field: term}})."""
     terms: dict[str, dict[str, str]] = {}
     for name in names:
-        if r.get(MEASUREMENT, 'type', name, '') != NAVSAT:
+        if not reader_of(r.get(MEASUREMENT, 'type', name, '')).lever_arm:
             continue
         lx, ly, _ = r.get(MEASUREMENT, 'lever_arm', name)
         heading = [
@@ -625,13 +630,15 @@ def _measurement(
             f'got {len(fields)} fields and {len(states)} states'
         )
     navsat = {k: r.get(MEASUREMENT, k, name) for k in ('datum', 'lever_arm', 'yaw_offset')}
-    if type_ != NAVSAT:
-        for k in navsat:
-            if r.has(MEASUREMENT, k, name):
-                raise ConfigError(f'parameter {p}{k} applies to type {NAVSAT} only')
-    elif rotate_by_given := r.get(MEASUREMENT, 'rotate_by', name):
+    reader = reader_of(type_)
+    for k in dict.fromkeys(k for rd in READERS.values() for k in rd.parameters):
+        if k not in reader.parameters and r.has(MEASUREMENT, k, name):
+            raise ConfigError(
+                f'parameter {p}{k} applies to type {" or ".join(types_reading(k))} only'
+            )
+    if reader.world_frame and (rotate_by_given := r.get(MEASUREMENT, 'rotate_by', name)):
         raise ConfigError(
-            f'parameter {p}rotate_by is {rotate_by_given!r}; a {NAVSAT} is in the world frame already'
+            f'parameter {p}rotate_by is {rotate_by_given!r}; a {type_} is in the world frame already'
         )
     if antenna:
         states = tuple(

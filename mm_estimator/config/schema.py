@@ -127,6 +127,15 @@ BANK = Block(
             doc='ordered list of model names; each name has a `model.<name>.*` block',
         ),
         Parameter(
+            'extensions',
+            Type.STRING_ARRAY,
+            (),
+            'modules of your own that declare model kinds or message types, imported (and a '
+            '`module:function` called) before the rest is read; the entry points of the group '
+            '`mm_estimator.extensions` are loaded too (README "Where to add things")',
+            shown_default='`[]`',
+        ),
+        Parameter(
             'measurements',
             Type.STRING_ARRAY,
             doc='ordered list of measurement names; each name has a `measurement.<name>.*` block',

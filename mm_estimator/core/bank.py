@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from mm_estimator.core import kernel
-from mm_estimator.core.models import MonomialForm, MotionModel, TurnForm
+from mm_estimator.core.models import CompiledForm, MonomialForm, MotionModel, TurnForm
 from mm_estimator.core.switching import MarkovSwitching, transition_at
 
 LOG_2PI = kernel.LOG_2PI
@@ -288,9 +288,14 @@ class FilterBank:
     def _build_tables(self) -> None:
         """The kernel's description of the models: kind, dimension, union slots of the own states,
         union state -> own index (−1: not a state of the model), and per kind the monomials of F and Q
-        (kinematic), ω and q (coordinated turn), or nothing (linear: F, Q per dt in the table)."""
+        (kinematic), ω and q (coordinated turn), a compiled form's descriptor and packed parameters
+        (:data:`kernel.COMPILED_HEAD`), or nothing (linear: F, Q per dt in the table)."""
         J, n = self.J, self.n
         dmax = max(m.dim for m in self.models)
+        for m in self.models:  # a compiled form's descriptor and parameters fit its blocks
+            if isinstance(m.form, CompiledForm):
+                need = max(kernel.COMPILED_HEAD + len(m.form.ints), len(m.form.reals))
+                dmax = max(dmax, int(np.ceil(np.sqrt(need / 2))))
         self._kind = np.full(J, kernel.TABLE, np.int64)
         self._dims = np.array([m.dim for m in self.models], np.int64)
         self._slots = np.zeros((J, dmax), np.int64)
@@ -314,6 +319,12 @@ class FilterBank:
                 self._kind[j] = kernel.KINEMATIC
                 self._table[j, :, :d, :d] = form.coef
                 self._power[j, :, :d, :d] = form.power
+            elif isinstance(form, CompiledForm):
+                self._kind[j] = kernel.COMPILED
+                c, ni, nr = form.compiled, len(form.ints), len(form.reals)
+                head = (c.code, c.address, ni, nr, *form.ints)
+                self._power[j].reshape(-1)[: len(head)] = head
+                self._table[j].reshape(-1)[:nr] = form.reals
             else:
                 self._table_models.append(j)
 

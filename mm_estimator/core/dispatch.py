@@ -1,9 +1,10 @@
 """The compiled kernels' dispatch to the registered kinds' functions, by code: nothing here knows a kind.
 
-A kind's compiled transition (f, F, Q) and a derived quantity's q(x), ∇q(x) are registered here
-(:func:`add_transition`, :func:`add_derived`, called by :mod:`mm_estimator.core.kinds`), which gives
-each its code.  The kernels (:mod:`mm_estimator.core.ekf_kernel`) call :func:`transition` and
-:func:`derived` with the code and the address of the function's compiled C entry: numba cannot call
+A kind's compiled transition (f, F, Q), a linear kind's compiled (F, Q)(T) and a derived quantity's
+q(x), ∇q(x) are registered here (:func:`add_transition`, :func:`add_linear`, :func:`add_derived`,
+called by :mod:`mm_estimator.core.kinds`), which gives
+each its code.  The kernels (:mod:`mm_estimator.core.ekf_kernel`, :mod:`mm_estimator.core.kernel`)
+call :func:`transition`, :func:`linear` and :func:`derived` with the code and the address of the function's compiled C entry: numba cannot call
 an arbitrary Python function, so a registered function gets a ``cfunc`` entry taking pointers
 (made on first use and cached beside this module like every kernel), and the compiled kernel calls
 it through its address (an indirect call, :func:`_call_transition`).  The addresses travel in the
@@ -20,7 +21,9 @@ Signatures (every array C-contiguous):
 * transition: ``fq(x (n), T, ints (ni), reals (nr), f (n), F (n, n), Q (n, n), s1 (n, n), s2 (n, n))``
   writes f(x, T), F = ∂f/∂x and Q (s1, s2 scratch); ``ints``/``reals`` the kind's packed parameters,
   their lengths those of the arrays;
-* derived: ``q(x (n), k, a, b, g (n)) -> float``: q(x), and ∇q(x) into g (g is zeroed before).
+* derived: ``q(x (n), k, a, b, g (n)) -> float``: q(x), and ∇q(x) into g (g is zeroed before);
+* linear: ``fq(T, ints (ni), reals (nr), F (n, n), Q (n, n))`` writes a linear kind's F(T) and Q(T)
+  (F, Q may be views of wider rows: index them, do not assume contiguity).
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ from llvmlite import ir
 from numba import carray, cfunc, config, types
 from numba.extending import intrinsic, overload
 
-from mm_estimator.core.kernel import NOT_FINITE, UNKNOWN_KIND
+from mm_estimator.core.status import NOT_FINITE, UNKNOWN_KIND
 
 _F64P = types.CPointer(types.float64)  # type: ignore[no-untyped-call]
 _I64P = types.CPointer(types.int64)  # type: ignore[no-untyped-call]
@@ -46,6 +49,10 @@ _TRANSITION_SIG = types.int64(
     _F64P, _F64P, _F64P, _F64P, _F64P, _F64P,
 )  # fmt: skip
 _DERIVED_SIG = types.float64(types.int64, _F64P, types.int64, types.float64, types.float64, _F64P)
+_LINEAR_SIG = types.int64(
+    types.int64, types.float64, _I64P, types.int64, _F64P, types.int64,
+    _F64P, types.int64, _F64P, types.int64,
+)  # fmt: skip
 
 
 def _transition_entry(n, T, ip, ni, rp, nr, x, f, F, Q, s1, s2):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
@@ -62,6 +69,20 @@ def _derived_entry(n, x, k, a, b, g):  # type: ignore[no-untyped-def]  # noqa: A
         return fn(carray(x, n), k, a, b, carray(g, n))  # type: ignore[name-defined]  # noqa: F821
     except Exception:  # noqa: BLE001
         return math.nan
+
+
+def _linear_entry(n, T, ip, ni, rp, nr, F, ldf, Q, ldq):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
+    try:  # F, Q: the first n columns of rows ldf (ldq) doubles apart
+        fn(
+            T,
+            carray(ip, ni),
+            carray(rp, nr),
+            carray(F, (n, ldf))[:, :n],
+            carray(Q, (n, ldq))[:, :n],
+        )  # type: ignore[name-defined]  # noqa: F821
+    except Exception:  # noqa: BLE001
+        return 1
+    return 0
 
 
 @dataclass
@@ -99,6 +120,7 @@ def _entry(c: Compiled) -> Any:
 
 _TRANSITIONS: list[Compiled] = []
 _DERIVED: list[Compiled] = []
+_LINEAR: list[Compiled] = []
 
 
 def add_transition(name: str, fn: Any) -> Compiled:
@@ -115,9 +137,23 @@ def add_derived(name: str, fn: Any) -> Compiled:
     return c
 
 
+def add_linear(name: str, fn: Any) -> Compiled:
+    """Register a linear kind's compiled ``fq(T, ints, reals, F, Q)`` (module docstring); returns it with
+    its code."""
+    c = Compiled(len(_LINEAR), name, fn, _linear_entry, _LINEAR_SIG)
+    _LINEAR.append(c)
+    return c
+
+
+def _table(c: Compiled) -> list[Compiled]:
+    if c.template is _transition_entry:
+        return _TRANSITIONS
+    return _LINEAR if c.template is _linear_entry else _DERIVED
+
+
 def remove(c: Compiled) -> None:
     """Forget a registered function (its code then is unknown to the kernels: an error status)."""
-    table = _TRANSITIONS if c.template is _transition_entry else _DERIVED
+    table = _table(c)
     if 0 <= c.code < len(table) and table[c.code] is c:
         table[c.code] = Compiled(c.code, '', None, c.template, c.signature)
 
@@ -151,6 +187,30 @@ def derived(
     if c is None or c.fn is None:
         return math.nan
     return float(c.fn(x, k, a, b, g))
+
+
+def linear(
+    code: int,
+    address: int,
+    n: int,
+    T: float,
+    ints: np.ndarray,
+    io: int,
+    ni: int,
+    reals: np.ndarray,
+    ro: int,
+    nr: int,
+    F: np.ndarray,
+    Q: np.ndarray,
+) -> int:
+    """F(T), Q(T) (n x n, into F[:n, :n], Q[:n, :n]: rows of unit column stride) of linear kind ``code``
+    (compiled: through ``address``) with its packed ints[io : io + ni] and reals[ro : ro + nr] (offsets:
+    no views); 0, NOT_FINITE (it raised) or UNKNOWN_KIND."""
+    c = _LINEAR[code] if 0 <= code < len(_LINEAR) else None
+    if c is None or c.fn is None:
+        return UNKNOWN_KIND
+    c.fn(T, ints[io : io + ni], reals[ro : ro + nr], F[:n, :n], Q[:n, :n])
+    return 0
 
 
 def _data(context: Any, builder: Any, ty: Any, value: Any) -> tuple[Any, Any]:
@@ -191,6 +251,42 @@ def _call_derived(typingctx, address, x, k, a, b, g):  # type: ignore[no-untyped
         return builder.call(fp, [n, xp, args[2], args[3], args[4], gp])
 
     return sig, codegen
+
+
+@intrinsic
+def _call_linear(typingctx, address, n, T, ints, io, ni, reals, ro, nr, F, Q):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
+    sig = types.int64(address, n, T, ints, io, ni, reals, ro, nr, F, Q)
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
+        ty = signature.args
+        i64, f64 = ir.IntType(64), ir.DoubleType()
+        ip = builder.gep(_data(context, builder, ty[3], args[3])[0], [args[4]])
+        rp = builder.gep(_data(context, builder, ty[6], args[6])[0], [args[7]])
+        mats = []
+        for i in (9, 10):  # the data pointer and the row stride in doubles
+            a = context.make_array(ty[i])(context, builder, args[i])
+            mats += [
+                a.data,
+                builder.sdiv(builder.extract_value(a.strides, 0), ir.Constant(i64, 8)),
+            ]
+        dp, lp = f64.as_pointer(), i64.as_pointer()
+        fnty = ir.FunctionType(i64, [i64, f64, lp, i64, dp, i64, dp, i64, dp, i64])
+        fp = builder.inttoptr(args[0], fnty.as_pointer())
+        return builder.call(fp, [args[1], args[2], ip, args[5], rp, args[8], *mats])
+
+    return sig, codegen
+
+
+@overload(linear, jit_options={'cache': True})  # type: ignore[typeddict-unknown-key]
+def _linear_jit(code, address, n, T, ints, io, ni, reals, ro, nr, F, Q):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
+    def impl(code, address, n, T, ints, io, ni, reals, ro, nr, F, Q):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
+        if address == 0 or F.strides[1] != 8 or Q.strides[1] != 8:
+            return UNKNOWN_KIND
+        if _call_linear(address, n, T, ints, io, ni, reals, ro, nr, F, Q) != 0:  # type: ignore[call-arg]
+            return NOT_FINITE
+        return 0
+
+    return impl
 
 
 @overload(transition, jit_options={'cache': True})  # type: ignore[typeddict-unknown-key]

@@ -28,20 +28,28 @@ import math
 import numpy as np
 from numba import njit
 
+from mm_estimator.core import dispatch
+from mm_estimator.core.status import (  # noqa: F401  the step statuses, re-exported
+    BACKWARD,
+    GATED,
+    NOT_FINITE,
+    NOT_POSITIVE_DEFINITE,
+    SIZE_MISMATCH,
+    UNKNOWN_KIND,
+    UPDATED,
+)
+
 LOG_2PI = math.log(2.0 * math.pi)
 
 # model kinds of the kernel: F, Q as monomials c dt^p (the kinematic kinds), the coordinated turn in
-# closed form, or F, Q given per step by the caller (``linear`` models, computed once per new dt)
-KINEMATIC, TURN, TABLE = 0, 1, 2
+# closed form, F, Q given per step by the caller (``linear`` models, computed once per new dt), or a
+# registered kind's compiled (F, Q)(dt) called through its address (:func:`dispatch.linear`)
+KINEMATIC, TURN, TABLE, COMPILED = 0, 1, 2, 3
+COMPILED_HEAD = 4
+"""A COMPILED model's descriptor in its ``power`` block: code, address, ni, nr, then its ni packed ints;
+its nr packed reals are the first of its ``table`` block."""
 # probability modes
 STATIC, FLOORED, IMM = 0, 1, 2
-# step status
-UPDATED, GATED, NOT_POSITIVE_DEFINITE, NOT_FINITE = 0, 1, 2, 3
-BACKWARD = 4  # run(): a stamp earlier than the one before it (the caller decides)
-SIZE_MISMATCH = (
-    5  # z does not have one value per measured state of idx (nothing is read or written)
-)
-UNKNOWN_KIND = 6  # a model's kind (EKF) or linear form code is not registered (nothing changed)
 
 # (x − sin x)/x³ = Σ_k (−1)^k x^{2k}/(2k+3)!, Horner coefficients (highest power first)
 _SERIES = np.array([(-1) ** k / math.factorial(2 * k + 3) for k in range(9)][::-1])
@@ -104,7 +112,9 @@ def model_fq(
     """Model j's own F(dt), Q(dt) (d x d) into F, Q; ``power`` and ``table`` the flat (J, 2, dmax, dmax)
     tables, ``par`` the (J, 2) parameters (indexed in place: a view per model costs a reference count).
     KINEMATIC: F_ab = c_ab dt^p_ab (c in ``table``); TURN: :func:`turn_fq` with ω, q = par[j];
-    TABLE: F, Q = table (the caller's, for this dt).  Returns False for another code (F, Q unset)."""
+    TABLE: F, Q = table (the caller's, for this dt); COMPILED: the registered kind's (F, Q)(dt) through
+    its address (:func:`dispatch.linear`; its descriptor :data:`COMPILED_HEAD`).  Returns False for
+    another code, or a compiled kind unknown or failing (F, Q unset)."""
     dd = dmax * dmax
     o = j * 2 * dd
     if kind == TURN:
@@ -119,6 +129,10 @@ def model_fq(
             for b in range(d):
                 F[a, b] = table[o + a * dmax + b]
                 Q[a, b] = table[o + dd + a * dmax + b]
+    elif kind == COMPILED:
+        ni, nr = power[o + 2], power[o + 3]
+        return dispatch.linear(power[o], power[o + 1], d, dt, power, o + COMPILED_HEAD, ni, table, o,
+                               nr, F, Q) == 0  # fmt: skip
     else:
         return False
     return True
@@ -409,7 +423,8 @@ def imm_mix(
 # The models' constant description, packed so that a step passes two arrays instead of ten (numba's
 # dispatch costs about 60 ns per argument).  ``ints`` (int64): J, n, dmax, nf, mode, then kind (J),
 # dims (J), slots (J, dmax), local (J, n), power (J, 2, dmax, dmax).  ``reals`` (float64): floor, then
-# table (J, 2, dmax, dmax), par (J, 2), M (J, J).
+# table (J, 2, dmax, dmax), par (J, 2), M (J, J).  A COMPILED model's power and table blocks hold its
+# descriptor and packed parameters instead (:data:`COMPILED_HEAD`; the bank makes dmax large enough).
 HEADER = 5
 
 
@@ -487,7 +502,7 @@ def predict(x: np.ndarray, P: np.ndarray, ints: np.ndarray, reals: np.ndarray, d
     _, _, _, kind, dims, slots, _, power, table, par, _ = unpack(ints, reals)
     J = x.shape[0]
     for j in range(J):
-        if kind[j] != KINEMATIC and kind[j] != TURN and kind[j] != TABLE:
+        if kind[j] < KINEMATIC or kind[j] > COMPILED:
             return UNKNOWN_KIND
     dmax = slots.shape[0] // x.shape[0]
     F = np.empty((dmax, dmax))

@@ -6,6 +6,8 @@ A declaration holds the kind's name, its one-line doc, its parameters (the schem
 * a linear kind: its builder ``builder(model name, spec) -> MotionModel`` (its F, Q, and the linear
   kernel's closed form when it has one: :class:`~mm_estimator.core.models.MonomialForm`,
   :class:`~mm_estimator.core.models.TurnForm`), or
+* a linear kind given by its :class:`Linear` dynamics: the states, the packed parameters and the
+  compiled F(T), Q(T) (the linear kernel calls it by address: a new linear kind needs no kernel edit), or
 * an EKF member: its :class:`EKF` dynamics: the states, the packed parameters (ints and reals, each an
   array of its own explicit length), the derived quantities with their compiled gradients, the angle
   states and the compiled transition (f, F, Q) (signature in :mod:`mm_estimator.core.dispatch`).
@@ -27,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from mm_estimator.core import dispatch
-from mm_estimator.core.models import MotionModel
+from mm_estimator.core.models import CompiledForm, MotionModel
 from mm_estimator.core.nonlinear import (
     Derived,
     NonlinearModel,
@@ -64,6 +66,18 @@ class EKF:
 
 
 @dataclass(frozen=True)
+class Linear:
+    """The dynamics of a linear kind given by its compiled F(T), Q(T) (module docstring): the linear
+    kernel calls it by address, as the EKF kernel calls an EKF kind's transition."""
+
+    transition: Any
+    """The compiled F, Q: ``fq(T, ints, reals, F, Q)`` (:mod:`~mm_estimator.core.dispatch`)."""
+    states: Callable[[Mapping[str, Any]], tuple[str, ...]]
+    packed: Callable[[Mapping[str, Any]], tuple[Sequence[int], Sequence[float]]]
+    """The transition's ``ints`` and ``reals`` (ValueError naming the parameter for a bad spec)."""
+
+
+@dataclass(frozen=True)
 class ModelKind:
     """One model kind's declaration (module docstring)."""
 
@@ -71,22 +85,51 @@ class ModelKind:
     doc: str
     parameters: tuple[Parameter, ...]
     builder: Builder | None = None
-    """A linear kind's builder (an EKF kind's is made from its dynamics)."""
+    """A linear kind's builder (an EKF kind's, or a :class:`Linear` kind's, is made from its dynamics)."""
     spec: Callable[[Mapping[str, Any]], dict[str, Any]] = dict
     """The builder's spec from the values of the kind's parameters (by declared name)."""
     ekf: EKF | None = None
+    linear: Linear | None = None
     example: Mapping[str, Any] = field(default_factory=dict)
     """A spec that builds (what tests and the warm-up build every registered kind with)."""
     code: int = -1
-    """An EKF kind's code, assigned by :func:`register`: its transition's in the compiled dispatch (a
-    linear kind's model carries the linear kernel's form instead: −1)."""
+    """An EKF or :class:`Linear` kind's code, assigned by :func:`register`: its transition's in the
+    compiled dispatch (a kind with a builder: −1, its model carries the linear kernel's form)."""
     compiled: dispatch.Compiled | None = None
 
     def build(self, name: str, spec: Mapping[str, Any]) -> MotionModel:
         """A model of this kind named ``name`` from its spec."""
         if self.builder is not None:
             return self.builder(name, spec)
+        if self.linear is not None:
+            return _build_linear(self, name, spec)
         return _build_ekf(self, name, spec)
+
+
+def _build_linear(kind: ModelKind, name: str, spec: Mapping[str, Any]) -> MotionModel:
+    lin, c = kind.linear, kind.compiled
+    assert lin is not None and c is not None
+    states = tuple(lin.states(spec))
+    ints, reals = lin.packed(spec)
+    form = CompiledForm(c, tuple(int(v) for v in ints), tuple(float(v) for v in reals))
+    n = len(states)
+    ia, ra = np.array(form.ints, np.int64), np.array(form.reals, float)
+
+    def discretise(dt: float) -> tuple[np.ndarray, np.ndarray]:
+        F, Q = np.zeros((n, n)), np.zeros((n, n))
+        lin.transition(float(dt), ia, ra, F, Q)
+        return F, Q
+
+    return MotionModel(
+        name,
+        kind.name,
+        states,
+        discretise,
+        np.zeros(n),
+        100.0 * np.eye(n),
+        spec=dict(spec),
+        form=form,
+    )
 
 
 def _build_ekf(kind: ModelKind, name: str, spec: Mapping[str, Any]) -> NonlinearModel:
@@ -135,12 +178,15 @@ class Registry(Mapping[str, ModelKind]):
         """Add a kind; returns it with its code (and, for an EKF kind, its registered transition)."""
         if kind.name in self._kinds:
             raise ValueError(f'model kind {kind.name} is registered twice')
-        if (kind.builder is None) == (kind.ekf is None):
+        if sum(v is not None for v in (kind.builder, kind.ekf, kind.linear)) != 1:
             raise ValueError(
-                f'model kind {kind.name}: give a builder (linear) or EKF dynamics, not both'
+                f'model kind {kind.name}: give one of a builder, EKF dynamics or Linear dynamics'
             )
         if kind.ekf is not None:
             c = dispatch.add_transition(kind.name, kind.ekf.transition)
+            kind = replace(kind, code=c.code, compiled=c)
+        elif kind.linear is not None:
+            c = dispatch.add_linear(kind.name, kind.linear.transition)
             kind = replace(kind, code=c.code, compiled=c)
         self._kinds[kind.name] = kind
         return kind

@@ -103,6 +103,16 @@ class TurnForm:
 
 
 @dataclass(frozen=True)
+class CompiledForm:
+    """A registered linear kind's compiled (F, Q)(dt) (``compiled``, :func:`mm_estimator.core.dispatch.add_linear`)
+    with its packed parameters, each of its explicit length: the linear kernel calls it by address."""
+
+    compiled: Any
+    ints: tuple[int, ...]
+    reals: tuple[float, ...]
+
+
+@dataclass(frozen=True)
 class MotionModel:
     """A linear Gaussian model with named states and a discretisation F(dt), Q(dt); ``form`` the linear
     kernel's closed form of it when the kind has one (None: F, Q from ``discretise`` per new dt)."""
@@ -115,7 +125,7 @@ class MotionModel:
     initial_covariance: np.ndarray
     initialize_from_first_measurement: bool = False
     spec: Mapping[str, Any] = field(default_factory=dict)
-    form: MonomialForm | TurnForm | None = None
+    form: MonomialForm | TurnForm | CompiledForm | None = None
 
     @property
     def dim(self) -> int:

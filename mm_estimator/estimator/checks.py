@@ -8,7 +8,7 @@ import numpy as np
 from mm_estimator.config.params import Config, ConfigError
 from mm_estimator.core.models import MotionModel
 from mm_estimator.core.nonlinear import NonlinearModel, member_rows, parse_combination
-from mm_estimator.io.message_types import NAVSAT
+from mm_estimator.io.message_types import reader_of
 from mm_estimator.io.messages import absurd_variances
 
 
@@ -111,7 +111,7 @@ def lever_arm_warnings(cfg: Config) -> list[str]:
     the antenna at the body origin."""
     out = []
     for m in cfg.measurements:
-        if m.type == NAVSAT and tuple(m.lever_arm[:2]) != (0.0, 0.0):
+        if reader_of(m.type).lever_arm and tuple(m.lever_arm[:2]) != (0.0, 0.0):
             lacking = [
                 model.name
                 for model in cfg.models

@@ -40,9 +40,32 @@ VECTOR, QUATERNION, COVARIANCE, DOUBLE, INTEGER = (
 )
 FIELD_KINDS = (VECTOR, QUATERNION, COVARIANCE, DOUBLE, INTEGER)
 
-READERS = ('fields', 'navsat')
-"""How a type's values become (z, R) (:func:`mm_estimator.io.messages.make_reader`): ``fields`` picks the
-configured fields' columns; ``navsat`` converts a geodetic fix to the local frame."""
+
+@dataclass(frozen=True)
+class Reader:
+    """How a type's values become (z, R) (:func:`mm_estimator.io.messages.make_reader`), and what of a
+    measurement's configuration only this reader takes."""
+
+    name: str
+    parameters: tuple[str, ...] = ()
+    """The ``measurement.<name>.`` parameters only this reader reads (another type's stream giving one
+    is a start-up error)."""
+    world_frame: bool = False
+    """Its values are in the world frame already (``rotate_by`` is an error)."""
+    lever_arm: bool = False
+    """Its ``lever_arm`` offsets the measured position by the antenna's (derived quantities of the
+    models with a heading state)."""
+
+
+READERS: dict[str, Reader] = {
+    r.name: r
+    for r in (
+        Reader('fields'),
+        Reader('navsat', ('datum', 'lever_arm', 'yaw_offset'), world_frame=True, lever_arm=True),
+    )
+}
+"""The readers by name: ``fields`` picks the configured fields' columns; ``navsat`` converts a geodetic
+fix to the local frame."""
 
 
 @dataclass(frozen=True)
@@ -214,7 +237,7 @@ class MessageType:
         """ValueError when the declaration is inconsistent (called by :func:`register_message_type`)."""
         if self.reader not in READERS:
             raise ValueError(
-                f'message type {self.name}: reader {self.reader!r} is unknown; one of {READERS}'
+                f'message type {self.name}: reader {self.reader!r} is unknown; one of {tuple(READERS)}'
             )
         for f in self.fields + self.computed:
             if f.kind not in FIELD_KINDS:
@@ -260,6 +283,20 @@ def message_type(name: str) -> MessageType:
     if mt is None:
         raise ValueError(f'message type {name!r} is not supported; one of {list(MESSAGE_TYPES)}')
     return mt
+
+
+def reader_of(name: str) -> Reader:
+    """The reader of a registered type (an unknown type: :data:`READERS`' ``fields``, whose stream is
+    refused elsewhere by its type)."""
+    mt = MESSAGE_TYPES.get(name)
+    return READERS[mt.reader if mt is not None else 'fields']
+
+
+def types_reading(parameter: str) -> tuple[str, ...]:
+    """The registered types whose reader takes ``parameter`` (:attr:`Reader.parameters`)."""
+    return tuple(
+        n for n, mt in MESSAGE_TYPES.items() if parameter in READERS[mt.reader].parameters
+    )
 
 
 class TypeNames(Collection[str]):
