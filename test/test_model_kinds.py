@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import toy_kind
-from toy_kind import heading_hold_fq
 from scipy.stats import multivariate_normal
+from toy_kind import heading_hold_fq
 
 from mm_estimator.config import docs, schema
 from mm_estimator.config.params import load_params_file, parse_config
@@ -282,7 +282,6 @@ def test_the_linear_toy_in_the_linear_bank_equals_filterpy(toy, mode):
     from test_nonlinear import BankOracle, _bank_data
 
     from mm_estimator.core.bank import FilterBank
-    from mm_estimator.core.models import van_loan as vl
 
     rng = np.random.default_rng(8)
     specs = [(2.0, 0.3), (0.4, 1.5)]
@@ -291,7 +290,7 @@ def test_the_linear_toy_in_the_linear_bank_equals_filterpy(toy, mode):
     models.append(build_model('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.2}))
     x0 = np.array([0.0, 0.0, 3.0, 0.3])
     models = [m.with_initial(x0 + rng.normal(0, 0.3, 4), _spd(rng, 4), False) for m in models]
-    exact = [dataclasses.replace(m, discretise=lambda dt, A=_damped_matrices(t, q): vl(*A, dt))
+    exact = [dataclasses.replace(m, discretise=_van_loan_of(*_damped_matrices(t, q)))
              for m, (t, q) in zip(models, specs)] + [models[2]]  # fmt: skip
     priors = np.array([0.3, 0.3, 0.4])
     floor = 0.0 if mode == 'static' else 0.02
@@ -312,6 +311,10 @@ def test_the_linear_toy_in_the_linear_bank_equals_filterpy(toy, mode):
         m2, c2 = oracle.fused(fused)
         assert np.abs(mean - m2).max() <= 1e-9 * max(1.0, np.abs(m2).max())
         assert np.abs(cov - c2).max() <= 1e-9 * max(1.0, np.abs(c2).max())
+
+
+def _van_loan_of(A, Qc):  # noqa: ANN001, ANN202
+    return lambda dt: van_loan(A, Qc, dt)
 
 
 def _spd(rng, n):  # noqa: ANN001, ANN202

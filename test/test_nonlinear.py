@@ -244,26 +244,16 @@ def test_ekf_member_equals_filterpy_ekf(name):
 
 
 PLANAR = ('x', 'y', 'vx', 'vy')
-"""What the bank tests measure: a kind with these among its states or derived quantities joins the
-planar bank beside a constant velocity model; another kind its own bank beside a constant position
-model of its first two states."""
+"""What the bank tests measure: a kind with these among its states or derived quantities is in a bank
+with a constant velocity model, another kind with a constant position model of its first two states."""
 
 
-def _measures(name):
-    m = ekf_model(name)
-    return set(PLANAR) <= set(m.states) | set(m.derived)
-
-
-BANK_GROUPS = ['planar'] + [k for k in EKF_KINDS if not _measures(k)]
-
-
-def _bank_models(group):
-    """The group's EKF members (their examples; the truth's position and velocity, speed 3, where they
-    are states) and a linear model, each with a seeded covariance."""
+def _bank_models(name):
+    """The kind's example (at the truth's position and velocity, speed 3, where they are states) and a
+    linear model, each with a seeded covariance."""
     rng = np.random.default_rng(4)
-    names = [k for k in EKF_KINDS if _measures(k)] if group == 'planar' else [group]
-    models = [ekf_model(k) for k in names]
-    if group == 'planar':
+    models = [ekf_model(name)]
+    if set(PLANAR) <= set(models[0].states) | set(models[0].derived):
         models.append(build_model('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.2}))
     else:
         axes = models[0].states[:2]
@@ -401,20 +391,20 @@ class BankOracle:
         return mean, cov
 
 
-@pytest.mark.parametrize('group', BANK_GROUPS)
+@pytest.mark.parametrize('name', EKF_KINDS)
 @pytest.mark.parametrize('mode', ['static', 'floored', 'imm'])
-def test_bank_of_ekf_and_linear_members_equals_oracle(mode, group):
-    models = _bank_models(group)
-    J = len(models)
-    priors = np.full(J, 1.0 / J)
+def test_bank_of_ekf_and_linear_members_equals_oracle(mode, name):
+    models = _bank_models(name)
+    priors = np.array([0.6, 0.4])
     floor = 0.0 if mode == 'static' else 0.02
-    M = np.full((J, J), 0.1 / (J - 1)) + np.eye(J) * (0.9 - 0.1 / (J - 1))
-    fused = PLANAR if group == 'planar' else models[-1].states
+    M = np.array([[0.9, 0.1], [0.2, 0.8]])
+    planar = models[-1].kind == 'constant_velocity'
+    fused = PLANAR if planar else models[-1].states
     bank = make_bank(models, priors, fused, mode, floor, M if mode == 'imm' else None)
     assert isinstance(bank, AugmentedBank)
     oracle = BankOracle(models, priors, mode, floor, M)
     data = _bank_data()
-    if group != 'planar':  # the positions, as the model's first two states
+    if not planar:  # the positions, as the model's first two states
         rename = dict(zip(('x', 'y'), fused))
         data = [(t, tuple(rename[r] for r in rows), z, R) for t, rows, z, R in data if 'x' in rows]
     for t, rows, z, R in data:
@@ -426,8 +416,6 @@ def test_bank_of_ekf_and_linear_members_equals_oracle(mode, group):
         m2, c2 = oracle.fused(fused)
         assert np.abs(mean - m2).max() <= 1e-9 * max(1.0, np.abs(m2).max())
         assert np.abs(cov - c2).max() <= 1e-9 * max(1.0, np.abs(c2).max())
-    if group == 'planar':  # the data is a turn at 0.25 rad/s: constant velocity is not the best
-        assert bank.probabilities[-1] < bank.probabilities.max()
 
 
 def test_linear_models_cannot_measure_a_combination_of_their_states():

@@ -73,13 +73,8 @@ def _derived_entry(n, x, k, a, b, g):  # type: ignore[no-untyped-def]  # noqa: A
 
 def _linear_entry(n, T, ip, ni, rp, nr, F, ldf, Q, ldq):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
     try:  # F, Q: the first n columns of rows ldf (ldq) doubles apart
-        fn(
-            T,
-            carray(ip, ni),
-            carray(rp, nr),
-            carray(F, (n, ldf))[:, :n],
-            carray(Q, (n, ldq))[:, :n],
-        )  # type: ignore[name-defined]  # noqa: F821
+        Fv, Qv = carray(F, (n, ldf))[:, :n], carray(Q, (n, ldq))[:, :n]
+        fn(T, carray(ip, ni), carray(rp, nr), Fv, Qv)  # type: ignore[name-defined]  # noqa: F821
     except Exception:  # noqa: BLE001
         return 1
     return 0
