@@ -29,15 +29,13 @@ import numpy as np
 from numba import njit
 
 from mm_estimator.core import dispatch
-from mm_estimator.core.status import (  # noqa: F401  the step statuses, re-exported
-    BACKWARD,
-    GATED,
-    NOT_FINITE,
-    NOT_POSITIVE_DEFINITE,
-    SIZE_MISMATCH,
-    UNKNOWN_KIND,
-    UPDATED,
-)
+from mm_estimator.core.status import BACKWARD as BACKWARD  # the step statuses, re-exported
+from mm_estimator.core.status import GATED as GATED
+from mm_estimator.core.status import NOT_FINITE as NOT_FINITE
+from mm_estimator.core.status import NOT_POSITIVE_DEFINITE as NOT_POSITIVE_DEFINITE
+from mm_estimator.core.status import SIZE_MISMATCH as SIZE_MISMATCH
+from mm_estimator.core.status import UNKNOWN_KIND as UNKNOWN_KIND
+from mm_estimator.core.status import UPDATED as UPDATED
 
 LOG_2PI = math.log(2.0 * math.pi)
 
