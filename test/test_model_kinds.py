@@ -94,6 +94,12 @@ def test_registering_gives_the_code_builder_schema_and_readme_tables(toy):
     tables = docs.parameter_tables()
     assert '#### `kind: heading_hold`: a toy EKF kind of the tests' in tables
     assert '| `q_yaw` | double | `0.01` |' in tables
+    lin = KINDS[toy_kind.LINEAR]  # the toy linear kind: its code is its F, Q's in the dispatch
+    assert (
+        lin.compiled is not None and dispatch._LINEAR[lin.code].fn is toy_kind.damped_velocity_fq
+    )
+    assert toy_kind.LINEAR in schema.MODEL_KINDS and schema.declaration('model.d.tau') is not None
+    assert '#### `kind: damped_velocity`: a toy linear kind of the tests' in tables
     flat = {
         'state': ['x', 'y', 'vx'],
         'models': ['t', 'cv'],
@@ -148,17 +154,19 @@ def _predict_unregistered(model):  # noqa: ANN001, ANN202
 
 
 def _bank(toy, mode):  # noqa: ANN001, ANN202
-    """The toy beside a unicycle (8 reals: a longer packed table than the toy's 2) and a linear model."""
+    """The toy beside a unicycle (8 reals: a longer packed table than the toy's 2), a linear model and
+    the toy linear kind (its compiled F, Q in the bank's linear part)."""
     models = [
         build_model('toy', toy.name, toy.example),
         build_model('u', 'unicycle', KINDS['unicycle'].example),
         build_model('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.2}),
+        build_model('dv', toy_kind.LINEAR, KINDS[toy_kind.LINEAR].example),
     ]
-    x0 = ([0, 0, 0.1, 3], [0, 0, 0.1, 3, 0.0, 0, 0, 0], [0, 0, 3, 0.3])
+    x0 = ([0, 0, 0.1, 3], [0, 0, 0.1, 3, 0.0, 0, 0, 0], [0, 0, 3, 0.3], [0, 0, 2, 0.1])
     models = [m.with_initial(np.array(x, float), np.eye(m.dim), False) for m, x in zip(models, x0)]
-    M = np.array([[0.9, 0.05, 0.05], [0.05, 0.9, 0.05], [0.1, 0.1, 0.8]])
-    return make_bank(models, np.array([0.3, 0.3, 0.4]), ('x', 'y', 'vx', 'vy', 'yaw'), mode, 0.02,
-                     M if mode == 'imm' else None)  # fmt: skip
+    M = np.full((4, 4), 0.05) + np.eye(4) * 0.8
+    return make_bank(models, np.array([0.3, 0.3, 0.2, 0.2]), ('x', 'y', 'vx', 'vy', 'yaw'), mode,
+                     0.02, M if mode == 'imm' else None)  # fmt: skip
 
 
 ROWS = [('x', 'y'), ('v',), ('yaw',), ('vx', 'vy')]
@@ -199,7 +207,7 @@ def test_the_toy_in_the_compiled_bank_equals_the_python_combiner(toy, mode):
     assert (np.abs(a - b) <= 1e-9 * scale).all()
     assert np.isfinite(a).all()
     if mode != 'static':
-        assert (a[:, :3] >= 0.02 - 1e-12).all()  # the floor
+        assert (a[:, :4] >= 0.02 - 1e-12).all()  # the floor
 
 
 def test_the_toy_in_a_static_bank_is_the_ekf_written_here(toy):
@@ -244,7 +252,7 @@ def test_the_toy_in_a_static_bank_is_the_ekf_written_here(toy):
         np.testing.assert_allclose(got[k, -4:], x, rtol=1e-9, atol=1e-9)
         loglik = multivariate_normal(np.zeros(len(r)), S).logpdf(y)
         assert np.isfinite(loglik)
-    assert np.allclose(got[:, :3].sum(axis=1), 1.0)
+    assert np.allclose(got[:, :4].sum(axis=1), 1.0)
     np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9)
 
 
@@ -373,8 +381,8 @@ def test_the_toy_replays_from_a_params_file(toy, tmp_path):
 
 
 def extension_params(tmp_path: Path) -> Path:
-    """The toy beside a constant velocity model, loaded by the parameter ``extensions``; the
-    turning target of test_message_type_extension as PointStamped."""
+    """The toy EKF kind beside a constant velocity model and the toy linear kind, both loaded by the
+    parameter ``extensions``; the turning target of test_message_type_extension as PointStamped."""
     from test_message_type_extension import TOPIC
 
     from mm_estimator.config.params import write_params_file
@@ -384,7 +392,7 @@ def extension_params(tmp_path: Path) -> Path:
         'state': ['x', 'y', 'vx', 'vy'],
         'mode': 'floored',
         'min_probability': 0.01,
-        'models': ['toy', 'cv'],
+        'models': ['toy', 'cv', 'dv'],
         'model.toy.kind': toy_kind.NAME,
         'model.toy.q_v': 0.5,
         'model.toy.initial_state': [0.0, 0.0, 0.0, 1.0],
@@ -393,6 +401,11 @@ def extension_params(tmp_path: Path) -> Path:
         'model.cv.axes': ['x', 'y'],
         'model.cv.q': 0.1,
         'model.cv.initialize_from_first_measurement': True,
+        'model.dv.kind': toy_kind.LINEAR,
+        'model.dv.axes': ['x', 'y'],
+        'model.dv.tau': 2.0,
+        'model.dv.q': 0.3,
+        'model.dv.initialize_from_first_measurement': True,
         'measurements': ['p'],
         'measurement.p.topic': TOPIC,
         'measurement.p.type': 'geometry_msgs/msg/PointStamped',
@@ -430,7 +443,11 @@ def test_the_extension_parameter_registers_the_toy_for_replay(tmp_path):
     try:
         assert toy_kind.NAME not in KINDS
         cfg = parse_config(load_params_file(extension_params(tmp_path)))
-        assert cfg.models[0].kind == toy_kind.NAME
+        assert [m.kind for m in cfg.models] == [
+            toy_kind.NAME,
+            'constant_velocity',
+            toy_kind.LINEAR,
+        ]
         result = replay(write_bag(tmp_path / 'p', 'geometry_msgs/msg/PointStamped'), cfg)
         assert result.processed == N and np.isfinite(result.means).all()
     finally:
