@@ -454,6 +454,35 @@ def test_the_extension_parameter_registers_the_toy_for_replay(tmp_path):
         toy_kind.unregister()
 
 
+def test_an_installed_entry_point_registers_the_toy(tmp_path, monkeypatch):
+    """A distribution declaring ``toy = toy_kind:register`` in the group mm_estimator.extensions: the
+    first parse_config loads it, with no parameter ``extensions``; a broken one is a start-up error
+    naming the entry point."""
+    import sys
+
+    from mm_estimator.config import extensions
+
+    dist = tmp_path / 'site' / 'toy_ext-1.0.dist-info'
+    dist.mkdir(parents=True)
+    (dist / 'METADATA').write_text('Metadata-Version: 2.1\nName: toy-ext\nVersion: 1.0\n')
+    entry = dist / 'entry_points.txt'
+    entry.write_text(f'[{extensions.GROUP}]\ntoy = toy_kind:register\n')
+    monkeypatch.syspath_prepend(str(tmp_path / 'site'))
+    flat = load_params_file(extension_params(tmp_path))
+    del flat['extensions']
+    toy_kind.unregister()
+    try:
+        monkeypatch.setattr(extensions, '_entry_points_loaded', False)
+        assert parse_config(flat).models[0].kind == toy_kind.NAME
+        entry.write_text(f'[{extensions.GROUP}]\ntoy = toy_kind:nothing_here\n')
+        monkeypatch.setattr(extensions, '_entry_points_loaded', False)
+        with pytest.raises(schema.ConfigError, match='entry point toy .*toy_kind:nothing_here'):
+            parse_config(flat)
+    finally:
+        toy_kind.unregister()
+        assert 'toy_kind' in sys.modules
+
+
 @pytest.mark.ros
 @pytest.mark.slow
 def test_the_toy_through_the_node_over_dds_equals_replay(tmp_path) -> None:

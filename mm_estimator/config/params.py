@@ -48,7 +48,12 @@ from mm_estimator.core.nonlinear import (
 )
 from mm_estimator.core.omnidirectional import TWO_D_STATES
 from mm_estimator.core.switching import generator_from_sojourn_times, generator_problem
-from mm_estimator.io.message_types import READERS, message_type, reader_of, types_reading
+from mm_estimator.io.message_types import (
+    READER_PARAMETERS,
+    message_type,
+    reader_of,
+    types_reading,
+)
 
 __all__ = [
     'NODE_NAME',
@@ -629,9 +634,9 @@ def _measurement(
             f'parameters {p}fields and {p}states must be non-empty and of equal length; '
             f'got {len(fields)} fields and {len(states)} states'
         )
-    navsat = {k: r.get(MEASUREMENT, k, name) for k in ('datum', 'lever_arm', 'yaw_offset')}
+    navsat = {k: r.get(MEASUREMENT, k, name) for k in READER_PARAMETERS}
     reader = reader_of(type_)
-    for k in dict.fromkeys(k for rd in READERS.values() for k in rd.parameters):
+    for k in READER_PARAMETERS:
         if k not in reader.parameters and r.has(MEASUREMENT, k, name):
             raise ConfigError(
                 f'parameter {p}{k} applies to type {" or ".join(types_reading(k))} only'

@@ -67,6 +67,9 @@ READERS: dict[str, Reader] = {
 """The readers by name: ``fields`` picks the configured fields' columns; ``navsat`` converts a geodetic
 fix to the local frame."""
 
+READER_PARAMETERS = tuple(dict.fromkeys(k for rd in READERS.values() for k in rd.parameters))
+"""Every reader's own parameters (each a start-up error on a stream whose reader does not take it)."""
+
 
 @dataclass(frozen=True)
 class Field:
