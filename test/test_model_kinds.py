@@ -331,16 +331,21 @@ def _spd(rng, n):  # noqa: ANN001, ANN202
 
 
 def test_an_unknown_linear_kind_code_is_an_error_status(toy):
-    """A compiled linear form whose address is unknown: the step says so and changes nothing."""
+    """A compiled linear form whose address is unknown (the second model): the step and the predict say
+    so and change nothing (the first model is not predicted either)."""
     m = build_model('d', toy_kind.LINEAR, toy_kind.KINDS[toy_kind.LINEAR].example)
-    bank = make_bank([m], np.ones(1), ('x', 'y'), 'static')
+    cv = build_model('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.1})
+    bank = make_bank([cv, m], np.ones(2), ('x', 'y'), 'static')
     idx = bank.measurement_indices(['x', 'y'])
     bank.step(1_000_000_000, idx, np.zeros(2), np.eye(2))
-    bank._ints[bank._ints.size - bank._power.size + 1] = 0  # its address
-    x = bank.x.copy()
+    per_model = bank._power[0].size
+    bank._ints[bank._ints.size - bank._power.size + per_model + 1] = 0  # its address
+    x, P = bank.x.copy(), bank.P.copy()
     with pytest.raises(ValueError, match='not registered'):
         bank.step(1_100_000_000, idx, np.zeros(2), np.eye(2))
-    assert (bank.x == x).all()
+    with pytest.raises(ValueError, match='nothing predicted'):
+        bank.predict_to(1_200_000_000)
+    assert (bank.x == x).all() and (bank.P == P).all()
 
 
 # ----------------------------------------------------------------------------- replay

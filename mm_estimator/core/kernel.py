@@ -499,8 +499,13 @@ def predict(x: np.ndarray, P: np.ndarray, ints: np.ndarray, reals: np.ndarray, d
     Returns UPDATED, or UNKNOWN_KIND (a model's form unknown: nothing changed)."""
     _, _, _, kind, dims, slots, _, power, table, par, _ = unpack(ints, reals)
     J = x.shape[0]
-    for j in range(J):
-        if kind[j] < KINEMATIC or kind[j] > COMPILED:
+    dd = (slots.shape[0] // J) ** 2
+    for j in range(J):  # every form known (a compiled one's address too) before anything changes
+        if (
+            kind[j] < KINEMATIC
+            or kind[j] > COMPILED
+            or (kind[j] == COMPILED and power[j * 2 * dd + 1] == 0)
+        ):
             return UNKNOWN_KIND
     dmax = slots.shape[0] // x.shape[0]
     F = np.empty((dmax, dmax))
