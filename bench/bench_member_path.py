@@ -1,9 +1,11 @@
 """The node's in-process per-message cost for banks of omnidirectional EKF members (the converted
 robot_localization Jackal file, J = 1, and J = 3: RL's model, a stationary one and an agile one with
 twice the process noise, mode floored): each CDR message of bags/jackal/test2.bag through
-``Estimator.handle_raw`` (decode, the readers, every measurement the message feeds, the bank step,
-the fusion: what the node does per message before encoding and publishing), CPU µs per message by
-topic (mean and p99; an Imu message feeds three measurements).  Beside it, the batched replay's CPU
+the node's per-message path of EKF-member banks (``MergedPath.handle_raw``: decode, the vectorised
+readers, the message's rows stepped by one compiled ``run_rows`` call, the fusion) and, side by side,
+the general path ``Estimator.handle_raw`` (decode, the readers, every measurement the message feeds,
+the bank step, the fusion): what the node does per message before encoding and publishing, CPU µs
+per message by topic (mean and p99; an Imu message feeds three measurements).  Beside it, the batched replay's CPU
 per measurement on the same bag in the same run.  Prints the figures; asserts nothing.
 
 Run: ``python bench/bench_member_path.py``."""
@@ -61,16 +63,29 @@ def messages(cfg) -> list[tuple[str, bytes]]:
     ]
 
 
-def per_message(cfg, msgs) -> dict[str, np.ndarray]:
+def handler(cfg, member: bool):
+    """A fresh estimator's per-message entry: the node's path of EKF-member banks
+    (MergedPath.handle_raw) or the general path (Estimator.handle_raw)."""
     est = Estimator(cfg)
+    if not member:
+        return est.handle_raw
+    path = est.merged_path()
+    assert path is not None
+    return lambda topic, raw: (
+        path.handle_raw(topic, raw) if topic in path.topic_streams else est.handle_raw(topic, raw)
+    )
+
+
+def per_message(cfg, msgs, member: bool) -> dict[str, np.ndarray]:
+    handle = handler(cfg, member)
     for topic, raw in msgs[:200]:  # start-up: compiled code loaded
-        est.handle_raw(topic, raw)
-    est = Estimator(cfg)
+        handle(topic, raw)
+    handle = handler(cfg, member)
     spent: dict[str, list[float]] = {}
     clock = time.process_time
     for topic, raw in msgs:
         t0 = clock()
-        est.handle_raw(topic, raw)
+        handle(topic, raw)
         spent.setdefault(topic, []).append(clock() - t0)
     return {t: 1e6 * np.array(v) for t, v in spent.items()}
 
@@ -78,17 +93,20 @@ def per_message(cfg, msgs) -> dict[str, np.ndarray]:
 def run() -> None:
     for name, cfg in configs().items():
         msgs = messages(cfg)
-        by_topic = per_message(cfg, msgs)
-        for topic, us in by_topic.items():
-            print(f'{name}: {topic}: {len(us)} messages, general path {us.mean():.0f} us per message '
-                  f'(p99 {np.percentile(us, 99):.0f} us)')  # fmt: skip
+        general = per_message(cfg, msgs, member=False)
+        member = per_message(cfg, msgs, member=True)
+        for topic, us in general.items():
+            new = member[topic]
+            print(f'{name}: {topic}: {len(us)} messages, member path {new.mean():.0f} us per message '
+                  f'(p99 {np.percentile(new, 99):.0f} us), general path {us.mean():.0f} us '
+                  f'(p99 {np.percentile(us, 99):.0f} us): {us.mean() / new.mean():.1f}x')  # fmt: skip
         replay(BAG, cfg)
         t0 = time.process_time()
         n = replay(BAG, cfg).processed
         print(f'{name}: batched replay {1e6 * (time.process_time() - t0) / n:.1f} us CPU per measurement '
               f'(bag reading included), {n} measurements')  # fmt: skip
-    print('target (issue 20): <= 40 us per message at J = 3 in the node; the compiled per-message path of '
-          'EKF-member banks is not written yet: these are the general path figures')  # fmt: skip
+    print('target (issue 20): <= 40 us per message at J = 3 in the node (the member path is what the '
+          'node runs for these topics)')  # fmt: skip
 
 
 if __name__ == '__main__':

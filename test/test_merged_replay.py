@@ -22,6 +22,7 @@ from mm_estimator.config.params import load_config, load_params_file, parse_conf
 from mm_estimator.core import member_run
 from mm_estimator.estimator.routing import Estimator
 from mm_estimator.estimator.streams import MixedBatch, Processed, StepBatch
+from mm_estimator.io.bagio import stream_batches
 from mm_estimator.io.batch_readers import batch_reader
 from mm_estimator.io.message_types import message_type
 from mm_estimator.io.messages import BadMessage
@@ -225,3 +226,89 @@ def test_vectorised_readers_equal_readers(
                         np.testing.assert_allclose(R[0 if len(R) == 1 else k], Rk, atol=1e-15)
                         checked += 1
     assert checked > 19000
+
+
+def _j3(rl_params: Path) -> Any:
+    """The converted file with --imm's hypotheses and an agile copy of RL's model: J = 3
+    omnidirectional members, floored (bench/bench_member_path.py's configuration)."""
+    out = rl_params.parent / 'jackal_rl_imm.yaml'
+    src = ROOT / 'config' / 'robot_localization' / 'rl_test_ekf_bag2.yaml'
+    assert main(['import-rl', str(src), '--imm', '--output', str(out)]) == 0
+    flat = load_params_file(out)
+    for key, value in list(flat.items()):
+        if key.startswith('model.rl.'):
+            flat['model.agile.' + key[len('model.rl.') :]] = value
+    flat['model.agile.process_noise'] = [2.0 * v for v in flat['model.rl.process_noise']]
+    flat.update({'models': ['rl', 'stationary', 'agile'], 'mode': 'floored'})
+    flat.pop('mean_sojourn_times', None)
+    for name in ('rl', 'stationary', 'agile'):
+        flat[f'model.{name}.prior'] = 1.0 / 3
+    return parse_config(flat)
+
+
+def _same(got_a: list[Processed], got_b: list[Processed]) -> None:
+    assert [(p.stamp_ns, p.measurement, p.status) for p in got_a] == [
+        (p.stamp_ns, p.measurement, p.status) for p in got_b
+    ]
+    for p, q in zip(got_a, got_b):
+        for f in ('probabilities', 'mean', 'covariance'):
+            np.testing.assert_allclose(getattr(p, f), getattr(q, f), rtol=0, atol=1e-9)
+        for f in ('nis', 'innovation', 'innovation_covariance', 'whitened'):
+            x, y = getattr(p.step, f), getattr(q.step, f)
+            assert (x is None) == (y is None), f
+            if x is not None:
+                np.testing.assert_allclose(x, y, rtol=0, atol=1e-9)
+
+
+def _same_counts(a: Estimator, b: Estimator) -> None:
+    counts_a = {n: (c.received, c.processed, dict(c.rejected)) for n, c in a.counts.items()}
+    counts_b = {n: (c.received, c.processed, dict(c.rejected)) for n, c in b.counts.items()}
+    assert counts_a == counts_b
+    assert a.corrupt == b.corrupt
+
+
+@pytest.mark.parametrize('j3', [False, True])
+def test_per_message_member_path_equals_general(rl_params: Path, j3: bool) -> None:
+    """The node's per-message path of EKF-member banks (MergedPath.handle_raw: one CDR message, its
+    rows through the compiled run) gives what Estimator.handle_raw gives for every message of the
+    bag, at J = 1 and J = 3; truncated buffers are counted as corrupt alike."""
+    cfg = _j3(rl_params) if j3 else parse_config(load_params_file(rl_params))
+    a, b = Estimator(cfg), Estimator(cfg)
+    merged = a.merged_path()
+    assert merged is not None and set(merged.topic_streams) == set(a.topic_types)
+    msgs = [
+        (c.topics[k], raw)
+        for c in stream_batches(JACKAL, a.topic_types)
+        for k, raw in zip(c.topic.tolist(), c.raws)
+    ]
+    for i in range(500, len(msgs), 997):  # a few truncated buffers
+        msgs[i] = (msgs[i][0], msgs[i][1][:40])
+    got_a: list[Processed] = []
+    got_b: list[Processed] = []
+    for topic, raw in msgs:
+        got_a += merged.handle_raw(topic, raw)
+        got_b += b.handle_raw(topic, raw)
+    assert len(got_a) > 10000
+    _same(got_a, got_b)
+    _same_counts(a, b)
+    assert a.corrupt > 5
+
+
+def test_per_message_member_path_damaged(rl_params: Path) -> None:
+    """The same with damaged messages (test_damaged_messages_counted_alike's), one message a call."""
+    cfg = _j3(rl_params)
+    probe = Estimator(cfg)
+    runs = list(decoded_runs(JACKAL, probe))
+    _damage(runs, probe)
+    a, b = Estimator(cfg), Estimator(cfg)
+    merged = a.merged_path()
+    assert merged is not None
+    got_a = [
+        p for t, d, k0, k1 in runs for k in range(k0, k1) for p in merged.handle_decoded(t, d, k)
+    ]
+    got_b = [p for t, d, k0, k1 in runs for k in range(k0, k1) for p in b.handle_decoded(t, d, k)]
+    assert len(got_a) > 10000
+    _same(got_a, got_b)
+    _same_counts(a, b)
+    reasons = {r for c in a.counts.values() for r in c.rejected}
+    assert {'not_finite', 'bad_orientation', 'zero_stamp', 'bad_covariance', 'corrupt'} <= reasons

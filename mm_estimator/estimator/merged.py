@@ -21,12 +21,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from mm_estimator.core.kernel import UPDATED
+from mm_estimator.core.bank import StepResult
+from mm_estimator.core.kernel import UPDATED, out_size
 from mm_estimator.core.member_bank import AugmentedBank
 from mm_estimator.core.member_run import MemberRun
 from mm_estimator.estimator.streams import MixedBatch, Processed, StepBatch, Stream, frame_of
 from mm_estimator.io.batch_readers import BatchRead, batch_reader
-from mm_estimator.io.cdr import OK, REASONS, Decoded
+from mm_estimator.io.cdr import OK, REASONS, Decoded, decode
 
 if TYPE_CHECKING:
     from mm_estimator.estimator.routing import Estimator
@@ -70,6 +71,46 @@ class MergedPath:
                 self.topic_streams[topic] = np.array([gid[id(s)] for s in ss], np.int64)
         self.names = [s.cfg.name for s in streams]
         self.layouts = [bank._as_layout(s.idx) for s in streams]
+        self.m_of = dict(zip(self.names, self.run.ms.tolist()))
+
+    def processed(self, batch: MixedBatch) -> list[Processed]:
+        """The rows of one of :meth:`handle`'s :class:`MixedBatch` as the :class:`Processed` the
+        general path gives for them: status 'updated', the row's probabilities, fused mean and
+        covariance, and its step's results read from its block (:meth:`StepResult.from_block`)."""
+        J, nf = batch.J, batch.nf
+        out = []
+        for k, name in enumerate(batch.row_names):
+            block, m = batch.blocks[k], self.m_of[name]
+            out.append(
+                Processed(
+                    int(batch.stamps_ns[k]),
+                    name,
+                    'updated',
+                    block[:J],
+                    block[J : J + nf],
+                    block[J + nf : J + nf + nf * nf].reshape(nf, nf),
+                    StepResult.from_block('updated', block[: out_size(J, nf, m)], J, m, nf),
+                )
+            )
+        return out
+
+    def handle_raw(self, topic: str, raw: bytes) -> list[Processed]:
+        """:meth:`Estimator.handle_raw <mm_estimator.estimator.routing.Estimator.handle_raw>` of one
+        serialised message of a topic in :attr:`topic_streams` through this path (the node's
+        per-message path of EKF-member banks): the same measurements processed, counted and rejected,
+        to rounding."""
+        return self.handle_decoded(topic, decode(self.est.topic_types[topic], (raw,)), 0)
+
+    def handle_decoded(self, topic: str, d: Decoded, k: int) -> list[Processed]:
+        """:meth:`handle_raw` of message k of a decoded batch."""
+        out: list[Processed] = []
+        for item in self.handle([(topic, d, k, k + 1)]):
+            if isinstance(item, MixedBatch):
+                out.extend(self.processed(item))
+            else:
+                assert isinstance(item, Processed)
+                out.append(item)
+        return out
 
     def _read(self, topic: str, d: Decoded) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Every stream of the topic read for all messages of d: (Z, R, ok) each."""

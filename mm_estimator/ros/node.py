@@ -7,8 +7,9 @@ into the node gives what replay gives.
 
 * One raw subscription per configured topic (measurements and orientation sources), QoS from
   ``node.qos.reliability`` / ``node.qos.depth``; each message's CDR bytes go to the topic's compiled
-  per-message path where it applies (``Estimator.raw_path``, :mod:`mm_estimator.io.raw_step`), else
-  to ``Estimator.handle_raw``, and every processed measurement publishes
+  per-message path where it applies (``Estimator.raw_path``, :mod:`mm_estimator.io.raw_step`), for a
+  bank of EKF members to its rows' compiled run (``MergedPath.handle_raw``,
+  :mod:`mm_estimator.estimator.merged`), else to ``Estimator.handle_raw``, and every processed measurement publishes
   ``<output.namespace>/model_probabilities|state|covariance|odometry`` (reliable, depth
   ``node.qos.output_depth``).  A non-finite output is counted and never published.
 * ``/diagnostics`` every ``node.diagnostics_period`` seconds: one status per model, per measurement,
@@ -72,6 +73,7 @@ from mm_estimator.config.schema import declaration, describe, is_dynamic
 from mm_estimator.core.monitor import WhitenessMonitor, diagnostic_values
 from mm_estimator.core.noise import scale_probabilities
 from mm_estimator.estimator.extrinsics import Extrinsics
+from mm_estimator.estimator.merged import MergedPath
 from mm_estimator.estimator.routing import Estimator, whiteness_monitor
 from mm_estimator.estimator.streams import Processed
 from mm_estimator.io.bagio import TYPESTORE, typestore_types
@@ -167,6 +169,9 @@ class EstimatorRuntime:
         """Per topic: time.monotonic_ns() of the last message received."""
         self.raw_paths: dict[str, RawPath] = {}
         """Per topic where it applies: the compiled per-message path (Estimator.raw_path)."""
+        self.member_path: MergedPath | None = None
+        """A bank of EKF members: the per-message path of its batchable topics (Estimator.merged_path,
+        MergedPath.handle_raw), else None."""
         self.contract_publishers: list[Publisher] = []
         """The four contract publishers in raw_step.KEYS order."""
         self.windows: dict[tuple[str, str], StreamWindow] = {}
@@ -377,6 +382,7 @@ class EstimatorRuntime:
             path = None if self.labels else self.est.raw_path(topic, self.cdr, self._feed)
             if path is not None:
                 self.raw_paths[topic] = path
+        self.member_path = None if self.labels else self.est.merged_path()
         self.active_since_ns = self.node.get_clock().now().nanoseconds
         self.timer = self.node.create_timer(self.opts.diagnostics_period, self.publish_diagnostics)
         self._activate_outputs()
@@ -538,6 +544,7 @@ class EstimatorRuntime:
             self.node.destroy_subscription(self.set_pose_sub)
             self.set_pose_sub = None
         self.raw_paths = {}
+        self.member_path = None
         self.contract_publishers = []
         for sub in self.subscriptions:
             self.node.destroy_subscription(sub)
@@ -596,8 +603,16 @@ class EstimatorRuntime:
         est.last_error = ''
         resets = est.resets
         try:
+            member = self.member_path
             if isinstance(msg, (bytes, bytearray, memoryview)):
-                processed = est.handle_raw(topic, bytes(msg))
+                if (
+                    member is not None
+                    and topic in member.topic_streams
+                    and est.set_pose_ns is None
+                ):
+                    processed = member.handle_raw(topic, bytes(msg))  # EKF members, compiled rows
+                else:
+                    processed = est.handle_raw(topic, bytes(msg))
             else:
                 processed = est.handle(topic, msg)
         except Exception as exc:  # the Estimator never raises; a bug must not stop the node
