@@ -268,7 +268,9 @@ def _same_counts(a: Estimator, b: Estimator) -> None:
 
 
 @pytest.mark.parametrize('j3', [False, True])
-def test_per_message_member_path_equals_general(rl_params: Path, j3: bool) -> None:
+def test_per_message_member_path_equals_general(
+    rl_params: Path, j3: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """The node's per-message path of EKF-member banks (MergedPath.handle_raw: one CDR message, its
     rows through the compiled run) gives what Estimator.handle_raw gives for every message of the
     bag, at J = 1 and J = 3; truncated buffers are counted as corrupt alike."""
@@ -283,12 +285,13 @@ def test_per_message_member_path_equals_general(rl_params: Path, j3: bool) -> No
     ]
     for i in range(500, len(msgs), 997):  # a few truncated buffers
         msgs[i] = (msgs[i][0], msgs[i][1][:40])
+    rows = _spy(monkeypatch)
     got_a: list[Processed] = []
     got_b: list[Processed] = []
     for topic, raw in msgs:
         got_a += merged.handle_raw(topic, raw)
         got_b += b.handle_raw(topic, raw)
-    assert len(got_a) > 10000
+    assert len(got_a) > 10000 and sum(rows) > 0.9 * len(got_a)  # the compiled runs did them
     _same(got_a, got_b)
     _same_counts(a, b)
     assert a.corrupt > 5

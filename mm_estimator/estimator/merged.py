@@ -25,7 +25,14 @@ from mm_estimator.core.bank import StepResult
 from mm_estimator.core.kernel import UPDATED, out_size
 from mm_estimator.core.member_bank import AugmentedBank
 from mm_estimator.core.member_run import MemberRun
-from mm_estimator.estimator.streams import MixedBatch, Processed, StepBatch, Stream, frame_of
+from mm_estimator.estimator.streams import (
+    Measurement,
+    MixedBatch,
+    Processed,
+    StepBatch,
+    Stream,
+    frame_of,
+)
 from mm_estimator.io.batch_readers import BatchRead, batch_reader
 from mm_estimator.io.cdr import OK, REASONS, Decoded, decode
 
@@ -71,46 +78,83 @@ class MergedPath:
                 self.topic_streams[topic] = np.array([gid[id(s)] for s in ss], np.int64)
         self.names = [s.cfg.name for s in streams]
         self.layouts = [bank._as_layout(s.idx) for s in streams]
-        self.m_of = dict(zip(self.names, self.run.ms.tolist()))
+        self.gid_of = {id(s): g for g, s in enumerate(streams)}
 
-    def processed(self, batch: MixedBatch) -> list[Processed]:
-        """The rows of one of :meth:`handle`'s :class:`MixedBatch` as the :class:`Processed` the
-        general path gives for them: status 'updated', the row's probabilities, fused mean and
-        covariance, and its step's results read from its block (:meth:`StepResult.from_block`)."""
-        J, nf = batch.J, batch.nf
-        out = []
-        for k, name in enumerate(batch.row_names):
-            block, m = batch.blocks[k], self.m_of[name]
+    def handle_raw(self, topic: str, raw: bytes) -> list[Processed]:
+        """:meth:`Estimator.handle_raw <mm_estimator.estimator.routing.Estimator.handle_raw>` of one
+        serialised message of a topic in :attr:`topic_streams` (the node's per-message path of
+        EKF-member banks): the same measurements processed, counted and rejected, to rounding."""
+        return self.handle_decoded(topic, decode(self.est.topic_types[topic], (raw,)), 0)
+
+    def handle_decoded(self, topic: str, d: Decoded, k: int) -> list[Processed]:
+        """Message k of a decoded batch of a topic in :attr:`topic_streams`: its measurements read by
+        the streams' readers (:meth:`Estimator.decode_values`, which checks and counts them), then
+        stepped by one compiled call (:meth:`MemberRun.run`, no Python per step); a measurement of a
+        stream with a state still pending, and the one that stopped the run (gated, out of order, not
+        finite), through :meth:`Estimator.apply`, which counts and reports it as always."""
+        est = self.est
+        status = int(d.status[k])
+        if status != OK:
+            est.reject_corrupt(topic, REASONS[status])
+            return []
+        ms = est.decode_values(
+            topic,
+            int(d.stamps[k]),
+            lambda child: d.child_frame_id(k) if child else d.frame_id(k),
+            d.values[k],
+        )
+        out: list[Processed] = []
+        i = 0
+        while i < len(ms):
+            j = i
+            while j < len(ms) and not self.bank._pending(
+                self.layouts[self.gid_of[id(ms[j].stream)]]
+            ):
+                j += 1
+            if j > i:
+                i += self._step_rows(ms[i:j], out)
+            if i < len(ms):  # pending, or the row that stopped the run: the general path
+                out += est.apply(ms[i])
+                i += 1
+        return out
+
+    def _step_rows(self, ms: Sequence[Measurement], out: list[Processed]) -> int:
+        """Measurements through :meth:`MemberRun.run` until the first not UPDATED; their Processed
+        appended to out; returns how many were."""
+        run = self.run
+        n, mmax = len(ms), run.mmax
+        sid = np.empty(n, np.int64)
+        stamps = np.empty(n, np.int64)
+        Z = np.zeros((n, mmax))
+        R = np.zeros((n, mmax * mmax))
+        for r, m in enumerate(ms):
+            g = sid[r] = self.gid_of[id(m.stream)]
+            stamps[r] = m.t_ns
+            size = len(m.z)
+            Z[r, :size] = m.z
+            R[r, : size * size] = np.ravel(m.R)
+            run.set_gate(g, m.stream.cfg.gate)
+        outs = np.empty((n, run.width))
+        count, _ = run.run(sid, stamps, Z, R, outs)
+        J, nf = self.bank.J, self.bank.nf
+        for r in range(count):
+            m, block = ms[r], outs[r]
+            counts = m.stream.counts
+            counts.processed += 1
+            counts.last_stamp_ns = m.t_ns
+            size = len(m.z)
             out.append(
                 Processed(
-                    int(batch.stamps_ns[k]),
-                    name,
+                    m.t_ns,
+                    m.stream.cfg.name,
                     'updated',
                     block[:J],
                     block[J : J + nf],
                     block[J + nf : J + nf + nf * nf].reshape(nf, nf),
-                    StepResult.from_block('updated', block[: out_size(J, nf, m)], J, m, nf),
+                    StepResult.from_block('updated', block[: out_size(J, nf, size)], J, size, nf),
                 )
             )
-        return out
-
-    def handle_raw(self, topic: str, raw: bytes) -> list[Processed]:
-        """:meth:`Estimator.handle_raw <mm_estimator.estimator.routing.Estimator.handle_raw>` of one
-        serialised message of a topic in :attr:`topic_streams` through this path (the node's
-        per-message path of EKF-member banks): the same measurements processed, counted and rejected,
-        to rounding."""
-        return self.handle_decoded(topic, decode(self.est.topic_types[topic], (raw,)), 0)
-
-    def handle_decoded(self, topic: str, d: Decoded, k: int) -> list[Processed]:
-        """:meth:`handle_raw` of message k of a decoded batch."""
-        out: list[Processed] = []
-        for item in self.handle([(topic, d, k, k + 1)]):
-            if isinstance(item, MixedBatch):
-                out.extend(self.processed(item))
-            else:
-                assert isinstance(item, Processed)
-                out.append(item)
-        return out
+        return count
 
     def _read(self, topic: str, d: Decoded) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Every stream of the topic read for all messages of d: (Z, R, ok) each."""
