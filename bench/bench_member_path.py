@@ -26,6 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 from mm_estimator.cli.main import main  # noqa: E402
 from mm_estimator.config.params import load_params_file, parse_config  # noqa: E402
+from mm_estimator.core import member_run  # noqa: E402
 from mm_estimator.estimator.routing import Estimator  # noqa: E402
 from mm_estimator.io.bagio import stream_batches  # noqa: E402
 from mm_estimator.offline.replay import replay  # noqa: E402
@@ -76,29 +77,54 @@ def handler(cfg, member: bool):
     )
 
 
-def per_message(cfg, msgs, member: bool) -> dict[str, np.ndarray]:
+KERNEL = [0.0]
+"""CPU seconds spent in member_run.run_rows (the compiled steps and fusion) since the last reset."""
+
+
+def _timed_run_rows():
+    real = member_run.run_rows
+
+    def timed(*args):
+        t0 = time.process_time()
+        got = real(*args)
+        KERNEL[0] += time.process_time() - t0
+        return got
+
+    return timed
+
+
+def per_message(cfg, msgs, member: bool) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """CPU µs per message by topic, and (member path) the mean µs of those in the compiled run."""
     handle = handler(cfg, member)
     for topic, raw in msgs[:200]:  # start-up: compiled code loaded
         handle(topic, raw)
     handle = handler(cfg, member)
     spent: dict[str, list[float]] = {}
+    kernel: dict[str, float] = {}
     clock = time.process_time
     for topic, raw in msgs:
+        KERNEL[0] = 0.0
         t0 = clock()
         handle(topic, raw)
         spent.setdefault(topic, []).append(clock() - t0)
-    return {t: 1e6 * np.array(v) for t, v in spent.items()}
+        kernel[topic] = kernel.get(topic, 0.0) + KERNEL[0]
+    return (
+        {t: 1e6 * np.array(v) for t, v in spent.items()},
+        {t: 1e6 * kernel[t] / len(v) for t, v in spent.items()},
+    )
 
 
 def run() -> None:
+    member_run.run_rows = _timed_run_rows()
     for name, cfg in configs().items():
         msgs = messages(cfg)
-        general = per_message(cfg, msgs, member=False)
-        member = per_message(cfg, msgs, member=True)
+        general, _ = per_message(cfg, msgs, member=False)
+        member, kernel = per_message(cfg, msgs, member=True)
         for topic, us in general.items():
             new = member[topic]
             print(f'{name}: {topic}: {len(us)} messages, member path {new.mean():.0f} us per message '
-                  f'(p99 {np.percentile(new, 99):.0f} us), general path {us.mean():.0f} us '
+                  f'(p99 {np.percentile(new, 99):.0f} us; of which the compiled run_rows '
+                  f'{kernel[topic]:.0f} us), general path {us.mean():.0f} us '
                   f'(p99 {np.percentile(us, 99):.0f} us): {us.mean() / new.mean():.1f}x')  # fmt: skip
         replay(BAG, cfg)
         t0 = time.process_time()
