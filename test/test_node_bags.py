@@ -33,7 +33,8 @@ from test_node_helpers import (
     wait_for,
 )
 
-from mm_estimator.config.params import load_config
+from mm_estimator.config.params import load_config, load_params_file, write_params_file
+from mm_estimator.estimator.routing import Estimator
 from mm_estimator.io.bagio import iter_bag
 from mm_estimator.offline.replay import replay
 
@@ -458,3 +459,16 @@ def test_ros2_run_node_in_graph_and_maneuver_equals_replay(colcon_install, ros, 
     log = (tmp_path / 'node_maneuver.log').read_text()
     assert 'active: subscribed to' in log, log
     assert "compiling the estimator's kernels" not in log, log
+
+
+def test_member_path_into_node_equals_replay(ros, env, tmp_path):
+    """config/ugv_multipath.yaml in mode floored (four unicycle EKF members): the node sends the IMU
+    and wheel messages to its per-message path of EKF-member banks (MergedPath.handle_raw, not used in
+    mode imm) and answers every message as replay does, to 1e-9; NavSatFix keeps the general path."""
+    flat = load_params_file(ROOT / 'config' / 'ugv_multipath.yaml')
+    flat['mode'] = 'floored'
+    flat.pop('mean_sojourn_times')
+    params = tmp_path / 'ugv_floored.yaml'
+    write_params_file(params, flat)
+    assert Estimator(load_config(params)).merged_path() is not None
+    run_and_compare(ros, env, tmp_path, 'ugv_multipath', 1.0, 6.0, params=params)

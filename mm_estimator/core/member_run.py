@@ -136,7 +136,13 @@ class MemberRun:
         else:
             LX, LP, lints, lreals = packing._no_linear
         imm = bank.mode == 'imm'
-        if imm and len(sid):
+        if imm and len(sid) <= 4 and len(sid):  # a message's rows (the node): no np.unique
+            prev_t = int(stamps[0]) if last is None else int(last)
+            M = np.empty((len(sid), J * J))
+            for r, tk in enumerate(stamps.tolist()):
+                M[r] = np.asarray(bank.markov_matrix(tk - prev_t), float).ravel()
+                prev_t = tk
+        elif imm and len(sid):
             prev = np.empty(len(sid), np.int64)
             prev[0] = stamps[0] if last is None else last
             prev[1:] = stamps[:-1]
