@@ -13,7 +13,9 @@ replay does: import-rl sets ``node.history_length`` to one period of RL's timer,
   measurement here (``output.publish_on:=measurement``; the converted file says ``rate``, whose ticks are
   on the node's clock), and its history is 0.5 s: a margin for what the transport and the executor may
   reorder at 4x on a loaded machine beyond the bag's own 16 ms (the in-process test shows that the
-  converted 20 ms is enough for the bag's order).
+  converted 20 ms is enough for the bag's order); its subscriptions' depth is 1000 instead of the
+  converted queue_size 10, which a burst from a player behind schedule on a loaded machine overflows
+  (CI saw 36 of 12243 measurements lost so).
 
 Domain: ROS_DOMAIN_ID 62 + pid % 40 (dds_env).
 """
@@ -147,7 +149,8 @@ def test_jackal_bag_into_node_with_converted_file_equals_replay(
         got, statuses, summary = run_delayed(
             ros, env, tmp_path, BAG, cfg, n,
             ['-p', 'node.publish_reapplied:=true', '-p', 'output.publish_on:=measurement',
-             '-p', 'node.history_length:=0.5', '-p', f'output.publish_tf:={str(two_d).lower()}'],
+             '-p', 'node.history_length:=0.5', '-p', f'output.publish_tf:={str(two_d).lower()}',
+             '-p', 'node.qos.depth:=1000'],
             [], params=path, rate=4.0, topics=topics,
         )  # fmt: skip
     finally:
