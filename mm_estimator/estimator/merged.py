@@ -90,8 +90,10 @@ class MergedPath:
         """Message k of a decoded batch of a topic in :attr:`topic_streams`: its measurements read by
         the streams' readers (:meth:`Estimator.decode_values`, which checks and counts them), then
         stepped by one compiled call (:meth:`MemberRun.run`, no Python per step); a measurement of a
-        stream with a state still pending, and the one that stopped the run (gated, out of order, not
-        finite), through :meth:`Estimator.apply`, which counts and reports it as always."""
+        stream with a state still pending, one whose gravity is removed with the filter's orientation
+        (an Imu without its own, :attr:`Measurement.gravity_axes`: at its step), and the one that
+        stopped the run (gated, out of order, not finite), through :meth:`Estimator.apply`, which
+        counts and reports it as always."""
         est = self.est
         status = int(d.status[k])
         if status != OK:
@@ -107,13 +109,17 @@ class MergedPath:
         i = 0
         while i < len(ms):
             j = i
-            while j < len(ms) and not self.bank._pending(
-                self.layouts[self.gid_of[id(ms[j].stream)]]
+            while (
+                j < len(ms)
+                and ms[j].gravity_axes is None  # gravity by the filter's orientation: at its step
+                and not self.bank._pending(self.layouts[self.gid_of[id(ms[j].stream)]])
             ):
                 j += 1
             if j > i:
                 i += self._step_rows(ms[i:j], out)
-            if i < len(ms):  # pending, or the row that stopped the run: the general path
+            if i < len(
+                ms
+            ):  # pending, gravity by the filter, or the row that stopped the run: the general path
                 out += est.apply(ms[i])
                 i += 1
         return out
