@@ -274,22 +274,13 @@ def ekf_update(
             for q in range(m):
                 kr += R[r, q] * K[b, q]
             RK[b, r] = kr
-    for a in range(n):
+    for a in range(n):  # K R Kᵀ, then + T P⁻ Tᵀ over T's nonzeros (:func:`sandwich`)
         for b in range(n):
             v = 0.0
-            for i in range(cnt[a]):
-                e = nz[a, i]
-                v += IKH[a, e] * P[e, b]
-            TP[a, b] = v
-    for a in range(n):
-        for b in range(n):
-            v = 0.0
-            for i in range(cnt[b]):
-                e = nz[b, i]
-                v += TP[a, e] * IKH[b, e]
             for r in range(m):
                 v += K[a, r] * RK[b, r]
             Pn[a, b] = v
+    sandwich(IKH, P, nz, cnt, TP, Pn)
     total = 0.0  # a NaN or Inf anywhere makes the sum non-finite
     for a in range(n):
         total += xn[a]
