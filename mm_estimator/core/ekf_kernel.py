@@ -79,22 +79,30 @@ def sandwich(
     F: np.ndarray, P: np.ndarray, nz: np.ndarray, cnt: np.ndarray, FP: np.ndarray, out: np.ndarray
 ) -> None:
     """out = F P Fᵀ (+ out's values: the caller puts Q, or 0, in it) over F's nonzeros (:func:`nonzeros`,
-    ``nz``, ``cnt``); FP scratch: FP = F P, then out[a, b] += Σ_e FP[a, e] F[b, e]."""
+    ``nz``, ``cnt``); FP scratch.  As sums of scaled rows, so that the inner loops run along contiguous
+    rows with no chain of dependent additions: FP[b, :] = Σ_e F[b, e] P[e, :] (FP = F P), FP transposed
+    in place (FP = Pᵀ Fᵀ), then out[a, :] += Σ_e F[a, e] FP[e, :] (F Pᵀ Fᵀ: F P Fᵀ for the symmetric P
+    the callers give)."""
     d = P.shape[0]
+    for b in range(d):
+        for c in range(d):
+            FP[b, c] = 0.0
+        for i in range(cnt[b]):
+            e = nz[b, i]
+            fe = F[b, e]
+            for c in range(d):
+                FP[b, c] += fe * P[e, c]
+    for b in range(d):
+        for c in range(b):
+            v = FP[b, c]
+            FP[b, c] = FP[c, b]
+            FP[c, b] = v
     for a in range(d):
-        for b in range(d):
-            acc = 0.0
-            for i in range(cnt[a]):
-                e = nz[a, i]
-                acc += F[a, e] * P[e, b]
-            FP[a, b] = acc
-    for a in range(d):
-        for b in range(d):
-            acc = out[a, b]
-            for i in range(cnt[b]):
-                e = nz[b, i]
-                acc += FP[a, e] * F[b, e]
-            out[a, b] = acc
+        for i in range(cnt[a]):
+            e = nz[a, i]
+            fe = F[a, e]
+            for c in range(d):
+                out[a, c] += fe * FP[e, c]
 
 
 @njit(cache=True)
@@ -112,17 +120,50 @@ def ekf_predict(
     ``ints``, ``reals`` its packed parameters.  Returns UPDATED, or UNKNOWN_KIND (the kind is not
     registered) or NOT_FINITE (its transition failed), nothing changed."""
     n = x.shape[0]
-    f = np.empty(n)
-    F = np.empty((n, n))
-    Q = np.empty((n, n))
-    s1 = np.empty((n, n))
-    s2 = np.empty((n, n))
+    fw = np.empty(predict_floats(n))
+    iw = np.empty(predict_ints(n), np.int64)
+    return predict_in(kind, ints, reals, angles, x, P, T, fw, iw)
+
+
+@njit(cache=True, inline='always')
+def predict_floats(n: int) -> int:
+    """The doubles :func:`predict_in` uses of its float workspace (n states)."""
+    return n + 4 * n * n
+
+
+@njit(cache=True, inline='always')
+def predict_ints(n: int) -> int:
+    """The integers :func:`predict_in` uses of its int workspace (n states)."""
+    return n * n + n
+
+
+@njit(cache=True)
+def predict_in(
+    kind: np.ndarray,
+    ints: np.ndarray,
+    reals: np.ndarray,
+    angles: np.ndarray,
+    x: np.ndarray,
+    P: np.ndarray,
+    T: float,
+    fw: np.ndarray,
+    iw: np.ndarray,
+) -> int:
+    """:func:`ekf_predict` with its scratch taken from the workspaces fw (≥ :func:`predict_floats`) and
+    iw (≥ :func:`predict_ints`): no allocation."""
+    n = x.shape[0]
+    nn = n * n
+    f = fw[:n]
+    F = fw[n : n + nn].reshape((n, n))
+    Q = fw[n + nn : n + 2 * nn].reshape((n, n))
+    s1 = fw[n + 2 * nn : n + 3 * nn].reshape((n, n))
+    s2 = fw[n + 3 * nn : n + 4 * nn].reshape((n, n))
     status = dispatch.transition(kind[0], kind[1], x, T, ints, reals, f, F, Q, s1, s2)
     if status != 0:
         return status
     # P⁻ = F P Fᵀ + Q over F's nonzeros (a transition's Jacobian is mostly zeros), symmetrised
-    nz = np.empty((n, n), np.int64)
-    cnt = np.empty(n, np.int64)
+    nz = iw[:nn].reshape((n, n))
+    cnt = iw[nn : nn + n]
     nonzeros(F, nz, cnt)
     for a in range(n):
         for b in range(n):
@@ -146,7 +187,11 @@ def rows_evaluate(
     (row, code, k, address) with code STATE (q = x_k) or a derived quantity's
     (:func:`mm_estimator.core.dispatch.derived`: NaN for an unknown one), ``coefs[t]`` = (c, a, b)."""
     n = x.shape[0]
-    g = np.empty(n)
+    derived = 0
+    for t in range(terms.shape[0]):
+        if terms[t, 1] != STATE:
+            derived += 1
+    g = np.empty(n if derived else 0)
     for r in range(h.shape[0]):
         h[r] = 0.0
         for i in range(n):
@@ -176,8 +221,25 @@ def moments(
     cov: np.ndarray,
 ) -> None:
     """Mean h(x) and covariance H P Hᵀ of the rows (:func:`rows_evaluate`) into mean (k) and cov (k x k): the
-    linearised moments of the quantities a fusion asks of a member (a row without terms: 0, variance 0)."""
+    linearised moments of the quantities a fusion asks of a member (a row without terms: 0, variance 0).
+    Rows of states only (h_r = Σ_t c_t x_{k_t}, the usual fused rows): mean_r = Σ_t c_t x_{k_t} and
+    cov_rq = Σ_{t ∈ r} Σ_{u ∈ q} c_t c_u P[k_t, k_u] over the terms, without forming H."""
     n, k = x.shape[0], mean.shape[0]
+    states = True
+    for t in range(terms.shape[0]):
+        if terms[t, 1] != STATE:
+            states = False
+    if states:
+        for r in range(k):
+            mean[r] = 0.0
+            for q in range(k):
+                cov[r, q] = 0.0
+        for t in range(terms.shape[0]):
+            r, a, c = terms[t, 0], terms[t, 2], coefs[t, 0]
+            mean[r] += c * x[a]
+            for u in range(terms.shape[0]):
+                cov[r, terms[u, 0]] += c * coefs[u, 0] * P[a, terms[u, 2]]
+        return
     H = np.empty((k, n))
     rows_evaluate(x, terms, coefs, mean, H)
     nz = np.empty((k, n), np.int64)  # H's nonzeros (a row measuring a state has one)
@@ -219,22 +281,64 @@ def ekf_update(
     after).  ỹ into y, S (symmetrised) into S, L⁻¹ ỹ into w.  Returns (UPDATED, log N(ỹ; 0, S),
     ỹᵀ S⁻¹ ỹ), or (NOT_POSITIVE_DEFINITE or NOT_FINITE, NaN, NaN) with x and P unchanged."""
     n, m = x.shape[0], z.shape[0]
-    h = np.empty(m)
-    H = np.empty((m, n))
+    fw = np.empty(update_floats(n, m))
+    iw = np.empty(update_ints(n, m), np.int64)
+    return update_in(x, P, angles, terms, coefs, z, R, angle, y, S, w, fw, iw)
+
+
+@njit(cache=True, inline='always')
+def update_floats(n: int, m: int) -> int:
+    """The doubles :func:`update_in` uses of its float workspace (n states, m rows)."""
+    return 3 * n * n + 4 * n * m + 2 * m * m + m + n
+
+
+@njit(cache=True, inline='always')
+def update_ints(n: int, m: int) -> int:
+    """The integers :func:`update_in` uses of its int workspace (n states, m rows)."""
+    return n * n + n + m * n + m
+
+
+@njit(cache=True)
+def update_in(
+    x: np.ndarray,
+    P: np.ndarray,
+    angles: np.ndarray,
+    terms: np.ndarray,
+    coefs: np.ndarray,
+    z: np.ndarray,
+    R: np.ndarray,
+    angle: np.ndarray,
+    y: np.ndarray,
+    S: np.ndarray,
+    w: np.ndarray,
+    fw: np.ndarray,
+    iw: np.ndarray,
+) -> tuple[int, float, float]:
+    """:func:`ekf_update` with its scratch taken from the workspaces fw (≥ :func:`update_floats`) and iw
+    (≥ :func:`update_ints`): no allocation."""
+    n, m = x.shape[0], z.shape[0]
+    h = fw[:m]
+    H = fw[m : m + m * n].reshape((m, n))
     rows_evaluate(x, terms, coefs, h, H)
     for r in range(m):
         y[r] = residual(z[r], h[r], angle[r])
-    PHt = np.empty((n, m))  # P⁻ Hᵀ
+    hz = iw[: m * n].reshape((m, n))  # H's nonzeros (a row measuring a state has one)
+    hc = iw[m * n : m * n + m]
+    nonzeros(H, hz, hc)
+    o = m + m * n
+    PHt = fw[o : o + n * m].reshape((n, m))  # P⁻ Hᵀ over H's nonzeros
     for a in range(n):
         for r in range(m):
             acc = 0.0
-            for b in range(n):
+            for i in range(hc[r]):
+                b = hz[r, i]
                 acc += P[a, b] * H[r, b]
             PHt[a, r] = acc
     for r in range(m):
         for q in range(m):
             acc = R[r, q]
-            for a in range(n):
+            for i in range(hc[r]):
+                a = hz[r, i]
                 acc += H[r, a] * PHt[a, q]
             S[r, q] = acc
     for r in range(m):
@@ -243,43 +347,57 @@ def ekf_update(
             S[r, q] = v
             S[q, r] = v
     # S = L Lᵀ, ỹᵀ S⁻¹ ỹ = |L⁻¹ ỹ|², K = P⁻ Hᵀ S⁻¹, x̂ = x̂⁻ + K ỹ, the Joseph form (kernel's, shared)
-    L = np.empty((m, m))
-    Linv = np.empty((m, m))
+    o += n * m
+    L = fw[o : o + m * m].reshape((m, m))
+    o += m * m
+    Linv = fw[o : o + m * m].reshape((m, m))
     log_det = cholesky_inverse(S, Linv, L)
     if math.isnan(log_det):
         return NOT_POSITIVE_DEFINITE, math.nan, math.nan
     nis = whiten(Linv, y, 0, w, 0, m)
-    K = np.empty((n, m))
+    o += m * m
+    K = fw[o : o + n * m].reshape((n, m))
     gain(PHt, Linv, L, K, n, m)  # S⁻¹ into L (no longer needed)
-    X = np.empty((1, n))
+    o += n * m
+    X = fw[o : o + n].reshape((1, n))
     update_mean(x, K, y, 0, X, 0, n, m)
     xn = X[0]
-    IKH = np.empty((n, n))  # I − K H
+    o += n
+    # I − K H, over H's nonzeros (the columns of unmeasured states are I's)
+    IKH = fw[o : o + n * n].reshape((n, n))
     for a in range(n):
         for b in range(n):
-            acc = 1.0 if a == b else 0.0
-            for r in range(m):
-                acc -= K[a, r] * H[r, b]
-            IKH[a, b] = acc
-    # P = T P⁻ Tᵀ + K R Kᵀ, T = I − K H (over T's nonzeros: its columns of unmeasured states are I's)
-    TP = np.empty((n, n))
-    Pn = np.empty((n, n))
-    nz = np.empty((n, n), np.int64)
-    cnt = np.empty(n, np.int64)
+            IKH[a, b] = 1.0 if a == b else 0.0
+    for r in range(m):
+        for i in range(hc[r]):
+            b = hz[r, i]
+            hrb = H[r, b]
+            for a in range(n):
+                IKH[a, b] -= K[a, r] * hrb
+    # P = T P⁻ Tᵀ + K R Kᵀ, T = I − K H (over T's nonzeros, :func:`sandwich`)
+    o += n * n
+    TP = fw[o : o + n * n].reshape((n, n))
+    o += n * n
+    Pn = fw[o : o + n * n].reshape((n, n))
+    oi = m * n + m
+    nz = iw[oi : oi + n * n].reshape((n, n))
+    cnt = iw[oi + n * n : oi + n * n + n]
     nonzeros(IKH, nz, cnt)
-    RK = np.empty((n, m))  # RK[b, r] = Σ_q R[r, q] K[b, q]
-    for b in range(n):
-        for r in range(m):
+    o += n * n
+    RK = fw[o : o + m * n].reshape((m, n))  # RK[r, b] = Σ_q R[r, q] K[b, q]
+    for r in range(m):
+        for b in range(n):
             kr = 0.0
             for q in range(m):
                 kr += R[r, q] * K[b, q]
-            RK[b, r] = kr
-    for a in range(n):  # K R Kᵀ, then + T P⁻ Tᵀ over T's nonzeros (:func:`sandwich`)
+            RK[r, b] = kr
+    for a in range(n):  # K R Kᵀ as rows: Pn[a, :] = Σ_r K[a, r] RK[r, :]
         for b in range(n):
-            v = 0.0
-            for r in range(m):
-                v += K[a, r] * RK[b, r]
-            Pn[a, b] = v
+            Pn[a, b] = 0.0
+        for r in range(m):
+            kar = K[a, r]
+            for b in range(n):
+                Pn[a, b] += kar * RK[r, b]
     sandwich(IKH, P, nz, cnt, TP, Pn)
     total = 0.0  # a NaN or Inf anywhere makes the sum non-finite
     for a in range(n):
@@ -500,6 +618,8 @@ def bank_step(
     FP = np.empty((ldmax, ldmax))
     Pn = np.empty((ldmax, ldmax))
     noangle = np.zeros(0, np.int64)
+    fw = np.empty(max(predict_floats(dmax), update_floats(dmax, m)))  # the members' scratch
+    iw = np.empty(max(predict_ints(dmax), update_ints(dmax, m)), np.int64)
     for j in range(J):
         d = dims[j]
         k = pos[j]
@@ -510,7 +630,9 @@ def bank_step(
             row = ekind[k]
             ang = eang[k, : row[4]]
             if dt > 0.0:
-                status = ekf_predict(row, eints[k, : row[2]], epar[k, : row[3]], ang, x, Pj, dt)
+                status = predict_in(
+                    row, eints[k, : row[2]], epar[k, : row[3]], ang, x, Pj, dt, fw, iw
+                )
                 if status != UPDATED:
                     return status
         elif dt > 0.0:  # x̂⁻ = F x̂, P⁻ = F P Fᵀ + Q
@@ -525,8 +647,8 @@ def bank_step(
             x[:] = xp
             predict_covariance(F[:d, :d], Q[:d, :d], Pj, FP[:d, :d], Pn[:d, :d], False)
         Rj = R if scale[j] == 1.0 else R * scale[j]  # model j's noise: s_j R
-        status, ll, v2 = ekf_update(x, Pj, ang, terms[j, : count[j]], coefs[j, : count[j]], z, Rj,
-                                    angle, Y[j], S3[j], W[j])  # fmt: skip
+        status, ll, v2 = update_in(x, Pj, ang, terms[j, : count[j]], coefs[j, : count[j]], z, Rj,
+                                   angle, Y[j], S3[j], W[j], fw, iw)  # fmt: skip
         if status != UPDATED:
             return status
         loglik[j] = ll
