@@ -289,13 +289,13 @@ def ekf_update(
 @njit(cache=True, inline='always')
 def update_floats(n: int, m: int) -> int:
     """The doubles :func:`update_in` uses of its float workspace (n states, m rows)."""
-    return 3 * n * n + 4 * n * m + 2 * m * m + m + n
+    return 2 * n * n + 6 * n * m + 2 * m * m + m + n
 
 
 @njit(cache=True, inline='always')
 def update_ints(n: int, m: int) -> int:
     """The integers :func:`update_in` uses of its int workspace (n states, m rows)."""
-    return n * n + n + m * n + m
+    return m * n + m
 
 
 @njit(cache=True)
@@ -363,42 +363,44 @@ def update_in(
     update_mean(x, K, y, 0, X, 0, n, m)
     xn = X[0]
     o += n
-    # I − K H, over H's nonzeros (the columns of unmeasured states are I's)
-    IKH = fw[o : o + n * n].reshape((n, n))
-    for a in range(n):
-        for b in range(n):
-            IKH[a, b] = 1.0 if a == b else 0.0
-    for r in range(m):
-        for i in range(hc[r]):
-            b = hz[r, i]
-            hrb = H[r, b]
-            for a in range(n):
-                IKH[a, b] -= K[a, r] * hrb
-    # P = T P⁻ Tᵀ + K R Kᵀ, T = I − K H (over T's nonzeros, :func:`sandwich`)
+    # The Joseph form P = T P⁻ Tᵀ + K R Kᵀ, T = I − K H, as U = T P⁻ = P⁻ − K (P⁻ Hᵀ)ᵀ (P⁻ symmetric),
+    # then U Tᵀ + K R Kᵀ = U + (K R − U Hᵀ) Kᵀ: the same matrix, with U Hᵀ over H's nonzeros
+    Bt = fw[o : o + m * n].reshape((m, n))  # (P⁻ Hᵀ)ᵀ
+    o += m * n
+    U = fw[o : o + n * n].reshape((n, n))
     o += n * n
-    TP = fw[o : o + n * n].reshape((n, n))
-    o += n * n
+    W = fw[o : o + n * m].reshape((n, m))  # K R − U Hᵀ
+    o += n * m
+    Kt = fw[o : o + m * n].reshape((m, n))
+    o += m * n
     Pn = fw[o : o + n * n].reshape((n, n))
-    oi = m * n + m
-    nz = iw[oi : oi + n * n].reshape((n, n))
-    cnt = iw[oi + n * n : oi + n * n + n]
-    nonzeros(IKH, nz, cnt)
-    o += n * n
-    RK = fw[o : o + m * n].reshape((m, n))  # RK[r, b] = Σ_q R[r, q] K[b, q]
     for r in range(m):
-        for b in range(n):
-            kr = 0.0
-            for q in range(m):
-                kr += R[r, q] * K[b, q]
-            RK[r, b] = kr
-    for a in range(n):  # K R Kᵀ as rows: Pn[a, :] = Σ_r K[a, r] RK[r, :]
-        for b in range(n):
-            Pn[a, b] = 0.0
+        for c in range(n):
+            Bt[r, c] = PHt[c, r]
+            Kt[r, c] = K[c, r]
+    for a in range(n):  # U[a, :] = P⁻[a, :] − Σ_r K[a, r] Bt[r, :]
+        for c in range(n):
+            U[a, c] = P[a, c]
         for r in range(m):
             kar = K[a, r]
-            for b in range(n):
-                Pn[a, b] += kar * RK[r, b]
-    sandwich(IKH, P, nz, cnt, TP, Pn)
+            for c in range(n):
+                U[a, c] -= kar * Bt[r, c]
+    for a in range(n):
+        for r in range(m):
+            acc = 0.0
+            for q in range(m):
+                acc += K[a, q] * R[q, r]
+            for i in range(hc[r]):
+                c = hz[r, i]
+                acc -= U[a, c] * H[r, c]
+            W[a, r] = acc
+    for a in range(n):  # Pn[a, :] = U[a, :] + Σ_r W[a, r] Kt[r, :]
+        for c in range(n):
+            Pn[a, c] = U[a, c]
+        for r in range(m):
+            war = W[a, r]
+            for c in range(n):
+                Pn[a, c] += war * Kt[r, c]
     total = 0.0  # a NaN or Inf anywhere makes the sum non-finite
     for a in range(n):
         total += xn[a]
@@ -683,7 +685,7 @@ def bank_step(
                 EX[k, a] = xo[j, a]
                 for b in range(d):
                     EP[k, a * d + b] = Po[j, a, b]
-            moments(xo[j, :d], Po[j, :d, :d].copy(), fterms[k, : fcount[k]],
+            moments(xo[j, :d], Po[j, :d, :d], fterms[k, : fcount[k]],
                     fcoefs[k, : fcount[k]], Xf[j], Pf[j])  # fmt: skip
     ref = 0
     for j in range(J):

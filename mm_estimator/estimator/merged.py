@@ -77,6 +77,7 @@ class MergedPath:
             if topic not in est.orientation_readers and all(id(s) in gid for s in ss):
                 self.topic_streams[topic] = np.array([gid[id(s)] for s in ss], np.int64)
         self.names = [s.cfg.name for s in streams]
+        self.topic_list = {t: gs.tolist() for t, gs in self.topic_streams.items()}
         self.layouts = [bank._as_layout(s.idx) for s in streams]
         self.gid_of = {id(s): g for g, s in enumerate(streams)}
 
@@ -180,9 +181,12 @@ class MergedPath:
         run = self.run
         mmax = run.mmax
         read: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
-        parts: list[
-            tuple[np.ndarray, np.ndarray, np.ndarray, int]
-        ] = []  # gid, k, position, source
+        # per row: its stream (−1: the whole message through the general path), message, position among
+        # its topic's streams, source; built as lists (a run is often one message: no numpy per run)
+        gid_l: list[int] = []
+        kk_l: list[int] = []
+        pos_l: list[int] = []
+        src_l: list[int] = []
         sources: list[tuple[str, Decoded]] = []
         where: dict[int, int] = {}
         for topic, d, k0, k1 in runs:
@@ -190,23 +194,28 @@ class MergedPath:
             if at is None:
                 at = where[id(d)] = len(sources)
                 sources.append((topic, d))
-            ks = np.arange(k0, k1, dtype=np.int64)
-            gs = self.topic_streams.get(topic)
-            if gs is None:  # the whole message through the general path
-                parts.append((np.full(len(ks), -1, np.int64), ks, np.zeros(len(ks), np.int64), at))
+            gs = self.topic_list.get(topic)
+            n = k1 - k0
+            if gs is None:
+                gid_l += [-1] * n
+                kk_l += range(k0, k1)
+                pos_l += [0] * n
+                src_l += [at] * n
                 continue
             if id(d) not in read:
                 read[id(d)] = self._read(topic, d)
             S = len(gs)
-            parts.append(
-                (np.tile(gs, len(ks)), np.repeat(ks, S), np.tile(np.arange(S), len(ks)), at)
-            )
-        if not parts:
+            for k in range(k0, k1):
+                gid_l += gs
+                kk_l += [k] * S
+                pos_l += range(S)
+            src_l += [at] * (n * S)
+        if not gid_l:
             return
-        gid = np.concatenate([p[0] for p in parts])
-        kk = np.concatenate([p[1] for p in parts])
-        pos = np.concatenate([p[2] for p in parts])
-        srcs = np.concatenate([np.full(len(p[0]), p[3], np.int64) for p in parts])
+        gid = np.array(gid_l, np.int64)
+        kk = np.array(kk_l, np.int64)
+        pos = np.array(pos_l, np.int64)
+        srcs = np.array(src_l, np.int64)
         N = len(gid)
         Z = np.zeros((N, mmax))
         R = np.zeros((N, mmax * mmax))
