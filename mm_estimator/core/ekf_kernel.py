@@ -165,13 +165,10 @@ def predict_in(
     nz = iw[:nn].reshape((n, n))
     cnt = iw[nn : nn + n]
     nonzeros(F, nz, cnt)
+    sandwich(F, P, nz, cnt, s1, Q)  # Q += F P Fᵀ (Q is this step's scratch)
     for a in range(n):
         for b in range(n):
-            s2[a, b] = Q[a, b]
-    sandwich(F, P, nz, cnt, s1, s2)
-    for a in range(n):
-        for b in range(n):
-            P[a, b] = 0.5 * (s2[a, b] + s2[b, a])
+            P[a, b] = 0.5 * (Q[a, b] + Q[b, a])
     for a in range(n):
         x[a] = f[a]
     for i in angles:
