@@ -14,6 +14,9 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 
+from mm_estimator.io.cdr import ros1_check, ros1_size
+from mm_estimator.io.message_types import MESSAGE_TYPES
+from mm_estimator.io.ros1bag import chunk_runs
 from mm_estimator.io.safety import (
     GUARD,
     WriteFailed,
@@ -277,13 +280,15 @@ def raw_stamps(raws: Sequence[bytes]) -> tuple[np.ndarray, np.ndarray]:
 
 class SortedChunk(NamedTuple):
     """Messages released by :func:`stream_batches`, in (stamp, bag order) order: ``stamps`` (K,) ns,
-    ``order`` (K,) their places in the bag, ``topic`` (K,) indices into ``topics``, ``raws`` (CDR)."""
+    ``order`` (K,) their places in the bag, ``topic`` (K,) indices into ``topics``, ``raws`` (CDR, or
+    with ``ros1`` the ROS 1 serialisation: :func:`mm_estimator.io.cdr.decode` with ``ros1``)."""
 
     stamps: np.ndarray
     order: np.ndarray
     topic: np.ndarray
     raws: list[bytes]
     topics: tuple[str, ...]
+    ros1: bool = False
 
 
 def stream_batches(
@@ -293,6 +298,7 @@ def stream_batches(
     on_corrupt: Callable[[str], None] | None = None,
     chunk: int = 2048,
     max_buffer: int = 1 << 16,
+    native_ros1: bool = False,
 ) -> Iterator[SortedChunk]:
     """The configured topics' serialised (CDR) messages merged by header stamp, streamed as
     :class:`SortedChunk` arrays; ties in stamp in the bag's order.
@@ -303,7 +309,11 @@ def stream_batches(
     stamp (each topic's own stamps are taken to be non-decreasing, as a sensor's are; with them the
     order is exactly that of sorting the whole bag).  At most ``max_buffer`` messages are held after
     each read chunk (a topic that stops holds the others back only that far).  A message whose stamp
-    cannot be read is passed to ``on_corrupt``.  ROS 1 messages are converted to CDR by rosbags.  A
+    cannot be read is passed to ``on_corrupt``.  ROS 1 messages are converted to CDR by rosbags; with
+    ``native_ros1`` they are given in their own serialisation (``SortedChunk.ros1``), read a bag chunk
+    at a time (:mod:`mm_estimator.io.ros1bag`), and a message of another size than its type's is
+    passed to ``on_corrupt``, as one that rosbags' conversion refuses (the configured topics' types
+    must then be registered ones, :data:`~mm_estimator.io.message_types.MESSAGE_TYPES`).  A
     configured topic absent from the bag is a warning (``warn``); a topic of another type is a
     BagError.  The bag is opened, and its topics checked, when this is called (before the first chunk
     is asked for); a damaged bag's warning goes to ``warn`` then.
@@ -325,7 +335,7 @@ def stream_batches(
     except BaseException:
         reader.close()
         raise
-    return _stream(reader, path, topics, on_corrupt, chunk, max_buffer)
+    return _stream(reader, path, topics, on_corrupt, chunk, max_buffer, native_ros1)
 
 
 def _stream(
@@ -335,6 +345,7 @@ def _stream(
     on_corrupt: Callable[[str], None] | None,
     chunk: int,
     max_buffer: int,
+    native_ros1: bool = False,
 ) -> Iterator[SortedChunk]:
     """:func:`stream_batches` once the bag is open and its topics checked."""
     try:
@@ -344,6 +355,12 @@ def _stream(
         names = tuple(sorted({c.topic for c in conns}))
         index = {name: i for i, name in enumerate(names)}
         ros1 = not getattr(reader, 'is2', True)
+        native = (
+            ros1
+            and native_ros1
+            and len(getattr(reader, 'readers', ())) == 1
+            and all(topics[c.topic] in MESSAGE_TYPES for c in conns)
+        )
         # the topics that will deliver messages: none is released before each has delivered one
         expected = len({c.topic for c in conns if getattr(c, 'msgcount', 1) > 0})
         latest = np.full(len(names), np.iinfo(np.int64).min, np.int64)
@@ -355,14 +372,19 @@ def _stream(
         order = 0
         tids: list[int] = []
         raws: list[bytes] = []
+        stamps: list[np.ndarray] = []  # native ROS 1: the read messages' stamps, read with them
 
         def merge(last: bool) -> SortedChunk | None:
             """Merge the read messages (tids, raws) into the held ones; release what may be."""
-            nonlocal held_t, held_o, held_k, held_raw, order, tids, raws
+            nonlocal held_t, held_o, held_k, held_raw, order, tids, raws, stamps
             new_k = np.array(tids, np.int64)
             new_raw = raws
-            tids, raws = [], []
-            t, ok = raw_stamps(new_raw)
+            if native:
+                t = np.concatenate(stamps) if stamps else np.zeros(0, np.int64)
+                ok = np.ones(len(t), np.bool_)
+            else:
+                t, ok = raw_stamps(new_raw)
+            tids, raws, stamps = [], [], []
             if not ok.all():
                 bad = np.flatnonzero(~ok)
                 if on_corrupt is not None:
@@ -397,27 +419,38 @@ def _stream(
             if not release:
                 return None
             return SortedChunk(
-                all_t[:release], all_o[:release], all_k[:release], all_raw[:release], names
+                all_t[:release], all_o[:release], all_k[:release], all_raw[:release], names, native
             )
 
         try:
-            for conn, _log_ns, raw in reader.messages(connections=conns):
-                if ros1:
-                    try:
-                        raw = TYPESTORE.ros1_to_cdr(raw, conn.msgtype)
-                    except Exception:  # a corrupt ROS 1 message: counted, never fatal
-                        if on_corrupt is not None:
-                            on_corrupt(conn.topic)
-                        continue
-                tids.append(index[conn.topic])
-                raws.append(raw)
-                if len(raws) >= chunk:
-                    out = merge(False)
-                    if out is not None:
-                        yield out
+            if native:  # ROS 1 in its own serialisation, a bag chunk at a time
+                pieces = _native_ros1(reader.readers[0], conns, index, topics, on_corrupt, chunk)
+                for ks, piece, piece_t in pieces:
+                    tids.extend(ks)
+                    raws.extend(piece)
+                    stamps.append(piece_t)
+                    if len(raws) >= chunk:
+                        out = merge(False)
+                        if out is not None:
+                            yield out
+            else:
+                for conn, _log_ns, raw in reader.messages(connections=conns):
+                    if ros1:
+                        try:
+                            raw = TYPESTORE.ros1_to_cdr(raw, conn.msgtype)
+                        except Exception:  # a corrupt ROS 1 message: counted, never fatal
+                            if on_corrupt is not None:
+                                on_corrupt(conn.topic)
+                            continue
+                    tids.append(index[conn.topic])
+                    raws.append(raw)
+                    if len(raws) >= chunk:
+                        out = merge(False)
+                        if out is not None:
+                            yield out
         except BagError:
             raise
-        except Exception as exc:
+        except Exception as exc:  # rosbags' ReaderError, ros1bag's ReaderError
             raise BagError(
                 f'bag {path} is corrupt: reading stopped after {order + len(raws)} messages '
                 f'({type(exc).__name__}: {exc})'
@@ -427,6 +460,51 @@ def _stream(
             yield out
     finally:
         reader.close()
+
+
+def _native_ros1(
+    reader: Any,
+    conns: Sequence[Any],
+    index: Mapping[str, int],
+    topics: Mapping[str, str],
+    on_corrupt: Callable[[str], None] | None,
+    chunk: int,
+) -> Iterator[tuple[list[int], list[bytes], np.ndarray]]:
+    """The messages of ``conns`` (of the rosbags ROS 1 ``reader``) in the bag's order, as pieces
+    (topic indices, raws, stamps) of at most ``chunk`` messages, cut where :func:`_stream` merges
+    (it merges after each piece that brings it to ``chunk`` messages, as when it reads one message at
+    a time).  A message of another size than its type's (:func:`~mm_estimator.io.cdr.ros1_check`)
+    goes to ``on_corrupt`` and is left out."""
+    topic_of = np.array([index[c.topic] for c in conns], np.int64)
+    sizes = [ros1_size(topics[c.topic]) for c in conns]
+    strings_of = np.array([s for s, _ in sizes], np.int64)
+    fixed_of = np.array([f for _, f in sizes], np.int64)
+    names = sorted(index, key=index.__getitem__)
+    held = 0  # messages given since the last merge
+    for run in chunk_runs(reader, conns):
+        K = len(run.conn)
+        t = np.empty(K, np.int64)
+        ok = np.empty(K, np.bool_)
+        ros1_check(run.buf, run.starts, run.ends, strings_of[run.conn], fixed_of[run.conn], t, ok)
+        tk = topic_of[run.conn]
+        if not ok.all():
+            if on_corrupt is not None:
+                for i in np.flatnonzero(~ok).tolist():
+                    on_corrupt(names[tk[i]])
+            keep = np.flatnonzero(ok)
+            t, tk = t[keep], tk[keep]
+            starts, ends = run.starts[keep], run.ends[keep]
+        else:
+            starts, ends = run.starts, run.ends
+        data = run.data
+        raws = [data[a:b] for a, b in zip(starts.tolist(), ends.tolist())]
+        ks = tk.tolist()
+        i = 0
+        while i < len(raws):
+            j = min(len(raws), i + chunk - held)
+            yield ks[i:j], raws[i:j], t[i:j]
+            held = (held + j - i) % chunk
+            i = j
 
 
 def stream_sorted(

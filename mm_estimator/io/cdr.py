@@ -12,6 +12,13 @@ endian, 0x00 0x01: little endian; two option bytes), then the body, every primit
 size counted from the body's start; a string is a uint32 length that includes the terminating NUL,
 then the bytes.  A buffer that is too short, has another encapsulation, a string whose length
 runs past the end or is not NUL-terminated, is rejected with a reason (never read past its end).
+
+The same declaration is read in the ROS 1 serialisation (ROS 1 bags, :func:`decode_ros1_into`,
+without rosbags' conversion of every message to CDR): packed little endian, no alignment, no
+encapsulation header, the header ``uint32 seq``, ``time stamp`` (uint32 secs, uint32 nsecs),
+``string frame_id`` (uint32 length, the bytes, no NUL); fixed arrays (the covariances) without a
+length, as in CDR.  The fields are the same, in the same order (rosbags maps the ROS 1 types onto
+the ROS 2 ones field by field); only the header, the strings and the alignment differ.
 """
 
 from __future__ import annotations
@@ -62,58 +69,107 @@ def decode_into(
     lead: np.ndarray,
     trail: np.ndarray,
 ) -> None:
-    """Decode messages k = buf[starts[k]:ends[k]] into values[k] (doubles), stamps[k] (ns), frame[k] =
+    """Decode CDR messages k = buf[starts[k]:ends[k]] into values[k] (doubles), stamps[k] (ns), frame[k] =
     (start, length) of the frame_id's bytes in buf (without the NUL), then the child_frame_id's, status[k] (OK or a reason).
 
     ``lead`` and ``trail``: the sizes of the integers before and after the doubles (bytes, negative for
     a signed one; :attr:`~mm_estimator.io.message_types.Layout.lead`)."""
+    _decode(buf, starts, ends, strings, values, stamps, frame, status, lead, trail, False)
+
+
+@njit(cache=True)
+def decode_ros1_into(
+    buf: np.ndarray,
+    starts: np.ndarray,
+    ends: np.ndarray,
+    strings: int,
+    values: np.ndarray,
+    stamps: np.ndarray,
+    frame: np.ndarray,
+    status: np.ndarray,
+    lead: np.ndarray,
+    trail: np.ndarray,
+) -> None:
+    """:func:`decode_into` of messages in the ROS 1 serialisation (the same declaration, the same values):
+    packed little endian without alignment and without encapsulation header; the header is
+    ``uint32 seq``, the stamp ``uint32 secs, uint32 nsecs`` (secs read as int32, as the CDR route
+    gives it), ``frame_id`` a uint32 length and the bytes without NUL (a ROS 1 string).  Status as
+    :func:`decode_into`: TRUNCATED, BAD_STRING (a string length running past the end)."""
+    _decode(buf, starts, ends, strings, values, stamps, frame, status, lead, trail, True)
+
+
+@njit(cache=True)
+def _decode(
+    buf: np.ndarray,
+    starts: np.ndarray,
+    ends: np.ndarray,
+    strings: int,
+    values: np.ndarray,
+    stamps: np.ndarray,
+    frame: np.ndarray,
+    status: np.ndarray,
+    lead: np.ndarray,
+    trail: np.ndarray,
+    ros1: bool,
+) -> None:
+    """:func:`decode_into` (``ros1`` False) and :func:`decode_ros1_into` (True), one loop: the two
+    serialisations differ in the header (encapsulation; seq), the strings' NUL and the alignment."""
     V = values.shape[1] - lead.shape[0] - trail.shape[0]
     L = lead.shape[0]
     scratch = np.empty(8, np.uint8)
+    nul = 0 if ros1 else 1  # a CDR string's length counts its NUL
     for k in range(starts.shape[0]):
         s, e = starts[k], ends[k]
         status[k] = OK
         if e - s < 8 + 4:
             status[k] = TRUNCATED
             continue
-        if buf[s] != 0 or buf[s + 1] > 1:
-            status[k] = BAD_ENCAPSULATION
-            continue
-        big = buf[s + 1] == 0
-        body = s + 4
-        sec = _u32(buf, body, big)
+        if ros1:
+            big = False
+            body = s  # no encapsulation header; the stamp follows uint32 seq
+            at = 4
+        else:
+            if buf[s] != 0 or buf[s + 1] > 1:
+                status[k] = BAD_ENCAPSULATION
+                continue
+            big = buf[s + 1] == 0
+            body = s + 4
+            at = 0
+        sec = _u32(buf, body + at, big)
         if sec >= 2**31:
             sec -= 2**32  # int32
-        nsec = _u32(buf, body + 4, big)
+        nsec = _u32(buf, body + at + 4, big)
         stamps[k] = sec * 1_000_000_000 + nsec
-        o = 8  # offset in the body
+        o = at + 8  # offset in the body
         bad = False
         for i in range(strings):
-            o = (o + 3) & ~3
+            if not ros1:
+                o = (o + 3) & ~3
             if body + o + 4 > e:
                 bad = True
                 status[k] = TRUNCATED
                 break
             n = _u32(buf, body + o, big)
             o += 4
-            if n < 1 or body + o + n > e or buf[body + o + n - 1] != 0:
+            if n < nul or body + o + n > e or (not ros1 and buf[body + o + n - 1] != 0):
                 bad = True
                 status[k] = BAD_STRING
                 break
             if i < 2:  # frame_id, child_frame_id (Odometry)
                 frame[k, 2 * i] = body + o
-                frame[k, 2 * i + 1] = n - 1
+                frame[k, 2 * i + 1] = n - nul
             o += n
         if bad:
             continue
         for i in range(L):
-            o = _integer(buf, body, e, o, lead[i], big, values, k, i)
+            o = _integer(buf, body, e, o, lead[i], big, values, k, i, not ros1)
             if o < 0:
                 break
         if o < 0:
             status[k] = TRUNCATED
             continue
-        o = (o + 7) & ~7
+        if not ros1:
+            o = (o + 7) & ~7
         if body + o + 8 * V > e:
             status[k] = TRUNCATED
             continue
@@ -128,7 +184,7 @@ def decode_into(
             values[k, L + v] = scratch.view(np.float64)[0]
         o += 8 * V
         for i in range(trail.shape[0]):
-            o = _integer(buf, body, e, o, trail[i], big, values, k, L + V + i)
+            o = _integer(buf, body, e, o, trail[i], big, values, k, L + V + i, not ros1)
             if o < 0:
                 status[k] = TRUNCATED
                 break
@@ -145,11 +201,13 @@ def _integer(
     values: np.ndarray,
     k: int,
     col: int,
+    align: bool,
 ) -> int:
-    """Read the integer of ``size`` bytes (negative: signed) at body offset o (aligned first) into
-    values[k, col]; the offset after it, or -1 when it runs past the end."""
+    """Read the integer of ``size`` bytes (negative: signed) at body offset o (aligned first when
+    ``align``: CDR) into values[k, col]; the offset after it, or -1 when it runs past the end."""
     n = abs(size)
-    o = (o + n - 1) & ~(n - 1)
+    if align:
+        o = (o + n - 1) & ~(n - 1)
     if body + o + n > e:
         return -1
     u = np.int64(0)
@@ -201,9 +259,10 @@ def tables(type_name: str) -> tuple[int, int, np.ndarray, np.ndarray]:
 _ZERO = np.zeros(1, np.int64)
 
 
-def decode(type_name: str, raws: Sequence[bytes]) -> Decoded:
+def decode(type_name: str, raws: Sequence[bytes], ros1: bool = False) -> Decoded:
     """Decode serialised messages of ``type_name`` (a registered type,
-    :data:`~mm_estimator.io.message_types.MESSAGE_TYPES`)."""
+    :data:`~mm_estimator.io.message_types.MESSAGE_TYPES`): CDR, or with ``ros1`` the ROS 1
+    serialisation (:func:`decode_ros1_into`)."""
     strings, count, lead, trail = tables(type_name)
     K = len(raws)
     if K == 1:  # the live node's case: one message a callback, no join and no cumsum
@@ -219,5 +278,48 @@ def decode(type_name: str, raws: Sequence[bytes]) -> Decoded:
     stamps = np.zeros(K, np.int64)
     frame = np.zeros((K, 4), np.int64)
     status = np.zeros(K, np.int64)
-    decode_into(buf, starts, ends, strings, values, stamps, frame, status, lead, trail)
+    run = decode_ros1_into if ros1 else decode_into
+    run(buf, starts, ends, strings, values, stamps, frame, status, lead, trail)
     return Decoded(buf, values, stamps, frame, status)
+
+
+def ros1_size(type_name: str) -> tuple[int, int]:
+    """(strings, bytes after them) of a registered type in the ROS 1 serialisation: the message is
+    12 bytes (seq, stamp), each string's 4 + its length, then that many bytes (no alignment)."""
+    strings, count, lead, trail = tables(type_name)
+    fixed = 8 * (count - len(lead) - len(trail)) + int(np.abs(lead).sum() + np.abs(trail).sum())
+    return strings, fixed
+
+
+@njit(cache=True)
+def ros1_check(
+    buf: np.ndarray,
+    starts: np.ndarray,
+    ends: np.ndarray,
+    strings: np.ndarray,
+    fixed: np.ndarray,
+    stamps: np.ndarray,
+    ok: np.ndarray,
+) -> None:
+    """ROS 1 messages k = buf[starts[k]:ends[k]] of a type of ``strings[k]`` strings and ``fixed[k]``
+    bytes after them (:func:`ros1_size`): stamps[k] (ns, secs as int32) and ok[k], whether the message
+    has exactly its type's size (what rosbags' conversion to CDR requires: a message of another
+    size is not one of this type)."""
+    for k in range(starts.shape[0]):
+        s, e = starts[k], ends[k]
+        ok[k] = False
+        stamps[k] = 0
+        if e - s < 12:
+            continue
+        sec = _u32(buf, s + 4, False)
+        if sec >= 2**31:
+            sec -= 2**32
+        stamps[k] = sec * 1_000_000_000 + _u32(buf, s + 8, False)
+        o = s + 12
+        good = True
+        for _ in range(strings[k]):
+            if o + 4 > e:
+                good = False
+                break
+            o += 4 + _u32(buf, o, False)
+        ok[k] = good and o + fixed[k] == e

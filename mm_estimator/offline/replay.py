@@ -149,8 +149,8 @@ def decoded_runs(
         est.reject_corrupt(topic, 'header.stamp unreadable: not CDR or too short')
 
     chunks = stream_batches(
-        bag, types, warn=warn, on_corrupt=corrupt
-    )  # opens the bag: errors first
+        bag, types, warn=warn, on_corrupt=corrupt, native_ros1=True
+    )  # opens the bag: errors first; ROS 1 messages decoded as they are (no conversion to CDR)
     bar = tqdm(desc=f'replay {Path(bag).name}', unit='msg', file=sys.stderr) if progress else None
     try:
         yield from _runs(chunks, types, bar)
@@ -173,11 +173,13 @@ def _runs(
         for k in present:
             if len(present) == 1:  # one topic: the chunk as it is
                 where[:] = np.arange(n)
-                decoded[k] = decode(types[chunk.topics[k]], raws)
+                decoded[k] = decode(types[chunk.topics[k]], raws, chunk.ros1)
                 break
             sel = np.flatnonzero(tk == k)
             where[sel] = np.arange(len(sel))
-            decoded[k] = decode(types[chunk.topics[k]], [raws[i] for i in sel.tolist()])
+            decoded[k] = decode(
+                types[chunk.topics[k]], [raws[i] for i in sel.tolist()], chunk.ros1
+            )
         # runs of consecutive messages of one topic
         bounds = [0, *(np.flatnonzero(tk[1:] != tk[:-1]) + 1).tolist(), n]
         for i, e in zip(bounds[:-1], bounds[1:]):
