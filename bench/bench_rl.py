@@ -144,6 +144,33 @@ def rate(cfg, bag) -> tuple[float, int, float]:
     return n / best, n, best
 
 
+def reading_routes(cfg, mcap: Path) -> None:
+    """The converted file's batched replay (measurements/s after start-up, best of 3, wall and CPU) on
+    test2.bag read natively, on test2.bag by the former route and on its MCAP copy, the three
+    interleaved round by round (the machine's load falls on each alike)."""
+    variants = (
+        ('test2.bag read natively', BAG, contextlib.nullcontext),
+        ("test2.bag by the former route (rosbags' conversion to CDR)", BAG, former_route),
+        ('test2.bag copied to MCAP (CDR)', mcap, contextlib.nullcontext),
+    )
+    best = {label: [float('inf'), float('inf')] for label, _, _ in variants}
+    n = 0
+    for r in range(4):  # round 0: start-up
+        for label, bag, route in variants:
+            with route():
+                c0, w0 = time.process_time(), time.perf_counter()
+                n = replay(bag, cfg).processed
+                cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+            if r:
+                best[label] = [min(best[label][0], wall), min(best[label][1], cpu)]
+    print(f'import-rl rl_test_ekf_bag2.yaml, batched replay() of {n} measurements (best of 3):')
+    for label, (wall, cpu) in best.items():
+        print(
+            f'  {label}: {wall:.3f} s = {n / wall / 1000:.1f}k/s wall; CPU {cpu:.3f} s = '
+            f'{n / cpu / 1000:.1f}k measurements per CPU second'
+        )
+
+
 def parts(cfg, bag) -> tuple[float, float, float]:
     """CPU s of: the whole batched replay, reading the bag (decoded runs only), the compiled runs."""
     spent = [0.0]
@@ -194,12 +221,7 @@ def run() -> None:
         tmp.cleanup()
         return
     mcap = as_mcap(rl, Path(tmp.name) / 'test2_mcap')
-    with former_route():
-        r, n, t = rate(rl, BAG)
-    print(
-        f'import-rl rl_test_ekf_bag2.yaml on test2.bag read by the former route (rosbags converts to '
-        f'CDR): batched {n} measurements in {t:.3f} s = {r / 1000:.1f}k/s'
-    )
+    reading_routes(rl, mcap)
     cases = (
         ('import-rl rl_test_ekf_bag2.yaml (1 omnidirectional member, 4 measurements), test2.bag read natively', rl, BAG),
         ('the same on test2.bag copied to MCAP (CDR)', rl, mcap),

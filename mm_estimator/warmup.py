@@ -34,7 +34,7 @@ from mm_estimator.core.kinds import KINDS, build_model
 from mm_estimator.core.member_bank import AugmentedBank
 from mm_estimator.core.model_kinds import constant_turn_model, unicycle_model
 from mm_estimator.core.nonlinear import EKFMember, NonlinearModel, member_rows
-from mm_estimator.io import cdr, raw_step
+from mm_estimator.io import cdr, raw_step, ros1bag
 
 COMPILE_SECONDS = {'linear': 17, 'ekf': 10, 'cdr': 3, 'raw': 8}
 """About how long each group takes to compile from an empty cache on a quiet 2-core machine: 38 s for the
@@ -131,6 +131,13 @@ def warm_cdr() -> None:
     """The CDR decoder (:func:`~mm_estimator.io.cdr.decode`)."""
     cdr.decode('geometry_msgs/msg/PointStamped', [bytes(48)])
     cdr.decode('sensor_msgs/msg/NavSatFix', [bytes(48)])
+    # the ROS 1 bags' native reading (io.ros1bag, bagio.stream_batches(native_ros1=True))
+    cdr.decode('geometry_msgs/msg/PointStamped', [bytes(48)], ros1=True)
+    one, z = np.ones(1, np.int64), np.zeros(1, np.int64)
+    cdr.ros1_check(
+        np.zeros(48, np.uint8), z, one, one, one, np.zeros(1, np.int64), np.zeros(1, np.bool_)
+    )
+    ros1bag.records(np.zeros(48, np.uint8), z, np.zeros(1, np.int64), np.zeros(1, np.int64))
 
 
 def warm_raw() -> None:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
+from itertools import chain
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -100,7 +101,8 @@ def _order(reader: Any, conns: Sequence[Any]) -> tuple[np.ndarray, np.ndarray, n
     parts = []
     for i, c in enumerate(conns):
         idx = reader.indexes[c.id]
-        a = np.array(idx, np.int64).reshape(len(idx), 3)  # IndexData(time, chunk_pos, offset)
+        # IndexData(time, chunk_pos, offset)
+        a = np.fromiter(chain.from_iterable(idx), np.int64, 3 * len(idx)).reshape(len(idx), 3)
         parts.append(np.column_stack((a, np.full(len(idx), i, np.int64))))
     a = np.concatenate(parts) if parts else np.zeros((0, 4), np.int64)
     perm = np.lexsort((a[:, 2], a[:, 1], a[:, 0]))
