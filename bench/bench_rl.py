@@ -35,7 +35,7 @@ from mm_estimator.cli.main import main  # noqa: E402
 from mm_estimator.config.params import load_config  # noqa: E402
 from mm_estimator.core import member_run  # noqa: E402
 from mm_estimator.estimator.routing import Estimator  # noqa: E402
-from mm_estimator.io import ros1bag  # noqa: E402
+from mm_estimator.io import bagio, ros1bag  # noqa: E402
 from mm_estimator.io.bagio import TYPESTORE, BagWriter, open_reader, stream_batches  # noqa: E402
 from mm_estimator.offline import replay as replay_module  # noqa: E402
 from mm_estimator.offline.replay import decoded_runs, replay  # noqa: E402
@@ -57,6 +57,21 @@ def former_route() -> Iterator[None]:
         yield
     finally:
         replay_module.stream_batches = real
+
+
+@contextlib.contextmanager
+def serial_chunks() -> Iterator[None]:
+    """The native route without its decompression thread: each chunk decompressed when it is needed."""
+    real = bagio.chunk_runs
+
+    def serial(*args: Any) -> Any:
+        return real(*args, prefetch=False)
+
+    bagio.chunk_runs = serial  # type: ignore[assignment]
+    try:
+        yield
+    finally:
+        bagio.chunk_runs = real
 
 
 def timed(f: Callable[[], Any], repeats: int = 3) -> tuple[float, float]:
@@ -104,6 +119,10 @@ def reading_split(cfg) -> None:
         with former_route():
             read_all()
 
+    def read_serial() -> None:
+        with serial_chunks():
+            read_all()
+
     rows = (
         (f'bz2 decompression of the {len(bag1.chunks)} chunks', bz2_only),
         ("former: rosbags' messages() (bz2 included)", iterate),
@@ -111,6 +130,7 @@ def reading_split(cfg) -> None:
         ('former: the whole reading (open, convert, merge, decode: decoded_runs)', read_former),
         ('native: ros1bag.chunk_runs (bz2 in a thread, the records)', runs),
         ('native: the whole reading (open, merge, decode: decoded_runs)', read_all),
+        ('native without the decompression thread: the whole reading', read_serial),
     )
     m = est_count(cfg)
     print(f'reading test2.bag ({n} messages of the converted file, {m} measurements):')
@@ -151,6 +171,7 @@ def reading_routes(cfg, mcap: Path) -> None:
     variants = (
         ('test2.bag read natively', BAG, contextlib.nullcontext),
         ("test2.bag by the former route (rosbags' conversion to CDR)", BAG, former_route),
+        ('test2.bag read natively without the decompression thread', BAG, serial_chunks),
         ('test2.bag copied to MCAP (CDR)', mcap, contextlib.nullcontext),
     )
     best = {label: [float('inf'), float('inf')] for label, _, _ in variants}

@@ -15,6 +15,7 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.typesys import Stores, get_typestore
 from test_cdr import random_message
 
+from mm_estimator.io import ros1bag
 from mm_estimator.io.bagio import TYPESTORE, BagError, open_reader, stream_batches
 from mm_estimator.io.cdr import BAD_STRING, OK, TRUNCATED, decode
 from mm_estimator.io.message_types import MESSAGE_TYPES
@@ -83,7 +84,7 @@ def ros1_raw(type_name, rng, frame):
 
 def write_ros1(path, rng, n=40, compression=None, damage=False, threshold=3000):
     """A ROS 1 bag of every registered type (one topic each), small chunks, log times out of stamp
-    order (so the index goes back and forth between chunks); with ``damage`` some messages one byte
+    order and written out of log order (so the index goes back and forth between chunks); with ``damage`` some messages one byte
     short, one byte long, or shorter than a header.  Returns the topics and the damaged (topic, i)."""
     types = {f'/t{i}': t for i, t in enumerate(sorted(MESSAGE_TYPES))}
     damaged = []
@@ -102,8 +103,9 @@ def write_ros1(path, rng, n=40, compression=None, damage=False, threshold=3000):
                     raw = (raw[:-1], raw + b'\x00', raw[:10])[kind]
                     damaged.append((topic, i))
                 log = 10**9 + 10**7 * i + int(rng.integers(-3, 4)) * 10**7
-                items.append((log, topic, raw))
-        for log, topic, raw in sorted(items, key=lambda it: it[0]):
+                written = log + int(rng.integers(-5, 6)) * 10**7  # written out of log order
+                items.append((written, log, topic, raw))
+        for _, log, topic, raw in sorted(items, key=lambda it: it[0]):
             w.write(conns[topic], log, raw)
     return types, damaged
 
@@ -174,3 +176,24 @@ def test_a_record_that_is_not_a_message_is_a_bag_error(tmp_path):
     for native in (False, True):
         with pytest.raises(BagError, match='is corrupt'):
             list(stream_batches(bag, types, native_ros1=native))
+
+
+def test_chunk_runs_with_and_without_the_decompression_thread(tmp_path):
+    rng = np.random.default_rng(13)
+    bag = tmp_path / 'runs.bag'
+    write_ros1(bag, rng, compression=Writer1.CompressionFormat.BZ2)
+    with Reader1(bag) as r:
+        conns = r.connections[::2]
+        a = list(ros1bag.chunk_runs(r, conns))
+        b = list(ros1bag.chunk_runs(r, conns, prefetch=False))
+        assert len(a) == len(b) > len(r.chunks)  # the index goes back and forth between chunks
+        for x, y in zip(a, b):
+            assert x.data == y.data
+            for f in ('conn', 'starts', 'ends'):
+                np.testing.assert_array_equal(getattr(x, f), getattr(y, f))
+        # every message of the connections, in rosbags' own order, with its bytes
+        got = [(conns[k].id, x.data[s:e]) for x in a for k, s, e in zip(x.conn, x.starts, x.ends)]
+        assert got == [(c.id, bytes(raw)) for c, _, raw in r.messages(connections=conns)]
+        runs = ros1bag.chunk_runs(r, conns)
+        next(runs)
+        runs.close()  # left early: the thread and the file are let go

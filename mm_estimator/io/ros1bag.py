@@ -11,8 +11,8 @@ index's offsets in one compiled call per chunk (:func:`records`): a record is ``
 header_len``, the header's fields (``uint32 len``, ``name=value``), ``uint32 data_len``, the data;
 ``op=2`` is a message, ``op=7`` a connection record, skipped as rosbags does.
 
-The messages come in rosbags' order (the index entries of the chosen connections merged by (log
-time, chunk position, offset), as ``Reader.messages`` does).  The next chunk is decompressed in a
+The messages come in rosbags' order (the index entries of the chosen connections merged by log
+time, ties in the connections' order, as ``Reader.messages`` does).  The next chunk is decompressed in a
 thread while the current one is processed (bz2 and lz4 release the GIL), so at most two chunks are
 held decompressed.
 """
@@ -97,7 +97,10 @@ class ReaderError(RuntimeError):
 
 
 def _order(reader: Any, conns: Sequence[Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(connection index, chunk position, offset) of every message of ``conns``, in rosbags' order."""
+    """(connection index, chunk position, offset) of every message of ``conns``, in rosbags' order:
+    ``Reader.messages`` merges the connections' indexes (each sorted by log time, stably) with
+    ``heapq.merge`` comparing log times only, so ties go to the earlier connection of ``conns``,
+    then keep each index's order: a stable sort by (log time, connection)."""
     parts = []
     for i, c in enumerate(conns):
         idx = reader.indexes[c.id]
@@ -105,22 +108,23 @@ def _order(reader: Any, conns: Sequence[Any]) -> tuple[np.ndarray, np.ndarray, n
         a = np.fromiter(chain.from_iterable(idx), np.int64, 3 * len(idx)).reshape(len(idx), 3)
         parts.append(np.column_stack((a, np.full(len(idx), i, np.int64))))
     a = np.concatenate(parts) if parts else np.zeros((0, 4), np.int64)
-    perm = np.lexsort((a[:, 2], a[:, 1], a[:, 0]))
+    perm = np.lexsort((a[:, 3], a[:, 0]))  # stable: each index's own order within a tie
     a = a[perm]
     return a[:, 3], a[:, 1], a[:, 2]
 
 
-def chunk_runs(reader: Any, conns: Sequence[Any]) -> Iterator[ChunkRun]:
+def chunk_runs(reader: Any, conns: Sequence[Any], prefetch: bool = True) -> Iterator[ChunkRun]:
     """The messages of ``conns`` (connections of the rosbags ROS 1 ``reader``, open), a run of one
-    chunk at a time, the next chunk decompressed in a thread meanwhile.  ReaderError when a chunk
-    cannot be decompressed or an offset of the index is not a message record."""
+    chunk at a time, the next chunk decompressed in a thread meanwhile (``prefetch`` False: each
+    chunk when its run is asked for, in the caller's thread).  ReaderError when a chunk cannot be
+    decompressed or an offset of the index is not a message record."""
     conn, pos, off = _order(reader, conns)
     if not len(conn):
         return
     cut = np.flatnonzero(pos[1:] != pos[:-1]) + 1
     bounds = [0, *cut.tolist(), len(pos)]
     fd = os.open(reader.path, os.O_RDONLY)
-    pool = ThreadPoolExecutor(1, thread_name_prefix='ros1-chunk')
+    pool = ThreadPoolExecutor(1, thread_name_prefix='ros1-chunk') if prefetch else None
 
     def load(chunk_pos: int) -> bytes:
         ch = reader.chunks[chunk_pos]
@@ -131,8 +135,18 @@ def chunk_runs(reader: Any, conns: Sequence[Any]) -> Iterator[ChunkRun]:
             )
         return bytes(ch.decompressor(raw))
 
+    def submit(chunk_pos: int) -> Future[bytes]:
+        if pool is not None:
+            return pool.submit(load, chunk_pos)
+        done: Future[bytes] = Future()
+        try:
+            done.set_result(load(chunk_pos))
+        except Exception as exc:
+            done.set_exception(exc)
+        return done
+
     try:
-        ahead: Future[bytes] = pool.submit(load, int(pos[0]))
+        ahead = submit(int(pos[0]))
         for r in range(len(bounds) - 1):
             i, j = bounds[r], bounds[r + 1]
             try:
@@ -143,8 +157,8 @@ def chunk_runs(reader: Any, conns: Sequence[Any]) -> Iterator[ChunkRun]:
                 raise ReaderError(
                     f'chunk at {int(pos[i])} cannot be decompressed ({type(exc).__name__}: {exc})'
                 ) from exc
-            if r + 2 < len(bounds):
-                ahead = pool.submit(load, int(pos[j]))
+            if r + 2 < len(bounds) and pool is not None:
+                ahead = submit(int(pos[j]))
             buf = np.frombuffer(data, np.uint8)
             starts = np.empty(j - i, np.int64)
             ends = np.empty(j - i, np.int64)
@@ -155,6 +169,9 @@ def chunk_runs(reader: Any, conns: Sequence[Any]) -> Iterator[ChunkRun]:
                     f'{int(pos[i])}'
                 )
             yield ChunkRun(conn[i:j], data, buf, starts, ends)
+            if r + 2 < len(bounds) and pool is None:
+                ahead = submit(int(pos[j]))
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
         os.close(fd)
