@@ -11,6 +11,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 from rosbags.highlevel import AnyReader
+from rosbags.rosbag1 import Reader as Reader1
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 
@@ -73,18 +74,46 @@ class _Rosbag2Reader:
         self.close()
 
 
+class _Rosbag1Reader:
+    """A ROS 1 bag's structure only, through rosbags.rosbag1.Reader (connections, index, chunks; its
+    ``messages``), for readers that convert or decode the messages themselves: no typestore is built
+    from the bag's definitions (AnyReader's, about 15 ms at each open of test2.bag), so there is no
+    ``deserialize``.  ``readers`` as AnyReader's."""
+
+    is2 = False
+
+    def __init__(self, reader: Reader1):
+        self.readers = [reader]
+        self.connections = reader.connections
+
+    def messages(self, connections: Any = ()) -> Iterator[tuple[Any, int, bytes]]:
+        return self.readers[0].messages(connections=connections)
+
+    def close(self) -> None:
+        self.readers[0].close()
+
+    def __enter__(self) -> _Rosbag1Reader:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
 def _warn(text: str) -> None:
     print(f'warning: {text}', file=sys.stderr)
 
 
-def open_reader(path: str | Path, warn: Callable[[str], None] | None = _warn) -> Any:
+def open_reader(
+    path: str | Path, warn: Callable[[str], None] | None = _warn, ros1_structure: bool = False
+) -> Any:
     """An open reader (``connections``, ``messages(connections=...)``, ``deserialize(raw, type)``, ``close``).
 
     rosbag2 bags whose types are all in the Jazzy typestore use :class:`_Rosbag2Reader`; ROS 1 bags and
     bags with other types use rosbags' AnyReader (types from the bag's own definitions).  A damaged
     rosbag2 bag (no metadata.yaml, an MCAP file without summary, a sqlite3 file with an unmerged
     write-ahead log) is read as far as it goes (:func:`_recover`), with one line to ``warn`` saying
-    what was lost; one with nothing readable is a BagError."""
+    what was lost; one with nothing readable is a BagError.  With ``ros1_structure`` a ROS 1 bag is
+    opened by rosbags' rosbag1.Reader alone (:class:`_Rosbag1Reader`, no ``deserialize``)."""
     path = Path(path)
     if not path.exists():
         raise BagError(f'bag {path} does not exist')
@@ -99,6 +128,10 @@ def open_reader(path: str | Path, warn: Callable[[str], None] | None = _warn) ->
             if all(c.msgtype in TYPESTORE.fielddefs for c in rosbag2.connections):
                 return _Rosbag2Reader(rosbag2)
             rosbag2.close()
+        elif ros1_structure:
+            bag1 = Reader1(path)
+            bag1.open()
+            return _Rosbag1Reader(bag1)
         reader = AnyReader([path], default_typestore=TYPESTORE)
         reader.open()
     except Exception as exc:  # rosbags raises several reader-specific errors
@@ -319,7 +352,7 @@ def stream_batches(
     is asked for); a damaged bag's warning goes to ``warn`` then.
     """
     warn = warn or _warn
-    reader = open_reader(path, warn)
+    reader = open_reader(path, warn, ros1_structure=native_ros1)
     try:
         present = {c.topic: c.msgtype for c in reader.connections}
         for topic, type_ in topics.items():
