@@ -148,19 +148,23 @@ def test_the_ros1_decoder_rejects_short_buffers_with_a_reason():
     assert d.frame_id(0) == 'odom' and d.child_frame_id(0) == ref.child_frame_id(0)
 
 
+def overwrite_and_read(bag, types, at, data):
+    """``data`` written over the bag's bytes at ``at``: a BagError on both routes."""
+    raw = bytearray(bag.read_bytes())
+    raw[at : at + len(data)] = data
+    bag.write_bytes(bytes(raw))
+    for native in (False, True):
+        with pytest.raises(BagError, match='is corrupt: reading stopped after'):
+            list(stream_batches(bag, types, native_ros1=native))
+
+
 def test_a_corrupt_chunk_is_a_bag_error_on_both_routes(tmp_path):
     rng = np.random.default_rng(5)
     bag = tmp_path / 'corrupt.bag'
     types, _ = write_ros1(bag, rng, compression=Writer1.CompressionFormat.BZ2)
     with Reader1(bag) as r:
         chunk = sorted(r.chunks.values(), key=lambda c: c.datapos)[2]
-    data = bytearray(bag.read_bytes())
-    mid = chunk.datapos + chunk.datasize // 2
-    data[mid : mid + 16] = bytes(16)
-    bag.write_bytes(bytes(data))
-    for native in (False, True):
-        with pytest.raises(BagError, match='is corrupt: reading stopped after'):
-            list(stream_batches(bag, types, native_ros1=native))
+    overwrite_and_read(bag, types, chunk.datapos + chunk.datasize // 2, bytes(16))
 
 
 def test_a_record_that_is_not_a_message_is_a_bag_error(tmp_path):
@@ -170,12 +174,8 @@ def test_a_record_that_is_not_a_message_is_a_bag_error(tmp_path):
     with Reader1(bag) as r:
         entry = r.indexes[r.connections[0].id][3]
         at = r.chunks[entry.chunk_pos].datapos + entry.offset
-    data = bytearray(bag.read_bytes())
-    data[at : at + 4] = (10**6).to_bytes(4, 'little')  # a header length past the chunk's end
-    bag.write_bytes(bytes(data))
-    for native in (False, True):
-        with pytest.raises(BagError, match='is corrupt'):
-            list(stream_batches(bag, types, native_ros1=native))
+    # a header length past the chunk's end
+    overwrite_and_read(bag, types, at, (10**6).to_bytes(4, 'little'))
 
 
 def test_chunk_runs_with_and_without_the_decompression_thread(tmp_path):

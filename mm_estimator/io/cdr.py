@@ -40,7 +40,8 @@ REASONS = {
 
 
 @njit(cache=True)
-def _u32(buf: np.ndarray, o: int, big: bool) -> int:
+def u32(buf: np.ndarray, o: int, big: bool) -> int:
+    """The uint32 at buf[o:o + 4], big or little endian."""
     if big:
         return int(
             (np.int64(buf[o]) << 24)
@@ -135,10 +136,10 @@ def _decode(
             big = buf[s + 1] == 0
             body = s + 4
             at = 0
-        sec = _u32(buf, body + at, big)
+        sec = u32(buf, body + at, big)
         if sec >= 2**31:
             sec -= 2**32  # int32
-        nsec = _u32(buf, body + at + 4, big)
+        nsec = u32(buf, body + at + 4, big)
         stamps[k] = sec * 1_000_000_000 + nsec
         o = at + 8  # offset in the body
         bad = False
@@ -149,7 +150,7 @@ def _decode(
                 bad = True
                 status[k] = TRUNCATED
                 break
-            n = _u32(buf, body + o, big)
+            n = u32(buf, body + o, big)
             o += 4
             if n < nul or body + o + n > e or (not ros1 and buf[body + o + n - 1] != 0):
                 bad = True
@@ -311,15 +312,15 @@ def ros1_check(
         stamps[k] = 0
         if e - s < 12:
             continue
-        sec = _u32(buf, s + 4, False)
+        sec = u32(buf, s + 4, False)
         if sec >= 2**31:
             sec -= 2**32
-        stamps[k] = sec * 1_000_000_000 + _u32(buf, s + 8, False)
+        stamps[k] = sec * 1_000_000_000 + u32(buf, s + 8, False)
         o = s + 12
         good = True
         for _ in range(strings[k]):
             if o + 4 > e:
                 good = False
                 break
-            o += 4 + _u32(buf, o, False)
+            o += 4 + u32(buf, o, False)
         ok[k] = good and o + fixed[k] == e

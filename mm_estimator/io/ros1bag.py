@@ -28,6 +28,8 @@ from typing import Any, NamedTuple
 import numpy as np
 from numba import njit
 
+from mm_estimator.io.cdr import u32
+
 MSGDATA, CONNECTION = 2, 7
 """The record ops this reader meets in a chunk (rosbags.rosbag1's RecordType)."""
 
@@ -45,16 +47,6 @@ class ChunkRun(NamedTuple):
 
 
 @njit(cache=True)
-def _u32(buf: np.ndarray, o: int) -> int:
-    return int(
-        (np.int64(buf[o + 3]) << 24)
-        | (np.int64(buf[o + 2]) << 16)
-        | (np.int64(buf[o + 1]) << 8)
-        | np.int64(buf[o])
-    )
-
-
-@njit(cache=True)
 def records(buf: np.ndarray, offsets: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> int:
     """The message data of the records at ``offsets`` of a decompressed chunk: starts[k], ends[k]
     (connection records before a message are skipped).  Returns the index of the first offset that is
@@ -64,20 +56,20 @@ def records(buf: np.ndarray, offsets: np.ndarray, starts: np.ndarray, ends: np.n
         p = offsets[k]
         found = False
         while p + 4 <= n:
-            hl = _u32(buf, p)
+            hl = u32(buf, p, False)
             q, he = p + 4, p + 4 + hl
             if he + 4 > n:
                 break
             op = -1
             while q + 4 <= he:
-                fl = _u32(buf, q)
+                fl = u32(buf, q, False)
                 f = q + 4
                 if f + fl > he:
                     break
                 if fl >= 4 and buf[f] == 111 and buf[f + 1] == 112 and buf[f + 2] == 61:  # op=
                     op = int(buf[f + 3])
                 q = f + fl
-            dl = _u32(buf, he)
+            dl = u32(buf, he, False)
             if he + 4 + dl > n:
                 break
             if op == CONNECTION:
