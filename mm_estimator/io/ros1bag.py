@@ -12,9 +12,10 @@ header_len``, the header's fields (``uint32 len``, ``name=value``), ``uint32 dat
 ``op=2`` is a message, ``op=7`` a connection record, skipped as rosbags does.
 
 The messages come in rosbags' order (the index entries of the chosen connections merged by log
-time, ties in the connections' order, as ``Reader.messages`` does).  The next chunk is decompressed in a
-thread while the current one is processed (bz2 and lz4 release the GIL), so at most two chunks are
-held decompressed.
+time, ties in the connections' order, as ``Reader.messages`` does).  The next chunk is decompressed
+in a thread while the current one is processed (Python's bz2 releases the GIL while it
+decompresses), so at most two chunks are held decompressed (and the current one's messages, copied
+out of it).
 """
 
 from __future__ import annotations
