@@ -17,7 +17,13 @@ from filterpy.kalman import rts_smoother
 
 from mm_estimator.cli.main import main
 from mm_estimator.config.params import load_config
-from mm_estimator.core.smoother import Transitions, backward_step, rts
+from mm_estimator.core.smoother import (
+    PROBABILITIES,
+    Transitions,
+    backward_step,
+    probabilities_code,
+    rts,
+)
 from mm_estimator.estimator.routing import Estimator
 from mm_estimator.io.bagio import iter_bag, open_reader
 from mm_estimator.offline.smooth import MIXED, smooth_replay
@@ -249,7 +255,8 @@ def _exact(cfg, t: np.ndarray, z: np.ndarray, R: float):  # type: ignore[no-unty
     return filt_p, smooth_p, mean, np.sqrt(var)
 
 
-def test_imm_smoother_against_exact_enumeration() -> None:
+@pytest.mark.parametrize('probabilities', list(PROBABILITIES))
+def test_imm_smoother_against_exact_enumeration(probabilities: str) -> None:
     """J = 2, 10 steps: the IMM forward filter + Kim's backward pass against the exact smoother of all
     1024 mode sequences.  The forward IMM is within 0.01 of the exact filter here.  Kim's backward pass
     is not exact: it takes p(m_k | m_{k+1}, Z_1:N) as p(m_k | m_{k+1}, Z_1:k), dropping what the later
@@ -305,6 +312,7 @@ def test_imm_smoother_against_exact_enumeration() -> None:
             tr.X0,
             tr.P0,
             MIXED,
+            PROBABILITIES[probabilities],
         )
         sp[k], sm[k] = ps, ps @ Xo
         ps1, Xs1, Ps1 = ps, Xo, Po
@@ -312,7 +320,11 @@ def test_imm_smoother_against_exact_enumeration() -> None:
     filt_err = np.abs(np.array(mus) - exact_f).max()
     smooth_err = np.abs(sp - exact_p).max()
     mean_err = float((np.abs(sm - exact_mean) / exact_sd).max())
-    print(f'filter {filt_err:.4f}, smoother {smooth_err:.4f}, mean {mean_err:.4f} sd')
+    print(
+        f'{probabilities}: filter {filt_err:.4f}, smoother {smooth_err:.4f} (mean'
+        f' {np.abs(sp - exact_p).mean():.4f}, filtered {np.abs(np.array(mus) - exact_p).mean():.4f}),'
+        f' mean {mean_err:.4f} sd'
+    )
     assert filt_err <= 0.01  # the IMM filter is near exact here
     assert smooth_err <= 0.15, (smooth_err, filt_err)
     # the smoothed probabilities are closer to the exact smoothed ones than the filtered ones are
@@ -385,11 +397,11 @@ def test_maneuver_smoothing_gains(params: str) -> None:
 def test_ugv_smoothed_probabilities() -> None:
     """ugv (imm, EKF members): smoothed position RMSE <= 70% of the filtered one, the smoothed slip
     probabilities closer to the truth (Brier score), and every switch found no later by the smoothed
-    probabilities with the held crossing (0.1 s above 0.5), the slip starts earlier.  By the first
-    crossing alone, the second slip start is found later after smoothing: the filtered crossing there
-    is one GNSS fix's spike (p(slip) 0.61 from the fix at 22.80 s; the wheel odometry at 22.85 and
-    22.90 s takes it back to 0.36 and 0.16; above 0.5 again from the fix at 23.20 s), which the
-    smoothed probability, rising steadily, does not have (README)."""
+    probabilities, by the first crossing of 0.5 (the issue's rule) and by the held crossing (0.1 s above
+    0.5); the slip starts earlier.  The second start's filtered first crossing is one GNSS fix's spike
+    (p(slip) 0.61 from the fix at 22.80 s, back to 0.36 and 0.16 by the wheel odometry, above 0.5 again
+    from the fix at 23.20 s): Kim's recursion alone found it 0.26 s later (README); the backward
+    likelihood (the default) finds it earlier."""
     cfg, res = _smoothed('ugv', 'ugv.yaml')
     s = res.summary()
     assert s['smoothed_position_rmse'] <= 0.7 * s['filtered_position_rmse']
@@ -400,13 +412,21 @@ def test_ugv_smoothed_probabilities() -> None:
     t = a['stamps'] * 1e-9
     df, ds = _switch_delays(pf, true, t), _switch_delays(ps, true, t)
     dfh, dsh = _switch_delays(pf, true, t, 0.1), _switch_delays(ps, true, t, 0.1)
+    print('ugv switch delays, first crossing', df, '->', ds, '; held', dfh, '->', dsh)
     assert len(df) == 4  # slip start, end, start, end
+    assert all(s_ <= f_ for s_, f_ in zip(ds, df))
     assert all(s_ <= f_ for s_, f_ in zip(dsh, dfh))
-    assert dsh[0] < dfh[0] and dsh[2] < dfh[2]  # the slip starts: earlier
-    assert ds[0] < df[0]
+    assert ds[0] < df[0] and ds[2] < df[2]  # the slip starts: earlier
+    assert dsh[0] < dfh[0] and dsh[2] < dfh[2]
     # the second start's first filtered crossing is a spike: it does not hold for 0.1 s
     assert df[2] < dfh[2] - 0.2
-    assert ds[2] == dsh[2]  # the smoothed crossing holds
+
+
+def test_unknown_probabilities_code_is_an_error() -> None:
+    """The backward mode recursion by name: an unknown name is an error naming the known ones."""
+    with pytest.raises(ValueError, match='backward_likelihood'):
+        probabilities_code('kims')
+    assert probabilities_code('kim') == PROBABILITIES['kim']
 
 
 def test_cli_smooth_writes_both_contracts(tmp_path: Path) -> None:

@@ -116,6 +116,41 @@ def backward_probabilities(
 
 
 @njit(cache=True)
+def _pair_prior(
+    i: int,
+    j: int,
+    X: np.ndarray,
+    P: np.ndarray,
+    own: np.ndarray,
+    angle: np.ndarray,
+    y: np.ndarray,
+    Py: np.ndarray,
+) -> None:
+    """The estimate at k that model j's dynamics start from in the pair (i, j), into y (n,), Py (n, n):
+    x̂ᵢ on i's states, x̂ʲ on the states only j has (zero cross-covariance), angles of i unwrapped about
+    j's (the forward pass's unbiased mixing)."""
+    n = X.shape[1]
+    for a in range(n):
+        y[a] = 0.0
+        for c in range(n):
+            Py[a, c] = 0.0
+    for a in range(n):
+        if own[i, a]:
+            v = X[i, a]
+            if angle[a] and own[j, a]:
+                v = X[j, a] + _wrap(X[i, a] - X[j, a])
+            y[a] = v
+        elif own[j, a]:
+            y[a] = X[j, a]
+    for a in range(n):
+        for c in range(n):
+            if own[i, a] and own[i, c]:
+                Py[a, c] = P[i, a, c]
+            elif (not own[i, a]) and (not own[i, c]) and own[j, a] and own[j, c]:
+                Py[a, c] = P[j, a, c]
+
+
+@njit(cache=True)
 def pair_rts(
     i: int,
     j: int,
@@ -160,24 +195,7 @@ def pair_rts(
     L = W[o : o + d, :d]
     Linv = W[o + d : o + 2 * d, :d]
     Sinv = W[o + 2 * d : o + 3 * d, :d]
-    for a in range(n):
-        y[a] = 0.0
-        for c in range(n):
-            Py[a, c] = 0.0
-    for a in range(n):
-        if own[i, a]:
-            v = X[i, a]
-            if angle[a] and own[j, a]:
-                v = X[j, a] + _wrap(X[i, a] - X[j, a])
-            y[a] = v
-        elif own[j, a]:
-            y[a] = X[j, a]
-    for a in range(n):
-        for c in range(n):
-            if own[i, a] and own[i, c]:
-                Py[a, c] = P[i, a, c]
-            elif (not own[i, a]) and (not own[i, c]) and own[j, a] and own[j, c]:
-                Py[a, c] = P[j, a, c]
+    _pair_prior(i, j, X, P, own, angle, y, Py)
     # C = P_y Fᵀ restricted to j's columns (n, d); P⁻ = F C + Q (d, d)
     for a in range(n):
         for q in range(d):
@@ -245,6 +263,206 @@ def pair_rts(
             Po[a, c] = v
 
 
+KIM, MEAN_CORRECTION, BACKWARD_LIKELIHOOD = 0, 1, 2
+PROBABILITIES = {
+    'kim': KIM,
+    'mean_correction': MEAN_CORRECTION,
+    'backward_likelihood': BACKWARD_LIKELIHOOD,
+}
+"""The backward mode recursions (the module docstring), by name: the code :func:`backward_step` takes."""
+
+
+def probabilities_code(name: str) -> int:
+    """The code of a backward mode recursion by its name; an unknown name is an error."""
+    if name not in PROBABILITIES:
+        raise ValueError(
+            f'smoothing probabilities {name!r}: unknown, use one of {", ".join(PROBABILITIES)}'
+        )
+    return PROBABILITIES[name]
+
+
+@njit(cache=True)
+def corrected_probabilities(
+    mu: np.ndarray,
+    M: np.ndarray,
+    L: np.ndarray,
+    ps1: np.ndarray,
+    ps: np.ndarray,
+    lam: np.ndarray,
+) -> None:
+    """The backward mode probabilities with a pair log-likelihood L (J, J) of what the later data say of
+    m_k beyond m_{k+1}: p(m_k = i | m_{k+1} = j, Z_1:N) = μ_i M_ij e^{L_ij} / Σ_l μ_l M_lj e^{L_lj},
+    p(m_k = i, m_{k+1} = j | Z_1:N) = that · ps1_j, ps_i = Σ_j of it, lam[i, j] = it / ps_i.  A column
+    j with a non-finite L_ij (of a pair with μ_i M_ij > 0) takes L_·j = 0 there.  L = 0: Kim's
+    recursion (:func:`backward_probabilities`)."""
+    J = mu.shape[0]
+    w = np.zeros(J)
+    for i in range(J):
+        for j in range(J):
+            lam[i, j] = 0.0
+    for j in range(J):
+        top = -math.inf
+        finite = True
+        for i in range(J):
+            if mu[i] * M[i, j] > 0.0:
+                if not math.isfinite(L[i, j]):
+                    finite = False
+                elif L[i, j] > top:
+                    top = L[i, j]
+        c = 0.0
+        for i in range(J):
+            v = mu[i] * M[i, j]
+            if v > 0.0 and finite:
+                v *= math.exp(L[i, j] - top)
+            w[i] = v
+            c += v
+        if c > 0.0:
+            for i in range(J):
+                lam[i, j] = w[i] / c * ps1[j]
+    total = 0.0
+    for i in range(J):
+        s = 0.0
+        for j in range(J):
+            s += lam[i, j]
+        ps[i] = s
+        total += s
+        if s > 0.0:
+            for j in range(J):
+                lam[i, j] /= s
+        else:
+            for j in range(J):
+                lam[i, j] = 1.0 if i == j else 0.0
+    if total > 0.0:
+        for i in range(J):
+            ps[i] /= total
+    else:
+        for i in range(J):
+            ps[i] = ps1[i]
+
+
+@njit(cache=True)
+def pair_prediction(
+    i: int,
+    j: int,
+    X: np.ndarray,
+    P: np.ndarray,
+    F: np.ndarray,
+    Q: np.ndarray,
+    b: np.ndarray,
+    own: np.ndarray,
+    angle: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Kim's pair prediction on model j's states (d,), (d, d): m = F_j y + b_j, S = F_j P_y F_jᵀ + Q_j
+    with y, P_y model i's filtered estimate filled in with j's (:func:`_pair_prior`)."""
+    n = X.shape[1]
+    sj = np.flatnonzero(own[j])
+    y = np.zeros(n)
+    Py = np.zeros((n, n))
+    _pair_prior(i, j, X, P, own, angle, y, Py)
+    Fj = np.ascontiguousarray(F[j][sj])
+    m = Fj @ y + b[j][sj]
+    S = Fj @ Py @ Fj.T + np.ascontiguousarray(Q[j][sj][:, sj])
+    return m, 0.5 * (S + S.T)
+
+
+@njit(cache=True)
+def _wrapped(v: np.ndarray, sj: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    for p in range(sj.shape[0]):
+        if angle[sj[p]]:
+            v[p] = _wrap(v[p])
+    return v
+
+
+@njit(cache=True)
+def _logdet_pd(A: np.ndarray) -> float:
+    """log det A of a symmetric positive definite A, NaN if it is not."""
+    d = A.shape[0]
+    L = np.zeros((d, d))
+    s = 0.0
+    for p in range(d):
+        for q in range(p + 1):
+            v = A[p, q]
+            for e in range(q):
+                v -= L[p, e] * L[q, e]
+            if p == q:
+                if not v > 0.0:
+                    return math.nan
+                L[p, p] = math.sqrt(v)
+                s += math.log(v)
+            else:
+                L[p, q] = v / L[q, q]
+    return s
+
+
+@njit(cache=True)
+def pair_loglik(
+    X: np.ndarray,
+    P: np.ndarray,
+    F: np.ndarray,
+    Q: np.ndarray,
+    b: np.ndarray,
+    own: np.ndarray,
+    angle: np.ndarray,
+    mu: np.ndarray,
+    M: np.ndarray,
+    Xs1: np.ndarray,
+    Ps1: np.ndarray,
+    X0: np.ndarray,
+    P0: np.ndarray,
+    kind: int,
+    L: np.ndarray,
+) -> None:
+    """The pair log-likelihoods L (J, J) of :func:`corrected_probabilities` (the module docstring), up to
+    a term of j alone; pairs of μ_i M_ij = 0 are left 0.  With m_ij, S_ij :func:`pair_prediction` and
+    r = wrap(x̂ʲ_{k+1|N} − m_ij) on j's states:
+
+    * ``MEAN_CORRECTION``: L_ij = log N(x̂ʲ_{k+1|N}; m_ij, S_ij);
+    * ``BACKWARD_LIKELIHOOD``: L_ij = log ∫ N(h; m_ij, S_ij) N(h; x̂ʲ_{k+1|N}, Pʲ_{k+1|N}) / N(h; m⁰ʲ, S⁰ʲ) dh
+      with m⁰ʲ, S⁰ʲ the forward pass's prior of model j (F_j x̂⁰ʲ + b_j, F_j P⁰ʲ F_jᵀ + Q_j): with
+      Λ = (Pʲ_{k+1|N})⁻¹ − (S⁰ʲ)⁻¹, η = −(S⁰ʲ)⁻¹ r⁰ (r⁰ = wrap(m⁰ʲ − x̂ʲ_{k+1|N})), u = h − x̂ʲ_{k+1|N},
+      A = S_ij⁻¹ + Λ, β = S_ij⁻¹ (m_ij − x̂ʲ_{k+1|N}) + η:
+      L_ij = −½ log det S_ij − ½ log det A − ½ (m_ij − x̂)ᵀ S_ij⁻¹ (m_ij − x̂) + ½ βᵀ A⁻¹ β
+      (NaN when A is not positive definite)."""
+    J = X.shape[0]
+    for j in range(J):
+        sj = np.flatnonzero(own[j])
+        xs = Xs1[j][sj]
+        Lam = np.zeros((sj.shape[0], sj.shape[0]))
+        eta = np.zeros(sj.shape[0])
+        if kind == BACKWARD_LIKELIHOOD:
+            Fj = np.ascontiguousarray(F[j][sj])
+            m0 = Fj @ X0[j] + b[j][sj]
+            S0 = Fj @ P0[j] @ Fj.T + np.ascontiguousarray(Q[j][sj][:, sj])
+            S0i = np.linalg.inv(0.5 * (S0 + S0.T))
+            Psj = np.ascontiguousarray(Ps1[j][sj][:, sj])
+            Lam = np.linalg.inv(0.5 * (Psj + Psj.T)) - S0i
+            Lam = 0.5 * (Lam + Lam.T)
+            eta = -(S0i @ _wrapped(m0 - xs, sj, angle))
+        for i in range(J):
+            L[i, j] = 0.0
+            if not mu[i] * M[i, j] > 0.0:
+                continue
+            m, S = pair_prediction(i, j, X, P, F, Q, b, own, angle)
+            ld = _logdet_pd(S)
+            if math.isnan(ld):
+                L[i, j] = math.nan
+                continue
+            Si = np.linalg.inv(S)
+            if kind == MEAN_CORRECTION:
+                r = _wrapped(xs - m, sj, angle)
+                L[i, j] = -0.5 * (r @ Si @ r + ld)
+            else:
+                r = _wrapped(m - xs, sj, angle)
+                A = Si + Lam
+                A = 0.5 * (A + A.T)
+                la = _logdet_pd(A)
+                if math.isnan(la):
+                    L[i, j] = math.nan
+                    continue
+                beta = Si @ r + eta
+                L[i, j] = -0.5 * (ld + la + r @ Si @ r) + 0.5 * (beta @ np.linalg.solve(A, beta))
+
+
 @njit(cache=True)
 def backward_step(
     mu: np.ndarray,
@@ -266,6 +484,7 @@ def backward_step(
     X0: np.ndarray,
     P0: np.ndarray,
     mixed: bool,
+    probabilities: int,
 ) -> None:
     """One step of the IMM fixed-interval smoother (the module docstring): from the filtered (μ, X, P)
     at k, the forward pass's F, Q, b (J, n, n / n) of k → k+1 and M (J, J), and the smoothed (ps1, Xs1,
@@ -273,7 +492,12 @@ def backward_step(
     RTS (λ = I), the mode probabilities still by Kim's recursion with M."""
     J, n = X.shape
     lam = np.zeros((J, J))
-    backward_probabilities(mu, M, ps1, ps, lam)
+    if probabilities == KIM:
+        backward_probabilities(mu, M, ps1, ps, lam)
+    else:
+        L = np.zeros((J, J))
+        pair_loglik(X, P, F, Q, b, own, angle, mu, M, Xs1, Ps1, X0, P0, probabilities, L)
+        corrected_probabilities(mu, M, L, ps1, ps, lam)
     xo = np.zeros(n)
     Po = np.zeros((n, n))
     XP = np.zeros((J, n))
@@ -486,6 +710,7 @@ def backward_linear(
     angles: np.ndarray,
     interact: bool,
     mixed: bool,
+    probabilities: int,
     final: np.ndarray,
     use_final: bool,
     nf: int,
@@ -557,6 +782,7 @@ def backward_linear(
                 X0,
                 P0,
                 mixed,
+                probabilities,
             )
         if use_final:
             ps[:] = final

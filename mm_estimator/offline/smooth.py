@@ -46,6 +46,7 @@ from mm_estimator.core.smoother import (
     backward_linear,
     backward_step,
     floor_transition,
+    probabilities_code,
 )
 from mm_estimator.estimator.streams import Processed, StepBatch
 from mm_estimator.io.bagio import BagWriter, open_reader
@@ -61,6 +62,10 @@ TRUTH_TOPIC = '/ground_truth'
 MIXED = True
 """The pairs' prediction is the forward pass's own prior of the target model (see
 :mod:`mm_estimator.core.smoother`); False: Kim's original F_j x̂ᵢ."""
+
+PROBABILITIES = 'backward_likelihood'
+"""The backward mode recursion (:data:`mm_estimator.core.smoother.PROBABILITIES`): ``kim``, or Kim's with
+what the later data say of m_k beyond m_{k+1} (``mean_correction``, ``backward_likelihood``)."""
 
 
 class SmoothError(ConfigError):
@@ -457,6 +462,7 @@ def backward(bank: Any, cfg: Config, fwd: Store, bwd: Store) -> None:
                 tr.angles,
                 tr.imm,
                 MIXED,
+                probabilities_code(PROBABILITIES),
                 final,
                 mode == 'static',
                 bank.nf,
@@ -516,6 +522,7 @@ def backward(bank: Any, cfg: Config, fwd: Store, bwd: Store) -> None:
                     tr.X0,
                     tr.P0,
                     MIXED,
+                    probabilities_code(PROBABILITIES),
                 )
             if mode == 'static':
                 ps[:] = (
