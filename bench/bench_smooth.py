@@ -2,10 +2,11 @@
 
 1. Time on the 20k jittered bag of ``bench_replay.py`` (PoseWithCovarianceStamped fixes, dt 10 ms ± 5 %, J = 3
    maneuver models, floored and imm): plain replay, the smoothing replay, and of it the backward pass alone;
-   the smoothing replay with its forward pass in compiled runs (the default) and one measurement at a time.
+   the smoothing replay with its forward pass in compiled runs (the default) and one measurement at a time;
+   the backward pass with Kim's mode recursion (``kim``) beside the default (``backward_likelihood``).
 2. Peak RSS (ru_maxrss, each run in a fresh process) of plain replay and of the smoothing replay on the bags
    of ``bench_memory.py`` (PointStamped fixes, J = 3) of 10^4, 10^5, 10^6 measurements; no output bag.
-Run: ``python bench/bench_smooth.py [--sizes 10000 100000 1000000]``.
+Run: ``python bench/bench_smooth.py [--sizes 10000 100000 1000000]`` (``--sizes`` with no value: the times only).
 """
 
 from __future__ import annotations
@@ -38,11 +39,13 @@ inner = S.backward
 def timed(*a):
     t = time.perf_counter(); inner(*a); spent[0] += time.perf_counter() - t
 S.backward = timed
+if what == 'smooth-kim':
+    S.PROBABILITIES = 'kim'
 t0 = time.perf_counter()
 if what == 'plain':
     n = replay(bag, cfg, keep=False).processed
 else:
-    n = S.smooth_replay(bag, cfg, compiled_forward=what == 'smooth').replay.processed
+    n = S.smooth_replay(bag, cfg, compiled_forward=what != 'smooth-one-at-a-time').replay.processed
 dt = time.perf_counter() - t0
 print(n, dt, spent[0], resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 """
@@ -60,7 +63,7 @@ def run(bag: Path, params: str, what: str) -> tuple[int, float, float, float]:
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument('--sizes', type=int, nargs='+', default=[10_000, 100_000, 1_000_000])
+    ap.add_argument('--sizes', type=int, nargs='*', default=[10_000, 100_000, 1_000_000])
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         bag = Path(tmp) / 'jittered'
@@ -68,16 +71,17 @@ def main() -> int:
         print('20k jittered bag, J = 3 (times in s); forward: compiled runs | one at a time')
         print(
             f'{"params":>18s} {"replay":>8s} {"smooth":>8s} {"backward":>9s} {"forward":>8s}'
-            f' | {"smooth":>8s} {"backward":>9s} {"forward":>8s}'
+            f' | {"smooth":>8s} {"backward":>9s} {"forward":>8s} | {"kim: backward":>13s}'
         )
         for params in ('maneuver.yaml', 'maneuver_imm.yaml'):
             p = str(ROOT / 'config' / params)
             _, plain, _, _ = run(bag, p, 'plain')
             _, smooth, back, _ = run(bag, p, 'smooth')
             _, smooth1, back1, _ = run(bag, p, 'smooth-one-at-a-time')
+            _, _, back_kim, _ = run(bag, p, 'smooth-kim')
             print(
                 f'{params:>18s} {plain:8.3f} {smooth:8.3f} {back:9.3f} {smooth - back:8.3f}'
-                f' | {smooth1:8.3f} {back1:9.3f} {smooth1 - back1:8.3f}'
+                f' | {smooth1:8.3f} {back1:9.3f} {smooth1 - back1:8.3f} | {back_kim:13.3f}'
             )
         print(
             f'\n{"messages":>10s} {"replay MB":>10s} {"smooth MB":>10s} {"ratio":>6s}'

@@ -255,16 +255,22 @@ def _exact(cfg, t: np.ndarray, z: np.ndarray, R: float):  # type: ignore[no-unty
     return filt_p, smooth_p, mean, np.sqrt(var)
 
 
+TOLERANCE = {'kim': 0.15, 'mean_correction': 0.1, 'backward_likelihood': 0.05}
+"""Of the smoothed probabilities against the exact ones (measured 0.139, 0.083, 0.035)."""
+
+
 @pytest.mark.parametrize('probabilities', list(PROBABILITIES))
 def test_imm_smoother_against_exact_enumeration(probabilities: str) -> None:
-    """J = 2, 10 steps: the IMM forward filter + Kim's backward pass against the exact smoother of all
-    1024 mode sequences.  The forward IMM is within 0.01 of the exact filter here.  Kim's backward pass
-    is not exact: it takes p(m_k | m_{k+1}, Z_1:N) as p(m_k | m_{k+1}, Z_1:k), dropping what the later
-    data say about m_k other than through m_{k+1}.  With two models that both explain these data (exact
-    p(agile) 0.35-0.45) that costs up to 0.14 (measured): tolerance 0.15 on the probabilities; the
-    smoothed probabilities must still be closer on average to the exact smoothed ones than the filtered
-    ones are, and the smoothed fused mean within 0.25 of the exact smoothed standard deviation
-    (measured 0.17)."""
+    """J = 2, 10 steps: the IMM forward filter + each backward mode recursion against the exact smoother
+    of all 1024 mode sequences.  The forward IMM is within 0.01 of the exact filter here.  Kim's
+    recursion takes p(m_k | m_{k+1}, Z_1:N) as p(m_k | m_{k+1}, Z_1:k), dropping what the later data say
+    about m_k other than through m_{k+1}; with two models that both explain these data (exact p(agile)
+    0.35-0.45) that costs up to 0.14 (measured): tolerance 0.15.  The backward likelihood puts that
+    factor back, p(Z_{k+1:N} | m_k, m_{k+1}, Z_1:k), leaving only the one-Gaussian collapses of the
+    model-conditioned densities (measured 0.035: tolerance 0.05); the mean correction evaluates it at
+    the smoothed mean only (measured 0.083: tolerance 0.1).  Each: the smoothed probabilities closer on
+    average to the exact smoothed ones than the filtered ones are, and the smoothed fused mean within
+    0.25 of the exact smoothed standard deviation (measured 0.17, 0.14, 0.16)."""
     cfg = _config_text(TWO_MODELS)
     rng = np.random.default_rng(4)
     N = 10
@@ -326,7 +332,7 @@ def test_imm_smoother_against_exact_enumeration(probabilities: str) -> None:
         f' mean {mean_err:.4f} sd'
     )
     assert filt_err <= 0.01  # the IMM filter is near exact here
-    assert smooth_err <= 0.15, (smooth_err, filt_err)
+    assert smooth_err <= TOLERANCE[probabilities], (smooth_err, filt_err)
     # the smoothed probabilities are closer to the exact smoothed ones than the filtered ones are
     assert np.abs(sp - exact_p).mean() < np.abs(np.array(mus) - exact_p).mean()
     # the smoothed fused mean: within 0.25 of the exact smoothed standard deviation

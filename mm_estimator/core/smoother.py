@@ -44,7 +44,43 @@ forward pass's transition of the step k → k+1:
 
 The approximation is Kim's: p(m_k = i | m_{k+1} = j, Z_1:N) ≈ p(m_k = i | m_{k+1} = j, Z_1:k) (exact when
 x_{k+1} given the modes summarises what Z_{k+1:N} says of m_k), and each model-conditioned density is one
-Gaussian.  With M = I (no switching) the pairs are only (i, i): each model's own RTS, and the mode
+Gaussian.
+
+**The backward mode recursions** (:data:`PROBABILITIES`; the code ``probabilities`` of
+:func:`backward_step`).  Exactly (the future depends on the past only through x_{k+1}, m_{k+1}):
+
+    p(m_k = i | m_{k+1} = j, Z_1:N) ∝ p(m_k = i | m_{k+1} = j, Z_1:k) · p(Z_{k+1:N} | m_k = i, m_{k+1} = j, Z_1:k)
+    p(Z_{k+1:N} | m_k = i, m_{k+1} = j, Z_1:k) = ∫ p(x_{k+1} | m_k = i, m_{k+1} = j, Z_1:k) p(Z_{k+1:N} | x_{k+1}, m_{k+1} = j) dx_{k+1}
+
+with p(m_k = i | m_{k+1} = j, Z_1:k) = μᵢ_k M_ij / c̄ⱼ.  Kim's recursion drops the second factor.  With it,
+as L_ij = its log (up to a term of j alone, :func:`pair_loglik`; :func:`corrected_probabilities`)::
+
+    p(m_k = i | m_{k+1} = j, Z_1:N) = μᵢ_k M_ij e^{L_ij} / Σ_l μˡ_k M_lj e^{L_lj}
+    p(m_k = i, m_{k+1} = j | Z_1:N) = that · p(m_{k+1} = j | Z_1:N),  p(m_k = i | Z_1:N) = Σⱼ of it,
+    λ_{j|i} = p(m_k = i, m_{k+1} = j | Z_1:N) / p(m_k = i | Z_1:N)
+
+* ``kim``: L = 0 (Kim 1994 above);
+* ``backward_likelihood`` (the default of replay --smooth): the pair's prediction
+  p(x_{k+1} | m_k = i, m_{k+1} = j, Z_1:k) ≈ N(m_ij, S_ij), Kim's pair prediction F_j y + b_j,
+  F_j P_y F_jᵀ + Q_j from model i's filtered estimate; the backward likelihood of model j by Bayes,
+  p(Z_{k+1:N} | x, m_{k+1} = j) ∝ p(x | m_{k+1} = j, Z_1:N) / p(x | m_{k+1} = j, Z_1:k), with the
+  smoothed N(x̂ʲ_{k+1|N}, Pʲ_{k+1|N}) over the forward pass's own prior of model j N(m⁰ʲ, S⁰ʲ) (the IMM
+  mixed x̂⁰ʲ, P⁰ʲ through model j): the backward (information) filter of the two-filter IMM smoothers
+  (H. A. P. Blom & Y. Bar-Shalom, "Time-reversion of a hybrid state stochastic difference system with a
+  jump-linear smoothing application", IEEE Trans. IT 36 (1990) 836-847; R. E. Helmick, W. D. Blair & S. A.
+  Hoffman, "Fixed-interval smoothing for Markovian switching systems", IEEE Trans. IT 41 (1995)
+  1845-1855, whose mode weights take this likelihood from a backward IMM filter) recovered from the
+  RTS pass instead of run as a second filter.  What it approximates: the three densities are one
+  Gaussian each (the IMM's and Kim's collapse), and the backward likelihood is the same for every i;
+* ``mean_correction``: L_ij = log N(x̂ʲ_{k+1|N}; m_ij, S_ij), the pair prediction's density at the
+  smoothed mean: D. Barber's expectation correction with its mean approximation ("Expectation
+  correction for smoothed inference in switching linear dynamical systems", JMLR 7 (2006) 2515-2540,
+  p(m_k | m_{k+1}, Z_1:N) ≈ p(m_k | x_{k+1} = x̂ʲ_{k+1|N}, m_{k+1}, Z_1:k)).  It takes the smoothed mean
+  as exact: overconfident.
+
+Measured against the exact smoother of all 2^10 mode sequences (test_smooth.py): the smoothed
+probabilities within 0.139 (kim), 0.083 (mean_correction), 0.035 (backward_likelihood) of the exact.
+All three are Kim's with M = I (pairs (i, i) only).  With M = I (no switching) the pairs are only (i, i): each model's own RTS, and the mode
 probabilities are the final posterior at every step.
 
 Static and floored banks (members that never interact): ``interact`` False, λ_{j|i} = δ_ij, each

@@ -13,10 +13,11 @@
    * ``static``: each model's RTS (extended RTS for an EKF member); the models never switch, so the
      smoothed probabilities p(m | Z_1:N) are the final posterior at every step;
    * ``floored``: each member's own RTS (the members never interact in the forward pass); the mode
-     probabilities by Kim's backward recursion with the transition the floor implies
+     probabilities by the backward mode recursion (:data:`PROBABILITIES`) with the transition the floor implies
      (:func:`~mm_estimator.core.smoother.floor_transition`: M = (1 − J f) I + f 1 1ᵀ);
-   * ``imm``: the IMM fixed-interval smoother (Kim's backward pass on the IMM forward filter, see
-     :mod:`mm_estimator.core.smoother`) with the forward pass's M(dt).
+   * ``imm``: the IMM fixed-interval smoother (the IMM forward filter and a backward pass of Kim's form
+     whose mode recursion is :data:`PROBABILITIES`, see :mod:`mm_estimator.core.smoother`) with the
+     forward pass's M(dt).
 
    A step whose next record initialised states from a measurement (``initialize_from_first_measurement``)
    is not a transition of the models: the backward pass starts again there (smoothed = filtered).
@@ -64,8 +65,9 @@ MIXED = True
 :mod:`mm_estimator.core.smoother`); False: Kim's original F_j x̂ᵢ."""
 
 PROBABILITIES = 'backward_likelihood'
-"""The backward mode recursion (:data:`mm_estimator.core.smoother.PROBABILITIES`): ``kim``, or Kim's with
-what the later data say of m_k beyond m_{k+1} (``mean_correction``, ``backward_likelihood``)."""
+"""The backward mode recursion (:data:`mm_estimator.core.smoother.PROBABILITIES`): ``backward_likelihood``
+(Kim's with what the later data say of m_k beyond m_{k+1}, p(Z_{k+1:N} | m_k, m_{k+1}, Z_1:k)), ``kim``
+(Kim 1994) or ``mean_correction`` (Barber's expectation correction, mean approximation)."""
 
 
 class SmoothError(ConfigError):
@@ -619,8 +621,10 @@ def _write(
         'smoothed_most_probable_share': [float(v) for v in best / N],
         'smoothed_probabilities': {
             'static': 'the final posterior (static models never switch)',
-            'floored': "Kim's backward recursion with the floor's transition (1 - J f) I + f",
-            'imm': "IMM fixed-interval smoother (Kim's backward recursion, M(dt) of the forward pass)",
+            'floored': f"backward recursion '{PROBABILITIES}' with the floor's transition"
+            ' (1 - J f) I + f',
+            'imm': f"IMM fixed-interval smoother (backward recursion '{PROBABILITIES}',"
+            ' M(dt) of the forward pass)',
         }[cfg.mode],
         'filtered_position_rmse': rmse_f,
         'smoothed_position_rmse': rmse_s,
