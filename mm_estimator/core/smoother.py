@@ -377,44 +377,13 @@ def corrected_probabilities(
 
 
 @njit(cache=True)
-def pair_prediction(
-    i: int,
-    j: int,
-    X: np.ndarray,
-    P: np.ndarray,
-    F: np.ndarray,
-    Q: np.ndarray,
-    b: np.ndarray,
-    own: np.ndarray,
-    angle: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Kim's pair prediction on model j's states (d,), (d, d): m = F_j y + b_j, S = F_j P_y F_jᵀ + Q_j
-    with y, P_y model i's filtered estimate filled in with j's (:func:`_pair_prior`)."""
-    n = X.shape[1]
-    sj = np.flatnonzero(own[j])
-    y = np.zeros(n)
-    Py = np.zeros((n, n))
-    _pair_prior(i, j, X, P, own, angle, y, Py)
-    Fj = np.ascontiguousarray(F[j][sj])
-    m = Fj @ y + b[j][sj]
-    S = Fj @ Py @ Fj.T + np.ascontiguousarray(Q[j][sj][:, sj])
-    return m, 0.5 * (S + S.T)
-
-
-@njit(cache=True)
-def _wrapped(v: np.ndarray, sj: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    for p in range(sj.shape[0]):
-        if angle[sj[p]]:
-            v[p] = _wrap(v[p])
-    return v
-
-
-@njit(cache=True)
-def _logdet_pd(A: np.ndarray) -> float:
-    """log det A of a symmetric positive definite A, NaN if it is not."""
+def _cholesky(A: np.ndarray, L: np.ndarray) -> float:
+    """A = L Lᵀ (L lower, d × d, into L); returns log det A, NaN when A is not positive definite."""
     d = A.shape[0]
-    L = np.zeros((d, d))
     s = 0.0
+    for p in range(d):
+        for q in range(d):
+            L[p, q] = 0.0
     for p in range(d):
         for q in range(p + 1):
             v = A[p, q]
@@ -428,6 +397,79 @@ def _logdet_pd(A: np.ndarray) -> float:
             else:
                 L[p, q] = v / L[q, q]
     return s
+
+
+@njit(cache=True)
+def _inverse(L: np.ndarray, out: np.ndarray, T: np.ndarray) -> None:
+    """(L Lᵀ)⁻¹ = L⁻ᵀ L⁻¹ into out (T: scratch, d × d, gets L⁻¹)."""
+    d = L.shape[0]
+    for c in range(d):
+        for r in range(d):
+            v = 1.0 if r == c else 0.0
+            for e in range(r):
+                v -= L[r, e] * T[e, c]
+            T[r, c] = v / L[r, r]
+    for p in range(d):
+        for q in range(d):
+            v = 0.0
+            for e in range(max(p, q), d):
+                v += T[e, p] * T[e, q]
+            out[p, q] = v
+
+
+@njit(cache=True)
+def _solve(L: np.ndarray, v: np.ndarray, z: np.ndarray) -> None:
+    """z = (L Lᵀ)⁻¹ v."""
+    d = L.shape[0]
+    for r in range(d):
+        s = v[r]
+        for e in range(r):
+            s -= L[r, e] * z[e]
+        z[r] = s / L[r, r]
+    for r in range(d - 1, -1, -1):
+        s = z[r]
+        for e in range(r + 1, d):
+            s -= L[e, r] * z[e]
+        z[r] = s / L[r, r]
+
+
+@njit(cache=True)
+def _predict(
+    j: int,
+    sj: np.ndarray,
+    F: np.ndarray,
+    Q: np.ndarray,
+    b: np.ndarray,
+    x: np.ndarray,
+    Px: np.ndarray,
+    m: np.ndarray,
+    S: np.ndarray,
+    C: np.ndarray,
+) -> None:
+    """Model j's prediction of (x, Px) on its states sj: m = F_j x + b_j, S = F_j Px F_jᵀ + Q_j
+    (C: scratch, n × d)."""
+    n = x.shape[0]
+    d = sj.shape[0]
+    for p in range(d):
+        v = b[j, sj[p]]
+        for e in range(n):
+            v += F[j, sj[p], e] * x[e]
+        m[p] = v
+    for e in range(n):
+        for q in range(d):
+            v = 0.0
+            for c in range(n):
+                v += Px[e, c] * F[j, sj[q], c]
+            C[e, q] = v
+    for p in range(d):
+        for q in range(p + 1):
+            v = Q[j, sj[p], sj[q]]
+            for e in range(n):
+                v += F[j, sj[p], e] * C[e, q]
+            S[p, q] = v
+    for p in range(d):
+        for q in range(p + 1, d):
+            S[p, q] = S[q, p]
 
 
 @njit(cache=True)
@@ -449,8 +491,9 @@ def pair_loglik(
     L: np.ndarray,
 ) -> None:
     """The pair log-likelihoods L (J, J) of :func:`corrected_probabilities` (the module docstring), up to
-    a term of j alone; pairs of μ_i M_ij = 0 are left 0.  With m_ij, S_ij :func:`pair_prediction` and
-    r = wrap(x̂ʲ_{k+1|N} − m_ij) on j's states:
+    a term of j alone; pairs of μ_i M_ij = 0 are left 0.  With Kim's pair prediction on j's states,
+    m_ij = F_j y + b_j, S_ij = F_j P_y F_jᵀ + Q_j (y, P_y model i's filtered estimate filled in with j's,
+    :func:`_pair_prior`):
 
     * ``MEAN_CORRECTION``: L_ij = log N(x̂ʲ_{k+1|N}; m_ij, S_ij);
     * ``BACKWARD_LIKELIHOOD``: L_ij = log ∫ N(h; m_ij, S_ij) N(h; x̂ʲ_{k+1|N}, Pʲ_{k+1|N}) / N(h; m⁰ʲ, S⁰ʲ) dh
@@ -458,45 +501,102 @@ def pair_loglik(
       Λ = (Pʲ_{k+1|N})⁻¹ − (S⁰ʲ)⁻¹, η = −(S⁰ʲ)⁻¹ r⁰ (r⁰ = wrap(m⁰ʲ − x̂ʲ_{k+1|N})), u = h − x̂ʲ_{k+1|N},
       A = S_ij⁻¹ + Λ, β = S_ij⁻¹ (m_ij − x̂ʲ_{k+1|N}) + η:
       L_ij = −½ log det S_ij − ½ log det A − ½ (m_ij − x̂)ᵀ S_ij⁻¹ (m_ij − x̂) + ½ βᵀ A⁻¹ β
-      (NaN when A is not positive definite)."""
-    J = X.shape[0]
+      (NaN when A, S_ij, S⁰ʲ or Pʲ_{k+1|N} is not positive definite: the column then takes Kim's).
+      Plain loops, Cholesky factors (:func:`_cholesky`)."""
+    J, n = X.shape
+    y = np.zeros(n)
+    Py = np.zeros((n, n))
+    C = np.zeros((n, n))
+    m = np.zeros(n)
+    r = np.zeros(n)
+    beta = np.zeros(n)
+    z = np.zeros(n)
+    S = np.zeros((n, n))
+    Si = np.zeros((n, n))
+    A = np.zeros((n, n))
+    LL = np.zeros((n, n))
+    T = np.zeros((n, n))
+    Lam = np.zeros((n, n))
+    eta = np.zeros(n)
     for j in range(J):
         sj = np.flatnonzero(own[j])
-        xs = Xs1[j][sj]
-        Lam = np.zeros((sj.shape[0], sj.shape[0]))
-        eta = np.zeros(sj.shape[0])
+        d = sj.shape[0]
+        Sd, Sid, Ad, LLd, Td, Lamd = (
+            S[:d, :d],
+            Si[:d, :d],
+            A[:d, :d],
+            LL[:d, :d],
+            T[:d, :d],
+            Lam[:d, :d],
+        )
+        ok = True
         if kind == BACKWARD_LIKELIHOOD:
-            Fj = np.ascontiguousarray(F[j][sj])
-            m0 = Fj @ X0[j] + b[j][sj]
-            S0 = Fj @ P0[j] @ Fj.T + np.ascontiguousarray(Q[j][sj][:, sj])
-            S0i = np.linalg.inv(0.5 * (S0 + S0.T))
-            Psj = np.ascontiguousarray(Ps1[j][sj][:, sj])
-            Lam = np.linalg.inv(0.5 * (Psj + Psj.T)) - S0i
-            Lam = 0.5 * (Lam + Lam.T)
-            eta = -(S0i @ _wrapped(m0 - xs, sj, angle))
+            # Λ = (Pʲ_{k+1|N})⁻¹ − (S⁰ʲ)⁻¹, η = −(S⁰ʲ)⁻¹ wrap(m⁰ʲ − x̂ʲ_{k+1|N})
+            _predict(j, sj, F, Q, b, X0[j], P0[j], m, Sd, C)
+            for p in range(d):
+                v = m[p] - Xs1[j, sj[p]]
+                r[p] = _wrap(v) if angle[sj[p]] else v
+            ok = not math.isnan(_cholesky(Sd, LLd))
+            if ok:
+                _inverse(LLd, Sid, Td)
+                for p in range(d):
+                    v = 0.0
+                    for q in range(d):
+                        v -= Sid[p, q] * r[q]
+                    eta[p] = v
+                for p in range(d):
+                    for q in range(d):
+                        Ad[p, q] = Ps1[j, sj[p], sj[q]]
+                ok = not math.isnan(_cholesky(Ad, LLd))
+            if ok:
+                _inverse(LLd, Lamd, Td)
+                for p in range(d):
+                    for q in range(d):
+                        Lamd[p, q] -= Sid[p, q]
         for i in range(J):
             L[i, j] = 0.0
             if not mu[i] * M[i, j] > 0.0:
                 continue
-            m, S = pair_prediction(i, j, X, P, F, Q, b, own, angle)
-            ld = _logdet_pd(S)
+            if not ok:
+                L[i, j] = math.nan
+                continue
+            _pair_prior(i, j, X, P, own, angle, y, Py)
+            _predict(j, sj, F, Q, b, y, Py, m, Sd, C)
+            ld = _cholesky(Sd, LLd)
             if math.isnan(ld):
                 L[i, j] = math.nan
                 continue
-            Si = np.linalg.inv(S)
+            _inverse(LLd, Sid, Td)
+            sign = 1.0 if kind == MEAN_CORRECTION else -1.0  # r = ±(x̂ʲ_{k+1|N} − m_ij)
+            for p in range(d):
+                v = sign * (Xs1[j, sj[p]] - m[p])
+                r[p] = _wrap(v) if angle[sj[p]] else v
+            q2 = 0.0
+            for p in range(d):
+                v = 0.0
+                for q in range(d):
+                    v += Sid[p, q] * r[q]
+                beta[p] = v + eta[p]
+                q2 += r[p] * v
             if kind == MEAN_CORRECTION:
-                r = _wrapped(xs - m, sj, angle)
-                L[i, j] = -0.5 * (r @ Si @ r + ld)
-            else:
-                r = _wrapped(m - xs, sj, angle)
-                A = Si + Lam
-                A = 0.5 * (A + A.T)
-                la = _logdet_pd(A)
-                if math.isnan(la):
-                    L[i, j] = math.nan
-                    continue
-                beta = Si @ r + eta
-                L[i, j] = -0.5 * (ld + la + r @ Si @ r) + 0.5 * (beta @ np.linalg.solve(A, beta))
+                L[i, j] = -0.5 * (q2 + ld)
+                continue
+            for p in range(d):
+                for q in range(d):
+                    Ad[p, q] = Sid[p, q] + Lamd[p, q]
+                for q in range(p):
+                    v = 0.5 * (Ad[p, q] + Ad[q, p])
+                    Ad[p, q] = v
+                    Ad[q, p] = v
+            la = _cholesky(Ad, LLd)
+            if math.isnan(la):
+                L[i, j] = math.nan
+                continue
+            _solve(LLd, beta[:d], z[:d])
+            bz = 0.0
+            for p in range(d):
+                bz += beta[p] * z[p]
+            L[i, j] = -0.5 * (ld + la + q2) + 0.5 * bz
 
 
 @njit(cache=True)
