@@ -433,6 +433,12 @@ def test_unknown_probabilities_code_is_an_error() -> None:
     with pytest.raises(ValueError, match='backward_likelihood'):
         probabilities_code('kims')
     assert probabilities_code('kim') == PROBABILITIES['kim']
+    J, n = 1, 1
+    v, m, c = np.ones(J), np.ones((J, n)), np.ones((J, n, n))
+    own, angle = np.ones((J, n), np.bool_), np.zeros(n, np.bool_)
+    args = (v, m, c, c, c, m, own, angle, np.eye(J), True, v, m, c, v.copy(), m.copy(), c.copy())
+    with pytest.raises(ValueError, match='unknown probabilities code'):
+        backward_step(*args, m.copy(), c.copy(), True, max(PROBABILITIES.values()) + 1)
 
 
 def test_cli_smooth_writes_both_contracts(tmp_path: Path) -> None:

@@ -70,8 +70,9 @@ as L_ij = its log (up to a term of j alone, :func:`pair_loglik`; :func:`correcte
   jump-linear smoothing application", IEEE Trans. IT 36 (1990) 836-847; R. E. Helmick, W. D. Blair & S. A.
   Hoffman, "Fixed-interval smoothing for Markovian switching systems", IEEE Trans. IT 41 (1995)
   1845-1855, whose mode weights take this likelihood from a backward IMM filter) recovered from the
-  RTS pass instead of run as a second filter.  What it approximates: the three densities are one
-  Gaussian each (the IMM's and Kim's collapse), and the backward likelihood is the same for every i;
+  RTS pass instead of run as a second filter.  What it approximates: the three densities (the pair
+  prediction, model j's smoothed density and its forward prior) are one Gaussian each (the IMM's and
+  Kim's collapse); where their ratio is not a proper Gaussian, the column j takes Kim's (L_·j = 0);
 * ``mean_correction``: L_ij = log N(x̂ʲ_{k+1|N}; m_ij, S_ij), the pair prediction's density at the
   smoothed mean: D. Barber's expectation correction with its mean approximation ("Expectation
   correction for smoothed inference in switching linear dynamical systems", JMLR 7 (2006) 2515-2540,
@@ -80,8 +81,8 @@ as L_ij = its log (up to a term of j alone, :func:`pair_loglik`; :func:`correcte
 
 Measured against the exact smoother of all 2^10 mode sequences (test_smooth.py): the smoothed
 probabilities within 0.139 (kim), 0.083 (mean_correction), 0.035 (backward_likelihood) of the exact.
-All three are Kim's with M = I (pairs (i, i) only).  With M = I (no switching) the pairs are only (i, i): each model's own RTS, and the mode
-probabilities are the final posterior at every step.
+With M = I (no switching) the pairs are only (i, i): each model's own RTS, and the mode probabilities
+are the final posterior at every step, with each of the three recursions.
 
 Static and floored banks (members that never interact): ``interact`` False, λ_{j|i} = δ_ij, each
 member its own RTS; the mode probabilities of a floored bank take the recursion above with the
@@ -625,9 +626,16 @@ def backward_step(
     """One step of the IMM fixed-interval smoother (the module docstring): from the filtered (μ, X, P)
     at k, the forward pass's F, Q, b (J, n, n / n) of k → k+1 and M (J, J), and the smoothed (ps1, Xs1,
     Ps1) at k+1, the smoothed (ps, Xs, Ps) at k.  ``interact`` False: every model its own (extended)
-    RTS (λ = I), the mode probabilities still by Kim's recursion with M."""
+    RTS (λ = I), the mode probabilities still by the recursion with M.  ``probabilities``: the backward
+    mode recursion's code (:data:`PROBABILITIES`; an unknown code is an error)."""
     J, n = X.shape
     lam = np.zeros((J, J))
+    if (
+        probabilities != KIM
+        and probabilities != MEAN_CORRECTION
+        and probabilities != BACKWARD_LIKELIHOOD
+    ):
+        raise ValueError('backward_step: unknown probabilities code (see smoother.PROBABILITIES)')
     if probabilities == KIM:
         backward_probabilities(mu, M, ps1, ps, lam)
     else:
