@@ -122,34 +122,9 @@ def backward_probabilities(
 ) -> None:
     """Kim's backward mode probabilities into ps (J,) and the backward transition into lam (J, J):
     ps_i = μ_i Σ_j M_ij ps1_j / c̄_j, c̄_j = Σ_i M_ij μ_i; lam[i, j] = μ_i M_ij ps1_j / c̄_j / ps_i
-    (a model of ps_i = 0 keeps lam[i, i] = 1)."""
+    (a model of ps_i = 0 keeps lam[i, i] = 1): :func:`corrected_probabilities` with L = 0."""
     J = mu.shape[0]
-    r = np.zeros(J)
-    for j in range(J):
-        c = 0.0
-        for i in range(J):
-            c += M[i, j] * mu[i]
-        r[j] = ps1[j] / c if c > 0.0 else 0.0
-    total = 0.0
-    for i in range(J):
-        s = 0.0
-        for j in range(J):
-            lam[i, j] = mu[i] * M[i, j] * r[j]
-            s += lam[i, j]
-        ps[i] = s
-        total += s
-        if s > 0.0:
-            for j in range(J):
-                lam[i, j] /= s
-        else:
-            for j in range(J):
-                lam[i, j] = 1.0 if i == j else 0.0
-    if total > 0.0:
-        for i in range(J):
-            ps[i] /= total
-    else:
-        for i in range(J):
-            ps[i] = ps1[i]
+    corrected_probabilities(mu, M, np.zeros((J, J)), ps1, ps, lam)
 
 
 @njit(cache=True)
@@ -378,60 +353,15 @@ def corrected_probabilities(
 
 
 @njit(cache=True)
-def _cholesky(A: np.ndarray, L: np.ndarray) -> float:
-    """A = L Lᵀ (L lower, d × d, into L); returns log det A, NaN when A is not positive definite."""
-    d = A.shape[0]
-    s = 0.0
-    for p in range(d):
-        for q in range(d):
-            L[p, q] = 0.0
-    for p in range(d):
-        for q in range(p + 1):
-            v = A[p, q]
-            for e in range(q):
-                v -= L[p, e] * L[q, e]
-            if p == q:
-                if not v > 0.0:
-                    return math.nan
-                L[p, p] = math.sqrt(v)
-                s += math.log(v)
-            else:
-                L[p, q] = v / L[q, q]
-    return s
-
-
-@njit(cache=True)
-def _inverse(L: np.ndarray, out: np.ndarray, T: np.ndarray) -> None:
-    """(L Lᵀ)⁻¹ = L⁻ᵀ L⁻¹ into out (T: scratch, d × d, gets L⁻¹)."""
-    d = L.shape[0]
-    for c in range(d):
-        for r in range(d):
-            v = 1.0 if r == c else 0.0
-            for e in range(r):
-                v -= L[r, e] * T[e, c]
-            T[r, c] = v / L[r, r]
+def _inverse(Linv: np.ndarray, out: np.ndarray) -> None:
+    """S⁻¹ = L⁻ᵀ L⁻¹ into out, from L⁻¹ (lower; :func:`kernel.cholesky_inverse`)."""
+    d = Linv.shape[0]
     for p in range(d):
         for q in range(d):
             v = 0.0
             for e in range(max(p, q), d):
-                v += T[e, p] * T[e, q]
+                v += Linv[e, p] * Linv[e, q]
             out[p, q] = v
-
-
-@njit(cache=True)
-def _solve(L: np.ndarray, v: np.ndarray, z: np.ndarray) -> None:
-    """z = (L Lᵀ)⁻¹ v."""
-    d = L.shape[0]
-    for r in range(d):
-        s = v[r]
-        for e in range(r):
-            s -= L[r, e] * z[e]
-        z[r] = s / L[r, r]
-    for r in range(d - 1, -1, -1):
-        s = z[r]
-        for e in range(r + 1, d):
-            s -= L[e, r] * z[e]
-        z[r] = s / L[r, r]
 
 
 @njit(cache=True)
@@ -503,7 +433,7 @@ def pair_loglik(
       A = S_ij⁻¹ + Λ, β = S_ij⁻¹ (m_ij − x̂ʲ_{k+1|N}) + η:
       L_ij = −½ log det S_ij − ½ log det A − ½ (m_ij − x̂)ᵀ S_ij⁻¹ (m_ij − x̂) + ½ βᵀ A⁻¹ β
       (NaN when A, S_ij, S⁰ʲ or Pʲ_{k+1|N} is not positive definite: the column then takes Kim's).
-      Plain loops, Cholesky factors (:func:`_cholesky`)."""
+      Plain loops, Cholesky factors (:func:`kernel.cholesky_inverse`)."""
     J, n = X.shape
     y = np.zeros(n)
     Py = np.zeros((n, n))
@@ -511,7 +441,6 @@ def pair_loglik(
     m = np.zeros(n)
     r = np.zeros(n)
     beta = np.zeros(n)
-    z = np.zeros(n)
     S = np.zeros((n, n))
     Si = np.zeros((n, n))
     A = np.zeros((n, n))
@@ -537,9 +466,9 @@ def pair_loglik(
             for p in range(d):
                 v = m[p] - Xs1[j, sj[p]]
                 r[p] = _wrap(v) if angle[sj[p]] else v
-            ok = not math.isnan(_cholesky(Sd, LLd))
+            ok = not math.isnan(kernel.cholesky_inverse(Sd, Td, LLd))
             if ok:
-                _inverse(LLd, Sid, Td)
+                _inverse(Td, Sid)
                 for p in range(d):
                     v = 0.0
                     for q in range(d):
@@ -548,9 +477,9 @@ def pair_loglik(
                 for p in range(d):
                     for q in range(d):
                         Ad[p, q] = Ps1[j, sj[p], sj[q]]
-                ok = not math.isnan(_cholesky(Ad, LLd))
+                ok = not math.isnan(kernel.cholesky_inverse(Ad, Td, LLd))
             if ok:
-                _inverse(LLd, Lamd, Td)
+                _inverse(Td, Lamd)
                 for p in range(d):
                     for q in range(d):
                         Lamd[p, q] -= Sid[p, q]
@@ -563,11 +492,11 @@ def pair_loglik(
                 continue
             _pair_prior(i, j, X, P, own, angle, y, Py)
             _predict(j, sj, F, Q, b, y, Py, m, Sd, C)
-            ld = _cholesky(Sd, LLd)
+            ld = kernel.cholesky_inverse(Sd, Td, LLd)
             if math.isnan(ld):
                 L[i, j] = math.nan
                 continue
-            _inverse(LLd, Sid, Td)
+            _inverse(Td, Sid)
             sign = 1.0 if kind == MEAN_CORRECTION else -1.0  # r = ±(x̂ʲ_{k+1|N} − m_ij)
             for p in range(d):
                 v = sign * (Xs1[j, sj[p]] - m[p])
@@ -589,14 +518,16 @@ def pair_loglik(
                     v = 0.5 * (Ad[p, q] + Ad[q, p])
                     Ad[p, q] = v
                     Ad[q, p] = v
-            la = _cholesky(Ad, LLd)
+            la = kernel.cholesky_inverse(Ad, Td, LLd)
             if math.isnan(la):
                 L[i, j] = math.nan
                 continue
-            _solve(LLd, beta[:d], z[:d])
-            bz = 0.0
+            bz = 0.0  # βᵀ A⁻¹ β = |L⁻¹ β|²
             for p in range(d):
-                bz += beta[p] * z[p]
+                v = 0.0
+                for q in range(p + 1):
+                    v += Td[p, q] * beta[q]
+                bz += v * v
             L[i, j] = -0.5 * (ld + la + q2) + 0.5 * bz
 
 
