@@ -17,7 +17,13 @@ from filterpy.kalman import rts_smoother
 
 from mm_estimator.cli.main import main
 from mm_estimator.config.params import load_config
-from mm_estimator.core.smoother import Transitions, backward_step, rts
+from mm_estimator.core.smoother import (
+    PROBABILITIES,
+    Transitions,
+    backward_step,
+    probabilities_code,
+    rts,
+)
 from mm_estimator.estimator.routing import Estimator
 from mm_estimator.io.bagio import iter_bag, open_reader
 from mm_estimator.offline.smooth import MIXED, smooth_replay
@@ -249,15 +255,22 @@ def _exact(cfg, t: np.ndarray, z: np.ndarray, R: float):  # type: ignore[no-unty
     return filt_p, smooth_p, mean, np.sqrt(var)
 
 
-def test_imm_smoother_against_exact_enumeration() -> None:
-    """J = 2, 10 steps: the IMM forward filter + Kim's backward pass against the exact smoother of all
-    1024 mode sequences.  The forward IMM is within 0.01 of the exact filter here.  Kim's backward pass
-    is not exact: it takes p(m_k | m_{k+1}, Z_1:N) as p(m_k | m_{k+1}, Z_1:k), dropping what the later
-    data say about m_k other than through m_{k+1}.  With two models that both explain these data (exact
-    p(agile) 0.35-0.45) that costs up to 0.14 (measured): tolerance 0.15 on the probabilities; the
-    smoothed probabilities must still be closer on average to the exact smoothed ones than the filtered
-    ones are, and the smoothed fused mean within 0.25 of the exact smoothed standard deviation
-    (measured 0.17)."""
+TOLERANCE = {'kim': 0.15, 'mean_correction': 0.1, 'backward_likelihood': 0.05}
+"""Of the smoothed probabilities against the exact ones (measured 0.139, 0.083, 0.035)."""
+
+
+@pytest.mark.parametrize('probabilities', list(PROBABILITIES))
+def test_imm_smoother_against_exact_enumeration(probabilities: str) -> None:
+    """J = 2, 10 steps: the IMM forward filter + each backward mode recursion against the exact smoother
+    of all 1024 mode sequences.  The forward IMM is within 0.01 of the exact filter here.  Kim's
+    recursion takes p(m_k | m_{k+1}, Z_1:N) as p(m_k | m_{k+1}, Z_1:k), dropping what the later data say
+    about m_k other than through m_{k+1}; with two models that both explain these data (exact p(agile)
+    0.35-0.45) that costs up to 0.14 (measured): tolerance 0.15.  The backward likelihood puts that
+    factor back, p(Z_{k+1:N} | m_k, m_{k+1}, Z_1:k), leaving only the one-Gaussian collapses of the
+    model-conditioned densities (measured 0.035: tolerance 0.05); the mean correction evaluates it at
+    the smoothed mean only (measured 0.083: tolerance 0.1).  Each: the smoothed probabilities closer on
+    average to the exact smoothed ones than the filtered ones are, and the smoothed fused mean within
+    0.25 of the exact smoothed standard deviation (measured 0.17, 0.14, 0.16)."""
     cfg = _config_text(TWO_MODELS)
     rng = np.random.default_rng(4)
     N = 10
@@ -305,6 +318,7 @@ def test_imm_smoother_against_exact_enumeration() -> None:
             tr.X0,
             tr.P0,
             MIXED,
+            PROBABILITIES[probabilities],
         )
         sp[k], sm[k] = ps, ps @ Xo
         ps1, Xs1, Ps1 = ps, Xo, Po
@@ -312,9 +326,13 @@ def test_imm_smoother_against_exact_enumeration() -> None:
     filt_err = np.abs(np.array(mus) - exact_f).max()
     smooth_err = np.abs(sp - exact_p).max()
     mean_err = float((np.abs(sm - exact_mean) / exact_sd).max())
-    print(f'filter {filt_err:.4f}, smoother {smooth_err:.4f}, mean {mean_err:.4f} sd')
+    print(
+        f'{probabilities}: filter {filt_err:.4f}, smoother {smooth_err:.4f} (mean'
+        f' {np.abs(sp - exact_p).mean():.4f}, filtered {np.abs(np.array(mus) - exact_p).mean():.4f}),'
+        f' mean {mean_err:.4f} sd'
+    )
     assert filt_err <= 0.01  # the IMM filter is near exact here
-    assert smooth_err <= 0.15, (smooth_err, filt_err)
+    assert smooth_err <= TOLERANCE[probabilities], (smooth_err, filt_err)
     # the smoothed probabilities are closer to the exact smoothed ones than the filtered ones are
     assert np.abs(sp - exact_p).mean() < np.abs(np.array(mus) - exact_p).mean()
     # the smoothed fused mean: within 0.25 of the exact smoothed standard deviation
@@ -385,11 +403,11 @@ def test_maneuver_smoothing_gains(params: str) -> None:
 def test_ugv_smoothed_probabilities() -> None:
     """ugv (imm, EKF members): smoothed position RMSE <= 70% of the filtered one, the smoothed slip
     probabilities closer to the truth (Brier score), and every switch found no later by the smoothed
-    probabilities with the held crossing (0.1 s above 0.5), the slip starts earlier.  By the first
-    crossing alone, the second slip start is found later after smoothing: the filtered crossing there
-    is one GNSS fix's spike (p(slip) 0.61 from the fix at 22.80 s; the wheel odometry at 22.85 and
-    22.90 s takes it back to 0.36 and 0.16; above 0.5 again from the fix at 23.20 s), which the
-    smoothed probability, rising steadily, does not have (README)."""
+    probabilities, by the first crossing of 0.5 (the issue's rule) and by the held crossing (0.1 s above
+    0.5); the slip starts earlier.  The second start's filtered first crossing is one GNSS fix's spike
+    (p(slip) 0.61 from the fix at 22.80 s, back to 0.36 and 0.16 by the wheel odometry, above 0.5 again
+    from the fix at 23.20 s): Kim's recursion alone found it 0.26 s later (README); the backward
+    likelihood (the default) finds it earlier."""
     cfg, res = _smoothed('ugv', 'ugv.yaml')
     s = res.summary()
     assert s['smoothed_position_rmse'] <= 0.7 * s['filtered_position_rmse']
@@ -400,13 +418,27 @@ def test_ugv_smoothed_probabilities() -> None:
     t = a['stamps'] * 1e-9
     df, ds = _switch_delays(pf, true, t), _switch_delays(ps, true, t)
     dfh, dsh = _switch_delays(pf, true, t, 0.1), _switch_delays(ps, true, t, 0.1)
+    print('ugv switch delays, first crossing', df, '->', ds, '; held', dfh, '->', dsh)
     assert len(df) == 4  # slip start, end, start, end
+    assert all(s_ <= f_ for s_, f_ in zip(ds, df))
     assert all(s_ <= f_ for s_, f_ in zip(dsh, dfh))
-    assert dsh[0] < dfh[0] and dsh[2] < dfh[2]  # the slip starts: earlier
-    assert ds[0] < df[0]
+    assert ds[0] < df[0] and ds[2] < df[2]  # the slip starts: earlier
+    assert dsh[0] < dfh[0] and dsh[2] < dfh[2]
     # the second start's first filtered crossing is a spike: it does not hold for 0.1 s
     assert df[2] < dfh[2] - 0.2
-    assert ds[2] == dsh[2]  # the smoothed crossing holds
+
+
+def test_unknown_probabilities_code_is_an_error() -> None:
+    """The backward mode recursion by name: an unknown name is an error naming the known ones."""
+    with pytest.raises(ValueError, match='backward_likelihood'):
+        probabilities_code('kims')
+    assert probabilities_code('kim') == PROBABILITIES['kim']
+    J, n = 1, 1
+    v, m, c = np.ones(J), np.ones((J, n)), np.ones((J, n, n))
+    own, angle = np.ones((J, n), np.bool_), np.zeros(n, np.bool_)
+    args = (v, m, c, c, c, m, own, angle, np.eye(J), True, v, m, c, v.copy(), m.copy(), c.copy())
+    with pytest.raises(ValueError, match='unknown probabilities code'):
+        backward_step(*args, m.copy(), c.copy(), True, max(PROBABILITIES.values()) + 1)
 
 
 def test_cli_smooth_writes_both_contracts(tmp_path: Path) -> None:

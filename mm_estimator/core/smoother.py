@@ -44,8 +44,45 @@ forward pass's transition of the step k → k+1:
 
 The approximation is Kim's: p(m_k = i | m_{k+1} = j, Z_1:N) ≈ p(m_k = i | m_{k+1} = j, Z_1:k) (exact when
 x_{k+1} given the modes summarises what Z_{k+1:N} says of m_k), and each model-conditioned density is one
-Gaussian.  With M = I (no switching) the pairs are only (i, i): each model's own RTS, and the mode
-probabilities are the final posterior at every step.
+Gaussian.
+
+**The backward mode recursions** (:data:`PROBABILITIES`; the code ``probabilities`` of
+:func:`backward_step`).  Exactly (the future depends on the past only through x_{k+1}, m_{k+1}):
+
+    p(m_k = i | m_{k+1} = j, Z_1:N) ∝ p(m_k = i | m_{k+1} = j, Z_1:k) · p(Z_{k+1:N} | m_k = i, m_{k+1} = j, Z_1:k)
+    p(Z_{k+1:N} | m_k = i, m_{k+1} = j, Z_1:k) = ∫ p(x_{k+1} | m_k = i, m_{k+1} = j, Z_1:k) p(Z_{k+1:N} | x_{k+1}, m_{k+1} = j) dx_{k+1}
+
+with p(m_k = i | m_{k+1} = j, Z_1:k) = μᵢ_k M_ij / c̄ⱼ.  Kim's recursion drops the second factor.  With it,
+as L_ij = its log (up to a term of j alone, :func:`pair_loglik`; :func:`corrected_probabilities`)::
+
+    p(m_k = i | m_{k+1} = j, Z_1:N) = μᵢ_k M_ij e^{L_ij} / Σ_l μˡ_k M_lj e^{L_lj}
+    p(m_k = i, m_{k+1} = j | Z_1:N) = that · p(m_{k+1} = j | Z_1:N),  p(m_k = i | Z_1:N) = Σⱼ of it,
+    λ_{j|i} = p(m_k = i, m_{k+1} = j | Z_1:N) / p(m_k = i | Z_1:N)
+
+* ``kim``: L = 0 (Kim 1994 above);
+* ``backward_likelihood`` (the default of replay --smooth): the pair's prediction
+  p(x_{k+1} | m_k = i, m_{k+1} = j, Z_1:k) ≈ N(m_ij, S_ij), Kim's pair prediction F_j y + b_j,
+  F_j P_y F_jᵀ + Q_j from model i's filtered estimate; the backward likelihood of model j by Bayes,
+  p(Z_{k+1:N} | x, m_{k+1} = j) ∝ p(x | m_{k+1} = j, Z_1:N) / p(x | m_{k+1} = j, Z_1:k), with the
+  smoothed N(x̂ʲ_{k+1|N}, Pʲ_{k+1|N}) over the forward pass's own prior of model j N(m⁰ʲ, S⁰ʲ) (the IMM
+  mixed x̂⁰ʲ, P⁰ʲ through model j): the backward (information) filter of the two-filter IMM smoothers
+  (H. A. P. Blom & Y. Bar-Shalom, "Time-reversion of a hybrid state stochastic difference system with a
+  jump-linear smoothing application", IEEE Trans. IT 36 (1990) 836-847; R. E. Helmick, W. D. Blair & S. A.
+  Hoffman, "Fixed-interval smoothing for Markovian switching systems", IEEE Trans. IT 41 (1995)
+  1845-1855, whose mode weights take this likelihood from a backward IMM filter) recovered from the
+  RTS pass instead of run as a second filter.  What it approximates: the three densities (the pair
+  prediction, model j's smoothed density and its forward prior) are one Gaussian each (the IMM's and
+  Kim's collapse); where their ratio is not a proper Gaussian, the column j takes Kim's (L_·j = 0);
+* ``mean_correction``: L_ij = log N(x̂ʲ_{k+1|N}; m_ij, S_ij), the pair prediction's density at the
+  smoothed mean: D. Barber's expectation correction with its mean approximation ("Expectation
+  correction for smoothed inference in switching linear dynamical systems", JMLR 7 (2006) 2515-2540,
+  p(m_k | m_{k+1}, Z_1:N) ≈ p(m_k | x_{k+1} = x̂ʲ_{k+1|N}, m_{k+1}, Z_1:k)).  It takes the smoothed mean
+  as exact: overconfident.
+
+Measured against the exact smoother of all 2^10 mode sequences (test_smooth.py): the smoothed
+probabilities within 0.139 (kim), 0.083 (mean_correction), 0.035 (backward_likelihood) of the exact.
+With M = I (no switching) the pairs are only (i, i): each model's own RTS, and the mode probabilities
+are the final posterior at every step, with each of the three recursions.
 
 Static and floored banks (members that never interact): ``interact`` False, λ_{j|i} = δ_ij, each
 member its own RTS; the mode probabilities of a floored bank take the recursion above with the
@@ -85,34 +122,44 @@ def backward_probabilities(
 ) -> None:
     """Kim's backward mode probabilities into ps (J,) and the backward transition into lam (J, J):
     ps_i = μ_i Σ_j M_ij ps1_j / c̄_j, c̄_j = Σ_i M_ij μ_i; lam[i, j] = μ_i M_ij ps1_j / c̄_j / ps_i
-    (a model of ps_i = 0 keeps lam[i, i] = 1)."""
+    (a model of ps_i = 0 keeps lam[i, i] = 1): :func:`corrected_probabilities` with L = 0."""
     J = mu.shape[0]
-    r = np.zeros(J)
-    for j in range(J):
-        c = 0.0
-        for i in range(J):
-            c += M[i, j] * mu[i]
-        r[j] = ps1[j] / c if c > 0.0 else 0.0
-    total = 0.0
-    for i in range(J):
-        s = 0.0
-        for j in range(J):
-            lam[i, j] = mu[i] * M[i, j] * r[j]
-            s += lam[i, j]
-        ps[i] = s
-        total += s
-        if s > 0.0:
-            for j in range(J):
-                lam[i, j] /= s
-        else:
-            for j in range(J):
-                lam[i, j] = 1.0 if i == j else 0.0
-    if total > 0.0:
-        for i in range(J):
-            ps[i] /= total
-    else:
-        for i in range(J):
-            ps[i] = ps1[i]
+    corrected_probabilities(mu, M, np.zeros((J, J)), ps1, ps, lam)
+
+
+@njit(cache=True)
+def _pair_prior(
+    i: int,
+    j: int,
+    X: np.ndarray,
+    P: np.ndarray,
+    own: np.ndarray,
+    angle: np.ndarray,
+    y: np.ndarray,
+    Py: np.ndarray,
+) -> None:
+    """The estimate at k that model j's dynamics start from in the pair (i, j), into y (n,), Py (n, n):
+    x̂ᵢ on i's states, x̂ʲ on the states only j has (zero cross-covariance), angles of i unwrapped about
+    j's (the forward pass's unbiased mixing)."""
+    n = X.shape[1]
+    for a in range(n):
+        y[a] = 0.0
+        for c in range(n):
+            Py[a, c] = 0.0
+    for a in range(n):
+        if own[i, a]:
+            v = X[i, a]
+            if angle[a] and own[j, a]:
+                v = X[j, a] + _wrap(X[i, a] - X[j, a])
+            y[a] = v
+        elif own[j, a]:
+            y[a] = X[j, a]
+    for a in range(n):
+        for c in range(n):
+            if own[i, a] and own[i, c]:
+                Py[a, c] = P[i, a, c]
+            elif (not own[i, a]) and (not own[i, c]) and own[j, a] and own[j, c]:
+                Py[a, c] = P[j, a, c]
 
 
 @njit(cache=True)
@@ -160,24 +207,7 @@ def pair_rts(
     L = W[o : o + d, :d]
     Linv = W[o + d : o + 2 * d, :d]
     Sinv = W[o + 2 * d : o + 3 * d, :d]
-    for a in range(n):
-        y[a] = 0.0
-        for c in range(n):
-            Py[a, c] = 0.0
-    for a in range(n):
-        if own[i, a]:
-            v = X[i, a]
-            if angle[a] and own[j, a]:
-                v = X[j, a] + _wrap(X[i, a] - X[j, a])
-            y[a] = v
-        elif own[j, a]:
-            y[a] = X[j, a]
-    for a in range(n):
-        for c in range(n):
-            if own[i, a] and own[i, c]:
-                Py[a, c] = P[i, a, c]
-            elif (not own[i, a]) and (not own[i, c]) and own[j, a] and own[j, c]:
-                Py[a, c] = P[j, a, c]
+    _pair_prior(i, j, X, P, own, angle, y, Py)
     # C = P_y Fᵀ restricted to j's columns (n, d); P⁻ = F C + Q (d, d)
     for a in range(n):
         for q in range(d):
@@ -245,6 +275,262 @@ def pair_rts(
             Po[a, c] = v
 
 
+KIM, MEAN_CORRECTION, BACKWARD_LIKELIHOOD = 0, 1, 2
+PROBABILITIES = {
+    'kim': KIM,
+    'mean_correction': MEAN_CORRECTION,
+    'backward_likelihood': BACKWARD_LIKELIHOOD,
+}
+"""The backward mode recursions (the module docstring), by name: the code :func:`backward_step` takes."""
+
+
+def probabilities_code(name: str) -> int:
+    """The code of a backward mode recursion by its name; an unknown name is an error."""
+    if name not in PROBABILITIES:
+        raise ValueError(
+            f'smoothing probabilities {name!r}: unknown, use one of {", ".join(PROBABILITIES)}'
+        )
+    return PROBABILITIES[name]
+
+
+@njit(cache=True)
+def corrected_probabilities(
+    mu: np.ndarray,
+    M: np.ndarray,
+    L: np.ndarray,
+    ps1: np.ndarray,
+    ps: np.ndarray,
+    lam: np.ndarray,
+) -> None:
+    """The backward mode probabilities with a pair log-likelihood L (J, J) of what the later data say of
+    m_k beyond m_{k+1}: p(m_k = i | m_{k+1} = j, Z_1:N) = μ_i M_ij e^{L_ij} / Σ_l μ_l M_lj e^{L_lj},
+    p(m_k = i, m_{k+1} = j | Z_1:N) = that · ps1_j, ps_i = Σ_j of it, lam[i, j] = it / ps_i.  A column
+    j with a non-finite L_ij (of a pair with μ_i M_ij > 0) takes L_·j = 0 there.  L = 0: Kim's
+    recursion (:func:`backward_probabilities`)."""
+    J = mu.shape[0]
+    w = np.zeros(J)
+    for i in range(J):
+        for j in range(J):
+            lam[i, j] = 0.0
+    for j in range(J):
+        top = -math.inf
+        finite = True
+        for i in range(J):
+            if mu[i] * M[i, j] > 0.0:
+                if not math.isfinite(L[i, j]):
+                    finite = False
+                elif L[i, j] > top:
+                    top = L[i, j]
+        c = 0.0
+        for i in range(J):
+            v = mu[i] * M[i, j]
+            if v > 0.0 and finite:
+                v *= math.exp(L[i, j] - top)
+            w[i] = v
+            c += v
+        if c > 0.0:
+            for i in range(J):
+                lam[i, j] = w[i] / c * ps1[j]
+    total = 0.0
+    for i in range(J):
+        s = 0.0
+        for j in range(J):
+            s += lam[i, j]
+        ps[i] = s
+        total += s
+        if s > 0.0:
+            for j in range(J):
+                lam[i, j] /= s
+        else:
+            for j in range(J):
+                lam[i, j] = 1.0 if i == j else 0.0
+    if total > 0.0:
+        for i in range(J):
+            ps[i] /= total
+    else:
+        for i in range(J):
+            ps[i] = ps1[i]
+
+
+@njit(cache=True)
+def _inverse(Linv: np.ndarray, out: np.ndarray) -> None:
+    """S⁻¹ = L⁻ᵀ L⁻¹ into out, from L⁻¹ (lower; :func:`kernel.cholesky_inverse`)."""
+    d = Linv.shape[0]
+    for p in range(d):
+        for q in range(d):
+            v = 0.0
+            for e in range(max(p, q), d):
+                v += Linv[e, p] * Linv[e, q]
+            out[p, q] = v
+
+
+@njit(cache=True)
+def _predict(
+    j: int,
+    sj: np.ndarray,
+    F: np.ndarray,
+    Q: np.ndarray,
+    b: np.ndarray,
+    x: np.ndarray,
+    Px: np.ndarray,
+    m: np.ndarray,
+    S: np.ndarray,
+    C: np.ndarray,
+) -> None:
+    """Model j's prediction of (x, Px) on its states sj: m = F_j x + b_j, S = F_j Px F_jᵀ + Q_j
+    (C: scratch, n × d)."""
+    n = x.shape[0]
+    d = sj.shape[0]
+    for p in range(d):
+        v = b[j, sj[p]]
+        for e in range(n):
+            v += F[j, sj[p], e] * x[e]
+        m[p] = v
+    for e in range(n):
+        for q in range(d):
+            v = 0.0
+            for c in range(n):
+                v += Px[e, c] * F[j, sj[q], c]
+            C[e, q] = v
+    for p in range(d):
+        for q in range(p + 1):
+            v = Q[j, sj[p], sj[q]]
+            for e in range(n):
+                v += F[j, sj[p], e] * C[e, q]
+            S[p, q] = v
+    for p in range(d):
+        for q in range(p + 1, d):
+            S[p, q] = S[q, p]
+
+
+@njit(cache=True)
+def pair_loglik(
+    X: np.ndarray,
+    P: np.ndarray,
+    F: np.ndarray,
+    Q: np.ndarray,
+    b: np.ndarray,
+    own: np.ndarray,
+    angle: np.ndarray,
+    mu: np.ndarray,
+    M: np.ndarray,
+    Xs1: np.ndarray,
+    Ps1: np.ndarray,
+    X0: np.ndarray,
+    P0: np.ndarray,
+    kind: int,
+    L: np.ndarray,
+) -> None:
+    """The pair log-likelihoods L (J, J) of :func:`corrected_probabilities` (the module docstring), up to
+    a term of j alone; pairs of μ_i M_ij = 0 are left 0.  With Kim's pair prediction on j's states,
+    m_ij = F_j y + b_j, S_ij = F_j P_y F_jᵀ + Q_j (y, P_y model i's filtered estimate filled in with j's,
+    :func:`_pair_prior`):
+
+    * ``MEAN_CORRECTION``: L_ij = log N(x̂ʲ_{k+1|N}; m_ij, S_ij);
+    * ``BACKWARD_LIKELIHOOD``: L_ij = log ∫ N(h; m_ij, S_ij) N(h; x̂ʲ_{k+1|N}, Pʲ_{k+1|N}) / N(h; m⁰ʲ, S⁰ʲ) dh
+      with m⁰ʲ, S⁰ʲ the forward pass's prior of model j (F_j x̂⁰ʲ + b_j, F_j P⁰ʲ F_jᵀ + Q_j): with
+      Λ = (Pʲ_{k+1|N})⁻¹ − (S⁰ʲ)⁻¹, η = −(S⁰ʲ)⁻¹ r⁰ (r⁰ = wrap(m⁰ʲ − x̂ʲ_{k+1|N})), u = h − x̂ʲ_{k+1|N},
+      A = S_ij⁻¹ + Λ, β = S_ij⁻¹ (m_ij − x̂ʲ_{k+1|N}) + η:
+      L_ij = −½ log det S_ij − ½ log det A − ½ (m_ij − x̂)ᵀ S_ij⁻¹ (m_ij − x̂) + ½ βᵀ A⁻¹ β
+      (NaN when A, S_ij, S⁰ʲ or Pʲ_{k+1|N} is not positive definite: the column then takes Kim's).
+      Plain loops, Cholesky factors (:func:`kernel.cholesky_inverse`)."""
+    J, n = X.shape
+    y = np.zeros(n)
+    Py = np.zeros((n, n))
+    C = np.zeros((n, n))
+    m = np.zeros(n)
+    r = np.zeros(n)
+    beta = np.zeros(n)
+    S = np.zeros((n, n))
+    Si = np.zeros((n, n))
+    A = np.zeros((n, n))
+    LL = np.zeros((n, n))
+    T = np.zeros((n, n))
+    Lam = np.zeros((n, n))
+    eta = np.zeros(n)
+    for j in range(J):
+        sj = np.flatnonzero(own[j])
+        d = sj.shape[0]
+        Sd, Sid, Ad, LLd, Td, Lamd = (
+            S[:d, :d],
+            Si[:d, :d],
+            A[:d, :d],
+            LL[:d, :d],
+            T[:d, :d],
+            Lam[:d, :d],
+        )
+        ok = True
+        if kind == BACKWARD_LIKELIHOOD:
+            # Λ = (Pʲ_{k+1|N})⁻¹ − (S⁰ʲ)⁻¹, η = −(S⁰ʲ)⁻¹ wrap(m⁰ʲ − x̂ʲ_{k+1|N})
+            _predict(j, sj, F, Q, b, X0[j], P0[j], m, Sd, C)
+            for p in range(d):
+                v = m[p] - Xs1[j, sj[p]]
+                r[p] = _wrap(v) if angle[sj[p]] else v
+            ok = not math.isnan(kernel.cholesky_inverse(Sd, Td, LLd))
+            if ok:
+                _inverse(Td, Sid)
+                for p in range(d):
+                    v = 0.0
+                    for q in range(d):
+                        v -= Sid[p, q] * r[q]
+                    eta[p] = v
+                for p in range(d):
+                    for q in range(d):
+                        Ad[p, q] = Ps1[j, sj[p], sj[q]]
+                ok = not math.isnan(kernel.cholesky_inverse(Ad, Td, LLd))
+            if ok:
+                _inverse(Td, Lamd)
+                for p in range(d):
+                    for q in range(d):
+                        Lamd[p, q] -= Sid[p, q]
+        for i in range(J):
+            L[i, j] = 0.0
+            if not mu[i] * M[i, j] > 0.0:
+                continue
+            if not ok:
+                L[i, j] = math.nan
+                continue
+            _pair_prior(i, j, X, P, own, angle, y, Py)
+            _predict(j, sj, F, Q, b, y, Py, m, Sd, C)
+            ld = kernel.cholesky_inverse(Sd, Td, LLd)
+            if math.isnan(ld):
+                L[i, j] = math.nan
+                continue
+            _inverse(Td, Sid)
+            sign = 1.0 if kind == MEAN_CORRECTION else -1.0  # r = ±(x̂ʲ_{k+1|N} − m_ij)
+            for p in range(d):
+                v = sign * (Xs1[j, sj[p]] - m[p])
+                r[p] = _wrap(v) if angle[sj[p]] else v
+            q2 = 0.0
+            for p in range(d):
+                v = 0.0
+                for q in range(d):
+                    v += Sid[p, q] * r[q]
+                beta[p] = v + eta[p]
+                q2 += r[p] * v
+            if kind == MEAN_CORRECTION:
+                L[i, j] = -0.5 * (q2 + ld)
+                continue
+            for p in range(d):
+                for q in range(d):
+                    Ad[p, q] = Sid[p, q] + Lamd[p, q]
+                for q in range(p):
+                    v = 0.5 * (Ad[p, q] + Ad[q, p])
+                    Ad[p, q] = v
+                    Ad[q, p] = v
+            la = kernel.cholesky_inverse(Ad, Td, LLd)
+            if math.isnan(la):
+                L[i, j] = math.nan
+                continue
+            bz = 0.0  # βᵀ A⁻¹ β = |L⁻¹ β|²
+            for p in range(d):
+                v = 0.0
+                for q in range(p + 1):
+                    v += Td[p, q] * beta[q]
+                bz += v * v
+            L[i, j] = -0.5 * (ld + la + q2) + 0.5 * bz
+
+
 @njit(cache=True)
 def backward_step(
     mu: np.ndarray,
@@ -266,14 +552,27 @@ def backward_step(
     X0: np.ndarray,
     P0: np.ndarray,
     mixed: bool,
+    probabilities: int,
 ) -> None:
     """One step of the IMM fixed-interval smoother (the module docstring): from the filtered (μ, X, P)
     at k, the forward pass's F, Q, b (J, n, n / n) of k → k+1 and M (J, J), and the smoothed (ps1, Xs1,
     Ps1) at k+1, the smoothed (ps, Xs, Ps) at k.  ``interact`` False: every model its own (extended)
-    RTS (λ = I), the mode probabilities still by Kim's recursion with M."""
+    RTS (λ = I), the mode probabilities still by the recursion with M.  ``probabilities``: the backward
+    mode recursion's code (:data:`PROBABILITIES`; an unknown code is an error)."""
     J, n = X.shape
     lam = np.zeros((J, J))
-    backward_probabilities(mu, M, ps1, ps, lam)
+    if (
+        probabilities != KIM
+        and probabilities != MEAN_CORRECTION
+        and probabilities != BACKWARD_LIKELIHOOD
+    ):
+        raise ValueError('backward_step: unknown probabilities code (see smoother.PROBABILITIES)')
+    if probabilities == KIM:
+        backward_probabilities(mu, M, ps1, ps, lam)
+    else:
+        L = np.zeros((J, J))
+        pair_loglik(X, P, F, Q, b, own, angle, mu, M, Xs1, Ps1, X0, P0, probabilities, L)
+        corrected_probabilities(mu, M, L, ps1, ps, lam)
     xo = np.zeros(n)
     Po = np.zeros((n, n))
     XP = np.zeros((J, n))
@@ -486,6 +785,7 @@ def backward_linear(
     angles: np.ndarray,
     interact: bool,
     mixed: bool,
+    probabilities: int,
     final: np.ndarray,
     use_final: bool,
     nf: int,
@@ -557,6 +857,7 @@ def backward_linear(
                 X0,
                 P0,
                 mixed,
+                probabilities,
             )
         if use_final:
             ps[:] = final
