@@ -386,18 +386,22 @@ def _predict(
         for e in range(n):
             v += F[j, sj[p], e] * x[e]
         m[p] = v
-    for e in range(n):
+    for e in range(n):  # C = Px F_jᵀ (on j's rows), as independent sums over c (no dependent chain)
         for q in range(d):
-            v = 0.0
-            for c in range(n):
-                v += Px[e, c] * F[j, sj[q], c]
-            C[e, q] = v
-    for p in range(d):
+            C[e, q] = 0.0
+        for c in range(n):
+            pec = Px[e, c]
+            if pec != 0.0:
+                for q in range(d):
+                    C[e, q] += pec * F[j, sj[q], c]
+    for p in range(d):  # S = Q_j + F_j C, lower triangle
         for q in range(p + 1):
-            v = Q[j, sj[p], sj[q]]
-            for e in range(n):
-                v += F[j, sj[p], e] * C[e, q]
-            S[p, q] = v
+            S[p, q] = Q[j, sj[p], sj[q]]
+        for e in range(n):
+            f = F[j, sj[p], e]
+            if f != 0.0:
+                for q in range(p + 1):
+                    S[p, q] += f * C[e, q]
     for p in range(d):
         for q in range(p + 1, d):
             S[p, q] = S[q, p]
