@@ -35,6 +35,7 @@ from mm_estimator.estimator.streams import (
 )
 from mm_estimator.io.batch_readers import BatchRead, batch_reader
 from mm_estimator.io.cdr import OK, REASONS, Decoded, decode
+from mm_estimator.io.member_step import PARTIAL, MemberStep, row_spec
 
 if TYPE_CHECKING:
     from mm_estimator.estimator.routing import Estimator
@@ -79,12 +80,73 @@ class MergedPath:
         self.names = [s.cfg.name for s in streams]
         self.layouts = [bank._as_layout(s.idx) for s in streams]
         self.gid_of = {id(s): g for g, s in enumerate(streams)}
+        self.compiled: dict[str, MemberStep] = {}
+        """The topics whose messages one compiled call reads and steps (:mod:`mm_estimator.io.member_step`):
+        every stream of the topic read by :func:`~mm_estimator.io.member_step.row_spec`."""
+        for topic, gs in self.topic_streams.items():
+            specs = [row_spec(self.streams[g].reader) for g in gs.tolist()]
+            if all(sp is not None for sp in specs):
+                ss = [self.streams[g] for g in gs.tolist()]
+                self.compiled[topic] = MemberStep(
+                    est.topic_types[topic], self.run, ss, gs.tolist(),
+                    [self.layouts[g] for g in gs.tolist()], specs,  # type: ignore[arg-type]
+                    [(s.cfg.frame_id, frame_of(s.cfg)[1]) for s in ss],
+                )  # fmt: skip
 
     def handle_raw(self, topic: str, raw: bytes) -> list[Processed]:
         """:meth:`Estimator.handle_raw <mm_estimator.estimator.routing.Estimator.handle_raw>` of one
         serialised message of a topic in :attr:`topic_streams` (the node's per-message path of
-        EKF-member banks): the same measurements processed, counted and rejected, to rounding."""
-        return self.handle_decoded(topic, decode(self.est.topic_types[topic], (raw,)), 0)
+        EKF-member banks): the same measurements processed, counted and rejected, to rounding.  A topic
+        in :attr:`compiled` goes through its one compiled call first; a message it does not take (SLOW)
+        through :meth:`handle_decoded`, whose noise it then remembers."""
+        fast = self.compiled.get(topic)
+        if fast is not None and self.est.set_pose_ns is None:
+            got = fast.step(raw)
+            if got is not None:
+                return self._fast(fast, *got)
+        d = decode(self.est.topic_types[topic], (raw,))
+        out = self.handle_decoded(topic, d, 0)
+        if fast is not None and d.status[0] == OK:
+            fast.remember(d.values[0])
+        return out
+
+    def _fast(self, fast: MemberStep, outs: np.ndarray, count: int, t: int) -> list[Processed]:
+        """The Processed of a message stepped by :meth:`MemberStep.step`, its streams counted; after a
+        PARTIAL step, the row that stopped the run and the next ones as :meth:`handle_decoded` goes on."""
+        J, nf = self.bank.J, self.bank.nf
+        o = J + nf
+        out: list[Processed] = []
+        for r, stream in enumerate(fast.streams):
+            counts = stream.counts
+            counts.received += 1
+            if r >= count:
+                continue
+            counts.processed += 1
+            counts.last_stamp_ns = t
+            block, m = outs[r], fast.ms[r]
+            out.append(
+                Processed(
+                    t,
+                    stream.cfg.name,
+                    'updated',
+                    block[:J],
+                    block[J:o],
+                    block[o : o + nf * nf].reshape(nf, nf),
+                    StepResult.from_block('updated', block[: out_size(J, nf, m)], J, m, nf),
+                )
+            )
+        if fast.code == PARTIAL:
+            ms = [
+                Measurement(
+                    stream, t, fast.Z[r, : fast.ms[r]].copy(),
+                    fast.R[r, : fast.ms[r] ** 2].reshape(fast.ms[r], fast.ms[r]).copy(),
+                )  # fmt: skip
+                for r, stream in enumerate(fast.streams)
+                if r >= count
+            ]
+            out += self.est.apply(ms[0])
+            out += self._measurements(ms[1:])
+        return out
 
     def handle_decoded(self, topic: str, d: Decoded, k: int) -> list[Processed]:
         """Message k of a decoded batch of a topic in :attr:`topic_streams`: its measurements read by
@@ -105,6 +167,12 @@ class MergedPath:
             lambda child: d.child_frame_id(k) if child else d.frame_id(k),
             d.values[k],
         )
+        return self._measurements(ms)
+
+    def _measurements(self, ms: Sequence[Measurement]) -> list[Processed]:
+        """A message's measurements (read and counted) through :meth:`_step_rows` and
+        :meth:`Estimator.apply` (:meth:`handle_decoded`)."""
+        est = self.est
         out: list[Processed] = []
         i = 0
         while i < len(ms):
