@@ -1,9 +1,10 @@
 """The node's in-process per-message cost for banks of omnidirectional EKF members (the converted
 robot_localization Jackal file, J = 1, and J = 3: RL's model, a stationary one and an agile one with
 twice the process noise, mode floored): each CDR message of bags/jackal/test2.bag through
-the node's per-message path of EKF-member banks (``MergedPath.handle_raw``: decode, the vectorised
-readers, the message's rows stepped by one compiled ``run_rows`` call, the fusion) and, side by side,
-the general path ``Estimator.handle_raw`` (decode, the readers, every measurement the message feeds,
+the node's per-message path of EKF-member banks (``MergedPath.handle_raw``: one compiled call,
+``mm_estimator.io.member_step``: decode, the rows, the checks, ``run_rows``), beside it the previous
+member path (the same with ``MergedPath.compiled`` emptied: decode, the streams' Python readers, the
+message's rows stepped by one compiled ``run_rows`` call, Python results) and the general path ``Estimator.handle_raw`` (decode, the readers, every measurement the message feeds,
 the bank step, the fusion): what the node does per message before encoding and publishing, CPU µs
 per message by topic (mean and p99; an Imu message feeds three measurements).  Beside it, the batched replay's CPU
 per measurement on the same bag in the same run.  Prints the figures; asserts nothing.
@@ -64,14 +65,19 @@ def messages(cfg) -> list[tuple[str, bytes]]:
     ]
 
 
-def handler(cfg, member: bool):
+def handler(cfg, member: str):
     """A fresh estimator's per-message entry: the node's path of EKF-member banks
-    (MergedPath.handle_raw) or the general path (Estimator.handle_raw)."""
+    (MergedPath.handle_raw; 'compiled': with its one compiled call, 'rows': without it) or the general
+    path ('general', Estimator.handle_raw)."""
     est = Estimator(cfg)
-    if not member:
+    if member == 'general':
         return est.handle_raw
     path = est.merged_path()
     assert path is not None
+    if member == 'rows':
+        path.compiled.clear()
+    else:
+        assert path.compiled
     return lambda topic, raw: (
         path.handle_raw(topic, raw) if topic in path.topic_streams else est.handle_raw(topic, raw)
     )
@@ -82,6 +88,7 @@ KERNEL = [0.0]
 
 
 def _timed_run_rows():
+    """run_rows timed; the compiled per-message call has it inside (not timed apart)."""
     real = member_run.run_rows
 
     def timed(*args):
@@ -93,8 +100,8 @@ def _timed_run_rows():
     return timed
 
 
-def per_message(cfg, msgs, member: bool) -> tuple[dict[str, np.ndarray], dict[str, float]]:
-    """CPU µs per message by topic, and (member path) the mean µs of those in the compiled run."""
+def per_message(cfg, msgs, member: str) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """CPU µs per message by topic, and (previous member path) the mean µs of those in run_rows."""
     handle = handler(cfg, member)
     for topic, raw in msgs[:200]:  # start-up: compiled code loaded
         handle(topic, raw)
@@ -118,14 +125,17 @@ def run() -> None:
     member_run.run_rows = _timed_run_rows()
     for name, cfg in configs().items():
         msgs = messages(cfg)
-        general, _ = per_message(cfg, msgs, member=False)
-        member, kernel = per_message(cfg, msgs, member=True)
+        general, _ = per_message(cfg, msgs, member='general')
+        rows, kernel = per_message(cfg, msgs, member='rows')
+        compiled, _ = per_message(cfg, msgs, member='compiled')
         for topic, us in general.items():
-            new = member[topic]
-            print(f'{name}: {topic}: {len(us)} messages, member path {new.mean():.0f} us per message '
-                  f'(p99 {np.percentile(new, 99):.0f} us; of which the compiled run_rows '
+            new, old = compiled[topic], rows[topic]
+            print(f'{name}: {topic}: {len(us)} messages, compiled member path {new.mean():.1f} us per '
+                  f'message (p99 {np.percentile(new, 99):.0f} us), previous member path '
+                  f'{old.mean():.0f} us (p99 {np.percentile(old, 99):.0f} us; of which run_rows '
                   f'{kernel[topic]:.0f} us), general path {us.mean():.0f} us '
-                  f'(p99 {np.percentile(us, 99):.0f} us): {us.mean() / new.mean():.1f}x')  # fmt: skip
+                  f'(p99 {np.percentile(us, 99):.0f} us): {old.mean() / new.mean():.1f}x and '
+                  f'{us.mean() / new.mean():.1f}x')  # fmt: skip
         replay(BAG, cfg)
         t0 = time.process_time()
         n = replay(BAG, cfg).processed

@@ -24,6 +24,7 @@ from mm_estimator.estimator.routing import Estimator
 from mm_estimator.estimator.streams import MixedBatch, Processed, StepBatch
 from mm_estimator.io.bagio import stream_batches
 from mm_estimator.io.batch_readers import batch_reader
+from mm_estimator.io.member_step import FAST
 from mm_estimator.io.message_types import message_type
 from mm_estimator.io.messages import BadMessage
 from mm_estimator.offline.replay import decoded_runs, merged_runs, replay
@@ -267,17 +268,22 @@ def _same_counts(a: Estimator, b: Estimator) -> None:
     assert a.corrupt == b.corrupt
 
 
+@pytest.mark.parametrize('path', ['rows', 'compiled'])
 @pytest.mark.parametrize('j3', [False, True])
 def test_per_message_member_path_equals_general(
-    rl_params: Path, j3: bool, monkeypatch: pytest.MonkeyPatch
+    rl_params: Path, j3: bool, path: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """The node's per-message path of EKF-member banks (MergedPath.handle_raw: one CDR message, its
-    rows through the compiled run) gives what Estimator.handle_raw gives for every message of the
+    """The node's per-message path of EKF-member banks (MergedPath.handle_raw: one CDR message; 'rows':
+    the streams' readers, its rows through the compiled run; 'compiled': the message in one compiled
+    call, mm_estimator.io.member_step) gives what Estimator.handle_raw gives for every message of the
     bag, at J = 1 and J = 3; truncated buffers are counted as corrupt alike."""
     cfg = _j3(rl_params) if j3 else parse_config(load_params_file(rl_params))
     a, b = Estimator(cfg), Estimator(cfg)
     merged = a.merged_path()
     assert merged is not None and set(merged.topic_streams) == set(a.topic_types)
+    assert set(merged.compiled) == set(a.topic_types)
+    if path == 'rows':
+        merged.compiled.clear()
     msgs = [
         (c.topics[k], raw)
         for c in stream_batches(JACKAL, a.topic_types)
@@ -288,10 +294,16 @@ def test_per_message_member_path_equals_general(
     rows = _spy(monkeypatch)
     got_a: list[Processed] = []
     got_b: list[Processed] = []
+    fast = 0
     for topic, raw in msgs:
         got_a += merged.handle_raw(topic, raw)
         got_b += b.handle_raw(topic, raw)
-    assert len(got_a) > 10000 and sum(rows) > 0.9 * len(got_a)  # the compiled runs did them
+        fast += path == 'compiled' and merged.compiled[topic].code == FAST
+    assert len(got_a) > 10000
+    if path == 'rows':
+        assert sum(rows) > 0.9 * len(got_a)  # the compiled runs did them
+    else:
+        assert fast > 0.99 * len(msgs) and not rows  # one compiled call a message did them
     _same(got_a, got_b)
     _same_counts(a, b)
     assert a.corrupt > 5

@@ -59,8 +59,8 @@ SPEC = (
 KIND, M_IN, M_OUT, Q0, OCOV, V0, ORIENT, GRAV, NANG, NKEEP, FRAME, CHILD, COV_LO, COV_HI = range(
     len(SPEC)
 )
-WIDTH = 8
-"""Rows a stream may have (the Imu's 3, a pose's 6, two_d_mode's added zeros)."""
+WIDTH = 16
+"""Rows a stream may have (an Odometry's 12, two_d_mode's added zeros)."""
 
 
 @njit(cache=True)
