@@ -138,7 +138,9 @@ class MergedPath:
         if fast.code == PARTIAL:
             ms = [
                 Measurement(
-                    stream, t, fast.Z[r, : fast.ms[r]].copy(),
+                    stream,
+                    t,
+                    fast.Z[r, : fast.ms[r]].copy(),
                     fast.R[r, : fast.ms[r] ** 2].reshape(fast.ms[r], fast.ms[r]).copy(),
                 )  # fmt: skip
                 for r, stream in enumerate(fast.streams)

@@ -223,7 +223,9 @@ def row_spec(reader: Any) -> tuple[np.ndarray, ...] | None:
         ints[NANG] = len(inner._angles)
         for a, (i, q0, k) in enumerate(inner._angles):
             ang[a] = (i, q0, k)
-    except AttributeError:  # a reader whose attributes are not the ones read here: the general path
+    except (
+        AttributeError
+    ):  # a reader whose attributes are not the ones read here: the general path
         return None
     return ints, cols, ang, comp, keep, R_bs
 
