@@ -253,8 +253,8 @@ def member_message(
     stamps: np.ndarray,
     Z: np.ndarray,
     R: np.ndarray,
-    bank: tuple,  # type: ignore[type-arg]
-    streams: tuple,  # type: ignore[type-arg]
+    bank: tuple,
+    streams: tuple,
     prob: np.ndarray,
     floor: float,
     imm: bool,
