@@ -10,7 +10,9 @@ signature the bank, the EKF members, the CDR decoder and the node's raw path use
 * ``linear``: :mod:`mm_estimator.core.kernel` (the linear bank's step and run, predict, fuse, ...);
 * ``ekf``: :mod:`mm_estimator.core.ekf_kernel` (EKF members, and the bank step of linear and EKF members);
 * ``cdr``: :mod:`mm_estimator.io.cdr` (the CDR decoder);
-* ``raw``: :mod:`mm_estimator.io.raw_step` (the node's per-message path: decode, step, encode).
+* ``raw``: :mod:`mm_estimator.io.raw_step` (the node's per-message path: decode, step, encode);
+* ``member``: :mod:`mm_estimator.io.member_step` (the node's per-message path of EKF-member banks and
+  the vectorised readers' rows).
 
 :func:`cold` tells, before anything is compiled, which groups' caches are missing or stale (numba's cache
 index of the group's entry point is absent, of another numba version, or older than its source), so that
@@ -32,11 +34,12 @@ from mm_estimator.core import kernel as k
 from mm_estimator.core.bank import FilterBank
 from mm_estimator.core.kinds import KINDS, build_model
 from mm_estimator.core.member_bank import AugmentedBank
+from mm_estimator.core.member_run import MemberRun
 from mm_estimator.core.model_kinds import constant_turn_model, unicycle_model
 from mm_estimator.core.nonlinear import EKFMember, NonlinearModel, member_rows
-from mm_estimator.io import cdr, raw_step
+from mm_estimator.io import cdr, member_step, raw_step
 
-COMPILE_SECONDS = {'linear': 17, 'ekf': 10, 'cdr': 3, 'raw': 8}
+COMPILE_SECONDS = {'linear': 17, 'ekf': 10, 'cdr': 3, 'raw': 8, 'member': 30}
 """About how long each group takes to compile from an empty cache on a quiet 2-core machine: 38 s for the
 four (README, "Compilation"), split as measured here under load (104, 64, 16 and 51 s at a load of 6.5);
 the line adds those of the cold groups."""
@@ -156,11 +159,47 @@ def warm_raw() -> None:
     )  # fmt: skip
 
 
+def warm_member() -> None:
+    """:func:`~mm_estimator.io.member_step.member_message` as :class:`~mm_estimator.io.member_step.MemberStep`
+    calls it (banks with and without linear models, floored and imm), and its rows' reader."""
+    uni = unicycle_model('u', [0.1, 0.1]).with_initial(np.zeros(5), np.eye(5), False)
+    turn = constant_turn_model('t', ('x', 'y'), 0.1, 0.01).with_initial(
+        np.zeros(5), np.eye(5), False
+    )
+    cv = build_model('cv', 'constant_velocity', {'axes': ('x', 'y'), 'q': 0.1})
+    cv = cv.with_initial(np.zeros(4), np.eye(4), False)
+    M = np.array([[0.9, 0.1], [0.1, 0.9]])
+    spec = np.zeros((1, member_step.O_WANT + 1), np.int64)
+    for models in ((cv, uni), (uni, turn)):
+        bank = AugmentedBank(models, np.full(2, 0.5), ('x', 'y', 'yaw'), 'floored', 0.01, M)
+        p = bank.packing
+        assert p is not None
+        run = MemberRun(bank, [bank._as_layout(bank.measurement_indices(['x', 'y']))], [None],
+                        [0.0], [None])  # fmt: skip
+        linear = (
+            (bank.inner._x, bank.inner._P, bank.inner._ints, bank.inner._reals)
+            if bank.inner is not None
+            else p._no_linear
+        )
+        tail = (p._EX, p._EP, p._ekind, p._eints, p._epar, p._eang, p._which, p._dims, p._uslots,
+                p._local_flat, p._fterms, p._fcoefs, p._fcount, p._unwrap, p._fangles)  # fmt: skip
+        for imm in (False, True):
+            member_step.member_message(
+                np.frombuffer(bytes(48), np.uint8), 1, np.zeros(0, np.int64),
+                np.zeros(0, np.int64), np.zeros((1, 3)), spec,
+                np.zeros((1, member_step.F_R + run.mmax**2)), np.zeros((1, run.mmax)),
+                np.zeros((1, run.mmax**2)), linear + tail, run._streams, np.full(2, 0.5), 0.01,
+                imm, np.zeros((1, 4)), -1, np.empty((1, run.width)),
+            )  # fmt: skip
+    member_step.read_rows(np.zeros((2, 3)), np.zeros(member_step.O_WANT, np.int64), np.zeros(9))
+
+
 GROUPS: dict[str, tuple[Callable[[], None], Any]] = {
     'linear': (warm_linear, k.step),
     'ekf': (warm_ekf, ek.bank_step),
     'cdr': (warm_cdr, cdr.decode_into),
     'raw': (warm_raw, raw_step.raw_step),
+    'member': (warm_member, member_step.member_message),
 }
 """Group -> (its warm-up, the compiled entry point whose cache index tells whether the group is cached)."""
 
@@ -169,10 +208,11 @@ ALL = tuple(GROUPS)
 
 def groups_for(bank: object) -> list[str]:
     """The groups a bank steps with: a linear FilterBank the linear kernels, the decoder and the raw path;
-    any other (AugmentedBank: EKF members, augmented models, linear combinations) the EKF kernels too."""
+    any other (AugmentedBank: EKF members, augmented models, linear combinations) the EKF kernels and
+    the member path too."""
     if isinstance(bank, FilterBank):
         return ['linear', 'cdr', 'raw']
-    return ['linear', 'ekf', 'cdr']
+    return ['linear', 'ekf', 'cdr', 'member']
 
 
 def is_cached(dispatcher: Any) -> bool:

@@ -93,6 +93,10 @@ class MergedPath:
                     [(s.cfg.frame_id, frame_of(s.cfg)[1]) for s in ss],
                 )  # fmt: skip
 
+        self.node_topics = set(self.compiled) if bank.mode == 'imm' else set(self.topic_streams)
+        """The topics the node gives to :meth:`handle_raw`: in mode imm those of :attr:`compiled` only
+        (the rows' run is slower there than the general path, its transition matrices per call)."""
+
     def handle_raw(self, topic: str, raw: bytes) -> list[Processed]:
         """:meth:`Estimator.handle_raw <mm_estimator.estimator.routing.Estimator.handle_raw>` of one
         serialised message of a topic in :attr:`topic_streams` (the node's per-message path of

@@ -31,6 +31,7 @@ Row reading (:func:`read_row`, per stream, ``ints`` = the :data:`SPEC` fields):
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Sequence
 from typing import Any
 
@@ -53,14 +54,23 @@ FIELDS, IMU = 0, 1
 
 SPEC = (
     'kind', 'm_in', 'm_out', 'q0', 'ocov', 'v0', 'orientation', 'gravity', 'angles', 'keep',
-    'frame', 'child', 'cov_lo', 'cov_hi',
+    'frame', 'child', 'cov_lo', 'cov_hi', 'gid', 'cached', 'block_at',
 )  # fmt: skip
-"""The integer fields of a stream's spec row (:func:`row_spec`), in this order."""
-KIND, M_IN, M_OUT, Q0, OCOV, V0, ORIENT, GRAV, NANG, NKEEP, FRAME, CHILD, COV_LO, COV_HI = range(
-    len(SPEC)
-)
+"""The integer fields that open a stream's spec row (:func:`row_spec`), in this order."""
+(KIND, M_IN, M_OUT, Q0, OCOV, V0, ORIENT, GRAV, NANG, NKEEP, FRAME, CHILD, COV_LO, COV_HI, GID,
+ CACHED, BLOCK_AT) = range(len(SPEC))  # fmt: skip
 WIDTH = 16
 """Rows a stream may have (an Odometry's 12, two_d_mode's added zeros)."""
+O_COLS = len(SPEC)
+O_ANG = O_COLS + WIDTH
+O_COMP = O_ANG + 3 * WIDTH
+O_KEEP = O_COMP + WIDTH
+O_WANT = O_KEEP + WIDTH
+"""A spec row (int64): the fields of SPEC, then the fields' columns (WIDTH), the angles (WIDTH
+triples: row, quaternion's column, 0/1/2 for roll/pitch/yaw), the Imu's components (WIDTH), two_d_mode's
+kept rows (WIDTH), then the frame_id's bytes.  Its float row: R_bs (9, row-major), then the noise R
+(m_out², row-major) and, from ``block_at``, the covariance block it serves."""
+F_R = 9
 
 
 @njit(cache=True)
@@ -92,24 +102,16 @@ def quaternion_angle(x: float, y: float, z: float, w: float, k: int) -> float:
 
 
 @njit(cache=True)
-def read_row(
-    v: np.ndarray,
-    ints: np.ndarray,
-    cols: np.ndarray,
-    ang: np.ndarray,
-    comp: np.ndarray,
-    keep: np.ndarray,
-    R_bs: np.ndarray,
-    z: np.ndarray,
-) -> bool:
-    """One stream's z (module docstring) of a message's values v into z[:m_out]; False when a check
-    fails or the row needs the general path (then z is to be ignored)."""
-    m = ints[M_IN]
+def read_row(v: np.ndarray, spec: np.ndarray, fspec: np.ndarray, z: np.ndarray) -> bool:
+    """One stream's z (module docstring) of a message's values v into z[:m_out], by its spec row and
+    float row (:data:`O_WANT`); False when a check fails or the row needs the general path (then z is
+    to be ignored)."""
+    m = spec[M_IN]
     base = np.empty(m)
     for i in range(m):
-        base[i] = v[max(cols[i], 0)]
-    for a in range(ints[NANG]):
-        i, q0, k = ang[a, 0], ang[a, 1], ang[a, 2]
+        base[i] = v[max(spec[O_COLS + i], 0)]
+    for a in range(spec[NANG]):
+        i, q0, k = spec[O_ANG + 3 * a], spec[O_ANG + 3 * a + 1], spec[O_ANG + 3 * a + 2]
         x, y, qz, w = v[q0], v[q0 + 1], v[q0 + 2], v[q0 + 3]
         n2 = x * x + y * y + qz * qz + w * w
         if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(qz) and np.isfinite(w)):
@@ -121,23 +123,24 @@ def read_row(
         if not abs(base[i]) <= MAX_ABS_VALUE:  # NaN fails too
             return False
     inner = base
-    if ints[KIND] == IMU:
-        q0 = ints[Q0]
+    if spec[KIND] == IMU:
+        q0 = spec[Q0]
         Rq = np.empty((3, 3))
         quaternion_matrix(v[q0], v[q0 + 1], v[q0 + 2], v[q0 + 3], Rq)
+        R_bs = fspec[:9].reshape((3, 3))
         full = np.empty(3)
-        if ints[ORIENT]:
+        if spec[ORIENT]:
             Rw = Rq @ R_bs.T
             full[0] = np.arctan2(Rw[2, 1], Rw[2, 2])
             full[1] = -np.arcsin(max(-1.0, min(1.0, Rw[2, 0])))
             full[2] = np.arctan2(Rw[1, 0], Rw[0, 0])
         else:
             u = np.empty(3)
-            v0 = ints[V0]
+            v0 = spec[V0]
             for i in range(3):
                 u[i] = v[v0 + i]
-            if ints[GRAV]:
-                if not abs(v[ints[OCOV]] + 1.0) >= 1e-9:  # no orientation: the filter's gravity
+            if spec[GRAV]:
+                if not abs(v[spec[OCOV]] + 1.0) >= 1e-9:  # no orientation: the filter's gravity
                     return False
                 n = np.sqrt(v[q0] ** 2 + v[q0 + 1] ** 2 + v[q0 + 2] ** 2 + v[q0 + 3] ** 2)
                 if not (np.isfinite(n) and n >= 1e-6):
@@ -148,86 +151,78 @@ def read_row(
                 full[i] = R_bs[i, 0] * u[0] + R_bs[i, 1] * u[1] + R_bs[i, 2] * u[2]
         inner = np.empty(m)
         for i in range(m):
-            inner[i] = full[comp[i]]
+            inner[i] = full[spec[O_COMP + i]]
             if not np.isfinite(inner[i]):
                 return False
-    nk = ints[NKEEP]
+    nk = spec[NKEEP]
     if nk < 0:  # no two_d_mode
         for i in range(m):
             z[i] = inner[i]
     else:
         for i in range(nk):
-            z[i] = inner[keep[i]]
-        for i in range(nk, ints[M_OUT]):
+            z[i] = inner[spec[O_KEEP + i]]
+        for i in range(nk, spec[M_OUT]):
             z[i] = 0.0
     return True
 
 
 @njit(cache=True)
 def read_rows(
-    values: np.ndarray,
-    ints: np.ndarray,
-    cols: np.ndarray,
-    ang: np.ndarray,
-    comp: np.ndarray,
-    keep: np.ndarray,
-    R_bs: np.ndarray,
+    values: np.ndarray, spec: np.ndarray, fspec: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`read_row` of every message's values (K, V): Z (K, m_out), ok (K,)."""
     K = values.shape[0]
-    Z = np.zeros((K, ints[M_OUT]))
+    Z = np.zeros((K, spec[M_OUT]))
     ok = np.empty(K, np.bool_)
     for k in range(K):
-        ok[k] = read_row(values[k], ints, cols, ang, comp, keep, R_bs, Z[k])
+        ok[k] = read_row(values[k], spec, fspec, Z[k])
     return Z, ok
 
 
-def row_spec(reader: Any) -> tuple[np.ndarray, ...] | None:
-    """The spec of :func:`read_row` for a stream's reader: (ints (len(SPEC),), cols, ang (WIDTH, 3),
-    comp, keep (WIDTH,) each, R_bs (3, 3)), or None for a reader it does not read (a rotated
-    measurement, a pose in differential or relative mode, NavSatFix, a reader with state between
-    messages).  The frame and covariance fields of ints are left 0 (:class:`MemberStep` sets them)."""
-    ints = np.zeros(len(SPEC), np.int64)
-    cols = np.zeros(WIDTH, np.int64)
-    ang = np.zeros((WIDTH, 3), np.int64)
-    comp = np.zeros(WIDTH, np.int64)
-    keep = np.zeros(WIDTH, np.int64)
+def row_spec(reader: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    """The spec row and float row of :func:`read_row` for a stream's reader (:data:`O_WANT`, without
+    the frame_id's bytes and the noise), or None for a reader it does not read (a rotated measurement,
+    a pose in differential or relative mode, NavSatFix, a reader with state between messages).  The
+    frame, covariance and run fields are left 0 (:class:`MemberStep` sets them)."""
+    spec = np.zeros(O_WANT, np.int64)
     R_bs = np.eye(3)
-    ints[NKEEP] = -1
+    spec[NKEEP] = -1
     inner = reader
     if type(reader) is TwoDReader:
         inner = reader.inner
         kept = [i for i, s in enumerate(reader._states) if s not in TWO_D_STATES]
-        ints[NKEEP] = len(kept)
-        keep[: len(kept)] = kept
-        ints[M_OUT] = len(kept) + len(TWO_D_STATES)
+        if len(kept) + len(TWO_D_STATES) > WIDTH:
+            return None
+        spec[NKEEP] = len(kept)
+        spec[O_KEEP : O_KEEP + len(kept)] = kept
+        spec[M_OUT] = len(kept) + len(TWO_D_STATES)
     if hasattr(inner, 'set_stamp') or getattr(inner, 'differential', False):
         return None
     try:
         if type(inner) is ImuReader:
-            ints[KIND] = IMU
-            ints[Q0], ints[OCOV], ints[V0] = inner._q0, inner._ocov, inner._v0
-            ints[ORIENT] = inner._vector == 'orientation'
-            ints[GRAV] = inner._gravity
-            comp[: len(inner._comp)] = inner._comp
-            R_bs = np.ascontiguousarray(inner._R_bs, float)
+            spec[KIND] = IMU
+            spec[Q0], spec[OCOV], spec[V0] = inner._q0, inner._ocov, inner._v0
+            spec[ORIENT] = inner._vector == 'orientation'
+            spec[GRAV] = inner._gravity
+            spec[O_COMP : O_COMP + len(inner._comp)] = inner._comp
+            R_bs = np.asarray(inner._R_bs, float)
         elif type(inner) is not MeasurementReader or inner.rotated:
             return None
         m = len(inner._cols)
-        if m > WIDTH or ints[M_OUT] > WIDTH:
+        if m > WIDTH:
             return None
-        ints[M_IN] = m
-        if ints[NKEEP] < 0:
-            ints[M_OUT] = m
-        cols[:m] = inner._cols
-        ints[NANG] = len(inner._angles)
+        spec[M_IN] = m
+        if spec[NKEEP] < 0:
+            spec[M_OUT] = m
+        spec[O_COLS : O_COLS + m] = inner._cols
+        spec[NANG] = len(inner._angles)
         for a, (i, q0, k) in enumerate(inner._angles):
-            ang[a] = (i, q0, k)
+            spec[O_ANG + 3 * a : O_ANG + 3 * a + 3] = (i, q0, k)
     except (
         AttributeError
     ):  # a reader whose attributes are not the ones read here: the general path
         return None
-    return ints, cols, ang, comp, keep, R_bs
+    return spec, np.ascontiguousarray(R_bs.ravel())
 
 
 @njit(cache=True)
@@ -237,20 +232,8 @@ def member_message(
     lead: np.ndarray,
     trail: np.ndarray,
     values: np.ndarray,
-    iscr: np.ndarray,
-    sints: np.ndarray,
-    scols: np.ndarray,
-    sang: np.ndarray,
-    scomp: np.ndarray,
-    skeep: np.ndarray,
-    sRbs: np.ndarray,
-    swant: np.ndarray,
-    sblock: np.ndarray,
-    sR: np.ndarray,
-    cached: np.ndarray,
-    gids: np.ndarray,
-    sid: np.ndarray,
-    stamps: np.ndarray,
+    spec: np.ndarray,
+    fspec: np.ndarray,
     Z: np.ndarray,
     R: np.ndarray,
     bank: tuple,
@@ -265,51 +248,52 @@ def member_message(
     """One message buf (its CDR bytes) of a topic with S streams -> (FAST, PARTIAL or SLOW, rows
     stepped, header stamp ns).
 
-    Decoding as :func:`~mm_estimator.io.cdr.decode_into` (``strings``, ``lead``, ``trail`` of the type;
-    ``values`` (1, V) and ``iscr`` (int64, 8) its scratch).  Stream s (its spec rows ``sints[s]``,
-    ``scols[s]``, ... of :func:`row_spec`; ``swant[s, :n]`` the frame_id's bytes when ints[FRAME] = n
-    > 0, in the child_frame_id when ints[CHILD]): its row :func:`read_row`, its noise sR[s] (m_out²,
-    row-major) valid when ``cached[s]`` and values[cov_lo:cov_hi] equals sblock[s] (the covariance its
-    reader last checked; always for a configured noise).  Row s is then stream ``gids[s]`` of
-    ``streams``; the rows (sid, stamps, Z, R) go through :func:`~mm_estimator.core.member_run.run_rows`
-    with ``bank``, ``prob``, ``floor``, ``imm``, ``M``, ``last`` and ``outs`` (its docstring)."""
+    Decoding as :func:`~mm_estimator.io.cdr.decode_into` (``strings``, ``lead``, ``trail`` of the
+    type, into ``values`` (1, V)).  Stream s (its rows spec[s], fspec[s], :data:`O_WANT`): the
+    frame_id (child_frame_id with ``child``) equal to its bytes when ``frame`` > 0 (their count), its
+    row :func:`read_row`, its noise R (fspec[s, F_R:], m_out², row-major) valid when ``cached`` and
+    values[cov_lo:cov_hi] equals the block from ``block_at`` (the covariance its reader last checked;
+    always for a configured noise).  Row s of Z, R is then stream ``gid`` of ``streams``; the rows go
+    through :func:`~mm_estimator.core.member_run.run_rows` with ``bank``, ``prob``, ``floor``,
+    ``imm``, ``M``, ``last`` and ``outs`` (its docstring)."""
+    iscr = np.zeros(8, np.int64)
     starts = iscr[0:1]
     ends = iscr[1:2]
     st = iscr[2:3]
     status = iscr[3:4]
     frame = iscr[4:8].reshape((1, 4))
-    starts[0] = 0
     ends[0] = buf.shape[0]
     decode_into(buf, starts, ends, strings, values, st, frame, status, lead, trail)
     t = st[0]
     if status[0] != OK or t <= 0 or (last >= 0 and t < last):
         return SLOW, 0, t
     v = values[0]
-    S = gids.shape[0]
+    S = spec.shape[0]
+    sid = np.empty(S, np.int64)
+    stamps = np.full(S, t, np.int64)
     for s in range(S):
-        ints = sints[s]
-        n = ints[FRAME]
+        row, frow = spec[s], fspec[s]
+        n = row[FRAME]
         if n > 0:
-            c = 2 * ints[CHILD]
+            c = 2 * row[CHILD]
             f0, fn = frame[0, c], frame[0, c + 1]
             if fn != n:
                 return SLOW, 0, t
             for i in range(n):
-                if buf[f0 + i] != swant[s, i]:
+                if buf[f0 + i] != row[O_WANT + i]:
                     return SLOW, 0, t
-        if not cached[s]:
+        if not row[CACHED]:
             return SLOW, 0, t
-        lo = ints[COV_LO]
-        for i in range(ints[COV_HI] - lo):
-            if v[lo + i] != sblock[s, i]:
+        lo, at = row[COV_LO], row[BLOCK_AT]
+        for i in range(row[COV_HI] - lo):
+            if v[lo + i] != frow[at + i]:
                 return SLOW, 0, t
-        m = ints[M_OUT]
-        if not read_row(v, ints, scols[s], sang[s], scomp[s], skeep[s], sRbs[s], Z[s]):
+        if not read_row(v, row, frow, Z[s]):
             return SLOW, 0, t
+        m = row[M_OUT]
         for i in range(m * m):
-            R[s, i] = sR[s, i]
-        sid[s] = gids[s]
-        stamps[s] = t
+            R[s, i] = frow[F_R + i]
+        sid[s] = row[GID]
     count, code = run_rows(bank, streams, prob, floor, imm, sid, stamps, Z, R, M, last, outs)
     if count == S:
         return FAST, count, t
@@ -322,46 +306,45 @@ def member_message(
 class MemberStep:
     """:func:`member_message` for one topic of a :class:`~mm_estimator.core.member_run.MemberRun`:
     ``streams`` the topic's streams (the estimator's, in the configuration's order), ``gids`` their
-    indices in the run, ``specs`` their :func:`row_spec`.  :meth:`step` returns the rows' output
-    blocks (a view of a fresh array per message) or None (SLOW)."""
+    indices in the run, ``layouts`` their layouts in the bank, ``specs`` their :func:`row_spec`,
+    ``frames`` their (frame_id, in the child_frame_id).  :meth:`step` returns the rows' output blocks
+    (a fresh array per message) or None (SLOW)."""
 
     def __init__(self, type_name: str, run: Any, streams: Sequence[Any], gids: Sequence[int],
-                 layouts: Sequence[Any], specs: Sequence[tuple[np.ndarray, ...]],
+                 layouts: Sequence[Any], specs: Sequence[tuple[np.ndarray, np.ndarray]],
                  frames: Sequence[tuple[str, bool]]) -> None:  # fmt: skip
         strings, count, lead, trail = tables(type_name)
         self.strings, self.lead, self.trail = strings, lead, trail
         self.values = np.zeros((1, count))
-        self.iscr = np.zeros(8, np.int64)
         self.run, self.bank = run, run.bank
         self.streams = list(streams)
-        S = len(streams)
-        self.gids = np.array(gids, np.int64)
         self.layouts = list(layouts)
-        self.sints = np.stack([sp[0] for sp in specs])
-        self.scols, self.sang, self.scomp, self.skeep, self.sRbs = (
-            np.ascontiguousarray(np.stack([sp[i] for sp in specs])) for i in range(1, 6)
-        )
+        self.gids = list(gids)
+        S, mmax = len(streams), run.mmax
         wants = [np.frombuffer(f.encode(), np.uint8) for f, _ in frames]
-        self.swant = np.zeros((S, max([1] + [len(w) for w in wants])), np.uint8)
+        self.spec = np.zeros((S, O_WANT + max([0] + [len(w) for w in wants])), np.int64)
         self.blocks: list[tuple[int, int] | None] = []
-        for s, ((_, child), want, stream) in enumerate(zip(frames, wants, streams)):
-            self.swant[s, : len(want)] = want
-            self.sints[s, FRAME], self.sints[s, CHILD] = len(want), child
+        for s, ((_, child), want, stream, g) in enumerate(zip(frames, wants, streams, gids)):
+            row = self.spec[s]
+            row[:O_WANT] = specs[s][0]
+            row[O_WANT : O_WANT + len(want)] = want
+            row[FRAME], row[CHILD], row[GID], row[BLOCK_AT] = (
+                len(want),
+                child,
+                g,
+                F_R + mmax * mmax,
+            )
             inner = stream.reader.inner if type(stream.reader) is TwoDReader else stream.reader
             block = None
             if isinstance(inner, MeasurementReader) and inner._cov_cols is not None:
                 block = inner._cov_block
+                row[COV_LO], row[COV_HI] = block
             self.blocks.append(block)
-            if block is not None:
-                self.sints[s, COV_LO], self.sints[s, COV_HI] = block
-        width = max([1] + [int(b[1] - b[0]) for b in self.blocks if b is not None])
-        self.sblock = np.full((S, width), np.nan)  # NaN: equal to nothing
-        mmax = run.mmax
-        self.ms = [int(self.sints[s, M_OUT]) for s in range(S)]
-        self.sR = np.zeros((S, mmax * mmax))
-        self.cached = np.zeros(S, np.bool_)
-        self.sid = np.zeros(S, np.int64)
-        self.stamps = np.zeros(S, np.int64)
+        width = max([0] + [int(b[1] - b[0]) for b in self.blocks if b is not None])
+        self.fspec = np.full((S, F_R + mmax * mmax + width), np.nan)  # NaN: equal to nothing
+        for s, sp in enumerate(specs):
+            self.fspec[s, :F_R] = sp[1]
+        self.ms = [int(self.spec[s, M_OUT]) for s in range(S)]
         self.Z = np.zeros((S, mmax))
         self.R = np.zeros((S, mmax * mmax))
         self.code = SLOW
@@ -373,9 +356,16 @@ class MemberStep:
         run, bank = self.run, self.bank
         if not bank._settled and any(bank._pending(layout) for layout in self.layouts):
             return None
-        if bank.mode == 'imm':
-            return None  # the Markov matrix per row: MemberRun.run's (the general path)
+        last = bank.t_ns
         packing = bank.packing
+        imm = bank.mode == 'imm'
+        if imm:  # M of each row (MemberRun.run's): the first over the message's dt, then dt = 0
+            if len(raw) < 12 or last is None:
+                return None
+            sec, nsec = struct.unpack_from('>iI' if raw[1] == 0 else '<iI', raw, 4)
+            M = self._markov(sec * 1_000_000_000 + nsec - last)
+        else:
+            M = packing._no_mixing.reshape(1, -1)
         packing.sync(bank.members)
         inner = bank.inner
         if inner is not None:
@@ -383,21 +373,18 @@ class MemberStep:
         else:
             LX, LP, lints, lreals = packing._no_linear
         gates = run._streams[4]
-        for s, g in zip(self.streams, self.gids.tolist()):
+        for s, g in zip(self.streams, self.gids):
             gates[g] = s.cfg.gate
-        last = bank.t_ns
         p = packing
         outs = np.empty((len(self.streams), run.width))
         code, count, t = member_message(
             np.frombuffer(raw, np.uint8), self.strings, self.lead, self.trail, self.values,
-            self.iscr, self.sints, self.scols, self.sang, self.scomp, self.skeep, self.sRbs,
-            self.swant, self.sblock, self.sR, self.cached, self.gids, self.sid, self.stamps,
-            self.Z, self.R,
+            self.spec, self.fspec, self.Z, self.R,
             (LX, LP, lints, lreals, p._EX, p._EP, p._ekind, p._eints, p._epar, p._eang, p._which,
              p._dims, p._uslots, p._local_flat, p._fterms, p._fcoefs, p._fcount, p._unwrap,
              p._fangles),
             run._streams, np.ascontiguousarray(bank.probabilities, np.float64), float(bank.floor),
-            False, packing._no_mixing.reshape(1, -1), -1 if last is None else int(last), outs,
+            imm, M, -1 if last is None else int(last), outs,
         )  # fmt: skip
         self.code = code
         if code == SLOW:
@@ -417,6 +404,15 @@ class MemberStep:
         )
         return outs, count, t
 
+    def _markov(self, dt_ns: int) -> np.ndarray:
+        """(S, J²): the IMM transition matrix over dt_ns, then over 0 for the message's next rows."""
+        bank, S = self.bank, len(self.streams)
+        M = np.empty((S, bank.J * bank.J))
+        M[0] = np.asarray(bank.markov_matrix(dt_ns), float).ravel()
+        if S > 1:
+            M[1:] = np.asarray(bank.markov_matrix(0), float).ravel()
+        return M
+
     def remember(self, values: np.ndarray) -> None:
         """After the general path read a message (its values): each stream's noise, as its reader gives
         it for this message's covariance block (the one the reader last checked), serves the next
@@ -430,7 +426,7 @@ class MemberStep:
                 lo, hi = block
                 if last is None or not np.array_equal(last[0], values[lo:hi]):
                     continue
-            elif self.cached[s]:
+            elif self.spec[s, CACHED]:
                 continue
             try:
                 _, R = reader.read(values)
@@ -440,7 +436,8 @@ class MemberStep:
             R = np.asarray(R, float)
             if R.shape != (m, m) or not np.isfinite(R).all():
                 continue
+            at = int(self.spec[s, BLOCK_AT])
             if block is not None:
-                self.sblock[s, : block[1] - block[0]] = values[block[0] : block[1]]
-            self.sR[s, : m * m] = R.ravel()
-            self.cached[s] = True
+                self.fspec[s, at : at + block[1] - block[0]] = values[block[0] : block[1]]
+            self.fspec[s, F_R : F_R + m * m] = R.ravel()
+            self.spec[s, CACHED] = 1

@@ -8,8 +8,9 @@ into the node gives what replay gives.
 * One raw subscription per configured topic (measurements and orientation sources), QoS from
   ``node.qos.reliability`` / ``node.qos.depth``; each message's CDR bytes go to the topic's compiled
   per-message path where it applies (``Estimator.raw_path``, :mod:`mm_estimator.io.raw_step`), for a
-  bank of EKF members (not in mode imm) to its rows' compiled run (``MergedPath.handle_raw``,
-  :mod:`mm_estimator.estimator.merged`), else to ``Estimator.handle_raw``, and every processed measurement publishes
+  bank of EKF members to its one compiled call or its rows' compiled run (``MergedPath.handle_raw``,
+  :mod:`mm_estimator.io.member_step`, :mod:`mm_estimator.estimator.merged`; in mode imm the compiled
+  call's topics only), else to ``Estimator.handle_raw``, and every processed measurement publishes
   ``<output.namespace>/model_probabilities|state|covariance|odometry`` (reliable, depth
   ``node.qos.output_depth``).  A non-finite output is counted and never published.
 * ``/diagnostics`` every ``node.diagnostics_period`` seconds: one status per model, per measurement,
@@ -170,7 +171,7 @@ class EstimatorRuntime:
         self.raw_paths: dict[str, RawPath] = {}
         """Per topic where it applies: the compiled per-message path (Estimator.raw_path)."""
         self.member_path: MergedPath | None = None
-        """A bank of EKF members (not in mode imm): the per-message path of its batchable topics
+        """A bank of EKF members: the per-message path of its topics MergedPath.node_topics
         (Estimator.merged_path, MergedPath.handle_raw), else None."""
         self.contract_publishers: list[Publisher] = []
         """The four contract publishers in raw_step.KEYS order."""
@@ -382,11 +383,11 @@ class EstimatorRuntime:
             path = None if self.labels else self.est.raw_path(topic, self.cdr, self._feed)
             if path is not None:
                 self.raw_paths[topic] = path
-        # EKF members: a message's rows in one compiled call; not in mode imm, where the per-call
-        # transition matrices made it slower than the general path (config/ugv.yaml: 218 µs an Imu
-        # message against 157)
+        # EKF members: a message in one compiled call (MergedPath.compiled), or its rows in one
+        # compiled run (not in mode imm, where that made it slower than the general path:
+        # config/ugv.yaml, 218 µs an Imu message against 157; the one compiled call 106 µs)
         member = None if self.labels else self.est.merged_path()
-        self.member_path = member if member is not None and member.bank.mode != 'imm' else None
+        self.member_path = member if member is not None and member.node_topics else None
         self.active_since_ns = self.node.get_clock().now().nanoseconds
         self.timer = self.node.create_timer(self.opts.diagnostics_period, self.publish_diagnostics)
         self._activate_outputs()
@@ -609,11 +610,7 @@ class EstimatorRuntime:
         try:
             member = self.member_path
             if isinstance(msg, (bytes, bytearray, memoryview)):
-                if (
-                    member is not None
-                    and topic in member.topic_streams
-                    and est.set_pose_ns is None
-                ):
+                if member is not None and topic in member.node_topics and est.set_pose_ns is None:
                     processed = member.handle_raw(topic, bytes(msg))  # EKF members, compiled rows
                 else:
                     processed = est.handle_raw(topic, bytes(msg))
