@@ -39,7 +39,7 @@ from mm_estimator.core.model_kinds import constant_turn_model, unicycle_model
 from mm_estimator.core.nonlinear import EKFMember, NonlinearModel, member_rows
 from mm_estimator.io import cdr, member_step, raw_step
 
-COMPILE_SECONDS = {'linear': 17, 'ekf': 10, 'cdr': 3, 'raw': 8, 'member': 30}
+COMPILE_SECONDS = {'linear': 17, 'ekf': 10, 'cdr': 3, 'raw': 8, 'member': 15}
 """About how long each group takes to compile from an empty cache on a quiet 2-core machine: 38 s for the
 four (README, "Compilation"), split as measured here under load (104, 64, 16 and 51 s at a load of 6.5);
 the line adds those of the cold groups."""
