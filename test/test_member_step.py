@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from test_merged_replay import _same  # the same outputs, to 1e-9
 
 from mm_estimator.cli.main import main
 from mm_estimator.config.params import load_params_file, parse_config
@@ -120,20 +121,6 @@ def _damaged(msgs: list[tuple[str, bytes]], types: dict[str, str]) -> list[tuple
         _put(raw, types[t], 'twist.twist.linear', np.inf, 0)
         out[i] = (t, bytes(raw))
     return out
-
-
-def _same(got_a: list[Processed], got_b: list[Processed]) -> None:
-    assert [(p.stamp_ns, p.measurement, p.status) for p in got_a] == [
-        (p.stamp_ns, p.measurement, p.status) for p in got_b
-    ]
-    for p, q in zip(got_a, got_b):
-        for f in ('probabilities', 'mean', 'covariance'):
-            np.testing.assert_allclose(getattr(p, f), getattr(q, f), rtol=0, atol=1e-9)
-        for f in ('nis', 'innovation', 'innovation_covariance', 'whitened'):
-            x, y = getattr(p.step, f), getattr(q.step, f)
-            assert (x is None) == (y is None), f
-            if x is not None:
-                np.testing.assert_allclose(x, y, rtol=0, atol=1e-9)
 
 
 @pytest.mark.parametrize('gated', [False, True])
