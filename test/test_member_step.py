@@ -5,9 +5,9 @@ Every message of bags/jackal/test2.bag (sensor_msgs/Imu: three streams, nav_msgs
 of each damaged in their bytes: a NaN, a quaternion that is not a unit one, a zero stamp, a
 covariance not positive definite, a new (valid) covariance, a value beyond MAX_ABS_VALUE, a stamp
 going back, a truncated buffer, an Imu without orientation (gravity removed with the filter's), a
-wrong frame_id, an Inf in an Odometry; at J = 1 and J = 3, with and without a gate that stops a
-message's rows part way (PARTIAL).  The same Processed to 1e-9 and the same counts, and the compiled
-call served most messages.
+wrong frame_id, an Inf in an Odometry; at J = 1 and J = 3 (floored) and in mode imm (J = 2), with and
+without a gate that stops a message's rows part way (PARTIAL).  The same Processed to 1e-9 and the
+same counts, and the compiled call served most messages.
 """
 
 from __future__ import annotations
@@ -42,12 +42,12 @@ def flat(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     return load_params_file(out)
 
 
-def _config(flat: dict[str, Any], j3: bool, gated: bool) -> Any:
-    """J = 1: RL's model alone; J = 3: with a stationary one and an agile copy (floored), as
-    bench/bench_member_path.py.  ``gated``: a tight gate on the Imu's angular velocity (its second
+def _config(flat: dict[str, Any], case: str, gated: bool) -> Any:
+    """'j1': RL's model alone; 'j3': with a stationary one and an agile copy (floored), as
+    bench/bench_member_path.py; 'imm': the converted file with --imm (rl and stationary, mode imm).  ``gated``: a tight gate on the Imu's angular velocity (its second
     row)."""
     flat = dict(flat)
-    if j3:
+    if case == 'j3':
         for key, value in list(flat.items()):
             if key.startswith('model.rl.'):
                 flat['model.agile.' + key[len('model.rl.') :]] = value
@@ -55,12 +55,13 @@ def _config(flat: dict[str, Any], j3: bool, gated: bool) -> Any:
         flat['models'] = ['rl', 'stationary', 'agile']
         for name in flat['models']:
             flat[f'model.{name}.prior'] = 1.0 / 3
-    else:
+    elif case == 'j1':
         flat = {k: v for k, v in flat.items() if not k.startswith('model.stationary.')}
         flat['models'] = ['rl']
         flat['model.rl.prior'] = 1.0
-    flat['mode'] = 'floored'
-    flat.pop('mean_sojourn_times', None)
+    if case != 'imm':
+        flat['mode'] = 'floored'
+        flat.pop('mean_sojourn_times', None)
     flat['measurement.imu0_orientation.frame_id'] = 'base_link'  # the bag's: checked
     flat['measurement.odom0_twist.frame_id'] = 'base_link'  # the child_frame_id
     if gated:
@@ -124,9 +125,10 @@ def _damaged(msgs: list[tuple[str, bytes]], types: dict[str, str]) -> list[tuple
 
 
 @pytest.mark.parametrize('gated', [False, True])
-@pytest.mark.parametrize('j3', [False, True])
-def test_compiled_member_path_damaged(flat: dict[str, Any], j3: bool, gated: bool) -> None:
-    cfg = _config(flat, j3, gated)
+@pytest.mark.parametrize('case', ['j1', 'j3', 'imm'])
+def test_compiled_member_path_damaged(flat: dict[str, Any], case: str, gated: bool) -> None:
+    cfg = _config(flat, case, gated)
+    assert (cfg.mode == 'imm') == (case == 'imm')
     a, b = Estimator(cfg), Estimator(cfg)
     merged = a.merged_path()
     assert merged is not None and set(merged.compiled) == {IMU, ODOM}

@@ -348,6 +348,11 @@ class MemberStep:
         self.Z = np.zeros((S, mmax))
         self.R = np.zeros((S, mmax * mmax))
         self.code = SLOW
+        p = self.bank.packing
+        self._tail = (p._EX, p._EP, p._ekind, p._eints, p._epar, p._eang, p._which, p._dims,
+                      p._uslots, p._local_flat, p._fterms, p._fcoefs, p._fcount, p._unwrap,
+                      p._fangles)  # fmt: skip
+        """run_rows' bank arrays after the linear models' (MemberRun.run's; the packing's, kept)."""
 
     def step(self, raw: bytes) -> tuple[np.ndarray, int, int] | None:
         """One message: (the output blocks (count, width), rows stepped, stamp), the bank committed as
@@ -363,7 +368,10 @@ class MemberStep:
             if len(raw) < 12 or last is None:
                 return None
             sec, nsec = struct.unpack_from('>iI' if raw[1] == 0 else '<iI', raw, 4)
-            M = self._markov(sec * 1_000_000_000 + nsec - last)
+            dt_ns = sec * 1_000_000_000 + nsec - last
+            if dt_ns < 0:  # out of order, or a reset: the general path
+                return None
+            M = self._markov(dt_ns)
         else:
             M = packing._no_mixing.reshape(1, -1)
         packing.sync(bank.members)
@@ -375,14 +383,11 @@ class MemberStep:
         gates = run._streams[4]
         for s, g in zip(self.streams, self.gids):
             gates[g] = s.cfg.gate
-        p = packing
         outs = np.empty((len(self.streams), run.width))
         code, count, t = member_message(
             np.frombuffer(raw, np.uint8), self.strings, self.lead, self.trail, self.values,
             self.spec, self.fspec, self.Z, self.R,
-            (LX, LP, lints, lreals, p._EX, p._EP, p._ekind, p._eints, p._epar, p._eang, p._which,
-             p._dims, p._uslots, p._local_flat, p._fterms, p._fcoefs, p._fcount, p._unwrap,
-             p._fangles),
+            (LX, LP, lints, lreals) + self._tail,
             run._streams, np.ascontiguousarray(bank.probabilities, np.float64), float(bank.floor),
             imm, M, -1 if last is None else int(last), outs,
         )  # fmt: skip
