@@ -5,9 +5,10 @@ Every message of bags/jackal/test2.bag (sensor_msgs/Imu: three streams, nav_msgs
 of each damaged in their bytes: a NaN, a quaternion that is not a unit one, a zero stamp, a
 covariance not positive definite, a new (valid) covariance, a value beyond MAX_ABS_VALUE, a stamp
 going back, a truncated buffer, an Imu without orientation (gravity removed with the filter's), a
-wrong frame_id, an Inf in an Odometry; at J = 1 and J = 3 (floored) and in mode imm (J = 2), with and
-without a gate that stops a message's rows part way (PARTIAL).  The same Processed to 1e-9 and the
-same counts, and the compiled call served most messages.
+wrong frame_id, an Inf in an Odometry; at J = 1 and J = 3 (floored), in mode imm (J = 2), and J = 1
+in two_d_mode with the Imu mounted rotated; with and without a gate that stops a message's rows part
+way (PARTIAL).  The same Processed to 1e-9 and the same counts, and the compiled call served most
+messages.
 """
 
 from __future__ import annotations
@@ -44,7 +45,8 @@ def flat(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 
 def _config(flat: dict[str, Any], case: str, gated: bool) -> Any:
     """'j1': RL's model alone; 'j3': with a stationary one and an agile copy (floored), as
-    bench/bench_member_path.py; 'imm': the converted file with --imm (rl and stationary, mode imm).  ``gated``: a tight gate on the Imu's angular velocity (its second
+    bench/bench_member_path.py; 'imm': the converted file with --imm (rl and stationary, mode imm);
+    'two_d': J = 1 in two_d_mode, the Imu mounted rotated (its message covariances rotated too).  ``gated``: a tight gate on the Imu's angular velocity (its second
     row)."""
     flat = dict(flat)
     if case == 'j3':
@@ -55,10 +57,14 @@ def _config(flat: dict[str, Any], case: str, gated: bool) -> Any:
         flat['models'] = ['rl', 'stationary', 'agile']
         for name in flat['models']:
             flat[f'model.{name}.prior'] = 1.0 / 3
-    elif case == 'j1':
+    elif case in ('j1', 'two_d'):
         flat = {k: v for k, v in flat.items() if not k.startswith('model.stationary.')}
         flat['models'] = ['rl']
         flat['model.rl.prior'] = 1.0
+    if case == 'two_d':
+        flat['two_d_mode'] = True
+        for m in ('imu0_orientation', 'imu0_angular_velocity', 'imu0_acceleration'):
+            flat[f'measurement.{m}.mounting_rpy'] = [0.1, -0.2, 1.3]
     if case != 'imm':
         flat['mode'] = 'floored'
         flat.pop('mean_sojourn_times', None)
@@ -124,8 +130,10 @@ def _damaged(msgs: list[tuple[str, bytes]], types: dict[str, str]) -> list[tuple
     return out
 
 
-@pytest.mark.parametrize('gated', [False, True])
-@pytest.mark.parametrize('case', ['j1', 'j3', 'imm'])
+@pytest.mark.parametrize(
+    ('case', 'gated'),
+    [(c, g) for c in ('j1', 'j3', 'imm') for g in (False, True)] + [('two_d', False)],
+)
 def test_compiled_member_path_damaged(flat: dict[str, Any], case: str, gated: bool) -> None:
     cfg = _config(flat, case, gated)
     assert (cfg.mode == 'imm') == (case == 'imm')
