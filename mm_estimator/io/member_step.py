@@ -18,7 +18,7 @@ the general path, which counts and reports it as it always does.  A row after th
 UPDATED stops the run there (:data:`PARTIAL`): the rows before it are committed, the others are given
 to the general path as the measurements the readers would give.
 
-Row reading (:func:`read_row`, per stream, ``ints`` = the :data:`SPEC` fields):
+Row reading (:func:`read_row`, per stream, by its spec row, :data:`O_WANT`):
 
 * plain fields z_i = v[cols_i]; an orientation's roll, pitch, yaw the Z-Y-X Euler angles of the
   quaternion q = (x, y, z, w) (finite, |q|² within 1e-3 of 1);
