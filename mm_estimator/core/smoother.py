@@ -386,7 +386,8 @@ def _predict(
         for e in range(n):
             v += F[j, sj[p], e] * x[e]
         m[p] = v
-    for e in range(n):  # C = Px F_jᵀ (on j's rows), as independent sums over c (no dependent chain)
+    # C = Px F_jᵀ (on j's rows), as independent sums over c (no dependent chain)
+    for e in range(n):
         for q in range(d):
             C[e, q] = 0.0
         for c in range(n):

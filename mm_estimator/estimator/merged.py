@@ -279,9 +279,9 @@ class MergedPath:
             if id(d) not in read:
                 read[id(d)] = self._read(topic, d)
             S = len(gs)
-            for k in range(k0, k1):
+            for km in range(k0, k1):
                 gid_l += gs
-                kk_l += [k] * S
+                kk_l += [km] * S
                 pos_l += range(S)
             src_l += [at] * (n * S)
         if not gid_l:
