@@ -162,6 +162,21 @@ def _pair_prior(
                 Py[a, c] = P[j, a, c]
 
 
+@njit(cache=True, inline='always')
+def _times_ft(A: np.ndarray, F: np.ndarray, j: int, sj: np.ndarray, C: np.ndarray) -> None:
+    """C = A F_jᵀ on j's rows sj (n x d): C[a, q] = Σ_e A[a, e] F_j[sj[q], e], as independent sums over
+    e (A's zeros skipped)."""
+    n, d = A.shape[0], sj.shape[0]
+    for a in range(n):
+        for q in range(d):
+            C[a, q] = 0.0
+        for e in range(n):
+            v = A[a, e]
+            if v != 0.0:
+                for q in range(d):
+                    C[a, q] += v * F[j, sj[q], e]
+
+
 @njit(cache=True)
 def pair_rts(
     i: int,
@@ -181,6 +196,8 @@ def pair_rts(
     P0: np.ndarray,
     mixed: bool,
     W: np.ndarray,
+    V: np.ndarray,
+    ready: bool,
 ) -> None:
     """One (extended) RTS step from model i's filtered (X[i], P[i]) at k, through model j's F, Q, b, to
     model j's smoothed (xs1, Ps1) at k+1, into xo, Po on model i's states (union space, zero elsewhere).
@@ -188,12 +205,14 @@ def pair_rts(
     y = x̂ᵢ on i's states, x̂ʲ on the states only j has (zero cross-covariance), angles of i unwrapped about
     j's; P⁻ = F P_y Fᵀ + Q, G = P_y Fᵀ (P⁻)⁻¹ on j's states (P⁻ = L Lᵀ, G = P_y Fᵀ L⁻ᵀ L⁻¹:
     :func:`kernel.cholesky_inverse`, :func:`kernel.gain`); y|N = y + G wrap(xs1 − F y − b),
-    P_y|N = P_y + G (Ps1 − P⁻) Gᵀ.  ``W``: scratch, (2 + 10 n, n) at least."""
+    P_y|N = P_y + G (Ps1 − P⁻) Gᵀ.  ``W``: scratch, (2 + 10 n, n) at least.  ``V`` (2 + 4 n, n): model
+    j's prediction P⁻, its factors, Ps1 − P⁻ and wrap(xs1 − x̂⁻); with ``mixed`` they are j's alone (the
+    forward pass's prior of j), so with ``ready`` they are read from V as an earlier pair (·, j) left
+    them instead of computed again."""
     n = X.shape[1]
     sj = np.flatnonzero(own[j])
     d = sj.shape[0]
     y = W[0]
-    dx = W[1, :d]
     o = 2
     Py = W[o : o + n]
     C = W[o + n : o + 2 * n, :d]
@@ -201,51 +220,46 @@ def pair_rts(
     G = W[o + 3 * n : o + 4 * n, :d]
     GdP = W[o + 4 * n : o + 5 * n, :d]
     o += 5 * n
-    Pm = W[o : o + d, :d]
-    dP = W[o + d : o + 2 * d, :d]
-    o += 2 * d
-    L = W[o : o + d, :d]
-    Linv = W[o + d : o + 2 * d, :d]
-    Sinv = W[o + 2 * d : o + 3 * d, :d]
+    Sinv = W[o : o + d, :d]
+    dx = V[0, :d]
+    Pm = V[1 : 1 + d, :d]
+    dP = V[1 + d : 1 + 2 * d, :d]
+    L = V[1 + 2 * d : 1 + 3 * d, :d]
+    Linv = V[1 + 3 * d : 1 + 4 * d, :d]
     _pair_prior(i, j, X, P, own, angle, y, Py)
-    # C = P_y Fᵀ restricted to j's columns (n, d); P⁻ = F C + Q (d, d)
-    for a in range(n):
-        for q in range(d):
-            s = 0.0
-            for e in range(n):
-                s += Py[a, e] * F[j, sj[q], e]
-            C[a, q] = s
-    if mixed:  # the forward pass's own prior of model j: F P⁰ʲ Fᵀ + Q
-        for a in range(n):
+    # C = P_y Fᵀ restricted to j's columns (n, d); P⁻ = F C + Q (d, d) (as independent sums over e,
+    # F's zeros skipped: no chain of dependent additions)
+    _times_ft(Py, F, j, sj, C)
+    if not (mixed and ready):
+        if mixed:  # the forward pass's own prior of model j: F P⁰ʲ Fᵀ + Q
+            _times_ft(P0, F, j, sj, C0)
+        else:
+            C0 = C
+        for p in range(d):
             for q in range(d):
-                s = 0.0
-                for e in range(n):
-                    s += P0[a, e] * F[j, sj[q], e]
-                C0[a, q] = s
-    else:
-        C0 = C
-    for p in range(d):
-        for q in range(d):
-            s = Q[j, sj[p], sj[q]]
+                Pm[p, q] = Q[j, sj[p], sj[q]]
             for e in range(n):
-                s += F[j, sj[p], e] * C0[e, q]
-            Pm[p, q] = s
-    for p in range(d):
-        for q in range(p):
-            v = 0.5 * (Pm[p, q] + Pm[q, p])
-            Pm[p, q] = v
-            Pm[q, p] = v
-    for p in range(d):
-        s = b[j, sj[p]]
-        for e in range(n):
-            s += F[j, sj[p], e] * (x0[e] if mixed else y[e])
-        v = xs1[sj[p]] - s
-        dx[p] = _wrap(v) if angle[sj[p]] else v
-    for p in range(d):
-        for q in range(d):
-            dP[p, q] = Ps1[sj[p], sj[q]] - Pm[p, q]
+                f = F[j, sj[p], e]
+                if f != 0.0:
+                    for q in range(d):
+                        Pm[p, q] += f * C0[e, q]
+        for p in range(d):
+            for q in range(p):
+                v = 0.5 * (Pm[p, q] + Pm[q, p])
+                Pm[p, q] = v
+                Pm[q, p] = v
+        for p in range(d):
+            s = b[j, sj[p]]
+            for e in range(n):
+                s += F[j, sj[p], e] * (x0[e] if mixed else y[e])
+            v = xs1[sj[p]] - s
+            dx[p] = _wrap(v) if angle[sj[p]] else v
+        for p in range(d):
+            for q in range(d):
+                dP[p, q] = Ps1[sj[p], sj[q]] - Pm[p, q]
+        V[1 + 4 * d, 0] = 0.0 if math.isnan(kernel.cholesky_inverse(Pm, Linv, L)) else 1.0
     # G = C (P⁻)⁻¹ = C L⁻ᵀ L⁻¹
-    if math.isnan(kernel.cholesky_inverse(Pm, Linv, L)):
+    if V[1 + 4 * d, 0] == 0.0:
         G[:, :] = np.linalg.solve(np.ascontiguousarray(Pm), np.ascontiguousarray(C.T)).T
     else:
         kernel.gain(C, Linv, Sinv, G, n, d)
@@ -386,15 +400,7 @@ def _predict(
         for e in range(n):
             v += F[j, sj[p], e] * x[e]
         m[p] = v
-    # C = Px F_jᵀ (on j's rows), as independent sums over c (no dependent chain)
-    for e in range(n):
-        for q in range(d):
-            C[e, q] = 0.0
-        for c in range(n):
-            pec = Px[e, c]
-            if pec != 0.0:
-                for q in range(d):
-                    C[e, q] += pec * F[j, sj[q], c]
+    _times_ft(Px, F, j, sj, C)  # C = Px F_jᵀ on j's rows
     for p in range(d):  # S = Q_j + F_j C, lower triangle
         for q in range(p + 1):
             S[p, q] = Q[j, sj[p], sj[q]]
@@ -583,6 +589,10 @@ def backward_step(
     XP = np.zeros((J, n))
     PP = np.zeros((J, n, n))
     W = np.empty((2 + 10 * n, max(n, 1)))
+    V = np.empty(
+        (J, 2 + 4 * n, max(n, 1))
+    )  # model j's prediction, kept for its other pairs (mixed)
+    ready = np.zeros(J, np.bool_)
     for i in range(J):
         for a in range(n):
             Xs[i, a] = 0.0
@@ -595,9 +605,9 @@ def backward_step(
             lij = lam[i, j] if interact else 1.0
             if lij <= 0.0 and j != i:
                 continue
-            pair_rts(
-                i, j, X, P, F, Q, b, own, angle, Xs1[j], Ps1[j], xo, Po, X0[j], P0[j], mixed, W
-            )
+            pair_rts(i, j, X, P, F, Q, b, own, angle, Xs1[j], Ps1[j], xo, Po, X0[j], P0[j], mixed,
+                     W, V[j], ready[j])  # fmt: skip
+            ready[j] = True
             for a in range(n):
                 if angle[a] and own[i, a]:
                     xo[a] = X[i, a] + _wrap(xo[a] - X[i, a])
