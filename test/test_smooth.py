@@ -504,3 +504,34 @@ def test_smooth_empty_bag(tmp_path: Path) -> None:
     finally:
         reader.close()
     assert '/mm_estimator/smoothed/state' in topics and '/mm_estimator/state' in topics
+
+
+@pytest.mark.parametrize('cached', [False, True])
+@pytest.mark.parametrize(
+    ('bag', 'params', 'entry'),
+    [('damper', 'damper.yaml', 'backward_step'), ('maneuver', 'maneuver.yaml', 'backward_linear')],
+)
+def test_a_cold_smoother_cache_is_announced_once(
+    bag: str,
+    params: str,
+    entry: str,
+    cached: bool,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The smoother's kernels are not in make venv's warm-up: the first smoothing run says, before the
+    backward pass, that it compiles them (one line on stderr); a cached one says nothing."""
+    from mm_estimator import warmup
+    from mm_estimator.offline import smooth
+
+    asked: list[object] = []
+
+    def is_cached(dispatcher: object) -> bool:
+        asked.append(dispatcher)
+        return cached
+
+    monkeypatch.setattr(warmup, 'is_cached', is_cached)
+    smooth_replay(BAGS / bag, load_config(CONFIG / params))
+    err = capsys.readouterr().err
+    assert asked == [getattr(smooth, entry)]  # the backward pass's entry for this bank, asked once
+    assert err.count(smooth.COMPILING) == (0 if cached else 1)

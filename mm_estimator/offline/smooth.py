@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import copy
 import math
+import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,6 +39,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from mm_estimator import warmup
 from mm_estimator.config.params import Config, ConfigError
 from mm_estimator.core import kernel
 from mm_estimator.core.bank import FilterBank
@@ -401,10 +403,18 @@ def _smooth(
     fwd.close()
     bank = holder['bank']
     bwd = Store(tmp / 'backward.bin', holder['bdt'], fwd.count)
+    linear = isinstance(bank, FilterBank) and bank.plain
+    if not warmup.is_cached(backward_linear if linear else backward_step):
+        print(COMPILING, file=sys.stderr, flush=True)  # the first smoothing run: say it, once
     backward(bank, cfg, fwd, bwd)
     truth = read_truth(bag)
     smoothed, arrays = _write(bag, cfg, fwd, bwd, output, overwrite, truth, keep)
     return SmoothResult(result, smoothed, arrays)
+
+
+COMPILING = "compiling the smoother's kernels once, about a minute (cached for every later run)"
+"""Said (stderr) before the backward pass when the smoother's compiled code is not cached yet (its
+kernels are not in ``make venv``'s warm-up: about 40-75 s here, once)."""
 
 
 def _types(cfg: Config) -> dict[str, str]:
