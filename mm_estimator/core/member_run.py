@@ -127,14 +127,9 @@ class MemberRun:
         probabilities, stamp, fused estimate and step count.  Returns (rows updated, the status of the
         row that stopped the run, UPDATED if none)."""
         bank, packing = self.bank, self.packing
-        J, nf = bank.J, bank.nf
+        J = bank.J
         last = bank.t_ns
-        packing.sync(bank.members)
-        inner = bank.inner
-        if inner is not None:
-            LX, LP, lints, lreals = inner._x, inner._P, inner._ints, inner._reals
-        else:
-            LX, LP, lints, lreals = packing._no_linear
+        arrays = self.bank_arrays()
         imm = bank.mode == 'imm'
         if imm and len(sid) <= 4 and len(sid):  # a message's rows (the node): no np.unique
             prev_t = int(stamps[0]) if last is None else int(last)
@@ -153,25 +148,42 @@ class MemberRun:
             M = np.ascontiguousarray(Ms[inverse.ravel()])
         else:
             M = packing._no_mixing.reshape(1, -1)
-        p = packing
         count, status = run_rows(
-            (LX, LP, lints, lreals, p._EX, p._EP, p._ekind, p._eints, p._epar, p._eang, p._which,
-             p._dims, p._uslots, p._local_flat, p._fterms, p._fcoefs, p._fcount, p._unwrap,
-             p._fangles),
-            self._streams, np.ascontiguousarray(bank.probabilities, np.float64), float(bank.floor),
-            imm, sid, stamps, Z, R, M, -1 if last is None else int(last), outs,
+            arrays, self._streams, np.ascontiguousarray(bank.probabilities, np.float64),
+            float(bank.floor), imm, sid, stamps, Z, R, M, -1 if last is None else int(last), outs,
         )  # fmt: skip
         if count:
-            block = outs[count - 1]
-            bank.probabilities = block[:J].copy()
-            bank.t_ns = int(stamps[count - 1])
-            bank.steps += count
-            if inner is not None:
-                inner.t_ns = bank.t_ns
-                inner.steps += count
-                inner._stale()
-            bank._fused_cache = (
-                block[J : J + nf].copy(),
-                block[J + nf : J + nf + nf * nf].reshape(nf, nf).copy(),
-            )
+            self.commit(outs[count - 1], count, int(stamps[count - 1]))
         return count, status
+
+    def bank_arrays(self) -> tuple[np.ndarray, ...]:
+        """:func:`run_rows`' ``bank`` tuple of the bank's current state (the members' x, P synced into
+        the packed arrays first)."""
+        bank, p = self.bank, self.packing
+        p.sync(bank.members)
+        inner = bank.inner
+        if inner is not None:
+            LX, LP, lints, lreals = inner._x, inner._P, inner._ints, inner._reals
+        else:
+            LX, LP, lints, lreals = p._no_linear
+        return (LX, LP, lints, lreals, p._EX, p._EP, p._ekind, p._eints, p._epar, p._eang,
+                p._which, p._dims, p._uslots, p._local_flat, p._fterms, p._fcoefs, p._fcount,
+                p._unwrap, p._fangles)  # fmt: skip
+
+    def commit(self, block: np.ndarray, count: int, t_ns: int) -> None:
+        """After ``count`` rows stepped up to stamp t_ns (its output block ``block``): the bank's
+        probabilities, stamp, step count and fused estimate."""
+        bank = self.bank
+        J, nf = bank.J, bank.nf
+        bank.probabilities = block[:J].copy()
+        bank.t_ns = t_ns
+        bank.steps += count
+        inner = bank.inner
+        if inner is not None:
+            inner.t_ns = t_ns
+            inner.steps += count
+            inner._stale()
+        bank._fused_cache = (
+            block[J : J + nf].copy(),
+            block[J + nf : J + nf + nf * nf].reshape(nf, nf).copy(),
+        )

@@ -348,11 +348,6 @@ class MemberStep:
         self.Z = np.zeros((S, mmax))
         self.R = np.zeros((S, mmax * mmax))
         self.code = SLOW
-        p = self.bank.packing
-        self._tail = (p._EX, p._EP, p._ekind, p._eints, p._epar, p._eang, p._which, p._dims,
-                      p._uslots, p._local_flat, p._fterms, p._fcoefs, p._fcount, p._unwrap,
-                      p._fangles)  # fmt: skip
-        """run_rows' bank arrays after the linear models' (MemberRun.run's; the packing's, kept)."""
 
     def step(self, raw: bytes) -> tuple[np.ndarray, int, int] | None:
         """One message: (the output blocks (count, width), rows stepped, stamp), the bank committed as
@@ -374,12 +369,6 @@ class MemberStep:
             M = self._markov(dt_ns)
         else:
             M = packing._no_mixing.reshape(1, -1)
-        packing.sync(bank.members)
-        inner = bank.inner
-        if inner is not None:
-            LX, LP, lints, lreals = inner._x, inner._P, inner._ints, inner._reals
-        else:
-            LX, LP, lints, lreals = packing._no_linear
         gates = run._streams[4]
         for s, g in zip(self.streams, self.gids):
             gates[g] = s.cfg.gate
@@ -387,26 +376,14 @@ class MemberStep:
         code, count, t = member_message(
             np.frombuffer(raw, np.uint8), self.strings, self.lead, self.trail, self.values,
             self.spec, self.fspec, self.Z, self.R,
-            (LX, LP, lints, lreals) + self._tail,
+            run.bank_arrays(),
             run._streams, np.ascontiguousarray(bank.probabilities, np.float64), float(bank.floor),
             imm, M, -1 if last is None else int(last), outs,
         )  # fmt: skip
         self.code = code
         if code == SLOW:
             return None
-        J, nf = bank.J, bank.nf
-        block = outs[count - 1]
-        bank.probabilities = block[:J].copy()
-        bank.t_ns = t
-        bank.steps += count
-        if inner is not None:
-            inner.t_ns = t
-            inner.steps += count
-            inner._stale()
-        bank._fused_cache = (
-            block[J : J + nf].copy(),
-            block[J + nf : J + nf + nf * nf].reshape(nf, nf).copy(),
-        )
+        run.commit(outs[count - 1], count, t)
         return outs, count, t
 
     def _markov(self, dt_ns: int) -> np.ndarray:
