@@ -227,16 +227,23 @@ def log_likelihood(log_det: float, nis: float, m: int) -> float:
 
 
 @njit(cache=True, inline='always')
-def gain(
-    PHt: np.ndarray, Linv: np.ndarray, Sinv: np.ndarray, K: np.ndarray, d: int, m: int
-) -> None:
-    """K = P⁻ Hᵀ S⁻¹ (d x m) into K, with S⁻¹ = L⁻ᵀ L⁻¹ into Sinv (m x m)."""
+def factor_inverse(Linv: np.ndarray, Sinv: np.ndarray, m: int) -> None:
+    """S⁻¹ = L⁻ᵀ L⁻¹ (m x m) into Sinv, from L⁻¹ (lower triangular) of S = L Lᵀ
+    (:func:`cholesky_inverse`)."""
     for r in range(m):
         for q in range(m):
             v = 0.0
             for e in range(max(r, q), m):
                 v += Linv[e, r] * Linv[e, q]
             Sinv[r, q] = v
+
+
+@njit(cache=True, inline='always')
+def gain(
+    PHt: np.ndarray, Linv: np.ndarray, Sinv: np.ndarray, K: np.ndarray, d: int, m: int
+) -> None:
+    """K = P⁻ Hᵀ S⁻¹ (d x m) into K, with S⁻¹ = L⁻ᵀ L⁻¹ into Sinv (m x m)."""
+    factor_inverse(Linv, Sinv, m)
     for a in range(d):
         for r in range(m):
             v = 0.0

@@ -367,18 +367,6 @@ def corrected_probabilities(
 
 
 @njit(cache=True)
-def _inverse(Linv: np.ndarray, out: np.ndarray) -> None:
-    """S⁻¹ = L⁻ᵀ L⁻¹ into out, from L⁻¹ (lower; :func:`kernel.cholesky_inverse`)."""
-    d = Linv.shape[0]
-    for p in range(d):
-        for q in range(d):
-            v = 0.0
-            for e in range(max(p, q), d):
-                v += Linv[e, p] * Linv[e, q]
-            out[p, q] = v
-
-
-@njit(cache=True)
 def _predict(
     j: int,
     sj: np.ndarray,
@@ -479,7 +467,7 @@ def pair_loglik(
                 r[p] = _wrap(v) if angle[sj[p]] else v
             ok = not math.isnan(kernel.cholesky_inverse(Sd, Td, LLd))
             if ok:
-                _inverse(Td, Sid)
+                kernel.factor_inverse(Td, Sid, d)
                 for p in range(d):
                     v = 0.0
                     for q in range(d):
@@ -490,7 +478,7 @@ def pair_loglik(
                         Ad[p, q] = Ps1[j, sj[p], sj[q]]
                 ok = not math.isnan(kernel.cholesky_inverse(Ad, Td, LLd))
             if ok:
-                _inverse(Td, Lamd)
+                kernel.factor_inverse(Td, Lamd, d)
                 for p in range(d):
                     for q in range(d):
                         Lamd[p, q] -= Sid[p, q]
@@ -507,7 +495,7 @@ def pair_loglik(
             if math.isnan(ld):
                 L[i, j] = math.nan
                 continue
-            _inverse(Td, Sid)
+            kernel.factor_inverse(Td, Sid, d)
             sign = 1.0 if kind == MEAN_CORRECTION else -1.0  # r = ±(x̂ʲ_{k+1|N} − m_ij)
             for p in range(d):
                 v = sign * (Xs1[j, sj[p]] - m[p])
