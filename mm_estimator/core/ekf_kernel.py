@@ -183,12 +183,16 @@ def rows_evaluate(
     """h(x) = Σ c_q q(x) per row and H = Σ c_q ∇q(x) into h (m) and H (m x n).  Term t: ``terms[t]`` =
     (row, code, k, address) with code STATE (q = x_k) or a derived quantity's
     (:func:`mm_estimator.core.dispatch.derived`: NaN for an unknown one), ``coefs[t]`` = (c, a, b)."""
+    rows_in(x, terms, coefs, h, H, np.empty(x.shape[0]))
+
+
+@njit(cache=True, inline='always')
+def rows_in(
+    x: np.ndarray, terms: np.ndarray, coefs: np.ndarray, h: np.ndarray, H: np.ndarray,
+    g: np.ndarray,
+) -> None:  # fmt: skip
+    """:func:`rows_evaluate` with the gradient's scratch g (n) the caller's: no allocation."""
     n = x.shape[0]
-    derived = 0
-    for t in range(terms.shape[0]):
-        if terms[t, 1] != STATE:
-            derived += 1
-    g = np.empty(n if derived else 0)
     for r in range(h.shape[0]):
         h[r] = 0.0
         for i in range(n):
@@ -223,9 +227,21 @@ def moments(
     cov_rq = Σ_{t ∈ r} Σ_{u ∈ q} c_t c_u P[k_t, k_u] over the terms, without forming H."""
     n, k = x.shape[0], mean.shape[0]
     states = True
+    single = (
+        terms.shape[0] == k
+    )  # row r is the one term r (the fused states): cov_rq = c_r c_q P[k_r, k_q]
     for t in range(terms.shape[0]):
         if terms[t, 1] != STATE:
             states = False
+        if terms[t, 0] != t:
+            single = False
+    if states and single:
+        for r in range(k):
+            a, c = terms[r, 2], coefs[r, 0]
+            mean[r] = c * x[a]
+            for q in range(k):
+                cov[r, q] = c * coefs[q, 0] * P[a, terms[q, 2]]
+        return
     if states:
         for r in range(k):
             mean[r] = 0.0
@@ -286,7 +302,7 @@ def ekf_update(
 @njit(cache=True, inline='always')
 def update_floats(n: int, m: int) -> int:
     """The doubles :func:`update_in` uses of its float workspace (n states, m rows)."""
-    return 2 * n * n + 6 * n * m + 2 * m * m + m + n
+    return n * n + 7 * n * m + 2 * m * m + m + 2 * n
 
 
 @njit(cache=True, inline='always')
@@ -316,13 +332,13 @@ def update_in(
     n, m = x.shape[0], z.shape[0]
     h = fw[:m]
     H = fw[m : m + m * n].reshape((m, n))
-    rows_evaluate(x, terms, coefs, h, H)
+    rows_in(x, terms, coefs, h, H, fw[m + m * n : m + m * n + n])
     for r in range(m):
         y[r] = residual(z[r], h[r], angle[r])
     hz = iw[: m * n].reshape((m, n))  # H's nonzeros (a row measuring a state has one)
     hc = iw[m * n : m * n + m]
     nonzeros(H, hz, hc)
-    o = m + m * n
+    o = m + m * n + n
     PHt = fw[o : o + n * m].reshape((n, m))  # P⁻ Hᵀ over H's nonzeros
     for a in range(n):
         for r in range(m):
@@ -360,44 +376,42 @@ def update_in(
     update_mean(x, K, y, 0, X, 0, n, m)
     xn = X[0]
     o += n
-    # The Joseph form P = T P⁻ Tᵀ + K R Kᵀ, T = I − K H, as U = T P⁻ = P⁻ − K (P⁻ Hᵀ)ᵀ (P⁻ symmetric),
-    # then U Tᵀ + K R Kᵀ = U + (K R − U Hᵀ) Kᵀ: the same matrix, with U Hᵀ over H's nonzeros
-    Bt = fw[o : o + m * n].reshape((m, n))  # (P⁻ Hᵀ)ᵀ
-    o += m * n
-    U = fw[o : o + n * n].reshape((n, n))
-    o += n * n
-    W = fw[o : o + n * m].reshape((n, m))  # K R − U Hᵀ
-    o += n * m
-    Kt = fw[o : o + m * n].reshape((m, n))
-    o += m * n
+    # The Joseph form P = T P⁻ Tᵀ + K R Kᵀ, T = I − K H, as U = T P⁻ = P⁻ − K B (B = (P⁻ Hᵀ)ᵀ = H P⁻, P⁻
+    # symmetric), then U Tᵀ + K R Kᵀ = U + W Kᵀ with W = K R − U Hᵀ (U Hᵀ over H's nonzeros, U's entries
+    # formed there only): the same matrix, in one pass over P, P[a, :] = P⁻[a, :] − Σ_r A[a, r] C[r, :]
+    # with A = [K, −W] (n x 2m) and C = [B; Kᵀ] (2m x n) (rows contiguous, the products in the order of
+    # U's, then W Kᵀ's)
+    m2 = 2 * m
+    A = fw[o : o + n * m2].reshape((n, m2))
+    o += n * m2
+    C = fw[o : o + m2 * n].reshape((m2, n))
+    o += m2 * n
     Pn = fw[o : o + n * n].reshape((n, n))
     for r in range(m):
         for c in range(n):
-            Bt[r, c] = PHt[c, r]
-            Kt[r, c] = K[c, r]
-    for a in range(n):  # U[a, :] = P⁻[a, :] − Σ_r K[a, r] Bt[r, :]
-        for c in range(n):
-            U[a, c] = P[a, c]
-        for r in range(m):
-            kar = K[a, r]
-            for c in range(n):
-                U[a, c] -= kar * Bt[r, c]
+            C[r, c] = PHt[c, r]
+            C[m + r, c] = K[c, r]
     for a in range(n):
+        for r in range(m):
+            A[a, r] = K[a, r]
         for r in range(m):
             acc = 0.0
             for q in range(m):
                 acc += K[a, q] * R[q, r]
             for i in range(hc[r]):
                 c = hz[r, i]
-                acc -= U[a, c] * H[r, c]
-            W[a, r] = acc
-    for a in range(n):  # Pn[a, :] = U[a, :] + Σ_r W[a, r] Kt[r, :]
+                u = P[a, c]
+                for q in range(m):
+                    u -= K[a, q] * C[q, c]
+                acc -= u * H[r, c]
+            A[a, m + r] = -acc
+    for a in range(n):
         for c in range(n):
-            Pn[a, c] = U[a, c]
-        for r in range(m):
-            war = W[a, r]
+            Pn[a, c] = P[a, c]
+        for r in range(m2):
+            v = A[a, r]
             for c in range(n):
-                Pn[a, c] += war * Kt[r, c]
+                Pn[a, c] -= v * C[r, c]
     total = 0.0  # a NaN or Inf anywhere makes the sum non-finite
     for a in range(n):
         total += xn[a]
@@ -558,11 +572,35 @@ def bank_step(
     dmax = uslots.shape[1]
     _, _, _, lkind, ldims, lslots, _, lpower, ltable, lpar, _ = kernel_unpack(lints, lreals)
     ldmax = lslots.shape[0] // LX.shape[0] if LX.shape[0] > 0 else 1
+    # one float and one int workspace for the whole step (no allocation per model): the own-space
+    # estimates xo (J, dmax) and covariances Po (J, d_j²) flat, the fused rows' moments Xf, Pf, the linear
+    # models' F, Q and scratch, the noise scaled, the members' scratch (:func:`predict_in`, :func:`update_in`)
+    dd = dmax * dmax
+    mw = max(predict_floats(dmax), update_floats(dmax, m))
+    o_po = J * dmax
+    o_xf = o_po + J * dd
+    o_pf = o_xf + J * nf
+    o_lin = o_pf + J * nf * nf
+    ll2 = ldmax * ldmax
+    o_r = o_lin + 4 * ll2 + ldmax
+    o_m = o_r + m * m
+    ws = np.empty(o_m + mw)
+    xo = ws[:o_po].reshape((J, dmax))
+    Po = ws[o_po:o_xf].reshape((J, dd))
+    Xf = ws[o_xf:o_pf].reshape((J, nf))
+    Pf = ws[o_pf:o_lin].reshape((J, nf, nf))
+    F = ws[o_lin : o_lin + ll2].reshape((ldmax, ldmax))
+    Q = ws[o_lin + ll2 : o_lin + 2 * ll2].reshape((ldmax, ldmax))
+    FP = ws[o_lin + 2 * ll2 : o_lin + 3 * ll2].reshape((ldmax, ldmax))
+    Pn = ws[o_lin + 3 * ll2 : o_lin + 4 * ll2].reshape((ldmax, ldmax))
+    xp = ws[o_lin + 4 * ll2 : o_r]
+    Rs = ws[o_r:o_m].reshape((m, m))
+    fw = ws[o_m:]
+    iw = np.empty(J + max(predict_ints(dmax), update_ints(dmax, m)), np.int64)
+    pos = iw[:J]
+    iw = iw[J:]
     # own-space estimates of every model (bank order), their group positions
-    pos = np.empty(J, np.int64)
     nl, ne = 0, 0
-    xo = np.zeros((J, dmax))
-    Po = np.zeros((J, dmax, dmax))
     for j in range(J):
         d = dims[j]
         if which[j] == 0:
@@ -571,14 +609,14 @@ def bank_step(
             for a in range(d):
                 xo[j, a] = LX[pos[j], uslots[j, a]]
                 for b in range(d):
-                    Po[j, a, b] = LP[pos[j], uslots[j, a], uslots[j, b]]
+                    Po[j, a * d + b] = LP[pos[j], uslots[j, a], uslots[j, b]]
         else:
             pos[j] = ne
             ne += 1
             for a in range(d):
                 xo[j, a] = EX[pos[j], a]
-                for b in range(d):
-                    Po[j, a, b] = EP[pos[j], a * d + b]
+            for a in range(d * d):
+                Po[j, a] = EP[pos[j], a]
     prior = prob
     if mix:  # the IMM interaction on the union states
         X = np.zeros((J, n))
@@ -588,7 +626,7 @@ def bank_step(
             for a in range(d):
                 X[j, uslots[j, a]] = xo[j, a]
                 for b in range(d):
-                    P[j, uslots[j, a], uslots[j, b]] = Po[j, a, b]
+                    P[j, uslots[j, a], uslots[j, b]] = Po[j, a * d + b]
         prior = np.empty(J)
         x0 = np.empty(n)
         P0 = np.empty((n, n))
@@ -599,7 +637,7 @@ def bank_step(
             for a in range(d):
                 xo[j, a] = x0[uslots[j, a]]
                 for b in range(d):
-                    Po[j, a, b] = 0.5 * (
+                    Po[j, a * d + b] = 0.5 * (
                         P0[uslots[j, a], uslots[j, b]] + P0[uslots[j, b], uslots[j, a]]
                     )
     o = J + nf + nf * nf
@@ -612,18 +650,12 @@ def bank_step(
     loglik = out[o : o + J]
     o += J
     W = out[o : o + J * m].reshape((J, m))
-    F = np.empty((ldmax, ldmax))
-    Q = np.empty((ldmax, ldmax))
-    FP = np.empty((ldmax, ldmax))
-    Pn = np.empty((ldmax, ldmax))
-    noangle = np.zeros(0, np.int64)
-    fw = np.empty(max(predict_floats(dmax), update_floats(dmax, m)))  # the members' scratch
-    iw = np.empty(max(predict_ints(dmax), update_ints(dmax, m)), np.int64)
-    for j in range(J):
+    noangle = iw[:0]
+    for j in range(J):  # each model's predict and update in place in its xo, Po rows (scratch)
         d = dims[j]
         k = pos[j]
-        x = xo[j, :d].copy()
-        Pj = Po[j, :d, :d].copy()
+        x = xo[j, :d]
+        Pj = Po[j, : d * d].reshape((d, d))
         ang = noangle
         if which[j] == 1:
             row = ekind[k]
@@ -637,30 +669,31 @@ def bank_step(
         elif dt > 0.0:  # x̂⁻ = F x̂, P⁻ = F P Fᵀ + Q
             if not kernel_model_fq(lkind[k], k, d, ldmax, lpower, ltable, lpar, dt, F, Q):
                 return UNKNOWN_KIND
-            xp = np.empty(d)
             for a in range(d):
                 acc = 0.0
                 for b in range(d):
                     acc += F[a, b] * x[b]
                 xp[a] = acc
-            x[:] = xp
+            for a in range(d):
+                x[a] = xp[a]
             predict_covariance(F[:d, :d], Q[:d, :d], Pj, FP[:d, :d], Pn[:d, :d], False)
-        Rj = R if scale[j] == 1.0 else R * scale[j]  # model j's noise: s_j R
+        Rj = R
+        if scale[j] != 1.0:  # model j's noise: s_j R
+            for a in range(m):
+                for b in range(m):
+                    Rs[a, b] = R[a, b] * scale[j]
+            Rj = Rs
         status, ll, v2 = update_in(x, Pj, ang, terms[j, : count[j]], coefs[j, : count[j]], z, Rj,
                                    angle, Y[j], S3[j], W[j], fw, iw)  # fmt: skip
         if status != UPDATED:
             return status
         loglik[j] = ll
         nis[j] = v2
-        xo[j, :d] = x
-        Po[j, :d, :d] = Pj
     if gate > 0.0 and nis.min() > gate * gate:
         return GATED
     p_out = out[:J]
     bayes_floor(prior, loglik, floor, p_out)
     # commit, then the fusion
-    Xf = np.zeros((J, nf))
-    Pf = np.zeros((J, nf, nf))
     for j in range(J):
         d = dims[j]
         k = pos[j]
@@ -672,7 +705,7 @@ def bank_step(
             for a in range(d):
                 LX[k, uslots[j, a]] = xo[j, a]
                 for b in range(d):
-                    LP[k, uslots[j, a], uslots[j, b]] = Po[j, a, b]
+                    LP[k, uslots[j, a], uslots[j, b]] = Po[j, a * d + b]
             for a in range(nf):
                 Xf[j, a] = LX[k, a]
                 for b in range(nf):
@@ -680,9 +713,9 @@ def bank_step(
         else:
             for a in range(d):
                 EX[k, a] = xo[j, a]
-                for b in range(d):
-                    EP[k, a * d + b] = Po[j, a, b]
-            moments(xo[j, :d], Po[j, :d, :d], fterms[k, : fcount[k]],
+            for a in range(d * d):
+                EP[k, a] = Po[j, a]
+            moments(xo[j, :d], Po[j, : d * d].reshape((d, d)), fterms[k, : fcount[k]],
                     fcoefs[k, : fcount[k]], Xf[j], Pf[j])  # fmt: skip
     ref = 0
     for j in range(J):
