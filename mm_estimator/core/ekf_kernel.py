@@ -167,8 +167,10 @@ def predict_in(
     nonzeros(F, nz, cnt)
     sandwich(F, P, nz, cnt, s1, Q)  # Q += F P Fᵀ (Q is this step's scratch)
     for a in range(n):
-        for b in range(n):
-            P[a, b] = 0.5 * (Q[a, b] + Q[b, a])
+        for b in range(a, n):
+            v = 0.5 * (Q[a, b] + Q[b, a])
+            P[a, b] = v
+            P[b, a] = v
     for a in range(n):
         x[a] = f[a]
     for i in angles:
@@ -302,7 +304,7 @@ def ekf_update(
 @njit(cache=True, inline='always')
 def update_floats(n: int, m: int) -> int:
     """The doubles :func:`update_in` uses of its float workspace (n states, m rows)."""
-    return n * n + 7 * n * m + 2 * m * m + m + 2 * n
+    return n * n + 7 * n * m + 2 * m * m + m + 3 * n
 
 
 @njit(cache=True, inline='always')
@@ -405,6 +407,11 @@ def update_in(
                     u -= K[a, q] * C[q, c]
                 acc -= u * H[r, c]
             A[a, m + r] = -acc
+    # a NaN or Inf anywhere makes a sum non-finite: the column sums (independent, vectorised) of Pn
+    # and x̂ in fin, then their sum
+    fin = fw[o + n * n : o + n * n + n]
+    for c in range(n):
+        fin[c] = xn[c]
     for a in range(n):
         for c in range(n):
             Pn[a, c] = P[a, c]
@@ -412,18 +419,20 @@ def update_in(
             v = A[a, r]
             for c in range(n):
                 Pn[a, c] -= v * C[r, c]
-    total = 0.0  # a NaN or Inf anywhere makes the sum non-finite
-    for a in range(n):
-        total += xn[a]
-        for b in range(n):
-            total += Pn[a, b]
+        for c in range(n):
+            fin[c] += Pn[a, c]
+    total = 0.0
+    for c in range(n):
+        total += fin[c]
     ll = log_likelihood(log_det, nis, m)
     if not (math.isfinite(total) and math.isfinite(ll)):
         return NOT_FINITE, math.nan, math.nan
     for a in range(n):
         x[a] = xn[a]
-        for b in range(n):
-            P[a, b] = 0.5 * (Pn[a, b] + Pn[b, a])
+        for b in range(a, n):  # ½ (Pn + Pnᵀ), one triangle (the sum is symmetric)
+            v = 0.5 * (Pn[a, b] + Pn[b, a])
+            P[a, b] = v
+            P[b, a] = v
     for i in angles:
         x[i] = wrap(x[i])
     return UPDATED, ll, nis

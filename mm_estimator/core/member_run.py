@@ -115,6 +115,7 @@ class MemberRun:
             self.ms,
         )
         self.o_nis = np.array([J + bank.nf + bank.nf**2 + J * (m + m * m) for m in ms], np.int64)
+        self._arrays: tuple[np.ndarray, ...] | None = None
 
     def set_gate(self, s: int, gate: float) -> None:
         """Stream s's gate (it may change at run time)."""
@@ -158,24 +159,30 @@ class MemberRun:
 
     def bank_arrays(self) -> tuple[np.ndarray, ...]:
         """:func:`run_rows`' ``bank`` tuple of the bank's current state (the members' x, P synced into
-        the packed arrays first)."""
+        the packed arrays first).  The arrays are the bank's own, made once (the step writes into
+        them): the tuple is built once, again only if the inner bank's state is another array."""
         bank, p = self.bank, self.packing
         p.sync(bank.members)
         inner = bank.inner
+        arrays = self._arrays
+        if arrays is not None and (inner is None or arrays[0] is inner._x):
+            return arrays
         if inner is not None:
             LX, LP, lints, lreals = inner._x, inner._P, inner._ints, inner._reals
         else:
             LX, LP, lints, lreals = p._no_linear
-        return (LX, LP, lints, lreals, p._EX, p._EP, p._ekind, p._eints, p._epar, p._eang,
-                p._which, p._dims, p._uslots, p._local_flat, p._fterms, p._fcoefs, p._fcount,
-                p._unwrap, p._fangles)  # fmt: skip
+        self._arrays = (LX, LP, lints, lreals, p._EX, p._EP, p._ekind, p._eints, p._epar, p._eang,
+                        p._which, p._dims, p._uslots, p._local_flat, p._fterms, p._fcoefs,
+                        p._fcount, p._unwrap, p._fangles)  # fmt: skip
+        return self._arrays
 
     def commit(self, block: np.ndarray, count: int, t_ns: int) -> None:
         """After ``count`` rows stepped up to stamp t_ns (its output block ``block``): the bank's
-        probabilities, stamp, step count and fused estimate."""
+        probabilities, stamp, step count and fused estimate, views of the block (as the general
+        path's step keeps them: the callers' output blocks are not written again)."""
         bank = self.bank
         J, nf = bank.J, bank.nf
-        bank.probabilities = block[:J].copy()
+        bank.probabilities = block[:J]
         bank.t_ns = t_ns
         bank.steps += count
         inner = bank.inner
@@ -183,7 +190,5 @@ class MemberRun:
             inner.t_ns = t_ns
             inner.steps += count
             inner._stale()
-        bank._fused_cache = (
-            block[J : J + nf].copy(),
-            block[J + nf : J + nf + nf * nf].reshape(nf, nf).copy(),
-        )
+        o = J + nf
+        bank._fused_cache = (block[J:o], block[o : o + nf * nf].reshape(nf, nf))

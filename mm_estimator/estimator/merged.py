@@ -120,24 +120,27 @@ class MergedPath:
         PARTIAL step, the row that stopped the run and the next ones as :meth:`handle_decoded` goes on."""
         J, nf = self.bank.J, self.bank.nf
         o = J + nf
+        o2 = o + nf * nf
+        shape = (nf, nf)
+        block_result = StepResult.from_block
         out: list[Processed] = []
-        for r, stream in enumerate(fast.streams):
+        for r, (stream, name, m, size) in enumerate(fast.rows):
             counts = stream.counts
             counts.received += 1
             if r >= count:
                 continue
             counts.processed += 1
             counts.last_stamp_ns = t
-            block, m = outs[r], fast.ms[r]
+            block = outs[r]
             out.append(
                 Processed(
                     t,
-                    stream.cfg.name,
+                    name,
                     'updated',
                     block[:J],
                     block[J:o],
-                    block[o : o + nf * nf].reshape(nf, nf),
-                    StepResult.from_block('updated', block[: out_size(J, nf, m)], J, m, nf),
+                    block[o:o2].reshape(shape),
+                    block_result('updated', block[:size], J, m, nf),
                 )
             )
         if fast.code == PARTIAL:

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from mm_estimator.core.kernel import UPDATED
+from mm_estimator.core.kernel import UPDATED, out_size
 from mm_estimator.core.member_run import run_rows
 from mm_estimator.core.omnidirectional import TWO_D_STATES
 from mm_estimator.io.cdr import OK, decode_into, tables
@@ -348,6 +348,14 @@ class MemberStep:
         self.Z = np.zeros((S, mmax))
         self.R = np.zeros((S, mmax * mmax))
         self.code = SLOW
+        self.no_mixing = run.packing._no_mixing.reshape(1, -1)
+        self.outs_shape = (S, run.width)
+        J, nf = run.bank.J, run.bank.nf
+        self.rows = [
+            (stream, stream.cfg.name, m, out_size(J, nf, m))
+            for stream, m in zip(self.streams, self.ms)
+        ]
+        """Per stream: (the stream, its name, its length m, the size of its output block)."""
 
     def step(self, raw: bytes) -> tuple[np.ndarray, int, int] | None:
         """One message: (the output blocks (count, width), rows stepped, stamp), the bank committed as
@@ -357,7 +365,6 @@ class MemberStep:
         if not bank._settled and any(bank._pending(layout) for layout in self.layouts):
             return None
         last = bank.t_ns
-        packing = bank.packing
         imm = bank.mode == 'imm'
         if imm:  # M of each row (MemberRun.run's): the first over the message's dt, then dt = 0
             if len(raw) < 12 or last is None:
@@ -368,11 +375,11 @@ class MemberStep:
                 return None
             M = self._markov(dt_ns)
         else:
-            M = packing._no_mixing.reshape(1, -1)
+            M = self.no_mixing
         gates = run._streams[4]
         for s, g in zip(self.streams, self.gids):
             gates[g] = s.cfg.gate
-        outs = np.empty((len(self.streams), run.width))
+        outs = np.empty(self.outs_shape)
         code, count, t = member_message(
             np.frombuffer(raw, np.uint8), self.strings, self.lead, self.trail, self.values,
             self.spec, self.fspec, self.Z, self.R,
