@@ -24,9 +24,14 @@ the same functions run as plain Python.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.core import cgutils
+from numba.core.imputils import impl_ret_borrowed
+from numba.extending import intrinsic, overload
+from numba.np.arrayobj import populate_array
 
 from mm_estimator.core import dispatch
 from mm_estimator.core.kernel import (
@@ -52,6 +57,75 @@ from mm_estimator.core.kernel import unpack as kernel_unpack
 STATE = -1
 TERM_WIDTH = 4
 """A term of a measurement row: (row, STATE or a derived quantity's code, k, its C entry's address)."""
+
+
+def view2(flat: np.ndarray, o: int, rows: int, cols: int) -> np.ndarray:
+    """flat[o : o + rows cols] (1-D, C-contiguous) as a (rows, cols) C-contiguous view.  In compiled code
+    the view is made in place (:func:`_view`): reshape's call into numba's C helper costs more than the
+    small products the kernels make of their workspaces.  The caller keeps it inside ``flat``."""
+    return flat[o : o + rows * cols].reshape((rows, cols))
+
+
+def view3(flat: np.ndarray, o: int, d0: int, d1: int, d2: int) -> np.ndarray:
+    """flat[o : o + d0 d1 d2] as a (d0, d1, d2) C-contiguous view (:func:`view2`)."""
+    return flat[o : o + d0 * d1 * d2].reshape((d0, d1, d2))
+
+
+@intrinsic
+def _view(typingctx, flat, o, dims):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
+    """The C-contiguous view of flat (1-D, C) from element o with the shape ``dims`` (a tuple of ints):
+    its data pointer, shape and strides written, flat's memory shared (borrowed, reference counted)."""
+    if not _contiguous(flat):
+        return None
+    nd = len(dims)
+    ret = types.Array(flat.dtype, nd, 'C')
+    sig = ret(flat, o, dims)
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
+        src = context.make_array(signature.args[0])(context, builder, args[0])
+        off = context.cast(builder, args[1], signature.args[1], types.intp)
+        shape = [
+            context.cast(
+                builder, builder.extract_value(args[2], i), signature.args[2][i], types.intp
+            )
+            for i in range(nd)
+        ]
+        item = context.get_abi_sizeof(context.get_data_type(signature.args[0].dtype))
+        itemsize = context.get_constant(types.intp, item)
+        strides = [itemsize] * nd
+        for i in range(nd - 2, -1, -1):
+            strides[i] = builder.mul(strides[i + 1], shape[i + 1])
+        out = context.make_array(ret)(context, builder)
+        populate_array(
+            out,
+            data=builder.gep(src.data, [off]),
+            shape=cgutils.pack_array(builder, shape),
+            strides=cgutils.pack_array(builder, strides),
+            itemsize=itemsize,
+            meminfo=src.meminfo,
+            parent=None,
+        )
+        return impl_ret_borrowed(context, builder, ret, out._getvalue())
+
+    return sig, codegen
+
+
+def _contiguous(flat: Any) -> bool:
+    return isinstance(flat, types.Array) and flat.ndim == 1 and flat.layout == 'C'
+
+
+@overload(view2, jit_options={'cache': True})  # type: ignore[typeddict-unknown-key]
+def _view2_jit(flat, o, rows, cols):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
+    if not _contiguous(flat):  # a strided array: reshape's (which raises if it cannot view)
+        return lambda flat, o, rows, cols: flat[o : o + rows * cols].reshape((rows, cols))
+    return lambda flat, o, rows, cols: _view(flat, o, (rows, cols))
+
+
+@overload(view3, jit_options={'cache': True})  # type: ignore[typeddict-unknown-key]
+def _view3_jit(flat, o, d0, d1, d2):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
+    if not _contiguous(flat):
+        return lambda flat, o, d0, d1, d2: flat[o : o + d0 * d1 * d2].reshape((d0, d1, d2))
+    return lambda flat, o, d0, d1, d2: _view(flat, o, (d0, d1, d2))
 
 
 @njit(cache=True)
@@ -154,15 +228,15 @@ def predict_in(
     n = x.shape[0]
     nn = n * n
     f = fw[:n]
-    F = fw[n : n + nn].reshape((n, n))
-    Q = fw[n + nn : n + 2 * nn].reshape((n, n))
-    s1 = fw[n + 2 * nn : n + 3 * nn].reshape((n, n))
-    s2 = fw[n + 3 * nn : n + 4 * nn].reshape((n, n))
+    F = view2(fw, n, n, n)
+    Q = view2(fw, n + nn, n, n)
+    s1 = view2(fw, n + 2 * nn, n, n)
+    s2 = view2(fw, n + 3 * nn, n, n)
     status = dispatch.transition(kind[0], kind[1], x, T, ints, reals, f, F, Q, s1, s2)
     if status != 0:
         return status
     # P⁻ = F P Fᵀ + Q over F's nonzeros (a transition's Jacobian is mostly zeros), symmetrised
-    nz = iw[:nn].reshape((n, n))
+    nz = view2(iw, 0, n, n)
     cnt = iw[nn : nn + n]
     nonzeros(F, nz, cnt)
     sandwich(F, P, nz, cnt, s1, Q)  # Q += F P Fᵀ (Q is this step's scratch)
@@ -333,15 +407,15 @@ def update_in(
     (≥ :func:`update_ints`): no allocation."""
     n, m = x.shape[0], z.shape[0]
     h = fw[:m]
-    H = fw[m : m + m * n].reshape((m, n))
+    H = view2(fw, m, m, n)
     rows_in(x, terms, coefs, h, H, fw[m + m * n : m + m * n + n])
     for r in range(m):
         y[r] = residual(z[r], h[r], angle[r])
-    hz = iw[: m * n].reshape((m, n))  # H's nonzeros (a row measuring a state has one)
+    hz = view2(iw, 0, m, n)  # H's nonzeros (a row measuring a state has one)
     hc = iw[m * n : m * n + m]
     nonzeros(H, hz, hc)
     o = m + m * n + n
-    PHt = fw[o : o + n * m].reshape((n, m))  # P⁻ Hᵀ over H's nonzeros
+    PHt = view2(fw, o, n, m)  # P⁻ Hᵀ over H's nonzeros
     for a in range(n):
         for r in range(m):
             acc = 0.0
@@ -363,18 +437,18 @@ def update_in(
             S[q, r] = v
     # S = L Lᵀ, ỹᵀ S⁻¹ ỹ = |L⁻¹ ỹ|², K = P⁻ Hᵀ S⁻¹, x̂ = x̂⁻ + K ỹ, the Joseph form (kernel's, shared)
     o += n * m
-    L = fw[o : o + m * m].reshape((m, m))
+    L = view2(fw, o, m, m)
     o += m * m
-    Linv = fw[o : o + m * m].reshape((m, m))
+    Linv = view2(fw, o, m, m)
     log_det = cholesky_inverse(S, Linv, L)
     if math.isnan(log_det):
         return NOT_POSITIVE_DEFINITE, math.nan, math.nan
     nis = whiten(Linv, y, 0, w, 0, m)
     o += m * m
-    K = fw[o : o + n * m].reshape((n, m))
+    K = view2(fw, o, n, m)
     gain(PHt, Linv, L, K, n, m)  # S⁻¹ into L (no longer needed)
     o += n * m
-    X = fw[o : o + n].reshape((1, n))
+    X = view2(fw, o, 1, n)
     update_mean(x, K, y, 0, X, 0, n, m)
     xn = X[0]
     o += n
@@ -384,11 +458,11 @@ def update_in(
     # with A = [K, −W] (n x 2m) and C = [B; Kᵀ] (2m x n) (rows contiguous, the products in the order of
     # U's, then W Kᵀ's)
     m2 = 2 * m
-    A = fw[o : o + n * m2].reshape((n, m2))
+    A = view2(fw, o, n, m2)
     o += n * m2
-    C = fw[o : o + m2 * n].reshape((m2, n))
+    C = view2(fw, o, m2, n)
     o += m2 * n
-    Pn = fw[o : o + n * n].reshape((n, n))
+    Pn = view2(fw, o, n, n)
     for r in range(m):
         for c in range(n):
             C[r, c] = PHt[c, r]
@@ -594,16 +668,16 @@ def bank_step(
     o_r = o_lin + 4 * ll2 + ldmax
     o_m = o_r + m * m
     ws = np.empty(o_m + mw)
-    xo = ws[:o_po].reshape((J, dmax))
-    Po = ws[o_po:o_xf].reshape((J, dd))
-    Xf = ws[o_xf:o_pf].reshape((J, nf))
-    Pf = ws[o_pf:o_lin].reshape((J, nf, nf))
-    F = ws[o_lin : o_lin + ll2].reshape((ldmax, ldmax))
-    Q = ws[o_lin + ll2 : o_lin + 2 * ll2].reshape((ldmax, ldmax))
-    FP = ws[o_lin + 2 * ll2 : o_lin + 3 * ll2].reshape((ldmax, ldmax))
-    Pn = ws[o_lin + 3 * ll2 : o_lin + 4 * ll2].reshape((ldmax, ldmax))
+    xo = view2(ws, 0, J, dmax)
+    Po = view2(ws, o_po, J, dd)
+    Xf = view2(ws, o_xf, J, nf)
+    Pf = view3(ws, o_pf, J, nf, nf)
+    F = view2(ws, o_lin, ldmax, ldmax)
+    Q = view2(ws, o_lin + ll2, ldmax, ldmax)
+    FP = view2(ws, o_lin + 2 * ll2, ldmax, ldmax)
+    Pn = view2(ws, o_lin + 3 * ll2, ldmax, ldmax)
     xp = ws[o_lin + 4 * ll2 : o_r]
-    Rs = ws[o_r:o_m].reshape((m, m))
+    Rs = view2(ws, o_r, m, m)
     fw = ws[o_m:]
     iw = np.empty(J + max(predict_ints(dmax), update_ints(dmax, m)), np.int64)
     pos = iw[:J]
@@ -650,21 +724,21 @@ def bank_step(
                         P0[uslots[j, a], uslots[j, b]] + P0[uslots[j, b], uslots[j, a]]
                     )
     o = J + nf + nf * nf
-    Y = out[o : o + J * m].reshape((J, m))
+    Y = view2(out, o, J, m)
     o += J * m
-    S3 = out[o : o + J * m * m].reshape((J, m, m))
+    S3 = view3(out, o, J, m, m)
     o += J * m * m
     nis = out[o : o + J]
     o += J
     loglik = out[o : o + J]
     o += J
-    W = out[o : o + J * m].reshape((J, m))
+    W = view2(out, o, J, m)
     noangle = iw[:0]
     for j in range(J):  # each model's predict and update in place in its xo, Po rows (scratch)
         d = dims[j]
         k = pos[j]
         x = xo[j, :d]
-        Pj = Po[j, : d * d].reshape((d, d))
+        Pj = view2(Po[j], 0, d, d)
         ang = noangle
         if which[j] == 1:
             row = ekind[k]
@@ -724,7 +798,7 @@ def bank_step(
                 EX[k, a] = xo[j, a]
             for a in range(d * d):
                 EP[k, a] = Po[j, a]
-            moments(xo[j, :d], Po[j, : d * d].reshape((d, d)), fterms[k, : fcount[k]],
+            moments(xo[j, :d], view2(Po[j], 0, d, d), fterms[k, : fcount[k]],
                     fcoefs[k, : fcount[k]], Xf[j], Pf[j])  # fmt: skip
     ref = 0
     for j in range(J):

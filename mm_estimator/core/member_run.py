@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 
 from mm_estimator.core import kernel
-from mm_estimator.core.ekf_kernel import bank_step
+from mm_estimator.core.ekf_kernel import bank_step, view2
 from mm_estimator.core.kernel import BACKWARD, UPDATED
 
 
@@ -65,7 +65,7 @@ def run_rows(
         Mr = M[r] if M.shape[0] > 1 else M[0]
         mix = imm and t >= 0
         z = Z[r, :m]
-        Rr = R[r, : m * m].reshape((m, m))
+        Rr = view2(R[r], 0, m, m)
         ang = angle[s, :m]
         status = bank_step(
             LX, LP, lints, lreals, EX, EP, ekind, eints, epar, eang, which, dims, uslots, local,

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from mm_estimator.core.ekf_kernel import view2
 from mm_estimator.core.kernel import UPDATED, out_size
 from mm_estimator.core.member_run import run_rows
 from mm_estimator.core.omnidirectional import TWO_D_STATES
@@ -127,7 +128,7 @@ def read_row(v: np.ndarray, spec: np.ndarray, fspec: np.ndarray, z: np.ndarray) 
         q0 = spec[Q0]
         Rq = np.empty((3, 3))
         quaternion_matrix(v[q0], v[q0 + 1], v[q0 + 2], v[q0 + 3], Rq)
-        R_bs = fspec[:9].reshape((3, 3))
+        R_bs = view2(fspec, 0, 3, 3)
         full = np.empty(3)
         if spec[ORIENT]:
             Rw = Rq @ R_bs.T
@@ -261,7 +262,7 @@ def member_message(
     ends = iscr[1:2]
     st = iscr[2:3]
     status = iscr[3:4]
-    frame = iscr[4:8].reshape((1, 4))
+    frame = view2(iscr, 4, 1, 4)
     ends[0] = buf.shape[0]
     decode_into(buf, starts, ends, strings, values, st, frame, status, lead, trail)
     t = st[0]
