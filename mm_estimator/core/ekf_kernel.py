@@ -96,16 +96,17 @@ def _view(typingctx, flat, o, dims):  # type: ignore[no-untyped-def]  # noqa: AN
         for i in range(nd - 2, -1, -1):
             strides[i] = builder.mul(strides[i + 1], shape[i + 1])
         out = context.make_array(ret)(context, builder)
-        populate_array(
+        pack = cgutils.pack_array
+        populate_array(  # type: ignore[no-untyped-call]
             out,
             data=builder.gep(src.data, [off]),
-            shape=cgutils.pack_array(builder, shape),
-            strides=cgutils.pack_array(builder, strides),
+            shape=pack(builder, shape),  # type: ignore[no-untyped-call]
+            strides=pack(builder, strides),  # type: ignore[no-untyped-call]
             itemsize=itemsize,
             meminfo=src.meminfo,
             parent=None,
         )
-        return impl_ret_borrowed(context, builder, ret, out._getvalue())
+        return impl_ret_borrowed(context, builder, ret, out._getvalue())  # type: ignore[no-untyped-call]
 
     return sig, codegen
 
@@ -118,14 +119,14 @@ def _contiguous(flat: Any) -> bool:
 def _view2_jit(flat, o, rows, cols):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
     if not _contiguous(flat):  # a strided array: reshape's (which raises if it cannot view)
         return lambda flat, o, rows, cols: flat[o : o + rows * cols].reshape((rows, cols))
-    return lambda flat, o, rows, cols: _view(flat, o, (rows, cols))
+    return lambda flat, o, rows, cols: _view(flat, o, (rows, cols))  # type: ignore[call-arg]
 
 
 @overload(view3, jit_options={'cache': True})  # type: ignore[typeddict-unknown-key]
 def _view3_jit(flat, o, d0, d1, d2):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
     if not _contiguous(flat):
         return lambda flat, o, d0, d1, d2: flat[o : o + d0 * d1 * d2].reshape((d0, d1, d2))
-    return lambda flat, o, d0, d1, d2: _view(flat, o, (d0, d1, d2))
+    return lambda flat, o, d0, d1, d2: _view(flat, o, (d0, d1, d2))  # type: ignore[call-arg]
 
 
 @njit(cache=True)
