@@ -108,7 +108,9 @@ def read_row(v: np.ndarray, spec: np.ndarray, fspec: np.ndarray, z: np.ndarray) 
     float row (:data:`O_WANT`); False when a check fails or the row needs the general path (then z is
     to be ignored)."""
     m = spec[M_IN]
-    base = np.empty(m)
+    # one allocation: base (m), R(q̂) (9), the Imu's vector (3), u (3), inner (m)
+    ws = np.empty(2 * m + 15)
+    base = ws[:m]
     for i in range(m):
         base[i] = v[max(spec[O_COLS + i], 0)]
     for a in range(spec[NANG]):
@@ -126,17 +128,23 @@ def read_row(v: np.ndarray, spec: np.ndarray, fspec: np.ndarray, z: np.ndarray) 
     inner = base
     if spec[KIND] == IMU:
         q0 = spec[Q0]
-        Rq = np.empty((3, 3))
+        Rq = view2(ws, m, 3, 3)
         quaternion_matrix(v[q0], v[q0 + 1], v[q0 + 2], v[q0 + 3], Rq)
         R_bs = view2(fspec, 0, 3, 3)
-        full = np.empty(3)
-        if spec[ORIENT]:
-            Rw = Rq @ R_bs.T
-            full[0] = np.arctan2(Rw[2, 1], Rw[2, 2])
-            full[1] = -np.arcsin(max(-1.0, min(1.0, Rw[2, 0])))
-            full[2] = np.arctan2(Rw[1, 0], Rw[0, 0])
+        full = ws[m + 9 : m + 12]
+        if spec[
+            ORIENT
+        ]:  # R_w = R(q̂) R_bsᵀ, its entries the angles read: R_w[i, k] = Σ_j R(q̂)[i, j] R_bs[k, j]
+            r20 = Rq[2, 0] * R_bs[0, 0] + Rq[2, 1] * R_bs[0, 1] + Rq[2, 2] * R_bs[0, 2]
+            r21 = Rq[2, 0] * R_bs[1, 0] + Rq[2, 1] * R_bs[1, 1] + Rq[2, 2] * R_bs[1, 2]
+            r22 = Rq[2, 0] * R_bs[2, 0] + Rq[2, 1] * R_bs[2, 1] + Rq[2, 2] * R_bs[2, 2]
+            r10 = Rq[1, 0] * R_bs[0, 0] + Rq[1, 1] * R_bs[0, 1] + Rq[1, 2] * R_bs[0, 2]
+            r00 = Rq[0, 0] * R_bs[0, 0] + Rq[0, 1] * R_bs[0, 1] + Rq[0, 2] * R_bs[0, 2]
+            full[0] = np.arctan2(r21, r22)
+            full[1] = -np.arcsin(max(-1.0, min(1.0, r20)))
+            full[2] = np.arctan2(r10, r00)
         else:
-            u = np.empty(3)
+            u = ws[m + 12 : m + 15]
             v0 = spec[V0]
             for i in range(3):
                 u[i] = v[v0 + i]
@@ -150,7 +158,7 @@ def read_row(v: np.ndarray, spec: np.ndarray, fspec: np.ndarray, z: np.ndarray) 
                     u[i] -= GRAVITY * Rq[2, i]
             for i in range(3):
                 full[i] = R_bs[i, 0] * u[0] + R_bs[i, 1] * u[1] + R_bs[i, 2] * u[2]
-        inner = np.empty(m)
+        inner = ws[m + 15 : 2 * m + 15]
         for i in range(m):
             inner[i] = full[spec[O_COMP + i]]
             if not np.isfinite(inner[i]):
