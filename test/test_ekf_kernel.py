@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 BANK = """
 import math
@@ -95,3 +96,36 @@ def test_one_call_bank_step_equals_the_python_combiner():
                 assert (one[:, 0] == 2).sum() >= 3  # and states initialised
             scale = np.maximum(1.0, np.abs(python).max(axis=0))
             assert (np.abs(one - python) <= 1e-9 * scale).all(), (mode, first, gate)
+
+
+def test_views_of_a_workspace_share_its_memory() -> None:
+    """view2 / view3 (the kernels' workspace views, made in place in compiled code) equal reshape's views
+    of the same slice, C-contiguous, and write into the workspace; a strided array is refused at
+    compilation, as reshape refuses it."""
+    from numba import njit
+    from numba.core.errors import TypingError
+
+    from mm_estimator.core.ekf_kernel import view2, view3
+
+    @njit(cache=False)
+    def views(flat: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, int]:
+        a = view2(flat, 3, 2, 4)
+        b = view3(flat, 1, 2, 2, 3)
+        a[1, 2] = -1.0
+        return a.copy(), b.copy(), a.strides[0], b.strides[1]
+
+    @njit(cache=False)
+    def strided(flat: np.ndarray) -> np.ndarray:
+        return view2(flat[::2], 0, 2, 2)
+
+    flat = np.arange(20.0)
+    a, b, s0, s1 = views(flat)
+    want = np.arange(20.0)
+    want[3 + 4 + 2] = -1.0
+    assert flat[9] == -1.0 and np.array_equal(flat, want)  # written through the view
+    assert np.array_equal(a, want[3:11].reshape(2, 4))
+    assert np.array_equal(b, want[1:13].reshape(2, 2, 3))
+    assert (s0, s1) == (32, 24)
+    assert np.array_equal(view2(want, 3, 2, 4), a)  # plain Python: reshape
+    with pytest.raises(TypingError, match='contiguous'):  # never a wrong view of a strided array
+        strided(np.arange(10.0))
