@@ -117,7 +117,7 @@ def _contiguous(flat: Any) -> bool:
 
 @overload(view2, jit_options={'cache': True})  # type: ignore[typeddict-unknown-key]
 def _view2_jit(flat, o, rows, cols):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
-    if not _contiguous(flat):  # a strided array: reshape's (which raises if it cannot view)
+    if not _contiguous(flat):  # a strided array: reshape's (numba refuses it: no wrong view)
         return lambda flat, o, rows, cols: flat[o : o + rows * cols].reshape((rows, cols))
     return lambda flat, o, rows, cols: _view(flat, o, (rows, cols))  # type: ignore[call-arg]
 
