@@ -24,9 +24,14 @@ the same functions run as plain Python.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.core import cgutils
+from numba.core.imputils import impl_ret_borrowed
+from numba.extending import intrinsic, overload
+from numba.np.arrayobj import populate_array
 
 from mm_estimator.core import dispatch
 from mm_estimator.core.kernel import (
@@ -52,6 +57,76 @@ from mm_estimator.core.kernel import unpack as kernel_unpack
 STATE = -1
 TERM_WIDTH = 4
 """A term of a measurement row: (row, STATE or a derived quantity's code, k, its C entry's address)."""
+
+
+def view2(flat: np.ndarray, o: int, rows: int, cols: int) -> np.ndarray:
+    """flat[o : o + rows cols] (1-D, C-contiguous) as a (rows, cols) C-contiguous view.  In compiled code
+    the view is made in place (:func:`_view`): reshape's call into numba's C helper costs more than the
+    small products the kernels make of their workspaces.  The caller keeps it inside ``flat``."""
+    return flat[o : o + rows * cols].reshape((rows, cols))
+
+
+def view3(flat: np.ndarray, o: int, d0: int, d1: int, d2: int) -> np.ndarray:
+    """flat[o : o + d0 d1 d2] as a (d0, d1, d2) C-contiguous view (:func:`view2`)."""
+    return flat[o : o + d0 * d1 * d2].reshape((d0, d1, d2))
+
+
+@intrinsic
+def _view(typingctx, flat, o, dims):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
+    """The C-contiguous view of flat (1-D, C) from element o with the shape ``dims`` (a tuple of ints):
+    its data pointer, shape and strides written, flat's memory shared (borrowed, reference counted)."""
+    if not _contiguous(flat):
+        return None
+    nd = len(dims)
+    ret = types.Array(flat.dtype, nd, 'C')
+    sig = ret(flat, o, dims)
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
+        src = context.make_array(signature.args[0])(context, builder, args[0])
+        off = context.cast(builder, args[1], signature.args[1], types.intp)
+        shape = [
+            context.cast(
+                builder, builder.extract_value(args[2], i), signature.args[2][i], types.intp
+            )
+            for i in range(nd)
+        ]
+        item = context.get_abi_sizeof(context.get_data_type(signature.args[0].dtype))
+        itemsize = context.get_constant(types.intp, item)
+        strides = [itemsize] * nd
+        for i in range(nd - 2, -1, -1):
+            strides[i] = builder.mul(strides[i + 1], shape[i + 1])
+        out = context.make_array(ret)(context, builder)
+        pack = cgutils.pack_array
+        populate_array(  # type: ignore[no-untyped-call]
+            out,
+            data=builder.gep(src.data, [off]),
+            shape=pack(builder, shape),  # type: ignore[no-untyped-call]
+            strides=pack(builder, strides),  # type: ignore[no-untyped-call]
+            itemsize=itemsize,
+            meminfo=src.meminfo,
+            parent=None,
+        )
+        return impl_ret_borrowed(context, builder, ret, out._getvalue())  # type: ignore[no-untyped-call]
+
+    return sig, codegen
+
+
+def _contiguous(flat: Any) -> bool:
+    return isinstance(flat, types.Array) and flat.ndim == 1 and flat.layout == 'C'
+
+
+@overload(view2, jit_options={'cache': True})  # type: ignore[typeddict-unknown-key]
+def _view2_jit(flat, o, rows, cols):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
+    if not _contiguous(flat):  # a strided array: reshape's (numba refuses it: no wrong view)
+        return lambda flat, o, rows, cols: flat[o : o + rows * cols].reshape((rows, cols))
+    return lambda flat, o, rows, cols: _view(flat, o, (rows, cols))  # type: ignore[call-arg]
+
+
+@overload(view3, jit_options={'cache': True})  # type: ignore[typeddict-unknown-key]
+def _view3_jit(flat, o, d0, d1, d2):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
+    if not _contiguous(flat):
+        return lambda flat, o, d0, d1, d2: flat[o : o + d0 * d1 * d2].reshape((d0, d1, d2))
+    return lambda flat, o, d0, d1, d2: _view(flat, o, (d0, d1, d2))  # type: ignore[call-arg]
 
 
 @njit(cache=True)
@@ -154,21 +229,23 @@ def predict_in(
     n = x.shape[0]
     nn = n * n
     f = fw[:n]
-    F = fw[n : n + nn].reshape((n, n))
-    Q = fw[n + nn : n + 2 * nn].reshape((n, n))
-    s1 = fw[n + 2 * nn : n + 3 * nn].reshape((n, n))
-    s2 = fw[n + 3 * nn : n + 4 * nn].reshape((n, n))
+    F = view2(fw, n, n, n)
+    Q = view2(fw, n + nn, n, n)
+    s1 = view2(fw, n + 2 * nn, n, n)
+    s2 = view2(fw, n + 3 * nn, n, n)
     status = dispatch.transition(kind[0], kind[1], x, T, ints, reals, f, F, Q, s1, s2)
     if status != 0:
         return status
     # P⁻ = F P Fᵀ + Q over F's nonzeros (a transition's Jacobian is mostly zeros), symmetrised
-    nz = iw[:nn].reshape((n, n))
+    nz = view2(iw, 0, n, n)
     cnt = iw[nn : nn + n]
     nonzeros(F, nz, cnt)
     sandwich(F, P, nz, cnt, s1, Q)  # Q += F P Fᵀ (Q is this step's scratch)
     for a in range(n):
-        for b in range(n):
-            P[a, b] = 0.5 * (Q[a, b] + Q[b, a])
+        for b in range(a, n):
+            v = 0.5 * (Q[a, b] + Q[b, a])
+            P[a, b] = v
+            P[b, a] = v
     for a in range(n):
         x[a] = f[a]
     for i in angles:
@@ -183,12 +260,16 @@ def rows_evaluate(
     """h(x) = Σ c_q q(x) per row and H = Σ c_q ∇q(x) into h (m) and H (m x n).  Term t: ``terms[t]`` =
     (row, code, k, address) with code STATE (q = x_k) or a derived quantity's
     (:func:`mm_estimator.core.dispatch.derived`: NaN for an unknown one), ``coefs[t]`` = (c, a, b)."""
+    rows_in(x, terms, coefs, h, H, np.empty(x.shape[0]))
+
+
+@njit(cache=True, inline='always')
+def rows_in(
+    x: np.ndarray, terms: np.ndarray, coefs: np.ndarray, h: np.ndarray, H: np.ndarray,
+    g: np.ndarray,
+) -> None:  # fmt: skip
+    """:func:`rows_evaluate` with the gradient's scratch g (n) the caller's: no allocation."""
     n = x.shape[0]
-    derived = 0
-    for t in range(terms.shape[0]):
-        if terms[t, 1] != STATE:
-            derived += 1
-    g = np.empty(n if derived else 0)
     for r in range(h.shape[0]):
         h[r] = 0.0
         for i in range(n):
@@ -223,9 +304,21 @@ def moments(
     cov_rq = Σ_{t ∈ r} Σ_{u ∈ q} c_t c_u P[k_t, k_u] over the terms, without forming H."""
     n, k = x.shape[0], mean.shape[0]
     states = True
+    single = (
+        terms.shape[0] == k
+    )  # row r is the one term r (the fused states): cov_rq = c_r c_q P[k_r, k_q]
     for t in range(terms.shape[0]):
         if terms[t, 1] != STATE:
             states = False
+        if terms[t, 0] != t:
+            single = False
+    if states and single:
+        for r in range(k):
+            a, c = terms[r, 2], coefs[r, 0]
+            mean[r] = c * x[a]
+            for q in range(k):
+                cov[r, q] = c * coefs[q, 0] * P[a, terms[q, 2]]
+        return
     if states:
         for r in range(k):
             mean[r] = 0.0
@@ -286,7 +379,7 @@ def ekf_update(
 @njit(cache=True, inline='always')
 def update_floats(n: int, m: int) -> int:
     """The doubles :func:`update_in` uses of its float workspace (n states, m rows)."""
-    return 2 * n * n + 6 * n * m + 2 * m * m + m + n
+    return n * n + 7 * n * m + 2 * m * m + m + 3 * n
 
 
 @njit(cache=True, inline='always')
@@ -315,15 +408,15 @@ def update_in(
     (≥ :func:`update_ints`): no allocation."""
     n, m = x.shape[0], z.shape[0]
     h = fw[:m]
-    H = fw[m : m + m * n].reshape((m, n))
-    rows_evaluate(x, terms, coefs, h, H)
+    H = view2(fw, m, m, n)
+    rows_in(x, terms, coefs, h, H, fw[m + m * n : m + m * n + n])
     for r in range(m):
         y[r] = residual(z[r], h[r], angle[r])
-    hz = iw[: m * n].reshape((m, n))  # H's nonzeros (a row measuring a state has one)
+    hz = view2(iw, 0, m, n)  # H's nonzeros (a row measuring a state has one)
     hc = iw[m * n : m * n + m]
     nonzeros(H, hz, hc)
-    o = m + m * n
-    PHt = fw[o : o + n * m].reshape((n, m))  # P⁻ Hᵀ over H's nonzeros
+    o = m + m * n + n
+    PHt = view2(fw, o, n, m)  # P⁻ Hᵀ over H's nonzeros
     for a in range(n):
         for r in range(m):
             acc = 0.0
@@ -345,71 +438,76 @@ def update_in(
             S[q, r] = v
     # S = L Lᵀ, ỹᵀ S⁻¹ ỹ = |L⁻¹ ỹ|², K = P⁻ Hᵀ S⁻¹, x̂ = x̂⁻ + K ỹ, the Joseph form (kernel's, shared)
     o += n * m
-    L = fw[o : o + m * m].reshape((m, m))
+    L = view2(fw, o, m, m)
     o += m * m
-    Linv = fw[o : o + m * m].reshape((m, m))
+    Linv = view2(fw, o, m, m)
     log_det = cholesky_inverse(S, Linv, L)
     if math.isnan(log_det):
         return NOT_POSITIVE_DEFINITE, math.nan, math.nan
     nis = whiten(Linv, y, 0, w, 0, m)
     o += m * m
-    K = fw[o : o + n * m].reshape((n, m))
+    K = view2(fw, o, n, m)
     gain(PHt, Linv, L, K, n, m)  # S⁻¹ into L (no longer needed)
     o += n * m
-    X = fw[o : o + n].reshape((1, n))
+    X = view2(fw, o, 1, n)
     update_mean(x, K, y, 0, X, 0, n, m)
     xn = X[0]
     o += n
-    # The Joseph form P = T P⁻ Tᵀ + K R Kᵀ, T = I − K H, as U = T P⁻ = P⁻ − K (P⁻ Hᵀ)ᵀ (P⁻ symmetric),
-    # then U Tᵀ + K R Kᵀ = U + (K R − U Hᵀ) Kᵀ: the same matrix, with U Hᵀ over H's nonzeros
-    Bt = fw[o : o + m * n].reshape((m, n))  # (P⁻ Hᵀ)ᵀ
-    o += m * n
-    U = fw[o : o + n * n].reshape((n, n))
-    o += n * n
-    W = fw[o : o + n * m].reshape((n, m))  # K R − U Hᵀ
-    o += n * m
-    Kt = fw[o : o + m * n].reshape((m, n))
-    o += m * n
-    Pn = fw[o : o + n * n].reshape((n, n))
+    # The Joseph form P = T P⁻ Tᵀ + K R Kᵀ, T = I − K H, as U = T P⁻ = P⁻ − K B (B = (P⁻ Hᵀ)ᵀ = H P⁻, P⁻
+    # symmetric), then U Tᵀ + K R Kᵀ = U + W Kᵀ with W = K R − U Hᵀ (U Hᵀ over H's nonzeros, U's entries
+    # formed there only): the same matrix, in one pass over P, P[a, :] = P⁻[a, :] − Σ_r A[a, r] C[r, :]
+    # with A = [K, −W] (n x 2m) and C = [B; Kᵀ] (2m x n) (rows contiguous, the products in the order of
+    # U's, then W Kᵀ's)
+    m2 = 2 * m
+    A = view2(fw, o, n, m2)
+    o += n * m2
+    C = view2(fw, o, m2, n)
+    o += m2 * n
+    Pn = view2(fw, o, n, n)
     for r in range(m):
         for c in range(n):
-            Bt[r, c] = PHt[c, r]
-            Kt[r, c] = K[c, r]
-    for a in range(n):  # U[a, :] = P⁻[a, :] − Σ_r K[a, r] Bt[r, :]
-        for c in range(n):
-            U[a, c] = P[a, c]
-        for r in range(m):
-            kar = K[a, r]
-            for c in range(n):
-                U[a, c] -= kar * Bt[r, c]
+            C[r, c] = PHt[c, r]
+            C[m + r, c] = K[c, r]
     for a in range(n):
+        for r in range(m):
+            A[a, r] = K[a, r]
         for r in range(m):
             acc = 0.0
             for q in range(m):
                 acc += K[a, q] * R[q, r]
             for i in range(hc[r]):
                 c = hz[r, i]
-                acc -= U[a, c] * H[r, c]
-            W[a, r] = acc
-    for a in range(n):  # Pn[a, :] = U[a, :] + Σ_r W[a, r] Kt[r, :]
-        for c in range(n):
-            Pn[a, c] = U[a, c]
-        for r in range(m):
-            war = W[a, r]
-            for c in range(n):
-                Pn[a, c] += war * Kt[r, c]
-    total = 0.0  # a NaN or Inf anywhere makes the sum non-finite
+                u = P[a, c]
+                for q in range(m):
+                    u -= K[a, q] * C[q, c]
+                acc -= u * H[r, c]
+            A[a, m + r] = -acc
+    # a NaN or Inf anywhere makes a sum non-finite: the column sums (independent, vectorised) of Pn
+    # and x̂ in fin, then their sum
+    fin = fw[o + n * n : o + n * n + n]
+    for c in range(n):
+        fin[c] = xn[c]
     for a in range(n):
-        total += xn[a]
-        for b in range(n):
-            total += Pn[a, b]
+        for c in range(n):
+            Pn[a, c] = P[a, c]
+        for r in range(m2):
+            v = A[a, r]
+            for c in range(n):
+                Pn[a, c] -= v * C[r, c]
+        for c in range(n):
+            fin[c] += Pn[a, c]
+    total = 0.0
+    for c in range(n):
+        total += fin[c]
     ll = log_likelihood(log_det, nis, m)
     if not (math.isfinite(total) and math.isfinite(ll)):
         return NOT_FINITE, math.nan, math.nan
     for a in range(n):
         x[a] = xn[a]
-        for b in range(n):
-            P[a, b] = 0.5 * (Pn[a, b] + Pn[b, a])
+        for b in range(a, n):  # ½ (Pn + Pnᵀ), one triangle (the sum is symmetric)
+            v = 0.5 * (Pn[a, b] + Pn[b, a])
+            P[a, b] = v
+            P[b, a] = v
     for i in angles:
         x[i] = wrap(x[i])
     return UPDATED, ll, nis
@@ -558,11 +656,35 @@ def bank_step(
     dmax = uslots.shape[1]
     _, _, _, lkind, ldims, lslots, _, lpower, ltable, lpar, _ = kernel_unpack(lints, lreals)
     ldmax = lslots.shape[0] // LX.shape[0] if LX.shape[0] > 0 else 1
+    # one float and one int workspace for the whole step (no allocation per model): the own-space
+    # estimates xo (J, dmax) and covariances Po (J, d_j²) flat, the fused rows' moments Xf, Pf, the linear
+    # models' F, Q and scratch, the noise scaled, the members' scratch (:func:`predict_in`, :func:`update_in`)
+    dd = dmax * dmax
+    mw = max(predict_floats(dmax), update_floats(dmax, m))
+    o_po = J * dmax
+    o_xf = o_po + J * dd
+    o_pf = o_xf + J * nf
+    o_lin = o_pf + J * nf * nf
+    ll2 = ldmax * ldmax
+    o_r = o_lin + 4 * ll2 + ldmax
+    o_m = o_r + m * m
+    ws = np.empty(o_m + mw)
+    xo = view2(ws, 0, J, dmax)
+    Po = view2(ws, o_po, J, dd)
+    Xf = view2(ws, o_xf, J, nf)
+    Pf = view3(ws, o_pf, J, nf, nf)
+    F = view2(ws, o_lin, ldmax, ldmax)
+    Q = view2(ws, o_lin + ll2, ldmax, ldmax)
+    FP = view2(ws, o_lin + 2 * ll2, ldmax, ldmax)
+    Pn = view2(ws, o_lin + 3 * ll2, ldmax, ldmax)
+    xp = ws[o_lin + 4 * ll2 : o_r]
+    Rs = view2(ws, o_r, m, m)
+    fw = ws[o_m:]
+    iw = np.empty(J + max(predict_ints(dmax), update_ints(dmax, m)), np.int64)
+    pos = iw[:J]
+    iw = iw[J:]
     # own-space estimates of every model (bank order), their group positions
-    pos = np.empty(J, np.int64)
     nl, ne = 0, 0
-    xo = np.zeros((J, dmax))
-    Po = np.zeros((J, dmax, dmax))
     for j in range(J):
         d = dims[j]
         if which[j] == 0:
@@ -571,14 +693,14 @@ def bank_step(
             for a in range(d):
                 xo[j, a] = LX[pos[j], uslots[j, a]]
                 for b in range(d):
-                    Po[j, a, b] = LP[pos[j], uslots[j, a], uslots[j, b]]
+                    Po[j, a * d + b] = LP[pos[j], uslots[j, a], uslots[j, b]]
         else:
             pos[j] = ne
             ne += 1
             for a in range(d):
                 xo[j, a] = EX[pos[j], a]
-                for b in range(d):
-                    Po[j, a, b] = EP[pos[j], a * d + b]
+            for a in range(d * d):
+                Po[j, a] = EP[pos[j], a]
     prior = prob
     if mix:  # the IMM interaction on the union states
         X = np.zeros((J, n))
@@ -588,7 +710,7 @@ def bank_step(
             for a in range(d):
                 X[j, uslots[j, a]] = xo[j, a]
                 for b in range(d):
-                    P[j, uslots[j, a], uslots[j, b]] = Po[j, a, b]
+                    P[j, uslots[j, a], uslots[j, b]] = Po[j, a * d + b]
         prior = np.empty(J)
         x0 = np.empty(n)
         P0 = np.empty((n, n))
@@ -599,31 +721,25 @@ def bank_step(
             for a in range(d):
                 xo[j, a] = x0[uslots[j, a]]
                 for b in range(d):
-                    Po[j, a, b] = 0.5 * (
+                    Po[j, a * d + b] = 0.5 * (
                         P0[uslots[j, a], uslots[j, b]] + P0[uslots[j, b], uslots[j, a]]
                     )
     o = J + nf + nf * nf
-    Y = out[o : o + J * m].reshape((J, m))
+    Y = view2(out, o, J, m)
     o += J * m
-    S3 = out[o : o + J * m * m].reshape((J, m, m))
+    S3 = view3(out, o, J, m, m)
     o += J * m * m
     nis = out[o : o + J]
     o += J
     loglik = out[o : o + J]
     o += J
-    W = out[o : o + J * m].reshape((J, m))
-    F = np.empty((ldmax, ldmax))
-    Q = np.empty((ldmax, ldmax))
-    FP = np.empty((ldmax, ldmax))
-    Pn = np.empty((ldmax, ldmax))
-    noangle = np.zeros(0, np.int64)
-    fw = np.empty(max(predict_floats(dmax), update_floats(dmax, m)))  # the members' scratch
-    iw = np.empty(max(predict_ints(dmax), update_ints(dmax, m)), np.int64)
-    for j in range(J):
+    W = view2(out, o, J, m)
+    noangle = iw[:0]
+    for j in range(J):  # each model's predict and update in place in its xo, Po rows (scratch)
         d = dims[j]
         k = pos[j]
-        x = xo[j, :d].copy()
-        Pj = Po[j, :d, :d].copy()
+        x = xo[j, :d]
+        Pj = view2(Po[j], 0, d, d)
         ang = noangle
         if which[j] == 1:
             row = ekind[k]
@@ -637,30 +753,31 @@ def bank_step(
         elif dt > 0.0:  # x̂⁻ = F x̂, P⁻ = F P Fᵀ + Q
             if not kernel_model_fq(lkind[k], k, d, ldmax, lpower, ltable, lpar, dt, F, Q):
                 return UNKNOWN_KIND
-            xp = np.empty(d)
             for a in range(d):
                 acc = 0.0
                 for b in range(d):
                     acc += F[a, b] * x[b]
                 xp[a] = acc
-            x[:] = xp
+            for a in range(d):
+                x[a] = xp[a]
             predict_covariance(F[:d, :d], Q[:d, :d], Pj, FP[:d, :d], Pn[:d, :d], False)
-        Rj = R if scale[j] == 1.0 else R * scale[j]  # model j's noise: s_j R
+        Rj = R
+        if scale[j] != 1.0:  # model j's noise: s_j R
+            for a in range(m):
+                for b in range(m):
+                    Rs[a, b] = R[a, b] * scale[j]
+            Rj = Rs
         status, ll, v2 = update_in(x, Pj, ang, terms[j, : count[j]], coefs[j, : count[j]], z, Rj,
                                    angle, Y[j], S3[j], W[j], fw, iw)  # fmt: skip
         if status != UPDATED:
             return status
         loglik[j] = ll
         nis[j] = v2
-        xo[j, :d] = x
-        Po[j, :d, :d] = Pj
     if gate > 0.0 and nis.min() > gate * gate:
         return GATED
     p_out = out[:J]
     bayes_floor(prior, loglik, floor, p_out)
     # commit, then the fusion
-    Xf = np.zeros((J, nf))
-    Pf = np.zeros((J, nf, nf))
     for j in range(J):
         d = dims[j]
         k = pos[j]
@@ -672,7 +789,7 @@ def bank_step(
             for a in range(d):
                 LX[k, uslots[j, a]] = xo[j, a]
                 for b in range(d):
-                    LP[k, uslots[j, a], uslots[j, b]] = Po[j, a, b]
+                    LP[k, uslots[j, a], uslots[j, b]] = Po[j, a * d + b]
             for a in range(nf):
                 Xf[j, a] = LX[k, a]
                 for b in range(nf):
@@ -680,9 +797,9 @@ def bank_step(
         else:
             for a in range(d):
                 EX[k, a] = xo[j, a]
-                for b in range(d):
-                    EP[k, a * d + b] = Po[j, a, b]
-            moments(xo[j, :d], Po[j, :d, :d], fterms[k, : fcount[k]],
+            for a in range(d * d):
+                EP[k, a] = Po[j, a]
+            moments(xo[j, :d], view2(Po[j], 0, d, d), fterms[k, : fcount[k]],
                     fcoefs[k, : fcount[k]], Xf[j], Pf[j])  # fmt: skip
     ref = 0
     for j in range(J):
