@@ -14,12 +14,14 @@ Run: ``python bench/bench_nav2.py [--seconds 5]`` (about a minute).
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import os
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -39,7 +41,7 @@ TOPICS = {
 DATUM = (55.6572, 12.2696, 40.0)
 
 
-OPTIONS = {'tf': True}  # set by --no-tf
+OPTIONS: dict = {'tf': True, 'profile': '', 'save': '', 'one_set': False}  # set by the options
 
 
 def params() -> dict:
@@ -179,9 +181,20 @@ def run_publisher(seconds: float, out: str) -> None:
     ctx.try_shutdown()
 
 
+def outputs_per_message() -> dict[str, int]:
+    """Per input topic: how many output sets the node publishes for one of its messages (one per
+    measurement configured on the topic: the output contract, one per processed measurement)."""
+    flat = params()
+    names = flat['measurements']
+    return {t: sum(flat[f'measurement.{m}.topic'] == t for m in names) for t in TOPICS}
+
+
 def run_relay() -> None:
-    """The latency floor on the three topics: bench_node's relay (four fixed outputs per message, the
-    odometry with the message's stamp), subscribed raw with the node's QoS."""
+    """The latency floor on the three topics: the node's ROS layer without the estimator.  Subscribed raw
+    with the node's QoS and executor; per message as many fixed output sets as the node publishes for it
+    (:func:`outputs_per_message`: two for an Imu or an Odometry, one for a NavSatFix), each the four
+    contract topics, the odometry carrying the message's stamp, and one TFMessage; like the node, a
+    topic without a matched subscription is not published (its matched count read per message)."""
     import rclpy
     from nav_msgs.msg import Odometry
     from rclpy.experimental import EventsExecutor
@@ -195,6 +208,7 @@ def run_relay() -> None:
     from mm_estimator.io.outputs import TOPICS as OUT
     from mm_estimator.io.outputs import topic_names
     from mm_estimator.ros.node import subscription_qos
+    from mm_estimator.ros.tf import TF_QOS, TF_TOPIC, tf_message_type
 
     ctx = rclpy.Context()
     rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
@@ -202,8 +216,8 @@ def run_relay() -> None:
     names = topic_names(NAMESPACE)
     out_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
     sizes = {'model_probabilities': 3, 'state': 9, 'covariance': 81}
-    fixed = []
-    odom_pub = None
+    fixed: list[tuple[Any, bytes]] = []
+    odom_pub: Any = None
     odom = bytearray()
     for key, type_name in OUT.items():
         cls = Odometry if type_name.endswith('Odometry') else Float64MultiArray
@@ -213,12 +227,30 @@ def run_relay() -> None:
             odom_pub, odom = pub, bytearray(serialize_message(msg))
         else:
             fixed.append((pub, serialize_message(msg)))
+    tf_pub, tf = None, bytearray()
+    tf_type = tf_message_type() if OPTIONS['tf'] else None
+    if tf_type is not None:
+        from geometry_msgs.msg import TransformStamped
 
-    def cb(raw: bytes) -> None:
-        for pub, data in fixed:
-            pub.publish(data)
+        tf_pub = node.create_publisher(tf_type, TF_TOPIC, TF_QOS)
+        tf = bytearray(serialize_message(tf_type(transforms=[TransformStamped()])))
+    per_message = outputs_per_message()
+    if OPTIONS['one_set']:  # the relay of earlier figures: one output set per message, no TF
+        per_message = dict.fromkeys(per_message, 1)
+        tf_pub = None
+
+    def relay(raw: bytes, sets: int) -> None:
+        live = [(pub, data) for pub, data in fixed if pub.get_subscription_count()]
+        to_odom = odom_pub.get_subscription_count()
         odom[4:12] = raw[4:12]
-        odom_pub.publish(bytes(odom))
+        for _ in range(sets):
+            for pub, data in live:
+                pub.publish(data)
+            if to_odom:
+                odom_pub.publish(bytes(odom))
+        if tf_pub is not None and tf_pub.get_subscription_count():
+            tf[8:16] = raw[4:12]  # the TransformStamped's stamp
+            tf_pub.publish(bytes(tf))
 
     qos = subscription_qos(node_options({}))
     for topic, cls in (
@@ -226,7 +258,13 @@ def run_relay() -> None:
         ('/bench/wheel', Odometry),
         ('/bench/gnss', NavSatFix),
     ):
-        node.create_subscription(cls, topic, cb, qos, raw=True)
+        node.create_subscription(
+            cls,
+            topic,
+            functools.partial(lambda n, raw: relay(raw, n), per_message[topic]),
+            qos,
+            raw=True,
+        )
     import signal
 
     stop: list[int] = []
@@ -239,16 +277,40 @@ def run_relay() -> None:
     ctx.try_shutdown()
 
 
-def measure(kind: str, seconds: float, env: dict, obs: bench_node.Observer, tmp: Path) -> dict:
-    """One run: the target (node or relay) up, the publisher, the latencies from the observer's receipts."""
+def listen_tf(obs: bench_node.Observer) -> Any:
+    """A /tf subscription on the observer's node (tf2_ros's listener QoS, raw: only counted), as nav2's
+    TF listeners are on a robot, so that the transforms are published; None without tf2_msgs."""
+    from mm_estimator.ros.tf import TF_QOS, TF_TOPIC, tf_message_type
+
+    tf_type = tf_message_type()
+    if tf_type is None:
+        return None
+    got = [0]
+
+    def on_tf(raw: bytes) -> None:
+        got[0] += 1
+
+    sub = obs.node.create_subscription(tf_type, TF_TOPIC, on_tf, TF_QOS, raw=True)
+    sub.received = got  # type: ignore[attr-defined]
+    return sub
+
+
+def measure(
+    kind: str, seconds: float, env: dict, obs: bench_node.Observer, tf_sub: Any, tmp: Path
+) -> dict:
+    """One run: the target (node or relay) up, the publisher, the latencies from the observer's receipts;
+    the outputs expected (the node's output sets per message), the transforms received on /tf, and for
+    the node its measurements received and rejected by reason (its /diagnostics)."""
     from mm_estimator.config.params import write_params_file
 
     if kind == 'node':
         tmp.mkdir(parents=True, exist_ok=True)
         path = tmp / 'nav2_bench.yaml'
         write_params_file(path, params())
+        profile = ['-m', 'cProfile', '-o', OPTIONS['profile']] if OPTIONS['profile'] else []
         cmd = [
             sys.executable,
+            *profile,
             '-m',
             'mm_estimator.ros.node',
             '--ros-args',
@@ -256,14 +318,23 @@ def measure(kind: str, seconds: float, env: dict, obs: bench_node.Observer, tmp:
             str(path),
         ]
     else:
-        cmd = [sys.executable, __file__, '--relay']
+        cmd = [
+            sys.executable,
+            __file__,
+            '--relay',
+            *(['--one-set'] if kind == 'relay, 1 set' else []),
+        ]
     target = bench_node.start(cmd, env)
     try:
         deadline = time.monotonic() + 60
-        while obs.odom.get_publisher_count() == 0 and time.monotonic() < deadline:
+        while time.monotonic() < deadline and not (
+            obs.odom.get_publisher_count()
+            and (tf_sub is None or not OPTIONS['tf'] or tf_sub.get_publisher_count())
+        ):
             time.sleep(0.05)
         time.sleep(1.0)
         del obs.receipts[:]
+        tf0 = tf_sub.received[0] if tf_sub is not None else 0
         cpu0 = bench_node.cpu_seconds(target.pid)
         out = tmp / kind
         out.mkdir(parents=True)
@@ -273,10 +344,22 @@ def measure(kind: str, seconds: float, env: dict, obs: bench_node.Observer, tmp:
         pub.wait(seconds + 60)
         cpu = bench_node.cpu_seconds(target.pid) - cpu0
         bench_node.settle(obs.count)
-        processed = -1
-        for s in obs.diag.status if obs.diag is not None else ():
+        if tf_sub is not None:
+            bench_node.settle(lambda: tf_sub.received[0], quiet_s=0.5)
+        tf_got = tf_sub.received[0] - tf0 if tf_sub is not None else 0
+        processed, received, rejected = -1, {}, {}
+        if kind == 'node':
+            time.sleep(1.2)  # one more /diagnostics after the last message (period 0.5 s)
+        for s in obs.diag.status if obs.diag is not None and kind == 'node' else ():
+            v = {kv.key: kv.value for kv in s.values}
             if s.name.startswith('mm_estimator: bank'):
-                processed = int({kv.key: kv.value for kv in s.values}['processed measurements'])
+                processed = int(v['processed measurements'])
+            elif s.name.startswith('mm_estimator: measurement'):
+                received[v['topic']] = int(v['received'])  # the streams of a topic: the same count
+                for key, n in v.items():
+                    if key.startswith('rejected '):
+                        reason = key[len('rejected ') :]
+                        rejected[reason] = rejected.get(reason, 0) + int(n)
     finally:
         target.send_signal(2)
         target.wait(15)
@@ -284,12 +367,25 @@ def measure(kind: str, seconds: float, env: dict, obs: bench_node.Observer, tmp:
     when = dict(zip(sent[0].tolist(), sent[1].tolist()))
     rec = np.frombuffer(obs.receipts, np.int64).reshape(-1, 2)
     lat = np.array([r - when[s] for s, r in rec.tolist() if s in when]) * 1e-6
+    if OPTIONS['save']:  # (stamp, send, receipt) ns per output received
+        rows = [(s, when[s], r) for s, r in rec.tolist() if s in when]
+        np.save(
+            Path(OPTIONS['save']) / f'latency_{kind.replace(", ", "_").replace(" ", "_")}.npy',
+            np.array(rows, np.int64),
+        )
     answered = len({s for s, _ in rec.tolist()} & set(when))
+    sets = outputs_per_message()
+    offset = {0: '/bench/imu', 100_000: '/bench/wheel', 200_000: '/bench/gnss'}
+    expected = sum(sets[offset[int(t) % 1_000_000]] for t in sent[0].tolist())
     return {
         'kind': kind,
         'sent': sent.shape[1],
         'answered': answered,
         'outputs': len(rec),
+        'expected': expected,
+        'tf': tf_got,
+        'received': sum(received.values()) if received else -1,
+        'rejected': rejected,
         'processed': processed,
         'p50': float(np.percentile(lat, 50)) if lat.size else math.nan,
         'p99': float(np.percentile(lat, 99)) if lat.size else math.nan,
@@ -303,15 +399,33 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         '--no-tf', action='store_true', help='the node with output.publish_tf false too'
     )
+    ap.add_argument(
+        '--profile',
+        metavar='FILE',
+        default='',
+        help="run the node under cProfile, its stats into FILE (pstats); the latency figures are then the profiler's",
+    )
+    ap.add_argument(
+        '--save-latency',
+        metavar='DIR',
+        default='',
+        help='save every output received as (stamp, send, receipt) ns rows, DIR/latency_<target>.npy',
+    )
     ap.add_argument('--publisher', nargs=2, help=argparse.SUPPRESS)
     ap.add_argument('--relay', action='store_true', help=argparse.SUPPRESS)
+    ap.add_argument('--one-set', action='store_true', help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.publisher:
         run_publisher(float(args.publisher[0]), args.publisher[1])
         return 0
     if args.relay:
+        OPTIONS['one_set'] = args.one_set
         run_relay()
         return 0
+    OPTIONS['profile'] = str(Path(args.profile).resolve()) if args.profile else ''
+    if args.save_latency:
+        OPTIONS['save'] = str(Path(args.save_latency).resolve())
+        Path(OPTIONS['save']).mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONPATH=str(ROOT))
     env.setdefault('ROS_DOMAIN_ID', str(60 + os.getpid() % 40))
     env.setdefault('OPENBLAS_NUM_THREADS', '1')
@@ -322,26 +436,38 @@ def main(argv: list[str] | None = None) -> int:
         flush=True,
     )
     obs = bench_node.Observer(env)
+    tf_sub = listen_tf(obs)
     rows = []
     try:
         with tempfile.TemporaryDirectory(prefix='bench_nav2_') as tmp:
-            for kind in ('relay', 'node'):
-                rows.append(measure(kind, args.seconds, env, obs, Path(tmp)))
+            for kind in ('relay', 'node', 'relay, 1 set'):
+                rows.append(measure(kind, args.seconds, env, obs, tf_sub, Path(tmp) / kind))
             if args.no_tf:
                 OPTIONS['tf'] = False
-                rows.append(measure('node', args.seconds, env, obs, Path(tmp) / 'no_tf'))
+                rows.append(measure('node', args.seconds, env, obs, tf_sub, Path(tmp) / 'no_tf'))
                 rows[-1]['kind'] = 'node, no TF'
     finally:
         obs.close()
-    print('| target | sent | answered | outputs | processed | lost | p50 ms | p99 ms | CPU |')
-    print('|---|---|---|---|---|---|---|---|---|')
+    print(
+        '| target | sent | received | answered | lost | outputs | of expected | /tf | rejected | '
+        'p50 ms | p99 ms | CPU |'
+    )
+    print('|---|---|---|---|---|---|---|---|---|---|---|---|')
     for r in rows:
+        relayed = r['kind'].startswith('relay')
+        rejected = ', '.join(f'{k} {n}' for k, n in sorted(r['rejected'].items())) or '0'
+        expected = r['sent'] if r['kind'] == 'relay, 1 set' else r['expected']
         print(
-            f'| {r["kind"]} | {r["sent"]} | {r["answered"]} | {r["outputs"]} | {r["processed"]} | '
-            f'{r["sent"] - r["answered"]} | {r["p50"]:.2f} | {r["p99"]:.2f} | {r["cpu"]:.0%} |'
+            f'| {r["kind"]} | {r["sent"]} | {"" if relayed else r["received"]} | {r["answered"]} | '
+            f'{r["sent"] - r["answered"]} | {r["outputs"]} | {r["outputs"] / expected:.1%} | '
+            f'{r["tf"]} | {"" if relayed else rejected} | {r["p50"]:.2f} | {r["p99"]:.2f} | '
+            f'{r["cpu"]:.0%} |'
         )
-    relay, node = rows[:2]
-    print(f'node p99 / relay p99: {node["p99"] / relay["p99"]:.2f}')
+    relay, node, one = rows[:3]
+    print(
+        f'node p99 / relay p99: {node["p99"] / relay["p99"]:.2f} '
+        f'(against the one-set relay: {node["p99"] / one["p99"]:.2f}); 1.5 asked'
+    )
     return 0
 
 

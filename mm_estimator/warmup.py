@@ -168,7 +168,8 @@ def warm_raw() -> None:
 
 def warm_member() -> None:
     """:func:`~mm_estimator.io.member_step.member_message` as :class:`~mm_estimator.io.member_step.MemberStep`
-    calls it (banks with and without linear models, floored and imm), and its rows' reader."""
+    calls it (banks with and without linear models, floored and imm), its rows' reader, and
+    :meth:`~mm_estimator.core.member_run.MemberRun.run` (run_rows) as the merged path calls it."""
     uni = unicycle_model('u', [0.1, 0.1]).with_initial(np.zeros(5), np.eye(5), False)
     turn = constant_turn_model('t', ('x', 'y'), 0.1, 0.01).with_initial(
         np.zeros(5), np.eye(5), False
@@ -198,6 +199,10 @@ def warm_member() -> None:
                 np.zeros((1, run.mmax**2)), linear + tail, run._streams, np.full(2, 0.5), 0.01,
                 imm, np.zeros((1, 4)), -1, np.empty((1, run.width)),
             )  # fmt: skip
+        # MemberRun.run (run_rows) too: a message the compiled call does not take (a topic's first, its
+        # covariance not yet checked) goes there; its cache loaded at the node's first message held it 66 ms
+        run.run(np.zeros(1, np.int64), np.array([10_000_000], np.int64), np.full((1, run.mmax), 0.1),
+                np.eye(run.mmax).reshape(1, -1), np.empty((1, run.width)))  # fmt: skip
     member_step.read_rows(np.zeros((2, 3)), np.zeros(member_step.O_WANT, np.int64), np.zeros(9))
 
 

@@ -138,6 +138,9 @@ class OutputBuilder:
             + block(twist_idx, twist_unknown)
         )
         self._twist_unknown_diag = [49 + 7 * r for r, i in enumerate(twist_idx) if i < 0]
+        self._Rb = np.eye(
+            6
+        )  # odometry_values' rotation, filled per call (no allocation per message)
 
     def _layout(self, dims: list[tuple[str, int, int]]) -> Any:
         T = self.T
@@ -174,11 +177,10 @@ class OutputBuilder:
             out[3:7] = rpy_to_quaternion(*(0.0 if i < 0 else float(mean[i]) for i in self._rpy))
         if self._yaw is not None:
             cy, sy = math.cos(mean[self._yaw]), math.sin(mean[self._yaw])
-            Rb = np.eye(6)
-            Rb[0:2, 0:2] = Rb[3:5, 3:5] = [
-                [cy, sy],
-                [-sy, cy],
-            ]  # linear and angular, world -> body
+            Rb = self._Rb  # linear and angular, world -> body: [[cy, sy], [-sy, cy]] twice
+            Rb[0, 0] = Rb[1, 1] = Rb[3, 3] = Rb[4, 4] = cy
+            Rb[0, 1] = Rb[3, 4] = sy
+            Rb[1, 0] = Rb[4, 3] = -sy
             out[43:49] = Rb @ out[43:49]
             out[49:85] = (Rb @ out[49:85].reshape(6, 6) @ Rb.T).ravel()
             out[self._twist_unknown_diag] = UNKNOWN_VARIANCE
@@ -283,17 +285,23 @@ class CdrOutputs:
     ) -> dict[str, bytes]:
         """CDR bytes of the four contract messages, by topic key."""
         p = self._prefix
-        head = self._odom_head
-        head[4:8] = (t_ns // 1_000_000_000).to_bytes(4, 'little', signed=True)
-        head[8:12] = (t_ns % 1_000_000_000).to_bytes(4, 'little')
         return {
             'model_probabilities': p['model_probabilities']
             + probabilities.astype('<f8', copy=False).tobytes(),
             'state': p['state'] + mean.astype('<f8', copy=False).tobytes(),
             'covariance': p['covariance'] + cov.astype('<f8', copy=False).tobytes(),
-            'odometry': bytes(head)
-            + self.builder.odometry_values(mean, cov).astype('<f8', copy=False).tobytes(),
+            'odometry': self.odometry(t_ns, mean, cov),
         }
+
+    def odometry(self, t_ns: int, mean: np.ndarray, cov: np.ndarray) -> bytes:
+        """CDR bytes of the Odometry alone (the node encodes only the outputs someone subscribes to)."""
+        head = self._odom_head
+        head[4:8] = (t_ns // 1_000_000_000).to_bytes(4, 'little', signed=True)
+        head[8:12] = (t_ns % 1_000_000_000).to_bytes(4, 'little')
+        return (
+            bytes(head)
+            + self.builder.odometry_values(mean, cov).astype('<f8', copy=False).tobytes()
+        )
 
     @property
     def gathered(self) -> bool:

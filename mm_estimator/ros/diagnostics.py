@@ -28,13 +28,15 @@ class NisWindow:
         self.dof[k] = dof
         self.count += 1
 
-    def add_many(self, nis: np.ndarray, dof: int) -> None:
-        """:meth:`add` of each row of nis (K, J), in order."""
+    def add_many(self, nis: np.ndarray, dof: int | np.ndarray) -> None:
+        """:meth:`add` of each row of nis (K, J), in order; ``dof`` one m for all, or one per row (K,)."""
         size = len(self.dof)
         K = nis.shape[0]
         if K > size:
             self.count += K - size
             nis = nis[K - size :]
+            if isinstance(dof, np.ndarray):
+                dof = dof[K - size :]
             K = size
         at = (self.count + np.arange(K)) % size
         self.values[at] = nis
@@ -50,6 +52,51 @@ class NisWindow:
 
     def clear(self) -> None:
         self.count = 0
+
+
+class WindowFeed:
+    """The NIS and whitened innovations of processed measurements, into a :class:`NisWindow` and a
+    :class:`~mm_estimator.core.monitor.WhitenessMonitor` in batches of up to ``size``
+    (:meth:`NisWindow.add_many`, ``WhitenessMonitor.add_whitened_many``): the windows :meth:`flush` leaves
+    are those of one ``add`` / ``add_whitened`` per measurement in the same order, for about a fifth of the
+    cost per measurement.  Whoever reads the windows flushes first (the node's diagnostics, reset, set_pose)."""
+
+    def __init__(self, nis: NisWindow, monitor: Any, size: int = 64):
+        self.nis, self.monitor = nis, monitor
+        self.rows = np.empty((size, nis.values.shape[1]))
+        self.dofs = np.empty(size)
+        self.k = 0
+        self.whitened: dict[str, list[np.ndarray]] = {}
+
+    def add(self, measurement: str, nis: np.ndarray, whitened: np.ndarray) -> None:
+        """One measurement's NIS (J,) and whitened innovations (J, m), copied (they may be views of
+        buffers the next step overwrites)."""
+        pending = self.whitened.setdefault(measurement, [])
+        if pending and pending[0].shape != whitened.shape:
+            self.flush()
+        k = self.k
+        self.rows[k] = nis
+        self.dofs[k] = whitened.shape[1]
+        pending.append(whitened.copy())
+        self.k = k + 1
+        if self.k == len(self.dofs):
+            self.flush()
+
+    def flush(self) -> None:
+        """The pending measurements into the windows."""
+        if self.k:
+            k, self.k = self.k, 0
+            self.nis.add_many(self.rows[:k], self.dofs[:k])
+        for name, pending in self.whitened.items():
+            if pending:
+                self.monitor.add_whitened_many(name, np.stack(pending))
+                pending.clear()
+
+    def clear(self) -> None:
+        """Drop the pending measurements (the windows restart)."""
+        self.k = 0
+        for pending in self.whitened.values():
+            pending.clear()
 
 
 def key_values(pairs: Sequence[tuple[str, Any]]) -> list[Any]:

@@ -91,6 +91,7 @@ from mm_estimator.io.raw_step import KEYS, NOT_FINITE, PUBLISH, RawPath
 from mm_estimator.ros.diagnostics import (
     NisWindow,
     StreamWindow,
+    WindowFeed,
     bank_status,
     key_values,
     model_status,
@@ -100,6 +101,31 @@ from mm_estimator.ros.echo import message_types
 from mm_estimator.ros.tf import StaticTfInput, TfOutput, tf_message_type
 
 WARN_THROTTLE_S = 5.0
+
+
+class Throttle:
+    """At most one log line per ``period_s`` per key (a call site), decided before rclpy is called.
+
+    rclpy's own ``throttle_duration_sec`` filter runs after its logger has identified the caller
+    (``inspect.getframeinfo``, which reads the source file: about 1-5 ms a call measured here), so a
+    throttled warning per rejected message still cost that much, on the executor's thread; here a
+    suppressed line costs a clock read and a dict look-up.  ``suppressed`` counts the lines not logged.
+    """
+
+    def __init__(self, period_s: float):
+        self.period_ns = round(period_s * 1e9)
+        self.last_ns: dict[str, int] = {}
+        self.suppressed = 0
+
+    def __call__(self, key: str) -> bool:
+        """Whether the line of ``key`` is logged now."""
+        now = time.monotonic_ns()
+        last = self.last_ns.get(key)
+        if last is not None and now - last < self.period_ns:
+            self.suppressed += 1
+            return False
+        self.last_ns[key] = now
+        return True
 
 
 class Spinner(Protocol):
@@ -177,6 +203,8 @@ class EstimatorRuntime:
         """The four contract publishers in raw_step.KEYS order."""
         self.windows: dict[tuple[str, str], StreamWindow] = {}
         self.nis: NisWindow | None = None
+        self.feed: WindowFeed | None = None
+        """The member path's NIS and whitened innovations, into the windows in batches."""
         self.wrong_types: dict[str, list[str]] = {}
         self._reported_wrong: set[tuple[str, str, str]] = set()
         self.subscription_qos: QoSProfile | None = None
@@ -198,6 +226,7 @@ class EstimatorRuntime:
         self.set_pose_sub: Subscription | None = None
         self._declaring = False
         self._log = node.get_logger()
+        self._throttle = Throttle(WARN_THROTTLE_S)
 
     # ------------------------------------------------------------------ parameters
 
@@ -337,6 +366,7 @@ class EstimatorRuntime:
         )
         self.cdr = CdrOutputs(builder, TYPESTORE.serialize_cdr)
         self.nis = NisWindow(len(cfg.models), opts.nis_window)
+        self.feed = WindowFeed(self.nis, monitor)
         self.windows = {}
         self.reset_service = self.node.create_service(Trigger, '~/reset', self._on_reset)
         self._log.info(
@@ -484,7 +514,8 @@ class EstimatorRuntime:
             self._log.error(f'set_pose: unexpected {type(exc).__name__}: {exc}')
             return
         if reason:
-            self._log.warning(est.last_error, throttle_duration_sec=WARN_THROTTLE_S)
+            if self._throttle('set_pose rejected'):
+                self._log.warning(est.last_error)
             return
         if nis is not None:
             nis.clear()
@@ -525,10 +556,8 @@ class EstimatorRuntime:
                         self.rate_outputs += 1
                 nxt += self._period_ns
         except Exception as exc:  # a bug must not stop the node
-            self._log.error(
-                f'output at rate: unexpected {type(exc).__name__}: {exc}',
-                throttle_duration_sec=WARN_THROTTLE_S,
-            )
+            if self._throttle('rate output failed'):
+                self._log.error(f'output at rate: unexpected {type(exc).__name__}: {exc}')
         self._next_tick_ns = nxt
         if self.tf is not None:
             self.tf.process()
@@ -570,7 +599,7 @@ class EstimatorRuntime:
         if self.reset_service is not None:
             self.node.destroy_service(self.reset_service)
             self.reset_service = None
-        self.est = self.cfg = self.cdr = self.nis = self.monitor = None
+        self.est = self.cfg = self.cdr = self.nis = self.monitor = self.feed = None
         self.extrinsics = None
 
     # ------------------------------------------------------------------ data path
@@ -589,15 +618,14 @@ class EstimatorRuntime:
             try:
                 code = fast.step(msg)
             except Exception as exc:  # a bug must not stop the node
-                self._log.error(
-                    f'{topic}: unexpected {type(exc).__name__}: {exc}',
-                    throttle_duration_sec=WARN_THROTTLE_S,
-                )
+                if self._throttle('raw path failed'):
+                    self._log.error(f'{topic}: unexpected {type(exc).__name__}: {exc}')
                 return
             if code == PUBLISH:
                 if self.on_measurement:
                     for k, pub in enumerate(self.contract_publishers):
-                        pub.publish(fast.message(k))
+                        if pub.get_subscription_count():  # no subscriber: nothing to send
+                            pub.publish(fast.message(k))
                     if self.tf is not None:
                         self.tf.on_estimate(int(est.bank.t_ns or 0), est.bank.fused()[0])
                 return
@@ -607,38 +635,39 @@ class EstimatorRuntime:
             fast.flush()  # the general path next: the NIS and whiteness windows in order
         est.last_error = ''
         resets = est.resets
+        batched = False
         try:
             member = self.member_path
             if isinstance(msg, (bytes, bytearray, memoryview)):
                 if member is not None and topic in member.node_topics and est.set_pose_ns is None:
                     processed = member.handle_raw(topic, bytes(msg))  # EKF members, compiled rows
+                    batched = True
                 else:
                     processed = est.handle_raw(topic, bytes(msg))
             else:
                 processed = est.handle(topic, msg)
         except Exception as exc:  # the Estimator never raises; a bug must not stop the node
-            self._log.error(
-                f'{topic}: unexpected {type(exc).__name__}: {exc}',
-                throttle_duration_sec=WARN_THROTTLE_S,
-            )
+            if self._throttle('message failed'):
+                self._log.error(f'{topic}: unexpected {type(exc).__name__}: {exc}')
             return
         if est.resets != resets:
             self.bank_resets += est.resets - resets
             self._log.warning(est.last_error or f'{topic}: bank reset')
-        elif est.last_error:
-            self._log.warning(est.last_error, throttle_duration_sec=WARN_THROTTLE_S)
+        elif est.last_error and self._throttle('message rejected'):
+            self._log.warning(est.last_error)
         # each measurement's innovations once: re-applied steps are not new data
         for p in processed:
             if not p.reapplied:
-                self.record(p)
+                self.record(p, batched)
         every = self.opts is not None and self.opts.publish_reapplied
         if processed and processed[-1].reapplied and not every:
             # a late measurement rolled the bank back: publish the newest estimate only (in time order);
             # node.publish_reapplied: every re-applied one, in stamp order (each stamp's last is replay's)
             processed = processed[-1:]
         if self.on_measurement:
+            live = self.live_outputs()
             for p in processed:
-                self.publish(p)
+                self.publish(p, live=live)
             if processed and self.tf is not None:
                 # the estimate after the message's last step (its streams share the stamp)
                 last = processed[-1]
@@ -655,22 +684,30 @@ class EstimatorRuntime:
             self.monitor.add_whitened_many(measurement, whitened)
 
     def flush(self) -> None:
-        """The raw paths' pending NIS and whitened innovations into their windows."""
+        """The raw paths' and the member path's pending NIS and whitened innovations into their windows."""
         for path in self.raw_paths.values():
             path.flush()
+        if self.feed is not None:
+            self.feed.flush()
 
     def _not_finite(self, what: str, stamp_ns: int) -> None:
         self.skipped_outputs += 1
-        self._log.error(
-            f'non-finite estimate after {what} at {stamp_ns * 1e-9:.9f}; not published',
-            throttle_duration_sec=WARN_THROTTLE_S,
-        )
+        if self._throttle('not finite'):
+            self._log.error(
+                f'non-finite estimate after {what} at {stamp_ns * 1e-9:.9f}; not published'
+            )
 
-    def record(self, p: Processed) -> None:
-        """A processed measurement's NIS and whitened innovations into the node's windows."""
-        nis, monitor = self.nis, self.monitor
-        assert nis is not None and monitor is not None
+    def record(self, p: Processed, batched: bool = False) -> None:
+        """A processed measurement's NIS and whitened innovations into the node's windows; ``batched``
+        (the member path's): through :class:`~mm_estimator.ros.diagnostics.WindowFeed`, in order with
+        the others (the feed is flushed before an unbatched one)."""
+        nis, monitor, feed = self.nis, self.monitor, self.feed
+        assert nis is not None and monitor is not None and feed is not None
         step = p.step
+        if batched and step.nis is not None and step.whitened is not None:
+            feed.add(p.measurement, step.nis, step.whitened)
+            return
+        feed.flush()
         if step.nis is not None and step.innovation is not None:
             nis.add(step.nis, step.innovation.shape[1])
             if step.whitened is not None:
@@ -683,9 +720,18 @@ class EstimatorRuntime:
         """output.publish_on measurement or both: outputs on each processed measurement."""
         return self.cfg is None or self.cfg.output.on_measurement
 
-    def publish(self, p: Processed, rate: bool = False) -> bool:
+    def live_outputs(self) -> list[tuple[str, Publisher]]:
+        """The output publishers (contract, parameters) with a matched subscription now, in publishing
+        order.  A topic no one subscribes to is neither encoded nor published (DDS would deliver it to no
+        one: an output publisher is volatile); rmw's matched count is read per message (about 1 µs)."""
+        return [(key, pub) for key, pub in self.publishers.items() if pub.get_subscription_count()]
+
+    def publish(
+        self, p: Processed, rate: bool = False, live: list[tuple[str, Publisher]] | None = None
+    ) -> bool:
         """The contract messages of one processed measurement (CDR bytes), or with ``rate`` of a tick's
-        prediction (and its TF); a non-finite one is counted, not published (False)."""
+        prediction (and its TF), on the topics of ``live`` (default :meth:`live_outputs`); a non-finite
+        one is counted, not published (False)."""
         est, cdr = self.est, self.cdr
         assert est is not None and cdr is not None
         params = (
@@ -702,13 +748,19 @@ class EstimatorRuntime:
         ):
             self._not_finite(p.measurement or 'a prediction to the output rate', p.stamp_ns)
             return False
-        pubs = self.publishers
-        if not pubs:
+        if not self.publishers:
             return False
-        for key, data in cdr.serialize(p.stamp_ns, p.probabilities, p.mean, p.covariance).items():
-            pubs[key].publish(data)
-        if params is not None:
-            pubs['parameters'].publish(cdr.array('parameters', params))
+        for key, pub in self.live_outputs() if live is None else live:
+            if key == 'odometry':
+                pub.publish(cdr.odometry(p.stamp_ns, p.mean, p.covariance))
+            elif key == 'state':
+                pub.publish(cdr.array(key, p.mean))
+            elif key == 'covariance':
+                pub.publish(cdr.array(key, p.covariance))
+            elif key == 'model_probabilities':
+                pub.publish(cdr.array(key, p.probabilities))
+            elif params is not None:  # 'parameters'
+                pub.publish(cdr.array(key, params))
         if rate and self.tf is not None:
             self.tf.on_estimate(p.stamp_ns, p.mean, final=True)
         return True
@@ -934,10 +986,8 @@ class EstimatorRuntime:
             self.check_graph()
             self.diagnostics_pub.publish(self.diagnostics())
         except Exception as exc:  # diagnostics must never take the node down
-            self._log.error(
-                f'diagnostics failed: {type(exc).__name__}: {exc}',
-                throttle_duration_sec=WARN_THROTTLE_S,
-            )
+            if self._throttle('diagnostics failed'):
+                self._log.error(f'diagnostics failed: {type(exc).__name__}: {exc}')
 
 
 def m_gate(est: Estimator, name: str) -> float:

@@ -116,6 +116,8 @@ class TfOutput:
         self.held: tuple[int, np.ndarray] | None = None
         self._idle_seen: tuple[int, np.ndarray] | None = None
         self.published = 0
+        self.unheard = 0
+        """Transforms not published because /tf had no subscriber then (no one to hear them)."""
         self.no_transform = 0
         self.received = 0
         if self.relay:
@@ -181,10 +183,11 @@ class TfOutput:
             return
         stamp_ns, mean = held
         self.last_stamp_ns = stamp_ns
-        T = self.pose(stamp_ns, mean)
         if not self.relay:
-            self._publish(T)
+            if self._listened():
+                self._publish(self.pose(stamp_ns, mean))
             return
+        T = self.pose(stamp_ns, mean)
         self.pending.append((stamp_ns, T, self.clock_ns() + self.max_age_ns))
         if len(self.pending) > MAX_PENDING:
             self.pending.popleft()
@@ -219,7 +222,8 @@ class TfOutput:
             T_ob = buffer.at(t, self.max_age_ns)
             if T_ob is not None:
                 pending.popleft()
-                self._publish(compose(T_mb, inverse(T_ob), t))
+                if self._listened():
+                    self._publish(compose(T_mb, inverse(T_ob), t))
                 continue
             latest = buffer.latest_ns
             if latest is not None and latest > t:
@@ -234,6 +238,15 @@ class TfOutput:
                 continue
             break
 
+    def _listened(self) -> bool:
+        """Whether /tf has a matched subscription now; without one a transform is counted
+        (``unheard``), not computed nor published."""
+        pub = self.publisher
+        if pub is not None and pub.get_subscription_count():
+            return True
+        self.unheard += 1
+        return False
+
     def _publish(self, T: Transform) -> None:
         pub = self.publisher
         if pub is None:
@@ -246,6 +259,7 @@ class TfOutput:
         out: list[tuple[str, Any]] = [
             ('tf', f'{self.parent} -> {self.child}'),
             ('tf published', self.published),
+            ('tf not published (no subscriber)', self.unheard),
         ]
         if self.relay:
             out += [
