@@ -37,7 +37,7 @@ from mm_estimator.core.member_bank import AugmentedBank
 from mm_estimator.core.member_run import MemberRun
 from mm_estimator.core.model_kinds import constant_turn_model, unicycle_model
 from mm_estimator.core.nonlinear import EKFMember, NonlinearModel, member_rows
-from mm_estimator.io import cdr, member_step, raw_step, ros1bag
+from mm_estimator.io import cdr, member_step, outputs, raw_step, ros1bag
 
 COMPILE_SECONDS = {'linear': 17, 'ekf': 10, 'cdr': 3, 'raw': 8, 'member': 15}
 """About how long each group takes to compile from an empty cache on a quiet 2-core machine: 38 s for the
@@ -131,7 +131,8 @@ def warm_ekf() -> None:
 
 
 def warm_cdr() -> None:
-    """The CDR decoder (:func:`~mm_estimator.io.cdr.decode`)."""
+    """The CDR decoder (:func:`~mm_estimator.io.cdr.decode`) and the Odometry encoder
+    (:func:`~mm_estimator.io.outputs.odometry_kernel`)."""
     cdr.decode('geometry_msgs/msg/PointStamped', [bytes(48)])
     cdr.decode('sensor_msgs/msg/NavSatFix', [bytes(48)])
     # the ROS 1 bags' native reading (io.ros1bag, bagio.stream_batches(native_ros1=True))
@@ -141,6 +142,11 @@ def warm_cdr() -> None:
         np.zeros(48, np.uint8), z, one, one, one, np.zeros(1, np.int64), np.zeros(1, np.bool_)
     )
     ros1bag.records(np.zeros(48, np.uint8), z, np.zeros(1, np.int64), np.zeros(1, np.int64))
+    # the Odometry output's encoder (io.outputs.odometry_kernel), the node's and replay's
+    outputs.odometry_kernel(
+        np.zeros(3), np.eye(3), np.zeros(3), np.zeros(85, np.int64), np.full(3, -1, np.int64), -1,
+        np.zeros(0, np.int64), np.empty(85),
+    )  # fmt: skip
 
 
 def warm_raw() -> None:
