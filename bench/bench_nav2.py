@@ -3,12 +3,23 @@
 One publisher process sends the three streams for a few seconds (sensor_msgs/Imu every 1 ms, nav_msgs/Odometry
 every 10 ms, sensor_msgs/NavSatFix every 100 ms; every header stamp unique, so an output's stamp names the
 message it answers); the node runs three unicycle EKF members (no_slip, slip, agile) in imm mode with
-``output.publish_tf: true`` and ``output.publish_on: measurement``.  Reported: sent, received and processed
-by the node, lost, the latency from a message's publication to the receipt of its odometry output here
-(p50, p99), and the same for a relay node (bench_node's latency floor: the node's QoS and executor, four
-fixed outputs per message, no estimation) in the same run.  Asserts nothing.
+``output.publish_tf: true`` and ``output.publish_on: measurement``.  This process listens as nav2 does: the
+odometry output and /tf (the other three contract topics have no subscriber, so neither target publishes
+them).  Targets, one after the other in the same run, with the same QoS, executor and observer:
 
-Run: ``python bench/bench_nav2.py [--seconds 5]`` (about a minute).
+* ``relay``: the node's ROS layer without the estimator (the latency floor): per message as many fixed
+  output sets as the node publishes for it (one per measurement on the topic: two for an Imu or an
+  Odometry, one for a NavSatFix; the odometry carrying the message's stamp) and one TFMessage, each topic
+  published only while it has a matched subscription, as the node does;
+* ``node``;
+* ``relay, 1 set``: the relay of the earlier figures (one output set per message, no TF).
+
+Reported per target: messages sent; for the node, received (its /diagnostics counters, per topic) and
+rejected by reason; answered (stamps with an output here) and lost = sent - answered; outputs received
+and their share of those expected; transforms received on /tf; the latency from a message's publication to
+the receipt of each of its odometry outputs here (p50, p99); the target's CPU.  Asserts nothing.
+
+Run: ``python bench/bench_nav2.py [--seconds 5] [--save-latency DIR] [--profile FILE]`` (about a minute).
 """
 
 from __future__ import annotations

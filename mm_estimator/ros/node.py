@@ -12,7 +12,9 @@ into the node gives what replay gives.
   :mod:`mm_estimator.io.member_step`, :mod:`mm_estimator.estimator.merged`; in mode imm the compiled
   call's topics only), else to ``Estimator.handle_raw``, and every processed measurement publishes
   ``<output.namespace>/model_probabilities|state|covariance|odometry`` (reliable, depth
-  ``node.qos.output_depth``).  A non-finite output is counted and never published.
+  ``node.qos.output_depth``), each only while it has a matched subscription (:meth:`EstimatorRuntime.
+  live_outputs`).  A non-finite output is counted and never published.  Throttled log lines are
+  decided before rclpy is called (:class:`Throttle`).
 * ``/diagnostics`` every ``node.diagnostics_period`` seconds: one status per model, per measurement,
   per orientation source and one for the bank (see :func:`model_status`, :func:`stream_status`).
 * ``~/reset`` (std_srvs/srv/Trigger): filters and probabilities back to their priors.

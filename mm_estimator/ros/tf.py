@@ -16,6 +16,9 @@ it :func:`tf_message_type` is None and the node warns once and publishes no TF.
   estimate whose bracketing odom -> base transform has not arrived yet waits (never blocking: it is
   taken up when /tf brings it) for at most transform_max_age on the node's clock; then, or when no
   such pair exists, it is not published and counted as ``no_transform``.
+
+A transform is computed and published only while /tf has a matched subscription (rmw's count, read
+per transform); without one it is counted (``unheard``, 'tf not published (no subscriber)').
 """
 
 from __future__ import annotations
