@@ -117,28 +117,8 @@ def params() -> dict:
     return flat
 
 
-def run_publisher(seconds: float, out: str) -> None:
-    """The three streams on a 1 ms grid (IMU every tick, wheel every 10th with stamp + 100 us, GNSS every
-    100th with stamp + 200 us); the (stamp, send time) of every message into <out>/sent.npy."""
-    import rclpy
-    from nav_msgs.msg import Odometry
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from sensor_msgs.msg import Imu, NavSatFix
-
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    node = rclpy.create_node(f'bench_nav2_publisher_{os.getpid()}', context=ctx)
-    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT)
-    imu_pub = node.create_publisher(Imu, '/bench/imu', qos)
-    wheel_pub = node.create_publisher(Odometry, '/bench/wheel', qos)
-    gnss_pub = node.create_publisher(NavSatFix, '/bench/gnss', qos)
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline and not all(
-        p.get_subscription_count() for p in (imu_pub, wheel_pub, gnss_pub)
-    ):
-        time.sleep(0.02)
-    time.sleep(1.0)
-    imu, wheel, fix = Imu(), Odometry(), NavSatFix()
+def fill_messages(imu: Any, wheel: Any, fix: Any) -> tuple[Any, Any, Any]:
+    """The three message objects' constant fields (frames, covariances, fix status)."""
     imu.header.frame_id = wheel.header.frame_id = 'base_link'
     wheel.child_frame_id, fix.header.frame_id = 'base_link', 'gnss'
     imu.orientation_covariance[0::4] = [1e-4] * 3
@@ -148,43 +128,74 @@ def run_publisher(seconds: float, out: str) -> None:
     fix.status.status = 0
     fix.position_covariance[0::4] = [0.25, 0.25, 1.0]
     fix.position_covariance_type = 2
+    return imu, wheel, fix
+
+
+def step_messages(k: int, imu: Any, wheel: Any, fix: Any) -> list[tuple[str, Any]]:
+    """Tick k of the 1 ms grid (a circle at 1 m/s, 0.2 rad/s): the IMU, every 10th tick the wheel
+    odometry (stamp + 100 us), every 100th the GNSS fix (stamp + 200 us), filled in place."""
+    v, w = 1.0, 0.2
+    yaw = w * (k * 1e-3)
+    stamp = BASE_NS + k * 1_000_000
+    imu.header.stamp.sec, imu.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+    imu.orientation.z, imu.orientation.w = math.sin(yaw / 2), math.cos(yaw / 2)
+    imu.angular_velocity.z = w
+    out = [('/bench/imu', imu)]
+    if k % 10 == 0:
+        s = stamp + 100_000
+        wheel.header.stamp.sec, wheel.header.stamp.nanosec = divmod(s, 1_000_000_000)
+        wheel.twist.twist.linear.x, wheel.twist.twist.angular.z = v, w
+        out.append(('/bench/wheel', wheel))
+    if k % 100 == 0:
+        s = stamp + 200_000
+        x, y = v / w * math.sin(yaw), v / w * (1 - math.cos(yaw))
+        fix.header.stamp.sec, fix.header.stamp.nanosec = divmod(s, 1_000_000_000)
+        fix.latitude = DATUM[0] + y / 6_371_000 * 180 / math.pi
+        fix.longitude = (
+            DATUM[1] + x / (6_371_000 * math.cos(math.radians(DATUM[0]))) * 180 / math.pi
+        )
+        fix.altitude = DATUM[2]
+        out.append(('/bench/gnss', fix))
+    return out
+
+
+def run_publisher(seconds: float, out: str) -> None:
+    """The three streams on a 1 ms grid (:func:`step_messages`); the (stamp, send time) of every message
+    into <out>/sent.npy."""
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Imu, NavSatFix
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node(f'bench_nav2_publisher_{os.getpid()}', context=ctx)
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT)
+    pubs = {
+        '/bench/imu': node.create_publisher(Imu, '/bench/imu', qos),
+        '/bench/wheel': node.create_publisher(Odometry, '/bench/wheel', qos),
+        '/bench/gnss': node.create_publisher(NavSatFix, '/bench/gnss', qos),
+    }
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not all(
+        p.get_subscription_count() for p in pubs.values()
+    ):
+        time.sleep(0.02)
+    time.sleep(1.0)
+    imu, wheel, fix = fill_messages(Imu(), Odometry(), NavSatFix())
     n = int(seconds * 1000)
     sent = np.zeros((2, n + n // 10 + n // 100 + 3), np.int64)
     i = 0
     start = time.monotonic_ns()
-    v, w = 1.0, 0.2
     for k in range(n):
         due = start + k * 1_000_000
         now = time.monotonic_ns()
         if due > now:
             time.sleep((due - now) * 1e-9)
-        t = k * 1e-3
-        yaw = w * t
-        stamp = BASE_NS + k * 1_000_000
-        imu.header.stamp.sec, imu.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
-        imu.orientation.z, imu.orientation.w = math.sin(yaw / 2), math.cos(yaw / 2)
-        imu.angular_velocity.z = w
-        sent[:, i] = stamp, time.monotonic_ns()
-        imu_pub.publish(imu)
-        i += 1
-        if k % 10 == 0:
-            s = stamp + 100_000
-            wheel.header.stamp.sec, wheel.header.stamp.nanosec = divmod(s, 1_000_000_000)
-            wheel.twist.twist.linear.x, wheel.twist.twist.angular.z = v, w
-            sent[:, i] = s, time.monotonic_ns()
-            wheel_pub.publish(wheel)
-            i += 1
-        if k % 100 == 0:
-            s = stamp + 200_000
-            x, y = v / w * math.sin(yaw), v / w * (1 - math.cos(yaw))
-            fix.header.stamp.sec, fix.header.stamp.nanosec = divmod(s, 1_000_000_000)
-            fix.latitude = DATUM[0] + y / 6_371_000 * 180 / math.pi
-            fix.longitude = (
-                DATUM[1] + x / (6_371_000 * math.cos(math.radians(DATUM[0]))) * 180 / math.pi
-            )
-            fix.altitude = DATUM[2]
-            sent[:, i] = s, time.monotonic_ns()
-            gnss_pub.publish(fix)
+        for topic, msg in step_messages(k, imu, wheel, fix):
+            st = msg.header.stamp
+            sent[:, i] = st.sec * 1_000_000_000 + st.nanosec, time.monotonic_ns()
+            pubs[topic].publish(msg)
             i += 1
     np.save(Path(out) / 'sent.npy', sent[:, :i])
     time.sleep(0.5)
@@ -200,30 +211,22 @@ def outputs_per_message() -> dict[str, int]:
     return {t: sum(flat[f'measurement.{m}.topic'] == t for m in names) for t in TOPICS}
 
 
-def run_relay() -> None:
-    """The latency floor on the three topics: the node's ROS layer without the estimator.  Subscribed raw
-    with the node's QoS and executor; per message as many fixed output sets as the node publishes for it
+def relay_callbacks(node: Any, one_set: bool = False) -> dict[str, Any]:
+    """Per input topic the relay's callback on ``node`` (raw bytes in): the node's ROS layer without the
+    estimator.  Per message as many fixed output sets as the node publishes for it
     (:func:`outputs_per_message`: two for an Imu or an Odometry, one for a NavSatFix), each the four
     contract topics, the odometry carrying the message's stamp, and one TFMessage; like the node, a
-    topic without a matched subscription is not published (its matched count read per message)."""
-    import rclpy
+    topic without a matched subscription is not published (its matched count read per message).
+    ``one_set``: the relay of the earlier figures (one output set per message, no TF)."""
     from nav_msgs.msg import Odometry
-    from rclpy.experimental import EventsExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rclpy.serialization import serialize_message
-    from rclpy.signals import SignalHandlerOptions
-    from sensor_msgs.msg import Imu, NavSatFix
     from std_msgs.msg import Float64MultiArray
 
-    from mm_estimator.config.node_options import node_options
     from mm_estimator.io.outputs import TOPICS as OUT
     from mm_estimator.io.outputs import topic_names
-    from mm_estimator.ros.node import subscription_qos
     from mm_estimator.ros.tf import TF_QOS, TF_TOPIC, tf_message_type
 
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node('mm_estimator', context=ctx)
     names = topic_names(NAMESPACE)
     out_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
     sizes = {'model_probabilities': 3, 'state': 9, 'covariance': 81}
@@ -239,18 +242,17 @@ def run_relay() -> None:
         else:
             fixed.append((pub, serialize_message(msg)))
     tf_pub, tf = None, bytearray()
-    tf_type = tf_message_type() if OPTIONS['tf'] else None
+    tf_type = tf_message_type() if OPTIONS['tf'] and not one_set else None
     if tf_type is not None:
         from geometry_msgs.msg import TransformStamped
 
         tf_pub = node.create_publisher(tf_type, TF_TOPIC, TF_QOS)
         tf = bytearray(serialize_message(tf_type(transforms=[TransformStamped()])))
     per_message = outputs_per_message()
-    if OPTIONS['one_set']:  # the relay of earlier figures: one output set per message, no TF
+    if one_set:
         per_message = dict.fromkeys(per_message, 1)
-        tf_pub = None
 
-    def relay(raw: bytes, sets: int) -> None:
+    def relay(sets: int, raw: bytes) -> None:
         live = [(pub, data) for pub, data in fixed if pub.get_subscription_count()]
         to_odom = odom_pub.get_subscription_count()
         odom[4:12] = raw[4:12]
@@ -263,19 +265,31 @@ def run_relay() -> None:
             tf[8:16] = raw[4:12]  # the TransformStamped's stamp
             tf_pub.publish(bytes(tf))
 
+    return {topic: functools.partial(relay, n) for topic, n in per_message.items()}
+
+
+def run_relay() -> None:
+    """The relay node (:func:`relay_callbacks`), subscribed raw with the node's QoS and executor."""
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.experimental import EventsExecutor
+    from rclpy.signals import SignalHandlerOptions
+    from sensor_msgs.msg import Imu, NavSatFix
+
+    from mm_estimator.config.node_options import node_options
+    from mm_estimator.ros.node import subscription_qos
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node('mm_estimator', context=ctx)
+    callbacks = relay_callbacks(node, OPTIONS['one_set'])
     qos = subscription_qos(node_options({}))
     for topic, cls in (
         ('/bench/imu', Imu),
         ('/bench/wheel', Odometry),
         ('/bench/gnss', NavSatFix),
     ):
-        node.create_subscription(
-            cls,
-            topic,
-            functools.partial(lambda n, raw: relay(raw, n), per_message[topic]),
-            qos,
-            raw=True,
-        )
+        node.create_subscription(cls, topic, callbacks[topic], qos, raw=True)
     import signal
 
     stop: list[int] = []
@@ -286,6 +300,132 @@ def run_relay() -> None:
         ex.spin_once(timeout_sec=0.1)
     node.destroy_node()
     ctx.try_shutdown()
+
+
+def bench_messages(seconds: float) -> list[tuple[str, bytes]]:
+    """The publisher's messages (topic, CDR bytes) in publishing order, serialised by rclpy."""
+    from nav_msgs.msg import Odometry
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import Imu, NavSatFix
+
+    imu, wheel, fix = fill_messages(Imu(), Odometry(), NavSatFix())
+    out = []
+    for k in range(int(seconds * 1000)):
+        for topic, msg in step_messages(k, imu, wheel, fix):
+            out.append((topic, serialize_message(msg)))
+    return out
+
+
+def in_process(seconds: float) -> None:
+    """The node's and the relay's callbacks in this process, fed the publisher's messages (the first
+    second not timed), the odometry output and /tf subscribed (not spun: their publishes go to a matched
+    reader, as in the bench): thread CPU per message by topic; then the node's again with its parts
+    timed (the estimator call, the outputs, the windows, TF; a few µs of timer overhead each)."""
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.logging import LoggingSeverity
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from mm_estimator.ros.node import EstimatorRuntime
+    from mm_estimator.ros.tf import TF_QOS, TF_TOPIC, tf_message_type
+
+    msgs = bench_messages(seconds + 1.0)
+    warm, timed = msgs[:1110], msgs[1110:]
+    tt = time.thread_time_ns
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=int(os.environ['ROS_DOMAIN_ID']))
+    listener = Node('bench_nav2_listener', context=ctx)
+    reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    listener.create_subscription(
+        Odometry, f'{NAMESPACE}/odometry', lambda m: None, reliable, raw=True
+    )
+    tf_type = tf_message_type()
+    if tf_type is not None:
+        listener.create_subscription(tf_type, TF_TOPIC, lambda m: None, TF_QOS, raw=True)
+
+    def per_topic(call: Any) -> dict[str, np.ndarray]:
+        for topic, raw in warm:
+            call(topic, raw)
+        parts.clear()
+        got: dict[str, list[int]] = {}
+        for topic, raw in timed:
+            t0 = tt()
+            call(topic, raw)
+            got.setdefault(topic, []).append(tt() - t0)
+        return {t: np.array(v) * 1e-3 for t, v in got.items()}
+
+    def matched(pubs: list[Any]) -> None:
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and not all(p.get_subscription_count() for p in pubs):
+            time.sleep(0.05)
+
+    rows = []
+    parts: dict[str, list[int]] = {}
+    node = Node(
+        'mm_estimator',
+        context=ctx,
+        parameter_overrides=[Parameter(k, value=v) for k, v in params().items()],
+    )
+    node.get_logger().set_level(LoggingSeverity.ERROR)
+    rt = EstimatorRuntime(node)
+    rt.declare()
+    rt.configure()
+    rt.activate()
+    matched([rt.publishers['odometry']] + ([rt.tf.publisher] if rt.tf is not None else []))
+    rows.append(('node', per_topic(rt.on_message)))
+
+    def timed_part(obj: Any, name: str, label: str) -> None:
+        f = getattr(obj, name)
+
+        def g(*a: Any, **k: Any) -> Any:
+            t0 = tt()
+            try:
+                return f(*a, **k)
+            finally:
+                parts.setdefault(label, []).append(tt() - t0)
+
+        setattr(obj, name, g)
+
+    assert rt.est is not None and rt.member_path is not None
+    timed_part(rt.member_path, 'handle_raw', 'estimator call (MergedPath.handle_raw)')
+    timed_part(rt.est, 'handle_raw', 'estimator call, general path (NavSatFix)')
+    timed_part(rt, 'publish', 'outputs (encode, publish)')
+    timed_part(rt, 'record', 'NIS and whiteness windows')
+    if rt.tf is not None:
+        timed_part(rt.tf, 'on_estimate', 'TF')
+    split = per_topic(rt.on_message)
+    node.destroy_node()
+    relay_node = Node('bench_nav2_relay', context=ctx)
+    callbacks = relay_callbacks(relay_node)
+    matched([p for p in relay_node.publishers if p.topic_name.endswith(('/odometry', '/tf'))])
+    rows.append(('relay', per_topic(lambda topic, raw: callbacks[topic](raw))))
+    relay_node.destroy_node()
+    listener.destroy_node()
+    ctx.try_shutdown()
+    n = len(timed)
+    print(f'\nIn-process, thread CPU per message ({n} messages after {len(warm)} untimed):')
+    print('| target | topic | messages | mean µs | p50 µs | p99 µs |')
+    print('|---|---|---|---|---|---|')
+    for kind, got in rows:
+        for topic, v in got.items():
+            print(
+                f'| {kind} | {topic} | {len(v)} | {v.mean():.1f} | {np.percentile(v, 50):.1f} | '
+                f'{np.percentile(v, 99):.1f} |'
+            )
+        every = np.concatenate(list(got.values()))
+        print(
+            f'| {kind} | all | {len(every)} | {every.mean():.1f} | {np.percentile(every, 50):.1f} | {np.percentile(every, 99):.1f} |'
+        )
+    total = np.concatenate(list(split.values())).sum()
+    print(
+        f"\nThe node's parts (timed again; the callback {total * 1e-3 / n * 1e3:.1f} µs a message with the timers):"
+    )
+    print('| part | calls per message | µs per message |')
+    print('|---|---|---|')
+    for label, v in parts.items():
+        print(f'| {label} | {len(v) / n:.2f} | {sum(v) * 1e-3 / n:.1f} |')
 
 
 def listen_tf(obs: bench_node.Observer) -> Any:
@@ -422,6 +562,11 @@ def main(argv: list[str] | None = None) -> int:
         default='',
         help='save every output received as (stamp, send, receipt) ns rows, DIR/latency_<target>.npy',
     )
+    ap.add_argument(
+        '--in-process',
+        action='store_true',
+        help="also the node's and the relay's callback CPU per message in this process, and the node's parts",
+    )
     ap.add_argument('--publisher', nargs=2, help=argparse.SUPPRESS)
     ap.add_argument('--relay', action='store_true', help=argparse.SUPPRESS)
     ap.add_argument('--one-set', action='store_true', help=argparse.SUPPRESS)
@@ -479,6 +624,8 @@ def main(argv: list[str] | None = None) -> int:
         f'node p99 / relay p99: {node["p99"] / relay["p99"]:.2f} '
         f'(against the one-set relay: {node["p99"] / one["p99"]:.2f}); 1.5 asked'
     )
+    if args.in_process:
+        in_process(args.seconds)
     return 0
 
 

@@ -66,18 +66,21 @@ class WindowFeed:
         self.rows = np.empty((size, nis.values.shape[1]))
         self.dofs = np.empty(size)
         self.k = 0
-        self.whitened: dict[str, list[np.ndarray]] = {}
+        self.whitened: dict[str, list[Any]] = {}
+        """Per measurement: [its pending whitened innovations (size, J, m), how many]."""
 
     def add(self, measurement: str, nis: np.ndarray, whitened: np.ndarray) -> None:
         """One measurement's NIS (J,) and whitened innovations (J, m), copied (they may be views of
         buffers the next step overwrites)."""
-        pending = self.whitened.setdefault(measurement, [])
-        if pending and pending[0].shape != whitened.shape:
+        pending = self.whitened.get(measurement)
+        if pending is None or pending[0].shape[1:] != whitened.shape:
             self.flush()
+            pending = self.whitened[measurement] = [np.empty((len(self.dofs), *whitened.shape)), 0]
         k = self.k
         self.rows[k] = nis
         self.dofs[k] = whitened.shape[1]
-        pending.append(whitened.copy())
+        pending[0][pending[1]] = whitened
+        pending[1] += 1
         self.k = k + 1
         if self.k == len(self.dofs):
             self.flush()
@@ -88,15 +91,15 @@ class WindowFeed:
             k, self.k = self.k, 0
             self.nis.add_many(self.rows[:k], self.dofs[:k])
         for name, pending in self.whitened.items():
-            if pending:
-                self.monitor.add_whitened_many(name, np.stack(pending))
-                pending.clear()
+            if pending[1]:
+                self.monitor.add_whitened_many(name, pending[0][: pending[1]])
+                pending[1] = 0
 
     def clear(self) -> None:
         """Drop the pending measurements (the windows restart)."""
         self.k = 0
         for pending in self.whitened.values():
-            pending.clear()
+            pending[1] = 0
 
 
 def key_values(pairs: Sequence[tuple[str, Any]]) -> list[Any]:
