@@ -396,6 +396,7 @@ def in_process(seconds: float) -> None:
     if rt.tf is not None:
         timed_part(rt.tf, 'on_estimate', 'TF')
     split = per_topic(rt.on_message)
+    node_parts = dict(parts)
     node.destroy_node()
     relay_node = Node('bench_nav2_relay', context=ctx)
     callbacks = relay_callbacks(relay_node)
@@ -424,7 +425,7 @@ def in_process(seconds: float) -> None:
     )
     print('| part | calls per message | µs per message |')
     print('|---|---|---|')
-    for label, v in parts.items():
+    for label, v in node_parts.items():
         print(f'| {label} | {len(v) / n:.2f} | {sum(v) * 1e-3 / n:.1f} |')
 
 
