@@ -13,8 +13,9 @@ geometry_msgs/msg/PointStamped for a few seconds at each rate.  Reported per run
   the publisher and of this (observing) process: the three share the machine's cores.
 
 A relay node (same executor, QoS and four output publishers, no estimation: each message is answered
-with four fixed serialised outputs, the odometry carrying its stamp) gives the latency floor of this
-set-up: what DDS, the executor and the three processes cost without the estimator.
+with four fixed serialised outputs, the odometry carrying its stamp, each published only while it has a
+matched subscription, as the node does) gives the latency floor of this set-up: what DDS, the executor
+and the three processes cost without the estimator.
 
 The publisher paces its sends by sleeping until each message is due (no busy-wait, so it does not
 hold a core); when it falls behind, the messages already due go out in a burst.
@@ -231,10 +232,12 @@ def run_relay_node() -> None:
     odom_pub = pubs[-1]
 
     def cb(raw: bytes) -> None:
-        for pub, data in fixed:
-            pub.publish(data)
-        odom[4:12] = raw[4:12]
-        odom_pub.publish(bytes(odom))
+        for pub, data in fixed:  # as the node: only the topics with a matched subscription
+            if pub.get_subscription_count():
+                pub.publish(data)
+        if odom_pub.get_subscription_count():
+            odom[4:12] = raw[4:12]
+            odom_pub.publish(bytes(odom))
 
     serve(ctx, node, cb)
 
@@ -606,7 +609,7 @@ def main(argv: list[str] | None = None) -> int:
             f'load average {os.getloadavg()[0]:.2f} at the end (other processes share these cores)'
         )
     print(
-        'node callback in-process (raw bytes through on_message, four publishes, no subscriber), '
+        'node callback in-process (raw bytes through on_message, no subscriber, so no output encoded nor published), '
         'CPU us per message, best of 3 alternating runs; compiled = io.raw_step, general = '
         'Estimator.handle_raw + publish:'
     )
