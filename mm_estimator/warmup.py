@@ -37,7 +37,7 @@ from mm_estimator.core.member_bank import AugmentedBank
 from mm_estimator.core.member_run import MemberRun
 from mm_estimator.core.model_kinds import constant_turn_model, unicycle_model
 from mm_estimator.core.nonlinear import EKFMember, NonlinearModel, member_rows
-from mm_estimator.io import cdr, member_step, raw_step, ros1bag
+from mm_estimator.io import cdr, member_step, outputs, raw_step, ros1bag
 
 COMPILE_SECONDS = {'linear': 17, 'ekf': 10, 'cdr': 3, 'raw': 8, 'member': 15}
 """About how long each group takes to compile from an empty cache on a quiet 2-core machine: 38 s for the
@@ -131,7 +131,8 @@ def warm_ekf() -> None:
 
 
 def warm_cdr() -> None:
-    """The CDR decoder (:func:`~mm_estimator.io.cdr.decode`)."""
+    """The CDR decoder (:func:`~mm_estimator.io.cdr.decode`) and the Odometry encoder
+    (:func:`~mm_estimator.io.outputs.odometry_kernel`)."""
     cdr.decode('geometry_msgs/msg/PointStamped', [bytes(48)])
     cdr.decode('sensor_msgs/msg/NavSatFix', [bytes(48)])
     # the ROS 1 bags' native reading (io.ros1bag, bagio.stream_batches(native_ros1=True))
@@ -141,6 +142,11 @@ def warm_cdr() -> None:
         np.zeros(48, np.uint8), z, one, one, one, np.zeros(1, np.int64), np.zeros(1, np.bool_)
     )
     ros1bag.records(np.zeros(48, np.uint8), z, np.zeros(1, np.int64), np.zeros(1, np.int64))
+    # the Odometry output's encoder (io.outputs.odometry_kernel), the node's and replay's
+    outputs.odometry_kernel(
+        np.zeros(3), np.eye(3), np.zeros(3), np.zeros(85, np.int64), np.full(3, -1, np.int64), -1,
+        np.zeros(0, np.int64), np.empty(85),
+    )  # fmt: skip
 
 
 def warm_raw() -> None:
@@ -168,7 +174,8 @@ def warm_raw() -> None:
 
 def warm_member() -> None:
     """:func:`~mm_estimator.io.member_step.member_message` as :class:`~mm_estimator.io.member_step.MemberStep`
-    calls it (banks with and without linear models, floored and imm), and its rows' reader."""
+    calls it (banks with and without linear models, floored and imm), its rows' reader, and
+    :meth:`~mm_estimator.core.member_run.MemberRun.run` (run_rows) as the merged path calls it."""
     uni = unicycle_model('u', [0.1, 0.1]).with_initial(np.zeros(5), np.eye(5), False)
     turn = constant_turn_model('t', ('x', 'y'), 0.1, 0.01).with_initial(
         np.zeros(5), np.eye(5), False
@@ -198,6 +205,10 @@ def warm_member() -> None:
                 np.zeros((1, run.mmax**2)), linear + tail, run._streams, np.full(2, 0.5), 0.01,
                 imm, np.zeros((1, 4)), -1, np.empty((1, run.width)),
             )  # fmt: skip
+        # MemberRun.run (run_rows) too: a message the compiled call does not take (a topic's first, its
+        # covariance not yet checked) goes there; its cache loaded at the node's first message held it 66 ms
+        run.run(np.zeros(1, np.int64), np.array([10_000_000], np.int64), np.full((1, run.mmax), 0.1),
+                np.eye(run.mmax).reshape(1, -1), np.empty((1, run.width)))  # fmt: skip
     member_step.read_rows(np.zeros((2, 3)), np.zeros(member_step.O_WANT, np.int64), np.zeros(9))
 
 
