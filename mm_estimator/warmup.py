@@ -31,6 +31,7 @@ import numpy as np
 
 from mm_estimator.core import ekf_kernel as ek
 from mm_estimator.core import kernel as k
+from mm_estimator.core import member_run
 from mm_estimator.core.bank import FilterBank
 from mm_estimator.core.kinds import KINDS, build_model
 from mm_estimator.core.member_bank import AugmentedBank
@@ -212,14 +213,15 @@ def warm_member() -> None:
     member_step.read_rows(np.zeros((2, 3)), np.zeros(member_step.O_WANT, np.int64), np.zeros(9))
 
 
-GROUPS: dict[str, tuple[Callable[[], None], Any]] = {
-    'linear': (warm_linear, k.step),
-    'ekf': (warm_ekf, ek.bank_step),
-    'cdr': (warm_cdr, cdr.decode_into),
-    'raw': (warm_raw, raw_step.raw_step),
-    'member': (warm_member, member_step.member_message),
+GROUPS: dict[str, tuple[Callable[[], None], tuple[Any, ...]]] = {
+    'linear': (warm_linear, (k.step,)),
+    'ekf': (warm_ekf, (ek.bank_step,)),
+    'cdr': (warm_cdr, (cdr.decode_into, outputs.odometry_kernel)),
+    'raw': (warm_raw, (raw_step.raw_step,)),
+    'member': (warm_member, (member_step.member_message, member_run.run_rows)),
 }
-"""Group -> (its warm-up, the compiled entry point whose cache index tells whether the group is cached)."""
+"""Group -> (its warm-up, the compiled entry points whose cache indexes tell whether the group is cached:
+cold when any of them is not, since numba checks only a function's own file)."""
 
 ALL = tuple(GROUPS)
 
@@ -245,7 +247,7 @@ def is_cached(dispatcher: Any) -> bool:
 
 def cold(groups: Iterable[str] = ALL) -> list[str]:
     """The groups (of ``groups``) that would compile now: their entry point is not in numba's cache."""
-    return [g for g in groups if not is_cached(GROUPS[g][1])]
+    return [g for g in groups if not all(is_cached(d) for d in GROUPS[g][1])]
 
 
 def compiling_line(groups: Sequence[str]) -> str:

@@ -129,3 +129,21 @@ def test_views_of_a_workspace_share_its_memory() -> None:
     assert np.array_equal(view2(want, 3, 2, 4), a)  # plain Python: reshape
     with pytest.raises(TypingError, match='contiguous'):  # never a wrong view of a strided array
         strided(np.arange(10.0))
+
+
+def test_a_view_past_its_workspace_is_refused() -> None:
+    """The in-place view checks its bounds (the intrinsic checks nothing): a view that would run past the
+    workspace, or start before it, raises IndexError rather than reading memory that is not its own."""
+    from numba import njit
+
+    from mm_estimator.core.ekf_kernel import view2, view3
+
+    @njit(cache=False)
+    def last(flat: np.ndarray, o: int) -> float:
+        return view2(flat, o, 2, 4)[1, 3] + view3(flat, 0, 1, 2, 2)[0, 1, 1]
+
+    flat = np.arange(20.0)
+    assert last(flat, 12) == 19.0 + 3.0  # the view that ends at the workspace's end
+    for o in (13, -1):
+        with pytest.raises(IndexError, match='past its workspace'):
+            last(flat, o)

@@ -119,14 +119,33 @@ def _contiguous(flat: Any) -> bool:
 def _view2_jit(flat, o, rows, cols):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
     if not _contiguous(flat):  # a strided array: reshape's (numba refuses it: no wrong view)
         return lambda flat, o, rows, cols: flat[o : o + rows * cols].reshape((rows, cols))
-    return lambda flat, o, rows, cols: _view(flat, o, (rows, cols))  # type: ignore[call-arg]
+
+    def impl(flat, o, rows, cols):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
+        _inside(flat, o, rows * cols)
+        return _view(flat, o, (rows, cols))  # type: ignore[call-arg]
+
+    return impl
 
 
 @overload(view3, jit_options={'cache': True})  # type: ignore[typeddict-unknown-key]
 def _view3_jit(flat, o, d0, d1, d2):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
     if not _contiguous(flat):
         return lambda flat, o, d0, d1, d2: flat[o : o + d0 * d1 * d2].reshape((d0, d1, d2))
-    return lambda flat, o, d0, d1, d2: _view(flat, o, (d0, d1, d2))  # type: ignore[call-arg]
+
+    def impl(flat, o, d0, d1, d2):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
+        _inside(flat, o, d0 * d1 * d2)
+        return _view(flat, o, (d0, d1, d2))  # type: ignore[call-arg]
+
+    return impl
+
+
+@njit(cache=True, inline='always')
+def _inside(flat: np.ndarray, o: int, size: int) -> None:
+    """The in-place view's bounds (the intrinsic writes a pointer and a shape, and checks nothing):
+    0 ≤ o and o + size ≤ len(flat), else IndexError, as a slice past the end would be caught by
+    NUMBA_BOUNDSCHECK."""
+    if o < 0 or size < 0 or o + size > flat.shape[0]:
+        raise IndexError('ekf_kernel.view2/view3: the view runs past its workspace')
 
 
 @njit(cache=True)
