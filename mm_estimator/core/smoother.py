@@ -177,118 +177,6 @@ def _times_ft(A: np.ndarray, F: np.ndarray, j: int, sj: np.ndarray, C: np.ndarra
                     C[a, q] += v * F[j, sj[q], e]
 
 
-@njit(cache=True)
-def pair_rts(
-    i: int,
-    j: int,
-    X: np.ndarray,
-    P: np.ndarray,
-    F: np.ndarray,
-    Q: np.ndarray,
-    b: np.ndarray,
-    own: np.ndarray,
-    angle: np.ndarray,
-    xs1: np.ndarray,
-    Ps1: np.ndarray,
-    xo: np.ndarray,
-    Po: np.ndarray,
-    x0: np.ndarray,
-    P0: np.ndarray,
-    mixed: bool,
-    W: np.ndarray,
-    V: np.ndarray,
-    ready: bool,
-) -> None:
-    """One (extended) RTS step from model i's filtered (X[i], P[i]) at k, through model j's F, Q, b, to
-    model j's smoothed (xs1, Ps1) at k+1, into xo, Po on model i's states (union space, zero elsewhere).
-
-    y = x̂ᵢ on i's states, x̂ʲ on the states only j has (zero cross-covariance), angles of i unwrapped about
-    j's; P⁻ = F P_y Fᵀ + Q, G = P_y Fᵀ (P⁻)⁻¹ on j's states (P⁻ = L Lᵀ, G = P_y Fᵀ L⁻ᵀ L⁻¹:
-    :func:`kernel.cholesky_inverse`, :func:`kernel.gain`); y|N = y + G wrap(xs1 − F y − b),
-    P_y|N = P_y + G (Ps1 − P⁻) Gᵀ.  ``W``: scratch, (2 + 10 n, n) at least.  ``V`` (2 + 4 n, n): model
-    j's prediction P⁻, its factors, Ps1 − P⁻ and wrap(xs1 − x̂⁻); with ``mixed`` they are j's alone (the
-    forward pass's prior of j), so with ``ready`` they are read from V as an earlier pair (·, j) left
-    them instead of computed again."""
-    n = X.shape[1]
-    sj = np.flatnonzero(own[j])
-    d = sj.shape[0]
-    y = W[0]
-    o = 2
-    Py = W[o : o + n]
-    C = W[o + n : o + 2 * n, :d]
-    C0 = W[o + 2 * n : o + 3 * n, :d]
-    G = W[o + 3 * n : o + 4 * n, :d]
-    GdP = W[o + 4 * n : o + 5 * n, :d]
-    o += 5 * n
-    Sinv = W[o : o + d, :d]
-    dx = V[0, :d]
-    Pm = V[1 : 1 + d, :d]
-    dP = V[1 + d : 1 + 2 * d, :d]
-    L = V[1 + 2 * d : 1 + 3 * d, :d]
-    Linv = V[1 + 3 * d : 1 + 4 * d, :d]
-    _pair_prior(i, j, X, P, own, angle, y, Py)
-    # C = P_y Fᵀ restricted to j's columns (n, d); P⁻ = F C + Q (d, d) (as independent sums over e,
-    # F's zeros skipped: no chain of dependent additions)
-    _times_ft(Py, F, j, sj, C)
-    if not (mixed and ready):
-        if mixed:  # the forward pass's own prior of model j: F P⁰ʲ Fᵀ + Q
-            _times_ft(P0, F, j, sj, C0)
-        else:
-            C0 = C
-        for p in range(d):
-            for q in range(d):
-                Pm[p, q] = Q[j, sj[p], sj[q]]
-            for e in range(n):
-                f = F[j, sj[p], e]
-                if f != 0.0:
-                    for q in range(d):
-                        Pm[p, q] += f * C0[e, q]
-        for p in range(d):
-            for q in range(p):
-                v = 0.5 * (Pm[p, q] + Pm[q, p])
-                Pm[p, q] = v
-                Pm[q, p] = v
-        for p in range(d):
-            s = b[j, sj[p]]
-            for e in range(n):
-                s += F[j, sj[p], e] * (x0[e] if mixed else y[e])
-            v = xs1[sj[p]] - s
-            dx[p] = _wrap(v) if angle[sj[p]] else v
-        for p in range(d):
-            for q in range(d):
-                dP[p, q] = Ps1[sj[p], sj[q]] - Pm[p, q]
-        V[1 + 4 * d, 0] = 0.0 if math.isnan(kernel.cholesky_inverse(Pm, Linv, L)) else 1.0
-    # G = C (P⁻)⁻¹ = C L⁻ᵀ L⁻¹
-    if V[1 + 4 * d, 0] == 0.0:
-        G[:, :] = np.linalg.solve(np.ascontiguousarray(Pm), np.ascontiguousarray(C.T)).T
-    else:
-        kernel.gain(C, Linv, Sinv, G, n, d)
-    for a in range(n):
-        for q in range(d):
-            v = 0.0
-            for e in range(d):
-                v += G[a, e] * dP[e, q]
-            GdP[a, q] = v
-    for a in range(n):
-        xo[a] = 0.0
-        for c in range(n):
-            Po[a, c] = 0.0
-    for a in range(n):
-        if not own[i, a]:
-            continue
-        s = y[a]
-        for q in range(d):
-            s += G[a, q] * dx[q]
-        xo[a] = s
-        for c in range(n):
-            if not own[i, c]:
-                continue
-            v = Py[a, c]
-            for q in range(d):
-                v += GdP[a, q] * G[c, q]
-            Po[a, c] = v
-
-
 KIM, MEAN_CORRECTION, BACKWARD_LIKELIHOOD = 0, 1, 2
 PROBABILITIES = {
     'kim': KIM,
@@ -402,6 +290,185 @@ def _predict(
             S[p, q] = S[q, p]
 
 
+# the slots of workspace()'s arrays
+_S0, _L0, _L0I, _S0I, _DP, _LAM, _PJ = 0, 1, 2, 3, 4, 5, 6
+_M0, _DX, _ETA, _OK, _VJ = 0, 1, 2, 3, 4
+_PY, _C, _S, _SI, _A, _LL, _T, _G, _GDP, _DPP, _PW = 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10
+_Y, _MV, _R, _BETA, _DXP, _VW = 0, 1, 2, 3, 4, 5
+
+
+@njit(cache=True)
+def workspace(J: int, n: int) -> tuple[np.ndarray, ...]:
+    """The scratch of one backward step (:func:`step_into`) of J models of n union states, allocated once
+    and reused by every record of a window (:func:`backward_linear`): per target model j its states
+    (``idx[j, :d]``, d = ``idx[j, n]``), its prediction and what its RTS steps and its backward
+    likelihood take from it; per pair (i, j) its y, P_y F_jᵀ (kept from the pair likelihood for the
+    pair's RTS step); per source model i its pairs' smoothed estimates."""
+    m = max(n, 1)
+    return (
+        np.zeros((J, m + 1), np.int64),  # idx: model j's states, their number last
+        np.zeros((_PJ, J, m, m)),  # per j: S⁰, its factor L, L⁻¹, S⁻¹, Ps1 − S⁰, Λ
+        np.zeros((_VJ, J, m)),  # per j: m⁰, wrap(x̂s1 − m⁰), η, the flag S⁰ positive definite
+        np.zeros((J, J, m, m)),  # per pair: C = P_y F_jᵀ
+        np.zeros((J, J, m)),  # per pair: y
+        np.zeros((_PW, m, m)),  # scratch: P_y, C, S, S⁻¹, A, L, L⁻¹, G, G dP, dP
+        np.zeros((_VW, m)),  # scratch: y, m, r, β, dx
+        np.zeros((4, J, J)),  # L, λ, 1 where the pair's C, y are kept, the source's pair weights
+        np.zeros((J, m)),  # the source's pair means
+        np.zeros((J, m, m)),  # the source's pair covariances
+    )
+
+
+@njit(cache=True)
+def _prior(
+    j: int,
+    sj: np.ndarray,
+    F: np.ndarray,
+    Q: np.ndarray,
+    b: np.ndarray,
+    x: np.ndarray,
+    Px: np.ndarray,
+    m: np.ndarray,
+    S: np.ndarray,
+    L: np.ndarray,
+    Linv: np.ndarray,
+    Si: np.ndarray,
+    C: np.ndarray,
+) -> bool:
+    """Model j's prediction of (x, Px), m = F_j x + b_j, S = F_j Px F_jᵀ + Q_j and C = Px F_jᵀ
+    (:func:`_predict`), the factor S = L Lᵀ, L⁻¹ and S⁻¹ = L⁻ᵀ L⁻¹ (d × d); False (L, S⁻¹ unset) when S
+    is not positive definite."""
+    d = sj.shape[0]
+    _predict(j, sj, F, Q, b, x, Px, m, S, C)
+    if math.isnan(kernel.cholesky_inverse(S, Linv, L)):
+        return False
+    kernel.factor_inverse(Linv, Si, d)
+    return True
+
+
+@njit(cache=True)
+def _residuals(
+    sj: np.ndarray,
+    angle: np.ndarray,
+    xs1: np.ndarray,
+    Ps1: np.ndarray,
+    m: np.ndarray,
+    S: np.ndarray,
+    dx: np.ndarray,
+    dP: np.ndarray,
+) -> None:
+    """What an RTS step into model j's smoothed (xs1, Ps1) at k+1 corrects its prediction (m, S) by, on j's
+    states sj: dx = wrap(xs1 − m) (d), dP = Ps1 − S (d × d)."""
+    d = sj.shape[0]
+    for p in range(d):
+        v = xs1[sj[p]] - m[p]
+        dx[p] = _wrap(v) if angle[sj[p]] else v
+        for q in range(d):
+            dP[p, q] = Ps1[sj[p], sj[q]] - S[p, q]
+
+
+@njit(cache=True)
+def _pair_rts(
+    i: int,
+    X: np.ndarray,
+    P: np.ndarray,
+    own: np.ndarray,
+    angle: np.ndarray,
+    y: np.ndarray,
+    C: np.ndarray,
+    S: np.ndarray,
+    Si: np.ndarray,
+    ok: bool,
+    dx: np.ndarray,
+    dP: np.ndarray,
+    G: np.ndarray,
+    GdP: np.ndarray,
+    xo: np.ndarray,
+    Po: np.ndarray,
+) -> None:
+    """One (extended) RTS step of the pair (i, j) into xo, Po on model i's states (union space, zero
+    elsewhere): with model j's prediction P⁻ = S (d × d; S⁻¹ = Si, ``ok`` False: not positive definite,
+    G by a solve), C = P_y F_jᵀ (n × d) and j's residuals dx, dP (:func:`_residuals`):
+    G = C (P⁻)⁻¹, y|N = y + G dx, P_y|N = P_y + G dP Gᵀ (P_y is Pᵢ on i's states; angles wrapped about
+    x̂ᵢ).  G, GdP: scratch (n × d)."""
+    n = X.shape[1]
+    d = S.shape[0]
+    if ok:
+        for a in range(n):
+            if own[i, a]:
+                for q in range(d):
+                    v = 0.0
+                    for p in range(d):
+                        v += C[a, p] * Si[p, q]
+                    G[a, q] = v
+    else:  # P⁻ not positive definite (numerically): solve
+        G[:, :] = np.linalg.solve(np.ascontiguousarray(S), np.ascontiguousarray(C.T)).T
+    for a in range(n):
+        xo[a] = 0.0
+        for c in range(n):
+            Po[a, c] = 0.0
+    for a in range(n):
+        if not own[i, a]:
+            continue
+        s = y[a]
+        for q in range(d):
+            s += G[a, q] * dx[q]
+            v = 0.0
+            for e in range(d):
+                v += G[a, e] * dP[e, q]
+            GdP[a, q] = v
+        xo[a] = X[i, a] + _wrap(s - X[i, a]) if angle[a] else s
+    for a in range(n):
+        if not own[i, a]:
+            continue
+        for c in range(n):
+            if not own[i, c]:
+                continue
+            v = P[i, a, c]
+            for q in range(d):
+                v += GdP[a, q] * G[c, q]
+            Po[a, c] = v
+
+
+@njit(cache=True)
+def _merge(
+    i: int,
+    own: np.ndarray,
+    angle: np.ndarray,
+    w: np.ndarray,
+    XP: np.ndarray,
+    PP: np.ndarray,
+    Xs: np.ndarray,
+    Ps: np.ndarray,
+) -> None:
+    """Model i's smoothed estimate from its pairs' (XP[j], PP[j]) of weights w[j] (normalised; 0: no
+    pair): x̂ᵢ|N = Σⱼ wⱼ x̂^{ij}, Pᵢ|N = Σⱼ wⱼ (P^{ij} + δⱼ δⱼᵀ), δⱼ = x̂^{ij} − x̂ᵢ|N (symmetrised; angles
+    wrapped)."""
+    J, n = XP.shape
+    for a in range(n):
+        Xs[i, a] = 0.0
+        for c in range(n):
+            Ps[i, a, c] = 0.0
+    for j in range(J):
+        if w[j] > 0.0:
+            for a in range(n):
+                Xs[i, a] += w[j] * XP[j, a]
+    for j in range(J):
+        wj = w[j]
+        if wj > 0.0:
+            for a in range(n):
+                da = XP[j, a] - Xs[i, a]
+                for c in range(n):
+                    Ps[i, a, c] += wj * (PP[j, a, c] + da * (XP[j, c] - Xs[i, c]))
+    for a in range(n):
+        for c in range(a):
+            v = 0.5 * (Ps[i, a, c] + Ps[i, c, a])
+            Ps[i, a, c] = v
+            Ps[i, c, a] = v
+        if angle[a] and own[i, a]:
+            Xs[i, a] = _wrap(Xs[i, a])
+
+
 @njit(cache=True)
 def pair_loglik(
     X: np.ndarray,
@@ -419,6 +486,7 @@ def pair_loglik(
     P0: np.ndarray,
     kind: int,
     L: np.ndarray,
+    ws: tuple[np.ndarray, ...],
 ) -> None:
     """The pair log-likelihoods L (J, J) of :func:`corrected_probabilities` (the module docstring), up to
     a term of j alone; pairs of μ_i M_ij = 0 are left 0.  With Kim's pair prediction on j's states,
@@ -432,46 +500,39 @@ def pair_loglik(
       A = S_ij⁻¹ + Λ, β = S_ij⁻¹ (m_ij − x̂ʲ_{k+1|N}) + η:
       L_ij = −½ log det S_ij − ½ log det A − ½ (m_ij − x̂)ᵀ S_ij⁻¹ (m_ij − x̂) + ½ βᵀ A⁻¹ β
       (NaN when A, S_ij, S⁰ʲ or Pʲ_{k+1|N} is not positive definite: the column then takes Kim's).
-      Plain loops, Cholesky factors (:func:`kernel.cholesky_inverse`)."""
+      Model j's prior m⁰ʲ, S⁰ʲ (its factors and inverse: :func:`_prior`) is read from ``ws``
+      (:func:`workspace`), where :func:`step_into` left it for this step and for j's RTS steps; each
+      pair's y and P_y F_jᵀ are kept there for its RTS step (:func:`_pair_rts`).  Plain loops, Cholesky factors (:func:`kernel.cholesky_inverse`)."""
     J, n = X.shape
-    y = np.zeros(n)
-    Py = np.zeros((n, n))
-    C = np.zeros((n, n))
-    m = np.zeros(n)
-    r = np.zeros(n)
-    beta = np.zeros(n)
-    S = np.zeros((n, n))
-    Si = np.zeros((n, n))
-    A = np.zeros((n, n))
-    LL = np.zeros((n, n))
-    T = np.zeros((n, n))
-    Lam = np.zeros((n, n))
-    eta = np.zeros(n)
+    idx, PJ, VJ, CP, YP, PW, VW, JJ = ws[0], ws[1], ws[2], ws[3], ws[4], ws[5], ws[6], ws[7]
+    m, r, beta, Py = VW[_MV], VW[_R], VW[_BETA], PW[_PY]
     for j in range(J):
-        sj = np.flatnonzero(own[j])
-        d = sj.shape[0]
-        Sd, Sid, Ad, LLd, Td, Lamd = (
-            S[:d, :d],
-            Si[:d, :d],
-            A[:d, :d],
-            LL[:d, :d],
-            T[:d, :d],
-            Lam[:d, :d],
+        d = idx[j, n]
+        sj = idx[j, :d]
+        Sd, Sid, Ad, LLd, Td = (
+            PW[_S, :d, :d],
+            PW[_SI, :d, :d],
+            PW[_A, :d, :d],
+            PW[_LL, :d, :d],
+            PW[_T, :d, :d],
         )
+        Lamd, eta = PJ[_LAM, j, :d, :d], VJ[_ETA, j]
+        S0i, m0 = PJ[_S0I, j, :d, :d], VJ[_M0, j]
         ok = True
-        if kind == BACKWARD_LIKELIHOOD:
-            # Λ = (Pʲ_{k+1|N})⁻¹ − (S⁰ʲ)⁻¹, η = −(S⁰ʲ)⁻¹ wrap(m⁰ʲ − x̂ʲ_{k+1|N})
-            _predict(j, sj, F, Q, b, X0[j], P0[j], m, Sd, C)
+        if kind != BACKWARD_LIKELIHOOD:
             for p in range(d):
-                v = m[p] - Xs1[j, sj[p]]
-                r[p] = _wrap(v) if angle[sj[p]] else v
-            ok = not math.isnan(kernel.cholesky_inverse(Sd, Td, LLd))
+                eta[p] = 0.0
+        else:
+            # Λ = (Pʲ_{k+1|N})⁻¹ − (S⁰ʲ)⁻¹, η = −(S⁰ʲ)⁻¹ wrap(m⁰ʲ − x̂ʲ_{k+1|N})
+            ok = VJ[_OK, j, 0] != 0.0
             if ok:
-                kernel.factor_inverse(Td, Sid, d)
+                for p in range(d):
+                    v = m0[p] - Xs1[j, sj[p]]
+                    r[p] = _wrap(v) if angle[sj[p]] else v
                 for p in range(d):
                     v = 0.0
                     for q in range(d):
-                        v -= Sid[p, q] * r[q]
+                        v -= S0i[p, q] * r[q]
                     eta[p] = v
                 for p in range(d):
                     for q in range(d):
@@ -481,7 +542,7 @@ def pair_loglik(
                 kernel.factor_inverse(Td, Lamd, d)
                 for p in range(d):
                     for q in range(d):
-                        Lamd[p, q] -= Sid[p, q]
+                        Lamd[p, q] -= S0i[p, q]
         for i in range(J):
             L[i, j] = 0.0
             if not mu[i] * M[i, j] > 0.0:
@@ -489,8 +550,10 @@ def pair_loglik(
             if not ok:
                 L[i, j] = math.nan
                 continue
+            y, C = YP[i, j], CP[i, j]  # kept for the pair's RTS step
             _pair_prior(i, j, X, P, own, angle, y, Py)
             _predict(j, sj, F, Q, b, y, Py, m, Sd, C)
+            JJ[2, i, j] = 1.0
             ld = kernel.cholesky_inverse(Sd, Td, LLd)
             if math.isnan(ld):
                 L[i, j] = math.nan
@@ -557,78 +620,130 @@ def backward_step(
     at k, the forward pass's F, Q, b (J, n, n / n) of k → k+1 and M (J, J), and the smoothed (ps1, Xs1,
     Ps1) at k+1, the smoothed (ps, Xs, Ps) at k.  ``interact`` False: every model its own (extended)
     RTS (λ = I), the mode probabilities still by the recursion with M.  ``probabilities``: the backward
-    mode recursion's code (:data:`PROBABILITIES`; an unknown code is an error)."""
+    mode recursion's code (:data:`PROBABILITIES`; an unknown code is an error).  :func:`step_into` with
+    its scratch allocated here (a loop of steps allocates it once: :func:`workspace`)."""
     J, n = X.shape
-    lam = np.zeros((J, J))
+    step_into(mu, X, P, F, Q, b, own, angle, M, interact, ps1, Xs1, Ps1, ps, Xs, Ps, X0, P0, mixed,
+              probabilities, workspace(J, n))  # fmt: skip
+
+
+@njit(cache=True)
+def step_into(
+    mu: np.ndarray,
+    X: np.ndarray,
+    P: np.ndarray,
+    F: np.ndarray,
+    Q: np.ndarray,
+    b: np.ndarray,
+    own: np.ndarray,
+    angle: np.ndarray,
+    M: np.ndarray,
+    interact: bool,
+    ps1: np.ndarray,
+    Xs1: np.ndarray,
+    Ps1: np.ndarray,
+    ps: np.ndarray,
+    Xs: np.ndarray,
+    Ps: np.ndarray,
+    X0: np.ndarray,
+    P0: np.ndarray,
+    mixed: bool,
+    probabilities: int,
+    ws: tuple[np.ndarray, ...],
+) -> None:
+    """:func:`backward_step` with its scratch ``ws`` (:func:`workspace`).  In order:
+
+    1. per target model j (J times), with ``mixed`` or ``BACKWARD_LIKELIHOOD``: the forward pass's own
+       prior of j, m⁰ʲ = F_j x̂⁰ʲ + b_j, S⁰ʲ = F_j P⁰ʲ F_jᵀ + Q_j, its factor and inverse (:func:`_prior`),
+       and with ``mixed`` j's residuals wrap(x̂ʲ_{k+1|N} − m⁰ʲ), Pʲ_{k+1|N} − S⁰ʲ (:func:`_residuals`): the
+       same for every source model i;
+    2. the pair log-likelihoods (:func:`pair_loglik`, which reads j's prior from step 1 and keeps each
+       pair's y, P_y F_jᵀ), and the backward probabilities ps and transition λ
+       (:func:`corrected_probabilities`; ``KIM``: L = 0);
+    3. per source model i, the weights λ_{j|i} (normalised over its pairs; ``interact`` False: its own
+       pair alone), each pair's RTS step (:func:`_pair_rts`; P_y F_jᵀ from step 2 where it was kept)
+       and their merge (:func:`_merge`).  Without ``mixed`` (Kim's pair prediction F_j y + b_j,
+       F_j P_y F_jᵀ + Q_j) the prediction and residuals are the pair's own, computed here."""
+    J, n = X.shape
     if (
         probabilities != KIM
         and probabilities != MEAN_CORRECTION
         and probabilities != BACKWARD_LIKELIHOOD
     ):
         raise ValueError('backward_step: unknown probabilities code (see smoother.PROBABILITIES)')
+    idx, PJ, VJ, CP, YP, PW, VW, JJ, XP, PP = ws
+    L, lam, kept = JJ[0], JJ[1], JJ[2]
+    for j in range(J):
+        d = 0
+        for a in range(n):
+            if own[j, a]:
+                idx[j, d] = a
+                d += 1
+        idx[j, n] = d
+        for i in range(J):
+            kept[i, j] = 0.0
+    if mixed or probabilities == BACKWARD_LIKELIHOOD:
+        for j in range(J):
+            d = idx[j, n]
+            sj = idx[j, :d]
+            S0 = PJ[_S0, j, :d, :d]
+            ok = _prior(j, sj, F, Q, b, X0[j], P0[j], VJ[_M0, j], S0, PJ[_L0, j, :d, :d],
+                        PJ[_L0I, j, :d, :d], PJ[_S0I, j, :d, :d], PW[_C])  # fmt: skip
+            VJ[_OK, j, 0] = 1.0 if ok else 0.0
+            if mixed:
+                _residuals(
+                    sj, angle, Xs1[j], Ps1[j], VJ[_M0, j], S0, VJ[_DX, j], PJ[_DP, j, :d, :d]
+                )
     if probabilities == KIM:
-        backward_probabilities(mu, M, ps1, ps, lam)
+        for i in range(J):
+            for j in range(J):
+                L[i, j] = 0.0
     else:
-        L = np.zeros((J, J))
-        pair_loglik(X, P, F, Q, b, own, angle, mu, M, Xs1, Ps1, X0, P0, probabilities, L)
-        corrected_probabilities(mu, M, L, ps1, ps, lam)
-    xo = np.zeros(n)
-    Po = np.zeros((n, n))
-    XP = np.zeros((J, n))
-    PP = np.zeros((J, n, n))
-    W = np.empty((2 + 10 * n, max(n, 1)))
-    V = np.empty(
-        (J, 2 + 4 * n, max(n, 1))
-    )  # model j's prediction, kept for its other pairs (mixed)
-    ready = np.zeros(J, np.bool_)
+        pair_loglik(X, P, F, Q, b, own, angle, mu, M, Xs1, Ps1, X0, P0, probabilities, L, ws)
+    corrected_probabilities(mu, M, L, ps1, ps, lam)
+    y, Py, C = VW[_Y], PW[_PY], PW[_C]
     for i in range(J):
-        for a in range(n):
-            Xs[i, a] = 0.0
-            for c in range(n):
-                Ps[i, a, c] = 0.0
-        w = 0.0
+        total = 0.0
         for j in range(J):
-            if not interact and j != i:
-                continue
-            lij = lam[i, j] if interact else 1.0
-            if lij <= 0.0 and j != i:
-                continue
-            pair_rts(i, j, X, P, F, Q, b, own, angle, Xs1[j], Ps1[j], xo, Po, X0[j], P0[j], mixed,
-                     W, V[j], ready[j])  # fmt: skip
-            ready[j] = True
+            if interact or j == i:
+                total += max(lam[i, j] if interact else 1.0, 0.0)
+        if total <= 0.0:  # no pair (λ's rows sum to 1: not reached): left 0
             for a in range(n):
-                if angle[a] and own[i, a]:
-                    xo[a] = X[i, a] + _wrap(xo[a] - X[i, a])
-            XP[j] = xo
-            PP[j] = Po
-            w += max(lij, 0.0)
-        if w <= 0.0:
-            continue
-        for j in range(J):
-            if not interact and j != i:
-                continue
-            lij = (lam[i, j] if interact else 1.0) / w
-            if lij <= 0.0:
-                continue
-            for a in range(n):
-                Xs[i, a] += lij * XP[j, a]
-        for j in range(J):
-            if not interact and j != i:
-                continue
-            lij = (lam[i, j] if interact else 1.0) / w
-            if lij <= 0.0:
-                continue
-            for a in range(n):
-                da = XP[j, a] - Xs[i, a]
+                Xs[i, a] = 0.0
                 for c in range(n):
-                    Ps[i, a, c] += lij * (PP[j, a, c] + da * (XP[j, c] - Xs[i, c]))
-        for a in range(n):
-            for c in range(a):
-                v = 0.5 * (Ps[i, a, c] + Ps[i, c, a])
-                Ps[i, a, c] = v
-                Ps[i, c, a] = v
-            if angle[a] and own[i, a]:
-                Xs[i, a] = _wrap(Xs[i, a])
+                    Ps[i, a, c] = 0.0
+            continue
+        w = JJ[3, i]
+        for j in range(J):
+            lij = 0.0
+            if interact or j == i:
+                lij = (lam[i, j] if interact else 1.0) / total
+            w[j] = lij
+            if lij <= 0.0:
+                continue
+            d = idx[j, n]
+            sj = idx[j, :d]
+            G, GdP = PW[_G, :, :d], PW[_GDP, :, :d]
+            if mixed:
+                if kept[i, j] != 0.0:
+                    yij, Cij = YP[i, j], CP[i, j, :, :d]
+                else:
+                    _pair_prior(i, j, X, P, own, angle, y, Py)
+                    _times_ft(Py, F, j, sj, C)
+                    yij, Cij = y, C[:, :d]
+                _pair_rts(i, X, P, own, angle, yij, Cij, PJ[_S0, j, :d, :d], PJ[_S0I, j, :d, :d],
+                          VJ[_OK, j, 0] != 0.0, VJ[_DX, j], PJ[_DP, j, :d, :d], G, GdP, XP[j],
+                          PP[j])  # fmt: skip
+            else:
+                _pair_prior(i, j, X, P, own, angle, y, Py)
+                S, Si, dP = PW[_S, :d, :d], PW[_SI, :d, :d], PW[_DPP, :d, :d]
+                ok = _prior(
+                    j, sj, F, Q, b, y, Py, VW[_MV], S, PW[_LL, :d, :d], PW[_T, :d, :d], Si, C
+                )
+                _residuals(sj, angle, Xs1[j], Ps1[j], VW[_MV], S, VW[_DXP], dP)
+                _pair_rts(i, X, P, own, angle, y, C[:, :d], S, Si, ok, VW[_DXP], dP, G, GdP, XP[j],
+                          PP[j])  # fmt: skip
+        _merge(i, own, angle, w, XP, PP, Xs, Ps)
 
 
 @njit(cache=True)
@@ -821,10 +936,14 @@ def backward_linear(
     Ps = np.zeros((J, n, n))
     mean = np.zeros(nf)
     cov = np.zeros((nf, nf))
+    mur = np.zeros(J)
+    Xr = np.zeros((J, n))
+    Pr = np.zeros((J, n, n))
+    ws = workspace(J, n)
     for r in range(K - 1, -1, -1):
-        mur = np.ascontiguousarray(mu[r])
-        Xr = np.ascontiguousarray(X[r])
-        Pr = np.ascontiguousarray(P[r])
+        mur[:] = mu[r]
+        Xr[:] = X[r]
+        Pr[:] = P[r]
         if carry[1] != 0:
             ps[:] = mur
             Xs[:] = Xr
@@ -840,7 +959,7 @@ def backward_linear(
             else:
                 X0[:] = Xr
                 P0[:] = Pr
-            backward_step(
+            step_into(
                 mur,
                 Xr,
                 Pr,
@@ -861,6 +980,7 @@ def backward_linear(
                 P0,
                 mixed,
                 probabilities,
+                ws,
             )
         if use_final:
             ps[:] = final
