@@ -127,7 +127,7 @@ def backward_probabilities(
     corrected_probabilities(mu, M, np.zeros((J, J)), ps1, ps, lam)
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _pair_prior(
     i: int,
     j: int,
@@ -163,18 +163,26 @@ def _pair_prior(
 
 
 @njit(cache=True, inline='always')
-def _times_ft(A: np.ndarray, F: np.ndarray, j: int, sj: np.ndarray, C: np.ndarray) -> None:
-    """C = A F_jᵀ on j's rows sj (n x d): C[a, q] = Σ_e A[a, e] F_j[sj[q], e], as independent sums over
-    e (A's zeros skipped)."""
+def _times_ft(
+    A: np.ndarray,
+    F: np.ndarray,
+    j: int,
+    sj: np.ndarray,
+    nz: np.ndarray,
+    cnt: np.ndarray,
+    C: np.ndarray,
+) -> None:
+    """C = A F_jᵀ on j's rows sj (n x d): C[a, q] = Σ_e A[a, e] F_j[sj[q], e] over F_j's nonzeros
+    (``nz[r, :cnt[r]]`` the columns of row r's, :func:`ekf_kernel.nonzeros`: the same numbers)."""
     n, d = A.shape[0], sj.shape[0]
     for a in range(n):
         for q in range(d):
-            C[a, q] = 0.0
-        for e in range(n):
-            v = A[a, e]
-            if v != 0.0:
-                for q in range(d):
-                    C[a, q] += v * F[j, sj[q], e]
+            r = sj[q]
+            v = 0.0
+            for t in range(cnt[r]):
+                e = nz[r, t]
+                v += A[a, e] * F[j, r, e]
+            C[a, q] = v
 
 
 KIM, MEAN_CORRECTION, BACKWARD_LIKELIHOOD = 0, 1, 2
@@ -254,7 +262,7 @@ def corrected_probabilities(
             ps[i] = ps1[i]
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _predict(
     j: int,
     sj: np.ndarray,
@@ -266,25 +274,28 @@ def _predict(
     m: np.ndarray,
     S: np.ndarray,
     C: np.ndarray,
+    nz: np.ndarray,
+    cnt: np.ndarray,
 ) -> None:
-    """Model j's prediction of (x, Px) on its states sj: m = F_j x + b_j, S = F_j Px F_jᵀ + Q_j
-    (C: scratch, n × d)."""
-    n = x.shape[0]
+    """Model j's prediction of (x, Px) on its states sj: m = F_j x + b_j, S = F_j Px F_jᵀ + Q_j and
+    C = Px F_jᵀ (n × d), over F_j's nonzeros (``nz``, ``cnt``: :func:`_times_ft`)."""
     d = sj.shape[0]
     for p in range(d):
-        v = b[j, sj[p]]
-        for e in range(n):
-            v += F[j, sj[p], e] * x[e]
+        r = sj[p]
+        v = b[j, r]
+        for t in range(cnt[r]):
+            e = nz[r, t]
+            v += F[j, r, e] * x[e]
         m[p] = v
-    _times_ft(Px, F, j, sj, C)  # C = Px F_jᵀ on j's rows
+    _times_ft(Px, F, j, sj, nz, cnt, C)  # C = Px F_jᵀ on j's rows
     for p in range(d):  # S = Q_j + F_j C, lower triangle
+        r = sj[p]
         for q in range(p + 1):
-            S[p, q] = Q[j, sj[p], sj[q]]
-        for e in range(n):
-            f = F[j, sj[p], e]
-            if f != 0.0:
-                for q in range(p + 1):
-                    S[p, q] += f * C[e, q]
+            v = Q[j, r, sj[q]]
+            for t in range(cnt[r]):
+                e = nz[r, t]
+                v += F[j, r, e] * C[e, q]
+            S[p, q] = v
     for p in range(d):
         for q in range(p + 1, d):
             S[p, q] = S[q, p]
@@ -313,13 +324,16 @@ def workspace(J: int, n: int) -> tuple[np.ndarray, ...]:
         np.zeros((J, J, m)),  # per pair: y
         np.zeros((_PW, m, m)),  # scratch: P_y, C, S, S⁻¹, A, L, L⁻¹, G, G dP, dP
         np.zeros((_VW, m)),  # scratch: y, m, r, β, dx
-        np.zeros((4, J, J)),  # L, λ, 1 where the pair's C, y are kept, the source's pair weights
+        np.zeros((5, J, J)),  # L, λ, 1 where the pair's C, y are kept, the source's pair weights,
+        # 1 where the pair's y, P_y are x̂ᵢ, Pᵢ (both models own every state, no angles)
         np.zeros((J, m)),  # the source's pair means
         np.zeros((J, m, m)),  # the source's pair covariances
+        np.zeros((J, m, m), np.int64),  # per j: the nonzeros of F_j's rows (ekf_kernel.nonzeros)
+        np.zeros((J, m), np.int64),  # their numbers
     )
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _prior(
     j: int,
     sj: np.ndarray,
@@ -334,19 +348,21 @@ def _prior(
     Linv: np.ndarray,
     Si: np.ndarray,
     C: np.ndarray,
+    nz: np.ndarray,
+    cnt: np.ndarray,
 ) -> bool:
     """Model j's prediction of (x, Px), m = F_j x + b_j, S = F_j Px F_jᵀ + Q_j and C = Px F_jᵀ
-    (:func:`_predict`), the factor S = L Lᵀ, L⁻¹ and S⁻¹ = L⁻ᵀ L⁻¹ (d × d); False (L, S⁻¹ unset) when S
+    (:func:`_predict`, over F_j's nonzeros ``nz``, ``cnt``), the factor S = L Lᵀ, L⁻¹ and S⁻¹ = L⁻ᵀ L⁻¹ (d × d); False (L, S⁻¹ unset) when S
     is not positive definite."""
     d = sj.shape[0]
-    _predict(j, sj, F, Q, b, x, Px, m, S, C)
+    _predict(j, sj, F, Q, b, x, Px, m, S, C, nz, cnt)
     if math.isnan(kernel.cholesky_inverse(S, Linv, L)):
         return False
     kernel.factor_inverse(Linv, Si, d)
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _residuals(
     sj: np.ndarray,
     angle: np.ndarray,
@@ -367,7 +383,7 @@ def _residuals(
             dP[p, q] = Ps1[sj[p], sj[q]] - S[p, q]
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _pair_rts(
     i: int,
     X: np.ndarray,
@@ -418,19 +434,20 @@ def _pair_rts(
                 v += G[a, e] * dP[e, q]
             GdP[a, q] = v
         xo[a] = X[i, a] + _wrap(s - X[i, a]) if angle[a] else s
-    for a in range(n):
+    for a in range(n):  # lower triangle, mirrored
         if not own[i, a]:
             continue
-        for c in range(n):
+        for c in range(a + 1):
             if not own[i, c]:
                 continue
             v = P[i, a, c]
             for q in range(d):
                 v += GdP[a, q] * G[c, q]
             Po[a, c] = v
+            Po[c, a] = v
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _merge(
     i: int,
     own: np.ndarray,
@@ -504,7 +521,7 @@ def pair_loglik(
       (:func:`workspace`), where :func:`step_into` left it for this step and for j's RTS steps; each
       pair's y and P_y F_jᵀ are kept there for its RTS step (:func:`_pair_rts`).  Plain loops, Cholesky factors (:func:`kernel.cholesky_inverse`)."""
     J, n = X.shape
-    idx, PJ, VJ, CP, YP, PW, VW, JJ = ws[0], ws[1], ws[2], ws[3], ws[4], ws[5], ws[6], ws[7]
+    idx, PJ, VJ, CP, YP, PW, VW, JJ, _, _, NZ, CNT = ws
     m, r, beta, Py = VW[_MV], VW[_R], VW[_BETA], PW[_PY]
     for j in range(J):
         d = idx[j, n]
@@ -550,9 +567,12 @@ def pair_loglik(
             if not ok:
                 L[i, j] = math.nan
                 continue
-            y, C = YP[i, j], CP[i, j]  # kept for the pair's RTS step
-            _pair_prior(i, j, X, P, own, angle, y, Py)
-            _predict(j, sj, F, Q, b, y, Py, m, Sd, C)
+            C = CP[i, j]  # kept for the pair's RTS step, with y
+            if JJ[4, i, j] != 0.0:
+                _predict(j, sj, F, Q, b, X[i], P[i], m, Sd, C, NZ[j], CNT[j])
+            else:
+                _pair_prior(i, j, X, P, own, angle, YP[i, j], Py)
+                _predict(j, sj, F, Q, b, YP[i, j], Py, m, Sd, C, NZ[j], CNT[j])
             JJ[2, i, j] = 1.0
             ld = kernel.cholesky_inverse(Sd, Td, LLd)
             if math.isnan(ld):
@@ -573,13 +593,9 @@ def pair_loglik(
             if kind == MEAN_CORRECTION:
                 L[i, j] = -0.5 * (q2 + ld)
                 continue
-            for p in range(d):
+            for p in range(d):  # S_ij⁻¹ and Λ are exactly symmetric (kernel.factor_inverse), A too
                 for q in range(d):
                     Ad[p, q] = Sid[p, q] + Lamd[p, q]
-                for q in range(p):
-                    v = 0.5 * (Ad[p, q] + Ad[q, p])
-                    Ad[p, q] = v
-                    Ad[q, p] = v
             la = kernel.cholesky_inverse(Ad, Td, LLd)
             if math.isnan(la):
                 L[i, j] = math.nan
@@ -671,8 +687,11 @@ def step_into(
         and probabilities != BACKWARD_LIKELIHOOD
     ):
         raise ValueError('backward_step: unknown probabilities code (see smoother.PROBABILITIES)')
-    idx, PJ, VJ, CP, YP, PW, VW, JJ, XP, PP = ws
-    L, lam, kept = JJ[0], JJ[1], JJ[2]
+    idx, PJ, VJ, CP, YP, PW, VW, JJ, XP, PP, NZ, CNT = ws
+    L, lam, kept, plain = JJ[0], JJ[1], JJ[2], JJ[4]
+    angles = False
+    for a in range(n):
+        angles = angles or angle[a]
     for j in range(J):
         d = 0
         for a in range(n):
@@ -680,15 +699,18 @@ def step_into(
                 idx[j, d] = a
                 d += 1
         idx[j, n] = d
+        ek.nonzeros(F[j], NZ[j], CNT[j])
+    for j in range(J):
         for i in range(J):
             kept[i, j] = 0.0
+            plain[i, j] = 1.0 if idx[i, n] == n and idx[j, n] == n and not angles else 0.0
     if mixed or probabilities == BACKWARD_LIKELIHOOD:
         for j in range(J):
             d = idx[j, n]
             sj = idx[j, :d]
             S0 = PJ[_S0, j, :d, :d]
             ok = _prior(j, sj, F, Q, b, X0[j], P0[j], VJ[_M0, j], S0, PJ[_L0, j, :d, :d],
-                        PJ[_L0I, j, :d, :d], PJ[_S0I, j, :d, :d], PW[_C])  # fmt: skip
+                        PJ[_L0I, j, :d, :d], PJ[_S0I, j, :d, :d], PW[_C], NZ[j], CNT[j])  # fmt: skip
             VJ[_OK, j, 0] = 1.0 if ok else 0.0
             if mixed:
                 _residuals(
@@ -725,11 +747,14 @@ def step_into(
             sj = idx[j, :d]
             G, GdP = PW[_G, :, :d], PW[_GDP, :, :d]
             if mixed:
-                if kept[i, j] != 0.0:
-                    yij, Cij = YP[i, j], CP[i, j, :, :d]
+                if kept[i, j] != 0.0:  # from the pair likelihood
+                    yij, Cij = (X[i] if plain[i, j] != 0.0 else YP[i, j]), CP[i, j, :, :d]
+                elif plain[i, j] != 0.0:
+                    _times_ft(P[i], F, j, sj, NZ[j], CNT[j], C)
+                    yij, Cij = X[i], C[:, :d]
                 else:
                     _pair_prior(i, j, X, P, own, angle, y, Py)
-                    _times_ft(Py, F, j, sj, C)
+                    _times_ft(Py, F, j, sj, NZ[j], CNT[j], C)
                     yij, Cij = y, C[:, :d]
                 _pair_rts(i, X, P, own, angle, yij, Cij, PJ[_S0, j, :d, :d], PJ[_S0I, j, :d, :d],
                           VJ[_OK, j, 0] != 0.0, VJ[_DX, j], PJ[_DP, j, :d, :d], G, GdP, XP[j],
@@ -737,9 +762,8 @@ def step_into(
             else:
                 _pair_prior(i, j, X, P, own, angle, y, Py)
                 S, Si, dP = PW[_S, :d, :d], PW[_SI, :d, :d], PW[_DPP, :d, :d]
-                ok = _prior(
-                    j, sj, F, Q, b, y, Py, VW[_MV], S, PW[_LL, :d, :d], PW[_T, :d, :d], Si, C
-                )
+                ok = _prior(j, sj, F, Q, b, y, Py, VW[_MV], S, PW[_LL, :d, :d], PW[_T, :d, :d], Si,
+                            C, NZ[j], CNT[j])  # fmt: skip
                 _residuals(sj, angle, Xs1[j], Ps1[j], VW[_MV], S, VW[_DXP], dP)
                 _pair_rts(i, X, P, own, angle, y, C[:, :d], S, Si, ok, VW[_DXP], dP, G, GdP, XP[j],
                           PP[j])  # fmt: skip
