@@ -319,7 +319,10 @@ def workspace(J: int, n: int) -> tuple[np.ndarray, ...]:
     return (
         np.zeros((J, m + 1), np.int64),  # idx: model j's states, their number last
         np.zeros((_PJ, J, m, m)),  # per j: S⁰, its factor L, L⁻¹, S⁻¹, Ps1 − S⁰, Λ
-        np.zeros((_VJ, J, m)),  # per j: m⁰, wrap(x̂s1 − m⁰), η, the flag S⁰ positive definite
+        np.zeros(
+            (_VJ, J, max(m, 3))
+        ),  # per j: m⁰, wrap(x̂s1 − m⁰), η, [S⁰ positive definite, log |S⁰|,
+        # 1 where the pair (j, j)'s prediction is S⁰ (x̂⁰ʲ, P⁰ʲ = x̂ʲ, Pʲ)]
         np.zeros((J, J, m, m)),  # per pair: C = P_y F_jᵀ
         np.zeros((J, J, m)),  # per pair: y
         np.zeros((_PW, m, m)),  # scratch: P_y, C, S, S⁻¹, A, L, L⁻¹, G, G dP, dP
@@ -350,16 +353,16 @@ def _prior(
     C: np.ndarray,
     nz: np.ndarray,
     cnt: np.ndarray,
-) -> bool:
+) -> float:
     """Model j's prediction of (x, Px), m = F_j x + b_j, S = F_j Px F_jᵀ + Q_j and C = Px F_jᵀ
-    (:func:`_predict`, over F_j's nonzeros ``nz``, ``cnt``), the factor S = L Lᵀ, L⁻¹ and S⁻¹ = L⁻ᵀ L⁻¹ (d × d); False (L, S⁻¹ unset) when S
-    is not positive definite."""
+    (:func:`_predict`, over F_j's nonzeros ``nz``, ``cnt``), the factor S = L Lᵀ, L⁻¹ and
+    S⁻¹ = L⁻ᵀ L⁻¹ (d × d); returns log |S|, NaN (L, S⁻¹ unset) when S is not positive definite."""
     d = sj.shape[0]
     _predict(j, sj, F, Q, b, x, Px, m, S, C, nz, cnt)
-    if math.isnan(kernel.cholesky_inverse(S, Linv, L)):
-        return False
-    kernel.factor_inverse(Linv, Si, d)
-    return True
+    ld = kernel.cholesky_inverse(S, Linv, L)
+    if not math.isnan(ld):
+        kernel.factor_inverse(Linv, Si, d)
+    return ld
 
 
 @njit(cache=True, inline='always')
@@ -459,8 +462,8 @@ def _merge(
     Ps: np.ndarray,
 ) -> None:
     """Model i's smoothed estimate from its pairs' (XP[j], PP[j]) of weights w[j] (normalised; 0: no
-    pair): x̂ᵢ|N = Σⱼ wⱼ x̂^{ij}, Pᵢ|N = Σⱼ wⱼ (P^{ij} + δⱼ δⱼᵀ), δⱼ = x̂^{ij} − x̂ᵢ|N (symmetrised; angles
-    wrapped)."""
+    pair): x̂ᵢ|N = Σⱼ wⱼ x̂^{ij}, Pᵢ|N = Σⱼ wⱼ (P^{ij} + δⱼ δⱼᵀ), δⱼ = x̂^{ij} − x̂ᵢ|N (lower triangle,
+    mirrored; angles wrapped)."""
     J, n = XP.shape
     for a in range(n):
         Xs[i, a] = 0.0
@@ -475,13 +478,11 @@ def _merge(
         if wj > 0.0:
             for a in range(n):
                 da = XP[j, a] - Xs[i, a]
-                for c in range(n):
+                for c in range(a + 1):
                     Ps[i, a, c] += wj * (PP[j, a, c] + da * (XP[j, c] - Xs[i, c]))
     for a in range(n):
-        for c in range(a):
-            v = 0.5 * (Ps[i, a, c] + Ps[i, c, a])
-            Ps[i, a, c] = v
-            Ps[i, c, a] = v
+        for c in range(a):  # the pairs' P^{ij} are symmetric (:func:`_pair_rts`): so is the sum
+            Ps[i, c, a] = Ps[i, a, c]
         if angle[a] and own[i, a]:
             Xs[i, a] = _wrap(Xs[i, a])
 
@@ -567,27 +568,33 @@ def pair_loglik(
             if not ok:
                 L[i, j] = math.nan
                 continue
-            C = CP[i, j]  # kept for the pair's RTS step, with y
-            if JJ[4, i, j] != 0.0:
-                _predict(j, sj, F, Q, b, X[i], P[i], m, Sd, C, NZ[j], CNT[j])
+            if i == j and VJ[_OK, j, 2] != 0.0:
+                # the pair (j, j) from x̂ʲ, Pʲ = x̂⁰ʲ, P⁰ʲ (models that do not mix): j's prior, kept
+                mi, Si, ld = VJ[_M0, j], S0i, VJ[_OK, j, 1]
             else:
-                _pair_prior(i, j, X, P, own, angle, YP[i, j], Py)
-                _predict(j, sj, F, Q, b, YP[i, j], Py, m, Sd, C, NZ[j], CNT[j])
-            JJ[2, i, j] = 1.0
-            ld = kernel.cholesky_inverse(Sd, Td, LLd)
+                C = CP[i, j]  # kept for the pair's RTS step, with y
+                if JJ[4, i, j] != 0.0:
+                    _predict(j, sj, F, Q, b, X[i], P[i], m, Sd, C, NZ[j], CNT[j])
+                else:
+                    _pair_prior(i, j, X, P, own, angle, YP[i, j], Py)
+                    _predict(j, sj, F, Q, b, YP[i, j], Py, m, Sd, C, NZ[j], CNT[j])
+                JJ[2, i, j] = 1.0
+                ld = kernel.cholesky_inverse(Sd, Td, LLd)
+                if not math.isnan(ld):
+                    kernel.factor_inverse(Td, Sid, d)
+                mi, Si = m, Sid
             if math.isnan(ld):
                 L[i, j] = math.nan
                 continue
-            kernel.factor_inverse(Td, Sid, d)
             sign = 1.0 if kind == MEAN_CORRECTION else -1.0  # r = ±(x̂ʲ_{k+1|N} − m_ij)
             for p in range(d):
-                v = sign * (Xs1[j, sj[p]] - m[p])
+                v = sign * (Xs1[j, sj[p]] - mi[p])
                 r[p] = _wrap(v) if angle[sj[p]] else v
             q2 = 0.0
             for p in range(d):
                 v = 0.0
                 for q in range(d):
-                    v += Sid[p, q] * r[q]
+                    v += Si[p, q] * r[q]
                 beta[p] = v + eta[p]
                 q2 += r[p] * v
             if kind == MEAN_CORRECTION:
@@ -595,7 +602,7 @@ def pair_loglik(
                 continue
             for p in range(d):  # S_ij⁻¹ and Λ are exactly symmetric (kernel.factor_inverse), A too
                 for q in range(d):
-                    Ad[p, q] = Sid[p, q] + Lamd[p, q]
+                    Ad[p, q] = Si[p, q] + Lamd[p, q]
             la = kernel.cholesky_inverse(Ad, Td, LLd)
             if math.isnan(la):
                 L[i, j] = math.nan
@@ -700,6 +707,7 @@ def step_into(
                 d += 1
         idx[j, n] = d
         ek.nonzeros(F[j], NZ[j], CNT[j])
+        VJ[_OK, j, 2] = 0.0
     for j in range(J):
         for i in range(J):
             kept[i, j] = 0.0
@@ -709,9 +717,22 @@ def step_into(
             d = idx[j, n]
             sj = idx[j, :d]
             S0 = PJ[_S0, j, :d, :d]
-            ok = _prior(j, sj, F, Q, b, X0[j], P0[j], VJ[_M0, j], S0, PJ[_L0, j, :d, :d],
-                        PJ[_L0I, j, :d, :d], PJ[_S0I, j, :d, :d], PW[_C], NZ[j], CNT[j])  # fmt: skip
+            same = (
+                plain[j, j] != 0.0
+            )  # x̂⁰ʲ, P⁰ʲ = x̂ʲ, Pʲ: the pair (j, j)'s prediction is j's prior
+            for a in range(n):
+                same = same and X0[j, a] == X[j, a]
+                for c in range(n):
+                    same = same and P0[j, a, c] == P[j, a, c]
+            ld = _prior(j, sj, F, Q, b, X0[j], P0[j], VJ[_M0, j], S0, PJ[_L0, j, :d, :d],
+                        PJ[_L0I, j, :d, :d], PJ[_S0I, j, :d, :d], CP[j, j] if same else PW[_C],
+                        NZ[j], CNT[j])  # fmt: skip
+            ok = not math.isnan(ld)
             VJ[_OK, j, 0] = 1.0 if ok else 0.0
+            VJ[_OK, j, 1] = ld
+            if same:  # its C, y (x̂ʲ) are kept for the pair's RTS step and its likelihood
+                VJ[_OK, j, 2] = 1.0
+                kept[j, j] = 1.0
             if mixed:
                 _residuals(
                     sj, angle, Xs1[j], Ps1[j], VJ[_M0, j], S0, VJ[_DX, j], PJ[_DP, j, :d, :d]
@@ -762,8 +783,8 @@ def step_into(
             else:
                 _pair_prior(i, j, X, P, own, angle, y, Py)
                 S, Si, dP = PW[_S, :d, :d], PW[_SI, :d, :d], PW[_DPP, :d, :d]
-                ok = _prior(j, sj, F, Q, b, y, Py, VW[_MV], S, PW[_LL, :d, :d], PW[_T, :d, :d], Si,
-                            C, NZ[j], CNT[j])  # fmt: skip
+                ok = not math.isnan(_prior(j, sj, F, Q, b, y, Py, VW[_MV], S, PW[_LL, :d, :d],
+                                           PW[_T, :d, :d], Si, C, NZ[j], CNT[j]))  # fmt: skip
                 _residuals(sj, angle, Xs1[j], Ps1[j], VW[_MV], S, VW[_DXP], dP)
                 _pair_rts(i, X, P, own, angle, y, C[:, :d], S, Si, ok, VW[_DXP], dP, G, GdP, XP[j],
                           PP[j])  # fmt: skip
@@ -777,12 +798,27 @@ def linear_fq(
     """Every linear model's F(dt), Q(dt) as the kernel computes them (:func:`kernel.model_fq`), embedded
     into the union space: model r of the packed tables into F[rows[r]], Q[rows[r]] (its slots; slots of
     at least F's size are dropped: the inner bank's ZERO_STATE)."""
+    dmax = max(ints[2], 1)
+    fq_into(ints, reals, dt, rows, F, Q, np.empty((dmax, dmax)), np.empty((dmax, dmax)))
+
+
+@njit(cache=True)
+def fq_into(
+    ints: np.ndarray,
+    reals: np.ndarray,
+    dt: float,
+    rows: np.ndarray,
+    F: np.ndarray,
+    Q: np.ndarray,
+    Fo: np.ndarray,
+    Qo: np.ndarray,
+) -> None:
+    """:func:`linear_fq` with its scratch Fo, Qo (dmax × dmax at least, dmax = ints[2], the packed tables'
+    largest model) given: a loop over records allocates it once."""
     _, _, _, kind, dims, slots, _, power, table, par, _ = kernel.unpack(ints, reals)
     Jl = dims.shape[0]
     dmax = slots.shape[0] // Jl if Jl else 1
     n = F.shape[1]
-    Fo = np.empty((dmax, dmax))
-    Qo = np.empty((dmax, dmax))
     for r in range(Jl):
         d = dims[r]
         kernel.model_fq(kind[r], r, d, dmax, power, table, par, dt, Fo, Qo)
@@ -964,6 +1000,8 @@ def backward_linear(
     Xr = np.zeros((J, n))
     Pr = np.zeros((J, n, n))
     ws = workspace(J, n)
+    dmax = max(ints[2], 1)
+    Fo, Qo = np.empty((dmax, dmax)), np.empty((dmax, dmax))
     for r in range(K - 1, -1, -1):
         mur[:] = mu[r]
         Xr[:] = X[r]
@@ -976,7 +1014,7 @@ def backward_linear(
             dt = (carry[0] - t[r]) * 1e-9
             F[:] = 0.0
             Q[:] = 0.0
-            linear_fq(ints, reals, dt, rows, F, Q)
+            fq_into(ints, reals, dt, rows, F, Q, Fo, Qo)
             if interact:
                 for j in range(J):
                     ek._mix_target(j, mur, Mf, Xr, Pr, local, angles, X0[j], P0[j], xs)
