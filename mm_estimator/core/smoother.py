@@ -88,6 +88,19 @@ Static and floored banks (members that never interact): ``interact`` False, λ_{
 member its own RTS; the mode probabilities of a floored bank take the recursion above with the
 transition its floor implies (:func:`floor_transition`).
 
+**What is computed once** (:func:`step_into`).  Per step, what depends on the target model j alone is
+computed J times, not once per pair: j's prior m⁰ʲ, S⁰ʲ = P⁻ (mixed), its Cholesky factor and inverse
+(:func:`_prior`), the residuals wrap(x̂ʲ_{k+1|N} − m⁰ʲ), Pʲ_{k+1|N} − S⁰ʲ (:func:`_residuals`) and Λ, η
+of the backward likelihood; the J² pairs take only what depends on both models: the pair prediction,
+its likelihood (two d × d factors) and the pair's RTS step G = P_y F_jᵀ (P⁻)⁻¹ (P_y F_jᵀ computed once,
+for the likelihood and the RTS step).  Where the models do not mix (floored, static: x̂⁰ʲ, P⁰ʲ = x̂ʲ,
+Pʲ) the pair (j, j)'s prediction is j's prior.  Products run over F's nonzeros
+(:func:`ekf_kernel.nonzeros`: the same numbers) and the symmetric ones as one triangle; the scratch is
+allocated once per window of records (:func:`workspace`).  The RTS step is kept in the gain form,
+P_y + G (P_{k+1|N} − P⁻) Gᵀ: regrouped as P_y + P_y D P_y with D = F_jᵀ (P⁻)⁻¹ (P_{k+1|N} − P⁻) (P⁻)⁻¹ F_j
+(J products instead of J²) it loses digits where P⁻ is ill-conditioned (4e-8 against the extended RTS
+of test_smooth.py's floored ugv slip member, where the gain form agrees to 1e-9).
+
 Plain loops compiled with numba (``cache=True``); ``NUMBA_DISABLE_JIT=1`` runs them as Python.
 """
 
@@ -520,7 +533,8 @@ def pair_loglik(
       (NaN when A, S_ij, S⁰ʲ or Pʲ_{k+1|N} is not positive definite: the column then takes Kim's).
       Model j's prior m⁰ʲ, S⁰ʲ (its factors and inverse: :func:`_prior`) is read from ``ws``
       (:func:`workspace`), where :func:`step_into` left it for this step and for j's RTS steps; each
-      pair's y and P_y F_jᵀ are kept there for its RTS step (:func:`_pair_rts`).  Plain loops, Cholesky factors (:func:`kernel.cholesky_inverse`)."""
+      pair's y and P_y F_jᵀ are kept there for its RTS step (:func:`_pair_rts`).  Plain loops,
+      Cholesky factors (:func:`kernel.cholesky_inverse`)."""
     J, n = X.shape
     idx, PJ, VJ, CP, YP, PW, VW, JJ, _, _, NZ, CNT = ws
     m, r, beta, Py = VW[_MV], VW[_R], VW[_BETA], PW[_PY]
