@@ -3,7 +3,8 @@
 1. Time on the 20k jittered bag of ``bench_replay.py`` (PoseWithCovarianceStamped fixes, dt 10 ms ± 5 %, J = 3
    maneuver models, floored and imm): plain replay, the smoothing replay, and of it the backward pass alone;
    the smoothing replay with its forward pass in compiled runs (the default) and one measurement at a time;
-   the backward pass with Kim's mode recursion (``kim``) beside the default (``backward_likelihood``).
+   the backward pass with Kim's mode recursion (``kim``) beside the default (``backward_likelihood``);
+   ``b/f``: the backward pass's time over the forward one's (the smoothing replay less its backward pass).
 2. Peak RSS (ru_maxrss, each run in a fresh process) of plain replay and of the smoothing replay on the bags
    of ``bench_memory.py`` (PointStamped fixes, J = 3) of 10^4, 10^5, 10^6 measurements; no output bag.
 Run: ``python bench/bench_smooth.py [--sizes 10000 100000 1000000]`` (``--sizes`` with no value: the times only).
@@ -71,7 +72,7 @@ def main() -> int:
         print('20k jittered bag, J = 3 (times in s); forward: compiled runs | one at a time')
         print(
             f'{"params":>18s} {"replay":>8s} {"smooth":>8s} {"backward":>9s} {"forward":>8s}'
-            f' | {"smooth":>8s} {"backward":>9s} {"forward":>8s} | {"kim: backward":>13s}'
+            f' {"b/f":>5s} | {"smooth":>8s} {"backward":>9s} {"forward":>8s} | {"kim: backward":>13s}'
         )
         for params in ('maneuver.yaml', 'maneuver_imm.yaml'):
             p = str(ROOT / 'config' / params)
@@ -81,7 +82,7 @@ def main() -> int:
             _, _, back_kim, _ = run(bag, p, 'smooth-kim')
             print(
                 f'{params:>18s} {plain:8.3f} {smooth:8.3f} {back:9.3f} {smooth - back:8.3f}'
-                f' | {smooth1:8.3f} {back1:9.3f} {smooth1 - back1:8.3f} | {back_kim:13.3f}'
+                f' {back / (smooth - back):5.2f} | {smooth1:8.3f} {back1:9.3f} {smooth1 - back1:8.3f} | {back_kim:13.3f}'
             )
         print(
             f'\n{"messages":>10s} {"replay MB":>10s} {"smooth MB":>10s} {"ratio":>6s}'
