@@ -13,9 +13,11 @@ replay does: import-rl sets ``node.history_length`` to one period of RL's timer,
   measurement here (``output.publish_on:=measurement``; the converted file says ``rate``, whose ticks are
   on the node's clock), and its history is 0.5 s: a margin for what the transport and the executor may
   reorder at 4x on a loaded machine beyond the bag's own 16 ms (the in-process test shows that the
-  converted 20 ms is enough for the bag's order); its subscriptions' depth is 1000 instead of the
-  converted queue_size 10, which a burst from a player behind schedule on a loaded machine overflows
-  (CI saw 36 of 12243 measurements lost so).
+  converted 20 ms is enough for the bag's order); its subscriptions' depth, and the player's, is 20000
+  (more than the bag's 6121 messages) instead of the converted queue_size 10: a burst from a player
+  behind schedule overflowed 10 (CI saw 36 of 12243 measurements lost so), and a node slowed by a loaded
+  machine fell more than 1000 messages behind the player at 4x (reliable KEEP_LAST histories drop their
+  oldest sample when full: 380 and 1460 measurements lost so, at load 4-5).
 
 Domain: ROS_DOMAIN_ID 62 + pid % 40 (dds_env).
 """
@@ -150,8 +152,8 @@ def test_jackal_bag_into_node_with_converted_file_equals_replay(
             ros, env, tmp_path, BAG, cfg, n,
             ['-p', 'node.publish_reapplied:=true', '-p', 'output.publish_on:=measurement',
              '-p', 'node.history_length:=0.5', '-p', f'output.publish_tf:={str(two_d).lower()}',
-             '-p', 'node.qos.depth:=1000'],
-            [], params=path, rate=4.0, topics=topics,
+             '-p', 'node.qos.depth:=20000'],
+            ['--depth', '20000'], params=path, rate=4.0, topics=topics,
         )  # fmt: skip
     finally:
         if sub is not None:
