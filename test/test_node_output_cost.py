@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from test_raw_step import _messages
 
 from mm_estimator.config.params import load_params_file
 
@@ -85,17 +86,6 @@ class Recorder:
 
     def get_subscription_count(self) -> int:
         return self.subscribers
-
-
-def _messages(bag: Path, topic: str) -> list[bytes]:
-    from mm_estimator.io.bagio import open_reader
-
-    reader = open_reader(bag)
-    try:
-        conns = [c for c in reader.connections if c.topic == topic]
-        return [bytes(raw) for _, _, raw in reader.messages(connections=conns)]
-    finally:
-        reader.close()
 
 
 def _published(
